@@ -1,0 +1,218 @@
+"""One definition per message: the dataclass's annotations drive encoding, validation
+and the JSON Schema that the recorder writes into MCAP.
+
+Supported field types: ``int``, ``float``, ``bool``, ``str``, ``Vec3`` (three finite
+floats), ``Literal[...]`` of strings, and ``X | None`` of any of these. Floats must be
+finite everywhere: NaN or an infinity on the bus is a bug upstream, never data.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import types
+import typing
+from typing import Any, ClassVar, Literal, Self, get_args, get_origin
+
+Vec3 = tuple[float, float, float]
+
+# Wire encoding of every message: one UTF-8 JSON object per sample.
+ENCODING_JSON = "application/json"
+SCHEMA_ENCODING = "jsonschema"
+
+
+class SchemaError(ValueError):
+    """A message that does not match its schema; the text is one line naming the field."""
+
+    def __init__(self, message_type: str, field: str | None, problem: str) -> None:
+        self.message_type = message_type
+        self.field = field
+        where = f"{message_type}.{field}" if field else message_type
+        super().__init__(f"{where}: {problem}")
+
+
+def _reject_constant(name: str) -> float:
+    # json.loads accepts NaN/Infinity by default; our wire format does not.
+    raise ValueError(f"non-finite number {name} is not allowed")
+
+
+def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
+    if get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in get_args(tp) if a is not type(None)]
+        if len(args) == 1 and len(get_args(tp)) == 2:
+            return args[0], True
+        raise TypeError(f"unsupported union {tp}")
+    return tp, False
+
+
+def _check_value(msg_type: str, name: str, tp: Any, value: Any) -> Any:
+    """Return the value converted to its canonical Python type, or raise SchemaError."""
+    base, optional = _unwrap_optional(tp)
+    if value is None:
+        if optional:
+            return None
+        raise SchemaError(msg_type, name, "is required, got null")
+    if base is bool:
+        if not isinstance(value, bool):
+            raise SchemaError(msg_type, name, f"expected true/false, got {value!r}")
+        return value
+    if base is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SchemaError(msg_type, name, f"expected an integer, got {value!r}")
+        return value
+    if base is float:
+        return _finite(msg_type, name, value)
+    if base is str:
+        if not isinstance(value, str):
+            raise SchemaError(msg_type, name, f"expected a string, got {value!r}")
+        return value
+    if get_origin(base) is Literal:
+        allowed = get_args(base)
+        if value not in allowed:
+            raise SchemaError(msg_type, name, f"expected one of {list(allowed)}, got {value!r}")
+        return value
+    if get_origin(base) is tuple:
+        n = len(get_args(base))
+        if isinstance(value, str | bytes) or not hasattr(value, "__len__"):
+            raise SchemaError(msg_type, name, f"expected {n} numbers, got {value!r}")
+        if len(value) != n:
+            raise SchemaError(msg_type, name, f"expected {n} numbers, got {len(value)}")
+        return tuple(_finite(msg_type, f"{name}[{i}]", v) for i, v in enumerate(value))
+    raise TypeError(f"unsupported field type {tp} for {msg_type}.{name}")
+
+
+def _finite(msg_type: str, name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        try:  # numpy scalars
+            value = float(value)
+        except (TypeError, ValueError):
+            raise SchemaError(msg_type, name, f"expected a number, got {value!r}") from None
+    value = float(value)
+    if not math.isfinite(value):
+        raise SchemaError(msg_type, name, f"must be finite, got {value}")
+    return value
+
+
+def _json_type(tp: Any) -> dict[str, Any]:
+    base, optional = _unwrap_optional(tp)
+    if base is bool:
+        out: dict[str, Any] = {"type": "boolean"}
+    elif base is int:
+        out = {"type": "integer"}
+    elif base is float:
+        out = {"type": "number"}
+    elif base is str:
+        out = {"type": "string"}
+    elif get_origin(base) is Literal:
+        out = {"type": "string", "enum": list(get_args(base))}
+    elif get_origin(base) is tuple:
+        n = len(get_args(base))
+        out = {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n}
+    else:
+        raise TypeError(f"unsupported field type {tp}")
+    if optional:
+        out["type"] = [out["type"], "null"]
+        if "enum" in out:
+            out["enum"] = [*out["enum"], None]
+    return out
+
+
+def describe(text: str) -> dict[str, str]:
+    """Field metadata: ``field(metadata=describe("..."))`` puts text in the JSON Schema."""
+    return {"description": text}
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Message:
+    """Base of every bus message. Subclasses are frozen dataclasses."""
+
+    # Name used in JSON Schema titles and MCAP schema records, e.g. "liveris.UavState".
+    SCHEMA_NAME: ClassVar[str] = "liveris.Message"
+
+    def __post_init__(self) -> None:
+        hints = _hints(type(self))
+        for f in dataclasses.fields(self):
+            value = _check_value(type(self).__name__, f.name, hints[f.name], getattr(self, f.name))
+            object.__setattr__(self, f.name, value)
+        self.check()
+
+    def check(self) -> None:
+        """Cross-field rules; subclasses raise SchemaError(type, field, problem)."""
+
+    # --- encoding -------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    def encode(self) -> bytes:
+        return json.dumps(self.to_dict(), allow_nan=False, separators=(",", ":")).encode()
+
+    @classmethod
+    def from_dict(cls, obj: Any) -> Self:
+        name = cls.__name__
+        if not isinstance(obj, dict):
+            raise SchemaError(name, None, f"expected a JSON object, got {type(obj).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(obj) - names)
+        if unknown:
+            raise SchemaError(name, unknown[0], "unknown field")
+        missing = [
+            f.name
+            for f in dataclasses.fields(cls)
+            if f.name not in obj
+            and f.default is dataclasses.MISSING
+            and f.default_factory is dataclasses.MISSING
+        ]
+        if missing:
+            raise SchemaError(name, missing[0], "is missing")
+        return cls(**obj)
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview | str) -> Self:
+        try:
+            obj = json.loads(
+                bytes(payload) if not isinstance(payload, str) else payload,
+                parse_constant=_reject_constant,
+            )
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise SchemaError(cls.__name__, None, f"not valid JSON ({exc})") from None
+        return cls.from_dict(obj)
+
+    # --- schema ---------------------------------------------------------------------
+    @classmethod
+    def json_schema(cls) -> dict[str, Any]:
+        hints = _hints(cls)
+        props: dict[str, Any] = {}
+        required: list[str] = []
+        for f in dataclasses.fields(cls):
+            prop = _json_type(hints[f.name])
+            if "description" in f.metadata:
+                prop["description"] = f.metadata["description"]
+            props[f.name] = prop
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                required.append(f.name)
+        return {
+            "$schema": "https://json-schema.org/draft/2020-12/schema",
+            "title": cls.SCHEMA_NAME,
+            "description": (cls.__doc__ or "").strip().splitlines()[0],
+            "type": "object",
+            "properties": props,
+            "required": required,
+            "additionalProperties": False,
+        }
+
+
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    hints = _HINTS.get(cls)
+    if hints is None:
+        hints = typing.get_type_hints(cls, include_extras=False)
+        _HINTS[cls] = hints
+    return hints
+
+
+BITS_RE = re.compile(r"[01]+")
+HEX_RE = re.compile(r"[0-9A-F]+")

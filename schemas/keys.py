@@ -1,0 +1,23 @@
+"""Key expressions of the bus, in one place, and the message type each one carries."""
+
+from __future__ import annotations
+
+from schemas.base import Message
+from schemas.messages import RisConfig, RisPose, UavState
+
+UAV_STATE = "uav/state"
+RIS_POSE_PRED = "ris/pose_pred"
+RIS_CONFIG = "ris/config"
+RIS_APPLIED = "ris/applied"
+RIS_MODE = "ris/mode"
+MCS_POSE = "mcs/pose"
+VNA_S21 = "vna/s21"
+ALIVE_PREFIX = "liveris/alive"
+STATUS_PREFIX = "liveris/status"
+
+# Topic -> message type, for the recorder's schema records and for decoding.
+MESSAGE_OF_KEY: dict[str, type[Message]] = {
+    UAV_STATE: UavState,
+    RIS_POSE_PRED: RisPose,
+    RIS_CONFIG: RisConfig,
+}

@@ -1,0 +1,135 @@
+"""The messages that travel on the bus. Units and frames are in every field name;
+times are integer nanoseconds. ``t_fc_*`` fields are the flight controller's boot
+clock, every other ``t_*`` field is the local clock (``time.time_ns``) of the host
+that wrote it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from schemas.base import BITS_RE, HEX_RE, Message, SchemaError, Vec3, describe
+
+PoseMethod = Literal["forward", "last_ekf"]
+RisMode = Literal["active", "off", "static", "alternate"]
+Solver = Literal["paper", "exact"]
+# What a config actually is, whatever the mode: alternate toggles optimal and off.
+ConfigKind = Literal["optimal", "off", "static"]
+
+
+@dataclass(frozen=True, slots=True)
+class UavState(Message):
+    """The flight controller's EKF state and filtered IMU sample (key uav/state)."""
+
+    SCHEMA_NAME = "liveris.UavState"
+
+    seq: int = field(metadata=describe("Sample counter of the publishing mav_ingest"))
+    t_rx_ns: int = field(metadata=describe("Local time the newest part was received"))
+    position_ned_m: Vec3 = field(metadata=describe("EKF position from the EKF origin, NED"))
+    velocity_ned_m_s: Vec3 = field(metadata=describe("EKF velocity, NED"))
+    attitude_ned_rad: Vec3 = field(
+        metadata=describe("EKF ZYX Euler angles [roll, pitch, yaw] of FRD body in NED")
+    )
+    accel_body_m_s2: Vec3 = field(
+        metadata=describe("Filtered IMU specific force, body FRD (level at rest: z = -g)")
+    )
+    gyro_body_rad_s: Vec3 = field(metadata=describe("Filtered IMU angular rate, body FRD"))
+    t_fc_position_ns: int | None = field(
+        default=None, metadata=describe("Flight-controller time of the position/velocity part")
+    )
+    t_fc_attitude_ns: int | None = field(
+        default=None, metadata=describe("Flight-controller time of the attitude part")
+    )
+    t_fc_imu_ns: int | None = field(
+        default=None, metadata=describe("Flight-controller time of the IMU part")
+    )
+    t_sample_ns: int | None = field(
+        default=None,
+        metadata=describe(
+            "Local time of the newest EKF/IMU sample (flight-controller time mapped by "
+            "TIMESYNC); consumers fall back to t_rx_ns when absent"
+        ),
+    )
+
+    @property
+    def t_ref_ns(self) -> int:
+        """The local time the state describes: the start of the prediction horizon."""
+        return self.t_sample_ns if self.t_sample_ns is not None else self.t_rx_ns
+
+
+@dataclass(frozen=True, slots=True)
+class RisPose(Message):
+    """Predicted pose of the RIS centre at t_target_ns (key ris/pose_pred)."""
+
+    SCHEMA_NAME = "liveris.RisPose"
+
+    seq: int = field(metadata=describe("seq of the UavState this prediction came from"))
+    t_target_ns: int = field(metadata=describe("Local time the pose is predicted for"))
+    position_nwu_m: Vec3 = field(metadata=describe("RIS centre position, NWU"))
+    attitude_nwu_rad: Vec3 = field(
+        metadata=describe("ZYX Euler angles [roll, pitch, yaw] of FLU body in NWU")
+    )
+    position_ned_m: Vec3 = field(metadata=describe("RIS centre position, NED"))
+    attitude_ned_rad: Vec3 = field(
+        metadata=describe("ZYX Euler angles [roll, pitch, yaw] of FRD body in NED")
+    )
+    method: PoseMethod = field(metadata=describe("forward propagation or the last EKF estimate"))
+    t_pred_ns: int = field(default=0, metadata=describe("Prediction horizon used"))
+    t_rx_ns: int | None = field(default=None, metadata=describe("t_rx_ns of the source state"))
+    stationary: bool = field(default=False, metadata=describe("Vehicle judged stationary"))
+    gyro_bias_body_rad_s: Vec3 | None = field(
+        default=None, metadata=describe("Gyro bias estimate applied, body FRD")
+    )
+    accel_bias_body_m_s2: Vec3 | None = field(
+        default=None, metadata=describe("Accelerometer bias estimate applied, body FRD")
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class RisConfig(Message):
+    """A RIS pattern chosen for a pose (key ris/config)."""
+
+    SCHEMA_NAME = "liveris.RisConfig"
+
+    seq: int = field(metadata=describe("seq of the source UavState"))
+    bits: str = field(metadata=describe("Element states, '0'/'1', element 0 first; 1 = 180 deg"))
+    hex: str = field(
+        metadata=describe(
+            "bits as upper-case hex, element 0 the most significant bit, "
+            "zero-padded at the end to whole digits"
+        )
+    )
+    mode: RisMode = field(metadata=describe("Optimizer mode that produced this config"))
+    solver: Solver = field(metadata=describe("Solver used for the optimal pattern"))
+    h_eff_db: float = field(
+        metadata=describe("20 log10 |h_eff| of eqs. (1)-(2) at the pose, no antenna gains")
+    )
+    c_rad: float = field(metadata=describe("Common phase C of the pattern, [0, 2 pi)"))
+    kind: ConfigKind = field(default="optimal", metadata=describe("optimal, off or static"))
+    t_target_ns: int | None = field(default=None, metadata=describe("t_target_ns of the pose"))
+
+    def check(self) -> None:
+        if not BITS_RE.fullmatch(self.bits):
+            raise SchemaError("RisConfig", "bits", "must be a non-empty string of 0 and 1")
+        if not HEX_RE.fullmatch(self.hex):
+            raise SchemaError("RisConfig", "hex", "must be upper-case hex digits")
+        if self.hex != bits_to_hex(self.bits):
+            raise SchemaError("RisConfig", "hex", f"does not match bits ({bits_to_hex(self.bits)})")
+
+
+def bits_to_hex(bits: str) -> str:
+    """'0'/'1' string (element 0 = MSB) to upper-case hex, zero-padded on the right."""
+    padded = bits + "0" * (-len(bits) % 4)
+    return f"{int(padded, 2):0{len(padded) // 4}X}"
+
+
+def hex_to_bits(hex_digits: str, n_elements: int) -> str:
+    """Inverse of bits_to_hex for a board of n_elements."""
+    n_digits = -(-n_elements // 4)
+    if len(hex_digits) != n_digits:
+        raise ValueError(f"expected {n_digits} hex digits for {n_elements} elements")
+    return f"{int(hex_digits, 16):0{n_digits * 4}b}"[:n_elements]
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (UavState, RisPose, RisConfig)

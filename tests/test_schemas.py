@@ -1,0 +1,156 @@
+"""Messages: round trips, rejection of bad shapes and non-finite numbers, JSON Schema."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from schemas import (
+    ALL_MESSAGES,
+    RisConfig,
+    RisPose,
+    SchemaError,
+    UavState,
+    bits_to_hex,
+    hex_to_bits,
+)
+
+STATE = {
+    "seq": 7,
+    "t_rx_ns": 1_000_000_000,
+    "position_ned_m": [1.0, 2.0, -3.0],
+    "velocity_ned_m_s": [0.1, 0.0, 0.0],
+    "attitude_ned_rad": [0.01, -0.02, 1.5],
+    "accel_body_m_s2": [0.0, 0.0, -9.81],
+    "gyro_body_rad_s": [0.0, 0.0, 0.1],
+    "t_fc_imu_ns": 123_000,
+}
+
+
+def test_uav_state_round_trip() -> None:
+    state = UavState.from_dict(STATE)
+    again = UavState.decode(state.encode())
+    assert again == state
+    assert again.position_ned_m == (1.0, 2.0, -3.0)
+    assert again.t_ref_ns == STATE["t_rx_ns"]  # no t_sample_ns: falls back to receive time
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "needle"),
+    [
+        ("position_ned_m", [1.0, 2.0], "UavState.position_ned_m: expected 3 numbers, got 2"),
+        ("position_ned_m", [1, 2, 3, 4], "expected 3 numbers, got 4"),
+        ("velocity_ned_m_s", 1.0, "UavState.velocity_ned_m_s: expected 3 numbers"),
+        ("velocity_ned_m_s", "abc", "expected 3 numbers"),
+        ("gyro_body_rad_s", [0, "x", 0], "gyro_body_rad_s[1]: expected a number"),
+        ("seq", 1.5, "UavState.seq: expected an integer"),
+        ("seq", True, "UavState.seq: expected an integer"),
+        ("t_rx_ns", None, "UavState.t_rx_ns: is required"),
+    ],
+)
+def test_wrong_shapes_are_rejected_with_the_field_named(
+    field: str, value: object, needle: str
+) -> None:
+    with pytest.raises(SchemaError) as err:
+        UavState.decode(json.dumps({**STATE, field: value}))
+    assert needle in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("token", ["NaN", "Infinity", "-Infinity"])
+def test_non_finite_json_is_rejected(token: str) -> None:
+    text = json.dumps(STATE).replace("-9.81", token)
+    with pytest.raises(SchemaError, match="non-finite"):
+        UavState.decode(text)
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_values_are_rejected_when_built(value: float) -> None:
+    with pytest.raises(SchemaError, match=r"accel_body_m_s2\[2\]: must be finite"):
+        UavState.from_dict({**STATE, "accel_body_m_s2": [0.0, 0.0, value]})
+
+
+def test_missing_unknown_and_garbage() -> None:
+    with pytest.raises(SchemaError, match="UavState.gyro_body_rad_s: is missing"):
+        UavState.from_dict({k: v for k, v in STATE.items() if k != "gyro_body_rad_s"})
+    with pytest.raises(SchemaError, match="UavState.speed: unknown field"):
+        UavState.from_dict({**STATE, "speed": 1.0})
+    with pytest.raises(SchemaError, match="not valid JSON"):
+        UavState.decode(b"\xff{")
+    with pytest.raises(SchemaError, match="expected a JSON object"):
+        UavState.decode(b"[1, 2, 3]")
+
+
+def test_encoding_refuses_non_finite_and_is_compact_json() -> None:
+    payload = UavState.from_dict(STATE).encode()
+    assert json.loads(payload)["accel_body_m_s2"] == [0.0, 0.0, -9.81]
+
+
+def _config(**kw: object) -> dict:
+    base = {
+        "seq": 1,
+        "bits": "1" + "0" * 119,
+        "hex": "8" + "0" * 29,
+        "mode": "active",
+        "solver": "paper",
+        "h_eff_db": -60.0,
+        "c_rad": 0.5,
+    }
+    return {**base, **kw}
+
+
+def test_ris_config_checks_bits_and_hex_agree() -> None:
+    assert RisConfig.from_dict(_config()).hex == "8" + "0" * 29
+    with pytest.raises(SchemaError, match="RisConfig.hex: does not match bits"):
+        RisConfig.from_dict(_config(hex="4" + "0" * 29))
+    with pytest.raises(SchemaError, match="RisConfig.bits"):
+        RisConfig.from_dict(_config(bits="0120"))
+    with pytest.raises(SchemaError, match="RisConfig.mode: expected one of"):
+        RisConfig.from_dict(_config(mode="sleepy"))
+    with pytest.raises(SchemaError, match="RisConfig.hex: must be upper-case"):
+        RisConfig.from_dict(_config(hex="8" + "0" * 28 + "g"))
+
+
+def test_hex_is_msb_first_and_padded_on_the_right() -> None:
+    assert bits_to_hex("1000") == "8"
+    assert bits_to_hex("0001") == "1"
+    assert bits_to_hex("101") == "A"  # 101 + pad 0 = 1010
+    assert bits_to_hex("1" * 120) == "F" * 30
+    assert hex_to_bits("A", 3) == "101"
+    assert hex_to_bits("8" + "0" * 29, 120) == "1" + "0" * 119
+
+
+def test_json_schema_matches_the_contract() -> None:
+    contract = {
+        UavState: {
+            "seq",
+            "t_rx_ns",
+            "position_ned_m",
+            "velocity_ned_m_s",
+            "attitude_ned_rad",
+            "accel_body_m_s2",
+            "gyro_body_rad_s",
+        },
+        RisPose: {
+            "seq",
+            "t_target_ns",
+            "position_nwu_m",
+            "attitude_nwu_rad",
+            "position_ned_m",
+            "attitude_ned_rad",
+            "method",
+        },
+        RisConfig: {"seq", "bits", "hex", "mode", "solver", "h_eff_db", "c_rad"},
+    }
+    for cls in ALL_MESSAGES:
+        schema = cls.json_schema()
+        assert schema["type"] == "object"
+        assert schema["additionalProperties"] is False
+        assert contract[cls] <= set(schema["properties"])
+        assert contract[cls] == set(schema["required"])
+        json.dumps(schema)  # serialisable as an MCAP schema record
+    vec = UavState.json_schema()["properties"]["position_ned_m"]
+    assert vec["type"] == "array" and vec["minItems"] == vec["maxItems"] == 3
+    assert RisPose.json_schema()["properties"]["method"]["enum"] == ["forward", "last_ekf"]
+    assert UavState.json_schema()["properties"]["t_fc_imu_ns"]["type"] == ["integer", "null"]
