@@ -1,0 +1,303 @@
+"""RIS pose prediction (paper section "RIS Pose Prediction", eqs. 5-13). Pure: no I/O.
+
+Forward propagation from the last EKF state over t_pred with bias-corrected IMU data:
+  attitude  q(t+T) = q (x) exp(w T)                                  (eqs. 7-8)
+  position  p(t+T) = p + v T + 1/2 a_w T^2,  a_w = R(q (x) exp(w T/2)) f + g_ned
+            (midpoint rotation, eqs. 9-11; gravity in the physical form of
+            REFERENCE section 3 instead of the paper's R (a - rho))
+  RIS       p_ris  = p(t+T) + R(q(t+T)) l_ris_frd                    (eqs. 12-13)
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from liveris.frames import (
+    G_NED_M_S2,
+    GRAVITY_M_S2,
+    V3,
+    euler_ned_to_nwu,
+    euler_zyx_to_quat,
+    ned_to_nwu,
+    quat_mul,
+    quat_normalize,
+    quat_rotate,
+    quat_rotate_inverse,
+    quat_to_euler_zyx,
+    rotvec_to_quat,
+)
+from schemas.messages import PoseMethod, RisPose, UavState
+
+# The paper's RIS centre: 265 mm below the body origin, no x-y offset (body FRD).
+DEFAULT_LEVER_ARM_FRD_M: V3 = (0.0, 0.0, 0.265)
+# Tuned by hand in the paper for its Pi + serial chain (section "Experimental Setup").
+DEFAULT_T_PRED_S = 0.013
+ZERO3: V3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class ImuBias:
+    gyro_body_rad_s: V3 = ZERO3
+    accel_body_m_s2: V3 = ZERO3
+
+
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """RIS centre pose in both world frames."""
+
+    position_ned_m: V3
+    attitude_ned_rad: V3
+
+    @property
+    def position_nwu_m(self) -> V3:
+        return ned_to_nwu(self.position_ned_m)
+
+    @property
+    def attitude_nwu_rad(self) -> V3:
+        return euler_ned_to_nwu(self.attitude_ned_rad)
+
+
+def _sub(a: V3, b: V3) -> V3:
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def predict_forward(
+    position_ned_m: V3,
+    velocity_ned_m_s: V3,
+    attitude_ned_rad: V3,
+    accel_body_m_s2: V3,
+    gyro_body_rad_s: V3,
+    t_pred_s: float,
+    lever_arm_frd_m: V3 = DEFAULT_LEVER_ARM_FRD_M,
+    bias: ImuBias = ImuBias(),
+) -> Pose:
+    """Open-loop forward propagation of the RIS pose over t_pred_s."""
+    w = _sub(gyro_body_rad_s, bias.gyro_body_rad_s)  # eq. (5)
+    f = _sub(accel_body_m_s2, bias.accel_body_m_s2)  # eq. (6)
+    q = euler_zyx_to_quat(*attitude_ned_rad)
+    T = t_pred_s
+    q_pred = quat_normalize(quat_mul(q, rotvec_to_quat((w[0] * T, w[1] * T, w[2] * T))))
+    half = T / 2
+    q_half = quat_normalize(quat_mul(q, rotvec_to_quat((w[0] * half, w[1] * half, w[2] * half))))
+    fw = quat_rotate(q_half, f)
+    a = (fw[0] + G_NED_M_S2[0], fw[1] + G_NED_M_S2[1], fw[2] + G_NED_M_S2[2])
+    tt = 0.5 * T * T
+    p, v = position_ned_m, velocity_ned_m_s
+    lever = quat_rotate(q_pred, lever_arm_frd_m)
+    p_ris = (
+        p[0] + v[0] * T + a[0] * tt + lever[0],
+        p[1] + v[1] * T + a[1] * tt + lever[1],
+        p[2] + v[2] * T + a[2] * tt + lever[2],
+    )
+    return Pose(p_ris, quat_to_euler_zyx(q_pred))
+
+
+def predict_last_ekf(
+    position_ned_m: V3,
+    attitude_ned_rad: V3,
+    lever_arm_frd_m: V3 = DEFAULT_LEVER_ARM_FRD_M,
+) -> Pose:
+    """The paper's baseline: the RIS pose of the last EKF estimate, not propagated."""
+    q = euler_zyx_to_quat(*attitude_ned_rad)
+    lever = quat_rotate(q, lever_arm_frd_m)
+    p = position_ned_m
+    return Pose((p[0] + lever[0], p[1] + lever[1], p[2] + lever[2]), tuple(attitude_ned_rad))
+
+
+@dataclass(frozen=True, slots=True)
+class StationarityConfig:
+    """When the vehicle counts as stationary, so that IMU bias can be averaged.
+
+    A window of ``window_samples`` consecutive samples is stationary when all hold:
+      - EKF speed below ``max_speed_m_s`` in every sample;
+      - the mean gyro rate below ``max_gyro_rate_rad_s`` (it is then mostly bias; a
+        turn-on bias of 0.5 deg/s = 0.0087 rad/s passes, a slow yaw does not);
+      - the per-axis standard deviation of gyro below ``max_gyro_std_rad_s`` and of
+        accelerometer below ``max_accel_std_m_s2`` (hover has rotor vibration and
+        control activity well above sensor noise, rest does not);
+      - the mean accelerometer residual to the gravity reaction expected at the EKF
+        attitude below ``max_accel_residual_m_s2`` (a bias, not an acceleration).
+    While windows stay stationary every sample of the phase is averaged; the estimate
+    of the most recent phase of at least one window is the one applied.
+    """
+
+    enabled: bool = True
+    window_samples: int = 50  # 1 s at the paper's 50 Hz
+    max_speed_m_s: float = 0.05
+    max_gyro_rate_rad_s: float = 0.03
+    max_gyro_std_rad_s: float = 0.005
+    max_accel_std_m_s2: float = 0.08
+    max_accel_residual_m_s2: float = 0.6
+
+    def __post_init__(self) -> None:
+        if self.window_samples < 2:
+            raise ValueError("stationarity.window_samples: must be at least 2")
+        for name in (
+            "max_speed_m_s",
+            "max_gyro_rate_rad_s",
+            "max_gyro_std_rad_s",
+            "max_accel_std_m_s2",
+            "max_accel_residual_m_s2",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"stationarity.{name}: must be a positive number, got {value}")
+
+
+def expected_specific_force_body(attitude_ned_rad: V3) -> V3:
+    """What a perfect accelerometer reads at rest: the gravity reaction -R^T g."""
+    q = euler_zyx_to_quat(*attitude_ned_rad)
+    g = quat_rotate_inverse(q, G_NED_M_S2)
+    return (-g[0], -g[1], -g[2])
+
+
+class BiasEstimator:
+    """Averages gyro and accelerometer bias over stationary phases (paper eqs. 5-6)."""
+
+    def __init__(self, config: StationarityConfig = StationarityConfig()) -> None:
+        self.config = config
+        self._window: deque[tuple[float, ...]] = deque(maxlen=config.window_samples)
+        self._phase_sum = np.zeros(6)
+        self._phase_n = 0
+        self.bias = ImuBias()
+        self.stationary = False
+        self.phases = 0  # stationary phases seen, for status reports
+
+    def update(self, state: UavState) -> bool:
+        """Feed one sample; returns whether the vehicle is now judged stationary."""
+        if not self.config.enabled:
+            return False
+        f0 = expected_specific_force_body(state.attitude_ned_rad)
+        a = state.accel_body_m_s2
+        speed = math.sqrt(sum(c * c for c in state.velocity_ned_m_s))
+        row = (*state.gyro_body_rad_s, a[0] - f0[0], a[1] - f0[1], a[2] - f0[2], speed)
+        self._window.append(row)
+        was = self.stationary
+        self.stationary = self._window_is_stationary()
+        if self.stationary:
+            if not was:  # a new phase starts with the whole window
+                self.phases += 1
+                block = np.array(self._window)[:, :6]
+                self._phase_sum = block.sum(axis=0)
+                self._phase_n = len(block)
+            else:
+                self._phase_sum += row[:6]
+                self._phase_n += 1
+            mean = self._phase_sum / self._phase_n
+            self.bias = ImuBias(
+                (float(mean[0]), float(mean[1]), float(mean[2])),
+                (float(mean[3]), float(mean[4]), float(mean[5])),
+            )
+        return self.stationary
+
+    def _window_is_stationary(self) -> bool:
+        c = self.config
+        if len(self._window) < c.window_samples:
+            return False
+        w = np.array(self._window)
+        if w[:, 6].max() >= c.max_speed_m_s:
+            return False
+        mean = w[:, :6].mean(axis=0)
+        std = w[:, :6].std(axis=0)
+        return bool(
+            np.linalg.norm(mean[:3]) < c.max_gyro_rate_rad_s
+            and std[:3].max() < c.max_gyro_std_rad_s
+            and std[3:].max() < c.max_accel_std_m_s2
+            and np.linalg.norm(mean[3:]) < c.max_accel_residual_m_s2
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class PredictorConfig:
+    t_pred_s: float = DEFAULT_T_PRED_S
+    method: PoseMethod = "forward"
+    lever_arm_frd_m: V3 = DEFAULT_LEVER_ARM_FRD_M
+    stationarity: StationarityConfig = StationarityConfig()
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.t_pred_s) and 0 <= self.t_pred_s <= 1.0):
+            raise ValueError(f"t_pred_s: must be within [0, 1] s, got {self.t_pred_s}")
+        if self.method not in ("forward", "last_ekf"):
+            raise ValueError(f"method: must be forward or last_ekf, got {self.method!r}")
+        if len(self.lever_arm_frd_m) != 3 or not all(map(math.isfinite, self.lever_arm_frd_m)):
+            raise ValueError("lever_arm_frd_m: must be three finite numbers")
+
+
+def propagate(
+    state: UavState,
+    t_pred_s: float,
+    method: PoseMethod = "forward",
+    lever_arm_frd_m: V3 = DEFAULT_LEVER_ARM_FRD_M,
+    bias: ImuBias = ImuBias(),
+    stationary: bool = False,
+) -> RisPose:
+    """One UavState in, the RIS pose at t_ref + t_pred out."""
+    if method == "forward":
+        pose = predict_forward(
+            state.position_ned_m,
+            state.velocity_ned_m_s,
+            state.attitude_ned_rad,
+            state.accel_body_m_s2,
+            state.gyro_body_rad_s,
+            t_pred_s,
+            lever_arm_frd_m,
+            bias,
+        )
+    else:
+        pose = predict_last_ekf(state.position_ned_m, state.attitude_ned_rad, lever_arm_frd_m)
+    t_pred_ns = round(t_pred_s * 1e9)
+    return RisPose(
+        seq=state.seq,
+        t_target_ns=state.t_ref_ns + t_pred_ns,
+        position_nwu_m=pose.position_nwu_m,
+        attitude_nwu_rad=pose.attitude_nwu_rad,
+        position_ned_m=pose.position_ned_m,
+        attitude_ned_rad=pose.attitude_ned_rad,
+        method=method,
+        t_pred_ns=t_pred_ns,
+        t_rx_ns=state.t_rx_ns,
+        stationary=stationary,
+        gyro_bias_body_rad_s=bias.gyro_body_rad_s,
+        accel_bias_body_m_s2=bias.accel_body_m_s2,
+    )
+
+
+class Predictor:
+    """Stateful predictor: bias estimation plus propagation, one call per sample."""
+
+    def __init__(self, config: PredictorConfig = PredictorConfig()) -> None:
+        self.config = config
+        self.bias_estimator = BiasEstimator(config.stationarity)
+
+    def step(self, state: UavState, t_pred_s: float | None = None) -> RisPose:
+        stationary = self.bias_estimator.update(state)
+        c = self.config
+        return propagate(
+            state,
+            c.t_pred_s if t_pred_s is None else t_pred_s,
+            c.method,
+            c.lever_arm_frd_m,
+            self.bias_estimator.bias,
+            stationary,
+        )
+
+
+__all__ = [
+    "DEFAULT_LEVER_ARM_FRD_M",
+    "DEFAULT_T_PRED_S",
+    "GRAVITY_M_S2",
+    "BiasEstimator",
+    "ImuBias",
+    "Pose",
+    "Predictor",
+    "PredictorConfig",
+    "StationarityConfig",
+    "expected_specific_force_body",
+    "predict_forward",
+    "predict_last_ekf",
+    "propagate",
+]
