@@ -1,0 +1,181 @@
+"""The ``liveris`` command. Exactly one place (``main``) turns failures into exit codes:
+bad input is a one-line error on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from liveris.scenarios import SCENARIOS, get_scenario
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """Bad input from the user: printed as one line, exit code 2."""
+
+
+def finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite: {text!r}")
+    return value
+
+
+def _print_json(obj: object) -> None:
+    print(json.dumps(obj, allow_nan=False))
+
+
+# --- solve ----------------------------------------------------------------------------
+def cmd_solve(args: argparse.Namespace) -> int:
+    from schemas.messages import bits_to_hex
+    from services.optimizer.core import SOLVERS, ChannelModel, Link, RisGeometry, bits_to_str
+
+    scenario = get_scenario(args.scenario)
+    x, y, z, roll, pitch, yaw = args.ris_pose
+    link = Link(scenario.tx_nwu_m, scenario.rx_nwu_m, args.carrier_hz)
+    geometry = RisGeometry()
+    h = ChannelModel(geometry, link).cascaded((x, y, z), (roll, pitch, yaw))
+    sol = SOLVERS[args.solver](h, geometry.amplitude_180)
+    bits = bits_to_str(sol.bits)
+    out = {
+        "scenario": scenario.name,
+        "solver": args.solver,
+        "bits": bits,
+        "hex": bits_to_hex(bits),
+        "h_eff_db": sol.h_eff_db,
+        "c_rad": sol.c_rad,
+        "h_eff_off_db": 20 * math.log10(abs(h.sum())),
+        "n_elements": geometry.n_elements,
+    }
+    if args.json:
+        _print_json(out)
+    else:
+        print(f"scenario ({scenario.name}) {scenario.title}, solver {args.solver}")
+        print(f"  pattern  !0x{out['hex']}")
+        print(f"  |h_eff|  {sol.h_eff_db:.2f} dB   (off-state {out['h_eff_off_db']:.2f} dB)")
+        print(f"  C        {sol.c_rad:.4f} rad")
+    return 0
+
+
+# --- propagate ------------------------------------------------------------------------
+def cmd_propagate(args: argparse.Namespace) -> int:
+    from schemas import SchemaError, UavState
+    from services.predictor.core import propagate
+
+    try:
+        text = Path(args.state).read_text()
+    except OSError as exc:
+        raise UsageError(f"cannot read --state {args.state}: {exc.strerror}") from None
+    try:
+        state = UavState.decode(text)
+    except SchemaError as exc:
+        raise UsageError(f"{args.state}: {exc}") from None
+    if not 0 <= args.t_pred <= 1:
+        raise UsageError(f"--t-pred must be within [0, 1] s, got {args.t_pred}")
+    pose = propagate(state, args.t_pred, args.method)
+    if args.json:
+        print(pose.encode().decode())
+    else:
+        print(f"RIS pose at t + {args.t_pred * 1e3:.1f} ms ({args.method}), seq {pose.seq}")
+        print("  position NWU  [{:.4f}, {:.4f}, {:.4f}] m".format(*pose.position_nwu_m))
+        print("  attitude NWU  [{:.5f}, {:.5f}, {:.5f}] rad".format(*pose.attitude_nwu_rad))
+        print("  position NED  [{:.4f}, {:.4f}, {:.4f}] m".format(*pose.position_ned_m))
+        print("  attitude NED  [{:.5f}, {:.5f}, {:.5f}] rad".format(*pose.attitude_ned_rad))
+    return 0
+
+
+# --- schema ---------------------------------------------------------------------------
+def cmd_schema(args: argparse.Namespace) -> int:
+    from schemas import ALL_MESSAGES
+
+    by_name = {m.__name__: m for m in ALL_MESSAGES}
+    names = list(by_name) if args.name is None else [args.name]
+    for name in names:
+        if name not in by_name:
+            raise UsageError(f"unknown message {name!r} (known: {', '.join(by_name)})")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        for name in names:
+            (out / f"{name}.schema.json").write_text(
+                json.dumps(by_name[name].json_schema(), indent=2) + "\n"
+            )
+            print(out / f"{name}.schema.json")
+    else:
+        for name in names:
+            print(json.dumps(by_name[name].json_schema(), indent=2))
+    return 0
+
+
+# --- demo -----------------------------------------------------------------------------
+def cmd_demo(args: argparse.Namespace) -> int:
+    from liveris.demo import run_offline_demo
+
+    return run_offline_demo(get_scenario(args.scenario), args.duration, args.seed)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="liveris", description="LIVE-RIS: keep a drone-mounted RIS pointed at its receiver"
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    scen_help = f"scenario preset ({', '.join(SCENARIOS)})"
+
+    p = sub.add_parser("solve", help="RIS pattern for one RIS pose in a scenario")
+    p.add_argument("--scenario", default="ii", help=scen_help)
+    p.add_argument(
+        "--ris-pose",
+        nargs=6,
+        type=finite_float,
+        required=True,
+        metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"),
+        help="RIS centre position NWU (m) and ZYX Euler attitude of FLU in NWU (rad)",
+    )
+    p.add_argument("--solver", choices=("paper", "exact"), default="paper")
+    p.add_argument("--carrier-hz", type=finite_float, default=5.385e9)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("propagate", help="predicted RIS pose for one UavState JSON file")
+    p.add_argument("--state", required=True, help="UavState JSON file")
+    p.add_argument("--t-pred", type=finite_float, default=0.013, help="horizon in s")
+    p.add_argument("--method", choices=("forward", "last_ekf"), default="forward")
+    p.add_argument("--json", action="store_true", help="print the RisPose JSON")
+    p.set_defaults(func=cmd_propagate)
+
+    p = sub.add_parser("schema", help="print or write the JSON Schema of the messages")
+    p.add_argument("name", nargs="?", help="message type, e.g. UavState (default: all)")
+    p.add_argument("--out", help="write NAME.schema.json files into this folder")
+    p.set_defaults(func=cmd_schema)
+
+    p = sub.add_parser("demo", help="offline example of both cores on a hover flight")
+    p.add_argument("--scenario", default="ii", help=scen_help)
+    p.add_argument("--duration", type=finite_float, default=10.0, help="flight seconds")
+    p.add_argument("--seed", type=int, default=1)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except (UsageError, ValueError) as exc:
+        print(f"liveris {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,143 @@
+"""The command-line tools: JSON output against the cores, exit code 2 on bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from liveris.cli import main
+from schemas import RisConfig
+
+STATE = {
+    "seq": 3,
+    "t_rx_ns": 5_000_000_000,
+    "position_ned_m": [1.2, 0.0, -2.265],
+    "velocity_ned_m_s": [0.2, 0.0, 0.0],
+    "attitude_ned_rad": [0.0, 0.0, 0.0],
+    "accel_body_m_s2": [0.0, 0.0, -9.80665],
+    "gyro_body_rad_s": [0.0, 0.0, 0.0],
+}
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_solve_json(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run(
+        capsys,
+        "solve",
+        "--scenario",
+        "ii",
+        "--ris-pose",
+        "1.2",
+        "0",
+        "2",
+        "0",
+        "0",
+        "0",
+        "--solver",
+        "exact",
+        "--json",
+    )
+    assert code == 0
+    obj = json.loads(out)
+    assert len(obj["bits"]) == 120 and set(obj["bits"]) <= {"0", "1"}
+    assert len(obj["hex"]) == 30 and obj["solver"] == "exact"
+    assert obj["h_eff_db"] > obj["h_eff_off_db"] + 10  # scenario (ii): wide margin
+    assert 0 <= obj["c_rad"] < 2 * math.pi
+    RisConfig(
+        seq=0,
+        bits=obj["bits"],
+        hex=obj["hex"],
+        mode="active",
+        solver="exact",
+        h_eff_db=obj["h_eff_db"],
+        c_rad=obj["c_rad"],
+    )  # consistent bits and hex
+
+
+def test_solve_accepts_negative_numbers(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run(
+        capsys, "solve", "--ris-pose", "1.2", "-0.05", "2", "-0.01", "0.02", "-0.1", "--json"
+    )
+    assert code == 0 and json.loads(out)["solver"] == "paper"
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["solve", "--ris-pose", "1", "2", "3"],
+        ["solve", "--scenario", "iv", "--ris-pose", "1", "0", "2", "0", "0", "0"],
+        ["solve", "--ris-pose", "1", "nan", "2", "0", "0", "0"],
+        ["solve", "--ris-pose", "1", "0", "inf", "0", "0", "0"],
+        ["propagate", "--state", "/nonexistent.json"],
+    ],
+)
+def test_bad_input_exits_2_with_one_line(
+    capsys: pytest.CaptureFixture[str], argv: list[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        code = main(argv)
+        raise SystemExit(code)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err and "Traceback" not in err
+    assert "error:" in err.splitlines()[-1]
+
+
+def test_propagate_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    f = tmp_path / "state.json"
+    f.write_text(json.dumps(STATE))
+    code, out, _ = run(capsys, "propagate", "--state", str(f), "--t-pred", "0.02", "--json")
+    assert code == 0
+    pose = json.loads(out)
+    # velocity extrapolation plus the lever arm straight down: RIS at z_nwu = 2.0
+    assert pose["position_nwu_m"] == pytest.approx([1.2 + 0.2 * 0.02, 0.0, 2.0], abs=1e-12)
+    assert pose["t_target_ns"] == 5_020_000_000
+    code, out, _ = run(capsys, "propagate", "--state", str(f), "--method", "last_ekf", "--json")
+    assert json.loads(out)["position_nwu_m"] == pytest.approx([1.2, 0.0, 2.0], abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("patch", "needle"),
+    [({"position_ned_m": [1, 2]}, "position_ned_m"), ({"gyro_body_rad_s": None}, "gyro")],
+)
+def test_propagate_rejects_bad_state(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], patch: dict, needle: str
+) -> None:
+    f = tmp_path / "state.json"
+    f.write_text(json.dumps({**STATE, **patch}))
+    code, _, err = run(capsys, "propagate", "--state", str(f))
+    assert code == 2 and needle in err and len(err.strip().splitlines()) == 1
+    f.write_text(json.dumps(STATE).replace("-9.80665", "NaN"))
+    code, _, err = run(capsys, "propagate", "--state", str(f))
+    assert code == 2 and "non-finite" in err
+
+
+def test_schema_export(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, _ = run(capsys, "schema", "--out", str(tmp_path))
+    assert code == 0
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["RisConfig.schema.json", "RisPose.schema.json", "UavState.schema.json"]
+    assert (
+        json.loads((tmp_path / "UavState.schema.json").read_text())["title"] == "liveris.UavState"
+    )
+
+
+def test_console_script_runs() -> None:
+    exe = Path(sys.executable).with_name("liveris")
+    out = subprocess.run(
+        [str(exe), "solve", "--ris-pose", "1.2", "0", "2", "0", "0", "0", "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert json.loads(out.stdout)["solver"] == "paper"
