@@ -122,6 +122,108 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_offline_demo(get_scenario(args.scenario), args.duration, args.seed)
 
 
+# --- services -------------------------------------------------------------------------
+# verb -> module with add_arguments(parser) and make(args, config_doc, bus) -> Service
+SERVICES = {
+    "mav-ingest": "services.mav_ingest.service",
+    "predictor": "services.predictor.service",
+    "optimizer": "services.optimizer.service",
+    "ris-driver": "services.ris_driver.service",
+    "recorder": "services.recorder.service",
+    "replay": "services.recorder.replay",
+}
+SERVICE_HELP = {
+    "mav-ingest": "MAVLink from the flight controller -> uav/state",
+    "predictor": "uav/state -> predicted RIS pose on ris/pose_pred",
+    "optimizer": "ris/pose_pred -> RIS pattern on ris/config",
+    "ris-driver": "ris/config -> RIS board over serial -> ris/applied",
+    "recorder": "everything on the bus -> MCAP file",
+    "replay": "an MCAP recording back onto the bus",
+}
+
+
+def cmd_service(args: argparse.Namespace) -> int:
+    import importlib
+
+    from liveris.bus import bus_options, setup_logging
+    from liveris.config import load_toml
+
+    setup_logging(args.verbose)
+    module = importlib.import_module(SERVICES[args.command])
+    doc = load_toml(args.config)
+    service = module.make(args, doc, bus_options(args, doc))
+    with service:
+        service.install_signal_handlers()
+        service.run()
+    return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from services.recorder.mcap_io import recover
+
+    if not Path(args.file).is_file():
+        raise UsageError(f"no such file: {args.file}")
+    if Path(args.output).resolve() == Path(args.file).resolve():
+        raise UsageError("-o must differ from the input file")
+    report = recover(args.file, args.output)
+    per_topic = ", ".join(f"{t} {n}" for t, n in sorted(report["topics"].items()))
+    print(f"recovered {report['messages']} messages into {args.output} ({per_topic})")
+    if report["stopped_at"]:
+        print(f"  input ended early: {report['stopped_at']}")
+    return 0
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    import threading
+
+    import zenoh
+
+    from liveris.bus import BusOptions, log, setup_logging
+
+    setup_logging(args.verbose)
+    options = BusOptions(
+        connect=tuple(args.connect),
+        listen=tuple(args.listen or ["tcp/0.0.0.0:7447"]),
+        mode="router",
+        multicast_scouting=not args.no_multicast_scouting,
+    )
+    stop = threading.Event()
+    import signal
+
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with zenoh.open(options.zenoh_config()) as session:
+        log.info("router %s listening on %s", session.zid(), ", ".join(options.listen))
+        stop.wait()
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from liveris.bus import bus_options, query_status
+
+    bus = bus_options(args, {})
+    with zenoh.open(bus.zenoh_config()) as session:
+        alive = sorted(
+            str(r.ok.key_expr)
+            for r in session.liveliness().get(bus.key("liveris/alive/**"), timeout=args.timeout)
+            if r.ok is not None
+        )
+        statuses = list(query_status(session, bus.key("liveris/status/**"), args.timeout))
+    if args.json:
+        _print_json({"alive": alive, "status": statuses})
+        return 0
+    print("alive: " + (", ".join(a.rsplit("/", 1)[-1] for a in alive) or "none"))
+    for st in sorted(statuses, key=lambda s: s.get("service", "")):
+        print(
+            f"  {st.get('service', '?'):11s} in {st.get('messages_in', 0):7d}  "
+            f"out {st.get('messages_out', 0):7d}  dropped {st.get('dropped', 0):5d}  "
+            f"malformed {st.get('malformed', 0):4d}  last error: {st.get('last_error')}"
+        )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="liveris", description="LIVE-RIS: keep a drone-mounted RIS pointed at its receiver"
@@ -155,6 +257,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", nargs="?", help="message type, e.g. UavState (default: all)")
     p.add_argument("--out", help="write NAME.schema.json files into this folder")
     p.set_defaults(func=cmd_schema)
+
+    import importlib
+
+    from liveris.bus import add_bus_arguments
+
+    for verb, module_name in SERVICES.items():
+        p = sub.add_parser(verb, help=SERVICE_HELP[verb])
+        importlib.import_module(module_name).add_arguments(p)
+        add_bus_arguments(p)
+        p.add_argument("-v", "--verbose", action="store_true")
+        p.set_defaults(func=cmd_service)
+
+    p = sub.add_parser("recover", help="salvage an MCAP file whose recorder was killed")
+    p.add_argument("file", help="the broken MCAP file")
+    p.add_argument("-o", "--output", required=True, help="the repaired file to write")
+    p.set_defaults(func=cmd_recover)
+
+    p = sub.add_parser("router", help="a Zenoh router (zenoh-python in router mode)")
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="default tcp/0.0.0.0:7447 (repeatable)",
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another router to join (repeatable)",
+    )
+    p.add_argument("--no-multicast-scouting", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("status", help="which services are alive and their counters")
+    add_bus_arguments(p)
+    p.add_argument("--timeout", type=finite_float, default=2.0, help="seconds to wait")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_status)
 
     p = sub.add_parser("demo", help="offline example of both cores on a hover flight")
     p.add_argument("--scenario", default="ii", help=scen_help)

@@ -3,6 +3,7 @@
 from schemas.base import ENCODING_JSON, SCHEMA_ENCODING, Message, SchemaError, Vec3
 from schemas.messages import (
     ALL_MESSAGES,
+    RisApplied,
     RisConfig,
     RisPose,
     UavState,
@@ -15,6 +16,7 @@ __all__ = [
     "ENCODING_JSON",
     "SCHEMA_ENCODING",
     "Message",
+    "RisApplied",
     "RisConfig",
     "RisPose",
     "SchemaError",

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from schemas.base import Message
-from schemas.messages import RisConfig, RisPose, UavState
+from schemas.messages import RisApplied, RisConfig, RisPose, UavState
 
 UAV_STATE = "uav/state"
 RIS_POSE_PRED = "ris/pose_pred"
@@ -20,4 +20,5 @@ MESSAGE_OF_KEY: dict[str, type[Message]] = {
     UAV_STATE: UavState,
     RIS_POSE_PRED: RisPose,
     RIS_CONFIG: RisConfig,
+    RIS_APPLIED: RisApplied,
 }

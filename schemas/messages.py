@@ -118,6 +118,32 @@ class RisConfig(Message):
             raise SchemaError("RisConfig", "hex", f"does not match bits ({bits_to_hex(self.bits)})")
 
 
+AppliedSource = Literal["config", "fallback", "startup"]
+
+
+@dataclass(frozen=True, slots=True)
+class RisApplied(Message):
+    """A pattern the RIS board acknowledged with #OK (key ris/applied)."""
+
+    SCHEMA_NAME = "liveris.RisApplied"
+
+    seq: int = field(metadata=describe("seq of the config it came from (-1: none)"))
+    hex: str = field(metadata=describe("Pattern as sent to the board, element 0 = MSB"))
+    t_sent_ns: int = field(metadata=describe("Local time the command's first byte was written"))
+    t_applied_ns: int = field(metadata=describe("Local time the board's #OK was read"))
+    rtt_ns: int = field(metadata=describe("t_applied_ns - t_sent_ns"))
+    source: AppliedSource = field(
+        metadata=describe("config, fallback (no fresh config) or startup")
+    )
+    kind: ConfigKind | None = field(default=None, metadata=describe("kind of the source config"))
+    mode: RisMode | None = field(default=None, metadata=describe("mode of the source config"))
+    t_target_ns: int | None = field(default=None, metadata=describe("t_target_ns of the config"))
+
+    def check(self) -> None:
+        if not HEX_RE.fullmatch(self.hex):
+            raise SchemaError("RisApplied", "hex", "must be upper-case hex digits")
+
+
 def bits_to_hex(bits: str) -> str:
     """'0'/'1' string (element 0 = MSB) to upper-case hex, zero-padded on the right."""
     padded = bits + "0" * (-len(bits) % 4)
@@ -132,4 +158,4 @@ def hex_to_bits(hex_digits: str, n_elements: int) -> str:
     return f"{int(hex_digits, 16):0{n_digits * 4}b}"[:n_elements]
 
 
-ALL_MESSAGES: tuple[type[Message], ...] = (UavState, RisPose, RisConfig)
+ALL_MESSAGES: tuple[type[Message], ...] = (UavState, RisPose, RisConfig, RisApplied)

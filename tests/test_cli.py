@@ -126,7 +126,12 @@ def test_schema_export(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     code, _, _ = run(capsys, "schema", "--out", str(tmp_path))
     assert code == 0
     names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == ["RisConfig.schema.json", "RisPose.schema.json", "UavState.schema.json"]
+    assert names == [
+        "RisApplied.schema.json",
+        "RisConfig.schema.json",
+        "RisPose.schema.json",
+        "UavState.schema.json",
+    ]
     assert (
         json.loads((tmp_path / "UavState.schema.json").read_text())["title"] == "liveris.UavState"
     )

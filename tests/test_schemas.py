@@ -8,6 +8,7 @@ import pytest
 
 from schemas import (
     ALL_MESSAGES,
+    RisApplied,
     RisConfig,
     RisPose,
     SchemaError,
@@ -142,6 +143,7 @@ def test_json_schema_matches_the_contract() -> None:
             "method",
         },
         RisConfig: {"seq", "bits", "hex", "mode", "solver", "h_eff_db", "c_rad"},
+        RisApplied: {"seq", "hex", "t_sent_ns", "t_applied_ns", "rtt_ns", "source"},
     }
     for cls in ALL_MESSAGES:
         schema = cls.json_schema()

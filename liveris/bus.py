@@ -1,0 +1,378 @@
+"""What every service shell shares: the Zenoh session, liveliness, status, inboxes.
+
+Subscriptions use Python callbacks that feed one of two inboxes, chosen per consumer:
+  Latest  latest-wins, one slot; an unread sample that is overwritten counts as
+          dropped (optimizer, driver: an old pose or pattern is useless)
+  Fifo    unbounded queue, never drops (predictor: the bias estimator needs every
+          sample; recorder: nothing may be lost)
+Both let the service loop wait with a deadline and see the stop event, which zenoh's
+blocking ``recv`` would not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from schemas import keys
+from schemas.base import ENCODING_JSON, Message, SchemaError
+
+log = logging.getLogger("liveris")
+M = TypeVar("M", bound=Message)
+T = TypeVar("T")
+
+
+@dataclass(frozen=True, slots=True)
+class BusOptions:
+    """How a process joins the bus (the common command-line options)."""
+
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    mode: str = "peer"
+    namespace: str = ""
+    # Off only in tests, where peers on one machine must not find strangers.
+    multicast_scouting: bool = True
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("peer", "client", "router"):
+            raise ValueError(f"zenoh.mode: must be peer, client or router, got {self.mode!r}")
+        if self.namespace.startswith("/") or self.namespace.endswith("/"):
+            raise ValueError("zenoh.namespace: no leading or trailing '/'")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("zenoh.mode: client needs at least one --connect endpoint")
+
+    def key(self, key: str) -> str:
+        return f"{self.namespace}/{key}" if self.namespace else key
+
+    def strip(self, key: str) -> str:
+        prefix = f"{self.namespace}/" if self.namespace else ""
+        return key[len(prefix) :] if prefix and key.startswith(prefix) else key
+
+    def zenoh_config(self) -> zenoh.Config:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(self.mode))
+        if self.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        return conf
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("bus")
+    g.add_argument("--config", help="TOML configuration file")
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to listen on (repeatable)",
+    )
+    g.add_argument(
+        "--mode", choices=("peer", "client"), default=None, help="zenoh session mode (default peer)"
+    )
+    g.add_argument("--namespace", default=None, help="prefix of every key expression")
+    g.add_argument(
+        "--no-multicast-scouting",
+        action="store_true",
+        help="do not look for peers by multicast (tests, isolated hosts)",
+    )
+
+
+def bus_options(args: argparse.Namespace, doc: dict[str, Any]) -> BusOptions:
+    """Command line over the [zenoh] table of the config file over defaults."""
+    from liveris.config import ConfigError, section
+
+    table = section(doc, "zenoh")
+    known = {"connect", "listen", "mode", "namespace", "multicast_scouting"}
+    for k in table:
+        if k not in known:
+            raise ConfigError(f"zenoh.{k}: unknown setting (known: {', '.join(sorted(known))})")
+    try:
+        return BusOptions(
+            connect=tuple(args.connect or table.get("connect", ())),
+            listen=tuple(args.listen or table.get("listen", ())),
+            mode=args.mode or table.get("mode", "peer"),
+            namespace=args.namespace if args.namespace is not None else table.get("namespace", ""),
+            multicast_scouting=not args.no_multicast_scouting
+            and bool(table.get("multicast_scouting", True)),
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+class Latest(Generic[T]):
+    """Latest-wins slot. ``put`` from any thread, ``get`` waits with a deadline."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._item: T | None = None
+        self._has = False
+        self.overwritten = 0
+
+    def put(self, item: T) -> None:
+        with self._cond:
+            if self._has:
+                self.overwritten += 1
+            self._item, self._has = item, True
+            self._cond.notify()
+
+    def get(self, timeout_s: float) -> T | None:
+        with self._cond:
+            if not self._has:
+                self._cond.wait(timeout_s)
+            if not self._has:
+                return None
+            item, self._item, self._has = self._item, None, False
+            return item
+
+    def wake(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+
+class Fifo(Generic[T]):
+    """Lossless queue: nothing is dropped, memory is the only bound."""
+
+    def __init__(self) -> None:
+        self._q: queue.SimpleQueue[T] = queue.SimpleQueue()
+        self.overwritten = 0  # never; same interface as Latest
+
+    def put(self, item: T) -> None:
+        self._q.put(item)
+
+    def get(self, timeout_s: float) -> T | None:
+        try:
+            return self._q.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    def qsize(self) -> int:
+        return self._q.qsize()
+
+
+@dataclass(slots=True)
+class Counters:
+    messages_in: int = 0
+    messages_out: int = 0
+    dropped: int = 0
+    malformed: int = 0
+    last_error: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """A sample as the inbox keeps it: key (namespace stripped), payload, local rx time,
+    and the decoded message when the subscription names a message type."""
+
+    key: str
+    payload: bytes
+    t_rx_ns: int
+    msg: Any = None
+
+
+class Service:
+    """A running service: session, liveliness token, status queryable, stop event.
+
+    Use as a context manager; ``close`` is safe twice. Subclasses' loops run
+    ``while not self.stop.is_set()`` and wait on inboxes with a deadline.
+    """
+
+    def __init__(self, name: str, bus: BusOptions) -> None:
+        self.name = name
+        self.bus = bus
+        self.counters = Counters()
+        self.stop = threading.Event()
+        self._session: zenoh.Session | None = None
+        self._entities: list[Any] = []
+        self._inboxes: list[Latest[Any] | Fifo[Any]] = []
+        self._status_hooks: list[Callable[[], dict[str, Any]]] = []
+        self._lock = threading.Lock()
+        self._started_ns = time.time_ns()
+        self._malformed_logged = 0
+
+    # --- lifetime -------------------------------------------------------------------
+    def __enter__(self) -> Service:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def open(self) -> None:
+        self._session = zenoh.open(self.bus.zenoh_config())
+        self._entities.append(
+            self._session.liveliness().declare_token(
+                self.bus.key(f"{keys.ALIVE_PREFIX}/{self.name}")
+            )
+        )
+        self._entities.append(
+            self._session.declare_queryable(
+                self.bus.key(f"{keys.STATUS_PREFIX}/{self.name}"), self._on_status_query
+            )
+        )
+
+    def close(self) -> None:
+        self.stop.set()
+        for inbox in self._inboxes:
+            if isinstance(inbox, Latest):
+                inbox.wake()
+        session, self._session = self._session, None
+        if session is None:
+            return
+        for entity in reversed(self._entities):
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+        self._entities.clear()
+        with contextlib.suppress(Exception):
+            session.close()
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError(f"{self.name}: session is not open")
+        return self._session
+
+    def install_signal_handlers(self) -> None:
+        """SIGINT/SIGTERM set the stop event; the loop leaves its blocks cleanly."""
+
+        def handler(signum: int, _frame: object) -> None:
+            log.info("%s: %s, stopping", self.name, signal.Signals(signum).name)
+            self.stop.set()
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+    # --- bus ------------------------------------------------------------------------
+    def publisher(self, key: str, *, express: bool = True) -> zenoh.Publisher:
+        # express: no batching, each sample leaves at once (latency over throughput).
+        pub = self.session.declare_publisher(
+            self.bus.key(key),
+            encoding=zenoh.Encoding(ENCODING_JSON),
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME,
+            express=express,
+        )
+        self._entities.append(pub)
+        return pub
+
+    def subscribe(
+        self,
+        key: str,
+        inbox: Latest[Received] | Fifo[Received],
+        cls: type[Message] | None = None,
+    ) -> None:
+        """Feed samples of key into inbox. With cls, decoding happens here, at the edge:
+        a malformed sample is counted even if a latest-wins inbox would have dropped it,
+        and never reaches the service loop."""
+        bus = self.bus
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            t_rx_ns = time.time_ns()
+            key_rel = bus.strip(str(sample.key_expr))
+            payload = sample.payload.to_bytes()
+            msg = None
+            if cls is not None:
+                with self._lock:
+                    self.counters.messages_in += 1
+                try:
+                    msg = cls.decode(payload)
+                except SchemaError as exc:
+                    self.malformed(f"{key_rel}: {exc}")
+                    return
+            inbox.put(Received(key_rel, payload, t_rx_ns, msg))
+
+        self._inboxes.append(inbox)
+        self._entities.append(self.session.declare_subscriber(bus.key(key), on_sample))
+
+    def publish(self, pub: zenoh.Publisher, msg: Message) -> None:
+        pub.put(msg.encode())
+        with self._lock:
+            self.counters.messages_out += 1
+
+    def malformed(self, text: str) -> None:
+        with self._lock:
+            self.counters.malformed += 1
+            self.counters.last_error = text
+            n = self.counters.malformed
+        # First ten, then every hundredth: a flood of garbage must not flood the log.
+        if n <= 10 or n % 100 == 0:
+            log.warning("%s: malformed message #%d: %s", self.name, n, text)
+
+    def error(self, text: str) -> None:
+        with self._lock:
+            self.counters.last_error = text
+        log.warning("%s: %s", self.name, text)
+
+    # --- status ---------------------------------------------------------------------
+    def add_status(self, hook: Callable[[], dict[str, Any]]) -> None:
+        self._status_hooks.append(hook)
+
+    def status(self) -> dict[str, Any]:
+        with self._lock:
+            c = self.counters
+            out: dict[str, Any] = {
+                "service": self.name,
+                "uptime_s": round((time.time_ns() - self._started_ns) / 1e9, 3),
+                "messages_in": c.messages_in,
+                "messages_out": c.messages_out,
+                "dropped": c.dropped + sum(i.overwritten for i in self._inboxes),
+                "malformed": c.malformed,
+                "last_error": c.last_error,
+            }
+        for hook in self._status_hooks:
+            out.update(hook())
+        return out
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(
+                self.bus.key(f"{keys.STATUS_PREFIX}/{self.name}"),
+                json.dumps(self.status(), default=str),
+                encoding=zenoh.Encoding(ENCODING_JSON),
+            )
+        except Exception as exc:  # a failed reply must never take the service down
+            log.warning("%s: status reply failed: %s", self.name, exc)
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.01) -> bool:
+    """Poll a condition until it holds or the deadline passes (for shells and tests)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll_s)
+    return predicate()
+
+
+def query_status(session: zenoh.Session, selector: str, timeout_s: float = 2.0) -> Iterator[dict]:
+    for reply in session.get(selector, timeout=timeout_s):
+        if reply.ok is not None:
+            yield json.loads(reply.ok.payload.to_bytes())
+
+
+def setup_logging(verbose: bool = False) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(message)s",
+    )

@@ -1,0 +1,203 @@
+"""A byte-level fake of an ArduPilot flight controller on a pty (REFERENCE section 2).
+
+Sends HEARTBEAT at 1 Hz; honours MAV_CMD_SET_MESSAGE_INTERVAL (param3 must be 0)
+with COMMAND_ACK; answers TIMESYNC; streams LOCAL_POSITION_NED, ATTITUDE and
+HIGHRES_IMU or SCALED_IMU at the requested rates (none until asked, as for
+HIGHRES_IMU on ArduPilot) with its boot clock in the time fields. The vehicle state
+comes from a scripted function of time. ``reboot()`` restarts the boot clock and
+forgets the rates, like the real thing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import select
+import threading
+import time
+import tty
+from collections.abc import Callable
+from dataclasses import dataclass
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+G = 9.80665
+
+
+@dataclass(frozen=True, slots=True)
+class Kinematics:
+    position_ned_m: tuple[float, float, float]
+    velocity_ned_m_s: tuple[float, float, float]
+    attitude_ned_rad: tuple[float, float, float]
+    accel_body_m_s2: tuple[float, float, float]
+    gyro_body_rad_s: tuple[float, float, float]
+
+
+def hover(t_s: float) -> Kinematics:
+    """Default script: a slow sway over the scenario (ii) target."""
+    s = math.sin(2 * math.pi * 0.5 * t_s)
+    return Kinematics(
+        (1.2 + 0.02 * s, 0.0, -2.265),
+        (0.02 * math.pi * math.cos(math.pi * t_s), 0.0, 0.0),
+        (0.01 * s, -0.01, 0.05),
+        (0.0, 0.0, -G),
+        (0.0, 0.0, 0.001),
+    )
+
+
+class _Writer:
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self.lock = threading.Lock()
+
+    def write(self, data: bytes) -> None:
+        with self.lock:
+            os.write(self.fd, data)
+
+
+class FakeFlightController:
+    def __init__(
+        self,
+        script: Callable[[float], Kinematics] = hover,
+        highres_imu: bool = True,
+        system_id: int = 1,
+    ) -> None:
+        self.script = script
+        self.highres_imu = highres_imu
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        self.device = os.ttyname(self._slave)
+        self._out = _Writer(self._master)
+        self.mav = mavlink.MAVLink(self._out, srcSystem=system_id, srcComponent=1)
+        self.mav.robust_parsing = True
+        self.intervals_us: dict[int, int] = {}
+        self.commands: list[tuple[int, float, float, float]] = []  # (cmd, p1, p2, p3)
+        self.timesync_replies = 0
+        self.sent: dict[str, int] = {}
+        self.paused = False  # stop streaming (link loss without closing the pty)
+        self.changed = threading.Condition()
+        self._boot_t0 = time.monotonic()
+        self._stop = threading.Event()
+        self._threads = [
+            threading.Thread(target=self._rx, daemon=True),
+            threading.Thread(target=self._tx, daemon=True),
+        ]
+
+    def __enter__(self) -> FakeFlightController:
+        for t in self._threads:
+            t.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            if t.is_alive():
+                t.join(timeout=2)
+        for fd in (self._master, self._slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+    def boot_ms(self) -> int:
+        return int((time.monotonic() - self._boot_t0) * 1000)
+
+    def reboot(self) -> None:
+        with self.changed:
+            self._boot_t0 = time.monotonic()
+            self.intervals_us.clear()
+
+    # --- receive --------------------------------------------------------------------
+    def _rx(self) -> None:
+        while not self._stop.is_set():
+            if not select.select([self._master], [], [], 0.05)[0]:
+                continue
+            try:
+                data = os.read(self._master, 4096)
+            except OSError:
+                return
+            for msg in self.mav.parse_buffer(data) or []:
+                self._handle(msg)
+
+    def _handle(self, msg: mavlink.MAVLink_message) -> None:
+        kind = msg.get_type()
+        if kind == "COMMAND_LONG":
+            self.commands.append((msg.command, msg.param1, msg.param2, msg.param3))
+            if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+                msg_id, interval = int(msg.param1), int(msg.param2)
+                ok = msg.param3 == 0 and (msg_id != 105 or self.highres_imu)
+                if ok:
+                    with self.changed:
+                        if interval > 0:
+                            self.intervals_us[msg_id] = interval
+                        else:
+                            self.intervals_us.pop(msg_id, None)
+                        self.changed.notify_all()
+                result = mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED
+                self.mav.command_ack_send(msg.command, result)
+        elif kind == "TIMESYNC" and msg.tc1 == 0:
+            # ArduPilot answers with its boot clock in ns and the request's ts1.
+            self.mav.timesync_send(self.boot_ms() * 1_000_000, msg.ts1)
+            self.timesync_replies += 1
+
+    # --- transmit -------------------------------------------------------------------
+    def _send_one(self, msg_id: int, t_s: float) -> None:
+        k = self.script(t_s)
+        ms = self.boot_ms()
+        if msg_id == 32:
+            self.mav.local_position_ned_send(ms, *k.position_ned_m, *k.velocity_ned_m_s)
+        elif msg_id == 30:
+            self.mav.attitude_send(ms, *k.attitude_ned_rad, *k.gyro_body_rad_s)
+        elif msg_id == 105:
+            self.mav.highres_imu_send(
+                ms * 1000, *k.accel_body_m_s2, *k.gyro_body_rad_s, 0, 0, 0, 1013.0, 0, 0, 25.0, 0x3F
+            )
+        elif msg_id == 26:
+            a = [round(v / G * 1000) for v in k.accel_body_m_s2]
+            w = [round(v * 1000) for v in k.gyro_body_rad_s]
+            self.mav.scaled_imu_send(ms, *a, *w, 0, 0, 0)
+        name = {32: "LOCAL_POSITION_NED", 30: "ATTITUDE", 105: "HIGHRES_IMU", 26: "SCALED_IMU"}
+        self.sent[name[msg_id]] = self.sent.get(name[msg_id], 0) + 1
+
+    def _tx(self) -> None:
+        next_due: dict[int, float] = {}
+        next_hb = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            try:
+                if now >= next_hb:
+                    self.mav.heartbeat_send(
+                        mavlink.MAV_TYPE_QUADROTOR,
+                        mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                        0,
+                        0,
+                        mavlink.MAV_STATE_ACTIVE,
+                    )
+                    next_hb = now + 1.0
+                with self.changed:
+                    intervals = dict(self.intervals_us)
+                if not self.paused:
+                    t_s = now - self._boot_t0
+                    # Same order as ArduPilot's stream: position, attitude, then IMU.
+                    for msg_id in sorted(intervals, key=lambda m: (m != 32, m != 30, m)):
+                        due = next_due.get(msg_id, now)
+                        if now >= due:
+                            self._send_one(msg_id, t_s)
+                            next_due[msg_id] = max(due + intervals[msg_id] / 1e6, now - 0.1)
+            except OSError:
+                return
+            wake = min([next_hb, *(next_due[m] for m in intervals if m in next_due)])
+            self._stop.wait(max(0.0, min(wake - time.monotonic(), 0.02)))
+
+    def wait_intervals(self, msg_ids: set[int], timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self.changed:
+            while not msg_ids <= set(self.intervals_us):
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self.changed.wait(remaining)
+        return True

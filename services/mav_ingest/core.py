@@ -1,0 +1,178 @@
+"""From decoded MAVLink messages to UavState (REFERENCE section 2). Pure: no I/O.
+
+Messages arrive as objects with pymavlink's attribute names (``get_type()``, ``x``,
+``time_boot_ms`` ...); this module does not import pymavlink, so tests can feed it
+anything of that shape. Unit conversion happens here, at the boundary:
+SCALED_IMU's mG and mrad/s become m/s^2 and rad/s.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from liveris.frames import GRAVITY_M_S2, V3
+from schemas.messages import UavState
+
+MSG_ATTITUDE = 30
+MSG_LOCAL_POSITION_NED = 32
+MSG_SCALED_IMU = 26
+MSG_HIGHRES_IMU = 105
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_RESULT_ACCEPTED = 0
+# A boot clock that jumps back by more than this is a reboot, not reordering.
+REBOOT_JUMP_NS = 1_000_000_000
+
+
+@dataclass(frozen=True, slots=True)
+class IngestConfig:
+    device: str = "/dev/ttyACM0"  # serial/pty path, or udpin:/udpout:/tcp: address
+    baud: int = 500000
+    rate_hz: float = 50.0
+    imu: Literal["auto", "highres", "scaled"] = "auto"
+    # Link counted as lost when no HEARTBEAT for this long (ArduPilot sends 1 Hz).
+    heartbeat_timeout_s: float = 3.0
+    # HIGHRES_IMU not seen this long after it was requested: fall back to SCALED_IMU.
+    imu_fallback_s: float = 2.0
+    timesync_period_s: float = 1.0
+    source_system: int = 255
+    source_component: int = 190  # MAV_COMP_ID_MISSIONPLANNER, a ground station
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate_hz) and 0 < self.rate_hz <= 1000):
+            raise ValueError(f"rate_hz: must be in (0, 1000], got {self.rate_hz}")
+        if self.baud <= 0:
+            raise ValueError(f"baud: must be positive, got {self.baud}")
+        for name in ("heartbeat_timeout_s", "imu_fallback_s", "timesync_period_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be positive, got {v}")
+
+    @property
+    def interval_us(self) -> int:
+        return round(1e6 / self.rate_hz)
+
+
+class ClockSync:
+    """Flight-controller boot clock -> local clock from TIMESYNC round trips.
+
+    offset = tc1 - (t_send + t_recv) / 2; of the last ``window`` round trips the one
+    with the shortest RTT is trusted (least queueing, so least asymmetry).
+    """
+
+    def __init__(self, window: int = 16) -> None:
+        self._samples: deque[tuple[int, int]] = deque(maxlen=window)  # (rtt, offset)
+        self.offset_ns: int | None = None
+        self.rtt_ns: int | None = None
+
+    def on_reply(self, tc1_ns: int, ts1_ns: int, t_recv_ns: int) -> None:
+        rtt = t_recv_ns - ts1_ns
+        if rtt < 0 or tc1_ns <= 0:
+            return
+        self._samples.append((rtt, tc1_ns - (ts1_ns + t_recv_ns) // 2))
+        self.rtt_ns, self.offset_ns = min(self._samples)
+
+    def reset(self) -> None:
+        self._samples.clear()
+        self.offset_ns = self.rtt_ns = None
+
+    def to_local(self, t_fc_ns: int | None) -> int | None:
+        if t_fc_ns is None or self.offset_ns is None:
+            return None
+        return t_fc_ns - self.offset_ns
+
+
+def _v3(a: float, b: float, c: float) -> V3:
+    return (float(a), float(b), float(c))
+
+
+class StateAssembler:
+    """Keeps the newest part of each kind; emits a UavState when an IMU and an attitude
+    sample newer than the last emission are both in (ArduPilot sends them back to back),
+    or when one kind repeats before the other came (a slower or missing stream must not
+    stall the output)."""
+
+    def __init__(self, clock: ClockSync | None = None) -> None:
+        self.clock = clock or ClockSync()
+        self.seq = 0
+        self.position: tuple[V3, V3, int] | None = None
+        self.attitude: tuple[V3, int] | None = None
+        self.imu: tuple[V3, V3, int] | None = None
+        self.imu_source: str | None = None  # HIGHRES_IMU or SCALED_IMU once seen
+        self._fresh_att = self._fresh_imu = False
+        self.last_boot_ns: int | None = None
+        self.reboots = 0
+        self.waiting_for_position = 0
+
+    def _boot_time(self, t_ns: int) -> bool:
+        """Track the boot clock; True when it jumped back (the flight controller rebooted)."""
+        last = self.last_boot_ns
+        self.last_boot_ns = t_ns if last is None else max(last, t_ns)
+        if last is not None and t_ns < last - REBOOT_JUMP_NS:
+            self.reboots += 1
+            self.last_boot_ns = t_ns
+            self.position = self.attitude = self.imu = None
+            self._fresh_att = self._fresh_imu = False
+            self.clock.reset()
+            return True
+        return False
+
+    def feed(self, msg: Any, t_rx_ns: int) -> tuple[UavState | None, bool]:
+        """One decoded message in; returns (state to publish or None, rebooted)."""
+        kind = msg.get_type()
+        rebooted = False
+        if kind == "LOCAL_POSITION_NED":
+            t = int(msg.time_boot_ms) * 1_000_000
+            rebooted = self._boot_time(t)
+            self.position = (_v3(msg.x, msg.y, msg.z), _v3(msg.vx, msg.vy, msg.vz), t)
+            return None, rebooted
+        repeat = False
+        if kind == "ATTITUDE":
+            t = int(msg.time_boot_ms) * 1_000_000
+            rebooted = self._boot_time(t)
+            self.attitude = (_v3(msg.roll, msg.pitch, msg.yaw), t)
+            repeat, self._fresh_att = self._fresh_att, True
+        elif kind == "HIGHRES_IMU" or (kind == "SCALED_IMU" and self.imu_source != "HIGHRES_IMU"):
+            if kind == "HIGHRES_IMU":
+                t = int(msg.time_usec) * 1000
+                accel = _v3(msg.xacc, msg.yacc, msg.zacc)
+                gyro = _v3(msg.xgyro, msg.ygyro, msg.zgyro)
+            else:  # mG and mrad/s (ArduPilot's SCALED_IMU scaling)
+                t = int(msg.time_boot_ms) * 1_000_000
+                g = GRAVITY_M_S2 / 1000.0
+                accel = _v3(msg.xacc * g, msg.yacc * g, msg.zacc * g)
+                gyro = _v3(msg.xgyro / 1000.0, msg.ygyro / 1000.0, msg.zgyro / 1000.0)
+            rebooted = self._boot_time(t)
+            self.imu_source = kind
+            self.imu = (accel, gyro, t)
+            repeat, self._fresh_imu = self._fresh_imu, True
+        else:
+            return None, False
+        if not ((self._fresh_att and self._fresh_imu) or repeat):
+            return None, rebooted
+        if self.position is None or self.attitude is None or self.imu is None:
+            if self.position is None:
+                self.waiting_for_position += 1  # the EKF has no position yet
+            return None, rebooted
+        self._fresh_att = self._fresh_imu = False
+        (pos, vel, t_pos), (att, t_att), (acc, gyr, t_imu) = self.position, self.attitude, self.imu
+        newest_fc = max(t_att, t_imu)
+        self.seq += 1
+        return (
+            UavState(
+                seq=self.seq,
+                t_rx_ns=t_rx_ns,
+                position_ned_m=pos,
+                velocity_ned_m_s=vel,
+                attitude_ned_rad=att,
+                accel_body_m_s2=acc,
+                gyro_body_rad_s=gyr,
+                t_fc_position_ns=t_pos,
+                t_fc_attitude_ns=t_att,
+                t_fc_imu_ns=t_imu,
+                t_sample_ns=self.clock.to_local(newest_fc),
+            ),
+            rebooted,
+        )

@@ -1,0 +1,244 @@
+"""mav_ingest shell: MAVLink 2 from the flight controller -> uav/state.
+
+Waits for the flight controller's HEARTBEAT, asks for LOCAL_POSITION_NED, ATTITUDE
+and an IMU message at ``rate_hz`` with MAV_CMD_SET_MESSAGE_INTERVAL (asked again after
+a reboot, which clears them), keeps a TIMESYNC clock mapping, and publishes one
+uav/state per IMU/attitude pair. Garbage and bad CRCs are counted by pymavlink's
+robust parser and skipped; a device that vanishes is reopened when it comes back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import time
+from typing import Any
+
+from liveris.bus import BusOptions, Service, log
+from liveris.config import build, section
+from schemas import keys
+from services.mav_ingest.core import (
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    MAV_RESULT_ACCEPTED,
+    MSG_ATTITUDE,
+    MSG_HIGHRES_IMU,
+    MSG_LOCAL_POSITION_NED,
+    MSG_SCALED_IMU,
+    ClockSync,
+    IngestConfig,
+    StateAssembler,
+)
+
+os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: MAVLink 2 framing
+from pymavlink import mavutil
+
+NAME = "mav-ingest"
+REOPEN_S = 0.5
+RECV_TIMEOUT_S = 0.05
+# Send rate requests again if the flight controller has not acknowledged them.
+REQUEST_RETRY_S = 1.0
+
+
+class MavIngestService(Service):
+    def __init__(self, config: IngestConfig, bus: BusOptions) -> None:
+        super().__init__(NAME, bus)
+        self.config = config
+        self.clock = ClockSync()
+        self.assembler = StateAssembler(self.clock)
+        self.conn: Any = None
+        self.target: tuple[int, int] | None = None  # (system, component) of the FC
+        self.last_heartbeat = 0.0
+        self.acked: dict[int, int] = {}  # msg id -> MAV_RESULT
+        self.requested_at: dict[int, float] = {}
+        self.imu_msg = MSG_SCALED_IMU if config.imu == "scaled" else MSG_HIGHRES_IMU
+        self._next_timesync = 0.0
+        self._receive_errors_base = 0
+        self.stats = {
+            "heartbeats": 0,
+            "reboots": 0,
+            "reopened": 0,
+            "link_lost": 0,
+            "bad_data": 0,
+            "timesync": 0,
+        }
+
+    def open(self) -> None:
+        super().open()
+        self.pub = self.publisher(keys.UAV_STATE)
+        self.add_status(self._status)
+
+    def _status(self) -> dict[str, Any]:
+        errors = self._receive_errors_base + (
+            self.conn.mav.total_receive_errors if self.conn is not None else 0
+        )
+        return {
+            "device": self.config.device,
+            "connected": self.conn is not None,
+            "flight_controller": list(self.target) if self.target else None,
+            "imu_message": self.assembler.imu_source,
+            "rates_acked": {str(k): v for k, v in self.acked.items()},
+            "clock_offset_ns": self.clock.offset_ns,
+            "clock_rtt_ns": self.clock.rtt_ns,
+            "receive_errors": errors,
+            "waiting_for_position": self.assembler.waiting_for_position,
+            **self.stats,
+        }
+
+    def close(self) -> None:
+        super().close()
+        self._close_conn()
+
+    # --- link -----------------------------------------------------------------------
+    def _close_conn(self) -> None:
+        conn, self.conn = self.conn, None
+        if conn is not None:
+            self._receive_errors_base += conn.mav.total_receive_errors
+            with contextlib.suppress(Exception):
+                conn.close()
+
+    def _open_conn(self) -> bool:
+        c = self.config
+        try:
+            self.conn = mavutil.mavlink_connection(
+                c.device,
+                baud=c.baud,
+                source_system=c.source_system,
+                source_component=c.source_component,
+                robust_parsing=True,
+                autoreconnect=False,
+            )
+        except Exception as exc:  # pymavlink raises anything from OSError to SerialException
+            self.error(f"cannot open {c.device}: {exc}")
+            self.conn = None
+            return False
+        self.target = None
+        self.acked.clear()
+        self.requested_at.clear()
+        return True
+
+    def _request_rates(self, now: float) -> None:
+        assert self.conn is not None and self.target is not None
+        for msg_id in (MSG_LOCAL_POSITION_NED, MSG_ATTITUDE, self.imu_msg):
+            if self.acked.get(msg_id) == MAV_RESULT_ACCEPTED:
+                continue
+            if now - self.requested_at.get(msg_id, -1e9) < REQUEST_RETRY_S:
+                continue
+            # param3 must be 0 (REFERENCE section 2); ArduPilot answers COMMAND_ACK.
+            self.conn.mav.command_long_send(
+                *self.target,
+                MAV_CMD_SET_MESSAGE_INTERVAL,
+                0,
+                float(msg_id),
+                float(self.config.interval_us),
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+            self.requested_at[msg_id] = now
+
+    def _on_reboot(self) -> None:
+        self.stats["reboots"] += 1
+        log.info("%s: flight controller rebooted; requesting rates again", self.name)
+        self.acked.clear()
+        self.requested_at.clear()
+
+    def _check_imu_fallback(self, now: float) -> None:
+        if self.config.imu != "auto" or self.imu_msg != MSG_HIGHRES_IMU:
+            return
+        denied = self.acked.get(MSG_HIGHRES_IMU, MAV_RESULT_ACCEPTED) != MAV_RESULT_ACCEPTED
+        asked = self.requested_at.get(MSG_HIGHRES_IMU)
+        silent = (
+            asked is not None
+            and self.assembler.imu_source is None
+            and now - asked > self.config.imu_fallback_s
+        )
+        if denied or silent:
+            log.info("%s: no HIGHRES_IMU from this flight controller; using SCALED_IMU", self.name)
+            self.imu_msg = MSG_SCALED_IMU
+
+    def _handle(self, msg: Any, now: float) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.stats["bad_data"] += 1
+            return
+        if kind == "HEARTBEAT":
+            if msg.type == mavutil.mavlink.MAV_TYPE_GCS:
+                return  # another ground station, not the flight controller
+            self.stats["heartbeats"] += 1
+            self.last_heartbeat = now
+            if self.target is None:
+                self.target = (msg.get_srcSystem(), msg.get_srcComponent())
+                log.info(
+                    "%s: flight controller %d/%d on %s", self.name, *self.target, self.config.device
+                )
+            return
+        if kind == "COMMAND_ACK" and msg.command == MAV_CMD_SET_MESSAGE_INTERVAL:
+            # The ack does not say which message: credit the oldest unanswered request.
+            for msg_id in sorted(self.requested_at, key=self.requested_at.__getitem__):
+                if msg_id not in self.acked:
+                    self.acked[msg_id] = msg.result
+                    break
+            return
+        if kind == "TIMESYNC":
+            t = time.time_ns()
+            if msg.tc1 != 0:
+                self.clock.on_reply(msg.tc1, msg.ts1, t)
+                self.stats["timesync"] += 1
+            return
+        state, rebooted = self.assembler.feed(msg, time.time_ns())
+        if rebooted:
+            self._on_reboot()
+        if state is not None:
+            self.publish(self.pub, state)
+
+    def _step(self) -> None:
+        now = time.monotonic()
+        if self.target is not None:
+            self._check_imu_fallback(now)
+            self._request_rates(now)
+            if now >= self._next_timesync:
+                self.conn.mav.timesync_send(0, time.time_ns())
+                self._next_timesync = now + self.config.timesync_period_s
+            if now - self.last_heartbeat > self.config.heartbeat_timeout_s:
+                self.stats["link_lost"] += 1
+                self.error(f"no HEARTBEAT for {self.config.heartbeat_timeout_s:.0f} s")
+                self.target = None
+                self.acked.clear()
+                self.requested_at.clear()
+        msg = self.conn.recv_match(blocking=True, timeout=RECV_TIMEOUT_S)
+        if msg is not None:
+            self._handle(msg, time.monotonic())
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            if self.conn is None:
+                if not self._open_conn():
+                    self.stop.wait(REOPEN_S)
+                    continue
+                self.stats["reopened"] += 1
+            try:
+                self._step()
+            except (OSError, ValueError, TypeError) as exc:
+                # A vanished serial device surfaces as OSError (or a SerialException,
+                # an OSError); pymavlink may wrap it oddly. Reopen when it is back.
+                self.error(f"{self.config.device}: {exc}; reopening")
+                self._close_conn()
+                self.stop.wait(REOPEN_S)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", help="serial device, pty, or udpin:/udpout:/tcp: address")
+    p.add_argument("--baud", type=int, help="default 500000")
+    p.add_argument("--rate-hz", type=float, help="requested stream rate (default 50)")
+    p.add_argument("--imu", choices=("auto", "highres", "scaled"))
+
+
+def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> MavIngestService:
+    table = dict(section(doc, "mav_ingest"))
+    for arg in ("device", "baud", "rate_hz", "imu"):
+        if getattr(args, arg) is not None:
+            table[arg] = getattr(args, arg)
+    return MavIngestService(build(IngestConfig, table, "mav_ingest"), bus)

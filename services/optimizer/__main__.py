@@ -1,0 +1,5 @@
+import sys
+
+from liveris.cli import main
+
+sys.exit(main(["optimizer", *sys.argv[1:]]))

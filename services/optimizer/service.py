@@ -1,0 +1,174 @@
+"""optimizer shell: ris/pose_pred -> optimizer core -> ris/config; ris/mode switches modes.
+
+A put on ris/mode with ``active``, ``off``, ``static`` or ``alternate`` (plain text or
+``{"mode": "..."}``) changes the mode at once and ends any running schedule. The
+built-in ``paper`` schedule is the paper's five phases (REFERENCE section 4):
+alternate, active, alternate, active, alternate, ``phase_s`` each (10 s in the paper),
+timed from the first pose; after the last phase the optimizer holds the last mode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from liveris.bus import BusOptions, Latest, Received, Service
+from liveris.config import build, section
+from liveris.frames import V3
+from liveris.scenarios import get_scenario
+from schemas import keys
+from schemas.messages import RisConfig, RisMode, RisPose, Solver
+from services.optimizer.core import (
+    DEFAULT_CARRIER_HZ,
+    MODES,
+    Link,
+    Optimizer,
+    OptimizerConfig,
+    RisGeometry,
+)
+
+NAME = "optimizer"
+POLL_S = 0.1
+PAPER_SCHEDULE: tuple[RisMode, ...] = ("alternate", "active", "alternate", "active", "alternate")
+
+
+@dataclass(frozen=True, slots=True)
+class OptimizerSettings:
+    scenario: str = "ii"
+    # Explicit antenna positions (NWU, m) override the scenario's.
+    tx_nwu_m: V3 | None = None
+    rx_nwu_m: V3 | None = None
+    carrier_hz: float = DEFAULT_CARRIER_HZ
+    solver: Solver = "paper"
+    mode: RisMode = "active"
+    schedule: Literal["none", "paper"] = "none"
+    phase_s: float = 10.0
+    static_yaw_nwu_rad: float = 0.0
+    geometry: RisGeometry = field(default_factory=RisGeometry)
+
+    def __post_init__(self) -> None:
+        get_scenario(self.scenario)  # raises with the known names
+        if not (math.isfinite(self.phase_s) and self.phase_s > 0):
+            raise ValueError(f"phase_s: must be positive, got {self.phase_s}")
+
+    def core_config(self) -> OptimizerConfig:
+        s = get_scenario(self.scenario)
+        return OptimizerConfig(
+            link=Link(self.tx_nwu_m or s.tx_nwu_m, self.rx_nwu_m or s.rx_nwu_m, self.carrier_hz),
+            geometry=self.geometry,
+            solver=self.solver,
+            mode=PAPER_SCHEDULE[0] if self.schedule == "paper" else self.mode,
+            static_position_nwu_m=s.ris_target_nwu_m,
+            static_yaw_nwu_rad=self.static_yaw_nwu_rad,
+        )
+
+
+def parse_mode(payload: bytes) -> str:
+    text = payload.decode("utf-8", errors="replace").strip()
+    if text.startswith("{"):
+        try:
+            text = str(json.loads(text).get("mode", ""))
+        except (ValueError, AttributeError):
+            raise ValueError(f"ris/mode: not a mode: {text[:40]!r}") from None
+    text = text.strip('"')
+    if text not in MODES:
+        raise ValueError(f"ris/mode: expected one of {', '.join(MODES)}, got {text[:40]!r}")
+    return text
+
+
+class OptimizerService(Service):
+    def __init__(self, settings: OptimizerSettings, bus: BusOptions) -> None:
+        super().__init__(NAME, bus)
+        self.settings = settings
+        self.optimizer = Optimizer(settings.core_config())
+        # Latest-wins: a pose that waited behind a newer one is already in the past.
+        self.poses: Latest[Received] = Latest()
+        self.modes: Latest[Received] = Latest()
+        self.schedule = PAPER_SCHEDULE if settings.schedule == "paper" else ()
+        self._schedule_t0_ns: int | None = None
+
+    def open(self) -> None:
+        super().open()
+        self.pub = self.publisher(keys.RIS_CONFIG)
+        self.subscribe(keys.RIS_POSE_PRED, self.poses, RisPose)
+        self.subscribe(keys.RIS_MODE, self.modes)
+        self.add_status(
+            lambda: {
+                "mode": self.optimizer.mode,
+                "solver": self.settings.solver,
+                "scenario": self.settings.scenario,
+                "schedule": "paper" if self.schedule else "none",
+            }
+        )
+
+    def _apply_schedule(self, now_ns: int) -> None:
+        if not self.schedule:
+            return
+        if self._schedule_t0_ns is None:
+            self._schedule_t0_ns = now_ns
+        phase = int((now_ns - self._schedule_t0_ns) / 1e9 // self.settings.phase_s)
+        mode = self.schedule[min(phase, len(self.schedule) - 1)]
+        if mode != self.optimizer.mode:
+            self.optimizer.set_mode(mode)
+
+    def handle_mode(self, item: Received) -> None:
+        try:
+            mode = parse_mode(item.payload)
+        except ValueError as exc:
+            self.malformed(str(exc))
+            return
+        self.schedule = ()  # a manual switch ends the built-in schedule
+        self.optimizer.set_mode(mode)
+
+    def handle_pose(self, item: Received) -> None:
+        pose: RisPose = item.msg
+        self._apply_schedule(item.t_rx_ns)
+        d = self.optimizer.update(pose.position_nwu_m, pose.attitude_nwu_rad)
+        self.publish(
+            self.pub,
+            RisConfig(
+                seq=pose.seq,
+                bits=d.bits_str,
+                hex=d.hex,
+                mode=d.mode,
+                solver=d.solver,
+                h_eff_db=d.h_eff_db,
+                c_rad=d.c_rad,
+                kind=d.kind,
+                t_target_ns=pose.t_target_ns,
+            ),
+        )
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            mode_item = self.modes.get(0.0)
+            if mode_item is not None:
+                self.handle_mode(mode_item)
+            item = self.poses.get(POLL_S)
+            if item is not None:
+                self.handle_pose(item)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", help="scenario preset i, ii, iii (default ii)")
+    p.add_argument("--solver", choices=("paper", "exact"))
+    p.add_argument("--ris-mode", choices=MODES, help="initial mode (default active)")
+    p.add_argument("--schedule", choices=("none", "paper"), help="built-in mode schedule")
+    p.add_argument("--phase-s", type=float, help="schedule phase length, s (default 10)")
+
+
+def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> OptimizerService:
+    table = dict(section(doc, NAME))
+    for arg, key in (
+        ("scenario", "scenario"),
+        ("solver", "solver"),
+        ("ris_mode", "mode"),
+        ("schedule", "schedule"),
+        ("phase_s", "phase_s"),
+    ):
+        if getattr(args, arg) is not None:
+            table[key] = getattr(args, arg)
+    return OptimizerService(build(OptimizerSettings, table, NAME), bus)

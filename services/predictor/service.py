@@ -1,0 +1,61 @@
+"""predictor shell: uav/state -> predictor core -> ris/pose_pred."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from liveris.bus import BusOptions, Fifo, Received, Service
+from liveris.config import build, section
+from schemas import keys
+from schemas.messages import UavState
+from services.predictor.core import Predictor, PredictorConfig
+
+NAME = "predictor"
+# How long the loop waits for a sample before it looks at the stop event again.
+POLL_S = 0.1
+
+
+class PredictorService(Service):
+    def __init__(self, config: PredictorConfig, bus: BusOptions) -> None:
+        super().__init__(NAME, bus)
+        self.config = config
+        self.predictor = Predictor(config)
+        # Lossless: the bias estimator must see every sample of a stationary phase.
+        self.inbox: Fifo[Received] = Fifo()
+
+    def open(self) -> None:
+        super().open()
+        self.pub = self.publisher(keys.RIS_POSE_PRED)
+        self.subscribe(keys.UAV_STATE, self.inbox, UavState)
+        est = self.predictor.bias_estimator
+        self.add_status(
+            lambda: {
+                "t_pred_s": self.config.t_pred_s,
+                "method": self.config.method,
+                "stationary": est.stationary,
+                "stationary_phases": est.phases,
+                "gyro_bias_body_rad_s": est.bias.gyro_body_rad_s,
+                "accel_bias_body_m_s2": est.bias.accel_body_m_s2,
+            }
+        )
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            item = self.inbox.get(POLL_S)
+            if item is not None:
+                self.publish(self.pub, self.predictor.step(item.msg))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--t-pred", type=float, help="prediction horizon, s (default 0.013)")
+    p.add_argument("--method", choices=("forward", "last_ekf"), help="default forward")
+
+
+def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> PredictorService:
+    table = dict(section(doc, NAME))
+    if args.t_pred is not None:
+        table["t_pred_s"] = args.t_pred
+    if args.method is not None:
+        table["method"] = args.method
+    return PredictorService(build(PredictorConfig, table, NAME), bus)

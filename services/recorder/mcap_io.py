@@ -1,0 +1,175 @@
+"""MCAP files of LIVE-RIS flights: writing topics with their JSON Schema records,
+reading them back, salvaging a file whose writer was killed. No zenoh here."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from schemas import keys
+from schemas.base import SCHEMA_ENCODING
+
+MESSAGE_ENCODING_JSON = "json"
+# Payloads that are not JSON (a plain-text put on ris/mode) keep their bytes as they came.
+MESSAGE_ENCODING_TEXT = "text/plain"
+PROFILE = ""  # no ROS profile: plain JSON messages
+COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
+# The field holding each message's own time, used as MCAP publish_time.
+OWN_TIME_FIELD = {
+    keys.UAV_STATE: "t_rx_ns",
+    keys.RIS_POSE_PRED: "t_rx_ns",
+    keys.RIS_CONFIG: "t_target_ns",
+    keys.RIS_APPLIED: "t_applied_ns",
+    keys.MCS_POSE: "t_ns",
+    keys.VNA_S21: "t_ns",
+}
+
+
+def own_time_ns(topic: str, payload: bytes, default_ns: int) -> int:
+    name = OWN_TIME_FIELD.get(topic)
+    if name is None:
+        return default_ns
+    try:
+        value = json.loads(payload).get(name)
+    except (ValueError, AttributeError):
+        return default_ns
+    return value if isinstance(value, int) and not isinstance(value, bool) else default_ns
+
+
+class FlightWriter:
+    """An MCAP writer that registers a channel per topic on first sight, with the
+    topic's JSON Schema from ``schemas/`` when the topic has a message type."""
+
+    def __init__(
+        self,
+        out: IO[bytes],
+        compression: str = "zstd",
+        chunk_size: int = 1 << 20,
+        metadata: dict[str, str] | None = None,
+    ) -> None:
+        self._writer = Writer(out, chunk_size=chunk_size, compression=COMPRESSION[compression])
+        self._writer.start(profile=PROFILE, library="live-ris")
+        if metadata:
+            self._writer.add_metadata("liveris", metadata)
+        self._channels: dict[str, int] = {}
+        self._sequence: dict[str, int] = {}
+        self.messages = 0
+
+    def channel_for(self, topic: str, payload: bytes) -> int:
+        channel = self._channels.get(topic)
+        if channel is not None:
+            return channel
+        cls = keys.MESSAGE_OF_KEY.get(topic)
+        if cls is not None:
+            schema_id = self._writer.register_schema(
+                cls.SCHEMA_NAME, SCHEMA_ENCODING, json.dumps(cls.json_schema()).encode()
+            )
+            encoding = MESSAGE_ENCODING_JSON
+        else:
+            schema_id = 0
+            try:
+                json.loads(payload)
+                encoding = MESSAGE_ENCODING_JSON
+            except ValueError:
+                encoding = MESSAGE_ENCODING_TEXT
+        channel = self._writer.register_channel(topic, encoding, schema_id)
+        self._channels[topic] = channel
+        return channel
+
+    def add(
+        self, topic: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None:
+        channel = self.channel_for(topic, payload)
+        seq = self._sequence.get(topic, 0)
+        self._sequence[topic] = seq + 1
+        self._writer.add_message(
+            channel,
+            log_time=log_time_ns,
+            data=payload,
+            sequence=seq,
+            publish_time=own_time_ns(topic, payload, log_time_ns)
+            if publish_time_ns is None
+            else publish_time_ns,
+        )
+        self.messages += 1
+
+    def flush(self) -> None:
+        """Close the chunk in progress and push it to the file: a killed recorder
+        then loses at most what came after the last flush."""
+        self._writer.flush()
+
+    def finish(self) -> None:
+        self._writer.finish()
+
+
+@dataclass(frozen=True, slots=True)
+class Recorded:
+    topic: str
+    payload: bytes
+    log_time_ns: int
+    publish_time_ns: int
+
+
+def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[Recorded]:
+    """Messages of a finished file in log-time order."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _schema, channel, message in reader.iter_messages(
+            topics=list(topics) if topics else None, log_time_order=True
+        ):
+            yield Recorded(channel.topic, message.data, message.log_time, message.publish_time)
+
+
+def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
+    """Copy every complete record of a possibly truncated file into a proper one."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    counts: dict[str, int] = {}
+    error = None
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        out = Writer(fout, compression=CompressionType.ZSTD)
+        out.start(profile=PROFILE, library="live-ris recover")
+        schema_map: dict[int, int] = {}
+        channel_map: dict[int, int] = {}
+        try:
+            for record in StreamReader(fin, skip_magic=False).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                    schema_map[record.id] = out.register_schema(
+                        record.name, record.encoding, record.data
+                    )
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                    channel_map[record.id] = out.register_channel(
+                        record.topic,
+                        record.message_encoding,
+                        schema_map.get(record.schema_id, 0),
+                        record.metadata,
+                    )
+                elif isinstance(record, Message) and record.channel_id in channel_map:
+                    out.add_message(
+                        channel_map[record.channel_id],
+                        record.log_time,
+                        record.data,
+                        record.publish_time,
+                        record.sequence,
+                    )
+                    topic = channels[record.channel_id].topic
+                    counts[topic] = counts.get(topic, 0) + 1
+        except (McapError, EOFError, ValueError, OSError) as exc:
+            error = f"{type(exc).__name__}: {exc}"  # where the file was cut
+        out.finish()
+    return {"messages": sum(counts.values()), "topics": counts, "stopped_at": error}

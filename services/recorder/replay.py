@@ -1,0 +1,127 @@
+"""replay: a recording back onto the bus with its original timing, or as fast as possible,
+so a recorded flight can be re-run through a new predictor or optimizer."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from typing import Any
+
+import zenoh
+
+from liveris.bus import BusOptions, Service
+from schemas.base import ENCODING_JSON
+from services.recorder.mcap_io import read_messages
+
+NAME = "replay"
+
+
+class Progress:
+    """One status line on stderr, redrawn at most 4 times a second."""
+
+    def __init__(self, total: int, label: str) -> None:
+        self.total, self.label = total, label
+        self._last = 0.0
+        self.tty = sys.stderr.isatty()
+
+    def update(self, done: int, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last < 0.25:
+            return
+        self._last = now
+        frac = done / self.total if self.total else 1.0
+        bar = "#" * int(30 * frac)
+        line = f"{self.label} [{bar:<30}] {100 * frac:5.1f}% {done}/{self.total}"
+        if self.tty:
+            sys.stderr.write("\r" + line + ("\n" if force else ""))
+        elif force:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+
+class ReplayService(Service):
+    def __init__(
+        self,
+        path: str,
+        bus: BusOptions,
+        speed: float | None,
+        topics: list[str] | None,
+        wait_subscribers_s: float = 2.0,
+    ) -> None:
+        super().__init__(NAME, bus)
+        self.path, self.speed, self.topics = path, speed, topics
+        self.wait_subscribers_s = wait_subscribers_s
+        self.published = 0
+        self._pubs: dict[str, zenoh.Publisher] = {}
+
+    def _publisher(self, topic: str) -> zenoh.Publisher:
+        pub = self._pubs.get(topic)
+        if pub is None:
+            # BLOCK, not DROP: a replay exists to deliver every recorded sample.
+            pub = self.session.declare_publisher(
+                self.bus.key(topic),
+                encoding=zenoh.Encoding(ENCODING_JSON),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                express=self.speed is not None,
+            )
+            self._entities.append(pub)
+            self._pubs[topic] = pub
+            deadline = time.monotonic() + self.wait_subscribers_s
+            while not pub.matching_status and time.monotonic() < deadline:
+                if self.stop.wait(0.01):
+                    break
+        return pub
+
+    def run(self) -> None:
+        messages = list(read_messages(self.path, self.topics))
+        progress = Progress(len(messages), f"replay {self.path}")
+        if not messages:
+            progress.update(0, force=True)
+            return
+        for m in messages:
+            self._publisher(m.topic)  # declare all first: subscribers match before t0
+        t0_log = messages[0].log_time_ns
+        t0_wall = time.monotonic()
+        for i, m in enumerate(messages):
+            if self.stop.is_set():
+                break
+            if self.speed is not None:
+                due = t0_wall + (m.log_time_ns - t0_log) / 1e9 / self.speed
+                delay = due - time.monotonic()
+                if delay > 0 and self.stop.wait(delay):
+                    break
+            self._pubs[m.topic].put(m.payload)
+            self.published += 1
+            progress.update(i + 1)
+        progress.update(self.published, force=True)
+
+
+def parse_speed(text: str) -> float | None:
+    if text == "max":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"speed must be a number or max, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"speed must be positive, got {text!r}")
+    return value
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", help="MCAP recording")
+    p.add_argument("--speed", type=parse_speed, default=1.0, help="1.0 = real time, or max")
+    p.add_argument("--topics", nargs="+", help="only these topics, e.g. uav/state")
+    p.add_argument(
+        "--wait-subscribers",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="wait up to S seconds for a subscriber of each topic",
+    )
+
+
+def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> ReplayService:
+    return ReplayService(args.file, bus, args.speed, args.topics, args.wait_subscribers)

@@ -1,0 +1,114 @@
+"""recorder shell: every key under the namespace -> MCAP.
+
+Lossless by design: the subscription feeds an unbounded FIFO that the writer drains;
+chunks are flushed at least every ``flush_s`` so a recorder killed with SIGKILL loses
+at most that much, and SIGTERM/SIGINT drain the queue and finish the file properly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from liveris import __version__
+from liveris.bus import BusOptions, Fifo, Received, Service, log
+from liveris.config import build, section
+from services.recorder.mcap_io import FlightWriter
+
+NAME = "recorder"
+POLL_S = 0.05
+
+
+@dataclass(frozen=True, slots=True)
+class RecorderConfig:
+    out: str = "flight.mcap"
+    flush_s: float = 1.0
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
+    chunk_size: int = 1 << 20
+    key: str = "**"  # what to record, relative to the namespace
+
+    def __post_init__(self) -> None:
+        if not (0 < self.flush_s <= 10):
+            raise ValueError(f"flush_s: must be in (0, 10], got {self.flush_s}")
+        if self.chunk_size < 1024:
+            raise ValueError(f"chunk_size: must be at least 1024, got {self.chunk_size}")
+
+
+class RecorderService(Service):
+    def __init__(self, config: RecorderConfig, bus: BusOptions) -> None:
+        super().__init__(NAME, bus)
+        self.config = config
+        self.inbox: Fifo[Received] = Fifo()
+        self.writer: FlightWriter | None = None
+        self._file: Any = None
+        self._last_flush = time.monotonic()
+        self.per_topic: dict[str, int] = {}
+
+    def open(self) -> None:
+        Path(self.config.out).parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.config.out, "wb")  # noqa: SIM115 - closed in close()
+        self.writer = FlightWriter(
+            self._file,
+            self.config.compression,
+            self.config.chunk_size,
+            metadata={
+                "namespace": self.bus.namespace,
+                "liveris_version": __version__,
+                "started_ns": str(time.time_ns()),
+            },
+        )
+        super().open()
+        self.subscribe(self.config.key, self.inbox)
+        self.add_status(
+            lambda: {
+                "out": self.config.out,
+                "recorded": self.writer.messages if self.writer else 0,
+                "queued": self.inbox.qsize(),
+                "topics": dict(self.per_topic),
+            }
+        )
+
+    def _write(self, item: Received) -> None:
+        assert self.writer is not None
+        self.writer.add(item.key, item.payload, item.t_rx_ns)
+        self.per_topic[item.key] = self.per_topic.get(item.key, 0) + 1
+        with self._lock:
+            self.counters.messages_in += 1
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            item = self.inbox.get(POLL_S)
+            if item is not None:
+                self._write(item)
+            if time.monotonic() - self._last_flush >= self.config.flush_s:
+                self.writer.flush()  # type: ignore[union-attr]
+                self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        super().close()  # no new samples after this
+        writer, self.writer = self.writer, None
+        if writer is None:
+            return
+        self.writer = writer
+        while (item := self.inbox.get(0.0)) is not None:
+            self._write(item)
+        self.writer = None
+        writer.finish()
+        self._file.close()
+        log.info("%s: %d messages in %s", self.name, writer.messages, self.config.out)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", help="MCAP file to write (default flight.mcap)")
+    p.add_argument("--flush-s", type=float, help="chunk flush period, s (default 1)")
+
+
+def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> RecorderService:
+    table = dict(section(doc, NAME))
+    for arg in ("out", "flush_s"):
+        if getattr(args, arg) is not None:
+            table[arg] = getattr(args, arg)
+    return RecorderService(build(RecorderConfig, table, NAME), bus)

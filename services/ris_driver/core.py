@@ -1,0 +1,190 @@
+"""RIS board protocol and the driver's decisions (REFERENCE section 1). Pure: no I/O.
+
+The board takes ``!0x<hex>\\n`` and answers ``#OK\\n``; it drops a command that
+arrives while it is busy and answers nothing to a bad one, so the driver sends one
+command, waits for the reply or a timeout, and only then the next. It always sends
+the newest config (older unsent ones are replaced), at most ``max_rate_hz``, and when
+no fresh config has come for ``fallback_after_s`` it applies the fallback pattern
+once, so a dead upstream never leaves a stale beam.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from typing import Literal
+
+from schemas.messages import RisApplied, RisConfig
+
+OK_REPLY = b"#OK"
+PATTERN_REPLY_RE = re.compile(rb"#0X([0-9A-F]+)")
+HEX_RE = re.compile(r"[0-9A-F]+")
+
+
+def n_hex_digits(n_elements: int) -> int:
+    return -(-n_elements // 4)
+
+
+def set_pattern_command(hex_digits: str) -> bytes:
+    return b"!0x" + hex_digits.encode("ascii") + b"\n"
+
+
+QUERY_PATTERN = b"?Pattern\n"
+# A lone CR makes the board clear its input buffer: the resynchronisation after a
+# timeout, whatever half-command it may hold.
+RESYNC = b"\r"
+
+
+@dataclass(frozen=True, slots=True)
+class DriverConfig:
+    device: str = "/dev/ttyUSB0"
+    baud: int = 115200
+    n_elements: int = 120
+    max_rate_hz: float = 50.0
+    # The board answers in about 3.3 ms of wire time plus up to the 16 ms FTDI latency
+    # timer; 100 ms is far beyond a healthy answer.
+    reply_timeout_s: float = 0.1
+    fallback_after_s: float = 0.1
+    # "static" (the scenario's static pattern), "off", or explicit hex digits
+    fallback: str = "static"
+    scenario: str = "ii"
+    # Configs whose target time lies further in the past are refused; 0 disables.
+    max_config_age_s: float = 0.0
+    # Retries of a command that timed out when nothing newer is waiting.
+    max_retries: int = 2
+    query_on_start: bool = True
+
+    def __post_init__(self) -> None:
+        if self.n_elements < 1:
+            raise ValueError(f"n_elements: must be >= 1, got {self.n_elements}")
+        for name in ("max_rate_hz", "reply_timeout_s", "fallback_after_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be positive, got {v}")
+        if not (math.isfinite(self.max_config_age_s) and self.max_config_age_s >= 0):
+            raise ValueError(f"max_config_age_s: must be >= 0, got {self.max_config_age_s}")
+        if self.fallback not in ("static", "off"):
+            digits = self.fallback.upper()
+            if not HEX_RE.fullmatch(digits) or len(digits) != n_hex_digits(self.n_elements):
+                raise ValueError(
+                    f"fallback: static, off, or {n_hex_digits(self.n_elements)} hex digits"
+                )
+        if self.max_retries < 0:
+            raise ValueError("max_retries: must be >= 0")
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    hex: str
+    source: Literal["config", "fallback", "startup"]
+    config: RisConfig | None
+    attempt: int = 0
+
+    @property
+    def wire(self) -> bytes:
+        return set_pattern_command(self.hex)
+
+
+class DriverCore:
+    """Decides what to send when; the shell does the serial I/O and the clock."""
+
+    def __init__(self, config: DriverConfig, fallback_hex: str, now_ns: int) -> None:
+        self.config = config
+        self.fallback_hex = fallback_hex
+        self.min_interval_ns = round(1e9 / config.max_rate_hz)
+        self.fallback_after_ns = round(config.fallback_after_s * 1e9)
+        self.pending: Command | None = None
+        self.in_flight: Command | None = None
+        self.last_send_ns: int | None = None
+        # Start counts as the last config: the fallback goes on if none comes.
+        self.last_config_ns = now_ns
+        self.fallback_applied = False
+        self.board_hex: str | None = None
+        self.stats = {
+            "sent": 0,
+            "acked": 0,
+            "timeouts": 0,
+            "rejected": 0,
+            "superseded": 0,
+            "fallbacks": 0,
+            "resyncs": 0,
+        }
+
+    def offer(self, cfg: RisConfig, now_ns: int) -> str | None:
+        """A new config; returns why it was refused, or None."""
+        n = self.config.n_elements
+        if len(cfg.bits) != n:
+            self.stats["rejected"] += 1
+            return f"ris/config seq {cfg.seq}: {len(cfg.bits)} elements, the board has {n}"
+        age = self.config.max_config_age_s
+        if age and cfg.t_target_ns is not None and now_ns - cfg.t_target_ns > age * 1e9:
+            self.stats["rejected"] += 1
+            return f"ris/config seq {cfg.seq}: {(now_ns - cfg.t_target_ns) / 1e6:.0f} ms old"
+        if self.pending is not None and self.pending.source == "config":
+            self.stats["superseded"] += 1
+        self.pending = Command(cfg.hex, "config", cfg)
+        self.last_config_ns = now_ns
+        self.fallback_applied = False
+        return None
+
+    def next_command(self, now_ns: int) -> Command | None:
+        if self.in_flight is not None:
+            return None
+        if self.last_send_ns is not None and now_ns - self.last_send_ns < self.min_interval_ns:
+            return None
+        cmd = None
+        if self.pending is not None:
+            cmd, self.pending = self.pending, None
+        elif not self.fallback_applied and now_ns - self.last_config_ns >= self.fallback_after_ns:
+            cmd = Command(self.fallback_hex, "fallback", None)
+        if cmd is not None:
+            self.in_flight = cmd
+            self.last_send_ns = now_ns
+            self.stats["sent"] += 1
+        return cmd
+
+    def next_deadline_ns(self, now_ns: int) -> int:
+        """When next_command could next return something without new input."""
+        slot = now_ns if self.last_send_ns is None else self.last_send_ns + self.min_interval_ns
+        if self.pending is not None:
+            return max(now_ns, slot)
+        if not self.fallback_applied:
+            return max(slot, self.last_config_ns + self.fallback_after_ns)
+        return now_ns + 10**9
+
+    def on_ok(self, t_sent_ns: int, now_ns: int) -> RisApplied:
+        cmd = self.in_flight
+        assert cmd is not None, "on_ok without a command in flight"
+        self.in_flight = None
+        self.board_hex = cmd.hex
+        self.stats["acked"] += 1
+        if cmd.source == "fallback":
+            self.fallback_applied = True
+            self.stats["fallbacks"] += 1
+        cfg = cmd.config
+        return RisApplied(
+            seq=cfg.seq if cfg else -1,
+            hex=cmd.hex,
+            t_sent_ns=t_sent_ns,
+            t_applied_ns=now_ns,
+            rtt_ns=now_ns - t_sent_ns,
+            source=cmd.source,
+            kind=cfg.kind if cfg else None,
+            mode=cfg.mode if cfg else None,
+            t_target_ns=cfg.t_target_ns if cfg else None,
+        )
+
+    def on_timeout(self) -> None:
+        """No #OK in time: the shell resynchronises; retry unless something newer waits."""
+        cmd = self.in_flight
+        self.in_flight = None
+        self.stats["timeouts"] += 1
+        self.stats["resyncs"] += 1
+        if cmd is not None and self.pending is None and cmd.attempt < self.config.max_retries:
+            self.pending = Command(cmd.hex, cmd.source, cmd.config, cmd.attempt + 1)
+
+
+def parse_pattern_reply(line: bytes) -> str | None:
+    m = PATTERN_REPLY_RE.fullmatch(line.strip().upper())
+    return m.group(1).decode() if m else None

@@ -1,0 +1,116 @@
+"""Shared test helpers: isolated in-process Zenoh peers on loopback, service threads."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+import zenoh
+
+from liveris.bus import BusOptions, Service
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Bus:
+    """One listening test peer plus options for services that connect to it.
+
+    Multicast scouting is off and every test has its own namespace, so tests never
+    see each other or anything else on the machine.
+    """
+
+    def __init__(self) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.namespace = f"test{uuid.uuid4().hex[:8]}"
+        self.options = BusOptions(
+            connect=(self.endpoint,), namespace=self.namespace, multicast_scouting=False
+        )
+        hub = BusOptions(
+            listen=(self.endpoint,), namespace=self.namespace, multicast_scouting=False
+        )
+        self.session = zenoh.open(hub.zenoh_config())
+        self._subs: list[Any] = []
+
+    def key(self, key: str) -> str:
+        return f"{self.namespace}/{key}"
+
+    def put(self, key: str, payload: bytes | str) -> None:
+        self.session.put(self.key(key), payload)
+
+    def collect(self, key: str) -> list[tuple[int, bytes]]:
+        """Start collecting (t_rx_ns, payload) of a key; the list fills in the background."""
+        got: list[tuple[int, bytes]] = []
+        sub = self.session.declare_subscriber(
+            self.key(key), lambda s: got.append((time.time_ns(), s.payload.to_bytes()))
+        )
+        self._subs.append(sub)
+        return got
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self.session.close()
+
+
+@pytest.fixture
+def bus() -> Iterator[Bus]:
+    b = Bus()
+    yield b
+    b.close()
+
+
+@contextlib.contextmanager
+def running(service: Service) -> Iterator[Service]:
+    """Open the service and run its loop in a thread; close and join on exit."""
+    service.open()
+    errors: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            service.run()  # type: ignore[attr-defined]
+        except BaseException as exc:  # surfaced in the test, not lost in the thread
+            errors.append(exc)
+
+    thread = threading.Thread(target=target, name=service.name, daemon=True)
+    thread.start()
+    try:
+        yield service
+    finally:
+        service.close()
+        thread.join(timeout=5)
+    assert not thread.is_alive(), f"{service.name} did not stop"
+    if errors:
+        raise errors[0]
+
+
+def until(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
+    """Wait for a condition with a deadline (polling an event source, not a sleep)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return predicate()
+
+
+def connected(
+    bus: Bus, key: str, payload_fn: Callable[[], bytes], got: list, timeout_s: float = 5.0
+) -> bool:
+    """Publish until the first sample comes through: the route is then established."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        bus.put(key, payload_fn())
+        if until(lambda: len(got) > 0, 0.05):
+            return True
+    return False

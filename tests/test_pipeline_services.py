@@ -1,0 +1,144 @@
+"""predictor and optimizer as services over real in-process Zenoh sessions, scripted
+uav/state in, ris/pose_pred and ris/config out, numbers checked against the cores."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from conftest import Bus, running, until
+
+from liveris.bus import BusOptions, query_status
+from liveris.scenarios import SCENARIOS
+from schemas import RisConfig, RisPose, UavState
+from services.optimizer.core import Link, Optimizer, OptimizerConfig
+from services.optimizer.service import OptimizerService, OptimizerSettings, parse_mode
+from services.predictor.core import PredictorConfig, propagate
+from services.predictor.service import PredictorService
+
+G = 9.80665
+
+
+def state(seq: int) -> UavState:
+    # Hovering over the scenario (ii) target, drifting north at 0.1 m/s.
+    return UavState(
+        seq=seq,
+        t_rx_ns=10**9 + seq * 20_000_000,
+        position_ned_m=(1.2 + 0.002 * seq, 0.01, -2.265),
+        velocity_ned_m_s=(0.1, 0.0, 0.0),
+        attitude_ned_rad=(0.01, -0.02, 0.03),
+        accel_body_m_s2=(0.0, 0.0, -G),
+        gyro_body_rad_s=(0.0, 0.0, 0.05),
+    )
+
+
+def test_predictor_and_optimizer_services(bus: Bus) -> None:
+    poses, configs = bus.collect("ris/pose_pred"), bus.collect("ris/config")
+    pred = PredictorService(PredictorConfig(), bus.options)
+    opt = OptimizerService(OptimizerSettings(scenario="ii", solver="exact"), bus.options)
+    with running(pred), running(opt):
+        seq = 0
+        while not until(lambda: len(configs) > 0, 0.05) and seq < 200:
+            bus.put("uav/state", state(seq).encode())  # until the routes are up
+            seq += 1
+        for k in range(seq, seq + 10):
+            bus.put("uav/state", state(k).encode())
+            assert until(lambda k=k: any(RisConfig.decode(p).seq == k for _, p in configs), 2.0)
+        # Numbers against the cores, computed here independently of the services.
+        s = SCENARIOS["ii"]
+        core = Optimizer(
+            OptimizerConfig(
+                link=Link(s.tx_nwu_m, s.rx_nwu_m),
+                solver="exact",
+                static_position_nwu_m=s.ris_target_nwu_m,
+            )
+        )
+        got_poses = {p.seq: p for p in (RisPose.decode(x) for _, x in poses)}
+        for c in (RisConfig.decode(x) for _, x in configs[-5:]):
+            want = propagate(state(c.seq), 0.013)
+            got = got_poses[c.seq]
+            assert got.position_nwu_m == pytest.approx(want.position_nwu_m, abs=1e-12)
+            assert got.t_target_ns == state(c.seq).t_rx_ns + 13_000_000
+            d = core.update(want.position_nwu_m, want.attitude_nwu_rad)
+            assert c.bits == d.bits_str and c.h_eff_db == pytest.approx(d.h_eff_db)
+            assert c.mode == "active" and c.solver == "exact"
+        # Status and liveliness are visible with zenoh tooling.
+        statuses = {
+            st["service"]: st for st in query_status(bus.session, bus.key("liveris/status/**"))
+        }
+        assert statuses["predictor"]["messages_in"] >= 10
+        assert statuses["optimizer"]["messages_out"] >= 10
+        alive = {
+            str(r.ok.key_expr)
+            for r in bus.session.liveliness().get(bus.key("liveris/alive/**"), timeout=2)
+            if r.ok
+        }
+        assert alive == {bus.key("liveris/alive/predictor"), bus.key("liveris/alive/optimizer")}
+
+
+def test_malformed_states_are_counted_not_fatal(bus: Bus) -> None:
+    poses = bus.collect("ris/pose_pred")
+    pred = PredictorService(PredictorConfig(), bus.options)
+    with running(pred):
+        good = json.loads(state(1).encode())
+        bad = [
+            b"not json",
+            json.dumps({**good, "position_ned_m": [1, 2]}).encode(),
+            state(1).encode().replace(b"-9.80665", b"NaN"),
+        ]
+        deadline_ok = False
+        for _ in range(200):
+            for b in bad:
+                bus.put("uav/state", b)
+            bus.put("uav/state", state(1).encode())
+            if until(lambda: len(poses) > 0, 0.05):
+                deadline_ok = True
+                break
+        assert deadline_ok
+        assert until(lambda: pred.status()["malformed"] >= 3)
+        assert pred.status()["last_error"].startswith("uav/state: UavState")
+
+
+def test_mode_switch_at_run_time(bus: Bus) -> None:
+    configs = bus.collect("ris/config")
+    opt = OptimizerService(OptimizerSettings(scenario="ii"), bus.options)
+    pose = propagate(state(0), 0.013)
+    with running(opt):
+        assert until(lambda: (bus.put("ris/pose_pred", pose.encode()), len(configs) > 0)[1], 5)
+        for mode, kind in (
+            ("off", "off"),
+            ('{"mode": "static"}', "static"),
+            ("alternate", None),
+            ("active", "optimal"),
+        ):
+            bus.put("ris/mode", mode)
+            want = parse_mode(mode.encode())
+            assert until(lambda want=want: opt.optimizer.mode == want, 2)
+            n = len(configs)
+            bus.put("ris/pose_pred", pose.encode())
+            assert until(lambda n=n: len(configs) > n, 2)
+            got = RisConfig.decode(configs[-1][1])
+            if kind:
+                assert got.kind == kind
+            if kind == "off":
+                assert set(got.bits) == {"0"}
+        bus.put("ris/mode", "party")
+        assert until(lambda: opt.status()["malformed"] == 1, 2)
+
+
+def test_paper_schedule_phases() -> None:
+    settings = OptimizerSettings(schedule="paper", phase_s=1.0)
+    svc = OptimizerService(settings, BusOptions())  # never opened: no session needed
+    seen = []
+    for t_s in (0.0, 0.5, 1.2, 2.5, 3.1, 4.9, 7.0):
+        svc._apply_schedule(round(t_s * 1e9))
+        seen.append(svc.optimizer.mode)
+    assert seen == [
+        "alternate",
+        "alternate",
+        "active",
+        "alternate",
+        "active",
+        "alternate",
+        "alternate",
+    ]

@@ -1,0 +1,164 @@
+"""ris_driver: the pure decisions, then the service against the fake board on a pty."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import serial
+from conftest import Bus, running, until
+
+from liveris.fakes.ris_board import FakeRisBoard
+from schemas import RisApplied, RisConfig, bits_to_hex
+from services.ris_driver.core import DriverConfig, DriverCore
+from services.ris_driver.service import RisDriverService, fallback_hex
+
+MS = 1_000_000
+
+
+def cfg(seq: int, bits: str | None = None, t_target_ns: int | None = None) -> RisConfig:
+    bits = bits or format(seq % (1 << 16), "016b") + "0" * 104
+    return RisConfig(
+        seq=seq,
+        bits=bits,
+        hex=bits_to_hex(bits),
+        mode="active",
+        solver="paper",
+        h_eff_db=-60.0,
+        c_rad=0.0,
+        t_target_ns=t_target_ns,
+    )
+
+
+def test_core_sends_newest_never_pipelines_and_caps_the_rate() -> None:
+    core = DriverCore(DriverConfig(), "F" * 30, now_ns=0)
+    core.offer(cfg(1), 1 * MS)
+    core.offer(cfg(2), 2 * MS)  # replaces 1 before it was sent
+    cmd = core.next_command(3 * MS)
+    assert cmd is not None and cmd.config is not None and cmd.config.seq == 2
+    core.offer(cfg(3), 4 * MS)
+    assert core.next_command(5 * MS) is None  # 2 not yet answered: never pipeline
+    applied = core.on_ok(3 * MS, 6 * MS)
+    assert applied.seq == 2 and applied.rtt_ns == 3 * MS and applied.source == "config"
+    assert core.next_command(10 * MS) is None  # 50 Hz: not before 3 + 20 ms
+    assert core.next_command(23 * MS).config.seq == 3  # type: ignore[union-attr]
+    assert core.stats["superseded"] == 1
+
+
+def test_core_fallback_after_100_ms_without_config_and_only_once() -> None:
+    core = DriverCore(DriverConfig(), "F" * 30, now_ns=0)
+    core.offer(cfg(1), 0)
+    core.next_command(0)
+    core.on_ok(0, 1 * MS)
+    assert core.next_command(99 * MS) is None
+    assert core.next_deadline_ns(50 * MS) == 100 * MS
+    cmd = core.next_command(100 * MS)
+    assert cmd is not None and cmd.source == "fallback" and cmd.hex == "F" * 30
+    core.on_ok(100 * MS, 101 * MS)
+    assert core.fallback_applied
+    assert core.next_command(500 * MS) is None  # applied once, not repeated
+    core.offer(cfg(2), 600 * MS)
+    assert not core.fallback_applied
+
+
+def test_core_timeout_retries_unless_newer_waits() -> None:
+    core = DriverCore(DriverConfig(max_retries=1), "0" * 30, now_ns=0)
+    core.offer(cfg(1), 0)
+    core.next_command(0)
+    core.on_timeout()
+    retry = core.next_command(20 * MS)
+    assert retry is not None and retry.config.seq == 1 and retry.attempt == 1  # type: ignore[union-attr]
+    core.on_timeout()
+    assert core.pending is None  # out of retries
+    core.offer(cfg(2), 40 * MS)
+    core.next_command(40 * MS)
+    core.offer(cfg(3), 41 * MS)
+    core.on_timeout()
+    assert core.pending.config.seq == 3  # type: ignore[union-attr]
+
+
+def test_core_rejects_wrong_element_count_and_stale_configs() -> None:
+    core = DriverCore(DriverConfig(max_config_age_s=0.2), "0" * 30, now_ns=0)
+    assert "elements" in str(core.offer(cfg(1, bits="1" * 64), 0))
+    assert "old" in str(core.offer(cfg(2, t_target_ns=0), 300 * MS))
+    assert core.offer(cfg(3, t_target_ns=250 * MS), 300 * MS) is None
+
+
+@pytest.mark.parametrize(
+    ("kw", "needle"),
+    [
+        ({"max_rate_hz": 0}, "max_rate_hz"),
+        ({"fallback": "XYZ"}, "fallback"),
+        ({"n_elements": 0}, "n_elements"),
+    ],
+)
+def test_driver_config_is_validated(kw: dict, needle: str) -> None:
+    with pytest.raises(ValueError, match=needle):
+        DriverConfig(**kw)
+
+
+def test_fake_board_quirks() -> None:
+    with (
+        FakeRisBoard(model_wire_time=False) as board,
+        serial.Serial(board.device, 115200, timeout=0.3) as port,
+    ):
+        port.write(b"!0x" + b"F" * 30 + b"\r\n")  # CR clears the buffer: silently lost
+        assert port.read_until(b"\n") == b""
+        port.write(b"!0x" + b"F" * 29 + b"\n")  # bad length: silence, pattern unchanged
+        assert port.read_until(b"\n") == b""
+        port.write(b"!0x" + b"a" * 30 + b"\n")  # case-folded
+        assert port.read_until(b"\n") == b"#OK\n"
+        port.write(b"?Pattern\n")
+        assert port.read_until(b"\n") == b"#0X" + b"A" * 30 + b"\n"
+        # Two commands back to back: the second arrives while the first is processed.
+        port.write(b"!0x" + b"1" * 30 + b"\n" + b"!0x" + b"2" * 30 + b"\n")
+        assert port.read_until(b"\n") == b"#OK\n"
+        assert port.read_until(b"\n") == b""
+        assert board.pattern == "1" * 30 and board.log.dropped_busy == 1
+
+
+def test_driver_applies_configs_and_publishes_applied(bus: Bus) -> None:
+    applied = bus.collect("ris/applied")
+    with FakeRisBoard() as board:
+        conf = DriverConfig(device=board.device, fallback="off", fallback_after_s=5.0)
+        with running(RisDriverService(conf, bus.options)) as svc:
+            assert until(lambda: svc.core.board_hex == "0" * 30)  # learned by ?Pattern
+            sent: list[RisConfig] = []
+            for seq in range(1, 200):
+                c = cfg(seq)
+                bus.put("ris/config", c.encode())
+                sent.append(c)
+                if until(lambda: len(applied) >= 5, 0.02):
+                    break
+            assert until(lambda: len(applied) >= 5)
+            records = [RisApplied.decode(p) for _, p in applied]
+            by_seq = {c.seq: c.hex for c in sent}
+            for r in records:
+                assert r.source == "config" and r.hex == by_seq[r.seq]
+                # 34 bytes out and 4 back at 115200 Bd: at least 3.3 ms of wire time
+                assert r.rtt_ns >= 3.2 * MS
+            latched = [h for _, h in board.log.latched]
+            assert latched[: len(records)] == [r.hex for r in records]
+            assert board.log.dropped_busy == 0  # the driver never pipelined
+            status = svc.status()
+            assert status["acked"] >= 5 and status["connected"]
+
+
+def test_driver_rejects_malformed_and_applies_fallback(bus: Bus) -> None:
+    applied = bus.collect("ris/applied")
+    with FakeRisBoard(model_wire_time=False) as board:
+        conf = DriverConfig(device=board.device, fallback_after_s=0.1)
+        with running(RisDriverService(conf, bus.options)) as svc:
+            bus.put("ris/config", b'{"seq": 1, "bits": "01"}')
+            bus.put("ris/config", b"\xff\xfe")
+            bus.put("ris/config", json.dumps({**json.loads(cfg(2).encode()), "h_eff_db": None}))
+            assert until(lambda: svc.status()["malformed"] >= 3)
+            assert until(lambda: any(RisApplied.decode(p).source == "fallback" for _, p in applied))
+            fb = [
+                RisApplied.decode(p)
+                for _, p in applied
+                if RisApplied.decode(p).source == "fallback"
+            ]
+            assert fb[0].hex == fallback_hex(conf)  # the scenario (ii) static pattern
+            assert board.pattern == fallback_hex(conf)
+            assert svc.status()["fallback_active"]
