@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import random
 import select
 import threading
 import time
@@ -57,19 +58,37 @@ class _Writer:
             os.write(self.fd, data)
 
 
+class _NoisyWriter(_Writer):
+    def __init__(self, fd: int, noise_bytes: int, seed: int) -> None:
+        super().__init__(fd)
+        self.noise_bytes = noise_bytes
+        self.rng = random.Random(seed)
+        self.noise_written = 0
+
+    def write(self, data: bytes) -> None:
+        if self.noise_bytes:
+            n = self.rng.randint(0, self.noise_bytes)
+            data = data + self.rng.randbytes(n)
+            self.noise_written += n
+        super().write(data)
+
+
 class FakeFlightController:
     def __init__(
         self,
         script: Callable[[float], Kinematics] = hover,
         highres_imu: bool = True,
         system_id: int = 1,
+        noise_bytes: int = 0,
+        seed: int = 0,
     ) -> None:
         self.script = script
         self.highres_imu = highres_imu
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         self.device = os.ttyname(self._slave)
-        self._out = _Writer(self._master)
+        # Line noise: up to noise_bytes random bytes after every frame.
+        self._out = _NoisyWriter(self._master, noise_bytes, seed)
         self.mav = mavlink.MAVLink(self._out, srcSystem=system_id, srcComponent=1)
         self.mav.robust_parsing = True
         self.intervals_us: dict[int, int] = {}
@@ -139,8 +158,9 @@ class FakeFlightController:
                 result = mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED
                 self.mav.command_ack_send(msg.command, result)
         elif kind == "TIMESYNC" and msg.tc1 == 0:
-            # ArduPilot answers with its boot clock in ns and the request's ts1.
-            self.mav.timesync_send(self.boot_ms() * 1_000_000, msg.ts1)
+            # ArduPilot answers with its boot clock (us resolution, in ns) and ts1.
+            boot_us = int((time.monotonic() - self._boot_t0) * 1e6)
+            self.mav.timesync_send(boot_us * 1000, msg.ts1)
             self.timesync_replies += 1
 
     # --- transmit -------------------------------------------------------------------

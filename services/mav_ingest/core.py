@@ -37,6 +37,9 @@ class IngestConfig:
     # HIGHRES_IMU not seen this long after it was requested: fall back to SCALED_IMU.
     imu_fallback_s: float = 2.0
     timesync_period_s: float = 1.0
+    # Heartbeats but no stream for this long: the rates were lost (a reboot, or a
+    # ground station's REQUEST_DATA_STREAM reset them); ask again.
+    stream_timeout_s: float = 1.0
     source_system: int = 255
     source_component: int = 190  # MAV_COMP_ID_MISSIONPLANNER, a ground station
 
@@ -45,7 +48,12 @@ class IngestConfig:
             raise ValueError(f"rate_hz: must be in (0, 1000], got {self.rate_hz}")
         if self.baud <= 0:
             raise ValueError(f"baud: must be positive, got {self.baud}")
-        for name in ("heartbeat_timeout_s", "imu_fallback_s", "timesync_period_s"):
+        for name in (
+            "heartbeat_timeout_s",
+            "imu_fallback_s",
+            "timesync_period_s",
+            "stream_timeout_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be positive, got {v}")
@@ -155,7 +163,13 @@ class StateAssembler:
         if self.position is None or self.attitude is None or self.imu is None:
             if self.position is None:
                 self.waiting_for_position += 1  # the EKF has no position yet
+            # Used up, unless the other kind has never come: then this newest part
+            # waits to pair with its first sample.
+            self._fresh_att = kind == "ATTITUDE" and self.imu is None
+            self._fresh_imu = kind != "ATTITUDE" and self.attitude is None
             return None, rebooted
+        # Published: neither part pairs again. (On a repeat the newest sample goes out
+        # and the one it superseded never does.)
         self._fresh_att = self._fresh_imu = False
         (pos, vel, t_pos), (att, t_att), (acc, gyr, t_imu) = self.position, self.attitude, self.imu
         newest_fc = max(t_att, t_imu)

@@ -49,6 +49,7 @@ class MavIngestService(Service):
         self.conn: Any = None
         self.target: tuple[int, int] | None = None  # (system, component) of the FC
         self.last_heartbeat = 0.0
+        self.last_stream = 0.0
         self.acked: dict[int, int] = {}  # msg id -> MAV_RESULT
         self.requested_at: dict[int, float] = {}
         self.imu_msg = MSG_SCALED_IMU if config.imu == "scaled" else MSG_HIGHRES_IMU
@@ -61,6 +62,7 @@ class MavIngestService(Service):
             "link_lost": 0,
             "bad_data": 0,
             "timesync": 0,
+            "stream_lost": 0,
         }
 
     def open(self) -> None:
@@ -171,6 +173,7 @@ class MavIngestService(Service):
             self.last_heartbeat = now
             if self.target is None:
                 self.target = (msg.get_srcSystem(), msg.get_srcComponent())
+                self.last_stream = now
                 log.info(
                     "%s: flight controller %d/%d on %s", self.name, *self.target, self.config.device
                 )
@@ -188,6 +191,8 @@ class MavIngestService(Service):
                 self.clock.on_reply(msg.tc1, msg.ts1, t)
                 self.stats["timesync"] += 1
             return
+        if kind in ("LOCAL_POSITION_NED", "ATTITUDE", "HIGHRES_IMU", "SCALED_IMU"):
+            self.last_stream = now
         state, rebooted = self.assembler.feed(msg, time.time_ns())
         if rebooted:
             self._on_reboot()
@@ -202,6 +207,12 @@ class MavIngestService(Service):
             if now >= self._next_timesync:
                 self.conn.mav.timesync_send(0, time.time_ns())
                 self._next_timesync = now + self.config.timesync_period_s
+            if now - self.last_stream > self.config.stream_timeout_s and self.acked:
+                self.stats["stream_lost"] += 1
+                self.error("heartbeats but no stream: requesting rates again")
+                self.acked.clear()
+                self.requested_at.clear()
+                self.last_stream = now
             if now - self.last_heartbeat > self.config.heartbeat_timeout_s:
                 self.stats["link_lost"] += 1
                 self.error(f"no HEARTBEAT for {self.config.heartbeat_timeout_s:.0f} s")
@@ -222,6 +233,8 @@ class MavIngestService(Service):
             try:
                 self._step()
             except (OSError, ValueError, TypeError) as exc:
+                if self.stop.is_set():
+                    break  # closed under our feet at shutdown
                 # A vanished serial device surfaces as OSError (or a SerialException,
                 # an OSError); pymavlink may wrap it oddly. Reopen when it is back.
                 self.error(f"{self.config.device}: {exc}; reopening")

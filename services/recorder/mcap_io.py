@@ -9,7 +9,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
@@ -169,7 +168,9 @@ def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
                     )
                     topic = channels[record.channel_id].topic
                     counts[topic] = counts.get(topic, 0) + 1
-        except (McapError, EOFError, ValueError, OSError) as exc:
-            error = f"{type(exc).__name__}: {exc}"  # where the file was cut
+        except Exception as exc:
+            # A cut or corrupt tail fails in whichever decoder meets it first (struct,
+            # zstd, mcap's own checks); everything before it is kept.
+            error = f"{type(exc).__name__}: {exc}"
         out.finish()
     return {"messages": sum(counts.values()), "topics": counts, "stopped_at": error}

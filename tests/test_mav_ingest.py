@@ -1,0 +1,195 @@
+"""mav_ingest: assembly and units against hand values, then the service against a
+byte-level fake flight controller on a pty."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import pytest
+from conftest import Bus, running, until
+
+from liveris.fakes.flight_controller import FakeFlightController, Kinematics
+from schemas import UavState
+from services.mav_ingest.core import ClockSync, IngestConfig, StateAssembler
+from services.mav_ingest.service import MavIngestService
+
+G = 9.80665
+
+
+def msg(kind: str, **fields: float) -> SimpleNamespace:
+    return SimpleNamespace(get_type=lambda: kind, **fields)
+
+
+def pos(t_ms: int) -> SimpleNamespace:
+    return msg("LOCAL_POSITION_NED", time_boot_ms=t_ms, x=1, y=2, z=-3, vx=0.1, vy=0.2, vz=0.3)
+
+
+def att(t_ms: int) -> SimpleNamespace:
+    return msg("ATTITUDE", time_boot_ms=t_ms, roll=0.1, pitch=-0.2, yaw=3.0)
+
+
+def scaled(t_ms: int) -> SimpleNamespace:
+    return msg(
+        "SCALED_IMU", time_boot_ms=t_ms, xacc=10, yacc=-20, zacc=-1000, xgyro=5, ygyro=-6, zgyro=7
+    )
+
+
+def test_units_and_pairing() -> None:
+    a = StateAssembler()
+    assert a.feed(att(90), 0)[0] is None
+    assert a.feed(scaled(91), 0)[0] is None  # a full pair, but the EKF has no position yet
+    assert a.waiting_for_position == 1
+    assert a.feed(pos(100), 2)[0] is None
+    assert a.feed(att(120), 4)[0] is None  # half a pair
+    state, rebooted = a.feed(scaled(121), 5)
+    assert state is not None and not rebooted
+    assert state.accel_body_m_s2 == pytest.approx((0.01 * G, -0.02 * G, -G))  # mG
+    assert state.gyro_body_rad_s == pytest.approx((0.005, -0.006, 0.007))  # mrad/s
+    assert state.position_ned_m == (1, 2, -3) and state.velocity_ned_m_s == (0.1, 0.2, 0.3)
+    assert state.attitude_ned_rad == (0.1, -0.2, 3.0)
+    assert (state.t_fc_position_ns, state.t_fc_attitude_ns, state.t_fc_imu_ns) == (
+        100_000_000,
+        120_000_000,
+        121_000_000,
+    )
+    assert state.t_rx_ns == 5 and state.t_sample_ns is None  # no TIMESYNC yet
+
+
+def test_highres_imu_is_si_and_preferred_over_scaled() -> None:
+    a = StateAssembler()
+    a.feed(pos(0), 0)
+    a.feed(att(1), 0)
+    hr = msg(
+        "HIGHRES_IMU",
+        time_usec=1500,
+        xacc=0.5,
+        yacc=0.0,
+        zacc=-9.7,
+        xgyro=0.01,
+        ygyro=0.02,
+        zgyro=0.03,
+    )
+    state, _ = a.feed(hr, 0)
+    assert state.accel_body_m_s2 == (0.5, 0.0, -9.7) and state.t_fc_imu_ns == 1_500_000
+    a.feed(att(30), 0)
+    state, _ = a.feed(scaled(31), 0)  # SCALED_IMU ignored once HIGHRES_IMU flows
+    assert state is None
+
+
+def test_a_missing_stream_does_not_stall_output() -> None:
+    a = StateAssembler()
+    a.feed(pos(0), 0)
+    a.feed(att(0), 0)
+    outs = [a.feed(att(20 * k), 0)[0] for k in range(1, 4)]  # attitude only, no IMU
+    assert outs == [None, None, None]  # nothing without any IMU sample
+    assert a.feed(scaled(70), 0)[0] is not None  # pairs with the attitude of 60 ms
+    assert a.feed(scaled(90), 0)[0] is None  # half a pair
+    state = a.feed(scaled(110), 0)[0]  # IMU repeats, attitude stopped: emit the newest
+    assert state is not None and state.t_fc_imu_ns == 110_000_000
+    assert state.t_fc_attitude_ns == 60_000_000
+    assert a.feed(att(120), 0)[0] is None  # 110 went out: it does not pair again
+
+
+def test_reboot_is_detected_and_clears_the_state() -> None:
+    a = StateAssembler()
+    a.feed(pos(50_000), 0)
+    a.feed(att(50_000), 0)
+    a.feed(scaled(50_000), 0)
+    _, rebooted = a.feed(pos(200), 0)
+    assert rebooted and a.reboots == 1 and a.attitude is None
+
+
+def test_clock_sync_takes_the_shortest_round_trip() -> None:
+    c = ClockSync()
+    # FC clock = local - 1000 s; a symmetric 2 ms trip and a lopsided slow one.
+    # The FC clock reads local - 1000 s. A symmetric 2 ms trip: sent at local 1000 s,
+    # answered at FC 1 ms (= local 1000.001 s), back at local 1000.002 s.
+    s = 1_000_000_000_000
+    c.on_reply(tc1_ns=1_000_000, ts1_ns=s, t_recv_ns=s + 2_000_000)
+    assert c.offset_ns == -s and c.rtt_ns == 2_000_000
+    # A lopsided 50 ms trip (answered 40 ms in) would say -990 ms: not trusted.
+    c.on_reply(
+        tc1_ns=1_000_000_000 + 40_000_000, ts1_ns=s + 1_000_000_000, t_recv_ns=s + 1_050_000_000
+    )
+    assert c.offset_ns == -s
+    assert c.to_local(5_000_000) == s + 5_000_000
+
+
+def test_ingest_config_is_validated() -> None:
+    with pytest.raises(ValueError, match="rate_hz"):
+        IngestConfig(rate_hz=0)
+
+
+def script(t_s: float) -> Kinematics:
+    return Kinematics(
+        (1.0 + 0.1 * t_s, -2.0, -3.0),
+        (0.1, 0.0, 0.0),
+        (0.01, -0.02, 1.5),
+        (0.2, -0.1, -G),
+        (0.001, 0.002, -0.003),
+    )
+
+
+def test_service_requests_rates_and_publishes_states(bus: Bus) -> None:
+    states = bus.collect("uav/state")
+    with FakeFlightController(script) as fc:
+        svc = MavIngestService(IngestConfig(device=fc.device, rate_hz=50.0), bus.options)
+        with running(svc):
+            assert fc.wait_intervals({32, 30, 105}, 5.0)
+            # SET_MESSAGE_INTERVAL: 20000 us for 50 Hz, param3 = 0
+            for cmd, _p1, p2, p3 in fc.commands:
+                assert cmd == 511 and p2 == 20000 and p3 == 0
+            assert until(lambda: len(states) >= 60, 5.0)
+            s = [UavState.decode(p) for _, p in states]
+            assert [x.seq for x in s] == list(range(s[0].seq, s[0].seq + len(s)))
+            last = s[-1]
+            assert last.accel_body_m_s2 == pytest.approx((0.2, -0.1, -G), rel=1e-6)
+            assert last.gyro_body_rad_s == pytest.approx((0.001, 0.002, -0.003), rel=1e-5)
+            assert last.attitude_ned_rad == pytest.approx((0.01, -0.02, 1.5), rel=1e-6)
+            # 50 Hz: the IMU timestamps step by 20 ms
+            steps = [
+                (b.t_fc_imu_ns - a.t_fc_imu_ns) / 1e6
+                for a, b in zip(s[-20:], s[-19:], strict=False)
+            ]
+            assert sorted(steps)[len(steps) // 2] == pytest.approx(20, abs=2)
+            assert until(lambda: svc.clock.offset_ns is not None, 3.0)
+            assert until(lambda: UavState.decode(states[-1][1]).t_sample_ns is not None, 3.0)
+            mapped = UavState.decode(states[-1][1])
+            # mapped FC time lies just before the local receive time
+            assert 0 <= mapped.t_rx_ns - mapped.t_sample_ns < 50_000_000
+            assert svc.status()["imu_message"] == "HIGHRES_IMU"
+
+
+def test_scaled_imu_fallback_and_reboot(bus: Bus) -> None:
+    states = bus.collect("uav/state")
+    with FakeFlightController(script, highres_imu=False) as fc:
+        svc = MavIngestService(IngestConfig(device=fc.device), bus.options)
+        with running(svc):
+            assert fc.wait_intervals({32, 30, 26}, 5.0)  # denied HIGHRES, asked SCALED
+            assert until(lambda: len(states) >= 5, 5.0)
+            assert UavState.decode(states[-1][1]).accel_body_m_s2 == pytest.approx(
+                (0.2, -0.1, -G), abs=0.01
+            )  # mG quantisation
+            n_before = len(fc.commands)
+            fc.reboot()  # forgets the rates: the stream stops, heartbeats go on
+            assert until(lambda: svc.stats["stream_lost"] + svc.stats["reboots"] >= 1, 5.0)
+            assert fc.wait_intervals({32, 30, 26}, 5.0)
+            assert len(fc.commands) > n_before
+            n = len(states)
+            assert until(lambda: len(states) > n + 10, 5.0)
+
+
+def test_line_noise_is_survived(bus: Bus) -> None:
+    states = bus.collect("uav/state")
+    with FakeFlightController(script, noise_bytes=40, seed=7) as fc:
+        svc = MavIngestService(IngestConfig(device=fc.device, rate_hz=100.0), bus.options)
+        with running(svc):
+            assert until(lambda: len(states) >= 100, 15.0)
+            st = svc.status()
+            assert st["receive_errors"] + st["bad_data"] > 0
+            assert fc._out.noise_written > 1000  # type: ignore[attr-defined]
+            for _, p in states[-20:]:
+                s = UavState.decode(p)
+                assert s.attitude_ned_rad == pytest.approx((0.01, -0.02, 1.5), rel=1e-6)
+            assert math.isfinite(st["uptime_s"])

@@ -1,0 +1,127 @@
+"""recorder, recover and replay: round trips through real files and a real bus."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from conftest import Bus, running, until
+from mcap.reader import make_reader
+
+from schemas import RisConfig, UavState, bits_to_hex
+from services.recorder.mcap_io import FlightWriter, read_messages, recover
+from services.recorder.replay import ReplayService
+from services.recorder.service import RecorderConfig, RecorderService
+
+G = 9.80665
+
+
+def state(seq: int) -> UavState:
+    return UavState(
+        seq=seq,
+        t_rx_ns=1_000 + seq,
+        position_ned_m=(0, 0, -2),
+        velocity_ned_m_s=(0, 0, 0),
+        attitude_ned_rad=(0, 0, 0),
+        accel_body_m_s2=(0, 0, -G),
+        gyro_body_rad_s=(0, 0, 0),
+    )
+
+
+def config(seq: int) -> RisConfig:
+    bits = "1" + "0" * 119
+    return RisConfig(
+        seq=seq,
+        bits=bits,
+        hex=bits_to_hex(bits),
+        mode="active",
+        solver="paper",
+        h_eff_db=-70.0,
+        c_rad=1.0,
+        t_target_ns=5_000 + seq,
+    )
+
+
+def test_recorder_writes_every_topic_with_schemas(bus: Bus, tmp_path: Path) -> None:
+    out = tmp_path / "flight.mcap"
+    rec = RecorderService(RecorderConfig(out=str(out)), bus.options)
+    with running(rec):
+        k = 0
+        while not until(lambda: rec.writer is not None and rec.writer.messages > 0, 0.02):
+            bus.put("uav/state", state(k).encode())  # until the route is up
+            k += 1
+        first = rec.writer.messages  # type: ignore[union-attr]
+        for i in range(k, k + 100):
+            bus.put("uav/state", state(i).encode())
+            bus.put("ris/config", config(i).encode())
+        bus.put("ris/mode", "alternate")
+        assert until(lambda: rec.status()["recorded"] >= first + 201, 5.0)
+    # closed as SIGTERM would: the file is finished, with a summary
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        counts = {
+            summary.channels[c].topic: n
+            for c, n in summary.statistics.channel_message_counts.items()
+        }
+        schemas = {s.name: s for s in summary.schemas.values()}
+    assert counts["uav/state"] >= 100 and counts["ris/config"] == 100 and counts["ris/mode"] == 1
+    assert json.loads(schemas["liveris.UavState"].data)["title"] == "liveris.UavState"
+    assert schemas["liveris.UavState"].encoding == "jsonschema"
+    msgs = list(read_messages(out, ["ris/config"]))
+    assert msgs[0].publish_time_ns == RisConfig.decode(msgs[0].payload).t_target_ns
+    assert [RisConfig.decode(m.payload).seq for m in msgs] == list(range(k, k + 100))
+    mode = next(iter(read_messages(out, ["ris/mode"])))
+    assert mode.payload == b"alternate"
+
+
+def test_recover_salvages_all_flushed_chunks(bus: Bus, tmp_path: Path) -> None:
+    out = tmp_path / "flight.mcap"
+    rec = RecorderService(RecorderConfig(out=str(out), flush_s=0.1), bus.options)
+    with running(rec):
+        k = 0
+        while not until(lambda: rec.writer is not None and rec.writer.messages > 0, 0.02):
+            bus.put("uav/state", state(k).encode())
+            k += 1
+        for i in range(k, k + 50):
+            bus.put("uav/state", state(i).encode())
+        assert until(lambda: rec.status()["recorded"] >= k + 1 + 49, 5.0)
+        recorded = rec.status()["recorded"]
+        # What a SIGKILL leaves behind: the bytes on disk, no footer, no summary.
+        # Within a flush period (0.1 s) every message is on disk.
+        broken, fixed = tmp_path / "broken.mcap", tmp_path / "fixed.mcap"
+
+        def salvaged() -> int:
+            shutil.copyfile(out, broken)
+            return recover(broken, fixed)["topics"].get("uav/state", 0)
+
+        assert until(lambda: salvaged() == recorded, 1.0)
+    assert len(list(read_messages(fixed))) == recorded
+    # a file cut in the middle of a chunk still gives what came before
+    data = broken.read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: len(data) - 7])
+    report = recover(tmp_path / "cut.mcap", tmp_path / "cut_fixed.mcap")
+    assert 0 < report["messages"] <= recorded and report["stopped_at"]
+
+
+def test_replay_publishes_with_original_timing(bus: Bus, tmp_path: Path) -> None:
+    src = tmp_path / "src.mcap"
+    with open(src, "wb") as f:
+        w = FlightWriter(f)
+        for i in range(20):  # 50 Hz for 0.4 s
+            w.add("uav/state", state(i).encode(), log_time_ns=10**9 + i * 20_000_000)
+        w.finish()
+    got = bus.collect("uav/state")
+    replay = ReplayService(str(src), bus.options, speed=1.0, topics=["uav/state"])
+    with running(replay):
+        assert until(lambda: len(got) == 20, 5.0)
+    assert [UavState.decode(p).seq for _, p in got] == list(range(20))
+    span_s = (got[-1][0] - got[0][0]) / 1e9
+    assert 0.35 < span_s < 0.6  # 19 intervals of 20 ms at real time
+    got.clear()
+    fast = ReplayService(str(src), bus.options, speed=None, topics=None)
+    with running(fast):
+        assert until(lambda: len(got) == 20, 5.0)
+    assert (got[-1][0] - got[0][0]) / 1e9 < 0.2
