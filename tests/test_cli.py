@@ -146,3 +146,63 @@ def test_console_script_runs() -> None:
         check=True,
     )
     assert json.loads(out.stdout)["solver"] == "paper"
+
+
+@pytest.mark.parametrize(
+    "folder", ["mav_ingest", "predictor", "optimizer", "ris_driver", "recorder"]
+)
+def test_python_dash_m_services(folder: str) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", f"services.{folder}", "--help"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert "--connect ENDPOINT" in out.stdout and "--namespace" in out.stdout
+
+
+@pytest.mark.parametrize(
+    ("toml", "verb", "needle"),
+    [
+        ('[predictor]\nt_pred_s = "soon"\n', "predictor", "predictor.t_pred_s: expected a number"),
+        ("[predictor]\nt_pred_s = -1.0\n", "predictor", "predictor.t_pred_s: must be within"),
+        (
+            "[predictor.stationarity]\nwindow_samples = 1\n",
+            "predictor",
+            "predictor.stationarity.window_samples",
+        ),
+        ('[optimizer]\nsolver = "magic"\n', "optimizer", "optimizer.solver: expected one of"),
+        ("[optimizer]\ntx_nwu_m = [1, 2]\n", "optimizer", "optimizer.tx_nwu_m: expected 3"),
+        ('[optimizer]\nscenario = "iv"\n', "optimizer", "optimizer.scenario: unknown scenario"),
+        ("[ris_driver]\nmax_rate_hz = 0\n", "ris-driver", "ris_driver.max_rate_hz"),
+        ("[ris_driver]\nbaudrate = 9600\n", "ris-driver", "ris_driver.baudrate: unknown setting"),
+        ("[mav_ingest]\nrate_hz = 5000.0\n", "mav-ingest", "mav_ingest.rate_hz"),
+        ("[recorder]\nflush_s = 0.0\n", "recorder", "recorder.flush_s"),
+        ('[zenoh]\nmode = "client"\n', "predictor", "client needs at least one --connect"),
+        ("[zenoh]\nmodes = 1\n", "predictor", "zenoh.modes: unknown setting"),
+        ("[predictor\n", "predictor", "not valid TOML"),
+    ],
+)
+def test_bad_config_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], toml: str, verb: str, needle: str
+) -> None:
+    f = tmp_path / "bad.toml"
+    f.write_text(toml)
+    code, _, err = run(capsys, verb, "--config", str(f))
+    assert code == 2
+    lines = [ln for ln in err.strip().splitlines() if ln]
+    assert len(lines) == 1 and needle in lines[0], err
+
+
+def test_recover_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from services.recorder.mcap_io import FlightWriter
+
+    src = tmp_path / "a.mcap"
+    with open(src, "wb") as f:
+        w = FlightWriter(f)
+        w.add("ris/mode", b"off", 1)
+        w.flush()  # then "killed": no footer
+    code, out, _ = run(capsys, "recover", str(src), "-o", str(tmp_path / "b.mcap"))
+    assert code == 0 and "recovered 1 messages" in out
+    code, _, err = run(capsys, "recover", str(tmp_path / "none.mcap"), "-o", "x.mcap")
+    assert code == 2 and "no such file" in err

@@ -50,7 +50,10 @@ class OptimizerSettings:
     geometry: RisGeometry = field(default_factory=RisGeometry)
 
     def __post_init__(self) -> None:
-        get_scenario(self.scenario)  # raises with the known names
+        try:
+            get_scenario(self.scenario)
+        except ValueError as exc:
+            raise ValueError(f"scenario: {exc}") from None
         if not (math.isfinite(self.phase_s) and self.phase_s > 0):
             raise ValueError(f"phase_s: must be positive, got {self.phase_s}")
 

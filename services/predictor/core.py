@@ -135,7 +135,7 @@ class StationarityConfig:
 
     def __post_init__(self) -> None:
         if self.window_samples < 2:
-            raise ValueError("stationarity.window_samples: must be at least 2")
+            raise ValueError("window_samples: must be at least 2")
         for name in (
             "max_speed_m_s",
             "max_gyro_rate_rad_s",
@@ -145,7 +145,7 @@ class StationarityConfig:
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"stationarity.{name}: must be a positive number, got {value}")
+                raise ValueError(f"{name}: must be a positive number, got {value}")
 
 
 def expected_specific_force_body(attitude_ned_rad: V3) -> V3:

@@ -1,0 +1,88 @@
+"""The five services as separate processes plus a router: fake flight controller in,
+fake RIS board out, recorder on."""
+
+from __future__ import annotations
+
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+from conftest import free_port, until
+
+from liveris.fakes.flight_controller import FakeFlightController
+from liveris.fakes.ris_board import FakeRisBoard
+from liveris.procs import ProcessGroup
+from liveris.scenarios import SCENARIOS
+from schemas import RisApplied, RisConfig, UavState
+from services.optimizer.core import Link, Optimizer, OptimizerConfig
+from services.predictor.core import propagate
+from services.recorder.mcap_io import read_messages
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
+
+
+def test_flight_through_five_processes(tmp_path: Path) -> None:
+    port = free_port()
+    ns = f"e2e{uuid.uuid4().hex[:6]}"
+    bus = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", ns, "--no-multicast-scouting"]
+    out = tmp_path / "flight.mcap"
+    with (
+        FakeFlightController() as fc,
+        FakeRisBoard() as board,
+        ProcessGroup(tmp_path / "logs") as group,
+    ):
+        group.start(
+            "router", "router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"
+        )
+        group.start("recorder", "recorder", "--out", str(out), *bus)
+        group.start("ris-driver", "ris-driver", "--device", board.device, "--fallback", "off", *bus)
+        group.start("optimizer", "optimizer", "--scenario", "ii", "--solver", "exact", *bus)
+        group.start("predictor", "predictor", *bus)
+        group.start("mav-ingest", "mav-ingest", "--device", fc.device, *bus)
+
+        def fail(why: str) -> str:
+            logs = "\n".join(f"--- {p.name}\n{p.log_tail()}" for p in group.procs)
+            return f"{why}\n{logs}"
+
+        # Configs (not just the startup fallback) reach the board, then 2 s of flight.
+        assert until(lambda: len(board.log.latched) >= 10 or bool(group.dead()), 30), fail(
+            "no patterns reached the board"
+        )
+        assert not group.dead(), fail("a service died")
+        n0, t0 = len(board.log.latched), board.log.latched[-1][0]
+        assert board.wait_latched(n0 + 100, 10), fail("too few patterns")
+        n1, t1 = len(board.log.latched), board.log.latched[-1][0]
+        rate_hz = (n1 - n0) / ((t1 - t0) / 1e9)
+        codes = group.stop()
+    assert all(code == 0 for code in codes.values()), codes
+    assert 45 <= rate_hz <= 52, rate_hz  # 50 Hz stream, driver capped at 50 Hz
+
+    topics: dict[str, list[bytes]] = {}
+    for m in read_messages(out):
+        topics.setdefault(m.topic, []).append(m.payload)
+    assert {"uav/state", "ris/pose_pred", "ris/config", "ris/applied"} <= set(topics)
+    # Every applied pattern is what the cores give for the recorded state it came from.
+    s = SCENARIOS["ii"]
+    core = Optimizer(
+        OptimizerConfig(
+            link=Link(s.tx_nwu_m, s.rx_nwu_m),
+            solver="exact",
+            static_position_nwu_m=s.ris_target_nwu_m,
+        )
+    )
+    states = {st.seq: st for st in map(UavState.decode, topics["uav/state"])}
+    applied = [a for a in map(RisApplied.decode, topics["ris/applied"]) if a.source == "config"]
+    assert len(applied) >= 100
+    for a in applied:
+        # The fake sways at up to 6 cm/s: never stationary, so no bias is estimated.
+        pose = propagate(states[a.seq], 0.013)
+        assert a.hex == core.update(pose.position_nwu_m, pose.attitude_nwu_rad).hex
+    configs = list(map(RisConfig.decode, topics["ris/config"]))
+    assert {c.seq for c in configs} >= {a.seq for a in applied}
+    # The board latched exactly what ris/applied reports, in order (the recording may
+    # miss the first few, before its route was up, so compare the tail).
+    reported = [a.hex for a in map(RisApplied.decode, topics["ris/applied"])]
+    latched = [h for _, h in board.log.latched]
+    assert latched[-len(reported) :] == reported
+    assert board.log.dropped_busy == 0  # never pipelined
