@@ -193,3 +193,23 @@ def test_line_noise_is_survived(bus: Bus) -> None:
                 s = UavState.decode(p)
                 assert s.attitude_ned_rad == pytest.approx((0.01, -0.02, 1.5), rel=1e-6)
             assert math.isfinite(st["uptime_s"])
+
+
+def test_vanished_device_is_reopened(bus: Bus, tmp_path) -> None:
+    # A stable path (like a udev symlink) that points at whichever pty is current.
+    link = tmp_path / "ttyFC"
+    states = bus.collect("uav/state")
+    fc = FakeFlightController(script).__enter__()
+    link.symlink_to(fc.device)
+    svc = MavIngestService(IngestConfig(device=str(link)), bus.options)
+    with running(svc):
+        assert until(lambda: len(states) >= 5, 5.0)
+        fc.close()  # the cable is pulled
+        link.unlink()
+        assert until(lambda: svc.conn is None or svc.status()["last_error"] is not None, 5.0)
+        with FakeFlightController(script) as fc2:  # plugged back in
+            link.symlink_to(fc2.device)
+            n = len(states)
+            assert until(lambda: len(states) > n + 10, 10.0)
+            assert svc.stats["reopened"] >= 2
+            assert fc2.wait_intervals({32, 30, 105}, 1.0)  # rates asked again
