@@ -117,9 +117,31 @@ def cmd_schema(args: argparse.Namespace) -> int:
 
 # --- demo -----------------------------------------------------------------------------
 def cmd_demo(args: argparse.Namespace) -> int:
-    from liveris.demo import run_offline_demo
+    if args.offline:
+        from liveris.demo import run_offline_demo
 
-    return run_offline_demo(get_scenario(args.scenario), args.duration, args.seed)
+        return run_offline_demo(get_scenario(args.scenario), args.duration, args.seed)
+    import datetime
+
+    from liveris.flight_demo import DemoPlan, run_demo
+
+    if args.duration < 5:
+        raise UsageError(f"--duration must be at least 5 s of hover, got {args.duration}")
+    out = (
+        Path(args.out)
+        if args.out
+        else Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    )
+    plan = DemoPlan(
+        scenario=get_scenario(args.scenario),
+        out=out,
+        hover_s=args.duration,
+        flight=args.flight,
+        schedule=args.schedule,
+        solver=args.solver,
+        seed=args.seed,
+    )
+    return run_demo(plan)
 
 
 # --- services -------------------------------------------------------------------------
@@ -143,15 +165,12 @@ SERVICE_HELP = {
 
 
 def cmd_service(args: argparse.Namespace) -> int:
-    import importlib
-
     from liveris.bus import bus_options, setup_logging
     from liveris.config import load_toml
 
     setup_logging(args.verbose)
-    module = importlib.import_module(SERVICES[args.command])
     doc = load_toml(args.config)
-    service = module.make(args, doc, bus_options(args, doc))
+    service = args.make(args, doc, bus_options(args, doc))
     with service:
         service.install_signal_handlers()
         service.run()
@@ -261,13 +280,22 @@ def build_parser() -> argparse.ArgumentParser:
     import importlib
 
     from liveris.bus import add_bus_arguments
+    from liveris.sim.services import SIMULATORS
 
-    for verb, module_name in SERVICES.items():
-        p = sub.add_parser(verb, help=SERVICE_HELP[verb])
-        importlib.import_module(module_name).add_arguments(p)
+    verbs = {
+        verb: (
+            importlib.import_module(m).add_arguments,
+            importlib.import_module(m).make,
+            SERVICE_HELP[verb],
+        )
+        for verb, m in SERVICES.items()
+    }
+    for verb, (add_arguments, make, help_text) in {**verbs, **SIMULATORS}.items():
+        p = sub.add_parser(verb, help=help_text)
+        add_arguments(p)
         add_bus_arguments(p)
         p.add_argument("-v", "--verbose", action="store_true")
-        p.set_defaults(func=cmd_service)
+        p.set_defaults(func=cmd_service, make=make)
 
     p = sub.add_parser("recover", help="salvage an MCAP file whose recorder was killed")
     p.add_argument("file", help="the broken MCAP file")
@@ -299,10 +327,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_status)
 
-    p = sub.add_parser("demo", help="offline example of both cores on a hover flight")
+    p = sub.add_parser("demo", help="fly the paper's experiment in the simulated lab")
     p.add_argument("--scenario", default="ii", help=scen_help)
-    p.add_argument("--duration", type=finite_float, default=10.0, help="flight seconds")
+    p.add_argument(
+        "--duration",
+        type=finite_float,
+        default=25.0,
+        help="hover seconds, split over the schedule's phases (paper: 50)",
+    )
+    p.add_argument(
+        "--schedule",
+        choices=("paper", "none"),
+        default="paper",
+        help="paper: five phases alternate/active/.../alternate",
+    )
+    p.add_argument("--flight", choices=("active", "static"), default="active")
+    p.add_argument("--solver", choices=("paper", "exact"), default="paper")
+    p.add_argument("--out", help="output folder (default runs/<date-time>)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument(
+        "--offline",
+        action="store_true",
+        help="no processes: both cores on a synthetic hover, in this process",
+    )
     p.set_defaults(func=cmd_demo)
     return parser
 

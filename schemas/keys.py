@@ -3,13 +3,22 @@
 from __future__ import annotations
 
 from schemas.base import Message
-from schemas.messages import RisApplied, RisConfig, RisPose, UavState
+from schemas.messages import (
+    McsPose,
+    RisApplied,
+    RisConfig,
+    RisLatched,
+    RisPose,
+    UavState,
+    VnaS21,
+)
 
 UAV_STATE = "uav/state"
 RIS_POSE_PRED = "ris/pose_pred"
 RIS_CONFIG = "ris/config"
 RIS_APPLIED = "ris/applied"
 RIS_MODE = "ris/mode"
+RIS_LATCHED = "ris/latched"
 MCS_POSE = "mcs/pose"
 VNA_S21 = "vna/s21"
 ALIVE_PREFIX = "liveris/alive"
@@ -21,4 +30,7 @@ MESSAGE_OF_KEY: dict[str, type[Message]] = {
     RIS_POSE_PRED: RisPose,
     RIS_CONFIG: RisConfig,
     RIS_APPLIED: RisApplied,
+    RIS_LATCHED: RisLatched,
+    MCS_POSE: McsPose,
+    VNA_S21: VnaS21,
 }

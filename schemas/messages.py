@@ -144,6 +144,52 @@ class RisApplied(Message):
             raise SchemaError("RisApplied", "hex", "must be upper-case hex digits")
 
 
+@dataclass(frozen=True, slots=True)
+class RisLatched(Message):
+    """A pattern the (simulated) board latched (key ris/latched)."""
+
+    SCHEMA_NAME = "liveris.RisLatched"
+
+    t_ns: int = field(metadata=describe("Local time the board latched the pattern"))
+    hex: str = field(metadata=describe("The latched pattern, element 0 = MSB"))
+
+    def check(self) -> None:
+        if not HEX_RE.fullmatch(self.hex):
+            raise SchemaError("RisLatched", "hex", "must be upper-case hex digits")
+
+
+@dataclass(frozen=True, slots=True)
+class McsPose(Message):
+    """Motion-capture truth of the RIS centre (key mcs/pose)."""
+
+    SCHEMA_NAME = "liveris.McsPose"
+
+    t_ns: int = field(metadata=describe("Local time of the capture"))
+    position_nwu_m: Vec3 = field(metadata=describe("RIS centre position, NWU"))
+    attitude_nwu_rad: Vec3 = field(
+        metadata=describe("ZYX Euler angles [roll, pitch, yaw] of FLU body in NWU")
+    )
+    body_position_nwu_m: Vec3 | None = field(
+        default=None,
+        metadata=describe(
+            "Tracked body origin, NWU (the RIS is carried through the lever arm, eq. 13)"
+        ),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class VnaS21(Message):
+    """One VNA sweep of the time-gated RIS path (key vna/s21)."""
+
+    SCHEMA_NAME = "liveris.VnaS21"
+
+    t_ns: int = field(metadata=describe("Local time of the sweep"))
+    s21_db: float = field(metadata=describe("|S21| at the carrier, dB"))
+    s21_band_avg_db: float | None = field(
+        default=None, metadata=describe("|S21| power-averaged over the band, dB")
+    )
+
+
 def bits_to_hex(bits: str) -> str:
     """'0'/'1' string (element 0 = MSB) to upper-case hex, zero-padded on the right."""
     padded = bits + "0" * (-len(bits) % 4)
@@ -158,4 +204,12 @@ def hex_to_bits(hex_digits: str, n_elements: int) -> str:
     return f"{int(hex_digits, 16):0{n_digits * 4}b}"[:n_elements]
 
 
-ALL_MESSAGES: tuple[type[Message], ...] = (UavState, RisPose, RisConfig, RisApplied)
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    UavState,
+    RisPose,
+    RisConfig,
+    RisApplied,
+    RisLatched,
+    McsPose,
+    VnaS21,
+)

@@ -127,10 +127,13 @@ def test_schema_export(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert code == 0
     names = sorted(p.name for p in tmp_path.iterdir())
     assert names == [
+        "McsPose.schema.json",
         "RisApplied.schema.json",
         "RisConfig.schema.json",
+        "RisLatched.schema.json",
         "RisPose.schema.json",
         "UavState.schema.json",
+        "VnaS21.schema.json",
     ]
     assert (
         json.loads((tmp_path / "UavState.schema.json").read_text())["title"] == "liveris.UavState"

@@ -8,11 +8,14 @@ import pytest
 
 from schemas import (
     ALL_MESSAGES,
+    McsPose,
     RisApplied,
     RisConfig,
+    RisLatched,
     RisPose,
     SchemaError,
     UavState,
+    VnaS21,
     bits_to_hex,
     hex_to_bits,
 )
@@ -144,6 +147,9 @@ def test_json_schema_matches_the_contract() -> None:
         },
         RisConfig: {"seq", "bits", "hex", "mode", "solver", "h_eff_db", "c_rad"},
         RisApplied: {"seq", "hex", "t_sent_ns", "t_applied_ns", "rtt_ns", "source"},
+        RisLatched: {"t_ns", "hex"},
+        McsPose: {"t_ns", "position_nwu_m", "attitude_nwu_rad"},  # issue 5's contract
+        VnaS21: {"t_ns", "s21_db"},
     }
     for cls in ALL_MESSAGES:
         schema = cls.json_schema()

@@ -10,16 +10,15 @@ forgets the rates, like the real thing.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import random
-import select
 import threading
 import time
-import tty
 from collections.abc import Callable
 from dataclasses import dataclass
+
+from liveris.fakes.transport import PtyTransport, Transport
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -29,11 +28,15 @@ G = 9.80665
 
 @dataclass(frozen=True, slots=True)
 class Kinematics:
+    """What the flight controller reports: EKF state and filtered IMU."""
+
     position_ned_m: tuple[float, float, float]
     velocity_ned_m_s: tuple[float, float, float]
     attitude_ned_rad: tuple[float, float, float]
     accel_body_m_s2: tuple[float, float, float]
     gyro_body_rad_s: tuple[float, float, float]
+    # ATTITUDE's bias-corrected rates; the raw gyro when not given
+    rates_body_rad_s: tuple[float, float, float] | None = None
 
 
 def hover(t_s: float) -> Kinematics:
@@ -48,19 +51,9 @@ def hover(t_s: float) -> Kinematics:
     )
 
 
-class _Writer:
-    def __init__(self, fd: int) -> None:
-        self.fd = fd
-        self.lock = threading.Lock()
-
-    def write(self, data: bytes) -> None:
-        with self.lock:
-            os.write(self.fd, data)
-
-
-class _NoisyWriter(_Writer):
-    def __init__(self, fd: int, noise_bytes: int, seed: int) -> None:
-        super().__init__(fd)
+class _NoisyWriter:
+    def __init__(self, transport: Transport, noise_bytes: int, seed: int) -> None:
+        self.transport = transport
         self.noise_bytes = noise_bytes
         self.rng = random.Random(seed)
         self.noise_written = 0
@@ -70,7 +63,7 @@ class _NoisyWriter(_Writer):
             n = self.rng.randint(0, self.noise_bytes)
             data = data + self.rng.randbytes(n)
             self.noise_written += n
-        super().write(data)
+        self.transport.write(data)
 
 
 class FakeFlightController:
@@ -81,14 +74,14 @@ class FakeFlightController:
         system_id: int = 1,
         noise_bytes: int = 0,
         seed: int = 0,
+        transport: Transport | None = None,
     ) -> None:
         self.script = script
         self.highres_imu = highres_imu
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        self.device = os.ttyname(self._slave)
+        self.transport = transport or PtyTransport()
+        self.device = getattr(self.transport, "device", self.transport.description)
         # Line noise: up to noise_bytes random bytes after every frame.
-        self._out = _NoisyWriter(self._master, noise_bytes, seed)
+        self._out = _NoisyWriter(self.transport, noise_bytes, seed)
         self.mav = mavlink.MAVLink(self._out, srcSystem=system_id, srcComponent=1)
         self.mav.robust_parsing = True
         self.intervals_us: dict[int, int] = {}
@@ -117,9 +110,7 @@ class FakeFlightController:
         for t in self._threads:
             if t.is_alive():
                 t.join(timeout=2)
-        for fd in (self._master, self._slave):
-            with contextlib.suppress(OSError):
-                os.close(fd)
+        self.transport.close()
 
     def boot_ms(self) -> int:
         return int((time.monotonic() - self._boot_t0) * 1000)
@@ -132,10 +123,8 @@ class FakeFlightController:
     # --- receive --------------------------------------------------------------------
     def _rx(self) -> None:
         while not self._stop.is_set():
-            if not select.select([self._master], [], [], 0.05)[0]:
-                continue
             try:
-                data = os.read(self._master, 4096)
+                data = self.transport.read(0.05)
             except OSError:
                 return
             for msg in self.mav.parse_buffer(data) or []:
@@ -170,7 +159,9 @@ class FakeFlightController:
         if msg_id == 32:
             self.mav.local_position_ned_send(ms, *k.position_ned_m, *k.velocity_ned_m_s)
         elif msg_id == 30:
-            self.mav.attitude_send(ms, *k.attitude_ned_rad, *k.gyro_body_rad_s)
+            self.mav.attitude_send(
+                ms, *k.attitude_ned_rad, *(k.rates_body_rad_s or k.gyro_body_rad_s)
+            )
         elif msg_id == 105:
             self.mav.highres_imu_send(
                 ms * 1000, *k.accel_body_m_s2, *k.gyro_body_rad_s, 0, 0, 0, 1013.0, 0, 0, 25.0, 0x3F

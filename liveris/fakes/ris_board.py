@@ -12,13 +12,14 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
 import select
 import threading
 import time
-import tty
+from collections.abc import Callable
 from dataclasses import dataclass, field
+
+from liveris.fakes.transport import PtyTransport
 
 BUFFER_CHARS = 128
 ALLOWED = set(b"0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZ-=!?")
@@ -40,6 +41,8 @@ class FakeRisBoard:
         model_wire_time: bool = True,
         latency_timer_s: float = 0.0,
         processing_s: float = 0.0002,
+        link: str | None = None,
+        on_latch: Callable[[int, str], None] | None = None,
     ) -> None:
         self.n_digits = -(-n_elements // 4)
         self.baud = baud
@@ -51,9 +54,10 @@ class FakeRisBoard:
         self.silent = False  # answer nothing at all (fault injection)
         self.changed = threading.Condition()
         self._stop = threading.Event()
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        self.device = os.ttyname(self._slave)
+        self.on_latch = on_latch
+        self._pty = PtyTransport(link)
+        self._master = self._pty._master
+        self.device = self._pty.description
         self._thread = threading.Thread(target=self._run, name="fake-ris-board", daemon=True)
 
     def __enter__(self) -> FakeRisBoard:
@@ -67,9 +71,7 @@ class FakeRisBoard:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=2)
-        for fd in (self._master, self._slave):
-            with contextlib.suppress(OSError):
-                os.close(fd)
+        self._pty.close()
 
     def _wire_s(self, n_bytes: int) -> float:
         return n_bytes * 10 / self.baud if self.model_wire_time else 0.0
@@ -96,10 +98,13 @@ class FakeRisBoard:
         if line.startswith(b"!0X"):
             digits = line[3:].decode()
             if len(digits) == self.n_digits and all(c in "0123456789ABCDEF" for c in digits):
+                t_ns = time.time_ns()
                 with self.changed:
                     self.pattern = digits
-                    self.log.latched.append((time.time_ns(), digits))
+                    self.log.latched.append((t_ns, digits))
                     self.changed.notify_all()
+                if self.on_latch is not None:
+                    self.on_latch(t_ns, digits)
                 self._reply(b"#OK\n")
             else:
                 self.log.ignored += 1

@@ -1,0 +1,186 @@
+"""Post-flight figures from a recording (the paper's two tables). No zenoh.
+
+Prediction accuracy: both methods are recomputed from the recorded ``uav/state`` by
+the predictor core (bias estimation included, in recording order), and compared with
+the motion-capture truth interpolated to each prediction's target time: per-axis
+absolute attitude error (rad) and Euclidean position error (cm), average and maximum.
+
+Link quality: each ``vna/s21`` sample is labelled by the pattern the board had
+latched at that time (``ris/latched``) and what that pattern was (``ris/applied``:
+optimal, off or static). In alternation the gain of each optimal sample is its S21
+minus the S21 of the off sample that follows it (the paper's S21_opt - S21_off).
+"""
+
+from __future__ import annotations
+
+import bisect
+import itertools
+import json
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from schemas import keys
+from schemas.messages import McsPose, RisApplied, RisLatched, UavState, VnaS21
+from services.predictor.core import Predictor, PredictorConfig, propagate
+from services.recorder.mcap_io import read_messages
+
+SIM_PHASE = "sim/phase"
+
+
+@dataclass
+class Recording:
+    states: list[UavState]
+    mcs: list[McsPose]
+    vna: list[VnaS21]
+    latched: list[RisLatched]
+    applied: list[RisApplied]
+    phases: list[tuple[int, str]]  # (t_ns, phase) of a simulated flight
+    modes: list[tuple[int, str]]  # (log time ns, mode) of ris/mode puts
+    counts: dict[str, int]
+
+
+def load(path: str | Path) -> Recording:
+    rec = Recording([], [], [], [], [], [], [], {})
+    decoders: dict[str, Any] = {
+        keys.UAV_STATE: (UavState, rec.states),
+        keys.MCS_POSE: (McsPose, rec.mcs),
+        keys.VNA_S21: (VnaS21, rec.vna),
+        keys.RIS_LATCHED: (RisLatched, rec.latched),
+        keys.RIS_APPLIED: (RisApplied, rec.applied),
+    }
+    for m in read_messages(path):
+        rec.counts[m.topic] = rec.counts.get(m.topic, 0) + 1
+        if m.topic in decoders:
+            cls, out = decoders[m.topic]
+            out.append(cls.decode(m.payload))
+        elif m.topic == SIM_PHASE:
+            obj = json.loads(m.payload)
+            rec.phases.append((int(obj["t_ns"]), str(obj["phase"])))
+        elif m.topic == keys.RIS_MODE:
+            rec.modes.append((m.log_time_ns, m.payload.decode(errors="replace").strip()))
+    return rec
+
+
+def hover_window(rec: Recording, margin_s: float = 1.0) -> tuple[int, int] | None:
+    """The hover phase of a simulated flight, less a settling margin at its start."""
+    start = next((t for t, p in rec.phases if p == "hover"), None)
+    end = next((t for t, p in rec.phases if p == "descend"), None)
+    if start is None:
+        return None
+    if end is None:
+        end = rec.mcs[-1].t_ns if rec.mcs else start
+    return start + round(margin_s * 1e9), end
+
+
+def trimmed_window(rec: Recording, skip_start_s: float, skip_end_s: float) -> tuple[int, int]:
+    """The paper's evaluation window: the recording less its first and last seconds."""
+    t0, t1 = rec.states[0].t_ref_ns, rec.states[-1].t_ref_ns
+    return t0 + round(skip_start_s * 1e9), t1 - round(skip_end_s * 1e9)
+
+
+def _interp_truth(mcs: list[McsPose], t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    tm = np.array([m.t_ns for m in mcs], dtype=np.int64)
+    P = np.array([m.position_nwu_m for m in mcs])
+    E = np.array([m.attitude_nwu_rad for m in mcs])
+    E[:, 2] = np.unwrap(E[:, 2])
+    x = (t_ns - tm[0]).astype(float)
+    xs = (tm - tm[0]).astype(float)
+    pos = np.column_stack([np.interp(x, xs, P[:, i]) for i in range(3)])
+    att = np.column_stack([np.interp(x, xs, E[:, i]) for i in range(3)])
+    return pos, att
+
+
+def prediction_errors(
+    rec: Recording,
+    window: tuple[int, int],
+    t_pred_s: float = 0.013,
+    config: PredictorConfig | None = None,
+) -> dict[str, dict[str, float]]:
+    config = config or PredictorConfig(t_pred_s=t_pred_s)
+    predictor = Predictor(config)
+    rows: dict[str, list[tuple[int, tuple, tuple]]] = {"forward": [], "last_ekf": []}
+    for st in rec.states:
+        fwd = predictor.step(st, t_pred_s)  # every sample: the bias estimator needs them
+        if not window[0] <= fwd.t_target_ns <= window[1]:
+            continue
+        last = propagate(st, t_pred_s, "last_ekf", config.lever_arm_frd_m)
+        rows["forward"].append((fwd.t_target_ns, fwd.position_nwu_m, fwd.attitude_nwu_rad))
+        rows["last_ekf"].append((last.t_target_ns, last.position_nwu_m, last.attitude_nwu_rad))
+    out: dict[str, dict[str, float]] = {}
+    if not rec.mcs:
+        return out
+    t_mcs0, t_mcs1 = rec.mcs[0].t_ns, rec.mcs[-1].t_ns
+    for method, r in rows.items():
+        r = [x for x in r if t_mcs0 <= x[0] <= t_mcs1]
+        if not r:
+            continue
+        t = np.array([x[0] for x in r], dtype=np.int64)
+        pos_true, att_true = _interp_truth(rec.mcs, t)
+        pos = np.array([x[1] for x in r])
+        att = np.array([x[2] for x in r])
+        d_att = np.abs((att - att_true + math.pi) % (2 * math.pi) - math.pi)
+        d_pos = np.linalg.norm(pos - pos_true, axis=1) * 100
+        out[method] = {
+            "n": len(r),
+            "pos_err_avg_cm": float(d_pos.mean()),
+            "pos_err_max_cm": float(d_pos.max()),
+            "roll_err_avg_rad": float(d_att[:, 0].mean()),
+            "pitch_err_avg_rad": float(d_att[:, 1].mean()),
+            "yaw_err_avg_rad": float(d_att[:, 2].mean()),
+            "roll_err_max_rad": float(d_att[:, 0].max()),
+            "pitch_err_max_rad": float(d_att[:, 1].max()),
+            "yaw_err_max_rad": float(d_att[:, 2].max()),
+        }
+    return out
+
+
+def label_vna(rec: Recording) -> list[tuple[VnaS21, str | None, str | None]]:
+    """(sample, kind, mode) of the pattern latched when each sweep was taken."""
+    kind_of: dict[str, tuple[str | None, str | None]] = {}
+    for a in rec.applied:  # last writer wins: a hex keeps the meaning it had most recently
+        kind_of[a.hex] = (a.kind or ("fallback" if a.source == "fallback" else None), a.mode)
+    lt = [x.t_ns for x in rec.latched]
+    out = []
+    for v in rec.vna:
+        i = bisect.bisect_right(lt, v.t_ns) - 1
+        if i < 0:
+            out.append((v, "off", None))  # the board boots all off
+            continue
+        h = rec.latched[i].hex
+        kind, mode = kind_of.get(h, (None, None))
+        if set(h) == {"0"}:
+            kind = "off"
+        out.append((v, kind, mode))
+    return out
+
+
+def s21_summary(rec: Recording, window: tuple[int, int]) -> dict[str, float | int | None]:
+    labelled = [x for x in label_vna(rec) if window[0] <= x[0].t_ns <= window[1]]
+    active = [v.s21_db for v, kind, mode in labelled if mode == "active" and kind == "optimal"]
+    static = [v.s21_db for v, kind, mode in labelled if kind == "static"]
+    off = [v.s21_db for v, kind, _ in labelled if kind == "off"]
+    gains = []
+    alt = [(v, kind) for v, kind, mode in labelled if mode == "alternate" or kind == "off"]
+    for (v, kind), (v2, kind2) in itertools.pairwise(alt):
+        if kind == "optimal" and kind2 == "off" and v2.t_ns - v.t_ns < 50_000_000:
+            gains.append(v.s21_db - v2.s21_db)
+
+    def mean(x: Iterable[float]) -> float | None:
+        x = list(x)
+        return float(np.mean(x)) if x else None
+
+    return {
+        "avg_db": mean(active) if active else mean(static),
+        "static_avg_db": mean(static),
+        "off_avg_db": mean(off),
+        "gain_avg_db": mean(gains),
+        "gain_max_db": float(max(gains)) if gains else None,
+        "n_active": len(active),
+        "n_off": len(off),
+        "n_gain_pairs": len(gains),
+    }

@@ -1,0 +1,159 @@
+"""Byte transports for the fakes and simulators: a pty (with an optional stable
+symlink), a real serial device, UDP (send to a ground station, like SITL's 14550),
+or a TCP server (like SITL's 5760)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import socket
+import threading
+import tty
+from pathlib import Path
+
+
+class Transport:
+    description = ""
+
+    def read(self, timeout_s: float) -> bytes:
+        raise NotImplementedError
+
+    def write(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+
+class PtyTransport(Transport):
+    def __init__(self, link: str | None = None) -> None:
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        self.device = os.ttyname(self._slave)
+        self.link = Path(link) if link else None
+        if self.link is not None:
+            with contextlib.suppress(FileNotFoundError):
+                self.link.unlink()
+            self.link.symlink_to(self.device)
+        self.description = str(self.link or self.device)
+        self._lock = threading.Lock()
+
+    def read(self, timeout_s: float) -> bytes:
+        if not select.select([self._master], [], [], timeout_s)[0]:
+            return b""
+        return os.read(self._master, 4096)
+
+    def write(self, data: bytes) -> None:
+        with self._lock:
+            os.write(self._master, data)
+
+    def readable_now(self) -> bool:
+        return bool(select.select([self._master], [], [], 0)[0])
+
+    def close(self) -> None:
+        if self.link is not None:
+            with contextlib.suppress(OSError):
+                if self.link.is_symlink() and os.readlink(self.link) == self.device:
+                    self.link.unlink()
+        for fd in (self._master, self._slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+class SerialTransport(Transport):
+    def __init__(self, device: str, baud: int) -> None:
+        import serial
+
+        self._port = serial.Serial(device, baud, timeout=0)
+        self.description = device
+        self._lock = threading.Lock()
+
+    def read(self, timeout_s: float) -> bytes:
+        self._port.timeout = timeout_s
+        first = self._port.read(1)
+        return first + self._port.read(self._port.in_waiting) if first else b""
+
+    def write(self, data: bytes) -> None:
+        with self._lock:
+            self._port.write(data)
+
+    def close(self) -> None:
+        self._port.close()
+
+
+class UdpTransport(Transport):
+    """Sends to host:port; answers come back to the same socket (mav-ingest: udpin)."""
+
+    def __init__(self, address: str) -> None:
+        host, port = address.rsplit(":", 1)
+        self._peer = (host, int(port))
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind(("127.0.0.1" if host.startswith("127.") else "0.0.0.0", 0))
+        self.description = f"udp to {address}"
+
+    def read(self, timeout_s: float) -> bytes:
+        if not select.select([self._sock], [], [], timeout_s)[0]:
+            return b""
+        data, _ = self._sock.recvfrom(65536)
+        return data
+
+    def write(self, data: bytes) -> None:
+        with contextlib.suppress(OSError):  # nobody listening yet: like a real radio
+            self._sock.sendto(data, self._peer)
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+class TcpServerTransport(Transport):
+    """Listens on host:port for one client at a time (mav-ingest: tcp:host:port)."""
+
+    def __init__(self, address: str) -> None:
+        host, port = address.rsplit(":", 1)
+        self._server = socket.create_server((host, int(port)))
+        self._client: socket.socket | None = None
+        self.description = f"tcp server {address}"
+        self._lock = threading.Lock()
+
+    def read(self, timeout_s: float) -> bytes:
+        sock = self._client or self._server
+        if not select.select([sock], [], [], timeout_s)[0]:
+            return b""
+        if self._client is None:
+            self._client, _ = self._server.accept()
+            return b""
+        data = self._client.recv(65536)
+        if not data:  # client left: wait for the next
+            self._client.close()
+            self._client = None
+        return data
+
+    def write(self, data: bytes) -> None:
+        with self._lock:
+            if self._client is not None:
+                with contextlib.suppress(OSError):
+                    self._client.sendall(data)
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+        self._server.close()
+
+
+def open_transport(
+    pty_link: str | None = None,
+    device: str | None = None,
+    baud: int = 500000,
+    udp: str | None = None,
+    tcp: str | None = None,
+) -> Transport:
+    if sum(x is not None for x in (device, udp, tcp)) > 1:
+        raise ValueError("choose one of --device, --udp, --tcp")
+    if device:
+        return SerialTransport(device, baud)
+    if udp:
+        return UdpTransport(udp)
+    if tcp:
+        return TcpServerTransport(tcp)
+    return PtyTransport(pty_link)

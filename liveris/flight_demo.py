@@ -1,0 +1,246 @@
+"""``liveris demo``: the paper's experiment flown in the simulated lab.
+
+An embedded Zenoh router, the three simulators and the five services as separate
+processes; the optimizer's mode is switched over ``ris/mode`` by the flight plan
+(the paper's five phases during the hover), everything is recorded to MCAP, the
+processes are stopped with SIGTERM, and the recording is evaluated.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from liveris.bus import BusOptions
+from liveris.evaluate import hover_window, load, prediction_errors, s21_summary
+from liveris.procs import ProcessGroup
+from liveris.scenarios import Scenario
+
+EXIT_FAILED = 1
+SCHEDULES = {
+    # mode per hover phase; the static flight alternates only at start and end, for sync
+    "active": ("alternate", "active", "alternate", "active", "alternate"),
+    "static": ("alternate", "static", "static", "static", "alternate"),
+}
+
+
+@dataclass(frozen=True, slots=True)
+class DemoPlan:
+    scenario: Scenario
+    out: Path
+    hover_s: float = 25.0
+    flight: str = "active"  # active | static
+    schedule: str = "paper"  # paper | none (active or static throughout)
+    solver: str = "paper"
+    seed: int = 1
+    ground_s: float = 3.0
+    climb_s: float = 3.0
+    descend_s: float = 3.0
+
+    @property
+    def phases(self) -> tuple[str, ...]:
+        if self.schedule == "none":
+            return (self.flight,)
+        return SCHEDULES[self.flight]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _write_sim_config(plan: DemoPlan) -> Path:
+    path = plan.out / "sim.toml"
+    t = plan.scenario.ris_target_nwu_m
+    path.write_text(
+        "# Simulated flight of this demo run (liveris sim-uav --config)\n"
+        "[sim_uav.vehicle]\n"
+        f"seed = {plan.seed}\nground_s = {plan.ground_s}\nclimb_s = {plan.climb_s}\n"
+        f"hover_s = {plan.hover_s}\ndescend_s = {plan.descend_s}\nground_after_s = 1.0\n"
+        f"target_nwu_m = [{t[0]}, {t[1]}, {t[2]}]\n"
+    )
+    return path
+
+
+class _Watch:
+    """Follows the flight from the bus: sim phases, patterns latched, S21."""
+
+    def __init__(self, session: zenoh.Session, bus: BusOptions) -> None:
+        self.phase = ""
+        self.phase_changed = threading.Event()
+        self.latched = 0
+        self.s21_db: float | None = None
+        self._subs = [
+            session.declare_subscriber(bus.key("sim/phase"), self._on_phase),
+            session.declare_subscriber(bus.key("ris/latched"), self._on_latched),
+            session.declare_subscriber(bus.key("vna/s21"), self._on_s21),
+        ]
+
+    def _on_phase(self, s: zenoh.Sample) -> None:
+        self.phase = json.loads(s.payload.to_bytes())["phase"]
+        self.phase_changed.set()
+
+    def _on_latched(self, _s: zenoh.Sample) -> None:
+        self.latched += 1
+
+    def _on_s21(self, s: zenoh.Sample) -> None:
+        self.s21_db = json.loads(s.payload.to_bytes())["s21_db"]
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+
+
+def run_demo(plan: DemoPlan) -> int:
+    plan.out.mkdir(parents=True, exist_ok=True)
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    bus = BusOptions(connect=(endpoint,), namespace="demo", multicast_scouting=False)
+    common = ["--connect", endpoint, "--namespace", "demo", "--no-multicast-scouting"]
+    fc_tty, ris_tty = plan.out / "fc.tty", plan.out / "ris.tty"
+    sim_cfg = _write_sim_config(plan)
+    name = plan.scenario.name
+    print(
+        f"demo: scenario ({name}) {plan.scenario.title}, {plan.flight} flight, "
+        f"{plan.hover_s:.0f} s hover, phases {'/'.join(plan.phases)}; output in {plan.out}"
+    )
+    router = zenoh.open(
+        BusOptions(listen=(endpoint,), mode="router", multicast_scouting=False).zenoh_config()
+    )
+    failed: str | None = None
+    try:
+        with ProcessGroup(plan.out / "logs") as group:
+            session = zenoh.open(bus.zenoh_config())
+            watch = _Watch(session, bus)
+            group.start("recorder", "recorder", "--out", str(plan.out / "flight.mcap"), *common)
+            group.start("sim-ris", "sim-ris", "--link", str(ris_tty), *common)
+            group.start(
+                "sim-vna", "sim-vna", "--scenario", name, "--seed", str(plan.seed + 1), *common
+            )
+            group.start(
+                "ris-driver", "ris-driver", "--device", str(ris_tty), "--scenario", name, *common
+            )
+            group.start(
+                "optimizer",
+                "optimizer",
+                "--scenario",
+                name,
+                "--solver",
+                plan.solver,
+                "--ris-mode",
+                "active",
+                *common,
+            )
+            group.start("predictor", "predictor", *common)
+            group.start("mav-ingest", "mav-ingest", "--device", str(fc_tty), *common)
+            time.sleep(0.5)  # let the consumers subscribe before the flight starts
+            group.start(
+                "sim-uav", "sim-uav", "--config", str(sim_cfg), "--link", str(fc_tty), *common
+            )
+            failed = _fly(plan, group, session, bus, watch)
+            watch.close()
+            session.close()
+            codes = group.stop(timeout_s=10)
+            bad = {n: c for n, c in codes.items() if c != 0}
+            if bad and failed is None:
+                failed = f"processes did not stop cleanly: {bad}"
+            if failed:
+                for p in group.procs:
+                    print(f"--- {p.name} (log {p.log_path})\n{p.log_tail(8)}", file=sys.stderr)
+    finally:
+        router.close()
+    if failed:
+        print(f"demo: FAILED: {failed}", file=sys.stderr)
+        return EXIT_FAILED
+    return summarize(plan.out / "flight.mcap", plan.out)
+
+
+def _fly(
+    plan: DemoPlan, group: ProcessGroup, session: zenoh.Session, bus: BusOptions, watch: _Watch
+) -> str | None:
+    """Drive the modes along the flight; returns why it failed, or None."""
+    deadline = time.monotonic() + 30 + plan.ground_s + plan.climb_s
+    put_mode = lambda mode: session.put(bus.key("ris/mode"), mode)  # noqa: E731
+    hover_t0: float | None = None
+    phase_i = -1
+    last_print = 0.0
+    while True:
+        dead = group.dead()
+        if dead:
+            return f"{', '.join(p.name for p in dead)} died"
+        now = time.monotonic()
+        if watch.phase == "hover" and hover_t0 is None:
+            hover_t0 = now
+        if hover_t0 is not None:
+            i = min(int((now - hover_t0) / (plan.hover_s / len(plan.phases))), len(plan.phases) - 1)
+            if i != phase_i and watch.phase == "hover":
+                phase_i = i
+                put_mode(plan.phases[i])
+                print(f"demo: hover phase {i + 1}/{len(plan.phases)}: {plan.phases[i]}")
+        elif now > deadline:
+            return "the simulated vehicle never reached the hover"
+        if watch.phase in ("descend", "landed") and phase_i >= 0:
+            put_mode("active")
+        if watch.phase == "landed":
+            time.sleep(1.0)
+            break
+        if now - last_print >= 2.0:
+            last_print = now
+            s21 = f"{watch.s21_db:.1f} dB" if watch.s21_db is not None else "-"
+            print(
+                f"demo: {watch.phase or 'starting':8s} patterns on the board {watch.latched:5d}"
+                f"   S21 {s21}",
+                flush=True,
+            )
+        watch.phase_changed.wait(0.1)
+        watch.phase_changed.clear()
+    if watch.latched == 0:
+        return "the RIS board received no patterns"
+    return None
+
+
+def summarize(mcap_path: Path, out_dir: Path) -> int:
+    rec = load(mcap_path)
+    window = hover_window(rec)
+    if window is None:
+        print("demo: FAILED: the recording holds no hover", file=sys.stderr)
+        return EXIT_FAILED
+    pred = prediction_errors(rec, window)
+    s21 = s21_summary(rec, window)
+    summary = {"prediction": pred, "s21": s21, "topics": rec.counts}
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(
+        f"\nrecorded {sum(rec.counts.values())} messages on {len(rec.counts)} topics "
+        f"into {mcap_path}"
+    )
+    print("\nRIS position prediction error vs motion capture (hover)")
+    for method in ("forward", "last_ekf"):
+        p = pred.get(method)
+        if p:
+            print(
+                f"  {method:9s} avg {p['pos_err_avg_cm']:.2f} cm  max {p['pos_err_max_cm']:.2f}"
+                f" cm   roll/pitch/yaw avg {p['roll_err_avg_rad']:.4f} "
+                f"{p['pitch_err_avg_rad']:.4f} {p['yaw_err_avg_rad']:.4f} rad"
+            )
+    if "forward" in pred and "last_ekf" in pred:
+        ratio = pred["last_ekf"]["pos_err_avg_cm"] / pred["forward"]["pos_err_avg_cm"]
+        print(f"  last EKF / forward: {ratio:.2f}")
+
+    def db(x: object) -> str:
+        return f"{x:.2f} dB" if isinstance(x, float) else "-"
+
+    print("\nS21 at the carrier (hover)")
+    print(
+        f"  optimised {db(s21['avg_db'])}   off {db(s21['off_avg_db'])}   "
+        f"gain avg {db(s21['gain_avg_db'])}  max {db(s21['gain_max_db'])}"
+    )
+    print(f"\nsummary: {out_dir / 'summary.json'}")
+    return 0

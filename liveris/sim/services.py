@@ -1,0 +1,282 @@
+"""The simulators' shells: sim-uav, sim-ris, sim-vna. They speak the real interfaces
+(MAVLink 2 on a pty or socket, the board protocol on a pty) so the five services run
+against them unchanged, and publish what only a lab would know: motion-capture truth
+(mcs/pose), the pattern the board latched (ris/latched), the VNA's S21 (vna/s21)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from liveris.bus import BusOptions, Received, Service, log
+from liveris.config import build, section
+from liveris.fakes.flight_controller import FakeFlightController, Kinematics
+from liveris.fakes.ris_board import FakeRisBoard
+from liveris.fakes.transport import open_transport
+from liveris.frames import euler_ned_to_nwu, ned_to_nwu
+from liveris.scenarios import get_scenario
+from liveris.sim.vehicle import VehicleConfig, VehicleSim
+from liveris.sim.vna import VnaConfig, VnaModel
+from schemas import keys
+from schemas.messages import McsPose, RisLatched, VnaS21, hex_to_bits
+
+SIM_PHASE = "sim/phase"  # {"phase": ..., "t_ns": ...} on every flight-plan change
+
+
+def _tuple3(v: np.ndarray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+# --- sim-uav ------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class SimUavSettings:
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    highres_imu: bool = True
+    mcs_rate_hz: float = 100.0
+    mcs_position_noise_m: float = 0.0002  # Vicon: < 0.2 mm RMS
+    mcs_attitude_noise_rad: float = 0.0005
+
+    def __post_init__(self) -> None:
+        if not (0 < self.mcs_rate_hz <= 1000):
+            raise ValueError(f"mcs_rate_hz: must be in (0, 1000], got {self.mcs_rate_hz}")
+
+
+class SimUavService(Service):
+    """A flight controller flying the vehicle model, plus the motion-capture system."""
+
+    def __init__(self, settings: SimUavSettings, bus: BusOptions, transport: Any) -> None:
+        super().__init__("sim-uav", bus)
+        self.settings = settings
+        self.sim = VehicleSim(settings.vehicle)
+        self._lock = threading.Lock()
+        self.transport = transport
+        self.fc = FakeFlightController(self._script, settings.highres_imu, transport=transport)
+        self.rng = np.random.default_rng(settings.vehicle.seed + 1000)
+        self.phase = ""
+
+    def _advance(self) -> Any:
+        t_s = time.monotonic() - self.fc._boot_t0
+        with self._lock:
+            self.sim.advance_to(t_s)
+            return self.sim.outputs()
+
+    def _script(self, _t_s: float) -> Kinematics:
+        o = self._advance()
+        return Kinematics(
+            _tuple3(o.ekf_position_ned_m),
+            _tuple3(o.ekf_velocity_ned_m_s),
+            _tuple3(o.ekf_attitude_ned_rad),
+            _tuple3(o.imu_accel_body_m_s2),
+            _tuple3(o.imu_gyro_body_rad_s),
+            _tuple3(o.ekf_rates_body_rad_s),
+        )
+
+    def open(self) -> None:
+        super().open()
+        self.mcs_pub = self.publisher(keys.MCS_POSE)
+        self.phase_pub = self.publisher(SIM_PHASE)
+        # Local time of the simulation's t = 0 (the flight controller's boot).
+        self.boot_wall_ns = time.time_ns() - round((time.monotonic() - self.fc._boot_t0) * 1e9)
+        self.fc.__enter__()
+        print(f"sim-uav: flight controller on {self.transport.description}", flush=True)
+        self.add_status(
+            lambda: {
+                "phase": self.phase,
+                "t_s": round(self.sim.t_s, 3),
+                "device": self.transport.description,
+                "sent": self.fc.sent,
+            }
+        )
+
+    def close(self) -> None:
+        self.fc.close()
+        super().close()
+
+    def run(self) -> None:
+        period = 1 / self.settings.mcs_rate_hz
+        next_t = time.monotonic()
+        s = self.settings
+        while not self.stop.is_set():
+            o = self._advance()
+            if o.phase != self.phase:
+                self.phase = o.phase
+                log.info("sim-uav: %s at t = %.1f s", o.phase, o.t_s)
+                self.phase_pub.put(
+                    json.dumps({"phase": o.phase, "t_ns": self.boot_wall_ns + round(o.t_s * 1e9)})
+                )
+            n = self.rng.standard_normal(6)
+            att = euler_ned_to_nwu(_tuple3(o.true_attitude_ned_rad))
+            self.publish(
+                self.mcs_pub,
+                McsPose(
+                    t_ns=self.boot_wall_ns + round(o.t_s * 1e9),
+                    position_nwu_m=_tuple3(
+                        np.array(ned_to_nwu(_tuple3(o.true_ris_position_ned_m)))
+                        + s.mcs_position_noise_m * n[:3]
+                    ),
+                    attitude_nwu_rad=_tuple3(np.array(att) + s.mcs_attitude_noise_rad * n[3:]),
+                    body_position_nwu_m=ned_to_nwu(_tuple3(o.true_position_ned_m)),
+                ),
+            )
+            next_t += period
+            self.stop.wait(max(0.0, next_t - time.monotonic()))
+
+
+def add_uav_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--link",
+        help="make a pty and a symlink to it at this path (default: a pty, its path printed)",
+    )
+    g.add_argument("--device", help="a real serial device instead of a pty")
+    g.add_argument("--udp", metavar="HOST:PORT", help="send to a ground station's udpin")
+    g.add_argument("--tcp", metavar="HOST:PORT", help="listen for a tcp: client")
+    p.add_argument("--baud", type=int, default=500000)
+    p.add_argument("--seed", type=int, help="random seed of the flight (default 1)")
+    p.add_argument("--scenario", help="hover below this scenario's RIS target (default ii)")
+    p.add_argument("--scaled-imu", action="store_true", help="no HIGHRES_IMU, like older FCs")
+
+
+def make_uav(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> SimUavService:
+    table = dict(section(doc, "sim_uav"))
+    vehicle = dict(table.pop("vehicle", {}))
+    if args.seed is not None:
+        vehicle["seed"] = args.seed
+    if args.scenario is not None:
+        vehicle["target_nwu_m"] = list(get_scenario(args.scenario).ris_target_nwu_m)
+    if args.scaled_imu:
+        table["highres_imu"] = False
+    table["vehicle"] = vehicle
+    settings = build(SimUavSettings, table, "sim_uav")
+    transport = open_transport(args.link, args.device, args.baud, args.udp, args.tcp)
+    return SimUavService(settings, bus, transport)
+
+
+# --- sim-ris ------------------------------------------------------------------------
+class SimRisService(Service):
+    def __init__(self, board: FakeRisBoard, bus: BusOptions) -> None:
+        super().__init__("sim-ris", bus)
+        self.board = board
+
+    def open(self) -> None:
+        super().open()
+        pub = self.publisher(keys.RIS_LATCHED)
+        self.board.on_latch = lambda t_ns, hex_: self.publish(pub, RisLatched(t_ns=t_ns, hex=hex_))
+        self.board.__enter__()
+        print(f"sim-ris: RIS board on {self.board.device}", flush=True)
+        self.add_status(
+            lambda: {
+                "device": self.board.device,
+                "latched": len(self.board.log.latched),
+                "dropped_busy": self.board.log.dropped_busy,
+                "ignored": self.board.log.ignored,
+            }
+        )
+
+    def close(self) -> None:
+        self.board.close()
+        super().close()
+
+    def run(self) -> None:
+        self.stop.wait()
+
+
+def add_ris_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--link", help="symlink to the board's pty at this path")
+    p.add_argument("--n-elements", type=int, default=120)
+    p.add_argument("--baud", type=int, default=115200, help="wire time is modelled at this rate")
+    p.add_argument(
+        "--latency-timer-ms",
+        type=float,
+        default=0.0,
+        help="FTDI latency timer holding replies back (16 on a stock adapter)",
+    )
+
+
+def make_ris(args: argparse.Namespace, _doc: dict[str, Any], bus: BusOptions) -> SimRisService:
+    if args.n_elements < 1 or args.baud <= 0 or args.latency_timer_ms < 0:
+        raise ValueError("sim-ris: --n-elements, --baud must be positive, latency >= 0")
+    board = FakeRisBoard(
+        args.n_elements, args.baud, latency_timer_s=args.latency_timer_ms / 1e3, link=args.link
+    )
+    return SimRisService(board, bus)
+
+
+# --- sim-vna ------------------------------------------------------------------------
+class SimVnaService(Service):
+    def __init__(self, model: VnaModel, bus: BusOptions, n_elements: int = 120) -> None:
+        super().__init__("sim-vna", bus)
+        self.model = model
+        self.bits = np.zeros(n_elements, dtype=bool)  # the board boots all off
+        self.n_elements = n_elements
+        self.pose: McsPose | None = None
+
+    def _on_pose(self, item: Received) -> None:
+        self.pose = item.msg
+
+    def _on_latched(self, item: Received) -> None:
+        self.bits = np.array([c == "1" for c in hex_to_bits(item.msg.hex, self.n_elements)])
+
+    def open(self) -> None:
+        super().open()
+        self.pub = self.publisher(keys.VNA_S21)
+        # The VNA samples the newest pose at its own rate: keeping it is state, not a
+        # queue, so skipped poses are not drops.
+        poses = _CallbackInbox(self._on_pose)
+        self.subscribe(keys.MCS_POSE, poses, McsPose)  # type: ignore[arg-type]
+        latched = _CallbackInbox(self._on_latched)
+        self.subscribe(keys.RIS_LATCHED, latched, RisLatched)  # type: ignore[arg-type]
+
+    def run(self) -> None:
+        period = 1 / self.model.config.rate_hz
+        next_t = time.monotonic()
+        while not self.stop.is_set():
+            pose = self.pose
+            if pose is not None:
+                s21 = self.model.s21(pose.position_nwu_m, pose.attitude_nwu_rad, self.bits)
+                carrier, band = self.model.summary_db(s21)
+                self.publish(
+                    self.pub, VnaS21(t_ns=time.time_ns(), s21_db=carrier, s21_band_avg_db=band)
+                )
+            next_t += period
+            self.stop.wait(max(0.0, next_t - time.monotonic()))
+
+
+class _CallbackInbox:
+    """An inbox that hands each sample straight to a function (state, not a queue)."""
+
+    overwritten = 0
+
+    def __init__(self, fn: Any) -> None:
+        self.fn = fn
+
+    def put(self, item: Received) -> None:
+        self.fn(item)
+
+
+def add_vna_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="ii", help="antenna positions (default ii)")
+    p.add_argument("--seed", type=int, help="element spread and noise seed")
+
+
+def make_vna(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> SimVnaService:
+    table = dict(section(doc, "sim_vna"))
+    if args.seed is not None:
+        table["seed"] = args.seed
+    config = build(VnaConfig, table, "sim_vna")
+    s = get_scenario(args.scenario)
+    return SimVnaService(VnaModel(config, s.tx_nwu_m, s.rx_nwu_m, s.ris_target_nwu_m), bus)
+
+
+# Registry for the CLI: verb -> (add_arguments, make)
+SIMULATORS = {
+    "sim-uav": (add_uav_arguments, make_uav, "simulated ArduPilot flight controller + mocap"),
+    "sim-ris": (add_ris_arguments, make_ris, "simulated RIS board on a pty"),
+    "sim-vna": (add_vna_arguments, make_vna, "simulated channel and VNA -> vna/s21"),
+}
