@@ -176,6 +176,7 @@ def s21_summary(rec: Recording, window: tuple[int, int]) -> dict[str, float | in
 
     return {
         "avg_db": mean(active) if active else mean(static),
+        "active_avg_db": mean(active),
         "static_avg_db": mean(static),
         "off_avg_db": mean(off),
         "gain_avg_db": mean(gains),

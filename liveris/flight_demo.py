@@ -238,9 +238,15 @@ def summarize(mcap_path: Path, out_dir: Path) -> int:
         return f"{x:.2f} dB" if isinstance(x, float) else "-"
 
     print("\nS21 at the carrier (hover)")
+    levels = [
+        ("active", s21["active_avg_db"]),
+        ("static", s21["static_avg_db"]),
+        ("off", s21["off_avg_db"]),
+    ]
+    print("  " + "   ".join(f"{name} {db(v)}" for name, v in levels if v is not None))
     print(
-        f"  optimised {db(s21['avg_db'])}   off {db(s21['off_avg_db'])}   "
-        f"gain avg {db(s21['gain_avg_db'])}  max {db(s21['gain_max_db'])}"
+        f"  gain of optimal over off in alternation: avg {db(s21['gain_avg_db'])}  "
+        f"max {db(s21['gain_max_db'])}"
     )
     print(f"\nsummary: {out_dir / 'summary.json'}")
     return 0

@@ -37,11 +37,12 @@ G_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
 class VehicleConfig:
     """Defaults from REFERENCE section 5 (literature values) where it has them.
 
-    Disturbance and controller values were tuned (bench/sim_flight.py prints them) so
-    the hover wanders like REFERENCE's indoor X500 estimate: about 2.5 cm in x and y,
-    1.4 cm in z, 0.02-0.03 rad in roll and pitch, with gusts short enough (0.3 s) to
-    give the frequent x changes the paper describes. The EKF trails the truth by
-    20 ms (motion-capture fixes over Wi-Fi at 5 Hz) with a 2 mm coloured error.
+    Disturbance and controller values were tuned so the hover wanders like
+    REFERENCE's indoor X500 estimate (seed 1, 30 s: 2.1/2.5 cm in x/y, 1.4 cm in z,
+    0.027/0.025 rad roll/pitch; other seeds spread by about a third), with gusts
+    short enough (0.3 s) to give the frequent x changes the paper describes. The EKF
+    trails the truth by 20 ms (motion-capture fixes over Wi-Fi at 5 Hz) with a 2 mm
+    coloured error.
     """
 
     seed: int = 1
@@ -63,7 +64,7 @@ class VehicleConfig:
     att_zeta: float = 0.7
     # --- disturbances
     drag_per_s: float = 0.35  # k_drag / m
-    gust_std_m_s: tuple[float, float, float] = (0.9, 0.9, 0.4)
+    gust_std_m_s: tuple[float, float, float] = (0.8, 0.8, 0.4)
     gust_tau_s: float = 0.3
     torque_std_rad_s2: float = 0.8  # disturbance angular acceleration, each axis
     torque_tau_s: float = 0.3

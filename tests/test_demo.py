@@ -1,0 +1,77 @@
+"""The demo itself, shortened: it completes, the recording holds every topic, and
+forward propagation beats the last EKF estimate on position error."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from liveris.evaluate import load
+from liveris.flight_demo import DemoPlan, run_demo
+from liveris.procs import ProcessGroup
+from liveris.scenarios import get_scenario
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
+
+TOPICS = {
+    "uav/state",
+    "ris/pose_pred",
+    "ris/config",
+    "ris/applied",
+    "ris/latched",
+    "ris/mode",
+    "mcs/pose",
+    "vna/s21",
+    "sim/phase",
+}
+
+
+def test_short_demo_flight(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    plan = DemoPlan(
+        scenario=get_scenario("ii"),
+        out=tmp_path,
+        hover_s=6.0,
+        ground_s=2.0,
+        climb_s=2.0,
+        descend_s=2.0,
+    )
+    assert run_demo(plan) == 0
+    printed = capsys.readouterr().out
+    assert "hover phase 5/5: alternate" in printed and "last EKF / forward" in printed
+    rec = load(tmp_path / "flight.mcap")
+    assert set(rec.counts) >= TOPICS, set(rec.counts)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    fwd, last = summary["prediction"]["forward"], summary["prediction"]["last_ekf"]
+    assert fwd["n"] >= 150  # 5 s of hover at 50 Hz, less the settling margin
+    assert fwd["pos_err_avg_cm"] < last["pos_err_avg_cm"]
+    s21 = summary["s21"]
+    assert s21["n_gain_pairs"] >= 20 and s21["gain_avg_db"] > 5  # scenario (ii) steers
+    # the five-phase schedule reached the optimizer in order
+    modes = [m for _, m in rec.modes]
+    assert modes[:5] == ["alternate", "active", "alternate", "active", "alternate"]
+
+
+def test_demo_fails_loudly_when_a_service_dies(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    original = ProcessGroup.start
+
+    def start(self: ProcessGroup, name: str, *args: str) -> object:
+        if name == "sim-vna":  # a bad argument: it exits at once with code 2
+            args = (*args, "--seed", "not-a-number")
+        return original(self, name, *args)
+
+    monkeypatch.setattr(ProcessGroup, "start", start)
+    plan = DemoPlan(
+        scenario=get_scenario("ii"),
+        out=tmp_path,
+        hover_s=5.0,
+        ground_s=1.0,
+        climb_s=1.0,
+        descend_s=1.0,
+    )
+    assert run_demo(plan) == 1
+    assert "demo: FAILED: sim-vna died" in capsys.readouterr().err
