@@ -139,23 +139,35 @@ def prediction_errors(
     return out
 
 
+def _latched_kinds(rec: Recording) -> list[tuple[str | None, str | None]]:
+    """(kind, mode) of each latched pattern: from the ris/applied whose #OK followed
+    that latch (the board latches, then answers), not from the pattern's bits, which
+    can mean different things at different times (static = optimal near the target)."""
+    applied = sorted(rec.applied, key=lambda a: a.t_applied_ns)
+    ta = [a.t_applied_ns for a in applied]
+    out = []
+    for lat in rec.latched:
+        kind = mode = None
+        i = bisect.bisect_left(ta, lat.t_ns)
+        for a in applied[i : i + 3]:
+            if a.hex == lat.hex and a.t_applied_ns - lat.t_ns < 100_000_000:
+                kind = a.kind or ("fallback" if a.source == "fallback" else None)
+                mode = a.mode
+                break
+        if set(lat.hex) == {"0"}:
+            kind = "off"
+        out.append((kind, mode))
+    return out
+
+
 def label_vna(rec: Recording) -> list[tuple[VnaS21, str | None, str | None]]:
     """(sample, kind, mode) of the pattern latched when each sweep was taken."""
-    kind_of: dict[str, tuple[str | None, str | None]] = {}
-    for a in rec.applied:  # last writer wins: a hex keeps the meaning it had most recently
-        kind_of[a.hex] = (a.kind or ("fallback" if a.source == "fallback" else None), a.mode)
+    kinds = _latched_kinds(rec)
     lt = [x.t_ns for x in rec.latched]
     out = []
     for v in rec.vna:
         i = bisect.bisect_right(lt, v.t_ns) - 1
-        if i < 0:
-            out.append((v, "off", None))  # the board boots all off
-            continue
-        h = rec.latched[i].hex
-        kind, mode = kind_of.get(h, (None, None))
-        if set(h) == {"0"}:
-            kind = "off"
-        out.append((v, kind, mode))
+        out.append((v, "off", None) if i < 0 else (v, *kinds[i]))  # boots all off
     return out
 
 

@@ -1,0 +1,90 @@
+"""Post-flight evaluation on small synthetic recordings with hand-computed answers."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from liveris.evaluate import Recording, label_vna, prediction_errors, s21_summary
+from schemas import McsPose, RisApplied, RisLatched, UavState, VnaS21
+
+MS = 1_000_000
+G = 9.80665
+H = "A" * 30
+
+
+def applied(t_ms: int, hex_: str, kind: str, mode: str) -> RisApplied:
+    return RisApplied(
+        seq=t_ms,
+        hex=hex_,
+        t_sent_ns=(t_ms - 4) * MS,
+        t_applied_ns=t_ms * MS,
+        rtt_ns=4 * MS,
+        source="config",
+        kind=kind,
+        mode=mode,
+    )
+
+
+def test_a_pattern_is_labelled_by_the_applied_record_of_its_own_latch() -> None:
+    # The same hex is first the static pattern, later the active optimum.
+    rec = Recording([], [], [], [], [], [], [], {})
+    rec.latched = [
+        RisLatched(t_ns=100 * MS, hex=H),
+        RisLatched(t_ns=200 * MS, hex="0" * 30),
+        RisLatched(t_ns=300 * MS, hex=H),
+    ]
+    rec.applied = [
+        applied(101, H, "static", "static"),
+        applied(201, "0" * 30, "off", "off"),
+        applied(301, H, "optimal", "active"),
+    ]
+    rec.vna = [VnaS21(t_ns=t * MS, s21_db=-60.0) for t in (50, 150, 250, 350)]
+    labels = [(kind, mode) for _, kind, mode in label_vna(rec)]
+    assert labels == [("off", None), ("static", "static"), ("off", "off"), ("optimal", "active")]
+
+
+def test_s21_gain_pairs_optimal_with_the_next_off_sample() -> None:
+    rec = Recording([], [], [], [], [], [], [], {})
+    # Alternation at 50 Hz: optimal at 0, 40, 80 ms; off at 20, 60, 100 ms.
+    for k in range(6):
+        t = k * 20
+        hex_ = H if k % 2 == 0 else "0" * 30
+        rec.latched.append(RisLatched(t_ns=t * MS, hex=hex_))
+        rec.applied.append(applied(t + 1, hex_, "optimal" if k % 2 == 0 else "off", "alternate"))
+        rec.vna.append(VnaS21(t_ns=(t + 5) * MS, s21_db=(-60.0 - k) if k % 2 == 0 else -75.0))
+    s = s21_summary(rec, (0, 10**9))
+    # gains: -60 - -75 = 15, -62 - -75 = 13, -64 - -75 = 11
+    assert s["n_gain_pairs"] == 3
+    assert s["gain_avg_db"] == pytest.approx(13.0) and s["gain_max_db"] == pytest.approx(15.0)
+    assert s["off_avg_db"] == pytest.approx(-75.0)
+
+
+def test_prediction_errors_against_hand_values() -> None:
+    # Level, still, 1 cm east of the truth in NED (y): 1 cm error, whatever the method.
+    def state(k: int) -> UavState:
+        return UavState(
+            seq=k,
+            t_rx_ns=k * 20 * MS,
+            position_ned_m=(0.0, 0.01, -2.265),
+            velocity_ned_m_s=(0.0, 0.0, 0.0),
+            attitude_ned_rad=(0.0, 0.0, 0.1),
+            accel_body_m_s2=(0.0, 0.0, -G),
+            gyro_body_rad_s=(0.0, 0.0, 0.0),
+        )
+
+    rec = Recording([state(k) for k in range(50)], [], [], [], [], [], [], {})
+    # Truth: RIS at NWU (0, 0, 2), yaw 0.1 + 0.002 rad; captured every 10 ms.
+    rec.mcs = [
+        McsPose(
+            t_ns=k * 10 * MS, position_nwu_m=(0.0, 0.0, 2.0), attitude_nwu_rad=(0.0, 0.0, -0.102)
+        )
+        for k in range(120)
+    ]
+    out = prediction_errors(rec, (0, 10**10))
+    for method in ("forward", "last_ekf"):
+        assert out[method]["pos_err_avg_cm"] == pytest.approx(1.0, abs=1e-9)
+        assert out[method]["yaw_err_avg_rad"] == pytest.approx(0.002, abs=1e-9)
+        assert out[method]["roll_err_max_rad"] == pytest.approx(0.0, abs=1e-12)
+    assert math.isclose(out["forward"]["n"], 50)
