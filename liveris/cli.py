@@ -177,6 +177,26 @@ def cmd_service(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from liveris.report import run_eval
+
+    paths = [Path(f) for f in args.files]
+    for p in paths:
+        if not p.is_file():
+            raise UsageError(f"no such file: {p}")
+    out = Path(args.out) if args.out else None
+    return run_eval(
+        paths,
+        out,
+        args.json,
+        args.window,
+        args.skip_start_s,
+        args.skip_end_s,
+        args.t_pred,
+        not args.no_figures,
+    )
+
+
 def cmd_recover(args: argparse.Namespace) -> int:
     from services.recorder.mcap_io import recover
 
@@ -296,6 +316,26 @@ def build_parser() -> argparse.ArgumentParser:
         add_bus_arguments(p)
         p.add_argument("-v", "--verbose", action="store_true")
         p.set_defaults(func=cmd_service, make=make)
+
+    p = sub.add_parser("eval", help="the paper's tables and figures from a recording")
+    p.add_argument("files", nargs="+", metavar="FLIGHT.mcap", help="one flight, or two to compare")
+    p.add_argument("--out", help="folder for report.md, results.json and PNG figures")
+    p.add_argument("--json", action="store_true", help="print the tables as one JSON object")
+    p.add_argument(
+        "--window",
+        choices=("auto", "trim"),
+        default="auto",
+        help="auto: a simulated flight's hover, else trim; trim: skip start/end",
+    )
+    p.add_argument(
+        "--skip-start-s", type=finite_float, default=10.0, help="take-off excluded (paper: 10 s)"
+    )
+    p.add_argument("--skip-end-s", type=finite_float, default=10.0, help="landing excluded")
+    p.add_argument(
+        "--t-pred", type=finite_float, default=0.013, help="horizon of the recomputed method, s"
+    )
+    p.add_argument("--no-figures", action="store_true")
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("recover", help="salvage an MCAP file whose recorder was killed")
     p.add_argument("file", help="the broken MCAP file")

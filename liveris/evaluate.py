@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from schemas import keys
-from schemas.messages import McsPose, RisApplied, RisLatched, UavState, VnaS21
+from schemas.messages import McsPose, RisApplied, RisLatched, RisPose, UavState, VnaS21
 from services.predictor.core import Predictor, PredictorConfig, propagate
 from services.recorder.mcap_io import read_messages
 
@@ -35,6 +35,7 @@ SIM_PHASE = "sim/phase"
 @dataclass
 class Recording:
     states: list[UavState]
+    poses: list[RisPose]
     mcs: list[McsPose]
     vna: list[VnaS21]
     latched: list[RisLatched]
@@ -45,10 +46,11 @@ class Recording:
 
 
 def load(path: str | Path) -> Recording:
-    rec = Recording([], [], [], [], [], [], [], {})
+    rec = Recording([], [], [], [], [], [], [], [], {})
     decoders: dict[str, Any] = {
         keys.UAV_STATE: (UavState, rec.states),
         keys.MCS_POSE: (McsPose, rec.mcs),
+        keys.RIS_POSE_PRED: (RisPose, rec.poses),
         keys.VNA_S21: (VnaS21, rec.vna),
         keys.RIS_LATCHED: (RisLatched, rec.latched),
         keys.RIS_APPLIED: (RisApplied, rec.applied),
@@ -66,7 +68,7 @@ def load(path: str | Path) -> Recording:
     return rec
 
 
-def hover_window(rec: Recording, margin_s: float = 1.0) -> tuple[int, int] | None:
+def hover_window(rec: Recording, margin_s: float = 2.0) -> tuple[int, int] | None:
     """The hover phase of a simulated flight, less a settling margin at its start."""
     start = next((t for t, p in rec.phases if p == "hover"), None)
     end = next((t for t, p in rec.phases if p == "descend"), None)
@@ -95,47 +97,110 @@ def _interp_truth(mcs: list[McsPose], t_ns: np.ndarray) -> tuple[np.ndarray, np.
     return pos, att
 
 
+PredRow = tuple[int, tuple[float, float, float], tuple[float, float, float]]
+
+
+def predictions(
+    rec: Recording,
+    window: tuple[int, int],
+    t_pred_s: float = 0.013,
+    config: PredictorConfig | None = None,
+) -> dict[str, list[PredRow]]:
+    """(t_target_ns, position_nwu_m, attitude_nwu_rad) per method inside the window.
+
+    The method the recording carries on ris/pose_pred is taken as flown; the other
+    is recomputed from uav/state by the predictor core (bias estimation included).
+    """
+    config = config or PredictorConfig(t_pred_s=t_pred_s)
+    rows: dict[str, list[PredRow]] = {"forward": [], "last_ekf": []}
+    for p in rec.poses:
+        if window[0] <= p.t_target_ns <= window[1]:
+            rows[p.method].append((p.t_target_ns, p.position_nwu_m, p.attitude_nwu_rad))
+    missing = [m for m, r in rows.items() if not r]
+    if missing and rec.states:
+        predictor = Predictor(config)
+        for st in rec.states:
+            fwd = predictor.step(st, t_pred_s)  # every sample: the bias estimator needs them
+            if not window[0] <= fwd.t_target_ns <= window[1]:
+                continue
+            if "forward" in missing:
+                rows["forward"].append((fwd.t_target_ns, fwd.position_nwu_m, fwd.attitude_nwu_rad))
+            if "last_ekf" in missing:
+                last = propagate(st, t_pred_s, "last_ekf", config.lever_arm_frd_m)
+                rows["last_ekf"].append(
+                    (last.t_target_ns, last.position_nwu_m, last.attitude_nwu_rad)
+                )
+    return rows
+
+
+def truth_series(
+    rec: Recording, config: PredictorConfig | None = None
+) -> tuple[list[McsPose], str]:
+    """Motion capture when recorded; else the EKF's own RIS pose (a consistency check)."""
+    if rec.mcs:
+        return rec.mcs, "motion capture"
+    config = config or PredictorConfig()
+    out = []
+    for st in rec.states:
+        p = propagate(st, 0.0, "last_ekf", config.lever_arm_frd_m)
+        out.append(
+            McsPose(
+                t_ns=st.t_ref_ns,
+                position_nwu_m=p.position_nwu_m,
+                attitude_nwu_rad=p.attitude_nwu_rad,
+            )
+        )
+    return out, "EKF (no motion capture in the recording)"
+
+
+def error_metrics(rows: list[PredRow], truth: list[McsPose]) -> tuple[dict[str, float], dict]:
+    """The paper's absolute errors; also the per-sample series for figures."""
+    t_lo, t_hi = truth[0].t_ns, truth[-1].t_ns
+    rows = [x for x in rows if t_lo <= x[0] <= t_hi]
+    if not rows:
+        return {}, {}
+    t = np.array([x[0] for x in rows], dtype=np.int64)
+    pos_true, att_true = _interp_truth(truth, t)
+    pos = np.array([x[1] for x in rows])
+    att = np.array([x[2] for x in rows])
+    d_att = np.abs((att - att_true + math.pi) % (2 * math.pi) - math.pi)
+    d_pos = np.linalg.norm(pos - pos_true, axis=1) * 100
+    metrics = {
+        "n": len(rows),
+        "pos_err_avg_cm": float(d_pos.mean()),
+        "pos_err_max_cm": float(d_pos.max()),
+        "roll_err_avg_rad": float(d_att[:, 0].mean()),
+        "pitch_err_avg_rad": float(d_att[:, 1].mean()),
+        "yaw_err_avg_rad": float(d_att[:, 2].mean()),
+        "roll_err_max_rad": float(d_att[:, 0].max()),
+        "pitch_err_max_rad": float(d_att[:, 1].max()),
+        "yaw_err_max_rad": float(d_att[:, 2].max()),
+    }
+    series = {
+        "t_ns": t,
+        "pos": pos,
+        "att": att,
+        "pos_true": pos_true,
+        "att_true": att_true,
+        "pos_err_cm": d_pos,
+    }
+    return metrics, series
+
+
 def prediction_errors(
     rec: Recording,
     window: tuple[int, int],
     t_pred_s: float = 0.013,
     config: PredictorConfig | None = None,
 ) -> dict[str, dict[str, float]]:
-    config = config or PredictorConfig(t_pred_s=t_pred_s)
-    predictor = Predictor(config)
-    rows: dict[str, list[tuple[int, tuple, tuple]]] = {"forward": [], "last_ekf": []}
-    for st in rec.states:
-        fwd = predictor.step(st, t_pred_s)  # every sample: the bias estimator needs them
-        if not window[0] <= fwd.t_target_ns <= window[1]:
-            continue
-        last = propagate(st, t_pred_s, "last_ekf", config.lever_arm_frd_m)
-        rows["forward"].append((fwd.t_target_ns, fwd.position_nwu_m, fwd.attitude_nwu_rad))
-        rows["last_ekf"].append((last.t_target_ns, last.position_nwu_m, last.attitude_nwu_rad))
-    out: dict[str, dict[str, float]] = {}
-    if not rec.mcs:
-        return out
-    t_mcs0, t_mcs1 = rec.mcs[0].t_ns, rec.mcs[-1].t_ns
-    for method, r in rows.items():
-        r = [x for x in r if t_mcs0 <= x[0] <= t_mcs1]
-        if not r:
-            continue
-        t = np.array([x[0] for x in r], dtype=np.int64)
-        pos_true, att_true = _interp_truth(rec.mcs, t)
-        pos = np.array([x[1] for x in r])
-        att = np.array([x[2] for x in r])
-        d_att = np.abs((att - att_true + math.pi) % (2 * math.pi) - math.pi)
-        d_pos = np.linalg.norm(pos - pos_true, axis=1) * 100
-        out[method] = {
-            "n": len(r),
-            "pos_err_avg_cm": float(d_pos.mean()),
-            "pos_err_max_cm": float(d_pos.max()),
-            "roll_err_avg_rad": float(d_att[:, 0].mean()),
-            "pitch_err_avg_rad": float(d_att[:, 1].mean()),
-            "yaw_err_avg_rad": float(d_att[:, 2].mean()),
-            "roll_err_max_rad": float(d_att[:, 0].max()),
-            "pitch_err_max_rad": float(d_att[:, 1].max()),
-            "yaw_err_max_rad": float(d_att[:, 2].max()),
-        }
+    truth, _ = truth_series(rec, config)
+    if not truth:
+        return {}
+    out = {}
+    for method, rows in predictions(rec, window, t_pred_s, config).items():
+        metrics, _ = error_metrics(rows, truth)
+        if metrics:
+            out[method] = metrics
     return out
 
 

@@ -209,3 +209,43 @@ def test_recover_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     assert code == 0 and "recovered 1 messages" in out
     code, _, err = run(capsys, "recover", str(tmp_path / "none.mcap"), "-o", "x.mcap")
     assert code == 2 and "no such file" in err
+
+
+def test_eval_cli_on_a_recorded_flight(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """eval's JSON has the documented shape; figures and report are written."""
+    from tests_support import tiny_flight
+
+    mcap = tiny_flight(tmp_path / "f.mcap")
+    code, out, _ = run(
+        capsys,
+        "eval",
+        str(mcap),
+        "--json",
+        "--window",
+        "trim",
+        "--skip-start-s",
+        "0.5",
+        "--skip-end-s",
+        "0.5",
+        "--out",
+        str(tmp_path / "r"),
+    )
+    assert code == 0
+    doc = json.loads(out)
+    for method in ("forward", "last_ekf"):
+        for key in (
+            "pos_err_avg_cm",
+            "pos_err_max_cm",
+            "roll_err_avg_rad",
+            "pitch_err_avg_rad",
+            "yaw_err_avg_rad",
+            "roll_err_max_rad",
+        ):
+            assert math.isfinite(doc["prediction"][method][key])
+    assert {"avg_db", "gain_avg_db", "gain_max_db"} <= set(doc["s21"])
+    assert "sync_offset_ms" in doc
+    files = {p.name for p in (tmp_path / "r").iterdir()}
+    assert {"report.md", "results.json", "f-s21.png", "f-pose.png", "f-errors.png"} <= files
+    assert "Forward Propagation" in (tmp_path / "r" / "report.md").read_text()
+    code, _, err = run(capsys, "eval", str(mcap), "--window", "trim", "--skip-start-s", "50")
+    assert code == 2 and "shorter than" in err

@@ -29,7 +29,7 @@ def applied(t_ms: int, hex_: str, kind: str, mode: str) -> RisApplied:
 
 def test_a_pattern_is_labelled_by_the_applied_record_of_its_own_latch() -> None:
     # The same hex is first the static pattern, later the active optimum.
-    rec = Recording([], [], [], [], [], [], [], {})
+    rec = Recording([], [], [], [], [], [], [], [], {})
     rec.latched = [
         RisLatched(t_ns=100 * MS, hex=H),
         RisLatched(t_ns=200 * MS, hex="0" * 30),
@@ -46,7 +46,7 @@ def test_a_pattern_is_labelled_by_the_applied_record_of_its_own_latch() -> None:
 
 
 def test_s21_gain_pairs_optimal_with_the_next_off_sample() -> None:
-    rec = Recording([], [], [], [], [], [], [], {})
+    rec = Recording([], [], [], [], [], [], [], [], {})
     # Alternation at 50 Hz: optimal at 0, 40, 80 ms; off at 20, 60, 100 ms.
     for k in range(6):
         t = k * 20
@@ -74,7 +74,7 @@ def test_prediction_errors_against_hand_values() -> None:
             gyro_body_rad_s=(0.0, 0.0, 0.0),
         )
 
-    rec = Recording([state(k) for k in range(50)], [], [], [], [], [], [], {})
+    rec = Recording([state(k) for k in range(50)], [], [], [], [], [], [], [], {})
     # Truth: RIS at NWU (0, 0, 2), yaw 0.1 + 0.002 rad; captured every 10 ms.
     rec.mcs = [
         McsPose(
@@ -88,3 +88,35 @@ def test_prediction_errors_against_hand_values() -> None:
         assert out[method]["yaw_err_avg_rad"] == pytest.approx(0.002, abs=1e-9)
         assert out[method]["roll_err_max_rad"] == pytest.approx(0.0, abs=1e-12)
     assert math.isclose(out["forward"]["n"], 50)
+
+
+def _alternating_flight(rng, offset_ns: int):
+    """Pattern log (truth clock) and a VNA series on a clock offset_ns behind it."""
+    import numpy as np
+
+    period = 20 * MS
+    t = np.arange(0, 30_000 * MS, period, dtype=np.int64)
+    phase = (t // (6_000 * MS)) % 2  # alternate, active, alternate, active, alternate
+    optimal = np.where(phase == 0, (t // period) % 2 == 0, True)
+    s21 = np.where(optimal, -58.0, -72.0) + rng.normal(0, 1.5, t.size)
+    return t, optimal.astype(float), t - offset_ns + 3 * MS, s21
+
+
+@pytest.mark.parametrize("offset_ms", [0, 260, -740, 1_180])
+def test_sync_recovers_an_injected_offset_within_one_sample(offset_ms: int) -> None:
+    import numpy as np
+
+    from liveris.sync import find_offset
+
+    rng = np.random.default_rng(offset_ms & 0xFFFF)
+    t_ref, x, t_sig, y = _alternating_flight(rng, offset_ms * MS)
+    found = find_offset(t_ref, x, t_sig, y, max_lag_s=2.0)
+    assert abs(found.offset_ns - offset_ms * MS) <= found.step_ns  # within one 20 ms sample
+    assert found.peak > 0.8
+
+
+def test_sync_refuses_what_cannot_be_correlated() -> None:
+    from liveris.sync import find_offset
+
+    with pytest.raises(ValueError, match="too few"):
+        find_offset([0, 1], [0, 1], [0, 1], [0, 1])

@@ -1,0 +1,317 @@
+"""``liveris eval``: the paper's tables and figures for one or two recordings."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from liveris.evaluate import (
+    Recording,
+    error_metrics,
+    hover_window,
+    label_vna,
+    load,
+    predictions,
+    s21_summary,
+    trimmed_window,
+    truth_series,
+)
+from liveris.sync import find_offset
+
+METHOD_TITLE = {"forward": "Forward Propagation", "last_ekf": "Last EKF Est."}
+ROWS = [
+    ("roll_err_avg_rad", "Φ_err avg", "rad"),
+    ("pitch_err_avg_rad", "Θ_err avg", "rad"),
+    ("yaw_err_avg_rad", "Ψ_err avg", "rad"),
+    ("roll_err_max_rad", "Φ_err max", "rad"),
+    ("pitch_err_max_rad", "Θ_err max", "rad"),
+    ("yaw_err_max_rad", "Ψ_err max", "rad"),
+    ("pos_err_avg_cm", "p_err avg", "cm"),
+    ("pos_err_max_cm", "p_err max", "cm"),
+]
+
+
+def choose_window(
+    rec: Recording, mode: str, skip_start_s: float, skip_end_s: float
+) -> tuple[int, int]:
+    if mode == "auto":
+        w = hover_window(rec)
+        if w is not None:
+            return w
+    if not rec.states:
+        raise ValueError("the recording holds no uav/state")
+    w = trimmed_window(rec, skip_start_s, skip_end_s)
+    if w[1] <= w[0]:
+        span = (rec.states[-1].t_ref_ns - rec.states[0].t_ref_ns) / 1e9
+        raise ValueError(
+            f"the recording ({span:.1f} s) is shorter than --skip-start-s + "
+            f"--skip-end-s ({skip_start_s + skip_end_s:.1f} s)"
+        )
+    return w
+
+
+def sync_offset(rec: Recording) -> dict[str, Any] | None:
+    """Offset of the VNA clock against the pattern log, from the optimal/off switching."""
+    if len(rec.vna) < 10 or len(rec.latched) < 4:
+        return None
+    t_ref = np.array([x.t_ns for x in rec.latched], dtype=np.int64)
+    x = np.array([0.0 if set(x.hex) == {"0"} else 1.0 for x in rec.latched])
+    if x.std() == 0:
+        return None  # nothing switched: nothing to align on
+    t_sig = np.array([v.t_ns for v in rec.vna], dtype=np.int64)
+    y = np.array([v.s21_db for v in rec.vna])
+    try:
+        off = find_offset(t_ref, x, t_sig, y, max_lag_s=2.0)
+    except ValueError:
+        return None
+    return {"offset_ms": off.offset_ns / 1e6, "peak": off.peak, "resolution_ms": off.step_ns / 1e6}
+
+
+def evaluate_flight(
+    path: Path, window_mode: str, skip_start_s: float, skip_end_s: float, t_pred_s: float
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    rec = load(path)
+    window = choose_window(rec, window_mode, skip_start_s, skip_end_s)
+    truth, reference = truth_series(rec)
+    pred: dict[str, Any] = {}
+    series: dict[str, Any] = {"truth": truth, "window": window, "rec": rec}
+    for method, rows in predictions(rec, window, t_pred_s).items():
+        metrics, s = error_metrics(rows, truth) if truth else ({}, {})
+        if metrics:
+            pred[method] = metrics
+            series[method] = s
+    sync = sync_offset(rec)
+    result = {
+        "file": str(path),
+        "reference": reference,
+        "window_s": [
+            (window[0] - rec.states[0].t_ref_ns) / 1e9 if rec.states else 0.0,
+            (window[1] - rec.states[0].t_ref_ns) / 1e9 if rec.states else 0.0,
+        ],
+        "prediction": pred,
+        "s21": s21_summary(rec, window) if rec.vna else None,
+        "sync_offset_ms": sync["offset_ms"] if sync else None,
+        "sync": sync,
+        "topics": rec.counts,
+    }
+    return result, series
+
+
+# --- figures ---------------------------------------------------------------------------
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only: no display on a Pi or in CI
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def figure_s21(series: dict[str, Any], path: Path, title: str) -> Path | None:
+    rec: Recording = series["rec"]
+    if not rec.vna:
+        return None
+    plt = _plt()
+    t0 = rec.vna[0].t_ns
+    colors = {"optimal": "tab:green", "off": "tab:purple", "static": "tab:pink"}
+    fig, ax = plt.subplots(figsize=(10, 3.5))
+    labelled = label_vna(rec)
+    t = np.array([(v.t_ns - t0) / 1e9 for v, _, _ in labelled])
+    y = np.array([v.s21_db for v, _, _ in labelled])
+    ax.plot(t, y, color="0.75", lw=0.6, label="measured")
+    for kind, color in colors.items():
+        mask = np.array([k == kind for _, k, _ in labelled])
+        if mask.any():
+            ax.plot(t[mask], y[mask], ".", ms=2, color=color, label=kind)
+    w = series["window"]
+    ax.axvspan(
+        (w[0] - t0) / 1e9, (w[1] - t0) / 1e9, color="tab:blue", alpha=0.05, label="evaluated"
+    )
+    ax.set(xlabel="time (s)", ylabel="S21 (dB)", title=title)
+    ax.legend(loc="lower right", fontsize=8, ncol=5)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def figure_pose(series: dict[str, Any], path: Path, title: str) -> Path | None:
+    if "forward" not in series and "last_ekf" not in series:
+        return None
+    plt = _plt()
+    truth = series["truth"]
+    t0 = series["window"][0]
+    fig, axes = plt.subplots(2, 3, figsize=(12, 5.5), sharex=True)
+    tt = np.array([(m.t_ns - t0) / 1e9 for m in truth])
+    P = np.array([m.position_nwu_m for m in truth])
+    E = np.array([m.attitude_nwu_rad for m in truth])
+    inside = (tt >= 0) & (tt <= (series["window"][1] - t0) / 1e9)
+    names = [("roll (rad)", "pitch (rad)", "yaw (rad)"), ("x (m)", "y (m)", "z (m)")]
+    for i in range(3):
+        axes[0, i].plot(tt[inside], E[inside, i], color="gold", lw=1.5, label="truth")
+        axes[1, i].plot(tt[inside], P[inside, i], color="gold", lw=1.5, label="truth")
+    for method, color in (("forward", "tab:blue"), ("last_ekf", "tab:orange")):
+        s = series.get(method)
+        if not s:
+            continue
+        ts = (s["t_ns"] - t0) / 1e9
+        for i in range(3):
+            axes[0, i].plot(ts, s["att"][:, i], color=color, lw=0.8, label=METHOD_TITLE[method])
+            axes[1, i].plot(ts, s["pos"][:, i], color=color, lw=0.8, label=METHOD_TITLE[method])
+    for r in range(2):
+        for i in range(3):
+            axes[r, i].set_ylabel(names[r][i])
+            axes[1, i].set_xlabel("time in window (s)")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def figure_errors(series: dict[str, Any], path: Path, title: str) -> Path | None:
+    if "forward" not in series and "last_ekf" not in series:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for method, color in (("forward", "tab:blue"), ("last_ekf", "tab:orange")):
+        s = series.get(method)
+        if s:
+            ax.hist(s["pos_err_cm"], bins=40, alpha=0.55, color=color, label=METHOD_TITLE[method])
+    ax.set(xlabel="RIS position error (cm)", ylabel="samples", title=title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# --- report --------------------------------------------------------------------------
+def _fmt(v: Any, unit: str) -> str:
+    if v is None:
+        return "-"
+    return f"{v:.2f} {unit}" if unit in ("cm", "dB") else f"{v:.4f} {unit}"
+
+
+def markdown(results: list[dict[str, Any]], figures: list[list[Path]], out: Path) -> str:
+    lines = ["# LIVE-RIS flight evaluation", ""]
+    for r, figs in zip(results, figures, strict=True):
+        lines += [
+            f"## {Path(r['file']).name}",
+            "",
+            f"Reference: {r['reference']}; evaluated window "
+            f"{r['window_s'][0]:.1f} to {r['window_s'][1]:.1f} s from the first state.",
+            "",
+        ]
+        if r["prediction"]:
+            methods = [m for m in ("forward", "last_ekf") if m in r["prediction"]]
+            lines += [
+                "Prediction errors for the RIS pose",
+                "",
+                "| | " + " | ".join(METHOD_TITLE[m] for m in methods) + " |",
+                "|---|" + "---:|" * len(methods),
+            ]
+            for key, label, unit in ROWS:
+                vals = " | ".join(_fmt(r["prediction"][m][key], unit) for m in methods)
+                lines.append(f"| {label} | {vals} |")
+            lines.append("")
+        if r["s21"]:
+            s = r["s21"]
+            lines += [
+                "S21 magnitude and gains",
+                "",
+                "| | |",
+                "|---|---:|",
+                f"| S21 avg (optimised) | {_fmt(s['avg_db'], 'dB')} |",
+                f"| S21 avg (off) | {_fmt(s['off_avg_db'], 'dB')} |",
+                f"| S21 gain avg | {_fmt(s['gain_avg_db'], 'dB')} |",
+                f"| S21 gain max | {_fmt(s['gain_max_db'], 'dB')} |",
+                "",
+            ]
+        if r["sync"]:
+            lines += [
+                f"VNA clock offset against the pattern log: "
+                f"{r['sync']['offset_ms']:.0f} ms (resolution "
+                f"{r['sync']['resolution_ms']:.0f} ms, correlation "
+                f"{r['sync']['peak']:.2f}).",
+                "",
+            ]
+        lines += [f"![{f.stem}]({f.relative_to(out)})" for f in figs] + [""]
+    if len(results) == 2 and all(r["s21"] for r in results):
+        a, b = results
+        lines += [
+            "## Comparison",
+            "",
+            "| | " + " | ".join(Path(r["file"]).name for r in results) + " |",
+            "|---|---:|---:|",
+            f"| S21 avg | {_fmt(a['s21']['avg_db'], 'dB')} | {_fmt(b['s21']['avg_db'], 'dB')} |",
+            "",
+        ]
+    return "\n".join(lines)
+
+
+def run_eval(
+    paths: list[Path],
+    out: Path | None,
+    as_json: bool,
+    window_mode: str,
+    skip_start_s: float,
+    skip_end_s: float,
+    t_pred_s: float,
+    figures: bool,
+) -> int:
+    results, all_figs = [], []
+    for i, path in enumerate(paths):
+        print(f"eval: reading {path} ({i + 1}/{len(paths)})", file=sys.stderr)
+        result, series = evaluate_flight(path, window_mode, skip_start_s, skip_end_s, t_pred_s)
+        results.append(result)
+        figs: list[Path] = []
+        if out is not None and figures:
+            out.mkdir(parents=True, exist_ok=True)
+            stem = path.stem if len(paths) == 1 else f"{i + 1}-{path.stem}"
+            for fn, name in ((figure_s21, "s21"), (figure_pose, "pose"), (figure_errors, "errors")):
+                f = fn(series, out / f"{stem}-{name}.png", f"{path.name}: {name}")
+                if f is not None:
+                    figs.append(f)
+        all_figs.append(figs)
+    doc: dict[str, Any] = dict(results[0])
+    if len(results) == 2:
+        doc["flights"] = results
+        s = [r["s21"]["avg_db"] if r["s21"] else None for r in results]
+        doc["comparison"] = {
+            "s21_avg_db": s,
+            "difference_db": s[0] - s[1] if None not in s else None,
+        }
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "report.md").write_text(markdown(results, all_figs, out))
+        (out / "results.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    if as_json:
+        print(json.dumps(doc, default=str))
+        return 0
+    for r in results:
+        print(f"\n{r['file']}  (reference: {r['reference']})")
+        if r["prediction"]:
+            methods = [m for m in ("forward", "last_ekf") if m in r["prediction"]]
+            print(f"  {'':12s}" + "".join(f"{METHOD_TITLE[m]:>22s}" for m in methods))
+            for key, label, unit in ROWS:
+                print(
+                    f"  {label:12s}"
+                    + "".join(f"{_fmt(r['prediction'][m][key], unit):>22s}" for m in methods)
+                )
+        if r["s21"]:
+            s = r["s21"]
+            print(
+                f"  S21 avg {_fmt(s['avg_db'], 'dB')}, gain avg {_fmt(s['gain_avg_db'], 'dB')},"
+                f" gain max {_fmt(s['gain_max_db'], 'dB')}"
+            )
+        if r["sync"]:
+            print(f"  VNA clock offset {r['sync']['offset_ms']:.0f} ms")
+    if out is not None:
+        print(f"\nreport: {out / 'report.md'}")
+    return 0

@@ -1,0 +1,80 @@
+"""Clock offsets between data sets by cross-correlation (paper, "Experimental Setup").
+
+The VNA's S21 follows the RIS configuration: the deliberate optimal/off switching of
+the alternation phases (and the switch between alternation and continuous optimum)
+gives a pattern whose cross-correlation with the applied-pattern log peaks at the
+clock offset. The same routine aligns motion capture with the EKF on position. Pure.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class Offset:
+    offset_ns: int  # add to the signal's times to put them on the reference clock
+    peak: float  # normalised correlation at the offset (1 = identical shape)
+    step_ns: int  # resolution: the grid the series were compared on
+
+
+def _grid_values(t_ns: np.ndarray, y: np.ndarray, grid: np.ndarray, hold: bool) -> np.ndarray:
+    if hold:  # a step function: the value last set (a pattern stays until replaced)
+        idx = np.searchsorted(t_ns, grid, side="right") - 1
+        return y[np.clip(idx, 0, len(y) - 1)]
+    return np.interp(grid.astype(float), t_ns.astype(float), y)
+
+
+def find_offset(
+    t_ref_ns: np.ndarray,
+    x_ref: np.ndarray,
+    t_sig_ns: np.ndarray,
+    y_sig: np.ndarray,
+    max_lag_s: float = 2.0,
+    step_ns: int | None = None,
+    ref_is_step: bool = True,
+    edges: bool = True,
+) -> Offset:
+    """Offset that best aligns y_sig(t + offset) with x_ref(t).
+
+    Both series go onto one uniform grid (``step_ns``, by default the signal's median
+    sample period) over the span they share once shifted; the normalised
+    cross-correlation is evaluated at every integer lag within ``max_lag_s``. With
+    ``edges`` (the default) the first differences are correlated: a switch of the
+    pattern is a jump in S21, while slow level changes (the vehicle climbing, the
+    geometry drifting) are not, and would otherwise dominate a correlation of levels.
+    """
+    t_ref_ns = np.asarray(t_ref_ns, dtype=np.int64)
+    t_sig_ns = np.asarray(t_sig_ns, dtype=np.int64)
+    x_ref = np.asarray(x_ref, dtype=float)
+    y_sig = np.asarray(y_sig, dtype=float)
+    if len(t_ref_ns) < 2 or len(t_sig_ns) < 4:
+        raise ValueError("find_offset: too few samples to correlate")
+    if step_ns is None:
+        step_ns = int(np.median(np.diff(t_sig_ns)))
+    if step_ns <= 0:
+        raise ValueError("find_offset: signal times must increase")
+    max_lag = int(max_lag_s * 1e9 // step_ns)
+    grid = np.arange(t_sig_ns[0], t_sig_ns[-1], step_ns, dtype=np.int64)
+    y = _grid_values(t_sig_ns, y_sig, grid, hold=False)
+    best: tuple[float, int] = (-np.inf, 0)
+    for lag in range(-max_lag, max_lag + 1):
+        shifted = grid + lag * step_ns  # where each signal sample falls on the reference
+        inside = (shifted >= t_ref_ns[0]) & (shifted <= t_ref_ns[-1])
+        if inside.sum() < 4:
+            continue
+        x = _grid_values(t_ref_ns, x_ref, shifted[inside], hold=ref_is_step)
+        yy = y[inside]
+        if edges:
+            x, yy = np.diff(x), np.diff(yy)
+        xs, ys = x.std(), yy.std()
+        if xs == 0 or ys == 0:
+            continue
+        r = float(np.mean((x - x.mean()) * (yy - yy.mean())) / (xs * ys))
+        if r > best[0]:
+            best = (r, lag)
+    if not np.isfinite(best[0]):
+        raise ValueError("find_offset: the series do not overlap or are constant")
+    return Offset(best[1] * step_ns, best[0], step_ns)
