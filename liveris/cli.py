@@ -197,6 +197,41 @@ def cmd_eval(args: argparse.Namespace) -> int:
     )
 
 
+def cmd_import(args: argparse.Namespace) -> int:
+    from liveris.importer import SourceFormatError, build, write
+
+    if not any((args.bin, args.mcs, args.vna, args.ris_log)):
+        raise UsageError("give at least one of --bin, --mcs, --vna, --ris-log")
+    try:
+        imp = build(
+            args.bin,
+            args.mcs,
+            args.vna,
+            args.ris_log,
+            mcs_tracks=args.mcs_tracks,
+            mcs_offset_s=args.mcs_offset_s,
+            vna_offset_s=args.vna_offset_s,
+            fc_offset_s=args.fc_offset_s,
+            vna_period_s=args.vna_period_s,
+        )
+    except SourceFormatError as exc:
+        raise UsageError(str(exc)) from None
+    sources = {
+        "bin": args.bin or "",
+        "mcs": args.mcs or "",
+        "vna": " ".join(args.vna or []),
+        "ris_log": args.ris_log or "",
+    }
+    counts = write(imp, args.output, sources)
+    print(f"wrote {args.output}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
+    for name, value in imp.offsets_ms.items():
+        if name.endswith("correlation"):
+            print(f"  {name}: {value:.2f}")
+        else:
+            print(f"  clock offset {name}: {value:+.1f} ms")
+    return 0
+
+
 def cmd_recover(args: argparse.Namespace) -> int:
     from services.recorder.mcap_io import recover
 
@@ -336,6 +371,44 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-figures", action="store_true")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("import", help="a recording from lab data (.bin, mocap, VNA, RIS log)")
+    p.add_argument("--bin", help="ArduPilot DataFlash log (XKF1/NKF1 and IMU)")
+    p.add_argument("--mcs", help="motion-capture CSV (Vicon Tracker or generic)")
+    p.add_argument(
+        "--mcs-tracks",
+        choices=("body", "ris"),
+        default="body",
+        help="what the mocap tracked: the body origin (lever arm applied) or the RIS",
+    )
+    p.add_argument("--vna", nargs="+", help="VNA CSV, or Touchstone .s2p sweeps")
+    p.add_argument(
+        "--vna-period-s",
+        type=finite_float,
+        default=0.02,
+        help="sweep period for .s2p files without a time comment",
+    )
+    p.add_argument("--ris-log", help="the RIS controller's applied patterns (CSV t_s,hex)")
+    p.add_argument(
+        "--mcs-offset-s",
+        type=finite_float,
+        default=0.0,
+        help="mocap clock minus RIS-log clock, when both are given",
+    )
+    p.add_argument(
+        "--vna-offset-s",
+        type=finite_float,
+        default=0.0,
+        help="VNA clock offset when there is no RIS log to align on",
+    )
+    p.add_argument(
+        "--fc-offset-s",
+        type=finite_float,
+        default=None,
+        help="flight-controller clock offset (default: found from mocap)",
+    )
+    p.add_argument("-o", "--output", required=True, help="the MCAP file to write")
+    p.set_defaults(func=cmd_import)
 
     p = sub.add_parser("recover", help="salvage an MCAP file whose recorder was killed")
     p.add_argument("file", help="the broken MCAP file")

@@ -23,10 +23,12 @@ def free_port() -> int:
 
 
 class Bus:
-    """One listening test peer plus options for services that connect to it.
+    """An in-process Zenoh router on a free loopback port, the test's own session on it,
+    and options for services that connect to it (as a deployment would).
 
-    Multicast scouting is off and every test has its own namespace, so tests never
-    see each other or anything else on the machine.
+    A router, not a peer: a peer does not forward, so samples published before two
+    peers have linked directly could be lost. Multicast scouting is off and every test
+    has its own namespace, so tests never see each other or anything else here.
     """
 
     def __init__(self) -> None:

@@ -1,0 +1,174 @@
+"""liveris import: each source format round-trips; clock offsets are found; a real
+DataFlash log imports, evaluates and replays through the predictor."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import Bus, running, until
+
+from liveris.cli import main
+from liveris.evaluate import load
+from liveris.importer import SourceFormatError, build, read_bin, read_mcs, read_vna, write
+from services.predictor.core import PredictorConfig
+from services.predictor.service import PredictorService
+from services.recorder.replay import ReplayService
+
+REAL_BIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "ardupilot-test.BIN"
+needs_bin = pytest.mark.skipif(not REAL_BIN.is_file(), reason="shared/data not present")
+
+
+def test_vicon_tracker_csv(tmp_path: Path) -> None:
+    f = tmp_path / "vicon.csv"
+    f.write_text(
+        "Objects\n100\n,,UAV\nFrame,Sub Frame,RX,RY,RZ,TX,TY,TZ\n,,deg,deg,deg,mm,mm,mm\n"
+        "1,0,0,0,90,1200,0,2265\n2,0,,,,,,\n3,0,0,0,90,1201,0,2265\n"
+    )
+    poses = read_mcs(f)
+    assert [p.t_ns for p in poses] == [0, 20_000_000]  # frame 2 lost: skipped, not guessed
+    # body at (1.2, 0, 2.265) NWU, level: the RIS 0.265 m below it
+    assert poses[0].position_nwu_m == pytest.approx((1.2, 0.0, 2.0))
+    assert poses[0].attitude_nwu_rad == pytest.approx((0.0, 0.0, math.pi / 2))
+    assert poses[0].body_position_nwu_m == pytest.approx((1.2, 0.0, 2.265))
+
+
+def test_generic_mcs_csv_rolled(tmp_path: Path) -> None:
+    f = tmp_path / "mcs.csv"
+    f.write_text(
+        "t_s,x_m,y_m,z_m,roll_rad,pitch_rad,yaw_rad\n0.5,0,0,2.265,1.5707963267948966,0,0\n"
+    )
+    (p,) = read_mcs(f)
+    # FLU body rolled +90 deg about x: its -z (the RIS side) points along +y
+    assert p.t_ns == 500_000_000
+    assert p.position_nwu_m == pytest.approx((0.0, 0.265, 2.265))
+    (q,) = read_mcs(f, tracks="ris")
+    assert q.position_nwu_m == pytest.approx((0.0, 0.0, 2.265))
+
+
+def test_vna_formats(tmp_path: Path) -> None:
+    simple = tmp_path / "vna.csv"
+    simple.write_text("t_s,s21_db\n0.00,-60.5\n0.02,-75.25\n")
+    assert [(v.t_ns, v.s21_db) for v in read_vna([simple])] == [(0, -60.5), (20_000_000, -75.25)]
+    long = tmp_path / "vna_complex.csv"
+    rows = ["t_s,freq_hz,re,im"]
+    for t in (0.0, 0.02):
+        for f, mag in ((5.2e9, 0.1), (5.385e9, 0.001), (5.6e9, 0.1)):
+            rows.append(f"{t},{f},{mag * math.cos(1)},{mag * math.sin(1)}")
+    long.write_text("\n".join(rows) + "\n")
+    got = read_vna([long])
+    assert [v.s21_db for v in got] == pytest.approx([-60.0, -60.0])  # 0.001 at the carrier
+    sweeps = []
+    for k, db in enumerate((-61.0, -74.0)):
+        p = tmp_path / f"sweep{k}.s2p"
+        p.write_text(
+            f"! t_s = {0.5 + 0.02 * k}\n# GHz S DB R 50\n"
+            f"5.2 -20 0 -90 0 -90 0 -20 0\n5.385 -20 0 {db} 10 -90 0 -20 0\n"
+        )
+        sweeps.append(p)
+    got = read_vna(sweeps)
+    assert [(v.t_ns, v.s21_db) for v in got] == [(500_000_000, -61.0), (520_000_000, -74.0)]
+
+
+@pytest.mark.parametrize(
+    ("content", "needle"),
+    [
+        ("t_s,s21\n0,1\n", "needs s21_db"),
+        ("t_s,s21_db\n0,abc\n", "expected numbers"),
+        ("t_s,s21_db\n0,nan\n", "non-finite"),
+    ],
+)
+def test_vna_errors_name_the_file(tmp_path: Path, content: str, needle: str) -> None:
+    f = tmp_path / "bad.csv"
+    f.write_text(content)
+    with pytest.raises(SourceFormatError, match=needle):
+        read_vna([f])
+
+
+def _lab_files(tmp_path: Path, vna_offset_s: float) -> tuple[Path, Path]:
+    """A RIS log alternating like the paper, and a VNA on a clock vna_offset_s behind."""
+    rng = np.random.default_rng(5)
+    log = ["t_s,hex"]
+    vna = ["t_s,s21_db"]
+    for k in range(1500):  # 30 s at 50 Hz
+        t = k * 0.02
+        alternate = int(t // 6) % 2 == 0
+        optimal = (k % 2 == 0) if alternate else True
+        log.append(f"{t:.3f},{'7' * 30 if optimal else '0' * 30}")
+        s21 = (-58.0 if optimal else -72.0) + rng.normal(0, 1)
+        vna.append(f"{t - vna_offset_s + 0.004:.4f},{s21:.3f}")
+    (tmp_path / "ris.csv").write_text("\n".join(log) + "\n")
+    (tmp_path / "vna.csv").write_text("\n".join(vna) + "\n")
+    return tmp_path / "ris.csv", tmp_path / "vna.csv"
+
+
+def test_vna_is_aligned_to_the_ris_log(tmp_path: Path) -> None:
+    ris, vna = _lab_files(tmp_path, vna_offset_s=0.74)
+    imp = build(None, None, [str(vna)], str(ris))
+    assert imp.offsets_ms["vna"] == pytest.approx(740, abs=20)  # within one 20 ms sample
+    out = tmp_path / "lab.mcap"
+    counts = write(imp, out, {"test": "1"})
+    assert counts == {"vna/s21": 1500, "ris/latched": 1500, "ris/applied": 1500}
+    rec = load(out)
+    assert len(rec.vna) == 1500 and rec.applied[1].kind == "off"
+
+
+@needs_bin
+def test_real_dataflash_log() -> None:
+    states = read_bin(REAL_BIN)
+    assert len(states) == 24  # NKF1 at 10 Hz
+    s = states[0]
+    assert s.position_ned_m == pytest.approx((0.9315, -5.7226, 1.2152), abs=1e-4)
+    assert s.attitude_ned_rad == pytest.approx(
+        (math.radians(-7.18), math.radians(2.58), math.radians(337.09 - 360)), abs=1e-6
+    )
+    assert s.accel_body_m_s2[2] == pytest.approx(-9.781, abs=1e-3)
+    assert s.t_fc_imu_ns <= s.t_fc_attitude_ns
+
+
+@needs_bin
+def test_fc_clock_is_aligned_to_motion_capture(tmp_path: Path) -> None:
+    from liveris.importer import align_fc_to_mcs
+    from services.predictor.core import predict_last_ekf
+
+    states = read_bin(REAL_BIN)
+    # Mocap of the same flight on a clock 0.3 s ahead, sampled at 100 Hz.
+    t_fc = np.array([s.t_ref_ns for s in states])
+    P = np.array(
+        [predict_last_ekf(s.position_ned_m, s.attitude_ned_rad).position_nwu_m for s in states]
+    )
+    t = np.arange(t_fc[0], t_fc[-1], 10_000_000)
+    rows = ["t_s,x_m,y_m,z_m,roll_rad,pitch_rad,yaw_rad"]
+    for ti in t:
+        x, y, z = (np.interp(ti, t_fc, P[:, i]) for i in range(3))
+        rows.append(f"{(ti + 300_000_000) / 1e9:.4f},{x},{y},{z},0,0,0")
+    (tmp_path / "m.csv").write_text("\n".join(rows) + "\n")
+    mcs = read_mcs(tmp_path / "m.csv", tracks="ris")
+    off, peak = align_fc_to_mcs(states, mcs)
+    one_sample_ns = np.median(np.diff(t_fc))  # NKF1 here comes every 40-80 ms
+    assert abs(off - 300_000_000) <= one_sample_ns
+    # 24 irregular records over 1 s: a clear but not perfect match (0.85 measured)
+    assert peak > 0.8
+
+
+@needs_bin
+def test_import_cli_and_replay_through_the_predictor(
+    bus: Bus, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "bin.mcap"
+    assert main(["import", "--bin", str(REAL_BIN), "-o", str(out)]) == 0
+    assert "uav/state 24" in capsys.readouterr().out
+    poses = bus.collect("ris/pose_pred")
+    with (
+        running(PredictorService(PredictorConfig(), bus.options)),
+        running(
+            ReplayService(
+                str(out), bus.options, speed=None, topics=["uav/state"], wait_subscribers_s=5.0
+            )
+        ),
+    ):
+        assert until(lambda: len(poses) == 24, 10)
+    assert main(["import", "-o", str(tmp_path / "x.mcap")]) == 2
+    assert main(["import", "--mcs", str(tmp_path / "none.csv"), "-o", str(out)]) == 2
