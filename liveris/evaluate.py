@@ -45,7 +45,15 @@ class Recording:
     counts: dict[str, int]
 
 
-def load(path: str | Path) -> Recording:
+def _message_count(path: str | Path) -> int:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    return summary.statistics.message_count if summary and summary.statistics else 0
+
+
+def load(path: str | Path, progress: bool = False) -> Recording:
     rec = Recording([], [], [], [], [], [], [], [], {})
     decoders: dict[str, Any] = {
         keys.UAV_STATE: (UavState, rec.states),
@@ -55,7 +63,14 @@ def load(path: str | Path) -> Recording:
         keys.RIS_LATCHED: (RisLatched, rec.latched),
         keys.RIS_APPLIED: (RisApplied, rec.applied),
     }
-    for m in read_messages(path):
+    bar = None
+    if progress:
+        from services.recorder.replay import Progress
+
+        bar = Progress(_message_count(path), f"read {Path(path).name}")
+    for i, m in enumerate(read_messages(path)):
+        if bar is not None and i % 1000 == 0:
+            bar.update(i)
         rec.counts[m.topic] = rec.counts.get(m.topic, 0) + 1
         if m.topic in decoders:
             cls, out = decoders[m.topic]
@@ -65,6 +80,8 @@ def load(path: str | Path) -> Recording:
             rec.phases.append((int(obj["t_ns"]), str(obj["phase"])))
         elif m.topic == keys.RIS_MODE:
             rec.modes.append((m.log_time_ns, m.payload.decode(errors="replace").strip()))
+    if bar is not None:
+        bar.update(sum(rec.counts.values()), force=True)
     return rec
 
 

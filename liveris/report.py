@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -74,7 +73,7 @@ def sync_offset(rec: Recording) -> dict[str, Any] | None:
 def evaluate_flight(
     path: Path, window_mode: str, skip_start_s: float, skip_end_s: float, t_pred_s: float
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    rec = load(path)
+    rec = load(path, progress=True)
     window = choose_window(rec, window_mode, skip_start_s, skip_end_s)
     truth, reference = truth_series(rec)
     pred: dict[str, Any] = {}
@@ -267,7 +266,6 @@ def run_eval(
 ) -> int:
     results, all_figs = [], []
     for i, path in enumerate(paths):
-        print(f"eval: reading {path} ({i + 1}/{len(paths)})", file=sys.stderr)
         result, series = evaluate_flight(path, window_mode, skip_start_s, skip_end_s, t_pred_s)
         results.append(result)
         figs: list[Path] = []
