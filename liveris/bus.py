@@ -43,6 +43,9 @@ class BusOptions:
     namespace: str = ""
     # Off only in tests, where peers on one machine must not find strangers.
     multicast_scouting: bool = True
+    # zenoh's low-latency unicast transport (no batching, no QoS lanes); every node
+    # on a link must agree, router included.
+    low_latency: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client", "router"):
@@ -67,6 +70,9 @@ class BusOptions:
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        if self.low_latency:
+            conf.insert_json5("transport/unicast/lowlatency", "true")
+            conf.insert_json5("transport/unicast/qos/enabled", "false")
         return conf
 
 
@@ -96,6 +102,11 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="do not look for peers by multicast (tests, isolated hosts)",
     )
+    g.add_argument(
+        "--low-latency",
+        action="store_true",
+        help="zenoh's low-latency transport (every node and the router alike)",
+    )
 
 
 def bus_options(args: argparse.Namespace, doc: dict[str, Any]) -> BusOptions:
@@ -103,7 +114,7 @@ def bus_options(args: argparse.Namespace, doc: dict[str, Any]) -> BusOptions:
     from liveris.config import ConfigError, section
 
     table = section(doc, "zenoh")
-    known = {"connect", "listen", "mode", "namespace", "multicast_scouting"}
+    known = {"connect", "listen", "mode", "namespace", "multicast_scouting", "low_latency"}
     for k in table:
         if k not in known:
             raise ConfigError(f"zenoh.{k}: unknown setting (known: {', '.join(sorted(known))})")
@@ -115,6 +126,7 @@ def bus_options(args: argparse.Namespace, doc: dict[str, Any]) -> BusOptions:
             namespace=args.namespace if args.namespace is not None else table.get("namespace", ""),
             multicast_scouting=not args.no_multicast_scouting
             and bool(table.get("multicast_scouting", True)),
+            low_latency=args.low_latency or bool(table.get("low_latency", False)),
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
@@ -136,9 +148,12 @@ class Latest(Generic[T]):
             self._item, self._has = item, True
             self._cond.notify()
 
+    def has_items(self) -> bool:
+        return self._has
+
     def get(self, timeout_s: float) -> T | None:
         with self._cond:
-            if not self._has:
+            if not self._has and timeout_s > 0:
                 self._cond.wait(timeout_s)
             if not self._has:
                 return None
@@ -160,9 +175,12 @@ class Fifo(Generic[T]):
     def put(self, item: T) -> None:
         self._q.put(item)
 
+    def has_items(self) -> bool:
+        return not self._q.empty()
+
     def get(self, timeout_s: float) -> T | None:
         try:
-            return self._q.get(timeout=timeout_s)
+            return self._q.get(timeout=timeout_s) if timeout_s > 0 else self._q.get_nowait()
         except queue.Empty:
             return None
 
@@ -304,6 +322,65 @@ class Service:
 
         self._inboxes.append(inbox)
         self._entities.append(self.session.declare_subscriber(bus.key(key), on_sample))
+
+    def handle_inline(
+        self,
+        key: str,
+        cls: type[Message] | None,
+        handler: Callable[[Received], None],
+        policy: str = "latest",
+        lock: threading.Lock | None = None,
+    ) -> None:
+        """Handle samples of key in zenoh's delivery thread: no hand-off to another
+        Python thread, so a hop costs zenoh's own latency plus the handler's. For short
+        handlers only (the predictor, the optimizer), never for blocking I/O.
+
+        A sample that arrives while another is being handled waits in a latest-wins
+        slot (``policy="latest"``: an older waiting one is dropped and counted) or a
+        lossless FIFO, and is handled right after. ``lock`` serialises handlers that
+        share state across keys.
+        """
+        pending: Latest[Received] | Fifo[Received] = Latest() if policy == "latest" else Fifo()
+        busy = lock or threading.Lock()
+        bus = self.bus
+        self._inboxes.append(pending)
+
+        def run(item: Received) -> None:
+            try:
+                handler(item)
+            except Exception as exc:  # a bad sample must never kill zenoh's thread
+                self.error(f"{key}: handler failed: {type(exc).__name__}: {exc}")
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            t_rx_ns = time.time_ns()
+            key_rel = bus.strip(str(sample.key_expr))
+            payload = sample.payload.to_bytes()
+            msg = None
+            if cls is not None:
+                with self._lock:
+                    self.counters.messages_in += 1
+                try:
+                    msg = cls.decode(payload)
+                except SchemaError as exc:
+                    self.malformed(f"{key_rel}: {exc}")
+                    return
+            pending.put(Received(key_rel, payload, t_rx_ns, msg))
+            # Drain, release, look again: a sample put while the holder was finishing
+            # is either seen by the holder's second look or taken by its own thread.
+            while pending.has_items():
+                if not busy.acquire(blocking=False):
+                    return  # the holder will handle it
+                try:
+                    while (nxt := pending.get(0.0)) is not None:
+                        run(nxt)
+                finally:
+                    busy.release()
+
+        self._entities.append(
+            self.session.declare_subscriber(
+                bus.key(key), zenoh.handlers.Callback(on_sample, indirect=False)
+            )
+        )
 
     def publish(self, pub: zenoh.Publisher, msg: Message) -> None:
         pub.put(msg.encode())

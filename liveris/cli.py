@@ -260,6 +260,7 @@ def cmd_router(args: argparse.Namespace) -> int:
         listen=tuple(args.listen or ["tcp/0.0.0.0:7447"]),
         mode="router",
         multicast_scouting=not args.no_multicast_scouting,
+        low_latency=args.low_latency,
     )
     stop = threading.Event()
     import signal
@@ -431,6 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="another router to join (repeatable)",
     )
     p.add_argument("--no-multicast-scouting", action="store_true")
+    p.add_argument("--low-latency", action="store_true", help="zenoh's low-latency transport")
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_router)
 

@@ -47,6 +47,48 @@ def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
     return tp, False
 
 
+def _compile(msg_type: str, name: str, tp: Any) -> Any:
+    """A checker for one field, built once per message type: introspecting the type on
+    every message cost more than the rest of decoding."""
+    base, optional = _unwrap_optional(tp)
+    if base is float:
+
+        def check_float(value: Any) -> Any:
+            if type(value) is float and value - value == 0.0:  # finite: inf-inf and nan are nan
+                return value
+            if value is None and optional:
+                return None
+            return _check_value(msg_type, name, tp, value)
+
+        return check_float
+    if base is int:
+
+        def check_int(value: Any) -> Any:
+            if type(value) is int:
+                return value
+            if value is None and optional:
+                return None
+            return _check_value(msg_type, name, tp, value)
+
+        return check_int
+    if get_origin(base) is tuple:
+        n = len(get_args(base))
+
+        def check_vec(value: Any) -> Any:
+            if (
+                type(value) in (list, tuple)
+                and len(value) == n
+                and all(type(v) is float and v - v == 0.0 for v in value)
+            ):
+                return tuple(value)
+            if value is None and optional:
+                return None
+            return _check_value(msg_type, name, tp, value)
+
+        return check_vec
+    return lambda value: _check_value(msg_type, name, tp, value)
+
+
 def _check_value(msg_type: str, name: str, tp: Any, value: Any) -> Any:
     """Return the value converted to its canonical Python type, or raise SchemaError."""
     base, optional = _unwrap_optional(tp)
@@ -132,10 +174,8 @@ class Message:
     SCHEMA_NAME: ClassVar[str] = "liveris.Message"
 
     def __post_init__(self) -> None:
-        hints = _hints(type(self))
-        for f in dataclasses.fields(self):
-            value = _check_value(type(self).__name__, f.name, hints[f.name], getattr(self, f.name))
-            object.__setattr__(self, f.name, value)
+        for name, checker in _checkers(type(self)):
+            object.__setattr__(self, name, checker(getattr(self, name)))
         self.check()
 
     def check(self) -> None:
@@ -153,18 +193,11 @@ class Message:
         name = cls.__name__
         if not isinstance(obj, dict):
             raise SchemaError(name, None, f"expected a JSON object, got {type(obj).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(obj) - names)
-        if unknown:
-            raise SchemaError(name, unknown[0], "unknown field")
-        missing = [
-            f.name
-            for f in dataclasses.fields(cls)
-            if f.name not in obj
-            and f.default is dataclasses.MISSING
-            and f.default_factory is dataclasses.MISSING
-        ]
-        if missing:
+        names, required = _field_sets(cls)
+        if not obj.keys() <= names:
+            raise SchemaError(name, sorted(obj.keys() - names)[0], "unknown field")
+        if not required <= obj.keys():
+            missing = [f.name for f in dataclasses.fields(cls) if f.name in required - obj.keys()]
             raise SchemaError(name, missing[0], "is missing")
         return cls(**obj)
 
@@ -204,6 +237,37 @@ class Message:
 
 
 _HINTS: dict[type, dict[str, Any]] = {}
+_CHECKERS: dict[type, list[tuple[str, Any]]] = {}
+
+
+_FIELD_SETS: dict[type, tuple[frozenset[str], frozenset[str]]] = {}
+
+
+def _field_sets(cls: type) -> tuple[frozenset[str], frozenset[str]]:
+    sets = _FIELD_SETS.get(cls)
+    if sets is None:
+        fields = dataclasses.fields(cls)
+        sets = (
+            frozenset(f.name for f in fields),
+            frozenset(
+                f.name
+                for f in fields
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            ),
+        )
+        _FIELD_SETS[cls] = sets
+    return sets
+
+
+def _checkers(cls: type) -> list[tuple[str, Any]]:
+    checkers = _CHECKERS.get(cls)
+    if checkers is None:
+        hints = _hints(cls)
+        checkers = [
+            (f.name, _compile(cls.__name__, f.name, hints[f.name])) for f in dataclasses.fields(cls)
+        ]
+        _CHECKERS[cls] = checkers
+    return checkers
 
 
 def _hints(cls: type) -> dict[str, Any]:

@@ -88,6 +88,8 @@ class FakeFlightController:
         self.commands: list[tuple[int, float, float, float]] = []  # (cmd, p1, p2, p3)
         self.timesync_replies = 0
         self.sent: dict[str, int] = {}
+        # (msg id, its time field in ns, local ns once written) when a benchmark asks
+        self.write_log: list[tuple[int, int, int]] | None = None
         self.paused = False  # stop streaming (link loss without closing the pty)
         self.changed = threading.Condition()
         self._boot_t0 = time.monotonic()
@@ -170,6 +172,8 @@ class FakeFlightController:
             a = [round(v / G * 1000) for v in k.accel_body_m_s2]
             w = [round(v * 1000) for v in k.gyro_body_rad_s]
             self.mav.scaled_imu_send(ms, *a, *w, 0, 0, 0)
+        if self.write_log is not None:
+            self.write_log.append((msg_id, ms * 1_000_000, time.time_ns()))
         name = {32: "LOCAL_POSITION_NED", 30: "ATTITUDE", 105: "HIGHRES_IMU", 26: "SCALED_IMU"}
         self.sent[name[msg_id]] = self.sent.get(name[msg_id], 0) + 1
 

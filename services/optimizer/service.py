@@ -12,10 +12,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import threading
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from liveris.bus import BusOptions, Latest, Received, Service
+from liveris.bus import BusOptions, Received, Service
 from liveris.config import build, section
 from liveris.frames import V3
 from liveris.scenarios import get_scenario
@@ -31,7 +32,6 @@ from services.optimizer.core import (
 )
 
 NAME = "optimizer"
-POLL_S = 0.1
 PAPER_SCHEDULE: tuple[RisMode, ...] = ("alternate", "active", "alternate", "active", "alternate")
 
 
@@ -87,17 +87,21 @@ class OptimizerService(Service):
         super().__init__(NAME, bus)
         self.settings = settings
         self.optimizer = Optimizer(settings.core_config())
-        # Latest-wins: a pose that waited behind a newer one is already in the past.
-        self.poses: Latest[Received] = Latest()
-        self.modes: Latest[Received] = Latest()
+        # False when a predictor in this process hands poses over directly.
+        self.subscribe_poses = True
+        self._state_lock = threading.Lock()  # poses and mode switches touch one optimizer
         self.schedule = PAPER_SCHEDULE if settings.schedule == "paper" else ()
         self._schedule_t0_ns: int | None = None
 
     def open(self) -> None:
         super().open()
         self.pub = self.publisher(keys.RIS_CONFIG)
-        self.subscribe(keys.RIS_POSE_PRED, self.poses, RisPose)
-        self.subscribe(keys.RIS_MODE, self.modes)
+        if self.subscribe_poses:
+            # Latest-wins: a pose that waited behind a newer one is already in the past.
+            self.handle_inline(
+                keys.RIS_POSE_PRED, RisPose, self.handle_pose, "latest", self._state_lock
+            )
+        self.handle_inline(keys.RIS_MODE, None, self.handle_mode, "latest", self._state_lock)
         self.add_status(
             lambda: {
                 "mode": self.optimizer.mode,
@@ -127,8 +131,17 @@ class OptimizerService(Service):
         self.optimizer.set_mode(mode)
 
     def handle_pose(self, item: Received) -> None:
-        pose: RisPose = item.msg
-        self._apply_schedule(item.t_rx_ns)
+        self.optimize(item.msg, item.t_rx_ns)
+
+    def take_pose(self, pose: RisPose, t_rx_ns: int) -> None:
+        """A pose from a predictor in this process (no bus hop)."""
+        with self._lock:
+            self.counters.messages_in += 1
+        with self._state_lock:
+            self.optimize(pose, t_rx_ns)
+
+    def optimize(self, pose: RisPose, t_rx_ns: int) -> None:
+        self._apply_schedule(t_rx_ns)
         d = self.optimizer.update(pose.position_nwu_m, pose.attitude_nwu_rad)
         self.publish(
             self.pub,
@@ -146,13 +159,7 @@ class OptimizerService(Service):
         )
 
     def run(self) -> None:
-        while not self.stop.is_set():
-            mode_item = self.modes.get(0.0)
-            if mode_item is not None:
-                self.handle_mode(mode_item)
-            item = self.poses.get(POLL_S)
-            if item is not None:
-                self.handle_pose(item)
+        self.stop.wait()  # samples are handled in zenoh's delivery thread
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

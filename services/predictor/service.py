@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from typing import Any
 
-from liveris.bus import BusOptions, Fifo, Received, Service
+from liveris.bus import BusOptions, Received, Service
 from liveris.config import build, section
 from schemas import keys
-from schemas.messages import UavState
+from schemas.messages import RisPose, UavState
 from services.predictor.core import Predictor, PredictorConfig
 
 NAME = "predictor"
-# How long the loop waits for a sample before it looks at the stop event again.
-POLL_S = 0.1
 
 
 class PredictorService(Service):
@@ -21,13 +20,14 @@ class PredictorService(Service):
         super().__init__(NAME, bus)
         self.config = config
         self.predictor = Predictor(config)
-        # Lossless: the bias estimator must see every sample of a stationary phase.
-        self.inbox: Fifo[Received] = Fifo()
+        # Called with each pose in this process (predictor and optimizer in one process).
+        self.on_pose: Callable[[RisPose, int], None] | None = None
 
     def open(self) -> None:
         super().open()
         self.pub = self.publisher(keys.RIS_POSE_PRED)
-        self.subscribe(keys.UAV_STATE, self.inbox, UavState)
+        # Lossless: the bias estimator must see every sample of a stationary phase.
+        self.handle_inline(keys.UAV_STATE, UavState, self.handle, policy="fifo")
         est = self.predictor.bias_estimator
         self.add_status(
             lambda: {
@@ -40,11 +40,14 @@ class PredictorService(Service):
             }
         )
 
+    def handle(self, item: Received) -> None:
+        pose = self.predictor.step(item.msg)
+        self.publish(self.pub, pose)
+        if self.on_pose is not None:
+            self.on_pose(pose, item.t_rx_ns)
+
     def run(self) -> None:
-        while not self.stop.is_set():
-            item = self.inbox.get(POLL_S)
-            if item is not None:
-                self.publish(self.pub, self.predictor.step(item.msg))
+        self.stop.wait()  # samples are handled in zenoh's delivery thread
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
