@@ -37,13 +37,21 @@ import zenoh
 
 from liveris.bus import BusOptions
 from liveris.fakes.flight_controller import FakeFlightController
-from liveris.fakes.ris_board import FakeRisBoard
 from liveris.procs import ProcessGroup
-from schemas import RisApplied, RisConfig, RisPose, UavState
+from schemas import RisApplied, RisConfig, RisLatched, RisPose, UavState
 
 WIRE_FLOOR_MS = 34 * 10 / 115200 * 1e3  # "!0x" + 30 hex + "\n" at 115200 Bd, 8N1
 SERVICES = ("mav-ingest", "predictor", "optimizer", "ris-driver", "recorder")
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+RUNNING: list = []  # (process group, fake FC process) of runs, stopped whatever happens
+
+
+def stop_all() -> None:
+    for group, fc_proc in RUNNING:
+        group.stop()
+        if fc_proc.poll() is None:
+            fc_proc.terminate()
+            fc_proc.wait(10)
 
 
 def free_port() -> int:
@@ -70,41 +78,40 @@ def proc_rss_mb(pid: int) -> float:
 
 
 class Stamps:
-    """Arrival time of every message of the pipeline at this process."""
+    """Arrival time of every pipeline message here; callbacks only stamp and keep the
+    bytes (decoding waits for the end, so it cannot delay the next arrival)."""
+
+    KEYS = ("uav/state", "ris/pose_pred", "ris/config", "ris/applied", "ris/latched")
 
     def __init__(self, session: zenoh.Session, ns: str) -> None:
-        self.state: dict[int, tuple[int, int]] = {}  # seq -> (arrival, t_fc_imu_ns)
-        self.pose: dict[int, int] = {}
-        self.config: dict[int, int] = {}
-        self.applied: list[RisApplied] = []
-        self.lock = threading.Lock()
+        self.raw: dict[str, list[tuple[int, bytes]]] = {k: [] for k in self.KEYS}
 
-        def on(kind: str):
-            def cb(sample: zenoh.Sample) -> None:
-                t = time.time_ns()
-                data = sample.payload.to_bytes()
-                with self.lock:
-                    if kind == "state":
-                        s = UavState.decode(data)
-                        self.state[s.seq] = (t, s.t_fc_imu_ns or 0)
-                    elif kind == "pose":
-                        self.pose[RisPose.decode(data).seq] = t
-                    elif kind == "config":
-                        self.config[RisConfig.decode(data).seq] = t
-                    else:
-                        self.applied.append(RisApplied.decode(data))
-
-            return cb
-
-        self.subs = [
-            session.declare_subscriber(f"{ns}/{k}", on(n))
-            for k, n in (
-                ("uav/state", "state"),
-                ("ris/pose_pred", "pose"),
-                ("ris/config", "config"),
-                ("ris/applied", "applied"),
+        def on(key: str):
+            out = self.raw[key]
+            return zenoh.handlers.Callback(
+                lambda s: out.append((time.time_ns(), s.payload.to_bytes())), indirect=False
             )
-        ]
+
+        self.subs = [session.declare_subscriber(f"{ns}/{k}", on(k)) for k in self.KEYS]
+
+    def count(self, key: str) -> int:
+        return len(self.raw[key])
+
+
+def fake_fc_process(link: str, log_path: str) -> int:
+    """Helper process: the fake flight controller on a pty; its write log on SIGTERM."""
+    import signal
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    from liveris.fakes.transport import PtyTransport
+
+    fc = FakeFlightController(transport=PtyTransport(link))
+    fc.write_log = []
+    with fc:
+        stop.wait()
+    Path(log_path).write_text(json.dumps(fc.write_log))
+    return 0
 
 
 def run_pipeline(
@@ -113,13 +120,18 @@ def run_pipeline(
     rate_hz: float,
     out_dir: Path,
     driver_rate_hz: float | None = None,
+    recorder: bool = True,
+    low_latency: bool = False,
+    combined: bool = False,
 ) -> dict:
     port = free_port()
     ns = f"bench{port}"
     ports = {name: free_port() for name in SERVICES}
     if topology == "router":
         endpoints = {name: ["--connect", f"tcp/127.0.0.1:{port}"] for name in SERVICES}
-        mine = BusOptions(connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
+        mine = BusOptions(
+            connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False, low_latency=low_latency
+        )
     else:  # each peer listens on its own port and connects to all the others
         endpoints = {}
         for name in SERVICES:
@@ -132,13 +144,18 @@ def run_pipeline(
             connect=tuple(f"tcp/127.0.0.1:{p}" for p in ports.values()), multicast_scouting=False
         )
     common = ["--namespace", ns, "--no-multicast-scouting"]
-    board = FakeRisBoard(model_wire_time=False)
-    fc = FakeFlightController()
-    fc.write_log = []
+    if low_latency:
+        common.append("--low-latency")
     group = ProcessGroup(out_dir / "logs")
+    fc_link, ris_link = out_dir / f"fc{port}.tty", out_dir / f"ris{port}.tty"
+    fc_log = out_dir / f"fc{port}.json"
+    import subprocess
+
+    fc_proc = subprocess.Popen([sys.executable, __file__, "_fc", str(fc_link), str(fc_log)])
+    RUNNING.append((group, fc_proc))
     router = None
     cpu0: dict[str, float] = {}
-    with board, fc:
+    if True:
         if topology == "router":
             router = group.start(
                 "router", "router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"
@@ -146,6 +163,17 @@ def run_pipeline(
             time.sleep(0.5)
         session = zenoh.open(mine.zenoh_config())
         stamps = Stamps(session, ns)
+        group.start(
+            "sim-ris",
+            "sim-ris",
+            "--link",
+            str(ris_link),
+            "--no-wire-time",
+            *endpoints["recorder"],
+            *common,
+        )
+        while not (fc_link.exists() and ris_link.exists()):
+            time.sleep(0.05)
         drv_rate = driver_rate_hz or max(50.0, rate_hz * 1.25)
         procs = {
             "recorder": group.start(
@@ -160,7 +188,7 @@ def run_pipeline(
                 "ris-driver",
                 "ris-driver",
                 "--device",
-                board.device,
+                str(ris_link),
                 "--fallback",
                 "off",
                 "--max-rate-hz",
@@ -168,15 +196,29 @@ def run_pipeline(
                 *endpoints["ris-driver"],
                 *common,
             ),
-            "optimizer": group.start(
+        }
+        if combined:
+            procs["predict-optimize"] = group.start(
+                "predict-optimize",
+                "predict-optimize",
+                "--scenario",
+                "ii",
+                *endpoints["predictor"],
+                *common,
+            )
+        else:
+            procs["optimizer"] = group.start(
                 "optimizer", "optimizer", "--scenario", "ii", *endpoints["optimizer"], *common
-            ),
-            "predictor": group.start("predictor", "predictor", *endpoints["predictor"], *common),
+            )
+            procs["predictor"] = group.start(
+                "predictor", "predictor", *endpoints["predictor"], *common
+            )
+        procs |= {
             "mav-ingest": group.start(
                 "mav-ingest",
                 "mav-ingest",
                 "--device",
-                fc.device,
+                str(fc_link),
                 "--rate-hz",
                 str(rate_hz),
                 *endpoints["mav-ingest"],
@@ -184,45 +226,56 @@ def run_pipeline(
             ),
         }
         deadline = time.monotonic() + 30
-        while len(stamps.applied) < 20 and time.monotonic() < deadline:
+        while stamps.count("ris/applied") < 20 and time.monotonic() < deadline:
             if group.dead():
                 raise SystemExit(f"died: {[p.name for p in group.dead()]}")
             time.sleep(0.1)
         # steady state from here
-        n_latched0 = len(board.log.latched)
-        n_applied0 = len(stamps.applied)
+        n_latched0 = stamps.count("ris/latched")
+        n_applied0 = stamps.count("ris/applied")
         cpu0 = {n: proc_cpu_s(p.popen.pid) for n, p in procs.items()}
         t0 = time.monotonic()
         time.sleep(seconds)
         wall = time.monotonic() - t0
         cpu = {n: (proc_cpu_s(p.popen.pid) - cpu0[n]) / wall * 100 for n, p in procs.items()}
         rss = {n: proc_rss_mb(p.popen.pid) for n, p in procs.items()}
-        latched = list(board.log.latched)
-        with stamps.lock:
-            applied = list(stamps.applied)
-            state, pose, config = dict(stamps.state), dict(stamps.pose), dict(stamps.config)
-        write_log = list(fc.write_log)
-        for s in stamps.subs:
-            s.undeclare()
+        for sub in stamps.subs:
+            sub.undeclare()
         session.close()
         group.stop()
+        fc_proc.terminate()
+        fc_proc.wait(10)
         del router
+    raw = stamps.raw
+    latched = [(m.t_ns, m.hex) for m in (RisLatched.decode(p) for _, p in raw["ris/latched"])]
+    applied = [RisApplied.decode(p) for _, p in raw["ris/applied"]]
+    state = {}
+    for t, p in raw["uav/state"]:
+        st = UavState.decode(p)
+        state[st.seq] = (t, st.t_fc_imu_ns or 0, st.t_rx_ns)
+    pose = {RisPose.decode(p).seq: t for t, p in raw["ris/pose_pred"]}
+    config = {RisConfig.decode(p).seq: t for t, p in raw["ris/config"]}
+    write_log = json.loads(fc_log.read_text())
     # The board latches exactly the patterns the driver got #OK for, in order.
     offset = len(latched) - len(applied)
     imu_written = {t_field: t_w for msg_id, t_field, t_w in write_log if msg_id in (105, 26)}
-    e2e, hops = [], {"ingest": [], "predictor": [], "optimizer": [], "driver": []}
+    e2e, hops = (
+        [],
+        {"serial+parse": [], "ingest": [], "predictor": [], "optimizer": [], "driver": []},
+    )
     seqs = []
     for k in range(n_applied0, len(applied)):
         a = applied[k]
         if a.source != "config" or k + offset < n_latched0 or a.seq not in state:
             continue
         t_latch = latched[k + offset][0]
-        t_state, t_fc_imu = state[a.seq]
+        t_state, t_fc_imu, t_rx = state[a.seq]
         t_write = imu_written.get(t_fc_imu)
         if t_write is None or a.seq not in pose or a.seq not in config:
             continue
         seqs.append(a.seq)
         e2e.append((t_latch - t_write) / 1e6)
+        hops["serial+parse"].append((t_rx - t_write) / 1e6)
         hops["ingest"].append((t_state - t_write) / 1e6)
         hops["predictor"].append((pose[a.seq] - t_state) / 1e6)
         hops["optimizer"].append((config[a.seq] - pose[a.seq]) / 1e6)
@@ -232,7 +285,7 @@ def run_pipeline(
     reordered = sum(1 for a, b in itertools.pairwise(seqs) if b <= a)
     expected = wall * rate_hz
     return {
-        "topology": topology,
+        "topology": topology + (" + predict-optimize" if combined else ""),
         "rate_hz": rate_hz,
         "seconds": round(wall, 1),
         "commands": len(e2e),
@@ -249,6 +302,15 @@ def run_pipeline(
 
 
 def main() -> int:
+    if len(sys.argv) == 4 and sys.argv[1] == "_fc":
+        return fake_fc_process(sys.argv[2], sys.argv[3])
+    try:
+        return _main()
+    finally:
+        stop_all()
+
+
+def _main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="what", required=True)
     p = sub.add_parser("latency")
@@ -257,6 +319,9 @@ def main() -> int:
     p.add_argument("--rate-hz", type=float, default=50.0)
     p.add_argument("--short", action="store_true")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--no-recorder", action="store_true", help="leave the recorder out")
+    p.add_argument("--low-latency", action="store_true", help="zenoh low-latency transport")
+    p.add_argument("--combined", action="store_true", help="predict-optimize in one process")
     h = sub.add_parser("headroom")
     h.add_argument("--rates", default="50,100,200,500,1000")
     h.add_argument("--seconds", type=float, default=60.0)
@@ -273,7 +338,15 @@ def main() -> int:
     )
     if args.what == "latency":
         seconds = 5.0 if args.short else args.seconds
-        r = run_pipeline(args.topology, seconds, args.rate_hz, out)
+        r = run_pipeline(
+            args.topology,
+            seconds,
+            args.rate_hz,
+            out,
+            recorder=not args.no_recorder,
+            low_latency=args.low_latency,
+            combined=args.combined,
+        )
         print(json.dumps(r) if args.json else _latency_text(r))
         return 0
     results = []

@@ -46,6 +46,9 @@ class BusOptions:
     # zenoh's low-latency unicast transport (no batching, no QoS lanes); every node
     # on a link must agree, router included.
     low_latency: bool = False
+    # user/password authentication against a router (deploy/zenoh/router.json5)
+    user: str | None = None
+    password: str | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client", "router"):
@@ -70,6 +73,9 @@ class BusOptions:
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        if self.user is not None:
+            conf.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
+            conf.insert_json5("transport/auth/usrpwd/password", json.dumps(self.password or ""))
         if self.low_latency:
             conf.insert_json5("transport/unicast/lowlatency", "true")
             conf.insert_json5("transport/unicast/qos/enabled", "false")
@@ -109,12 +115,23 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def bus_options(args: argparse.Namespace, doc: dict[str, Any]) -> BusOptions:
-    """Command line over the [zenoh] table of the config file over defaults."""
+def bus_options(args: argparse.Namespace, doc: dict[str, Any], service: str = "") -> BusOptions:
+    """Command line over the [zenoh] table of the config file over defaults. With a
+    ``password_file`` the zenoh user defaults to the service's name, and "{service}" in
+    the path is replaced by it, so one file serves every service on a host."""
     from liveris.config import ConfigError, section
 
     table = section(doc, "zenoh")
-    known = {"connect", "listen", "mode", "namespace", "multicast_scouting", "low_latency"}
+    known = {
+        "connect",
+        "listen",
+        "mode",
+        "namespace",
+        "multicast_scouting",
+        "low_latency",
+        "user",
+        "password_file",
+    }
     for k in table:
         if k not in known:
             raise ConfigError(f"zenoh.{k}: unknown setting (known: {', '.join(sorted(known))})")
@@ -127,9 +144,24 @@ def bus_options(args: argparse.Namespace, doc: dict[str, Any]) -> BusOptions:
             multicast_scouting=not args.no_multicast_scouting
             and bool(table.get("multicast_scouting", True)),
             low_latency=args.low_latency or bool(table.get("low_latency", False)),
+            user=table.get("user") or (service if table.get("password_file") else None),
+            password=_read_password(table.get("password_file"), service),
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+
+
+def _read_password(path: str | None, service: str) -> str | None:
+    """Passwords live in their own file (mode 600), never in the config or the command."""
+    from liveris.config import ConfigError
+
+    if path is None:
+        return None
+    path = path.replace("{service}", service)
+    try:
+        return open(path).read().strip()
+    except OSError as exc:
+        raise ConfigError(f"zenoh.password_file: cannot read {path} ({exc.strerror})") from None
 
 
 class Latest(Generic[T]):
@@ -321,7 +353,13 @@ class Service:
             inbox.put(Received(key_rel, payload, t_rx_ns, msg))
 
         self._inboxes.append(inbox)
-        self._entities.append(self.session.declare_subscriber(bus.key(key), on_sample))
+        # In zenoh's own thread: the callback only decodes and enqueues, and a hop
+        # through a separate Python callback thread cost a scheduling delay.
+        self._entities.append(
+            self.session.declare_subscriber(
+                bus.key(key), zenoh.handlers.Callback(on_sample, indirect=False)
+            )
+        )
 
     def handle_inline(
         self,

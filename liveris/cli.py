@@ -140,6 +140,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         schedule=args.schedule,
         solver=args.solver,
         seed=args.seed,
+        t_pred=args.t_pred,
     )
     return run_demo(plan)
 
@@ -170,10 +171,35 @@ def cmd_service(args: argparse.Namespace) -> int:
 
     setup_logging(args.verbose)
     doc = load_toml(args.config)
-    service = args.make(args, doc, bus_options(args, doc))
+    service = args.make(args, doc, bus_options(args, doc, args.command))
     with service:
         service.install_signal_handlers()
         service.run()
+    return 0
+
+
+def cmd_predict_optimize(args: argparse.Namespace) -> int:
+    """predictor and optimizer in one process: the pose goes from one to the other
+    without a bus hop, and is still published on ris/pose_pred (same contract)."""
+    from contextlib import ExitStack
+
+    from liveris.bus import bus_options, setup_logging
+    from liveris.config import load_toml
+    from services.optimizer import service as optimizer
+    from services.predictor import service as predictor
+
+    setup_logging(args.verbose)
+    doc = load_toml(args.config)
+    bus = bus_options(args, doc, "predict-optimize")
+    pred = predictor.make(args, doc, bus)
+    opt = optimizer.make(args, doc, bus)
+    opt.subscribe_poses = False
+    pred.on_pose = opt.take_pose
+    with ExitStack() as stack:
+        stack.enter_context(opt)
+        stack.enter_context(pred)
+        pred.install_signal_handlers()
+        pred.run()
     return 0
 
 
@@ -353,6 +379,18 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("-v", "--verbose", action="store_true")
         p.set_defaults(func=cmd_service, make=make)
 
+    from services.optimizer.service import add_arguments as add_optimizer_arguments
+    from services.predictor.service import add_arguments as add_predictor_arguments
+
+    p = sub.add_parser(
+        "predict-optimize", help="predictor and optimizer in one process (one bus hop less)"
+    )
+    add_predictor_arguments(p)
+    add_optimizer_arguments(p)
+    add_bus_arguments(p)
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.set_defaults(func=cmd_predict_optimize)
+
     p = sub.add_parser("eval", help="the paper's tables and figures from a recording")
     p.add_argument("files", nargs="+", metavar="FLIGHT.mcap", help="one flight, or two to compare")
     p.add_argument("--out", help="folder for report.md, results.json and PNG figures")
@@ -460,6 +498,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", choices=("paper", "exact"), default="paper")
     p.add_argument("--out", help="output folder (default runs/<date-time>)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--t-pred", default="0.013", help="prediction horizon, s, or auto")
     p.add_argument(
         "--offline",
         action="store_true",

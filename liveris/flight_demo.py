@@ -43,6 +43,7 @@ class DemoPlan:
     ground_s: float = 3.0
     climb_s: float = 3.0
     descend_s: float = 3.0
+    t_pred: str = "0.013"  # or "auto"
 
     @property
     def phases(self) -> tuple[str, ...]:
@@ -139,7 +140,7 @@ def run_demo(plan: DemoPlan) -> int:
                 "active",
                 *common,
             )
-            group.start("predictor", "predictor", *common)
+            group.start("predictor", "predictor", "--t-pred", plan.t_pred, *common)
             group.start("mav-ingest", "mav-ingest", "--device", str(fc_tty), *common)
             time.sleep(0.5)  # let the consumers subscribe before the flight starts
             group.start(

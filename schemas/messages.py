@@ -108,6 +108,9 @@ class RisConfig(Message):
     c_rad: float = field(metadata=describe("Common phase C of the pattern, [0, 2 pi)"))
     kind: ConfigKind = field(default="optimal", metadata=describe("optimal, off or static"))
     t_target_ns: int | None = field(default=None, metadata=describe("t_target_ns of the pose"))
+    t_source_ns: int | None = field(
+        default=None, metadata=describe("Local time of the uav/state sample it came from")
+    )
 
     def check(self) -> None:
         if not BITS_RE.fullmatch(self.bits):
@@ -138,6 +141,14 @@ class RisApplied(Message):
     kind: ConfigKind | None = field(default=None, metadata=describe("kind of the source config"))
     mode: RisMode | None = field(default=None, metadata=describe("mode of the source config"))
     t_target_ns: int | None = field(default=None, metadata=describe("t_target_ns of the config"))
+    t_source_ns: int | None = field(default=None, metadata=describe("t_source_ns of the config"))
+    delay_ns: int | None = field(
+        default=None,
+        metadata=describe(
+            "Source sample to latch: t_applied_ns less the reply's wire time, "
+            "minus t_source_ns (what t_pred should be)"
+        ),
+    )
 
     def check(self) -> None:
         if not HEX_RE.fullmatch(self.hex):

@@ -167,7 +167,7 @@ def test_python_dash_m_services(folder: str) -> None:
 @pytest.mark.parametrize(
     ("toml", "verb", "needle"),
     [
-        ('[predictor]\nt_pred_s = "soon"\n', "predictor", "predictor.t_pred_s: expected a number"),
+        ('[predictor]\nt_pred_s = "soon"\n', "predictor", "predictor.t_pred_s: a number or auto"),
         ("[predictor]\nt_pred_s = -1.0\n", "predictor", "predictor.t_pred_s: must be within"),
         (
             "[predictor.stationarity]\nwindow_samples = 1\n",

@@ -222,3 +222,21 @@ def test_predictor_config_is_validated() -> None:
         PredictorConfig(t_pred_s=-0.1)
     with pytest.raises(ValueError, match="method"):
         PredictorConfig(method="psychic")  # type: ignore[arg-type]
+
+
+def test_delay_estimator_is_a_running_median_after_enough_samples() -> None:
+    from services.predictor.core import DelayEstimator
+
+    est = DelayEstimator(fallback_s=0.013, window=5, min_samples=3)
+    assert est.t_pred_s() == 0.013
+    for d_ms in (7, 9):
+        est.add(d_ms * 1_000_000)
+    assert est.t_pred_s() == 0.013  # two samples: not yet
+    est.add(8_000_000)
+    assert est.t_pred_s() == pytest.approx(0.008)
+    est.add(-1)  # clock glitch: ignored
+    est.add(500_000_000)  # beyond max_s: ignored
+    assert est.n == 3
+    for d_ms in (20, 21, 22):  # window of 5: the median moves with the newest
+        est.add(d_ms * 1_000_000)
+    assert est.t_pred_s() == pytest.approx(0.020)

@@ -162,3 +162,16 @@ def test_driver_rejects_malformed_and_applies_fallback(bus: Bus) -> None:
             assert fb[0].hex == fallback_hex(conf)  # the scenario (ii) static pattern
             assert board.pattern == fallback_hex(conf)
             assert svc.status()["fallback_active"]
+
+
+def test_core_measures_the_delay_from_sample_to_latch() -> None:
+    core = DriverCore(DriverConfig(), "0" * 30, now_ns=0)
+    c = cfg(1)
+    c = RisConfig(**{**c.to_dict(), "t_source_ns": 100 * MS})
+    core.offer(c, 105 * MS)
+    core.next_command(105 * MS)
+    a = core.on_ok(105 * MS, 109 * MS)
+    # #OK (4 bytes at 115200 Bd) comes 0.347 ms after the latch
+    assert a.delay_ns == 9 * MS - round(4 * 10 / 115200 * 1e9)
+    assert a.t_source_ns == 100 * MS
+    assert core.delay_stats_ms()["delay_p50_ms"] == pytest.approx(8.653, abs=1e-3)

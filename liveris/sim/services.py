@@ -190,6 +190,11 @@ class SimRisService(Service):
 def add_ris_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--link", help="symlink to the board's pty at this path")
     p.add_argument("--n-elements", type=int, default=120)
+    p.add_argument(
+        "--no-wire-time",
+        action="store_true",
+        help="answer at once (benchmarks: the wire time is reported separately)",
+    )
     p.add_argument("--baud", type=int, default=115200, help="wire time is modelled at this rate")
     p.add_argument(
         "--latency-timer-ms",
@@ -203,7 +208,11 @@ def make_ris(args: argparse.Namespace, _doc: dict[str, Any], bus: BusOptions) ->
     if args.n_elements < 1 or args.baud <= 0 or args.latency_timer_ms < 0:
         raise ValueError("sim-ris: --n-elements, --baud must be positive, latency >= 0")
     board = FakeRisBoard(
-        args.n_elements, args.baud, latency_timer_s=args.latency_timer_ms / 1e3, link=args.link
+        args.n_elements,
+        args.baud,
+        model_wire_time=not args.no_wire_time,
+        latency_timer_s=args.latency_timer_ms / 1e3,
+        link=args.link,
     )
     return SimRisService(board, bus)
 

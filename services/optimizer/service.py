@@ -155,6 +155,7 @@ class OptimizerService(Service):
                 c_rad=d.c_rad,
                 kind=d.kind,
                 t_target_ns=pose.t_target_ns,
+                t_source_ns=pose.t_target_ns - pose.t_pred_ns,
             ),
         )
 

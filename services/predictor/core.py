@@ -211,9 +211,38 @@ class BiasEstimator:
         )
 
 
+class DelayEstimator:
+    """t_pred from measurement: the running median of the delays the driver reports
+    (uav/state sample to pattern latched on the board), once enough have come."""
+
+    def __init__(
+        self, fallback_s: float, window: int = 150, min_samples: int = 25, max_s: float = 0.1
+    ) -> None:
+        self.fallback_s = fallback_s
+        self.min_samples = min_samples
+        self.max_s = max_s
+        self._delays: deque[float] = deque(maxlen=window)
+
+    def add(self, delay_ns: int) -> None:
+        d = delay_ns / 1e9
+        if 0 <= d <= self.max_s:  # a negative or huge delay is a clock glitch, not data
+            self._delays.append(d)
+
+    @property
+    def n(self) -> int:
+        return len(self._delays)
+
+    def t_pred_s(self) -> float:
+        if len(self._delays) < self.min_samples:
+            return self.fallback_s
+        return float(np.median(self._delays))
+
+
 @dataclass(frozen=True, slots=True)
 class PredictorConfig:
     t_pred_s: float = DEFAULT_T_PRED_S
+    # Use the measured delay's running median instead (t_pred_s until enough samples).
+    t_pred_auto: bool = False
     method: PoseMethod = "forward"
     lever_arm_frd_m: V3 = DEFAULT_LEVER_ARM_FRD_M
     stationarity: StationarityConfig = StationarityConfig()

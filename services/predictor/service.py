@@ -7,10 +7,15 @@ from collections.abc import Callable
 from typing import Any
 
 from liveris.bus import BusOptions, Received, Service
-from liveris.config import build, section
+from liveris.config import ConfigError, build, section
 from schemas import keys
-from schemas.messages import RisPose, UavState
-from services.predictor.core import Predictor, PredictorConfig
+from schemas.messages import RisApplied, RisPose, UavState
+from services.predictor.core import (
+    DEFAULT_T_PRED_S,
+    DelayEstimator,
+    Predictor,
+    PredictorConfig,
+)
 
 NAME = "predictor"
 
@@ -20,6 +25,7 @@ class PredictorService(Service):
         super().__init__(NAME, bus)
         self.config = config
         self.predictor = Predictor(config)
+        self.delays = DelayEstimator(config.t_pred_s) if config.t_pred_auto else None
         # Called with each pose in this process (predictor and optimizer in one process).
         self.on_pose: Callable[[RisPose, int], None] | None = None
 
@@ -28,10 +34,14 @@ class PredictorService(Service):
         self.pub = self.publisher(keys.RIS_POSE_PRED)
         # Lossless: the bias estimator must see every sample of a stationary phase.
         self.handle_inline(keys.UAV_STATE, UavState, self.handle, policy="fifo")
+        if self.delays is not None:
+            self.handle_inline(keys.RIS_APPLIED, RisApplied, self.handle_applied, policy="fifo")
         est = self.predictor.bias_estimator
         self.add_status(
             lambda: {
-                "t_pred_s": self.config.t_pred_s,
+                "t_pred_s": self.t_pred_s(),
+                "t_pred_auto": self.config.t_pred_auto,
+                "delay_samples": self.delays.n if self.delays is not None else 0,
                 "method": self.config.method,
                 "stationary": est.stationary,
                 "stationary_phases": est.phases,
@@ -40,8 +50,15 @@ class PredictorService(Service):
             }
         )
 
+    def handle_applied(self, item: Received) -> None:
+        if item.msg.delay_ns is not None and self.delays is not None:
+            self.delays.add(item.msg.delay_ns)
+
+    def t_pred_s(self) -> float:
+        return self.delays.t_pred_s() if self.delays is not None else self.config.t_pred_s
+
     def handle(self, item: Received) -> None:
-        pose = self.predictor.step(item.msg)
+        pose = self.predictor.step(item.msg, self.t_pred_s())
         self.publish(self.pub, pose)
         if self.on_pose is not None:
             self.on_pose(pose, item.t_rx_ns)
@@ -51,7 +68,11 @@ class PredictorService(Service):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--t-pred", type=float, help="prediction horizon, s (default 0.013)")
+    p.add_argument(
+        "--t-pred",
+        help="prediction horizon in s (default 0.013), or auto: the "
+        "running median of the delay the driver measures",
+    )
     p.add_argument("--method", choices=("forward", "last_ekf"), help="default forward")
 
 
@@ -59,6 +80,16 @@ def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> Pred
     table = dict(section(doc, NAME))
     if args.t_pred is not None:
         table["t_pred_s"] = args.t_pred
+    if table.get("t_pred_s") == "auto":
+        table["t_pred_auto"] = True
+        table["t_pred_s"] = DEFAULT_T_PRED_S
+    elif isinstance(table.get("t_pred_s"), str):
+        try:
+            table["t_pred_s"] = float(table["t_pred_s"])
+        except ValueError:
+            raise ConfigError(
+                f"predictor.t_pred_s: a number or auto, got {table['t_pred_s']!r}"
+            ) from None
     if args.method is not None:
         table["method"] = args.method
     return PredictorService(build(PredictorConfig, table, NAME), bus)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
@@ -101,6 +102,9 @@ class DriverCore:
         self.last_config_ns = now_ns
         self.fallback_applied = False
         self.board_hex: str | None = None
+        # "#OK\n" arrives this long after the board latched (4 bytes at the baud rate).
+        self.reply_wire_ns = round(4 * 10 / config.baud * 1e9)
+        self.delays_ns: deque[int] = deque(maxlen=500)
         self.stats = {
             "sent": 0,
             "acked": 0,
@@ -163,6 +167,10 @@ class DriverCore:
             self.fallback_applied = True
             self.stats["fallbacks"] += 1
         cfg = cmd.config
+        delay = None
+        if cfg is not None and cfg.t_source_ns is not None:
+            delay = now_ns - self.reply_wire_ns - cfg.t_source_ns
+            self.delays_ns.append(delay)
         return RisApplied(
             seq=cfg.seq if cfg else -1,
             hex=cmd.hex,
@@ -173,7 +181,16 @@ class DriverCore:
             kind=cfg.kind if cfg else None,
             mode=cfg.mode if cfg else None,
             t_target_ns=cfg.t_target_ns if cfg else None,
+            t_source_ns=cfg.t_source_ns if cfg else None,
+            delay_ns=delay,
         )
+
+    def delay_stats_ms(self) -> dict[str, float | None]:
+        """The measured sample-to-latch delay: what t_pred should be."""
+        d = sorted(self.delays_ns)
+        if not d:
+            return {"delay_p50_ms": None, "delay_p90_ms": None, "delay_p99_ms": None}
+        return {f"delay_p{q}_ms": d[min(len(d) - 1, len(d) * q // 100)] / 1e6 for q in (50, 90, 99)}
 
     def on_timeout(self) -> None:
         """No #OK in time: the shell resynchronises; retry unless something newer waits."""

@@ -1,0 +1,112 @@
+"""t_pred from measurement (issue 6): a simulated flight with ``--t-pred auto``, then
+every fixed value recomputed offline from the same recorded states.
+
+    python bench/t_pred.py [--hover-s 20] [--short]
+
+The true delay is the simulator's: the board's latch time (ris/latched) minus the
+true local time of the sample a pattern came from (the simulated flight controller's
+boot time, from sim/phase, plus the sample's flight-controller time). The system's
+own estimate is the driver's ``delay_ns`` (TIMESYNC-mapped sample time to #OK less
+its wire time). Prediction error here is what matters for a pattern: the RIS pose
+it was computed for against the truth when the board actually latched it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from liveris.evaluate import _interp_truth, hover_window, load
+from liveris.flight_demo import DemoPlan, run_demo
+from liveris.scenarios import get_scenario
+from services.predictor.core import Predictor, PredictorConfig
+
+FIXED_MS = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0, 13.0, 16.0, 20.0)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--hover-s", type=float, default=20.0)
+    parser.add_argument("--short", action="store_true")
+    parser.add_argument("--out", help="keep the flight here")
+    args = parser.parse_args()
+    out = Path(args.out or tempfile.mkdtemp(prefix="liveris-tpred-"))
+    hover = 6.0 if args.short else args.hover_s
+    plan = DemoPlan(
+        scenario=get_scenario("ii"),
+        out=out,
+        hover_s=hover,
+        schedule="none",
+        ground_s=2.0,
+        climb_s=2.0,
+        descend_s=2.0,
+        t_pred="auto",
+    )
+    if run_demo(plan) != 0:
+        return 1
+    rec = load(out / "flight.mcap")
+    window = hover_window(rec)
+    assert window is not None
+    boot_wall_ns = next(t for t, p in rec.phases if p == "ground")
+    states = {s.seq: s for s in rec.states}
+    # the k-th latch is the k-th #OK: pair them in order, from the end
+    applied = rec.applied[-len(rec.latched) :] if len(rec.applied) >= len(rec.latched) else []
+    latched = rec.latched[-len(applied) :]
+    rows = []
+    for a, lat in zip(applied, latched, strict=True):
+        s = states.get(a.seq)
+        if a.source != "config" or s is None or not window[0] <= lat.t_ns <= window[1]:
+            continue
+        fc_ns = max(s.t_fc_attitude_ns or 0, s.t_fc_imu_ns or 0)
+        rows.append((a.seq, lat.t_ns, lat.t_ns - (boot_wall_ns + fc_ns), a.delay_ns))
+    true_ms = np.array([r[2] for r in rows]) / 1e6
+    measured_ms = np.array([r[3] for r in rows if r[3] is not None]) / 1e6
+    poses = {p.seq: p for p in rec.poses}
+    auto_ms = np.median([poses[r[0]].t_pred_ns / 1e6 for r in rows if r[0] in poses])
+    t_latch = np.array([r[1] for r in rows], dtype=np.int64)
+    truth_pos, _ = _interp_truth(rec.mcs, t_latch)
+
+    def error_cm(get_pos) -> float:
+        pos = np.array([get_pos(seq) for seq, *_ in rows])
+        return float(np.linalg.norm(pos - truth_pos, axis=1).mean() * 100)
+
+    results = {"auto (as flown)": error_cm(lambda seq: poses[seq].position_nwu_m)}
+    wanted = {r[0] for r in rows}
+    for ms in FIXED_MS:
+        pred = Predictor(PredictorConfig(t_pred_s=ms / 1e3))
+        got = {}
+        for s in rec.states:  # every sample in order: the bias estimator needs them
+            pose = pred.step(s)
+            if s.seq in wanted:
+                got[s.seq] = pose.position_nwu_m
+        results[f"fixed {ms:g} ms"] = error_cm(lambda seq, got=got: got[seq])
+    best = min((v, k) for k, v in results.items() if k.startswith("fixed"))
+    summary = {
+        "patterns": len(rows),
+        "true_delay_ms": {
+            "p50": float(np.median(true_ms)),
+            "p90": float(np.percentile(true_ms, 90)),
+        },
+        "measured_delay_ms": {
+            "p50": float(np.median(measured_ms)),
+            "p90": float(np.percentile(measured_ms, 90)),
+        },
+        "auto_t_pred_ms": float(auto_ms),
+        "auto_minus_true_ms": float(auto_ms - np.median(true_ms)),
+        "position_error_at_latch_cm": results,
+        "best_fixed": best[1],
+        "auto_vs_best_fixed_cm": results["auto (as flown)"] - best[0],
+    }
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
