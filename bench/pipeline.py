@@ -169,7 +169,9 @@ def run_pipeline(
             "--link",
             str(ris_link),
             "--no-wire-time",
-            *endpoints["recorder"],
+            *[a for name in SERVICES for a in ("--connect", f"tcp/127.0.0.1:{ports[name]}")]
+            if topology == "p2p"
+            else endpoints["recorder"],
             *common,
         )
         while not (fc_link.exists() and ris_link.exists()):

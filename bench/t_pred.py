@@ -5,7 +5,9 @@ every fixed value recomputed offline from the same recorded states.
 
 The true delay is the simulator's: the board's latch time (ris/latched) minus the
 true local time of the sample a pattern came from (the simulated flight controller's
-boot time, from sim/phase, plus the sample's flight-controller time). The system's
+boot time, from sim/phase, plus the sample's flight-controller time). Note what it
+is not: the EKF's own lag behind the truth (20 ms in the simulator), which no
+measurement on the RIS side can see, and which the best fixed t_pred also absorbs. The system's
 own estimate is the driver's ``delay_ns`` (TIMESYNC-mapped sample time to #OK less
 its wire time). Prediction error here is what matters for a pattern: the RIS pose
 it was computed for against the truth when the board actually latched it.
@@ -28,7 +30,7 @@ from liveris.flight_demo import DemoPlan, run_demo
 from liveris.scenarios import get_scenario
 from services.predictor.core import Predictor, PredictorConfig
 
-FIXED_MS = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0, 13.0, 16.0, 20.0)
+FIXED_MS = (0.0, 5.0, 10.0, 13.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0)
 
 
 def main() -> int:
@@ -54,7 +56,8 @@ def main() -> int:
     rec = load(out / "flight.mcap")
     window = hover_window(rec)
     assert window is not None
-    boot_wall_ns = next(t for t, p in rec.phases if p == "ground")
+    boot_wall_ns = rec.sim_boot_ns
+    assert boot_wall_ns is not None, "not a simulated flight"
     states = {s.seq: s for s in rec.states}
     # the k-th latch is the k-th #OK: pair them in order, from the end
     applied = rec.applied[-len(rec.latched) :] if len(rec.applied) >= len(rec.latched) else []

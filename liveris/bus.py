@@ -73,6 +73,15 @@ class BusOptions:
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        if self.connect:
+            # A restarted router is rejoined within a second: zenoh's default back-off
+            # grows to 4 s, longer than a flight can wait for its link.
+            conf.insert_json5(
+                "connect/retry",
+                json.dumps(
+                    {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 1.5}
+                ),
+            )
         if self.user is not None:
             conf.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
             conf.insert_json5("transport/auth/usrpwd/password", json.dumps(self.password or ""))
@@ -314,12 +323,18 @@ class Service:
         signal.signal(signal.SIGTERM, handler)
 
     # --- bus ------------------------------------------------------------------------
-    def publisher(self, key: str, *, express: bool = True) -> zenoh.Publisher:
-        # express: no batching, each sample leaves at once (latency over throughput).
+    def publisher(
+        self, key: str, *, express: bool = True, lossless: bool = False
+    ) -> zenoh.Publisher:
+        """express: no batching, each sample leaves at once (latency over throughput).
+        lossless: BLOCK rather than DROP when the network is congested, for streams
+        every consumer needs whole (uav/state, ris/applied); latest-wins streams drop."""
         pub = self.session.declare_publisher(
             self.bus.key(key),
             encoding=zenoh.Encoding(ENCODING_JSON),
-            congestion_control=zenoh.CongestionControl.DROP,
+            congestion_control=zenoh.CongestionControl.BLOCK
+            if lossless
+            else zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.REAL_TIME,
             express=express,
         )

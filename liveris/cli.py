@@ -293,10 +293,28 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with zenoh.open(options.zenoh_config()) as session:
-        log.info("router %s listening on %s", session.zid(), ", ".join(options.listen))
+    conf = options.zenoh_config()
+    if args.zenoh_config:
+        # a full zenoh configuration (auth, access control): the file decides
+        try:
+            conf = zenoh.Config.from_file(args.zenoh_config)
+        except Exception as exc:  # zenoh reports parse errors as its own exception type
+            raise UsageError(f"--zenoh-config {args.zenoh_config}: {exc}") from None
+        if args.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(args.listen))
+    with zenoh.open(conf) as session:
+        log.info("router %s up (%s)", session.zid(), args.zenoh_config or ", ".join(options.listen))
         stop.wait()
     return 0
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from liveris.up import run_up
+
+    path = Path(args.file)
+    if not path.is_file():
+        raise UsageError(f"no such file: {path}")
+    return run_up(path, args.profile, args.dry_run, Path(args.logs))
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -471,8 +489,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-multicast-scouting", action="store_true")
     p.add_argument("--low-latency", action="store_true", help="zenoh's low-latency transport")
+    p.add_argument(
+        "--zenoh-config",
+        help="a zenoh json5 configuration (e.g. "
+        "deploy/zenoh/router-secure.json5 with authentication and access control)",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("up", help="the services of compose.yaml as local processes (no Docker)")
+    p.add_argument("-f", "--file", default="compose.yaml")
+    p.add_argument("--profile", choices=("pi", "ground", "all"), default="all")
+    p.add_argument("--dry-run", action="store_true", help="print the commands only")
+    p.add_argument("--logs", default="runs/up-logs", help="folder for each service's log")
+    p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("status", help="which services are alive and their counters")
     add_bus_arguments(p)

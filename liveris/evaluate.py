@@ -43,6 +43,7 @@ class Recording:
     phases: list[tuple[int, str]]  # (t_ns, phase) of a simulated flight
     modes: list[tuple[int, str]]  # (log time ns, mode) of ris/mode puts
     counts: dict[str, int]
+    sim_boot_ns: int | None = None  # local time of a simulated flight controller's boot
 
 
 def _message_count(path: str | Path) -> int:
@@ -78,6 +79,8 @@ def load(path: str | Path, progress: bool = False) -> Recording:
         elif m.topic == SIM_PHASE:
             obj = json.loads(m.payload)
             rec.phases.append((int(obj["t_ns"]), str(obj["phase"])))
+            if "boot_ns" in obj:
+                rec.sim_boot_ns = int(obj["boot_ns"])
         elif m.topic == keys.RIS_MODE:
             rec.modes.append((m.log_time_ns, m.payload.decode(errors="replace").strip()))
     if bar is not None:

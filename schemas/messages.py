@@ -18,6 +18,15 @@ Solver = Literal["paper", "exact"]
 ConfigKind = Literal["optimal", "off", "static"]
 
 
+_UAV_LIMITS = (
+    ("position_ned_m", 1e5),
+    ("velocity_ned_m_s", 100.0),
+    ("attitude_ned_rad", 2 * 3.141592653589793),
+    ("accel_body_m_s2", 1000.0),  # ~100 g: no IMU on a quadcopter reads more
+    ("gyro_body_rad_s", 100.0),
+)
+
+
 @dataclass(frozen=True, slots=True)
 class UavState(Message):
     """The flight controller's EKF state and filtered IMU sample (key uav/state)."""
@@ -51,6 +60,12 @@ class UavState(Message):
             "TIMESYNC); consumers fall back to t_rx_ns when absent"
         ),
     )
+
+    def check(self) -> None:
+        # Far beyond any flight; past these a value is a unit or parsing error upstream.
+        for name, limit in _UAV_LIMITS:
+            if any(abs(v) > limit for v in getattr(self, name)):
+                raise SchemaError("UavState", name, f"out of range (|value| <= {limit:g})")
 
     @property
     def t_ref_ns(self) -> int:

@@ -15,6 +15,7 @@ from services.mav_ingest.core import ClockSync, IngestConfig, StateAssembler
 from services.mav_ingest.service import MavIngestService
 
 G = 9.80665
+MS = 1_000_000
 
 
 def msg(kind: str, **fields: float) -> SimpleNamespace:
@@ -84,11 +85,28 @@ def test_a_missing_stream_does_not_stall_output() -> None:
     outs = [a.feed(att(20 * k), 0)[0] for k in range(1, 4)]  # attitude only, no IMU
     assert outs == [None, None, None]  # nothing without any IMU sample
     assert a.feed(scaled(70), 0)[0] is not None  # pairs with the attitude of 60 ms
-    assert a.feed(scaled(90), 0)[0] is None  # half a pair
-    state = a.feed(scaled(110), 0)[0]  # IMU repeats, attitude stopped: emit the newest
-    assert state is not None and state.t_fc_imu_ns == 110_000_000
+    assert a.feed(scaled(90), 0)[0] is None  # no attitude within 10 ms: waits
+    assert a.feed(scaled(150), 0)[0] is None  # 90 ms since the last attitude: still waits
+    state = a.feed(scaled(170), 0)[0]  # 110 ms: the attitude stream stalled, emit anyway
+    assert state is not None and state.t_fc_imu_ns == 170_000_000
     assert state.t_fc_attitude_ns == 60_000_000
-    assert a.feed(att(120), 0)[0] is None  # 110 went out: it does not pair again
+    assert a.feed(att(180), 0)[0] is None  # IMU 170 went out already: wait for the next
+    assert a.feed(scaled(181), 0)[0] is not None  # and pair with it
+
+
+def test_pairs_by_time_so_a_lost_frame_costs_only_its_own_cycle() -> None:
+    a = StateAssembler()
+    a.feed(pos(0), 0)
+    out = []
+    # cycles every 20 ms; cycle 40's ATTITUDE and cycle 60's IMU are lost
+    for t_ms in (20, 40, 60, 80):
+        if t_ms != 40:
+            out.append(a.feed(att(t_ms), 0)[0])
+        if t_ms != 60:
+            out.append(a.feed(scaled(t_ms + 1), 0)[0])
+    published = [(s.t_fc_attitude_ns // MS, s.t_fc_imu_ns // MS) for s in out if s]
+    assert published == [(20, 21), (80, 81)]
+    assert a.unpaired == 2
 
 
 def test_reboot_is_detected_and_clears_the_state() -> None:
@@ -187,7 +205,7 @@ def test_line_noise_is_survived(bus: Bus) -> None:
         with running(svc):
             assert until(lambda: len(states) >= 100, 15.0)
             st = svc.status()
-            assert st["receive_errors"] + st["bad_data"] > 0
+            assert st["bad_bytes"] > 0
             assert fc._out.noise_written > 1000  # type: ignore[attr-defined]
             for _, p in states[-20:]:
                 s = UavState.decode(p)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import pytest
@@ -45,8 +46,22 @@ def test_core_sends_newest_never_pipelines_and_caps_the_rate() -> None:
     assert core.stats["superseded"] == 1
 
 
+def test_core_rate_never_exceeds_the_cap_over_a_second() -> None:
+    core = DriverCore(DriverConfig(max_rate_hz=50.0), "0" * 30, now_ns=0)
+    sent = []
+    for t_ms in range(1000):  # a config every millisecond, answered at once
+        core.offer(cfg(t_ms), t_ms * MS)
+        cmd = core.next_command(t_ms * MS)
+        if cmd is not None:
+            sent.append(t_ms)
+            core.on_ok(t_ms * MS, t_ms * MS)
+    assert len(sent) <= 50 + 2  # 50 Hz, plus the two-token burst at the start
+    assert len(sent) >= 49
+    assert min(b - a for a, b in itertools.pairwise(sent)) >= 19
+
+
 def test_core_fallback_after_100_ms_without_config_and_only_once() -> None:
-    core = DriverCore(DriverConfig(), "F" * 30, now_ns=0)
+    core = DriverCore(DriverConfig(fallback_after_s=0.1), "F" * 30, now_ns=0)
     core.offer(cfg(1), 0)
     core.next_command(0)
     core.on_ok(0, 1 * MS)

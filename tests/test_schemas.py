@@ -162,3 +162,18 @@ def test_json_schema_matches_the_contract() -> None:
     assert vec["type"] == "array" and vec["minItems"] == vec["maxItems"] == 3
     assert RisPose.json_schema()["properties"]["method"]["enum"] == ["forward", "last_ekf"]
     assert UavState.json_schema()["properties"]["t_fc_imu_ns"]["type"] == ["integer", "null"]
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("position_ned_m", [2e5, 0, 0]),
+        ("velocity_ned_m_s", [0, 0, 150]),
+        ("attitude_ned_rad", [0, 0, 7.0]),
+        ("accel_body_m_s2", [0, 0, -2000]),
+        ("gyro_body_rad_s", [500, 0, 0]),
+    ],
+)
+def test_out_of_range_states_are_rejected(field: str, value: list) -> None:
+    with pytest.raises(SchemaError, match=f"UavState.{field}: out of range"):
+        UavState.from_dict({**STATE, field: value})

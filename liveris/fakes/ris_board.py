@@ -52,6 +52,7 @@ class FakeRisBoard:
         self.pattern = "0" * self.n_digits  # boots all off
         self.log = BoardLog()
         self.silent = False  # answer nothing at all (fault injection)
+        self.garbage = False  # answer line noise instead of #OK (fault injection)
         self.changed = threading.Condition()
         self._stop = threading.Event()
         self.on_latch = on_latch
@@ -79,6 +80,8 @@ class FakeRisBoard:
     def _reply(self, text: bytes) -> None:
         if self.silent:
             return
+        if self.garbage:
+            text = bytes((b * 37 + 11) % 256 for b in text) + b"\n"
         time.sleep(self._wire_s(len(text)) + self.latency_timer_s)
         os.write(self._master, text)
 

@@ -97,13 +97,22 @@ def _v3(a: float, b: float, c: float) -> V3:
 
 
 class StateAssembler:
-    """Keeps the newest part of each kind; emits a UavState when an IMU and an attitude
-    sample newer than the last emission are both in (ArduPilot sends them back to back),
-    or when one kind repeats before the other came (a slower or missing stream must not
-    stall the output)."""
+    """Keeps the newest part of each kind and pairs an ATTITUDE with an IMU sample whose
+    flight-controller times lie within ``pair_tolerance_ns`` (ArduPilot sends both in
+    one stream slot, a millisecond or two apart). Pairing by time, not by arrival,
+    keeps every whole cycle when frames around it were lost. When the other kind has
+    stalled for ``stall_ns`` a sample goes out with its last partner, so a slower or
+    missing stream never stops the output."""
 
-    def __init__(self, clock: ClockSync | None = None) -> None:
+    def __init__(
+        self,
+        clock: ClockSync | None = None,
+        pair_tolerance_ns: int = 10_000_000,
+        stall_ns: int = 100_000_000,
+    ) -> None:
         self.clock = clock or ClockSync()
+        self.pair_tolerance_ns = pair_tolerance_ns
+        self.stall_ns = stall_ns
         self.seq = 0
         self.position: tuple[V3, V3, int] | None = None
         self.attitude: tuple[V3, int] | None = None
@@ -113,6 +122,7 @@ class StateAssembler:
         self.last_boot_ns: int | None = None
         self.reboots = 0
         self.waiting_for_position = 0
+        self.unpaired = 0  # samples whose partner never came
 
     def _boot_time(self, t_ns: int) -> bool:
         """Track the boot clock; True when it jumped back (the flight controller rebooted)."""
@@ -136,12 +146,15 @@ class StateAssembler:
             rebooted = self._boot_time(t)
             self.position = (_v3(msg.x, msg.y, msg.z), _v3(msg.vx, msg.vy, msg.vz), t)
             return None, rebooted
-        repeat = False
         if kind == "ATTITUDE":
             t = int(msg.time_boot_ms) * 1_000_000
             rebooted = self._boot_time(t)
+            if self._fresh_att:
+                self.unpaired += 1
             self.attitude = (_v3(msg.roll, msg.pitch, msg.yaw), t)
-            repeat, self._fresh_att = self._fresh_att, True
+            self._fresh_att = True
+            other = self.imu[2] if self.imu is not None else None
+            other_fresh = self._fresh_imu
         elif kind == "HIGHRES_IMU" or (kind == "SCALED_IMU" and self.imu_source != "HIGHRES_IMU"):
             if kind == "HIGHRES_IMU":
                 t = int(msg.time_usec) * 1000
@@ -153,24 +166,25 @@ class StateAssembler:
                 accel = _v3(msg.xacc * g, msg.yacc * g, msg.zacc * g)
                 gyro = _v3(msg.xgyro / 1000.0, msg.ygyro / 1000.0, msg.zgyro / 1000.0)
             rebooted = self._boot_time(t)
+            if self._fresh_imu:
+                self.unpaired += 1
             self.imu_source = kind
             self.imu = (accel, gyro, t)
-            repeat, self._fresh_imu = self._fresh_imu, True
+            self._fresh_imu = True
+            other = self.attitude[1] if self.attitude is not None else None
+            other_fresh = self._fresh_att
         else:
             return None, False
-        if not ((self._fresh_att and self._fresh_imu) or repeat):
-            return None, rebooted
-        if self.position is None or self.attitude is None or self.imu is None:
-            if self.position is None:
-                self.waiting_for_position += 1  # the EKF has no position yet
-            # Used up, unless the other kind has never come: then this newest part
-            # waits to pair with its first sample.
-            self._fresh_att = kind == "ATTITUDE" and self.imu is None
-            self._fresh_imu = kind != "ATTITUDE" and self.attitude is None
-            return None, rebooted
-        # Published: neither part pairs again. (On a repeat the newest sample goes out
-        # and the one it superseded never does.)
+        if other is None:
+            return None, rebooted  # the other kind has not come yet
+        paired = other_fresh and abs(t - other) <= self.pair_tolerance_ns
+        stalled = t - other >= self.stall_ns
+        if not (paired or stalled):
+            return None, rebooted  # wait for this sample's partner
         self._fresh_att = self._fresh_imu = False
+        if self.position is None:
+            self.waiting_for_position += 1  # the EKF has no position yet
+            return None, rebooted
         (pos, vel, t_pos), (att, t_att), (acc, gyr, t_imu) = self.position, self.attitude, self.imu
         newest_fc = max(t_att, t_imu)
         self.seq += 1

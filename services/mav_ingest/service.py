@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import select
 import time
 from typing import Any
 
@@ -29,11 +30,19 @@ from services.mav_ingest.core import (
     IngestConfig,
     StateAssembler,
 )
+from services.mav_ingest.framing import FrameSync
 
 os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: MAVLink 2 framing
 from pymavlink import mavutil
 
 NAME = "mav-ingest"
+
+
+def _crc_extra(msgid: int) -> int | None:
+    entry = mavutil.mavlink.mavlink_map.get(msgid)
+    return entry.crc_extra if entry is not None else None
+
+
 REOPEN_S = 0.5
 RECV_TIMEOUT_S = 0.05
 # Send rate requests again if the flight controller has not acknowledged them.
@@ -53,8 +62,8 @@ class MavIngestService(Service):
         self.acked: dict[int, int] = {}  # msg id -> MAV_RESULT
         self.requested_at: dict[int, float] = {}
         self.imu_msg = MSG_SCALED_IMU if config.imu == "scaled" else MSG_HIGHRES_IMU
+        self.sync = FrameSync(_crc_extra)
         self._next_timesync = 0.0
-        self._receive_errors_base = 0
         self.stats = {
             "heartbeats": 0,
             "reboots": 0,
@@ -67,13 +76,10 @@ class MavIngestService(Service):
 
     def open(self) -> None:
         super().open()
-        self.pub = self.publisher(keys.UAV_STATE)
+        self.pub = self.publisher(keys.UAV_STATE, lossless=True)
         self.add_status(self._status)
 
     def _status(self) -> dict[str, Any]:
-        errors = self._receive_errors_base + (
-            self.conn.mav.total_receive_errors if self.conn is not None else 0
-        )
         return {
             "device": self.config.device,
             "connected": self.conn is not None,
@@ -82,7 +88,8 @@ class MavIngestService(Service):
             "rates_acked": {str(k): v for k, v in self.acked.items()},
             "clock_offset_ns": self.clock.offset_ns,
             "clock_rtt_ns": self.clock.rtt_ns,
-            "receive_errors": errors,
+            "frames": self.sync.frames,
+            "bad_bytes": self.sync.bad_bytes,
             "waiting_for_position": self.assembler.waiting_for_position,
             **self.stats,
         }
@@ -94,8 +101,8 @@ class MavIngestService(Service):
     # --- link -----------------------------------------------------------------------
     def _close_conn(self) -> None:
         conn, self.conn = self.conn, None
+        self.sync.buf.clear()  # a new link starts a new stream
         if conn is not None:
-            self._receive_errors_base += conn.mav.total_receive_errors
             with contextlib.suppress(Exception):
                 conn.close()
 
@@ -219,9 +226,31 @@ class MavIngestService(Service):
                 self.target = None
                 self.acked.clear()
                 self.requested_at.clear()
-        msg = self.conn.recv_match(blocking=True, timeout=RECV_TIMEOUT_S)
-        if msg is not None:
+        for msg in self._receive(RECV_TIMEOUT_S):
             self._handle(msg, time.monotonic())
+
+    def _receive(self, timeout_s: float) -> list[Any]:
+        """Bytes from the link through the resynchronising framer, decoded."""
+        conn = self.conn
+        fd = getattr(conn, "fd", None)
+        if fd is None:
+            fd = conn.port.fileno()
+        if not select.select([fd], [], [], timeout_s)[0]:
+            return []
+        data = conn.recv(4096)
+        if not data:
+            if getattr(conn, "fd", None) is not None:
+                # a tty that is readable but gives nothing has gone (EOF/EIO)
+                raise OSError("the device returned no data")
+            return []
+        out = []
+        for frame in self.sync.feed(bytes(data)):
+            try:
+                out.append(conn.mav.decode(bytearray(frame)))
+            except Exception as exc:
+                self.stats["bad_data"] += 1
+                self.error(f"undecodable frame: {exc}")
+        return out
 
     def run(self) -> None:
         while not self.stop.is_set():

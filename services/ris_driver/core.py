@@ -46,7 +46,9 @@ class DriverConfig:
     # The board answers in about 3.3 ms of wire time plus up to the 16 ms FTDI latency
     # timer; 100 ms is far beyond a healthy answer.
     reply_timeout_s: float = 0.1
-    fallback_after_s: float = 0.1
+    # 80 ms without a fresh config (four missed samples at 50 Hz): with the command's
+    # 3 ms on the wire the board then holds the fallback within 100 ms of the last state.
+    fallback_after_s: float = 0.08
     # "static" (the scenario's static pattern), "off", or explicit hex digits
     fallback: str = "static"
     scenario: str = "ii"
@@ -93,7 +95,14 @@ class DriverCore:
     def __init__(self, config: DriverConfig, fallback_hex: str, now_ns: int) -> None:
         self.config = config
         self.fallback_hex = fallback_hex
-        self.min_interval_ns = round(1e9 / config.max_rate_hz)
+        # A token bucket, not a minimum interval: with 50 Hz in and a 50 Hz cap, a strict
+        # 20 ms gap made every sample that came a little early wait for its slot (the
+        # measured sample-to-latch delay was 16 ms instead of 7). Two tokens absorb the
+        # jitter; the long-run rate still never exceeds max_rate_hz.
+        self.rate_per_ns = config.max_rate_hz / 1e9
+        self.burst = 2.0
+        self.tokens = 1.0
+        self._token_t_ns = now_ns
         self.fallback_after_ns = round(config.fallback_after_s * 1e9)
         self.pending: Command | None = None
         self.in_flight: Command | None = None
@@ -132,10 +141,16 @@ class DriverCore:
         self.fallback_applied = False
         return None
 
+    def _refill(self, now_ns: int) -> None:
+        elapsed = max(0, now_ns - self._token_t_ns)
+        self.tokens = min(self.burst, self.tokens + elapsed * self.rate_per_ns)
+        self._token_t_ns = max(now_ns, self._token_t_ns)
+
     def next_command(self, now_ns: int) -> Command | None:
         if self.in_flight is not None:
             return None
-        if self.last_send_ns is not None and now_ns - self.last_send_ns < self.min_interval_ns:
+        self._refill(now_ns)
+        if self.tokens < 1.0:
             return None
         cmd = None
         if self.pending is not None:
@@ -144,13 +159,15 @@ class DriverCore:
             cmd = Command(self.fallback_hex, "fallback", None)
         if cmd is not None:
             self.in_flight = cmd
+            self.tokens -= 1.0
             self.last_send_ns = now_ns
             self.stats["sent"] += 1
         return cmd
 
     def next_deadline_ns(self, now_ns: int) -> int:
         """When next_command could next return something without new input."""
-        slot = now_ns if self.last_send_ns is None else self.last_send_ns + self.min_interval_ns
+        self._refill(now_ns)
+        slot = now_ns + max(0, round((1.0 - self.tokens) / self.rate_per_ns))
         if self.pending is not None:
             return max(now_ns, slot)
         if not self.fallback_applied:

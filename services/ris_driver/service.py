@@ -53,7 +53,7 @@ class RisDriverService(Service):
 
     def open(self) -> None:
         super().open()
-        self.pub = self.publisher(keys.RIS_APPLIED)
+        self.pub = self.publisher(keys.RIS_APPLIED, lossless=True)
         self.subscribe(keys.RIS_CONFIG, self.inbox, RisConfig)
         self.add_status(
             lambda: {

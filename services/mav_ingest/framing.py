@@ -1,0 +1,94 @@
+"""MAVLink frame synchronisation that keeps every undamaged frame. Pure: no I/O.
+
+pymavlink's robust parser drops whatever it consumed for a frame that fails its
+CRC, so a noise byte that looks like a start byte (a 1-in-128 chance) swallows up
+to 255 bytes of good frames behind it (REFERENCE section 2). Here a candidate is
+only accepted when its CRC (with the message's CRC_EXTRA) checks; otherwise the
+search resumes one byte after the false start, so a good frame is lost only if
+noise overwrote it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+
+STX_V2 = 0xFD
+STX_V1 = 0xFE
+HEADER_V2 = 10  # STX, len, incompat, compat, seq, sysid, compid, msgid x3
+HEADER_V1 = 6  # STX, len, seq, sysid, compid, msgid
+SIGNED = 0x01  # incompat flag: a 13-byte signature follows the checksum
+SIGNATURE_LEN = 13
+
+
+def x25(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
+    """MAVLink's CRC-16/MCRF4XX (X.25)."""
+    for b in data:
+        tmp = b ^ (crc & 0xFF)
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    return crc
+
+
+class FrameSync:
+    """Feed bytes, get whole validated frames. ``crc_extra(msgid)`` gives the
+    message's CRC_EXTRA, or None for an unknown message (treated as damage)."""
+
+    def __init__(self, crc_extra: Callable[[int], int | None]) -> None:
+        self.crc_extra = crc_extra
+        self.buf = bytearray()
+        self.frames = 0
+        self.bad_bytes = 0  # skipped: noise, or frames that failed their check
+
+    def _check(self, buf: bytearray, i: int, n: int) -> tuple[str, int]:
+        """("ok" | "bad" | "short", frame length) of the candidate frame at buf[i]."""
+        stx = buf[i]
+        if stx not in (STX_V2, STX_V1):
+            return "bad", 0
+        header = HEADER_V2 if stx == STX_V2 else HEADER_V1
+        if n - i < header:
+            return "short", 0
+        length = buf[i + 1]
+        total = header + length + 2
+        if stx == STX_V2:
+            flags = buf[i + 2]
+            if flags & ~SIGNED:  # an incompat flag we do not know: not a frame
+                return "bad", 0
+            if flags & SIGNED:
+                total += SIGNATURE_LEN
+            msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
+        else:
+            msgid = buf[i + 5]
+        if n - i < total:
+            return "short", total
+        extra = self.crc_extra(msgid)
+        if extra is None:
+            return "bad", 0
+        end = i + header + length
+        crc = x25(bytes((extra,)), x25(memoryview(buf)[i + 1 : end]))
+        return ("ok" if crc == (buf[end] | buf[end + 1] << 8) else "bad"), total
+
+    def feed(self, data: bytes) -> Iterator[bytes]:
+        buf = self.buf
+        buf += data
+        i, n = 0, len(buf)
+        while i < n:
+            status, total = self._check(buf, i, n)
+            if status == "ok":
+                self.frames += 1
+                yield bytes(buf[i : i + total])
+                i += total
+                continue
+            if status == "bad":
+                i += 1  # a false start or noise: look again one byte on
+                self.bad_bytes += 1
+                continue
+            # Incomplete. If a whole valid frame already starts further on, this was a
+            # false start: take that frame now instead of waiting up to 255 bytes.
+            for j in range(i + 1, n):
+                if buf[j] in (STX_V2, STX_V1) and self._check(buf, j, n)[0] == "ok":
+                    self.bad_bytes += j - i
+                    i = j
+                    break
+            else:
+                break  # wait for more bytes
+        del buf[:i]

@@ -1,0 +1,148 @@
+"""compose.yaml checked without a Docker engine, and access control against a real
+zenoh router with the deployment's template."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from conftest import free_port, until
+
+from liveris.bus import BusOptions, bus_options
+from liveris.cli import build_parser, main
+from liveris.config import load_toml
+from liveris.up import load_compose, local_argv, selected
+from schemas import keys
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = ROOT / "compose.yaml"
+ENV = {"LIVERIS_ROUTER": "127.0.0.1"}
+
+
+def liveris_services() -> dict[str, dict]:
+    doc = load_compose(COMPOSE)
+    return {
+        n: s
+        for n, s in doc["services"].items()
+        if not str(s.get("image", "")).startswith("eclipse/zenoh")
+    }
+
+
+def test_every_command_is_a_valid_liveris_invocation(capsys: pytest.CaptureFixture[str]) -> None:
+    parser = build_parser()
+    for name, svc in liveris_services().items():
+        argv = local_argv(name, svc, ROOT, ENV)
+        parser.parse_args(argv)  # raises SystemExit(2) on anything it does not know
+        with pytest.raises(SystemExit) as ex:
+            main([argv[0], "--help"])
+        assert ex.value.code == 0
+    capsys.readouterr()
+
+
+def test_devices_and_config_paths_are_consistent() -> None:
+    parser = build_parser()
+    for name, svc in liveris_services().items():
+        command = svc["command"]
+        devices = {d.split(":")[1] for d in svc.get("devices", [])}
+        if "--device" in command:
+            assert command[command.index("--device") + 1] in devices, name
+        argv = local_argv(name, svc, ROOT, ENV)
+        args = parser.parse_args(argv)
+        config = Path(args.config)
+        assert config.is_file(), f"{name}: {config} is not in the repository"
+        doc = load_toml(config)
+        args.make(args, doc, bus_options(args, doc, args.command))  # valid configuration
+    assert "pi" in load_compose(COMPOSE)["services"]["mav-ingest"]["profiles"]
+    assert "ground" in load_compose(COMPOSE)["services"]["recorder"]["profiles"]
+
+
+def test_key_expressions_wire_up() -> None:
+    services = liveris_services()
+    verbs = [s["command"][1] for s in services.values()]
+    published = {k for v in verbs for k in keys.TOPOLOGY[v][0]}
+    for v in verbs:
+        for key in keys.TOPOLOGY[v][1]:
+            assert key in published or key in keys.OPERATOR_INPUTS, f"{v} waits for {key}"
+
+
+def test_router_configurations_load() -> None:
+    router = load_compose(COMPOSE)["services"]["router"]
+    assert router["image"].startswith("eclipse/zenoh")
+    for name in ("router.json5", "router-secure.json5"):
+        path = ROOT / "deploy" / "zenoh" / name
+        json.loads(path.read_text())  # kept to strict JSON, so tools and tests can edit it
+        zenoh.Config.from_file(str(path))
+
+
+def test_up_dry_run_maps_container_paths(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["up", "-f", str(COMPOSE), "--profile", "ground", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "router: liveris router --zenoh-config " + str(ROOT / "deploy/zenoh/router.json5") in out
+    assert "recorder: liveris recorder --config " + str(ROOT / "deploy/config/ground.toml") in out
+    assert str(ROOT / "runs/flight.mcap") in out
+    assert set(selected(load_compose(COMPOSE), "pi")) == {
+        "mav-ingest",
+        "predictor",
+        "optimizer",
+        "ris-driver",
+    }
+
+
+# --- access control -----------------------------------------------------------------------
+USERS = ("optimizer", "ris-driver", "recorder")
+
+
+@pytest.fixture
+def secure_router(tmp_path: Path):
+    conf = json.loads((ROOT / "deploy" / "zenoh" / "router-secure.json5").read_text())
+    creds = tmp_path / "credentials.txt"
+    creds.write_text("".join(f"{u}:pw-{u}\n" for u in USERS))
+    port = free_port()
+    conf["listen"]["endpoints"] = [f"tcp/127.0.0.1:{port}"]
+    conf["scouting"]["multicast"]["enabled"] = False
+    conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(creds)
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    yield f"tcp/127.0.0.1:{port}"
+    router.close()
+
+
+def client(endpoint: str, user: str | None, password: str | None = None) -> zenoh.Session:
+    opts = BusOptions(
+        connect=(endpoint,),
+        mode="client",
+        multicast_scouting=False,
+        user=user,
+        password=password if password is not None else f"pw-{user}",
+    )
+    return zenoh.open(opts.zenoh_config())
+
+
+def test_unauthenticated_clients_cannot_open_a_session(secure_router: str) -> None:
+    for user, password in ((None, None), ("optimizer", "wrong")):
+        with pytest.raises(zenoh.ZError):
+            client(secure_router, user, password)
+
+
+def test_only_the_optimizer_moves_the_ris(secure_router: str) -> None:
+    got: list[bytes] = []
+    driver = client(secure_router, "ris-driver")
+    driver.declare_subscriber("ris/config", lambda s: got.append(s.payload.to_bytes()))
+    intruder = client(secure_router, "recorder")  # authenticated, but not the optimizer
+    optimizer = client(secure_router, "optimizer")
+    try:
+        deadline = time.monotonic() + 5
+        while not got and time.monotonic() < deadline:
+            intruder.put("ris/config", b"from-recorder")
+            optimizer.put("ris/config", b"from-optimizer")
+            until(lambda: bool(got), 0.05)
+        assert got and set(got) == {b"from-optimizer"}
+        # the recorder may still listen to everything
+        seen: list[bytes] = []
+        intruder.declare_subscriber("ris/**", lambda s: seen.append(s.payload.to_bytes()))
+        assert until(lambda: (optimizer.put("ris/config", b"again"), bool(seen))[1], 5)
+    finally:
+        for s in (driver, intruder, optimizer):
+            s.close()

@@ -1,0 +1,321 @@
+"""Faults survived (issue 7): line noise, a lost flight-controller link, a silent or
+babbling board, a router restart, a killed recorder, poisoned messages."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+import zenoh
+from conftest import Bus, free_port, running, until
+
+from liveris.bus import BusOptions
+from liveris.fakes.flight_controller import FakeFlightController
+from liveris.fakes.noise import noisy_stream
+from liveris.fakes.ris_board import FakeRisBoard
+from liveris.fakes.transport import PtyTransport
+from liveris.procs import ProcessGroup
+from schemas import RisConfig, RisPose, UavState, bits_to_hex
+from services.mav_ingest.core import IngestConfig
+from services.mav_ingest.service import MavIngestService
+from services.optimizer.service import OptimizerService, OptimizerSettings
+from services.predictor.core import PredictorConfig
+from services.predictor.service import PredictorService
+from services.recorder.mcap_io import read_messages, recover
+from services.ris_driver.core import DriverConfig
+from services.ris_driver.service import RisDriverService
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
+MS = 1_000_000
+
+
+def test_a_million_bytes_of_line_noise(bus: Bus) -> None:
+    stream = noisy_stream(total_bytes=1_200_000)
+    assert len(stream.data) >= 1_000_000 and stream.noise_bytes > 100_000
+    states = bus.collect("uav/state")
+    pty = PtyTransport()
+    svc = MavIngestService(IngestConfig(device=pty.device), bus.options)
+    with running(svc):
+
+        def write() -> None:
+            # 512 kB/s: ten times a 500 kBd link, so the test is about noise, not about
+            # zenoh shedding a flood of states under its DROP congestion policy
+            for i in range(0, len(stream.data), 4096):
+                pty.write(stream.data[i : i + 4096])
+                time.sleep(0.008)
+
+        writer = threading.Thread(target=write)
+        assert until(lambda: svc.conn is not None, 5)  # opening a port flushes its input
+        writer.start()
+        last_t = max(stream.intact)
+        assert until(
+            lambda: any(UavState.decode(p).t_fc_imu_ns == last_t * MS for _, p in states[-5:]), 60
+        )
+        writer.join()
+        st = svc.status()
+    pty.close()
+    got = {UavState.decode(p).t_fc_imu_ns // MS for _, p in states}
+    share = len(got & stream.intact) / len(stream.intact)
+    assert st["bad_bytes"] >= stream.noise_bytes  # counted, not fatal
+    # every cycle whose frames came through whole is published (measured: 100 %)
+    assert share == 1.0, share
+
+
+def test_link_lost_means_fallback_within_100_ms(tmp_path: Path) -> None:
+    # Separate processes, as deployed: in one process the threads' GIL hand-offs alone
+    # add ~10 ms to the fake board's wire-time sleep.
+    port = free_port()
+    ns = f"ll{uuid.uuid4().hex[:6]}"
+    common = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", ns, "--no-multicast-scouting"]
+    ris_tty = tmp_path / "ris.tty"
+    with FakeFlightController() as fc, ProcessGroup(tmp_path) as group:
+        group.start(
+            "router", "router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"
+        )
+        me = zenoh.open(
+            BusOptions(
+                connect=(f"tcp/127.0.0.1:{port}",), namespace=ns, multicast_scouting=False
+            ).zenoh_config()
+        )
+        states: list[int] = []
+        latched: list[tuple[int, str]] = []
+        me.declare_subscriber(f"{ns}/uav/state", lambda s: states.append(time.time_ns()))
+        me.declare_subscriber(
+            f"{ns}/ris/latched",
+            lambda s: latched.append(
+                (json.loads(s.payload.to_bytes())["t_ns"], json.loads(s.payload.to_bytes())["hex"])
+            ),
+        )
+        group.start("sim-ris", "sim-ris", "--link", str(ris_tty), *common)
+        assert until(ris_tty.exists, 10)
+        group.start(
+            "ris-driver", "ris-driver", "--device", str(ris_tty), "--fallback", "off", *common
+        )
+        group.start("optimizer", "optimizer", *common)
+        group.start("predictor", "predictor", *common)
+        group.start("mav-ingest", "mav-ingest", "--device", fc.device, *common)
+        assert until(lambda: sum(set(h) != {"0"} for _, h in latched) >= 20, 30)
+        fc.paused = True  # frames stop: the link is lost
+        assert until(lambda: bool(latched) and set(latched[-1][1]) == {"0"}, 3)
+        gap_ms = (latched[-1][0] - states[-1]) / MS
+        fc.paused = False  # back: the stream resumes without a restart
+        n = len(latched)
+        assert until(lambda: any(set(h) != {"0"} for _, h in latched[n:]), 5)
+        me.close()
+        assert not group.dead()
+    print(f"fallback latched {gap_ms:.1f} ms after the last state")
+    assert gap_ms <= 100, gap_ms
+
+
+@pytest.mark.parametrize("fault", ["silent", "garbage"])
+def test_board_fault_timeouts_resync_and_never_pipeline(bus: Bus, fault: str) -> None:
+    with FakeRisBoard(model_wire_time=False) as board:
+        driver = RisDriverService(
+            DriverConfig(device=board.device, fallback="off", fallback_after_s=5.0), bus.options
+        )
+        with running(driver):
+            assert until(lambda: driver.core.board_hex is not None, 5)
+            setattr(board, fault, True)
+            n0 = len(board.log.lines)
+            seq = 0
+            while driver.status()["timeouts"] < 3:
+                seq += 1
+                bits = format(seq, "0120b")
+                bus.put(
+                    "ris/config",
+                    RisConfig(
+                        seq=seq,
+                        bits=bits,
+                        hex=bits_to_hex(bits),
+                        mode="active",
+                        solver="paper",
+                        h_eff_db=-60.0,
+                        c_rad=0.0,
+                    ).encode(),
+                )
+                until(lambda: False, 0.01)
+            # one command per reply timeout at most: never a second before an answer
+            times = [t for t, _ in board.log.latched[-3:]]
+            assert all(b - a >= 90 * MS for a, b in itertools.pairwise(times))
+            assert board.log.dropped_busy == 0
+            setattr(board, fault, False)
+            acked = driver.status()["acked"]
+            for k in range(50):
+                bits = format(seq + k + 1, "0120b")
+                bus.put(
+                    "ris/config",
+                    RisConfig(
+                        seq=seq + k + 1,
+                        bits=bits,
+                        hex=bits_to_hex(bits),
+                        mode="active",
+                        solver="paper",
+                        h_eff_db=-60.0,
+                        c_rad=0.0,
+                    ).encode(),
+                )
+                if until(lambda: driver.status()["acked"] > acked, 0.05):
+                    break
+            assert driver.status()["acked"] > acked
+            assert driver.status()["last_error"] is not None
+            assert len(board.log.lines) > n0
+
+
+def _state(seq: int) -> bytes:
+    return UavState(
+        seq=seq,
+        t_rx_ns=time.time_ns(),
+        position_ned_m=(1.2, 0, -2.265),
+        velocity_ned_m_s=(0, 0, 0),
+        attitude_ned_rad=(0, 0, 0),
+        accel_body_m_s2=(0, 0, -9.80665),
+        gyro_body_rad_s=(0, 0, 0),
+    ).encode()
+
+
+def test_router_restart_is_survived_within_3_s(tmp_path: Path) -> None:
+    port = free_port()
+    ns = f"rr{uuid.uuid4().hex[:6]}"
+    common = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", ns, "--no-multicast-scouting"]
+    router_args = ["router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"]
+    with ProcessGroup(tmp_path) as group:
+        router = group.start("router", *router_args)
+        group.start("predictor", "predictor", *common)
+        group.start("recorder", "recorder", "--out", str(tmp_path / "f.mcap"), *common)
+        me = zenoh.open(
+            BusOptions(
+                connect=(f"tcp/127.0.0.1:{port}",), namespace=ns, multicast_scouting=False
+            ).zenoh_config()
+        )
+        poses: list[int] = []
+        me.declare_subscriber(
+            f"{ns}/ris/pose_pred", lambda s: poses.append(RisPose.decode(s.payload.to_bytes()).seq)
+        )
+        seq = 0
+
+        def pump_until(pred, timeout_s: float) -> bool:
+            nonlocal seq
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                seq += 1
+                me.put(f"{ns}/uav/state", _state(seq))
+                if until(pred, 0.02):
+                    return True
+            return False
+
+        assert pump_until(lambda: len(poses) > 10, 20)
+        os.kill(router.popen.pid, signal.SIGKILL)
+        router.popen.wait()
+        group.procs.remove(router)
+        n = len(poses)
+        t_restart = time.monotonic()
+        group.start("router", *router_args)
+        assert pump_until(lambda: len(poses) > n + 5, 10)
+        recovered_s = time.monotonic() - t_restart
+        me.close()
+        codes = group.stop()
+    print(f"flow resumed {recovered_s:.2f} s after the router restarted")
+    assert recovered_s < 3.0, recovered_s
+    assert codes["predictor"] == 0 and codes["recorder"] == 0
+    got = {json.loads(m.payload)["seq"] for m in read_messages(tmp_path / "f.mcap", ["uav/state"])}
+    assert len(got) > 10  # the file kept what it received, on both sides of the restart
+
+
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM"])
+def test_recorder_killed_or_stopped(tmp_path: Path, how: str) -> None:
+    port = free_port()
+    ns = f"rk{uuid.uuid4().hex[:6]}"
+    out = tmp_path / "f.mcap"
+    with ProcessGroup(tmp_path) as group:
+        group.start(
+            "router", "router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"
+        )
+        rec = group.start(
+            "recorder",
+            "recorder",
+            "--out",
+            str(out),
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--namespace",
+            ns,
+            "--no-multicast-scouting",
+        )
+        me = zenoh.open(
+            BusOptions(
+                connect=(f"tcp/127.0.0.1:{port}",), namespace=ns, multicast_scouting=False
+            ).zenoh_config()
+        )
+        pub = me.declare_publisher(
+            f"{ns}/uav/state", congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        # the recorder is up and routed once its status answers
+        assert until(
+            lambda: any(r.ok for r in me.get(f"{ns}/liveris/status/recorder", timeout=0.5)), 20
+        )
+        published = 0
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end:  # 50 Hz flight
+            published += 1
+            pub.put(_state(published))
+            time.sleep(0.02)  # the 50 Hz publishing rate, not a synchronisation
+        if how == "SIGKILL":
+            os.kill(rec.popen.pid, signal.SIGKILL)
+            rec.popen.wait()
+        else:
+            group.stop(only=[rec])
+        me.close()
+    if how == "SIGKILL":
+        fixed = tmp_path / "fixed.mcap"
+        report = recover(out, fixed)
+        # all but at most the last second (one flush period) at 50 Hz
+        assert report["topics"].get("uav/state", 0) >= published - 50, (report, published)
+    else:
+        got = [m for m in read_messages(out, ["uav/state"])]
+        assert len(got) == published  # nothing lost
+
+
+def _poisoned_state(**patch: object) -> bytes:
+    obj = json.loads(_state(1))
+    obj.update(patch)
+    return json.dumps(obj).encode()  # json.dumps writes NaN/Infinity as they are
+
+
+@pytest.mark.parametrize(
+    ("key", "payload"),
+    [
+        ("uav/state", _poisoned_state(position_ned_m=[1.2, float("nan"), -2.265])),
+        ("uav/state", _poisoned_state(position_ned_m=[1.2e9, 0.0, -2.265])),  # out of range
+        ("uav/state", _poisoned_state(gyro_body_rad_s=[0.0, 0.0])),  # wrong shape
+        ("ris/pose_pred", b'{"seq": 1, "t_target_ns": 0, "position_nwu_m": [Infinity, 0, 2]}'),
+        ("ris/config", b'{"seq": 1, "bits": "01", "hex": "4"}'),
+        ("ris/mode", b"\xff\xfe"),
+    ],
+)
+def test_poisoned_messages_are_counted_never_propagated(bus: Bus, key: str, payload: bytes) -> None:
+    outputs = {
+        k: bus.collect(k) for k in ("ris/pose_pred", "ris/config", "ris/applied") if k != key
+    }  # the poisoned key itself carries our own puts
+    with FakeRisBoard(model_wire_time=False) as board:
+        svcs = [
+            PredictorService(PredictorConfig(), bus.options),
+            OptimizerService(OptimizerSettings(), bus.options),
+            RisDriverService(DriverConfig(device=board.device, fallback_after_s=5.0), bus.options),
+        ]
+        with running(svcs[0]), running(svcs[1]), running(svcs[2]):
+            assert until(lambda: svcs[2].core.board_hex is not None, 5)
+            deadline = time.monotonic() + 5
+            while sum(s.status()["malformed"] for s in svcs) == 0 and time.monotonic() < deadline:
+                bus.put(key, payload)
+                until(lambda: False, 0.02)
+            assert sum(s.status()["malformed"] for s in svcs) >= 1
+            assert all(not v for v in outputs.values()), {k: len(v) for k, v in outputs.items()}
+            assert len(board.log.latched) == 0

@@ -1,0 +1,44 @@
+"""The resynchronising MAVLink framer against pymavlink's own encoder."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from liveris.fakes.noise import noisy_stream
+from services.mav_ingest.framing import FrameSync, x25
+
+
+def extra(msgid: int) -> int | None:
+    entry = mavlink.mavlink_map.get(msgid)
+    return entry.crc_extra if entry else None
+
+
+def test_x25_check_value() -> None:
+    assert x25(b"123456789") == 0x6F91  # CRC-16/MCRF4XX check value
+
+
+def test_a_false_start_does_not_swallow_the_frames_behind_it() -> None:
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    good = [mav.attitude_encode(k, 0, 0, 0, 0, 0, 0).pack(mav) for k in range(3)]
+    # noise that looks like a MAVLink 2 header announcing 200 bytes of payload
+    noise = bytes([0xFD, 200, 0, 0, 0, 1, 1, 30, 0, 0])
+    fs = FrameSync(extra)
+    frames = list(fs.feed(noise + b"".join(good)))
+    assert frames == good
+    assert fs.bad_bytes == len(noise)
+
+
+def test_split_feeds_and_every_undamaged_cycle() -> None:
+    s = noisy_stream(total_bytes=200_000, seed=3)
+    fs = FrameSync(extra)
+    mav = mavlink.MAVLink(None)
+    got = set()
+    for i in range(0, len(s.data), 7):  # arbitrary chunking must not matter
+        for f in fs.feed(s.data[i : i + 7]):
+            m = mav.decode(bytearray(f))
+            if m.get_type() == "HIGHRES_IMU":
+                got.add(m.time_usec // 1000)
+    assert s.intact <= got
