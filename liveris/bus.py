@@ -436,7 +436,12 @@ class Service:
         )
 
     def publish(self, pub: zenoh.Publisher, msg: Message) -> None:
-        pub.put(msg.encode())
+        try:
+            pub.put(msg.encode())
+        except zenoh.ZError:
+            if self.stop.is_set():
+                return  # closing: the publisher went away under this last sample
+            raise
         with self._lock:
             self.counters.messages_out += 1
 

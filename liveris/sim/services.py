@@ -9,6 +9,7 @@ import argparse
 import json
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -225,24 +226,47 @@ def make_ris(args: argparse.Namespace, _doc: dict[str, Any], bus: BusOptions) ->
 
 # --- sim-vna ------------------------------------------------------------------------
 class SimVnaService(Service):
+    """The VNA sweeps what the board held and where the RIS was at the sweep's time.
+    Latches and poses reach this process over the bus a little late, so each sweep is
+    computed ``SWEEP_LAG_NS`` after its time stamp, from histories of both: a sweep
+    taken just after a latch then sees the new pattern, as a real VNA would."""
+
+    SWEEP_LAG_NS = 10_000_000
+
     def __init__(self, model: VnaModel, bus: BusOptions, n_elements: int = 120) -> None:
         super().__init__("sim-vna", bus)
         self.model = model
-        self.bits = np.zeros(n_elements, dtype=bool)  # the board boots all off
         self.n_elements = n_elements
+        # the board boots all off
+        self.latched: deque[tuple[int, np.ndarray]] = deque(
+            [(0, np.zeros(n_elements, dtype=bool))], maxlen=256
+        )
+        self.poses: deque[tuple[int, McsPose]] = deque(maxlen=256)
         self.pose: McsPose | None = None
 
     def _on_pose(self, item: Received) -> None:
+        self.poses.append((item.msg.t_ns, item.msg))
         self.pose = item.msg
 
     def _on_latched(self, item: Received) -> None:
-        self.bits = np.array([c == "1" for c in hex_to_bits(item.msg.hex, self.n_elements)])
+        bits = np.array([c == "1" for c in hex_to_bits(item.msg.hex, self.n_elements)])
+        self.latched.append((item.msg.t_ns, bits))
+
+    @staticmethod
+    def _at(history: deque, t_ns: int) -> Any:
+        """The newest entry at or before t_ns (the oldest if none is that old)."""
+        best = history[0][1]
+        for t, value in history:
+            if t > t_ns:
+                break
+            best = value
+        return best
 
     def open(self) -> None:
         super().open()
         self.pub = self.publisher(keys.VNA_S21)
-        # The VNA samples the newest pose at its own rate: keeping it is state, not a
-        # queue, so skipped poses are not drops.
+        # The VNA samples the newest pose and pattern at its own rate: kept as history,
+        # not queued, so skipped poses are not drops.
         poses = _CallbackInbox(self._on_pose)
         self.subscribe(keys.MCS_POSE, poses, McsPose)  # type: ignore[arg-type]
         latched = _CallbackInbox(self._on_latched)
@@ -252,13 +276,13 @@ class SimVnaService(Service):
         period = 1 / self.model.config.rate_hz
         next_t = time.monotonic()
         while not self.stop.is_set():
-            pose = self.pose
-            if pose is not None:
-                s21 = self.model.s21(pose.position_nwu_m, pose.attitude_nwu_rad, self.bits)
+            if self.poses:
+                t_sweep = time.time_ns() - self.SWEEP_LAG_NS
+                pose = self._at(self.poses, t_sweep)
+                bits = self._at(self.latched, t_sweep)
+                s21 = self.model.s21(pose.position_nwu_m, pose.attitude_nwu_rad, bits)
                 carrier, band = self.model.summary_db(s21)
-                self.publish(
-                    self.pub, VnaS21(t_ns=time.time_ns(), s21_db=carrier, s21_band_avg_db=band)
-                )
+                self.publish(self.pub, VnaS21(t_ns=t_sweep, s21_db=carrier, s21_band_avg_db=band))
             next_t += period
             self.stop.wait(max(0.0, next_t - time.monotonic()))
 

@@ -156,16 +156,51 @@ def expected_specific_force_body(attitude_ned_rad: V3) -> V3:
 
 
 class BiasEstimator:
-    """Averages gyro and accelerometer bias over stationary phases (paper eqs. 5-6)."""
+    """Averages gyro and accelerometer bias over stationary phases (paper eqs. 5-6).
+
+    The window's statistics are running sums (refreshed from scratch now and then so
+    rounding cannot drift): O(1) a sample, where rebuilding the window's array on
+    every sample cost more than the whole propagation.
+    """
+
+    REFRESH_EVERY = 1000
 
     def __init__(self, config: StationarityConfig = StationarityConfig()) -> None:
         self.config = config
-        self._window: deque[tuple[float, ...]] = deque(maxlen=config.window_samples)
-        self._phase_sum = np.zeros(6)
+        self._window: deque[tuple[float, ...]] = deque()
+        self._sum = [0.0] * 6
+        self._sq = [0.0] * 6
+        self._max_speed: deque[float] = deque()  # monotone queue: the window's max speed
+        self._since_refresh = 0
+        self._phase_sum = [0.0] * 6
         self._phase_n = 0
         self.bias = ImuBias()
         self.stationary = False
         self.phases = 0  # stationary phases seen, for status reports
+
+    def _push(self, row: tuple[float, ...]) -> None:
+        w = self._window
+        w.append(row)
+        for k in range(6):
+            v = row[k]
+            self._sum[k] += v
+            self._sq[k] += v * v
+        speed = row[6]
+        while self._max_speed and self._max_speed[-1] < speed:
+            self._max_speed.pop()
+        self._max_speed.append(speed)
+        if len(w) > self.config.window_samples:
+            old = w.popleft()
+            for k in range(6):
+                self._sum[k] -= old[k]
+                self._sq[k] -= old[k] * old[k]
+            if self._max_speed[0] == old[6]:
+                self._max_speed.popleft()
+        self._since_refresh += 1
+        if self._since_refresh >= self.REFRESH_EVERY:
+            self._since_refresh = 0
+            self._sum = [sum(r[k] for r in w) for k in range(6)]
+            self._sq = [sum(r[k] * r[k] for r in w) for k in range(6)]
 
     def update(self, state: UavState) -> bool:
         """Feed one sample; returns whether the vehicle is now judged stationary."""
@@ -173,41 +208,39 @@ class BiasEstimator:
             return False
         f0 = expected_specific_force_body(state.attitude_ned_rad)
         a = state.accel_body_m_s2
-        speed = math.sqrt(sum(c * c for c in state.velocity_ned_m_s))
+        v = state.velocity_ned_m_s
+        speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
         row = (*state.gyro_body_rad_s, a[0] - f0[0], a[1] - f0[1], a[2] - f0[2], speed)
-        self._window.append(row)
+        self._push(row)
         was = self.stationary
         self.stationary = self._window_is_stationary()
         if self.stationary:
             if not was:  # a new phase starts with the whole window
                 self.phases += 1
-                block = np.array(self._window)[:, :6]
-                self._phase_sum = block.sum(axis=0)
-                self._phase_n = len(block)
+                self._phase_sum = list(self._sum)
+                self._phase_n = len(self._window)
             else:
-                self._phase_sum += row[:6]
+                for k in range(6):
+                    self._phase_sum[k] += row[k]
                 self._phase_n += 1
-            mean = self._phase_sum / self._phase_n
-            self.bias = ImuBias(
-                (float(mean[0]), float(mean[1]), float(mean[2])),
-                (float(mean[3]), float(mean[4]), float(mean[5])),
-            )
+            m = [x / self._phase_n for x in self._phase_sum]
+            self.bias = ImuBias((m[0], m[1], m[2]), (m[3], m[4], m[5]))
         return self.stationary
 
     def _window_is_stationary(self) -> bool:
         c = self.config
-        if len(self._window) < c.window_samples:
+        n = len(self._window)
+        if n < c.window_samples or self._max_speed[0] >= c.max_speed_m_s:
             return False
-        w = np.array(self._window)
-        if w[:, 6].max() >= c.max_speed_m_s:
-            return False
-        mean = w[:, :6].mean(axis=0)
-        std = w[:, :6].std(axis=0)
-        return bool(
-            np.linalg.norm(mean[:3]) < c.max_gyro_rate_rad_s
-            and std[:3].max() < c.max_gyro_std_rad_s
-            and std[3:].max() < c.max_accel_std_m_s2
-            and np.linalg.norm(mean[3:]) < c.max_accel_residual_m_s2
+        mean = [x / n for x in self._sum]
+        std = [math.sqrt(max(0.0, q / n - m * m)) for q, m in zip(self._sq, mean, strict=True)]
+        gyro_rate = math.sqrt(mean[0] ** 2 + mean[1] ** 2 + mean[2] ** 2)
+        accel_res = math.sqrt(mean[3] ** 2 + mean[4] ** 2 + mean[5] ** 2)
+        return (
+            gyro_rate < c.max_gyro_rate_rad_s
+            and max(std[:3]) < c.max_gyro_std_rad_s
+            and max(std[3:]) < c.max_accel_std_m_s2
+            and accel_res < c.max_accel_residual_m_s2
         )
 
 

@@ -1,0 +1,135 @@
+"""Replay throughput (issue 6): a 10-minute 50 Hz recording through predictor and
+optimizer with ``liveris replay --speed max``; target >= 100 times real time.
+
+    python bench/replay.py [--minutes 10] [--short]
+
+The recording is a synthetic hover (uav/state only). Timing runs from the replay's
+first published state to the last ris/pose_pred at this script's subscriber; the
+predictor is lossless, so every state must come out as a pose; the optimizer is
+latest-wins and may skip poses it could not keep up with (reported).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import socket
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import zenoh
+
+from liveris.bus import BusOptions
+from liveris.procs import ProcessGroup
+from schemas import UavState
+from services.recorder.mcap_io import FlightWriter
+
+G = 9.80665
+
+
+def synthetic_flight(path: Path, minutes: float) -> int:
+    n = int(minutes * 60 * 50)
+    with open(path, "wb") as f:
+        w = FlightWriter(f)
+        for k in range(n):
+            t = k * 20_000_000
+            s = math.sin(k * 0.02)
+            w.add(
+                "uav/state",
+                UavState(
+                    seq=k,
+                    t_rx_ns=t,
+                    position_ned_m=(1.2 + 0.03 * s, 0.02 * s, -2.265),
+                    velocity_ned_m_s=(0.03 * math.cos(k * 0.02), 0.0, 0.0),
+                    attitude_ned_rad=(0.01 * s, -0.01 * s, 0.02),
+                    accel_body_m_s2=(0.1, 0.0, -G),
+                    gyro_body_rad_s=(0.001, 0.0, 0.0),
+                ).encode(),
+                t,
+            )
+        w.finish()
+    return n
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--short", action="store_true", help="one minute of flight")
+    args = parser.parse_args()
+    minutes = 1.0 if args.short else args.minutes
+    tmp = Path(tempfile.mkdtemp(prefix="liveris-replay-"))
+    n = synthetic_flight(tmp / "flight.mcap", minutes)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ns = f"replay{port}"
+    common = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", ns, "--no-multicast-scouting"]
+    poses: list[int] = []
+    configs: list[int] = []
+    done = threading.Event()
+    with ProcessGroup(tmp / "logs") as group:
+        group.start(
+            "router", "router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"
+        )
+        time.sleep(0.5)
+        me = zenoh.open(
+            BusOptions(connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False).zenoh_config()
+        )
+
+        def on_pose(_s: zenoh.Sample) -> None:
+            poses.append(time.monotonic_ns())
+            if len(poses) == n:
+                done.set()
+
+        me.declare_subscriber(
+            f"{ns}/ris/pose_pred", zenoh.handlers.Callback(on_pose, indirect=False)
+        )
+        me.declare_subscriber(
+            f"{ns}/ris/config",
+            zenoh.handlers.Callback(lambda _s: configs.append(time.monotonic_ns()), indirect=False),
+        )
+        group.start("predictor", "predictor", *common)
+        group.start("optimizer", "optimizer", "--scenario", "ii", *common)
+        time.sleep(2.0)  # both subscribed before the replay's first sample
+        t0 = time.monotonic_ns()
+        group.start(
+            "replay",
+            "replay",
+            str(tmp / "flight.mcap"),
+            "--speed",
+            "max",
+            "--topics",
+            "uav/state",
+            "--wait-subscribers",
+            "10",
+            *common,
+        )
+        done.wait(600)
+        t1 = time.monotonic_ns()
+        me.close()
+    wall_s = (t1 - t0) / 1e9  # includes the replay process's start and file read
+    first_s = (poses[0] - t0) / 1e9 if poses else float("nan")
+    stream_s = (poses[-1] - poses[0]) / 1e9 if len(poses) > 1 else float("nan")
+    out = {
+        "flight_s": minutes * 60,
+        "states": n,
+        "poses": len(poses),
+        "configs": len(configs),
+        "wall_s": round(wall_s, 2),
+        "startup_s": round(first_s, 2),
+        "stream_s": round(stream_s, 2),
+        "speedup_wall": round(minutes * 60 / wall_s, 1),
+        "speedup_stream": round(minutes * 60 / stream_s, 1),
+    }
+    print(json.dumps(out))
+    return 0 if len(poses) == n else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
