@@ -233,7 +233,6 @@ def run_pipeline(
                 raise SystemExit(f"died: {[p.name for p in group.dead()]}")
             time.sleep(0.1)
         # steady state from here
-        n_latched0 = stamps.count("ris/latched")
         n_applied0 = stamps.count("ris/applied")
         cpu0 = {n: proc_cpu_s(p.popen.pid) for n, p in procs.items()}
         t0 = time.monotonic()
@@ -259,7 +258,16 @@ def run_pipeline(
     config = {RisConfig.decode(p).seq: t for t, p in raw["ris/config"]}
     write_log = json.loads(fc_log.read_text())
     # The board latches exactly the patterns the driver got #OK for, in order.
-    offset = len(latched) - len(applied)
+    # Each #OK answers the latch of the same pattern between its send and itself; the
+    # lists are not paired by count (the last latch's ris/applied may come too late).
+    latch_of: dict[int, int] = {}
+    j = 0
+    for k, a in enumerate(applied):
+        while j < len(latched) and latched[j][0] < a.t_sent_ns:
+            j += 1
+        if j < len(latched) and latched[j][1] == a.hex and latched[j][0] <= a.t_applied_ns:
+            latch_of[k] = latched[j][0]
+            j += 1
     imu_written = {t_field: t_w for msg_id, t_field, t_w in write_log if msg_id in (105, 26)}
     e2e, hops = (
         [],
@@ -268,9 +276,9 @@ def run_pipeline(
     seqs = []
     for k in range(n_applied0, len(applied)):
         a = applied[k]
-        if a.source != "config" or k + offset < n_latched0 or a.seq not in state:
+        if a.source != "config" or k not in latch_of or a.seq not in state:
             continue
-        t_latch = latched[k + offset][0]
+        t_latch = latch_of[k]
         t_state, t_fc_imu, t_rx = state[a.seq]
         t_write = imu_written.get(t_fc_imu)
         if t_write is None or a.seq not in pose or a.seq not in config:

@@ -341,6 +341,23 @@ class Service:
         self._entities.append(pub)
         return pub
 
+    def _receive(self, sample: zenoh.Sample, cls: type[Message] | None) -> Received | None:
+        """A sample as services see it: stamped, namespace stripped, and decoded when
+        the key has a message type; a malformed one is counted and goes no further."""
+        t_rx_ns = time.time_ns()
+        key_rel = self.bus.strip(str(sample.key_expr))
+        payload = sample.payload.to_bytes()
+        msg = None
+        if cls is not None:
+            with self._lock:
+                self.counters.messages_in += 1
+            try:
+                msg = cls.decode(payload)
+            except SchemaError as exc:
+                self.malformed(f"{key_rel}: {exc}")
+                return None
+        return Received(key_rel, payload, t_rx_ns, msg)
+
     def subscribe(
         self,
         key: str,
@@ -350,29 +367,18 @@ class Service:
         """Feed samples of key into inbox. With cls, decoding happens here, at the edge:
         a malformed sample is counted even if a latest-wins inbox would have dropped it,
         and never reaches the service loop."""
-        bus = self.bus
 
         def on_sample(sample: zenoh.Sample) -> None:
-            t_rx_ns = time.time_ns()
-            key_rel = bus.strip(str(sample.key_expr))
-            payload = sample.payload.to_bytes()
-            msg = None
-            if cls is not None:
-                with self._lock:
-                    self.counters.messages_in += 1
-                try:
-                    msg = cls.decode(payload)
-                except SchemaError as exc:
-                    self.malformed(f"{key_rel}: {exc}")
-                    return
-            inbox.put(Received(key_rel, payload, t_rx_ns, msg))
+            item = self._receive(sample, cls)
+            if item is not None:
+                inbox.put(item)
 
         self._inboxes.append(inbox)
         # In zenoh's own thread: the callback only decodes and enqueues, and a hop
         # through a separate Python callback thread cost a scheduling delay.
         self._entities.append(
             self.session.declare_subscriber(
-                bus.key(key), zenoh.handlers.Callback(on_sample, indirect=False)
+                self.bus.key(key), zenoh.handlers.Callback(on_sample, indirect=False)
             )
         )
 
@@ -395,7 +401,6 @@ class Service:
         """
         pending: Latest[Received] | Fifo[Received] = Latest() if policy == "latest" else Fifo()
         busy = lock or threading.Lock()
-        bus = self.bus
         self._inboxes.append(pending)
 
         def run(item: Received) -> None:
@@ -405,19 +410,10 @@ class Service:
                 self.error(f"{key}: handler failed: {type(exc).__name__}: {exc}")
 
         def on_sample(sample: zenoh.Sample) -> None:
-            t_rx_ns = time.time_ns()
-            key_rel = bus.strip(str(sample.key_expr))
-            payload = sample.payload.to_bytes()
-            msg = None
-            if cls is not None:
-                with self._lock:
-                    self.counters.messages_in += 1
-                try:
-                    msg = cls.decode(payload)
-                except SchemaError as exc:
-                    self.malformed(f"{key_rel}: {exc}")
-                    return
-            pending.put(Received(key_rel, payload, t_rx_ns, msg))
+            item = self._receive(sample, cls)
+            if item is None:
+                return
+            pending.put(item)
             # Drain, release, look again: a sample put while the holder was finishing
             # is either seen by the holder's second look or taken by its own thread.
             while pending.has_items():
@@ -431,7 +427,7 @@ class Service:
 
         self._entities.append(
             self.session.declare_subscriber(
-                bus.key(key), zenoh.handlers.Callback(on_sample, indirect=False)
+                self.bus.key(key), zenoh.handlers.Callback(on_sample, indirect=False)
             )
         )
 

@@ -103,6 +103,14 @@ def build(cls: type[T], table: dict[str, Any], section: str) -> T:
         raise ConfigError(f"{section}.{text}" if not text.startswith(section) else text) from None
 
 
+def require_positive(obj: object, *names: str, allow_zero: bool = False) -> None:
+    """For a dataclass's __post_init__: each named field a finite number > 0 (or >= 0)."""
+    for name in names:
+        v = getattr(obj, name)
+        if not (math.isfinite(v) and (v >= 0 if allow_zero else v > 0)):
+            raise ValueError(f"{name}: must be {'>= 0' if allow_zero else 'positive'}, got {v}")
+
+
 def section(doc: dict[str, Any], name: str) -> dict[str, Any]:
     table = doc.get(name, {})
     if not isinstance(table, dict):

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import zenoh
 from conftest import Bus, free_port, running, until
+from tests_support import config
 
 from liveris.bus import BusOptions
 from liveris.fakes.flight_controller import FakeFlightController
@@ -23,7 +24,7 @@ from liveris.fakes.noise import noisy_stream
 from liveris.fakes.ris_board import FakeRisBoard
 from liveris.fakes.transport import PtyTransport
 from liveris.procs import ProcessGroup
-from schemas import RisConfig, RisPose, UavState, bits_to_hex
+from schemas import RisPose, UavState
 from services.mav_ingest.core import IngestConfig
 from services.mav_ingest.service import MavIngestService
 from services.optimizer.service import OptimizerService, OptimizerSettings
@@ -128,19 +129,7 @@ def test_board_fault_timeouts_resync_and_never_pipeline(bus: Bus, fault: str) ->
             seq = 0
             while driver.status()["timeouts"] < 3:
                 seq += 1
-                bits = format(seq, "0120b")
-                bus.put(
-                    "ris/config",
-                    RisConfig(
-                        seq=seq,
-                        bits=bits,
-                        hex=bits_to_hex(bits),
-                        mode="active",
-                        solver="paper",
-                        h_eff_db=-60.0,
-                        c_rad=0.0,
-                    ).encode(),
-                )
+                bus.put("ris/config", config(seq, format(seq, "0120b")).encode())
                 until(lambda: False, 0.01)
             # one command per reply timeout at most: never a second before an answer
             times = [t for t, _ in board.log.latched[-3:]]
@@ -149,19 +138,7 @@ def test_board_fault_timeouts_resync_and_never_pipeline(bus: Bus, fault: str) ->
             setattr(board, fault, False)
             acked = driver.status()["acked"]
             for k in range(50):
-                bits = format(seq + k + 1, "0120b")
-                bus.put(
-                    "ris/config",
-                    RisConfig(
-                        seq=seq + k + 1,
-                        bits=bits,
-                        hex=bits_to_hex(bits),
-                        mode="active",
-                        solver="paper",
-                        h_eff_db=-60.0,
-                        c_rad=0.0,
-                    ).encode(),
-                )
+                bus.put("ris/config", config(seq + k + 1, format(seq + k + 1, "0120b")).encode())
                 if until(lambda: driver.status()["acked"] > acked, 0.05):
                     break
             assert driver.status()["acked"] > acked

@@ -8,9 +8,10 @@ import json
 import pytest
 import serial
 from conftest import Bus, running, until
+from tests_support import config
 
 from liveris.fakes.ris_board import FakeRisBoard
-from schemas import RisApplied, RisConfig, bits_to_hex
+from schemas import RisApplied, RisConfig
 from services.ris_driver.core import DriverConfig, DriverCore
 from services.ris_driver.service import RisDriverService, fallback_hex
 
@@ -18,17 +19,7 @@ MS = 1_000_000
 
 
 def cfg(seq: int, bits: str | None = None, t_target_ns: int | None = None) -> RisConfig:
-    bits = bits or format(seq % (1 << 16), "016b") + "0" * 104
-    return RisConfig(
-        seq=seq,
-        bits=bits,
-        hex=bits_to_hex(bits),
-        mode="active",
-        solver="paper",
-        h_eff_db=-60.0,
-        c_rad=0.0,
-        t_target_ns=t_target_ns,
-    )
+    return config(seq, bits, t_target_ns=t_target_ns)
 
 
 def test_core_sends_newest_never_pipelines_and_caps_the_rate() -> None:

@@ -4,11 +4,26 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from schemas import McsPose, RisApplied, RisLatched, UavState, VnaS21
+from schemas import McsPose, RisApplied, RisConfig, RisLatched, UavState, VnaS21, bits_to_hex
 from services.recorder.mcap_io import FlightWriter
 
 MS = 1_000_000
 G = 9.80665
+
+
+def config(seq: int, bits: str | None = None, **kw: object) -> RisConfig:
+    """A valid 120-element ris/config; bits default to a pattern unique to seq."""
+    bits = bits or format(seq % (1 << 16), "016b") + "0" * 104
+    return RisConfig(
+        seq=seq,
+        bits=bits,
+        hex=bits_to_hex(bits),
+        mode="active",
+        solver="paper",
+        h_eff_db=-60.0,
+        c_rad=0.0,
+        **kw,
+    )  # type: ignore[arg-type]
 
 
 def tiny_flight(path: Path, seconds: float = 3.0) -> Path:

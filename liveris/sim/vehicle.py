@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from liveris.config import require_positive
 from liveris.frames import GRAVITY_M_S2, euler_zyx_to_matrix
 
 G_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
@@ -88,7 +89,8 @@ class VehicleConfig:
     ekf_att_std_rad: float = 0.002
 
     def __post_init__(self) -> None:
-        for name in (
+        require_positive(
+            self,
             "dt_s",
             "climb_s",
             "hover_s",
@@ -99,14 +101,8 @@ class VehicleConfig:
             "ekf_aiding_hz",
             "imu_filter_hz",
             "att_omega_n",
-        ):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name}: must be positive, got {v}")
-        for name in ("ground_s", "ground_after_s", "ekf_lag_s"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name}: must be >= 0, got {v}")
+        )
+        require_positive(self, "ground_s", "ground_after_s", "ekf_lag_s", allow_zero=True)
         if self.imu_filter_hz >= 0.5 / self.dt_s:
             raise ValueError("imu_filter_hz: must be below the Nyquist rate of dt_s")
 

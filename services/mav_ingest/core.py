@@ -13,6 +13,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from liveris.config import require_positive
 from liveris.frames import GRAVITY_M_S2, V3
 from schemas.messages import UavState
 
@@ -48,15 +49,9 @@ class IngestConfig:
             raise ValueError(f"rate_hz: must be in (0, 1000], got {self.rate_hz}")
         if self.baud <= 0:
             raise ValueError(f"baud: must be positive, got {self.baud}")
-        for name in (
-            "heartbeat_timeout_s",
-            "imu_fallback_s",
-            "timesync_period_s",
-            "stream_timeout_s",
-        ):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name}: must be positive, got {v}")
+        require_positive(
+            self, "heartbeat_timeout_s", "imu_fallback_s", "timesync_period_s", "stream_timeout_s"
+        )
 
     @property
     def interval_us(self) -> int:

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from liveris.config import require_positive
 from liveris.frames import (
     G_NED_M_S2,
     GRAVITY_M_S2,
@@ -136,16 +137,14 @@ class StationarityConfig:
     def __post_init__(self) -> None:
         if self.window_samples < 2:
             raise ValueError("window_samples: must be at least 2")
-        for name in (
+        require_positive(
+            self,
             "max_speed_m_s",
             "max_gyro_rate_rad_s",
             "max_gyro_std_rad_s",
             "max_accel_std_m_s2",
             "max_accel_residual_m_s2",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name}: must be a positive number, got {value}")
+        )
 
 
 def expected_specific_force_body(attitude_ned_rad: V3) -> V3:

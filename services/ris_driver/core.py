@@ -10,12 +10,12 @@ once, so a dead upstream never leaves a stale beam.
 
 from __future__ import annotations
 
-import math
 import re
 from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
+from liveris.config import require_positive
 from schemas.messages import RisApplied, RisConfig
 
 OK_REPLY = b"#OK"
@@ -61,12 +61,8 @@ class DriverConfig:
     def __post_init__(self) -> None:
         if self.n_elements < 1:
             raise ValueError(f"n_elements: must be >= 1, got {self.n_elements}")
-        for name in ("max_rate_hz", "reply_timeout_s", "fallback_after_s"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name}: must be positive, got {v}")
-        if not (math.isfinite(self.max_config_age_s) and self.max_config_age_s >= 0):
-            raise ValueError(f"max_config_age_s: must be >= 0, got {self.max_config_age_s}")
+        require_positive(self, "max_rate_hz", "reply_timeout_s", "fallback_after_s")
+        require_positive(self, "max_config_age_s", allow_zero=True)
         if self.fallback not in ("static", "off"):
             digits = self.fallback.upper()
             if not HEX_RE.fullmatch(digits) or len(digits) != n_hex_digits(self.n_elements):

@@ -1,0 +1,40 @@
+"""Every benchmark runs in its short mode (CI's smoke test). No timing is asserted
+here: the figures come from the full runs, quoted in BENCHMARKS.md."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
+
+
+def run(*args: str, tmp: Path) -> str:
+    env = {**os.environ, "BENCH_OUT": str(tmp)}
+    out = subprocess.run(
+        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=240, env=env
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
+def test_optimizer_bench(tmp_path: Path) -> None:
+    doc = json.loads(run("bench/optimizer.py", "--short", "--json", tmp=tmp_path))
+    assert {r["M"] for r in doc["rows"]} == {120, 1024}
+
+
+def test_pipeline_bench(tmp_path: Path) -> None:
+    doc = json.loads(run("bench/pipeline.py", "latency", "--short", "--json", tmp=tmp_path))
+    assert doc["commands"] > 100 and doc["state_gaps"] == 0
+    assert set(doc["hop_p50_ms"]) >= {"ingest", "predictor", "optimizer", "driver"}
+
+
+def test_replay_bench(tmp_path: Path) -> None:
+    doc = json.loads(run("bench/replay.py", "--short", tmp=tmp_path))
+    assert doc["states"] == 3000 and doc["poses"] > 0
