@@ -61,6 +61,9 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--short", action="store_true", help="one minute of flight")
+    parser.add_argument(
+        "--lossless", action="store_true", help="predictor and optimizer never shed outputs (BLOCK)"
+    )
     args = parser.parse_args()
     minutes = 1.0 if args.short else args.minutes
     tmp = Path(tempfile.mkdtemp(prefix="liveris-replay-"))
@@ -94,8 +97,9 @@ def main() -> int:
             f"{ns}/ris/config",
             zenoh.handlers.Callback(lambda _s: configs.append(time.monotonic_ns()), indirect=False),
         )
-        group.start("predictor", "predictor", *common)
-        group.start("optimizer", "optimizer", "--scenario", "ii", *common)
+        extra = ["--lossless"] if args.lossless else []
+        group.start("predictor", "predictor", *extra, *common)
+        group.start("optimizer", "optimizer", "--scenario", "ii", *extra, *common)
         time.sleep(2.0)  # both subscribed before the replay's first sample
         t0 = time.monotonic_ns()
         group.start(
@@ -112,9 +116,12 @@ def main() -> int:
         )
         # all poses, or none for 2 s (the pose stream is latest-wins: under a flood it
         # may shed some, which is reported, not waited for)
+        give_up = time.monotonic_ns() + 60e9
         while not done.wait(0.5):
             if poses and time.monotonic_ns() - poses[-1] > 2e9:
                 break
+            if not poses and time.monotonic_ns() > give_up:
+                raise SystemExit(f"no pose in 60 s; logs in {tmp / 'logs'}")
         t1 = poses[-1] if poses else time.monotonic_ns()
         me.close()
     wall_s = (t1 - t0) / 1e9  # includes the replay process's start and file read

@@ -90,6 +90,18 @@ def main() -> int:
             if s.seq in wanted:
                 got[s.seq] = pose.position_nwu_m
         results[f"fixed {ms:g} ms"] = error_cm(lambda seq, got=got: got[seq])
+    from liveris.report import ekf_lag
+
+    lag = ekf_lag(rec)
+    lag_ms = lag["lag_ms"] if lag else 0.0
+    # auto plus the EKF lag that liveris eval estimates from this flight's mocap
+    pred = Predictor(PredictorConfig(t_pred_s=(auto_ms + lag_ms) / 1e3))
+    got = {}
+    for s in rec.states:
+        pose = pred.step(s)
+        if s.seq in wanted:
+            got[s.seq] = pose.position_nwu_m
+    results["auto + eval's EKF lag"] = error_cm(lambda seq: got[seq])
     best = min((v, k) for k, v in results.items() if k.startswith("fixed"))
     summary = {
         "patterns": len(rows),
@@ -106,6 +118,8 @@ def main() -> int:
         "position_error_at_latch_cm": results,
         "best_fixed": best[1],
         "auto_vs_best_fixed_cm": results["auto (as flown)"] - best[0],
+        "ekf_lag_ms_from_eval": lag_ms,
+        "auto_plus_lag_vs_best_fixed_cm": results["auto + eval's EKF lag"] - best[0],
     }
     print(json.dumps(summary, indent=2))
     return 0

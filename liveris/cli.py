@@ -401,7 +401,9 @@ def build_parser() -> argparse.ArgumentParser:
     from services.predictor.service import add_arguments as add_predictor_arguments
 
     p = sub.add_parser(
-        "predict-optimize", help="predictor and optimizer in one process (one bus hop less)"
+        "predict-optimize",
+        help="predictor and optimizer in one process (one bus hop less)",
+        conflict_handler="resolve",  # both take --lossless, and mean the same by it
     )
     add_predictor_arguments(p)
     add_optimizer_arguments(p)

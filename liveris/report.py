@@ -70,6 +70,36 @@ def sync_offset(rec: Recording) -> dict[str, Any] | None:
     return {"offset_ms": off.offset_ns / 1e6, "peak": off.peak, "resolution_ms": off.step_ns / 1e6}
 
 
+def ekf_lag(rec: Recording) -> dict[str, float] | None:
+    """How far the EKF's RIS position trails the motion capture, by cross-correlating
+    the two at 1 ms resolution: the part of t_pred no on-board measurement sees."""
+    if len(rec.states) < 50 or len(rec.mcs) < 50:
+        return None
+    from services.predictor.core import propagate
+
+    ekf = [propagate(s, 0.0, "last_ekf") for s in rec.states]
+    P = np.array([p.position_nwu_m for p in ekf])
+    axis = int(np.argmax(P.std(axis=0)))
+    t_ekf = np.array([s.t_ref_ns for s in rec.states], dtype=np.int64)
+    t_mcs = np.array([m.t_ns for m in rec.mcs], dtype=np.int64)
+    y = np.array([m.position_nwu_m[axis] for m in rec.mcs])
+    try:
+        off = find_offset(
+            t_mcs,
+            y,
+            t_ekf,
+            P[:, axis],
+            max_lag_s=0.2,
+            step_ns=1_000_000,
+            ref_is_step=False,
+            edges=False,
+        )
+    except ValueError:
+        return None
+    # EKF(t) = truth(t - lag): the EKF's sample at t lines up with the truth at t - lag
+    return {"lag_ms": -off.offset_ns / 1e6, "peak": off.peak}
+
+
 def evaluate_flight(
     path: Path, window_mode: str, skip_start_s: float, skip_end_s: float, t_pred_s: float
 ) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -95,6 +125,7 @@ def evaluate_flight(
         "s21": s21_summary(rec, window) if rec.vna else None,
         "sync_offset_ms": sync["offset_ms"] if sync else None,
         "sync": sync,
+        "ekf_lag_ms": lag["lag_ms"] if (lag := ekf_lag(rec)) else None,
         "topics": rec.counts,
     }
     return result, series
@@ -310,6 +341,11 @@ def run_eval(
             )
         if r["sync"]:
             print(f"  VNA clock offset {r['sync']['offset_ms']:.0f} ms")
+        if r["ekf_lag_ms"] is not None:
+            print(
+                f"  EKF lag behind motion capture {r['ekf_lag_ms']:.0f} ms "
+                "(for --t-pred auto --ekf-lag)"
+            )
     if out is not None:
         print(f"\nreport: {out / 'report.md'}")
     return 0

@@ -120,3 +120,38 @@ def test_sync_refuses_what_cannot_be_correlated() -> None:
 
     with pytest.raises(ValueError, match="too few"):
         find_offset([0, 1], [0, 1], [0, 1], [0, 1])
+
+
+def test_ekf_lag_is_found_from_motion_capture() -> None:
+    from liveris.report import ekf_lag
+
+    lag_ns = 30 * MS
+
+    def x(t_ns: float) -> float:  # the truth's north position: two sways
+        t = t_ns / 1e9
+        return 1.2 + 0.03 * math.sin(2 * math.pi * 0.7 * t) + 0.02 * math.sin(2 * math.pi * 1.9 * t)
+
+    rec = Recording([], [], [], [], [], [], [], [], {})
+    rec.mcs = [
+        McsPose(
+            t_ns=k * 10 * MS,
+            position_nwu_m=(x(k * 10 * MS), 0.0, 2.0),
+            attitude_nwu_rad=(0.0, 0.0, 0.0),
+        )
+        for k in range(1000)
+    ]
+    # the EKF reports at 50 Hz what was true 30 ms earlier (RIS = body + 0.265 m down)
+    rec.states = [
+        UavState(
+            seq=k,
+            t_rx_ns=k * 20 * MS,
+            position_ned_m=(x(k * 20 * MS - lag_ns), 0.0, -2.265),
+            velocity_ned_m_s=(0, 0, 0),
+            attitude_ned_rad=(0, 0, 0),
+            accel_body_m_s2=(0, 0, -G),
+            gyro_body_rad_s=(0, 0, 0),
+        )
+        for k in range(2, 490)
+    ]
+    found = ekf_lag(rec)
+    assert found is not None and found["lag_ms"] == pytest.approx(30, abs=1.0)

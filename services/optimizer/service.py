@@ -93,9 +93,11 @@ class OptimizerService(Service):
         self.schedule = PAPER_SCHEDULE if settings.schedule == "paper" else ()
         self._schedule_t0_ns: int | None = None
 
+    lossless = False  # BLOCK instead of DROP (replays, where every output is wanted)
+
     def open(self) -> None:
         super().open()
-        self.pub = self.publisher(keys.RIS_CONFIG)
+        self.pub = self.publisher(keys.RIS_CONFIG, lossless=self.lossless)
         if self.subscribe_poses:
             # Latest-wins: a pose that waited behind a newer one is already in the past.
             self.handle_inline(
@@ -164,6 +166,11 @@ class OptimizerService(Service):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--lossless",
+        action="store_true",
+        help="never shed outputs under load (replays); live flights want the newest",
+    )
     p.add_argument("--scenario", help="scenario preset i, ii, iii (default ii)")
     p.add_argument("--solver", choices=("paper", "exact"))
     p.add_argument("--ris-mode", choices=MODES, help="initial mode (default active)")
@@ -182,4 +189,6 @@ def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> Opti
     ):
         if getattr(args, arg) is not None:
             table[key] = getattr(args, arg)
-    return OptimizerService(build(OptimizerSettings, table, NAME), bus)
+    svc = OptimizerService(build(OptimizerSettings, table, NAME), bus)
+    svc.lossless = args.lossless
+    return svc

@@ -275,6 +275,9 @@ class PredictorConfig:
     t_pred_s: float = DEFAULT_T_PRED_S
     # Use the measured delay's running median instead (t_pred_s until enough samples).
     t_pred_auto: bool = False
+    # Added to the measured delay in auto mode: how far the EKF's estimate trails the
+    # truth, which nothing on board can see (liveris eval estimates it from mocap).
+    ekf_lag_s: float = 0.0
     method: PoseMethod = "forward"
     lever_arm_frd_m: V3 = DEFAULT_LEVER_ARM_FRD_M
     stationarity: StationarityConfig = StationarityConfig()
@@ -282,6 +285,8 @@ class PredictorConfig:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t_pred_s) and 0 <= self.t_pred_s <= 1.0):
             raise ValueError(f"t_pred_s: must be within [0, 1] s, got {self.t_pred_s}")
+        if not (math.isfinite(self.ekf_lag_s) and 0 <= self.ekf_lag_s <= 0.5):
+            raise ValueError(f"ekf_lag_s: must be within [0, 0.5] s, got {self.ekf_lag_s}")
         if self.method not in ("forward", "last_ekf"):
             raise ValueError(f"method: must be forward or last_ekf, got {self.method!r}")
         if len(self.lever_arm_frd_m) != 3 or not all(map(math.isfinite, self.lever_arm_frd_m)):

@@ -29,9 +29,11 @@ class PredictorService(Service):
         # Called with each pose in this process (predictor and optimizer in one process).
         self.on_pose: Callable[[RisPose, int], None] | None = None
 
+    lossless = False  # BLOCK instead of DROP (replays, where every output is wanted)
+
     def open(self) -> None:
         super().open()
-        self.pub = self.publisher(keys.RIS_POSE_PRED)
+        self.pub = self.publisher(keys.RIS_POSE_PRED, lossless=self.lossless)
         # Lossless: the bias estimator must see every sample of a stationary phase.
         self.handle_inline(keys.UAV_STATE, UavState, self.handle, policy="fifo")
         if self.delays is not None:
@@ -55,7 +57,11 @@ class PredictorService(Service):
             self.delays.add(item.msg.delay_ns)
 
     def t_pred_s(self) -> float:
-        return self.delays.t_pred_s() if self.delays is not None else self.config.t_pred_s
+        if self.delays is None:
+            return self.config.t_pred_s
+        if self.delays.n < self.delays.min_samples:
+            return self.config.t_pred_s
+        return self.delays.t_pred_s() + self.config.ekf_lag_s
 
     def handle(self, item: Received) -> None:
         pose = self.predictor.step(item.msg, self.t_pred_s())
@@ -69,11 +75,22 @@ class PredictorService(Service):
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
+        "--lossless",
+        action="store_true",
+        help="never shed outputs under load (replays); live flights want the newest",
+    )
+    p.add_argument(
         "--t-pred",
         help="prediction horizon in s (default 0.013), or auto: the "
         "running median of the delay the driver measures",
     )
     p.add_argument("--method", choices=("forward", "last_ekf"), help="default forward")
+    p.add_argument(
+        "--ekf-lag",
+        type=float,
+        help="with --t-pred auto: the EKF's lag behind "
+        "the truth, s, added to the measured delay (liveris eval reports it)",
+    )
 
 
 def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> PredictorService:
@@ -92,4 +109,8 @@ def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> Pred
             ) from None
     if args.method is not None:
         table["method"] = args.method
-    return PredictorService(build(PredictorConfig, table, NAME), bus)
+    if getattr(args, "ekf_lag", None) is not None:
+        table["ekf_lag_s"] = args.ekf_lag
+    svc = PredictorService(build(PredictorConfig, table, NAME), bus)
+    svc.lossless = args.lossless
+    return svc
