@@ -254,9 +254,12 @@ def test_recorder_killed_or_stopped(tmp_path: Path, how: str) -> None:
         fixed = tmp_path / "fixed.mcap"
         report = recover(out, fixed)
         # all but at most the last second (one flush period) at 50 Hz
-        assert report["topics"].get("uav/state", 0) >= published - 50, (report, published)
+        kept = report["topics"].get("uav/state", 0)
+        print(f"SIGKILL: recovered {kept} of {published} published")
+        assert kept >= published - 50, (report, published)
     else:
         got = [m for m in read_messages(out, ["uav/state"])]
+        print(f"SIGTERM: recorded {len(got)} of {published} published")
         assert len(got) == published  # nothing lost
 
 

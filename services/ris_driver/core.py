@@ -52,8 +52,10 @@ class DriverConfig:
     # "static" (the scenario's static pattern), "off", or explicit hex digits
     fallback: str = "static"
     scenario: str = "ii"
-    # Configs whose target time lies further in the past are refused; 0 disables.
-    max_config_age_s: float = 0.0
+    # Configs whose target time lies further in the past are refused (0 disables):
+    # a stale pattern must not reach the board. Target times are the predictor host's
+    # clock, so split deployments need synchronised clocks (chrony) within this.
+    max_config_age_s: float = 1.0
     # Retries of a command that timed out when nothing newer is waiting.
     max_retries: int = 2
     query_on_start: bool = True
