@@ -124,6 +124,14 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_lossless_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--lossless",
+        action="store_true",
+        help="never shed outputs under load (replays); live flights want the newest",
+    )
+
+
 def bus_options(args: argparse.Namespace, doc: dict[str, Any], service: str = "") -> BusOptions:
     """Command line over the [zenoh] table of the config file over defaults. With a
     ``password_file`` the zenoh user defaults to the service's name, and "{service}" in

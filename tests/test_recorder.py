@@ -8,8 +8,9 @@ from pathlib import Path
 
 from conftest import Bus, running, until
 from mcap.reader import make_reader
+from tests_support import config as support_config
 
-from schemas import RisConfig, UavState, bits_to_hex
+from schemas import RisConfig, UavState
 from services.recorder.mcap_io import FlightWriter, read_messages, recover
 from services.recorder.replay import ReplayService
 from services.recorder.service import RecorderConfig, RecorderService
@@ -30,17 +31,7 @@ def state(seq: int) -> UavState:
 
 
 def config(seq: int) -> RisConfig:
-    bits = "1" + "0" * 119
-    return RisConfig(
-        seq=seq,
-        bits=bits,
-        hex=bits_to_hex(bits),
-        mode="active",
-        solver="paper",
-        h_eff_db=-70.0,
-        c_rad=1.0,
-        t_target_ns=5_000 + seq,
-    )
+    return support_config(seq, "1" + "0" * 119, t_target_ns=5_000 + seq)
 
 
 def test_recorder_writes_every_topic_with_schemas(bus: Bus, tmp_path: Path) -> None:

@@ -16,7 +16,7 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from liveris.bus import BusOptions, Received, Service
+from liveris.bus import BusOptions, Received, Service, add_lossless_argument
 from liveris.config import build, section
 from liveris.frames import V3
 from liveris.scenarios import get_scenario
@@ -166,11 +166,7 @@ class OptimizerService(Service):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--lossless",
-        action="store_true",
-        help="never shed outputs under load (replays); live flights want the newest",
-    )
+    add_lossless_argument(p)
     p.add_argument("--scenario", help="scenario preset i, ii, iii (default ii)")
     p.add_argument("--solver", choices=("paper", "exact"))
     p.add_argument("--ris-mode", choices=MODES, help="initial mode (default active)")

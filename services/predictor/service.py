@@ -6,7 +6,7 @@ import argparse
 from collections.abc import Callable
 from typing import Any
 
-from liveris.bus import BusOptions, Received, Service
+from liveris.bus import BusOptions, Received, Service, add_lossless_argument
 from liveris.config import ConfigError, build, section
 from schemas import keys
 from schemas.messages import RisApplied, RisPose, UavState
@@ -74,11 +74,7 @@ class PredictorService(Service):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--lossless",
-        action="store_true",
-        help="never shed outputs under load (replays); live flights want the newest",
-    )
+    add_lossless_argument(p)
     p.add_argument(
         "--t-pred",
         help="prediction horizon in s (default 0.013), or auto: the "
