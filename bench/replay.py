@@ -123,6 +123,14 @@ def main() -> int:
             if not poses and time.monotonic_ns() > give_up:
                 raise SystemExit(f"no pose in 60 s; logs in {tmp / 'logs'}")
         t1 = poses[-1] if poses else time.monotonic_ns()
+        # the services' own counters: where anything missing went
+        counters = {}
+        for reply in me.get(f"{ns}/liveris/status/**", timeout=2.0):
+            if reply.ok is not None:
+                st = json.loads(reply.ok.payload.to_bytes())
+                counters[st["service"]] = {
+                    k: st[k] for k in ("messages_in", "messages_out", "dropped")
+                }
         me.close()
     wall_s = (t1 - t0) / 1e9  # includes the replay process's start and file read
     first_s = (poses[0] - t0) / 1e9 if poses else float("nan")
@@ -137,6 +145,7 @@ def main() -> int:
         "stream_s": round(stream_s, 2),
         "speedup_wall": round(minutes * 60 / wall_s, 1),
         "speedup_stream": round(minutes * 60 / stream_s, 1),
+        "services": counters,
     }
     print(json.dumps(out))
     return 0
