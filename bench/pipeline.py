@@ -22,7 +22,6 @@ import argparse
 import json
 import os
 import platform
-import socket
 import statistics
 import sys
 import threading
@@ -37,7 +36,7 @@ import zenoh
 
 from liveris.bus import BusOptions
 from liveris.fakes.flight_controller import FakeFlightController
-from liveris.procs import ProcessGroup
+from liveris.procs import ProcessGroup, free_port
 from schemas import RisApplied, RisConfig, RisLatched, RisPose, UavState
 
 WIRE_FLOOR_MS = 34 * 10 / 115200 * 1e3  # "!0x" + 30 hex + "\n" at 115200 Bd, 8N1
@@ -52,12 +51,6 @@ def stop_all() -> None:
         if fc_proc.poll() is None:
             fc_proc.terminate()
             fc_proc.wait(10)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def pct(xs: list[float], q: float) -> float:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import socket
 import sys
 import tempfile
 import threading
@@ -26,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import zenoh
 
 from liveris.bus import BusOptions
-from liveris.procs import ProcessGroup
+from liveris.procs import ProcessGroup, free_port
 from schemas import UavState
 from services.recorder.mcap_io import FlightWriter
 
@@ -68,9 +67,7 @@ def main() -> int:
     minutes = 1.0 if args.short else args.minutes
     tmp = Path(tempfile.mkdtemp(prefix="liveris-replay-"))
     n = synthetic_flight(tmp / "flight.mcap", minutes)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     ns = f"replay{port}"
     common = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", ns, "--no-multicast-scouting"]
     poses: list[int] = []

@@ -29,7 +29,6 @@ from schemas import keys
 from schemas.base import ENCODING_JSON, Message, SchemaError
 
 log = logging.getLogger("liveris")
-M = TypeVar("M", bound=Message)
 T = TypeVar("T")
 
 
@@ -492,16 +491,6 @@ class Service:
             )
         except Exception as exc:  # a failed reply must never take the service down
             log.warning("%s: status reply failed: %s", self.name, exc)
-
-
-def wait_for(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.01) -> bool:
-    """Poll a condition until it holds or the deadline passes (for shells and tests)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(poll_s)
-    return predicate()
 
 
 def query_status(session: zenoh.Session, selector: str, timeout_s: float = 2.0) -> Iterator[dict]:

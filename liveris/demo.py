@@ -13,7 +13,7 @@ import numpy as np
 from liveris.frames import G_NED_M_S2, euler_zyx_to_matrix
 from liveris.scenarios import Scenario
 from schemas.messages import UavState
-from services.optimizer.core import ChannelModel, Link, Optimizer, OptimizerConfig, h_effective
+from services.optimizer.core import Link, Optimizer, OptimizerConfig, h_effective
 from services.predictor.core import DEFAULT_LEVER_ARM_FRD_M, DEFAULT_T_PRED_S, propagate
 
 RATE_HZ = 50.0
@@ -59,7 +59,7 @@ def run_offline_demo(scenario: Scenario, duration_s: float, seed: int) -> int:
     sway_e = _Sway(rng, np.array([0.02, 0.02, 0.01]))
     link = Link(scenario.tx_nwu_m, scenario.rx_nwu_m)
     opt = Optimizer(OptimizerConfig(link=link, static_position_nwu_m=scenario.ris_target_nwu_m))
-    channel = ChannelModel(opt.config.geometry, link)
+    channel = opt.channel
     amp = opt.config.geometry.amplitude_180
     T = DEFAULT_T_PRED_S
     n = int(duration_s * RATE_HZ)

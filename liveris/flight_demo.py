@@ -9,7 +9,6 @@ processes are stopped with SIGTERM, and the recording is evaluated.
 from __future__ import annotations
 
 import json
-import socket
 import sys
 import threading
 import time
@@ -20,7 +19,7 @@ import zenoh
 
 from liveris.bus import BusOptions
 from liveris.evaluate import hover_window, load, prediction_errors, s21_summary
-from liveris.procs import ProcessGroup
+from liveris.procs import ProcessGroup, free_port
 from liveris.scenarios import Scenario
 
 EXIT_FAILED = 1
@@ -50,12 +49,6 @@ class DemoPlan:
         if self.schedule == "none":
             return (self.flight,)
         return SCHEDULES[self.flight]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _write_sim_config(plan: DemoPlan) -> Path:
@@ -102,7 +95,7 @@ class _Watch:
 
 def run_demo(plan: DemoPlan) -> int:
     plan.out.mkdir(parents=True, exist_ok=True)
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     bus = BusOptions(connect=(endpoint,), namespace="demo", multicast_scouting=False)
     common = ["--connect", endpoint, "--namespace", "demo", "--no-multicast-scouting"]

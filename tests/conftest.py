@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import socket
 import threading
 import time
 import uuid
@@ -14,12 +13,7 @@ import pytest
 import zenoh
 
 from liveris.bus import BusOptions, Service
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from liveris.procs import free_port
 
 
 class Bus:

@@ -48,9 +48,6 @@ class PtyTransport(Transport):
         with self._lock:
             os.write(self._master, data)
 
-    def readable_now(self) -> bool:
-        return bool(select.select([self._master], [], [], 0)[0])
-
     def close(self) -> None:
         if self.link is not None:
             with contextlib.suppress(OSError):

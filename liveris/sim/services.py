@@ -242,11 +242,9 @@ class SimVnaService(Service):
             [(0, np.zeros(n_elements, dtype=bool))], maxlen=256
         )
         self.poses: deque[tuple[int, McsPose]] = deque(maxlen=256)
-        self.pose: McsPose | None = None
 
     def _on_pose(self, item: Received) -> None:
         self.poses.append((item.msg.t_ns, item.msg))
-        self.pose = item.msg
 
     def _on_latched(self, item: Received) -> None:
         bits = np.array([c == "1" for c in hex_to_bits(item.msg.hex, self.n_elements)])

@@ -104,7 +104,6 @@ class DriverCore:
         self.fallback_after_ns = round(config.fallback_after_s * 1e9)
         self.pending: Command | None = None
         self.in_flight: Command | None = None
-        self.last_send_ns: int | None = None
         # Start counts as the last config: the fallback goes on if none comes.
         self.last_config_ns = now_ns
         self.fallback_applied = False
@@ -158,7 +157,6 @@ class DriverCore:
         if cmd is not None:
             self.in_flight = cmd
             self.tokens -= 1.0
-            self.last_send_ns = now_ns
             self.stats["sent"] += 1
         return cmd
 
