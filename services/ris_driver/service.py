@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import threading
 import time
 from typing import Any
 
 import serial
 
-from liveris.bus import BusOptions, Latest, Received, Service
+from liveris.bus import BusOptions, Received, Service
 from liveris.config import build, section
 from liveris.scenarios import get_scenario
 from schemas import keys
@@ -43,18 +44,32 @@ def fallback_hex(config: DriverConfig) -> str:
 
 
 class RisDriverService(Service):
+    """A command is written by whichever thread finds the line free: the thread that
+    brought the config (zenoh's, or mav-ingest's in ``liveris chain``) when it is free
+    at once, which saves a hand-off to this service's thread (a wake-up of 0.3-0.4 ms on
+    the benchmark machine); this service's loop otherwise (rate-limited configs,
+    fallbacks, retries). Only the loop reads replies. ``_line`` serialises the core and
+    every write, and nothing is written while a command waits for its ``#OK``."""
+
     def __init__(self, config: DriverConfig, bus: BusOptions) -> None:
         super().__init__(NAME, bus)
         self.config = config
         self.core = DriverCore(config, fallback_hex(config), time.time_ns())
-        # Latest-wins: only the newest pattern is worth the serial line's time.
-        self.inbox: Latest[Received] = Latest()
         self.port: serial.Serial | None = None
+        # False when an optimizer in this process hands configs over (liveris chain).
+        self.subscribe_configs = True
+        self._line = threading.Lock()
+        self._wake = threading.Event()  # a command went out, or a config came in
+        self._sent_ns: int | None = None  # when the command in flight was written
+        self._write_error: Exception | None = None
 
     def open(self) -> None:
         super().open()
         self.pub = self.publisher(keys.RIS_APPLIED, lossless=True)
-        self.subscribe(keys.RIS_CONFIG, self.inbox, RisConfig)
+        if self.subscribe_configs:
+            # In zenoh's thread; a config that comes while one is being handled waits
+            # latest-wins (the core keeps only the newest unsent one anyway).
+            self.handle_inline(keys.RIS_CONFIG, RisConfig, self.handle, "latest")
         self.add_status(
             lambda: {
                 "device": self.config.device,
@@ -67,7 +82,10 @@ class RisDriverService(Service):
 
     def close(self) -> None:
         super().close()
-        port, self.port = self.port, None
+        self._wake.set()
+        with self._line:
+            port, self.port = self.port, None
+            self._sent_ns = None
         if port is not None:
             with contextlib.suppress(Exception):
                 port.close()
@@ -76,7 +94,7 @@ class RisDriverService(Service):
     def _open_port(self) -> bool:
         try:
             # RTS stays asserted (pyserial's default); opening does not reset the board.
-            self.port = serial.Serial(
+            port = serial.Serial(
                 self.config.device,
                 self.config.baud,
                 timeout=self.config.reply_timeout_s,
@@ -84,19 +102,22 @@ class RisDriverService(Service):
             )
         except (serial.SerialException, OSError) as exc:
             self.error(f"cannot open {self.config.device}: {exc}")
-            self.port = None
             return False
-        if self.config.query_on_start:
-            self._query_pattern()
+        with self._line:
+            self.port = port
+            if self.config.query_on_start:
+                self._query_pattern()
         return True
 
     def _lost_port(self, exc: Exception) -> None:
         self.error(f"{self.config.device}: {exc}; reopening")
-        with contextlib.suppress(Exception):
-            if self.port is not None:
-                self.port.close()
-        self.port = None
-        self.core.in_flight = None
+        with self._line:
+            with contextlib.suppress(Exception):
+                if self.port is not None:
+                    self.port.close()
+            self.port = None
+            self.core.in_flight = None
+            self._sent_ns = None
 
     def _read_line(self, deadline: float) -> bytes | None:
         """One reply line before the deadline (monotonic s), or None."""
@@ -124,42 +145,85 @@ class RisDriverService(Service):
                 return
         self.error("board did not answer ?Pattern")
 
-    def _transact(self) -> None:
+    def _start_locked(self) -> None:
+        """Write the next command if the core has one now. Caller holds ``_line``."""
+        if self.port is None or self._sent_ns is not None or self.stop.is_set():
+            return
         cmd = self.core.next_command(time.time_ns())
         if cmd is None:
             return
-        assert self.port is not None
-        t_sent_ns = time.time_ns()
-        self.port.write(cmd.wire)
-        deadline = time.monotonic() + self.config.reply_timeout_s
+        self._sent_ns = time.time_ns()
+        try:
+            self.port.write(cmd.wire)
+        except (serial.SerialException, OSError) as exc:
+            self._write_error = exc  # the loop reopens the port
+        self._wake.set()
+
+    def _await_reply(self, t_sent_ns: int) -> None:
+        """Read until the ``#OK`` of the command in flight, or its timeout. Loop only:
+        no other thread reads, and none writes while a command is in flight."""
+        waited_s = (time.time_ns() - t_sent_ns) / 1e9
+        deadline = time.monotonic() + self.config.reply_timeout_s - waited_s
         while (line := self._read_line(deadline)) is not None:
             if line.strip().upper() == b"#OK":
-                self.publish(self.pub, self.core.on_ok(t_sent_ns, time.time_ns()))
+                with self._line:
+                    applied = self.core.on_ok(t_sent_ns, time.time_ns())
+                    self._sent_ns = None
+                self.publish(self.pub, applied)
                 return
             # Anything else (a banner after a reset, noise) is not our answer: keep reading.
-        self.core.on_timeout()
+        with self._line:
+            self.core.on_timeout()
+            self._sent_ns = None
+            assert self.port is not None
+            self.port.write(RESYNC)
+            self.port.reset_input_buffer()
         self.error(f"no #OK within {self.config.reply_timeout_s * 1e3:.0f} ms; resynchronising")
-        self.port.write(RESYNC)
-        self.port.reset_input_buffer()
 
     def handle(self, item: Received) -> None:
-        why = self.core.offer(item.msg, time.time_ns())
+        self.take_config(item.msg, item.t_rx_ns)
+
+    def take_config(self, config: RisConfig, t_rx_ns: int) -> None:
+        """A config from the bus or from an optimizer in this process; written at once
+        when the line is free and the rate cap allows, else left to the loop."""
+        if not self.subscribe_configs:
+            with self._lock:
+                self.counters.messages_in += 1
+        with self._line:
+            why = self.core.offer(config, time.time_ns())
+            if why is None:
+                self._start_locked()
         if why is not None:
             self.malformed(why)
+        self._wake.set()
 
     def run(self) -> None:
-        while not self.stop.is_set():
+        # On stop, the command in flight still gets its #OK read and its ris/applied
+        # published: the board holds that pattern, and the record must say so.
+        while not self.stop.is_set() or self._sent_ns is not None:
             if self.port is None and not self._open_port():
                 self.stop.wait(REOPEN_S)
                 continue
-            now = time.time_ns()
-            wait_s = max(0.0, (self.core.next_deadline_ns(now) - now) / 1e9)
-            item = self.inbox.get(min(wait_s, 0.1))
-            if item is not None:
-                self.handle(item)
             try:
-                self._transact()
+                with self._line:
+                    self._start_locked()  # a fallback, a retry, a rate-limited config
+                    t_sent_ns, error = self._sent_ns, self._write_error
+                    self._write_error = None
+                    if t_sent_ns is None:
+                        now = time.time_ns()
+                        wait_s = max(0.0, (self.core.next_deadline_ns(now) - now) / 1e9)
+                        self._wake.clear()
+                if error is not None:
+                    raise error
+                if t_sent_ns is None and self.stop.is_set():
+                    break
+                if t_sent_ns is None:
+                    self._wake.wait(min(wait_s, 0.1))
+                else:
+                    self._await_reply(t_sent_ns)
             except (serial.SerialException, OSError) as exc:
+                if self.stop.is_set():
+                    break
                 self._lost_port(exc)
 
 
