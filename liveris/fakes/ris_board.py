@@ -96,7 +96,9 @@ class FakeRisBoard:
     def _execute(self, line: bytes, t_first_ns: int) -> None:
         # The last byte arrives one wire time after the first.
         done_at = t_first_ns / 1e9 + self._wire_s(len(line) + 1)
-        time.sleep(max(0.0, done_at - time.time()) + self.processing_s)
+        wait_s = max(0.0, done_at - time.time()) + self.processing_s
+        if wait_s > 0:  # not even sleep(0): at 0 the latch is the time the line was read
+            time.sleep(wait_s)
         self.log.lines.append(line)
         if line.startswith(b"!0X"):
             digits = line[3:].decode()

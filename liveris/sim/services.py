@@ -209,16 +209,26 @@ def add_ris_arguments(p: argparse.ArgumentParser) -> None:
         default=0.0,
         help="FTDI latency timer holding replies back (16 on a stock adapter)",
     )
+    p.add_argument(
+        "--processing-ms",
+        type=float,
+        default=0.2,
+        help="the board's time from the command's last byte to the latch (benchmarks: 0, "
+        "so the latch is stamped when the last byte is read)",
+    )
 
 
 def make_ris(args: argparse.Namespace, _doc: dict[str, Any], bus: BusOptions) -> SimRisService:
-    if args.n_elements < 1 or args.baud <= 0 or args.latency_timer_ms < 0:
-        raise ValueError("sim-ris: --n-elements, --baud must be positive, latency >= 0")
+    if args.n_elements < 1 or args.baud <= 0 or min(args.latency_timer_ms, args.processing_ms) < 0:
+        raise ValueError(
+            "sim-ris: --n-elements, --baud must be positive, latency and processing >= 0"
+        )
     board = FakeRisBoard(
         args.n_elements,
         args.baud,
         model_wire_time=not args.no_wire_time,
         latency_timer_s=args.latency_timer_ms / 1e3,
+        processing_s=args.processing_ms / 1e3,
         link=args.link,
     )
     return SimRisService(board, bus)
