@@ -116,6 +116,7 @@ def run_pipeline(
     recorder: bool = True,
     low_latency: bool = False,
     combined: bool = False,
+    chain: bool = False,
 ) -> dict:
     port = free_port()
     ns = f"bench{port}"
@@ -162,6 +163,8 @@ def run_pipeline(
             "--link",
             str(ris_link),
             "--no-wire-time",
+            "--processing-ms",
+            "0",
             *[a for name in SERVICES for a in ("--connect", f"tcp/127.0.0.1:{ports[name]}")]
             if topology == "p2p"
             else endpoints["recorder"],
@@ -179,7 +182,9 @@ def run_pipeline(
                 *endpoints["recorder"],
                 *common,
             ),
-            "ris-driver": group.start(
+        }
+        if not chain:
+            procs["ris-driver"] = group.start(
                 "ris-driver",
                 "ris-driver",
                 "--device",
@@ -190,9 +195,27 @@ def run_pipeline(
                 str(drv_rate),
                 *endpoints["ris-driver"],
                 *common,
-            ),
-        }
-        if combined:
+            )
+        if chain:
+            procs["chain"] = group.start(
+                "chain",
+                "chain",
+                "--fc-device",
+                str(fc_link),
+                "--rate-hz",
+                str(rate_hz),
+                "--ris-device",
+                str(ris_link),
+                "--fallback",
+                "off",
+                "--max-rate-hz",
+                str(drv_rate),
+                "--scenario",
+                "ii",
+                *endpoints["predictor"],
+                *common,
+            )
+        elif combined:
             procs["predict-optimize"] = group.start(
                 "predict-optimize",
                 "predict-optimize",
@@ -208,18 +231,22 @@ def run_pipeline(
             procs["predictor"] = group.start(
                 "predictor", "predictor", *endpoints["predictor"], *common
             )
-        procs |= {
-            "mav-ingest": group.start(
-                "mav-ingest",
-                "mav-ingest",
-                "--device",
-                str(fc_link),
-                "--rate-hz",
-                str(rate_hz),
-                *endpoints["mav-ingest"],
-                *common,
-            ),
-        }
+        procs |= (
+            {}
+            if chain
+            else {
+                "mav-ingest": group.start(
+                    "mav-ingest",
+                    "mav-ingest",
+                    "--device",
+                    str(fc_link),
+                    "--rate-hz",
+                    str(rate_hz),
+                    *endpoints["mav-ingest"],
+                    *common,
+                ),
+            }
+        )
         deadline = time.monotonic() + 30
         while stamps.count("ris/applied") < 20 and time.monotonic() < deadline:
             if group.dead():
@@ -264,7 +291,15 @@ def run_pipeline(
     imu_written = {t_field: t_w for msg_id, t_field, t_w in write_log if msg_id in (105, 26)}
     e2e, hops = (
         [],
-        {"serial+parse": [], "ingest": [], "predictor": [], "optimizer": [], "driver": []},
+        {
+            "serial+parse": [],
+            "ingest": [],
+            "predictor": [],
+            "optimizer": [],
+            "driver": [],
+            "rx->write": [],
+            "write->latch": [],
+        },
     )
     seqs = []
     for k in range(n_applied0, len(applied)):
@@ -283,12 +318,17 @@ def run_pipeline(
         hops["predictor"].append((pose[a.seq] - t_state) / 1e6)
         hops["optimizer"].append((config[a.seq] - pose[a.seq]) / 1e6)
         hops["driver"].append((t_latch - config[a.seq]) / 1e6)
+        # from the services' own clocks: state parsed -> command written -> latched
+        hops["rx->write"].append((a.t_sent_ns - t_rx) / 1e6)
+        hops["write->latch"].append((t_latch - a.t_sent_ns) / 1e6)
     produced = sorted(s for s in state if s >= min(seqs, default=0))
     gaps = sum(1 for a, b in itertools.pairwise(produced) if b != a + 1)
     reordered = sum(1 for a, b in itertools.pairwise(seqs) if b <= a)
     expected = wall * rate_hz
     return {
-        "topology": topology + (" + predict-optimize" if combined else ""),
+        "topology": topology
+        + (" + predict-optimize" if combined else "")
+        + (" + chain (ingest..driver in one process)" if chain else ""),
         "rate_hz": rate_hz,
         "seconds": round(wall, 1),
         "commands": len(e2e),
@@ -325,6 +365,9 @@ def _main() -> int:
     p.add_argument("--no-recorder", action="store_true", help="leave the recorder out")
     p.add_argument("--low-latency", action="store_true", help="zenoh low-latency transport")
     p.add_argument("--combined", action="store_true", help="predict-optimize in one process")
+    p.add_argument(
+        "--chain", action="store_true", help="liveris chain: ingest to driver in one process"
+    )
     h = sub.add_parser("headroom")
     h.add_argument("--rates", default="50,100,200,500,1000")
     h.add_argument("--seconds", type=float, default=60.0)
@@ -349,6 +392,7 @@ def _main() -> int:
             recorder=not args.no_recorder,
             low_latency=args.low_latency,
             combined=args.combined,
+            chain=args.chain,
         )
         print(json.dumps(r) if args.json else _latency_text(r))
         return 0

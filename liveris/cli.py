@@ -154,6 +154,7 @@ SERVICES = {
     "ris-driver": "services.ris_driver.service",
     "recorder": "services.recorder.service",
     "replay": "services.recorder.replay",
+    "chain": "liveris.chain",
 }
 SERVICE_HELP = {
     "mav-ingest": "MAVLink from the flight controller -> uav/state",
@@ -162,6 +163,7 @@ SERVICE_HELP = {
     "ris-driver": "ris/config -> RIS board over serial -> ris/applied",
     "recorder": "everything on the bus -> MCAP file",
     "replay": "an MCAP recording back onto the bus",
+    "chain": "mav-ingest, predictor, optimizer and ris-driver in one process (no bus hops)",
 }
 
 

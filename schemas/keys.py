@@ -43,6 +43,7 @@ TOPOLOGY: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "optimizer": ((RIS_CONFIG,), (RIS_POSE_PRED, RIS_MODE)),
     "predict-optimize": ((RIS_POSE_PRED, RIS_CONFIG), (UAV_STATE, RIS_MODE)),
     "ris-driver": ((RIS_APPLIED,), (RIS_CONFIG,)),
+    "chain": ((UAV_STATE, RIS_POSE_PRED, RIS_CONFIG, RIS_APPLIED), (RIS_MODE,)),
     "recorder": ((), ()),  # everything there is, nothing it needs
 }
 OPERATOR_INPUTS = frozenset({RIS_MODE})

@@ -77,6 +77,26 @@ def test_router_configurations_load() -> None:
         zenoh.Config.from_file(str(path))
 
 
+def test_access_control_lets_each_service_put_exactly_its_outputs() -> None:
+    conf = json.loads((ROOT / "deploy" / "zenoh" / "router-secure.json5").read_text())
+    ac = conf["access_control"]
+    put_rules = {
+        r["id"]: set(r["key_exprs"])
+        for r in ac["rules"]
+        if r["messages"] == ["put"] and r["flows"] == ["ingress"]
+    }
+    users = {s["id"]: s["usernames"] for s in ac["subjects"]}
+    credentials = (ROOT / "deploy" / "zenoh" / "credentials.txt").read_text().split()
+    for verb, (outputs, _) in keys.TOPOLOGY.items():
+        assert users.get(verb) == [verb], f"no ACL subject for {verb}"
+        assert any(line.startswith(f"{verb}:") for line in credentials), verb
+        allowed = set()
+        for policy in ac["policies"]:
+            if verb in policy["subjects"]:
+                allowed |= {k for rule in policy["rules"] for k in put_rules.get(rule, ())}
+        assert allowed == {k for o in outputs for k in (o, f"*/{o}")}, verb
+
+
 def test_up_dry_run_maps_container_paths(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["up", "-f", str(COMPOSE), "--profile", "ground", "--dry-run"]) == 0
     out = capsys.readouterr().out

@@ -22,7 +22,10 @@ from services.recorder.mcap_io import read_messages
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
 
 
-def test_flight_through_five_processes(tmp_path: Path) -> None:
+@pytest.mark.parametrize("layout", ["five", "chain"])
+def test_flight_through_the_services(tmp_path: Path, layout: str) -> None:
+    """five: one process per service; chain: ``liveris chain`` runs mav-ingest to
+    ris-driver in one process and must put the same messages on the bus."""
     port = free_port()
     ns = f"e2e{uuid.uuid4().hex[:6]}"
     bus = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", ns, "--no-multicast-scouting"]
@@ -36,10 +39,29 @@ def test_flight_through_five_processes(tmp_path: Path) -> None:
             "router", "router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"
         )
         group.start("recorder", "recorder", "--out", str(out), *bus)
-        group.start("ris-driver", "ris-driver", "--device", board.device, "--fallback", "off", *bus)
-        group.start("optimizer", "optimizer", "--scenario", "ii", "--solver", "exact", *bus)
-        group.start("predictor", "predictor", *bus)
-        group.start("mav-ingest", "mav-ingest", "--device", fc.device, *bus)
+        if layout == "five":
+            group.start(
+                "ris-driver", "ris-driver", "--device", board.device, "--fallback", "off", *bus
+            )
+            group.start("optimizer", "optimizer", "--scenario", "ii", "--solver", "exact", *bus)
+            group.start("predictor", "predictor", *bus)
+            group.start("mav-ingest", "mav-ingest", "--device", fc.device, *bus)
+        else:
+            group.start(
+                "chain",
+                "chain",
+                "--fc-device",
+                fc.device,
+                "--ris-device",
+                board.device,
+                "--fallback",
+                "off",
+                "--scenario",
+                "ii",
+                "--solver",
+                "exact",
+                *bus,
+            )
 
         def fail(why: str) -> str:
             logs = "\n".join(f"--- {p.name}\n{p.log_tail()}" for p in group.procs)

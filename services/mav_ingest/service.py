@@ -14,11 +14,12 @@ import contextlib
 import os
 import select
 import time
+from collections.abc import Callable
 from typing import Any
 
 from liveris.bus import BusOptions, Service, log
 from liveris.config import build, section
-from schemas import keys
+from schemas import UavState, keys
 from services.mav_ingest.core import (
     MAV_CMD_SET_MESSAGE_INTERVAL,
     MAV_RESULT_ACCEPTED,
@@ -64,6 +65,9 @@ class MavIngestService(Service):
         self.imu_msg = MSG_SCALED_IMU if config.imu == "scaled" else MSG_HIGHRES_IMU
         self.sync = FrameSync(_crc_extra)
         self._next_timesync = 0.0
+        # Called with each state before it is published: a predictor in this process
+        # (liveris chain) takes it without a bus hop.
+        self.on_state: Callable[[UavState, int], None] | None = None
         self.stats = {
             "heartbeats": 0,
             "reboots": 0,
@@ -200,10 +204,16 @@ class MavIngestService(Service):
             return
         if kind in ("LOCAL_POSITION_NED", "ATTITUDE", "HIGHRES_IMU", "SCALED_IMU"):
             self.last_stream = now
-        state, rebooted = self.assembler.feed(msg, time.time_ns())
+        t_rx_ns = time.time_ns()
+        state, rebooted = self.assembler.feed(msg, t_rx_ns)
         if rebooted:
             self._on_reboot()
         if state is not None:
+            if self.on_state is not None:
+                try:
+                    self.on_state(state, t_rx_ns)
+                except Exception as exc:  # the chain's fault must not stop the stream
+                    self.error(f"in-process consumer failed: {type(exc).__name__}: {exc}")
             self.publish(self.pub, state)
 
     def _step(self) -> None:

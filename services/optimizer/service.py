@@ -13,6 +13,7 @@ import argparse
 import json
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -89,6 +90,8 @@ class OptimizerService(Service):
         self.optimizer = Optimizer(settings.core_config())
         # False when a predictor in this process hands poses over directly.
         self.subscribe_poses = True
+        # Called with each config before it is published, by a driver in this process.
+        self.on_config: Callable[[RisConfig, int], None] | None = None
         self._state_lock = threading.Lock()  # poses and mode switches touch one optimizer
         self.schedule = PAPER_SCHEDULE if settings.schedule == "paper" else ()
         self._schedule_t0_ns: int | None = None
@@ -145,28 +148,29 @@ class OptimizerService(Service):
     def optimize(self, pose: RisPose, t_rx_ns: int) -> None:
         self._apply_schedule(t_rx_ns)
         d = self.optimizer.update(pose.position_nwu_m, pose.attitude_nwu_rad)
-        self.publish(
-            self.pub,
-            RisConfig(
-                seq=pose.seq,
-                bits=d.bits_str,
-                hex=d.hex,
-                mode=d.mode,
-                solver=d.solver,
-                h_eff_db=d.h_eff_db,
-                c_rad=d.c_rad,
-                kind=d.kind,
-                t_target_ns=pose.t_target_ns,
-                t_source_ns=pose.t_target_ns - pose.t_pred_ns,
-            ),
+        config = RisConfig(
+            seq=pose.seq,
+            bits=d.bits_str,
+            hex=d.hex,
+            mode=d.mode,
+            solver=d.solver,
+            h_eff_db=d.h_eff_db,
+            c_rad=d.c_rad,
+            kind=d.kind,
+            t_target_ns=pose.t_target_ns,
+            t_source_ns=pose.t_target_ns - pose.t_pred_ns,
         )
+        if self.on_config is not None:
+            self.on_config(config, t_rx_ns)
+        self.publish(self.pub, config)
 
     def run(self) -> None:
         self.stop.wait()  # samples are handled in zenoh's delivery thread
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_lossless_argument(p)
+def add_arguments(p: argparse.ArgumentParser, lossless: bool = True) -> None:
+    if lossless:  # False when a predictor's arguments already added it
+        add_lossless_argument(p)
     p.add_argument("--scenario", help="scenario preset i, ii, iii (default ii)")
     p.add_argument("--solver", choices=("paper", "exact"))
     p.add_argument("--ris-mode", choices=MODES, help="initial mode (default active)")

@@ -26,8 +26,10 @@ class PredictorService(Service):
         self.config = config
         self.predictor = Predictor(config)
         self.delays = DelayEstimator(config.t_pred_s) if config.t_pred_auto else None
-        # Called with each pose in this process (predictor and optimizer in one process).
+        # Called with each pose before it is published, by an optimizer in this process.
         self.on_pose: Callable[[RisPose, int], None] | None = None
+        # False when a mav-ingest in this process hands states over (liveris chain).
+        self.subscribe_states = True
 
     lossless = False  # BLOCK instead of DROP (replays, where every output is wanted)
 
@@ -35,7 +37,8 @@ class PredictorService(Service):
         super().open()
         self.pub = self.publisher(keys.RIS_POSE_PRED, lossless=self.lossless)
         # Lossless: the bias estimator must see every sample of a stationary phase.
-        self.handle_inline(keys.UAV_STATE, UavState, self.handle, policy="fifo")
+        if self.subscribe_states:
+            self.handle_inline(keys.UAV_STATE, UavState, self.handle, policy="fifo")
         if self.delays is not None:
             self.handle_inline(keys.RIS_APPLIED, RisApplied, self.handle_applied, policy="fifo")
         est = self.predictor.bias_estimator
@@ -64,10 +67,20 @@ class PredictorService(Service):
         return self.delays.t_pred_s() + self.config.ekf_lag_s
 
     def handle(self, item: Received) -> None:
-        pose = self.predictor.step(item.msg, self.t_pred_s())
-        self.publish(self.pub, pose)
+        self.predict(item.msg, item.t_rx_ns)
+
+    def take_state(self, state: UavState, t_rx_ns: int) -> None:
+        """A state from a mav-ingest in this process (no bus hop, no decoding)."""
+        with self._lock:
+            self.counters.messages_in += 1
+        self.predict(state, t_rx_ns)
+
+    def predict(self, state: UavState, t_rx_ns: int) -> None:
+        pose = self.predictor.step(state, self.t_pred_s())
+        # Downstream in this process first: the bus copy is for everyone else.
         if self.on_pose is not None:
-            self.on_pose(pose, item.t_rx_ns)
+            self.on_pose(pose, t_rx_ns)
+        self.publish(self.pub, pose)
 
     def run(self) -> None:
         self.stop.wait()  # samples are handled in zenoh's delivery thread
