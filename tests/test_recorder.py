@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 import shutil
+import time
 from pathlib import Path
 
 from conftest import Bus, running, until
 from mcap.reader import make_reader
 from tests_support import config as support_config
 
+from liveris.bus import Received, Service
 from schemas import RisConfig, UavState
 from services.recorder.mcap_io import FlightWriter, read_messages, recover
 from services.recorder.replay import ReplayService
@@ -116,3 +118,42 @@ def test_replay_publishes_with_original_timing(bus: Bus, tmp_path: Path) -> None
     with running(fast):
         assert until(lambda: len(got) == 20, 5.0)
     assert (got[-1][0] - got[0][0]) / 1e9 < 0.2
+
+
+class SlowConsumer(Service):
+    """A service that takes 0.3 ms per state: a replay at full speed outruns it."""
+
+    def __init__(self, bus: Bus) -> None:
+        super().__init__("slow-consumer", bus.options)
+        self.handled = 0
+
+    def open(self) -> None:
+        super().open()
+        self.handle_inline("uav/state", UavState, self.handle, policy="fifo")
+
+    def handle(self, _item: Received) -> None:
+        t_end = time.perf_counter() + 0.0003  # work, not synchronisation
+        while time.perf_counter() < t_end:
+            pass
+        self.handled += 1
+
+    def run(self) -> None:
+        self.stop.wait()
+
+
+def test_replay_ends_only_when_the_services_have_taken_every_sample(
+    bus: Bus, tmp_path: Path
+) -> None:
+    n = 2000  # 0.6 s of the consumer's work; the replay puts them in a fraction of that
+    src = tmp_path / "src.mcap"
+    with open(src, "wb") as f:
+        w = FlightWriter(f)
+        for i in range(n):
+            w.add("uav/state", state(i).encode(), log_time_ns=10**9 + i * 20_000_000)
+        w.finish()
+    with running(SlowConsumer(bus)) as consumer:
+        replay = ReplayService(str(src), bus.options, speed=None, topics=["uav/state"])
+        with replay:
+            replay.run()  # returns after its end-of-replay round trip
+            assert consumer.handled == n  # at once: nothing is still in flight
+            assert replay.flushed_by == ["slow-consumer"]

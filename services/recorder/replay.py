@@ -1,5 +1,16 @@
 """replay: a recording back onto the bus with its original timing, or as fast as possible,
-so a recorded flight can be re-run through a new predictor or optimizer."""
+so a recorded flight can be re-run through a new predictor or optimizer.
+
+Closing a zenoh session discards whatever still waits in its transmit queue, and with
+BLOCK under a flood that is the tail of the replay (hundreds to thousands of samples
+on the benchmark machine). So before it closes, the replay asks every liveris
+service's status queryable and waits for the answers: the query travels behind the
+samples on the same links and priority, and a service answers only after its zenoh
+thread has handled all of them. The same round trip before the first sample settles
+the routes (samples put right after the publisher matched were sometimes lost).
+Subscribers without a status queryable (zenoh-cli, third-party tools) are not waited
+for.
+"""
 
 from __future__ import annotations
 
@@ -11,11 +22,14 @@ from typing import Any
 
 import zenoh
 
-from liveris.bus import BusOptions, Service
+from liveris.bus import BusOptions, Service, log
+from schemas import keys
 from schemas.base import ENCODING_JSON
 from services.recorder.mcap_io import read_messages
 
 NAME = "replay"
+# Samples and the flush query must share one priority lane to stay in order.
+PRIORITY = zenoh.Priority.DATA
 
 
 class Progress:
@@ -49,10 +63,13 @@ class ReplayService(Service):
         speed: float | None,
         topics: list[str] | None,
         wait_subscribers_s: float = 2.0,
+        flush_timeout_s: float = 60.0,
     ) -> None:
         super().__init__(NAME, bus)
         self.path, self.speed, self.topics = path, speed, topics
         self.wait_subscribers_s = wait_subscribers_s
+        self.flush_timeout_s = flush_timeout_s
+        self.flushed_by: list[str] = []  # services that confirmed the end
         self.published = 0
         self._pubs: dict[str, zenoh.Publisher] = {}
 
@@ -64,6 +81,7 @@ class ReplayService(Service):
                 self.bus.key(topic),
                 encoding=zenoh.Encoding(ENCODING_JSON),
                 congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=PRIORITY,
                 express=self.speed is not None,
             )
             self._entities.append(pub)
@@ -74,6 +92,20 @@ class ReplayService(Service):
                     break
         return pub
 
+    def round_trip(self, timeout_s: float) -> list[str]:
+        """Ask every liveris service's status, behind everything published so far;
+        returns who answered."""
+        replies = self.session.get(
+            self.bus.key(f"{keys.STATUS_PREFIX}/**"),
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=PRIORITY,
+            timeout=timeout_s,
+        )
+        names = (str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None)
+        return sorted(n for n in names if n != self.name)
+
     def run(self) -> None:
         messages = list(read_messages(self.path, self.topics))
         progress = Progress(len(messages), f"replay {self.path}")
@@ -82,6 +114,7 @@ class ReplayService(Service):
             return
         for m in messages:
             self._publisher(m.topic)  # declare all first: subscribers match before t0
+        self.round_trip(min(self.wait_subscribers_s, 5.0))
         t0_log = messages[0].log_time_ns
         t0_wall = time.monotonic()
         for i, m in enumerate(messages):
@@ -96,6 +129,15 @@ class ReplayService(Service):
             self.published += 1
             progress.update(i + 1)
         progress.update(self.published, force=True)
+        t0 = time.monotonic()
+        self.flushed_by = self.round_trip(self.flush_timeout_s)
+        log.info(
+            "%s: %d samples; taken by %s within %.2f s of the last",
+            self.name,
+            self.published,
+            ", ".join(self.flushed_by) or "no liveris service",
+            time.monotonic() - t0,
+        )
 
 
 def parse_speed(text: str) -> float | None:
@@ -121,7 +163,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="S",
         help="wait up to S seconds for a subscriber of each topic",
     )
+    p.add_argument(
+        "--flush-timeout",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="at the end, wait up to S seconds for the services to take every sample",
+    )
 
 
 def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> ReplayService:
-    return ReplayService(args.file, bus, args.speed, args.topics, args.wait_subscribers)
+    return ReplayService(
+        args.file, bus, args.speed, args.topics, args.wait_subscribers, args.flush_timeout
+    )
