@@ -100,11 +100,19 @@ class OptimizerService(Service):
 
     def open(self) -> None:
         super().open()
-        self.pub = self.publisher(keys.RIS_CONFIG, lossless=self.lossless)
+        # --lossless is for replays: throughput over latency, so zenoh may batch.
+        self.pub = self.publisher(
+            keys.RIS_CONFIG, lossless=self.lossless, express=not self.lossless
+        )
         if self.subscribe_poses:
-            # Latest-wins: a pose that waited behind a newer one is already in the past.
+            # Latest-wins: a pose that waited behind a newer one is already in the past;
+            # a replay wants a config for every pose.
             self.handle_inline(
-                keys.RIS_POSE_PRED, RisPose, self.handle_pose, "latest", self._state_lock
+                keys.RIS_POSE_PRED,
+                RisPose,
+                self.handle_pose,
+                "fifo" if self.lossless else "latest",
+                self._state_lock,
             )
         self.handle_inline(keys.RIS_MODE, None, self.handle_mode, "latest", self._state_lock)
         self.add_status(

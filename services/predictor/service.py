@@ -35,7 +35,10 @@ class PredictorService(Service):
 
     def open(self) -> None:
         super().open()
-        self.pub = self.publisher(keys.RIS_POSE_PRED, lossless=self.lossless)
+        # --lossless is for replays: throughput over latency, so zenoh may batch.
+        self.pub = self.publisher(
+            keys.RIS_POSE_PRED, lossless=self.lossless, express=not self.lossless
+        )
         # Lossless: the bias estimator must see every sample of a stationary phase.
         if self.subscribe_states:
             self.handle_inline(keys.UAV_STATE, UavState, self.handle, policy="fifo")
