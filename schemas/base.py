@@ -86,6 +86,25 @@ def _compile(msg_type: str, name: str, tp: Any) -> Any:
             return _check_value(msg_type, name, tp, value)
 
         return check_vec
+    if base is str or base is bool:
+
+        def check_exact(value: Any) -> Any:
+            if type(value) is base:
+                return value
+            if value is None and optional:
+                return None
+            return _check_value(msg_type, name, tp, value)
+
+        return check_exact
+    if get_origin(base) is Literal:
+        allowed = frozenset(get_args(base))
+
+        def check_enum(value: Any) -> Any:
+            if (type(value) is str and value in allowed) or (value is None and optional):
+                return value
+            return _check_value(msg_type, name, tp, value)
+
+        return check_enum
     return lambda value: _check_value(msg_type, name, tp, value)
 
 
@@ -183,10 +202,10 @@ class Message:
 
     # --- encoding -------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {name: getattr(self, name) for name in _field_names(type(self))}
 
     def encode(self) -> bytes:
-        return json.dumps(self.to_dict(), allow_nan=False, separators=(",", ":")).encode()
+        return _ENCODER.encode(self.to_dict()).encode()
 
     @classmethod
     def from_dict(cls, obj: Any) -> Self:
@@ -204,10 +223,8 @@ class Message:
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview | str) -> Self:
         try:
-            obj = json.loads(
-                bytes(payload) if not isinstance(payload, str) else payload,
-                parse_constant=_reject_constant,
-            )
+            text = payload if isinstance(payload, str) else bytes(payload).decode("utf-8")
+            obj = _DECODER.decode(text)
         except (ValueError, UnicodeDecodeError) as exc:
             raise SchemaError(cls.__name__, None, f"not valid JSON ({exc})") from None
         return cls.from_dict(obj)
@@ -234,6 +251,19 @@ class Message:
             "required": required,
             "additionalProperties": False,
         }
+
+
+# Built once: json.dumps/loads with options build a new coder on every call.
+_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
+_DECODER = json.JSONDecoder(parse_constant=_reject_constant)
+_NAMES: dict[type, tuple[str, ...]] = {}
+
+
+def _field_names(cls: type) -> tuple[str, ...]:
+    names = _NAMES.get(cls)
+    if names is None:
+        names = _NAMES[cls] = tuple(f.name for f in dataclasses.fields(cls))
+    return names
 
 
 _HINTS: dict[type, dict[str, Any]] = {}

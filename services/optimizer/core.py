@@ -222,7 +222,8 @@ SOLVERS = {"paper": solve_paper, "exact": solve_exact}
 
 
 def bits_to_str(bits: np.ndarray) -> str:
-    return "".join("1" if b else "0" for b in bits.tolist())
+    # ASCII '0' + bit, as bytes: a character-by-character join cost 4 % of a replay.
+    return (np.asarray(bits, dtype=np.uint8) + 48).tobytes().decode("ascii")
 
 
 @dataclass(frozen=True, slots=True)
