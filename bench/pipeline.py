@@ -36,12 +36,11 @@ import zenoh
 
 from liveris.bus import BusOptions
 from liveris.fakes.flight_controller import FakeFlightController
-from liveris.procs import ProcessGroup, free_port
+from liveris.procs import ProcessGroup, cpu_s, free_port, rss_mb
 from schemas import RisApplied, RisConfig, RisLatched, RisPose, UavState
 
 WIRE_FLOOR_MS = 34 * 10 / 115200 * 1e3  # "!0x" + 30 hex + "\n" at 115200 Bd, 8N1
 SERVICES = ("mav-ingest", "predictor", "optimizer", "ris-driver", "recorder")
-CLK_TCK = os.sysconf("SC_CLK_TCK")
 RUNNING: list = []  # (process group, fake FC process) of runs, stopped whatever happens
 
 
@@ -56,18 +55,6 @@ def stop_all() -> None:
 def pct(xs: list[float], q: float) -> float:
     xs = sorted(xs)
     return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else float("nan")
-
-
-def proc_cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime
-
-
-def proc_rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 class Stamps:
@@ -254,12 +241,12 @@ def run_pipeline(
             time.sleep(0.1)
         # steady state from here
         n_applied0 = stamps.count("ris/applied")
-        cpu0 = {n: proc_cpu_s(p.popen.pid) for n, p in procs.items()}
+        cpu0 = {n: cpu_s(p.popen.pid) for n, p in procs.items()}
         t0 = time.monotonic()
         time.sleep(seconds)
         wall = time.monotonic() - t0
-        cpu = {n: (proc_cpu_s(p.popen.pid) - cpu0[n]) / wall * 100 for n, p in procs.items()}
-        rss = {n: proc_rss_mb(p.popen.pid) for n, p in procs.items()}
+        cpu = {n: (cpu_s(p.popen.pid) - cpu0[n]) / wall * 100 for n, p in procs.items()}
+        rss = {n: rss_mb(p.popen.pid) for n, p in procs.items()}
         for sub in stamps.subs:
             sub.undeclare()
         session.close()

@@ -4,9 +4,10 @@ optimizer with ``liveris replay --speed max``; target >= 100 times real time.
     python bench/replay.py [--minutes 10] [--short]
 
 The recording is a synthetic hover (uav/state only). Timing runs from starting the
-replay to the last ris/pose_pred at this script's subscriber. The predictor takes
-every state (lossless inbox), but ris/pose_pred and ris/config are latest-wins
-streams that zenoh may shed under a flood: the counts are reported.
+replay (process start and file read included) to the last ris/config at this script's
+subscriber. The predictor takes every state (lossless inbox); without ``--lossless``
+ris/pose_pred and ris/config are latest-wins streams that zenoh may shed under a
+flood, with it every state must come out as a config: the counts are reported.
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import zenoh
 
 from liveris.bus import BusOptions
-from liveris.procs import ProcessGroup, free_port
-from schemas import UavState
+from liveris.procs import ProcessGroup, cpu_s, free_port
+from schemas import RisConfig, UavState
 from services.recorder.mcap_io import FlightWriter
 
 G = 9.80665
@@ -70,8 +71,10 @@ def main() -> int:
     port = free_port()
     ns = f"replay{port}"
     common = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", ns, "--no-multicast-scouting"]
-    poses: list[int] = []
-    configs: list[int] = []
+    # Only the chain's output is subscribed here (ris/config; its seq is the state's):
+    # a subscriber to every stream would take a good share of the two cores itself.
+    # Pose counts come from the services' own counters.
+    configs: list[tuple[int, bytes]] = []
     done = threading.Event()
     with ProcessGroup(tmp / "logs") as group:
         group.start(
@@ -82,17 +85,13 @@ def main() -> int:
             BusOptions(connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False).zenoh_config()
         )
 
-        def on_pose(_s: zenoh.Sample) -> None:
-            poses.append(time.monotonic_ns())
-            if len(poses) == n:
+        def on_config(s: zenoh.Sample) -> None:
+            configs.append((time.monotonic_ns(), s.payload.to_bytes()))
+            if len(configs) == n:
                 done.set()
 
         me.declare_subscriber(
-            f"{ns}/ris/pose_pred", zenoh.handlers.Callback(on_pose, indirect=False)
-        )
-        me.declare_subscriber(
-            f"{ns}/ris/config",
-            zenoh.handlers.Callback(lambda _s: configs.append(time.monotonic_ns()), indirect=False),
+            f"{ns}/ris/config", zenoh.handlers.Callback(on_config, indirect=False)
         )
         extra = ["--lossless"] if args.lossless else []
         group.start("predictor", "predictor", *extra, *common)
@@ -111,15 +110,17 @@ def main() -> int:
             "10",
             *common,
         )
-        # all poses, or none for 2 s (the pose stream is latest-wins: under a flood it
-        # may shed some, which is reported, not waited for)
+        # every config, or none for 2 s (without --lossless the pose and config streams
+        # may shed samples under a flood, which is reported, not waited for)
         give_up = time.monotonic_ns() + 60e9
         while not done.wait(0.5):
-            if poses and time.monotonic_ns() - poses[-1] > 2e9:
+            if configs and time.monotonic_ns() - configs[-1][0] > 2e9:
                 break
-            if not poses and time.monotonic_ns() > give_up:
-                raise SystemExit(f"no pose in 60 s; logs in {tmp / 'logs'}")
-        t1 = poses[-1] if poses else time.monotonic_ns()
+            if not configs and time.monotonic_ns() > give_up:
+                raise SystemExit(f"no config in 60 s; logs in {tmp / 'logs'}")
+        t1 = configs[-1][0] if configs else time.monotonic_ns()
+        cpu = {p.name: round(cpu_s(p.popen.pid), 2) for p in group.procs if p.popen.poll() is None}
+        cpu["this script"] = round(time.process_time(), 2)
         # the services' own counters: where anything missing went
         counters = {}
         for reply in me.get(f"{ns}/liveris/status/**", timeout=2.0):
@@ -130,19 +131,26 @@ def main() -> int:
                 }
         me.close()
     wall_s = (t1 - t0) / 1e9  # includes the replay process's start and file read
-    first_s = (poses[0] - t0) / 1e9 if poses else float("nan")
-    stream_s = (poses[-1] - poses[0]) / 1e9 if len(poses) > 1 else float("nan")
+    first_s = (configs[0][0] - t0) / 1e9 if configs else float("nan")
+    stream_s = (t1 - configs[0][0]) / 1e9 if len(configs) > 1 else float("nan")
+    # Which states have no config: a tail says "lost at the end", spread says "shed".
+    seqs = {RisConfig.decode(b).seq for _, b in configs}
+    missing = sorted(set(range(n)) - seqs)
     out = {
         "flight_s": minutes * 60,
         "states": n,
-        "poses": len(poses),
+        "poses": counters.get("predictor", {}).get("messages_out"),
         "configs": len(configs),
+        "missing": len(missing),
+        "missing_first_seq": missing[0] if missing else None,
+        "missing_in_last_10_percent": sum(1 for k in missing if k >= 0.9 * n),
         "wall_s": round(wall_s, 2),
         "startup_s": round(first_s, 2),
         "stream_s": round(stream_s, 2),
         "speedup_wall": round(minutes * 60 / wall_s, 1),
         "speedup_stream": round(minutes * 60 / stream_s, 1),
         "services": counters,
+        "cpu_s": cpu,
     }
     print(json.dumps(out))
     return 0
