@@ -6,12 +6,19 @@
 
 Latency is from the last byte of the MAVLink IMU frame that completes a state, written
 into mav-ingest's pty by the fake flight controller, to the '\\n' of the matching
-``!0x...`` command read from ris-driver's pty by the fake board (no wire time modelled:
-the 115200 Bd wire time of the command is reported beside it as the physical floor).
-The five services run as separate processes; with ``--topology router`` they join a
-``liveris router``, with ``p2p`` they are peers that connect to each other directly.
-The shares per hop come from this script's own subscriber, which stamps every
-uav/state, ris/pose_pred and ris/config as it arrives.
+``!0x...`` command read from ris-driver's pty by the fake board (no wire time and no
+processing time modelled, so the latch is stamped when the line is read; the 115200 Bd
+wire time of the command is reported beside it as the physical floor). The five
+services run as separate processes; with ``--topology router`` they join a ``liveris
+router``, with ``p2p`` they are peers that connect to each other directly; with
+``--chain`` mav-ingest to ris-driver run as one ``liveris chain`` process (the recorder
+stays separate). The shares per hop come from this script's own subscriber, which
+stamps every uav/state, ris/pose_pred and ris/config as it arrives (meaningless for
+the chain, which publishes after handing on), and from the services' own stamps
+(rx->write: state parsed to command written; write->latch).
+
+Headroom: a rate is sustained when no state is missing or out of order, every state
+in the measured span reached the board as a command, and p99 is within 2.5 ms.
 
 Cost: CPU (utime + stime from /proc) and resident memory of every service process.
 """
@@ -320,6 +327,8 @@ def run_pipeline(
         "seconds": round(wall, 1),
         "commands": len(e2e),
         "commands_expected": round(min(expected, wall * drv_rate)),
+        # states inside the measured span that never reached the board (superseded)
+        "states_without_command": (max(seqs) - min(seqs) + 1 - len(set(seqs))) if seqs else 0,
         "state_gaps": gaps,
         "reordered": reordered,
         "e2e_ms": {"p50": pct(e2e, 0.5), "p99": pct(e2e, 0.99), "max": max(e2e, default=0)},
@@ -359,6 +368,9 @@ def _main() -> int:
     h.add_argument("--rates", default="50,100,200,500,1000")
     h.add_argument("--seconds", type=float, default=60.0)
     h.add_argument("--topology", choices=("router", "p2p"), default="router")
+    h.add_argument(
+        "--chain", action="store_true", help="liveris chain: ingest to driver in one process"
+    )
     h.add_argument("--short", action="store_true")
     h.add_argument("--json", action="store_true")
     args = parser.parse_args()
@@ -385,12 +397,14 @@ def _main() -> int:
         return 0
     results = []
     for rate in [float(x) for x in args.rates.split(",")]:
-        r = run_pipeline(args.topology, 4.0 if args.short else args.seconds, rate, out)
+        r = run_pipeline(
+            args.topology, 4.0 if args.short else args.seconds, rate, out, chain=args.chain
+        )
         ok = (
             r["state_gaps"] == 0
             and r["reordered"] == 0
             and r["e2e_ms"]["p99"] <= 2.5
-            and r["commands"] >= 0.95 * r["commands_expected"]
+            and r["states_without_command"] == 0
         )
         r["sustained"] = ok
         results.append(r)
@@ -411,7 +425,8 @@ def _latency_text(r: dict) -> str:
     rss = ", ".join(f"{k} {v:.0f}" for k, v in r["rss_mb"].items())
     return (
         f"{r['topology']} at {r['rate_hz']:.0f} Hz for {r['seconds']} s: {r['commands']} "
-        f"commands (expected {r['commands_expected']}), gaps {r['state_gaps']}, "
+        f"commands (expected {r['commands_expected']}; states without one "
+        f"{r['states_without_command']}), gaps {r['state_gaps']}, "
         f"reordered {r['reordered']}\n"
         f"  end to end ms: p50 {e['p50']:.3f}  p99 {e['p99']:.3f}  max {e['max']:.3f}"
         f"   (board wire time {r['wire_floor_ms']:.2f} ms not included)\n"

@@ -29,12 +29,24 @@ def test_optimizer_bench(tmp_path: Path) -> None:
     assert {r["M"] for r in doc["rows"]} == {120, 1024}
 
 
-def test_pipeline_bench(tmp_path: Path) -> None:
-    doc = json.loads(run("bench/pipeline.py", "latency", "--short", "--json", tmp=tmp_path))
+@pytest.mark.parametrize("layout", [[], ["--chain"]], ids=["five", "chain"])
+def test_pipeline_bench(tmp_path: Path, layout: list[str]) -> None:
+    doc = json.loads(
+        run("bench/pipeline.py", "latency", "--short", "--json", *layout, tmp=tmp_path)
+    )
     assert doc["commands"] > 100 and doc["state_gaps"] == 0
-    assert set(doc["hop_p50_ms"]) >= {"ingest", "predictor", "optimizer", "driver"}
+    assert set(doc["hop_p50_ms"]) >= {"ingest", "rx->write", "write->latch"}
 
 
 def test_replay_bench(tmp_path: Path) -> None:
-    doc = json.loads(run("bench/replay.py", "--short", tmp=tmp_path))
-    assert doc["states"] == 3000 and doc["poses"] > 0
+    doc = json.loads(run("bench/replay.py", "--short", "--lossless", tmp=tmp_path))
+    # lossless: every state comes out as a config, whatever the speed
+    assert doc["states"] == 3000 and doc["configs"] == 3000 and doc["missing"] == 0
+
+
+def test_zenoh_hop_bench(tmp_path: Path) -> None:
+    for transport in ("router", "tcp"):
+        doc = json.loads(
+            run("bench/zenoh_hop.py", "--short", "--json", "--transport", transport, tmp=tmp_path)
+        )
+        assert doc["pings"] == 200 and doc["lost"] == 0
