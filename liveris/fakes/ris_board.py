@@ -49,6 +49,7 @@ class FakeRisBoard:
         self.model_wire_time = model_wire_time
         self.latency_timer_s = latency_timer_s
         self.processing_s = processing_s
+        self._replied = False  # whether the command being processed was answered
         self.pattern = "0" * self.n_digits  # boots all off
         self.log = BoardLog()
         self.silent = False  # answer nothing at all (fault injection)
@@ -78,6 +79,10 @@ class FakeRisBoard:
         return n_bytes * 10 / self.baud if self.model_wire_time else 0.0
 
     def _reply(self, text: bytes) -> None:
+        # Busy until the reply: what came meanwhile is dropped, what comes after the
+        # reply is the next command (a driver may answer an #OK at once).
+        self._drain_while_busy()
+        self._replied = True
         if self.silent:
             return
         if self.garbage:
@@ -94,6 +99,7 @@ class FakeRisBoard:
             self.log.dropped_busy += data.count(b"\n")
 
     def _execute(self, line: bytes, t_first_ns: int) -> None:
+        self._replied = False
         # The last byte arrives one wire time after the first.
         done_at = t_first_ns / 1e9 + self._wire_s(len(line) + 1)
         wait_s = max(0.0, done_at - time.time()) + self.processing_s
@@ -108,9 +114,11 @@ class FakeRisBoard:
                     self.pattern = digits
                     self.log.latched.append((t_ns, digits))
                     self.changed.notify_all()
+                # The board answers as it latches; telling the bus is the sim's business
+                # and must not lengthen the driver's round trip.
+                self._reply(b"#OK\n")
                 if self.on_latch is not None:
                     self.on_latch(t_ns, digits)
-                self._reply(b"#OK\n")
             else:
                 self.log.ignored += 1
         elif line == b"?PATTERN":
@@ -125,7 +133,8 @@ class FakeRisBoard:
             self._reply(b"Firmware version: 1.1\nRow count: 16\nColumn count: 16\n#READY!\n")
         else:
             self.log.ignored += 1
-        self._drain_while_busy()
+        if not self._replied:  # silently processed: busy until now
+            self._drain_while_busy()
 
     def _run(self) -> None:
         buf = bytearray()
