@@ -169,6 +169,7 @@ class RisDriverService(Service):
                 with self._line:
                     applied = self.core.on_ok(t_sent_ns, time.time_ns())
                     self._sent_ns = None
+                    self._start_locked()  # a config that waited goes out before the report
                 self.publish(self.pub, applied)
                 return
             # Anything else (a banner after a reset, noise) is not our answer: keep reading.
