@@ -173,11 +173,40 @@ def cmd_service(args: argparse.Namespace) -> int:
 
     setup_logging(args.verbose)
     doc = load_toml(args.config)
+    set_rt_priority(args.rt_priority)
     service = args.make(args, doc, bus_options(args, doc, args.command))
     with service:
         service.install_signal_handlers()
         service.run()
     return 0
+
+
+def set_rt_priority(priority: int | None) -> None:
+    """SCHED_FIFO for this process, before any thread exists, so that zenoh's threads
+    (started with the session) inherit it: a busy core then delays the service by a
+    wake-up, not by other processes' time slices."""
+    import os
+
+    if priority is None:
+        return
+    if not 1 <= priority <= 99:
+        raise UsageError(f"--rt-priority must be within 1..99, got {priority}")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError:
+        raise UsageError(
+            "--rt-priority: not permitted (needs CAP_SYS_NICE or an rtprio ulimit)"
+        ) from None
+
+
+def add_process_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="run under SCHED_FIFO at priority N (1-99): real-time scheduling",
+    )
 
 
 def cmd_predict_optimize(args: argparse.Namespace) -> int:
@@ -192,6 +221,7 @@ def cmd_predict_optimize(args: argparse.Namespace) -> int:
 
     setup_logging(args.verbose)
     doc = load_toml(args.config)
+    set_rt_priority(args.rt_priority)
     bus = bus_options(args, doc, "predict-optimize")
     pred = predictor.make(args, doc, bus)
     opt = optimizer.make(args, doc, bus)
@@ -396,7 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(verb, help=help_text)
         add_arguments(p)
         add_bus_arguments(p)
-        p.add_argument("-v", "--verbose", action="store_true")
+        add_process_arguments(p)
         p.set_defaults(func=cmd_service, make=make)
 
     from services.optimizer.service import add_arguments as add_optimizer_arguments
@@ -410,7 +440,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_predictor_arguments(p)
     add_optimizer_arguments(p)
     add_bus_arguments(p)
-    p.add_argument("-v", "--verbose", action="store_true")
+    add_process_arguments(p)
     p.set_defaults(func=cmd_predict_optimize)
 
     p = sub.add_parser("eval", help="the paper's tables and figures from a recording")
