@@ -41,7 +41,7 @@ import itertools
 
 import zenoh
 
-from liveris.bus import BusOptions
+from liveris.bus import BusOptions, query_status
 from liveris.fakes.flight_controller import FakeFlightController
 from liveris.procs import ProcessGroup, cpu_s, free_port, rss_mb
 from schemas import RisApplied, RisConfig, RisLatched, RisPose, UavState
@@ -111,6 +111,7 @@ def run_pipeline(
     low_latency: bool = False,
     combined: bool = False,
     chain: bool = False,
+    rt_priority: int | None = None,
 ) -> dict:
     port = free_port()
     ns = f"bench{port}"
@@ -132,6 +133,8 @@ def run_pipeline(
             connect=tuple(f"tcp/127.0.0.1:{p}" for p in ports.values()), multicast_scouting=False
         )
     common = ["--namespace", ns, "--no-multicast-scouting"]
+    # real-time scheduling for the services on the critical path (not the recorder)
+    rt = ["--rt-priority", str(rt_priority)] if rt_priority else []
     if low_latency:
         common.append("--low-latency")
     group = ProcessGroup(out_dir / "logs")
@@ -139,7 +142,10 @@ def run_pipeline(
     fc_log = out_dir / f"fc{port}.json"
     import subprocess
 
-    fc_proc = subprocess.Popen([sys.executable, __file__, "_fc", str(fc_link), str(fc_log)])
+    # With --rt-priority the fake flight controller runs under SCHED_FIFO too: it stands
+    # for hardware, and a fake that stalls delivers states in bursts.
+    chrt = ["chrt", "-f", str(rt_priority)] if rt_priority else []
+    fc_proc = subprocess.Popen([*chrt, sys.executable, __file__, "_fc", str(fc_link), str(fc_log)])
     RUNNING.append((group, fc_proc))
     router = None
     cpu0: dict[str, float] = {}
@@ -163,6 +169,7 @@ def run_pipeline(
             if topology == "p2p"
             else endpoints["recorder"],
             *common,
+            *rt,  # the board is hardware: it must not wait for the CPU either
         )
         while not (fc_link.exists() and ris_link.exists()):
             time.sleep(0.05)
@@ -189,6 +196,7 @@ def run_pipeline(
                 str(drv_rate),
                 *endpoints["ris-driver"],
                 *common,
+                *rt,
             )
         if chain:
             procs["chain"] = group.start(
@@ -208,6 +216,7 @@ def run_pipeline(
                 "ii",
                 *endpoints["predictor"],
                 *common,
+                *rt,
             )
         elif combined:
             procs["predict-optimize"] = group.start(
@@ -217,13 +226,14 @@ def run_pipeline(
                 "ii",
                 *endpoints["predictor"],
                 *common,
+                *rt,
             )
         else:
             procs["optimizer"] = group.start(
-                "optimizer", "optimizer", "--scenario", "ii", *endpoints["optimizer"], *common
+                "optimizer", "optimizer", "--scenario", "ii", *endpoints["optimizer"], *common, *rt
             )
             procs["predictor"] = group.start(
-                "predictor", "predictor", *endpoints["predictor"], *common
+                "predictor", "predictor", *endpoints["predictor"], *common, *rt
             )
         procs |= (
             {}
@@ -238,6 +248,7 @@ def run_pipeline(
                     str(rate_hz),
                     *endpoints["mav-ingest"],
                     *common,
+                    *rt,
                 ),
             }
         )
@@ -254,6 +265,11 @@ def run_pipeline(
         wall = time.monotonic() - t0
         cpu = {n: (cpu_s(p.popen.pid) - cpu0[n]) / wall * 100 for n, p in procs.items()}
         rss = {n: rss_mb(p.popen.pid) for n, p in procs.items()}
+        # the driver's own account of what it did not send, and why
+        driver_stats = {}
+        for st in query_status(session, f"{ns}/liveris/status/ris-driver", 2.0):
+            keys_ = ("sent", "acked", "superseded", "timeouts", "rejected", "fallbacks")
+            driver_stats = {k: st.get(k) for k in keys_}
         for sub in stamps.subs:
             sub.undeclare()
         session.close()
@@ -322,7 +338,8 @@ def run_pipeline(
     return {
         "topology": topology
         + (" + predict-optimize" if combined else "")
-        + (" + chain (ingest..driver in one process)" if chain else ""),
+        + (" + chain (ingest..driver in one process)" if chain else "")
+        + (f", SCHED_FIFO {rt_priority}" if rt_priority else ""),
         "rate_hz": rate_hz,
         "seconds": round(wall, 1),
         "commands": len(e2e),
@@ -331,6 +348,15 @@ def run_pipeline(
         "states_without_command": (max(seqs) - min(seqs) + 1 - len(set(seqs))) if seqs else 0,
         "state_gaps": gaps,
         "reordered": reordered,
+        "driver": driver_stats,
+        # states parsed less than a quarter period after the one before: the input came
+        # in a burst (a stalled writer or reader catching up), where the driver's
+        # latest-wins keeps only the newest
+        "burst_states": sum(
+            1
+            for a, b in itertools.pairwise(produced)
+            if b == a + 1 and state[b][2] - state[a][2] < 0.25e9 / rate_hz
+        ),
         "e2e_ms": {"p50": pct(e2e, 0.5), "p99": pct(e2e, 0.99), "max": max(e2e, default=0)},
         "hop_p50_ms": {h: statistics.median(v) if v else None for h, v in hops.items()},
         "wire_floor_ms": WIRE_FLOOR_MS,
@@ -364,6 +390,7 @@ def _main() -> int:
     p.add_argument(
         "--chain", action="store_true", help="liveris chain: ingest to driver in one process"
     )
+    p.add_argument("--rt-priority", type=int, help="SCHED_FIFO priority of the services")
     h = sub.add_parser("headroom")
     h.add_argument("--rates", default="50,100,200,500,1000")
     h.add_argument("--seconds", type=float, default=60.0)
@@ -371,6 +398,7 @@ def _main() -> int:
     h.add_argument(
         "--chain", action="store_true", help="liveris chain: ingest to driver in one process"
     )
+    h.add_argument("--rt-priority", type=int, help="SCHED_FIFO priority of the services")
     h.add_argument("--short", action="store_true")
     h.add_argument("--json", action="store_true")
     args = parser.parse_args()
@@ -392,13 +420,19 @@ def _main() -> int:
             low_latency=args.low_latency,
             combined=args.combined,
             chain=args.chain,
+            rt_priority=args.rt_priority,
         )
         print(json.dumps(r) if args.json else _latency_text(r))
         return 0
     results = []
     for rate in [float(x) for x in args.rates.split(",")]:
         r = run_pipeline(
-            args.topology, 4.0 if args.short else args.seconds, rate, out, chain=args.chain
+            args.topology,
+            4.0 if args.short else args.seconds,
+            rate,
+            out,
+            chain=args.chain,
+            rt_priority=args.rt_priority,
         )
         ok = (
             r["state_gaps"] == 0
@@ -427,10 +461,10 @@ def _latency_text(r: dict) -> str:
         f"{r['topology']} at {r['rate_hz']:.0f} Hz for {r['seconds']} s: {r['commands']} "
         f"commands (expected {r['commands_expected']}; states without one "
         f"{r['states_without_command']}), gaps {r['state_gaps']}, "
-        f"reordered {r['reordered']}\n"
+        f"reordered {r['reordered']}, burst states {r['burst_states']}\n"
         f"  end to end ms: p50 {e['p50']:.3f}  p99 {e['p99']:.3f}  max {e['max']:.3f}"
         f"   (board wire time {r['wire_floor_ms']:.2f} ms not included)\n"
-        f"  hop p50 ms: {hops}\n  CPU % of one core: {cpu}; five together "
+        f"  hop p50 ms: {hops}\n  driver: {r['driver']}\n  CPU % of one core: {cpu}; all together "
         f"{r['cpu_percent_five']}\n  RSS MB: {rss}"
     )
 

@@ -96,7 +96,13 @@ def test_flight_through_the_services(tmp_path: Path, layout: str) -> None:
     states = {st.seq: st for st in map(UavState.decode, topics["uav/state"])}
     applied = [a for a in map(RisApplied.decode, topics["ris/applied"]) if a.source == "config"]
     assert len(applied) >= 100
+    # The recorder may miss the first few states: zenoh drops samples put right after a
+    # new publisher's routes appear (see services/recorder/replay.py).
+    unrecorded = [a.seq for a in applied if a.seq not in states]
+    assert all(seq < 10 for seq in unrecorded), unrecorded
     for a in applied:
+        if a.seq in unrecorded:
+            continue
         # The fake sways at up to 6 cm/s: never stationary, so no bias is estimated.
         pose = propagate(states[a.seq], 0.013)
         assert a.hex == core.update(pose.position_nwu_m, pose.attitude_nwu_rad).hex
