@@ -79,6 +79,8 @@ def test_solve_accepts_negative_numbers(capsys: pytest.CaptureFixture[str]) -> N
         ["solve", "--ris-pose", "1", "nan", "2", "0", "0", "0"],
         ["solve", "--ris-pose", "1", "0", "inf", "0", "0", "0"],
         ["propagate", "--state", "/nonexistent.json"],
+        ["predictor", "--rt-priority", "0", "--no-multicast-scouting"],
+        ["chain", "--rt-priority", "100", "--no-multicast-scouting"],
     ],
 )
 def test_bad_input_exits_2_with_one_line(
