@@ -348,6 +348,25 @@ class Service:
         self._entities.append(pub)
         return pub
 
+    def round_trip(
+        self, timeout_s: float, priority: zenoh.Priority = zenoh.Priority.REAL_TIME
+    ) -> list[str]:
+        """Ask every liveris service's status, behind everything this session has
+        published at that priority (same links, same lane), and wait for the answers: a
+        service answers only after its zenoh thread has handled what came before.
+        Returns who answered (this service aside). Also settles the routes of new
+        publishers: samples put right after a publisher matched were sometimes lost."""
+        replies = self.session.get(
+            self.bus.key(f"{keys.STATUS_PREFIX}/**"),
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=priority,
+            timeout=timeout_s,
+        )
+        names = (str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None)
+        return sorted(n for n in names if n != self.name)
+
     def _receive(self, sample: zenoh.Sample, cls: type[Message] | None) -> Received | None:
         """A sample as services see it: stamped, namespace stripped, and decoded when
         the key has a message type; a malformed one is counted and goes no further."""

@@ -82,6 +82,8 @@ class MavIngestService(Service):
         super().open()
         self.pub = self.publisher(keys.UAV_STATE, lossless=True)
         self.add_status(self._status)
+        # The recorder must get the first state too: settle the new publisher's routes.
+        self.round_trip(1.0)
 
     def _status(self) -> dict[str, Any]:
         return {

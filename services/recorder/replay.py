@@ -23,7 +23,6 @@ from typing import Any
 import zenoh
 
 from liveris.bus import BusOptions, Service, log
-from schemas import keys
 from schemas.base import ENCODING_JSON
 from services.recorder.mcap_io import read_messages
 
@@ -92,20 +91,6 @@ class ReplayService(Service):
                     break
         return pub
 
-    def round_trip(self, timeout_s: float) -> list[str]:
-        """Ask every liveris service's status, behind everything published so far;
-        returns who answered."""
-        replies = self.session.get(
-            self.bus.key(f"{keys.STATUS_PREFIX}/**"),
-            target=zenoh.QueryTarget.ALL,
-            consolidation=zenoh.ConsolidationMode.NONE,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            priority=PRIORITY,
-            timeout=timeout_s,
-        )
-        names = (str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None)
-        return sorted(n for n in names if n != self.name)
-
     def run(self) -> None:
         messages = list(read_messages(self.path, self.topics))
         progress = Progress(len(messages), f"replay {self.path}")
@@ -114,7 +99,7 @@ class ReplayService(Service):
             return
         for m in messages:
             self._publisher(m.topic)  # declare all first: subscribers match before t0
-        self.round_trip(min(self.wait_subscribers_s, 5.0))
+        self.round_trip(min(self.wait_subscribers_s, 5.0), PRIORITY)
         t0_log = messages[0].log_time_ns
         t0_wall = time.monotonic()
         for i, m in enumerate(messages):
@@ -130,7 +115,7 @@ class ReplayService(Service):
             progress.update(i + 1)
         progress.update(self.published, force=True)
         t0 = time.monotonic()
-        self.flushed_by = self.round_trip(self.flush_timeout_s)
+        self.flushed_by = self.round_trip(self.flush_timeout_s, PRIORITY)
         log.info(
             "%s: %d samples; taken by %s within %.2f s of the last",
             self.name,
