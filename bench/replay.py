@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import zenoh
 
-from liveris.bus import BusOptions
+from liveris.bus import BusOptions, query_status
 from liveris.procs import ProcessGroup, cpu_s, free_port
 from schemas import RisConfig, UavState
 from services.recorder.mcap_io import FlightWriter
@@ -122,13 +122,10 @@ def main() -> int:
         cpu = {p.name: round(cpu_s(p.popen.pid), 2) for p in group.procs if p.popen.poll() is None}
         cpu["this script"] = round(time.process_time(), 2)
         # the services' own counters: where anything missing went
-        counters = {}
-        for reply in me.get(f"{ns}/liveris/status/**", timeout=2.0):
-            if reply.ok is not None:
-                st = json.loads(reply.ok.payload.to_bytes())
-                counters[st["service"]] = {
-                    k: st[k] for k in ("messages_in", "messages_out", "dropped")
-                }
+        counters = {
+            st["service"]: {k: st[k] for k in ("messages_in", "messages_out", "dropped")}
+            for st in query_status(me, f"{ns}/liveris/status/**", 2.0)
+        }
         me.close()
     wall_s = (t1 - t0) / 1e9  # includes the replay process's start and file read
     first_s = (configs[0][0] - t0) / 1e9 if configs else float("nan")

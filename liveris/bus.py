@@ -356,16 +356,20 @@ class Service:
         service answers only after its zenoh thread has handled what came before.
         Returns who answered (this service aside). Also settles the routes of new
         publishers: samples put right after a publisher matched were sometimes lost."""
-        replies = self.session.get(
+        statuses = query_status(
+            self.session,
             self.bus.key(f"{keys.STATUS_PREFIX}/**"),
+            timeout_s,
             target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.ConsolidationMode.NONE,
             congestion_control=zenoh.CongestionControl.BLOCK,
             priority=priority,
-            timeout=timeout_s,
         )
-        names = (str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None)
-        return sorted(n for n in names if n != self.name)
+        return sorted(st["service"] for st in statuses if st.get("service") != self.name)
+
+    def count_in(self) -> None:
+        with self._lock:
+            self.counters.messages_in += 1
 
     def _receive(self, sample: zenoh.Sample, cls: type[Message] | None) -> Received | None:
         """A sample as services see it: stamped, namespace stripped, and decoded when
@@ -375,8 +379,7 @@ class Service:
         payload = sample.payload.to_bytes()
         msg = None
         if cls is not None:
-            with self._lock:
-                self.counters.messages_in += 1
+            self.count_in()
             try:
                 msg = cls.decode(payload)
             except SchemaError as exc:
@@ -512,8 +515,11 @@ class Service:
             log.warning("%s: status reply failed: %s", self.name, exc)
 
 
-def query_status(session: zenoh.Session, selector: str, timeout_s: float = 2.0) -> Iterator[dict]:
-    for reply in session.get(selector, timeout=timeout_s):
+def query_status(
+    session: zenoh.Session, selector: str, timeout_s: float = 2.0, **get_options: Any
+) -> Iterator[dict]:
+    """The JSON status of every service that answers (zenoh get options pass through)."""
+    for reply in session.get(selector, timeout=timeout_s, **get_options):
         if reply.ok is not None:
             yield json.loads(reply.ok.payload.to_bytes())
 

@@ -61,16 +61,6 @@ def _compile(msg_type: str, name: str, tp: Any) -> Any:
             return _check_value(msg_type, name, tp, value)
 
         return check_float
-    if base is int:
-
-        def check_int(value: Any) -> Any:
-            if type(value) is int:
-                return value
-            if value is None and optional:
-                return None
-            return _check_value(msg_type, name, tp, value)
-
-        return check_int
     if get_origin(base) is tuple:
         n = len(get_args(base))
 
@@ -86,7 +76,7 @@ def _compile(msg_type: str, name: str, tp: Any) -> Any:
             return _check_value(msg_type, name, tp, value)
 
         return check_vec
-    if base is str or base is bool:
+    if base in (int, str, bool):  # exact type: True is not an int here
 
         def check_exact(value: Any) -> Any:
             if type(value) is base:

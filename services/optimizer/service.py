@@ -148,8 +148,7 @@ class OptimizerService(Service):
 
     def take_pose(self, pose: RisPose, t_rx_ns: int) -> None:
         """A pose from a predictor in this process (no bus hop)."""
-        with self._lock:
-            self.counters.messages_in += 1
+        self.count_in()
         with self._state_lock:
             self.optimize(pose, t_rx_ns)
 

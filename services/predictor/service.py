@@ -74,8 +74,7 @@ class PredictorService(Service):
 
     def take_state(self, state: UavState, t_rx_ns: int) -> None:
         """A state from a mav-ingest in this process (no bus hop, no decoding)."""
-        with self._lock:
-            self.counters.messages_in += 1
+        self.count_in()
         self.predict(state, t_rx_ns)
 
     def predict(self, state: UavState, t_rx_ns: int) -> None:

@@ -75,8 +75,7 @@ class RecorderService(Service):
         assert self.writer is not None
         self.writer.add(item.key, item.payload, item.t_rx_ns)
         self.per_topic[item.key] = self.per_topic.get(item.key, 0) + 1
-        with self._lock:
-            self.counters.messages_in += 1
+        self.count_in()
 
     def run(self) -> None:
         while not self.stop.is_set():

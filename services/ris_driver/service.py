@@ -182,14 +182,16 @@ class RisDriverService(Service):
         self.error(f"no #OK within {self.config.reply_timeout_s * 1e3:.0f} ms; resynchronising")
 
     def handle(self, item: Received) -> None:
-        self.take_config(item.msg, item.t_rx_ns)
+        self.offer(item.msg)
 
-    def take_config(self, config: RisConfig, t_rx_ns: int) -> None:
-        """A config from the bus or from an optimizer in this process; written at once
-        when the line is free and the rate cap allows, else left to the loop."""
-        if not self.subscribe_configs:
-            with self._lock:
-                self.counters.messages_in += 1
+    def take_config(self, config: RisConfig, _t_rx_ns: int) -> None:
+        """A config from an optimizer in this process (no bus hop, no decoding)."""
+        self.count_in()
+        self.offer(config)
+
+    def offer(self, config: RisConfig) -> None:
+        """Written at once when the line is free and the rate cap allows, else left to
+        the loop."""
         with self._line:
             why = self.core.offer(config, time.time_ns())
             if why is None:
