@@ -12,16 +12,15 @@ blocking ``recv`` would not.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
-import queue
 import signal
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, Generic, TypeVar
+from typing import Any, Generic, Protocol, TypeVar
 
 import zenoh
 
@@ -30,6 +29,7 @@ from schemas.base import ENCODING_JSON, Message, SchemaError
 
 log = logging.getLogger("liveris")
 T = TypeVar("T")
+T_contra = TypeVar("T_contra", contravariant=True)
 
 
 @dataclass(frozen=True, slots=True)
@@ -213,27 +213,51 @@ class Latest(Generic[T]):
             self._cond.notify_all()
 
 
+class Inbox(Protocol[T_contra]):
+    """What a subscription feeds: ``put`` from zenoh's thread, ``wake`` on close (a
+    loop waiting on it sees the stop event), ``overwritten`` for the status."""
+
+    overwritten: int
+
+    def put(self, item: T_contra) -> None: ...
+
+    def wake(self) -> None: ...
+
+
 class Fifo(Generic[T]):
-    """Lossless queue: nothing is dropped, memory is the only bound."""
+    """Lossless queue: nothing is dropped, memory is the only bound.
+
+    Not queue.SimpleQueue: in CPython 3.11 its timed get, interrupted by a signal whose
+    handler outlasts the timeout, waits forever (a negative remaining timeout means
+    "block"), so a service's loop never saw its stop event after SIGTERM. A
+    Condition's timed wait recomputes its deadline correctly.
+    """
 
     def __init__(self) -> None:
-        self._q: queue.SimpleQueue[T] = queue.SimpleQueue()
+        self._cond = threading.Condition()
+        self._q: deque[T] = deque()
         self.overwritten = 0  # never; same interface as Latest
 
     def put(self, item: T) -> None:
-        self._q.put(item)
+        with self._cond:
+            self._q.append(item)
+            self._cond.notify()
 
     def has_items(self) -> bool:
-        return not self._q.empty()
+        return bool(self._q)
 
     def get(self, timeout_s: float) -> T | None:
-        try:
-            return self._q.get(timeout=timeout_s) if timeout_s > 0 else self._q.get_nowait()
-        except queue.Empty:
-            return None
+        with self._cond:
+            if not self._q and timeout_s > 0:
+                self._cond.wait(timeout_s)
+            return self._q.popleft() if self._q else None
+
+    def wake(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
 
     def qsize(self) -> int:
-        return self._q.qsize()
+        return len(self._q)
 
 
 @dataclass(slots=True)
@@ -271,7 +295,7 @@ class Service:
         self.stop = threading.Event()
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
-        self._inboxes: list[Latest[Any] | Fifo[Any]] = []
+        self._inboxes: list[Inbox[Any]] = []
         self._status_hooks: list[Callable[[], dict[str, Any]]] = []
         self._lock = threading.Lock()
         self._started_ns = time.time_ns()
@@ -300,18 +324,34 @@ class Service:
 
     def close(self) -> None:
         self.stop.set()
-        for inbox in self._inboxes:
-            if isinstance(inbox, Latest):
-                inbox.wake()
         session, self._session = self._session, None
-        if session is None:
-            return
+        try:
+            for inbox in self._inboxes:
+                inbox.wake()
+        finally:
+            # Whatever failed above, the session closes: its callback threads are not
+            # daemons, and one left running keeps the process from ever exiting.
+            if session is not None:
+                self._close_session(session)
+
+    def _close_session(self, session: zenoh.Session) -> None:
+        t0 = time.monotonic()
         for entity in reversed(self._entities):
-            with contextlib.suppress(Exception):
+            try:
                 entity.undeclare()
+            except Exception as exc:  # closing goes on; a stop must not fail halfway
+                log.warning("%s: undeclare failed: %s", self.name, exc)
         self._entities.clear()
-        with contextlib.suppress(Exception):
+        t1 = time.monotonic()
+        try:
             session.close()
+        except Exception as exc:
+            log.warning("%s: session close failed: %s", self.name, exc)
+        t2 = time.monotonic()
+        # zenoh gives a close up to 10 s: say so when a stop was slow, and where.
+        (log.warning if t2 - t0 > 1.0 else log.debug)(
+            "%s: closed (undeclare %.3f s, session %.3f s)", self.name, t1 - t0, t2 - t1
+        )
 
     @property
     def session(self) -> zenoh.Session:
@@ -390,7 +430,7 @@ class Service:
     def subscribe(
         self,
         key: str,
-        inbox: Latest[Received] | Fifo[Received],
+        inbox: Inbox[Received],
         cls: type[Message] | None = None,
     ) -> None:
         """Feed samples of key into inbox. With cls, decoding happens here, at the edge:

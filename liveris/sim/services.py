@@ -276,9 +276,9 @@ class SimVnaService(Service):
         # The VNA samples the newest pose and pattern at its own rate: kept as history,
         # not queued, so skipped poses are not drops.
         poses = _CallbackInbox(self._on_pose)
-        self.subscribe(keys.MCS_POSE, poses, McsPose)  # type: ignore[arg-type]
+        self.subscribe(keys.MCS_POSE, poses, McsPose)
         latched = _CallbackInbox(self._on_latched)
-        self.subscribe(keys.RIS_LATCHED, latched, RisLatched)  # type: ignore[arg-type]
+        self.subscribe(keys.RIS_LATCHED, latched, RisLatched)
 
     def run(self) -> None:
         period = 1 / self.model.config.rate_hz
@@ -305,6 +305,9 @@ class _CallbackInbox:
 
     def put(self, item: Received) -> None:
         self.fn(item)
+
+    def wake(self) -> None:
+        pass  # nothing waits on it
 
 
 def add_vna_arguments(p: argparse.ArgumentParser) -> None:

@@ -1,0 +1,57 @@
+"""The services' inboxes: order, loss accounting, and stopping on a signal."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+from liveris.bus import Fifo, Latest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_fifo_keeps_every_item_in_order_across_threads() -> None:
+    fifo: Fifo[int] = Fifo()
+    threading.Thread(target=lambda: [fifo.put(k) for k in range(10_000)]).start()
+    got = [item for _ in range(10_000) if (item := fifo.get(5.0)) is not None]
+    assert got == list(range(10_000))
+    assert fifo.get(0.0) is None and fifo.overwritten == 0
+
+
+def test_latest_keeps_the_newest_and_counts_the_rest() -> None:
+    slot: Latest[int] = Latest()
+    for k in range(5):
+        slot.put(k)
+    assert slot.get(0.0) == 4 and slot.overwritten == 4
+    assert slot.get(0.01) is None
+
+
+# A service loop: wait on the inbox with a deadline until a signal sets the stop flag.
+# The handler outlasts the wait's timeout, as logging does on a loaded machine; with
+# queue.SimpleQueue (CPython 3.11) the interrupted get then blocks forever.
+LOOP = """
+import signal, sys, threading, time
+sys.path.insert(0, {root!r})
+from liveris.bus import Fifo
+inbox, stop = Fifo(), threading.Event()
+def handler(*_):
+    time.sleep(0.05)
+    stop.set()
+signal.signal(signal.SIGALRM, handler)
+signal.setitimer(signal.ITIMER_REAL, 0.2)
+while not stop.is_set():
+    inbox.get(0.01)
+print("stopped")
+"""
+
+
+def test_a_signal_during_a_timed_fifo_wait_stops_the_loop() -> None:
+    out = subprocess.run(
+        [sys.executable, "-c", LOOP.format(root=str(ROOT))],
+        capture_output=True,
+        text=True,
+        timeout=20,
+    )
+    assert out.stdout.strip() == "stopped", out.stderr
