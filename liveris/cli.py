@@ -4,8 +4,11 @@ bad input is a one-line error on stderr and exit code 2."""
 from __future__ import annotations
 
 import argparse
+import contextlib
+import faulthandler
 import json
 import math
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -575,6 +578,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # `kill -USR1 <pid>` prints every thread's Python stack to stderr: how a service
+    # that does not stop is diagnosed (ProcessGroup does it before SIGKILL).
+    with contextlib.suppress(OSError, ValueError):  # stderr without a file (in tests)
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)

@@ -77,7 +77,10 @@ class ProcessGroup:
         return [p for p in self.procs if p.popen.poll() is not None]
 
     def stop(self, timeout_s: float = 5.0, only: list[Proc] | None = None) -> dict[str, int]:
-        """SIGTERM in reverse start order; returns each exit code (-9 when killed)."""
+        """SIGTERM in reverse start order; returns each exit code (-9 when killed).
+
+        A process still running at the deadline first gets SIGUSR1, on which liveris
+        prints every thread's stack into its log, then SIGKILL."""
         targets = list(reversed(only or self.procs))
         for p in targets:
             if p.popen.poll() is None:
@@ -89,6 +92,14 @@ class ProcessGroup:
             try:
                 codes[p.name] = p.popen.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    p.popen.send_signal(signal.SIGUSR1)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.popen.wait(1.0)
                 p.popen.kill()
                 codes[p.name] = p.popen.wait()
         return codes
+
+    def log_tails(self, lines: int = 40) -> str:
+        """Every process's last log lines, for a failing test's message."""
+        return "\n".join(f"--- {p.name}\n{p.log_tail(lines)}" for p in self.procs)

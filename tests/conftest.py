@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import os
+import sys
 import threading
 import time
 import uuid
@@ -57,6 +59,36 @@ class Bus:
             with contextlib.suppress(Exception):
                 sub.undeclare()
         self.session.close()
+
+
+# zenoh-python runs each default (indirect) callback in a non-daemon thread of this name.
+ZENOH_CALLBACK_THREAD = "pyo3-closure"
+
+
+def _zenoh_callback_threads() -> set[threading.Thread]:
+    return {t for t in threading.enumerate() if ZENOH_CALLBACK_THREAD in t.name}
+
+
+@pytest.fixture(autouse=True)
+def no_zenoh_callback_thread_left() -> Iterator[None]:
+    """A zenoh callback thread still running after a test means a session was never
+    closed; pytest would then hang at exit, after every test had passed."""
+    before = _zenoh_callback_threads()
+    yield
+    left = lambda: _zenoh_callback_threads() - before  # noqa: E731
+    assert until(lambda: not left(), 2.0), (
+        f"{len(left())} zenoh callback thread(s) still running: a session was not closed"
+    )
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """After the report: exit rather than wait forever on a leaked callback thread (the
+    test that leaked it has already failed above)."""
+    if _zenoh_callback_threads():
+        print("zenoh callback threads still running: exiting without joining them")
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(1)
 
 
 @pytest.fixture

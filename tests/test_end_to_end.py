@@ -77,7 +77,7 @@ def test_flight_through_the_services(tmp_path: Path, layout: str) -> None:
         n1, t1 = len(board.log.latched), board.log.latched[-1][0]
         rate_hz = (n1 - n0) / ((t1 - t0) / 1e9)
         codes = group.stop()
-    assert all(code == 0 for code in codes.values()), codes
+    assert all(code == 0 for code in codes.values()), (codes, group.log_tails())
     assert 45 <= rate_hz <= 52, rate_hz  # 50 Hz stream, driver capped at 50 Hz
 
     topics: dict[str, list[bytes]] = {}
