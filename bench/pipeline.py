@@ -171,7 +171,10 @@ def run_pipeline(
             *common,
             *rt,  # the board is hardware: it must not wait for the CPU either
         )
+        deadline = time.monotonic() + 30
         while not (fc_link.exists() and ris_link.exists()):
+            if group.dead() or fc_proc.poll() is not None or time.monotonic() > deadline:
+                raise SystemExit(f"no fakes' ptys; logs in {group.log_dir}")
             time.sleep(0.05)
         drv_rate = driver_rate_hz or max(50.0, rate_hz * 1.25)
         procs = {

@@ -18,7 +18,7 @@ import zenoh
 from conftest import Bus, free_port, running, until
 from tests_support import config
 
-from liveris.bus import BusOptions
+from liveris.bus import BusOptions, query_status
 from liveris.fakes.flight_controller import FakeFlightController
 from liveris.fakes.noise import noisy_stream
 from liveris.fakes.ris_board import FakeRisBoard
@@ -188,22 +188,31 @@ def test_router_restart_is_survived_within_3_s(tmp_path: Path) -> None:
                     return True
             return False
 
-        assert pump_until(lambda: len(poses) > 10, 20)
+        def recorded() -> int:
+            """States in the recorder's file so far (its status), -1 without an answer."""
+            for st in query_status(me, f"{ns}/liveris/status/recorder", 0.5):
+                return int(st["topics"].get("uav/state", 0))
+            return -1
+
+        # Both services take part before the kill: the recorder starts after the predictor.
+        assert pump_until(lambda: len(poses) > 10 and recorded() > 5, 20)
         os.kill(router.popen.pid, signal.SIGKILL)
         router.popen.wait()
         group.procs.remove(router)
-        n = len(poses)
+        n, seq_kill, r0 = len(poses), seq, recorded()
         t_restart = time.monotonic()
         group.start("router", *router_args)
         assert pump_until(lambda: len(poses) > n + 5, 10)
         recovered_s = time.monotonic() - t_restart
+        assert pump_until(lambda: recorded() > r0 + 5, 10), "the recorder did not resume"
         me.close()
         codes = group.stop()
     print(f"flow resumed {recovered_s:.2f} s after the router restarted")
     assert recovered_s < 3.0, recovered_s
-    assert codes["predictor"] == 0 and codes["recorder"] == 0
+    assert codes["predictor"] == 0 and codes["recorder"] == 0, (codes, group.log_tails())
     got = {json.loads(m.payload)["seq"] for m in read_messages(tmp_path / "f.mcap", ["uav/state"])}
-    assert len(got) > 10  # the file kept what it received, on both sides of the restart
+    # the file kept what it received, on both sides of the restart
+    assert min(got) <= seq_kill < max(got), (min(got), seq_kill, max(got))
 
 
 @pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM"])
