@@ -458,6 +458,7 @@ class Service:
         handler: Callable[[Received], None],
         policy: str = "latest",
         lock: threading.Lock | None = None,
+        throughput: bool = False,
     ) -> None:
         """Handle samples of key in zenoh's delivery thread: no hand-off to another
         Python thread, so a hop costs zenoh's own latency plus the handler's. For short
@@ -467,6 +468,11 @@ class Service:
         slot (``policy="latest"``: an older waiting one is dropped and counted) or a
         lossless FIFO, and is handled right after. ``lock`` serialises handlers that
         share state across keys.
+
+        ``throughput``: handle in zenoh-python's own Python thread instead (replays).
+        Under a flood that takes 25-30 % less CPU per message and raises a service's
+        rate 1.3-1.4 times (bench/flood.py); when idle the hand-off costs a thread
+        wake-up per sample, which is why the latency path does not use it.
         """
         pending: Latest[Received] | Fifo[Received] = Latest() if policy == "latest" else Fifo()
         busy = lock or threading.Lock()
@@ -496,7 +502,7 @@ class Service:
 
         self._entities.append(
             self.session.declare_subscriber(
-                self.bus.key(key), zenoh.handlers.Callback(on_sample, indirect=False)
+                self.bus.key(key), zenoh.handlers.Callback(on_sample, indirect=throughput)
             )
         )
 

@@ -50,3 +50,9 @@ def test_zenoh_hop_bench(tmp_path: Path) -> None:
             run("bench/zenoh_hop.py", "--short", "--json", "--transport", transport, tmp=tmp_path)
         )
         assert doc["pings"] == 200 and doc["lost"] == 0
+
+
+@pytest.mark.parametrize("service", ["predictor", "optimizer"])
+def test_flood_bench(tmp_path: Path, service: str) -> None:
+    doc = json.loads(run("bench/flood.py", service, "--short", "--lossless", tmp=tmp_path))
+    assert doc["messages"] == 1000 and doc["outputs"] == 1000  # lossless: every one

@@ -113,6 +113,7 @@ class OptimizerService(Service):
                 self.handle_pose,
                 "fifo" if self.lossless else "latest",
                 self._state_lock,
+                throughput=self.lossless,
             )
         self.handle_inline(keys.RIS_MODE, None, self.handle_mode, "latest", self._state_lock)
         self.add_status(

@@ -41,7 +41,9 @@ class PredictorService(Service):
         )
         # Lossless: the bias estimator must see every sample of a stationary phase.
         if self.subscribe_states:
-            self.handle_inline(keys.UAV_STATE, UavState, self.handle, policy="fifo")
+            self.handle_inline(
+                keys.UAV_STATE, UavState, self.handle, policy="fifo", throughput=self.lossless
+            )
         if self.delays is not None:
             self.handle_inline(keys.RIS_APPLIED, RisApplied, self.handle_applied, policy="fifo")
         est = self.predictor.bias_estimator
