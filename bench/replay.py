@@ -64,6 +64,11 @@ def main() -> int:
     parser.add_argument(
         "--lossless", action="store_true", help="predictor and optimizer never shed outputs (BLOCK)"
     )
+    parser.add_argument(
+        "--combined",
+        action="store_true",
+        help="predictor and optimizer as one process (liveris predict-optimize)",
+    )
     args = parser.parse_args()
     minutes = 1.0 if args.short else args.minutes
     tmp = Path(tempfile.mkdtemp(prefix="liveris-replay-"))
@@ -90,12 +95,15 @@ def main() -> int:
             if len(configs) == n:
                 done.set()
 
-        me.declare_subscriber(
-            f"{ns}/ris/config", zenoh.handlers.Callback(on_config, indirect=False)
-        )
+        # In zenoh-python's Python thread: cheaper per sample than zenoh's own thread
+        # (see Service.handle_inline), and this script shares the two cores.
+        me.declare_subscriber(f"{ns}/ris/config", zenoh.handlers.Callback(on_config, indirect=True))
         extra = ["--lossless"] if args.lossless else []
-        group.start("predictor", "predictor", *extra, *common)
-        group.start("optimizer", "optimizer", "--scenario", "ii", *extra, *common)
+        if args.combined:
+            group.start("predict-optimize", "predict-optimize", "--scenario", "ii", *extra, *common)
+        else:
+            group.start("predictor", "predictor", *extra, *common)
+            group.start("optimizer", "optimizer", "--scenario", "ii", *extra, *common)
         time.sleep(2.0)  # both subscribed before the replay's first sample
         t0 = time.monotonic_ns()
         group.start(
@@ -136,6 +144,7 @@ def main() -> int:
     out = {
         "flight_s": minutes * 60,
         "states": n,
+        "layout": "predict-optimize" if args.combined else "predictor + optimizer",
         "poses": counters.get("predictor", {}).get("messages_out"),
         "configs": len(configs),
         "missing": len(missing),
