@@ -41,7 +41,7 @@ import itertools
 
 import zenoh
 
-from liveris.bus import BusOptions, query_status
+from liveris.bus import BusOptions, query_status, wait_until_set
 from liveris.fakes.flight_controller import FakeFlightController
 from liveris.procs import ProcessGroup, cpu_s, free_port, rss_mb
 from schemas import RisApplied, RisConfig, RisLatched, RisPose, UavState
@@ -96,7 +96,7 @@ def fake_fc_process(link: str, log_path: str) -> int:
     fc = FakeFlightController(transport=PtyTransport(link))
     fc.write_log = []
     with fc:
-        stop.wait()
+        wait_until_set(stop)
     Path(log_path).write_text(json.dumps(fc.write_log))
     return 0
 

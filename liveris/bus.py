@@ -180,6 +180,19 @@ def _read_password(path: str | None, service: str) -> str | None:
         raise ConfigError(f"zenoh.password_file: cannot read {path} ({exc.strerror})") from None
 
 
+# How long a main thread blocks at a time. CPython runs a signal's Python handler in
+# the main thread, at its next bytecode. The kernel may deliver SIGTERM to any thread
+# (one of zenoh's, say): then only the C handler runs there, and a main thread in an
+# untimed wait never wakes to run the Python one. Seen: a service that ignored SIGTERM.
+STOP_POLL_S = 0.2
+
+
+def wait_until_set(event: threading.Event) -> None:
+    """event.wait() for a main thread: in slices, so that signal handlers get to run."""
+    while not event.wait(STOP_POLL_S):
+        pass
+
+
 class Latest(Generic[T]):
     """Latest-wins slot. ``put`` from any thread, ``get`` waits with a deadline."""
 

@@ -313,7 +313,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from liveris.bus import BusOptions, log, setup_logging
+    from liveris.bus import BusOptions, log, setup_logging, wait_until_set
 
     setup_logging(args.verbose)
     options = BusOptions(
@@ -339,7 +339,7 @@ def cmd_router(args: argparse.Namespace) -> int:
             conf.insert_json5("listen/endpoints", json.dumps(args.listen))
     with zenoh.open(conf) as session:
         log.info("router %s up (%s)", session.zid(), args.zenoh_config or ", ".join(options.listen))
-        stop.wait()
+        wait_until_set(stop)
     return 0
 
 

@@ -55,3 +55,35 @@ def test_a_signal_during_a_timed_fifo_wait_stops_the_loop() -> None:
         timeout=20,
     )
     assert out.stdout.strip() == "stopped", out.stderr
+
+
+# SIGTERM delivered to a thread other than the main one (the kernel may pick any, e.g.
+# one of zenoh's): its Python handler runs only when the main thread runs bytecode.
+STOP_WAIT = """
+import signal, sys, threading
+sys.path.insert(0, {root!r})
+from liveris.bus import wait_until_set
+stop = threading.Event()
+signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+def kill_self_once_main_sleeps():
+    # the main thread's state in /proc: S once it blocks in its wait
+    stat = f"/proc/self/task/{{threading.main_thread().native_id}}/stat"
+    while open(stat).read().rsplit(")", 1)[1].split()[0] != "S":
+        pass
+    signal.pthread_kill(threading.get_ident(), signal.SIGTERM)
+
+threading.Thread(target=kill_self_once_main_sleeps).start()
+{wait}
+print("stopped")
+"""
+
+
+def test_sigterm_taken_by_another_thread_still_stops_the_main_thread() -> None:
+    out = subprocess.run(
+        [sys.executable, "-c", STOP_WAIT.format(root=str(ROOT), wait="wait_until_set(stop)")],
+        capture_output=True,
+        text=True,
+        timeout=20,
+    )
+    assert out.stdout.strip() == "stopped", out.stderr

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from liveris.bus import BusOptions, Received, Service, log
+from liveris.bus import BusOptions, Received, Service, log, wait_until_set
 from liveris.config import build, section
 from liveris.fakes.flight_controller import FakeFlightController, Kinematics
 from liveris.fakes.ris_board import FakeRisBoard
@@ -191,7 +191,7 @@ class SimRisService(Service):
         super().close()
 
     def run(self) -> None:
-        self.stop.wait()
+        wait_until_set(self.stop)
 
 
 def add_ris_arguments(p: argparse.ArgumentParser) -> None:

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from liveris.bus import BusOptions, Received, Service, add_lossless_argument
+from liveris.bus import BusOptions, Received, Service, add_lossless_argument, wait_until_set
 from liveris.config import build, section
 from liveris.frames import V3
 from liveris.scenarios import get_scenario
@@ -173,7 +173,7 @@ class OptimizerService(Service):
         self.publish(self.pub, config)
 
     def run(self) -> None:
-        self.stop.wait()  # samples are handled in zenoh's delivery thread
+        wait_until_set(self.stop)  # samples are handled in zenoh's threads
 
 
 def add_arguments(p: argparse.ArgumentParser, lossless: bool = True) -> None:

@@ -6,7 +6,7 @@ import argparse
 from collections.abc import Callable
 from typing import Any
 
-from liveris.bus import BusOptions, Received, Service, add_lossless_argument
+from liveris.bus import BusOptions, Received, Service, add_lossless_argument, wait_until_set
 from liveris.config import ConfigError, build, section
 from schemas import keys
 from schemas.messages import RisApplied, RisPose, UavState
@@ -87,7 +87,7 @@ class PredictorService(Service):
         self.publish(self.pub, pose)
 
     def run(self) -> None:
-        self.stop.wait()  # samples are handled in zenoh's delivery thread
+        wait_until_set(self.stop)  # samples are handled in zenoh's threads
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
