@@ -47,14 +47,14 @@ print("stopped")
 """
 
 
-def test_a_signal_during_a_timed_fifo_wait_stops_the_loop() -> None:
-    out = subprocess.run(
-        [sys.executable, "-c", LOOP.format(root=str(ROOT))],
-        capture_output=True,
-        text=True,
-        timeout=20,
-    )
+def stops(script: str) -> None:
+    """Run a script that must print "stopped" (a hang fails on the timeout)."""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=20)
     assert out.stdout.strip() == "stopped", out.stderr
+
+
+def test_a_signal_during_a_timed_fifo_wait_stops_the_loop() -> None:
+    stops(LOOP.format(root=str(ROOT)))
 
 
 # SIGTERM delivered to a thread other than the main one (the kernel may pick any, e.g.
@@ -80,10 +80,4 @@ print("stopped")
 
 
 def test_sigterm_taken_by_another_thread_still_stops_the_main_thread() -> None:
-    out = subprocess.run(
-        [sys.executable, "-c", STOP_WAIT.format(root=str(ROOT), wait="wait_until_set(stop)")],
-        capture_output=True,
-        text=True,
-        timeout=20,
-    )
-    assert out.stdout.strip() == "stopped", out.stderr
+    stops(STOP_WAIT.format(root=str(ROOT), wait="wait_until_set(stop)"))
