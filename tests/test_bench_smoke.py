@@ -56,3 +56,9 @@ def test_zenoh_hop_bench(tmp_path: Path) -> None:
 def test_flood_bench(tmp_path: Path, service: str) -> None:
     doc = json.loads(run("bench/flood.py", service, "--short", "--lossless", tmp=tmp_path))
     assert doc["messages"] == 1000 and doc["outputs"] == 1000  # lossless: every one
+
+
+def test_cold_start_bench(tmp_path: Path) -> None:
+    doc = json.loads(run("bench/cold_start.py", "--short", tmp=tmp_path))
+    rows = doc["median_us_by_update_after_gap"]
+    assert len(rows) == 3 and all(len(r) == 5 for r in rows.values())
