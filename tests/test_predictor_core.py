@@ -240,3 +240,14 @@ def test_delay_estimator_is_a_running_median_after_enough_samples() -> None:
     for d_ms in (20, 21, 22):  # window of 5: the median moves with the newest
         est.add(d_ms * 1_000_000)
     assert est.t_pred_s() == pytest.approx(0.020)
+
+
+def test_delay_estimator_adds_the_ekf_lag_only_to_measured_delays() -> None:
+    from services.predictor.core import DelayEstimator
+
+    est = DelayEstimator(fallback_s=0.013, min_samples=3, offset_s=0.022)
+    est.add(7_000_000)
+    assert est.t_pred_s() == 0.013  # not enough samples: the configured horizon as is
+    for d_ms in (9, 8):
+        est.add(d_ms * 1_000_000)
+    assert est.t_pred_s() == pytest.approx(0.008 + 0.022)

@@ -245,12 +245,19 @@ class BiasEstimator:
 
 class DelayEstimator:
     """t_pred from measurement: the running median of the delays the driver reports
-    (uav/state sample to pattern latched on the board), once enough have come."""
+    (uav/state sample to pattern latched on the board), once enough have come, plus
+    ``offset_s`` (the EKF's lag, which the driver cannot see); ``fallback_s`` before."""
 
     def __init__(
-        self, fallback_s: float, window: int = 150, min_samples: int = 25, max_s: float = 0.1
+        self,
+        fallback_s: float,
+        window: int = 150,
+        min_samples: int = 25,
+        max_s: float = 0.1,
+        offset_s: float = 0.0,
     ) -> None:
         self.fallback_s = fallback_s
+        self.offset_s = offset_s
         self.min_samples = min_samples
         self.max_s = max_s
         self._delays: deque[float] = deque(maxlen=window)
@@ -267,7 +274,7 @@ class DelayEstimator:
     def t_pred_s(self) -> float:
         if len(self._delays) < self.min_samples:
             return self.fallback_s
-        return float(np.median(self._delays))
+        return float(np.median(self._delays)) + self.offset_s
 
 
 @dataclass(frozen=True, slots=True)

@@ -25,7 +25,11 @@ class PredictorService(Service):
         super().__init__(NAME, bus)
         self.config = config
         self.predictor = Predictor(config)
-        self.delays = DelayEstimator(config.t_pred_s) if config.t_pred_auto else None
+        self.delays = (
+            DelayEstimator(config.t_pred_s, offset_s=config.ekf_lag_s)
+            if config.t_pred_auto
+            else None
+        )
         # Called with each pose before it is published, by an optimizer in this process.
         self.on_pose: Callable[[RisPose, int], None] | None = None
         # False when a mav-ingest in this process hands states over (liveris chain).
@@ -65,11 +69,7 @@ class PredictorService(Service):
             self.delays.add(item.msg.delay_ns)
 
     def t_pred_s(self) -> float:
-        if self.delays is None:
-            return self.config.t_pred_s
-        if self.delays.n < self.delays.min_samples:
-            return self.config.t_pred_s
-        return self.delays.t_pred_s() + self.config.ekf_lag_s
+        return self.delays.t_pred_s() if self.delays is not None else self.config.t_pred_s
 
     def handle(self, item: Received) -> None:
         self.predict(item.msg, item.t_rx_ns)
@@ -122,7 +122,7 @@ def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> Pred
             ) from None
     if args.method is not None:
         table["method"] = args.method
-    if getattr(args, "ekf_lag", None) is not None:
+    if args.ekf_lag is not None:
         table["ekf_lag_s"] = args.ekf_lag
     svc = PredictorService(build(PredictorConfig, table, NAME), bus)
     svc.lossless = args.lossless
