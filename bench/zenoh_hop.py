@@ -29,15 +29,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import zenoh
 
+from bench.pipeline import pct
 from liveris.bus import BusOptions
 from liveris.procs import ProcessGroup, free_port
 
 PING, PONG = "hop/ping", "hop/pong"
-
-
-def pct(xs: list[float], q: float) -> float:
-    xs = sorted(xs)
-    return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else float("nan")
 
 
 def _zenoh_options(transport: str, port: int, peer_port: int, ponger: bool) -> BusOptions:
