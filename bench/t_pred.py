@@ -80,28 +80,27 @@ def main() -> int:
         pos = np.array([get_pos(seq) for seq, *_ in rows])
         return float(np.linalg.norm(pos - truth_pos, axis=1).mean() * 100)
 
-    results = {"auto (as flown)": error_cm(lambda seq: poses[seq].position_nwu_m)}
     wanted = {r[0] for r in rows}
-    for ms in FIXED_MS:
-        pred = Predictor(PredictorConfig(t_pred_s=ms / 1e3))
+
+    def replayed_error_cm(t_pred_ms: float) -> float:
+        """The flight's states through a predictor with a fixed horizon."""
+        pred = Predictor(PredictorConfig(t_pred_s=t_pred_ms / 1e3))
         got = {}
         for s in rec.states:  # every sample in order: the bias estimator needs them
             pose = pred.step(s)
             if s.seq in wanted:
                 got[s.seq] = pose.position_nwu_m
-        results[f"fixed {ms:g} ms"] = error_cm(lambda seq, got=got: got[seq])
+        return error_cm(got.__getitem__)
+
+    results = {"auto (as flown)": error_cm(lambda seq: poses[seq].position_nwu_m)}
+    for ms in FIXED_MS:
+        results[f"fixed {ms:g} ms"] = replayed_error_cm(ms)
     from liveris.report import ekf_lag
 
     lag = ekf_lag(rec)
     lag_ms = lag["lag_ms"] if lag else 0.0
     # auto plus the EKF lag that liveris eval estimates from this flight's mocap
-    pred = Predictor(PredictorConfig(t_pred_s=(auto_ms + lag_ms) / 1e3))
-    got = {}
-    for s in rec.states:
-        pose = pred.step(s)
-        if s.seq in wanted:
-            got[s.seq] = pose.position_nwu_m
-    results["auto + eval's EKF lag"] = error_cm(lambda seq: got[seq])
+    results["auto + eval's EKF lag"] = replayed_error_cm(auto_ms + lag_ms)
     best = min((v, k) for k, v in results.items() if k.startswith("fixed"))
     summary = {
         "patterns": len(rows),
