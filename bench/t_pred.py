@@ -16,6 +16,7 @@ it was computed for against the truth when the board actually latched it.
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import sys
 import tempfile
@@ -31,6 +32,19 @@ from liveris.scenarios import get_scenario
 from services.predictor.core import Predictor, PredictorConfig
 
 FIXED_MS = (0.0, 5.0, 10.0, 13.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0)
+
+
+def latch_of_each_applied(applied: list, latched: list) -> list[tuple]:
+    """(ris/applied, ris/latched) pairs: each #OK with the board's latch of that pattern
+    just before it (one host, one clock, here). Pairing the k-th of each, from either
+    end, goes wrong when the recording lacks the first or the last of either."""
+    t_latch = [lat.t_ns for lat in latched]
+    pairs = []
+    for a in applied:
+        k = bisect.bisect_right(t_latch, a.t_applied_ns) - 1
+        if k >= 0 and latched[k].hex == a.hex and a.t_applied_ns - t_latch[k] <= a.rtt_ns:
+            pairs.append((a, latched[k]))
+    return pairs
 
 
 def main() -> int:
@@ -59,11 +73,8 @@ def main() -> int:
     boot_wall_ns = rec.sim_boot_ns
     assert boot_wall_ns is not None, "not a simulated flight"
     states = {s.seq: s for s in rec.states}
-    # the k-th latch is the k-th #OK: pair them in order, from the end
-    applied = rec.applied[-len(rec.latched) :] if len(rec.applied) >= len(rec.latched) else []
-    latched = rec.latched[-len(applied) :]
     rows = []
-    for a, lat in zip(applied, latched, strict=True):
+    for a, lat in latch_of_each_applied(rec.applied, rec.latched):
         s = states.get(a.seq)
         if a.source != "config" or s is None or not window[0] <= lat.t_ns <= window[1]:
             continue

@@ -62,3 +62,34 @@ def test_cold_start_bench(tmp_path: Path) -> None:
     doc = json.loads(run("bench/cold_start.py", "--short", tmp=tmp_path))
     rows = doc["median_us_by_update_after_gap"]
     assert len(rows) == 3 and all(len(r) == 5 for r in rows.values())
+
+
+def test_t_pred_bench(tmp_path: Path) -> None:
+    out = run("bench/t_pred.py", "--short", "--out", str(tmp_path / "flight"), tmp=tmp_path)
+    doc = json.loads(out[out.rindex("\n{\n") + 1 :])  # the summary follows the flight's log
+    assert doc["patterns"] > 100
+    assert {"auto (as flown)", "auto + eval's EKF lag"} <= set(doc["position_error_at_latch_cm"])
+
+
+def test_t_pred_pairs_each_ok_with_its_latch_when_either_end_is_missing() -> None:
+    from bench.t_pred import latch_of_each_applied
+    from schemas import RisApplied, RisLatched
+
+    ms = 1_000_000
+    # The board latched A, B, C at 10, 30, 50 ms; each #OK was read 2 ms after its latch.
+    latched = [RisLatched(t_ns=t * ms, hex=h) for t, h in ((10, "A"), (30, "B"), (50, "C"))]
+
+    def ok(seq: int, t_ms: int, hex_: str) -> RisApplied:
+        return RisApplied(
+            seq=seq,
+            hex=hex_,
+            t_sent_ns=(t_ms - 3) * ms,
+            t_applied_ns=t_ms * ms,
+            rtt_ns=3 * ms,
+            source="config",
+        )
+
+    # the last #OK not recorded (the driver stopped first), then the first one not
+    for applied in ([ok(1, 12, "A"), ok(2, 32, "B")], [ok(2, 32, "B"), ok(3, 52, "C")]):
+        pairs = latch_of_each_applied(applied, latched)
+        assert [(a.seq, lat.hex) for a, lat in pairs] == [(a.seq, a.hex) for a in applied]
