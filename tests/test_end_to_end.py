@@ -64,8 +64,7 @@ def test_flight_through_the_services(tmp_path: Path, layout: str) -> None:
             )
 
         def fail(why: str) -> str:
-            logs = "\n".join(f"--- {p.name}\n{p.log_tail()}" for p in group.procs)
-            return f"{why}\n{logs}"
+            return f"{why}\n{group.log_tails(15)}"
 
         # Configs (not just the startup fallback) reach the board, then 2 s of flight.
         assert until(lambda: len(board.log.latched) >= 10 or bool(group.dead()), 30), fail(
