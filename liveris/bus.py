@@ -18,7 +18,7 @@ import signal
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Generic, Protocol, TypeVar
 
@@ -323,17 +323,31 @@ class Service:
         self.close()
 
     def open(self) -> None:
+        """Open the session, let the subclass declare its publishers and subscriptions
+        (``declare``), then declare the status queryable and, last, the liveliness token.
+
+        Declarations leave a session in order on each link, so whoever sees the token
+        (or gets a status answer) has already seen every subscription: from then on
+        nothing it publishes to this service is lost to a route not yet in place. A
+        failed declaration closes the session; nothing is left half-open."""
         self._session = zenoh.open(self.bus.zenoh_config())
-        self._entities.append(
-            self._session.liveliness().declare_token(
-                self.bus.key(f"{keys.ALIVE_PREFIX}/{self.name}")
+        try:
+            self.declare()
+            self._entities.append(
+                self._session.declare_queryable(
+                    self.bus.key(f"{keys.STATUS_PREFIX}/{self.name}"), self._on_status_query
+                )
             )
-        )
-        self._entities.append(
-            self._session.declare_queryable(
-                self.bus.key(f"{keys.STATUS_PREFIX}/{self.name}"), self._on_status_query
-            )
-        )
+            self._entities.append(self._session.liveliness().declare_token(self.alive_key()))
+        except BaseException:
+            self.close()
+            raise
+
+    def declare(self) -> None:
+        """Declare the service's publishers and subscriptions (the session is open)."""
+
+    def alive_key(self) -> str:
+        return self.bus.key(f"{keys.ALIVE_PREFIX}/{self.name}")
 
     def close(self) -> None:
         self.stop.set()
@@ -581,6 +595,31 @@ def query_status(
     for reply in session.get(selector, timeout=timeout_s, **get_options):
         if reply.ok is not None:
             yield json.loads(reply.ok.payload.to_bytes())
+
+
+def wait_alive(
+    session: zenoh.Session, bus: BusOptions, names: Iterable[str], timeout_s: float
+) -> list[str]:
+    """Wait until the named services' liveliness tokens are seen from this session:
+    their subscriptions are then in place (``Service.open``). Returns the names still
+    missing at the deadline, so a caller can say who did not come up."""
+    prefix = bus.key(f"{keys.ALIVE_PREFIX}/")
+    missing = set(names)
+    cond = threading.Condition()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            with cond:
+                missing.discard(str(sample.key_expr).removeprefix(prefix))
+                cond.notify_all()
+
+    sub = session.liveliness().declare_subscriber(f"{prefix}**", on_token, history=True)
+    try:
+        with cond:
+            cond.wait_for(lambda: not missing, timeout_s)
+            return sorted(missing)
+    finally:
+        sub.undeclare()
 
 
 def setup_logging(verbose: bool = False) -> None:

@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from liveris.bus import BusOptions, Service
+from liveris.bus import BusOptions, Service, wait_alive
 from liveris.procs import free_port
 
 
@@ -38,6 +38,7 @@ class Bus:
         )
         self.session = zenoh.open(hub.zenoh_config())
         self._subs: list[Any] = []
+        _BUSES[self.namespace] = self
 
     def key(self, key: str) -> str:
         return f"{self.namespace}/{key}"
@@ -55,10 +56,15 @@ class Bus:
         return got
 
     def close(self) -> None:
+        _BUSES.pop(self.namespace, None)
         for sub in self._subs:
             with contextlib.suppress(Exception):
                 sub.undeclare()
         self.session.close()
+
+
+# Every open Bus by namespace, for running() to find the one a service is on.
+_BUSES: dict[str, Bus] = {}
 
 
 # zenoh-python runs each default (indirect) callback in a non-daemon thread of this name.
@@ -100,8 +106,16 @@ def bus() -> Iterator[Bus]:
 
 @contextlib.contextmanager
 def running(service: Service) -> Iterator[Service]:
-    """Open the service and run its loop in a thread; close and join on exit."""
+    """Open the service and run its loop in a thread; close and join on exit.
+
+    On a test's bus, returns once the bus sees the service's liveliness token, so its
+    subscriptions are in place: a sample put before then could have been dropped."""
     service.open()
+    bus = _BUSES.get(service.bus.namespace)
+    if bus is not None and service._session is not None:  # a Chain has no own session
+        assert not wait_alive(bus.session, bus.options, [service.name], 5.0), (
+            f"{service.name}: its liveliness token never reached the test's bus"
+        )
     errors: list[BaseException] = []
 
     def target() -> None:

@@ -1,4 +1,5 @@
-"""The services' inboxes: order, loss accounting, and stopping on a signal."""
+"""The services' inboxes: order, loss accounting, and stopping on a signal; what a
+service's liveliness token promises."""
 
 from __future__ import annotations
 
@@ -7,7 +8,11 @@ import sys
 import threading
 from pathlib import Path
 
-from liveris.bus import Fifo, Latest
+import pytest
+from conftest import Bus, until
+
+from liveris.bus import Fifo, Latest, Received, Service
+from schemas import keys
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -81,3 +86,58 @@ print("stopped")
 
 def test_sigterm_taken_by_another_thread_still_stops_the_main_thread() -> None:
     stops(STOP_WAIT.format(root=str(ROOT), wait="wait_until_set(stop)"))
+
+
+class GatedService(Service):
+    """Subscribes to one key, then holds open() until the test lets it go on."""
+
+    def __init__(self, bus: Bus) -> None:
+        super().__init__("gated", bus.options)
+        self.subscribed, self.go = threading.Event(), threading.Event()
+        self.got: Fifo[Received] = Fifo()
+
+    def declare(self) -> None:
+        self.subscribe("probe", self.got)
+        self.subscribed.set()
+        assert self.go.wait(5.0)
+
+
+def alive(bus: Bus) -> list[str]:
+    replies = bus.session.liveliness().get(bus.key(f"{keys.ALIVE_PREFIX}/**"), timeout=0.5)
+    return [str(r.ok.key_expr) for r in replies if r.ok is not None]
+
+
+def test_the_token_appears_only_once_the_subscriptions_are_in_place(bus: Bus) -> None:
+    svc = GatedService(bus)
+    opener = threading.Thread(target=svc.open)
+    opener.start()
+    try:
+        assert svc.subscribed.wait(5.0)
+        assert alive(bus) == []  # subscribed, but open() has not finished
+        svc.go.set()
+        opener.join(5.0)
+        assert until(lambda: alive(bus) == [svc.alive_key()])
+        # One sample right after the token: it must arrive, with no retry.
+        bus.put("probe", b"1")
+        item = svc.got.get(5.0)
+        assert item is not None and item.payload == b"1"
+    finally:
+        svc.go.set()
+        opener.join(5.0)
+        svc.close()
+
+
+class FailingService(Service):
+    def declare(self) -> None:
+        self.opened = self.session
+        self.publisher("probe")
+        raise OSError("no such device: /dev/ttyRIS")
+
+
+def test_a_failed_declaration_closes_the_session(bus: Bus) -> None:
+    svc = FailingService("failing", bus.options)
+    with pytest.raises(OSError, match="no such device"):
+        svc.open()
+    # Closed, not leaked: its threads would keep the process from exiting.
+    assert svc.opened.is_closed() and svc.stop.is_set()
+    assert alive(bus) == []

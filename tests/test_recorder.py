@@ -127,8 +127,7 @@ class SlowConsumer(Service):
         super().__init__("slow-consumer", bus.options)
         self.handled = 0
 
-    def open(self) -> None:
-        super().open()
+    def declare(self) -> None:
         self.handle_inline("uav/state", UavState, self.handle, policy="fifo")
 
     def handle(self, _item: Received) -> None:

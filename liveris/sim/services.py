@@ -78,8 +78,7 @@ class SimUavService(Service):
             _tuple3(o.ekf_rates_body_rad_s),
         )
 
-    def open(self) -> None:
-        super().open()
+    def declare(self) -> None:
         self.mcs_pub = self.publisher(keys.MCS_POSE)
         self.phase_pub = self.publisher(SIM_PHASE)
         # Local time of the simulation's t = 0 (the flight controller's boot).
@@ -171,8 +170,7 @@ class SimRisService(Service):
         super().__init__("sim-ris", bus)
         self.board = board
 
-    def open(self) -> None:
-        super().open()
+    def declare(self) -> None:
         pub = self.publisher(keys.RIS_LATCHED)
         self.board.on_latch = lambda t_ns, hex_: self.publish(pub, RisLatched(t_ns=t_ns, hex=hex_))
         self.board.__enter__()
@@ -270,8 +268,7 @@ class SimVnaService(Service):
             best = value
         return best
 
-    def open(self) -> None:
-        super().open()
+    def declare(self) -> None:
         self.pub = self.publisher(keys.VNA_S21)
         # The VNA samples the newest pose and pattern at its own rate: kept as history,
         # not queued, so skipped poses are not drops.

@@ -78,8 +78,7 @@ class MavIngestService(Service):
             "stream_lost": 0,
         }
 
-    def open(self) -> None:
-        super().open()
+    def declare(self) -> None:
         self.pub = self.publisher(keys.UAV_STATE, lossless=True)
         self.add_status(self._status)
         # The recorder must get the first state too: settle the new publisher's routes.

@@ -98,8 +98,7 @@ class OptimizerService(Service):
 
     lossless = False  # BLOCK instead of DROP (replays, where every output is wanted)
 
-    def open(self) -> None:
-        super().open()
+    def declare(self) -> None:
         # --lossless is for replays: throughput over latency, so zenoh may batch.
         self.pub = self.publisher(
             keys.RIS_CONFIG, lossless=self.lossless, express=not self.lossless

@@ -37,8 +37,7 @@ class PredictorService(Service):
 
     lossless = False  # BLOCK instead of DROP (replays, where every output is wanted)
 
-    def open(self) -> None:
-        super().open()
+    def declare(self) -> None:
         # --lossless is for replays: throughput over latency, so zenoh may batch.
         self.pub = self.publisher(
             keys.RIS_POSE_PRED, lossless=self.lossless, express=not self.lossless

@@ -61,6 +61,8 @@ class RecorderService(Service):
             },
         )
         super().open()
+
+    def declare(self) -> None:
         self.subscribe(self.config.key, self.inbox)
         self.add_status(
             lambda: {

@@ -63,8 +63,7 @@ class RisDriverService(Service):
         self._sent_ns: int | None = None  # when the command in flight was written
         self._write_error: Exception | None = None
 
-    def open(self) -> None:
-        super().open()
+    def declare(self) -> None:
         self.pub = self.publisher(keys.RIS_APPLIED, lossless=True)
         if self.subscribe_configs:
             # In zenoh's thread; a config that comes while one is being handled waits
