@@ -356,15 +356,13 @@ def cmd_status(args: argparse.Namespace) -> int:
     import zenoh
 
     from liveris.bus import bus_options, query_status
+    from schemas import keys
 
     bus = bus_options(args, {})
     with zenoh.open(bus.zenoh_config()) as session:
-        alive = sorted(
-            str(r.ok.key_expr)
-            for r in session.liveliness().get(bus.key("liveris/alive/**"), timeout=args.timeout)
-            if r.ok is not None
-        )
-        statuses = list(query_status(session, bus.key("liveris/status/**"), args.timeout))
+        tokens = session.liveliness().get(bus.key(f"{keys.ALIVE_PREFIX}/**"), timeout=args.timeout)
+        alive = sorted(str(r.ok.key_expr) for r in tokens if r.ok is not None)
+        statuses = list(query_status(session, bus.key(f"{keys.STATUS_PREFIX}/**"), args.timeout))
     if args.json:
         _print_json({"alive": alive, "status": statuses})
         return 0
