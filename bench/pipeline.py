@@ -152,7 +152,12 @@ def run_pipeline(
     if True:
         if topology == "router":
             router = group.start(
-                "router", "router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"
+                "router",
+                "router",
+                "--listen",
+                f"tcp/127.0.0.1:{port}",
+                "--no-multicast-scouting",
+                *(["--low-latency"] if low_latency else []),  # every node on a link agrees
             )
             time.sleep(0.5)
         session = zenoh.open(mine.zenoh_config())
@@ -334,6 +339,13 @@ def run_pipeline(
         # from the services' own clocks: state parsed -> command written -> latched
         hops["rx->write"].append((a.t_sent_ns - t_rx) / 1e6)
         hops["write->latch"].append((t_latch - a.t_sent_ns) / 1e6)
+    if not seqs:  # a figure from nothing would be read as a result
+        counts = {k: len(v) for k, v in raw.items()}
+        raise SystemExit(
+            f"no command could be matched to its state: this script received {counts}, "
+            f"the board latched {len(latched)}, the flight controller wrote {len(write_log)} "
+            f"frames; logs in {group.log_dir}"
+        )
     produced = sorted(s for s in state if s >= min(seqs, default=0))
     gaps = sum(1 for a, b in itertools.pairwise(produced) if b != a + 1)
     reordered = sum(1 for a, b in itertools.pairwise(seqs) if b <= a)

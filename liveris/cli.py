@@ -573,6 +573,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _zenoh_logs_to_stderr() -> None:
+    """zenoh's own errors (a transport closed, a link refused) into the process's log,
+    where they are otherwise never seen; ``RUST_LOG`` (e.g. ``zenoh=debug``) overrides."""
+    import zenoh
+
+    zenoh.init_log_from_env_or("error")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -580,6 +588,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # that does not stop is diagnosed (ProcessGroup does it before SIGKILL).
     with contextlib.suppress(OSError, ValueError):  # stderr without a file (in tests)
         faulthandler.register(signal.SIGUSR1, all_threads=True)
+    _zenoh_logs_to_stderr()
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)
