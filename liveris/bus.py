@@ -56,6 +56,13 @@ class BusOptions:
             raise ValueError("zenoh.namespace: no leading or trailing '/'")
         if self.mode == "client" and not self.connect:
             raise ValueError("zenoh.mode: client needs at least one --connect endpoint")
+        if self.user is not None and self.mode == "peer":
+            # Peers link to each other directly: past the router's access control, and
+            # with a password (peers keep no dictionary) nothing reaches them at all.
+            raise ValueError(
+                "zenoh.mode: with authentication a service must be a client of the router, "
+                "not a peer"
+            )
 
     def key(self, key: str) -> str:
         return f"{self.namespace}/{key}" if self.namespace else key
@@ -108,7 +115,10 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         help="zenoh endpoint to listen on (repeatable)",
     )
     g.add_argument(
-        "--mode", choices=("peer", "client"), default=None, help="zenoh session mode (default peer)"
+        "--mode",
+        choices=("peer", "client"),
+        default=None,
+        help="zenoh session mode (default peer; client with a password_file)",
     )
     g.add_argument("--namespace", default=None, help="prefix of every key expression")
     g.add_argument(
@@ -134,7 +144,8 @@ def add_lossless_argument(p: argparse.ArgumentParser) -> None:
 def bus_options(args: argparse.Namespace, doc: dict[str, Any], service: str = "") -> BusOptions:
     """Command line over the [zenoh] table of the config file over defaults. With a
     ``password_file`` the zenoh user defaults to the service's name, and "{service}" in
-    the path is replaced by it, so one file serves every service on a host."""
+    the path is replaced by it, so one file serves every service on a host; the mode
+    then defaults to client, as authentication and access control live in the router."""
     from liveris.config import ConfigError, section
 
     table = section(doc, "zenoh")
@@ -151,16 +162,17 @@ def bus_options(args: argparse.Namespace, doc: dict[str, Any], service: str = ""
     for k in table:
         if k not in known:
             raise ConfigError(f"zenoh.{k}: unknown setting (known: {', '.join(sorted(known))})")
+    user = table.get("user") or (service if table.get("password_file") else None)
     try:
         return BusOptions(
             connect=tuple(args.connect or table.get("connect", ())),
             listen=tuple(args.listen or table.get("listen", ())),
-            mode=args.mode or table.get("mode", "peer"),
+            mode=args.mode or table.get("mode") or ("client" if user else "peer"),
             namespace=args.namespace if args.namespace is not None else table.get("namespace", ""),
             multicast_scouting=not args.no_multicast_scouting
             and bool(table.get("multicast_scouting", True)),
             low_latency=args.low_latency or bool(table.get("low_latency", False)),
-            user=table.get("user") or (service if table.get("password_file") else None),
+            user=user,
             password=_read_password(table.get("password_file"), service),
         )
     except ValueError as exc:

@@ -13,7 +13,7 @@ from conftest import free_port, until
 
 from liveris.bus import BusOptions, bus_options
 from liveris.cli import build_parser, main
-from liveris.config import load_toml
+from liveris.config import ConfigError, load_toml
 from liveris.up import load_compose, local_argv, selected
 from schemas import keys
 
@@ -138,6 +138,47 @@ def client(endpoint: str, user: str | None, password: str | None = None) -> zeno
         password=password if password is not None else f"pw-{user}",
     )
     return zenoh.open(opts.zenoh_config())
+
+
+def service_session(endpoint: str, service: str, tmp_path: Path) -> zenoh.Session:
+    """A session as a service opens it: from its [zenoh] table and command line."""
+    (tmp_path / f"{service}.password").write_text(f"pw-{service}\n")
+    doc = {"zenoh": {"password_file": str(tmp_path / "{service}.password")}}
+    args = build_parser().parse_args([service, "--connect", endpoint, "--no-multicast-scouting"])
+    opts = bus_options(args, doc, service)
+    assert opts.mode == "client" and opts.user == service
+    return zenoh.open(opts.zenoh_config())
+
+
+def test_services_with_a_password_reach_each_other_and_only_as_allowed(
+    secure_router: str, tmp_path: Path
+) -> None:
+    """As peers (the default without a password) nothing reached the driver at all, and
+    without authentication peers linked directly, past the router's access control."""
+    driver, optimizer, recorder = (
+        service_session(secure_router, name, tmp_path)
+        for name in ("ris-driver", "optimizer", "recorder")
+    )
+    got: list[bytes] = []
+    driver.declare_subscriber("ris/config", lambda s: got.append(s.payload.to_bytes()))
+    try:
+        assert until(lambda: (optimizer.put("ris/config", b"ok"), b"ok" in got)[1], 5)
+        for _ in range(20):
+            recorder.put("ris/config", b"spoof")
+            optimizer.put("ris/config", b"last")
+        assert until(lambda: got.count(b"last") == 20)
+        assert b"spoof" not in got
+    finally:
+        for session in (driver, optimizer, recorder):
+            session.close()
+
+
+def test_a_peer_with_a_password_is_refused_in_one_line(tmp_path: Path) -> None:
+    (tmp_path / "p").write_text("pw\n")
+    doc = {"zenoh": {"password_file": str(tmp_path / "p"), "mode": "peer"}}
+    args = build_parser().parse_args(["optimizer", "--connect", "tcp/127.0.0.1:7447"])
+    with pytest.raises(ConfigError, match="must be a client of the router"):
+        bus_options(args, doc, "optimizer")
 
 
 def test_unauthenticated_clients_cannot_open_a_session(secure_router: str) -> None:
