@@ -1,6 +1,6 @@
 """End-to-end latency, headroom and cost of the five services (issue 6).
 
-    python bench/pipeline.py latency [--topology router|p2p] [--seconds 60] [--rate-hz 50]
+    python bench/pipeline.py latency [--topology router|client|p2p] [--seconds 60] [--rate-hz 50]
     python bench/pipeline.py headroom [--rates 50,100,200,500,1000] [--seconds 60]
     python bench/pipeline.py latency --short          # a few seconds, the CI smoke run
 
@@ -9,8 +9,10 @@ into mav-ingest's pty by the fake flight controller, to the '\\n' of the matchin
 ``!0x...`` command read from ris-driver's pty by the fake board (no wire time and no
 processing time modelled, so the latch is stamped when the line is read; the 115200 Bd
 wire time of the command is reported beside it as the physical floor). The five
-services run as separate processes; with ``--topology router`` they join a ``liveris
-router``, with ``p2p`` they are peers that connect to each other directly; with
+services run as separate processes; with ``--topology router`` they are peers that join
+a ``liveris router`` and then, as zenoh peers do, link to each other directly; with
+``client`` every message goes through the router (the mode a password implies); with
+``p2p`` they are peers given each other's endpoints, no router at all; with
 ``--chain`` mav-ingest to ris-driver run as one ``liveris chain`` process (the recorder
 stays separate). The shares per hop come from this script's own subscriber, which
 stamps every uav/state, ris/pose_pred and ris/config as it arrives (meaningless for
@@ -116,10 +118,18 @@ def run_pipeline(
     port = free_port()
     ns = f"bench{port}"
     ports = {name: free_port() for name in SERVICES}
-    if topology == "router":
-        endpoints = {name: ["--connect", f"tcp/127.0.0.1:{port}"] for name in SERVICES}
+    if topology in ("router", "client"):
+        # router: peers that join a router, then link to each other directly (zenoh's
+        # gossip); client: every message goes through the router (as with a password).
+        mode = "client" if topology == "client" else "peer"
+        endpoints = {
+            name: ["--connect", f"tcp/127.0.0.1:{port}", "--mode", mode] for name in SERVICES
+        }
         mine = BusOptions(
-            connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False, low_latency=low_latency
+            connect=(f"tcp/127.0.0.1:{port}",),
+            mode=mode,
+            multicast_scouting=False,
+            low_latency=low_latency,
         )
     else:  # each peer listens on its own port and connects to all the others
         endpoints = {}
@@ -150,7 +160,7 @@ def run_pipeline(
     router = None
     cpu0: dict[str, float] = {}
     if True:
-        if topology == "router":
+        if topology in ("router", "client"):
             router = group.start(
                 "router",
                 "router",
@@ -394,7 +404,7 @@ def _main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="what", required=True)
     p = sub.add_parser("latency")
-    p.add_argument("--topology", choices=("router", "p2p"), default="router")
+    p.add_argument("--topology", choices=("router", "client", "p2p"), default="router")
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--rate-hz", type=float, default=50.0)
     p.add_argument("--short", action="store_true")
@@ -409,7 +419,7 @@ def _main() -> int:
     h = sub.add_parser("headroom")
     h.add_argument("--rates", default="50,100,200,500,1000")
     h.add_argument("--seconds", type=float, default=60.0)
-    h.add_argument("--topology", choices=("router", "p2p"), default="router")
+    h.add_argument("--topology", choices=("router", "client", "p2p"), default="router")
     h.add_argument(
         "--chain", action="store_true", help="liveris chain: ingest to driver in one process"
     )

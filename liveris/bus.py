@@ -56,6 +56,10 @@ class BusOptions:
             raise ValueError("zenoh.namespace: no leading or trailing '/'")
         if self.mode == "client" and not self.connect:
             raise ValueError("zenoh.mode: client needs at least one --connect endpoint")
+        if self.low_latency and self.mode == "peer":
+            # Peers that link to each other left the mesh with dead links in zenoh's
+            # low-latency transport (bench/pipeline.py: 1 run in 3 to 8 carried nothing).
+            raise ValueError("zenoh.low_latency: needs mode client (peers lose links with it)")
         if self.user is not None and self.mode == "peer":
             # Peers link to each other directly: past the router's access control, and
             # with a password (peers keep no dictionary) nothing reaches them at all.
@@ -129,7 +133,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--low-latency",
         action="store_true",
-        help="zenoh's low-latency transport (every node and the router alike)",
+        help="zenoh's low-latency transport (clients only; the router needs it too)",
     )
 
 

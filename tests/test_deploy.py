@@ -207,3 +207,10 @@ def test_only_the_optimizer_moves_the_ris(secure_router: str) -> None:
     finally:
         for s in (driver, intruder, optimizer):
             s.close()
+
+
+def test_the_low_latency_transport_is_for_clients_only() -> None:
+    endpoint = ("tcp/127.0.0.1:7447",)
+    with pytest.raises(ValueError, match="needs mode client"):
+        BusOptions(connect=endpoint, low_latency=True)
+    assert BusOptions(connect=endpoint, mode="client", low_latency=True).low_latency
