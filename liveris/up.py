@@ -71,14 +71,39 @@ def selected(doc: dict[str, Any], profile: str) -> dict[str, dict[str, Any]]:
     }
 
 
+def start_order(plan: list[tuple[str, list[str]]]) -> list[tuple[str, list[str]]]:
+    """The router, the recorder, then every consumer before the services that feed it:
+    nothing a service publishes at start is lost for want of a subscriber, and stopping
+    in the reverse order lets the recorder take the last of everything."""
+    from schemas import keys
+
+    publisher: dict[str, str] = {}  # the first (single-service) publisher of each key
+    for verb, (outs, _) in keys.TOPOLOGY.items():
+        for k in outs:
+            publisher.setdefault(k, verb)
+
+    def depth(verb: str) -> int:  # hops from the flight controller
+        ins = [k for k in keys.TOPOLOGY.get(verb, ((), ()))[1] if k in publisher]
+        return 1 + max((depth(publisher[k]) for k in ins if publisher[k] != verb), default=-1)
+
+    def rank(item: tuple[str, list[str]]) -> tuple[int, int]:
+        verb = item[1][0]
+        if verb == "router":
+            return (0, 0)
+        if verb == "recorder":
+            return (1, 0)
+        return (2, -depth(verb))
+
+    return sorted(plan, key=rank)  # stable: file order among equals
+
+
 def run_up(path: Path, profile: str, dry_run: bool, log_dir: Path) -> int:
     doc = load_compose(path)
     env = dict(os.environ)
     services = selected(doc, profile)
     if not services:
         raise ValueError(f"no service in profile {profile!r}")
-    order = sorted(services, key=lambda n: n != "router")  # the router first
-    plan = [(n, local_argv(n, services[n], path.parent, env)) for n in order]
+    plan = start_order([(n, local_argv(n, services[n], path.parent, env)) for n in services])
     for name, argv in plan:
         print(f"{name}: liveris {' '.join(argv)}")
     if dry_run:
@@ -99,4 +124,6 @@ def run_up(path: Path, profile: str, dry_run: bool, log_dir: Path) -> int:
                         file=sys.stderr,
                     )
                 return 1
+        for p in reversed(group.procs):  # one at a time: sources first, recorder last
+            group.stop(only=[p])
     return 0

@@ -14,7 +14,7 @@ from conftest import free_port, until
 from liveris.bus import BusOptions, bus_options
 from liveris.cli import build_parser, main
 from liveris.config import ConfigError, load_toml
-from liveris.up import load_compose, local_argv, selected
+from liveris.up import load_compose, local_argv, selected, start_order
 from schemas import keys
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -95,6 +95,26 @@ def test_access_control_lets_each_service_put_exactly_its_outputs() -> None:
             if verb in policy["subjects"]:
                 allowed |= {k for rule in policy["rules"] for k in put_rules.get(rule, ())}
         assert allowed == {k for o in outputs for k in (o, f"*/{o}")}, verb
+
+
+def test_up_starts_consumers_before_their_sources() -> None:
+    plan = [(v, [v]) for v in ("mav-ingest", "predictor", "recorder", "ris-driver", "router")]
+    plan += [("opt", ["optimizer", "--solver", "exact"])]
+    assert [argv[0] for _, argv in start_order(plan)] == [
+        "router",
+        "recorder",
+        "ris-driver",
+        "optimizer",
+        "predictor",
+        "mav-ingest",
+    ]
+    fused = [(v, [v]) for v in ("chain", "predict-optimize", "ris-driver", "recorder")]
+    assert [n for n, _ in start_order(fused)] == [
+        "recorder",
+        "ris-driver",
+        "predict-optimize",
+        "chain",
+    ]
 
 
 def test_up_dry_run_maps_container_paths(capsys: pytest.CaptureFixture[str]) -> None:
