@@ -438,17 +438,23 @@ class Service:
         published at that priority (same links, same lane), and wait for the answers: a
         service answers only after its zenoh thread has handled what came before.
         Returns who answered (this service aside). Also settles the routes of new
-        publishers: samples put right after a publisher matched were sometimes lost."""
-        statuses = query_status(
-            self.session,
-            self.bus.key(f"{keys.STATUS_PREFIX}/**"),
-            timeout_s,
-            target=zenoh.QueryTarget.ALL,
-            consolidation=zenoh.ConsolidationMode.NONE,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            priority=priority,
-        )
-        return sorted(st["service"] for st in statuses if st.get("service") != self.name)
+        publishers: samples put right after a publisher matched were sometimes lost.
+        A service closed meanwhile has nobody left to wait for: no answer, no error."""
+        try:
+            statuses = query_status(
+                self.session,
+                self.bus.key(f"{keys.STATUS_PREFIX}/**"),
+                timeout_s,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=priority,
+            )
+            return sorted(st["service"] for st in statuses if st.get("service") != self.name)
+        except (RuntimeError, zenoh.ZError):
+            if self.stop.is_set():
+                return []
+            raise
 
     def count_in(self) -> None:
         with self._lock:

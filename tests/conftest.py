@@ -19,22 +19,31 @@ from liveris.procs import free_port
 
 
 class Bus:
-    """An in-process Zenoh router on a free loopback port, the test's own session on it,
-    and options for services that connect to it (as a deployment would).
+    """An in-process Zenoh router on a free loopback port (the test's own session), and
+    options for services that join it as clients.
 
-    A router, not a peer: a peer does not forward, so samples published before two
-    peers have linked directly could be lost. Multicast scouting is off and every test
-    has its own namespace, so tests never see each other or anything else here.
+    Clients, not peers: peers that meet here link to each other directly as well, and
+    every test would run on a mesh that forms while it publishes (a pose the optimizer
+    got and the test's subscriber did not, once in two full runs under load). Clients
+    have one route, through this router; peers meeting at a router are what the
+    end-to-end test runs. Multicast scouting is off
+    and every test has its own namespace, so tests never see each other or anything else.
     """
 
     def __init__(self) -> None:
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.namespace = f"test{uuid.uuid4().hex[:8]}"
         self.options = BusOptions(
-            connect=(self.endpoint,), namespace=self.namespace, multicast_scouting=False
+            connect=(self.endpoint,),
+            mode="client",
+            namespace=self.namespace,
+            multicast_scouting=False,
         )
         hub = BusOptions(
-            listen=(self.endpoint,), namespace=self.namespace, multicast_scouting=False
+            listen=(self.endpoint,),
+            mode="router",
+            namespace=self.namespace,
+            multicast_scouting=False,
         )
         self.session = zenoh.open(hub.zenoh_config())
         self._subs: list[Any] = []

@@ -141,3 +141,12 @@ def test_a_failed_declaration_closes_the_session(bus: Bus) -> None:
     # Closed, not leaked: its threads would keep the process from exiting.
     assert svc.opened.is_closed() and svc.stop.is_set()
     assert alive(bus) == []
+
+
+def test_a_round_trip_after_close_returns_nobody_and_before_open_fails(bus: Bus) -> None:
+    svc = Service("closing", bus.options)
+    with pytest.raises(RuntimeError, match="not open"):
+        svc.round_trip(0.1)
+    svc.open()
+    svc.close()  # as a test's close lands while the replay's run does its last flush
+    assert svc.round_trip(0.1) == []
