@@ -174,8 +174,12 @@ def test_service_requests_rates_and_publishes_states(bus: Bus) -> None:
             assert until(lambda: svc.clock.offset_ns is not None, 3.0)
             assert until(lambda: UavState.decode(states[-1][1]).t_sample_ns is not None, 3.0)
             mapped = UavState.decode(states[-1][1])
-            # mapped FC time lies just before the local receive time
-            assert 0 <= mapped.t_rx_ns - mapped.t_sample_ns < 50_000_000
+            rtt_ns = svc.clock.rtt_ns
+            # The mapped FC time lies just before the local receive time, give or take
+            # the TIMESYNC bound: the FC stamped its reply somewhere within the round
+            # trip, so the offset is known to half of it (0.7 ms off once under load).
+            assert rtt_ns is not None
+            assert -rtt_ns / 2 <= mapped.t_rx_ns - mapped.t_sample_ns < 50_000_000
             assert svc.status()["imu_message"] == "HIGHRES_IMU"
 
 
