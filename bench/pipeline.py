@@ -28,6 +28,7 @@ Cost: CPU (utime + stime from /proc) and resident memory of every service proces
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import os
 import platform
@@ -64,6 +65,22 @@ def stop_all() -> None:
 def pct(xs: list[float], q: float) -> float:
     xs = sorted(xs)
     return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else float("nan")
+
+
+def latch_of_each_applied(
+    applied: list[RisApplied], latched: list[RisLatched]
+) -> list[tuple[RisApplied, RisLatched]]:
+    """(ris/applied, ris/latched) pairs: each #OK with the board's latch of that pattern
+    between its send and itself (one host, one clock, in the benchmarks). Pairing the
+    k-th of each, from either end, goes wrong when a recording lacks the first or the
+    last of either."""
+    t_latch = [lat.t_ns for lat in latched]
+    pairs = []
+    for a in applied:
+        k = bisect.bisect_right(t_latch, a.t_applied_ns) - 1
+        if k >= 0 and latched[k].hex == a.hex and a.t_applied_ns - t_latch[k] <= a.rtt_ns:
+            pairs.append((a, latched[k]))
+    return pairs
 
 
 class Stamps:
@@ -296,7 +313,7 @@ def run_pipeline(
         fc_proc.wait(10)
         del router
     raw = stamps.raw
-    latched = [(m.t_ns, m.hex) for m in (RisLatched.decode(p) for _, p in raw["ris/latched"])]
+    latched = [RisLatched.decode(p) for _, p in raw["ris/latched"]]
     applied = [RisApplied.decode(p) for _, p in raw["ris/applied"]]
     state = {}
     for t, p in raw["uav/state"]:
@@ -305,17 +322,6 @@ def run_pipeline(
     pose = {RisPose.decode(p).seq: t for t, p in raw["ris/pose_pred"]}
     config = {RisConfig.decode(p).seq: t for t, p in raw["ris/config"]}
     write_log = json.loads(fc_log.read_text())
-    # The board latches exactly the patterns the driver got #OK for, in order.
-    # Each #OK answers the latch of the same pattern between its send and itself; the
-    # lists are not paired by count (the last latch's ris/applied may come too late).
-    latch_of: dict[int, int] = {}
-    j = 0
-    for k, a in enumerate(applied):
-        while j < len(latched) and latched[j][0] < a.t_sent_ns:
-            j += 1
-        if j < len(latched) and latched[j][1] == a.hex and latched[j][0] <= a.t_applied_ns:
-            latch_of[k] = latched[j][0]
-            j += 1
     imu_written = {t_field: t_w for msg_id, t_field, t_w in write_log if msg_id in (105, 26)}
     e2e, hops = (
         [],
@@ -330,11 +336,12 @@ def run_pipeline(
         },
     )
     seqs = []
-    for k in range(n_applied0, len(applied)):
-        a = applied[k]
-        if a.source != "config" or k not in latch_of or a.seq not in state:
+    # The board latches exactly the patterns the driver got #OK for, in order; the
+    # recording may lack the last latch's ris/applied, so they are paired by time.
+    for a, lat in latch_of_each_applied(applied[n_applied0:], latched):
+        if a.source != "config" or a.seq not in state:
             continue
-        t_latch = latch_of[k]
+        t_latch = lat.t_ns
         t_state, t_fc_imu, t_rx = state[a.seq]
         t_write = imu_written.get(t_fc_imu)
         if t_write is None or a.seq not in pose or a.seq not in config:

@@ -16,7 +16,6 @@ it was computed for against the truth when the board actually latched it.
 from __future__ import annotations
 
 import argparse
-import bisect
 import json
 import sys
 import tempfile
@@ -26,25 +25,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.pipeline import latch_of_each_applied
 from liveris.evaluate import _interp_truth, hover_window, load
 from liveris.flight_demo import DemoPlan, run_demo
 from liveris.scenarios import get_scenario
 from services.predictor.core import Predictor, PredictorConfig
 
 FIXED_MS = (0.0, 5.0, 10.0, 13.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0)
-
-
-def latch_of_each_applied(applied: list, latched: list) -> list[tuple]:
-    """(ris/applied, ris/latched) pairs: each #OK with the board's latch of that pattern
-    just before it (one host, one clock, here). Pairing the k-th of each, from either
-    end, goes wrong when the recording lacks the first or the last of either."""
-    t_latch = [lat.t_ns for lat in latched]
-    pairs = []
-    for a in applied:
-        k = bisect.bisect_right(t_latch, a.t_applied_ns) - 1
-        if k >= 0 and latched[k].hex == a.hex and a.t_applied_ns - t_latch[k] <= a.rtt_ns:
-            pairs.append((a, latched[k]))
-    return pairs
 
 
 def main() -> int:

@@ -72,7 +72,7 @@ def test_t_pred_bench(tmp_path: Path) -> None:
 
 
 def test_t_pred_pairs_each_ok_with_its_latch_when_either_end_is_missing() -> None:
-    from bench.t_pred import latch_of_each_applied
+    from bench.pipeline import latch_of_each_applied
     from schemas import RisApplied, RisLatched
 
     ms = 1_000_000
