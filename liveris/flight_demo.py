@@ -17,7 +17,7 @@ from pathlib import Path
 
 import zenoh
 
-from liveris.bus import BusOptions, wait_alive
+from liveris.bus import BusOptions
 from liveris.evaluate import hover_window, load, prediction_errors, s21_summary
 from liveris.procs import ProcessGroup, free_port
 from liveris.scenarios import Scenario
@@ -136,10 +136,10 @@ def run_demo(plan: DemoPlan) -> int:
             group.start("predictor", "predictor", "--t-pred", plan.t_pred, *common)
             # Each producer starts once its consumers have subscribed, so the recording
             # has the flight from its first state.
-            failed = _come_up(group, session, bus)
+            failed = group.wait_up(session, bus)
             if failed is None:
                 group.start("mav-ingest", "mav-ingest", "--device", str(fc_tty), *common)
-                failed = _come_up(group, session, bus)
+                failed = group.wait_up(session, bus)
             if failed is None:
                 group.start(
                     "sim-uav", "sim-uav", "--config", str(sim_cfg), "--link", str(fc_tty), *common
@@ -160,21 +160,6 @@ def run_demo(plan: DemoPlan) -> int:
         print(f"demo: FAILED: {failed}", file=sys.stderr)
         return EXIT_FAILED
     return summarize(plan.out / "flight.mcap", plan.out)
-
-
-def _come_up(
-    group: ProcessGroup, session: zenoh.Session, bus: BusOptions, timeout_s: float = 30.0
-) -> str | None:
-    """Wait for every started process's liveliness token; returns why not, or None."""
-    deadline = time.monotonic() + timeout_s
-    missing = [p.name for p in group.procs]
-    while missing:
-        if dead := group.dead():
-            return f"{', '.join(p.name for p in dead)} died"
-        if time.monotonic() > deadline:
-            return f"{', '.join(missing)} did not come up within {timeout_s:.0f} s"
-        missing = wait_alive(session, bus, missing, 0.5)
-    return None
 
 
 def _fly(

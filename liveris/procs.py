@@ -9,8 +9,15 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from liveris.bus import BusOptions
 
 
 def cpu_s(pid: int) -> float:
@@ -75,6 +82,28 @@ class ProcessGroup:
 
     def dead(self) -> list[Proc]:
         return [p for p in self.procs if p.popen.poll() is not None]
+
+    def wait_up(
+        self,
+        session: zenoh.Session,
+        bus: BusOptions,
+        names: Iterable[str] | None = None,
+        timeout_s: float = 30.0,
+    ) -> str | None:
+        """Wait until the named processes (by default every one started) show their
+        liveliness tokens, their subscriptions then in place; returns why not (one died,
+        or the deadline passed), or None."""
+        from liveris.bus import wait_alive
+
+        deadline = time.monotonic() + timeout_s
+        missing = list(names if names is not None else (p.name for p in self.procs))
+        while missing:
+            if dead := self.dead():
+                return f"{', '.join(p.name for p in dead)} died"
+            if time.monotonic() > deadline:
+                return f"{', '.join(missing)} did not come up within {timeout_s:.0f} s"
+            missing = wait_alive(session, bus, missing, 0.5)
+        return None
 
     def stop(self, timeout_s: float = 5.0, only: list[Proc] | None = None) -> dict[str, int]:
         """SIGTERM in reverse start order; returns each exit code (-9 when killed).

@@ -11,7 +11,7 @@ import pytest
 import zenoh
 from conftest import free_port, until
 
-from liveris.bus import BusOptions, wait_alive
+from liveris.bus import BusOptions
 from liveris.fakes.flight_controller import FakeFlightController
 from liveris.fakes.ris_board import FakeRisBoard
 from liveris.procs import ProcessGroup
@@ -44,8 +44,8 @@ def test_flight_through_the_services(tmp_path: Path, layout: str) -> None:
 
         def up(names: list[str]) -> None:
             with zenoh.open(options.zenoh_config()) as session:
-                missing = wait_alive(session, options, names, 30)
-            assert not missing, fail(f"not up: {missing}")
+                why = group.wait_up(session, options, names)
+            assert why is None, fail(why)
 
         group.start(
             "router", "router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"
