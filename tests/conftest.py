@@ -26,8 +26,8 @@ class Bus:
     every test would run on a mesh that forms while it publishes (a pose the optimizer
     got and the test's subscriber did not, once in two full runs under load). Clients
     have one route, through this router; peers meeting at a router are what the
-    end-to-end test runs. Multicast scouting is off
-    and every test has its own namespace, so tests never see each other or anything else.
+    end-to-end test runs. Multicast scouting is off and every test has its own
+    namespace, so tests never see each other or anything else.
     """
 
     def __init__(self) -> None:
