@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 import signal
 import threading
 import time
@@ -32,6 +33,13 @@ T = TypeVar("T")
 T_contra = TypeVar("T_contra", contravariant=True)
 
 
+# Where a peer listens unless told: zenoh's own default is every interface, and a peer
+# that anyone on the network could connect to takes their puts past any router's access
+# control. On loopback, peers on one host still link to each other directly (the short
+# path the critical path wants); peers on other hosts reach them through the router.
+PEER_LISTEN_DEFAULT = ("tcp/127.0.0.1:0",)
+
+
 @dataclass(frozen=True, slots=True)
 class BusOptions:
     """How a process joins the bus (the common command-line options)."""
@@ -45,7 +53,7 @@ class BusOptions:
     # zenoh's low-latency unicast transport (no batching, no QoS lanes); every node
     # on a link must agree, router included.
     low_latency: bool = False
-    # user/password authentication against a router (deploy/zenoh/router.json5)
+    # user/password authentication against a router (deploy/zenoh/router-secure.json5)
     user: str | None = None
     password: str | None = None
 
@@ -80,8 +88,9 @@ class BusOptions:
         conf.insert_json5("mode", json.dumps(self.mode))
         if self.connect:
             conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-        if self.listen:
-            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        listen = self.listen or (PEER_LISTEN_DEFAULT if self.mode == "peer" else ())
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         if self.connect:
             # A restarted router is rejoined within a second: zenoh's default back-off
@@ -642,6 +651,21 @@ def wait_alive(
             return sorted(missing)
     finally:
         sub.undeclare()
+
+
+_RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
+_JSON5_MESSAGE = re.compile(r'Json5Err\(Message \{ msg: "(.*?)"')
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """zenoh's error as one readable line: without the Rust source paths it appends and
+    the parser's wrapping (what a user needs is the message, not zenoh's build tree)."""
+    text = str(exc)
+    m = _JSON5_MESSAGE.search(text)
+    if m:
+        text = m.group(1)
+    text = _RUST_LOCATION.sub("", text).strip()
+    return " ".join(text.split()) or type(exc).__name__
 
 
 def setup_logging(verbose: bool = False) -> None:

@@ -8,6 +8,7 @@ import contextlib
 import faulthandler
 import json
 import math
+import re
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -352,13 +353,26 @@ def cmd_up(args: argparse.Namespace) -> int:
     return run_up(path, args.profile, args.dry_run, Path(args.logs))
 
 
+# Who `liveris status` is to a secure router: the operator, whose account may query
+# every service's status and liveliness (deploy/zenoh/router-secure.json5).
+STATUS_USER = "operator"
+
+
 def cmd_status(args: argparse.Namespace) -> int:
+    import dataclasses
+
     import zenoh
 
     from liveris.bus import bus_options, query_status
+    from liveris.config import load_toml, section
     from schemas import keys
 
-    bus = bus_options(args, {})
+    doc = load_toml(args.config)
+    bus = bus_options(args, doc, STATUS_USER)
+    if args.mode is None and "mode" not in section(doc, "zenoh") and bus.connect:
+        # Given a router, ask it: a peer would also scout the LAN by multicast and list
+        # another rig's services as if they were this one's.
+        bus = dataclasses.replace(bus, mode="client")
     with zenoh.open(bus.zenoh_config()) as session:
         tokens = session.liveliness().get(bus.key(f"{keys.ALIVE_PREFIX}/**"), timeout=args.timeout)
         alive = sorted(str(r.ok.key_expr) for r in tokens if r.ok is not None)
@@ -573,11 +587,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# zenoh's session logs its whole configuration at debug level, user passwords
+# included; no other target prints them (checked at trace level, router and client).
+SECRET_LOG_TARGET = "zenoh::api::session"
+
+
+def log_filter_without_secrets(rust_log: str) -> str:
+    """RUST_LOG with the target that prints passwords held at info, unless the user
+    names that target themselves (then they asked for it)."""
+    if SECRET_LOG_TARGET in rust_log or not re.search(r"debug|trace", rust_log, re.I):
+        return rust_log
+    return f"{rust_log},{SECRET_LOG_TARGET}=info"
+
+
 def _zenoh_logs_to_stderr() -> None:
     """zenoh's own errors (a transport closed, a link refused) into the process's log,
-    where they are otherwise never seen; ``RUST_LOG`` (e.g. ``zenoh=debug``) overrides."""
+    where they are otherwise never seen; ``RUST_LOG`` (e.g. ``zenoh=debug``) overrides,
+    without the configuration dump that would put passwords into the log."""
+    import os
+
     import zenoh
 
+    if os.environ.get("RUST_LOG"):
+        os.environ["RUST_LOG"] = log_filter_without_secrets(os.environ["RUST_LOG"])
     zenoh.init_log_from_env_or("error")
 
 
@@ -590,10 +622,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         faulthandler.register(signal.SIGUSR1, all_threads=True)
     _zenoh_logs_to_stderr()
     func: Callable[[argparse.Namespace], int] = args.func
+    import zenoh
+
+    from liveris.bus import zenoh_error_text
+
     try:
         return func(args)
     except (UsageError, ValueError) as exc:
         print(f"liveris {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except zenoh.ZError as exc:
+        # A router that is not there, credentials it refuses, an endpoint it cannot
+        # parse: the user's setting is wrong, and zenoh's text says which.
+        print(f"liveris {args.command}: error: zenoh: {zenoh_error_text(exc)}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         return 130

@@ -1,0 +1,319 @@
+"""The secure rig as users run it: a ``liveris router`` with the template's
+authentication and access control (deploy/zenoh/router-secure.json5), and the real
+services as processes, each with its own credentials, from a fake flight controller to
+a fake RIS board. Also: what an unsecured peer exposes, and what the logs may show."""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import socket
+import sys
+import time
+import uuid
+from contextlib import ExitStack
+from pathlib import Path
+
+import pytest
+import zenoh
+from conftest import free_port, until
+from tests_support import config
+
+from liveris.bus import BusOptions, bus_options
+from liveris.cli import build_parser, main
+from liveris.config import load_toml
+from liveris.fakes.flight_controller import FakeFlightController
+from liveris.fakes.ris_board import FakeRisBoard
+from liveris.procs import ProcessGroup
+from schemas import RisApplied, keys
+from services.recorder.mcap_io import read_messages
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys, /proc")
+ROOT = Path(__file__).resolve().parents[1]
+SERVICES = ("recorder", "ris-driver", "optimizer", "predictor", "mav-ingest")
+# guest: valid credentials, but no subject in the access control: denied everything
+USERS = (*SERVICES, "operator", "guest")
+
+
+class Rig:
+    """Credentials, the router's configuration and the services' shared config file."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.namespace = f"rig{uuid.uuid4().hex[:6]}"
+        self.passwords = {u: secrets.token_hex(8) for u in (*USERS, "router")}
+        secrets_dir = tmp_path / "secrets"
+        secrets_dir.mkdir()
+        for user, password in self.passwords.items():
+            (secrets_dir / f"{user}.password").write_text(password + "\n")
+        creds = tmp_path / "credentials.txt"
+        creds.write_text("".join(f"{u}:{self.passwords[u]}\n" for u in USERS))
+        conf = json.loads((ROOT / "deploy" / "zenoh" / "router-secure.json5").read_text())
+        conf["listen"]["endpoints"] = [self.endpoint]
+        conf["scouting"]["multicast"]["enabled"] = False
+        conf["transport"]["auth"]["usrpwd"]["password"] = self.passwords["router"]
+        conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(creds)
+        self.router_conf = tmp_path / "router.json5"
+        self.router_conf.write_text(json.dumps(conf))
+        self.config = tmp_path / "rig.toml"
+        self.config.write_text(
+            "[zenoh]\n"
+            f'connect = ["{self.endpoint}"]\n'
+            f'namespace = "{self.namespace}"\n'
+            "multicast_scouting = false\n"
+            f'password_file = "{secrets_dir}/{{service}}.password"\n'
+        )
+
+    def options(self, user: str) -> BusOptions:
+        """Bus options as a service of that name builds them from the config file."""
+        args = build_parser().parse_args(["status", "--config", str(self.config)])
+        return bus_options(args, load_toml(self.config), user)
+
+    def session(self, user: str, timeout_s: float = 10.0) -> zenoh.Session:
+        """A session as that user; retried while the router is still starting."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                return zenoh.open(self.options(user).zenoh_config())
+            except zenoh.ZError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.1)  # the router's process is starting: poll its port
+
+    def key(self, key: str) -> str:
+        return f"{self.namespace}/{key}"
+
+
+def round_trip_in(session: zenoh.Session, rig: Rig, service: str) -> int | None:
+    """The service's messages_in, asked behind everything this session has put (same
+    link, same priority): when the answer comes, those samples have been handled."""
+    for reply in session.get(
+        rig.key(f"{keys.STATUS_PREFIX}/{service}"),
+        timeout=5.0,
+        priority=zenoh.Priority.DATA,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+    ):
+        if reply.ok is not None:
+            return int(json.loads(reply.ok.payload.to_bytes())["messages_in"])
+    return None
+
+
+def test_the_secure_rig_flies_and_only_the_optimizer_moves_the_ris(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before the fix the router never told publishers about subscribers (its rule let
+    everyone declare subscriptions inbound only): declared publishers, which every
+    service uses, carried nothing, and the driver held its fallback."""
+    rig = Rig(tmp_path)
+    common = ["--config", str(rig.config)]
+    out = tmp_path / "flight.mcap"
+    with (
+        FakeFlightController() as fc,
+        FakeRisBoard(model_wire_time=False) as board,
+        ProcessGroup(tmp_path / "logs") as group,
+        ExitStack() as stack,
+    ):
+        group.start("router", "router", "--zenoh-config", str(rig.router_conf))
+        me = rig.session("operator")
+        stack.callback(me.close)
+        applied: list[RisApplied] = []
+        me.declare_subscriber(
+            rig.key(keys.RIS_APPLIED),
+            lambda s: applied.append(RisApplied.decode(s.payload.to_bytes())),
+        )
+
+        def fail(why: str) -> str:
+            return f"{why}\n{group.log_tails(15)}"
+
+        def up(names: list[str]) -> None:
+            why = group.wait_up(me, rig.options("operator"), names)
+            assert why is None, fail(why)
+
+        group.start("recorder", "recorder", "--out", str(out), *common)
+        up(["recorder"])
+        group.start(
+            "ris-driver", "ris-driver", "--device", board.device, "--fallback", "off", *common
+        )
+        group.start("optimizer", "optimizer", "--scenario", "ii", *common)
+        group.start("predictor", "predictor", *common)
+        up(["ris-driver", "optimizer", "predictor"])
+        mav = group.start("mav-ingest", "mav-ingest", "--device", fc.device, *common)
+
+        # The flight: patterns from the flight controller's states reach the board.
+        assert until(lambda: sum(a.source == "config" for a in applied) >= 20, 30), fail(
+            "no configs reached the board through the secure router"
+        )
+        # The operator switches the mode (a declared publisher, as tools use).
+        mode_pub = me.declare_publisher(rig.key(keys.RIS_MODE))
+        assert until(
+            lambda: (mode_pub.put("static"), any(a.mode == "static" for a in applied[-5:]))[1],
+            10,
+        ), fail("the operator's ris/mode did not reach the optimizer")
+
+        # `liveris status` from the same config file reaches every service; without
+        # credentials it is refused in one line.
+        capsys.readouterr()
+        assert main(["status", "--config", str(rig.config), "--json"]) == 0
+        alive = {a.rsplit("/", 1)[-1] for a in json.loads(capsys.readouterr().out)["alive"]}
+        assert alive >= set(SERVICES), alive
+        assert main(["status", "--connect", rig.endpoint, "--no-multicast-scouting"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "zenoh" in err[0] and " at /" not in err[0], err
+
+        # No more states: the driver falls back to "off" and waits for configs.
+        group.stop(only=[mav])
+        assert until(lambda: bool(board.log.latched) and board.log.latched[-1][1] == "0" * 30, 5)
+        n_in = round_trip_in(me, rig, "ris-driver")
+        assert n_in is not None
+
+        def attempt(user: str, hex_digit: str) -> int | None:
+            """A valid config with the user's own pattern, put both ways (a declared
+            publisher, as services put, and a plain put); returns the driver's
+            messages_in as that session sees it afterwards."""
+            session = rig.session(user)
+            stack.callback(session.close)
+            payload = config(7, format(int(hex_digit, 16), "04b") * 30).encode()
+            pub = session.declare_publisher(rig.key(keys.RIS_CONFIG))
+            for _ in range(5):
+                pub.put(payload)
+                session.put(rig.key(keys.RIS_CONFIG), payload)
+            return round_trip_in(session, rig, "ris-driver")
+
+        for user, digit in (("recorder", "F"), ("operator", "A"), ("guest", "5")):
+            seen = attempt(user, digit)
+            # guest may not even query the status: None; the others see no change
+            assert seen in (n_in, None), (user, seen, n_in)
+        with pytest.raises(zenoh.ZError):  # not in the dictionary: no session at all
+            zenoh.open(
+                BusOptions(
+                    connect=(rig.endpoint,),
+                    mode="client",
+                    multicast_scouting=False,
+                    user="stranger",
+                    password="x",
+                ).zenoh_config()
+            )
+        # The optimizer's account, the same way: it reaches the board.
+        assert attempt("optimizer", "C") == n_in + 10
+        assert until(lambda: board.log.latched[-1][1] == "C" * 30, 5)
+        latched = {h for _, h in board.log.latched}
+        assert not latched & {"F" * 30, "A" * 30, "5" * 30}, latched
+        stack.close()  # the sessions, before the router goes
+        codes = group.stop()
+    assert all(c == 0 for c in codes.values()), fail(str(codes))
+
+    topics: dict[str, list[bytes]] = {}
+    for m in read_messages(out):
+        topics.setdefault(m.topic, []).append(m.payload)
+    expected = {
+        keys.UAV_STATE,
+        keys.RIS_POSE_PRED,
+        keys.RIS_CONFIG,
+        keys.RIS_APPLIED,
+        keys.RIS_MODE,
+    }
+    assert expected <= set(topics), sorted(topics)
+    hexes = {json.loads(p)["hex"] for p in topics[keys.RIS_CONFIG]}
+    assert "C" * 30 in hexes and not hexes & {"F" * 30, "A" * 30, "5" * 30}
+
+
+def _listening(pid: int) -> list[tuple[str, int]]:
+    """(address, port) of every TCP socket the process listens on, from /proc."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[len("socket:[") : -1])
+    out = []
+    for table, family in (("tcp", socket.AF_INET), ("tcp6", socket.AF_INET6)):
+        path = Path(f"/proc/{pid}/net/{table}")
+        if not path.exists():
+            continue
+        for line in path.read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] != "0A" or f[9] not in inodes:  # 0A: LISTEN
+                continue
+            addr_hex, port_hex = f[1].split(":")
+            raw = bytes.fromhex(addr_hex)
+            # /proc prints each 32-bit word in host (little-endian) order
+            raw = b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
+            out.append((socket.inet_ntop(family, raw), int(port_hex, 16)))
+    return out
+
+
+def _external_address() -> str | None:
+    """This host's address on its default route (no packet is sent), if not loopback."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect(("192.0.2.123", 9))
+        except OSError:
+            return None
+        addr = s.getsockname()[0]
+    return None if addr.startswith("127.") else addr
+
+
+def test_a_peer_listens_only_on_loopback_unless_told(tmp_path: Path) -> None:
+    """zenoh's default listener is every interface: anyone on the network who connected
+    to a peer's port could put ris/config past any router (it was latched)."""
+    port = free_port()
+    ns = f"lo{uuid.uuid4().hex[:6]}"
+    common = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", ns, "--no-multicast-scouting"]
+    with FakeRisBoard(model_wire_time=False) as board, ProcessGroup(tmp_path) as group:
+        group.start(
+            "router", "router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"
+        )
+        driver = group.start(
+            "ris-driver", "ris-driver", "--device", board.device, "--fallback", "off", *common
+        )
+        bus = BusOptions(connect=(f"tcp/127.0.0.1:{port}",), namespace=ns, multicast_scouting=False)
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                me = zenoh.open(bus.zenoh_config())
+                break
+            except zenoh.ZError:
+                assert time.monotonic() < deadline, group.log_tails()
+                time.sleep(0.1)  # the router's process is starting: poll its port
+        try:
+            assert group.wait_up(me, bus, ["ris-driver"]) is None, group.log_tails()
+        finally:
+            me.close()
+        ports = _listening(driver.popen.pid)
+        assert ports, "the driver, a peer, listens for its peers"
+        assert {a for a, _ in ports} <= {"127.0.0.1"}, ports
+        external = _external_address()
+        if external is None:
+            pytest.skip("no non-loopback address to attack from")
+        for _, p in ports:
+            attacker = BusOptions(
+                connect=(f"tcp/{external}:{p}",), mode="client", multicast_scouting=False
+            )
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(attacker.zenoh_config()).close()
+        assert all(h == "0" * 30 for _, h in board.log.latched)  # only its own fallback
+
+
+def test_debug_logs_show_no_password(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """zenoh's session prints its whole configuration at debug level, passwords too."""
+    rig = Rig(tmp_path)
+    monkeypatch.setenv("RUST_LOG", "zenoh=debug")
+    with ProcessGroup(tmp_path / "logs") as group:
+        group.start("router", "router", "--zenoh-config", str(rig.router_conf))
+        me = rig.session("operator")  # once the router is up: a client would not wait
+        group.start("predictor", "predictor", "--config", str(rig.config))
+        monkeypatch.delenv("RUST_LOG")
+        try:
+            assert group.wait_up(me, rig.options("operator"), ["predictor"]) is None
+        finally:
+            me.close()
+        group.stop()
+    logs = {p.name: p.log_path.read_text(errors="replace") for p in group.procs}
+    for name, text in logs.items():
+        assert "DEBUG" in text, f"{name}: no debug log at all, the test shows nothing"
+        for user in ("router", "predictor"):
+            assert rig.passwords[user] not in text, f"{user}'s password in {name}'s log"
