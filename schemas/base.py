@@ -4,6 +4,13 @@ and the JSON Schema that the recorder writes into MCAP.
 Supported field types: ``int``, ``float``, ``bool``, ``str``, ``Vec3`` (three finite
 floats), ``Literal[...]`` of strings, and ``X | None`` of any of these. Floats must be
 finite everywhere: NaN or an infinity on the bus is a bug upstream, never data.
+Integers are 64-bit signed (what every consumer, MCAP and numpy included, can hold),
+and times (``t_*_ns``) are never negative.
+
+A payload is refused before it is parsed when it is larger than the type's
+``MAX_PAYLOAD_BYTES`` or holds more arrays and objects than the type has (one object
+and one array per vector field): deep nesting would otherwise reach the parser's
+recursion limit, and a huge sample would cost its parse before being refused.
 """
 
 from __future__ import annotations
@@ -31,6 +38,16 @@ class SchemaError(ValueError):
         self.field = field
         where = f"{message_type}.{field}" if field else message_type
         super().__init__(f"{where}: {problem}")
+
+
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+
+
+def _int_range(name: str) -> tuple[int, int]:
+    """Times are nanoseconds since an epoch or a boot: never negative."""
+    return (
+        (0, INT64_MAX) if name.startswith("t_") and name.endswith("_ns") else (INT64_MIN, INT64_MAX)
+    )
 
 
 def _reject_constant(name: str) -> float:
@@ -76,7 +93,18 @@ def _compile(msg_type: str, name: str, tp: Any) -> Any:
             return _check_value(msg_type, name, tp, value)
 
         return check_vec
-    if base in (int, str, bool):  # exact type: True is not an int here
+    if base is int:  # exact type: True is not an int here
+        lo, hi = _int_range(name)
+
+        def check_int(value: Any) -> Any:
+            if type(value) is int and lo <= value <= hi:
+                return value
+            if value is None and optional:
+                return None
+            return _check_value(msg_type, name, tp, value)
+
+        return check_int
+    if base in (str, bool):  # exact type: 1 is not a bool here
 
         def check_exact(value: Any) -> Any:
             if type(value) is base:
@@ -111,7 +139,10 @@ def _check_value(msg_type: str, name: str, tp: Any, value: Any) -> Any:
         return value
     if base is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise SchemaError(msg_type, name, f"expected an integer, got {value!r}")
+            raise SchemaError(msg_type, name, f"expected an integer, got {_short(value)}")
+        lo, hi = _int_range(name)
+        if not lo <= value <= hi:
+            raise SchemaError(msg_type, name, f"out of range [{lo}, {hi}], got {_short(value)}")
         return value
     if base is float:
         return _finite(msg_type, name, value)
@@ -134,6 +165,12 @@ def _check_value(msg_type: str, name: str, tp: Any, value: Any) -> Any:
     raise TypeError(f"unsupported field type {tp} for {msg_type}.{name}")
 
 
+def _short(value: Any) -> str:
+    """A value for a one-line error: a hostile one can be megabytes long."""
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def _finite(msg_type: str, name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         try:  # numpy scalars
@@ -146,12 +183,13 @@ def _finite(msg_type: str, name: str, value: Any) -> float:
     return value
 
 
-def _json_type(tp: Any) -> dict[str, Any]:
+def _json_type(name: str, tp: Any) -> dict[str, Any]:
     base, optional = _unwrap_optional(tp)
     if base is bool:
         out: dict[str, Any] = {"type": "boolean"}
     elif base is int:
-        out = {"type": "integer"}
+        lo, hi = _int_range(name)
+        out = {"type": "integer", "minimum": lo, "maximum": hi}
     elif base is float:
         out = {"type": "number"}
     elif base is str:
@@ -181,6 +219,9 @@ class Message:
 
     # Name used in JSON Schema titles and MCAP schema records, e.g. "liveris.UavState".
     SCHEMA_NAME: ClassVar[str] = "liveris.Message"
+    # The largest payload accepted. A state is about 450 bytes; types that carry a
+    # pattern (one character per element) raise it.
+    MAX_PAYLOAD_BYTES: ClassVar[int] = 4096
 
     def __post_init__(self) -> None:
         for name, checker in _checkers(type(self)):
@@ -212,11 +253,27 @@ class Message:
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview | str) -> Self:
+        """The message in a payload; any bad payload raises SchemaError, nothing else."""
+        name = cls.__name__
+        if len(payload) > cls.MAX_PAYLOAD_BYTES:
+            raise SchemaError(
+                name, None, f"{len(payload)} bytes, more than {cls.MAX_PAYLOAD_BYTES}"
+            )
         try:
             text = payload if isinstance(payload, str) else bytes(payload).decode("utf-8")
+        except UnicodeDecodeError as exc:
+            problem = f"not valid JSON (not UTF-8: {exc.reason} at byte {exc.start})"
+            raise SchemaError(name, None, problem) from None
+        # Counted, not parsed: no string field of a message holds a bracket.
+        containers = text.count("[") + text.count("{")
+        if containers > _max_containers(cls):
+            raise SchemaError(
+                name, None, f"{containers} arrays/objects, at most {_max_containers(cls)}"
+            )
+        try:
             obj = _DECODER.decode(text)
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise SchemaError(cls.__name__, None, f"not valid JSON ({exc})") from None
+        except (ValueError, RecursionError) as exc:
+            raise SchemaError(name, None, f"not valid JSON ({_short(str(exc))})") from None
         return cls.from_dict(obj)
 
     # --- schema ---------------------------------------------------------------------
@@ -226,7 +283,7 @@ class Message:
         props: dict[str, Any] = {}
         required: list[str] = []
         for f in dataclasses.fields(cls):
-            prop = _json_type(hints[f.name])
+            prop = _json_type(f.name, hints[f.name])
             if "description" in f.metadata:
                 prop["description"] = f.metadata["description"]
             props[f.name] = prop
@@ -277,6 +334,20 @@ def _field_sets(cls: type) -> tuple[frozenset[str], frozenset[str]]:
         )
         _FIELD_SETS[cls] = sets
     return sets
+
+
+_CONTAINERS: dict[type, int] = {}
+
+
+def _max_containers(cls: type) -> int:
+    """The object itself and one array per vector field."""
+    n = _CONTAINERS.get(cls)
+    if n is None:
+        hints = _hints(cls)
+        n = _CONTAINERS[cls] = 1 + sum(
+            get_origin(_unwrap_optional(hints[f.name])[0]) is tuple for f in dataclasses.fields(cls)
+        )
+    return n
 
 
 def _checkers(cls: type) -> list[tuple[str, Any]]:

@@ -18,6 +18,10 @@ Solver = Literal["paper", "exact"]
 ConfigKind = Literal["optimal", "off", "static"]
 
 
+# Messages that carry a pattern: 65536 bytes hold the bits and hex of a board of
+# 50 000 elements, 400 times the paper's.
+PATTERN_PAYLOAD_BYTES = 65536
+
 _UAV_LIMITS = (
     ("position_ned_m", 1e5),
     ("velocity_ned_m_s", 100.0),
@@ -106,6 +110,7 @@ class RisConfig(Message):
     """A RIS pattern chosen for a pose (key ris/config)."""
 
     SCHEMA_NAME = "liveris.RisConfig"
+    MAX_PAYLOAD_BYTES = PATTERN_PAYLOAD_BYTES
 
     seq: int = field(metadata=describe("seq of the source UavState"))
     bits: str = field(metadata=describe("Element states, '0'/'1', element 0 first; 1 = 180 deg"))
@@ -144,6 +149,7 @@ class RisApplied(Message):
     """A pattern the RIS board acknowledged with #OK (key ris/applied)."""
 
     SCHEMA_NAME = "liveris.RisApplied"
+    MAX_PAYLOAD_BYTES = PATTERN_PAYLOAD_BYTES
 
     seq: int = field(metadata=describe("seq of the config it came from (-1: none)"))
     hex: str = field(metadata=describe("Pattern as sent to the board, element 0 = MSB"))
@@ -175,6 +181,7 @@ class RisLatched(Message):
     """A pattern the (simulated) board latched (key ris/latched)."""
 
     SCHEMA_NAME = "liveris.RisLatched"
+    MAX_PAYLOAD_BYTES = PATTERN_PAYLOAD_BYTES
 
     t_ns: int = field(metadata=describe("Local time the board latched the pattern"))
     hex: str = field(metadata=describe("The latched pattern, element 0 = MSB"))

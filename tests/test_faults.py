@@ -24,6 +24,9 @@ from liveris.fakes.noise import noisy_stream
 from liveris.fakes.ris_board import FakeRisBoard
 from liveris.fakes.transport import PtyTransport
 from liveris.procs import ProcessGroup
+from liveris.scenarios import get_scenario
+from liveris.sim.services import SimVnaService
+from liveris.sim.vna import VnaConfig, VnaModel
 from schemas import RisPose, UavState
 from services.mav_ingest.core import IngestConfig
 from services.mav_ingest.service import MavIngestService
@@ -308,3 +311,71 @@ def test_poisoned_messages_are_counted_never_propagated(bus: Bus, key: str, payl
             assert sum(s.status()["malformed"] for s in svcs) >= 1
             assert all(not v for v in outputs.values()), {k: len(v) for k, v in outputs.items()}
             assert len(board.log.latched) == 0
+
+
+HOSTILE = {
+    "deep": b"[" * 100_000 + b"]" * 100_000,
+    "unbalanced": b"{" * 5000,
+    "5MB": b"[" + b"0," * 2_500_000 + b"0]",
+    "huge-int": b'{"seq": 1, "t_ns": 1' + b"0" * 40 + b"}",
+    "not-utf8": b"\xff\xfe\x00",
+}
+
+
+def test_hostile_payloads_on_every_subscribed_key(
+    bus: Bus, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """Deep nesting escaped decoding as RecursionError: zenoh printed a callback
+    traceback per sample and nothing was counted. Every key each service subscribes
+    gets every payload; each is counted as malformed, and the service still works."""
+    s = get_scenario("ii")
+    poses = bus.collect("ris/pose_pred")
+    with FakeRisBoard(model_wire_time=False) as board:
+        svcs = [
+            PredictorService(PredictorConfig(t_pred_auto=True), bus.options),
+            OptimizerService(OptimizerSettings(), bus.options),
+            RisDriverService(DriverConfig(device=board.device, fallback_after_s=5.0), bus.options),
+            SimVnaService(
+                VnaModel(VnaConfig(), s.tx_nwu_m, s.rx_nwu_m, s.ris_target_nwu_m), bus.options
+            ),
+        ]
+        with running(svcs[0]), running(svcs[1]), running(svcs[2]), running(svcs[3]):
+            assert until(lambda: svcs[2].core.board_hex is not None, 5)
+            subscribed = {
+                svc.name: sorted(
+                    svc.bus.strip(str(e.key_expr))
+                    for e in svc._entities
+                    if isinstance(e, zenoh.Subscriber)
+                )
+                for svc in svcs
+            }
+            assert subscribed == {
+                "predictor": ["ris/applied", "uav/state"],
+                "optimizer": ["ris/mode", "ris/pose_pred"],
+                "ris-driver": ["ris/config"],
+                "sim-vna": ["mcs/pose", "ris/latched"],
+            }
+            for keys_ in subscribed.values():
+                for key in keys_:
+                    for payload in HOSTILE.values():
+                        bus.put(key, payload)
+            # Asked behind the puts (same link, same lane): the answers come once every
+            # hostile sample has been handled.
+            for svc in svcs:
+                replies = list(
+                    query_status(
+                        bus.session,
+                        bus.key(f"liveris/status/{svc.name}"),
+                        10.0,
+                        priority=zenoh.Priority.DATA,
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                    )
+                )
+                assert len(replies) == 1
+                expected = len(subscribed[svc.name]) * len(HOSTILE)
+                assert replies[0]["malformed"] == expected, (svc.name, replies[0])
+            n = len(poses)  # the hostile ones put on ris/pose_pred above included
+            bus.put("uav/state", _state(1))  # and the chain still works
+            assert until(lambda: len(poses) > n and RisPose.decode(poses[-1][1]).seq == 1, 5)
+    err = capfd.readouterr().err
+    assert "Traceback" not in err and "RecursionError" not in err, err[-2000:]

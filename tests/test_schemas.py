@@ -177,3 +177,63 @@ def test_json_schema_matches_the_contract() -> None:
 def test_out_of_range_states_are_rejected(field: str, value: list) -> None:
     with pytest.raises(SchemaError, match=f"UavState.{field}: out of range"):
         UavState.from_dict({**STATE, field: value})
+
+
+# --- hostile payloads: refused as SchemaError, before parsing where they would cost ----
+DEEP = b"[" * 100_000 + b"]" * 100_000  # RecursionError in the json parser
+
+
+@pytest.mark.parametrize("cls", ALL_MESSAGES)
+@pytest.mark.parametrize(
+    "payload",
+    [
+        DEEP,
+        b"[" * 3000,  # unbalanced, still deep
+        b'{"seq": ' + b"[" * 500 + b"]" * 500 + b"}",  # deep inside a field
+        b"[" + b"0," * 2_500_000 + b"0]",  # 5 MB
+        b'{"seq": 1' + b"0" * 5000 + b"}",  # an integer of 5000 digits
+        b"\xff\xfe",
+    ],
+    ids=["deep", "unbalanced", "deep-field", "5MB", "5000-digits", "not-utf8"],
+)
+def test_hostile_payloads_raise_schema_error_only(cls: type, payload: bytes) -> None:
+    with pytest.raises(SchemaError, match=f"^{cls.__name__}: "):
+        cls.decode(payload)
+
+
+def test_a_payload_is_bounded_by_its_shape() -> None:
+    ok = UavState.from_dict(STATE).encode()
+    assert UavState.decode(ok)  # six arrays/objects: the object and five vectors
+    with pytest.raises(SchemaError, match="7 arrays/objects, at most 6"):
+        UavState.decode(ok.replace(b'"seq":7', b'"seq":[7]'))
+    with pytest.raises(SchemaError, match="more than 4096"):
+        UavState.decode(ok + b" " * 4096)
+    # a pattern message takes a large board: 4096 elements is 4096 + 1024 characters
+    bits = "1" * 4096
+    big = RisLatched(t_ns=1, hex=bits_to_hex(bits))
+    assert RisLatched.decode(big.encode()) == big
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("t_rx_ns", -1),  # what killed the recorder: MCAP times are unsigned
+        ("t_fc_imu_ns", -5),
+        ("t_rx_ns", 2**63),
+        ("seq", 2**63),
+        ("seq", -(2**63) - 1),
+        ("t_sample_ns", 10**30),  # what made eval overflow
+    ],
+)
+def test_integers_are_int64_and_times_not_negative(field: str, value: int) -> None:
+    with pytest.raises(SchemaError, match=f"UavState.{field}: out of range"):
+        UavState.from_dict({**STATE, field: value})
+    with pytest.raises(SchemaError, match=f"UavState.{field}: out of range"):
+        UavState.decode(json.dumps({**STATE, field: value}))
+
+
+def test_integer_bounds_are_in_the_json_schema() -> None:
+    props = UavState.json_schema()["properties"]
+    assert (props["t_rx_ns"]["minimum"], props["t_rx_ns"]["maximum"]) == (0, 2**63 - 1)
+    assert (props["seq"]["minimum"], props["seq"]["maximum"]) == (-(2**63), 2**63 - 1)
+    assert RisApplied.json_schema()["properties"]["delay_ns"]["minimum"] == -(2**63)

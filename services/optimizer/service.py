@@ -70,12 +70,18 @@ class OptimizerSettings:
         )
 
 
+# The longest ris/mode payload looked at: '{"mode": "alternate"}' with room to spare.
+MAX_MODE_BYTES = 256
+
+
 def parse_mode(payload: bytes) -> str:
+    if len(payload) > MAX_MODE_BYTES:
+        raise ValueError(f"ris/mode: {len(payload)} bytes, more than {MAX_MODE_BYTES}")
     text = payload.decode("utf-8", errors="replace").strip()
     if text.startswith("{"):
         try:
             text = str(json.loads(text).get("mode", ""))
-        except (ValueError, AttributeError):
+        except (ValueError, AttributeError, RecursionError):
             raise ValueError(f"ris/mode: not a mode: {text[:40]!r}") from None
     text = text.strip('"')
     if text not in MODES:
