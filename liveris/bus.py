@@ -237,6 +237,11 @@ class Latest(Generic[T]):
     def has_items(self) -> bool:
         return self._has
 
+    def head_rx_ns(self) -> int:
+        """Receive time of the waiting sample (Received items), for ordering queues."""
+        item = self._item
+        return getattr(item, "t_rx_ns", 0) if self._has else 2**63
+
     def get(self, timeout_s: float) -> T | None:
         with self._cond:
             if not self._has and timeout_s > 0:
@@ -284,6 +289,13 @@ class Fifo(Generic[T]):
     def has_items(self) -> bool:
         return bool(self._q)
 
+    def head_rx_ns(self) -> int:
+        """Receive time of the oldest waiting sample (Received items)."""
+        try:
+            return getattr(self._q[0], "t_rx_ns", 0)
+        except IndexError:
+            return 2**63
+
     def get(self, timeout_s: float) -> T | None:
         with self._cond:
             if not self._q and timeout_s > 0:
@@ -296,6 +308,46 @@ class Fifo(Generic[T]):
 
     def qsize(self) -> int:
         return len(self._q)
+
+
+class _Serialised:
+    """Inline handlers that share a lock, and the samples waiting for it.
+
+    Whoever holds the lock handles what waits in every queue of the group, not only
+    its own key's: a mode switch that came while a pose was being handled was once left
+    in its slot until the next switch overwrote it (the holder drained poses only, and
+    the mode's own thread had found the lock taken). Drain, release, look again: a
+    sample put while the holder was finishing is either seen by the holder's second
+    look or taken by its own thread."""
+
+    def __init__(self, lock: threading.Lock) -> None:
+        self.lock = lock
+        self.queues: list[tuple[Latest[Received] | Fifo[Received], Callable[[Received], None]]] = []
+
+    def add(
+        self, pending: Latest[Received] | Fifo[Received], run: Callable[[Received], None]
+    ) -> None:
+        self.queues.append((pending, run))
+
+    def _waiting(self) -> bool:
+        return any(q.has_items() for q, _ in self.queues)
+
+    def drain(self) -> None:
+        while self._waiting():
+            if not self.lock.acquire(blocking=False):
+                return  # the holder will handle it
+            try:
+                while self._waiting():
+                    # The oldest waiting sample first, whichever key it came on.
+                    q, run = (
+                        self.queues[0]
+                        if len(self.queues) == 1
+                        else min(self.queues, key=lambda qr: qr[0].head_rx_ns())
+                    )
+                    if (item := q.get(0.0)) is not None:
+                        run(item)
+            finally:
+                self.lock.release()
 
 
 @dataclass(slots=True)
@@ -334,6 +386,7 @@ class Service:
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
         self._inboxes: list[Inbox[Any]] = []
+        self._serialised: dict[int, _Serialised] = {}  # handle_inline's, by their lock
         self._status_hooks: list[Callable[[], dict[str, Any]]] = []
         self._lock = threading.Lock()
         self._started_ns = time.time_ns()
@@ -533,7 +586,8 @@ class Service:
         wake-up per sample, which is why the latency path does not use it.
         """
         pending: Latest[Received] | Fifo[Received] = Latest() if policy == "latest" else Fifo()
-        busy = lock or threading.Lock()
+        lock = lock or threading.Lock()
+        group = self._serialised.setdefault(id(lock), _Serialised(lock))
         self._inboxes.append(pending)
 
         def run(item: Received) -> None:
@@ -542,21 +596,13 @@ class Service:
             except Exception as exc:  # a bad sample must never kill zenoh's thread
                 self.error(f"{key}: handler failed: {type(exc).__name__}: {exc}")
 
+        group.add(pending, run)
+
         def on_sample(sample: zenoh.Sample) -> None:
             item = self._receive(sample, cls)
-            if item is None:
-                return
-            pending.put(item)
-            # Drain, release, look again: a sample put while the holder was finishing
-            # is either seen by the holder's second look or taken by its own thread.
-            while pending.has_items():
-                if not busy.acquire(blocking=False):
-                    return  # the holder will handle it
-                try:
-                    while (nxt := pending.get(0.0)) is not None:
-                        run(nxt)
-                finally:
-                    busy.release()
+            if item is not None:
+                pending.put(item)
+                group.drain()
 
         self._entities.append(
             self.session.declare_subscriber(

@@ -121,10 +121,10 @@ def running(service: Service) -> Iterator[Service]:
     subscriptions are in place: a sample put before then could have been dropped."""
     service.open()
     bus = _BUSES.get(service.bus.namespace)
-    if bus is not None and service._session is not None:  # a Chain has no own session
-        assert not wait_alive(bus.session, bus.options, [service.name], 5.0), (
-            f"{service.name}: its liveliness token never reached the test's bus"
-        )
+    own_session = service._session is not None  # a Chain has none of its own
+    if bus is not None and own_session and wait_alive(bus.session, bus.options, [service.name], 5):
+        service.close()  # a failed test must not leave its session's threads behind
+        raise AssertionError(f"{service.name}: its liveliness token never reached the bus")
     errors: list[BaseException] = []
 
     def target() -> None:

@@ -4,9 +4,12 @@ uav/state in, ris/pose_pred and ris/config out, numbers checked against the core
 from __future__ import annotations
 
 import json
+import threading
+import time
 
 import pytest
-from conftest import Bus, running, until
+import zenoh
+from conftest import Bus, free_port, running, until
 
 from liveris.bus import BusOptions, query_status
 from liveris.scenarios import SCENARIOS
@@ -142,3 +145,64 @@ def test_paper_schedule_phases() -> None:
         "alternate",
         "alternate",
     ]
+
+
+def _pose(seq: int) -> RisPose:
+    return RisPose(
+        seq=seq,
+        t_target_ns=time.time_ns(),
+        position_nwu_m=(1.2, 0.0, 2.0),
+        attitude_nwu_rad=(0.0, 0.0, 0.0),
+        position_ned_m=(1.2, 0.0, -2.0),
+        attitude_ned_rad=(0.0, 0.0, 0.0),
+        method="forward",
+    )
+
+
+def test_a_mode_put_during_a_pose_burst_always_takes_effect(bus: Bus) -> None:
+    """Poses and modes come over different links, so zenoh hands them to different
+    threads. The two handlers shared a lock but each drained only its own queue: a mode
+    that came while a pose was being handled stayed in its slot until the next switch
+    overwrote it (3 of ~14 schedule switches lost in three demo flights)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    ns = bus.namespace
+    peer = BusOptions(
+        listen=(endpoint,), connect=(bus.endpoint,), namespace=ns, multicast_scouting=False
+    )
+    direct = BusOptions(connect=(endpoint,), mode="client", namespace=ns, multicast_scouting=False)
+    opt = OptimizerService(OptimizerSettings(scenario="ii"), peer)
+    modes: list[str] = []
+    stop = threading.Event()
+    with (
+        running(opt),
+        zenoh.open(direct.zenoh_config()) as poser,
+        zenoh.open(direct.zenoh_config()) as operator,
+    ):
+        operator.declare_subscriber(
+            bus.key("ris/config"),
+            lambda s: modes.append(RisConfig.decode(s.payload.to_bytes()).mode),
+        )
+
+        def burst() -> None:
+            pub = poser.declare_publisher(bus.key("ris/pose_pred"))
+            seq = 0
+            while not stop.is_set():
+                seq += 1
+                pub.put(_pose(seq).encode())
+                time.sleep(0.0005)  # pacing the burst at ~1 kHz, not a synchronisation
+
+        thread = threading.Thread(target=burst)
+        thread.start()
+        try:
+            assert until(lambda: len(modes) > 10, 5), "no configs from the pose burst"
+            lost = []
+            for i in range(300):
+                mode = ("off", "static", "active")[i % 3]
+                n = len(modes)
+                operator.put(bus.key("ris/mode"), mode)
+                if not until(lambda n=n, mode=mode: modes[n:][-1:] == [mode], 2.0):
+                    lost.append(i)
+        finally:
+            stop.set()
+            thread.join()
+    assert not lost, f"{len(lost)} of 300 mode switches never took effect"

@@ -184,3 +184,37 @@ def test_sim_vna_publishes_at_50_hz(bus: Bus) -> None:
     assert 45 <= rate <= 55
     v = VnaS21.decode(s21[-1][1])
     assert v.s21_db == pytest.approx(-71, abs=3)  # all off: the board boots with no pattern
+
+
+def test_sim_vna_survives_a_flood_of_poses_and_latches(bus: Bus) -> None:
+    """Its callbacks appended to the histories while the sweep loop walked them:
+    'deque mutated during iteration' killed it in 7 of 7 runs of 20-180 s."""
+    import sys
+    import time
+
+    s21 = bus.collect("vna/s21")
+    s = SCENARIOS["ii"]
+    model = VnaModel(VnaConfig(rate_hz=1000.0), s.tx_nwu_m, s.rx_nwu_m, s.ris_target_nwu_m)
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # hand the GIL over as often as possible: the race shows
+    try:
+        with running(SimVnaService(model, bus.options)) as vna:
+            t_end = time.monotonic() + 3.0
+            k = 0
+            while time.monotonic() < t_end:
+                k += 1
+                t_ns = time.time_ns()
+                bus.put(
+                    "mcs/pose",
+                    McsPose(
+                        t_ns=t_ns, position_nwu_m=s.ris_target_nwu_m, attitude_nwu_rad=(0, 0, 0)
+                    ).encode(),
+                )
+                if k % 4 == 0:
+                    bus.put("ris/latched", f'{{"t_ns": {t_ns}, "hex": "{"F" * 30}"}}')
+            n = len(s21)
+            assert until(lambda: len(s21) > n + 10, 5), "the sweep loop stopped"
+            assert vna.status()["malformed"] == 0
+    finally:
+        sys.setswitchinterval(interval)
+    assert k > 1000  # a flood, not a trickle

@@ -250,13 +250,18 @@ class SimVnaService(Service):
             [(0, np.zeros(n_elements, dtype=bool))], maxlen=256
         )
         self.poses: deque[tuple[int, McsPose]] = deque(maxlen=256)
+        # zenoh's threads append while the sweep loop walks the histories: a deque
+        # mutated during iteration raises (it killed this service within minutes).
+        self._history_lock = threading.Lock()
 
     def _on_pose(self, item: Received) -> None:
-        self.poses.append((item.msg.t_ns, item.msg))
+        with self._history_lock:
+            self.poses.append((item.msg.t_ns, item.msg))
 
     def _on_latched(self, item: Received) -> None:
         bits = np.array([c == "1" for c in hex_to_bits(item.msg.hex, self.n_elements)])
-        self.latched.append((item.msg.t_ns, bits))
+        with self._history_lock:
+            self.latched.append((item.msg.t_ns, bits))
 
     @staticmethod
     def _at(history: deque, t_ns: int) -> Any:
@@ -283,8 +288,9 @@ class SimVnaService(Service):
         while not self.stop.is_set():
             if self.poses:
                 t_sweep = time.time_ns() - self.SWEEP_LAG_NS
-                pose = self._at(self.poses, t_sweep)
-                bits = self._at(self.latched, t_sweep)
+                with self._history_lock:
+                    pose = self._at(self.poses, t_sweep)
+                    bits = self._at(self.latched, t_sweep)
                 s21 = self.model.s21(pose.position_nwu_m, pose.attitude_nwu_rad, bits)
                 carrier, band = self.model.summary_db(s21)
                 self.publish(self.pub, VnaS21(t_ns=t_sweep, s21_db=carrier, s21_band_avg_db=band))

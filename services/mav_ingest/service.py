@@ -90,7 +90,8 @@ class MavIngestService(Service):
             "connected": self.conn is not None,
             "flight_controller": list(self.target) if self.target else None,
             "imu_message": self.assembler.imu_source,
-            "rates_acked": {str(k): v for k, v in self.acked.items()},
+            # a copy first: the loop's thread clears and fills it while this answers
+            "rates_acked": {str(k): v for k, v in dict(self.acked).items()},
             "clock_offset_ns": self.clock.offset_ns,
             "clock_rtt_ns": self.clock.rtt_ns,
             "frames": self.sync.frames,

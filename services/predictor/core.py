@@ -261,20 +261,24 @@ class DelayEstimator:
         self.min_samples = min_samples
         self.max_s = max_s
         self._delays: deque[float] = deque(maxlen=window)
+        self._t_pred_s = fallback_s
 
     def add(self, delay_ns: int) -> None:
         d = delay_ns / 1e9
         if 0 <= d <= self.max_s:  # a negative or huge delay is a clock glitch, not data
             self._delays.append(d)
+            if len(self._delays) >= self.min_samples:
+                self._t_pred_s = float(np.median(self._delays)) + self.offset_s
 
     @property
     def n(self) -> int:
         return len(self._delays)
 
     def t_pred_s(self) -> float:
-        if len(self._delays) < self.min_samples:
-            return self.fallback_s
-        return float(np.median(self._delays)) + self.offset_s
+        """Kept, not computed here: the predictor's thread reads it while the driver's
+        reports (another link, another thread) are added; only ``add`` walks the
+        window."""
+        return self._t_pred_s
 
 
 @dataclass(frozen=True, slots=True)
