@@ -256,6 +256,38 @@ class Latest(Generic[T]):
             self._cond.notify_all()
 
 
+class Backlog:
+    """Whether a sample for a latest-wins consumer is already superseded.
+
+    zenoh hands a backlog over one sample at a time (a frozen process resumed, a
+    stalled link drained), so the latest-wins slot never holds two and discards
+    nothing. Its samples give themselves away by their lag: receive time minus their
+    own time stamp jumps by the length of the stall. A sample is skipped when its lag
+    exceeds the last taken sample's by more than ``max_jump_s``. Relative, not
+    absolute: a replay's time stamps are hours old and another host's clock may be
+    off, but neither changes from one sample to the next. A lag that stays up for
+    ``settle_s`` of arrivals (a clock stepped) becomes the new normal. Pure: no I/O.
+    """
+
+    def __init__(self, max_jump_s: float = 0.05, settle_s: float = 1.0) -> None:
+        self.max_jump_ns = round(max_jump_s * 1e9)
+        self.settle_ns = round(settle_s * 1e9)
+        self._lag_ns: int | None = None  # of the last sample taken
+        self._late_since_ns: int | None = None
+        self.skipped = 0
+
+    def take(self, own_ns: int, rx_ns: int) -> bool:
+        lag = rx_ns - own_ns
+        if self._lag_ns is not None and lag > self._lag_ns + self.max_jump_ns:
+            if self._late_since_ns is None:
+                self._late_since_ns = rx_ns
+            if rx_ns - self._late_since_ns < self.settle_ns:
+                self.skipped += 1
+                return False
+        self._lag_ns, self._late_since_ns = lag, None
+        return True
+
+
 class Inbox(Protocol[T_contra]):
     """What a subscription feeds: ``put`` from zenoh's thread, ``wake`` on close (a
     loop waiting on it sees the stop event), ``overwritten`` for the status."""
@@ -356,6 +388,7 @@ class Counters:
     messages_out: int = 0
     dropped: int = 0
     malformed: int = 0
+    refused: int = 0
     last_error: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -625,9 +658,20 @@ class Service:
             self.counters.malformed += 1
             self.counters.last_error = text
             n = self.counters.malformed
-        # First ten, then every hundredth: a flood of garbage must not flood the log.
+        self._log_some(n, "malformed message", text)
+
+    def refused(self, text: str) -> None:
+        """A valid message the service would not act on (a stale or future config)."""
+        with self._lock:
+            self.counters.refused += 1
+            self.counters.last_error = text
+            n = self.counters.refused
+        self._log_some(n, "refused", text)
+
+    def _log_some(self, n: int, what: str, text: str) -> None:
+        # First ten, then every hundredth: a flood must not flood the log.
         if n <= 10 or n % 100 == 0:
-            log.warning("%s: malformed message #%d: %s", self.name, n, text)
+            log.warning("%s: %s #%d: %s", self.name, what, n, text)
 
     def error(self, text: str) -> None:
         with self._lock:
@@ -648,6 +692,7 @@ class Service:
                 "messages_out": c.messages_out,
                 "dropped": c.dropped + sum(i.overwritten for i in self._inboxes),
                 "malformed": c.malformed,
+                "refused": c.refused,
                 "last_error": c.last_error,
             }
         for hook in self._status_hooks:

@@ -150,3 +150,30 @@ def test_a_round_trip_after_close_returns_nobody_and_before_open_fails(bus: Bus)
     svc.open()
     svc.close()  # as a test's close lands while the replay's run does its last flush
     assert svc.round_trip(0.1) == []
+
+
+def test_backlog_skips_what_a_stall_released_and_nothing_else() -> None:
+    from liveris.bus import Backlog
+
+    ms = 1_000_000
+    b = Backlog(max_jump_s=0.05, settle_s=1.0)
+    # 50 Hz, 3 ms from each sample to its arrival: all taken
+    assert all(b.take(k * 20 * ms, k * 20 * ms + 3 * ms) for k in range(50))
+    # frozen from 1 s to 6 s: samples 50..300 made meanwhile arrive from 6 s on, one
+    # every 0.1 ms. Sample k's lag is 6000 + 0.1 (k - 50) - 20 k ms, within 50 ms of
+    # the last taken (3 ms) for 19.9 k >= 5942: k = 299 and 300 only.
+    taken = [b.take(k * 20 * ms, 6000 * ms + (k - 50) * ms // 10) for k in range(50, 301)]
+    assert taken[-2:] == [True, True] and taken.count(True) == 2 and b.skipped == 249
+    assert b.take(301 * 20 * ms, 301 * 20 * ms + 3 * ms)  # live again
+    # a replay: time stamps three days old, the same lag throughout: all taken
+    r = Backlog()
+    day = 86_400 * 10**9
+    assert all(r.take(k * 20 * ms, 3 * day + k * 20 * ms + 2 * ms) for k in range(100))
+    # a replay at half speed: the lag grows 20 ms a sample: all taken
+    h = Backlog()
+    assert all(h.take(k * 20 * ms, 4 * day + k * 40 * ms) for k in range(100))
+    # a clock stepped by a second: skipped for a second of arrivals, then the new normal
+    c = Backlog(max_jump_s=0.05, settle_s=1.0)
+    assert c.take(0, 3 * ms)
+    late = [c.take(k * 20 * ms, k * 20 * ms + 1003 * ms) for k in range(1, 60)]
+    assert late[:50] == [False] * 50 and late[50:] == [True] * 9

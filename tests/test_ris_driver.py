@@ -83,11 +83,58 @@ def test_core_timeout_retries_unless_newer_waits() -> None:
     assert core.pending.config.seq == 3  # type: ignore[union-attr]
 
 
-def test_core_rejects_wrong_element_count_and_stale_configs() -> None:
-    core = DriverCore(DriverConfig(max_config_age_s=0.2), "0" * 30, now_ns=0)
-    assert "elements" in str(core.offer(cfg(1, bits="1" * 64), 0))
-    assert "old" in str(core.offer(cfg(2, t_target_ns=0), 300 * MS))
-    assert core.offer(cfg(3, t_target_ns=250 * MS), 300 * MS) is None
+def timed(seq: int, t_source_ms: float, t_pred_ms: float = 13.0) -> RisConfig:
+    """A config whose source sample was taken at t_source_ms (target t_pred_ms later)."""
+    return config(
+        seq, t_source_ns=round(t_source_ms * MS), t_target_ns=round((t_source_ms + t_pred_ms) * MS)
+    )
+
+
+def test_core_refuses_wrong_element_count_stale_and_future_configs() -> None:
+    core = DriverCore(DriverConfig(fallback_after_s=0.08, max_lead_s=0.25), "0" * 30, now_ns=0)
+    assert core.offer(cfg(1, bits="1" * 64), 0).kind == "rejected"  # type: ignore[union-attr]
+    # 80 ms after its source sample a config is still sent; a nanosecond later never
+    assert core.offer(timed(2, 100.0), 180 * MS) is None
+    refusal = core.offer(timed(3, 100.0), 180 * MS + 1)
+    assert refusal is not None and refusal.kind == "stale" and "80 ms old" in refusal.text
+    # a target 250 ms ahead is taken, one further ahead is not (10^18 ns: 9 of 20 latched)
+    assert core.offer(cfg(4, t_target_ns=1000 * MS + 250 * MS), 1000 * MS) is None
+    for t in (1000 * MS + 250 * MS + 1, 10**18):
+        refusal = core.offer(cfg(5, t_target_ns=t), 1000 * MS)
+        assert refusal is not None and refusal.kind == "future"
+    assert core.offer(config(6, t_source_ns=1300 * MS), 1000 * MS).kind == "future"  # type: ignore[union-attr]
+    assert (core.stats["rejected"], core.stats["stale"], core.stats["future"]) == (1, 1, 3)
+
+
+def test_core_checks_the_age_again_when_it_would_send() -> None:
+    """A config that waited (for the line, a retry, a frozen process) past the fallback
+    deadline is never sent: the fallback goes out instead."""
+    core = DriverCore(DriverConfig(fallback_after_s=0.08), "F" * 30, now_ns=0)
+    assert core.offer(timed(1, 90.0), 140 * MS) is None
+    assert core.next_command(140 * MS).config.seq == 1  # type: ignore[union-attr]
+    assert core.offer(timed(2, 100.0), 150 * MS) is None  # waits: 1 is not yet answered
+    core.on_ok(140 * MS, 185 * MS)  # a slow answer: 2 is now 85 ms old
+    cmd = core.next_command(185 * MS)
+    assert cmd is not None and cmd.source == "fallback" and core.stats["stale"] == 1
+    # a retry keeps the config's own time
+    core.on_ok(185 * MS, 186 * MS)
+    assert core.offer(timed(3, 190.0), 200 * MS) is None
+    assert core.next_command(230 * MS).config.seq == 3  # type: ignore[union-attr]
+    core.on_timeout()
+    retry = core.next_command(271 * MS)  # 81 ms after its source: not retried
+    assert retry is not None and retry.source == "fallback" and core.stats["stale"] == 2
+
+
+def test_core_fallback_counts_from_the_newest_source_not_the_arrival() -> None:
+    """Under load the last config came late, and the fallback 80 ms after it: 102-138 ms
+    after the last state. Counted from the source sample it is due at 80 ms."""
+    core = DriverCore(DriverConfig(fallback_after_s=0.08), "F" * 30, now_ns=0)
+    assert core.offer(timed(1, 1000.0), 1030 * MS) is None  # arrives 30 ms after its sample
+    core.next_command(1030 * MS)
+    core.on_ok(1030 * MS, 1031 * MS)
+    assert core.next_deadline_ns(1031 * MS) == 1080 * MS
+    assert core.next_command(1079 * MS) is None
+    assert core.next_command(1080 * MS).source == "fallback"  # type: ignore[union-attr]
 
 
 @pytest.mark.parametrize(
@@ -181,3 +228,22 @@ def test_core_measures_the_delay_from_sample_to_latch() -> None:
     assert a.delay_ns == 9 * MS - round(4 * 10 / 115200 * 1e9)
     assert a.t_source_ns == 100 * MS
     assert core.delay_stats_ms()["delay_p50_ms"] == pytest.approx(8.653, abs=1e-3)
+
+
+def test_driver_refuses_configs_from_the_future_and_the_past(bus: Bus) -> None:
+    """A target 10^18 ns ahead was accepted (9 of 20 latched), so was one a second old."""
+    import time
+
+    with FakeRisBoard(model_wire_time=False) as board:
+        conf = DriverConfig(device=board.device, fallback="off", fallback_after_s=5.0)
+        with running(RisDriverService(conf, bus.options)) as svc:
+            assert until(lambda: svc.core.board_hex is not None)
+            now = time.time_ns()
+            for seq in range(20):
+                bus.put("ris/config", cfg(seq, "1" * 120, t_target_ns=now + 10**18).encode())
+                old = config(100 + seq, "01" * 60, t_source_ns=now - 6 * 10**9)
+                bus.put("ris/config", old.encode())
+            assert until(lambda: svc.status()["refused"] == 40)
+            st = svc.status()
+            assert (st["future"], st["stale"], st["malformed"]) == (20, 20, 0)
+            assert not board.log.latched  # nothing reached the board

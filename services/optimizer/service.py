@@ -17,8 +17,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from liveris.bus import BusOptions, Received, Service, add_lossless_argument, wait_until_set
-from liveris.config import build, section
+from liveris.bus import (
+    Backlog,
+    BusOptions,
+    Received,
+    Service,
+    add_lossless_argument,
+    wait_until_set,
+)
+from liveris.config import build, require_positive, section
 from liveris.frames import V3
 from liveris.scenarios import get_scenario
 from schemas import keys
@@ -49,6 +56,10 @@ class OptimizerSettings:
     phase_s: float = 10.0
     static_yaw_nwu_rad: float = 0.0
     geometry: RisGeometry = field(default_factory=RisGeometry)
+    # A pose that arrives this much later than the one before, relative to their own
+    # times, belongs to a backlog (a frozen predictor or optimizer resumed) and is
+    # skipped: with 13 ms of prediction it is long past when it is handled.
+    max_pose_lag_jump_s: float = 0.05
 
     def __post_init__(self) -> None:
         try:
@@ -57,6 +68,7 @@ class OptimizerSettings:
             raise ValueError(f"scenario: {exc}") from None
         if not (math.isfinite(self.phase_s) and self.phase_s > 0):
             raise ValueError(f"phase_s: must be positive, got {self.phase_s}")
+        require_positive(self, "max_pose_lag_jump_s")
 
     def core_config(self) -> OptimizerConfig:
         s = get_scenario(self.scenario)
@@ -101,6 +113,7 @@ class OptimizerService(Service):
         self._state_lock = threading.Lock()  # poses and mode switches touch one optimizer
         self.schedule = PAPER_SCHEDULE if settings.schedule == "paper" else ()
         self._schedule_t0_ns: int | None = None
+        self.backlog = Backlog(settings.max_pose_lag_jump_s)
 
     lossless = False  # BLOCK instead of DROP (replays, where every output is wanted)
 
@@ -124,6 +137,7 @@ class OptimizerService(Service):
         self.add_status(
             lambda: {
                 "mode": self.optimizer.mode,
+                "backlog_skipped": self.backlog.skipped,
                 "solver": self.settings.solver,
                 "scenario": self.settings.scenario,
                 "schedule": "paper" if self.schedule else "none",
@@ -159,6 +173,10 @@ class OptimizerService(Service):
             self.optimize(pose, t_rx_ns)
 
     def optimize(self, pose: RisPose, t_rx_ns: int) -> None:
+        if not self.lossless and not self.backlog.take(pose.t_target_ns, t_rx_ns):
+            with self._lock:
+                self.counters.dropped += 1  # shed, and counted where status shows it
+            return
         self._apply_schedule(t_rx_ns)
         d = self.optimizer.update(pose.position_nwu_m, pose.attitude_nwu_rad)
         config = RisConfig(

@@ -3,13 +3,21 @@
 The board takes ``!0x<hex>\\n`` and answers ``#OK\\n``; it drops a command that
 arrives while it is busy and answers nothing to a bad one, so the driver sends one
 command, waits for the reply or a timeout, and only then the next. It always sends
-the newest config (older unsent ones are replaced), at most ``max_rate_hz``, and when
-no fresh config has come for ``fallback_after_s`` it applies the fallback pattern
-once, so a dead upstream never leaves a stale beam.
+the newest config (older unsent ones are replaced), at most ``max_rate_hz``.
+
+Freshness is judged by a config's own time, its source sample's (``t_source_ns``),
+not by when it arrived: a backlog that a frozen or overloaded upstream releases at
+once is old however new its arrival. A config older than ``fallback_after_s`` is
+never sent, checked when it arrives and again when it would be sent; when the
+newest config's source is that old, the fallback pattern goes out once instead, so a
+dead upstream never leaves a stale beam, and the deadline does not wait for a late
+last message. A config whose target lies more than ``max_lead_s`` ahead is refused.
+Configs without times (a hand-made one) count from their arrival.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections import deque
 from dataclasses import dataclass
@@ -46,16 +54,19 @@ class DriverConfig:
     # The board answers in about 3.3 ms of wire time plus up to the 16 ms FTDI latency
     # timer; 100 ms is far beyond a healthy answer.
     reply_timeout_s: float = 0.1
-    # 80 ms without a fresh config (four missed samples at 50 Hz): with the command's
-    # 3 ms on the wire the board then holds the fallback within 100 ms of the last state.
+    # 80 ms after the newest config's source sample (four missed samples at 50 Hz):
+    # with the command's 3 ms on the wire the board then holds the fallback within
+    # 100 ms of the last state. Also the age past which a config is never sent. Source
+    # times are mav-ingest's host clock: run it beside the driver (as compose does) or
+    # keep the clocks synchronised (chrony) well within this.
     fallback_after_s: float = 0.08
     # "static" (the scenario's static pattern), "off", or explicit hex digits
     fallback: str = "static"
     scenario: str = "ii"
-    # Configs whose target time lies further in the past are refused (0 disables):
-    # a stale pattern must not reach the board. Target times are the predictor host's
-    # clock, so split deployments need synchronised clocks (chrony) within this.
-    max_config_age_s: float = 1.0
+    # A target (or source) time further ahead than this is refused: no pose is
+    # predicted that far (t_pred is 13 ms; auto gives 10-30 ms), so it is a bad clock
+    # or a forged message, and would keep its pattern "fresh" for that long.
+    max_lead_s: float = 0.25
     # Retries of a command that timed out when nothing newer is waiting.
     max_retries: int = 2
     query_on_start: bool = True
@@ -63,8 +74,7 @@ class DriverConfig:
     def __post_init__(self) -> None:
         if self.n_elements < 1:
             raise ValueError(f"n_elements: must be >= 1, got {self.n_elements}")
-        require_positive(self, "max_rate_hz", "reply_timeout_s", "fallback_after_s")
-        require_positive(self, "max_config_age_s", allow_zero=True)
+        require_positive(self, "max_rate_hz", "reply_timeout_s", "fallback_after_s", "max_lead_s")
         if self.fallback not in ("static", "off"):
             digits = self.fallback.upper()
             if not HEX_RE.fullmatch(digits) or len(digits) != n_hex_digits(self.n_elements):
@@ -76,11 +86,21 @@ class DriverConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class Refusal:
+    """Why a config was not taken: ``rejected`` (not for this board), ``stale`` (older
+    than the fallback deadline) or ``future`` (a target too far ahead)."""
+
+    kind: Literal["rejected", "stale", "future"]
+    text: str
+
+
+@dataclass(frozen=True, slots=True)
 class Command:
     hex: str
     source: Literal["config", "fallback", "startup"]
     config: RisConfig | None
     attempt: int = 0
+    t_fresh_ns: int | None = None  # a config's own time: its age is counted from here
 
     @property
     def wire(self) -> bytes:
@@ -102,9 +122,11 @@ class DriverCore:
         self.tokens = 1.0
         self._token_t_ns = now_ns
         self.fallback_after_ns = round(config.fallback_after_s * 1e9)
+        self.max_lead_ns = round(config.max_lead_s * 1e9)
         self.pending: Command | None = None
         self.in_flight: Command | None = None
-        # Start counts as the last config: the fallback goes on if none comes.
+        # The own time of the freshest config taken; start counts as one, so the
+        # fallback goes on if none comes.
         self.last_config_ns = now_ns
         self.fallback_applied = False
         self.board_hex: str | None = None
@@ -116,27 +138,46 @@ class DriverCore:
             "acked": 0,
             "timeouts": 0,
             "rejected": 0,
+            "stale": 0,
+            "future": 0,
             "superseded": 0,
             "fallbacks": 0,
             "resyncs": 0,
         }
 
-    def offer(self, cfg: RisConfig, now_ns: int) -> str | None:
+    def offer(self, cfg: RisConfig, now_ns: int) -> Refusal | None:
         """A new config; returns why it was refused, or None."""
         n = self.config.n_elements
         if len(cfg.bits) != n:
             self.stats["rejected"] += 1
-            return f"ris/config seq {cfg.seq}: {len(cfg.bits)} elements, the board has {n}"
-        age = self.config.max_config_age_s
-        if age and cfg.t_target_ns is not None and now_ns - cfg.t_target_ns > age * 1e9:
-            self.stats["rejected"] += 1
-            return f"ris/config seq {cfg.seq}: {(now_ns - cfg.t_target_ns) / 1e6:.0f} ms old"
+            return Refusal(
+                "rejected", f"seq {cfg.seq}: {len(cfg.bits)} elements, the board has {n}"
+            )
+        for name in ("t_target_ns", "t_source_ns"):
+            t = getattr(cfg, name)
+            if t is not None and t - now_ns > self.max_lead_ns:
+                self.stats["future"] += 1
+                return Refusal("future", f"seq {cfg.seq}: {name} {(t - now_ns) / 1e6:.0f} ms ahead")
+        t_fresh = self._own_time_ns(cfg, now_ns)
+        if now_ns - t_fresh > self.fallback_after_ns:
+            self.stats["stale"] += 1
+            return Refusal("stale", f"seq {cfg.seq}: {(now_ns - t_fresh) / 1e6:.0f} ms old")
         if self.pending is not None and self.pending.source == "config":
             self.stats["superseded"] += 1
-        self.pending = Command(cfg.hex, "config", cfg)
-        self.last_config_ns = now_ns
+        self.pending = Command(cfg.hex, "config", cfg, t_fresh_ns=t_fresh)
+        self.last_config_ns = max(self.last_config_ns, t_fresh)
         self.fallback_applied = False
         return None
+
+    @staticmethod
+    def _own_time_ns(cfg: RisConfig, now_ns: int) -> int:
+        """When a config's information is from: its source sample, else its target,
+        else its arrival; never later than now (a clock a little ahead)."""
+        t = cfg.t_source_ns if cfg.t_source_ns is not None else cfg.t_target_ns
+        return now_ns if t is None else min(t, now_ns)
+
+    def _stale(self, cmd: Command, now_ns: int) -> bool:
+        return cmd.t_fresh_ns is not None and now_ns - cmd.t_fresh_ns > self.fallback_after_ns
 
     def _refill(self, now_ns: int) -> None:
         elapsed = max(0, now_ns - self._token_t_ns)
@@ -149,6 +190,11 @@ class DriverCore:
         self._refill(now_ns)
         if self.tokens < 1.0:
             return None
+        if self.pending is not None and self._stale(self.pending, now_ns):
+            # It waited too long (for the line, a token, a retry, a frozen process):
+            # never sent; the fallback is due now instead, as its source is the newest.
+            self.pending = None
+            self.stats["stale"] += 1
         cmd = None
         if self.pending is not None:
             cmd, self.pending = self.pending, None
@@ -212,7 +258,7 @@ class DriverCore:
         self.stats["timeouts"] += 1
         self.stats["resyncs"] += 1
         if cmd is not None and self.pending is None and cmd.attempt < self.config.max_retries:
-            self.pending = Command(cmd.hex, cmd.source, cmd.config, cmd.attempt + 1)
+            self.pending = dataclasses.replace(cmd, attempt=cmd.attempt + 1)
 
 
 def parse_pattern_reply(line: bytes) -> str | None:

@@ -196,7 +196,10 @@ class RisDriverService(Service):
             if why is None:
                 self._start_locked()
         if why is not None:
-            self.malformed(why)
+            text = f"{keys.RIS_CONFIG} {why.text}"
+            # A config for another board is a malformed message; a stale or future one
+            # is well-formed but must not reach the board.
+            (self.malformed if why.kind == "rejected" else self.refused)(text)
         self._wake.set()
 
     def run(self) -> None:

@@ -1,0 +1,110 @@
+"""No stale pattern reaches the board when a process of the critical path freezes
+(``kill -STOP``) and resumes: what piled up meanwhile is skipped or refused, and the
+fallback holds the board while nothing fresh comes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+import zenoh
+from conftest import free_port, until
+
+from liveris.bus import BusOptions, query_status
+from liveris.fakes.flight_controller import FakeFlightController
+from liveris.fakes.ris_board import FakeRisBoard
+from liveris.procs import ProcessGroup
+from schemas import RisApplied
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
+MS = 1_000_000
+FALLBACK_AFTER_MS = 80  # the driver's default deadline
+FREEZE_S = 2.0
+
+
+@pytest.mark.parametrize("frozen", ["mav-ingest", "predictor", "optimizer", "ris-driver"])
+def test_a_frozen_process_never_puts_a_stale_pattern_on_the_board(
+    tmp_path: Path, frozen: str
+) -> None:
+    """Before: patterns up to ~1 s past their target were latched after an optimizer
+    froze for 5 s (the backlog was handed over one sample at a time, so latest-wins
+    never discarded), and a frozen driver latched a command 5 s late (the age was
+    checked when a config came, never when it was sent)."""
+    port = free_port()
+    ns = f"fz{uuid.uuid4().hex[:6]}"
+    common = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", ns, "--no-multicast-scouting"]
+    bus = BusOptions(connect=(f"tcp/127.0.0.1:{port}",), namespace=ns, multicast_scouting=False)
+    applied: list[RisApplied] = []
+    with (
+        FakeFlightController() as fc,
+        FakeRisBoard() as board,
+        ProcessGroup(tmp_path) as group,
+    ):
+        group.start(
+            "router", "router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"
+        )
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                me = zenoh.open(bus.zenoh_config())
+                break
+            except zenoh.ZError:
+                assert time.monotonic() < deadline, group.log_tails()
+                time.sleep(0.1)  # the router's process is starting: poll its port
+        try:
+            me.declare_subscriber(
+                f"{ns}/ris/applied",
+                lambda s: applied.append(RisApplied.decode(s.payload.to_bytes())),
+            )
+            group.start(
+                "ris-driver", "ris-driver", "--device", board.device, "--fallback", "off", *common
+            )
+            group.start("optimizer", "optimizer", *common)
+            group.start("predictor", "predictor", *common)
+            assert group.wait_up(me, bus, ["ris-driver", "optimizer", "predictor"]) is None, (
+                group.log_tails()
+            )
+            group.start("mav-ingest", "mav-ingest", "--device", fc.device, *common)
+
+            def configs_after(i: int) -> int:
+                return sum(a.source == "config" for a in applied[i:])
+
+            assert until(lambda: configs_after(0) >= 20, 30), group.log_tails()
+            proc = next(p for p in group.procs if p.name == frozen)
+            os.kill(proc.popen.pid, signal.SIGSTOP)
+            n_stop = len(applied)
+            threading.Event().wait(FREEZE_S)  # the fault: how long the process is frozen
+            n_cont = len(applied)
+            os.kill(proc.popen.pid, signal.SIGCONT)
+            assert until(lambda: configs_after(n_cont) >= 20, 10), group.log_tails()
+            status = {st["service"]: st for st in query_status(me, f"{ns}/liveris/status/**", 2.0)}
+        finally:
+            me.close()
+        codes = group.stop()
+        latched = [h for _, h in board.log.latched]
+    assert all(c == 0 for c in codes.values()), (codes, group.log_tails())
+    # What ris/applied reports is what the board latched, in order: nothing unreported
+    # (the last reports may come after this test's session closed).
+    assert latched[: len(applied)] == [a.hex for a in applied]
+    ages_ms = [(a.t_sent_ns - a.t_source_ns) / MS for a in applied if a.t_source_ns is not None]
+    late = [round(x, 1) for x in ages_ms if x > FALLBACK_AFTER_MS]
+    assert not late, f"{len(late)} patterns sent more than 80 ms after their sample: {late[:10]}"
+    if frozen != "ris-driver":
+        # Nothing fresh came for 2 s: the board held the fallback meanwhile.
+        during = applied[n_stop : n_cont + 1]
+        assert any(a.source == "fallback" for a in during), [a.source for a in during]
+    if frozen == "optimizer":
+        # The poses that piled up were skipped, not optimised: counted, seen in status.
+        assert status["optimizer"]["backlog_skipped"] >= 50, status["optimizer"]
+        assert status["optimizer"]["dropped"] >= status["optimizer"]["backlog_skipped"]
+    stale = status["ris-driver"]["stale"]
+    print(
+        f"{frozen} frozen {FREEZE_S:.0f} s: {len(ages_ms)} patterns, the oldest sent "
+        f"{max(ages_ms):.1f} ms after its sample; the driver refused {stale} as stale"
+    )
