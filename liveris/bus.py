@@ -288,6 +288,24 @@ class Backlog:
         return True
 
 
+class SequenceGaps:
+    """Samples lost on the way, from the numbers publishers give them: per key, the sum
+    of the gaps in each publisher's numbering. A number at or below one already seen is
+    a repeat or a reordering and counts nothing. Pure; the caller serialises."""
+
+    def __init__(self) -> None:
+        self._last: dict[tuple[str, Any], int] = {}
+        self.lost: dict[str, int] = {}
+
+    def see(self, key: str, source: Any, sn: int) -> None:
+        k = (key, source)
+        last = self._last.get(k)
+        if last is None or sn > last:
+            if last is not None and sn > last + 1:
+                self.lost[key] = self.lost.get(key, 0) + sn - last - 1
+            self._last[k] = sn
+
+
 class Inbox(Protocol[T_contra]):
     """What a subscription feeds: ``put`` from zenoh's thread, ``wake`` on close (a
     loop waiting on it sees the stop event), ``overwritten`` for the status."""
@@ -420,6 +438,8 @@ class Service:
         self._entities: list[Any] = []
         self._inboxes: list[Inbox[Any]] = []
         self._serialised: dict[int, _Serialised] = {}  # handle_inline's, by their lock
+        self._next_sn: dict[int, list[Any]] = {}  # id(publisher) -> [its id, next number]
+        self._gaps = SequenceGaps()
         self._status_hooks: list[Callable[[], dict[str, Any]]] = []
         self._lock = threading.Lock()
         self._started_ns = time.time_ns()
@@ -524,6 +544,14 @@ class Service:
             express=express,
         )
         self._entities.append(pub)
+        return self.numbered(pub)
+
+    def numbered(self, pub: zenoh.Publisher) -> zenoh.Publisher:
+        """Number the samples ``put``/``publish`` send on pub: zenoh's source info then
+        carries the publisher's id and each sample's number, and every subscriber
+        counts the gaps (status ``lost``). A DROP publisher sheds under congestion and
+        says nothing, so this is where what it shed becomes visible."""
+        self._next_sn[id(pub)] = [pub.id, 0]
         return pub
 
     def round_trip(
@@ -561,6 +589,11 @@ class Service:
         t_rx_ns = time.time_ns()
         key_rel = self.bus.strip(str(sample.key_expr))
         payload = sample.payload.to_bytes()
+        info = sample.source_info
+        if info is not None:
+            source = info.source_id
+            with self._lock:
+                self._gaps.see(key_rel, (str(source.zid), source.eid), info.source_sn)
         msg = None
         if cls is not None:
             self.count_in()
@@ -644,8 +677,18 @@ class Service:
         )
 
     def publish(self, pub: zenoh.Publisher, msg: Message) -> None:
+        self.put(pub, msg.encode())
+
+    def put(self, pub: zenoh.Publisher, payload: bytes | str) -> None:
+        numbering = self._next_sn.get(id(pub))
+        info = None
+        if numbering is not None:
+            with self._lock:
+                sn = numbering[1]
+                numbering[1] = sn + 1
+            info = zenoh.SourceInfo(numbering[0], sn)
         try:
-            pub.put(msg.encode())
+            pub.put(payload, source_info=info)
         except zenoh.ZError:
             if self.stop.is_set():
                 return  # closing: the publisher went away under this last sample
@@ -693,6 +736,9 @@ class Service:
                 "dropped": c.dropped + sum(i.overwritten for i in self._inboxes),
                 "malformed": c.malformed,
                 "refused": c.refused,
+                # what publishers numbered and never reached this service, per key
+                "lost": sum(self._gaps.lost.values()),
+                "lost_by_key": dict(self._gaps.lost),
                 "last_error": c.last_error,
             }
         for hook in self._status_hooks:

@@ -6,13 +6,14 @@ from __future__ import annotations
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
-from conftest import Bus, until
+from conftest import Bus, running, until
 
 from liveris.bus import Fifo, Latest, Received, Service
-from schemas import keys
+from schemas import UavState, keys
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -177,3 +178,69 @@ def test_backlog_skips_what_a_stall_released_and_nothing_else() -> None:
     assert c.take(0, 3 * ms)
     late = [c.take(k * 20 * ms, k * 20 * ms + 1003 * ms) for k in range(1, 60)]
     assert late[:50] == [False] * 50 and late[50:] == [True] * 9
+
+
+def test_sequence_gaps_count_what_a_publisher_numbered_and_never_came() -> None:
+    from liveris.bus import SequenceGaps
+
+    g = SequenceGaps()
+    for sn in (0, 1, 2, 5, 6, 6, 4, 10):  # 3, 4 lost; 6 again, 4 late: nothing; 7-9 lost
+        g.see("k", "a", sn)
+    for sn in (0, 2):  # another publisher on the same key: its own numbering
+        g.see("k", "b", sn)
+    g.see("other", "a", 0)
+    assert g.lost == {"k": 2 + 3 + 1}
+
+
+class _Flooder(Service):
+    def declare(self) -> None:
+        self.pub = self.publisher("flood")  # DROP, as the latest-wins outputs are
+
+    def run(self) -> None:
+        self.stop.wait()
+
+
+class _Slow(Service):
+    """Takes 0.5 ms per sample in zenoh's thread: the link backs up, the queue sheds."""
+
+    def declare(self) -> None:
+        self.last = -1
+        self.handle_inline("flood", UavState, self.handle, policy="fifo")
+
+    def handle(self, item: Received) -> None:
+        t_end = time.perf_counter() + 0.0005  # work, not synchronisation
+        while time.perf_counter() < t_end:
+            pass
+        self.last = item.msg.seq
+
+    def run(self) -> None:
+        self.stop.wait()
+
+
+def test_what_a_drop_publisher_sheds_is_counted_by_its_subscriber(bus: Bus) -> None:
+    """The predictor's and optimizer's publishers lost 101-127 samples per 30 s at
+    200-500 Hz while every counter read 0: DROP sheds silently. Now received plus lost
+    is what was published, to the sample."""
+    state = UavState(
+        seq=0,
+        t_rx_ns=1,
+        position_ned_m=(0, 0, 0),
+        velocity_ned_m_s=(0, 0, 0),
+        attitude_ned_rad=(0, 0, 0),
+        accel_body_m_s2=(0, 0, 0),
+        gyro_body_rad_s=(0, 0, 0),
+    )
+    with running(_Slow("slow", bus.options)) as slow, running(_Flooder("flood", bus.options)) as f:
+        assert until(lambda: f.pub.matching_status.matching, 5)
+        n = 0
+        for _ in range(10_000):
+            f.publish(f.pub, UavState(**{**state.to_dict(), "seq": n}))
+            n += 1
+        # The end, slowly, until the last one is through: a lost tail has no gap.
+        while not until(lambda n=n: slow.last == n - 1, 0.2):
+            f.publish(f.pub, UavState(**{**state.to_dict(), "seq": n}))
+            n += 1
+        st = slow.status()
+    assert f.status()["messages_out"] == n
+    assert st["lost_by_key"].get("flood", 0) > 0, "nothing was shed: the test shows nothing"
+    assert st["messages_in"] + st["lost"] == n, st

@@ -107,14 +107,15 @@ class SimUavService(Service):
             if o.phase != self.phase:
                 self.phase = o.phase
                 log.info("sim-uav: %s at t = %.1f s", o.phase, o.t_s)
-                self.phase_pub.put(
+                self.put(
+                    self.phase_pub,
                     json.dumps(
                         {
                             "phase": o.phase,
                             "t_ns": self.boot_wall_ns + round(o.t_s * 1e9),
                             "boot_ns": self.boot_wall_ns,
                         }
-                    )
+                    ),
                 )
             n = self.rng.standard_normal(6)
             att = euler_ned_to_nwu(_tuple3(o.true_attitude_ned_rad))
