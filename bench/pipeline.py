@@ -300,11 +300,24 @@ def run_pipeline(
         wall = time.monotonic() - t0
         cpu = {n: (cpu_s(p.popen.pid) - cpu0[n]) / wall * 100 for n, p in procs.items()}
         rss = {n: rss_mb(p.popen.pid) for n, p in procs.items()}
-        # the driver's own account of what it did not send, and why
-        driver_stats = {}
-        for st in query_status(session, f"{ns}/liveris/status/ris-driver", 2.0):
-            keys_ = ("sent", "acked", "superseded", "timeouts", "rejected", "fallbacks")
-            driver_stats = {k: st.get(k) for k in keys_}
+        # the driver's own account of what it did not send, and why; every service's
+        # count of what was published to it and never came, and of what it shed
+        driver_stats, lost, shed = {}, {}, {}
+        for st in query_status(session, f"{ns}/liveris/status/**", 2.0):
+            name = st.get("service", "?")
+            lost[name] = st.get("lost_by_key", {})
+            shed[name] = st.get("dropped", 0)
+            if name == "ris-driver":
+                keys_ = (
+                    "sent",
+                    "acked",
+                    "superseded",
+                    "timeouts",
+                    "rejected",
+                    "stale",
+                    "fallbacks",
+                )
+                driver_stats = {k: st.get(k) for k in keys_}
         for sub in stamps.subs:
             sub.undeclare()
         session.close()
@@ -381,6 +394,10 @@ def run_pipeline(
         "state_gaps": gaps,
         "reordered": reordered,
         "driver": driver_stats,
+        # samples published to each service that never reached it, by key (zenoh's
+        # DROP policy sheds silently; the publishers number what they send)
+        "lost": {n: v for n, v in lost.items() if v},
+        "dropped": {n: v for n, v in shed.items() if v},
         # states parsed less than a quarter period after the one before: the input came
         # in a burst (a stalled writer or reader catching up), where the driver's
         # latest-wins keeps only the newest
@@ -496,7 +513,10 @@ def _latency_text(r: dict) -> str:
         f"reordered {r['reordered']}, burst states {r['burst_states']}\n"
         f"  end to end ms: p50 {e['p50']:.3f}  p99 {e['p99']:.3f}  max {e['max']:.3f}"
         f"   (board wire time {r['wire_floor_ms']:.2f} ms not included)\n"
-        f"  hop p50 ms: {hops}\n  driver: {r['driver']}\n  CPU % of one core: {cpu}; all together "
+        f"  hop p50 ms: {hops}\n  driver: {r['driver']}\n"
+        f"  lost on the way: {r['lost'] or 'none'}; "
+        f"shed by the services: {r['dropped'] or 'none'}\n"
+        f"  CPU % of one core: {cpu}; all together "
         f"{r['cpu_percent_five']}\n  RSS MB: {rss}"
     )
 
