@@ -265,8 +265,12 @@ class Backlog:
     own time stamp jumps by the length of the stall. A sample is skipped when its lag
     exceeds the last taken sample's by more than ``max_jump_s``. Relative, not
     absolute: a replay's time stamps are hours old and another host's clock may be
-    off, but neither changes from one sample to the next. A lag that stays up for
-    ``settle_s`` of arrivals (a clock stepped) becomes the new normal. Pure: no I/O.
+    off, but neither changes from one sample to the next.
+
+    A lag that went up and stays up is a new normal (a clock stepped, a route changed),
+    not a backlog: a backlog comes bunched, faster than its own times advance, while
+    a late sample that came at its pace with the lag of the one before is taken. A lag
+    that stays up for ``settle_s`` of arrivals is taken whatever its pace. Pure.
     """
 
     def __init__(self, max_jump_s: float = 0.05, settle_s: float = 1.0) -> None:
@@ -274,14 +278,21 @@ class Backlog:
         self.settle_ns = round(settle_s * 1e9)
         self._lag_ns: int | None = None  # of the last sample taken
         self._late_since_ns: int | None = None
+        self._prev: tuple[int, int, int] | None = None  # own, rx, lag of the one before
         self.skipped = 0
 
     def take(self, own_ns: int, rx_ns: int) -> bool:
         lag = rx_ns - own_ns
+        prev, self._prev = self._prev, (own_ns, rx_ns, lag)
         if self._lag_ns is not None and lag > self._lag_ns + self.max_jump_ns:
             if self._late_since_ns is None:
                 self._late_since_ns = rx_ns
-            if rx_ns - self._late_since_ns < self.settle_ns:
+            at_pace = (
+                prev is not None
+                and abs(lag - prev[2]) <= self.max_jump_ns
+                and 2 * (rx_ns - prev[1]) >= own_ns - prev[0] > 0
+            )
+            if not at_pace and rx_ns - self._late_since_ns < self.settle_ns:
                 self.skipped += 1
                 return False
         self._lag_ns, self._late_since_ns = lag, None

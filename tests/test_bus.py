@@ -173,11 +173,25 @@ def test_backlog_skips_what_a_stall_released_and_nothing_else() -> None:
     # a replay at half speed: the lag grows 20 ms a sample: all taken
     h = Backlog()
     assert all(h.take(k * 20 * ms, 4 * day + k * 40 * ms) for k in range(100))
-    # a clock stepped by a second: skipped for a second of arrivals, then the new normal
+    # a clock stepped by a second: the first late sample is skipped, the next, at its
+    # pace with the same lag, is the new normal
     c = Backlog(max_jump_s=0.05, settle_s=1.0)
     assert c.take(0, 3 * ms)
     late = [c.take(k * 20 * ms, k * 20 * ms + 1003 * ms) for k in range(1, 60)]
-    assert late[:50] == [False] * 50 and late[50:] == [True] * 9
+    assert late == [False] + [True] * 58
+    # a backlog drained slowly: arrivals from 5001 ms, 1 ms apart, while own times
+    # advance 20 ms; skipped until the lag is back within 50 ms of 3 ms:
+    # 5000 + k - 20 k <= 53 for k >= 260.4
+    d = Backlog(max_jump_s=0.05, settle_s=1.0)
+    assert d.take(0, 3 * ms)
+    bunched = [d.take(k * 20 * ms, 5000 * ms + k * ms) for k in range(1, 300)]
+    assert bunched.index(True) == 260 and not any(bunched[:260])  # k = 261
+    # a time stamp that stopped (the same own time on every sample) with a lag jump: not
+    # at any pace; taken once the lag has stayed up for settle_s of arrivals
+    e = Backlog(max_jump_s=0.05, settle_s=1.0)
+    assert e.take(0, 3 * ms)
+    stuck = [e.take(20 * ms, 1000 * ms + k * 20 * ms) for k in range(60)]
+    assert stuck.index(True) == 50 and not any(stuck[:50])
 
 
 def test_sequence_gaps_count_what_a_publisher_numbered_and_never_came() -> None:
