@@ -33,11 +33,32 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def children(pid: int) -> dict[str, int]:
+    """The running ``liveris`` children of a process by the command they run (Linux
+    /proc): how a test or a benchmark finds what ``liveris up`` started."""
+    out = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:  # gone meanwhile
+            continue
+        state, ppid = stat.rsplit(")", 1)[1].split()[:2]
+        if int(ppid) == pid and state != "Z" and b"liveris.cli" in argv[:-1]:
+            out[argv[argv.index(b"liveris.cli") + 1].decode()] = int(entry.name)
+    return out
+
+
 def free_port() -> int:
     """A TCP port on loopback that nothing listens on right now."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+RESTART_MARK = "--- restarted"  # the line in a log between one run and the next
 
 
 @dataclass
@@ -47,21 +68,32 @@ class Proc:
     popen: subprocess.Popen[bytes]
     log_path: Path
 
-    def log_tail(self, lines: int = 15) -> str:
+    def log_tail(self, lines: int = 15, this_run: bool = False) -> str:
+        """The last lines of the log; ``this_run``: only what the current (or last)
+        process printed, none from before a restart."""
         try:
             text = self.log_path.read_text(errors="replace")
         except OSError:
             return ""
-        return "\n".join(text.splitlines()[-lines:])
+        out = text.splitlines()
+        if this_run:
+            marks = [i for i, line in enumerate(out) if line.startswith(RESTART_MARK)]
+            out = out[marks[-1] + 1 :] if marks else out
+        return "\n".join(out[-lines:])
 
 
 class ProcessGroup:
-    """Each process logs to DIR/<name>.log; ``stop`` sends SIGTERM, then SIGKILL late."""
+    """Each process logs to DIR/<name>.log; ``stop`` sends SIGTERM, then SIGKILL late.
 
-    def __init__(self, log_dir: str | Path) -> None:
+    With ``own_session`` every child is the leader of its own session: a Ctrl-C at the
+    terminal then reaches only the owner of the group, which stops the children in its
+    order, instead of all of them at once."""
+
+    def __init__(self, log_dir: str | Path, own_session: bool = False) -> None:
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.procs: list[Proc] = []
+        self.own_session = own_session
 
     def __enter__(self) -> ProcessGroup:
         return self
@@ -70,15 +102,34 @@ class ProcessGroup:
         self.stop()
 
     def start(self, name: str, *args: str) -> Proc:
-        argv = [sys.executable, "-m", "liveris.cli", *args]
-        log_path = self.log_dir / f"{name}.log"
-        log = open(log_path, "wb")  # noqa: SIM115 - owned by the child from here on
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        popen = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env)
-        log.close()
-        proc = Proc(name, argv, popen, log_path)
+        proc = self._spawn(name, [sys.executable, "-m", "liveris.cli", *args], "wb")
         self.procs.append(proc)
         return proc
+
+    def restart(self, proc: Proc) -> Proc:
+        """Start a process that has exited again, in its place in the stop order; its
+        log is appended to, so that what it printed before it died is kept."""
+        if proc.popen.poll() is None:
+            raise ValueError(f"{proc.name} is still running")
+        with open(proc.log_path, "ab") as log:
+            log.write(f"{RESTART_MARK} after exit code {proc.popen.returncode}\n".encode())
+        new = self._spawn(proc.name, proc.argv, "ab")
+        self.procs[self.procs.index(proc)] = new
+        return new
+
+    def _spawn(self, name: str, argv: list[str], log_mode: str) -> Proc:
+        log_path = self.log_dir / f"{name}.log"
+        log = open(log_path, log_mode)  # noqa: SIM115 - owned by the child from here on
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        popen = subprocess.Popen(
+            argv,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=self.own_session,
+        )
+        log.close()
+        return Proc(name, argv, popen, log_path)
 
     def dead(self) -> list[Proc]:
         return [p for p in self.procs if p.popen.poll() is not None]
