@@ -344,12 +344,13 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from liveris.up import run_up
+    from liveris.up import RestartPolicy, run_up
 
     path = Path(args.file)
     if not path.is_file():
         raise UsageError(f"no such file: {path}")
-    return run_up(path, args.profile, args.dry_run, Path(args.logs))
+    policy = RestartPolicy(max_restarts=args.max_restarts, window_s=args.restart_window)
+    return run_up(path, args.profile or ["all"], args.dry_run, Path(args.logs), policy)
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -534,9 +535,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("up", help="the services of compose.yaml as local processes (no Docker)")
     p.add_argument("-f", "--file", default="compose.yaml")
-    p.add_argument("--profile", choices=("pi", "ground", "all"), default="all")
+    p.add_argument(
+        "--profile",
+        action="append",
+        help="a profile of the file, or all (the default); may be repeated",
+    )
     p.add_argument("--dry-run", action="store_true", help="print the commands only")
     p.add_argument("--logs", default="runs/up-logs", help="folder for each service's log")
+    p.add_argument(
+        "--max-restarts",
+        type=int,
+        default=5,
+        help="give up (stop all, exit 1) when a service needs more restarts than this "
+        "within --restart-window",
+    )
+    p.add_argument("--restart-window", type=finite_float, default=60.0, help="seconds")
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("status", help="which services are alive and their counters")

@@ -1,21 +1,38 @@
 """``liveris up``: the services of compose.yaml as local processes, for machines
 without Docker. Container paths are mapped back through the file's volumes and
 devices, ``${VAR:-default}`` is expanded, and the eclipse/zenoh router becomes
-``liveris router`` with the same configuration file."""
+``liveris router`` with the same configuration file.
+
+Like compose's ``restart: unless-stopped`` it restarts a service that died, with
+back-off, and keeps the others running; unlike compose it gives up on a service that
+keeps dying (docs/deployment.md)."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import queue
 import re
 import signal
 import sys
 import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
-from liveris.procs import ProcessGroup
+from liveris.procs import Proc, ProcessGroup
 
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
+
+# The RIS board keeps its last pattern while no driver runs, a pattern chosen for a pose
+# the drone has since left: whatever drives the board restarts without back-off the
+# first time.
+DRIVES_THE_BOARD = frozenset({"ris-driver", "chain"})
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+LOG_TAIL_LINES = 3
 
 
 def expand(text: str, env: dict[str, str]) -> str:
@@ -25,18 +42,29 @@ def expand(text: str, env: dict[str, str]) -> str:
 def load_compose(path: Path) -> dict[str, Any]:
     import yaml
 
-    with open(path) as f:
-        doc = yaml.safe_load(f)
-    if not isinstance(doc, dict) or "services" not in doc:
+    try:
+        with open(path) as f:
+            doc = yaml.safe_load(f)
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("services"), dict):
         raise ValueError(f"{path}: not a compose file (no services)")
     return doc
 
 
-def _mounts(svc: dict[str, Any], base: Path) -> list[tuple[str, str]]:
+def _mounts(
+    name: str, svc: dict[str, Any], base: Path, env: dict[str, str]
+) -> list[tuple[str, str]]:
     """(container path, host path) for volumes and devices, longest container path first."""
     out = []
     for entry in [*svc.get("volumes", []), *svc.get("devices", [])]:
-        host, container = entry.split(":")[:2]
+        if isinstance(entry, dict):  # the long syntax
+            host, container = str(entry.get("source", "")), str(entry.get("target", ""))
+        else:
+            host, _, rest = expand(str(entry), env).partition(":")
+            container = rest.split(":")[0]
+        if not host or not container:
+            raise ValueError(f"{name}: cannot read the mount {entry!r}")
         host_path = host if host.startswith("/") else str((base / host).resolve())
         out.append((container, host_path))
     return sorted(out, key=lambda m: -len(m[0]))
@@ -44,7 +72,7 @@ def _mounts(svc: dict[str, Any], base: Path) -> list[tuple[str, str]]:
 
 def local_argv(name: str, svc: dict[str, Any], base: Path, env: dict[str, str]) -> list[str]:
     """The liveris arguments that run this compose service here."""
-    mounts = _mounts(svc, base)
+    mounts = _mounts(name, svc, base, env)
 
     def host(arg: str) -> str:
         for container, host_path in mounts:
@@ -63,11 +91,13 @@ def local_argv(name: str, svc: dict[str, Any], base: Path, env: dict[str, str]) 
     return [host(a) for a in command[1:]]
 
 
-def selected(doc: dict[str, Any], profile: str) -> dict[str, dict[str, Any]]:
+def selected(doc: dict[str, Any], *profiles: str) -> dict[str, dict[str, Any]]:
+    """The services compose would start with these profiles (one without profiles
+    always); ``all`` is every service."""
     return {
         n: s
         for n, s in doc["services"].items()
-        if profile == "all" or profile in s.get("profiles", [profile])
+        if "all" in profiles or not s.get("profiles") or set(profiles) & set(s["profiles"])
     }
 
 
@@ -97,33 +127,201 @@ def start_order(plan: list[tuple[str, list[str]]]) -> list[tuple[str, list[str]]
     return sorted(plan, key=rank)  # stable: file order among equals
 
 
-def run_up(path: Path, profile: str, dry_run: bool, log_dir: Path) -> int:
+def checked_recording(name: str, argv: list[str]) -> str | None:
+    """The recorder's output as the recorder will read it (None for other services),
+    after the command has been checked the way the service will parse it. A trailing
+    "/" is a folder, in which every start writes a new file."""
+    from liveris.cli import build_parser
+    from liveris.config import load_toml, section
+
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            args = build_parser().parse_args(argv)
+    except SystemExit:
+        lines = err.getvalue().strip().splitlines()
+        raise ValueError(f"{name}: {lines[-1] if lines else argv}") from None
+    if args.command != "recorder":
+        return None
+    from services.recorder.service import RecorderConfig
+
+    if args.out is not None:
+        return str(args.out)
+    return str(section(load_toml(args.config), "recorder").get("out", RecorderConfig.out))
+
+
+def overwrites(recording: str | None) -> bool:
+    """Whether a recorder started now would truncate a recording already there."""
+    return recording is not None and not recording.endswith("/") and Path(recording).exists()
+
+
+@dataclass(frozen=True, slots=True)
+class RestartPolicy:
+    """Back-off that doubles from ``first_backoff_s`` up to ``max_backoff_s``, and more
+    than ``max_restarts`` restarts of one service within ``window_s`` is giving up."""
+
+    max_restarts: int = 5
+    window_s: float = 60.0
+    first_backoff_s: float = 0.5
+    max_backoff_s: float = 8.0
+
+    def __post_init__(self) -> None:
+        if self.max_restarts < 0:
+            raise ValueError(f"max restarts: must be >= 0, got {self.max_restarts}")
+        if not self.window_s > 0:
+            raise ValueError(f"restart window: must be > 0 s, got {self.window_s}")
+        if not 0 <= self.first_backoff_s <= self.max_backoff_s:
+            raise ValueError("back-off: need 0 <= first <= max")
+
+    def delay_s(self, t_restarts_ns: Sequence[int], t_now_ns: int, immediate: bool) -> float | None:
+        """Seconds to wait before the next restart of a service restarted at these
+        times, or None to give up. ``immediate``: no back-off the first time."""
+        window_ns = int(self.window_s * 1e9)
+        recent = sum(1 for t in t_restarts_ns if t_now_ns - t < window_ns)
+        if recent >= self.max_restarts:
+            return None
+        backoffs = recent - 1 if immediate else recent  # back-offs served already
+        if backoffs < 0:
+            return 0.0
+        return min(self.first_backoff_s * 2.0**backoffs, self.max_backoff_s)
+
+
+def _exit_text(proc: Proc) -> str:
+    code = proc.popen.returncode
+    if code is not None and code < 0:
+        with contextlib.suppress(ValueError):
+            return f"killed by {signal.Signals(-code).name}"
+    return f"exit code {code}"
+
+
+def _log_line(proc: Proc) -> str:
+    """The end of a log on one line."""
+    lines = [ln.strip() for ln in proc.log_tail(20, this_run=True).splitlines() if ln.strip()]
+    tail = " | ".join(lines[-LOG_TAIL_LINES:])[-400:]
+    return f"log {proc.log_path} ends: {tail or '(empty)'}"
+
+
+class Supervisor:
+    """Starts the plan, restarts what dies, stops everything in reverse start order on
+    a stop signal or when a service keeps dying. Each child has a thread blocked in its
+    wait(), so a death is seen the moment it happens; deaths, signals and restart
+    deadlines all arrive through one queue (SimpleQueue: safe to put from a signal
+    handler)."""
+
+    def __init__(
+        self, group: ProcessGroup, policy: RestartPolicy, err: TextIO = sys.stderr
+    ) -> None:
+        self.group = group
+        self.policy = policy
+        self.err = err
+        self.events: queue.SimpleQueue[Proc | int] = queue.SimpleQueue()
+        self.args: dict[str, list[str]] = {}  # each service's liveris arguments
+        self.recordings: dict[str, str | None] = {}
+        self.t_restarts_ns: dict[str, list[int]] = {}
+        self.t_started_ns: dict[str, int] = {}
+        self.due_ns: dict[str, tuple[int, Proc]] = {}  # pending restarts
+
+    def _say(self, text: str) -> None:
+        print(f"up: {text}", file=self.err, flush=True)
+
+    def _start(self, proc: Proc) -> None:
+        self.t_started_ns[proc.name] = time.monotonic_ns()
+
+        def wait() -> None:
+            proc.popen.wait()
+            self.events.put(proc)
+
+        threading.Thread(target=wait, name=f"watch-{proc.name}", daemon=True).start()
+
+    def run(self, plan: list[tuple[str, list[str]]], recordings: dict[str, str | None]) -> int:
+        """``recordings``: each recorder's output (``checked_recording``)."""
+        self.recordings = recordings
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, lambda signum, _frame: self.events.put(signum))
+        for name, argv in plan:
+            self.args[name] = argv
+            self._start(self.group.start(name, *argv))
+        code = self._loop()
+        for p in reversed(self.group.procs):  # one at a time: sources first, recorder last
+            self.group.stop(only=[p])
+        return code
+
+    def _loop(self) -> int:
+        while True:
+            timeout_s = None
+            if self.due_ns:
+                next_ns = min(t for t, _ in self.due_ns.values())
+                timeout_s = max(0.0, (next_ns - time.monotonic_ns()) / 1e9)
+            try:
+                event = self.events.get(timeout=timeout_s)
+            except queue.Empty:
+                event = None
+            if isinstance(event, int):
+                return 0
+            if isinstance(event, Proc) and not self._schedule_restart(event):
+                return 1
+            now_ns = time.monotonic_ns()
+            for name, (t_due_ns, proc) in list(self.due_ns.items()):
+                if t_due_ns <= now_ns:
+                    del self.due_ns[name]
+                    self.t_restarts_ns.setdefault(name, []).append(now_ns)
+                    self._start(self.group.restart(proc))
+
+    def _schedule_restart(self, proc: Proc) -> bool:
+        """Schedule the restart of a service that died; False to give up."""
+        now_ns = time.monotonic_ns()
+        ran_s = (now_ns - self.t_started_ns[proc.name]) / 1e9
+        what = (
+            f"{proc.name} (pid {proc.popen.pid}) stopped, {_exit_text(proc)}, after {ran_s:.1f} s"
+        )
+        recording = self.recordings[proc.name]
+        if overwrites(recording):
+            self._say(
+                f"{what}; not restarted: a new recorder would overwrite {recording} (liveris "
+                f"recover salvages it; give --out a folder, DIR/, for a new file per start); "
+                f"{_log_line(proc)}"
+            )
+            if not any(p.popen.poll() is None for p in self.group.procs):
+                self._say("nothing left running")
+                return False
+            return True
+        restarts = self.t_restarts_ns.get(proc.name, [])
+        delay_s = self.policy.delay_s(restarts, now_ns, self.args[proc.name][0] in DRIVES_THE_BOARD)
+        if delay_s is None:
+            self._say(
+                f"{what}; that would be more than {self.policy.max_restarts} restarts within "
+                f"{self.policy.window_s:g} s: giving up, stopping the rest; {_log_line(proc)}"
+            )
+            return False
+        when = "now" if delay_s == 0 else f"in {delay_s:g} s"
+        self._say(f"{what}; restarting it {when}; {_log_line(proc)}")
+        self.due_ns[proc.name] = (now_ns + int(delay_s * 1e9), proc)
+        return True
+
+
+def run_up(
+    path: Path,
+    profiles: Sequence[str],
+    dry_run: bool,
+    log_dir: Path,
+    policy: RestartPolicy | None = None,
+) -> int:
     doc = load_compose(path)
     env = dict(os.environ)
-    services = selected(doc, profile)
+    services = selected(doc, *profiles)
     if not services:
-        raise ValueError(f"no service in profile {profile!r}")
+        raise ValueError(f"no service in profile {', '.join(profiles)}")
     plan = start_order([(n, local_argv(n, services[n], path.parent, env)) for n in services])
     for name, argv in plan:
         print(f"{name}: liveris {' '.join(argv)}")
+    recordings = {name: checked_recording(name, argv) for name, argv in plan}
+    for name, recording in recordings.items():
+        if overwrites(recording):
+            raise ValueError(
+                f"{name}: {recording} exists and would be overwritten; give --out a "
+                "folder (DIR/) for a new file per start"
+            )
     if dry_run:
         return 0
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with ProcessGroup(log_dir) as group:
-        for name, argv in plan:
-            group.start(name, *argv)
-        while not stop.wait(0.5):
-            dead = group.dead()
-            if dead:
-                for p in dead:
-                    print(
-                        f"up: {p.name} exited with {p.popen.returncode}; its log "
-                        f"{p.log_path}:\n{p.log_tail(5)}",
-                        file=sys.stderr,
-                    )
-                return 1
-        for p in reversed(group.procs):  # one at a time: sources first, recorder last
-            group.stop(only=[p])
-    return 0
+    with ProcessGroup(log_dir, own_session=True) as group:
+        return Supervisor(group, policy or RestartPolicy()).run(plan, recordings)
