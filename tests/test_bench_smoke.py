@@ -93,3 +93,8 @@ def test_t_pred_pairs_each_ok_with_its_latch_when_either_end_is_missing() -> Non
     for applied in ([ok(1, 12, "A"), ok(2, 32, "B")], [ok(2, 32, "B"), ok(3, 52, "C")]):
         pairs = latch_of_each_applied(applied, latched)
         assert [(a.seq, lat.hex) for a, lat in pairs] == [(a.seq, a.hex) for a in applied]
+
+
+def test_up_restart_bench(tmp_path: Path) -> None:
+    doc = json.loads(run("bench/up_restart.py", "--short", "--json", tmp=tmp_path))
+    assert doc["kills"] == 3 and len(doc["rows"]) == 3

@@ -1,0 +1,221 @@
+"""How long the RIS goes without a driver when ``liveris up`` restarts a killed one.
+
+    python bench/up_restart.py [--kills 10]
+    python bench/up_restart.py --short          # 3 kills, the CI smoke run
+
+``liveris up`` runs a compose file written here (a router and the ris-driver, the
+driver's device mapped through ``devices:`` to a fake RIS board on a pty in this
+process, real serial wire time at 115200 Bd). This process publishes ``ris/config`` at
+50 Hz, as the optimizer would, then SIGKILLs the driver ``--kills`` times. For each
+kill, the time to: the old token's removal as this process sees it; the new driver
+process in /proc (what ``up`` itself adds); the new driver's liveliness token; the
+first pattern the board latches from the new driver (the first latch after its
+``?Pattern`` query: a command of the old driver still on the wire may latch after the
+kill, and is not counted).
+
+Each kill is the driver's first restart within ``up``'s window (``--restart-window``
+1 s, kills at least 2 s apart): the restart without back-off that a lone crash gets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import yaml
+import zenoh
+
+from liveris.bus import BusOptions
+from liveris.fakes.ris_board import FakeRisBoard
+from liveris.procs import children, free_port
+from schemas import RisConfig, bits_to_hex, keys
+
+CONFIG_PERIOD_S = 0.02  # 50 Hz, the optimizer's rate
+RESTART_WINDOW_S = 1.0
+KILL_GAP_S = 2.0  # > the window: every kill is a first restart
+DEADLINE_S = 30.0
+MS = 1e6
+
+
+class Board(FakeRisBoard):
+    """The fake board, noting when each ``?Pattern`` query arrives: a restarted driver
+    asks first, so the first latch after that query is the new driver's."""
+
+    def __init__(self, **kw: object) -> None:
+        super().__init__(**kw)  # type: ignore[arg-type]
+        self.t_queries_ns: list[int] = []
+
+    def _execute(self, line: bytes, t_first_ns: int) -> None:
+        if line == b"?PATTERN":
+            self.t_queries_ns.append(time.time_ns())
+        super()._execute(line, t_first_ns)
+
+
+def compose(tmp: Path, port: int, ns: str, link: Path) -> Path:
+    bus = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", ns, "--no-multicast-scouting"]
+    router = {
+        "mode": "router",
+        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+        "scouting": {"multicast": {"enabled": False}},
+    }
+    (tmp / "router.json5").write_text(json.dumps(router))
+    doc = {
+        "services": {
+            "router": {
+                "image": "eclipse/zenoh:1.10.2",
+                "command": ["--config", "/etc/zenoh/router.json5"],
+                "volumes": [f"{tmp}:/etc/zenoh:ro"],
+            },
+            "ris-driver": {
+                "command": ["liveris", "ris-driver", "--device", "/dev/ttyRIS", *bus],
+                "devices": [f"{link}:/dev/ttyRIS"],
+            },
+        }
+    }
+    path = tmp / "compose.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def config(seq: int) -> bytes:
+    bits = format(seq % (1 << 16), "016b") + "0" * 104  # a new pattern every time
+    return RisConfig(
+        seq=seq,
+        bits=bits,
+        hex=bits_to_hex(bits),
+        mode="active",
+        solver="paper",
+        h_eff_db=-60.0,
+        c_rad=0.0,
+    ).encode()
+
+
+def first_after(times_ns: list[int], t_ns: int) -> int | None:
+    return next((t for t in times_ns if t > t_ns), None)
+
+
+def wait_for(predicate: object, what: str, tmp: Path) -> None:
+    deadline = time.monotonic() + DEADLINE_S
+    while not predicate():  # type: ignore[operator]
+        if time.monotonic() > deadline:
+            raise SystemExit(f"{what} did not happen within {DEADLINE_S:.0f} s; logs in {tmp}")
+        time.sleep(0.002)
+
+
+def kill_the_driver(
+    up_pid: int, board: Board, tokens: list[tuple[int, str]], tmp: Path
+) -> dict[str, float]:
+    """SIGKILL the driver; ms from then to its token's removal, to a new driver process
+    running, to its token and to its first latch."""
+    pid = children(up_pid)["ris-driver"]
+    n_tokens = len(tokens)
+    t_kill_ns = time.time_ns()
+    os.kill(pid, signal.SIGKILL)
+
+    def t_latch_ns() -> int | None:
+        t_query = first_after(board.t_queries_ns, t_kill_ns)
+        latched = [t for t, _ in board.log.latched]
+        return None if t_query is None else first_after(latched, t_query)
+
+    wait_for(lambda: children(up_pid).get("ris-driver", pid) != pid, "a new driver", tmp)
+    t_spawn_ns = time.time_ns()  # to within one scan of /proc (a few ms)
+    wait_for(lambda: "put" in [k for _, k in tokens[n_tokens:]], "a token", tmp)
+    wait_for(lambda: t_latch_ns() is not None, "a latch from the new driver", tmp)
+    t_latch = t_latch_ns()
+    assert t_latch is not None
+    gone = [t for t, k in tokens[n_tokens:] if k == "delete"]
+    back = [t for t, k in tokens[n_tokens:] if k == "put"]
+    return {
+        "token_gone_ms": (gone[0] - t_kill_ns) / MS if gone else float("nan"),
+        "spawned_ms": (t_spawn_ns - t_kill_ns) / MS,
+        "token_ms": (back[0] - t_kill_ns) / MS,
+        "latch_ms": (t_latch - t_kill_ns) / MS,
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--kills", type=int, default=10)
+    parser.add_argument("--short", action="store_true", help="3 kills, for CI")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    kills = 3 if args.short else args.kills
+    tmp = Path(tempfile.mkdtemp(prefix="liveris-up-restart-", dir=os.environ.get("BENCH_OUT")))
+    port, ns = free_port(), f"upr{os.getpid()}"
+    options = BusOptions(connect=(f"tcp/127.0.0.1:{port}",), namespace=ns, multicast_scouting=False)
+    token_key = options.key(f"{keys.ALIVE_PREFIX}/ris-driver")
+    tokens: list[tuple[int, str]] = []  # (t_ns, put|delete) of the driver's token
+    stop = threading.Event()
+    rows: list[dict[str, float]] = []
+    with Board(link=str(tmp / "ris.tty")) as board:
+        path = compose(tmp, port, ns, tmp / "ris.tty")
+        argv = [sys.executable, "-m", "liveris.cli", "up", "-f", str(path), "--logs", str(tmp)]
+        up = subprocess.Popen(
+            [*argv, "--restart-window", str(RESTART_WINDOW_S)],
+            stdout=subprocess.DEVNULL,
+            stderr=open(tmp / "up.err", "wb"),  # noqa: SIM115 - the child's from here on
+        )
+        session = zenoh.open(options.zenoh_config())
+        try:
+            session.liveliness().declare_subscriber(
+                token_key,
+                lambda s: tokens.append(
+                    (time.time_ns(), "put" if s.kind == zenoh.SampleKind.PUT else "delete")
+                ),
+                history=True,
+            )
+            pub = session.declare_publisher(options.key(keys.RIS_CONFIG))
+
+            def publish() -> None:
+                seq = 0
+                while not stop.wait(CONFIG_PERIOD_S):
+                    seq += 1
+                    pub.put(config(seq))
+
+            threading.Thread(target=publish, daemon=True).start()
+            wait_for(lambda: len(board.log.latched) > 5, "the first latches", tmp)
+            for _ in range(kills):
+                rows.append(kill_the_driver(up.pid, board, tokens, tmp))
+                time.sleep(KILL_GAP_S)  # pacing, not synchronisation: outlive up's window
+        finally:
+            stop.set()
+            session.close()
+            up.send_signal(signal.SIGTERM)
+            code = up.wait(30)
+    if code != 0:
+        raise SystemExit(f"liveris up exited with {code}; see {tmp}/up.err")
+
+    def median(k: str) -> float:
+        return round(statistics.median(r[k] for r in rows), 1)
+
+    result = {
+        "kills": len(rows),
+        "token_gone_ms_p50": median("token_gone_ms"),
+        "spawned_ms_p50": median("spawned_ms"),
+        "token_ms_p50": median("token_ms"),
+        "latch_ms_p50": median("latch_ms"),
+        "latch_ms_max": round(max(r["latch_ms"] for r in rows), 1),
+        "logs": str(tmp),
+        "rows": rows,
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
