@@ -9,6 +9,9 @@ COPY pyproject.toml README.md ./
 COPY liveris liveris
 COPY schemas schemas
 COPY services services
+# dialout owns serial devices on Debian and Raspberry Pi OS (gid 20): mav-ingest and the
+# ris-driver open theirs as this user (compose.yaml adds the host's group, in case it
+# differs). The recorder runs as the owner of its data folder instead (compose.yaml).
 RUN pip install --no-cache-dir . && useradd -r -G dialout liveris
 USER liveris
 ENTRYPOINT []

@@ -1,9 +1,12 @@
-# LIVE-RIS on a Raspberry Pi (on the drone) plus a ground laptop.
-#   Pi:      docker compose --profile pi up -d        (LIVERIS_ROUTER=<laptop address>)
+# LIVE-RIS on a Raspberry Pi (on the drone) plus a ground laptop: docs/deployment.md.
+#   Pi:      LIVERIS_ROUTER=<laptop address> docker compose --profile pi up -d
 #   laptop:  docker compose --profile ground up -d
 #   no Docker: liveris up --profile pi    (the same file, as local processes)
+# Variables, all optional: LIVERIS_ROUTER, LIVERIS_ROUTER_CONFIG, LIVERIS_FC_DEVICE,
+# LIVERIS_FC_BAUD, LIVERIS_RIS_DEVICE, LIVERIS_SERIAL_GID, LIVERIS_DATA, LIVERIS_UID,
+# LIVERIS_GID (docs/deployment.md). There is no top-level `name:`: docker-compose 1.29
+# (Debian, Raspberry Pi OS) rejects the file with one; give `-p live-ris` instead.
 # Any service can move: change its profile. Keys and messages: README.md.
-name: live-ris
 
 x-liveris: &liveris
   image: live-ris:latest
@@ -18,10 +21,12 @@ x-liveris: &liveris
 services:
   router:
     image: eclipse/zenoh:1.10.2
-    profiles: [ground]
+    # ground: beside the recorder; router: on its own, e.g. on the Pi for the secure
+    # setup (deploy/zenoh/router-secure.json5), whose router must be on the critical path
+    profiles: [ground, router]
     restart: unless-stopped
     network_mode: host
-    command: ["--config", "/etc/zenoh/router.json5"]
+    command: ["--config", "/etc/zenoh/${LIVERIS_ROUTER_CONFIG:-router.json5}"]
     volumes:
       - ./deploy/zenoh:/etc/zenoh:ro
 
@@ -29,10 +34,12 @@ services:
     <<: *liveris
     profiles: [pi]
     command: ["liveris", "mav-ingest", "--config", "/etc/liveris/pi.toml",
-              "--device", "/dev/ttyACM0", "--baud", "500000",
+              "--device", "/dev/liveris-fc", "--baud", "${LIVERIS_FC_BAUD:-500000}",
               "--connect", "tcp/${LIVERIS_ROUTER:-127.0.0.1}:7447"]
     devices:
-      - /dev/ttyACM0:/dev/ttyACM0
+      - "${LIVERIS_FC_DEVICE:-/dev/ttyACM0}:/dev/liveris-fc" # UART wiring: /dev/serial0
+    group_add:
+      - "${LIVERIS_SERIAL_GID:-dialout}" # the group that owns the device on the host
 
   predictor:
     <<: *liveris
@@ -50,17 +57,24 @@ services:
     <<: *liveris
     profiles: [pi]
     command: ["liveris", "ris-driver", "--config", "/etc/liveris/pi.toml",
-              "--device", "/dev/ttyUSB0",
+              "--device", "/dev/liveris-ris",
               "--connect", "tcp/${LIVERIS_ROUTER:-127.0.0.1}:7447"]
     devices:
-      - /dev/ttyUSB0:/dev/ttyUSB0
+      - "${LIVERIS_RIS_DEVICE:-/dev/ttyUSB0}:/dev/liveris-ris"
+    group_add:
+      - "${LIVERIS_SERIAL_GID:-dialout}"
 
   recorder:
     <<: *liveris
-    profiles: [ground]
+    profiles: [ground, recorder]
+    # Writes as the owner of the data folder (1000: the first user of Raspberry Pi OS
+    # and of most laptops), not as the image's user, whom the folder does not know.
+    user: "${LIVERIS_UID:-1000}:${LIVERIS_GID:-1000}"
+    # A folder: every start, a restart after a crash too, writes a new
+    # flight-<date-time>.mcap in it and never overwrites an earlier flight.
     command: ["liveris", "recorder", "--config", "/etc/liveris/ground.toml",
-              "--out", "/data/flight.mcap",
+              "--out", "/data/",
               "--connect", "tcp/${LIVERIS_ROUTER:-127.0.0.1}:7447"]
     volumes:
       - ./deploy/config:/etc/liveris:ro
-      - ./runs:/data
+      - "${LIVERIS_DATA:-./runs}:/data"

@@ -52,19 +52,26 @@ def load_compose(path: Path) -> dict[str, Any]:
     return doc
 
 
-def _mounts(
+def mounts(
     name: str, svc: dict[str, Any], base: Path, env: dict[str, str]
 ) -> list[tuple[str, str]]:
-    """(container path, host path) for volumes and devices, longest container path first."""
+    """(container path, host path) for volumes and devices, longest container path first;
+    a relative host path is relative to the compose file's folder, as in compose."""
     out = []
     for entry in [*svc.get("volumes", []), *svc.get("devices", [])]:
         if isinstance(entry, dict):  # the long syntax
-            host, container = str(entry.get("source", "")), str(entry.get("target", ""))
+            host = expand(str(entry.get("source", "")), env)
+            container = expand(str(entry.get("target", "")), env)
         else:
             host, _, rest = expand(str(entry), env).partition(":")
             container = rest.split(":")[0]
         if not host or not container:
             raise ValueError(f"{name}: cannot read the mount {entry!r}")
+        if not host.startswith(("/", ".", "~")):  # compose's rule, so no guessing here
+            raise ValueError(
+                f"{name}: {host!r} is a named volume to compose; give a path (/…, ./… or ~/…)"
+            )
+        host = os.path.expanduser(host)
         host_path = host if host.startswith("/") else str((base / host).resolve())
         out.append((container, host_path))
     return sorted(out, key=lambda m: -len(m[0]))
@@ -72,10 +79,10 @@ def _mounts(
 
 def local_argv(name: str, svc: dict[str, Any], base: Path, env: dict[str, str]) -> list[str]:
     """The liveris arguments that run this compose service here."""
-    mounts = _mounts(name, svc, base, env)
+    mapped = mounts(name, svc, base, env)
 
     def host(arg: str) -> str:
-        for container, host_path in mounts:
+        for container, host_path in mapped:
             if arg == container or arg.startswith(container + "/"):
                 return host_path + arg[len(container) :]
         return arg

@@ -1,20 +1,25 @@
-"""compose.yaml checked without a Docker engine, and access control against a real
-zenoh router with the deployment's template."""
+"""compose.yaml checked as compose reads it (a real compose implementation where one is
+installed, no Docker engine needed) and as ``liveris up`` reads it, and access control
+against a real zenoh router with the deployment's template."""
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import subprocess
 import time
 from pathlib import Path
 
 import pytest
+import yaml
 import zenoh
 from conftest import free_port, until
 
 from liveris.bus import BusOptions, bus_options
 from liveris.cli import build_parser, main
 from liveris.config import ConfigError, load_toml
-from liveris.up import load_compose, local_argv, selected, start_order
+from liveris.up import expand, load_compose, local_argv, mounts, selected, start_order
 from schemas import keys
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,7 +51,7 @@ def test_devices_and_config_paths_are_consistent() -> None:
     parser = build_parser()
     for name, svc in liveris_services().items():
         command = svc["command"]
-        devices = {d.split(":")[1] for d in svc.get("devices", [])}
+        devices = {expand(d, ENV).split(":")[1] for d in svc.get("devices", [])}
         if "--device" in command:
             assert command[command.index("--device") + 1] in devices, name
         argv = local_argv(name, svc, ROOT, ENV)
@@ -122,13 +127,137 @@ def test_up_dry_run_maps_container_paths(capsys: pytest.CaptureFixture[str]) -> 
     out = capsys.readouterr().out
     assert "router: liveris router --zenoh-config " + str(ROOT / "deploy/zenoh/router.json5") in out
     assert "recorder: liveris recorder --config " + str(ROOT / "deploy/config/ground.toml") in out
-    assert str(ROOT / "runs/flight.mcap") in out
+    assert f"--out {ROOT / 'runs'}/ " in out  # a folder: a new file per start
     assert set(selected(load_compose(COMPOSE), "pi")) == {
         "mav-ingest",
         "predictor",
         "optimizer",
         "ris-driver",
     }
+
+
+@pytest.fixture
+def no_liveris_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in [n for n in os.environ if n.startswith("LIVERIS_")]:
+        monkeypatch.delenv(name)
+
+
+PI_WIRED_BY_UART = {
+    "LIVERIS_ROUTER": "192.168.1.10",
+    "LIVERIS_ROUTER_CONFIG": "router-secure.json5",
+    "LIVERIS_FC_DEVICE": "/dev/serial0",
+    "LIVERIS_FC_BAUD": "921600",
+    "LIVERIS_RIS_DEVICE": "/dev/serial/by-id/usb-FTDI_Open_Source_RIS-if00-port0",
+    "LIVERIS_SERIAL_GID": "20",
+    "LIVERIS_DATA": "/mnt/usb/flights",
+    "LIVERIS_UID": "1001",
+    "LIVERIS_GID": "1001",
+}
+
+
+def dry_run(capsys: pytest.CaptureFixture[str]) -> dict[str, str]:
+    assert main(["up", "-f", str(COMPOSE), "--dry-run"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    return {line.split(":")[0]: line.split(": ", 1)[1] for line in lines}
+
+
+def test_up_dry_run_maps_the_variables_to_host_paths(
+    no_liveris_env: None, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    plan = dry_run(capsys)  # the defaults
+    assert "--device /dev/ttyACM0 --baud 500000 " in plan["mav-ingest"]
+    assert "--device /dev/ttyUSB0 " in plan["ris-driver"]
+    assert f"--out {ROOT}/runs/ " in plan["recorder"]
+    assert plan["router"].endswith(f"--zenoh-config {ROOT}/deploy/zenoh/router.json5")
+    assert all("tcp/127.0.0.1:7447" in plan[n] for n in plan if n != "router")
+
+    for name, value in PI_WIRED_BY_UART.items():
+        monkeypatch.setenv(name, value)
+    plan = dry_run(capsys)
+    assert "--device /dev/serial0 --baud 921600 " in plan["mav-ingest"]
+    assert f"--device {PI_WIRED_BY_UART['LIVERIS_RIS_DEVICE']} " in plan["ris-driver"]
+    assert "--out /mnt/usb/flights/ " in plan["recorder"]
+    assert plan["router"].endswith(f"--zenoh-config {ROOT}/deploy/zenoh/router-secure.json5")
+    assert all("tcp/192.168.1.10:7447" in plan[n] for n in plan if n != "router")
+
+    # relative to the compose file's folder, as compose has it; empty is unset (":-")
+    monkeypatch.setenv("LIVERIS_DATA", "./flights")
+    monkeypatch.setenv("LIVERIS_ROUTER", "")
+    plan = dry_run(capsys)
+    assert f"--out {ROOT}/flights/ " in plan["recorder"]
+    assert "tcp/127.0.0.1:7447" in plan["recorder"]
+
+
+def test_up_refuses_what_compose_would_take_for_a_named_volume(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setenv("LIVERIS_DATA", "flights")
+    assert main(["up", "-f", str(COMPOSE), "--profile", "ground", "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "named volume" in err, err
+
+
+# --- a real compose implementation --------------------------------------------------------
+def compose_commands() -> list[list[str]]:
+    found = []
+    if shutil.which("docker-compose"):  # v1 (1.29 on Debian 12, Raspberry Pi OS) or v2
+        found.append(["docker-compose"])
+    if shutil.which("docker"):
+        probe = subprocess.run(["docker", "compose", "version"], capture_output=True, timeout=60)
+        if probe.returncode == 0:  # the v2 plugin
+            found.append(["docker", "compose"])
+    return found
+
+
+COMPOSE_ENVS = {
+    "defaults": {},
+    "pi-wired-by-uart": PI_WIRED_BY_UART,
+    "relative-data-empty-router": {"LIVERIS_DATA": "./flights", "LIVERIS_ROUTER": ""},
+}
+
+
+def _compose_mounts(svc: dict) -> list[tuple[str, str]]:
+    """(container, host) from `compose config`: short syntax in v1, long in v2."""
+    out = []
+    for entry in [*svc.get("volumes", []), *svc.get("devices", [])]:
+        if isinstance(entry, dict):
+            out.append((entry["target"], entry["source"]))
+        else:
+            host, container = entry.split(":")[:2]
+            out.append((container, host))
+    return sorted(out)
+
+
+@pytest.mark.parametrize("env_name", list(COMPOSE_ENVS))
+@pytest.mark.parametrize(
+    "tool", compose_commands() or [None], ids=lambda t: " ".join(t or ["none"])
+)
+def test_a_real_compose_takes_the_file_and_reads_it_as_up_does(
+    tool: list[str] | None, env_name: str
+) -> None:
+    if tool is None:
+        pytest.skip("no compose implementation installed (apt-get install docker-compose)")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("LIVERIS_")}
+    env.update(COMPOSE_ENVS[env_name])
+    cmd = [*tool, "-f", str(COMPOSE), "--project-directory", str(ROOT)]
+
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [*cmd, *args], env=env, cwd=ROOT, capture_output=True, text=True, timeout=120
+        )
+
+    checked = run("config", "-q")
+    assert checked.returncode == 0, checked.stderr
+    assert not checked.stderr.strip(), checked.stderr  # no warnings either (unset variables)
+    resolved = yaml.safe_load(run("config").stdout)["services"]
+    doc = load_compose(COMPOSE)
+    assert set(resolved) == set(doc["services"])
+    for name, svc in doc["services"].items():
+        ours = [expand(str(a), env) for a in svc["command"]]
+        assert [str(a) for a in resolved[name]["command"]] == ours, name
+        assert _compose_mounts(resolved[name]) == sorted(mounts(name, svc, ROOT, env)), name
+    user = resolved["recorder"]["user"]
+    assert user == f"{env.get('LIVERIS_UID', '1000')}:{env.get('LIVERIS_GID', '1000')}"
 
 
 # --- access control -----------------------------------------------------------------------
