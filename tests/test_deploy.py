@@ -188,6 +188,22 @@ def test_up_dry_run_maps_the_variables_to_host_paths(
     assert "tcp/127.0.0.1:7447" in plan["recorder"]
 
 
+def test_up_takes_several_profiles_as_compose_does(capsys: pytest.CaptureFixture[str]) -> None:
+    """The router on the Pi (the secure setup): the router profile beside pi; the
+    laptop then runs the recorder profile alone."""
+    pi = ["mav-ingest", "predictor", "optimizer", "ris-driver"]
+    for profiles, expected in (
+        (["pi", "router"], {"router", *pi}),
+        (["recorder"], {"recorder"}),
+        (["ground"], {"router", "recorder"}),
+        (["all"], {"router", "recorder", *pi}),
+    ):
+        argv = ["up", "-f", str(COMPOSE), "--dry-run"]
+        assert main([*argv, *(a for p in profiles for a in ("--profile", p))]) == 0
+        out = capsys.readouterr().out
+        assert {line.split(":")[0] for line in out.splitlines()} == expected, profiles
+
+
 def test_up_refuses_what_compose_would_take_for_a_named_volume(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -239,7 +255,11 @@ def test_a_real_compose_takes_the_file_and_reads_it_as_up_does(
         pytest.skip("no compose implementation installed (apt-get install docker-compose)")
     env = {k: v for k, v in os.environ.items() if not k.startswith("LIVERIS_")}
     env.update(COMPOSE_ENVS[env_name])
+    doc = load_compose(COMPOSE)
+    profiles = sorted({p for svc in doc["services"].values() for p in svc.get("profiles", [])})
+    # v2 resolves only the services of the profiles given
     cmd = [*tool, "-f", str(COMPOSE), "--project-directory", str(ROOT)]
+    cmd += [arg for p in profiles for arg in ("--profile", p)]
 
     def run(*args: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run(
@@ -250,7 +270,6 @@ def test_a_real_compose_takes_the_file_and_reads_it_as_up_does(
     assert checked.returncode == 0, checked.stderr
     assert not checked.stderr.strip(), checked.stderr  # no warnings either (unset variables)
     resolved = yaml.safe_load(run("config").stdout)["services"]
-    doc = load_compose(COMPOSE)
     assert set(resolved) == set(doc["services"])
     for name, svc in doc["services"].items():
         ours = [expand(str(a), env) for a in svc["command"]]
