@@ -168,6 +168,9 @@ def diagnosis(rig: Rig) -> str:
     return f"up stderr:\n{err_text(rig)}\n{tails}"
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # opens a file and, once finished, closes it
+
+
 def test_a_killed_service_is_restarted_and_the_others_keep_running(rig: Rig) -> None:
     out = rig.dir / "flight.mcap"
     rig.write(
@@ -175,37 +178,46 @@ def test_a_killed_service_is_restarted_and_the_others_keep_running(rig: Rig) -> 
             "predictor": ["predictor", *rig.bus],
             "optimizer": ["optimizer", "--scenario", "ii", *rig.bus],
             "recorder": ["recorder", "--out", str(out), *rig.bus],
+            # no board: the driver runs and keeps looking for its device
+            "ris-driver": ["ris-driver", "--device", str(rig.dir / "no-board"), *rig.bus],
         }
     )
-    names = ["predictor", "optimizer", "recorder"]
+    names = ["predictor", "optimizer", "recorder", "ris-driver"]
     with liveris_up(rig) as up, zenoh.open(rig.options.zenoh_config()) as me:
         tokens = Tokens(me, rig.options)
         assert until(lambda: all("put" in tokens.events(n) for n in names), 30), diagnosis(rig)
         pids = children(up.pid)
         assert set(pids) == {"router", *names}, pids
 
-        os.kill(pids["predictor"], signal.SIGKILL)
-        # its token goes, and comes back from a new process
-        assert until(lambda: tokens.events("predictor")[-2:] == ["delete", "put"], 30), (
-            tokens.seen,
-            diagnosis(rig),
-        )
+        for victim in ("predictor", "ris-driver"):
+            os.kill(pids[victim], signal.SIGKILL)
+            # its token goes, and comes back from a new process
+            assert until(lambda: tokens.events(victim)[-2:] == ["delete", "put"], 30), (  # noqa: B023
+                tokens.seen,
+                diagnosis(rig),
+            )
         now = children(up.pid)
-        assert now["predictor"] != pids["predictor"] and alive(now["predictor"])
-        assert {n: now[n] for n in ("router", "optimizer", "recorder")} == {
-            n: pids[n] for n in ("router", "optimizer", "recorder")
-        }
+        for victim in ("predictor", "ris-driver"):
+            assert now[victim] != pids[victim] and alive(now[victim]), victim
+        others = ("router", "optimizer", "recorder")
+        assert {n: now[n] for n in others} == {n: pids[n] for n in others}
         assert tokens.events("optimizer") == ["put"] and tokens.events("recorder") == ["put"]
-        restart_lines = [ln for ln in err_text(rig).splitlines() if "predictor" in ln]
-        assert len(restart_lines) == 1 and "killed by SIGKILL" in restart_lines[0], err_text(rig)
-        assert "restarting it in 0.5 s" in restart_lines[0]  # back-off: not the driver
+        lines = err_text(rig).splitlines()
+        predictor = [ln for ln in lines if ln.startswith("up: predictor ")]
+        driver = [ln for ln in lines if ln.startswith("up: ris-driver ")]
+        assert len(predictor) == 1 and len(driver) == 1, lines
+        assert "killed by SIGKILL" in predictor[0] and "killed by SIGKILL" in driver[0]
+        assert "restarting it in 0.5 s" in predictor[0]  # back-off
+        assert "restarting it now" in driver[0]  # the board holds a stale pattern meanwhile
+        assert "no-board" in driver[0]  # the end of its log: it was looking for the board
         assert up.poll() is None
 
         up.send_signal(signal.SIGTERM)
         assert up.wait(30) == 0, diagnosis(rig)
         tokens.sub.undeclare()
-    assert not any(alive(p) for p in [*pids.values(), now["predictor"]])
-    assert out.stat().st_size > 0
+    assert not any(alive(p) for p in [*pids.values(), *now.values()])
+    data = out.read_bytes()
+    assert data.startswith(MCAP_MAGIC) and data.endswith(MCAP_MAGIC)  # finished, not cut
 
 
 def test_a_service_that_keeps_dying_makes_up_give_up(rig: Rig) -> None:
@@ -248,7 +260,7 @@ def test_a_recorder_is_never_restarted_over_its_own_file(rig: Rig) -> None:
         size = out.stat().st_size
         assert children(up.pid).get("predictor") == pids["predictor"]
         assert "recorder" not in children(up.pid)
-        up.send_signal(signal.SIGTERM)
+        up.send_signal(signal.SIGINT)  # a Ctrl-C
         assert up.wait(30) == 0, diagnosis(rig)
         tokens.sub.undeclare()
     assert out.stat().st_size == size  # what it had written is all still there
