@@ -39,7 +39,8 @@ import zenoh
 from liveris.bus import BusOptions
 from liveris.fakes.ris_board import FakeRisBoard
 from liveris.procs import children, free_port
-from schemas import RisConfig, bits_to_hex, keys
+from schemas import keys
+from tests.tests_support import config  # a valid ris/config, a new pattern each seq
 
 CONFIG_PERIOD_S = 0.02  # 50 Hz, the optimizer's rate
 RESTART_WINDOW_S = 1.0
@@ -86,19 +87,6 @@ def compose(tmp: Path, port: int, ns: str, link: Path) -> Path:
     path = tmp / "compose.yaml"
     path.write_text(yaml.safe_dump(doc))
     return path
-
-
-def config(seq: int) -> bytes:
-    bits = format(seq % (1 << 16), "016b") + "0" * 104  # a new pattern every time
-    return RisConfig(
-        seq=seq,
-        bits=bits,
-        hex=bits_to_hex(bits),
-        mode="active",
-        solver="paper",
-        h_eff_db=-60.0,
-        c_rad=0.0,
-    ).encode()
 
 
 def first_after(times_ns: list[int], t_ns: int) -> int | None:
@@ -181,7 +169,7 @@ def main() -> int:
                 seq = 0
                 while not stop.wait(CONFIG_PERIOD_S):
                     seq += 1
-                    pub.put(config(seq))
+                    pub.put(config(seq).encode())
 
             threading.Thread(target=publish, daemon=True).start()
             wait_for(lambda: len(board.log.latched) > 5, "the first latches", tmp)
