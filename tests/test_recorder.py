@@ -70,6 +70,58 @@ def test_recorder_writes_every_topic_with_schemas(bus: Bus, tmp_path: Path) -> N
     assert mode.payload == b"alternate"
 
 
+def _state_with(**patch: object) -> bytes:
+    obj = state(7).to_dict()
+    obj.update(patch)
+    return json.dumps(obj).encode()
+
+
+# Payloads no service would accept; the recorder keeps each one, byte for byte, in the
+# order given (the first on ris/mode and on sim/phase decides those topics' encoding).
+HOSTILE = [
+    ("uav/state", b"[" * 100_000 + b"]" * 100_000),  # deep nesting
+    ("uav/state", _state_with(t_rx_ns=-1)),  # MCAP times are unsigned
+    ("uav/state", _state_with(t_rx_ns=2**64)),
+    ("uav/state", _state_with(t_rx_ns=10**30)),
+    ("uav/state", _state_with(t_rx_ns=1.5e9)),
+    ("uav/state", _state_with(t_rx_ns=True)),
+    ("ris/config", b'{"t_target_ns": -5, "seq": 1}'),
+    ("mcs/pose", b'{"t_ns": 1, "pad": "' + b"x" * 5_000_000 + b'"}'),  # 5 MB
+    ("vna/s21", b"not json"),
+    ("ris/applied", b"\xff\xfe\x00\x80"),  # not UTF-8
+    ("ris/mode", b"{" * 50_000),  # not JSON, and nested past the recursion limit
+    ("ris/mode", b"[" * 100_000 + b"]" * 100_000),
+    ("sim/phase", b"\xc3\x28"),
+    ("rogue/topic", b"[[[[1]]]]"),
+]
+
+
+def test_recorder_keeps_every_hostile_payload_and_keeps_running(bus: Bus, tmp_path: Path) -> None:
+    out = tmp_path / "flight.mcap"
+    rec = RecorderService(RecorderConfig(out=str(out)), bus.options)
+    with running(rec):
+        k = 0
+        while not until(lambda: rec.status()["recorded"] > 0, 0.02):
+            bus.put("uav/state", state(k).encode())  # until the route is up
+            k += 1
+        first = rec.status()["recorded"]
+        for key, payload in HOSTILE:
+            bus.put(key, payload)
+        bus.put("uav/state", state(10_000).encode())  # and life goes on
+        assert until(lambda: rec.status()["recorded"] == first + len(HOSTILE) + 1, 10.0), (
+            rec.status()
+        )
+        assert not rec.stop.is_set()
+    got = [(m.topic, m.payload) for m in read_messages(out)]
+    for item in HOSTILE:
+        assert item in got, item[0]
+    assert got[-1] == ("uav/state", state(10_000).encode())
+    # an unusable own time leaves the receive time as publish time
+    for m in read_messages(out, ["uav/state", "ris/config"]):
+        if m.payload in (HOSTILE[1][1], HOSTILE[2][1], HOSTILE[6][1]):
+            assert m.publish_time_ns == m.log_time_ns
+
+
 def test_recover_salvages_all_flushed_chunks(bus: Bus, tmp_path: Path) -> None:
     out = tmp_path / "flight.mcap"
     rec = RecorderService(RecorderConfig(out=str(out), flush_s=0.1), bus.options)

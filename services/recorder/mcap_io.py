@@ -37,15 +37,29 @@ OWN_TIME_FIELD = {
 }
 
 
+# MCAP times are unsigned 64-bit: anything else cannot be framed as a time.
+MCAP_TIME_END = 1 << 64
+
+
+def mcap_time(value: object) -> int | None:
+    """value when it can be an MCAP time (an int in 0..2**64-1, not a bool), else None."""
+    if type(value) is int and 0 <= value < MCAP_TIME_END:
+        return value
+    return None
+
+
 def own_time_ns(topic: str, payload: bytes, default_ns: int) -> int:
+    """The message's own time (OWN_TIME_FIELD) when it has a usable one, else default_ns.
+    Any payload at all may arrive here: the recorder keeps what services reject."""
     name = OWN_TIME_FIELD.get(topic)
     if name is None:
         return default_ns
     try:
         value = json.loads(payload).get(name)
-    except (ValueError, AttributeError):
+    except (ValueError, AttributeError, RecursionError):  # not JSON, not an object, too deep
         return default_ns
-    return value if isinstance(value, int) and not isinstance(value, bool) else default_ns
+    own = mcap_time(value)
+    return default_ns if own is None else own
 
 
 class FlightWriter:
@@ -82,7 +96,7 @@ class FlightWriter:
             try:
                 json.loads(payload)
                 encoding = MESSAGE_ENCODING_JSON
-            except ValueError:
+            except (ValueError, RecursionError):  # nested past the parser's limit counts too
                 encoding = MESSAGE_ENCODING_TEXT
         channel = self._writer.register_channel(topic, encoding, schema_id)
         self._channels[topic] = channel
@@ -91,6 +105,10 @@ class FlightWriter:
     def add(
         self, topic: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None
     ) -> None:
+        # Checked before the MCAP writer sees them: it would fail halfway into a record.
+        for what, t in (("log time", log_time_ns), ("publish time", publish_time_ns)):
+            if t is not None and mcap_time(t) is None:
+                raise ValueError(f"{topic}: {what} {t!r} is not an MCAP time (0 to 2**64-1 ns)")
         channel = self.channel_for(topic, payload)
         seq = self._sequence.get(topic, 0)
         self._sequence[topic] = seq + 1
