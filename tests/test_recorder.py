@@ -208,3 +208,44 @@ def test_replay_ends_only_when_the_services_have_taken_every_sample(
             replay.run()  # returns after its end-of-replay round trip
             assert consumer.handled == n  # at once: nothing is still in flight
             assert replay.flushed_by == ["slow-consumer"]
+
+
+def test_status_is_one_consistent_snapshot_while_the_writer_adds_topics(
+    bus: Bus, tmp_path: Path
+) -> None:
+    """The status hook runs in zenoh's thread while the writer thread adds messages and
+    new topics: every answer is whole (recorded == the sum over topics), none raises."""
+    import sys
+    import threading
+
+    rec = RecorderService(RecorderConfig(out=str(tmp_path / "f.mcap")), bus.options)
+    bad: list[object] = []
+    done = threading.Event()
+
+    def poll() -> None:  # as the status queryable's callback does, as often as it can
+        while not done.is_set():
+            try:
+                st = rec.status()
+            except Exception as exc:
+                bad.append(exc)
+                return
+            if st["recorded"] != sum(st["topics"].values()):
+                bad.append(st)
+                return
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as the interpreter can
+    poller = threading.Thread(target=poll)
+    try:
+        with running(rec):
+            poller.start()
+            n = 20_000
+            for i in range(n):
+                bus.put(f"t/{i % 3000}", b"{}")
+            assert until(lambda: rec.status()["recorded"] == n or bool(bad), 30.0)
+    finally:
+        done.set()
+        if poller.is_alive():
+            poller.join()
+        sys.setswitchinterval(old)
+    assert not bad, bad[0]

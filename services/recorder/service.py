@@ -8,6 +8,7 @@ at most that much, and SIGTERM/SIGINT drain the queue and finish the file proper
 from __future__ import annotations
 
 import argparse
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +46,11 @@ class RecorderService(Service):
         self.writer: FlightWriter | None = None
         self._file: Any = None
         self._last_flush = time.monotonic()
+        # Written by the writer thread, read by the status queryable in zenoh's thread:
+        # both under this lock, so an answer is one consistent snapshot.
+        self._counts_lock = threading.Lock()
         self.per_topic: dict[str, int] = {}
+        self.recorded = 0
 
     def open(self) -> None:
         Path(self.config.out).parent.mkdir(parents=True, exist_ok=True)
@@ -64,19 +69,24 @@ class RecorderService(Service):
 
     def declare(self) -> None:
         self.subscribe(self.config.key, self.inbox)
-        self.add_status(
-            lambda: {
-                "out": self.config.out,
-                "recorded": self.writer.messages if self.writer else 0,
-                "queued": self.inbox.qsize(),
-                "topics": dict(self.per_topic),
-            }
-        )
+        self.add_status(self._status)
+
+    def _status(self) -> dict[str, Any]:
+        with self._counts_lock:
+            recorded, topics = self.recorded, dict(self.per_topic)
+        return {
+            "out": self.config.out,
+            "recorded": recorded,
+            "queued": self.inbox.qsize(),
+            "topics": topics,
+        }
 
     def _write(self, item: Received) -> None:
         assert self.writer is not None
         self.writer.add(item.key, item.payload, item.t_rx_ns)
-        self.per_topic[item.key] = self.per_topic.get(item.key, 0) + 1
+        with self._counts_lock:
+            self.per_topic[item.key] = self.per_topic.get(item.key, 0) + 1
+            self.recorded += 1
         self.count_in()
 
     def run(self) -> None:
