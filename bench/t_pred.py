@@ -54,7 +54,7 @@ def main() -> int:
     )
     if run_demo(plan) != 0:
         return 1
-    rec = load(out / "flight.mcap")
+    rec = load(json.loads((out / "summary.json").read_text())["recording"])  # --out may be reused
     window = hover_window(rec)
     assert window is not None
     boot_wall_ns = rec.sim_boot_ns

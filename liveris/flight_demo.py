@@ -17,10 +17,11 @@ from pathlib import Path
 
 import zenoh
 
-from liveris.bus import BusOptions
+from liveris.bus import BusOptions, query_status
 from liveris.evaluate import hover_window, load, prediction_errors, s21_summary
 from liveris.procs import ProcessGroup, free_port
 from liveris.scenarios import Scenario
+from schemas import keys
 
 EXIT_FAILED = 1
 SCHEDULES = {
@@ -110,6 +111,7 @@ def run_demo(plan: DemoPlan) -> int:
         BusOptions(listen=(endpoint,), mode="router", multicast_scouting=False).zenoh_config()
     )
     failed: str | None = None
+    recording = plan.out / "flight.mcap"
     try:
         with ProcessGroup(plan.out / "logs") as group:
             session = zenoh.open(bus.zenoh_config())
@@ -137,6 +139,10 @@ def run_demo(plan: DemoPlan) -> int:
             # Each producer starts once its consumers have subscribed, so the recording
             # has the flight from its first state.
             failed = group.wait_up(session, bus)
+            # An --out folder used before holds flight.mcap already: the recorder then
+            # writes flight-2.mcap, and says so in its status.
+            for st in query_status(session, bus.key(f"{keys.STATUS_PREFIX}/recorder"), 5.0):
+                recording = Path(st["out"])
             if failed is None:
                 group.start("mav-ingest", "mav-ingest", "--device", str(fc_tty), *common)
                 failed = group.wait_up(session, bus)
@@ -159,7 +165,7 @@ def run_demo(plan: DemoPlan) -> int:
     if failed:
         print(f"demo: FAILED: {failed}", file=sys.stderr)
         return EXIT_FAILED
-    return summarize(plan.out / "flight.mcap", plan.out)
+    return summarize(recording, plan.out)
 
 
 def _fly(
@@ -214,7 +220,7 @@ def summarize(mcap_path: Path, out_dir: Path) -> int:
         return EXIT_FAILED
     pred = prediction_errors(rec, window)
     s21 = s21_summary(rec, window)
-    summary = {"prediction": pred, "s21": s21, "topics": rec.counts}
+    summary = {"recording": str(mcap_path), "prediction": pred, "s21": s21, "topics": rec.counts}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(
         f"\nrecorded {sum(rec.counts.values())} messages on {len(rec.counts)} topics "

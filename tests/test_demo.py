@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from tests_support import tiny_flight
 
 from liveris.evaluate import load
 from liveris.flight_demo import DemoPlan, run_demo
@@ -30,6 +31,8 @@ TOPICS = {
 
 
 def test_short_demo_flight(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # an earlier run's recording in the same --out folder: kept, and not the one evaluated
+    old = tiny_flight(tmp_path / "flight.mcap").read_bytes()
     plan = DemoPlan(
         scenario=get_scenario("ii"),
         out=tmp_path,
@@ -41,7 +44,8 @@ def test_short_demo_flight(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert run_demo(plan) == 0
     printed = capsys.readouterr().out
     assert "hover phase 5/5: alternate" in printed and "last EKF / forward" in printed
-    rec = load(tmp_path / "flight.mcap")
+    assert (tmp_path / "flight.mcap").read_bytes() == old
+    rec = load(tmp_path / "flight-2.mcap")
     assert set(rec.counts) >= TOPICS, set(rec.counts)
     summary = json.loads((tmp_path / "summary.json").read_text())
     fwd, last = summary["prediction"]["forward"], summary["prediction"]["last_ekf"]

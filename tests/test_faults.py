@@ -23,7 +23,7 @@ from liveris.fakes.flight_controller import FakeFlightController
 from liveris.fakes.noise import noisy_stream
 from liveris.fakes.ris_board import FakeRisBoard
 from liveris.fakes.transport import PtyTransport
-from liveris.procs import ProcessGroup
+from liveris.procs import Proc, ProcessGroup
 from schemas import RisPose, UavState
 from services.mav_ingest.core import IngestConfig
 from services.mav_ingest.service import MavIngestService
@@ -215,61 +215,114 @@ def test_router_restart_is_survived_within_3_s(tmp_path: Path) -> None:
     assert min(got) <= seq_kill < max(got), (min(got), seq_kill, max(got))
 
 
-@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM"])
-def test_recorder_killed_or_stopped(tmp_path: Path, how: str) -> None:
-    port = free_port()
-    ns = f"rk{uuid.uuid4().hex[:6]}"
-    out = tmp_path / "f.mcap"
-    with ProcessGroup(tmp_path) as group:
-        group.start(
-            "router", "router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"
-        )
-        rec = group.start(
-            "recorder",
-            "recorder",
-            "--out",
-            str(out),
-            "--connect",
-            f"tcp/127.0.0.1:{port}",
-            "--namespace",
-            ns,
-            "--no-multicast-scouting",
-        )
-        me = zenoh.open(
+class RecorderRig:
+    """A router and recorder processes on a namespace of their own, and the test's
+    session publishing a 50 Hz flight of states into it."""
+
+    def __init__(self, group: ProcessGroup) -> None:
+        self.group = group
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.ns = f"rk{uuid.uuid4().hex[:6]}"
+        group.start("router", "router", "--listen", self.endpoint, "--no-multicast-scouting")
+        self.session = zenoh.open(
             BusOptions(
-                connect=(f"tcp/127.0.0.1:{port}",), namespace=ns, multicast_scouting=False
+                connect=(self.endpoint,), namespace=self.ns, multicast_scouting=False
             ).zenoh_config()
         )
-        pub = me.declare_publisher(
-            f"{ns}/uav/state", congestion_control=zenoh.CongestionControl.BLOCK
+        self.pub = self.session.declare_publisher(
+            f"{self.ns}/uav/state", congestion_control=zenoh.CongestionControl.BLOCK
         )
-        # the recorder is up and routed once its status answers
-        assert until(
-            lambda: any(r.ok for r in me.get(f"{ns}/liveris/status/recorder", timeout=0.5)), 20
+        self.published = 0
+
+    def start_recorder(self, name: str, *args: str) -> Proc:
+        proc = self.group.start(
+            name,
+            "recorder",
+            *args,
+            "--connect",
+            self.endpoint,
+            "--namespace",
+            self.ns,
+            "--no-multicast-scouting",
         )
-        published = 0
-        t_end = time.monotonic() + 3.0
-        while time.monotonic() < t_end:  # 50 Hz flight
-            published += 1
-            pub.put(_state(published))
+        # up and routed once its status answers
+        assert until(lambda: self.status() is not None, 20), proc.log_tail()
+        return proc
+
+    def status(self) -> dict | None:
+        for st in query_status(self.session, f"{self.ns}/liveris/status/recorder", 0.5):
+            return st
+        return None
+
+    def fly(self, seconds: float) -> list[int]:
+        """Publish states at 50 Hz; returns their sequence numbers."""
+        seqs = []
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            self.published += 1
+            seqs.append(self.published)
+            self.pub.put(_state(self.published))
             time.sleep(0.02)  # the 50 Hz publishing rate, not a synchronisation
+        return seqs
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def _kill(proc: Proc) -> None:
+    os.kill(proc.popen.pid, signal.SIGKILL)
+    proc.popen.wait()
+
+
+def _recovered_seqs(src: Path, dst: Path) -> set[int]:
+    recover(src, dst)
+    return {json.loads(m.payload)["seq"] for m in read_messages(dst, ["uav/state"])}
+
+
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM"])
+def test_recorder_killed_or_stopped(tmp_path: Path, how: str) -> None:
+    out = tmp_path / "f.mcap"
+    with ProcessGroup(tmp_path) as group:
+        rig = RecorderRig(group)
+        rec = rig.start_recorder("recorder", "--out", str(out))
+        published = len(rig.fly(3.0))
         if how == "SIGKILL":
-            os.kill(rec.popen.pid, signal.SIGKILL)
-            rec.popen.wait()
+            _kill(rec)
         else:
             group.stop(only=[rec])
-        me.close()
+        rig.close()
     if how == "SIGKILL":
-        fixed = tmp_path / "fixed.mcap"
-        report = recover(out, fixed)
-        # all but at most the last second (one flush period) at 50 Hz
-        kept = report["topics"].get("uav/state", 0)
+        kept = len(_recovered_seqs(out, tmp_path / "fixed.mcap"))
         print(f"SIGKILL: recovered {kept} of {published} published")
-        assert kept >= published - 50, (report, published)
+        # all but at most the last second (one flush period) at 50 Hz
+        assert kept >= published - 50, (kept, published)
     else:
         got = [m for m in read_messages(out, ["uav/state"])]
         print(f"SIGTERM: recorded {len(got)} of {published} published")
         assert len(got) == published  # nothing lost
+
+
+def test_a_restarted_recorder_never_truncates_a_recording(tmp_path: Path) -> None:
+    """compose restarts a crashed recorder with the same --out: the first recording stays,
+    the second goes beside it."""
+    out = tmp_path / "data" / "flight.mcap"
+    files, runs = [], []
+    with ProcessGroup(tmp_path) as group:
+        rig = RecorderRig(group)
+        for name in ("recorder-1", "recorder-2"):
+            rec = rig.start_recorder(name, "--out", str(out))
+            files.append(Path(rig.status()["out"]))  # type: ignore[index]
+            runs.append(rig.fly(2.0))
+            _kill(rec)
+        rig.close()
+    assert files == [out, out.with_name("flight-2.mcap")]
+    got = set()
+    for k, f in enumerate(files):
+        got |= _recovered_seqs(f, tmp_path / f"fixed-{k}.mcap")
+    for seqs in runs:
+        missing = [s for s in seqs if s not in got]
+        # at most the last flush period of each run (1 s at 50 Hz, 50 ms of polling late)
+        assert set(missing) <= set(seqs[-53:]), (len(missing), len(seqs))
 
 
 def _poisoned_state(**patch: object) -> bytes:

@@ -3,6 +3,8 @@ reading them back, salvaging a file whose writer was killed. No zenoh here."""
 
 from __future__ import annotations
 
+import datetime
+import itertools
 import json
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -60,6 +62,37 @@ def own_time_ns(topic: str, payload: bytes, default_ns: int) -> int:
         return default_ns
     own = mcap_time(value)
     return default_ns if own is None else own
+
+
+def create_new(path: str | Path) -> IO[bytes]:
+    """Open a new file for writing, its folder created if missing. Never an existing
+    file: O_EXCL refuses one even when it appears between a check and the open."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return open(path, "xb")
+
+
+def recording_candidates(out: str, now: datetime.datetime) -> Iterator[Path]:
+    """Where ``--out`` may write, in order: ``out`` itself, or ``flight-<local time>.mcap``
+    in it when it is a folder (or ends with "/"); then ``<stem>-2<suffix>``, ``-3``, ..."""
+    if out.endswith(("/", "\\")) or Path(out).is_dir():
+        first = Path(out) / f"flight-{now.strftime('%Y%m%d-%H%M%S')}.mcap"
+    else:
+        first = Path(out)
+    yield first
+    for k in itertools.count(2):
+        yield first.with_name(f"{first.stem}-{k}{first.suffix}")
+
+
+def open_recording(out: str) -> tuple[Path, IO[bytes]]:
+    """A new recording file for ``--out``: a recorder restarted with the same arguments
+    (compose does that) writes the next free name and never truncates a recording."""
+    for path in recording_candidates(out, datetime.datetime.now()):
+        try:
+            return path, create_new(path)
+        except FileExistsError:
+            continue
+    raise AssertionError("unreachable: the candidates never end")
 
 
 class FlightWriter:

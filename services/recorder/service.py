@@ -17,7 +17,7 @@ from typing import Any, Literal
 from liveris import __version__
 from liveris.bus import BusOptions, Fifo, Received, Service, log
 from liveris.config import build, section
-from services.recorder.mcap_io import FlightWriter
+from services.recorder.mcap_io import FlightWriter, open_recording
 
 NAME = "recorder"
 POLL_S = 0.05
@@ -45,6 +45,7 @@ class RecorderService(Service):
         self.inbox: Fifo[Received] = Fifo()
         self.writer: FlightWriter | None = None
         self._file: Any = None
+        self.path: Path | None = None  # the file actually written (config.out may be taken)
         self._last_flush = time.monotonic()
         # Written by the writer thread, read by the status queryable in zenoh's thread:
         # both under this lock, so an answer is one consistent snapshot.
@@ -53,8 +54,13 @@ class RecorderService(Service):
         self.recorded = 0
 
     def open(self) -> None:
-        Path(self.config.out).parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.config.out, "wb")  # noqa: SIM115 - closed in close()
+        try:
+            self.path, self._file = open_recording(self.config.out)
+        except OSError as exc:
+            raise ValueError(
+                f"cannot create a recording for --out {self.config.out}: {exc}"
+            ) from None
+        log.info("%s: recording to %s", self.name, self.path)
         self.writer = FlightWriter(
             self._file,
             self.config.compression,
@@ -65,7 +71,11 @@ class RecorderService(Service):
                 "started_ns": str(time.time_ns()),
             },
         )
-        super().open()
+        try:
+            super().open()
+        except BaseException:
+            self._file.close()  # the header alone: still a readable recording
+            raise
 
     def declare(self) -> None:
         self.subscribe(self.config.key, self.inbox)
@@ -75,7 +85,7 @@ class RecorderService(Service):
         with self._counts_lock:
             recorded, topics = self.recorded, dict(self.per_topic)
         return {
-            "out": self.config.out,
+            "out": str(self.path),
             "recorded": recorded,
             "queued": self.inbox.qsize(),
             "topics": topics,
@@ -109,11 +119,15 @@ class RecorderService(Service):
         self.writer = None
         writer.finish()
         self._file.close()
-        log.info("%s: %d messages in %s", self.name, writer.messages, self.config.out)
+        log.info("%s: %d messages in %s", self.name, writer.messages, self.path)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", help="MCAP file to write (default flight.mcap)")
+    p.add_argument(
+        "--out",
+        help="MCAP file to write (default flight.mcap; if taken, flight-2.mcap, ...), or a "
+        "folder for flight-<date-time>.mcap",
+    )
     p.add_argument("--flush-s", type=float, help="chunk flush period, s (default 1)")
 
 
