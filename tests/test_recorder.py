@@ -249,3 +249,29 @@ def test_status_is_one_consistent_snapshot_while_the_writer_adds_topics(
             poller.join()
         sys.setswitchinterval(old)
     assert not bad, bad[0]
+
+
+def test_out_names_a_new_file_every_time(tmp_path: Path) -> None:
+    import datetime
+    import re
+
+    from services.recorder.mcap_io import open_recording, recording_candidates
+
+    taken = tmp_path / "f.mcap"
+    taken.write_bytes(b"an earlier flight")
+    got = []
+    for _ in range(3):
+        path, f = open_recording(str(taken))
+        f.close()
+        got.append(path)
+    assert got == [tmp_path / "f-2.mcap", tmp_path / "f-3.mcap", tmp_path / "f-4.mcap"]
+    assert taken.read_bytes() == b"an earlier flight"
+    # a folder, existing or to be created (a trailing "/"), gets a time-stamped name
+    now = datetime.datetime(2025, 3, 4, 5, 6, 7)
+    assert (
+        next(recording_candidates(str(tmp_path), now)) == tmp_path / "flight-20250304-050607.mcap"
+    )
+    path, f = open_recording(f"{tmp_path}/runs/")
+    f.close()
+    assert path.parent == tmp_path / "runs"
+    assert re.fullmatch(r"flight-\d{8}-\d{6}\.mcap", path.name), path.name
