@@ -13,8 +13,10 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from liveris.errors import RunError
 from liveris.scenarios import SCENARIOS, get_scenario
 
+EXIT_FAILED = 1
 EXIT_USAGE = 2
 
 
@@ -595,6 +597,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (UsageError, ValueError) as exc:
         print(f"liveris {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except RunError as exc:
+        print(f"liveris {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         return 130
 

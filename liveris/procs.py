@@ -40,6 +40,14 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+# Set in the child itself rather than in a preexec_fn, which is unsafe with threads.
+_LIMITED = (
+    "import resource, sys; n = int(sys.argv.pop(1)); "
+    "resource.setrlimit(resource.RLIMIT_FSIZE, (n, n)); "
+    "from liveris.cli import main; sys.exit(main(sys.argv[1:]))"
+)
+
+
 @dataclass
 class Proc:
     name: str
@@ -69,8 +77,12 @@ class ProcessGroup:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def start(self, name: str, *args: str) -> Proc:
+    def start(self, name: str, *args: str, file_size_limit: int | None = None) -> Proc:
+        """``liveris ARGS`` as a process; ``file_size_limit`` (bytes, RLIMIT_FSIZE) makes
+        a write past it fail with EFBIG, as a full disk would, and needs no privileges."""
         argv = [sys.executable, "-m", "liveris.cli", *args]
+        if file_size_limit is not None:
+            argv = [sys.executable, "-c", _LIMITED, str(file_size_limit), *args]
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "wb")  # noqa: SIM115 - owned by the child from here on
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}

@@ -3,14 +3,18 @@ babbling board, a router restart, a killed recorder, poisoned messages."""
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import os
+import re
 import signal
+import subprocess
 import sys
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -234,7 +238,7 @@ class RecorderRig:
         )
         self.published = 0
 
-    def start_recorder(self, name: str, *args: str) -> Proc:
+    def start_recorder(self, name: str, *args: str, file_size_limit: int | None = None) -> Proc:
         proc = self.group.start(
             name,
             "recorder",
@@ -244,6 +248,7 @@ class RecorderRig:
             "--namespace",
             self.ns,
             "--no-multicast-scouting",
+            file_size_limit=file_size_limit,
         )
         # up and routed once its status answers
         assert until(lambda: self.status() is not None, 20), proc.log_tail()
@@ -323,6 +328,77 @@ def test_a_restarted_recorder_never_truncates_a_recording(tmp_path: Path) -> Non
         missing = [s for s in seqs if s not in got]
         # at most the last flush period of each run (1 s at 50 Hz, 50 ms of polling late)
         assert set(missing) <= set(seqs[-53:]), (len(missing), len(seqs))
+
+
+@contextlib.contextmanager
+def small_tmpfs(path: Path, size: str) -> Iterator[Path]:
+    path.mkdir()
+    try:
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+            check=True,
+            capture_output=True,
+        )
+    except (OSError, subprocess.CalledProcessError) as exc:
+        pytest.skip(f"cannot mount a tmpfs here: {exc}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+@pytest.mark.parametrize("disk", ["rlimit", "tmpfs"])
+def test_a_full_disk_stops_the_recorder_in_one_line(tmp_path: Path, disk: str) -> None:
+    """The recorder says so in one line and exits non-zero; the services beside it keep
+    running, and recover reads the file up to where the disk was full."""
+    limit = 256 * 1024
+    with contextlib.ExitStack() as stack:
+        if disk == "tmpfs":  # ENOSPC from a real file system, as root
+            out = stack.enter_context(small_tmpfs(tmp_path / "disk", "256k")) / "flight.mcap"
+            rec_kw: dict[str, int] = {}
+            errno_text = "No space left on device"
+        else:  # EFBIG from RLIMIT_FSIZE, anywhere
+            out = tmp_path / "flight.mcap"
+            rec_kw = {"file_size_limit": limit}
+            errno_text = "File too large"
+        group = stack.enter_context(ProcessGroup(tmp_path / "logs"))
+        rig = RecorderRig(group)
+        neighbour = group.start(
+            "predictor",
+            "predictor",
+            "--connect",
+            rig.endpoint,
+            "--namespace",
+            rig.ns,
+            "--no-multicast-scouting",
+        )
+        rec = rig.start_recorder("recorder", "--out", str(out), "--flush-s", "0.1", **rec_kw)
+        published = 0
+        deadline = time.monotonic() + 30
+        # incompressible payloads fill the 256 kB within a second
+        while rec.popen.poll() is None and time.monotonic() < deadline:
+            rig.session.put(f"{rig.ns}/lab/noise", os.urandom(2000))
+            published += 1
+            time.sleep(0.002)  # the publishing rate, not a synchronisation
+        code = rec.popen.wait(10)
+        assert neighbour.popen.poll() is None  # a separate process, untouched
+        rig.close()
+        log = rec.log_path.read_text()
+        assert code not in (0, -9) and "Traceback" not in log, log
+        errors = [ln for ln in log.splitlines() if "error:" in ln]
+        assert len(errors) == 1, log
+        m = re.fullmatch(
+            rf"liveris recorder: error: cannot write {re.escape(str(out))}: \[Errno \d+\] "
+            rf"{errno_text}; (\d+) messages recorded up to there",
+            errors[0],
+        )
+        assert m, errors[0]
+        on_disk = int(m.group(1))
+        assert 0 < on_disk < published
+        # everything said to be recorded is there (read while the tmpfs is mounted)
+        fixed = tmp_path / "fixed.mcap"
+        recover(out, fixed)
+        assert len(list(read_messages(fixed, ["lab/noise"]))) >= on_disk
 
 
 def _poisoned_state(**patch: object) -> bytes:

@@ -95,9 +95,16 @@ def open_recording(out: str) -> tuple[Path, IO[bytes]]:
     raise AssertionError("unreachable: the candidates never end")
 
 
+# Message record framing around the payload (opcode, length, channel, sequence, times).
+MESSAGE_OVERHEAD_BYTES = 31
+
+
 class FlightWriter:
     """An MCAP writer that registers a channel per topic on first sight, with the
-    topic's JSON Schema from ``schemas/`` when the topic has a message type."""
+    topic's JSON Schema from ``schemas/`` when the topic has a message type.
+
+    Chunks close in ``flush`` only (when due by size, in ``add``): so ``on_disk``, the
+    messages of every chunk written whole, is exact when a write fails."""
 
     def __init__(
         self,
@@ -106,13 +113,17 @@ class FlightWriter:
         chunk_size: int = 1 << 20,
         metadata: dict[str, str] | None = None,
     ) -> None:
-        self._writer = Writer(out, chunk_size=chunk_size, compression=COMPRESSION[compression])
+        # The MCAP writer never closes a chunk by itself: add() does it through flush().
+        self._writer = Writer(out, chunk_size=1 << 62, compression=COMPRESSION[compression])
         self._writer.start(profile=PROFILE, library="live-ris")
         if metadata:
             self._writer.add_metadata("liveris", metadata)
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
+        self._chunk_size = chunk_size
+        self._chunk_bytes = 0
         self.messages = 0
+        self.on_disk = 0
 
     def channel_for(self, topic: str, payload: bytes) -> int:
         channel = self._channels.get(topic)
@@ -155,14 +166,20 @@ class FlightWriter:
             else publish_time_ns,
         )
         self.messages += 1
+        self._chunk_bytes += len(payload) + MESSAGE_OVERHEAD_BYTES
+        if self._chunk_bytes > self._chunk_size:
+            self.flush()
 
     def flush(self) -> None:
         """Close the chunk in progress and push it to the file: a killed recorder
         then loses at most what came after the last flush."""
         self._writer.flush()
+        self._chunk_bytes = 0
+        self.on_disk = self.messages
 
     def finish(self) -> None:
         self._writer.finish()
+        self.on_disk = self.messages
 
 
 @dataclass(frozen=True, slots=True)

@@ -8,6 +8,7 @@ at most that much, and SIGTERM/SIGINT drain the queue and finish the file proper
 from __future__ import annotations
 
 import argparse
+import contextlib
 import threading
 import time
 from dataclasses import dataclass
@@ -17,6 +18,7 @@ from typing import Any, Literal
 from liveris import __version__
 from liveris.bus import BusOptions, Fifo, Received, Service, log
 from liveris.config import build, section
+from liveris.errors import RunError
 from services.recorder.mcap_io import FlightWriter, open_recording
 
 NAME = "recorder"
@@ -100,25 +102,40 @@ class RecorderService(Service):
         self.count_in()
 
     def run(self) -> None:
-        while not self.stop.is_set():
-            item = self.inbox.get(POLL_S)
-            if item is not None:
-                self._write(item)
-            if time.monotonic() - self._last_flush >= self.config.flush_s:
-                self.writer.flush()  # type: ignore[union-attr]
-                self._last_flush = time.monotonic()
+        assert self.writer is not None
+        try:
+            while not self.stop.is_set():
+                item = self.inbox.get(POLL_S)
+                if item is not None:
+                    self._write(item)
+                if time.monotonic() - self._last_flush >= self.config.flush_s:
+                    self.writer.flush()
+                    self._last_flush = time.monotonic()
+        except OSError as exc:
+            raise self._run_error(exc) from None
+
+    def _run_error(self, exc: OSError) -> RunError:
+        """A full disk (or a file grown past its limit): what is on it stays readable by
+        recover, the rest cannot be kept, and the recorder stops rather than pretend."""
+        writer, self.writer = self.writer, None
+        with contextlib.suppress(OSError):
+            self._file.close()  # its buffered tail cannot be written either
+        on_disk = writer.on_disk if writer is not None else 0
+        return RunError(f"cannot write {self.path}: {exc}; {on_disk} messages recorded up to there")
 
     def close(self) -> None:
         super().close()  # no new samples after this
-        writer, self.writer = self.writer, None
+        writer = self.writer
         if writer is None:
-            return
-        self.writer = writer
-        while (item := self.inbox.get(0.0)) is not None:
-            self._write(item)
+            return  # closed already, or failed and said so
+        try:
+            while (item := self.inbox.get(0.0)) is not None:
+                self._write(item)
+            writer.finish()
+            self._file.close()
+        except OSError as exc:
+            raise self._run_error(exc) from None
         self.writer = None
-        writer.finish()
-        self._file.close()
         log.info("%s: %d messages in %s", self.name, writer.messages, self.path)
 
 
