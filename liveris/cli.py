@@ -298,15 +298,23 @@ def cmd_import(args: argparse.Namespace) -> int:
 def cmd_recover(args: argparse.Namespace) -> int:
     from services.recorder.mcap_io import recover
 
-    if not Path(args.file).is_file():
-        raise UsageError(f"no such file: {args.file}")
-    if Path(args.output).resolve() == Path(args.file).resolve():
-        raise UsageError("-o must differ from the input file")
-    report = recover(args.file, args.output)
-    per_topic = ", ".join(f"{t} {n}" for t, n in sorted(report["topics"].items()))
-    print(f"recovered {report['messages']} messages into {args.output} ({per_topic})")
-    if report["stopped_at"]:
-        print(f"  input ended early: {report['stopped_at']}")
+    src, dst = Path(args.file), Path(args.output)
+    if not src.is_file():
+        raise UsageError(f"no such file: {src}")
+    try:
+        salvage = recover(src, dst)
+    except FileExistsError:
+        raise UsageError(f"-o {dst} exists: refusing to overwrite it") from None
+    except OSError as exc:  # reading fails as RecordingError; this is the output
+        raise RunError(f"cannot write {dst}: {exc}") from None
+    per_topic = ", ".join(f"{t} {n}" for t, n in sorted(salvage.topics.items()))
+    print(f"recovered {salvage.messages} messages into {dst} ({per_topic})")
+    for line in salvage.damage_lines():
+        print(f"  skipped {line}")
+    for cid, n in sorted(salvage.lost_channels.items()):
+        print(f"  {n} messages of channel {cid}, whose Channel record was lost: lost-channel/{cid}")
+    if not salvage.finished and salvage.cut_at is None:
+        print("  the input was not finished (no footer, as a killed recorder leaves it)")
     return 0
 
 

@@ -13,7 +13,7 @@ from tests_support import config as support_config
 
 from liveris.bus import Received, Service
 from schemas import RisConfig, UavState
-from services.recorder.mcap_io import FlightWriter, read_messages, recover
+from services.recorder.mcap_io import FlightWriter, RecordingError, read_messages, recover
 from services.recorder.replay import ReplayService
 from services.recorder.service import RecorderConfig, RecorderService
 
@@ -140,7 +140,11 @@ def test_recover_salvages_all_flushed_chunks(bus: Bus, tmp_path: Path) -> None:
 
         def salvaged() -> int:
             shutil.copyfile(out, broken)
-            return recover(broken, fixed)["topics"].get("uav/state", 0)
+            fixed.unlink(missing_ok=True)
+            try:
+                return recover(broken, fixed).topics.get("uav/state", 0)
+            except RecordingError:  # nothing flushed yet
+                return 0
 
         assert until(lambda: salvaged() == recorded, 1.0)
     assert len(list(read_messages(fixed))) == recorded
@@ -148,7 +152,7 @@ def test_recover_salvages_all_flushed_chunks(bus: Bus, tmp_path: Path) -> None:
     data = broken.read_bytes()
     (tmp_path / "cut.mcap").write_bytes(data[: len(data) - 7])
     report = recover(tmp_path / "cut.mcap", tmp_path / "cut_fixed.mcap")
-    assert 0 < report["messages"] <= recorded and report["stopped_at"]
+    assert 0 < report.messages <= recorded and report.cut_at is not None
 
 
 def test_replay_publishes_with_original_timing(bus: Bus, tmp_path: Path) -> None:

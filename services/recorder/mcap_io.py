@@ -1,23 +1,23 @@
 """MCAP files of LIVE-RIS flights: writing topics with their JSON Schema records,
-reading them back, salvaging a file whose writer was killed. No zenoh here."""
+reading them back and salvaging damaged ones, both through the lenient reader
+(services/recorder/lenient.py). No zenoh here."""
 
 from __future__ import annotations
 
 import datetime
 import itertools
 import json
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
-from mcap.reader import make_reader
-from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, Writer
 
 from schemas import keys
 from schemas.base import SCHEMA_ENCODING
+from services.recorder.lenient import Entry, LenientReader, RecordingError, Salvage
 
 MESSAGE_ENCODING_JSON = "json"
 # Payloads that are not JSON (a plain-text put on ris/mode) keep their bytes as they came.
@@ -190,55 +190,64 @@ class Recorded:
     publish_time_ns: int
 
 
+def read_recording(
+    path: str | Path,
+    topics: Iterable[str] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[list[Recorded], Salvage]:
+    """The messages of a recording in log-time order, read leniently: a cut or damaged
+    file gives what is left of it, and the Salvage says what was skipped. Raises
+    RecordingError (one line) when the file is not a recording at all."""
+    wanted = set(topics) if topics else None
+    reader = LenientReader(path, progress)
+    out = [
+        Recorded(
+            item.channel.topic, item.message.data, item.message.log_time, item.message.publish_time
+        )
+        for item in reader
+        if isinstance(item, Entry) and (wanted is None or item.channel.topic in wanted)
+    ]
+    out.sort(key=lambda m: m.log_time_ns)  # stable: file order among equal times
+    return out, reader.salvage
+
+
 def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[Recorded]:
-    """Messages of a finished file in log-time order."""
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        for _schema, channel, message in reader.iter_messages(
-            topics=list(topics) if topics else None, log_time_order=True
-        ):
-            yield Recorded(channel.topic, message.data, message.log_time, message.publish_time)
+    """Messages in log-time order (read_recording without its report)."""
+    yield from read_recording(path, topics)[0]
 
 
-def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
-    """Copy every complete record of a possibly truncated file into a proper one."""
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    counts: dict[str, int] = {}
-    error = None
-    with open(src, "rb") as fin, open(dst, "wb") as fout:
-        out = Writer(fout, compression=CompressionType.ZSTD)
-        out.start(profile=PROFILE, library="live-ris recover")
-        schema_map: dict[int, int] = {}
-        channel_map: dict[int, int] = {}
+def recover(src: str | Path, dst: str | Path) -> Salvage:
+    """Copy every record that checks out of a damaged or unfinished file into a new,
+    finished one. dst must not exist (nothing is ever overwritten); it is removed again
+    when nothing could be recovered (RecordingError)."""
+    reader = LenientReader(src)
+    with create_new(dst) as fout:
         try:
-            for record in StreamReader(fin, skip_magic=False).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                    schema_map[record.id] = out.register_schema(
-                        record.name, record.encoding, record.data
-                    )
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
-                    channel_map[record.id] = out.register_channel(
-                        record.topic,
-                        record.message_encoding,
-                        schema_map.get(record.schema_id, 0),
-                        record.metadata,
-                    )
-                elif isinstance(record, Message) and record.channel_id in channel_map:
+            out = Writer(fout, compression=CompressionType.ZSTD)
+            out.start(profile=PROFILE, library="live-ris recover")
+            schema_ids: dict[int, int] = {}
+            channel_ids: dict[int, int] = {}
+            for item in reader:
+                if isinstance(item, Entry):
+                    m = item.message
                     out.add_message(
-                        channel_map[record.channel_id],
-                        record.log_time,
-                        record.data,
-                        record.publish_time,
-                        record.sequence,
+                        channel_ids[item.channel.id], m.log_time, m.data, m.publish_time, m.sequence
                     )
-                    topic = channels[record.channel_id].topic
-                    counts[topic] = counts.get(topic, 0) + 1
-        except Exception as exc:
-            # A cut or corrupt tail fails in whichever decoder meets it first (struct,
-            # zstd, mcap's own checks); everything before it is kept.
-            error = f"{type(exc).__name__}: {exc}"
-        out.finish()
-    return {"messages": sum(counts.values()), "topics": counts, "stopped_at": error}
+                elif isinstance(item, Schema):
+                    schema_ids[item.id] = out.register_schema(item.name, item.encoding, item.data)
+                elif isinstance(item, Channel):
+                    channel_ids[item.id] = out.register_channel(
+                        item.topic,
+                        item.message_encoding,
+                        schema_ids.get(item.schema_id, 0),
+                        item.metadata,
+                    )
+                else:
+                    out.add_metadata(item.name, item.metadata)
+            if reader.salvage.messages == 0:
+                raise RecordingError(f"no messages to recover: {reader.salvage.describe()}")
+            out.finish()
+        except BaseException:
+            Path(dst).unlink(missing_ok=True)  # created above: ours to remove
+            raise
+    return reader.salvage

@@ -1,0 +1,195 @@
+"""recover and the lenient reader on damaged files: what they keep is derived from the
+file's own chunk index, read by mcap's reader on the intact file."""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from liveris.cli import main
+from schemas import UavState
+from services.recorder.mcap_io import FlightWriter, read_recording, recover
+
+PER_CHUNK = 50
+G = 9.80665
+
+
+def state(seq: int) -> bytes:
+    return UavState(
+        seq=seq,
+        t_rx_ns=10**18 + seq * 20_000_000,
+        position_ned_m=(0.01 * seq, 0.0, -2.0),
+        velocity_ned_m_s=(0.0, 0.0, 0.0),
+        attitude_ned_rad=(0.0, 0.0, 0.0),
+        accel_body_m_s2=(0.0, 0.0, -G),
+        gyro_body_rad_s=(0.0, 0.0, 0.0),
+    ).encode()
+
+
+def flight(path: Path, chunks: int = 20, finish: bool = True) -> Path:
+    """Chunk j holds states PER_CHUNK * j .. PER_CHUNK * (j + 1) - 1 (one flush each)."""
+    with open(path, "wb") as f:
+        w = FlightWriter(f)
+        for seq in range(chunks * PER_CHUNK):
+            w.add("uav/state", state(seq), 10**18 + seq * 20_000_000)
+            if seq % PER_CHUNK == PER_CHUNK - 1:
+                w.flush()
+        if finish:
+            w.finish()
+    return path
+
+
+def chunk_spans(path: Path) -> list[tuple[int, int, int, int]]:
+    """(offset, length, first log time, last log time) of each chunk, from the index."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    return [
+        (c.chunk_start_offset, c.chunk_length, c.message_start_time, c.message_end_time)
+        for c in summary.chunk_indexes
+    ]
+
+
+def seqs(path: Path) -> list[int]:
+    msgs, _ = read_recording(path, ["uav/state"])
+    return [UavState.decode(m.payload).seq for m in msgs]
+
+
+def damaged(tmp_path: Path, data: bytes | bytearray, name: str = "broken.mcap") -> Path:
+    p = tmp_path / name
+    p.write_bytes(bytes(data))
+    return p
+
+
+def kept_chunks(spans: list[tuple[int, int, int, int]], lo: int, hi: int) -> list[int]:
+    """The states of every chunk that does not touch bytes lo..hi-1."""
+    out = []
+    for j, (off, length, _, _) in enumerate(spans):
+        if off + length <= lo or off >= hi:
+            out += list(range(j * PER_CHUNK, (j + 1) * PER_CHUNK))
+    return out
+
+
+def test_a_flipped_bit_costs_its_own_chunk_and_nothing_else(tmp_path: Path) -> None:
+    src = flight(tmp_path / "f.mcap")
+    spans = chunk_spans(src)
+    data = bytearray(src.read_bytes())
+    off, length, t0, t1 = spans[7]
+    data[off + length // 2] ^= 0x10  # inside the compressed records
+    broken = damaged(tmp_path, data)
+    assert seqs(broken) == kept_chunks(spans, off, off + length)
+    report = recover(broken, tmp_path / "fixed.mcap")
+    assert report.messages == 19 * PER_CHUNK and report.finished
+    (d,) = report.damage
+    assert (d.offset, d.length, d.log_time_ns) == (off, length, (t0, t1))
+    assert "CRC" in d.reason or "decompress" in d.reason
+    assert seqs(tmp_path / "fixed.mcap") == kept_chunks(spans, off, off + length)
+
+
+def test_a_zeroed_block_is_stepped_over_and_reading_resumes_after_it(tmp_path: Path) -> None:
+    src = flight(tmp_path / "f.mcap", chunks=40)
+    spans = chunk_spans(src)
+    data = bytearray(src.read_bytes())
+    lo = spans[10][0] + 3  # from inside chunk 10's header: its frame is gone
+    data[lo : lo + 5120] = bytes(5120)
+    broken = damaged(tmp_path, data)
+    expected = kept_chunks(spans, lo, lo + 5120)
+    assert len(expected) < 40 * PER_CHUNK
+    assert seqs(broken) == expected
+    _, salvage = read_recording(broken)
+    assert salvage.damage and salvage.damage[0].offset == spans[10][0]
+    assert sum(d.length for d in salvage.damage) >= 5120
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_bit_flips_anywhere_lose_at_most_their_chunks(tmp_path: Path, seed: int) -> None:
+    src = flight(tmp_path / "f.mcap", chunks=30, finish=False)
+    spans = chunk_spans(flight(tmp_path / "index.mcap", chunks=30))  # same bytes, finished
+    rng = random.Random(seed)
+    data = bytearray(src.read_bytes())
+    flips = sorted(rng.randrange(len(data)) for _ in range(5))
+    for i in flips:
+        data[i] ^= 1 << rng.randrange(8)
+    got = set(seqs(damaged(tmp_path, data)))
+    # every chunk no flip touched is kept whole (a flip between chunks costs nothing)
+    for j, (off, length, _, _) in enumerate(spans):
+        if not any(off <= i < off + length for i in flips):
+            assert set(range(j * PER_CHUNK, (j + 1) * PER_CHUNK)) <= got, (j, flips)
+
+
+def test_a_cut_keeps_every_chunk_before_it(tmp_path: Path) -> None:
+    src = flight(tmp_path / "f.mcap", finish=False)
+    spans = chunk_spans(flight(tmp_path / "index.mcap"))
+    data = src.read_bytes()
+    for j in (0, 5, 19):
+        off, length, _, _ = spans[j]
+        cut = off + length // 3
+        broken = damaged(tmp_path, data[:cut], f"cut{j}.mcap")
+        if j == 0:
+            with pytest.raises(ValueError, match="no messages"):
+                recover(broken, tmp_path / f"fixed{j}.mcap")
+            assert not (tmp_path / f"fixed{j}.mcap").exists()
+            continue
+        assert seqs(broken) == list(range(j * PER_CHUNK))
+        report = recover(broken, tmp_path / f"fixed{j}.mcap")
+        assert report.cut_at == off and "cut" in report.damage[-1].reason
+
+
+def test_messages_whose_channel_record_was_lost_are_kept(tmp_path: Path) -> None:
+    spans = chunk_spans(flight(tmp_path / "f.mcap"))
+    off, length, _, _ = spans[0]  # the chunk with the Schema and Channel records
+    for finish in (True, False):
+        data = bytearray(flight(tmp_path / "f.mcap", finish=finish).read_bytes())
+        data[off + length // 2] ^= 0x01
+        msgs, salvage = read_recording(damaged(tmp_path, data))
+        assert len(msgs) == 19 * PER_CHUNK
+        if finish:  # the summary section repeats the channel: its topic comes back
+            assert {m.topic for m in msgs} == {"uav/state"} and not salvage.lost_channels
+        else:  # nothing names it: kept under a placeholder, and counted
+            assert {m.topic for m in msgs} == {"lost-channel/1"}
+            assert salvage.lost_channels == {1: 19 * PER_CHUNK}
+            assert "lost channel" in salvage.describe()
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.mark.parametrize("kind", ["empty", "random", "magic", "header"])
+def test_recover_refuses_a_file_with_nothing_in_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], kind: str
+) -> None:
+    whole = flight(tmp_path / "f.mcap").read_bytes()
+    content = {
+        "empty": b"",
+        "random": random.Random(3).randbytes(50_000),
+        "magic": whole[:8],
+        "header": whole[: spans_first(tmp_path / "f.mcap")],
+    }[kind]
+    src = damaged(tmp_path, content)
+    code, out, err = run(capsys, "recover", str(src), "-o", str(tmp_path / "out.mcap"))
+    assert code == 2 and not out and len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err and not (tmp_path / "out.mcap").exists()
+
+
+def spans_first(path: Path) -> int:
+    return chunk_spans(path)[0][0]
+
+
+def test_recover_never_overwrites_and_makes_its_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    src = flight(tmp_path / "f.mcap", finish=False)
+    taken = tmp_path / "taken.mcap"
+    taken.write_bytes(b"somebody's recording")
+    code, _, err = run(capsys, "recover", str(src), "-o", str(taken))
+    assert code == 2 and "exists" in err and len(err.strip().splitlines()) == 1
+    assert taken.read_bytes() == b"somebody's recording"
+    code, out, _ = run(capsys, "recover", str(src), "-o", str(tmp_path / "new" / "fixed.mcap"))
+    assert code == 0 and f"recovered {20 * PER_CHUNK} messages" in out
+    assert "not finished" in out
