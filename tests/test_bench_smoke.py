@@ -93,3 +93,10 @@ def test_t_pred_pairs_each_ok_with_its_latch_when_either_end_is_missing() -> Non
     for applied in ([ok(1, 12, "A"), ok(2, 32, "B")], [ok(2, 32, "B"), ok(3, 52, "C")]):
         pairs = latch_of_each_applied(applied, latched)
         assert [(a.seq, lat.hex) for a, lat in pairs] == [(a.seq, a.hex) for a in applied]
+
+
+def test_recover_bench(tmp_path: Path) -> None:
+    doc = json.loads(run("bench/recover.py", "--short", "--json", tmp=tmp_path))
+    assert [r["damage"] for r in doc["rows"]] == ["flip1", "flip5", "flip20", "zero5k", "cut"]
+    # whatever recover keeps is a message of the original, byte for byte
+    assert all(r["corrupt_max"] == 0 for r in doc["rows"])
