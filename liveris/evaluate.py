@@ -17,17 +17,20 @@ import bisect
 import itertools
 import json
 import math
+import sys
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from schemas import keys
+from schemas import SchemaError, keys
+from schemas.base import Message
 from schemas.messages import McsPose, RisApplied, RisLatched, RisPose, UavState, VnaS21
+from services.optimizer.core import MODES
 from services.predictor.core import Predictor, PredictorConfig, propagate
-from services.recorder.mcap_io import read_messages
+from services.recorder.mcap_io import Salvage, read_recording
 
 SIM_PHASE = "sim/phase"
 
@@ -44,17 +47,68 @@ class Recording:
     modes: list[tuple[int, str]]  # (log time ns, mode) of ris/mode puts
     counts: dict[str, int]
     sim_boot_ns: int | None = None  # local time of a simulated flight controller's boot
+    skipped: dict[str, int] = field(default_factory=dict)  # malformed samples per topic
+    skip_reasons: dict[str, str] = field(default_factory=dict)  # the first, per topic
+    salvage: Salvage | None = None  # what reading the file found wrong with it
+
+    def skip(self, topic: str, reason: str) -> None:
+        self.skipped[topic] = self.skipped.get(topic, 0) + 1
+        self.skip_reasons.setdefault(topic, reason)
 
 
-def _message_count(path: str | Path) -> int:
-    from mcap.reader import make_reader
+# A time the evaluation can hold in int64 nanoseconds (numpy), as the schemas bound it.
+TIME_END_NS = 1 << 63
 
-    with open(path, "rb") as f:
-        summary = make_reader(f).get_summary()
-    return summary.statistics.message_count if summary and summary.statistics else 0
+
+def _checked_times(msg: Message) -> Message:
+    """msg, if each of its ``t_*_ns`` times is in 0..2**63-1 (a larger one overflows the
+    int64 arrays below)."""
+    names = _TIME_FIELDS.get(type(msg))
+    if names is None:
+        names = _TIME_FIELDS[type(msg)] = [
+            f.name for f in fields(msg) if f.name.startswith("t_") and f.name.endswith("_ns")
+        ]
+    for name in names:
+        value = getattr(msg, name)
+        if value is not None and not 0 <= value < TIME_END_NS:
+            raise SchemaError(type(msg).__name__, name, f"time out of range: {value}")
+    return msg
+
+
+_TIME_FIELDS: dict[type, list[str]] = {}
+
+
+def _time(obj: dict, name: str) -> int:
+    value = obj.get(name)
+    if type(value) is not int or not 0 <= value < TIME_END_NS:
+        raise ValueError(f"{name}: expected a time in ns, got {str(value)[:40]}")
+    return value
+
+
+def _phase(payload: bytes) -> tuple[int, str, int | None]:
+    """(t_ns, phase, boot_ns) of a sim/phase sample; ValueError if it is not one."""
+    obj = json.loads(payload)
+    if not isinstance(obj, dict) or not isinstance(obj.get("phase"), str):
+        raise ValueError("expected an object with a phase")
+    return _time(obj, "t_ns"), obj["phase"], _time(obj, "boot_ns") if "boot_ns" in obj else None
+
+
+def _mode(payload: bytes) -> str:
+    """The mode of a ris/mode put, in the forms the optimizer takes: text or {"mode": …}."""
+    text = payload.decode("utf-8").strip()
+    if text.startswith("{"):
+        obj = json.loads(text)
+        text = obj.get("mode") if isinstance(obj, dict) else None
+    if isinstance(text, str):
+        text = text.strip('"')
+    if text not in MODES:
+        raise ValueError(f"not a mode: {str(text)[:40]!r}")
+    return text
 
 
 def load(path: str | Path, progress: bool = False) -> Recording:
+    """A recording's samples by topic, the file read leniently (``salvage`` says what was
+    damaged) and each malformed sample skipped and counted (``skipped``)."""
     rec = Recording([], [], [], [], [], [], [], [], {})
     decoders: dict[str, Any] = {
         keys.UAV_STATE: (UavState, rec.states),
@@ -64,28 +118,48 @@ def load(path: str | Path, progress: bool = False) -> Recording:
         keys.RIS_LATCHED: (RisLatched, rec.latched),
         keys.RIS_APPLIED: (RisApplied, rec.applied),
     }
-    bar = None
-    if progress:
-        from services.recorder.replay import Progress
-
-        bar = Progress(_message_count(path), f"read {Path(path).name}")
-    for i, m in enumerate(read_messages(path)):
-        if bar is not None and i % 1000 == 0:
-            bar.update(i)
-        rec.counts[m.topic] = rec.counts.get(m.topic, 0) + 1
-        if m.topic in decoders:
-            cls, out = decoders[m.topic]
-            out.append(cls.decode(m.payload))
-        elif m.topic == SIM_PHASE:
-            obj = json.loads(m.payload)
-            rec.phases.append((int(obj["t_ns"]), str(obj["phase"])))
-            if "boot_ns" in obj:
-                rec.sim_boot_ns = int(obj["boot_ns"])
-        elif m.topic == keys.RIS_MODE:
-            rec.modes.append((m.log_time_ns, m.payload.decode(errors="replace").strip()))
+    bar = _ReadProgress(Path(path).name) if progress else None
+    messages, rec.salvage = read_recording(path, progress=bar)
     if bar is not None:
-        bar.update(sum(rec.counts.values()), force=True)
+        bar.clear()
+    for m in messages:
+        rec.counts[m.topic] = rec.counts.get(m.topic, 0) + 1
+        try:
+            if m.topic in decoders:
+                cls, out = decoders[m.topic]
+                out.append(_checked_times(cls.decode(m.payload)))
+            elif m.topic == SIM_PHASE:
+                t_ns, phase, boot_ns = _phase(m.payload)
+                rec.phases.append((t_ns, phase))
+                if boot_ns is not None:
+                    rec.sim_boot_ns = boot_ns
+            elif m.topic == keys.RIS_MODE:
+                rec.modes.append((m.log_time_ns, _mode(m.payload)))
+        except (ValueError, RecursionError) as exc:  # SchemaError, bad JSON, bad UTF-8
+            reason = str(exc) if not isinstance(exc, RecursionError) else "nested too deep"
+            rec.skip(m.topic, reason[:120])
     return rec
+
+
+class _ReadProgress:
+    """A bar over the bytes read, on a terminal only; cleared when done, so that what
+    follows (an error among them) is the one line left."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.bar: Any = None
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.bar is None:
+            from services.recorder.replay import Progress
+
+            self.bar = Progress(total, f"read {self.name}")
+        if self.bar.tty:
+            self.bar.update(done)
+
+    def clear(self) -> None:
+        if self.bar is not None and self.bar.tty:
+            sys.stderr.write("\r\x1b[K")
 
 
 def hover_window(rec: Recording, margin_s: float = 2.0) -> tuple[int, int] | None:

@@ -220,12 +220,23 @@ def summarize(mcap_path: Path, out_dir: Path) -> int:
         return EXIT_FAILED
     pred = prediction_errors(rec, window)
     s21 = s21_summary(rec, window)
-    summary = {"recording": str(mcap_path), "prediction": pred, "s21": s21, "topics": rec.counts}
+    summary = {
+        "recording": str(mcap_path),
+        "prediction": pred,
+        "s21": s21,
+        "topics": rec.counts,
+        "skipped": rec.skipped,
+    }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(
         f"\nrecorded {sum(rec.counts.values())} messages on {len(rec.counts)} topics "
         f"into {mcap_path}"
     )
+    if rec.skipped:
+        print(
+            "skipped malformed samples: "
+            + ", ".join(f"{t} {n} ({rec.skip_reasons[t]})" for t, n in sorted(rec.skipped.items()))
+        )
     print("\nRIS position prediction error vs motion capture (hover)")
     for method in ("forward", "last_ekf"):
         p = pred.get(method)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -104,7 +105,10 @@ def evaluate_flight(
     path: Path, window_mode: str, skip_start_s: float, skip_end_s: float, t_pred_s: float
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     rec = load(path, progress=True)
-    window = choose_window(rec, window_mode, skip_start_s, skip_end_s)
+    try:
+        window = choose_window(rec, window_mode, skip_start_s, skip_end_s)
+    except ValueError as exc:  # say too what was skipped: it may be why nothing is left
+        raise ValueError(f"{path}: {exc}{_what_was_skipped(rec)}") from None
     truth, reference = truth_series(rec)
     pred: dict[str, Any] = {}
     series: dict[str, Any] = {"truth": truth, "window": window, "rec": rec}
@@ -127,8 +131,23 @@ def evaluate_flight(
         "sync": sync,
         "ekf_lag_ms": lag["lag_ms"] if (lag := ekf_lag(rec)) else None,
         "topics": rec.counts,
+        "skipped": dict(rec.skipped),
+        "damage": None if rec.salvage is None or rec.salvage.intact else rec.salvage.describe(),
     }
     return result, series
+
+
+def _what_was_skipped(rec: Recording) -> str:
+    parts = []
+    if rec.skipped:
+        parts.append("skipped as malformed: " + _skipped_text(rec.skipped))
+    if rec.salvage is not None and not rec.salvage.intact:
+        parts.append(rec.salvage.describe())
+    return f" ({'; '.join(parts)})" if parts else ""
+
+
+def _skipped_text(skipped: dict[str, int]) -> str:
+    return ", ".join(f"{topic} {n}" for topic, n in sorted(skipped.items()))
 
 
 # --- figures ---------------------------------------------------------------------------
@@ -271,6 +290,10 @@ def markdown(results: list[dict[str, Any]], figures: list[list[Path]], out: Path
                 f"{r['sync']['peak']:.2f}).",
                 "",
             ]
+        if r["skipped"]:
+            lines += [f"Skipped malformed samples: {_skipped_text(r['skipped'])}.", ""]
+        if r["damage"]:
+            lines += [f"The file was damaged and read past it: {r['damage']}.", ""]
         lines += [f"![{f.stem}]({f.relative_to(out)})" for f in figs] + [""]
     if len(results) == 2 and all(r["s21"] for r in results):
         a, b = results
@@ -322,6 +345,7 @@ def run_eval(
         (out / "results.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     if as_json:
         print(json.dumps(doc, default=str))
+        _warn_damage(results)
         return 0
     for r in results:
         print(f"\n{r['file']}  (reference: {r['reference']})")
@@ -346,6 +370,16 @@ def run_eval(
                 f"  EKF lag behind motion capture {r['ekf_lag_ms']:.0f} ms "
                 "(for --t-pred auto --ekf-lag)"
             )
+        if r["skipped"]:
+            print(f"  skipped malformed samples: {_skipped_text(r['skipped'])}")
     if out is not None:
         print(f"\nreport: {out / 'report.md'}")
+    _warn_damage(results)
     return 0
+
+
+def _warn_damage(results: list[dict[str, Any]]) -> None:
+    """One line on stderr per damaged file, once the evaluation has succeeded."""
+    for r in results:
+        if r["damage"]:
+            print(f"liveris eval: warning: read past damage: {r['damage']}", file=sys.stderr)

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from tests_support import tiny_flight
 
+from liveris import flight_demo
 from liveris.evaluate import load
 from liveris.flight_demo import DemoPlan, run_demo
 from liveris.procs import ProcessGroup
@@ -30,9 +31,18 @@ TOPICS = {
 }
 
 
-def test_short_demo_flight(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_short_demo_flight(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     # an earlier run's recording in the same --out folder: kept, and not the one evaluated
     old = tiny_flight(tmp_path / "flight.mcap").read_bytes()
+    fly = flight_demo._fly
+
+    def fly_with_a_stray_sample(plan, group, session, bus, watch):  # type: ignore[no-untyped-def]
+        session.put(bus.key("uav/state"), b"not json")  # recorded, and skipped when evaluated
+        return fly(plan, group, session, bus, watch)
+
+    monkeypatch.setattr(flight_demo, "_fly", fly_with_a_stray_sample)
     plan = DemoPlan(
         scenario=get_scenario("ii"),
         out=tmp_path,
@@ -44,10 +54,12 @@ def test_short_demo_flight(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert run_demo(plan) == 0
     printed = capsys.readouterr().out
     assert "hover phase 5/5: alternate" in printed and "last EKF / forward" in printed
+    assert "skipped malformed samples: uav/state 1 (UavState: not valid JSON" in printed
     assert (tmp_path / "flight.mcap").read_bytes() == old
     rec = load(tmp_path / "flight-2.mcap")
     assert set(rec.counts) >= TOPICS, set(rec.counts)
     summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["skipped"] == {"uav/state": 1}
     fwd, last = summary["prediction"]["forward"], summary["prediction"]["last_ekf"]
     assert fwd["n"] >= 150  # 5 s of hover at 50 Hz, less the settling margin
     assert fwd["pos_err_avg_cm"] < last["pos_err_avg_cm"]

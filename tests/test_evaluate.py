@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import pytest
+from tests_support import tiny_flight
 
-from liveris.evaluate import Recording, label_vna, prediction_errors, s21_summary
+from liveris.cli import main
+from liveris.evaluate import Recording, label_vna, load, prediction_errors, s21_summary
 from schemas import McsPose, RisApplied, RisLatched, UavState, VnaS21
 
 MS = 1_000_000
@@ -155,3 +159,59 @@ def test_ekf_lag_is_found_from_motion_capture() -> None:
     ]
     found = ekf_lag(rec)
     assert found is not None and found["lag_ms"] == pytest.approx(30, abs=1.0)
+
+
+def _state_json(**patch: object) -> bytes:
+    obj = UavState(
+        seq=0,
+        t_rx_ns=0,
+        position_ned_m=(0.01, 0.0, -2.265),
+        velocity_ned_m_s=(0.0, 0.0, 0.0),
+        attitude_ned_rad=(0.0, 0.0, 0.0),
+        accel_body_m_s2=(0.0, 0.0, -G),
+        gyro_body_rad_s=(0.0, 0.0, 0.0),
+    ).to_dict()
+    obj.update(patch)
+    return json.dumps(obj).encode()
+
+
+# One bad sample of each kind seen, per topic, before a good flight.
+BAD = [
+    ("uav/state", b"not json"),
+    ("uav/state", b"[" * 100_000 + b"]" * 100_000),
+    ("uav/state", _state_json(t_sample_ns=10**30)),  # overflowed numpy's int64
+    ("uav/state", _state_json(t_sample_ns=1e30)),
+    ("uav/state", b"\xff\xfe"),
+    ("mcs/pose", b'{"t_ns": 5}'),
+    ("sim/phase", b'{"t_ns": 5}'),  # no phase
+    ("sim/phase", b'{"phase": "hover"}'),  # no time
+    ("sim/phase", b"{" * 100_000),
+    ("sim/phase", b'{"t_ns": 5, "phase": "hover", "boot_ns": -1}'),
+    ("ris/mode", b"warp speed"),
+    ("ris/mode", b'{"mode": 3}'),
+]
+SKIPPED = {"uav/state": 5, "mcs/pose": 1, "sim/phase": 4, "ris/mode": 2}
+
+
+def test_bad_samples_are_skipped_and_counted_per_topic(tmp_path: Path) -> None:
+    rec = load(tiny_flight(tmp_path / "f.mcap", extra=[*BAD, ("ris/mode", b" alternate\n")]))
+    assert rec.skipped == SKIPPED
+    assert len(rec.states) == 150 and len(rec.mcs) == 300  # the flight's own, all of them
+    assert rec.modes == [(0, "alternate")] and rec.phases == []
+    assert "not valid JSON" in rec.skip_reasons["uav/state"]
+
+
+def test_eval_reports_skipped_samples_and_evaluates_the_rest(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    mcap = tiny_flight(tmp_path / "f.mcap", extra=BAD)
+    argv = ["eval", str(mcap), "--window", "trim", "--skip-start-s", "0.5", "--skip-end-s", "0.5"]
+    assert main([*argv, "--json", "--out", str(tmp_path / "r")]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["skipped"] == SKIPPED
+    # the flight is a still hover 1 cm off the truth
+    assert doc["prediction"]["last_ekf"]["pos_err_avg_cm"] == pytest.approx(1.0, abs=1e-6)
+    report = (tmp_path / "r" / "report.md").read_text()
+    assert "Skipped malformed samples: mcs/pose 1, ris/mode 2, sim/phase 4, uav/state 5." in report
+    assert main(argv) == 0
+    assert "skipped malformed samples: mcs/pose 1, ris/mode 2" in capsys.readouterr().out

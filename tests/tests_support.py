@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 from schemas import McsPose, RisApplied, RisConfig, RisLatched, UavState, VnaS21, bits_to_hex
@@ -26,11 +27,14 @@ def config(seq: int, bits: str | None = None, **kw: object) -> RisConfig:
     )  # type: ignore[arg-type]
 
 
-def tiny_flight(path: Path, seconds: float = 3.0) -> Path:
-    """A still hover 1 cm off the truth, alternating optimal (-60 dB) and off (-75 dB)."""
+def tiny_flight(path: Path, seconds: float = 3.0, extra: Iterable[tuple[str, bytes]] = ()) -> Path:
+    """A still hover 1 cm off the truth, alternating optimal (-60 dB) and off (-75 dB);
+    extra samples (topic, payload) go in first."""
     n = int(seconds * 50)
     with open(path, "wb") as f:
         w = FlightWriter(f)
+        for topic, payload in extra:
+            w.add(topic, payload, 0)
         for k in range(2 * n):
             t = k * 10 * MS
             w.add(
