@@ -76,13 +76,15 @@ def cmd_propagate(args: argparse.Namespace) -> int:
     from services.predictor.core import propagate
 
     try:
-        text = Path(args.state).read_text()
+        payload = Path(args.state).read_bytes()
     except OSError as exc:
         raise UsageError(f"cannot read --state {args.state}: {exc.strerror}") from None
     try:
-        state = UavState.decode(text)
+        state = UavState.decode(payload)
     except SchemaError as exc:
         raise UsageError(f"{args.state}: {exc}") from None
+    except RecursionError:  # until Message.decode turns deep nesting into SchemaError
+        raise UsageError(f"{args.state}: UavState: nested too deep") from None
     if not 0 <= args.t_pred <= 1:
         raise UsageError(f"--t-pred must be within [0, 1] s, got {args.t_pred}")
     pose = propagate(state, args.t_pred, args.method)
@@ -265,6 +267,10 @@ def cmd_import(args: argparse.Namespace) -> int:
 
     if not any((args.bin, args.mcs, args.vna, args.ris_log)):
         raise UsageError("give at least one of --bin, --mcs, --vna, --ris-log")
+    if not 1 <= args.ris_elements <= 4096:
+        raise UsageError(f"--ris-elements must be within 1..4096, got {args.ris_elements}")
+    if Path(args.output).exists():  # before the sources are read: they may take a while
+        raise UsageError(f"-o {args.output} exists: refusing to overwrite it")
     try:
         imp = build(
             args.bin,
@@ -276,6 +282,7 @@ def cmd_import(args: argparse.Namespace) -> int:
             vna_offset_s=args.vna_offset_s,
             fc_offset_s=args.fc_offset_s,
             vna_period_s=args.vna_period_s,
+            ris_elements=args.ris_elements,
         )
     except SourceFormatError as exc:
         raise UsageError(str(exc)) from None
@@ -285,7 +292,12 @@ def cmd_import(args: argparse.Namespace) -> int:
         "vna": " ".join(args.vna or []),
         "ris_log": args.ris_log or "",
     }
-    counts = write(imp, args.output, sources)
+    try:
+        counts = write(imp, args.output, sources)
+    except FileExistsError:
+        raise UsageError(f"-o {args.output} exists: refusing to overwrite it") from None
+    except OSError as exc:
+        raise RunError(f"cannot write {args.output}: {exc}") from None
     print(f"wrote {args.output}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
     for name, value in imp.offsets_ms.items():
         if name.endswith("correlation"):
@@ -491,6 +503,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="sweep period for .s2p files without a time comment",
     )
     p.add_argument("--ris-log", help="the RIS controller's applied patterns (CSV t_s,hex)")
+    p.add_argument(
+        "--ris-elements",
+        type=int,
+        default=120,
+        help="elements of the RIS in --ris-log: its patterns have one hex digit per 4",
+    )
     p.add_argument(
         "--mcs-offset-s",
         type=finite_float,

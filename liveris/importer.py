@@ -28,11 +28,15 @@ from ``--mcs-offset-s`` / ``--vna-offset-s`` (default 0: the same clock).
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import ctypes
+import io
 import math
 import os
 import re
-from collections.abc import Sequence
+import sys
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,7 +47,7 @@ from liveris.frames import euler_zyx_to_matrix, frd_to_flu, ned_to_nwu
 from liveris.sync import find_offset
 from schemas.messages import McsPose, RisApplied, RisLatched, UavState, VnaS21
 from services.predictor.core import DEFAULT_LEVER_ARM_FRD_M, predict_last_ekf
-from services.recorder.mcap_io import FlightWriter
+from services.recorder.mcap_io import FlightWriter, create_new
 
 S = 1_000_000_000
 
@@ -63,24 +67,66 @@ class Imported:
 
 
 # --- DataFlash ---------------------------------------------------------------------------
+DATAFLASH_HEAD = b"\xa3\x95"  # every DataFlash record starts with these two bytes
+
+
+class _Discard(io.TextIOBase):
+    def write(self, text: str) -> int:
+        return len(text)
+
+
+@contextlib.contextmanager
+def _silenced() -> Iterator[None]:
+    """Nothing printed, by Python or C: pymavlink prints a line per bad byte it skips
+    (178 624 of them on a file that is not a log), its C indexer to the process's own
+    stdout and stderr, which Python's redirects do not reach."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = (os.dup(1), os.dup(2))
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        with contextlib.redirect_stdout(_Discard()), contextlib.redirect_stderr(_Discard()):
+            yield
+    finally:
+        with contextlib.suppress(OSError, AttributeError):  # C's buffers: into /dev/null too
+            ctypes.CDLL(None).fflush(None)
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, devnull):
+            os.close(fd)
+
+
 def read_bin(path: str | Path) -> list[UavState]:
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import DFReader
 
     try:
-        log = DFReader.DFReader_binary(str(path), zero_time_base=False)
-    except Exception as exc:  # pymavlink raises anything on a file it cannot parse
-        raise SourceFormatError(f"{path}: not a DataFlash log ({exc})") from None
+        with open(path, "rb") as f:
+            head = f.read(len(DATAFLASH_HEAD))
+    except OSError as exc:
+        raise SourceFormatError(f"{path}: cannot read ({exc.strerror})") from None
+    if head != DATAFLASH_HEAD:
+        raise SourceFormatError(f"{path}: not a DataFlash log (no record header at its start)")
     ekf: dict[str, list[tuple[int, Any]]] = {"XKF1": [], "NKF1": []}
     imu: list[tuple[int, tuple, tuple]] = []
-    while (m := log.recv_match(type=["XKF1", "NKF1", "IMU"])) is not None:
-        kind = m.get_type()
-        t_ns = int(m.TimeUS) * 1000
-        if kind in ekf:
-            if getattr(m, "C", 0) == 0:  # core 0, the primary lane
-                ekf[kind].append((t_ns, m))
-        elif getattr(m, "I", 0) == 0:
-            imu.append((t_ns, (m.AccX, m.AccY, m.AccZ), (m.GyrX, m.GyrY, m.GyrZ)))
+    # pymavlink raises anything on what it cannot parse: one line here instead.
+    with _silenced():
+        try:
+            log = DFReader.DFReader_binary(str(path), zero_time_base=False)
+            while (m := log.recv_match(type=["XKF1", "NKF1", "IMU"])) is not None:
+                kind = m.get_type()
+                t_ns = int(m.TimeUS) * 1000
+                if kind in ekf:
+                    if getattr(m, "C", 0) == 0:  # core 0, the primary lane
+                        ekf[kind].append((t_ns, m))
+                elif getattr(m, "I", 0) == 0:
+                    imu.append((t_ns, (m.AccX, m.AccY, m.AccZ), (m.GyrX, m.GyrY, m.GyrZ)))
+        except Exception as exc:
+            raise SourceFormatError(
+                f"{path}: not a readable DataFlash log ({type(exc).__name__}: {exc})"[:300]
+            ) from None
     records = ekf["XKF1"] or ekf["NKF1"]
     if not records:
         raise SourceFormatError(f"{path}: no XKF1 or NKF1 records")
@@ -91,50 +137,91 @@ def read_bin(path: str | Path) -> list[UavState]:
     for seq, (t_ns, m) in enumerate(records):
         i = max(0, int(np.searchsorted(t_imu, t_ns, side="right")) - 1)
         t_i, acc, gyr = imu[i]
-        yaw = math.radians(m.Yaw)
-        states.append(
-            UavState(
-                seq=seq,
-                t_rx_ns=t_ns,
-                position_ned_m=(m.PN, m.PE, m.PD),
-                velocity_ned_m_s=(m.VN, m.VE, m.VD),
-                attitude_ned_rad=(
-                    math.radians(m.Roll),
-                    math.radians(m.Pitch),
-                    math.atan2(math.sin(yaw), math.cos(yaw)),
-                ),
-                accel_body_m_s2=tuple(acc),
-                gyro_body_rad_s=tuple(gyr),
-                t_fc_position_ns=t_ns,
-                t_fc_attitude_ns=t_ns,
-                t_fc_imu_ns=t_i,
-                t_sample_ns=t_ns,
+        try:
+            if not abs(t_ns) < TIME_END_NS:
+                raise ValueError(f"TimeUS {t_ns // 1000} out of range")
+            yaw = math.radians(m.Yaw)
+            states.append(
+                UavState(
+                    seq=seq,
+                    t_rx_ns=t_ns,
+                    position_ned_m=(m.PN, m.PE, m.PD),
+                    velocity_ned_m_s=(m.VN, m.VE, m.VD),
+                    attitude_ned_rad=(
+                        math.radians(m.Roll),
+                        math.radians(m.Pitch),
+                        math.atan2(math.sin(yaw), math.cos(yaw)),
+                    ),
+                    accel_body_m_s2=tuple(acc),
+                    gyro_body_rad_s=tuple(gyr),
+                    t_fc_position_ns=t_ns,
+                    t_fc_attitude_ns=t_ns,
+                    t_fc_imu_ns=t_i,
+                    t_sample_ns=t_ns,
+                )
             )
-        )
+        except (ValueError, TypeError) as exc:  # NaN, a missing field, a time past range
+            raise SourceFormatError(f"{path}: {m.get_type()} record {seq}: {exc}") from None
     return states
 
 
 # --- CSV helpers -------------------------------------------------------------------------
-def _rows(path: str | Path) -> list[list[str]]:
+Row = tuple[int, list[str]]  # (line number in the file, cells)
+# Times every source must keep to: MCAP stores unsigned nanoseconds, and the evaluation
+# holds them in int64 arrays.
+TIME_END_NS = 1 << 63
+
+
+def _rows(path: str | Path) -> list[Row]:
+    """The non-blank rows with their line numbers, for errors that name file:line."""
     try:
-        with open(path, newline="") as f:
-            return [r for r in csv.reader(f) if r and any(c.strip() for c in r)]
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.reader(f)
+            return [(reader.line_num, r) for r in reader if r and any(c.strip() for c in r)]
     except OSError as exc:
         raise SourceFormatError(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise SourceFormatError(f"{path}: not UTF-8 text") from None
+    except csv.Error as exc:  # a NUL byte, a field past csv's size limit
+        raise SourceFormatError(f"{path}: not CSV ({exc})") from None
 
 
-def _time_ns(header: list[str], row: list[str], path: Path) -> int:
-    if "t_ns" in header:
-        return int(row[header.index("t_ns")])
-    for name in ("t_s", "time_s", "time"):
-        if name in header:
-            return round(float(row[header.index(name)]) * S)
+def _header(rows: list[Row], path: Path) -> list[str]:
+    if not rows:
+        raise SourceFormatError(f"{path}: empty, no header line")
+    return [c.strip() for c in rows[0][1]]
+
+
+def _ns(seconds: float, path: Path, line: int) -> int:
+    """seconds as int ns, refused with file:line past what int64 ns hold (292 years).
+    Negative is fine here: a source's clock may be offset; write() checks the result."""
+    if not (math.isfinite(seconds) and abs(seconds * S) < TIME_END_NS):
+        raise SourceFormatError(f"{path}:{line}: time {seconds!r} s out of range")
+    return round(seconds * S)
+
+
+def _time_ns(header: list[str], row: Row, path: Path) -> int:
+    line, cells = row
+    try:
+        if "t_ns" in header:
+            t = int(cells[header.index("t_ns")])
+            if not abs(t) < TIME_END_NS:
+                raise SourceFormatError(f"{path}:{line}: t_ns {t} out of range")
+            return t
+        for name in ("t_s", "time_s", "time"):
+            if name in header:
+                return _ns(float(cells[header.index(name)]), path, line)
+    except (ValueError, IndexError) as exc:
+        if isinstance(exc, SourceFormatError):
+            raise
+        raise SourceFormatError(f"{path}:{line}: no time in this row") from None
     raise SourceFormatError(f"{path}: no t_s or t_ns column")
 
 
-def _floats(row: list[str], idx: Sequence[int], path: Path, line: int) -> list[float]:
+def _floats(row: Row, idx: Sequence[int], path: Path) -> list[float]:
+    line, cells = row
     try:
-        out = [float(row[i]) for i in idx]
+        out = [float(cells[i]) for i in idx]
     except (ValueError, IndexError):
         raise SourceFormatError(f"{path}:{line}: expected numbers in columns {list(idx)}") from None
     if not all(map(math.isfinite, out)):
@@ -150,35 +237,11 @@ def read_mcs(
 ) -> list[McsPose]:
     path = Path(path)
     rows = _rows(path)
+    header = _header(rows, path)
     poses: list[tuple[int, list[float], list[float]]] = []
-    if rows and rows[0][0].strip().lower() == "objects":  # Vicon Tracker
-        try:
-            rate_hz = float(rows[1][0])
-        except (IndexError, ValueError):
-            raise SourceFormatError(f"{path}: Vicon export without a rate on line 2") from None
-        header = [c.strip().upper() for c in rows[3]]
-        units = [c.strip().lower() for c in rows[4]]
-        try:
-            idx = [header.index(c) for c in ("RX", "RY", "RZ", "TX", "TY", "TZ")]
-        except ValueError:
-            raise SourceFormatError(
-                f"{path}: expected RX,RY,RZ,TX,TY,TZ columns on line 4"
-            ) from None
-        ang = math.pi / 180 if units[idx[0]].startswith("deg") else 1.0
-        lin = 1e-3 if units[idx[3]] == "mm" else 1.0
-        for n, r in enumerate(rows[5:], start=6):
-            if not r[idx[3]].strip():
-                continue  # Vicon leaves a gap when it loses the object: skip, never guess
-            v = _floats(r, [0, *idx], path, n)
-            poses.append(
-                (
-                    round((v[0] - 1) / rate_hz * S),
-                    [x * lin for x in v[4:7]],
-                    [x * ang for x in v[1:4]],
-                )
-            )
+    if header[0].lower() == "objects":  # Vicon Tracker
+        poses = _vicon_poses(rows, path)
     else:
-        header = [c.strip() for c in rows[0]]
         names = [
             ("x_m", "x"),
             ("y_m", "y"),
@@ -193,8 +256,8 @@ def read_mcs(
             raise SourceFormatError(
                 f"{path}: header needs t_s, x_m, y_m, z_m, roll_rad, pitch_rad, yaw_rad"
             ) from None
-        for n, r in enumerate(rows[1:], start=2):
-            v = _floats(r, idx, path, n)
+        for r in rows[1:]:
+            v = _floats(r, idx, path)
             poses.append((_time_ns(header, r, path), v[:3], v[3:]))
     if not poses:
         raise SourceFormatError(f"{path}: no samples")
@@ -216,6 +279,44 @@ def read_mcs(
     return out
 
 
+def _vicon_poses(rows: list[Row], path: Path) -> list[tuple[int, list[float], list[float]]]:
+    """Vicon Tracker's export: Objects, the rate, the object, the column names, units."""
+    if len(rows) < 5:
+        raise SourceFormatError(f"{path}: a Vicon export cut short ({len(rows)} of 5 header lines)")
+    try:
+        rate_hz = float(rows[1][1][0])
+    except ValueError:
+        rate_hz = math.nan
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise SourceFormatError(f"{path}:{rows[1][0]}: Vicon export without a rate in Hz")
+    header = [c.strip().upper() for c in rows[3][1]]
+    units = [c.strip().lower() for c in rows[4][1]]
+    try:
+        idx = [header.index(c) for c in ("RX", "RY", "RZ", "TX", "TY", "TZ")]
+    except ValueError:
+        raise SourceFormatError(
+            f"{path}:{rows[3][0]}: expected RX,RY,RZ,TX,TY,TZ columns"
+        ) from None
+    if len(units) <= max(idx):
+        raise SourceFormatError(f"{path}:{rows[4][0]}: a unit for every column expected")
+    ang = math.pi / 180 if units[idx[0]].startswith("deg") else 1.0
+    lin = 1e-3 if units[idx[3]] == "mm" else 1.0
+    poses = []
+    for r in rows[5:]:
+        line, cells = r
+        if len(cells) > idx[3] and not cells[idx[3]].strip():
+            continue  # Vicon leaves a gap when it loses the object: skip, never guess
+        v = _floats(r, [0, *idx], path)
+        poses.append(
+            (
+                _ns((v[0] - 1) / rate_hz, path, line),
+                [x * lin for x in v[4:7]],
+                [x * ang for x in v[1:4]],
+            )
+        )
+    return poses
+
+
 # --- VNA --------------------------------------------------------------------------------
 _TS_TIME = re.compile(r"!\s*t_s\s*[=:]\s*([-+0-9.eE]+)")
 
@@ -225,32 +326,39 @@ def _touchstone_s21(path: Path, carrier_hz: float) -> tuple[float | None, float]
     unit, fmt = 1e9, "MA"
     t_s = None
     data: list[list[float]] = []
-    for line in path.read_text().splitlines():
-        if m := _TS_TIME.match(line.strip()):
-            t_s = float(m.group(1))
-        line = line.split("!")[0].strip()
-        if not line:
-            continue
-        if line.startswith("#"):
-            opts = line[1:].upper().split()
-            unit = {"HZ": 1.0, "KHZ": 1e3, "MHZ": 1e6, "GHZ": 1e9}.get(opts[0], 1e9)
-            fmt = next((o for o in opts if o in ("MA", "DB", "RI")), "MA")
-            continue
-        data.append([float(x) for x in line.split()])
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise SourceFormatError(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise SourceFormatError(f"{path}: not UTF-8 text") from None
+    for n, raw in enumerate(text.splitlines(), start=1):
+        try:
+            if m := _TS_TIME.match(raw.strip()):
+                t_s = float(m.group(1))
+            line = raw.split("!")[0].strip()
+            if not line:
+                continue
+            if line.startswith("#"):
+                opts = line[1:].upper().split() or ["GHZ"]
+                unit = {"HZ": 1.0, "KHZ": 1e3, "MHZ": 1e6, "GHZ": 1e9}.get(opts[0], 1e9)
+                fmt = next((o for o in opts if o in ("MA", "DB", "RI")), "MA")
+                continue
+            values = [float(x) for x in line.split()]
+        except ValueError:
+            raise SourceFormatError(f"{path}:{n}: expected numbers") from None
+        if len(values) != 9 or not all(map(math.isfinite, values)):
+            raise SourceFormatError(f"{path}:{n}: a 2-port line has 9 finite numbers")
+        data.append(values)
     if not data:
         raise SourceFormatError(f"{path}: no data lines")
     arr = np.array(data)
-    if arr.shape[1] < 5:
-        raise SourceFormatError(f"{path}: not a 2-port file")
     i = int(np.argmin(np.abs(arr[:, 0] * unit - carrier_hz)))
     a, b = arr[i, 3], arr[i, 4]  # S21 is the second pair in 2-port order S11 S21 S12 S22
-    if fmt == "RI":
-        db = 20 * math.log10(math.hypot(a, b))
-    elif fmt == "DB":
-        db = a
-    else:
-        db = 20 * math.log10(a)
-    return t_s, db
+    magnitude = math.hypot(a, b) if fmt == "RI" else a
+    if fmt != "DB" and not magnitude > 0:
+        raise SourceFormatError(f"{path}: |S21| at the carrier is {magnitude}, no level in dB")
+    return t_s, a if fmt == "DB" else 20 * math.log10(magnitude)
 
 
 def read_vna(
@@ -261,68 +369,96 @@ def read_vna(
         out = []
         for k, p in enumerate(sorted(paths)):
             t_s, db = _touchstone_s21(p, carrier_hz)
-            out.append(
-                VnaS21(t_ns=round((t_s if t_s is not None else k * period_s) * S), s21_db=db)
-            )
+            t_ns = _ns(t_s if t_s is not None else k * period_s, p, 1)
+            out.append(VnaS21(t_ns=t_ns, s21_db=db))
         return sorted(out, key=lambda v: v.t_ns)
     if len(paths) != 1:
         raise SourceFormatError("--vna: one CSV file, or any number of .s2p files")
     path = paths[0]
     rows = _rows(path)
-    header = [c.strip() for c in rows[0]]
+    header = _header(rows, path)
+    out = []
     if "s21_db" in header:
         i = header.index("s21_db")
-        return [
-            VnaS21(t_ns=_time_ns(header, r, path), s21_db=_floats(r, [i], path, n)[0])
-            for n, r in enumerate(rows[1:], start=2)
+        out = [
+            VnaS21(t_ns=_time_ns(header, r, path), s21_db=_floats(r, [i], path)[0])
+            for r in rows[1:]
         ]
-    if {"freq_hz", "re", "im"} <= set(header):
+    elif {"freq_hz", "re", "im"} <= set(header):
         sweeps: dict[int, list[tuple[float, complex]]] = {}
         ifr, ire, iim = header.index("freq_hz"), header.index("re"), header.index("im")
-        for n, r in enumerate(rows[1:], start=2):
-            f, re_, im_ = _floats(r, [ifr, ire, iim], path, n)
+        for r in rows[1:]:
+            f, re_, im_ = _floats(r, [ifr, ire, iim], path)
+            if re_ == im_ == 0.0:
+                raise SourceFormatError(f"{path}:{r[0]}: S21 of 0, no level in dB")
             sweeps.setdefault(_time_ns(header, r, path), []).append((f, complex(re_, im_)))
-        out = []
         for t, pts in sorted(sweeps.items()):
             f, s = min(pts, key=lambda x: abs(x[0] - carrier_hz))
             out.append(VnaS21(t_ns=t, s21_db=20 * math.log10(abs(s))))
-        return out
-    raise SourceFormatError(f"{path}: header needs s21_db, or freq_hz, re and im")
+    else:
+        raise SourceFormatError(f"{path}: header needs s21_db, or freq_hz, re and im")
+    if not out:
+        raise SourceFormatError(f"{path}: no samples")
+    return out
 
 
 # --- RIS controller log -------------------------------------------------------------------
-def read_ris_log(path: str | Path) -> tuple[list[RisLatched], list[RisApplied]]:
+HEX_PATTERN = re.compile(r"(?:0[xX])?([0-9A-F]+)")
+
+
+def read_ris_log(
+    path: str | Path, n_elements: int = 120
+) -> tuple[list[RisLatched], list[RisApplied]]:
+    """The board's patterns: upper-case hex of n_elements bits (the board's own replies,
+    REFERENCE section 1), times that never go backwards."""
     path = Path(path)
     rows = _rows(path)
-    header = [c.strip() for c in rows[0]]
+    header = _header(rows, path)
     if "hex" not in header:
         raise SourceFormatError(f"{path}: header needs t_s (or t_ns) and hex")
     ih = header.index("hex")
+    digits = -(-n_elements // 4)
     latched, applied = [], []
-    for n, r in enumerate(rows[1:], start=2):
+    t_last = -1
+    for k, r in enumerate(rows[1:]):
+        line, cells = r
         t = _time_ns(header, r, path)
-        hex_ = r[ih].strip().upper().removeprefix("0X")
-        if not re.fullmatch(r"[0-9A-F]+", hex_):
-            raise SourceFormatError(f"{path}:{n}: not a hex pattern: {r[ih]!r}")
-        kind = (
-            r[header.index("kind")].strip()
-            if "kind" in header
-            else ("off" if set(hex_) == {"0"} else "optimal")
-        )
-        mode = r[header.index("mode")].strip() if "mode" in header else None
-        latched.append(RisLatched(t_ns=t, hex=hex_))
-        applied.append(
-            RisApplied(
-                seq=n - 2,
-                hex=hex_,
-                t_sent_ns=t,
-                t_applied_ns=t,
-                rtt_ns=0,
-                source="config",
-                kind=kind or None,
-                mode=mode or None,
+        if t < t_last:
+            raise SourceFormatError(
+                f"{path}:{line}: time goes backwards ({t / S:.6f} s after {t_last / S:.6f} s)"
             )
-        )
+        t_last = t
+        text = cells[ih].strip() if ih < len(cells) else ""
+        m = HEX_PATTERN.fullmatch(text)
+        if m is None or len(m.group(1)) != digits:
+            raise SourceFormatError(
+                f"{path}:{line}: not a pattern of {digits} upper-case hex digits: {text[:40]!r}"
+            )
+        hex_ = m.group(1)
+        try:
+            kind = (
+                cells[header.index("kind")].strip()
+                if "kind" in header
+                else ("off" if set(hex_) == {"0"} else "optimal")
+            )
+            mode = cells[header.index("mode")].strip() if "mode" in header else None
+            latched.append(RisLatched(t_ns=t, hex=hex_))
+            applied.append(
+                RisApplied(
+                    seq=k,
+                    hex=hex_,
+                    t_sent_ns=t,
+                    t_applied_ns=t,
+                    rtt_ns=0,
+                    source="config",
+                    kind=kind or None,  # type: ignore[arg-type]
+                    mode=mode or None,  # type: ignore[arg-type]
+                )
+            )
+        except (IndexError, ValueError) as exc:  # a short row, an unknown kind or mode
+            raise SourceFormatError(f"{path}:{line}: {exc}") from None
+    if not latched:
+        raise SourceFormatError(f"{path}: no patterns")
     return latched, applied
 
 
@@ -375,10 +511,11 @@ def build(
     vna_offset_s: float = 0.0,
     fc_offset_s: float | None = None,
     vna_period_s: float = 0.02,
+    ris_elements: int = 120,
 ) -> Imported:
     imp = Imported()
     if ris_log:
-        imp.latched, imp.applied = read_ris_log(ris_log)
+        imp.latched, imp.applied = read_ris_log(ris_log, ris_elements)
     if mcs_path:
         # On the RIS log's clock if there is one (offset given), else the mocap is master.
         mcs = read_mcs(mcs_path, mcs_tracks)
@@ -390,7 +527,12 @@ def build(
         if fc_offset_s is not None:
             off = round(fc_offset_s * S)
         elif imp.mcs:
-            off, peak = align_fc_to_mcs(states, imp.mcs)
+            try:
+                off, peak = align_fc_to_mcs(states, imp.mcs)
+            except ValueError as exc:
+                raise SourceFormatError(
+                    f"cannot align --bin to --mcs ({exc}); give --fc-offset-s"
+                ) from None
             imp.offsets_ms["fc_correlation"] = peak
         else:
             off = 0
@@ -401,13 +543,16 @@ def build(
         if imp.latched:
             t_ref = np.array([x.t_ns for x in imp.latched], dtype=np.int64)
             x = np.array([0.0 if set(x.hex) == {"0"} else 1.0 for x in imp.latched])
-            off = find_offset(
-                t_ref,
-                x,
-                np.array([v.t_ns for v in vna], dtype=np.int64),
-                np.array([v.s21_db for v in vna]),
-                max_lag_s=max(2.0, abs(vna_offset_s) + 2.0),
-            ).offset_ns
+            try:
+                off = find_offset(
+                    t_ref,
+                    x,
+                    np.array([v.t_ns for v in vna], dtype=np.int64),
+                    np.array([v.s21_db for v in vna]),
+                    max_lag_s=max(2.0, abs(vna_offset_s) + 2.0),
+                ).offset_ns
+            except ValueError as exc:
+                raise SourceFormatError(f"cannot align --vna to --ris-log ({exc})") from None
         else:
             off = round(vna_offset_s * S)
         imp.vna = _shift(vna, off, "t_ns")
@@ -416,6 +561,8 @@ def build(
 
 
 def write(imp: Imported, out: str | Path, metadata: dict[str, str]) -> dict[str, int]:
+    """The recording, into a new file (never over one: FileExistsError), its folder
+    made if missing; a write that fails leaves no half file behind."""
     topics = [
         ("uav/state", imp.states, "t_rx_ns"),
         ("mcs/pose", imp.mcs, "t_ns"),
@@ -426,12 +573,24 @@ def write(imp: Imported, out: str | Path, metadata: dict[str, str]) -> dict[str,
     items = sorted(
         ((getattr(m, f), topic, m) for topic, msgs, f in topics for m in msgs), key=lambda x: x[0]
     )
-    with open(out, "wb") as fh:
-        w = FlightWriter(
-            fh,
-            metadata={**metadata, **{f"offset_{k}_ms": str(v) for k, v in imp.offsets_ms.items()}},
-        )
-        for t, topic, m in items:
-            w.add(topic, m.encode(), t)
-        w.finish()
+    for t, topic, _ in items[:1] + items[-1:]:  # the clock offsets may have moved them
+        if not 0 <= t < TIME_END_NS:
+            raise SourceFormatError(
+                f"{topic}: at {t / S:.3f} s after the clock offsets, outside 0 to 2**63 ns"
+            )
+    with create_new(out) as fh:
+        try:
+            w = FlightWriter(
+                fh,
+                metadata={
+                    **metadata,
+                    **{f"offset_{k}_ms": str(v) for k, v in imp.offsets_ms.items()},
+                },
+            )
+            for t, topic, m in items:
+                w.add(topic, m.encode(), t)
+            w.finish()
+        except BaseException:
+            Path(out).unlink(missing_ok=True)  # created above: ours to remove
+            raise
     return {topic: len(msgs) for topic, msgs, _ in topics if msgs}

@@ -172,3 +172,61 @@ def test_import_cli_and_replay_through_the_predictor(
         assert until(lambda: len(poses) == 24, 10)
     assert main(["import", "-o", str(tmp_path / "x.mcap")]) == 2
     assert main(["import", "--mcs", str(tmp_path / "none.csv"), "-o", str(out)]) == 2
+
+
+HEX = "F" * 30
+
+
+@pytest.mark.parametrize(
+    ("flag", "content", "needle"),
+    [
+        ("--ris-log", f"t_s,hex\n0.0,{HEX.lower()}\n", "x.csv:2: not a pattern of 30 upper-case"),
+        ("--ris-log", f"t_s,hex\n0.0,{'A' * 3000}\n", "x.csv:2: not a pattern of 30"),
+        ("--ris-log", f"t_s,hex\n1.0,{HEX}\n\n0.5,{HEX}\n", "x.csv:4: time goes backwards"),
+        (
+            "--mcs",
+            "t_s,x_m,y_m,z_m,roll_rad,pitch_rad,yaw_rad\n1e30,0,0,2,0,0,0\n",
+            "x.csv:2: time",
+        ),
+        ("--mcs", "Objects\n100\n,,UAV\n", "x.csv: a Vicon export cut short"),
+        ("--mcs", "", "x.csv: empty, no header line"),
+        ("--vna", "", "x.csv: empty, no header line"),
+    ],
+)
+def test_bad_sources_are_one_line_naming_file_and_line(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str], flag: str, content: str, needle: str
+) -> None:
+    src = tmp_path / "x.csv"
+    src.write_text(content)
+    assert main(["import", flag, str(src), "-o", str(tmp_path / "o.mcap")]) == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_a_file_that_is_not_dataflash_is_one_line_whatever_pymavlink_prints(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    # a record header, then noise: pymavlink reports every byte it skips, in C
+    src = tmp_path / "x.BIN"
+    src.write_bytes(b"\xa3\x95" + np.random.default_rng(1).bytes(200_000))
+    assert main(["import", "--bin", str(src), "-o", str(tmp_path / "o.mcap")]) == 2
+    out, err = capfd.readouterr()
+    assert not out and err.strip().splitlines() == [
+        f"liveris import: error: {src}: no XKF1 or NKF1 records"
+    ]
+
+
+def test_import_output_is_new_and_its_folder_made(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    vna = tmp_path / "vna.csv"
+    vna.write_text("t_s,s21_db\n0,-60\n0.02,-61\n")
+    out = tmp_path / "new" / "folder" / "lab.mcap"
+    assert main(["import", "--vna", str(vna), "-o", str(out)]) == 0
+    before = out.read_bytes()
+    capsys.readouterr()
+    assert main(["import", "--vna", str(vna), "-o", str(out)]) == 2
+    assert "exists: refusing to overwrite it" in capsys.readouterr().err
+    assert out.read_bytes() == before
+    assert [v.s21_db for v in load(out).vna] == [-60.0, -61.0]
