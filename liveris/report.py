@@ -142,7 +142,7 @@ def _what_was_skipped(rec: Recording) -> str:
     if rec.skipped:
         parts.append("skipped as malformed: " + _skipped_text(rec.skipped))
     if rec.salvage is not None and not rec.salvage.intact:
-        parts.append(rec.salvage.describe())
+        parts.append(f"the file: {rec.salvage.describe()}")
     return f" ({'; '.join(parts)})" if parts else ""
 
 
@@ -382,4 +382,7 @@ def _warn_damage(results: list[dict[str, Any]]) -> None:
     """One line on stderr per damaged file, once the evaluation has succeeded."""
     for r in results:
         if r["damage"]:
-            print(f"liveris eval: warning: read past damage: {r['damage']}", file=sys.stderr)
+            print(
+                f"liveris eval: warning: read past damage in {r['file']}: {r['damage']}",
+                file=sys.stderr,
+            )

@@ -7,6 +7,7 @@ import shutil
 import time
 from pathlib import Path
 
+import pytest
 from conftest import Bus, running, until
 from mcap.reader import make_reader
 from tests_support import config as support_config
@@ -279,3 +280,40 @@ def test_out_names_a_new_file_every_time(tmp_path: Path) -> None:
     f.close()
     assert path.parent == tmp_path / "runs"
     assert re.fullmatch(r"flight-\d{8}-\d{6}\.mcap", path.name), path.name
+
+
+def test_replay_reads_its_file_before_opening_a_session(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import zenoh
+
+    from liveris.cli import main
+
+    def no_session(*_: object) -> None:
+        raise AssertionError("a zenoh session was opened for a file that is no recording")
+
+    monkeypatch.setattr(zenoh, "open", no_session)
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"")
+    assert main(["replay", str(bad), "--no-multicast-scouting"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"liveris replay: error: {bad}: empty file, not a recording"]
+
+
+def test_replay_of_a_cut_recording_publishes_what_is_left(bus: Bus, tmp_path: Path) -> None:
+    src = tmp_path / "killed.mcap"
+    with open(src, "wb") as f:
+        w = FlightWriter(f)
+        for i in range(40):
+            w.add("uav/state", state(i).encode(), log_time_ns=10**9 + i * 20_000_000)
+            if i == 19:
+                w.flush()  # the first chunk is whole on disk
+                second_chunk = f.tell()
+        w.flush()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(src.read_bytes()[: second_chunk + 50])  # killed while writing it
+    got = bus.collect("uav/state")
+    replay = ReplayService(str(cut), bus.options, speed=None, topics=None)
+    with running(replay):
+        assert until(lambda: len(got) == 20, 5.0)
+    assert [UavState.decode(p).seq for _, p in got] == list(range(20))

@@ -27,12 +27,19 @@ def config(seq: int, bits: str | None = None, **kw: object) -> RisConfig:
     )  # type: ignore[arg-type]
 
 
-def tiny_flight(path: Path, seconds: float = 3.0, extra: Iterable[tuple[str, bytes]] = ()) -> Path:
+def tiny_flight(
+    path: Path,
+    seconds: float = 3.0,
+    extra: Iterable[tuple[str, bytes]] = (),
+    chunk_size: int = 1 << 20,
+    finish: bool = True,
+) -> Path:
     """A still hover 1 cm off the truth, alternating optimal (-60 dB) and off (-75 dB);
-    extra samples (topic, payload) go in first."""
+    extra samples (topic, payload) go in first. Without finish, what a killed recorder
+    leaves (every chunk flushed, no summary)."""
     n = int(seconds * 50)
     with open(path, "wb") as f:
-        w = FlightWriter(f)
+        w = FlightWriter(f, chunk_size=chunk_size)
         for topic, payload in extra:
             w.add(topic, payload, 0)
         for k in range(2 * n):
@@ -81,5 +88,8 @@ def tiny_flight(path: Path, seconds: float = 3.0, extra: Iterable[tuple[str, byt
                 VnaS21(t_ns=t + 10 * MS, s21_db=-60.0 if k % 2 == 0 else -75.0).encode(),
                 t + 10 * MS,
             )
-        w.finish()
+        if finish:
+            w.finish()
+        else:
+            w.flush()
     return path

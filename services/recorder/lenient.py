@@ -41,7 +41,7 @@ MESSAGE_HEADER_BYTES = 22  # channel id, sequence, log time, publish time
 MAX_RECORD_BYTES = 1 << 32
 # What a chunk header may claim before it is damage rather than a reason to allocate.
 MAX_UNCOMPRESSED_BYTES = 1 << 31
-LOST_CHANNEL_TOPIC = "lost-channel/{id}"
+LOST_CHANNEL_PREFIX = "lost-channel/"  # + the channel id: a topic no publisher has
 COMPRESSIONS = ("", "zstd", "lz4")
 
 # Record body layouts (MCAP specification): B/H/I/Q little-endian integers, s a string
@@ -120,7 +120,8 @@ class Salvage:
         return sum(d.length for d in self.damage)
 
     def describe(self, most: int = 3) -> str:
-        """One line: what was wrong with the file and what was done about it."""
+        """One line (without the path): what was wrong with the file and what was done
+        about it."""
         parts = []
         if not self.magic:
             parts.append("no MCAP magic at the start")
@@ -137,7 +138,7 @@ class Salvage:
             parts.append(f"{n} messages of lost channel(s) {ids} kept as lost-channel/<id>")
         if not self.finished and self.cut_at is None:
             parts.append("not finished (no footer, as a killed writer leaves it)")
-        return f"{self.path}: " + ("; ".join(parts) or "intact")
+        return "; ".join(parts) or "intact"
 
     def damage_lines(self) -> list[str]:
         """Each skipped region: bytes, offset, why, and a chunk's log time from the first
@@ -332,6 +333,8 @@ class LenientReader:
     def _skip(self, view: memoryview, pos: int, bad: _BadRecordError) -> int:
         """Step over a damaged record: by its own frame when that is sound, else to the
         next offset where a plausible record starts."""
+        # A chunk's log times are worth reporting when its header can be trusted: its
+        # frame was sound, or the file simply ends inside it.
         span = self._chunk_span(view, pos)
         if bad.frame_end is not None:
             self._damage(pos, bad.frame_end - pos, bad.reason, span)
@@ -341,7 +344,7 @@ class LenientReader:
             self.salvage.cut_at = pos
             self._damage(pos, nxt - pos, f"cut: the file ends inside a {_name(view[pos])}", span)
         else:
-            self._damage(pos, nxt - pos, bad.reason, span)
+            self._damage(pos, nxt - pos, bad.reason, None)
         return nxt
 
     def _damage(self, offset: int, length: int, reason: str, span: tuple[int, int] | None) -> None:
@@ -492,7 +495,7 @@ class LenientReader:
         for cid, messages in sorted(self._orphans.items()):
             placeholder = Channel(
                 id=cid,
-                topic=LOST_CHANNEL_TOPIC.format(id=cid),
+                topic=f"{LOST_CHANNEL_PREFIX}{cid}",
                 message_encoding="",
                 metadata={},
                 schema_id=0,

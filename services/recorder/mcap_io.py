@@ -245,7 +245,7 @@ def recover(src: str | Path, dst: str | Path) -> Salvage:
                 else:
                     out.add_metadata(item.name, item.metadata)
             if reader.salvage.messages == 0:
-                raise RecordingError(f"no messages to recover: {reader.salvage.describe()}")
+                raise RecordingError(f"{src}: no messages to recover ({reader.salvage.describe()})")
             out.finish()
         except BaseException:
             Path(dst).unlink(missing_ok=True)  # created above: ours to remove

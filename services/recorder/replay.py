@@ -24,7 +24,8 @@ import zenoh
 
 from liveris.bus import BusOptions, Service, log
 from schemas.base import ENCODING_JSON
-from services.recorder.mcap_io import read_messages
+from services.recorder.lenient import LOST_CHANNEL_PREFIX
+from services.recorder.mcap_io import RecordingError, read_recording
 
 NAME = "replay"
 # Samples and the flush query must share one priority lane to stay in order.
@@ -66,6 +67,15 @@ class ReplayService(Service):
     ) -> None:
         super().__init__(NAME, bus)
         self.path, self.speed, self.topics = path, speed, topics
+        # Read and checked here, before any session opens: a bad file is one line.
+        messages, salvage = read_recording(path, topics)
+        # A lost channel's messages have no key to go back to.
+        self.messages = [m for m in messages if not m.topic.startswith(LOST_CHANNEL_PREFIX)]
+        if not self.messages:
+            what = f" on {', '.join(topics)}" if topics else ""
+            raise RecordingError(f"{path}: no messages{what} to replay ({salvage.describe()})")
+        if not salvage.intact:
+            log.warning("%s: read past damage in %s: %s", NAME, path, salvage.describe())
         self.wait_subscribers_s = wait_subscribers_s
         self.flush_timeout_s = flush_timeout_s
         self.flushed_by: list[str] = []  # services that confirmed the end
@@ -92,11 +102,8 @@ class ReplayService(Service):
         return pub
 
     def run(self) -> None:
-        messages = list(read_messages(self.path, self.topics))
+        messages = self.messages
         progress = Progress(len(messages), f"replay {self.path}")
-        if not messages:
-            progress.update(0, force=True)
-            return
         for m in messages:
             self._publisher(m.topic)  # declare all first: subscribers match before t0
         self.round_trip(min(self.wait_subscribers_s, 5.0), PRIORITY)
