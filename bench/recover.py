@@ -6,7 +6,8 @@ The recording is a realistic flight written with FlightWriter the way the record
 writes one: 50 Hz uav/state, ris/pose_pred, ris/config, ris/applied, ris/latched and
 vna/s21, 100 Hz mcs/pose, noisy floats, a flush (one chunk) every second. Each damage
 is applied to a copy and recovered; ``recovered`` counts messages in the output,
-``intact`` those equal to an original one (topic, log time, payload). Damages: k bit
+``intact`` those equal to an original one (topic, log time, payload), ``corrupt`` the
+largest number over seeds that are not. Damages: k bit
 flips at random offsets, a 5 KB block zeroed at a random offset, a cut at a random
 offset. The "before" column replays the old recover on the same bytes: mcap's
 StreamReader until its first exception (no CRC check). Medians over seeds.
@@ -199,14 +200,16 @@ def main() -> int:
     truth = originals(src)
     rows = []
     for kind in ("flip1", "flip5", "flip20", "zero5k", "cut"):
-        new_kept, new_intact, old_intact = [], [], []
+        new_kept, new_intact, old_kept, old_intact = [], [], [], []
         for seed in range(seeds):
             broken = tmp / "broken.mcap"
             broken.write_bytes(damage(data, kind, random.Random(seed)))
             new = new_recover(broken, tmp)
             new_kept.append(len(new))
             new_intact.append(sum(m in truth for m in new))
-            old_intact.append(sum(m in truth for m in old_recover(broken)))
+            old = old_recover(broken)
+            old_kept.append(len(old))
+            old_intact.append(sum(m in truth for m in old))
         rows.append(
             {
                 "damage": kind,
@@ -216,6 +219,7 @@ def main() -> int:
                 "min_intact": min(new_intact),
                 # messages recover wrote that are not byte for byte an original one
                 "corrupt_max": max(k - i for k, i in zip(new_kept, new_intact, strict=True)),
+                "before_corrupt_max": max(k - i for k, i in zip(old_kept, old_intact, strict=True)),
             }
         )
     doc = {
@@ -230,11 +234,14 @@ def main() -> int:
         print(json.dumps(doc))
         return 0
     print(f"{total} messages, {len(data) / 1e6:.1f} MB, {minutes:g} min; medians of {seeds} seeds")
-    print(f"{'damage':8s} {'recovered':>10s} {'intact':>10s} {'min':>8s} {'before':>10s}")
+    print(
+        f"{'damage':8s} {'recovered':>10s} {'intact':>10s} {'min':>8s} {'corrupt':>8s}"
+        f" {'before':>10s} {'corrupt':>8s}"
+    )
     for r in rows:
         print(
             f"{r['damage']:8s} {r['recovered']:10.0f} {r['intact']:10.0f} {r['min_intact']:8d} "
-            f"{r['before_intact']:10.0f}"
+            f"{r['corrupt_max']:8d} {r['before_intact']:10.0f} {r['before_corrupt_max']:8d}"
         )
     print(
         f"read every message: lenient {doc['lenient_s']:.2f} s, "
