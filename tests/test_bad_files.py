@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from tests_support import tiny_flight
+from tests_support import STATE, tiny_flight
 
 from liveris.cli import main
 
@@ -119,15 +119,7 @@ def toml_corpus() -> dict[str, bytes]:
 
 
 def state_corpus() -> dict[str, bytes]:
-    good = {
-        "seq": 1,
-        "t_rx_ns": 1,
-        "position_ned_m": [0.0, 0.0, -2.0],
-        "velocity_ned_m_s": [0.0, 0.0, 0.0],
-        "attitude_ned_rad": [0.0, 0.0, 0.0],
-        "accel_body_m_s2": [0.0, 0.0, -9.8],
-        "gyro_body_rad_s": [0.0, 0.0, 0.0],
-    }
+    good = STATE
     return {
         "empty": b"",
         "not-json": b"state",

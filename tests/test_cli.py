@@ -9,19 +9,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from tests_support import STATE
 
 from liveris.cli import main
 from schemas import RisConfig
-
-STATE = {
-    "seq": 3,
-    "t_rx_ns": 5_000_000_000,
-    "position_ned_m": [1.2, 0.0, -2.265],
-    "velocity_ned_m_s": [0.2, 0.0, 0.0],
-    "attitude_ned_rad": [0.0, 0.0, 0.0],
-    "accel_body_m_s2": [0.0, 0.0, -9.80665],
-    "gyro_body_rad_s": [0.0, 0.0, 0.0],
-}
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:

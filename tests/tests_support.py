@@ -11,6 +11,17 @@ from services.recorder.mcap_io import FlightWriter
 MS = 1_000_000
 G = 9.80665
 
+# A UavState as a JSON object (liveris propagate --state reads one).
+STATE = {
+    "seq": 3,
+    "t_rx_ns": 5_000_000_000,
+    "position_ned_m": [1.2, 0.0, -2.265],
+    "velocity_ned_m_s": [0.2, 0.0, 0.0],
+    "attitude_ned_rad": [0.0, 0.0, 0.0],
+    "accel_body_m_s2": [0.0, 0.0, -9.80665],
+    "gyro_body_rad_s": [0.0, 0.0, 0.0],
+}
+
 
 def config(seq: int, bits: str | None = None, **kw: object) -> RisConfig:
     """A valid 120-element ris/config; bits default to a pattern unique to seq."""

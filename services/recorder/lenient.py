@@ -3,9 +3,9 @@ bit-flipped, zero-filled, or not MCAP at all. No zenoh, no numpy.
 
 mcap's own StreamReader, like the Go and Rust ``mcap recover``, stops at the first
 record that does not decode. This reader walks the records in file order and skips what
-is damaged instead: a record whose fields run past its length, and a chunk whose
-lengths disagree, whose compression is unknown, that does not decompress to its stated
-size or whose CRC does not match. It then resynchronises on the next offset where a
+is damaged instead: a record whose fields do not fill its length exactly, and a chunk
+whose compression is unknown, that does not decompress to its stated size or whose CRC
+does not match. It then resynchronises on the next offset where a
 plausible record starts: a known opcode, a length under 4 GiB that fits the file, and a
 body that parses; after damage it also wants a chunk that checks out in full, or a next
 record that parses as well. Each skipped region is reported (offset, bytes, why, and a
@@ -35,7 +35,6 @@ from mcap.records import Channel, Message, Metadata, Schema
 
 MAGIC = b"\x89MCAP0\r\n"
 FRAME_BYTES = 9  # opcode (1) and record length (8)
-MESSAGE_HEADER_BYTES = 22  # channel id, sequence, log time, publish time
 # Ours are chunks of about 1 MB; a length of 4 GiB or more is damage, not data, and the
 # resynchronising search below relies on it.
 MAX_RECORD_BYTES = 1 << 32
@@ -66,8 +65,7 @@ LAYOUTS: dict[int, tuple[str, ...]] = {
     Opcode.DATA_END: ("I",),
 }
 IN_CHUNK = (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE)
-_INT = {"B": struct.Struct("<B"), "H": struct.Struct("<H"), "I": struct.Struct("<I")}
-_INT["Q"] = struct.Struct("<Q")
+_INT = {code: struct.Struct("<" + code) for code in "BHIQ"}
 _FRAME = struct.Struct("<BQ")
 # Where a record may start: a known opcode and a length whose upper four bytes are zero.
 # Zero-width, so that every offset is tried, overlapping ones included.
@@ -157,23 +155,6 @@ class Salvage:
             return f"{span[0]}..{span[1]} ns"
         return f"{(span[0] - t0) / 1e9:+.1f}..{(span[1] - t0) / 1e9:+.1f} s"
 
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            "messages": self.messages,
-            "topics": dict(self.topics),
-            "finished": self.finished,
-            "damage": [
-                {
-                    "offset": d.offset,
-                    "bytes": d.length,
-                    "reason": d.reason,
-                    "log_time_ns": d.log_time_ns,
-                }
-                for d in self.damage
-            ],
-            "lost_channels": dict(self.lost_channels),
-        }
-
 
 class Entry(NamedTuple):
     """A message with the channel it belongs to (a placeholder when that was lost)."""
@@ -240,8 +221,11 @@ def _decompress(compression: str, data: bytes, size: int) -> bytes:
         if compression == "zstd":
             import zstandard
 
+            out = bytearray()
             with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)) as r:
-                return r.read(size + 1)
+                while len(out) <= size and (piece := r.read(size + 1 - len(out))):
+                    out += piece
+            return bytes(out)
         if compression == "lz4":
             import lz4.frame  # type: ignore[import-untyped]
 
