@@ -15,6 +15,7 @@ for.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -165,6 +166,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> ReplayService:
+    # Through a router, as a client unless told otherwise: as a peer it would link to
+    # each service directly once it heard of them, and the samples it put while the
+    # routes moved to those links were lost (the first 0.1 s of a replay started right
+    # after the file was read, once in three short runs of bench/replay.py).
+    if bus.connect and args.mode is None and "mode" not in doc.get("zenoh", {}):
+        bus = dataclasses.replace(bus, mode="client")
     return ReplayService(
         args.file, bus, args.speed, args.topics, args.wait_subscribers, args.flush_timeout
     )
