@@ -1,7 +1,7 @@
 """An MCAP reader for files as they are, not as they should be: cut by a killed writer,
 bit-flipped, zero-filled, or not MCAP at all. No zenoh, no numpy.
 
-mcap's own StreamReader, like the Go and Rust ``mcap recover``, stops at the first
+mcap's own StreamReader, like the ``mcap recover`` of mcap's Rust CLI, stops at the first
 record that does not decode. This reader walks the records in file order and skips what
 is damaged instead: a record whose fields do not fill its length exactly, and a chunk
 whose compression is unknown, that does not decompress to its stated size or whose CRC
