@@ -14,8 +14,10 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from liveris.errors import RunError
 from liveris.scenarios import SCENARIOS, get_scenario
 
+EXIT_FAILED = 1
 EXIT_USAGE = 2
 
 
@@ -75,13 +77,15 @@ def cmd_propagate(args: argparse.Namespace) -> int:
     from services.predictor.core import propagate
 
     try:
-        text = Path(args.state).read_text()
+        payload = Path(args.state).read_bytes()
     except OSError as exc:
         raise UsageError(f"cannot read --state {args.state}: {exc.strerror}") from None
     try:
-        state = UavState.decode(text)
+        state = UavState.decode(payload)
     except SchemaError as exc:
         raise UsageError(f"{args.state}: {exc}") from None
+    except RecursionError:  # until Message.decode turns deep nesting into SchemaError
+        raise UsageError(f"{args.state}: UavState: nested too deep") from None
     if not 0 <= args.t_pred <= 1:
         raise UsageError(f"--t-pred must be within [0, 1] s, got {args.t_pred}")
     pose = propagate(state, args.t_pred, args.method)
@@ -264,6 +268,10 @@ def cmd_import(args: argparse.Namespace) -> int:
 
     if not any((args.bin, args.mcs, args.vna, args.ris_log)):
         raise UsageError("give at least one of --bin, --mcs, --vna, --ris-log")
+    if not 1 <= args.ris_elements <= 4096:
+        raise UsageError(f"--ris-elements must be within 1..4096, got {args.ris_elements}")
+    if Path(args.output).exists():  # before the sources are read: they may take a while
+        raise UsageError(f"-o {args.output} exists: refusing to overwrite it")
     try:
         imp = build(
             args.bin,
@@ -275,6 +283,7 @@ def cmd_import(args: argparse.Namespace) -> int:
             vna_offset_s=args.vna_offset_s,
             fc_offset_s=args.fc_offset_s,
             vna_period_s=args.vna_period_s,
+            ris_elements=args.ris_elements,
         )
     except SourceFormatError as exc:
         raise UsageError(str(exc)) from None
@@ -284,7 +293,12 @@ def cmd_import(args: argparse.Namespace) -> int:
         "vna": " ".join(args.vna or []),
         "ris_log": args.ris_log or "",
     }
-    counts = write(imp, args.output, sources)
+    try:
+        counts = write(imp, args.output, sources)
+    except FileExistsError:
+        raise UsageError(f"-o {args.output} exists: refusing to overwrite it") from None
+    except OSError as exc:
+        raise RunError(f"cannot write {args.output}: {exc}") from None
     print(f"wrote {args.output}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
     for name, value in imp.offsets_ms.items():
         if name.endswith("correlation"):
@@ -297,15 +311,23 @@ def cmd_import(args: argparse.Namespace) -> int:
 def cmd_recover(args: argparse.Namespace) -> int:
     from services.recorder.mcap_io import recover
 
-    if not Path(args.file).is_file():
-        raise UsageError(f"no such file: {args.file}")
-    if Path(args.output).resolve() == Path(args.file).resolve():
-        raise UsageError("-o must differ from the input file")
-    report = recover(args.file, args.output)
-    per_topic = ", ".join(f"{t} {n}" for t, n in sorted(report["topics"].items()))
-    print(f"recovered {report['messages']} messages into {args.output} ({per_topic})")
-    if report["stopped_at"]:
-        print(f"  input ended early: {report['stopped_at']}")
+    src, dst = Path(args.file), Path(args.output)
+    if not src.is_file():
+        raise UsageError(f"no such file: {src}")
+    try:
+        salvage = recover(src, dst)
+    except FileExistsError:
+        raise UsageError(f"-o {dst} exists: refusing to overwrite it") from None
+    except OSError as exc:  # reading fails as RecordingError; this is the output
+        raise RunError(f"cannot write {dst}: {exc}") from None
+    per_topic = ", ".join(f"{t} {n}" for t, n in sorted(salvage.topics.items()))
+    print(f"recovered {salvage.messages} messages into {dst} ({per_topic})")
+    for line in salvage.damage_lines():
+        print(f"  skipped {line}")
+    for cid, n in sorted(salvage.lost_channels.items()):
+        print(f"  {n} messages of channel {cid}, whose Channel record was lost: lost-channel/{cid}")
+    if not salvage.finished and salvage.cut_at is None:
+        print("  the input was not finished (no footer, as a killed recorder leaves it)")
     return 0
 
 
@@ -497,6 +519,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--ris-log", help="the RIS controller's applied patterns (CSV t_s,hex)")
     p.add_argument(
+        "--ris-elements",
+        type=int,
+        default=120,
+        help="elements of the RIS in --ris-log: its patterns have one hex digit per 4",
+    )
+    p.add_argument(
         "--mcs-offset-s",
         type=finite_float,
         default=0.0,
@@ -649,6 +677,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         # parse: the user's setting is wrong, and zenoh's text says which.
         print(f"liveris {args.command}: error: zenoh: {zenoh_error_text(exc)}", file=sys.stderr)
         return EXIT_USAGE
+    except RunError as exc:
+        print(f"liveris {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         return 130
 

@@ -59,6 +59,12 @@ def free_port() -> int:
 
 
 RESTART_MARK = "--- restarted"  # the line in a log between one run and the next
+# Set in the child itself rather than in a preexec_fn, which is unsafe with threads.
+_LIMITED = (
+    "import resource, sys; n = int(sys.argv.pop(1)); "
+    "resource.setrlimit(resource.RLIMIT_FSIZE, (n, n)); "
+    "from liveris.cli import main; sys.exit(main(sys.argv[1:]))"
+)
 
 
 @dataclass
@@ -101,8 +107,13 @@ class ProcessGroup:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def start(self, name: str, *args: str) -> Proc:
-        proc = self._spawn(name, [sys.executable, "-m", "liveris.cli", *args], "wb")
+    def start(self, name: str, *args: str, file_size_limit: int | None = None) -> Proc:
+        """``liveris ARGS`` as a process; ``file_size_limit`` (bytes, RLIMIT_FSIZE) makes
+        a write past it fail with EFBIG, as a full disk would, and needs no privileges."""
+        argv = [sys.executable, "-m", "liveris.cli", *args]
+        if file_size_limit is not None:
+            argv = [sys.executable, "-c", _LIMITED, str(file_size_limit), *args]
+        proc = self._spawn(name, argv, "wb")
         self.procs.append(proc)
         return proc
 

@@ -98,3 +98,10 @@ def test_t_pred_pairs_each_ok_with_its_latch_when_either_end_is_missing() -> Non
 def test_up_restart_bench(tmp_path: Path) -> None:
     doc = json.loads(run("bench/up_restart.py", "--short", "--json", tmp=tmp_path))
     assert doc["kills"] == 3 and len(doc["rows"]) == 3
+
+
+def test_recover_bench(tmp_path: Path) -> None:
+    doc = json.loads(run("bench/recover.py", "--short", "--json", tmp=tmp_path))
+    assert [r["damage"] for r in doc["rows"]] == ["flip1", "flip5", "flip20", "zero5k", "cut"]
+    # whatever recover keeps is a message of the original, byte for byte
+    assert all(r["corrupt_max"] == 0 for r in doc["rows"])

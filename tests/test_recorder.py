@@ -7,13 +7,14 @@ import shutil
 import time
 from pathlib import Path
 
+import pytest
 from conftest import Bus, running, until
 from mcap.reader import make_reader
 from tests_support import config as support_config
 
 from liveris.bus import Received, Service
 from schemas import RisConfig, UavState
-from services.recorder.mcap_io import FlightWriter, read_messages, recover
+from services.recorder.mcap_io import FlightWriter, RecordingError, read_messages, recover
 from services.recorder.replay import ReplayService
 from services.recorder.service import RecorderConfig, RecorderService
 
@@ -70,6 +71,58 @@ def test_recorder_writes_every_topic_with_schemas(bus: Bus, tmp_path: Path) -> N
     assert mode.payload == b"alternate"
 
 
+def _state_with(**patch: object) -> bytes:
+    obj = state(7).to_dict()
+    obj.update(patch)
+    return json.dumps(obj).encode()
+
+
+# Payloads no service would accept; the recorder keeps each one, byte for byte, in the
+# order given (the first on ris/mode and on sim/phase decides those topics' encoding).
+HOSTILE = [
+    ("uav/state", b"[" * 100_000 + b"]" * 100_000),  # deep nesting
+    ("uav/state", _state_with(t_rx_ns=-1)),  # MCAP times are unsigned
+    ("uav/state", _state_with(t_rx_ns=2**64)),
+    ("uav/state", _state_with(t_rx_ns=10**30)),
+    ("uav/state", _state_with(t_rx_ns=1.5e9)),
+    ("uav/state", _state_with(t_rx_ns=True)),
+    ("ris/config", b'{"t_target_ns": -5, "seq": 1}'),
+    ("mcs/pose", b'{"t_ns": 1, "pad": "' + b"x" * 5_000_000 + b'"}'),  # 5 MB
+    ("vna/s21", b"not json"),
+    ("ris/applied", b"\xff\xfe\x00\x80"),  # not UTF-8
+    ("ris/mode", b"{" * 50_000),  # not JSON, and nested past the recursion limit
+    ("ris/mode", b"[" * 100_000 + b"]" * 100_000),
+    ("sim/phase", b"\xc3\x28"),
+    ("rogue/topic", b"[[[[1]]]]"),
+]
+
+
+def test_recorder_keeps_every_hostile_payload_and_keeps_running(bus: Bus, tmp_path: Path) -> None:
+    out = tmp_path / "flight.mcap"
+    rec = RecorderService(RecorderConfig(out=str(out)), bus.options)
+    with running(rec):
+        k = 0
+        while not until(lambda: rec.status()["recorded"] > 0, 0.02):
+            bus.put("uav/state", state(k).encode())  # until the route is up
+            k += 1
+        first = rec.status()["recorded"]
+        for key, payload in HOSTILE:
+            bus.put(key, payload)
+        bus.put("uav/state", state(10_000).encode())  # and life goes on
+        assert until(lambda: rec.status()["recorded"] == first + len(HOSTILE) + 1, 10.0), (
+            rec.status()
+        )
+        assert not rec.stop.is_set()
+    got = [(m.topic, m.payload) for m in read_messages(out)]
+    for item in HOSTILE:
+        assert item in got, item[0]
+    assert got[-1] == ("uav/state", state(10_000).encode())
+    # an unusable own time leaves the receive time as publish time
+    for m in read_messages(out, ["uav/state", "ris/config"]):
+        if m.payload in (HOSTILE[1][1], HOSTILE[2][1], HOSTILE[6][1]):
+            assert m.publish_time_ns == m.log_time_ns
+
+
 def test_recover_salvages_all_flushed_chunks(bus: Bus, tmp_path: Path) -> None:
     out = tmp_path / "flight.mcap"
     rec = RecorderService(RecorderConfig(out=str(out), flush_s=0.1), bus.options)
@@ -88,7 +141,11 @@ def test_recover_salvages_all_flushed_chunks(bus: Bus, tmp_path: Path) -> None:
 
         def salvaged() -> int:
             shutil.copyfile(out, broken)
-            return recover(broken, fixed)["topics"].get("uav/state", 0)
+            fixed.unlink(missing_ok=True)
+            try:
+                return recover(broken, fixed).topics.get("uav/state", 0)
+            except RecordingError:  # nothing flushed yet
+                return 0
 
         assert until(lambda: salvaged() == recorded, 1.0)
     assert len(list(read_messages(fixed))) == recorded
@@ -96,7 +153,7 @@ def test_recover_salvages_all_flushed_chunks(bus: Bus, tmp_path: Path) -> None:
     data = broken.read_bytes()
     (tmp_path / "cut.mcap").write_bytes(data[: len(data) - 7])
     report = recover(tmp_path / "cut.mcap", tmp_path / "cut_fixed.mcap")
-    assert 0 < report["messages"] <= recorded and report["stopped_at"]
+    assert 0 < report.messages <= recorded and report.cut_at is not None
 
 
 def test_replay_publishes_with_original_timing(bus: Bus, tmp_path: Path) -> None:
@@ -156,3 +213,107 @@ def test_replay_ends_only_when_the_services_have_taken_every_sample(
             replay.run()  # returns after its end-of-replay round trip
             assert consumer.handled == n  # at once: nothing is still in flight
             assert replay.flushed_by == ["slow-consumer"]
+
+
+def test_status_is_one_consistent_snapshot_while_the_writer_adds_topics(
+    bus: Bus, tmp_path: Path
+) -> None:
+    """The status hook runs in zenoh's thread while the writer thread adds messages and
+    new topics: every answer is whole (recorded == the sum over topics), none raises."""
+    import sys
+    import threading
+
+    rec = RecorderService(RecorderConfig(out=str(tmp_path / "f.mcap")), bus.options)
+    bad: list[object] = []
+    done = threading.Event()
+
+    def poll() -> None:  # as the status queryable's callback does, as often as it can
+        while not done.is_set():
+            try:
+                st = rec.status()
+            except Exception as exc:
+                bad.append(exc)
+                return
+            if st["recorded"] != sum(st["topics"].values()):
+                bad.append(st)
+                return
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as the interpreter can
+    poller = threading.Thread(target=poll)
+    try:
+        with running(rec):
+            poller.start()
+            n = 20_000
+            for i in range(n):
+                bus.put(f"t/{i % 3000}", b"{}")
+            assert until(lambda: rec.status()["recorded"] == n or bool(bad), 30.0)
+    finally:
+        done.set()
+        if poller.is_alive():
+            poller.join()
+        sys.setswitchinterval(old)
+    assert not bad, bad[0]
+
+
+def test_out_names_a_new_file_every_time(tmp_path: Path) -> None:
+    import datetime
+    import re
+
+    from services.recorder.mcap_io import open_recording, recording_candidates
+
+    taken = tmp_path / "f.mcap"
+    taken.write_bytes(b"an earlier flight")
+    got = []
+    for _ in range(3):
+        path, f = open_recording(str(taken))
+        f.close()
+        got.append(path)
+    assert got == [tmp_path / "f-2.mcap", tmp_path / "f-3.mcap", tmp_path / "f-4.mcap"]
+    assert taken.read_bytes() == b"an earlier flight"
+    # a folder, existing or to be created (a trailing "/"), gets a time-stamped name
+    now = datetime.datetime(2025, 3, 4, 5, 6, 7)
+    assert (
+        next(recording_candidates(str(tmp_path), now)) == tmp_path / "flight-20250304-050607.mcap"
+    )
+    path, f = open_recording(f"{tmp_path}/runs/")
+    f.close()
+    assert path.parent == tmp_path / "runs"
+    assert re.fullmatch(r"flight-\d{8}-\d{6}\.mcap", path.name), path.name
+
+
+def test_replay_reads_its_file_before_opening_a_session(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import zenoh
+
+    from liveris.cli import main
+
+    def no_session(*_: object) -> None:
+        raise AssertionError("a zenoh session was opened for a file that is no recording")
+
+    monkeypatch.setattr(zenoh, "open", no_session)
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"")
+    assert main(["replay", str(bad), "--no-multicast-scouting"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"liveris replay: error: {bad}: empty file, not a recording"]
+
+
+def test_replay_of_a_cut_recording_publishes_what_is_left(bus: Bus, tmp_path: Path) -> None:
+    src = tmp_path / "killed.mcap"
+    with open(src, "wb") as f:
+        w = FlightWriter(f)
+        for i in range(40):
+            w.add("uav/state", state(i).encode(), log_time_ns=10**9 + i * 20_000_000)
+            if i == 19:
+                w.flush()  # the first chunk is whole on disk
+                second_chunk = f.tell()
+        w.flush()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(src.read_bytes()[: second_chunk + 50])  # killed while writing it
+    got = bus.collect("uav/state")
+    replay = ReplayService(str(cut), bus.options, speed=None, topics=None)
+    with running(replay):
+        assert until(lambda: len(got) == 20, 5.0)
+    assert [UavState.decode(p).seq for _, p in got] == list(range(20))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 from schemas import McsPose, RisApplied, RisConfig, RisLatched, UavState, VnaS21, bits_to_hex
@@ -9,6 +10,17 @@ from services.recorder.mcap_io import FlightWriter
 
 MS = 1_000_000
 G = 9.80665
+
+# A UavState as a JSON object (liveris propagate --state reads one).
+STATE = {
+    "seq": 3,
+    "t_rx_ns": 5_000_000_000,
+    "position_ned_m": [1.2, 0.0, -2.265],
+    "velocity_ned_m_s": [0.2, 0.0, 0.0],
+    "attitude_ned_rad": [0.0, 0.0, 0.0],
+    "accel_body_m_s2": [0.0, 0.0, -9.80665],
+    "gyro_body_rad_s": [0.0, 0.0, 0.0],
+}
 
 
 def config(seq: int, bits: str | None = None, **kw: object) -> RisConfig:
@@ -26,11 +38,21 @@ def config(seq: int, bits: str | None = None, **kw: object) -> RisConfig:
     )  # type: ignore[arg-type]
 
 
-def tiny_flight(path: Path, seconds: float = 3.0) -> Path:
-    """A still hover 1 cm off the truth, alternating optimal (-60 dB) and off (-75 dB)."""
+def tiny_flight(
+    path: Path,
+    seconds: float = 3.0,
+    extra: Iterable[tuple[str, bytes]] = (),
+    chunk_size: int = 1 << 20,
+    finish: bool = True,
+) -> Path:
+    """A still hover 1 cm off the truth, alternating optimal (-60 dB) and off (-75 dB);
+    extra samples (topic, payload) go in first. Without finish, what a killed recorder
+    leaves (every chunk flushed, no summary)."""
     n = int(seconds * 50)
     with open(path, "wb") as f:
-        w = FlightWriter(f)
+        w = FlightWriter(f, chunk_size=chunk_size)
+        for topic, payload in extra:
+            w.add(topic, payload, 0)
         for k in range(2 * n):
             t = k * 10 * MS
             w.add(
@@ -77,5 +99,8 @@ def tiny_flight(path: Path, seconds: float = 3.0) -> Path:
                 VnaS21(t_ns=t + 10 * MS, s21_db=-60.0 if k % 2 == 0 else -75.0).encode(),
                 t + 10 * MS,
             )
-        w.finish()
+        if finish:
+            w.finish()
+        else:
+            w.flush()
     return path

@@ -1,21 +1,23 @@
 """MCAP files of LIVE-RIS flights: writing topics with their JSON Schema records,
-reading them back, salvaging a file whose writer was killed. No zenoh here."""
+reading them back and salvaging damaged ones, both through the lenient reader
+(services/recorder/lenient.py). No zenoh here."""
 
 from __future__ import annotations
 
+import datetime
+import itertools
 import json
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
-from mcap.reader import make_reader
-from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, Writer
 
 from schemas import keys
 from schemas.base import SCHEMA_ENCODING
+from services.recorder.lenient import Entry, LenientReader, RecordingError, Salvage
 
 MESSAGE_ENCODING_JSON = "json"
 # Payloads that are not JSON (a plain-text put on ris/mode) keep their bytes as they came.
@@ -37,20 +39,72 @@ OWN_TIME_FIELD = {
 }
 
 
+# MCAP times are unsigned 64-bit: anything else cannot be framed as a time.
+MCAP_TIME_END = 1 << 64
+
+
+def mcap_time(value: object) -> int | None:
+    """value when it can be an MCAP time (an int in 0..2**64-1, not a bool), else None."""
+    if type(value) is int and 0 <= value < MCAP_TIME_END:
+        return value
+    return None
+
+
 def own_time_ns(topic: str, payload: bytes, default_ns: int) -> int:
+    """The message's own time (OWN_TIME_FIELD) when it has a usable one, else default_ns.
+    Any payload at all may arrive here: the recorder keeps what services reject."""
     name = OWN_TIME_FIELD.get(topic)
     if name is None:
         return default_ns
     try:
         value = json.loads(payload).get(name)
-    except (ValueError, AttributeError):
+    except (ValueError, AttributeError, RecursionError):  # not JSON, not an object, too deep
         return default_ns
-    return value if isinstance(value, int) and not isinstance(value, bool) else default_ns
+    own = mcap_time(value)
+    return default_ns if own is None else own
+
+
+def create_new(path: str | Path) -> IO[bytes]:
+    """Open a new file for writing, its folder created if missing. Never an existing
+    file: O_EXCL refuses one even when it appears between a check and the open."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return open(path, "xb")
+
+
+def recording_candidates(out: str, now: datetime.datetime) -> Iterator[Path]:
+    """Where ``--out`` may write, in order: ``out`` itself, or ``flight-<local time>.mcap``
+    in it when it is a folder (or ends with "/"); then ``<stem>-2<suffix>``, ``-3``, ..."""
+    if out.endswith(("/", "\\")) or Path(out).is_dir():
+        first = Path(out) / f"flight-{now.strftime('%Y%m%d-%H%M%S')}.mcap"
+    else:
+        first = Path(out)
+    yield first
+    for k in itertools.count(2):
+        yield first.with_name(f"{first.stem}-{k}{first.suffix}")
+
+
+def open_recording(out: str) -> tuple[Path, IO[bytes]]:
+    """A new recording file for ``--out``: a recorder restarted with the same arguments
+    (compose does that) writes the next free name and never truncates a recording."""
+    for path in recording_candidates(out, datetime.datetime.now()):
+        try:
+            return path, create_new(path)
+        except FileExistsError:
+            continue
+    raise AssertionError("unreachable: the candidates never end")
+
+
+# Message record framing around the payload (opcode, length, channel, sequence, times).
+MESSAGE_OVERHEAD_BYTES = 31
 
 
 class FlightWriter:
     """An MCAP writer that registers a channel per topic on first sight, with the
-    topic's JSON Schema from ``schemas/`` when the topic has a message type."""
+    topic's JSON Schema from ``schemas/`` when the topic has a message type.
+
+    Chunks close in ``flush`` only (when due by size, in ``add``): so ``on_disk``, the
+    messages of every chunk written whole, is exact when a write fails."""
 
     def __init__(
         self,
@@ -59,13 +113,17 @@ class FlightWriter:
         chunk_size: int = 1 << 20,
         metadata: dict[str, str] | None = None,
     ) -> None:
-        self._writer = Writer(out, chunk_size=chunk_size, compression=COMPRESSION[compression])
+        # The MCAP writer never closes a chunk by itself: add() does it through flush().
+        self._writer = Writer(out, chunk_size=1 << 62, compression=COMPRESSION[compression])
         self._writer.start(profile=PROFILE, library="live-ris")
         if metadata:
             self._writer.add_metadata("liveris", metadata)
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
+        self._chunk_size = chunk_size
+        self._chunk_bytes = 0
         self.messages = 0
+        self.on_disk = 0
 
     def channel_for(self, topic: str, payload: bytes) -> int:
         channel = self._channels.get(topic)
@@ -82,7 +140,7 @@ class FlightWriter:
             try:
                 json.loads(payload)
                 encoding = MESSAGE_ENCODING_JSON
-            except ValueError:
+            except (ValueError, RecursionError):  # nested past the parser's limit counts too
                 encoding = MESSAGE_ENCODING_TEXT
         channel = self._writer.register_channel(topic, encoding, schema_id)
         self._channels[topic] = channel
@@ -91,6 +149,10 @@ class FlightWriter:
     def add(
         self, topic: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None
     ) -> None:
+        # Checked before the MCAP writer sees them: it would fail halfway into a record.
+        for what, t in (("log time", log_time_ns), ("publish time", publish_time_ns)):
+            if t is not None and mcap_time(t) is None:
+                raise ValueError(f"{topic}: {what} {t!r} is not an MCAP time (0 to 2**64-1 ns)")
         channel = self.channel_for(topic, payload)
         seq = self._sequence.get(topic, 0)
         self._sequence[topic] = seq + 1
@@ -104,14 +166,20 @@ class FlightWriter:
             else publish_time_ns,
         )
         self.messages += 1
+        self._chunk_bytes += len(payload) + MESSAGE_OVERHEAD_BYTES
+        if self._chunk_bytes > self._chunk_size:
+            self.flush()
 
     def flush(self) -> None:
         """Close the chunk in progress and push it to the file: a killed recorder
         then loses at most what came after the last flush."""
         self._writer.flush()
+        self._chunk_bytes = 0
+        self.on_disk = self.messages
 
     def finish(self) -> None:
         self._writer.finish()
+        self.on_disk = self.messages
 
 
 @dataclass(frozen=True, slots=True)
@@ -122,55 +190,64 @@ class Recorded:
     publish_time_ns: int
 
 
+def read_recording(
+    path: str | Path,
+    topics: Iterable[str] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[list[Recorded], Salvage]:
+    """The messages of a recording in log-time order, read leniently: a cut or damaged
+    file gives what is left of it, and the Salvage says what was skipped. Raises
+    RecordingError (one line) when the file is not a recording at all."""
+    wanted = set(topics) if topics else None
+    reader = LenientReader(path, progress)
+    out = [
+        Recorded(
+            item.channel.topic, item.message.data, item.message.log_time, item.message.publish_time
+        )
+        for item in reader
+        if isinstance(item, Entry) and (wanted is None or item.channel.topic in wanted)
+    ]
+    out.sort(key=lambda m: m.log_time_ns)  # stable: file order among equal times
+    return out, reader.salvage
+
+
 def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[Recorded]:
-    """Messages of a finished file in log-time order."""
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        for _schema, channel, message in reader.iter_messages(
-            topics=list(topics) if topics else None, log_time_order=True
-        ):
-            yield Recorded(channel.topic, message.data, message.log_time, message.publish_time)
+    """Messages in log-time order (read_recording without its report)."""
+    yield from read_recording(path, topics)[0]
 
 
-def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
-    """Copy every complete record of a possibly truncated file into a proper one."""
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    counts: dict[str, int] = {}
-    error = None
-    with open(src, "rb") as fin, open(dst, "wb") as fout:
-        out = Writer(fout, compression=CompressionType.ZSTD)
-        out.start(profile=PROFILE, library="live-ris recover")
-        schema_map: dict[int, int] = {}
-        channel_map: dict[int, int] = {}
+def recover(src: str | Path, dst: str | Path) -> Salvage:
+    """Copy every record that checks out of a damaged or unfinished file into a new,
+    finished one. dst must not exist (nothing is ever overwritten); it is removed again
+    when nothing could be recovered (RecordingError)."""
+    reader = LenientReader(src)
+    with create_new(dst) as fout:
         try:
-            for record in StreamReader(fin, skip_magic=False).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                    schema_map[record.id] = out.register_schema(
-                        record.name, record.encoding, record.data
-                    )
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
-                    channel_map[record.id] = out.register_channel(
-                        record.topic,
-                        record.message_encoding,
-                        schema_map.get(record.schema_id, 0),
-                        record.metadata,
-                    )
-                elif isinstance(record, Message) and record.channel_id in channel_map:
+            out = Writer(fout, compression=CompressionType.ZSTD)
+            out.start(profile=PROFILE, library="live-ris recover")
+            schema_ids: dict[int, int] = {}
+            channel_ids: dict[int, int] = {}
+            for item in reader:
+                if isinstance(item, Entry):
+                    m = item.message
                     out.add_message(
-                        channel_map[record.channel_id],
-                        record.log_time,
-                        record.data,
-                        record.publish_time,
-                        record.sequence,
+                        channel_ids[item.channel.id], m.log_time, m.data, m.publish_time, m.sequence
                     )
-                    topic = channels[record.channel_id].topic
-                    counts[topic] = counts.get(topic, 0) + 1
-        except Exception as exc:
-            # A cut or corrupt tail fails in whichever decoder meets it first (struct,
-            # zstd, mcap's own checks); everything before it is kept.
-            error = f"{type(exc).__name__}: {exc}"
-        out.finish()
-    return {"messages": sum(counts.values()), "topics": counts, "stopped_at": error}
+                elif isinstance(item, Schema):
+                    schema_ids[item.id] = out.register_schema(item.name, item.encoding, item.data)
+                elif isinstance(item, Channel):
+                    channel_ids[item.id] = out.register_channel(
+                        item.topic,
+                        item.message_encoding,
+                        schema_ids.get(item.schema_id, 0),
+                        item.metadata,
+                    )
+                else:
+                    out.add_metadata(item.name, item.metadata)
+            if reader.salvage.messages == 0:
+                raise RecordingError(f"{src}: no messages to recover ({reader.salvage.describe()})")
+            out.finish()
+        except BaseException:
+            Path(dst).unlink(missing_ok=True)  # created above: ours to remove
+            raise
+    return reader.salvage

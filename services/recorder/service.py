@@ -8,6 +8,8 @@ at most that much, and SIGTERM/SIGINT drain the queue and finish the file proper
 from __future__ import annotations
 
 import argparse
+import contextlib
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +18,8 @@ from typing import Any, Literal
 from liveris import __version__
 from liveris.bus import BusOptions, Fifo, Received, Service, log
 from liveris.config import build, section
-from services.recorder.mcap_io import FlightWriter
+from liveris.errors import RunError
+from services.recorder.mcap_io import FlightWriter, open_recording
 
 NAME = "recorder"
 POLL_S = 0.05
@@ -44,12 +47,22 @@ class RecorderService(Service):
         self.inbox: Fifo[Received] = Fifo()
         self.writer: FlightWriter | None = None
         self._file: Any = None
+        self.path: Path | None = None  # the file actually written (config.out may be taken)
         self._last_flush = time.monotonic()
+        # Written by the writer thread, read by the status queryable in zenoh's thread:
+        # both under this lock, so an answer is one consistent snapshot.
+        self._counts_lock = threading.Lock()
         self.per_topic: dict[str, int] = {}
+        self.recorded = 0
 
     def open(self) -> None:
-        Path(self.config.out).parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.config.out, "wb")  # noqa: SIM115 - closed in close()
+        try:
+            self.path, self._file = open_recording(self.config.out)
+        except OSError as exc:
+            raise ValueError(
+                f"cannot create a recording for --out {self.config.out}: {exc}"
+            ) from None
+        log.info("%s: recording to %s", self.name, self.path)
         self.writer = FlightWriter(
             self._file,
             self.config.compression,
@@ -60,50 +73,78 @@ class RecorderService(Service):
                 "started_ns": str(time.time_ns()),
             },
         )
-        super().open()
+        try:
+            super().open()
+        except BaseException:
+            self._file.close()  # the header alone: still a readable recording
+            raise
 
     def declare(self) -> None:
         self.subscribe(self.config.key, self.inbox)
-        self.add_status(
-            lambda: {
-                "out": self.config.out,
-                "recorded": self.writer.messages if self.writer else 0,
-                "queued": self.inbox.qsize(),
-                "topics": dict(self.per_topic),
-            }
-        )
+        self.add_status(self._status)
+
+    def _status(self) -> dict[str, Any]:
+        with self._counts_lock:
+            recorded, topics = self.recorded, dict(self.per_topic)
+        return {
+            "out": str(self.path),
+            "recorded": recorded,
+            "queued": self.inbox.qsize(),
+            "topics": topics,
+        }
 
     def _write(self, item: Received) -> None:
         assert self.writer is not None
         self.writer.add(item.key, item.payload, item.t_rx_ns)
-        self.per_topic[item.key] = self.per_topic.get(item.key, 0) + 1
+        with self._counts_lock:
+            self.per_topic[item.key] = self.per_topic.get(item.key, 0) + 1
+            self.recorded += 1
         self.count_in()
 
     def run(self) -> None:
-        while not self.stop.is_set():
-            item = self.inbox.get(POLL_S)
-            if item is not None:
-                self._write(item)
-            if time.monotonic() - self._last_flush >= self.config.flush_s:
-                self.writer.flush()  # type: ignore[union-attr]
-                self._last_flush = time.monotonic()
+        assert self.writer is not None
+        try:
+            while not self.stop.is_set():
+                item = self.inbox.get(POLL_S)
+                if item is not None:
+                    self._write(item)
+                if time.monotonic() - self._last_flush >= self.config.flush_s:
+                    self.writer.flush()
+                    self._last_flush = time.monotonic()
+        except OSError as exc:
+            raise self._run_error(exc) from None
+
+    def _run_error(self, exc: OSError) -> RunError:
+        """A full disk (or a file grown past its limit): what is on it stays readable by
+        recover, the rest cannot be kept, and the recorder stops rather than pretend."""
+        writer, self.writer = self.writer, None
+        with contextlib.suppress(OSError):
+            self._file.close()  # its buffered tail cannot be written either
+        on_disk = writer.on_disk if writer is not None else 0
+        return RunError(f"cannot write {self.path}: {exc}; {on_disk} messages recorded up to there")
 
     def close(self) -> None:
         super().close()  # no new samples after this
-        writer, self.writer = self.writer, None
+        writer = self.writer
         if writer is None:
-            return
-        self.writer = writer
-        while (item := self.inbox.get(0.0)) is not None:
-            self._write(item)
+            return  # closed already, or failed and said so
+        try:
+            while (item := self.inbox.get(0.0)) is not None:
+                self._write(item)
+            writer.finish()
+            self._file.close()
+        except OSError as exc:
+            raise self._run_error(exc) from None
         self.writer = None
-        writer.finish()
-        self._file.close()
-        log.info("%s: %d messages in %s", self.name, writer.messages, self.config.out)
+        log.info("%s: %d messages in %s", self.name, writer.messages, self.path)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", help="MCAP file to write (default flight.mcap)")
+    p.add_argument(
+        "--out",
+        help="MCAP file to write (default flight.mcap; if taken, flight-2.mcap, ...), or a "
+        "folder for flight-<date-time>.mcap",
+    )
     p.add_argument("--flush-s", type=float, help="chunk flush period, s (default 1)")
 
 
