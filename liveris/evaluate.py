@@ -19,16 +19,16 @@ import json
 import math
 import sys
 from collections.abc import Iterable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from schemas import SchemaError, keys
-from schemas.base import Message
+from schemas import keys
+from schemas.base import INT64_MAX
 from schemas.messages import McsPose, RisApplied, RisLatched, RisPose, UavState, VnaS21
-from services.optimizer.core import MODES
+from services.optimizer.service import parse_mode
 from services.predictor.core import Predictor, PredictorConfig, propagate
 from services.recorder.mcap_io import Salvage, read_recording
 
@@ -56,31 +56,9 @@ class Recording:
         self.skip_reasons.setdefault(topic, reason)
 
 
-# A time the evaluation can hold in int64 nanoseconds (numpy), as the schemas bound it.
-TIME_END_NS = 1 << 63
-
-
-def _checked_times(msg: Message) -> Message:
-    """msg, if each of its ``t_*_ns`` times is in 0..2**63-1 (a larger one overflows the
-    int64 arrays below)."""
-    names = _TIME_FIELDS.get(type(msg))
-    if names is None:
-        names = _TIME_FIELDS[type(msg)] = [
-            f.name for f in fields(msg) if f.name.startswith("t_") and f.name.endswith("_ns")
-        ]
-    for name in names:
-        value = getattr(msg, name)
-        if value is not None and not 0 <= value < TIME_END_NS:
-            raise SchemaError(type(msg).__name__, name, f"time out of range: {value}")
-    return msg
-
-
-_TIME_FIELDS: dict[type, list[str]] = {}
-
-
 def _time(obj: dict, name: str) -> int:
     value = obj.get(name)
-    if type(value) is not int or not 0 <= value < TIME_END_NS:
+    if type(value) is not int or not 0 <= value <= INT64_MAX:  # as the schemas bound times
         raise ValueError(f"{name}: expected a time in ns, got {str(value)[:40]}")
     return value
 
@@ -91,19 +69,6 @@ def _phase(payload: bytes) -> tuple[int, str, int | None]:
     if not isinstance(obj, dict) or not isinstance(obj.get("phase"), str):
         raise ValueError("expected an object with a phase")
     return _time(obj, "t_ns"), obj["phase"], _time(obj, "boot_ns") if "boot_ns" in obj else None
-
-
-def _mode(payload: bytes) -> str:
-    """The mode of a ris/mode put, in the forms the optimizer takes: text or {"mode": …}."""
-    text = payload.decode("utf-8").strip()
-    if text.startswith("{"):
-        obj = json.loads(text)
-        text = obj.get("mode") if isinstance(obj, dict) else None
-    if isinstance(text, str):
-        text = text.strip('"')
-    if text not in MODES:
-        raise ValueError(f"not a mode: {str(text)[:40]!r}")
-    return text
 
 
 def load(path: str | Path, progress: bool = False) -> Recording:
@@ -127,14 +92,14 @@ def load(path: str | Path, progress: bool = False) -> Recording:
         try:
             if m.topic in decoders:
                 cls, out = decoders[m.topic]
-                out.append(_checked_times(cls.decode(m.payload)))
+                out.append(cls.decode(m.payload))
             elif m.topic == SIM_PHASE:
                 t_ns, phase, boot_ns = _phase(m.payload)
                 rec.phases.append((t_ns, phase))
                 if boot_ns is not None:
                     rec.sim_boot_ns = boot_ns
             elif m.topic == keys.RIS_MODE:
-                rec.modes.append((m.log_time_ns, _mode(m.payload)))
+                rec.modes.append((m.log_time_ns, parse_mode(m.payload)))
         except (ValueError, RecursionError) as exc:  # SchemaError, bad JSON, bad UTF-8
             reason = str(exc) if not isinstance(exc, RecursionError) else "nested too deep"
             rec.skip(m.topic, reason[:120])

@@ -39,12 +39,13 @@ import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from liveris.frames import euler_zyx_to_matrix, frd_to_flu, ned_to_nwu
 from liveris.sync import find_offset
+from schemas.base import SchemaError
 from schemas.messages import McsPose, RisApplied, RisLatched, UavState, VnaS21
 from services.predictor.core import DEFAULT_LEVER_ARM_FRD_M, predict_last_ekf
 from services.recorder.mcap_io import FlightWriter, create_new
@@ -361,16 +362,24 @@ def _touchstone_s21(path: Path, carrier_hz: float) -> tuple[float | None, float]
     return t_s, a if fmt == "DB" else 20 * math.log10(magnitude)
 
 
+class VnaSample(NamedTuple):
+    """One sweep on the VNA's own clock, before alignment: a lab clock may start below
+    zero (behind the RIS log's), where no bus message's time may be."""
+
+    t_ns: int
+    s21_db: float
+
+
 def read_vna(
     paths: Sequence[str | Path], carrier_hz: float = 5.385e9, period_s: float = 0.02
-) -> list[VnaS21]:
+) -> list[VnaSample]:
     paths = [Path(p) for p in paths]
     if all(p.suffix.lower() == ".s2p" for p in paths):
         out = []
         for k, p in enumerate(sorted(paths)):
             t_s, db = _touchstone_s21(p, carrier_hz)
             t_ns = _ns(t_s if t_s is not None else k * period_s, p, 1)
-            out.append(VnaS21(t_ns=t_ns, s21_db=db))
+            out.append(VnaSample(t_ns, db))
         return sorted(out, key=lambda v: v.t_ns)
     if len(paths) != 1:
         raise SourceFormatError("--vna: one CSV file, or any number of .s2p files")
@@ -380,10 +389,7 @@ def read_vna(
     out = []
     if "s21_db" in header:
         i = header.index("s21_db")
-        out = [
-            VnaS21(t_ns=_time_ns(header, r, path), s21_db=_floats(r, [i], path)[0])
-            for r in rows[1:]
-        ]
+        out = [VnaSample(_time_ns(header, r, path), _floats(r, [i], path)[0]) for r in rows[1:]]
     elif {"freq_hz", "re", "im"} <= set(header):
         sweeps: dict[int, list[tuple[float, complex]]] = {}
         ifr, ire, iim = header.index("freq_hz"), header.index("re"), header.index("im")
@@ -394,7 +400,7 @@ def read_vna(
             sweeps.setdefault(_time_ns(header, r, path), []).append((f, complex(re_, im_)))
         for t, pts in sorted(sweeps.items()):
             f, s = min(pts, key=lambda x: abs(x[0] - carrier_hz))
-            out.append(VnaS21(t_ns=t, s21_db=20 * math.log10(abs(s))))
+            out.append(VnaSample(t, 20 * math.log10(abs(s))))
     else:
         raise SourceFormatError(f"{path}: header needs s21_db, or freq_hz, re and im")
     if not out:
@@ -473,6 +479,16 @@ def _shift_states(states: list[UavState], offset_ns: int) -> list[UavState]:
         ) + offset_ns
         out.append(UavState.from_dict(d))
     return out
+
+
+def _vna_message(v: VnaSample, offset_ns: int) -> VnaS21:
+    try:
+        return VnaS21(t_ns=v.t_ns + offset_ns, s21_db=v.s21_db)
+    except SchemaError as exc:
+        raise SourceFormatError(
+            f"--vna: a sweep at {v.t_ns / S:.3f} s is at {(v.t_ns + offset_ns) / S:.3f} s after "
+            f"the clock offset: {exc}"
+        ) from None
 
 
 def _shift(msgs: list[Any], offset_ns: int, *fields: str) -> list[Any]:
@@ -555,7 +571,7 @@ def build(
                 raise SourceFormatError(f"cannot align --vna to --ris-log ({exc})") from None
         else:
             off = round(vna_offset_s * S)
-        imp.vna = _shift(vna, off, "t_ns")
+        imp.vna = [_vna_message(v, off) for v in vna]
         imp.offsets_ms["vna"] = off / 1e6
     return imp
 

@@ -134,32 +134,18 @@ def start_order(plan: list[tuple[str, list[str]]]) -> list[tuple[str, list[str]]
     return sorted(plan, key=rank)  # stable: file order among equals
 
 
-def checked_recording(name: str, argv: list[str]) -> str | None:
-    """The recorder's output as the recorder will read it (None for other services),
-    after the command has been checked the way the service will parse it. A trailing
-    "/" is a folder, in which every start writes a new file."""
+def check_command(name: str, argv: list[str]) -> None:
+    """The service's arguments parsed as the service will parse them: a bad one is one
+    line before anything starts."""
     from liveris.cli import build_parser
-    from liveris.config import load_toml, section
 
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            args = build_parser().parse_args(argv)
+            build_parser().parse_args(argv)
     except SystemExit:
         lines = err.getvalue().strip().splitlines()
         raise ValueError(f"{name}: {lines[-1] if lines else argv}") from None
-    if args.command != "recorder":
-        return None
-    from services.recorder.service import RecorderConfig
-
-    if args.out is not None:
-        return str(args.out)
-    return str(section(load_toml(args.config), "recorder").get("out", RecorderConfig.out))
-
-
-def overwrites(recording: str | None) -> bool:
-    """Whether a recorder started now would truncate a recording already there."""
-    return recording is not None and not recording.endswith("/") and Path(recording).exists()
 
 
 @dataclass(frozen=True, slots=True)
@@ -223,7 +209,6 @@ class Supervisor:
         self.err = err
         self.events: queue.SimpleQueue[Proc | int] = queue.SimpleQueue()
         self.args: dict[str, list[str]] = {}  # each service's liveris arguments
-        self.recordings: dict[str, str | None] = {}
         self.t_restarts_ns: dict[str, list[int]] = {}
         self.t_started_ns: dict[str, int] = {}
         self.due_ns: dict[str, tuple[int, Proc]] = {}  # pending restarts
@@ -240,9 +225,7 @@ class Supervisor:
 
         threading.Thread(target=wait, name=f"watch-{proc.name}", daemon=True).start()
 
-    def run(self, plan: list[tuple[str, list[str]]], recordings: dict[str, str | None]) -> int:
-        """``recordings``: each recorder's output (``checked_recording``)."""
-        self.recordings = recordings
+    def run(self, plan: list[tuple[str, list[str]]]) -> int:
         for sig in STOP_SIGNALS:
             signal.signal(sig, lambda signum, _frame: self.events.put(signum))
         for name, argv in plan:
@@ -281,17 +264,8 @@ class Supervisor:
         what = (
             f"{proc.name} (pid {proc.popen.pid}) stopped, {_exit_text(proc)}, after {ran_s:.1f} s"
         )
-        recording = self.recordings[proc.name]
-        if overwrites(recording):
-            self._say(
-                f"{what}; not restarted: a new recorder would overwrite {recording} (liveris "
-                f"recover salvages it; give --out a folder, DIR/, for a new file per start); "
-                f"{_log_line(proc)}"
-            )
-            if not any(p.popen.poll() is None for p in self.group.procs):
-                self._say("nothing left running")
-                return False
-            return True
+        # A recorder restarts too: it never writes over a file (a taken --out becomes
+        # <stem>-2, a folder gets a new flight-<time>.mcap).
         restarts = self.t_restarts_ns.get(proc.name, [])
         delay_s = self.policy.delay_s(restarts, now_ns, self.args[proc.name][0] in DRIVES_THE_BOARD)
         if delay_s is None:
@@ -321,14 +295,9 @@ def run_up(
     plan = start_order([(n, local_argv(n, services[n], path.parent, env)) for n in services])
     for name, argv in plan:
         print(f"{name}: liveris {' '.join(argv)}")
-    recordings = {name: checked_recording(name, argv) for name, argv in plan}
-    for name, recording in recordings.items():
-        if overwrites(recording):
-            raise ValueError(
-                f"{name}: {recording} exists and would be overwritten; give --out a "
-                "folder (DIR/) for a new file per start"
-            )
+    for name, argv in plan:
+        check_command(name, argv)
     if dry_run:
         return 0
     with ProcessGroup(log_dir, own_session=True) as group:
-        return Supervisor(group, policy or RestartPolicy()).run(plan, recordings)
+        return Supervisor(group, policy or RestartPolicy()).run(plan)

@@ -51,9 +51,10 @@ def test_a_pattern_is_labelled_by_the_applied_record_of_its_own_latch() -> None:
 
 def test_s21_gain_pairs_optimal_with_the_next_off_sample() -> None:
     rec = Recording([], [], [], [], [], [], [], [], {})
-    # Alternation at 50 Hz: optimal at 0, 40, 80 ms; off at 20, 60, 100 ms.
+    # Alternation at 50 Hz: optimal at 100, 140, 180 ms; off at 120, 160, 200 ms (from
+    # 100 ms: each command went out 4 ms before its #OK, and times are never negative).
     for k in range(6):
-        t = k * 20
+        t = 100 + k * 20
         hex_ = H if k % 2 == 0 else "0" * 30
         rec.latched.append(RisLatched(t_ns=t * MS, hex=hex_))
         rec.applied.append(applied(t + 1, hex_, "optimal" if k % 2 == 0 else "off", "alternate"))

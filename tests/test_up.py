@@ -241,11 +241,17 @@ def test_a_service_that_keeps_dying_makes_up_give_up(rig: Rig) -> None:
     assert not alive(predictor)
 
 
-def test_a_recorder_is_never_restarted_over_its_own_file(rig: Rig) -> None:
+def test_a_killed_recorder_is_restarted_and_writes_beside_every_earlier_file(
+    rig: Rig,
+) -> None:
+    """Before, a recorder restarted with the same --out truncated the flight it had
+    written (compose does restart it); now it writes beside it, never over it."""
     out = rig.dir / "flight.mcap"
+    out.write_bytes(b"an earlier flight")
+    second, third = rig.dir / "flight-2.mcap", rig.dir / "flight-3.mcap"
     rig.write(
         {
-            "recorder": ["recorder", "--out", str(out), *rig.bus],
+            "recorder": ["recorder", "--out", str(out), "--flush-s", "0.1", *rig.bus],
             "predictor": ["predictor", *rig.bus],
         }
     )
@@ -254,30 +260,20 @@ def test_a_recorder_is_never_restarted_over_its_own_file(rig: Rig) -> None:
         names = ("predictor", "recorder")
         assert until(lambda: all("put" in tokens.events(n) for n in names), 30), diagnosis(rig)
         pids = children(up.pid)
-        assert until(lambda: out.exists() and out.stat().st_size > 0, 10)
+        assert until(lambda: second.exists() and second.stat().st_size > 0, 10)
         os.kill(pids["recorder"], signal.SIGKILL)
-        assert until(lambda: "not restarted" in err_text(rig), 10), diagnosis(rig)
-        size = out.stat().st_size
+        assert until(lambda: tokens.events("recorder")[-2:] == ["delete", "put"], 20), diagnosis(
+            rig
+        )
+        killed = second.read_bytes()
+        assert until(lambda: third.exists(), 10), diagnosis(rig)
         assert children(up.pid).get("predictor") == pids["predictor"]
-        assert "recorder" not in children(up.pid)
         up.send_signal(signal.SIGINT)  # a Ctrl-C
         assert up.wait(30) == 0, diagnosis(rig)
         tokens.sub.undeclare()
-    assert out.stat().st_size == size  # what it had written is all still there
-    assert "would overwrite" in err_text(rig)
-
-
-def test_up_refuses_to_start_a_recorder_over_an_existing_recording(
-    rig: Rig, capsys: pytest.CaptureFixture[str]
-) -> None:
-    out = rig.dir / "flight.mcap"
-    out.write_bytes(b"an earlier flight")
-    compose = rig.write({"recorder": ["recorder", "--out", str(out), *rig.bus]}, router=False)
-    assert main(["up", "-f", str(compose), "--logs", str(rig.dir / "logs")]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "would be overwritten" in err, err
     assert out.read_bytes() == b"an earlier flight"
-    assert not (rig.dir / "logs").exists()  # nothing was started
+    assert second.read_bytes() == killed  # what the killed one wrote is all still there
+    assert "recorder (pid" in err_text(rig) and "restarting it" in err_text(rig)
 
 
 def test_a_bad_service_command_is_refused_before_anything_starts(
