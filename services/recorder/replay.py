@@ -95,7 +95,7 @@ class ReplayService(Service):
                 express=self.speed is not None,
             )
             self._entities.append(pub)
-            self._pubs[topic] = pub
+            self._pubs[topic] = self.numbered(pub)  # the services count what never came
             deadline = time.monotonic() + self.wait_subscribers_s
             while not pub.matching_status and time.monotonic() < deadline:
                 if self.stop.wait(0.01):
@@ -118,7 +118,7 @@ class ReplayService(Service):
                 delay = due - time.monotonic()
                 if delay > 0 and self.stop.wait(delay):
                     break
-            self._pubs[m.topic].put(m.payload)
+            self.put(self._pubs[m.topic], m.payload)
             self.published += 1
             progress.update(i + 1)
         progress.update(self.published, force=True)
