@@ -32,12 +32,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import zenoh
 
 from bench.pipeline import pct
 from liveris.bus import BusOptions
 from liveris.fakes.flight_controller import FakeFlightController
-from liveris.procs import ProcessGroup, free_port
+from liveris.procs import ProcessGroup, free_port, open_session
 from schemas import RisApplied, RisLatched, UavState
 
 MS = 1_000_000
@@ -70,15 +69,7 @@ def run(trials: int, load: int, out: Path, rt_priority: int | None = None) -> di
             group.start(
                 "router", "router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"
             )
-            deadline = time.monotonic() + 20
-            while True:
-                try:
-                    me = zenoh.open(bus.zenoh_config())
-                    break
-                except zenoh.ZError:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(0.1)  # the router is starting
+            me = open_session(bus)
             me.declare_subscriber(
                 f"{ns}/uav/state",
                 lambda s: states.append(

@@ -67,6 +67,21 @@ _LIMITED = (
 )
 
 
+def open_session(bus: BusOptions, timeout_s: float = 20.0) -> zenoh.Session:
+    """A session on a router whose process was just started: a client is refused until
+    the router listens, so the port is polled (zenoh has no wait for that)."""
+    import zenoh
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return zenoh.open(bus.zenoh_config())
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
 @dataclass
 class Proc:
     name: str

@@ -8,18 +8,16 @@ import os
 import signal
 import sys
 import threading
-import time
 import uuid
 from pathlib import Path
 
 import pytest
-import zenoh
 from conftest import free_port, until
 
 from liveris.bus import BusOptions, query_status
 from liveris.fakes.flight_controller import FakeFlightController
 from liveris.fakes.ris_board import FakeRisBoard
-from liveris.procs import ProcessGroup
+from liveris.procs import ProcessGroup, open_session
 from schemas import RisApplied
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
@@ -49,14 +47,7 @@ def test_a_frozen_process_never_puts_a_stale_pattern_on_the_board(
         group.start(
             "router", "router", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"
         )
-        deadline = time.monotonic() + 20
-        while True:
-            try:
-                me = zenoh.open(bus.zenoh_config())
-                break
-            except zenoh.ZError:
-                assert time.monotonic() < deadline, group.log_tails()
-                time.sleep(0.1)  # the router's process is starting: poll its port
+        me = open_session(bus)
         try:
             me.declare_subscriber(
                 f"{ns}/ris/applied",

@@ -10,7 +10,6 @@ import os
 import secrets
 import socket
 import sys
-import time
 import uuid
 from contextlib import ExitStack
 from pathlib import Path
@@ -25,7 +24,7 @@ from liveris.cli import build_parser, main
 from liveris.config import load_toml
 from liveris.fakes.flight_controller import FakeFlightController
 from liveris.fakes.ris_board import FakeRisBoard
-from liveris.procs import ProcessGroup
+from liveris.procs import ProcessGroup, open_session
 from schemas import RisApplied, keys
 from services.recorder.mcap_io import read_messages
 
@@ -71,16 +70,9 @@ class Rig:
         args = build_parser().parse_args(["status", "--config", str(self.config)])
         return bus_options(args, load_toml(self.config), user)
 
-    def session(self, user: str, timeout_s: float = 10.0) -> zenoh.Session:
-        """A session as that user; retried while the router is still starting."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                return zenoh.open(self.options(user).zenoh_config())
-            except zenoh.ZError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.1)  # the router's process is starting: poll its port
+    def session(self, user: str) -> zenoh.Session:
+        """A session as that user (the router may still be starting)."""
+        return open_session(self.options(user))
 
     def key(self, key: str) -> str:
         return f"{self.namespace}/{key}"
@@ -271,14 +263,7 @@ def test_a_peer_listens_only_on_loopback_unless_told(tmp_path: Path) -> None:
             "ris-driver", "ris-driver", "--device", board.device, "--fallback", "off", *common
         )
         bus = BusOptions(connect=(f"tcp/127.0.0.1:{port}",), namespace=ns, multicast_scouting=False)
-        deadline = time.monotonic() + 20
-        while True:
-            try:
-                me = zenoh.open(bus.zenoh_config())
-                break
-            except zenoh.ZError:
-                assert time.monotonic() < deadline, group.log_tails()
-                time.sleep(0.1)  # the router's process is starting: poll its port
+        me = open_session(bus)
         try:
             assert group.wait_up(me, bus, ["ris-driver"]) is None, group.log_tails()
         finally:
