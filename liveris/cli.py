@@ -408,7 +408,8 @@ def cmd_status(args: argparse.Namespace) -> int:
         print(
             f"  {st.get('service', '?'):11s} in {st.get('messages_in', 0):7d}  "
             f"out {st.get('messages_out', 0):7d}  dropped {st.get('dropped', 0):5d}  "
-            f"malformed {st.get('malformed', 0):4d}  last error: {st.get('last_error')}"
+            f"lost {st.get('lost', 0):5d}  malformed {st.get('malformed', 0):4d}  "
+            f"refused {st.get('refused', 0):4d}  last error: {st.get('last_error')}"
         )
     return 0
 

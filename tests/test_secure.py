@@ -150,6 +150,10 @@ def test_the_secure_rig_flies_and_only_the_optimizer_moves_the_ris(
         assert main(["status", "--config", str(rig.config), "--json"]) == 0
         alive = {a.rsplit("/", 1)[-1] for a in json.loads(capsys.readouterr().out)["alive"]}
         assert alive >= set(SERVICES), alive
+        assert main(["status", "--config", str(rig.config)]) == 0
+        rows = [ln.split() for ln in capsys.readouterr().out.splitlines()[1:]]
+        # what each service shed and lost is on its line
+        assert {r[0] for r in rows} >= set(SERVICES) and all("lost" in r for r in rows), rows
         assert main(["status", "--connect", rig.endpoint, "--no-multicast-scouting"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "zenoh" in err[0] and " at /" not in err[0], err
