@@ -48,8 +48,10 @@ class BusOptions:
     listen: tuple[str, ...] = ()
     mode: str = "peer"
     namespace: str = ""
-    # Off only in tests, where peers on one machine must not find strangers.
-    multicast_scouting: bool = True
+    # None: on only without an endpoint to connect to. Peers find each other through
+    # a router they are given; scouting as well would have them connect out to any peer
+    # that announces itself on the LAN (one that did had its pattern latched).
+    multicast_scouting: bool | None = None
     # zenoh's low-latency unicast transport (no batching, no QoS lanes); every node
     # on a link must agree, router included.
     low_latency: bool = False
@@ -76,6 +78,11 @@ class BusOptions:
                 "not a peer"
             )
 
+    @property
+    def scouts(self) -> bool:
+        """Whether this session looks for others by multicast."""
+        return not self.connect if self.multicast_scouting is None else self.multicast_scouting
+
     def key(self, key: str) -> str:
         return f"{self.namespace}/{key}" if self.namespace else key
 
@@ -91,7 +98,7 @@ class BusOptions:
         listen = self.listen or (PEER_LISTEN_DEFAULT if self.mode == "peer" else ())
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(self.scouts))
         if self.connect:
             # A restarted router is rejoined within a second: zenoh's default back-off
             # grows to 4 s, longer than a flight can wait for its link.
@@ -137,7 +144,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--no-multicast-scouting",
         action="store_true",
-        help="do not look for peers by multicast (tests, isolated hosts)",
+        help="do not look for peers by multicast (the default with --connect; "
+        "[zenoh] multicast_scouting = true turns it on)",
     )
     g.add_argument(
         "--low-latency",
@@ -175,6 +183,9 @@ def bus_options(args: argparse.Namespace, doc: dict[str, Any], service: str = ""
     for k in table:
         if k not in known:
             raise ConfigError(f"zenoh.{k}: unknown setting (known: {', '.join(sorted(known))})")
+    scouting = table.get("multicast_scouting")
+    if scouting is not None and not isinstance(scouting, bool):
+        raise ConfigError(f"zenoh.multicast_scouting: expected true or false, got {scouting!r}")
     user = table.get("user") or (service if table.get("password_file") else None)
     try:
         return BusOptions(
@@ -182,8 +193,7 @@ def bus_options(args: argparse.Namespace, doc: dict[str, Any], service: str = ""
             listen=tuple(args.listen or table.get("listen", ())),
             mode=args.mode or table.get("mode") or ("client" if user else "peer"),
             namespace=args.namespace if args.namespace is not None else table.get("namespace", ""),
-            multicast_scouting=not args.no_multicast_scouting
-            and bool(table.get("multicast_scouting", True)),
+            multicast_scouting=False if args.no_multicast_scouting else scouting,
             low_latency=args.low_latency or bool(table.get("low_latency", False)),
             user=user,
             password=_read_password(table.get("password_file"), service),

@@ -306,3 +306,61 @@ def test_debug_logs_show_no_password(tmp_path: Path, monkeypatch: pytest.MonkeyP
         assert "DEBUG" in text, f"{name}: no debug log at all, the test shows nothing"
         for user in ("router", "predictor"):
             assert rig.passwords[user] not in text, f"{user}'s password in {name}'s log"
+
+
+def _driver_under_attack(tmp_path: Path, external: str, scouting: bool | None) -> bool:
+    """A driver joined to a loopback router, and a stranger peer on the host's network
+    address announcing itself by multicast and putting ris/config: latched within 5 s?"""
+    port = free_port()
+    ns = f"mc{uuid.uuid4().hex[:6]}"
+    cfg = tmp_path / f"scouting-{scouting}.toml"
+    cfg.write_text(
+        "" if scouting is None else f"[zenoh]\nmulticast_scouting = {str(scouting).lower()}\n"
+    )
+    router = ["--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"]
+    with (
+        FakeRisBoard(model_wire_time=False) as board,
+        ProcessGroup(tmp_path / f"logs-{scouting}") as group,
+    ):
+        group.start("router", "router", *router)
+        bus = BusOptions(connect=(f"tcp/127.0.0.1:{port}",), namespace=ns)
+        me = open_session(bus)
+        group.start(
+            "ris-driver",
+            "ris-driver",
+            "--device",
+            board.device,
+            "--fallback",
+            "off",
+            "--config",
+            str(cfg),
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--namespace",
+            ns,
+        )
+        try:
+            assert group.wait_up(me, bus, ["ris-driver"]) is None, group.log_tails()
+        finally:
+            me.close()
+        stranger = BusOptions(listen=(f"tcp/{external}:0",), mode="peer", multicast_scouting=True)
+        with zenoh.open(stranger.zenoh_config()) as s:
+            pub = s.declare_publisher(f"{ns}/ris/config")
+            payload = config(7, "1010" * 30).encode()
+            return until(
+                lambda: (pub.put(payload), any(h == "A" * 30 for _, h in board.log.latched))[1],
+                5,
+            )
+
+
+def test_a_peer_given_a_router_does_not_follow_strangers_announced_by_multicast(
+    tmp_path: Path,
+) -> None:
+    """It scouted the LAN as well and connected out to any peer that announced itself
+    there: a stranger's pattern was latched, past the router and its listener alike."""
+    external = _external_address()
+    if external is None:
+        pytest.skip("no non-loopback address to attack from")
+    if not _driver_under_attack(tmp_path, external, scouting=True):
+        pytest.skip("multicast scouting does not reach this host's address here")
+    assert not _driver_under_attack(tmp_path, external, scouting=None)
