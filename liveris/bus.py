@@ -403,6 +403,13 @@ class _Serialised:
     def _waiting(self) -> bool:
         return any(q.has_items() for q, _ in self.queues)
 
+    def run(self, fn: Callable[[], None]) -> None:
+        """fn under the lock, from a thread that is not a subscription's (a predictor in
+        this process handing a pose over); then what came meanwhile, as a holder must."""
+        with self.lock:
+            fn()
+        self.drain()
+
     def drain(self) -> None:
         while self._waiting():
             if not self.lock.acquire(blocking=False):
@@ -649,6 +656,11 @@ class Service:
             )
         )
 
+    def serialised(self, lock: threading.Lock) -> _Serialised:
+        """The group of inline handlers that share ``lock``; code outside them that
+        takes the lock must go through its ``run``, or what waits is left waiting."""
+        return self._serialised.setdefault(id(lock), _Serialised(lock))
+
     def handle_inline(
         self,
         key: str,
@@ -673,8 +685,7 @@ class Service:
         wake-up per sample, which is why the latency path does not use it.
         """
         pending: Latest[Received] | Fifo[Received] = Latest() if policy == "latest" else Fifo()
-        lock = lock or threading.Lock()
-        group = self._serialised.setdefault(id(lock), _Serialised(lock))
+        group = self.serialised(lock or threading.Lock())
         self._inboxes.append(pending)
 
         def run(item: Received) -> None:

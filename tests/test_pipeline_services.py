@@ -159,11 +159,14 @@ def _pose(seq: int) -> RisPose:
     )
 
 
-def test_a_mode_put_during_a_pose_burst_always_takes_effect(bus: Bus) -> None:
+@pytest.mark.parametrize("poses_from", ["another link", "this process"])
+def test_a_mode_put_during_a_pose_burst_always_takes_effect(bus: Bus, poses_from: str) -> None:
     """Poses and modes come over different links, so zenoh hands them to different
     threads. The two handlers shared a lock but each drained only its own queue: a mode
     that came while a pose was being handled stayed in its slot until the next switch
-    overwrote it (3 of ~14 schedule switches lost in three demo flights)."""
+    overwrote it (3 of ~14 schedule switches lost in three demo flights). "this
+    process": poses handed over by a predictor in the same process (predict-optimize,
+    chain), which took the lock outside the handlers' group (137 of 300 lost)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     ns = bus.namespace
     peer = BusOptions(
@@ -171,6 +174,7 @@ def test_a_mode_put_during_a_pose_burst_always_takes_effect(bus: Bus) -> None:
     )
     direct = BusOptions(connect=(endpoint,), mode="client", namespace=ns, multicast_scouting=False)
     opt = OptimizerService(OptimizerSettings(scenario="ii"), peer)
+    opt.subscribe_poses = poses_from == "another link"
     modes: list[str] = []
     stop = threading.Event()
     with (
@@ -188,7 +192,10 @@ def test_a_mode_put_during_a_pose_burst_always_takes_effect(bus: Bus) -> None:
             seq = 0
             while not stop.is_set():
                 seq += 1
-                pub.put(_pose(seq).encode())
+                if opt.subscribe_poses:
+                    pub.put(_pose(seq).encode())
+                else:
+                    opt.take_pose(_pose(seq), time.time_ns())
                 time.sleep(0.0005)  # pacing the burst at ~1 kHz, not a synchronisation
 
         thread = threading.Thread(target=burst)

@@ -169,8 +169,9 @@ class OptimizerService(Service):
     def take_pose(self, pose: RisPose, t_rx_ns: int) -> None:
         """A pose from a predictor in this process (no bus hop)."""
         self.count_in()
-        with self._state_lock:
-            self.optimize(pose, t_rx_ns)
+        # Through the group: a mode switch that came meanwhile found the lock taken and
+        # left its sample for the holder (it was lost in predict-optimize and chain).
+        self.serialised(self._state_lock).run(lambda: self.optimize(pose, t_rx_ns))
 
     def optimize(self, pose: RisPose, t_rx_ns: int) -> None:
         if not self.lossless and not self.backlog.take(pose.t_target_ns, t_rx_ns):
