@@ -8,7 +8,6 @@ import contextlib
 import faulthandler
 import json
 import math
-import re
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -466,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
         add_arguments(p)
         add_bus_arguments(p)
         add_process_arguments(p)
-        p.set_defaults(func=cmd_service, make=make)
+        p.set_defaults(func=cmd_service, make=make, zenoh_log=True)
 
     from services.optimizer.service import add_arguments as add_optimizer_arguments
     from services.predictor.service import add_arguments as add_predictor_arguments
@@ -480,7 +479,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_optimizer_arguments(p)
     add_bus_arguments(p)
     add_process_arguments(p)
-    p.set_defaults(func=cmd_predict_optimize)
+    p.set_defaults(func=cmd_predict_optimize, zenoh_log=True)
 
     p = sub.add_parser("eval", help="the paper's tables and figures from a recording")
     p.add_argument("files", nargs="+", metavar="FLIGHT.mcap", help="one flight, or two to compare")
@@ -574,7 +573,7 @@ def build_parser() -> argparse.ArgumentParser:
         "deploy/zenoh/router-secure.json5 with authentication and access control)",
     )
     p.add_argument("-v", "--verbose", action="store_true")
-    p.set_defaults(func=cmd_router)
+    p.set_defaults(func=cmd_router, zenoh_log=True)
 
     p = sub.add_parser("up", help="the services of compose.yaml as local processes (no Docker)")
     p.add_argument("-f", "--file", default="compose.yaml")
@@ -632,20 +631,31 @@ def build_parser() -> argparse.ArgumentParser:
 # zenoh's session logs its whole configuration at debug level, user passwords
 # included; no other target prints them (checked at trace level, router and client).
 SECRET_LOG_TARGET = "zenoh::api::session"
+# tracing's levels by name and number; a directive of a target alone means trace
+_QUIET_LEVELS = frozenset({"off", "error", "warn", "info", "0", "1", "2", "3"})
 
 
 def log_filter_without_secrets(rust_log: str) -> str:
-    """RUST_LOG with the target that prints passwords held at info, unless the user
-    names that target themselves (then they asked for it)."""
-    if SECRET_LOG_TARGET in rust_log or not re.search(r"debug|trace", rust_log, re.I):
+    """RUST_LOG with the target that prints passwords held at info whenever some
+    directive could let its debug line through, the user's own directives for that
+    target included."""
+    directives = [d.strip() for d in rust_log.split(",") if d.strip()]
+    verbose = False
+    for d in directives:
+        level = d.rsplit("=", 1)[1] if "=" in d else d
+        # "zenoh" alone (a target, no level) enables everything of it, like trace
+        verbose |= level.strip().lower() not in _QUIET_LEVELS
+    if not verbose:
         return rust_log
-    return f"{rust_log},{SECRET_LOG_TARGET}=info"
+    kept = [d for d in directives if not d.split("=", 1)[0].strip().startswith(SECRET_LOG_TARGET)]
+    return ",".join([*kept, f"{SECRET_LOG_TARGET}=info"])
 
 
-def _zenoh_logs_to_stderr() -> None:
-    """zenoh's own errors (a transport closed, a link refused) into the process's log,
-    where they are otherwise never seen; ``RUST_LOG`` (e.g. ``zenoh=debug``) overrides,
-    without the configuration dump that would put passwords into the log."""
+def _init_zenoh_log() -> None:
+    """zenoh's own errors (a transport closed, a link refused) into the service's log,
+    where they are otherwise never seen (zenoh writes them to stdout); ``RUST_LOG``
+    (e.g. ``zenoh=debug``) overrides, without the configuration dump that would put
+    passwords into the log. Only for the services: a command's stdout is its output."""
     import os
 
     import zenoh
@@ -662,7 +672,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     # that does not stop is diagnosed (ProcessGroup does it before SIGKILL).
     with contextlib.suppress(OSError, ValueError):  # stderr without a file (in tests)
         faulthandler.register(signal.SIGUSR1, all_threads=True)
-    _zenoh_logs_to_stderr()
+    if getattr(args, "zenoh_log", False):
+        _init_zenoh_log()
     func: Callable[[argparse.Namespace], int] = args.func
     import zenoh
 

@@ -9,6 +9,7 @@ import json
 import os
 import secrets
 import socket
+import subprocess
 import sys
 import uuid
 from contextlib import ExitStack
@@ -154,9 +155,16 @@ def test_the_secure_rig_flies_and_only_the_optimizer_moves_the_ris(
         rows = [ln.split() for ln in capsys.readouterr().out.splitlines()[1:]]
         # what each service shed and lost is on its line
         assert {r[0] for r in rows} >= set(SERVICES) and all("lost" in r for r in rows), rows
-        assert main(["status", "--connect", rig.endpoint, "--no-multicast-scouting"]) == 2
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and "zenoh" in err[0] and " at /" not in err[0], err
+        # As a user runs it: what zenoh itself writes to the descriptors counts too (it
+        # logged an ERROR line with its source path on stdout, spoiling --json).
+        for extra in ([], ["--json"]):
+            cmd = ["status", "--connect", rig.endpoint, "--no-multicast-scouting", *extra]
+            run = subprocess.run(
+                [sys.executable, "-m", "liveris.cli", *cmd], capture_output=True, text=True
+            )
+            err = run.stderr.strip().splitlines()
+            assert run.returncode == 2 and run.stdout == "", (run.stdout, run.stderr)
+            assert len(err) == 1 and "zenoh" in err[0] and " at /" not in err[0], err
 
         # No more states: the driver falls back to "off" and waits for configs.
         group.stop(only=[mav])
@@ -287,10 +295,39 @@ def test_a_peer_listens_only_on_loopback_unless_told(tmp_path: Path) -> None:
         assert all(h == "0" * 30 for _, h in board.log.latched)  # only its own fallback
 
 
-def test_debug_logs_show_no_password(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """zenoh's session prints its whole configuration at debug level, passwords too."""
+@pytest.mark.parametrize(
+    ("rust_log", "capped"),
+    [
+        ("zenoh=debug", True),
+        ("zenoh=4", True),  # levels by number: 4 debug, 5 trace
+        ("5", True),
+        ("warn,zenoh=4", True),
+        ("zenoh", True),  # a target alone: everything of it, trace included
+        ("TRACE", True),
+        ("zenoh::api::session=debug,zenoh=info", True),  # asked for by name: capped too
+        ("info", False),
+        ("zenoh=warn,zenoh_transport=3", False),
+    ],
+)
+def test_the_password_printing_target_is_held_at_info(rust_log: str, capped: bool) -> None:
+    from liveris.cli import SECRET_LOG_TARGET, log_filter_without_secrets
+
+    out = log_filter_without_secrets(rust_log)
+    if not capped:
+        assert out == rust_log
+        return
+    session = [d for d in out.split(",") if d.split("=")[0].startswith(SECRET_LOG_TARGET)]
+    assert session == [f"{SECRET_LOG_TARGET}=info"], out
+
+
+@pytest.mark.parametrize("rust_log", ["zenoh=debug", "zenoh=4", "zenoh"])
+def test_debug_logs_show_no_password(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rust_log: str
+) -> None:
+    """zenoh's session prints its whole configuration at debug level, passwords too;
+    levels by number and a bare target let it through the first filter."""
     rig = Rig(tmp_path)
-    monkeypatch.setenv("RUST_LOG", "zenoh=debug")
+    monkeypatch.setenv("RUST_LOG", rust_log)
     with ProcessGroup(tmp_path / "logs") as group:
         group.start("router", "router", "--zenoh-config", str(rig.router_conf))
         me = rig.session("operator")  # once the router is up: a client would not wait
