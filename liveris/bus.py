@@ -645,7 +645,10 @@ class Service:
         def on_sample(sample: zenoh.Sample) -> None:
             item = self._receive(sample, cls)
             if item is not None:
-                inbox.put(item)
+                try:
+                    inbox.put(item)
+                except Exception as exc:  # an inbox that handles at once must not kill
+                    self.error(f"{key}: handler failed: {type(exc).__name__}: {exc}")
 
         self._inboxes.append(inbox)
         # In zenoh's own thread: the callback only decodes and enqueues, and a hop

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from schemas import keys
-from schemas.base import INT64_MAX
+from schemas.base import TIME_MAX_NS, SchemaError
 from schemas.messages import McsPose, RisApplied, RisLatched, RisPose, UavState, VnaS21
 from services.optimizer.service import parse_mode
 from services.predictor.core import Predictor, PredictorConfig, propagate
@@ -58,7 +58,7 @@ class Recording:
 
 def _time(obj: dict, name: str) -> int:
     value = obj.get(name)
-    if type(value) is not int or not 0 <= value <= INT64_MAX:  # as the schemas bound times
+    if type(value) is not int or not 0 <= value <= TIME_MAX_NS:  # as the schemas bound times
         raise ValueError(f"{name}: expected a time in ns, got {str(value)[:40]}")
     return value
 
@@ -179,13 +179,21 @@ def predictions(
     if missing and rec.states:
         predictor = Predictor(config)
         for st in rec.states:
-            fwd = predictor.step(st, t_pred_s)  # every sample: the bias estimator needs them
+            try:  # every sample: the bias estimator needs them
+                fwd = predictor.step(st, t_pred_s)
+                last = (
+                    propagate(st, t_pred_s, "last_ekf", config.lever_arm_frd_m)
+                    if "last_ekf" in missing
+                    else None
+                )
+            except SchemaError as exc:  # a time so late that its target is no time
+                rec.skip(keys.UAV_STATE, f"no prediction: {exc}"[:120])
+                continue
             if not window[0] <= fwd.t_target_ns <= window[1]:
                 continue
             if "forward" in missing:
                 rows["forward"].append((fwd.t_target_ns, fwd.position_nwu_m, fwd.attitude_nwu_rad))
-            if "last_ekf" in missing:
-                last = propagate(st, t_pred_s, "last_ekf", config.lever_arm_frd_m)
+            if last is not None:
                 rows["last_ekf"].append(
                     (last.t_target_ns, last.position_nwu_m, last.attitude_nwu_rad)
                 )

@@ -41,13 +41,18 @@ class SchemaError(ValueError):
 
 
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+# The latest time a message may carry: 2**62 ns is the year 2116 on the Unix epoch.
+# Half of int64, so that a horizon, an offset or a difference added to any time stays
+# an int64 (a state stamped 2**63 - 1 made its prediction overflow).
+TIME_MAX_NS = 2**62
 
 
 def _int_range(name: str) -> tuple[int, int]:
-    """Times are nanoseconds since an epoch or a boot: never negative."""
-    return (
-        (0, INT64_MAX) if name.startswith("t_") and name.endswith("_ns") else (INT64_MIN, INT64_MAX)
-    )
+    """Times are nanoseconds since an epoch or a boot: never negative, at most
+    TIME_MAX_NS."""
+    if name.startswith("t_") and name.endswith("_ns"):
+        return (0, TIME_MAX_NS)
+    return (INT64_MIN, INT64_MAX)
 
 
 def _reject_constant(name: str) -> float:
@@ -176,8 +181,11 @@ def _finite(msg_type: str, name: str, value: Any) -> float:
         try:  # numpy scalars
             value = float(value)
         except (TypeError, ValueError):
-            raise SchemaError(msg_type, name, f"expected a number, got {value!r}") from None
-    value = float(value)
+            raise SchemaError(msg_type, name, f"expected a number, got {_short(value)}") from None
+    try:
+        value = float(value)
+    except OverflowError:  # an integer of 400 digits in a float field
+        raise SchemaError(msg_type, name, f"out of range, got {_short(value)}") from None
     if not math.isfinite(value):
         raise SchemaError(msg_type, name, f"must be finite, got {value}")
     return value
@@ -274,7 +282,13 @@ class Message:
             obj = _DECODER.decode(text)
         except (ValueError, RecursionError) as exc:
             raise SchemaError(name, None, f"not valid JSON ({_short(str(exc))})") from None
-        return cls.from_dict(obj)
+        try:
+            return cls.from_dict(obj)
+        except SchemaError:
+            raise
+        except (ArithmeticError, TypeError, ValueError) as exc:
+            # A check that meets a value no field rule foresaw: still the payload's fault.
+            raise SchemaError(name, None, f"{type(exc).__name__}: {_short(str(exc))}") from None
 
     # --- schema ---------------------------------------------------------------------
     @classmethod

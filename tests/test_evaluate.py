@@ -10,7 +10,14 @@ import pytest
 from tests_support import tiny_flight
 
 from liveris.cli import main
-from liveris.evaluate import Recording, label_vna, load, prediction_errors, s21_summary
+from liveris.evaluate import (
+    Recording,
+    label_vna,
+    load,
+    prediction_errors,
+    predictions,
+    s21_summary,
+)
 from schemas import McsPose, RisApplied, RisLatched, UavState, VnaS21
 
 MS = 1_000_000
@@ -216,3 +223,26 @@ def test_eval_reports_skipped_samples_and_evaluates_the_rest(
     assert "Skipped malformed samples: mcs/pose 1, ris/mode 2, sim/phase 4, uav/state 5." in report
     assert main(argv) == 0
     assert "skipped malformed samples: mcs/pose 1, ris/mode 2" in capsys.readouterr().out
+
+
+def test_a_state_whose_prediction_is_no_time_is_skipped_and_counted() -> None:
+    """A state stamped at the last time a message may carry (2**62 ns) has a target
+    13 ms later, past it: the whole eval stopped on it (and the live predictor logged a
+    handler failure instead of counting it)."""
+
+    def state(k: int, t_ns: int) -> UavState:
+        return UavState(
+            seq=k,
+            t_rx_ns=t_ns,
+            position_ned_m=(0.0, 0.01, -2.265),
+            velocity_ned_m_s=(0.0, 0.0, 0.0),
+            attitude_ned_rad=(0.0, 0.0, 0.1),
+            accel_body_m_s2=(0.0, 0.0, -G),
+            gyro_body_rad_s=(0.0, 0.0, 0.0),
+        )
+
+    states = [state(k, k * 20 * MS) for k in range(50)] + [state(50, 2**62)]
+    rec = Recording(states, [], [], [], [], [], [], [], {})
+    rows = predictions(rec, (0, 2**62))
+    assert len(rows["forward"]) == len(rows["last_ekf"]) == 50
+    assert rec.skipped == {"uav/state": 1}

@@ -416,6 +416,8 @@ def _poisoned_state(**patch: object) -> bytes:
         ("uav/state", _poisoned_state(position_ned_m=[1.2, float("nan"), -2.265])),
         ("uav/state", _poisoned_state(position_ned_m=[1.2e9, 0.0, -2.265])),  # out of range
         ("uav/state", _poisoned_state(gyro_body_rad_s=[0.0, 0.0])),  # wrong shape
+        # valid, but its prediction's target is past the last time a message may carry
+        ("uav/state", _poisoned_state(t_rx_ns=2**62)),
         ("ris/pose_pred", b'{"seq": 1, "t_target_ns": 0, "position_nwu_m": [Infinity, 0, 2]}'),
         ("ris/config", b'{"seq": 1, "bits": "01", "hex": "4"}'),
         ("ris/mode", b"\xff\xfe"),

@@ -192,12 +192,13 @@ DEEP = b"[" * 100_000 + b"]" * 100_000  # RecursionError in the json parser
         b'{"seq": ' + b"[" * 500 + b"]" * 500 + b"}",  # deep inside a field
         b"[" + b"0," * 2_500_000 + b"0]",  # 5 MB
         b'{"seq": 1' + b"0" * 5000 + b"}",  # an integer of 5000 digits
+        b'{"position_ned_m": [1' + b"0" * 400 + b", 0, 0]}",  # no float can hold it
         b"\xff\xfe",
     ],
-    ids=["deep", "unbalanced", "deep-field", "5MB", "5000-digits", "not-utf8"],
+    ids=["deep", "unbalanced", "deep-field", "5MB", "5000-digits", "float-overflow", "not-utf8"],
 )
 def test_hostile_payloads_raise_schema_error_only(cls: type, payload: bytes) -> None:
-    with pytest.raises(SchemaError, match=f"^{cls.__name__}: "):
+    with pytest.raises(SchemaError, match=f"^{cls.__name__}[.:]"):
         cls.decode(payload)
 
 
@@ -220,12 +221,13 @@ def test_a_payload_is_bounded_by_its_shape() -> None:
         ("t_rx_ns", -1),  # what killed the recorder: MCAP times are unsigned
         ("t_fc_imu_ns", -5),
         ("t_rx_ns", 2**63),
+        ("t_rx_ns", 2**62 + 1),  # its prediction, 13 ms later, overflowed near 2**63
         ("seq", 2**63),
         ("seq", -(2**63) - 1),
         ("t_sample_ns", 10**30),  # what made eval overflow
     ],
 )
-def test_integers_are_int64_and_times_not_negative(field: str, value: int) -> None:
+def test_integers_are_int64_and_times_within_0_and_2_pow_62(field: str, value: int) -> None:
     with pytest.raises(SchemaError, match=f"UavState.{field}: out of range"):
         UavState.from_dict({**STATE, field: value})
     with pytest.raises(SchemaError, match=f"UavState.{field}: out of range"):
@@ -234,6 +236,45 @@ def test_integers_are_int64_and_times_not_negative(field: str, value: int) -> No
 
 def test_integer_bounds_are_in_the_json_schema() -> None:
     props = UavState.json_schema()["properties"]
-    assert (props["t_rx_ns"]["minimum"], props["t_rx_ns"]["maximum"]) == (0, 2**63 - 1)
+    assert (props["t_rx_ns"]["minimum"], props["t_rx_ns"]["maximum"]) == (0, 2**62)
+    assert UavState.from_dict({**STATE, "t_rx_ns": 2**62}).t_rx_ns == 2**62  # year 2116
     assert (props["seq"]["minimum"], props["seq"]["maximum"]) == (-(2**63), 2**63 - 1)
     assert RisApplied.json_schema()["properties"]["delay_ns"]["minimum"] == -(2**63)
+
+
+VALID = {
+    UavState: STATE,
+    RisPose: {
+        "seq": 1,
+        "t_target_ns": 5,
+        "position_nwu_m": [0.0, 0.0, 2.0],
+        "attitude_nwu_rad": [0.0, 0.0, 0.0],
+        "position_ned_m": [0.0, 0.0, -2.0],
+        "attitude_ned_rad": [0.0, 0.0, 0.0],
+        "method": "forward",
+    },
+    McsPose: {"t_ns": 5, "position_nwu_m": [0.0, 0.0, 2.0], "attitude_nwu_rad": [0.0, 0.0, 0.0]},
+    VnaS21: {"t_ns": 5, "s21_db": -60.0},
+}
+
+
+@pytest.mark.parametrize(
+    ("cls", "field"),
+    [
+        (UavState, "position_ned_m"),
+        (RisPose, "position_nwu_m"),
+        (McsPose, "attitude_nwu_rad"),
+        (VnaS21, "s21_db"),
+    ],
+)
+def test_an_integer_too_large_for_a_float_is_a_schema_error(cls: type, field: str) -> None:
+    """float(10**400) raises OverflowError: it escaped decoding, a callback traceback per
+    sample in four services and a traceback from eval."""
+    huge = 10**400
+    value = [huge, 0, 0] if isinstance(VALID[cls][field], list) else huge
+    obj = {**VALID[cls], field: value}
+    assert cls.from_dict(VALID[cls])  # the rest is valid
+    with pytest.raises(SchemaError, match=f"^{cls.__name__}.{field}.*out of range"):
+        cls.from_dict(obj)
+    with pytest.raises(SchemaError, match=f"^{cls.__name__}.{field}.*out of range"):
+        cls.decode(json.dumps(obj))

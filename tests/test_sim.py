@@ -218,3 +218,16 @@ def test_sim_vna_survives_a_flood_of_poses_and_latches(bus: Bus) -> None:
     finally:
         sys.setswitchinterval(interval)
     assert k > 1000  # a flood, not a trickle
+
+
+def test_sim_vna_counts_a_pattern_for_another_board(
+    bus: Bus, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """A latched hex of the wrong length printed a traceback per sample, counted nothing."""
+    s = SCENARIOS["ii"]
+    model = VnaModel(VnaConfig(), s.tx_nwu_m, s.rx_nwu_m, s.ris_target_nwu_m)
+    with running(SimVnaService(model, bus.options)) as vna:
+        for _ in range(3):
+            bus.put("ris/latched", '{"t_ns": 1, "hex": "FFFF"}')
+        assert until(lambda: vna.status()["malformed"] == 3)
+    assert "Traceback" not in capfd.readouterr().err

@@ -260,7 +260,11 @@ class SimVnaService(Service):
             self.poses.append((item.msg.t_ns, item.msg))
 
     def _on_latched(self, item: Received) -> None:
-        bits = np.array([c == "1" for c in hex_to_bits(item.msg.hex, self.n_elements)])
+        try:
+            bits = np.array([c == "1" for c in hex_to_bits(item.msg.hex, self.n_elements)])
+        except ValueError as exc:  # a pattern for another board
+            self.malformed(f"{keys.RIS_LATCHED}: {exc}")
+            return
         with self._history_lock:
             self.latched.append((item.msg.t_ns, bits))
 

@@ -9,6 +9,7 @@ from typing import Any
 from liveris.bus import BusOptions, Received, Service, add_lossless_argument, wait_until_set
 from liveris.config import ConfigError, build, section
 from schemas import keys
+from schemas.base import SchemaError
 from schemas.messages import RisApplied, RisPose, UavState
 from services.predictor.core import (
     DEFAULT_T_PRED_S,
@@ -79,7 +80,11 @@ class PredictorService(Service):
         self.predict(state, t_rx_ns)
 
     def predict(self, state: UavState, t_rx_ns: int) -> None:
-        pose = self.predictor.step(state, self.t_pred_s())
+        try:
+            pose = self.predictor.step(state, self.t_pred_s())
+        except SchemaError as exc:  # a state whose prediction is no message (a time too late)
+            self.malformed(f"{keys.UAV_STATE} seq {state.seq}: no prediction: {exc}")
+            return
         # Downstream in this process first: the bus copy is for everyone else.
         if self.on_pose is not None:
             self.on_pose(pose, t_rx_ns)
