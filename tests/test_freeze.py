@@ -12,13 +12,14 @@ import uuid
 from pathlib import Path
 
 import pytest
+import zenoh
 from conftest import free_port, until
 
 from liveris.bus import BusOptions, query_status
 from liveris.fakes.flight_controller import FakeFlightController
 from liveris.fakes.ris_board import FakeRisBoard
 from liveris.procs import ProcessGroup, open_session
-from schemas import RisApplied
+from schemas import RisApplied, UavState
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
 MS = 1_000_000
@@ -26,21 +27,34 @@ FALLBACK_AFTER_MS = 80  # the driver's default deadline
 FREEZE_S = 2.0
 
 
-@pytest.mark.parametrize("frozen", ["mav-ingest", "predictor", "optimizer", "ris-driver"])
+@pytest.mark.parametrize(
+    ("frozen", "timesync"),
+    [
+        ("mav-ingest", True),
+        ("mav-ingest", False),
+        ("predictor", True),
+        ("optimizer", True),
+        ("ris-driver", True),
+    ],
+)
 def test_a_frozen_process_never_puts_a_stale_pattern_on_the_board(
-    tmp_path: Path, frozen: str
+    tmp_path: Path, frozen: str, timesync: bool
 ) -> None:
     """Before: patterns up to ~1 s past their target were latched after an optimizer
     froze for 5 s (the backlog was handed over one sample at a time, so latest-wins
     never discarded), and a frozen driver latched a command 5 s late (the age was
-    checked when a config came, never when it was sent)."""
+    checked when a config came, never when it was sent). Without TIMESYNC, sample times
+    were receive times: frames that queued while mav-ingest was frozen looked new, and
+    their patterns latched 0.33-2.0 s late; ages are taken from the flight controller's
+    own clock here, not from what mav-ingest made of it."""
     port = free_port()
     ns = f"fz{uuid.uuid4().hex[:6]}"
     common = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", ns, "--no-multicast-scouting"]
     bus = BusOptions(connect=(f"tcp/127.0.0.1:{port}",), namespace=ns, multicast_scouting=False)
     applied: list[RisApplied] = []
+    fc_time: dict[int, int] = {}  # state seq -> its newest part's flight-controller time
     with (
-        FakeFlightController() as fc,
+        FakeFlightController(answers_timesync=timesync) as fc,
         FakeRisBoard() as board,
         ProcessGroup(tmp_path) as group,
     ):
@@ -53,6 +67,12 @@ def test_a_frozen_process_never_puts_a_stale_pattern_on_the_board(
                 f"{ns}/ris/applied",
                 lambda s: applied.append(RisApplied.decode(s.payload.to_bytes())),
             )
+
+            def on_state(s: zenoh.Sample) -> None:
+                st = UavState.decode(s.payload.to_bytes())
+                fc_time[st.seq] = max(st.t_fc_attitude_ns or 0, st.t_fc_imu_ns or 0)
+
+            me.declare_subscriber(f"{ns}/uav/state", on_state)
             group.start(
                 "ris-driver", "ris-driver", "--device", board.device, "--fallback", "off", *common
             )
@@ -85,6 +105,17 @@ def test_a_frozen_process_never_puts_a_stale_pattern_on_the_board(
     assert latched[: len(applied)] == [a.hex for a in applied]
     ages_ms = [(a.t_sent_ns - a.t_source_ns) / MS for a in applied if a.t_source_ns is not None]
     late = [round(x, 1) for x in ages_ms if x > FALLBACK_AFTER_MS]
+    assert not late, f"{len(late)} patterns sent more than 80 ms after their sample: {late[:10]}"
+    # The same from the flight controller's own clock (the fake's boot, on this host's
+    # clock): what mav-ingest made of the times cannot hide a stale pattern. The
+    # allowance is the mapping's own error, the link's least delay or half a round trip.
+    true_ms = [
+        (a.t_sent_ns - fc.boot_wall_ns - fc_time[a.seq]) / MS
+        for a in applied
+        if a.source == "config" and a.seq in fc_time
+    ]
+    assert len(true_ms) >= 40
+    late = [round(x, 1) for x in true_ms if x > FALLBACK_AFTER_MS + 5]
     assert not late, f"{len(late)} patterns sent more than 80 ms after their sample: {late[:10]}"
     if frozen != "ris-driver":
         # Nothing fresh came for 2 s: the board held the fallback meanwhile.

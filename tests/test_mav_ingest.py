@@ -54,7 +54,9 @@ def test_units_and_pairing() -> None:
         120_000_000,
         121_000_000,
     )
-    assert state.t_rx_ns == 5 and state.t_sample_ns is None  # no TIMESYNC yet
+    # No TIMESYNC yet: mapped by the frames' arrivals. The largest t_fc - t_rx so far is
+    # the last frame's, 121 ms - 5 ns, so its 121 ms maps to 5 ns.
+    assert state.t_rx_ns == 5 and state.t_sample_ns == 5
 
 
 def test_highres_imu_is_si_and_preferred_over_scaled() -> None:
@@ -235,3 +237,29 @@ def test_vanished_device_is_reopened(bus: Bus, tmp_path) -> None:
             assert until(lambda: len(states) > n + 10, 10.0)
             assert svc.stats["reopened"] >= 2
             assert fc2.wait_intervals({32, 30, 105}, 1.0)  # rates asked again
+
+
+def test_without_timesync_a_backlog_keeps_its_own_sample_times() -> None:
+    """A flight controller that never answers TIMESYNC: sample times were receive
+    times, so frames that queued while mav-ingest was frozen looked new, and 5-7 of
+    their patterns latched 0.33-2.0 s late. The arrivals' envelope maps them back."""
+    ms = 1_000_000
+    boot = 1_000_000 * ms  # local time of the flight controller's boot
+    clock = ClockSync()
+    # 50 Hz, each frame read 2 to 4 ms after its time stamp
+    for k in range(100):
+        t_fc = k * 20 * ms
+        clock.on_frame(t_fc, boot + t_fc + (2 + k % 3) * ms)
+    assert clock.source == "arrival"
+    assert clock.to_local(2000 * ms) == boot + 2000 * ms + 2 * ms  # late by the least delay
+    # frozen for 2 s: frames 100..199, stamped 2000..3980 ms, are all read at 4000 ms
+    for k in range(100, 200):
+        clock.on_frame(k * 20 * ms, boot + 4000 * ms)
+    # each keeps its own time, not 4000 ms: the first of them is 2 s old when read
+    assert clock.to_local(100 * 20 * ms) == boot + 2002 * ms
+    assert clock.to_local(199 * 20 * ms) == boot + 3982 * ms
+    # TIMESYNC, once answered, takes over (round trip 1 ms, offset -boot)
+    clock.on_reply(
+        tc1_ns=4000 * ms, ts1_ns=boot + 4000 * ms - ms // 2, t_recv_ns=boot + 4000 * ms + ms // 2
+    )
+    assert clock.source == "timesync" and clock.to_local(4000 * ms) == boot + 4000 * ms

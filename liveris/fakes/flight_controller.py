@@ -75,8 +75,11 @@ class FakeFlightController:
         noise_bytes: int = 0,
         seed: int = 0,
         transport: Transport | None = None,
+        answers_timesync: bool = True,
     ) -> None:
         self.script = script
+        # False: as a flight controller (or a one-way link) that never answers TIMESYNC
+        self.answers_timesync = answers_timesync
         self.highres_imu = highres_imu
         self.transport = transport or PtyTransport()
         self.device = getattr(self.transport, "device", self.transport.description)
@@ -93,6 +96,7 @@ class FakeFlightController:
         self.paused = False  # stop streaming (link loss without closing the pty)
         self.changed = threading.Condition()
         self._boot_t0 = time.monotonic()
+        self.boot_wall_ns = time.time_ns()  # the local time its boot clock counts from
         self._stop = threading.Event()
         self._threads = [
             threading.Thread(target=self._rx, daemon=True),
@@ -120,6 +124,7 @@ class FakeFlightController:
     def reboot(self) -> None:
         with self.changed:
             self._boot_t0 = time.monotonic()
+            self.boot_wall_ns = time.time_ns()
             self.intervals_us.clear()
 
     # --- receive --------------------------------------------------------------------
@@ -148,7 +153,7 @@ class FakeFlightController:
                         self.changed.notify_all()
                 result = mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED
                 self.mav.command_ack_send(msg.command, result)
-        elif kind == "TIMESYNC" and msg.tc1 == 0:
+        elif kind == "TIMESYNC" and msg.tc1 == 0 and self.answers_timesync:
             # ArduPilot answers with its boot clock (us resolution, in ns) and ts1.
             boot_us = int((time.monotonic() - self._boot_t0) * 1e6)
             self.mav.timesync_send(boot_us * 1000, msg.ts1)

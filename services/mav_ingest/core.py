@@ -59,16 +59,28 @@ class IngestConfig:
 
 
 class ClockSync:
-    """Flight-controller boot clock -> local clock from TIMESYNC round trips.
+    """Flight-controller boot clock -> local clock.
 
-    offset = tc1 - (t_send + t_recv) / 2; of the last ``window`` round trips the one
-    with the shortest RTT is trusted (least queueing, so least asymmetry).
+    From TIMESYNC round trips: offset = tc1 - (t_send + t_recv) / 2; of the last
+    ``window`` round trips the one with the shortest RTT is trusted (least queueing,
+    so least asymmetry).
+
+    Without them (a flight controller that never answers, a one-way link), from the
+    frames themselves: a frame arrives its link delay after its time stamp, so
+    ``t_fc - t_rx`` is largest for the frames that waited least, and its maximum over
+    the last ``envelope_s`` of flight-controller time bounds the offset (mapped times
+    then lie late by the link's least delay, a millisecond at most on a serial link).
+    Not the receive time itself: frames that queued while mav-ingest was frozen would
+    then look new, and their patterns fresh.
     """
 
-    def __init__(self, window: int = 16) -> None:
+    def __init__(self, window: int = 16, envelope_s: float = 10.0) -> None:
         self._samples: deque[tuple[int, int]] = deque(maxlen=window)  # (rtt, offset)
         self.offset_ns: int | None = None
         self.rtt_ns: int | None = None
+        self.envelope_ns = round(envelope_s * 1e9)
+        # (t_fc, t_fc - t_rx), decreasing in the second: the window's maximum first
+        self._arrivals: deque[tuple[int, int]] = deque()
 
     def on_reply(self, tc1_ns: int, ts1_ns: int, t_recv_ns: int) -> None:
         rtt = t_recv_ns - ts1_ns
@@ -77,14 +89,36 @@ class ClockSync:
         self._samples.append((rtt, tc1_ns - (ts1_ns + t_recv_ns) // 2))
         self.rtt_ns, self.offset_ns = min(self._samples)
 
+    def on_frame(self, t_fc_ns: int, t_rx_ns: int) -> None:
+        """A frame stamped t_fc_ns (flight-controller clock) read at t_rx_ns (local)."""
+        d = t_fc_ns - t_rx_ns
+        a = self._arrivals
+        while a and a[-1][1] <= d:  # never the maximum again: it is older and lower
+            a.pop()
+        a.append((t_fc_ns, d))
+        while a[0][0] < t_fc_ns - self.envelope_ns:
+            a.popleft()
+
+    @property
+    def source(self) -> str | None:
+        """What the mapping rests on: "timesync", "arrival" (the envelope), or None."""
+        if self.offset_ns is not None:
+            return "timesync"
+        return "arrival" if self._arrivals else None
+
     def reset(self) -> None:
         self._samples.clear()
+        self._arrivals.clear()
         self.offset_ns = self.rtt_ns = None
 
     def to_local(self, t_fc_ns: int | None) -> int | None:
-        if t_fc_ns is None or self.offset_ns is None:
+        if t_fc_ns is None:
             return None
-        return t_fc_ns - self.offset_ns
+        if self.offset_ns is not None:
+            return t_fc_ns - self.offset_ns
+        if self._arrivals:
+            return t_fc_ns - self._arrivals[0][1]
+        return None
 
 
 def _v3(a: float, b: float, c: float) -> V3:
@@ -139,11 +173,13 @@ class StateAssembler:
         if kind == "LOCAL_POSITION_NED":
             t = int(msg.time_boot_ms) * 1_000_000
             rebooted = self._boot_time(t)
+            self.clock.on_frame(t, t_rx_ns)
             self.position = (_v3(msg.x, msg.y, msg.z), _v3(msg.vx, msg.vy, msg.vz), t)
             return None, rebooted
         if kind == "ATTITUDE":
             t = int(msg.time_boot_ms) * 1_000_000
             rebooted = self._boot_time(t)
+            self.clock.on_frame(t, t_rx_ns)
             if self._fresh_att:
                 self.unpaired += 1
             self.attitude = (_v3(msg.roll, msg.pitch, msg.yaw), t)
@@ -161,6 +197,7 @@ class StateAssembler:
                 accel = _v3(msg.xacc * g, msg.yacc * g, msg.zacc * g)
                 gyro = _v3(msg.xgyro / 1000.0, msg.ygyro / 1000.0, msg.zgyro / 1000.0)
             rebooted = self._boot_time(t)
+            self.clock.on_frame(t, t_rx_ns)
             if self._fresh_imu:
                 self.unpaired += 1
             self.imu_source = kind

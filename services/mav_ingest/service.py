@@ -92,6 +92,9 @@ class MavIngestService(Service):
             "imu_message": self.assembler.imu_source,
             # a copy first: the loop's thread clears and fills it while this answers
             "rates_acked": {str(k): v for k, v in dict(self.acked).items()},
+            # "arrival": no TIMESYNC replies, sample times from the frames' earliest
+            # arrivals (late by the link's least delay)
+            "clock_source": self.clock.source,
             "clock_offset_ns": self.clock.offset_ns,
             "clock_rtt_ns": self.clock.rtt_ns,
             "frames": self.sync.frames,
