@@ -414,6 +414,8 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from liveris.config import seconds
+
     parser = argparse.ArgumentParser(
         prog="liveris", description="LIVE-RIS: keep a drone-mounted RIS pointed at its receiver"
     )
@@ -492,9 +494,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="auto: a simulated flight's hover, else trim; trim: skip start/end",
     )
     p.add_argument(
-        "--skip-start-s", type=finite_float, default=10.0, help="take-off excluded (paper: 10 s)"
+        "--skip-start-s", type=seconds, default=10.0, help="take-off excluded (paper: 10 s)"
     )
-    p.add_argument("--skip-end-s", type=finite_float, default=10.0, help="landing excluded")
+    p.add_argument("--skip-end-s", type=seconds, default=10.0, help="landing excluded")
     p.add_argument(
         "--t-pred", type=finite_float, default=0.013, help="horizon of the recomputed method, s"
     )
@@ -591,12 +593,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="give up (stop all, exit 1) when a service needs more restarts than this "
         "within --restart-window",
     )
-    p.add_argument("--restart-window", type=finite_float, default=60.0, help="seconds")
+    p.add_argument("--restart-window", type=seconds, default=60.0, help="seconds")
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("status", help="which services are alive and their counters")
     add_bus_arguments(p)
-    p.add_argument("--timeout", type=finite_float, default=2.0, help="seconds to wait")
+    p.add_argument("--timeout", type=seconds, default=2.0, help="seconds to wait")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_status)
 

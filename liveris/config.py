@@ -107,12 +107,35 @@ def build(cls: type[T], table: dict[str, Any], section: str) -> T:
         raise ConfigError(f"{section}.{text}" if not text.startswith(section) else text) from None
 
 
-def require_positive(obj: object, *names: str, allow_zero: bool = False) -> None:
-    """For a dataclass's __post_init__: each named field a finite number > 0 (or >= 0)."""
+def require_positive(
+    obj: object, *names: str, allow_zero: bool = False, at_most: float = math.inf
+) -> None:
+    """For a dataclass's __post_init__: each named field a finite number > 0 (or >= 0),
+    and at most ``at_most`` (a duration turned into nanoseconds must stay a number)."""
     for name in names:
         v = getattr(obj, name)
         if not (math.isfinite(v) and (v >= 0 if allow_zero else v > 0)):
             raise ValueError(f"{name}: must be {'>= 0' if allow_zero else 'positive'}, got {v}")
+        if v > at_most:
+            raise ValueError(f"{name}: must be at most {at_most:g}, got {v:g}")
+
+
+# The longest duration a command-line option may give: a month, far past any flight or
+# wait, and still a number once in nanoseconds.
+MAX_SECONDS = 30 * 86400.0
+
+
+def seconds(text: str) -> float:
+    """argparse type: a duration, 0 to MAX_SECONDS seconds."""
+    import argparse
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not (math.isfinite(value) and 0 <= value <= MAX_SECONDS):
+        raise argparse.ArgumentTypeError(f"seconds from 0 to {MAX_SECONDS:g}, got {text!r}")
+    return value
 
 
 def section(doc: dict[str, Any], name: str) -> dict[str, Any]:

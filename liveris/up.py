@@ -43,13 +43,34 @@ def load_compose(path: Path) -> dict[str, Any]:
     import yaml
 
     try:
-        with open(path) as f:
+        with open(path, encoding="utf-8") as f:
             doc = yaml.safe_load(f)
     except yaml.YAMLError as exc:
         raise ValueError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: nested too deep to be a compose file") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("services"), dict):
         raise ValueError(f"{path}: not a compose file (no services)")
+    for name, svc in doc["services"].items():
+        _check_service(path, name, svc)
     return doc
+
+
+def _check_service(path: Path, name: object, svc: object) -> None:
+    """The shapes this module reads, so that a wrong one is one line, not a traceback."""
+    where = f"{path}: service {name!r}"
+    if not isinstance(svc, dict):
+        raise ValueError(f"{where}: expected a mapping, got {type(svc).__name__}")
+    for key in ("command", "volumes", "devices", "profiles"):
+        value = svc.get(key)
+        if value is not None and not isinstance(value, list):
+            raise ValueError(f"{where}: {key} must be a list, got {type(value).__name__}")
+    for key in ("command", "profiles"):
+        for item in svc.get(key) or []:
+            if isinstance(item, dict | list):
+                raise ValueError(f"{where}: {key} must hold plain values, got {item!r}"[:200])
 
 
 def mounts(

@@ -118,6 +118,41 @@ def toml_corpus() -> dict[str, bytes]:
     }
 
 
+def config_value_corpus() -> list[tuple[str, bytes]]:
+    """(verb, TOML) with values no service can run on: each is one line, before a bus."""
+    driver = [b"baud = 0", b"fallback_after_s = 1e308", b"max_lead_s = 1e308", b"baud = -5"]
+    optimizer = [b"max_pose_lag_jump_s = 1e308", b"phase_s = -1"]
+    out = [(verb, b"[ris_driver]\n" + v) for verb in ("ris-driver", "chain") for v in driver]
+    out += [(v, b"[optimizer]\n" + x) for v in ("optimizer", "predict-optimize") for x in optimizer]
+    out += [
+        ("predictor", b"[predictor]\nt_pred_s = 1e308"),
+        ("recorder", b"[recorder]\nflush_s = 0"),
+    ]
+    return out
+
+
+def compose_corpus() -> dict[str, bytes]:
+    ok = b"services:\n  predictor:\n    command: [liveris, predictor]\n"
+    return {
+        "empty": b"",
+        "not-yaml": b"services: [\n",
+        "not-utf8": b"services:\n  \xff\xfe: {}\n",
+        "a-list": b"- services\n",
+        "services-scalar": b"services: 5\n",
+        "service-scalar": b"services:\n  predictor: 5\n",
+        "duplicate-service": b"services:\n  a: 1\n  a: 2\n",
+        "command-int": b"services:\n  predictor:\n    command: 5\n",
+        "command-nested": b"services:\n  predictor:\n    command: [[1], {a: 2}]\n",
+        "profiles-int": ok + b"    profiles: 3\n",
+        "volumes-int": ok + b"    volumes: [5]\n",
+        "devices-colons": ok + b"    devices: ['::::']\n",
+        "deep": b"services: " + b"[" * 20_000 + b"]" * 20_000 + b"\n",
+        "unknown-tag": b"services: !foo 1\n",
+        "not-liveris": b"services:\n  evil:\n    command: [/bin/sh, -c, 'echo no']\n",
+        "bad-option": b"services:\n  p:\n    command: [liveris, predictor, --no-such]\n",
+    }
+
+
 def state_corpus() -> dict[str, bytes]:
     good = STATE
     return {
@@ -183,6 +218,13 @@ def runs(tmp: Path) -> Iterator[tuple[str, list[str]]]:
             yield f"{verb} --config {name}", [verb, "--config", str(f), "--no-multicast-scouting"]
     for name, f in _write(tmp / "state", state_corpus(), ".json"):
         yield f"propagate --state {name}", ["propagate", "--state", str(f)]
+    for k, (verb, text) in enumerate(config_value_corpus()):
+        f = tmp / "values" / f"{k}.toml"
+        f.parent.mkdir(exist_ok=True)
+        f.write_bytes(text)
+        yield f"{verb} --config {text!r}", [verb, "--config", str(f), "--no-multicast-scouting"]
+    for name, f in _write(tmp / "compose", compose_corpus(), ".yaml"):
+        yield f"up -f {name}", ["up", "-f", str(f), "--dry-run"]
     # outputs: never over a file, and a missing folder is made
     taken = tmp / "taken.mcap"
     taken.write_bytes(b"a recording")

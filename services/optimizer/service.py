@@ -68,7 +68,7 @@ class OptimizerSettings:
             raise ValueError(f"scenario: {exc}") from None
         if not (math.isfinite(self.phase_s) and self.phase_s > 0):
             raise ValueError(f"phase_s: must be positive, got {self.phase_s}")
-        require_positive(self, "max_pose_lag_jump_s")
+        require_positive(self, "max_pose_lag_jump_s", at_most=10.0)
 
     def core_config(self) -> OptimizerConfig:
         s = get_scenario(self.scenario)

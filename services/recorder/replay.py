@@ -24,6 +24,7 @@ from typing import Any
 import zenoh
 
 from liveris.bus import BusOptions, Service, log
+from liveris.config import seconds
 from schemas.base import ENCODING_JSON
 from services.recorder.lenient import LOST_CHANNEL_PREFIX
 from services.recorder.mcap_io import RecordingError, read_recording
@@ -151,14 +152,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--topics", nargs="+", help="only these topics, e.g. uav/state")
     p.add_argument(
         "--wait-subscribers",
-        type=float,
+        type=seconds,
         default=2.0,
         metavar="S",
         help="wait up to S seconds for a subscriber of each topic",
     )
     p.add_argument(
         "--flush-timeout",
-        type=float,
+        type=seconds,
         default=60.0,
         metavar="S",
         help="at the end, wait up to S seconds for the services to take every sample",

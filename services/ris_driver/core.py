@@ -45,6 +45,9 @@ QUERY_PATTERN = b"?Pattern\n"
 RESYNC = b"\r"
 
 
+MAX_BAUD = 12_000_000  # the FT231X's ceiling; a rate of 0 has no wire time at all
+
+
 @dataclass(frozen=True, slots=True)
 class DriverConfig:
     device: str = "/dev/ttyUSB0"
@@ -74,7 +77,11 @@ class DriverConfig:
     def __post_init__(self) -> None:
         if self.n_elements < 1:
             raise ValueError(f"n_elements: must be >= 1, got {self.n_elements}")
-        require_positive(self, "max_rate_hz", "reply_timeout_s", "fallback_after_s", "max_lead_s")
+        if not 0 < self.baud <= MAX_BAUD:
+            raise ValueError(f"baud: must be in 1..{MAX_BAUD}, got {self.baud}")
+        require_positive(self, "max_rate_hz", at_most=10_000.0)
+        # seconds, all far beyond a healthy board's; each becomes nanoseconds
+        require_positive(self, "reply_timeout_s", "fallback_after_s", "max_lead_s", at_most=10.0)
         if self.fallback not in ("static", "off"):
             digits = self.fallback.upper()
             if not HEX_RE.fullmatch(digits) or len(digits) != n_hex_digits(self.n_elements):
