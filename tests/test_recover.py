@@ -193,3 +193,27 @@ def test_recover_never_overwrites_and_makes_its_folder(
     code, out, _ = run(capsys, "recover", str(src), "-o", str(tmp_path / "new" / "fixed.mcap"))
     assert code == 0 and f"recovered {20 * PER_CHUNK} messages" in out
     assert "not finished" in out
+
+
+def test_a_chunk_that_claims_hundreds_of_megabytes_is_damage_not_an_allocation(
+    tmp_path: Path,
+) -> None:
+    """A 197 KB file of three chunks of zstd'd zeros claiming 2 GiB each took eval to
+    4.2 GB of memory (a Pi's OOM killer ended it). A claim past 256 MiB is refused from
+    the header alone."""
+    import struct
+
+    def record(opcode: int, body: bytes) -> bytes:
+        return struct.pack("<BQ", opcode, len(body)) + body
+
+    def string(text: str) -> bytes:
+        return struct.pack("<I", len(text)) + text.encode()
+
+    claim = (1 << 28) + 1  # one byte past the bound; what follows is never decompressed
+    data = b"\x28\xb5\x2f\xfd" + bytes(60)
+    chunk = struct.pack("<QQQI", 0, 0, claim, 0) + string("zstd") + struct.pack("<Q", len(data))
+    magic = b"\x89MCAP0\r\n"
+    path = tmp_path / "bomb.mcap"
+    path.write_bytes(magic + record(0x01, string("") + string("x")) + record(0x06, chunk + data))
+    messages, salvage = read_recording(path)
+    assert messages == [] and "chunk header out of bounds" in salvage.describe()

@@ -38,8 +38,10 @@ FRAME_BYTES = 9  # opcode (1) and record length (8)
 # Ours are chunks of about 1 MB; a length of 4 GiB or more is damage, not data, and the
 # resynchronising search below relies on it.
 MAX_RECORD_BYTES = 1 << 32
-# What a chunk header may claim before it is damage rather than a reason to allocate.
-MAX_UNCOMPRESSED_BYTES = 1 << 31
+# What a chunk header may claim before it is damage rather than a reason to allocate:
+# ours hold about 1 MB, other writers' a few MB. At 2 GiB a 197 KB file of three forged
+# chunks (zstd of zeros) took eval to 4.2 GB of memory, and a Pi's OOM killer took eval.
+MAX_UNCOMPRESSED_BYTES = 1 << 28
 LOST_CHANNEL_PREFIX = "lost-channel/"  # + the channel id: a topic no publisher has
 COMPRESSIONS = ("", "zstd", "lz4")
 
@@ -215,7 +217,7 @@ def _string_map(raw: memoryview) -> dict[str, str]:
     return out
 
 
-def _decompress(compression: str, data: bytes, size: int) -> bytes:
+def _decompress(compression: str, data: bytes, size: int) -> bytes | bytearray:
     """At most size + 1 bytes out, whatever the stream claims: damage is not allocated."""
     try:
         if compression == "zstd":
@@ -225,7 +227,7 @@ def _decompress(compression: str, data: bytes, size: int) -> bytes:
             with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)) as r:
                 while len(out) <= size and (piece := r.read(size + 1 - len(out))):
                     out += piece
-            return bytes(out)
+            return out  # not copied into bytes: a chunk may be hundreds of MB
         if compression == "lz4":
             import lz4.frame  # type: ignore[import-untyped]
 
