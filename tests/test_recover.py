@@ -217,3 +217,35 @@ def test_a_chunk_that_claims_hundreds_of_megabytes_is_damage_not_an_allocation(
     path.write_bytes(magic + record(0x01, string("") + string("x")) + record(0x06, chunk + data))
     messages, salvage = read_recording(path)
     assert messages == [] and "chunk header out of bounds" in salvage.describe()
+
+
+def test_messages_found_in_a_damaged_chunks_stored_bytes_are_left_out(tmp_path: Path) -> None:
+    """zstd stores incompressible data raw, so a chunk's own records sit verbatim in
+    the file. With its length damaged as well as a payload, the resynchronisation
+    walked into them and kept 91 changed messages as if they were intact."""
+    rng = random.Random(3)
+    payloads = [rng.randbytes(1000) for _ in range(3000)]
+    src = tmp_path / "noise.mcap"
+    with open(src, "wb") as f:
+        w = FlightWriter(f)
+        for k, b in enumerate(payloads):
+            w.add("lab/noise", b, 1_000_000_000 + k * 1_000_000)
+        w.finish()
+    data = bytearray(src.read_bytes())
+    target = payloads[1500]
+    i = bytes(data).find(target[100:140])
+    assert i > 0, "the payload is not stored verbatim: the test shows nothing"
+    data[i + 5] ^= 0x10  # a bit of one message
+    pos = 8  # the records of the intact file, by their lengths, to the chunk holding it
+    while not (
+        data[pos] == 0x06 and pos < i < pos + 9 + int.from_bytes(data[pos + 1 : pos + 9], "little")
+    ):
+        pos += 9 + int.from_bytes(data[pos + 1 : pos + 9], "little")
+    data[pos + 1 + 6] ^= 0x01  # and a high byte of that chunk's length
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    messages, salvage = read_recording(damaged)
+    originals = set(payloads)
+    assert all(m.payload in originals for m in messages), "a changed message was kept"
+    assert len(messages) >= 1900
+    assert any("outside the chunks of a chunked file" in d.reason for d in salvage.damage)

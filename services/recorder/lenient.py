@@ -253,10 +253,17 @@ class LenientReader:
         self._orphans: dict[int, list[Message]] = {}
         # The parse of the record a resync settled on: not decompressed twice.
         self._checked: tuple[int, tuple[int, list, int]] | None = None
+        self._chunks = 0  # chunks taken (their CRC checked)
+        # Messages found outside any chunk, with their offsets: kept back until the end,
+        # and given only if the file has no chunk at all. In a chunked file they are the
+        # stored bytes of a damaged chunk (zstd keeps incompressible data raw) that a
+        # resynchronisation walked into: unchecked, and one held a flipped bit.
+        self._loose: list[tuple[int, list]] = []
 
     def __iter__(self) -> Iterator[Item]:
         with self._mapped() as view:
             yield from self._walk(view)
+        yield from self._loose_messages()
         yield from self._leftover_orphans()
 
     @contextlib.contextmanager
@@ -307,7 +314,10 @@ class LenientReader:
             except _BadRecordError as bad:
                 pos = self._skip(view, pos, bad)
                 continue
-            yield from self._take(opcode, values)
+            if opcode == Opcode.MESSAGE:
+                self._loose.append((pos, values))
+            else:
+                yield from self._take(opcode, values)
             if opcode == Opcode.FOOTER and size - end == 8 and bytes(view[end:]) == MAGIC:
                 self.salvage.finished = True
                 return
@@ -428,8 +438,26 @@ class LenientReader:
         return out
 
     # --- what a record means ----------------------------------------------------------
+    def _loose_messages(self) -> Iterator[Item]:
+        loose, self._loose = self._loose, []
+        if not loose:
+            return
+        if self._chunks == 0:  # a file written without chunks: these are its messages
+            for _pos, values in loose:
+                yield from self._take(Opcode.MESSAGE, values)
+            return
+        first = loose[0][0]
+        self._damage(
+            first,
+            0,
+            f"{len(loose)} message record(s) outside the chunks of a chunked file, from "
+            f"offset {first} (a damaged chunk's stored bytes): unchecked, left out",
+            None,
+        )
+
     def _take(self, opcode: int, values: list) -> Iterator[Item]:
         if opcode == Opcode.CHUNK:
+            self._chunks += 1
             for inner_op, inner_values in values[5]:
                 yield from self._take(inner_op, inner_values)
         elif opcode == Opcode.SCHEMA:
