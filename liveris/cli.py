@@ -134,11 +134,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     if args.duration < 5:
         raise UsageError(f"--duration must be at least 5 s of hover, got {args.duration}")
-    out = (
-        Path(args.out)
-        if args.out
-        else Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    )
+    if args.out:
+        out = Path(args.out)
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            # A run's folder is its own: its sim.toml and summary.json describe its flight
+            raise UsageError(f"--out {out} exists and is not an empty folder")
+    else:
+        stamp = Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        out = next(
+            p
+            for p in (stamp, *(stamp.with_name(f"{stamp.name}-{k}") for k in range(2, 1000)))
+            if not p.exists()
+        )
     plan = DemoPlan(
         scenario=get_scenario(args.scenario),
         out=out,

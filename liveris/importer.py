@@ -176,7 +176,9 @@ TIME_END_NS = 1 << 63
 def _rows(path: str | Path) -> list[Row]:
     """The non-blank rows with their line numbers, for errors that name file:line."""
     try:
-        with open(path, newline="", encoding="utf-8") as f:
+        # utf-8-sig: a spreadsheet's export starts with a byte-order mark, which would
+        # otherwise be part of the first column's name
+        with open(path, newline="", encoding="utf-8-sig") as f:
             reader = csv.reader(f)
             return [(reader.line_num, r) for r in reader if r and any(c.strip() for c in r)]
     except OSError as exc:

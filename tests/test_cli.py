@@ -242,3 +242,16 @@ def test_eval_cli_on_a_recorded_flight(tmp_path: Path, capsys: pytest.CaptureFix
     assert "Forward Propagation" in (tmp_path / "r" / "report.md").read_text()
     code, _, err = run(capsys, "eval", str(mcap), "--window", "trim", "--skip-start-s", "50")
     assert code == 2 and "shorter than" in err
+
+
+def test_demo_never_writes_into_an_earlier_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Its sim.toml and summary.json were rewritten over those of the run already there."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "sim.toml").write_text("# the earlier flight's\n")
+    assert main(["demo", "--out", str(run)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "exists and is not an empty folder" in err[0], err
+    assert (run / "sim.toml").read_text() == "# the earlier flight's\n"

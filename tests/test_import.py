@@ -230,3 +230,10 @@ def test_import_output_is_new_and_its_folder_made(
     assert "exists: refusing to overwrite it" in capsys.readouterr().err
     assert out.read_bytes() == before
     assert [v.s21_db for v in load(out).vna] == [-60.0, -61.0]
+
+
+def test_a_csv_with_a_byte_order_mark_reads(tmp_path: Path) -> None:
+    """A spreadsheet's UTF-8 export starts with a BOM: it was "no t_s or t_ns column"."""
+    f = tmp_path / "vna.csv"
+    f.write_bytes("\ufefft_s,s21_db\n0.00,-60.5\n".encode())
+    assert [(v.t_ns, v.s21_db) for v in read_vna([f])] == [(0, -60.5)]

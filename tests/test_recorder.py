@@ -317,3 +317,24 @@ def test_replay_of_a_cut_recording_publishes_what_is_left(bus: Bus, tmp_path: Pa
     with running(replay):
         assert until(lambda: len(got) == 20, 5.0)
     assert [UavState.decode(p).seq for _, p in got] == list(range(20))
+
+
+def test_replay_skips_a_gap_where_the_recording_clock_stepped(bus: Bus, tmp_path: Path) -> None:
+    """A recording whose clock jumped 30 days (a Pi without a real-time clock syncing in
+    flight) made a replay at real time wait 30 days."""
+    src = tmp_path / "stepped.mcap"
+    day = 86_400 * 10**9
+    with open(src, "wb") as f:
+        w = FlightWriter(f)
+        for i in range(20):  # 0.2 s at 50 Hz, 30 days of silence, 0.2 s more
+            t = 10**9 + i * 20_000_000 + (30 * day if i >= 10 else 0)
+            w.add("uav/state", state(i).encode(), log_time_ns=t)
+        w.finish()
+    got = bus.collect("uav/state")
+    replay = ReplayService(str(src), bus.options, speed=1.0, topics=None, max_gap_s=1.0)
+    with running(replay):
+        assert until(lambda: len(got) == 20, 10.0)
+    assert [UavState.decode(p).seq for _, p in got] == list(range(20))
+    # the gap shrank to max_gap_s (1 s), the rest kept its timing: 18 intervals of 20 ms
+    span_s = (got[-1][0] - got[0][0]) / 1e9
+    assert 1.3 < span_s < 3.0, span_s

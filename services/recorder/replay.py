@@ -66,9 +66,11 @@ class ReplayService(Service):
         topics: list[str] | None,
         wait_subscribers_s: float = 2.0,
         flush_timeout_s: float = 60.0,
+        max_gap_s: float = 10.0,
     ) -> None:
         super().__init__(NAME, bus)
         self.path, self.speed, self.topics = path, speed, topics
+        self.max_gap_s = max_gap_s  # a longer silence in the recording is skipped
         # Read and checked here, before any session opens: a bad file is one line.
         messages, salvage = read_recording(path, topics)
         # A lost channel's messages have no key to go back to.
@@ -111,14 +113,27 @@ class ReplayService(Service):
         self.round_trip(min(self.wait_subscribers_s, 5.0), PRIORITY)
         t0_log = messages[0].log_time_ns
         t0_wall = time.monotonic()
+        prev_log = t0_log
         for i, m in enumerate(messages):
             if self.stop.is_set():
                 break
             if self.speed is not None:
+                gap_s = (m.log_time_ns - prev_log) / 1e9
+                if gap_s > self.max_gap_s:
+                    # A clock that stepped (a Pi without a real-time clock syncing in
+                    # flight) would make a faithful replay wait for days: skip it, say so.
+                    log.warning(
+                        "%s: a gap of %.0f s in the recording before sample %d: skipped",
+                        self.name,
+                        gap_s,
+                        i,
+                    )
+                    t0_wall -= (gap_s - self.max_gap_s) / self.speed
                 due = t0_wall + (m.log_time_ns - t0_log) / 1e9 / self.speed
                 delay = due - time.monotonic()
                 if delay > 0 and self.stop.wait(delay):
                     break
+            prev_log = m.log_time_ns
             self.put(self._pubs[m.topic], m.payload)
             self.published += 1
             progress.update(i + 1)
@@ -158,6 +173,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="wait up to S seconds for a subscriber of each topic",
     )
     p.add_argument(
+        "--max-gap",
+        type=seconds,
+        default=10.0,
+        metavar="S",
+        help="a longer silence in the recording (a clock that stepped) is skipped",
+    )
+    p.add_argument(
         "--flush-timeout",
         type=seconds,
         default=60.0,
@@ -174,5 +196,11 @@ def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> Repl
     if bus.connect and args.mode is None and "mode" not in doc.get("zenoh", {}):
         bus = dataclasses.replace(bus, mode="client")
     return ReplayService(
-        args.file, bus, args.speed, args.topics, args.wait_subscribers, args.flush_timeout
+        args.file,
+        bus,
+        args.speed,
+        args.topics,
+        args.wait_subscribers,
+        args.flush_timeout,
+        args.max_gap,
     )
