@@ -435,6 +435,7 @@ class Counters:
     dropped: int = 0
     malformed: int = 0
     refused: int = 0
+    errors: int = 0  # handlers that failed, devices that would not open, timeouts
     last_error: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -694,6 +695,8 @@ class Service:
         def run(item: Received) -> None:
             try:
                 handler(item)
+            except SchemaError as exc:  # valid, but what it makes is no message (a pose
+                self.malformed(f"{key}: {exc}")  # whose config would be out of range)
             except Exception as exc:  # a bad sample must never kill zenoh's thread
                 self.error(f"{key}: handler failed: {type(exc).__name__}: {exc}")
 
@@ -753,8 +756,10 @@ class Service:
 
     def error(self, text: str) -> None:
         with self._lock:
+            self.counters.errors += 1
             self.counters.last_error = text
-        log.warning("%s: %s", self.name, text)
+            n = self.counters.errors
+        self._log_some(n, "error", text)
 
     # --- status ---------------------------------------------------------------------
     def add_status(self, hook: Callable[[], dict[str, Any]]) -> None:
@@ -771,6 +776,7 @@ class Service:
                 "dropped": c.dropped + sum(i.overwritten for i in self._inboxes),
                 "malformed": c.malformed,
                 "refused": c.refused,
+                "errors": c.errors,
                 # what publishers numbered and never reached this service, per key
                 "lost": sum(self._gaps.lost.values()),
                 "lost_by_key": dict(self._gaps.lost),

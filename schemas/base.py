@@ -231,9 +231,18 @@ class Message:
     # pattern (one character per element) raise it.
     MAX_PAYLOAD_BYTES: ClassVar[int] = 4096
 
+    # (field, bound): |value| (each component of a vector) at most bound. Far beyond
+    # any flight: past these a value is a unit or parsing error upstream, and a huge one
+    # makes what is computed from it non-finite (a pose at 1e200 m gave NaN dB).
+    LIMITS: ClassVar[tuple[tuple[str, float], ...]] = ()
+
     def __post_init__(self) -> None:
         for name, checker in _checkers(type(self)):
             object.__setattr__(self, name, checker(getattr(self, name)))
+        for name, limit in self.LIMITS:
+            value = getattr(self, name)
+            if value is not None and any(abs(v) > limit for v in _components(value)):
+                raise SchemaError(type(self).__name__, name, f"out of range (|value| <= {limit:g})")
         self.check()
 
     def check(self) -> None:
@@ -312,6 +321,10 @@ class Message:
             "required": required,
             "additionalProperties": False,
         }
+
+
+def _components(value: Any) -> tuple[float, ...]:
+    return value if isinstance(value, tuple) else (value,)
 
 
 # Built once: json.dumps/loads with options build a new coder on every call.

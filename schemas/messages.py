@@ -22,13 +22,9 @@ ConfigKind = Literal["optimal", "off", "static"]
 # 50 000 elements, 400 times the paper's.
 PATTERN_PAYLOAD_BYTES = 65536
 
-_UAV_LIMITS = (
-    ("position_ned_m", 1e5),
-    ("velocity_ned_m_s", 100.0),
-    ("attitude_ned_rad", 2 * 3.141592653589793),
-    ("accel_body_m_s2", 1000.0),  # ~100 g: no IMU on a quadcopter reads more
-    ("gyro_body_rad_s", 100.0),
-)
+TWO_PI = 2 * 3.141592653589793
+POSITION_LIMIT_M = 1e5  # 100 km from the origin: no indoor or field flight goes further
+LEVEL_LIMIT_DB = 1000.0  # a gain or level past +-1000 dB is no measurement
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,11 +61,13 @@ class UavState(Message):
         ),
     )
 
-    def check(self) -> None:
-        # Far beyond any flight; past these a value is a unit or parsing error upstream.
-        for name, limit in _UAV_LIMITS:
-            if any(abs(v) > limit for v in getattr(self, name)):
-                raise SchemaError("UavState", name, f"out of range (|value| <= {limit:g})")
+    LIMITS = (
+        ("position_ned_m", POSITION_LIMIT_M),
+        ("velocity_ned_m_s", 100.0),
+        ("attitude_ned_rad", TWO_PI),
+        ("accel_body_m_s2", 1000.0),  # ~100 g: no IMU on a quadcopter reads more
+        ("gyro_body_rad_s", 100.0),
+    )
 
     @property
     def t_ref_ns(self) -> int:
@@ -82,6 +80,12 @@ class RisPose(Message):
     """Predicted pose of the RIS centre at t_target_ns (key ris/pose_pred)."""
 
     SCHEMA_NAME = "liveris.RisPose"
+    LIMITS = (
+        ("position_nwu_m", POSITION_LIMIT_M),
+        ("attitude_nwu_rad", TWO_PI),
+        ("position_ned_m", POSITION_LIMIT_M),
+        ("attitude_ned_rad", TWO_PI),
+    )
 
     seq: int = field(metadata=describe("seq of the UavState this prediction came from"))
     t_target_ns: int = field(metadata=describe("Local time the pose is predicted for"))
@@ -104,12 +108,17 @@ class RisPose(Message):
         default=None, metadata=describe("Accelerometer bias estimate applied, body FRD")
     )
 
+    def check(self) -> None:
+        if self.t_pred_ns > self.t_target_ns:  # its source would lie before any time
+            raise SchemaError("RisPose", "t_pred_ns", "longer than t_target_ns")
+
 
 @dataclass(frozen=True, slots=True)
 class RisConfig(Message):
     """A RIS pattern chosen for a pose (key ris/config)."""
 
     SCHEMA_NAME = "liveris.RisConfig"
+    LIMITS = (("h_eff_db", LEVEL_LIMIT_DB), ("c_rad", TWO_PI))
     MAX_PAYLOAD_BYTES = PATTERN_PAYLOAD_BYTES
 
     seq: int = field(metadata=describe("seq of the source UavState"))
@@ -196,6 +205,11 @@ class McsPose(Message):
     """Motion-capture truth of the RIS centre (key mcs/pose)."""
 
     SCHEMA_NAME = "liveris.McsPose"
+    LIMITS = (
+        ("position_nwu_m", POSITION_LIMIT_M),
+        ("attitude_nwu_rad", TWO_PI),
+        ("body_position_nwu_m", POSITION_LIMIT_M),
+    )
 
     t_ns: int = field(metadata=describe("Local time of the capture"))
     position_nwu_m: Vec3 = field(metadata=describe("RIS centre position, NWU"))
@@ -215,6 +229,7 @@ class VnaS21(Message):
     """One VNA sweep of the time-gated RIS path (key vna/s21)."""
 
     SCHEMA_NAME = "liveris.VnaS21"
+    LIMITS = (("s21_db", LEVEL_LIMIT_DB), ("s21_band_avg_db", LEVEL_LIMIT_DB))
 
     t_ns: int = field(metadata=describe("Local time of the sweep"))
     s21_db: float = field(metadata=describe("|S21| at the carrier, dB"))

@@ -404,6 +404,19 @@ def test_a_full_disk_stops_the_recorder_in_one_line(tmp_path: Path, disk: str) -
         assert len(list(read_messages(fixed, ["lab/noise"]))) >= on_disk
 
 
+def _pose_json(**patch: object) -> bytes:
+    pose = {
+        "seq": 1,
+        "t_target_ns": 1_000_000_000,
+        "position_nwu_m": [1.2, 0.0, 2.0],
+        "attitude_nwu_rad": [0.0, 0.0, 0.0],
+        "position_ned_m": [1.2, 0.0, -2.0],
+        "attitude_ned_rad": [0.0, 0.0, 0.0],
+        "method": "forward",
+    }
+    return json.dumps({**pose, **patch}).encode()
+
+
 def _poisoned_state(**patch: object) -> bytes:
     obj = json.loads(_state(1))
     obj.update(patch)
@@ -419,6 +432,9 @@ def _poisoned_state(**patch: object) -> bytes:
         # valid, but its prediction's target is past the last time a message may carry
         ("uav/state", _poisoned_state(t_rx_ns=2**62)),
         ("ris/pose_pred", b'{"seq": 1, "t_target_ns": 0, "position_nwu_m": [Infinity, 0, 2]}'),
+        # valid before, but no config could be made of them: uncounted, a log line each
+        ("ris/pose_pred", _pose_json(position_nwu_m=[1e200, 0.0, 2.0])),
+        ("ris/pose_pred", _pose_json(t_pred_ns=2_000_000_000)),
         ("ris/config", b'{"seq": 1, "bits": "01", "hex": "4"}'),
         ("ris/mode", b"\xff\xfe"),
     ],
