@@ -12,9 +12,15 @@ import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from liveris.errors import RunError
 from liveris.scenarios import SCENARIOS, get_scenario
+
+if TYPE_CHECKING:
+    from liveris.bus import BusOptions
+    from services.optimizer.service import OptimizerService
+    from services.predictor.service import PredictorService
 
 EXIT_FAILED = 1
 EXIT_USAGE = 2
@@ -132,8 +138,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     from liveris.flight_demo import DemoPlan, run_demo
 
-    if args.duration < 5:
-        raise UsageError(f"--duration must be at least 5 s of hover, got {args.duration}")
+    if not 5 <= args.duration <= 3600:
+        raise UsageError(f"--duration must be 5 to 3600 s of hover, got {args.duration}")
     if args.out:
         out = Path(args.out)
         if out.exists() and (not out.is_dir() or any(out.iterdir())):
@@ -223,6 +229,20 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def predict_optimize(
+    args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions
+) -> tuple[PredictorService, OptimizerService]:
+    """The predictor handing its poses to the optimizer, both built, none opened."""
+    from services.optimizer import service as optimizer
+    from services.predictor import service as predictor
+
+    pred = predictor.make(args, doc, bus)
+    opt = optimizer.make(args, doc, bus)
+    opt.subscribe_poses = False
+    pred.on_pose = opt.take_pose
+    return pred, opt
+
+
 def cmd_predict_optimize(args: argparse.Namespace) -> int:
     """predictor and optimizer in one process: the pose goes from one to the other
     without a bus hop, and is still published on ris/pose_pred (same contract)."""
@@ -230,17 +250,11 @@ def cmd_predict_optimize(args: argparse.Namespace) -> int:
 
     from liveris.bus import bus_options, setup_logging
     from liveris.config import load_toml
-    from services.optimizer import service as optimizer
-    from services.predictor import service as predictor
 
     setup_logging(args.verbose)
     doc = load_toml(args.config)
     set_rt_priority(args.rt_priority)
-    bus = bus_options(args, doc, "predict-optimize")
-    pred = predictor.make(args, doc, bus)
-    opt = optimizer.make(args, doc, bus)
-    opt.subscribe_poses = False
-    pred.on_pose = opt.take_pose
+    pred, opt = predict_optimize(args, doc, bus_options(args, doc, "predict-optimize"))
     with ExitStack() as stack:
         stack.enter_context(opt)
         stack.enter_context(pred)

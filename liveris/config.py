@@ -120,6 +120,10 @@ def require_positive(
             raise ValueError(f"{name}: must be at most {at_most:g}, got {v:g}")
 
 
+# Serial line rates accepted for any device: the FT231X's and a Pixhawk's USB both stay
+# far below; 0 has no wire time at all, and a huge one none either.
+MAX_BAUD = 12_000_000
+
 # The longest duration a command-line option may give: a month, far past any flight or
 # wait, and still a number once in nanoseconds.
 MAX_SECONDS = 30 * 86400.0

@@ -25,7 +25,8 @@ from typing import Any, TextIO
 
 from liveris.procs import Proc, ProcessGroup
 
-_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
+_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::([-?])([^}]*))?\}")
+MAX_VALUE_CHARS = 4096  # no path, image name or argument of a service is longer
 
 # The RIS board keeps its last pattern while no driver runs, a pattern chosen for a pose
 # the drone has since left: whatever drives the board restarts without back-off the
@@ -36,7 +37,21 @@ LOG_TAIL_LINES = 3
 
 
 def expand(text: str, env: dict[str, str]) -> str:
-    return _VAR.sub(lambda m: env.get(m.group(1)) or (m.group(2) or ""), text)
+    """compose's ${VAR}, ${VAR:-default} and ${VAR:?message} (an error when unset)."""
+
+    def one(m: re.Match[str]) -> str:
+        name, op, arg = m.group(1), m.group(2), m.group(3) or ""
+        value = env.get(name)
+        if value:
+            return value
+        if op == "?":
+            raise ValueError(f"{name}: {arg or 'must be set'}")
+        return arg if op == "-" else ""
+
+    out = _VAR.sub(one, text)
+    if "${" in out:
+        raise ValueError(f"cannot expand {text!r}: an unterminated or unknown ${{...}}")
+    return out
 
 
 def load_compose(path: Path) -> dict[str, Any]:
@@ -67,10 +82,21 @@ def _check_service(path: Path, name: object, svc: object) -> None:
         value = svc.get(key)
         if value is not None and not isinstance(value, list):
             raise ValueError(f"{where}: {key} must be a list, got {type(value).__name__}")
-    for key in ("command", "profiles"):
+
+    def plain(key: str, value: object) -> None:
+        # Checked before anything is turned into text: str() of a YAML alias bomb (a few
+        # hundred bytes of anchors) never ends.
+        if isinstance(value, dict | list) or len(str(value)) > MAX_VALUE_CHARS:
+            raise ValueError(f"{where}: {key} must hold short plain values")
+
+    for key in ("command", "profiles", "devices"):
         for item in svc.get(key) or []:
-            if isinstance(item, dict | list):
-                raise ValueError(f"{where}: {key} must hold plain values, got {item!r}"[:200])
+            plain(key, item)
+    for item in svc.get("volumes") or []:
+        for value in item.values() if isinstance(item, dict) else [item]:
+            plain("volumes", value)
+    if "image" in svc:
+        plain("image", svc["image"])
 
 
 def mounts(
@@ -112,7 +138,10 @@ def local_argv(name: str, svc: dict[str, Any], base: Path, env: dict[str, str]) 
     if str(svc.get("image", "")).startswith("eclipse/zenoh"):
         args = ["router"]
         if "--config" in command:
-            args += ["--zenoh-config", host(command[command.index("--config") + 1])]
+            at = command.index("--config") + 1
+            if at >= len(command):
+                raise ValueError(f"{name}: --config without a file in {command}")
+            args += ["--zenoh-config", host(command[at])]
         return args
     if not command or command[0] != "liveris":
         raise ValueError(f"{name}: command is not a liveris invocation: {command}")
@@ -155,18 +184,39 @@ def start_order(plan: list[tuple[str, list[str]]]) -> list[tuple[str, list[str]]
     return sorted(plan, key=rank)  # stable: file order among equals
 
 
+# Built here to check their settings: nothing of theirs opens a device, a file or a
+# session before open() (the simulators' and replay's do: not checked this way).
+CHECKED_BY_BUILDING = frozenset(
+    {"mav-ingest", "predictor", "optimizer", "ris-driver", "recorder", "chain", "predict-optimize"}
+)
+
+
 def check_command(name: str, argv: list[str]) -> None:
-    """The service's arguments parsed as the service will parse them: a bad one is one
-    line before anything starts."""
-    from liveris.cli import build_parser
+    """The service's arguments parsed, and its settings built from them and its config
+    file, as the service will: a bad one is one line before anything starts (not five
+    restarts of a service that exits at once)."""
+    from liveris.bus import bus_options
+    from liveris.cli import build_parser, predict_optimize
+    from liveris.config import load_toml
 
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            build_parser().parse_args(argv)
+            args = build_parser().parse_args(argv)
     except SystemExit:
         lines = err.getvalue().strip().splitlines()
         raise ValueError(f"{name}: {lines[-1] if lines else argv}") from None
+    if args.command not in CHECKED_BY_BUILDING:
+        return
+    try:
+        doc = load_toml(args.config)
+        bus = bus_options(args, doc, args.command)
+        if args.command == "predict-optimize":
+            predict_optimize(args, doc, bus)
+        else:
+            args.make(args, doc, bus)
+    except ValueError as exc:
+        raise ValueError(f"{name}: {exc}") from None
 
 
 @dataclass(frozen=True, slots=True)

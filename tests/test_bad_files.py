@@ -128,7 +128,17 @@ def config_value_corpus() -> list[tuple[str, bytes]]:
         ("predictor", b"[predictor]\nt_pred_s = 1e308"),
         ("recorder", b"[recorder]\nflush_s = 0"),
     ]
+    ingest = [b"rate_hz = 1e-320", b"source_system = -1", b"source_component = 300", b"baud = 0"]
+    out += [("mav-ingest", b"[mav_ingest]\n" + v) for v in ingest]
+    out += [("ris-driver", b"[ris_driver]\nmax_rate_hz = 1e-320")]
     return out
+
+
+# Five levels of nine aliases each: 59 049 strings once str() expands them.
+BOMB = b"a: &a [x, x, x, x, x, x, x, x, x]\n" + b"".join(
+    f"{n}: &{n} [{', '.join(['*' + p] * 9)}]\n".encode()
+    for n, p in zip("bcde", "abcd", strict=True)
+)
 
 
 def compose_corpus() -> dict[str, bytes]:
@@ -150,6 +160,19 @@ def compose_corpus() -> dict[str, bytes]:
         "unknown-tag": b"services: !foo 1\n",
         "not-liveris": b"services:\n  evil:\n    command: [/bin/sh, -c, 'echo no']\n",
         "bad-option": b"services:\n  p:\n    command: [liveris, predictor, --no-such]\n",
+        "router-config-without-file": b"services:\n  r:\n    image: eclipse/zenoh:1\n"
+        b"    command: [--config]\n",
+        # a few hundred bytes of anchors that str() would expand for ever
+        "alias-bomb-volumes": BOMB + ok + b"    volumes: [*e]\n",
+        "alias-bomb-image": BOMB + b"services:\n  p:\n    image: *e\n",
+        "alias-bomb-source": BOMB + ok + b"    volumes: [{type: bind, source: *e, target: /x}]\n",
+        "alias-bomb-devices": BOMB + ok + b"    devices: [*e]\n",
+        "unset-required-var": ok.replace(
+            b"predictor]", b"predictor, --namespace, ${NOPE_X:?set it}]"
+        ),
+        "unterminated-var": ok.replace(b"predictor]", b"predictor, --namespace, ${NOPE]"),
+        "bad-config-value": b"services:\n  r:\n"
+        b"    command: [liveris, recorder, --config, VALUES]\n",
     }
 
 
@@ -223,7 +246,10 @@ def runs(tmp: Path) -> Iterator[tuple[str, list[str]]]:
         f.parent.mkdir(exist_ok=True)
         f.write_bytes(text)
         yield f"{verb} --config {text!r}", [verb, "--config", str(f), "--no-multicast-scouting"]
-    for name, f in _write(tmp / "compose", compose_corpus(), ".yaml"):
+    values = tmp / "recorder-values.toml"
+    values.write_text('[recorder]\nflush_s = "soon"\n')
+    corpus = {k: v.replace(b"VALUES", str(values).encode()) for k, v in compose_corpus().items()}
+    for name, f in _write(tmp / "compose", corpus, ".yaml"):
         yield f"up -f {name}", ["up", "-f", str(f), "--dry-run"]
     # outputs: never over a file, and a missing folder is made
     taken = tmp / "taken.mcap"

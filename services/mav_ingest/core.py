@@ -13,7 +13,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from liveris.config import require_positive
+from liveris.config import MAX_BAUD, MAX_SECONDS, require_positive
 from liveris.frames import GRAVITY_M_S2, V3
 from schemas.messages import UavState
 
@@ -45,13 +45,25 @@ class IngestConfig:
     source_component: int = 190  # MAV_COMP_ID_MISSIONPLANNER, a ground station
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.rate_hz) and 0 < self.rate_hz <= 1000):
-            raise ValueError(f"rate_hz: must be in (0, 1000], got {self.rate_hz}")
-        if self.baud <= 0:
-            raise ValueError(f"baud: must be positive, got {self.baud}")
+        # 0.1 Hz at least: the interval asked for must be a number of microseconds
+        if not (math.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 1000):
+            raise ValueError(f"rate_hz: must be in [0.1, 1000], got {self.rate_hz}")
+        if not 0 < self.baud <= MAX_BAUD:
+            raise ValueError(f"baud: must be in 1..{MAX_BAUD}, got {self.baud}")
+        for name in ("source_system", "source_component"):  # one byte on the wire; 0 is all
+            if not 1 <= getattr(self, name) <= 255:
+                raise ValueError(f"{name}: must be in 1..255, got {getattr(self, name)}")
         require_positive(
-            self, "heartbeat_timeout_s", "imu_fallback_s", "timesync_period_s", "stream_timeout_s"
+            self,
+            "heartbeat_timeout_s",
+            "imu_fallback_s",
+            "timesync_period_s",
+            "stream_timeout_s",
+            at_most=MAX_SECONDS,
         )
+        # below 0.1 s a stream that pauses for a frame is "lost" many times a second
+        if self.stream_timeout_s < 0.1:
+            raise ValueError(f"stream_timeout_s: must be at least 0.1, got {self.stream_timeout_s}")
 
     @property
     def interval_us(self) -> int:

@@ -156,8 +156,8 @@ def parse_speed(text: str) -> float | None:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"speed must be a number or max, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"speed must be positive, got {text!r}")
+    if not (math.isfinite(value) and 1e-3 <= value <= 1e6):
+        raise argparse.ArgumentTypeError(f"speed must be from 0.001 to 1e6, or max, got {text!r}")
     return value
 
 

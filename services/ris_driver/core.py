@@ -23,7 +23,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
-from liveris.config import require_positive
+from liveris.config import MAX_BAUD, require_positive
 from schemas.messages import RisApplied, RisConfig
 
 OK_REPLY = b"#OK"
@@ -43,9 +43,6 @@ QUERY_PATTERN = b"?Pattern\n"
 # A lone CR makes the board clear its input buffer: the resynchronisation after a
 # timeout, whatever half-command it may hold.
 RESYNC = b"\r"
-
-
-MAX_BAUD = 12_000_000  # the FT231X's ceiling; a rate of 0 has no wire time at all
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,6 +77,10 @@ class DriverConfig:
         if not 0 < self.baud <= MAX_BAUD:
             raise ValueError(f"baud: must be in 1..{MAX_BAUD}, got {self.baud}")
         require_positive(self, "max_rate_hz", at_most=10_000.0)
+        if self.max_rate_hz < 0.1:  # a token every 10 s at the slowest
+            raise ValueError(f"max_rate_hz: must be at least 0.1, got {self.max_rate_hz}")
+        if self.reply_timeout_s < 0.005:  # the shortest reply takes 0.35 ms on the wire
+            raise ValueError(f"reply_timeout_s: must be at least 0.005, got {self.reply_timeout_s}")
         # seconds, all far beyond a healthy board's; each becomes nanoseconds
         require_positive(self, "reply_timeout_s", "fallback_after_s", "max_lead_s", at_most=10.0)
         if self.fallback not in ("static", "off"):
