@@ -249,3 +249,112 @@ def test_messages_found_in_a_damaged_chunks_stored_bytes_are_left_out(tmp_path: 
     assert all(m.payload in originals for m in messages), "a changed message was kept"
     assert len(messages) >= 1900
     assert any("outside the chunks of a chunked file" in d.reason for d in salvage.damage)
+
+
+def test_a_flipped_topic_in_a_damaged_uncompressed_chunk_does_not_rename_a_channel(
+    tmp_path: Path,
+) -> None:
+    """Uncompressed chunks keep their records verbatim in the file. With the first
+    chunk's length and one bit of its uav/state Channel topic damaged, the walk took
+    that Channel ("uav/qtate") from the chunk's stored bytes, and every state after it
+    was recorded under the wrong topic. The summary's own copy names the channel."""
+    src = tmp_path / "none.mcap"
+    with open(src, "wb") as f:
+        w = FlightWriter(f, compression="none", chunk_size=4096)
+        for seq in range(600):
+            w.add("uav/state", state(seq), 10**18 + seq * 20_000_000)
+        w.finish()
+    data = bytearray(src.read_bytes())
+    chunk_at = data.index(b"\x06", 8)  # the first record after the header is a chunk
+    assert data[chunk_at] == 0x06 and chunk_at < 40
+    topic_at = data.index(b"\x09\x00\x00\x00uav/state", chunk_at) + 4
+    data[topic_at + 4] ^= 0x02  # "uav/state" -> "uav/qtate"
+    data[chunk_at + 1] ^= 0x01  # the chunk's record length
+    messages, salvage = read_recording(damaged(tmp_path, data))
+    topics = {m.topic for m in messages}
+    assert topics == {"uav/state"}, topics
+    assert len(messages) >= 500  # what the chunks after the first hold
+    assert not salvage.intact
+
+
+def test_an_unchunked_file_is_read_as_it_is_walked(tmp_path: Path) -> None:
+    """A file written without chunks was held in memory whole until the walk ended (3 M
+    messages: 963 MB); its messages come as they are found."""
+    from mcap.writer import Writer
+
+    from services.recorder.lenient import Entry, LenientReader
+
+    path = tmp_path / "unchunked.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, use_chunking=False)
+        w.start()
+        cid = w.register_channel("uav/state", "json", w.register_schema("s", "jsonschema", b"{}"))
+        for seq in range(200):
+            w.add_message(cid, 10**18 + seq, state(seq), 10**18 + seq)
+        w.finish()
+    reader = LenientReader(path)
+    items = iter(reader)
+    first = next(item for item in items if isinstance(item, Entry))
+    assert UavState.decode(first.message.data).seq == 0
+    assert not reader.salvage.finished, "the whole file was walked before the first message"
+    rest = [item for item in items if isinstance(item, Entry)]
+    assert len(rest) == 199 and reader.salvage.intact
+
+
+def _raw_record(opcode: int, body: bytes) -> bytes:
+    import struct
+
+    return struct.pack("<BQ", opcode, len(body)) + body
+
+
+def test_what_a_forged_file_would_make_recover_hold_is_bounded(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Messages of a channel that never turns up are held to the end, and so are
+    schemas and channels: 50 KB of forged chunks took recover to 3.1 GB. Past the
+    bounds (made small here) they are counted and left out, and the file is not
+    called intact."""
+    import struct
+
+    from services.recorder import lenient
+
+    monkeypatch.setattr(lenient, "MAX_ORPHAN_BYTES", 10 * (lenient.HELD_MESSAGE_OVERHEAD_BYTES + 2))
+    monkeypatch.setattr(lenient, "MAX_DEFINITION_BYTES", 100)
+
+    def string(text: str) -> bytes:
+        return struct.pack("<I", len(text)) + text.encode()
+
+    header = _raw_record(0x01, string("") + string("x"))
+    orphans = b"".join(
+        _raw_record(0x05, struct.pack("<HIQQ", 7, k, 1 + k, 1 + k) + b"{}") for k in range(25)
+    )
+    channels = b"".join(
+        _raw_record(0x04, struct.pack("<HH", cid, 0) + string("t" * 40) + string("json") + bytes(4))
+        for cid in range(1, 5)
+    )
+    path = tmp_path / "forged.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n" + header + channels + orphans)
+    messages, salvage = read_recording(path)
+    assert len(messages) == 10  # held within the bound, kept as lost-channel/7
+    assert salvage.orphans_dropped == 15
+    # each channel costs its 40-byte topic: two fit in 100 bytes
+    assert salvage.definitions_dropped == 2
+    assert not salvage.intact and "past the memory bounds" in salvage.describe()
+
+
+def test_large_chunks_checked_then_read_again_keep_what_small_ones_keep(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Chunks past MAX_PARSED_CHUNK_BYTES are checked whole, then parsed again as they
+    are taken (made 0 here so every chunk goes that way): a flipped bit still costs
+    exactly its chunk."""
+    from services.recorder import lenient
+
+    path = flight(tmp_path / "f.mcap")
+    spans = chunk_spans(path)
+    data = bytearray(path.read_bytes())
+    off, length, _, _ = spans[7]
+    data[off + length // 2] ^= 0x04
+    monkeypatch.setattr(lenient, "MAX_PARSED_CHUNK_BYTES", 0)
+    assert seqs(damaged(tmp_path, data)) == kept_chunks(spans, off, off + length)
+    assert seqs(path) == list(range(20 * PER_CHUNK))

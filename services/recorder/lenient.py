@@ -43,6 +43,17 @@ MAX_RECORD_BYTES = 1 << 32
 # chunks (zstd of zeros) took eval to 4.2 GB of memory, and a Pi's OOM killer took eval.
 MAX_UNCOMPRESSED_BYTES = 1 << 28
 LOST_CHANNEL_PREFIX = "lost-channel/"  # + the channel id: a topic no publisher has
+# What is kept in memory for what a file might be: schemas and channels (ours are a few
+# KB; protobuf descriptor sets some 100 KB), messages whose channel has not turned up
+# (yet), records waiting to know whether the file is chunked. Past these a file is
+# forged or hopeless; what does not fit is counted, not kept.
+MAX_DEFINITION_BYTES = 64 << 20
+MAX_ORPHAN_BYTES = 256 << 20
+# What a held message costs besides its payload (its record object and bytes header,
+# ~160 B by tracemalloc, rounded up): 8.7 M empty orphans took recover to 2.9 GB.
+HELD_MESSAGE_OVERHEAD_BYTES = 256
+MAX_HELD_RECORDS = 100_000
+MAX_PARSED_CHUNK_BYTES = 8 << 20  # a chunk kept parsed: at most some 60 MB of records
 COMPRESSIONS = ("", "zstd", "lz4")
 
 # Record body layouts (MCAP specification): B/H/I/Q little-endian integers, s a string
@@ -108,12 +119,19 @@ class Salvage:
     topics: dict[str, int] = field(default_factory=dict)
     damage: list[Damage] = field(default_factory=list)
     lost_channels: dict[int, int] = field(default_factory=dict)  # id -> messages kept
+    orphans_dropped: int = 0  # messages of an unknown channel past MAX_ORPHAN_BYTES
+    definitions_dropped: int = 0  # schemas and channels past MAX_DEFINITION_BYTES
     cut_at: int | None = None  # where a record that runs past the end of the file starts
     first_log_time_ns: int | None = None
 
     @property
     def intact(self) -> bool:
-        return self.finished and not self.damage and not self.lost_channels
+        return (
+            self.finished
+            and not self.damage
+            and not self.lost_channels
+            and not (self.orphans_dropped or self.definitions_dropped)
+        )
 
     @property
     def skipped_bytes(self) -> int:
@@ -136,6 +154,11 @@ class Salvage:
             n = sum(self.lost_channels.values())
             ids = ", ".join(map(str, sorted(self.lost_channels)))
             parts.append(f"{n} messages of lost channel(s) {ids} kept as lost-channel/<id>")
+        if self.orphans_dropped or self.definitions_dropped:
+            parts.append(
+                f"{self.orphans_dropped} messages of unknown channels and "
+                f"{self.definitions_dropped} schemas/channels past the memory bounds, left out"
+            )
         if not self.finished and self.cut_at is None:
             parts.append("not finished (no footer, as a killed writer leaves it)")
         return "; ".join(parts) or "intact"
@@ -253,17 +276,33 @@ class LenientReader:
         self._orphans: dict[int, list[Message]] = {}
         # The parse of the record a resync settled on: not decompressed twice.
         self._checked: tuple[int, tuple[int, list, int]] | None = None
-        self._chunks = 0  # chunks taken (their CRC checked)
-        # Messages found outside any chunk, with their offsets: kept back until the end,
-        # and given only if the file has no chunk at all. In a chunked file they are the
-        # stored bytes of a damaged chunk (zstd keeps incompressible data raw) that a
-        # resynchronisation walked into: unchecked, and one held a flipped bit.
-        self._loose: list[tuple[int, list]] = []
+        # Is the file chunked? Decided by its first sound data record (a chunk, or a
+        # message, schema or channel outside one). In a chunked file such records outside
+        # the chunks, before its summary, are the stored bytes of a damaged chunk (zstd
+        # and "none" keep them verbatim) that a resynchronisation walked into: unchecked
+        # (one held a flipped bit, another a flipped topic that then won over the
+        # summary's), so left out. Found after damage and before the question is
+        # settled, they wait (bounded) for the answer.
+        self._chunked: bool | None = None
+        self._damaged = False
+        self._summary = False  # past DataEnd: schemas and channels there are copies
+        self._undecided: list[tuple[int, int, list]] = []  # (offset, opcode, values)
+        self._outside = 0  # records outside the chunks of a chunked file, left out
+        self._definition_bytes = 0  # schemas' and channels' bytes kept (bounded)
+        self._orphan_bytes = 0
 
     def __iter__(self) -> Iterator[Item]:
         with self._mapped() as view:
             yield from self._walk(view)
-        yield from self._loose_messages()
+        yield from self._settle(chunked=bool(self._chunked))
+        if self._outside:
+            self._damage(
+                0,
+                0,
+                f"{self._outside} record(s) outside the chunks of a chunked file "
+                "(a damaged chunk's stored bytes): unchecked, left out",
+                None,
+            )
         yield from self._leftover_orphans()
 
     @contextlib.contextmanager
@@ -314,10 +353,7 @@ class LenientReader:
             except _BadRecordError as bad:
                 pos = self._skip(view, pos, bad)
                 continue
-            if opcode == Opcode.MESSAGE:
-                self._loose.append((pos, values))
-            else:
-                yield from self._take(opcode, values)
+            yield from self._top_level(pos, opcode, values)
             if opcode == Opcode.FOOTER and size - end == 8 and bytes(view[end:]) == MAGIC:
                 self.salvage.finished = True
                 return
@@ -344,6 +380,7 @@ class LenientReader:
         return nxt
 
     def _damage(self, offset: int, length: int, reason: str, span: tuple[int, int] | None) -> None:
+        self._damaged = True
         self.salvage.damage.append(Damage(offset, length, reason, span))
 
     def _chunk_span(self, view: memoryview, pos: int) -> tuple[int, int] | None:
@@ -413,8 +450,12 @@ class LenientReader:
             values[5] = self._chunk_records(values, end)
         return opcode, values, end
 
-    def _chunk_records(self, values: list, end: int) -> list[tuple[int, list]]:
-        """The records inside a chunk, checked in full; _BadRecordError stepping over the chunk."""
+    def _chunk_records(self, values: list, end: int) -> list[tuple[int, list]] | memoryview:
+        """The records inside a chunk, every one checked; _BadRecordError stepping over
+        the chunk. A large chunk gives its checked bytes, parsed again as they are taken:
+        kept parsed, 256 MiB of small messages took 2.9 GB. Small chunks (the recorder's
+        are a second of flight) stay parsed: a second parse of every chunk made reading a
+        10-minute flight 1.5 times slower."""
         start_ns, end_ns, size, crc, compression, data = values
         if compression not in COMPRESSIONS:
             raise _BadRecordError(f"chunk of unknown compression {compression[:20]!r}", end)
@@ -426,49 +467,74 @@ class LenientReader:
         if crc != 0 and zlib.crc32(raw) != crc:
             raise _BadRecordError("chunk CRC mismatch", end)
         inner = memoryview(raw)
-        out, pos = [], 0
-        while pos < size:
+        try:
+            if size <= MAX_PARSED_CHUNK_BYTES:
+                return list(self._inner_records(inner))
+            for _record in self._inner_records(inner):
+                pass
+        except _BadRecordError as bad:
+            raise _BadRecordError(bad.reason, end) from None
+        return inner
+
+    def _inner_records(self, inner: memoryview) -> Iterator[tuple[int, list]]:
+        pos = 0
+        while pos < len(inner):
             try:
                 opcode, fields_, pos = self._parse(inner, pos, deep=False)
             except _BadRecordError as bad:
-                raise _BadRecordError(f"chunk content: {bad.reason}", end) from None
+                raise _BadRecordError(f"chunk content: {bad.reason}") from None
             if opcode not in IN_CHUNK:
-                raise _BadRecordError(f"chunk content: a {_name(opcode)}", end)
-            out.append((opcode, fields_))
-        return out
+                raise _BadRecordError(f"chunk content: a {_name(opcode)}")
+            yield opcode, fields_
 
     # --- what a record means ----------------------------------------------------------
-    def _loose_messages(self) -> Iterator[Item]:
-        loose, self._loose = self._loose, []
-        if not loose:
+    def _top_level(self, pos: int, opcode: int, values: list) -> Iterator[Item]:
+        if opcode == Opcode.DATA_END:
+            self._summary = True
+        if opcode == Opcode.CHUNK:
+            if self._chunked is None:
+                yield from self._settle(chunked=True)
+        elif opcode in IN_CHUNK and not (self._summary and opcode != Opcode.MESSAGE):
+            if self._chunked is None and not self._damaged:
+                yield from self._settle(chunked=False)  # a file written without chunks
+            if self._chunked is None:
+                if len(self._undecided) >= MAX_HELD_RECORDS:
+                    self._outside += 1
+                else:
+                    self._undecided.append((pos, opcode, values))
+                return
+            if self._chunked:
+                self._outside += 1
+                return
+        yield from self._take(opcode, values)
+
+    def _settle(self, chunked: bool) -> Iterator[Item]:
+        """The file is (or is not) chunked: what waited for that is taken or left out."""
+        self._chunked = chunked
+        held, self._undecided = self._undecided, []
+        if chunked:
+            self._outside += len(held)
             return
-        if self._chunks == 0:  # a file written without chunks: these are its messages
-            for _pos, values in loose:
-                yield from self._take(Opcode.MESSAGE, values)
-            return
-        first = loose[0][0]
-        self._damage(
-            first,
-            0,
-            f"{len(loose)} message record(s) outside the chunks of a chunked file, from "
-            f"offset {first} (a damaged chunk's stored bytes): unchecked, left out",
-            None,
-        )
+        for _pos, opcode, values in held:
+            yield from self._take(opcode, values)
 
     def _take(self, opcode: int, values: list) -> Iterator[Item]:
         if opcode == Opcode.CHUNK:
-            self._chunks += 1
-            for inner_op, inner_values in values[5]:
+            content = values[5]
+            if isinstance(content, memoryview):
+                content = self._inner_records(content)
+            for inner_op, inner_values in content:
                 yield from self._take(inner_op, inner_values)
         elif opcode == Opcode.SCHEMA:
             sid, name, encoding, data = values
-            if sid != 0 and sid not in self._schemas:
+            if sid != 0 and sid not in self._schemas and self._budget(len(data) + len(name)):
                 schema = Schema(id=sid, name=name, encoding=encoding, data=data)
                 self._schemas[sid] = schema
                 yield schema
         elif opcode == Opcode.CHANNEL:
             cid, schema_id, topic, encoding, metadata = values
-            if cid not in self._channels:
+            size = len(topic) + sum(len(k) + len(v) for k, v in metadata.items())
+            if cid not in self._channels and self._budget(size):
                 channel = Channel(
                     id=cid,
                     topic=topic,
@@ -491,11 +557,24 @@ class LenientReader:
             )
             channel = self._channels.get(cid)
             if channel is None:
-                self._orphans.setdefault(cid, []).append(message)
+                self._orphan_bytes += len(data) + HELD_MESSAGE_OVERHEAD_BYTES
+                if self._orphan_bytes > MAX_ORPHAN_BYTES:  # held in memory: bounded
+                    self.salvage.orphans_dropped += 1
+                else:
+                    self._orphans.setdefault(cid, []).append(message)
             else:
                 yield self._entry(channel, message)
         elif opcode == Opcode.METADATA:
             yield Metadata(name=values[0], metadata=values[1])
+
+    def _budget(self, size: int) -> bool:
+        """Whether one more schema or channel fits in what definitions may take: a
+        50 KB file of forged schemas otherwise took recover to 3.1 GB."""
+        if self._definition_bytes + size > MAX_DEFINITION_BYTES:
+            self.salvage.definitions_dropped += 1
+            return False
+        self._definition_bytes += size
+        return True
 
     def _entry(self, channel: Channel, message: Message) -> Entry:
         s = self.salvage
