@@ -136,6 +136,41 @@ def test_clock_sync_takes_the_shortest_round_trip() -> None:
     assert c.to_local(5_000_000) == s + 5_000_000
 
 
+def test_a_wall_clock_step_moves_mapped_times_with_it_at_once() -> None:
+    """Mapped against the wall clock, a +1 s step (NTP, a Pi without a real-time clock)
+    made every state 1 s old for the envelope's 10 s, and every pattern stale. Kept
+    against the steady clock, the next frame's time is its own plus the new lead."""
+    ms = 1_000_000
+    boot_steady = 50_000 * ms  # steady time of the flight controller's boot
+    lead = 1_700_000_000_000 * ms  # wall minus steady before the step
+    clock = ClockSync()
+    for k in range(200):
+        t_fc = k * 20 * ms
+        steady = boot_steady + t_fc + (2 + k % 3) * ms
+        stepped = lead + (1000 * ms if k >= 100 else 0)
+        clock.on_frame(t_fc, steady + stepped, steady)
+        # by hand: sampled at steady boot_steady + t_fc, mapped late by the least delay
+        assert clock.to_local(t_fc) == boot_steady + t_fc + 2 * ms + stepped, k
+
+
+def test_a_timesync_offset_goes_stale_when_replies_stop() -> None:
+    """A flight controller that answered TIMESYNC once kept its old offset for good:
+    50 ppm of drift made it 90 ms wrong in 30 minutes. After timesync_stale_s without a
+    reply the frames' envelope maps again."""
+    ms = 1_000_000
+    clock = ClockSync(timesync_stale_s=30.0)
+    # a reply that says boot is at steady 10 ms (the frames say 0: a lopsided trip)
+    clock.on_reply(tc1_ns=980 * ms, ts1_ns=989 * ms, t_recv_ns=991 * ms)
+    for k in range(50 * 40):
+        t_fc = k * 20 * ms
+        clock.on_frame(t_fc, t_fc + 2 * ms, t_fc + 2 * ms)
+        expected = t_fc + 10 * ms if t_fc + 2 * ms - 991 * ms <= 30_000 * ms else t_fc + 2 * ms
+        assert clock.to_local(t_fc) == expected, k
+    assert clock.source == "arrival"
+    clock.on_reply(tc1_ns=40_000 * ms, ts1_ns=40_000 * ms - ms, t_recv_ns=40_000 * ms + ms)
+    assert clock.source == "timesync" and clock.to_local(41_000 * ms) == 41_000 * ms
+
+
 def test_ingest_config_is_validated() -> None:
     with pytest.raises(ValueError, match="rate_hz"):
         IngestConfig(rate_hz=0)

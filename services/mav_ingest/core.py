@@ -71,11 +71,19 @@ class IngestConfig:
 
 
 class ClockSync:
-    """Flight-controller boot clock -> local clock.
+    """Flight-controller boot clock -> local (wall) clock.
 
-    From TIMESYNC round trips: offset = tc1 - (t_send + t_recv) / 2; of the last
-    ``window`` round trips the one with the shortest RTT is trusted (least queueing,
-    so least asymmetry).
+    The offset is kept against a steady local clock (CLOCK_MONOTONIC), and wall time is
+    that plus the wall clock's current lead over it, taken at each frame: a wall-clock
+    step (NTP, a Pi without a real-time clock setting its time in flight) then moves
+    every mapped time with it at once. Kept against the wall clock itself, a step of
+    +1 s made every state look 1 s old, and every pattern stale, for 10 s.
+
+    From TIMESYNC round trips (sent and received at steady times): offset = tc1 -
+    (t_send + t_recv) / 2; of the last ``window`` round trips the one with the shortest
+    RTT is trusted (least queueing, so least asymmetry). With no reply for
+    ``timesync_stale_s`` the mapping goes back to the frames: a flight controller that
+    answered once and then never drifted 90 ms from its old offset in 30 minutes.
 
     Without them (a flight controller that never answers, a one-way link), from the
     frames themselves: a frame arrives its link delay after its time stamp, so
@@ -86,30 +94,64 @@ class ClockSync:
     then look new, and their patterns fresh.
     """
 
-    def __init__(self, window: int = 16, envelope_s: float = 10.0) -> None:
+    def __init__(
+        self, window: int = 16, envelope_s: float = 10.0, timesync_stale_s: float = 30.0
+    ) -> None:
         self._samples: deque[tuple[int, int]] = deque(maxlen=window)  # (rtt, offset)
-        self.offset_ns: int | None = None
+        self._offset_ns: int | None = None  # boot clock - steady clock, from TIMESYNC
         self.rtt_ns: int | None = None
         self.envelope_ns = round(envelope_s * 1e9)
-        # (t_fc, t_fc - t_rx), decreasing in the second: the window's maximum first
+        self.timesync_stale_ns = round(timesync_stale_s * 1e9)
+        # (t_fc, t_fc - t_rx_steady), decreasing in the second: the window's maximum first
         self._arrivals: deque[tuple[int, int]] = deque()
+        self._wall_minus_steady_ns = 0  # at the newest frame or reply
+        self._last_reply_steady_ns: int | None = None
+        self._now_steady_ns: int | None = None  # the newest steady time seen
 
-    def on_reply(self, tc1_ns: int, ts1_ns: int, t_recv_ns: int) -> None:
+    def _saw(self, t_wall_ns: int | None, t_steady_ns: int) -> None:
+        if t_wall_ns is not None:
+            self._wall_minus_steady_ns = t_wall_ns - t_steady_ns
+        if self._now_steady_ns is None or t_steady_ns > self._now_steady_ns:
+            self._now_steady_ns = t_steady_ns
+
+    def on_reply(
+        self, tc1_ns: int, ts1_ns: int, t_recv_ns: int, t_recv_wall_ns: int | None = None
+    ) -> None:
+        """A TIMESYNC reply: tc1 the flight controller's time, ts1 the steady time it was
+        sent at (echoed), t_recv_ns the steady time it came back."""
         rtt = t_recv_ns - ts1_ns
         if rtt < 0 or tc1_ns <= 0:
             return
+        self._saw(t_recv_wall_ns, t_recv_ns)
+        if self._timesync_stale():  # round trips from before the silence: drifted since
+            self._samples.clear()
         self._samples.append((rtt, tc1_ns - (ts1_ns + t_recv_ns) // 2))
-        self.rtt_ns, self.offset_ns = min(self._samples)
+        self.rtt_ns, self._offset_ns = min(self._samples)
+        self._last_reply_steady_ns = t_recv_ns
 
-    def on_frame(self, t_fc_ns: int, t_rx_ns: int) -> None:
-        """A frame stamped t_fc_ns (flight-controller clock) read at t_rx_ns (local)."""
-        d = t_fc_ns - t_rx_ns
+    def on_frame(self, t_fc_ns: int, t_rx_ns: int, t_rx_steady_ns: int | None = None) -> None:
+        """A frame stamped t_fc_ns (flight-controller clock) read at t_rx_ns (wall) and
+        t_rx_steady_ns (steady; the wall time when not given, as in a replay)."""
+        steady = t_rx_ns if t_rx_steady_ns is None else t_rx_steady_ns
+        self._saw(t_rx_ns, steady)
+        d = t_fc_ns - steady
         a = self._arrivals
         while a and a[-1][1] <= d:  # never the maximum again: it is older and lower
             a.pop()
         a.append((t_fc_ns, d))
         while a[0][0] < t_fc_ns - self.envelope_ns:
             a.popleft()
+
+    @property
+    def offset_ns(self) -> int | None:
+        """Boot clock minus wall clock, from TIMESYNC while its replies are recent."""
+        if self._offset_ns is None or self._timesync_stale():
+            return None
+        return self._offset_ns - self._wall_minus_steady_ns
+
+    def _timesync_stale(self) -> bool:
+        last, now = self._last_reply_steady_ns, self._now_steady_ns
+        return last is None or now is None or now - last > self.timesync_stale_ns
 
     @property
     def source(self) -> str | None:
@@ -121,15 +163,16 @@ class ClockSync:
     def reset(self) -> None:
         self._samples.clear()
         self._arrivals.clear()
-        self.offset_ns = self.rtt_ns = None
+        self._offset_ns = self.rtt_ns = self._last_reply_steady_ns = None
 
     def to_local(self, t_fc_ns: int | None) -> int | None:
         if t_fc_ns is None:
             return None
-        if self.offset_ns is not None:
-            return t_fc_ns - self.offset_ns
+        offset = self.offset_ns
+        if offset is not None:
+            return t_fc_ns - offset
         if self._arrivals:
-            return t_fc_ns - self._arrivals[0][1]
+            return t_fc_ns - self._arrivals[0][1] + self._wall_minus_steady_ns
         return None
 
 
@@ -178,20 +221,23 @@ class StateAssembler:
             return True
         return False
 
-    def feed(self, msg: Any, t_rx_ns: int) -> tuple[UavState | None, bool]:
-        """One decoded message in; returns (state to publish or None, rebooted)."""
+    def feed(
+        self, msg: Any, t_rx_ns: int, t_rx_steady_ns: int | None = None
+    ) -> tuple[UavState | None, bool]:
+        """One decoded message in, read at t_rx_ns (wall) and t_rx_steady_ns (steady,
+        see ClockSync); returns (state to publish or None, rebooted)."""
         kind = msg.get_type()
         rebooted = False
         if kind == "LOCAL_POSITION_NED":
             t = int(msg.time_boot_ms) * 1_000_000
             rebooted = self._boot_time(t)
-            self.clock.on_frame(t, t_rx_ns)
+            self.clock.on_frame(t, t_rx_ns, t_rx_steady_ns)
             self.position = (_v3(msg.x, msg.y, msg.z), _v3(msg.vx, msg.vy, msg.vz), t)
             return None, rebooted
         if kind == "ATTITUDE":
             t = int(msg.time_boot_ms) * 1_000_000
             rebooted = self._boot_time(t)
-            self.clock.on_frame(t, t_rx_ns)
+            self.clock.on_frame(t, t_rx_ns, t_rx_steady_ns)
             if self._fresh_att:
                 self.unpaired += 1
             self.attitude = (_v3(msg.roll, msg.pitch, msg.yaw), t)
@@ -209,7 +255,7 @@ class StateAssembler:
                 accel = _v3(msg.xacc * g, msg.yacc * g, msg.zacc * g)
                 gyro = _v3(msg.xgyro / 1000.0, msg.ygyro / 1000.0, msg.zgyro / 1000.0)
             rebooted = self._boot_time(t)
-            self.clock.on_frame(t, t_rx_ns)
+            self.clock.on_frame(t, t_rx_ns, t_rx_steady_ns)
             if self._fresh_imu:
                 self.unpaired += 1
             self.imu_source = kind

@@ -202,15 +202,15 @@ class MavIngestService(Service):
                     break
             return
         if kind == "TIMESYNC":
-            t = time.time_ns()
+            t_steady, t_wall = time.monotonic_ns(), time.time_ns()
             if msg.tc1 != 0:
-                self.clock.on_reply(msg.tc1, msg.ts1, t)
+                self.clock.on_reply(msg.tc1, msg.ts1, t_steady, t_wall)
                 self.stats["timesync"] += 1
             return
         if kind in ("LOCAL_POSITION_NED", "ATTITUDE", "HIGHRES_IMU", "SCALED_IMU"):
             self.last_stream = now
-        t_rx_ns = time.time_ns()
-        state, rebooted = self.assembler.feed(msg, t_rx_ns)
+        t_rx_steady_ns, t_rx_ns = time.monotonic_ns(), time.time_ns()
+        state, rebooted = self.assembler.feed(msg, t_rx_ns, t_rx_steady_ns)
         if rebooted:
             self._on_reboot()
         if state is not None:
@@ -227,7 +227,9 @@ class MavIngestService(Service):
             self._check_imu_fallback(now)
             self._request_rates(now)
             if now >= self._next_timesync:
-                self.conn.mav.timesync_send(0, time.time_ns())
+                # ts1 comes back as sent: a steady time, so a round trip spanning a
+                # wall-clock step still measures its RTT (see ClockSync)
+                self.conn.mav.timesync_send(0, time.monotonic_ns())
                 self._next_timesync = now + self.config.timesync_period_s
             if now - self.last_stream > self.config.stream_timeout_s and self.acked:
                 self.stats["stream_lost"] += 1
