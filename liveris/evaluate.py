@@ -103,7 +103,35 @@ def load(path: str | Path, progress: bool = False) -> Recording:
         except (ValueError, RecursionError) as exc:  # SchemaError, bad JSON, bad UTF-8
             reason = str(exc) if not isinstance(exc, RecursionError) else "nested too deep"
             rec.skip(m.topic, reason[:120])
+    _drop_far_times(rec)
     return rec
+
+
+# A sample this far from the median time of its topic belongs to no flight (a
+# publisher's bad clock, a forged value): one state stamped 2**62 ns made the flight
+# -4.6e9 s long. Flights are minutes, recordings hours.
+MAX_FROM_MEDIAN_S = 12 * 3600.0
+
+
+def _drop_far_times(rec: Recording) -> None:
+    series: list[tuple[str, list, Any]] = [
+        (keys.UAV_STATE, rec.states, lambda s: s.t_ref_ns),
+        (keys.RIS_POSE_PRED, rec.poses, lambda p: p.t_target_ns),
+        (keys.MCS_POSE, rec.mcs, lambda m: m.t_ns),
+        (keys.VNA_S21, rec.vna, lambda v: v.t_ns),
+        (keys.RIS_LATCHED, rec.latched, lambda x: x.t_ns),
+        (keys.RIS_APPLIED, rec.applied, lambda a: a.t_applied_ns),
+    ]
+    bound_ns = round(MAX_FROM_MEDIAN_S * 1e9)
+    for topic, items, time_of in series:
+        if not items:
+            continue
+        times = np.array([time_of(x) for x in items], dtype=np.int64)
+        far = np.abs(times - int(np.median(times))) > bound_ns
+        if far.any():
+            items[:] = [x for x, f in zip(items, far, strict=True) if not f]
+            for _ in range(int(far.sum())):
+                rec.skip(topic, f"a time more than {MAX_FROM_MEDIAN_S / 3600:g} h from the rest")
 
 
 class _ReadProgress:

@@ -27,6 +27,11 @@ def _grid_values(t_ns: np.ndarray, y: np.ndarray, grid: np.ndarray, hold: bool) 
     return np.interp(grid.astype(float), t_ns.astype(float), y)
 
 
+# Grid points a correlation may take: an hour at 1 ms, 22 h at 20 ms. A state stamped
+# 2**62 ns made the grid 33.6 TiB.
+MAX_GRID_POINTS = 4_000_000
+
+
 def find_offset(
     t_ref_ns: np.ndarray,
     x_ref: np.ndarray,
@@ -57,6 +62,13 @@ def find_offset(
     if step_ns <= 0:
         raise ValueError("find_offset: signal times must increase")
     max_lag = int(max_lag_s * 1e9 // step_ns)
+    points = (int(t_sig_ns[-1]) - int(t_sig_ns[0])) // step_ns
+    if points > MAX_GRID_POINTS:  # a sample hours off the rest: TiB, not an offset
+        span_s = (int(t_sig_ns[-1]) - int(t_sig_ns[0])) / 1e9
+        raise ValueError(
+            f"find_offset: the signal spans {span_s:.0f} s, over {MAX_GRID_POINTS} "
+            f"steps of {step_ns / 1e6:g} ms"
+        )
     grid = np.arange(t_sig_ns[0], t_sig_ns[-1], step_ns, dtype=np.int64)
     y = _grid_values(t_sig_ns, y_sig, grid, hold=False)
     best: tuple[float, int] = (-np.inf, 0)

@@ -246,3 +246,30 @@ def test_a_state_whose_prediction_is_no_time_is_skipped_and_counted() -> None:
     rows = predictions(rec, (0, 2**62))
     assert len(rows["forward"]) == len(rows["last_ekf"]) == 50
     assert rec.skipped == {"uav/state": 1}
+
+
+def test_a_sample_stamped_far_from_the_flight_is_skipped_not_the_flight(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """One schema-valid state at 2**62 ns made the flight -4.6e9 s long (eval refused
+    it) or, as the last state, asked the correlation for a 33.6 TiB grid (a numpy
+    traceback). It is skipped and counted; the flight evaluates as without it."""
+    from tests_support import STATE
+
+    far = UavState.decode(json.dumps(dict(STATE, t_rx_ns=2**62)).encode()).encode()
+    mcap = tiny_flight(tmp_path / "f.mcap", extra=[("uav/state", far)])
+    rec = load(mcap)
+    assert rec.skipped == {"uav/state": 1} and len(rec.states) == 150
+    argv = ["eval", str(mcap), "--window", "trim", "--skip-start-s", "0.5", "--skip-end-s", "0.5"]
+    assert main([*argv, "--json", "--no-figures"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["prediction"]["last_ekf"]["pos_err_avg_cm"] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_a_correlation_over_too_long_a_span_is_refused_not_allocated() -> None:
+    from liveris.sync import MAX_GRID_POINTS, find_offset
+
+    t = [0, 20_000_000, 40_000_000, 60_000_000, 2**62]
+    with pytest.raises(ValueError, match="spans"):
+        find_offset(t, [0.0, 1.0, 0.0, 1.0, 0.0], t, [0.0, 1.0, 0.0, 1.0, 0.0], step_ns=20_000_000)
+    assert MAX_GRID_POINTS * 20_000_000 >= 22 * 3600 * 10**9  # 22 h at 50 Hz fit
