@@ -338,3 +338,41 @@ def test_replay_skips_a_gap_where_the_recording_clock_stepped(bus: Bus, tmp_path
     # the gap shrank to max_gap_s (1 s), the rest kept its timing: 18 intervals of 20 ms
     span_s = (got[-1][0] - got[0][0]) / 1e9
     assert 1.3 < span_s < 3.0, span_s
+
+
+def test_replay_keeps_file_order_and_pace_where_the_recording_clock_stepped_back(
+    bus: Bus, tmp_path: Path
+) -> None:
+    """Sorted by log time, a recording whose clock stepped back 5 s was replayed with
+    its second stretch first. In file order and re-paced at the step, each stretch
+    keeps its 20 ms intervals."""
+    src = tmp_path / "back.mcap"
+    with open(src, "wb") as f:
+        w = FlightWriter(f)
+        for i in range(30):
+            t = 100 * 10**9 + i * 20_000_000 - (5 * 10**9 if i >= 15 else 0)
+            w.add("uav/state", state(i).encode(), log_time_ns=t)
+        w.finish()
+    got = bus.collect("uav/state")
+    replay = ReplayService(str(src), bus.options, speed=1.0, topics=None)
+    with running(replay):
+        assert until(lambda: len(got) == 30, 10.0)
+    assert [UavState.decode(p).seq for _, p in got] == list(range(30))
+    # after the step, 14 intervals of 20 ms (0.28 s), not a burst
+    second_s = (got[-1][0] - got[15][0]) / 1e9
+    assert second_s > 0.2, second_s
+
+
+def test_pacing_leaves_small_disorder_alone_and_re_paces_steps() -> None:
+    from services.recorder.replay import Pacing
+
+    ms = 1_000_000
+    pace = Pacing(max_gap_ns=10_000 * ms)
+    # sources' own stamps a few ms out of order: due as stamped (at once), no drift
+    assert [pace.at(t * ms) for t in (0, 20, 18, 40, 60)] == [t * ms for t in (0, 20, 18, 40, 60)]
+    assert pace.warned == 0
+    # back 5 s: on from the newest time; the stretch after keeps its intervals
+    assert pace.at(-4_920 * ms) == 60 * ms and pace.said and "back 5.0 s" in pace.said
+    assert pace.at(-4_900 * ms) == 80 * ms
+    # forward 1 h: the gap shrinks to max_gap
+    assert pace.at(-4_900 * ms + 3_600_000 * ms) == 10_080 * ms and pace.warned == 2

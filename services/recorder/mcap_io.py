@@ -194,10 +194,11 @@ def read_recording(
     path: str | Path,
     topics: Iterable[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    sort: bool = True,
 ) -> tuple[list[Recorded], Salvage]:
-    """The messages of a recording in log-time order, read leniently: a cut or damaged
-    file gives what is left of it, and the Salvage says what was skipped. Raises
-    RecordingError (one line) when the file is not a recording at all."""
+    """The messages of a recording in log-time order (file order without ``sort``), read
+    leniently: a cut or damaged file gives what is left of it, and the Salvage says what
+    was skipped. Raises RecordingError (one line) when the file is not a recording."""
     wanted = set(topics) if topics else None
     reader = LenientReader(path, progress)
     out = [
@@ -207,7 +208,8 @@ def read_recording(
         for item in reader
         if isinstance(item, Entry) and (wanted is None or item.channel.topic in wanted)
     ]
-    out.sort(key=lambda m: m.log_time_ns)  # stable: file order among equal times
+    if sort:
+        out.sort(key=lambda m: m.log_time_ns)  # stable: file order among equal times
     return out, reader.salvage
 
 

@@ -57,6 +57,43 @@ class Progress:
         sys.stderr.flush()
 
 
+MAX_PACING_WARNINGS = 3  # then one count at the end
+BACKWARD_STEP_NS = 1_000_000_000  # log times further back than this: a clock step
+
+
+class Pacing:
+    """When each sample is due, on the recording's clock made monotonic. Log times are
+    each source's own (the VNA's, the motion capture's), so neighbours in the file are
+    a few ms out of order: such a sample is due at once. A clock that stepped back
+    (more than BACKWARD_STEP_NS) or forward (a gap over max_gap_ns) would have made
+    the replay burst through the repeated stretch, or wait for days: the replay goes on
+    at pace from the step, and says so (``said``)."""
+
+    def __init__(self, max_gap_ns: int) -> None:
+        self.max_gap_ns = max_gap_ns
+        self.shift_ns = 0
+        self.newest_ns: int | None = None
+        self.said: str | None = None  # what the last call skipped, if it did
+        self.warned = 0
+
+    def at(self, log_time_ns: int) -> int:
+        t = log_time_ns + self.shift_ns
+        newest = self.newest_ns
+        self.said = None
+        if newest is not None and t < newest - BACKWARD_STEP_NS:
+            self.said = f"the clock stepped back {(newest - t) / 1e9:.1f} s: replayed at pace"
+            self.shift_ns += newest - t
+            t = newest
+        elif newest is not None and t - newest > self.max_gap_ns:
+            self.said = f"a gap of {(t - newest) / 1e9:.0f} s in the recording: skipped"
+            self.shift_ns -= t - newest - self.max_gap_ns
+            t = newest + self.max_gap_ns
+        if self.said is not None:
+            self.warned += 1
+        self.newest_ns = t if newest is None else max(newest, t)
+        return t
+
+
 class ReplayService(Service):
     def __init__(
         self,
@@ -72,7 +109,9 @@ class ReplayService(Service):
         self.path, self.speed, self.topics = path, speed, topics
         self.max_gap_s = max_gap_s  # a longer silence in the recording is skipped
         # Read and checked here, before any session opens: a bad file is one line.
-        messages, salvage = read_recording(path, topics)
+        # In file order, as the recorder took them: sorted by log time, a clock that
+        # stepped back interleaved two stretches of the flight.
+        messages, salvage = read_recording(path, topics, sort=False)
         # A lost channel's messages have no key to go back to.
         self.messages = [m for m in messages if not m.topic.startswith(LOST_CHANNEL_PREFIX)]
         if not self.messages:
@@ -113,30 +152,23 @@ class ReplayService(Service):
         self.round_trip(min(self.wait_subscribers_s, 5.0), PRIORITY)
         t0_log = messages[0].log_time_ns
         t0_wall = time.monotonic()
-        prev_log = t0_log
+        pace = Pacing(round(self.max_gap_s * 1e9))
         for i, m in enumerate(messages):
             if self.stop.is_set():
                 break
             if self.speed is not None:
-                gap_s = (m.log_time_ns - prev_log) / 1e9
-                if gap_s > self.max_gap_s:
-                    # A clock that stepped (a Pi without a real-time clock syncing in
-                    # flight) would make a faithful replay wait for days: skip it, say so.
-                    log.warning(
-                        "%s: a gap of %.0f s in the recording before sample %d: skipped",
-                        self.name,
-                        gap_s,
-                        i,
-                    )
-                    t0_wall -= (gap_s - self.max_gap_s) / self.speed
-                due = t0_wall + (m.log_time_ns - t0_log) / 1e9 / self.speed
+                t_ns = pace.at(m.log_time_ns)
+                if pace.said is not None and pace.warned <= MAX_PACING_WARNINGS:
+                    log.warning("%s: before sample %d: %s", self.name, i, pace.said)
+                due = t0_wall + (t_ns - t0_log) / 1e9 / self.speed
                 delay = due - time.monotonic()
                 if delay > 0 and self.stop.wait(delay):
                     break
-            prev_log = m.log_time_ns
             self.put(self._pubs[m.topic], m.payload)
             self.published += 1
             progress.update(i + 1)
+        if pace.warned > MAX_PACING_WARNINGS:
+            log.warning("%s: %d clock steps and gaps in all, skipped", self.name, pace.warned)
         progress.update(self.published, force=True)
         t0 = time.monotonic()
         self.flushed_by = self.round_trip(self.flush_timeout_s, PRIORITY)
