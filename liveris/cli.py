@@ -129,6 +129,20 @@ def cmd_schema(args: argparse.Namespace) -> int:
 
 
 # --- demo -----------------------------------------------------------------------------
+def _new_run_folder(stamp: Path) -> Path:
+    """stamp, or stamp-2, -3, ...: made here, so two demos started in the same second
+    never share one."""
+    for path in (stamp, *(stamp.with_name(f"{stamp.name}-{k}") for k in range(2, 1000))):
+        try:
+            path.mkdir(parents=True)
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise UsageError(f"cannot make the run folder {path} ({exc.strerror})") from None
+        return path
+    raise UsageError(f"{stamp}: a thousand runs in one second already")
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     if args.offline:
         from liveris.demo import run_offline_demo
@@ -145,13 +159,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if out.exists() and (not out.is_dir() or any(out.iterdir())):
             # A run's folder is its own: its sim.toml and summary.json describe its flight
             raise UsageError(f"--out {out} exists and is not an empty folder")
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # a dangling link, a file on the way, no permission
+            raise UsageError(f"--out {out}: cannot make the folder ({exc.strerror})") from None
     else:
-        stamp = Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-        out = next(
-            p
-            for p in (stamp, *(stamp.with_name(f"{stamp.name}-{k}") for k in range(2, 1000)))
-            if not p.exists()
-        )
+        out = _new_run_folder(Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     plan = DemoPlan(
         scenario=get_scenario(args.scenario),
         out=out,

@@ -255,3 +255,28 @@ def test_demo_never_writes_into_an_earlier_run(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "exists and is not an empty folder" in err[0], err
     assert (run / "sim.toml").read_text() == "# the earlier flight's\n"
+
+
+@pytest.mark.parametrize("where", ["dangling link", "under a file"])
+def test_demo_out_that_cannot_be_made_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], where: str
+) -> None:
+    """A dangling symlink or a path under a file as --out ended in a traceback."""
+    if where == "dangling link":
+        out = tmp_path / "link"
+        out.symlink_to(tmp_path / "nowhere" / "at-all")
+    else:
+        (tmp_path / "file").write_text("x")
+        out = tmp_path / "file" / "run"
+    assert main(["demo", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot make the folder" in err[0], err
+
+
+def test_two_demos_in_one_second_get_folders_of_their_own(tmp_path: Path) -> None:
+    from liveris.cli import _new_run_folder
+
+    stamp = tmp_path / "runs" / "20261216-120000"
+    made = [_new_run_folder(stamp) for _ in range(3)]
+    assert [p.name for p in made] == [stamp.name, f"{stamp.name}-2", f"{stamp.name}-3"]
+    assert all(p.is_dir() for p in made)
