@@ -162,11 +162,19 @@ def add_lossless_argument(p: argparse.ArgumentParser) -> None:
     )
 
 
-def bus_options(args: argparse.Namespace, doc: dict[str, Any], service: str = "") -> BusOptions:
+def bus_options(
+    args: argparse.Namespace,
+    doc: dict[str, Any],
+    service: str = "",
+    client_with_router: bool = False,
+) -> BusOptions:
     """Command line over the [zenoh] table of the config file over defaults. With a
     ``password_file`` the zenoh user defaults to the service's name, and "{service}" in
     the path is replaced by it, so one file serves every service on a host; the mode
-    then defaults to client, as authentication and access control live in the router."""
+    then defaults to client, as authentication and access control live in the router.
+    ``client_with_router``: given a router (``connect``) and no mode, a client. A zenoh
+    router forwards between its clients and its peers, never between two peers: a peer
+    on another host than the others, which listen on loopback, received nothing."""
     from liveris.config import ConfigError, section
 
     table = section(doc, "zenoh")
@@ -187,11 +195,13 @@ def bus_options(args: argparse.Namespace, doc: dict[str, Any], service: str = ""
     if scouting is not None and not isinstance(scouting, bool):
         raise ConfigError(f"zenoh.multicast_scouting: expected true or false, got {scouting!r}")
     user = table.get("user") or (service if table.get("password_file") else None)
+    connect = tuple(args.connect or table.get("connect", ()))
+    client_by_default = user is not None or (client_with_router and bool(connect))
     try:
         return BusOptions(
-            connect=tuple(args.connect or table.get("connect", ())),
+            connect=connect,
             listen=tuple(args.listen or table.get("listen", ())),
-            mode=args.mode or table.get("mode") or ("client" if user else "peer"),
+            mode=args.mode or table.get("mode") or ("client" if client_by_default else "peer"),
             namespace=args.namespace if args.namespace is not None else table.get("namespace", ""),
             multicast_scouting=False if args.no_multicast_scouting else scouting,
             low_latency=args.low_latency or bool(table.get("low_latency", False)),

@@ -200,6 +200,13 @@ SERVICE_HELP = {
 }
 
 
+# Off the critical path, and often on another host than the services (the recorder on
+# the ground laptop, a replay into the Pi's services): given a router, clients, which
+# the router forwards to and from. As peers listening on loopback, a recorder on the
+# laptop received nothing from the Pi's peers (a router never forwards between peers).
+CLIENTS_WITH_A_ROUTER = frozenset({"recorder", "replay"})
+
+
 def cmd_service(args: argparse.Namespace) -> int:
     from liveris.bus import bus_options, setup_logging
     from liveris.config import load_toml
@@ -207,7 +214,8 @@ def cmd_service(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
     doc = load_toml(args.config)
     set_rt_priority(args.rt_priority)
-    service = args.make(args, doc, bus_options(args, doc, args.command))
+    bus = bus_options(args, doc, args.command, args.command in CLIENTS_WITH_A_ROUTER)
+    service = args.make(args, doc, bus)
     with service:
         service.install_signal_handlers()
         service.run()
@@ -415,20 +423,17 @@ STATUS_USER = "operator"
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    import dataclasses
 
     import zenoh
 
     from liveris.bus import bus_options, query_status
-    from liveris.config import load_toml, section
+    from liveris.config import load_toml
     from schemas import keys
 
     doc = load_toml(args.config)
-    bus = bus_options(args, doc, STATUS_USER)
-    if args.mode is None and "mode" not in section(doc, "zenoh") and bus.connect:
-        # Given a router, ask it: a peer would also scout the LAN by multicast and list
-        # another rig's services as if they were this one's.
-        bus = dataclasses.replace(bus, mode="client")
+    # Given a router, ask it: a peer would also scout the LAN by multicast and list
+    # another rig's services as if they were this one's.
+    bus = bus_options(args, doc, STATUS_USER, client_with_router=True)
     with zenoh.open(bus.zenoh_config()) as session:
         tokens = session.liveliness().get(bus.key(f"{keys.ALIVE_PREFIX}/**"), timeout=args.timeout)
         alive = sorted(str(r.ok.key_expr) for r in tokens if r.ok is not None)

@@ -9,7 +9,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -122,12 +122,19 @@ class ProcessGroup:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def start(self, name: str, *args: str, file_size_limit: int | None = None) -> Proc:
+    def start(
+        self,
+        name: str,
+        *args: str,
+        file_size_limit: int | None = None,
+        wrapper: Sequence[str] = (),
+    ) -> Proc:
         """``liveris ARGS`` as a process; ``file_size_limit`` (bytes, RLIMIT_FSIZE) makes
-        a write past it fail with EFBIG, as a full disk would, and needs no privileges."""
-        argv = [sys.executable, "-m", "liveris.cli", *args]
+        a write past it fail with EFBIG, as a full disk would, and needs no privileges.
+        ``wrapper`` goes before the command and must exec it (``ip netns exec NS``)."""
+        argv = [*wrapper, sys.executable, "-m", "liveris.cli", *args]
         if file_size_limit is not None:
-            argv = [sys.executable, "-c", _LIMITED, str(file_size_limit), *args]
+            argv = [*wrapper, sys.executable, "-c", _LIMITED, str(file_size_limit), *args]
         proc = self._spawn(name, argv, "wb")
         self.procs.append(proc)
         return proc

@@ -1,0 +1,117 @@
+"""The two-host rig as compose deploys it, with a network namespace as the Pi: the
+router and the recorder on this host (the ground laptop), mav-ingest, predictor,
+optimizer and ris-driver in the namespace, connecting to the router over a veth link.
+Needs root and iproute2 (skipped without them)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from conftest import free_port, until
+
+from liveris.bus import BusOptions
+from liveris.fakes.flight_controller import FakeFlightController
+from liveris.fakes.ris_board import FakeRisBoard
+from liveris.procs import ProcessGroup, open_session
+from schemas import keys
+from services.recorder.mcap_io import read_recording
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="network namespaces")
+
+
+def _ip(*args: str) -> None:
+    subprocess.run(["ip", *args], check=True, capture_output=True, timeout=10)
+
+
+@pytest.fixture
+def pi_namespace() -> Iterator[tuple[str, str]]:
+    """(namespace, this host's address on the link to it); the namespace's loopback is
+    its own, as another host's is."""
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.skip("needs root and iproute2 for a network namespace")
+    tag = uuid.uuid4().hex[:6]
+    ns, here, there = f"lr{tag}", f"lrh{tag}", f"lrp{tag}"
+    net = f"10.{200 + int(tag[:2], 16) % 50}.{int(tag[2:4], 16)}"
+    try:
+        _ip("netns", "add", ns)
+    except (subprocess.CalledProcessError, OSError) as exc:
+        pytest.skip(f"cannot make a network namespace here: {exc}")
+    try:
+        _ip("link", "add", here, "type", "veth", "peer", "name", there)
+        _ip("link", "set", there, "netns", ns)
+        _ip("addr", "add", f"{net}.1/30", "dev", here)
+        _ip("link", "set", here, "up")
+        _ip("netns", "exec", ns, "ip", "addr", "add", f"{net}.2/30", "dev", there)
+        _ip("netns", "exec", ns, "ip", "link", "set", there, "up")
+        _ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
+        yield ns, f"{net}.1"
+    finally:
+        subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=10)
+        subprocess.run(["ip", "link", "del", here], capture_output=True, timeout=10)
+
+
+def test_a_recorder_on_the_ground_records_the_pi_services(
+    tmp_path: Path, pi_namespace: tuple[str, str]
+) -> None:
+    """A zenoh router never forwards between two peers: with the services listening on
+    loopback, a recorder on the laptop left a peer got nothing from the Pi. A recorder
+    given a router is a client, which the router serves; the peer control shows why."""
+    ns, host_ip = pi_namespace
+    port = free_port()
+    namespace = f"two{uuid.uuid4().hex[:6]}"
+    pi = ["--connect", f"tcp/{host_ip}:{port}", "--namespace", namespace]
+    ground = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", namespace]
+    as_client, as_peer = tmp_path / "client.mcap", tmp_path / "peer.mcap"
+    with (
+        FakeFlightController() as fc,
+        FakeRisBoard(model_wire_time=False) as board,
+        ProcessGroup(tmp_path / "logs") as group,
+    ):
+        group.start(
+            "router", "router", "--listen", f"tcp/0.0.0.0:{port}", "--no-multicast-scouting"
+        )
+        me = open_session(
+            BusOptions(connect=(f"tcp/127.0.0.1:{port}",), mode="client", namespace=namespace)
+        )
+        try:
+            on_pi = ["ip", "netns", "exec", ns]
+            recorder = group.start("recorder", "recorder", "--out", str(as_client), *ground)
+            control = group.start(
+                "recorder-peer", "recorder", "--out", str(as_peer), "--mode", "peer", *ground
+            )
+            group.start(
+                "ris-driver",
+                "ris-driver",
+                "--device",
+                board.device,
+                "--fallback",
+                "off",
+                *pi,
+                wrapper=on_pi,
+            )
+            group.start("optimizer", "optimizer", "--scenario", "ii", *pi, wrapper=on_pi)
+            group.start("predictor", "predictor", *pi, wrapper=on_pi)
+            group.start("mav-ingest", "mav-ingest", "--device", fc.device, *pi, wrapper=on_pi)
+
+            def configs() -> int:
+                return sum(1 for _, h in board.log.latched if h != "0" * 30)
+
+            assert until(lambda: configs() >= 50, 40), group.log_tails(15)
+            group.stop(only=[recorder, control])  # SIGTERM: the files are finished
+        finally:
+            me.close()
+    messages, salvage = read_recording(as_client)
+    topics = {m.topic for m in messages}
+    wanted = {keys.UAV_STATE, keys.RIS_POSE_PRED, keys.RIS_CONFIG, keys.RIS_APPLIED}
+    assert wanted <= topics, (topics, salvage.describe())
+    assert sum(m.topic == keys.UAV_STATE for m in messages) >= 50
+    # the control: the same recorder as a peer (what it was) got none of the Pi's samples
+    peer_topics = {m.topic for m in read_recording(as_peer)[0]} if as_peer.exists() else set()
+    assert not (wanted & peer_topics), peer_topics
