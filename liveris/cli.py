@@ -688,8 +688,17 @@ def log_filter_without_secrets(rust_log: str) -> str:
         verbose |= level.strip().lower() not in _QUIET_LEVELS
     if not verbose:
         return rust_log
-    kept = [d for d in directives if not d.split("=", 1)[0].strip().startswith(SECRET_LOG_TARGET)]
-    return ",".join([*kept, f"{SECRET_LOG_TARGET}=info"])
+
+    def level(d: str) -> str:
+        return (d.rsplit("=", 1)[1] if "=" in d else "trace").strip().lower()
+
+    def secret(d: str) -> bool:
+        return d.split("=", 1)[0].strip().startswith(SECRET_LOG_TARGET)
+
+    # the user's own quieter levels for it stay (zenoh::api::session=off became info)
+    kept = [d for d in directives if not secret(d) or level(d) in _QUIET_LEVELS]
+    exact = any(secret(d) and d.split("=", 1)[0].strip() == SECRET_LOG_TARGET for d in kept)
+    return ",".join(kept if exact else [*kept, f"{SECRET_LOG_TARGET}=info"])
 
 
 def _init_zenoh_log() -> None:

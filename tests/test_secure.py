@@ -320,6 +320,15 @@ def test_the_password_printing_target_is_held_at_info(rust_log: str, capped: boo
     assert session == [f"{SECRET_LOG_TARGET}=info"], out
 
 
+@pytest.mark.parametrize("quiet", ["off", "error", "warn"])
+def test_a_quieter_level_of_the_users_own_for_that_target_stays(quiet: str) -> None:
+    """zenoh::api::session=off beside zenoh=debug was made info: louder than asked."""
+    from liveris.cli import SECRET_LOG_TARGET, log_filter_without_secrets
+
+    out = log_filter_without_secrets(f"zenoh=debug,{SECRET_LOG_TARGET}={quiet}")
+    assert out.split(",") == ["zenoh=debug", f"{SECRET_LOG_TARGET}={quiet}"], out
+
+
 @pytest.mark.parametrize("rust_log", ["zenoh=debug", "zenoh=4", "zenoh"])
 def test_debug_logs_show_no_password(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rust_log: str
