@@ -330,7 +330,7 @@ def _touchstone_s21(path: Path, carrier_hz: float) -> tuple[float | None, float]
     t_s = None
     data: list[list[float]] = []
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a BOM, as Windows tools write
     except OSError as exc:
         raise SourceFormatError(f"{path}: cannot read ({exc.strerror})") from None
     except UnicodeDecodeError:

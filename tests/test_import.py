@@ -237,3 +237,12 @@ def test_a_csv_with_a_byte_order_mark_reads(tmp_path: Path) -> None:
     f = tmp_path / "vna.csv"
     f.write_bytes("\ufefft_s,s21_db\n0.00,-60.5\n".encode())
     assert [(v.t_ns, v.s21_db) for v in read_vna([f])] == [(0, -60.5)]
+
+
+def test_a_touchstone_sweep_with_a_byte_order_mark_reads(tmp_path: Path) -> None:
+    """Windows VNA software writes a BOM before the first "!": the sweep's time comment
+    was then not seen."""
+    p = tmp_path / "sweep.s2p"
+    text = "! t_s = 0.5\n# GHz S DB R 50\n5.385 -20 0 -61 10 -90 0 -20 0\n"
+    p.write_bytes(("\ufeff" + text).encode())
+    assert [(v.t_ns, v.s21_db) for v in read_vna([p])] == [(500_000_000, -61.0)]
