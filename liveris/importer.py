@@ -168,6 +168,7 @@ def read_bin(path: str | Path) -> list[UavState]:
 
 # --- CSV helpers -------------------------------------------------------------------------
 Row = tuple[int, list[str]]  # (line number in the file, cells)
+_Pose = tuple[int, list[float], list[float], int]  # (t_ns, position, attitude, line)
 # Times every source must keep to: MCAP stores unsigned nanoseconds, and the evaluation
 # holds them in int64 arrays.
 TIME_END_NS = 1 << 63
@@ -241,7 +242,7 @@ def read_mcs(
     path = Path(path)
     rows = _rows(path)
     header = _header(rows, path)
-    poses: list[tuple[int, list[float], list[float]]] = []
+    poses: list[_Pose] = []
     if header[0].lower() == "objects":  # Vicon Tracker
         poses = _vicon_poses(rows, path)
     else:
@@ -261,28 +262,31 @@ def read_mcs(
             ) from None
         for r in rows[1:]:
             v = _floats(r, idx, path)
-            poses.append((_time_ns(header, r, path), v[:3], v[3:]))
+            poses.append((_time_ns(header, r, path), v[:3], v[3:], r[0]))
     if not poses:
         raise SourceFormatError(f"{path}: no samples")
     lever_flu = np.array(frd_to_flu(lever_arm_frd_m))
     out = []
-    for t, p, e in poses:
+    for t, p, e, line in poses:
         pos = np.array(p)
         body = tuple(p)
         if tracks == "body":  # eq. (13): the RIS centre through the lever arm
             pos = pos + euler_zyx_to_matrix(*e) @ lever_flu
-        out.append(
-            McsPose(
-                t_ns=t,
-                position_nwu_m=tuple(pos),
-                attitude_nwu_rad=tuple(e),
-                body_position_nwu_m=body if tracks == "body" else None,
+        try:
+            out.append(
+                McsPose(
+                    t_ns=t,
+                    position_nwu_m=tuple(pos),
+                    attitude_nwu_rad=tuple(e),
+                    body_position_nwu_m=body if tracks == "body" else None,
+                )
             )
-        )
+        except SchemaError as exc:  # out of the message's bounds: say where
+            raise SourceFormatError(f"{path}:{line}: {exc}") from None
     return out
 
 
-def _vicon_poses(rows: list[Row], path: Path) -> list[tuple[int, list[float], list[float]]]:
+def _vicon_poses(rows: list[Row], path: Path) -> list[_Pose]:
     """Vicon Tracker's export: Objects, the rate, the object, the column names, units."""
     if len(rows) < 5:
         raise SourceFormatError(f"{path}: a Vicon export cut short ({len(rows)} of 5 header lines)")
@@ -315,6 +319,7 @@ def _vicon_poses(rows: list[Row], path: Path) -> list[tuple[int, list[float], li
                 _ns((v[0] - 1) / rate_hz, path, line),
                 [x * lin for x in v[4:7]],
                 [x * ang for x in v[1:4]],
+                line,
             )
         )
     return poses

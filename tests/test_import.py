@@ -246,3 +246,12 @@ def test_a_touchstone_sweep_with_a_byte_order_mark_reads(tmp_path: Path) -> None
     text = "! t_s = 0.5\n# GHz S DB R 50\n5.385 -20 0 -61 10 -90 0 -20 0\n"
     p.write_bytes(("\ufeff" + text).encode())
     assert [(v.t_ns, v.s21_db) for v in read_vna([p])] == [(500_000_000, -61.0)]
+
+
+def test_a_motion_capture_pose_out_of_bounds_names_its_line(tmp_path: Path) -> None:
+    from liveris.importer import read_mcs
+
+    f = tmp_path / "mcs.csv"
+    f.write_text("t_s,x_m,y_m,z_m,roll_rad,pitch_rad,yaw_rad\n0,0,0,2,0,0,0\n0.01,1e6,0,2,0,0,0\n")
+    with pytest.raises(SourceFormatError, match=r"mcs\.csv:3: McsPose\.position_nwu_m"):
+        read_mcs(f, "ris")
