@@ -12,10 +12,12 @@ blocking ``recv`` would not.
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import logging
 import re
 import signal
+import socket
 import threading
 import time
 from collections import deque
@@ -35,9 +37,46 @@ T_contra = TypeVar("T_contra", contravariant=True)
 
 # Where a peer listens unless told: zenoh's own default is every interface, and a peer
 # that anyone on the network could connect to takes their puts past any router's access
-# control. On loopback, peers on one host still link to each other directly (the short
-# path the critical path wants); peers on other hosts reach them through the router.
+# control. On loopback, peers on one host link to each other directly (the short path
+# the critical path wants). See peer_listen_default for peers on two hosts.
 PEER_LISTEN_DEFAULT = ("tcp/127.0.0.1:0",)
+
+
+def peer_listen_default(connect: Iterable[str]) -> tuple[str, ...]:
+    """Loopback, and for each router on another host the local address this host reaches
+    it by. A zenoh router never forwards between two peers: peers on loopback alone, on
+    the Pi and on the laptop, never linked, and a recorder on the laptop received
+    nothing. The address faces the router's network, whose members may join the bus
+    through the router anyway (docs/security.md)."""
+    out = list(PEER_LISTEN_DEFAULT)
+    for endpoint in connect:
+        local = _local_address_towards(endpoint)
+        if local is not None:
+            listen = f"tcp/[{local}]:0" if ":" in local else f"tcp/{local}:0"
+            if listen not in out:
+                out.append(listen)
+    return tuple(out)
+
+
+def _local_address_towards(endpoint: str) -> str | None:
+    """This host's address on the route to a tcp/udp endpoint's host; None for a
+    loopback or unresolvable one (then nothing but loopback is listened on)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto not in ("tcp", "udp") or not rest:
+        return None
+    rest = rest.split("#", 1)[0].split("?", 1)[0]
+    host, _, port = rest.rpartition(":")
+    host = host.strip("[]")
+    try:
+        family, _, _, _, address = socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)[0]
+        if ipaddress.ip_address(address[0]).is_loopback:
+            return None
+        with socket.socket(family, socket.SOCK_DGRAM) as probe:
+            probe.connect(address)  # a UDP connect sends nothing: it only picks the route
+            local = probe.getsockname()[0]
+    except (OSError, ValueError, IndexError):
+        return None
+    return None if ipaddress.ip_address(local).is_loopback else local
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,7 +134,7 @@ class BusOptions:
         conf.insert_json5("mode", json.dumps(self.mode))
         if self.connect:
             conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-        listen = self.listen or (PEER_LISTEN_DEFAULT if self.mode == "peer" else ())
+        listen = self.listen or (peer_listen_default(self.connect) if self.mode == "peer" else ())
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.scouts))
@@ -172,9 +211,8 @@ def bus_options(
     ``password_file`` the zenoh user defaults to the service's name, and "{service}" in
     the path is replaced by it, so one file serves every service on a host; the mode
     then defaults to client, as authentication and access control live in the router.
-    ``client_with_router``: given a router (``connect``) and no mode, a client. A zenoh
-    router forwards between its clients and its peers, never between two peers: a peer
-    on another host than the others, which listen on loopback, received nothing."""
+    ``client_with_router``: given a router (``connect``) and no mode, a client (a tool
+    that asks the router, and scouts nothing)."""
     from liveris.config import ConfigError, section
 
     table = section(doc, "zenoh")

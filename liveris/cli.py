@@ -200,13 +200,6 @@ SERVICE_HELP = {
 }
 
 
-# Off the critical path, and often on another host than the services (the recorder on
-# the ground laptop, a replay into the Pi's services): given a router, clients, which
-# the router forwards to and from. As peers listening on loopback, a recorder on the
-# laptop received nothing from the Pi's peers (a router never forwards between peers).
-CLIENTS_WITH_A_ROUTER = frozenset({"recorder", "replay"})
-
-
 def cmd_service(args: argparse.Namespace) -> int:
     from liveris.bus import bus_options, setup_logging
     from liveris.config import load_toml
@@ -214,8 +207,7 @@ def cmd_service(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
     doc = load_toml(args.config)
     set_rt_priority(args.rt_priority)
-    bus = bus_options(args, doc, args.command, args.command in CLIENTS_WITH_A_ROUTER)
-    service = args.make(args, doc, bus)
+    service = args.make(args, doc, bus_options(args, doc, args.command))
     with service:
         service.install_signal_handlers()
         service.run()

@@ -196,7 +196,7 @@ def check_command(name: str, argv: list[str]) -> None:
     file, as the service will: a bad one is one line before anything starts (not five
     restarts of a service that exits at once)."""
     from liveris.bus import bus_options
-    from liveris.cli import CLIENTS_WITH_A_ROUTER, build_parser, predict_optimize
+    from liveris.cli import build_parser, predict_optimize
     from liveris.config import load_toml
 
     err = io.StringIO()
@@ -210,7 +210,7 @@ def check_command(name: str, argv: list[str]) -> None:
         return
     try:
         doc = load_toml(args.config)
-        bus = bus_options(args, doc, args.command, args.command in CLIENTS_WITH_A_ROUTER)
+        bus = bus_options(args, doc, args.command)
         if args.command == "predict-optimize":
             predict_optimize(args, doc, bus)
         else:

@@ -16,10 +16,9 @@ from pathlib import Path
 import pytest
 from conftest import free_port, until
 
-from liveris.bus import BusOptions
 from liveris.fakes.flight_controller import FakeFlightController
 from liveris.fakes.ris_board import FakeRisBoard
-from liveris.procs import ProcessGroup, open_session
+from liveris.procs import ProcessGroup
 from schemas import keys
 from services.recorder.mcap_io import read_recording
 
@@ -60,15 +59,15 @@ def pi_namespace() -> Iterator[tuple[str, str]]:
 def test_a_recorder_on_the_ground_records_the_pi_services(
     tmp_path: Path, pi_namespace: tuple[str, str]
 ) -> None:
-    """A zenoh router never forwards between two peers: with the services listening on
-    loopback, a recorder on the laptop left a peer got nothing from the Pi. A recorder
-    given a router is a client, which the router serves; the peer control shows why."""
+    """A zenoh router never forwards between two peers: with every peer listening on
+    loopback alone, the recorder on the laptop recorded nothing from the Pi's services.
+    A peer given a router on another host listens on its address towards it too."""
     ns, host_ip = pi_namespace
     port = free_port()
     namespace = f"two{uuid.uuid4().hex[:6]}"
     pi = ["--connect", f"tcp/{host_ip}:{port}", "--namespace", namespace]
     ground = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", namespace]
-    as_client, as_peer = tmp_path / "client.mcap", tmp_path / "peer.mcap"
+    out = tmp_path / "flight.mcap"
     with (
         FakeFlightController() as fc,
         FakeRisBoard(model_wire_time=False) as board,
@@ -77,41 +76,39 @@ def test_a_recorder_on_the_ground_records_the_pi_services(
         group.start(
             "router", "router", "--listen", f"tcp/0.0.0.0:{port}", "--no-multicast-scouting"
         )
-        me = open_session(
-            BusOptions(connect=(f"tcp/127.0.0.1:{port}",), mode="client", namespace=namespace)
+        on_pi = ["ip", "netns", "exec", ns]
+        recorder = group.start("recorder", "recorder", "--out", str(out), *ground)
+        group.start(
+            "ris-driver",
+            "ris-driver",
+            "--device",
+            board.device,
+            "--fallback",
+            "off",
+            *pi,
+            wrapper=on_pi,
         )
-        try:
-            on_pi = ["ip", "netns", "exec", ns]
-            recorder = group.start("recorder", "recorder", "--out", str(as_client), *ground)
-            control = group.start(
-                "recorder-peer", "recorder", "--out", str(as_peer), "--mode", "peer", *ground
-            )
-            group.start(
-                "ris-driver",
-                "ris-driver",
-                "--device",
-                board.device,
-                "--fallback",
-                "off",
-                *pi,
-                wrapper=on_pi,
-            )
-            group.start("optimizer", "optimizer", "--scenario", "ii", *pi, wrapper=on_pi)
-            group.start("predictor", "predictor", *pi, wrapper=on_pi)
-            group.start("mav-ingest", "mav-ingest", "--device", fc.device, *pi, wrapper=on_pi)
+        group.start("optimizer", "optimizer", "--scenario", "ii", *pi, wrapper=on_pi)
+        group.start("predictor", "predictor", *pi, wrapper=on_pi)
+        group.start("mav-ingest", "mav-ingest", "--device", fc.device, *pi, wrapper=on_pi)
 
-            def configs() -> int:
-                return sum(1 for _, h in board.log.latched if h != "0" * 30)
+        def configs() -> int:
+            return sum(1 for _, h in board.log.latched if h != "0" * 30)
 
-            assert until(lambda: configs() >= 50, 40), group.log_tails(15)
-            group.stop(only=[recorder, control])  # SIGTERM: the files are finished
-        finally:
-            me.close()
-    messages, salvage = read_recording(as_client)
+        assert until(lambda: configs() >= 50, 40), group.log_tails(15)
+        group.stop(only=[recorder])  # SIGTERM: the file is finished
+    messages, salvage = read_recording(out)
     topics = {m.topic for m in messages}
     wanted = {keys.UAV_STATE, keys.RIS_POSE_PRED, keys.RIS_CONFIG, keys.RIS_APPLIED}
     assert wanted <= topics, (topics, salvage.describe())
     assert sum(m.topic == keys.UAV_STATE for m in messages) >= 50
-    # the control: the same recorder as a peer (what it was) got none of the Pi's samples
-    peer_topics = {m.topic for m in read_recording(as_peer)[0]} if as_peer.exists() else set()
-    assert not (wanted & peer_topics), peer_topics
+
+
+def test_a_peer_listens_towards_a_router_on_another_host_and_on_loopback() -> None:
+    from liveris.bus import PEER_LISTEN_DEFAULT, peer_listen_default
+
+    assert peer_listen_default([]) == PEER_LISTEN_DEFAULT
+    assert peer_listen_default(["tcp/127.0.0.1:7447", "tcp/[::1]:7447"]) == PEER_LISTEN_DEFAULT
+    # an unresolvable host or another protocol: loopback alone, no exception
+    assert peer_listen_default(["tcp/no-such-host.invalid:7447"]) == PEER_LISTEN_DEFAULT
+    assert peer_listen_default(["tls/192.0.2.1:7447"]) == PEER_LISTEN_DEFAULT
