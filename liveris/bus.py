@@ -775,9 +775,11 @@ class Service:
             info = zenoh.SourceInfo(numbering[0], sn)
         try:
             pub.put(payload, source_info=info)
-        except zenoh.ZError:
+        except (zenoh.ZError, RuntimeError):
+            # closing: the publisher went away under this last sample, or is being
+            # undeclared by close() on another thread ("Already mutably borrowed")
             if self.stop.is_set():
-                return  # closing: the publisher went away under this last sample
+                return
             raise
         with self._lock:
             self.counters.messages_out += 1
