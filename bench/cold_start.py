@@ -1,4 +1,4 @@
-"""What the first optimizer update after an idle gap costs, in each kind of thread (issue 6).
+"""What the first optimizer update after an idle gap costs, in each kind of thread.
 
     python bench/cold_start.py [--samples 200] [--gap-ms 3] [--short]
 

@@ -1,4 +1,4 @@
-"""One service under a flood: its throughput and CPU per message (issue 6).
+"""One service under a flood: its throughput and CPU per message.
 
     python bench/flood.py [predictor|optimizer] [--messages 20000] [--lossless] [--short]
 

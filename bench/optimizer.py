@@ -1,4 +1,4 @@
-"""Microseconds per RIS solve, channel computation included (issue 2 targets).
+"""Microseconds per RIS solve, channel computation included (against TARGETS_US).
 
     python bench/optimizer.py            # full: M = 120, 256, 1024, 4096
     python bench/optimizer.py --short    # a few hundred ms, CI smoke test

@@ -1,4 +1,4 @@
-"""End-to-end latency, headroom and cost of the five services (issue 6).
+"""End-to-end latency, headroom and cost of the five services.
 
     python bench/pipeline.py latency [--topology router|client|p2p] [--seconds 60] [--rate-hz 50]
     python bench/pipeline.py headroom [--rates 50,100,200,500,1000] [--seconds 60]

@@ -1,4 +1,4 @@
-"""Replay throughput (issue 6): a 10-minute 50 Hz recording through predictor and
+"""Replay throughput: a 10-minute 50 Hz recording through predictor and
 optimizer with ``liveris replay --speed max``; target >= 100 times real time.
 
     python bench/replay.py [--minutes 10] [--short]

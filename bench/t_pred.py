@@ -1,4 +1,4 @@
-"""t_pred from measurement (issue 6): a simulated flight with ``--t-pred auto``, then
+"""t_pred from measurement: a simulated flight with ``--t-pred auto``, then
 every fixed value recomputed offline from the same recorded states.
 
     python bench/t_pred.py [--hover-s 20] [--short]

@@ -1,4 +1,4 @@
-"""What one bus hop costs: a two-process ping-pong over zenoh-python or raw TCP (issue 6).
+"""What one bus hop costs: a two-process ping-pong over zenoh-python or raw TCP.
 
     python bench/zenoh_hop.py [--transport router|p2p|tcp] [--rate-hz 50] [--seconds 10]
     python bench/zenoh_hop.py --rate-hz 0        # back to back: the next ping on the pong

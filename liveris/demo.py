@@ -1,8 +1,9 @@
-"""Offline example of both cores on a synthetic hover (until the simulated flight lab
-of issue 4 replaces it): the vehicle sways around the scenario's target by sums of
-sinusoids of the size REFERENCE section 5 gives (cm, hundredths of a rad); the IMU
-reads the exact specific force and body rate plus white noise; the RIS pose is
-predicted t_pred ahead and the pattern chosen for it is scored at the true pose."""
+"""Offline example of both cores on a synthetic hover (docs/simulation.md, Offline demo;
+the simulated flight lab is the full version): the vehicle sways around the scenario's
+target by sums of sinusoids of the size an indoor hover has (cm, hundredths of a rad;
+docs/simulation.md, Vehicle); the IMU reads the exact specific force and body rate
+plus white noise; the RIS pose is predicted t_pred ahead and the pattern chosen for it
+is scored at the true pose."""
 
 from __future__ import annotations
 

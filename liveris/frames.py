@@ -17,7 +17,7 @@ V3 = tuple[float, float, float]
 
 GRAVITY_M_S2 = 9.80665
 # Gravity in the world frame, NED: the accelerometer reads specific force, so the
-# world acceleration is R f_body + G_NED (REFERENCE section 3).
+# world acceleration is R f_body + G_NED (docs/frames.md, Gravity and specific force).
 G_NED_M_S2: V3 = (0.0, 0.0, GRAVITY_M_S2)
 
 

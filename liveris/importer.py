@@ -423,7 +423,7 @@ def read_ris_log(
     path: str | Path, n_elements: int = 120
 ) -> tuple[list[RisLatched], list[RisApplied]]:
     """The board's patterns: upper-case hex of n_elements bits (the board's own replies,
-    REFERENCE section 1), times that never go backwards."""
+    docs/ris-board.md, Protocol), times that never go backwards."""
     path = Path(path)
     rows = _rows(path)
     header = _header(rows, path)

@@ -1,4 +1,4 @@
-"""The paper's three measurement scenarios (REFERENCE section 4), NWU metres."""
+"""The paper's three measurement scenarios (docs/scenarios.md), NWU metres."""
 
 from __future__ import annotations
 

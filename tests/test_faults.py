@@ -1,4 +1,4 @@
-"""Faults survived (issue 7): line noise, a lost flight-controller link, a silent or
+"""Faults survived: line noise, a lost flight-controller link, a silent or
 babbling board, a router restart, a killed recorder, poisoned messages."""
 
 from __future__ import annotations

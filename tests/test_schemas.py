@@ -148,7 +148,7 @@ def test_json_schema_matches_the_contract() -> None:
         RisConfig: {"seq", "bits", "hex", "mode", "solver", "h_eff_db", "c_rad"},
         RisApplied: {"seq", "hex", "t_sent_ns", "t_applied_ns", "rtt_ns", "source"},
         RisLatched: {"t_ns", "hex"},
-        McsPose: {"t_ns", "position_nwu_m", "attitude_nwu_rad"},  # issue 5's contract
+        McsPose: {"t_ns", "position_nwu_m", "attitude_nwu_rad"},  # what import writes, eval reads
         VnaS21: {"t_ns", "s21_db"},
     }
     for cls in ALL_MESSAGES:

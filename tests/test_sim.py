@@ -1,4 +1,4 @@
-"""Simulators against their specifications: REFERENCE section 5 hover figures, the
+"""Simulators against their specifications: the hover figures of docs/simulation.md, the
 IMU filter, reproducibility, MAVLink and motion capture over the real interfaces,
 the board's wire time, and S21 in the specular and steered geometries."""
 

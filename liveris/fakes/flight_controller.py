@@ -1,4 +1,4 @@
-"""A byte-level fake of an ArduPilot flight controller on a pty (REFERENCE section 2).
+"""A byte-level fake of an ArduPilot flight controller on a pty (docs/mavlink.md).
 
 Sends HEARTBEAT at 1 Hz; honours MAV_CMD_SET_MESSAGE_INTERVAL (param3 must be 0)
 with COMMAND_ACK; answers TIMESYNC; streams LOCAL_POSITION_NED, ATTITUDE and

@@ -1,4 +1,4 @@
-"""A byte-level fake of the RIS board on a pty (REFERENCE section 1), quirks included.
+"""A byte-level fake of the RIS board on a pty (docs/ris-board.md), quirks included.
 
 - commands end in ``\\n`` only; ``\\r`` or any character outside 0-9, A-Z, ``-``, ``=``
   (after case folding; ``!``/``?`` start a command) clears the 128-character buffer,

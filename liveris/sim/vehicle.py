@@ -36,14 +36,15 @@ G_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
 
 @dataclass(frozen=True, slots=True)
 class VehicleConfig:
-    """Defaults from REFERENCE section 5 (literature values) where it has them.
+    """Defaults from literature values where there are any (docs/simulation.md,
+    Parameter sources).
 
-    Disturbance and controller values were tuned so the hover wanders like
-    REFERENCE's indoor X500 estimate (seed 1, 30 s: 2.1/2.5 cm in x/y, 1.4 cm in z,
-    0.027/0.025 rad roll/pitch; other seeds spread by about a third), with gusts
-    short enough (0.3 s) to give the frequent x changes the paper describes. The EKF
-    trails the truth by 20 ms (motion-capture fixes over Wi-Fi at 5 Hz) with a 2 mm
-    coloured error.
+    Disturbance and controller values were tuned so the hover wanders like the
+    indoor X500 estimate of docs/simulation.md, Vehicle (seed 1, 30 s: 2.1/2.5 cm in
+    x/y, 1.4 cm in z, 0.027/0.025 rad roll/pitch; other seeds spread by about a third),
+    with gusts short enough (0.3 s) to give the frequent x changes the paper describes.
+    The EKF trails the truth by 20 ms (motion-capture fixes over Wi-Fi at 5 Hz) with a
+    2 mm coloured error.
     """
 
     seed: int = 1
@@ -69,7 +70,7 @@ class VehicleConfig:
     gust_tau_s: float = 0.3
     torque_std_rad_s2: float = 0.8  # disturbance angular acceleration, each axis
     torque_tau_s: float = 0.3
-    # --- IMU (PX4/RotorS simulator defaults, REFERENCE section 5)
+    # --- IMU (PX4/RotorS simulator defaults, docs/simulation.md, IMU)
     gyro_noise_rad_s_rt_hz: float = 3.39e-4
     accel_noise_m_s2_rt_hz: float = 4e-3
     gyro_bias_walk_rad_s2_rt_hz: float = 3.88e-5

@@ -1,4 +1,4 @@
-"""From decoded MAVLink messages to UavState (REFERENCE section 2). Pure: no I/O.
+"""From decoded MAVLink messages to UavState (docs/mavlink.md). Pure: no I/O.
 
 Messages arrive as objects with pymavlink's attribute names (``get_type()``, ``x``,
 ``time_boot_ms`` ...); this module does not import pymavlink, so tests can feed it

@@ -2,10 +2,10 @@
 
 pymavlink's robust parser drops whatever it consumed for a frame that fails its
 CRC, so a noise byte that looks like a start byte (a 1-in-128 chance) swallows up
-to 255 bytes of good frames behind it (REFERENCE section 2). Here a candidate is
-only accepted when its CRC (with the message's CRC_EXTRA) checks; otherwise the
-search resumes one byte after the false start, so a good frame is lost only if
-noise overwrote it.
+to 255 bytes of good frames behind it (docs/mavlink.md, Framing and
+resynchronisation). Here a candidate is only accepted when its CRC (with the
+message's CRC_EXTRA) checks; otherwise the search resumes one byte after the false
+start, so a good frame is lost only if noise overwrote it.
 """
 
 from __future__ import annotations

@@ -142,7 +142,7 @@ class MavIngestService(Service):
                 continue
             if now - self.requested_at.get(msg_id, -1e9) < REQUEST_RETRY_S:
                 continue
-            # param3 must be 0 (REFERENCE section 2); ArduPilot answers COMMAND_ACK.
+            # param3 must be 0 (docs/mavlink.md, Stream set-up); ArduPilot answers COMMAND_ACK.
             self.conn.mav.command_long_send(
                 *self.target,
                 MAV_CMD_SET_MESSAGE_INTERVAL,

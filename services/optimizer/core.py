@@ -6,8 +6,8 @@ theta = -A, A = 0.5012 (-3 dB). h_eff = sum_m h_m theta_m (eq. 1).
 
 Solvers:
   paper  the 8 common phases C of eq. (16), rounding rd(.), best |h_eff| (eq. 15)
-  exact  the global optimum over all 2^M patterns by the arc sweep of REFERENCE
-         section 6, O(M log M)
+  exact  the global optimum over all 2^M patterns by the arc sweep of
+         docs/channel-and-solver.md (The exact solver), O(M log M)
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ ElementOrder = Literal["row_major", "column_major"]
 
 @dataclass(frozen=True, slots=True)
 class RisGeometry:
-    """Element layout on the RIS plane (REFERENCE section 1 defaults: 10 x 12).
+    """Element layout on the RIS plane (docs/ris-board.md, Element layout: 10 x 12).
 
     The plane is the body x-y plane. Columns run along body +x (forward) at
     ``pitch_x_m``, rows along body +y (FRD: right) at ``pitch_y_m``, centred on the

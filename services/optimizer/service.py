@@ -2,7 +2,7 @@
 
 A put on ris/mode with ``active``, ``off``, ``static`` or ``alternate`` (plain text or
 ``{"mode": "..."}``) changes the mode at once and ends any running schedule. The
-built-in ``paper`` schedule is the paper's five phases (REFERENCE section 4):
+built-in ``paper`` schedule is the paper's five phases (docs/scenarios.md, Schedule):
 alternate, active, alternate, active, alternate, ``phase_s`` each (10 s in the paper),
 timed from the first pose; after the last phase the optimizer holds the last mode.
 """

@@ -4,7 +4,7 @@ Forward propagation from the last EKF state over t_pred with bias-corrected IMU 
   attitude  q(t+T) = q (x) exp(w T)                                  (eqs. 7-8)
   position  p(t+T) = p + v T + 1/2 a_w T^2,  a_w = R(q (x) exp(w T/2)) f + g_ned
             (midpoint rotation, eqs. 9-11; gravity in the physical form of
-            REFERENCE section 3 instead of the paper's R (a - rho))
+            docs/frames.md, Gravity and specific force, instead of the paper's R (a - rho))
   RIS       p_ris  = p(t+T) + R(q(t+T)) l_ris_frd                    (eqs. 12-13)
 """
 

@@ -1,4 +1,4 @@
-"""RIS board protocol and the driver's decisions (REFERENCE section 1). Pure: no I/O.
+"""RIS board protocol and the driver's decisions (docs/ris-board.md). Pure: no I/O.
 
 The board takes ``!0x<hex>\\n`` and answers ``#OK\\n``; it drops a command that
 arrives while it is busy and answers nothing to a bad one, so the driver sends one
