@@ -2,7 +2,7 @@
 
 Quaternions are (w, x, y, z), Hamilton convention, active rotation body -> world:
 ``v_world = R(q) v_body``. Euler angles are ZYX (yaw, then pitch, then roll):
-``R = Rz(yaw) Ry(pitch) Rx(roll)`` (paper eq. 12). The predictor runs once per
+``R = Rz(yaw) Ry(pitch) Rx(roll)`` (paper eq. 10). The predictor runs once per
 sample on 3- and 4-vectors, where numpy's per-call overhead dominates, hence floats.
 """
 

@@ -92,7 +92,7 @@ def test_exact_equals_brute_force_on_geometric_channels() -> None:
 
 
 def paper_by_definition(dh: np.ndarray, dg: np.ndarray) -> float:
-    """Eq. (15) written out: phi*_m(C) = C - 2 pi (dh + dg) / lambda, rounded by rd."""
+    """Eqs. (14)-(16) written out: phi*_m(C) = C - 2 pi (dh + dg) / lambda, rounded by rd."""
     lam = C_LIGHT / NU
     amp = (C_LIGHT / (4 * math.pi * NU)) ** 2 / (dh * dg)
     phase = 2 * math.pi / lam * (dh + dg)

@@ -5,7 +5,7 @@ An element in state 0 reflects with theta = 1, in state 1 (180 deg) with
 theta = -A, A = 0.5012 (-3 dB). h_eff = sum_m h_m theta_m (eq. 1).
 
 Solvers:
-  paper  the 8 common phases C of eq. (16), rounding rd(.), best |h_eff| (eq. 15)
+  paper  the 8 common phases C of eq. (15), rounding rd(.), best |h_eff| (eq. 16)
   exact  the global optimum over all 2^M patterns by the arc sweep of
          docs/channel-and-solver.md (The exact solver), O(M log M)
 """
@@ -26,7 +26,7 @@ DEFAULT_CARRIER_HZ = 5.385e9
 # Reflection amplitude of the 180 deg state: the paper's 3 dB loss.
 DEFAULT_AMPLITUDE_180 = 0.5012
 TWO_PI = 2 * math.pi
-# Eq. (16): the paper's candidate common phases.
+# Eq. (15): the paper's candidate common phases.
 PAPER_C_RAD = np.arange(8) * (math.pi / 4)
 
 ElementOrder = Literal["row_major", "column_major"]
@@ -160,7 +160,7 @@ _SAFE_START_RAD = 1e-9
 
 
 def solve_paper(h: np.ndarray, amplitude_180: float = DEFAULT_AMPLITUDE_180) -> Solution:
-    """Eq. (15): for each C of eq. (16), phi_m = C - arg h_m rounded by rd(.); best |h_eff|.
+    """Eq. (16): for each C of eq. (15), phi_m = C - arg h_m rounded by rd(.); best |h_eff|.
 
     rd(C - arg h_m) = pi exactly when cos(C - arg h_m) < 0, i.e. Re(h_m e^{-jC}) < 0,
     so all 8 candidates are one (8, 2) x (2, M) product. (On rd's boundary

@@ -1,9 +1,9 @@
-"""RIS pose prediction (paper section "RIS Pose Prediction", eqs. 5-13). Pure: no I/O.
+"""RIS pose prediction (paper section "RIS Pose Prediction", eqs. 3-13). Pure: no I/O.
 
 Forward propagation from the last EKF state over t_pred with bias-corrected IMU data:
-  attitude  q(t+T) = q (x) exp(w T)                                  (eqs. 7-8)
+  attitude  q(t+T) = q (x) exp(w T)                                  (eqs. 5-6)
   position  p(t+T) = p + v T + 1/2 a_w T^2,  a_w = R(q (x) exp(w T/2)) f + g_ned
-            (midpoint rotation, eqs. 9-11; gravity in the physical form of
+            (midpoint rotation eqs. 7-8, then eqs. 9-11; gravity in the physical form of
             docs/frames.md, Gravity and specific force, instead of the paper's R (a - rho))
   RIS       p_ris  = p(t+T) + R(q(t+T)) l_ris_frd                    (eqs. 12-13)
 """
@@ -77,8 +77,8 @@ def predict_forward(
     bias: ImuBias = ImuBias(),
 ) -> Pose:
     """Open-loop forward propagation of the RIS pose over t_pred_s."""
-    w = _sub(gyro_body_rad_s, bias.gyro_body_rad_s)  # eq. (5)
-    f = _sub(accel_body_m_s2, bias.accel_body_m_s2)  # eq. (6)
+    w = _sub(gyro_body_rad_s, bias.gyro_body_rad_s)  # eq. (3)
+    f = _sub(accel_body_m_s2, bias.accel_body_m_s2)  # eq. (4)
     q = euler_zyx_to_quat(*attitude_ned_rad)
     T = t_pred_s
     q_pred = quat_normalize(quat_mul(q, rotvec_to_quat((w[0] * T, w[1] * T, w[2] * T))))
@@ -155,7 +155,7 @@ def expected_specific_force_body(attitude_ned_rad: V3) -> V3:
 
 
 class BiasEstimator:
-    """Averages gyro and accelerometer bias over stationary phases (paper eqs. 5-6).
+    """Averages gyro and accelerometer bias over stationary phases (paper eqs. 3-4).
 
     The window's statistics are running sums (refreshed from scratch now and then so
     rounding cannot drift): O(1) a sample, where rebuilding the window's array on
