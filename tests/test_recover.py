@@ -358,3 +358,55 @@ def test_large_chunks_checked_then_read_again_keep_what_small_ones_keep(
     monkeypatch.setattr(lenient, "MAX_PARSED_CHUNK_BYTES", 0)
     assert seqs(damaged(tmp_path, data)) == kept_chunks(spans, off, off + length)
     assert seqs(path) == list(range(20 * PER_CHUNK))
+
+
+def _unchunked(path: Path, n: int) -> Path:
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f, use_chunking=False)
+        w.start()
+        cid = w.register_channel("uav/state", "json", w.register_schema("s", "jsonschema", b"{}"))
+        for seq in range(n):
+            w.add_message(cid, 10**18 + seq, state(seq), 10**18 + seq)
+        w.finish()
+    return path
+
+
+def test_a_damaged_header_costs_an_unchunked_file_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With damage before its first message, a file without chunks kept 100 000
+    messages waiting for a chunk that never came, then dropped every later one as
+    "outside the chunks of a chunked file" (50 002 of 150 000 lost). Past the bound on
+    what waits, the file is taken as unchunked (the bound made small here)."""
+    from services.recorder import lenient
+
+    monkeypatch.setattr(lenient, "MAX_HELD_RECORDS", 50)
+    data = bytearray(_unchunked(tmp_path / "u.mcap", 300).read_bytes())
+    data[9] ^= 0xFF  # the Header record's length
+    assert seqs(damaged(tmp_path, data)) == list(range(300))
+
+
+def test_a_one_chunk_file_whose_chunk_length_broke_keeps_no_unchecked_message(
+    tmp_path: Path,
+) -> None:
+    """No sound chunk anywhere, so the file was taken as unchunked and the damaged
+    chunk's stored records kept unchecked: a changed payload was recovered as data."""
+    src = tmp_path / "one.mcap"
+    with open(src, "wb") as f:
+        w = FlightWriter(f, compression="none", chunk_size=1 << 20)
+        for seq in range(50):
+            w.add("uav/state", state(seq), 10**18 + seq * 20_000_000)
+        w.finish()
+    data = bytearray(src.read_bytes())
+    chunk_at = data.index(b"\x06", 8)
+    assert chunk_at < 40
+    data[chunk_at + 1] ^= 0x01  # the chunk's length
+    target = state(7)
+    i = bytes(data).index(target)
+    data[i + target.index(b'"seq":7') + 6] = ord("9")  # seq 7 -> 9, still valid JSON
+    messages, salvage = read_recording(damaged(tmp_path, data))
+    originals = {state(k) for k in range(50)}
+    assert all(m.payload in originals for m in messages), "a changed message was kept"
+    assert not salvage.intact

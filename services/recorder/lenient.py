@@ -53,6 +53,7 @@ MAX_ORPHAN_BYTES = 256 << 20
 # ~160 B by tracemalloc, rounded up): 8.7 M empty orphans took recover to 2.9 GB.
 HELD_MESSAGE_OVERHEAD_BYTES = 256
 MAX_HELD_RECORDS = 100_000
+MAX_HELD_BYTES = 32 << 20
 MAX_PARSED_CHUNK_BYTES = 8 << 20  # a chunk kept parsed: at most some 60 MB of records
 COMPRESSIONS = ("", "zstd", "lz4")
 
@@ -97,6 +98,26 @@ class _BadRecordError(Exception):
         super().__init__(reason)
         self.reason = reason
         self.frame_end = frame_end
+
+
+def _held_bytes(opcode: int, values: list) -> int:
+    """What holding a parsed record costs, roughly: its variable fields and overhead."""
+    if opcode == Opcode.MESSAGE:
+        return len(values[-1]) + HELD_MESSAGE_OVERHEAD_BYTES
+    return sum(len(v) for v in values if isinstance(v, (bytes, str))) + HELD_MESSAGE_OVERHEAD_BYTES
+
+
+def _chunk_header_at(view: memoryview, pos: int) -> bool:
+    """Whether a chunk's header starts at pos, by its fields, whatever its length says:
+    start <= end log times and a compression name the specification knows."""
+    head = pos + FRAME_BYTES + 28  # start, end, uncompressed size (Q), crc (I)
+    if view[pos] != Opcode.CHUNK or head + 4 > len(view):
+        return False
+    start, end = struct.unpack_from("<QQ", view, pos + FRAME_BYTES)
+    (n,) = struct.unpack_from("<I", view, head)
+    if start > end or n not in (0, 3, 4) or head + 4 + n > len(view):
+        return False
+    return bytes(view[head + 4 : head + 4 + n]).decode("latin-1") in COMPRESSIONS
 
 
 @dataclass(frozen=True, slots=True)
@@ -282,11 +303,15 @@ class LenientReader:
         # and "none" keep them verbatim) that a resynchronisation walked into: unchecked
         # (one held a flipped bit, another a flipped topic that then won over the
         # summary's), so left out. Found after damage and before the question is
-        # settled, they wait (bounded) for the answer.
+        # settled, they wait for the answer: a chunk's header where the walk met damage
+        # (its length was what broke) says chunked; past MAX_HELD_RECORDS or
+        # MAX_HELD_BYTES with no chunk anywhere, the file is taken as one written
+        # without chunks (more than any chunk's stored bytes could hold).
         self._chunked: bool | None = None
         self._damaged = False
         self._summary = False  # past DataEnd: schemas and channels there are copies
         self._undecided: list[tuple[int, int, list]] = []  # (offset, opcode, values)
+        self._undecided_bytes = 0
         self._outside = 0  # records outside the chunks of a chunked file, left out
         self._definition_bytes = 0  # schemas' and channels' bytes kept (bounded)
         self._orphan_bytes = 0
@@ -368,6 +393,12 @@ class LenientReader:
         # A chunk's log times are worth reporting when its header can be trusted: its
         # frame was sound, or the file simply ends inside it.
         span = self._chunk_span(view, pos)
+        if self._chunked is None and _chunk_header_at(view, pos):
+            # a chunk whose frame broke: the file is chunked, and what a resync finds
+            # next may be its stored bytes (a one-chunk file's were kept unchecked)
+            self._chunked = True
+            self._outside += len(self._undecided)
+            self._undecided, self._undecided_bytes = [], 0
         if bad.frame_end is not None:
             self._damage(pos, bad.frame_end - pos, bad.reason, span)
             return bad.frame_end
@@ -498,10 +529,13 @@ class LenientReader:
             if self._chunked is None and not self._damaged:
                 yield from self._settle(chunked=False)  # a file written without chunks
             if self._chunked is None:
-                if len(self._undecided) >= MAX_HELD_RECORDS:
-                    self._outside += 1
-                else:
-                    self._undecided.append((pos, opcode, values))
+                self._undecided.append((pos, opcode, values))
+                self._undecided_bytes += _held_bytes(opcode, values)
+                if (
+                    len(self._undecided) >= MAX_HELD_RECORDS
+                    or self._undecided_bytes >= MAX_HELD_BYTES
+                ):
+                    yield from self._settle(chunked=False)
                 return
             if self._chunked:
                 self._outside += 1
@@ -512,6 +546,7 @@ class LenientReader:
         """The file is (or is not) chunked: what waited for that is taken or left out."""
         self._chunked = chunked
         held, self._undecided = self._undecided, []
+        self._undecided_bytes = 0
         if chunked:
             self._outside += len(held)
             return
