@@ -8,6 +8,7 @@ import contextlib
 import faulthandler
 import json
 import math
+import re
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -666,6 +667,9 @@ def build_parser() -> argparse.ArgumentParser:
 SECRET_LOG_TARGET = "zenoh::api::session"
 # tracing's levels by name and number; a directive of a target alone means trace
 _QUIET_LEVELS = frozenset({"off", "error", "warn", "info", "0", "1", "2", "3"})
+_QUIET_SECRET_DIRECTIVE = re.compile(
+    re.escape(SECRET_LOG_TARGET) + "=(?i:off|error|warn|info|[0-3])"
+)
 
 
 def log_filter_without_secrets(rust_log: str) -> str:
@@ -681,16 +685,15 @@ def log_filter_without_secrets(rust_log: str) -> str:
     if not verbose:
         return rust_log
 
-    def level(d: str) -> str:
-        return (d.rsplit("=", 1)[1] if "=" in d else "trace").strip().lower()
-
     def secret(d: str) -> bool:
         return d.split("=", 1)[0].strip().startswith(SECRET_LOG_TARGET)
 
-    # the user's own quieter levels for it stay (zenoh::api::session=off became info)
-    kept = [d for d in directives if not secret(d) or level(d) in _QUIET_LEVELS]
-    exact = any(secret(d) and d.split("=", 1)[0].strip() == SECRET_LOG_TARGET for d in kept)
-    return ",".join(kept if exact else [*kept, f"{SECRET_LOG_TARGET}=info"])
+    # The user's own quieter level for it stays (zenoh::api::session=off became info),
+    # spelled exactly: tracing drops a directive it cannot parse ("...session =off"),
+    # and the louder one for "zenoh" then applied, passwords and all.
+    quiet = [d for d in directives if _QUIET_SECRET_DIRECTIVE.fullmatch(d)]
+    kept = [d for d in directives if not secret(d)]
+    return ",".join([*kept, *quiet] if quiet else [*kept, f"{SECRET_LOG_TARGET}=info"])
 
 
 def _init_zenoh_log() -> None:

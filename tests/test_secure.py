@@ -327,9 +327,17 @@ def test_a_quieter_level_of_the_users_own_for_that_target_stays(quiet: str) -> N
 
     out = log_filter_without_secrets(f"zenoh=debug,{SECRET_LOG_TARGET}={quiet}")
     assert out.split(",") == ["zenoh=debug", f"{SECRET_LOG_TARGET}={quiet}"], out
+    # spelled so that tracing would drop it: capped instead
+    for odd in (f"{SECRET_LOG_TARGET} ={quiet}", f"{SECRET_LOG_TARGET}\t={quiet}"):
+        out = log_filter_without_secrets(f"zenoh=debug,{odd}")
+        assert out.split(",") == ["zenoh=debug", f"{SECRET_LOG_TARGET}=info"], out
 
 
-@pytest.mark.parametrize("rust_log", ["zenoh=debug", "zenoh=4", "zenoh"])
+@pytest.mark.parametrize(
+    "rust_log",
+    # a space before "=": tracing drops that directive, and the password was logged
+    ["zenoh=debug", "zenoh=4", "zenoh", "zenoh=debug,zenoh::api::session =off"],
+)
 def test_debug_logs_show_no_password(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, rust_log: str
 ) -> None:
