@@ -64,7 +64,10 @@ CASES = (
 
 def run(case: Case, before: bool, seed: int = 1) -> dict[str, object]:
     rng = random.Random(seed)
-    clock = ClockSync(timesync_stale_s=1e9) if before else ClockSync()
+    clock = ClockSync()
+    if before:  # as it was: never stale, no bound on round trips, frames never asked
+        clock = ClockSync(timesync_stale_s=1e9)
+        clock.MAX_RTT_NS = clock.FUTURE_TOLERANCE_NS = clock.MAX_LEAST_DELAY_NS = 1 << 62
 
     def wall(steady: int) -> int:
         stepped = case.step_at_s is not None and steady >= case.step_at_s * S

@@ -4,6 +4,7 @@ byte-level fake flight controller on a pty."""
 from __future__ import annotations
 
 import math
+import time
 from types import SimpleNamespace
 
 import pytest
@@ -159,16 +160,47 @@ def test_a_timesync_offset_goes_stale_when_replies_stop() -> None:
     reply the frames' envelope maps again."""
     ms = 1_000_000
     clock = ClockSync(timesync_stale_s=30.0)
-    # a reply that says boot is at steady 10 ms (the frames say 0: a lopsided trip)
-    clock.on_reply(tc1_ns=980 * ms, ts1_ns=989 * ms, t_recv_ns=991 * ms)
+    # a reply that says boot was at steady -10 ms (the frames say 0: a lopsided trip)
+    clock.on_reply(tc1_ns=1000 * ms, ts1_ns=989 * ms, t_recv_ns=991 * ms)
     for k in range(50 * 40):
         t_fc = k * 20 * ms
         clock.on_frame(t_fc, t_fc + 2 * ms, t_fc + 2 * ms)
-        expected = t_fc + 10 * ms if t_fc + 2 * ms - 991 * ms <= 30_000 * ms else t_fc + 2 * ms
+        expected = t_fc - 10 * ms if t_fc + 2 * ms - 991 * ms <= 30_000 * ms else t_fc + 2 * ms
         assert clock.to_local(t_fc) == expected, k
     assert clock.source == "arrival"
     clock.on_reply(tc1_ns=40_000 * ms, ts1_ns=40_000 * ms - ms, t_recv_ns=40_000 * ms + ms)
     assert clock.source == "timesync" and clock.to_local(41_000 * ms) == 41_000 * ms
+
+
+@pytest.mark.parametrize(
+    ("offset_ms", "trusted"),
+    [(10, True), (-1, True), (-150, False), (150, False), (-1_800_000, False)],
+)
+def test_timesync_is_trusted_only_while_the_frames_agree(offset_ms: int, trusted: bool) -> None:
+    """Another component answering, or tc1 in the wrong unit: its offset made every
+    state 150 ms in the future (stale patterns accepted) or 30 minutes old (all
+    refused). Frames arrive 2 ms after their stamps; a reply whose offset puts the
+    least-delayed frame's arrival before its stamp (more than 2 ms) or over 100 ms
+    after it is not used."""
+    ms = 1_000_000
+    clock = ClockSync()
+    for k in range(100):
+        clock.on_frame(k * 20 * ms, k * 20 * ms + 2 * ms, k * 20 * ms + 2 * ms)
+    # boot = steady + offset_ms by this reply (1 ms round trip)
+    t = 2000 * ms
+    clock.on_reply(tc1_ns=t + offset_ms * ms, ts1_ns=t - ms // 2, t_recv_ns=t + ms // 2)
+    # by hand: the least-delayed frame waited 2 ms + offset_ms by this reply
+    assert (clock.source == "timesync") is trusted, clock.source
+    expected = 1000 * ms - offset_ms * ms if trusted else 1000 * ms + 2 * ms
+    assert clock.to_local(1000 * ms) == expected
+
+
+def test_a_round_trip_over_250_ms_is_not_taken() -> None:
+    """A reply to an earlier request (its ts1 echoed late) says nothing of the offset."""
+    ms = 1_000_000
+    clock = ClockSync()
+    clock.on_reply(tc1_ns=1000 * ms, ts1_ns=0, t_recv_ns=1000 * ms)
+    assert clock.source is None and clock.rejected == 1
 
 
 def test_ingest_config_is_validated() -> None:
@@ -298,3 +330,44 @@ def test_without_timesync_a_backlog_keeps_its_own_sample_times() -> None:
         tc1_ns=4000 * ms, ts1_ns=boot + 4000 * ms - ms // 2, t_recv_ns=boot + 4000 * ms + ms // 2
     )
     assert clock.source == "timesync" and clock.to_local(4000 * ms) == boot + 4000 * ms
+
+
+class _Timesync:
+    """A decoded TIMESYNC as pymavlink gives it."""
+
+    def __init__(self, tc1: int, ts1: int, source: tuple[int, int]) -> None:
+        self.tc1, self.ts1, self._source = tc1, ts1, source
+
+    def get_type(self) -> str:
+        return "TIMESYNC"
+
+    def get_srcSystem(self) -> int:
+        return self._source[0]
+
+    def get_srcComponent(self) -> int:
+        return self._source[1]
+
+
+def test_only_the_flight_controllers_answer_to_our_own_request_is_taken() -> None:
+    """Any TIMESYNC with tc1 != 0 was taken: another component's, a reply echoing ts1
+    in another unit or 0, a reply to a request from before a reboot."""
+    from liveris.bus import BusOptions
+    from services.mav_ingest.service import MavIngestService
+
+    svc = MavIngestService(IngestConfig(device="/dev/null"), BusOptions())
+    svc.target = (1, 1)
+    sent = time.monotonic_ns()  # as the service sends it
+    svc._timesync_sent.append(sent)
+    for msg in (
+        _Timesync(10**9, sent, (1, 191)),  # a companion computer's answer
+        _Timesync(10**9, sent // 1000, (1, 1)),  # ts1 in microseconds
+        _Timesync(10**9, 0, (1, 1)),
+    ):
+        svc._handle(msg, 0.0)
+    assert svc.stats["timesync_ignored"] == 3 and svc.stats["timesync"] == 0
+    svc._on_reboot()  # the request was before the reboot: its answer is not taken
+    svc._handle(_Timesync(10**9, sent, (1, 1)), 0.0)
+    assert svc.stats["timesync_ignored"] == 4 and svc.stats["timesync"] == 0
+    svc._timesync_sent.append(sent)
+    svc._handle(_Timesync(10**9, sent, (1, 1)), 0.0)
+    assert svc.stats["timesync"] == 1 and svc.clock.rtt_ns is not None

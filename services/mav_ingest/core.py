@@ -94,9 +94,21 @@ class ClockSync:
     then look new, and their patterns fresh.
     """
 
+    # A round trip longer than this says nothing of the offset (a reply to an earlier
+    # request, a queue): a serial link's is a few ms, a telemetry radio's some 100 ms.
+    MAX_RTT_NS = 250_000_000
+    # TIMESYNC is trusted only while the frames agree: mapped by it, the frame that
+    # waited least must have arrived after it was stamped (2 ms for the boot clock's
+    # 1 ms steps) and no more than MAX_LEAST_DELAY_NS later. Another component's
+    # answer, or one in the wrong unit, otherwise made every state 150 ms in the future
+    # (stale patterns accepted) or 30 minutes old (all refused).
+    FUTURE_TOLERANCE_NS = 2_000_000
+    MAX_LEAST_DELAY_NS = 100_000_000
+
     def __init__(
         self, window: int = 16, envelope_s: float = 10.0, timesync_stale_s: float = 30.0
     ) -> None:
+        self.rejected = 0  # replies not taken: RTT out of bounds
         self._samples: deque[tuple[int, int]] = deque(maxlen=window)  # (rtt, offset)
         self._offset_ns: int | None = None  # boot clock - steady clock, from TIMESYNC
         self.rtt_ns: int | None = None
@@ -120,7 +132,8 @@ class ClockSync:
         """A TIMESYNC reply: tc1 the flight controller's time, ts1 the steady time it was
         sent at (echoed), t_recv_ns the steady time it came back."""
         rtt = t_recv_ns - ts1_ns
-        if rtt < 0 or tc1_ns <= 0:
+        if rtt < 0 or rtt > self.MAX_RTT_NS or tc1_ns <= 0:
+            self.rejected += 1
             return
         self._saw(t_recv_wall_ns, t_recv_ns)
         if self._timesync_stale():  # round trips from before the silence: drifted since
@@ -145,9 +158,15 @@ class ClockSync:
     @property
     def offset_ns(self) -> int | None:
         """Boot clock minus wall clock, from TIMESYNC while its replies are recent."""
-        if self._offset_ns is None or self._timesync_stale():
+        if self._offset_ns is None or self._timesync_stale() or not self._frames_agree():
             return None
         return self._offset_ns - self._wall_minus_steady_ns
+
+    def _frames_agree(self) -> bool:
+        if not self._arrivals or self._offset_ns is None:
+            return True  # nothing to check against yet
+        least_delay = self._offset_ns - self._arrivals[0][1]
+        return -self.FUTURE_TOLERANCE_NS <= least_delay <= self.MAX_LEAST_DELAY_NS
 
     def _timesync_stale(self) -> bool:
         last, now = self._last_reply_steady_ns, self._now_steady_ns

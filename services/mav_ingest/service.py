@@ -14,6 +14,7 @@ import contextlib
 import os
 import select
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -65,6 +66,7 @@ class MavIngestService(Service):
         self.imu_msg = MSG_SCALED_IMU if config.imu == "scaled" else MSG_HIGHRES_IMU
         self.sync = FrameSync(_crc_extra)
         self._next_timesync = 0.0
+        self._timesync_sent: deque[int] = deque(maxlen=8)  # ts1 of unanswered requests
         # Called with each state before it is published: a predictor in this process
         # (liveris chain) takes it without a bus hop.
         self.on_state: Callable[[UavState, int], None] | None = None
@@ -75,6 +77,7 @@ class MavIngestService(Service):
             "link_lost": 0,
             "bad_data": 0,
             "timesync": 0,
+            "timesync_ignored": 0,  # not ours: another sender, or no request of ours
             "stream_lost": 0,
         }
 
@@ -97,6 +100,7 @@ class MavIngestService(Service):
             "clock_source": self.clock.source,
             "clock_offset_ns": self.clock.offset_ns,
             "clock_rtt_ns": self.clock.rtt_ns,
+            "clock_rejected": self.clock.rejected,
             "frames": self.sync.frames,
             "bad_bytes": self.sync.bad_bytes,
             "waiting_for_position": self.assembler.waiting_for_position,
@@ -162,6 +166,7 @@ class MavIngestService(Service):
         log.info("%s: flight controller rebooted; requesting rates again", self.name)
         self.acked.clear()
         self.requested_at.clear()
+        self._timesync_sent.clear()  # a reply to a request from before the reboot
 
     def _check_imu_fallback(self, now: float) -> None:
         if self.config.imu != "auto" or self.imu_msg != MSG_HIGHRES_IMU:
@@ -204,6 +209,12 @@ class MavIngestService(Service):
         if kind == "TIMESYNC":
             t_steady, t_wall = time.monotonic_ns(), time.time_ns()
             if msg.tc1 != 0:
+                # only the flight controller's answer to a request of ours, each once
+                source = (msg.get_srcSystem(), msg.get_srcComponent())
+                if source != self.target or msg.ts1 not in self._timesync_sent:
+                    self.stats["timesync_ignored"] += 1
+                    return
+                self._timesync_sent.remove(msg.ts1)
                 self.clock.on_reply(msg.tc1, msg.ts1, t_steady, t_wall)
                 self.stats["timesync"] += 1
             return
@@ -229,7 +240,9 @@ class MavIngestService(Service):
             if now >= self._next_timesync:
                 # ts1 comes back as sent: a steady time, so a round trip spanning a
                 # wall-clock step still measures its RTT (see ClockSync)
-                self.conn.mav.timesync_send(0, time.monotonic_ns())
+                ts1 = time.monotonic_ns()
+                self._timesync_sent.append(ts1)
+                self.conn.mav.timesync_send(0, ts1)
                 self._next_timesync = now + self.config.timesync_period_s
             if now - self.last_stream > self.config.stream_timeout_s and self.acked:
                 self.stats["stream_lost"] += 1
