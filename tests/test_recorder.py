@@ -363,16 +363,24 @@ def test_replay_keeps_file_order_and_pace_where_the_recording_clock_stepped_back
     assert second_s > 0.2, second_s
 
 
-def test_pacing_leaves_small_disorder_alone_and_re_paces_steps() -> None:
+def test_pacing_keeps_each_topic_on_its_own_clock() -> None:
+    """One clock for all topics: a topic whose log clock ran 2 s ahead made each sample
+    of the others a step back (a 60 s file took 1 248 s, with 600 warnings)."""
     from services.recorder.replay import Pacing
 
     ms = 1_000_000
-    pace = Pacing(max_gap_ns=10_000 * ms)
-    # sources' own stamps a few ms out of order: due as stamped (at once), no drift
-    assert [pace.at(t * ms) for t in (0, 20, 18, 40, 60)] == [t * ms for t in (0, 20, 18, 40, 60)]
+    pace = Pacing(speed=1.0, max_gap_ns=10_000 * ms)
+    assert pace.due("a", 0, now_s=100.0) == 100.0
+    assert pace.due("b", 2_000 * ms, now_s=100.001) == 100.001  # its own clock, 2 s ahead
+    # by hand: each topic due at its first sample's wall time plus its own log interval
+    assert pace.due("a", 20 * ms, now_s=100.0) == pytest.approx(100.02)
+    assert pace.due("b", 2_100 * ms, now_s=100.0) == pytest.approx(100.101)
+    assert pace.due("a", 18 * ms, now_s=100.0) == pytest.approx(100.018)  # disorder: at once
     assert pace.warned == 0
-    # back 5 s: on from the newest time; the stretch after keeps its intervals
-    assert pace.at(-4_920 * ms) == 60 * ms and pace.said and "back 5.0 s" in pace.said
-    assert pace.at(-4_900 * ms) == 80 * ms
-    # forward 1 h: the gap shrinks to max_gap
-    assert pace.at(-4_900 * ms + 3_600_000 * ms) == 10_080 * ms and pace.warned == 2
+    # a back step of 5 s: on at pace from the newest sample's due time
+    assert pace.due("a", -4_980 * ms, now_s=100.0) == pytest.approx(100.02)
+    assert pace.said is not None and "back 5.0 s" in pace.said
+    assert pace.due("a", -4_960 * ms, now_s=100.0) == pytest.approx(100.04)
+    # a gap of an hour: shrunk to max_gap (10 s)
+    assert pace.due("b", 2_100 * ms + 3_600_000 * ms, now_s=100.0) == pytest.approx(110.101)
+    assert pace.warned == 2

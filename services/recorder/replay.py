@@ -62,36 +62,44 @@ BACKWARD_STEP_NS = 1_000_000_000  # log times further back than this: a clock st
 
 
 class Pacing:
-    """When each sample is due, on the recording's clock made monotonic. Log times are
-    each source's own (the VNA's, the motion capture's), so neighbours in the file are
-    a few ms out of order: such a sample is due at once. A clock that stepped back
-    (more than BACKWARD_STEP_NS) or forward (a gap over max_gap_ns) would have made
-    the replay burst through the repeated stretch, or wait for days: the replay goes on
-    at pace from the step, and says so (``said``)."""
+    """When each sample is due, each topic on its own clock. Log times may be each
+    source's own (the VNA's, the motion capture's), offset from one another: paced on
+    one clock for all, a topic 2 s ahead made every sample of the others look like a
+    step back, and a 60 s file took 21 minutes. A topic is paced from the wall time its
+    first sample went out; a sample a few ms out of order is due at once; a step back
+    over BACKWARD_STEP_NS, or a gap over max_gap_ns, goes on at pace from there, and
+    says so (``said``)."""
 
-    def __init__(self, max_gap_ns: int) -> None:
+    def __init__(self, speed: float, max_gap_ns: int) -> None:
+        self.speed = speed
         self.max_gap_ns = max_gap_ns
-        self.shift_ns = 0
-        self.newest_ns: int | None = None
+        self._topics: dict[str, list] = {}  # topic -> [base wall s, base log ns, newest ns]
         self.said: str | None = None  # what the last call skipped, if it did
         self.warned = 0
 
-    def at(self, log_time_ns: int) -> int:
-        t = log_time_ns + self.shift_ns
-        newest = self.newest_ns
+    def due(self, topic: str, log_time_ns: int, now_s: float) -> float:
+        """The monotonic time (s) at which the sample is due."""
         self.said = None
-        if newest is not None and t < newest - BACKWARD_STEP_NS:
-            self.said = f"the clock stepped back {(newest - t) / 1e9:.1f} s: replayed at pace"
-            self.shift_ns += newest - t
-            t = newest
-        elif newest is not None and t - newest > self.max_gap_ns:
-            self.said = f"a gap of {(t - newest) / 1e9:.0f} s in the recording: skipped"
-            self.shift_ns -= t - newest - self.max_gap_ns
-            t = newest + self.max_gap_ns
-        if self.said is not None:
+        clock = self._topics.get(topic)
+        if clock is None:
+            self._topics[topic] = [now_s, log_time_ns, log_time_ns]
+            return now_s
+        base_s, base_ns, newest = clock
+        t = log_time_ns
+        if t < newest - BACKWARD_STEP_NS or t - newest > self.max_gap_ns:
+            if t < newest:
+                self.said = f"{topic}: the clock stepped back {(newest - t) / 1e9:.1f} s"
+            else:
+                self.said = f"{topic}: a gap of {(t - newest) / 1e9:.0f} s, skipped"
             self.warned += 1
-        self.newest_ns = t if newest is None else max(newest, t)
-        return t
+            # on from the newest sample's due time (and max_gap after it, for a gap)
+            gap_ns = self.max_gap_ns if t > newest else 0
+            clock[0] = base_s + (newest - base_ns + gap_ns) / 1e9 / self.speed
+            clock[1] = t
+            clock[2] = t
+            return clock[0]
+        clock[2] = max(newest, t)
+        return base_s + (t - base_ns) / 1e9 / self.speed
 
 
 class ReplayService(Service):
@@ -150,17 +158,14 @@ class ReplayService(Service):
         for m in messages:
             self._publisher(m.topic)  # declare all first: subscribers match before t0
         self.round_trip(min(self.wait_subscribers_s, 5.0), PRIORITY)
-        t0_log = messages[0].log_time_ns
-        t0_wall = time.monotonic()
-        pace = Pacing(round(self.max_gap_s * 1e9))
+        pace = Pacing(self.speed or 1.0, round(self.max_gap_s * 1e9))
         for i, m in enumerate(messages):
             if self.stop.is_set():
                 break
             if self.speed is not None:
-                t_ns = pace.at(m.log_time_ns)
+                due = pace.due(m.topic, m.log_time_ns, time.monotonic())
                 if pace.said is not None and pace.warned <= MAX_PACING_WARNINGS:
                     log.warning("%s: before sample %d: %s", self.name, i, pace.said)
-                due = t0_wall + (t_ns - t0_log) / 1e9 / self.speed
                 delay = due - time.monotonic()
                 if delay > 0 and self.stop.wait(delay):
                     break
