@@ -133,9 +133,13 @@ def cmd_schema(args: argparse.Namespace) -> int:
 def _new_run_folder(stamp: Path) -> Path:
     """stamp, or stamp-2, -3, ...: made here, so two demos started in the same second
     never share one."""
+    try:
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # "runs" a dangling link or a file
+        raise UsageError(f"cannot make {stamp.parent} ({exc.strerror})") from None
     for path in (stamp, *(stamp.with_name(f"{stamp.name}-{k}") for k in range(2, 1000))):
         try:
-            path.mkdir(parents=True)
+            path.mkdir()
         except FileExistsError:
             continue
         except OSError as exc:
@@ -157,12 +161,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
         raise UsageError(f"--duration must be 5 to 3600 s of hover, got {args.duration}")
     if args.out:
         out = Path(args.out)
-        if out.exists() and (not out.is_dir() or any(out.iterdir())):
-            # A run's folder is its own: its sim.toml and summary.json describe its flight
-            raise UsageError(f"--out {out} exists and is not an empty folder")
         try:
+            if out.exists() and (not out.is_dir() or any(out.iterdir())):
+                # A run's folder is its own: its sim.toml and summary.json describe its
+                # flight
+                raise UsageError(f"--out {out} exists and is not an empty folder")
             out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:  # a dangling link, a file on the way, no permission
+        except OSError as exc:  # a dangling link, a file on the way, a name too long
             raise UsageError(f"--out {out}: cannot make the folder ({exc.strerror})") from None
     else:
         out = _new_run_folder(Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))

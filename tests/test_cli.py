@@ -257,7 +257,7 @@ def test_demo_never_writes_into_an_earlier_run(
     assert (run / "sim.toml").read_text() == "# the earlier flight's\n"
 
 
-@pytest.mark.parametrize("where", ["dangling link", "under a file"])
+@pytest.mark.parametrize("where", ["dangling link", "under a file", "name too long"])
 def test_demo_out_that_cannot_be_made_is_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], where: str
 ) -> None:
@@ -265,9 +265,11 @@ def test_demo_out_that_cannot_be_made_is_one_line(
     if where == "dangling link":
         out = tmp_path / "link"
         out.symlink_to(tmp_path / "nowhere" / "at-all")
-    else:
+    elif where == "under a file":
         (tmp_path / "file").write_text("x")
         out = tmp_path / "file" / "run"
+    else:
+        out = tmp_path / ("a" * 300)
     assert main(["demo", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cannot make the folder" in err[0], err
@@ -280,3 +282,11 @@ def test_two_demos_in_one_second_get_folders_of_their_own(tmp_path: Path) -> Non
     made = [_new_run_folder(stamp) for _ in range(3)]
     assert [p.name for p in made] == [stamp.name, f"{stamp.name}-2", f"{stamp.name}-3"]
     assert all(p.is_dir() for p in made)
+
+
+def test_a_dangling_runs_link_is_said_so(tmp_path: Path) -> None:
+    from liveris.cli import UsageError, _new_run_folder
+
+    (tmp_path / "runs").symlink_to(tmp_path / "gone")
+    with pytest.raises(UsageError, match="cannot make .*runs"):
+        _new_run_folder(tmp_path / "runs" / "20261216-120000")
