@@ -109,8 +109,10 @@ def load(path: str | Path, progress: bool = False) -> Recording:
 
 # A sample this far from the median time of its topic belongs to no flight (a
 # publisher's bad clock, a forged value): one state stamped 2**62 ns made the flight
-# -4.6e9 s long. Flights are minutes, recordings hours.
-MAX_FROM_MEDIAN_S = 12 * 3600.0
+# -4.6e9 s long. A week, or ten times the spread of the topic's middle half for a
+# recording longer than that: a 12 h bound dropped data of a 25 h recording and a boot
+# latch 13 h before the flight.
+MAX_FROM_MEDIAN_S = 7 * 86400.0
 
 
 def _drop_far_times(rec: Recording) -> None:
@@ -127,11 +129,12 @@ def _drop_far_times(rec: Recording) -> None:
         if not items:
             continue
         times = np.array([time_of(x) for x in items], dtype=np.int64)
-        far = np.abs(times - int(np.median(times))) > bound_ns
+        q1, median, q3 = (int(q) for q in np.percentile(times, [25, 50, 75]))
+        far = np.abs(times - median) > max(bound_ns, 10 * (q3 - q1))
         if far.any():
             items[:] = [x for x, f in zip(items, far, strict=True) if not f]
             for _ in range(int(far.sum())):
-                rec.skip(topic, f"a time more than {MAX_FROM_MEDIAN_S / 3600:g} h from the rest")
+                rec.skip(topic, "a time days from the rest of its topic's")
 
 
 class _ReadProgress:

@@ -71,6 +71,9 @@ def sync_offset(rec: Recording) -> dict[str, Any] | None:
     return {"offset_ms": off.offset_ns / 1e6, "peak": off.peak, "resolution_ms": off.step_ns / 1e6}
 
 
+EKF_LAG_SPAN_NS = 30 * 60 * 10**9
+
+
 def ekf_lag(rec: Recording) -> dict[str, float] | None:
     """How far the EKF's RIS position trails the motion capture, by cross-correlating
     the two at 1 ms resolution: the part of t_pred no on-board measurement sees."""
@@ -78,12 +81,20 @@ def ekf_lag(rec: Recording) -> dict[str, float] | None:
         return None
     from services.predictor.core import propagate
 
-    ekf = [propagate(s, 0.0, "last_ekf") for s in rec.states]
+    # The middle EKF_LAG_SPAN_NS of the flight: at 1 ms steps the correlation's grid
+    # is bounded (find_offset refuses past an hour), and a long recording still has one.
+    mid = (rec.states[0].t_ref_ns + rec.states[-1].t_ref_ns) // 2
+    lo, hi = mid - EKF_LAG_SPAN_NS // 2, mid + EKF_LAG_SPAN_NS // 2
+    states = [s for s in rec.states if lo <= s.t_ref_ns <= hi]
+    mcs = [m for m in rec.mcs if lo - 10**9 <= m.t_ns <= hi + 10**9]
+    if len(states) < 50 or len(mcs) < 50:
+        return None
+    ekf = [propagate(s, 0.0, "last_ekf") for s in states]
     P = np.array([p.position_nwu_m for p in ekf])
     axis = int(np.argmax(P.std(axis=0)))
-    t_ekf = np.array([s.t_ref_ns for s in rec.states], dtype=np.int64)
-    t_mcs = np.array([m.t_ns for m in rec.mcs], dtype=np.int64)
-    y = np.array([m.position_nwu_m[axis] for m in rec.mcs])
+    t_ekf = np.array([s.t_ref_ns for s in states], dtype=np.int64)
+    t_mcs = np.array([m.t_ns for m in mcs], dtype=np.int64)
+    y = np.array([m.position_nwu_m[axis] for m in mcs])
     try:
         off = find_offset(
             t_mcs,

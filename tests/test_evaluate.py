@@ -134,8 +134,17 @@ def test_sync_refuses_what_cannot_be_correlated() -> None:
         find_offset([0, 1], [0, 1], [0, 1], [0, 1])
 
 
-def test_ekf_lag_is_found_from_motion_capture() -> None:
+@pytest.mark.parametrize("span_s", [None, 4.0])
+def test_ekf_lag_is_found_from_motion_capture(
+    span_s: float | None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """span_s: only the middle of the flight is correlated (30 min by default, 4 s
+    here): past an hour at 1 ms steps the correlation refused, and the figure was gone."""
+    from liveris import report
     from liveris.report import ekf_lag
+
+    if span_s is not None:
+        monkeypatch.setattr(report, "EKF_LAG_SPAN_NS", round(span_s * 1e9))
 
     lag_ns = 30 * MS
 
@@ -273,3 +282,17 @@ def test_a_correlation_over_too_long_a_span_is_refused_not_allocated() -> None:
     with pytest.raises(ValueError, match="spans"):
         find_offset(t, [0.0, 1.0, 0.0, 1.0, 0.0], t, [0.0, 1.0, 0.0, 1.0, 0.0], step_ns=20_000_000)
     assert MAX_GRID_POINTS * 20_000_000 >= 22 * 3600 * 10**9  # 22 h at 50 Hz fit
+
+
+def test_a_topic_in_two_stretches_hours_apart_is_kept() -> None:
+    """A boot latch 13 h before the flight was dropped by a 12 h bound."""
+    from liveris.evaluate import _drop_far_times
+
+    rec = Recording([], [], [], [], [], [], [], [], {})
+    hour = 3600 * 10**9
+    rec.latched = [RisLatched(t_ns=10**12 + k * MS, hex="0" * 30) for k in range(10)] + [
+        RisLatched(t_ns=10**12 + 13 * hour + k * 20 * MS, hex="F" * 30) for k in range(30)
+    ]
+    rec.latched.append(RisLatched(t_ns=2**62, hex="F" * 30))  # and one no flight has
+    _drop_far_times(rec)
+    assert len(rec.latched) == 40 and rec.skipped == {"ris/latched": 1}
