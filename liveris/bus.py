@@ -51,7 +51,13 @@ def peer_listen_default(connect: Iterable[str]) -> tuple[str, ...]:
     out = list(PEER_LISTEN_DEFAULT)
     for endpoint in connect:
         local = _local_address_towards(endpoint)
-        if local is not None:
+        if local == "":
+            log.warning(
+                "no local address towards %s: listening on loopback only, so peers on "
+                "other hosts cannot link to this one (--listen says where)",
+                endpoint,
+            )
+        elif local is not None:
             listen = f"tcp/[{local}]:0" if ":" in local else f"tcp/{local}:0"
             if listen not in out:
                 out.append(listen)
@@ -59,24 +65,25 @@ def peer_listen_default(connect: Iterable[str]) -> tuple[str, ...]:
 
 
 def _local_address_towards(endpoint: str) -> str | None:
-    """This host's address on the route to a tcp/udp endpoint's host; None for a
-    loopback or unresolvable one (then nothing but loopback is listened on)."""
+    """This host's address on the route to an endpoint's host (any of zenoh's IP
+    protocols: tcp, udp, tls, quic, ws); None for a loopback one, "" when there is
+    none to be found (a name that does not resolve, no route)."""
     proto, _, rest = endpoint.partition("/")
-    if proto not in ("tcp", "udp") or not rest:
+    if proto not in ("tcp", "udp", "tls", "quic", "ws") or not rest:
         return None
     rest = rest.split("#", 1)[0].split("?", 1)[0]
     host, _, port = rest.rpartition(":")
     host = host.strip("[]")
     try:
         family, _, _, _, address = socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)[0]
-        if ipaddress.ip_address(address[0]).is_loopback:
+        if ipaddress.ip_address(address[0].split("%")[0]).is_loopback:
             return None
         with socket.socket(family, socket.SOCK_DGRAM) as probe:
             probe.connect(address)  # a UDP connect sends nothing: it only picks the route
             local = probe.getsockname()[0]
     except (OSError, ValueError, IndexError):
-        return None
-    return None if ipaddress.ip_address(local).is_loopback else local
+        return ""
+    return None if ipaddress.ip_address(local.split("%")[0]).is_loopback else local
 
 
 @dataclass(frozen=True, slots=True)

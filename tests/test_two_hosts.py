@@ -109,6 +109,13 @@ def test_a_peer_listens_towards_a_router_on_another_host_and_on_loopback() -> No
 
     assert peer_listen_default([]) == PEER_LISTEN_DEFAULT
     assert peer_listen_default(["tcp/127.0.0.1:7447", "tcp/[::1]:7447"]) == PEER_LISTEN_DEFAULT
-    # an unresolvable host or another protocol: loopback alone, no exception
+    # an unresolvable host: loopback alone, said in the log, no exception
     assert peer_listen_default(["tcp/no-such-host.invalid:7447"]) == PEER_LISTEN_DEFAULT
-    assert peer_listen_default(["tls/192.0.2.1:7447"]) == PEER_LISTEN_DEFAULT
+    assert peer_listen_default(["serial//dev/ttyUSB0"]) == PEER_LISTEN_DEFAULT
+    # a router on another host by any IP protocol: this host's address towards it too
+    # (192.0.2.1 is a documentation address: routed by default, never answered)
+    for proto in ("tcp", "tls", "quic", "ws"):
+        listen = peer_listen_default([f"{proto}/192.0.2.1:7447"])
+        if len(listen) == 1:
+            pytest.skip("no route to a non-loopback address on this machine")
+        assert listen[0] == PEER_LISTEN_DEFAULT[0] and listen[1].startswith("tcp/"), listen
