@@ -40,6 +40,7 @@ class Case:
     timesync_every_s: float | None = None
     timesync_once_at_s: float | None = None
     udp_late: bool = False  # 10 % of frames 0-60 ms late, reordered
+    reply_error_s: float = 0.0  # TIMESYNC answered by a clock this far off the FC's
 
 
 CASES = (
@@ -59,6 +60,8 @@ CASES = (
     ),
     Case("FC clock 100 ppm slow, no TIMESYNC", drift=-1e-4),
     Case("UDP: 10 % of frames 0-60 ms late, reordered", udp_late=True),
+    Case("TIMESYNC every 1 s by a clock 150 ms behind", timesync_every_s=1, reply_error_s=-0.15),
+    Case("TIMESYNC every 1 s by a clock 150 ms ahead", timesync_every_s=1, reply_error_s=0.15),
 )
 
 
@@ -88,9 +91,8 @@ def run(case: Case, before: bool, seed: int = 1) -> dict[str, object]:
         )
         if due:
             rtt = 4 * MS + rng.randrange(3 * MS)
-            events.append(
-                (sampled + rtt, 0, ("reply", fc(sampled + 2 * MS), sampled, sampled + rtt))
-            )
+            tc1 = fc(sampled + 2 * MS) + round(case.reply_error_s * S)
+            events.append((sampled + rtt, 0, ("reply", tc1, sampled, sampled + rtt)))
         events.append((sampled + delay, 1, ("frame", fc(sampled), sampled + delay, t)))
     ages_ms: list[float] = []
     for _, _, event in sorted(events, key=lambda e: (e[0], e[1])):
@@ -116,7 +118,9 @@ def run(case: Case, before: bool, seed: int = 1) -> dict[str, object]:
         "stale": stale,
         "stale_s": stale / 50,
         "worst_ms": max(ages_ms, key=abs),
-        "future": sum(a < -5 for a in ages_ms),  # mapped more than 5 ms ahead of now
+        # mapped more than 5 ms ahead of its arrival: under the driver's 250 ms lead, a
+        # stale pattern taken for a fresh one
+        "future": sum(a < -5 for a in ages_ms),
     }
 
 
@@ -136,7 +140,8 @@ def main() -> int:
         print(
             f"{b['case']:52} {b['stale_s']:15.1f} {b['worst_ms']:10.1f} "
             f"{n['stale_s']:13.1f} {n['worst_ms']:9.1f}"
-            + (f"  ({n['future']} frames mapped ahead)" if n["future"] else "")
+            + (f"  (before: {b['future']} mapped ahead)" if b["future"] else "")
+            + (f"  (now: {n['future']} mapped ahead)" if n["future"] else "")
         )
     return 0
 
