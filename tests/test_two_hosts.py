@@ -43,13 +43,16 @@ def pi_namespace() -> Iterator[tuple[str, str]]:
     except (subprocess.CalledProcessError, OSError) as exc:
         pytest.skip(f"cannot make a network namespace here: {exc}")
     try:
-        _ip("link", "add", here, "type", "veth", "peer", "name", there)
-        _ip("link", "set", there, "netns", ns)
-        _ip("addr", "add", f"{net}.1/30", "dev", here)
-        _ip("link", "set", here, "up")
-        _ip("netns", "exec", ns, "ip", "addr", "add", f"{net}.2/30", "dev", there)
-        _ip("netns", "exec", ns, "ip", "link", "set", there, "up")
-        _ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
+        try:
+            _ip("link", "add", here, "type", "veth", "peer", "name", there)
+            _ip("link", "set", there, "netns", ns)
+            _ip("addr", "add", f"{net}.1/30", "dev", here)
+            _ip("link", "set", here, "up")
+            _ip("netns", "exec", ns, "ip", "addr", "add", f"{net}.2/30", "dev", there)
+            _ip("netns", "exec", ns, "ip", "link", "set", there, "up")
+            _ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
+        except (subprocess.CalledProcessError, OSError) as exc:  # a container without veth
+            pytest.skip(f"cannot link a network namespace here: {exc}")
         yield ns, f"{net}.1"
     finally:
         subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=10)
