@@ -410,3 +410,55 @@ def test_a_one_chunk_file_whose_chunk_length_broke_keeps_no_unchecked_message(
     originals = {state(k) for k in range(50)}
     assert all(m.payload in originals for m in messages), "a changed message was kept"
     assert not salvage.intact
+
+
+def test_a_chunk_whose_length_broke_is_framed_by_its_content(tmp_path: Path) -> None:
+    """A flipped bit in a chunk's record length cost the whole chunk: its own records
+    length frames it, and its CRC proves it."""
+    path = flight(tmp_path / "f.mcap")
+    spans = chunk_spans(path)
+    data = bytearray(path.read_bytes())
+    off = spans[4][0]
+    data[off + 1] ^= 0x01  # the record length of chunk 4
+    messages, salvage = read_recording(damaged(tmp_path, data))
+    assert [UavState.decode(m.payload).seq for m in messages] == list(range(20 * PER_CHUNK))
+    assert not salvage.intact and "framed by its content" in salvage.describe()
+
+
+def test_a_message_that_reads_like_a_chunk_header_does_not_make_a_file_chunked(
+    tmp_path: Path,
+) -> None:
+    """Damage before the first message, then a message's opcode turned into a chunk's
+    (0x05 -> 0x06): its payload read as a chunk header (start <= end, four zero bytes
+    as the compression "") and all 20 000 messages of an unchunked file were lost."""
+    import struct
+
+    from mcap.writer import Writer
+
+    path = tmp_path / "u.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, use_chunking=False)
+        w.start()
+        cid = w.register_channel("imu", "cdr", w.register_schema("s", "ros2msg", b"x"))
+        for k in range(2000):  # binary payloads: small ints, zeros, a float
+            payload = b"\x00\x01\x00\x00" + struct.pack("<IIId", 0, 0, k, 0.5 * k)
+            w.add_message(cid, 10**18 + k, payload, 10**18 - k)
+        w.finish()
+    intact = path.read_bytes()
+
+    def reads_as_a_header(pos: int) -> bool:  # what alone decided "chunked" before
+        start, end = struct.unpack_from("<QQ", intact, pos + 9)
+        (n,) = struct.unpack_from("<I", intact, pos + 9 + 28)
+        return start <= end and n == 0
+
+    pos, target = 8, None
+    while target is None:  # the records of the intact file, by their lengths
+        opcode, length = struct.unpack_from("<BQ", intact, pos)
+        if opcode == 0x05 and pos > 20_000 and reads_as_a_header(pos):
+            target = pos
+        pos += 9 + length
+    data = bytearray(intact)
+    data[9] ^= 0x01  # the Header record's length
+    data[target] = 0x06
+    kept = read_recording(damaged(tmp_path, data))[0]
+    assert len(kept) >= 1998, len(kept)

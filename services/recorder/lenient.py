@@ -107,17 +107,46 @@ def _held_bytes(opcode: int, values: list) -> int:
     return sum(len(v) for v in values if isinstance(v, (bytes, str))) + HELD_MESSAGE_OVERHEAD_BYTES
 
 
-def _chunk_header_at(view: memoryview, pos: int) -> bool:
-    """Whether a chunk's header starts at pos, by its fields, whatever its length says:
-    start <= end log times and a compression name the specification knows."""
+_COMPRESSED_MAGIC = {"zstd": b"\x28\xb5\x2f\xfd", "lz4": b"\x04\x22\x4d\x18"}
+
+
+def _chunk_fields(view: memoryview, pos: int) -> tuple[list, int, int] | None:
+    """A chunk header at pos read by its fields, whatever its record length says:
+    ([start, end, uncompressed size, crc, compression], where its stored bytes start,
+    where they end by its own records length); None unless that fits the file."""
     head = pos + FRAME_BYTES + 28  # start, end, uncompressed size (Q), crc (I)
     if view[pos] != Opcode.CHUNK or head + 4 > len(view):
-        return False
-    start, end = struct.unpack_from("<QQ", view, pos + FRAME_BYTES)
+        return None
+    start, end, size, crc = struct.unpack_from("<QQQI", view, pos + FRAME_BYTES)
     (n,) = struct.unpack_from("<I", view, head)
-    if start > end or n not in (0, 3, 4) or head + 4 + n > len(view):
+    data_at = head + 4 + n + 8
+    if start > end or n not in (0, 3, 4) or data_at > len(view):
+        return None
+    compression = bytes(view[head + 4 : head + 4 + n]).decode("latin-1")
+    (stored,) = struct.unpack_from("<Q", view, data_at - 8)
+    if compression not in COMPRESSIONS or data_at + stored > len(view):
+        return None
+    return [start, end, size, crc, compression], data_at, data_at + stored
+
+
+def _chunk_header_at(view: memoryview, pos: int) -> bool:
+    """Whether a chunk's header starts at pos, beyond chance: its stored bytes begin as
+    its compression's do (a zstd or lz4 frame's magic; uncompressed, as many bytes as
+    it claims, starting with a record a chunk may hold). A message's payload read as a
+    header (start <= end and four zero bytes for "") once made a file lose all 20 000."""
+    found = _chunk_fields(view, pos)
+    if found is None:
         return False
-    return bytes(view[head + 4 : head + 4 + n]).decode("latin-1") in COMPRESSIONS
+    (_, _, size, _, compression), data_at, data_end = found
+    if size == 0:
+        return False
+    if compression:
+        magic = _COMPRESSED_MAGIC[compression]
+        return bytes(view[data_at : data_at + len(magic)]) == magic
+    if data_end - data_at != size or data_at + FRAME_BYTES > len(view):
+        return False
+    opcode, length = _FRAME.unpack_from(view, data_at)
+    return opcode in IN_CHUNK and FRAME_BYTES + length <= size
 
 
 @dataclass(frozen=True, slots=True)
@@ -393,6 +422,13 @@ class LenientReader:
         # A chunk's log times are worth reporting when its header can be trusted: its
         # frame was sound, or the file simply ends inside it.
         span = self._chunk_span(view, pos)
+        reframed = self._reframed_chunk(view, pos) if bad.frame_end is None else None
+        if reframed is not None:
+            # its record length broke, its content checks out: taken, framed by its own
+            # records length (the walk reads it again from the parse kept here)
+            self._damage(pos, 0, f"{bad.reason}; framed by its content, which checks", span)
+            self._checked = (pos, reframed)
+            return pos
         if self._chunked is None and _chunk_header_at(view, pos):
             # a chunk whose frame broke: the file is chunked, and what a resync finds
             # next may be its stored bytes (a one-chunk file's were kept unchecked)
@@ -409,6 +445,23 @@ class LenientReader:
         else:
             self._damage(pos, nxt - pos, bad.reason, None)
         return nxt
+
+    def _reframed_chunk(self, view: memoryview, pos: int) -> tuple[int, list, int] | None:
+        """A chunk whose record length broke, by its own records length, when its
+        content checks out: its CRC, or (written without one) its decompressed size.
+        A flipped bit in a chunk's length cost the whole chunk."""
+        found = _chunk_fields(view, pos)
+        if found is None:
+            return None
+        fields, data_at, data_end = found
+        if fields[3] == 0 and not fields[4]:
+            return None  # no CRC and stored as is: nothing would check it
+        values = [*fields, bytes(view[data_at:data_end])]
+        try:
+            values[5] = self._chunk_records(values, data_end)
+        except _BadRecordError:
+            return None
+        return Opcode.CHUNK, values, data_end
 
     def _damage(self, offset: int, length: int, reason: str, span: tuple[int, int] | None) -> None:
         self._damaged = True
