@@ -174,14 +174,14 @@ def test_a_timesync_offset_goes_stale_when_replies_stop() -> None:
 
 @pytest.mark.parametrize(
     ("offset_ms", "trusted"),
-    [(10, True), (-1, True), (-150, False), (150, False), (-1_800_000, False)],
+    [(10, True), (-1, True), (150, True), (-150, False), (-1_800_000, False)],
 )
 def test_timesync_is_trusted_only_while_the_frames_agree(offset_ms: int, trusted: bool) -> None:
-    """Another component answering, or tc1 in the wrong unit: its offset made every
-    state 150 ms in the future (stale patterns accepted) or 30 minutes old (all
-    refused). Frames arrive 2 ms after their stamps; a reply whose offset puts the
-    least-delayed frame's arrival before its stamp (more than 2 ms) or over 100 ms
-    after it is not used."""
+    """A clock behind, or tc1 in the wrong unit: its offset made every state 150 ms
+    (or 30 minutes) later than it was, stale patterns taken for fresh ones. Frames
+    arrive 2 ms after their stamps; a reply whose offset puts the least-delayed frame's
+    arrival before its stamp (more than 2 ms) is not used. A long delay is (a radio
+    link's 150 ms: the frames alone would call those states new)."""
     ms = 1_000_000
     clock = ClockSync()
     for k in range(100):
@@ -371,3 +371,32 @@ def test_only_the_flight_controllers_answer_to_our_own_request_is_taken() -> Non
     svc._timesync_sent.append(sent)
     svc._handle(_Timesync(10**9, sent, (1, 1)), 0.0)
     assert svc.stats["timesync"] == 1 and svc.clock.rtt_ns is not None
+
+
+class _Heartbeat:
+    def __init__(self, mav_type: int, autopilot: int, source: tuple[int, int]) -> None:
+        self.type, self.autopilot, self._source = mav_type, autopilot, source
+
+    def get_type(self) -> str:
+        return "HEARTBEAT"
+
+    def get_srcSystem(self) -> int:
+        return self._source[0]
+
+    def get_srcComponent(self) -> int:
+        return self._source[1]
+
+
+def test_a_companion_computers_heartbeat_is_not_the_flight_controller() -> None:
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from liveris.bus import BusOptions
+    from services.mav_ingest.service import MavIngestService
+
+    svc = MavIngestService(IngestConfig(device="/dev/null"), BusOptions())
+    invalid, apm = mavlink.MAV_AUTOPILOT_INVALID, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    svc._handle(_Heartbeat(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, invalid, (1, 191)), 0.0)
+    svc._handle(_Heartbeat(mavlink.MAV_TYPE_GIMBAL, invalid, (1, 154)), 0.0)
+    assert svc.target is None
+    svc._handle(_Heartbeat(mavlink.MAV_TYPE_QUADROTOR, apm, (1, 1)), 0.0)
+    assert svc.target == (1, 1)

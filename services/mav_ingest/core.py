@@ -94,16 +94,17 @@ class ClockSync:
     then look new, and their patterns fresh.
     """
 
-    # A round trip longer than this says nothing of the offset (a reply to an earlier
-    # request, a queue): a serial link's is a few ms, a telemetry radio's some 100 ms.
-    MAX_RTT_NS = 250_000_000
+    # A round trip longer than this says nothing of the offset (a reply to the request
+    # before, sent a second earlier; a queue): a serial link's is a few ms, a telemetry
+    # radio's up to some 300 ms.
+    MAX_RTT_NS = 500_000_000
     # TIMESYNC is trusted only while the frames agree: mapped by it, the frame that
-    # waited least must have arrived after it was stamped (2 ms for the boot clock's
-    # 1 ms steps) and no more than MAX_LEAST_DELAY_NS later. Another component's
-    # answer, or one in the wrong unit, otherwise made every state 150 ms in the future
-    # (stale patterns accepted) or 30 minutes old (all refused).
+    # waited least must not have arrived before it was stamped (2 ms for the boot
+    # clock's 1 ms steps). A reply in the wrong unit, or a clock behind, otherwise put
+    # every state in the future (stale patterns taken for fresh ones). A long least
+    # delay is no reason to doubt it: a radio link's 100+ ms is real, and the frames
+    # alone would call those states new.
     FUTURE_TOLERANCE_NS = 2_000_000
-    MAX_LEAST_DELAY_NS = 100_000_000
 
     def __init__(
         self, window: int = 16, envelope_s: float = 10.0, timesync_stale_s: float = 30.0
@@ -166,7 +167,7 @@ class ClockSync:
         if not self._arrivals or self._offset_ns is None:
             return True  # nothing to check against yet
         least_delay = self._offset_ns - self._arrivals[0][1]
-        return -self.FUTURE_TOLERANCE_NS <= least_delay <= self.MAX_LEAST_DELAY_NS
+        return least_delay >= -self.FUTURE_TOLERANCE_NS
 
     def _timesync_stale(self) -> bool:
         last, now = self._last_reply_steady_ns, self._now_steady_ns

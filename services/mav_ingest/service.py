@@ -190,6 +190,10 @@ class MavIngestService(Service):
         if kind == "HEARTBEAT":
             if msg.type == mavutil.mavlink.MAV_TYPE_GCS:
                 return  # another ground station, not the flight controller
+            if msg.autopilot == mavutil.mavlink.MAV_AUTOPILOT_INVALID:
+                # a companion computer, gimbal or camera: taken for the flight
+                # controller, its rates were asked of it and every real TIMESYNC ignored
+                return
             self.stats["heartbeats"] += 1
             self.last_heartbeat = now
             if self.target is None:
