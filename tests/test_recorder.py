@@ -371,10 +371,11 @@ def test_pacing_keeps_each_topic_on_its_own_clock() -> None:
     ms = 1_000_000
     pace = Pacing(speed=1.0, max_gap_ns=10_000 * ms)
     assert pace.due("a", 0, now_s=100.0) == 100.0
-    assert pace.due("b", 2_000 * ms, now_s=100.001) == 100.001  # its own clock, 2 s ahead
-    # by hand: each topic due at its first sample's wall time plus its own log interval
+    # its own clock, 2 s ahead: due with the sample before it in the file
+    assert pace.due("b", 2_000 * ms, now_s=100.001) == 100.0
+    # by hand: each topic due at its first sample's due time plus its own log interval
     assert pace.due("a", 20 * ms, now_s=100.0) == pytest.approx(100.02)
-    assert pace.due("b", 2_100 * ms, now_s=100.0) == pytest.approx(100.101)
+    assert pace.due("b", 2_100 * ms, now_s=100.0) == pytest.approx(100.1)
     assert pace.due("a", 18 * ms, now_s=100.0) == pytest.approx(100.018)  # disorder: at once
     assert pace.warned == 0
     # a back step of 5 s: on at pace from the newest sample's due time
@@ -382,5 +383,19 @@ def test_pacing_keeps_each_topic_on_its_own_clock() -> None:
     assert pace.said is not None and "back 5.0 s" in pace.said
     assert pace.due("a", -4_960 * ms, now_s=100.0) == pytest.approx(100.04)
     # a gap of an hour: shrunk to max_gap (10 s)
-    assert pace.due("b", 2_100 * ms + 3_600_000 * ms, now_s=100.0) == pytest.approx(110.101)
+    assert pace.due("b", 2_100 * ms + 3_600_000 * ms, now_s=100.0) == pytest.approx(110.1)
     assert pace.warned == 2
+
+
+def test_a_stall_as_a_topic_first_appears_does_not_hold_it_late() -> None:
+    """A topic's clock was set from the wall time its first sample was reached: a 0.4 s
+    stall just then held it late for good, and 1 448 of 1 737 sends went in bursts."""
+    from services.recorder.replay import Pacing
+
+    ms = 1_000_000
+    pace = Pacing(speed=1.0, max_gap_ns=100_000 * ms)
+    assert pace.due("a", 0, now_s=0.0) == 0.0
+    assert pace.due("a", 30_000 * ms, now_s=30.0) == pytest.approx(30.0)
+    # b first comes right after, but the loop stalled 0.4 s before reaching it
+    assert pace.due("b", 30_000 * ms, now_s=30.4) == pytest.approx(30.0)
+    assert pace.due("b", 30_100 * ms, now_s=30.4) == pytest.approx(30.1)  # b keeps a's time

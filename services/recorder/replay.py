@@ -65,25 +65,34 @@ class Pacing:
     """When each sample is due, each topic on its own clock. Log times may be each
     source's own (the VNA's, the motion capture's), offset from one another: paced on
     one clock for all, a topic 2 s ahead made every sample of the others look like a
-    step back, and a 60 s file took 21 minutes. A topic is paced from the wall time its
-    first sample went out; a sample a few ms out of order is due at once; a step back
-    over BACKWARD_STEP_NS, or a gap over max_gap_ns, goes on at pace from there, and
-    says so (``said``)."""
+    step back, and a 60 s file took 21 minutes. A topic is paced from the time its
+    first sample was due (the previous sample's due time); a sample a few ms out of
+    order is due at once; a step back over BACKWARD_STEP_NS, or a gap over max_gap_ns,
+    goes on at pace from there, and says so (``said``)."""
 
     def __init__(self, speed: float, max_gap_ns: int) -> None:
         self.speed = speed
         self.max_gap_ns = max_gap_ns
         self._topics: dict[str, list] = {}  # topic -> [base wall s, base log ns, newest ns]
+        self._last_due: float | None = None
         self.said: str | None = None  # what the last call skipped, if it did
         self.warned = 0
 
     def due(self, topic: str, log_time_ns: int, now_s: float) -> float:
         """The monotonic time (s) at which the sample is due."""
         self.said = None
+        due = self._due(topic, log_time_ns, now_s)
+        self._last_due = due
+        return due
+
+    def _due(self, topic: str, log_time_ns: int, now_s: float) -> float:
         clock = self._topics.get(topic)
         if clock is None:
-            self._topics[topic] = [now_s, log_time_ns, log_time_ns]
-            return now_s
+            # from the schedule, not the wall time it is reached at: a stall just then
+            # held the topic 0.4 s late for good, and the others went out in bursts
+            base_s = now_s if self._last_due is None else self._last_due
+            self._topics[topic] = [base_s, log_time_ns, log_time_ns]
+            return base_s
         base_s, base_ns, newest = clock
         t = log_time_ns
         if t < newest - BACKWARD_STEP_NS or t - newest > self.max_gap_ns:
