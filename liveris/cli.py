@@ -159,6 +159,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     if not 5 <= args.duration <= 3600:
         raise UsageError(f"--duration must be 5 to 3600 s of hover, got {args.duration}")
+    if args.out is not None and not args.out.strip():
+        raise UsageError("--out: an empty path (leave it out for runs/<date-time>)")
     if args.out:
         out = Path(args.out)
         try:

@@ -83,7 +83,8 @@ def ekf_lag(rec: Recording) -> dict[str, float] | None:
 
     # The middle EKF_LAG_SPAN_NS of the flight: at 1 ms steps the correlation's grid
     # is bounded (find_offset refuses past an hour), and a long recording still has one.
-    mid = (rec.states[0].t_ref_ns + rec.states[-1].t_ref_ns) // 2
+    # the median state time: two flights with a long pause between centre on a flight
+    mid = int(np.median([s.t_ref_ns for s in rec.states]))
     lo, hi = mid - EKF_LAG_SPAN_NS // 2, mid + EKF_LAG_SPAN_NS // 2
     states = [s for s in rec.states if lo <= s.t_ref_ns <= hi]
     mcs = [m for m in rec.mcs if lo - 10**9 <= m.t_ns <= hi + 10**9]

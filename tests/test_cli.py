@@ -257,7 +257,7 @@ def test_demo_never_writes_into_an_earlier_run(
     assert (run / "sim.toml").read_text() == "# the earlier flight's\n"
 
 
-@pytest.mark.parametrize("where", ["dangling link", "under a file", "name too long"])
+@pytest.mark.parametrize("where", ["dangling link", "under a file", "name too long", "empty"])
 def test_demo_out_that_cannot_be_made_is_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], where: str
 ) -> None:
@@ -268,11 +268,13 @@ def test_demo_out_that_cannot_be_made_is_one_line(
     elif where == "under a file":
         (tmp_path / "file").write_text("x")
         out = tmp_path / "file" / "run"
-    else:
+    elif where == "name too long":
         out = tmp_path / ("a" * 300)
+    else:
+        out = ""  # type: ignore[assignment]  # ran the whole demo as if not given
     assert main(["demo", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "cannot make the folder" in err[0], err
+    assert len(err) == 1 and ("cannot make the folder" in err[0] or "empty" in err[0]), err
 
 
 def test_two_demos_in_one_second_get_folders_of_their_own(tmp_path: Path) -> None:
