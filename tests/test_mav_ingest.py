@@ -332,20 +332,25 @@ def test_without_timesync_a_backlog_keeps_its_own_sample_times() -> None:
     assert clock.source == "timesync" and clock.to_local(4000 * ms) == boot + 4000 * ms
 
 
-class _Timesync:
-    """A decoded TIMESYNC as pymavlink gives it."""
+class _Mav:
+    """A decoded MAVLink message as pymavlink gives it: its type, source and fields."""
 
-    def __init__(self, tc1: int, ts1: int, source: tuple[int, int]) -> None:
-        self.tc1, self.ts1, self._source = tc1, ts1, source
+    def __init__(self, kind: str, source: tuple[int, int], **fields: int) -> None:
+        self._kind, self._source = kind, source
+        self.__dict__.update(fields)
 
     def get_type(self) -> str:
-        return "TIMESYNC"
+        return self._kind
 
     def get_srcSystem(self) -> int:
         return self._source[0]
 
     def get_srcComponent(self) -> int:
         return self._source[1]
+
+
+def _timesync(tc1: int, ts1: int, source: tuple[int, int]) -> _Mav:
+    return _Mav("TIMESYNC", source, tc1=tc1, ts1=ts1)
 
 
 def test_only_the_flight_controllers_answer_to_our_own_request_is_taken() -> None:
@@ -359,32 +364,22 @@ def test_only_the_flight_controllers_answer_to_our_own_request_is_taken() -> Non
     sent = time.monotonic_ns()  # as the service sends it
     svc._timesync_sent.append(sent)
     for msg in (
-        _Timesync(10**9, sent, (1, 191)),  # a companion computer's answer
-        _Timesync(10**9, sent // 1000, (1, 1)),  # ts1 in microseconds
-        _Timesync(10**9, 0, (1, 1)),
+        _timesync(10**9, sent, (1, 191)),  # a companion computer's answer
+        _timesync(10**9, sent // 1000, (1, 1)),  # ts1 in microseconds
+        _timesync(10**9, 0, (1, 1)),
     ):
         svc._handle(msg, 0.0)
     assert svc.stats["timesync_ignored"] == 3 and svc.stats["timesync"] == 0
     svc._on_reboot()  # the request was before the reboot: its answer is not taken
-    svc._handle(_Timesync(10**9, sent, (1, 1)), 0.0)
+    svc._handle(_timesync(10**9, sent, (1, 1)), 0.0)
     assert svc.stats["timesync_ignored"] == 4 and svc.stats["timesync"] == 0
     svc._timesync_sent.append(sent)
-    svc._handle(_Timesync(10**9, sent, (1, 1)), 0.0)
+    svc._handle(_timesync(10**9, sent, (1, 1)), 0.0)
     assert svc.stats["timesync"] == 1 and svc.clock.rtt_ns is not None
 
 
-class _Heartbeat:
-    def __init__(self, mav_type: int, autopilot: int, source: tuple[int, int]) -> None:
-        self.type, self.autopilot, self._source = mav_type, autopilot, source
-
-    def get_type(self) -> str:
-        return "HEARTBEAT"
-
-    def get_srcSystem(self) -> int:
-        return self._source[0]
-
-    def get_srcComponent(self) -> int:
-        return self._source[1]
+def _heartbeat(mav_type: int, autopilot: int, source: tuple[int, int]) -> _Mav:
+    return _Mav("HEARTBEAT", source, type=mav_type, autopilot=autopilot)
 
 
 def test_a_companion_computers_heartbeat_is_not_the_flight_controller() -> None:
@@ -395,8 +390,8 @@ def test_a_companion_computers_heartbeat_is_not_the_flight_controller() -> None:
 
     svc = MavIngestService(IngestConfig(device="/dev/null"), BusOptions())
     invalid, apm = mavlink.MAV_AUTOPILOT_INVALID, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
-    svc._handle(_Heartbeat(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, invalid, (1, 191)), 0.0)
-    svc._handle(_Heartbeat(mavlink.MAV_TYPE_GIMBAL, invalid, (1, 154)), 0.0)
+    svc._handle(_heartbeat(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, invalid, (1, 191)), 0.0)
+    svc._handle(_heartbeat(mavlink.MAV_TYPE_GIMBAL, invalid, (1, 154)), 0.0)
     assert svc.target is None
-    svc._handle(_Heartbeat(mavlink.MAV_TYPE_QUADROTOR, apm, (1, 1)), 0.0)
+    svc._handle(_heartbeat(mavlink.MAV_TYPE_QUADROTOR, apm, (1, 1)), 0.0)
     assert svc.target == (1, 1)
