@@ -456,6 +456,8 @@ class LenientReader:
         fields, data_at, data_end = found
         if fields[3] == 0 and not fields[4]:
             return None  # no CRC and stored as is: nothing would check it
+        if fields[2] > MAX_UNCOMPRESSED_BYTES or data_end - data_at > MAX_UNCOMPRESSED_BYTES:
+            return None  # never copied: a forged records length could span the file
         values = [*fields, bytes(view[data_at:data_end])]
         try:
             values[5] = self._chunk_records(values, data_end)
