@@ -462,3 +462,28 @@ def test_a_message_that_reads_like_a_chunk_header_does_not_make_a_file_chunked(
     data[target] = 0x06
     kept = read_recording(damaged(tmp_path, data))[0]
     assert len(kept) >= 1998, len(kept)
+
+
+def test_a_records_length_that_swallows_later_chunks_is_not_taken(tmp_path: Path) -> None:
+    """lz4 ignores what follows its frame, so a chunk whose records length gained a bit
+    (swallowing the 16 chunks after it) still decompressed and checked, and was taken
+    as framed by its content: 5 600 of 12 000 messages kept instead of 11 600."""
+    import struct
+
+    path = tmp_path / "lz4.mcap"
+    with open(path, "wb") as f:
+        w = FlightWriter(f, compression="lz4")
+        for seq in range(20 * PER_CHUNK):
+            w.add("uav/state", state(seq), 10**18 + seq * 20_000_000)
+            if seq % PER_CHUNK == PER_CHUNK - 1:
+                w.flush()
+        w.finish()
+    spans = chunk_spans(path)
+    data = bytearray(path.read_bytes())
+    off, length, _, _ = spans[3]
+    (n,) = struct.unpack_from("<I", data, off + 9 + 28)
+    stored_at = off + 9 + 28 + 4 + n  # the chunk's records length
+    (stored,) = struct.unpack_from("<Q", data, stored_at)
+    struct.pack_into("<Q", data, stored_at, stored + (length * 16))
+    got = seqs(damaged(tmp_path, data))
+    assert got == kept_chunks(spans, off, off + length), len(got)

@@ -461,6 +461,10 @@ class LenientReader:
         values = [*fields, bytes(view[data_at:data_end])]
         try:
             values[5] = self._chunk_records(values, data_end)
+            # and a record (or the end) where it now ends: lz4 ignores what follows its
+            # frame, so a records length that swallowed 16 later chunks still checked
+            if data_end < len(view) and bytes(view[data_end : data_end + 8]) != MAGIC:
+                self._parse(view, data_end, deep=False)
         except _BadRecordError:
             return None
         return Opcode.CHUNK, values, data_end
