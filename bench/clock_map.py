@@ -66,6 +66,7 @@ CASES = (
     Case("FC clock 100 ppm slow, no TIMESYNC", drift=-1e-4),
     Case("UDP: 10 % of frames 0-60 ms late, reordered", udp_late=True),
     Case("TIMESYNC every 1 s by a clock 150 ms behind", timesync_every_s=1, reply_error_s=-0.15),
+    Case("TIMESYNC every 1 s by a clock 150 ms ahead", timesync_every_s=1, reply_error_s=0.15),
     Case("TIMESYNC every 1 s over a radio link, 150 ms each way", timesync_every_s=1, link_s=0.15),
 )
 
@@ -75,7 +76,7 @@ def run(case: Case, before: bool, seed: int = 1) -> dict[str, object]:
     clock = ClockSync()
     if before:  # as it was: never stale, no bound on round trips, frames never asked
         clock = ClockSync(timesync_stale_s=1e9)
-        clock.MAX_RTT_NS = clock.FUTURE_TOLERANCE_NS = 1 << 62
+        clock.MAX_RTT_NS = clock.FUTURE_TOLERANCE_NS = clock.MAX_HOLD_NS = 1 << 62
 
     def wall(steady: int) -> int:
         stepped = case.step_at_s is not None and steady >= case.step_at_s * S

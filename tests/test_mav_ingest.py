@@ -173,29 +173,38 @@ def test_a_timesync_offset_goes_stale_when_replies_stop() -> None:
 
 
 @pytest.mark.parametrize(
-    ("offset_ms", "trusted"),
-    [(10, True), (-1, True), (150, True), (-150, False), (-1_800_000, False)],
+    ("offset_ms", "rtt_ms", "trusted"),
+    [
+        (10, 1, True),
+        (-1, 1, True),
+        (150, 300, True),  # a radio link, 150 ms each way
+        (150, 1, False),  # a clock 150 ms ahead on a serial link
+        (-150, 1, False),  # a clock 150 ms behind
+        (-1_800_000, 1, False),  # tc1 in the wrong unit
+    ],
 )
-def test_timesync_is_trusted_only_while_the_frames_agree(offset_ms: int, trusted: bool) -> None:
-    """A clock behind, or tc1 in the wrong unit: its offset made every state 150 ms
-    (or 30 minutes) later than it was, stale patterns taken for fresh ones. Frames
-    arrive 2 ms after their stamps; a reply whose offset puts the least-delayed frame's
-    arrival before its stamp (more than 2 ms) is not used. A long delay is (a radio
-    link's 150 ms: the frames alone would call those states new)."""
+def test_timesync_is_trusted_only_while_the_frames_agree(
+    offset_ms: int, rtt_ms: int, trusted: bool
+) -> None:
+    """A clock behind or ahead, or tc1 in the wrong unit: its offset made every state
+    150 ms (or 30 minutes) later or earlier than it was. Frames arrive 2 ms after their
+    stamps; a reply by which the least-delayed frame arrived before its stamp (more
+    than 2 ms), or later than the round trip plus 50 ms, is not used. A long delay with
+    a long round trip is real (a radio link: the frames alone would call states new)."""
     ms = 1_000_000
     clock = ClockSync()
     for k in range(100):
         clock.on_frame(k * 20 * ms, k * 20 * ms + 2 * ms, k * 20 * ms + 2 * ms)
-    # boot = steady + offset_ms by this reply (1 ms round trip)
-    t = 2000 * ms
-    clock.on_reply(tc1_ns=t + offset_ms * ms, ts1_ns=t - ms // 2, t_recv_ns=t + ms // 2)
+    # boot = steady + offset_ms by this reply (a symmetric round trip of rtt_ms)
+    t, half = 2000 * ms, rtt_ms * ms // 2
+    clock.on_reply(tc1_ns=t + offset_ms * ms, ts1_ns=t - half, t_recv_ns=t + half)
     # by hand: the least-delayed frame waited 2 ms + offset_ms by this reply
     assert (clock.source == "timesync") is trusted, clock.source
     expected = 1000 * ms - offset_ms * ms if trusted else 1000 * ms + 2 * ms
     assert clock.to_local(1000 * ms) == expected
 
 
-def test_a_round_trip_over_250_ms_is_not_taken() -> None:
+def test_a_round_trip_over_500_ms_is_not_taken() -> None:
     """A reply to an earlier request (its ts1 echoed late) says nothing of the offset."""
     ms = 1_000_000
     clock = ClockSync()

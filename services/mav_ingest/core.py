@@ -100,11 +100,15 @@ class ClockSync:
     MAX_RTT_NS = 500_000_000
     # TIMESYNC is trusted only while the frames agree: mapped by it, the frame that
     # waited least must not have arrived before it was stamped (2 ms for the boot
-    # clock's 1 ms steps). A reply in the wrong unit, or a clock behind, otherwise put
-    # every state in the future (stale patterns taken for fresh ones). A long least
-    # delay is no reason to doubt it: a radio link's 100+ ms is real, and the frames
-    # alone would call those states new.
+    # clock's 1 ms steps), nor later than a round trip plus what the flight controller
+    # may hold a sample before sending it (its stream scheduler: MAX_HOLD_NS). A reply
+    # in the wrong unit, or a clock behind or ahead, otherwise put every state 150 ms in
+    # the future (stale patterns taken for fresh ones) or in the past (all refused).
+    # Bounded by the round trip, not by a fixed delay: a radio link's 150 ms each way is
+    # real (a fixed 100 ms bound dropped its TIMESYNC, and the frames alone then called
+    # old states new).
     FUTURE_TOLERANCE_NS = 2_000_000
+    MAX_HOLD_NS = 50_000_000
 
     def __init__(
         self, window: int = 16, envelope_s: float = 10.0, timesync_stale_s: float = 30.0
@@ -167,7 +171,8 @@ class ClockSync:
         if not self._arrivals or self._offset_ns is None:
             return True  # nothing to check against yet
         least_delay = self._offset_ns - self._arrivals[0][1]
-        return least_delay >= -self.FUTURE_TOLERANCE_NS
+        rtt = self.rtt_ns or 0
+        return -self.FUTURE_TOLERANCE_NS <= least_delay <= rtt + self.MAX_HOLD_NS
 
     def _timesync_stale(self) -> bool:
         last, now = self._last_reply_steady_ns, self._now_steady_ns
