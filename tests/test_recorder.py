@@ -399,3 +399,21 @@ def test_a_stall_as_a_topic_first_appears_does_not_hold_it_late() -> None:
     # b first comes right after, but the loop stalled 0.4 s before reaching it
     assert pace.due("b", 30_000 * ms, now_s=30.4) == pytest.approx(30.0)
     assert pace.due("b", 30_100 * ms, now_s=30.4) == pytest.approx(30.1)  # b keeps a's time
+
+
+def test_a_dropout_in_one_topic_comes_back_on_the_others_schedule() -> None:
+    """A gap longer than max_gap in one topic alone re-paced it from its own clock, 5 s
+    ahead of the others: its samples went out in bursts, up to 100 ms off."""
+    from services.recorder.replay import Pacing
+
+    ms = 1_000_000
+    a = [("a", k * 20 * ms) for k in range(2000) if not 20_000 <= k * 20 < 35_000]
+    b = [("b", k * 100 * ms) for k in range(400)]
+    pace, now, late = Pacing(speed=1.0, max_gap_ns=10_000 * ms), 0.0, 0.0
+    for topic, t_ns in sorted(a + b, key=lambda m: m[1]):
+        due = pace.due(topic, t_ns, now)
+        now = max(now, due)
+        late = max(late, abs(due - t_ns / 1e9))  # by hand: due at its own log time
+    # back on the schedule as of the sample before it: off by at most that sample's
+    # interval (b's 100 ms), not 5 s
+    assert pace.warned == 1 and late <= 0.1 + 1e-9, late

@@ -101,9 +101,12 @@ class Pacing:
             else:
                 self.said = f"{topic}: a gap of {(t - newest) / 1e9:.0f} s, skipped"
             self.warned += 1
-            # on from the newest sample's due time (and max_gap after it, for a gap)
+            # On from the schedule (where the other topics are), or from this topic's
+            # newest due time (and max_gap after it, for a gap) when that is later: a
+            # dropout in one topic alone re-paced it 5 s ahead of the others, in bursts.
             gap_ns = self.max_gap_ns if t > newest else 0
-            clock[0] = base_s + (newest - base_ns + gap_ns) / 1e9 / self.speed
+            own_s = base_s + (newest - base_ns + gap_ns) / 1e9 / self.speed
+            clock[0] = max(own_s, self._last_due if self._last_due is not None else own_s)
             clock[1] = t
             clock[2] = t
             return clock[0]
