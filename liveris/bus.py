@@ -76,14 +76,24 @@ def _local_address_towards(endpoint: str) -> str | None:
     host = host.strip("[]")
     try:
         family, _, _, _, address = socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)[0]
-        if ipaddress.ip_address(address[0].split("%")[0]).is_loopback:
+        if _loopback(address[0]):
             return None
         with socket.socket(family, socket.SOCK_DGRAM) as probe:
             probe.connect(address)  # a UDP connect sends nothing: it only picks the route
             local = probe.getsockname()[0]
     except (OSError, ValueError, IndexError):
         return ""
-    return None if ipaddress.ip_address(local.split("%")[0]).is_loopback else local
+    if _loopback(local) or local.split("%")[0] == address[0].split("%")[0]:
+        return None  # the router is this host (named by its own address)
+    if ipaddress.ip_address(local.split("%")[0]).is_link_local:
+        return ""  # a listener needs the scope zenoh's endpoint cannot carry here
+    return local
+
+
+def _loopback(address: str) -> bool:
+    ip = ipaddress.ip_address(address.split("%")[0])
+    mapped = getattr(ip, "ipv4_mapped", None)
+    return ip.is_loopback or (mapped is not None and mapped.is_loopback)
 
 
 @dataclass(frozen=True, slots=True)

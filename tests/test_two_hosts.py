@@ -122,3 +122,22 @@ def test_a_peer_listens_towards_a_router_on_another_host_and_on_loopback() -> No
         if len(listen) == 1:
             pytest.skip("no route to a non-loopback address on this machine")
         assert listen[0] == PEER_LISTEN_DEFAULT[0] and listen[1].startswith("tcp/"), listen
+
+
+def test_no_listener_where_the_router_is_this_host_or_needs_a_scope() -> None:
+    """A router named by this host's own address, or an IPv4-mapped loopback, made a
+    peer listen on that address too; a link-local router's address lost its scope and
+    zenoh refused to start ("Invalid argument")."""
+    import socket
+
+    from liveris.bus import PEER_LISTEN_DEFAULT, peer_listen_default
+
+    assert peer_listen_default(["tcp/[::ffff:127.0.0.1]:7447"]) == PEER_LISTEN_DEFAULT
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.connect(("192.0.2.1", 7447))
+            own = probe.getsockname()[0]
+    except OSError:
+        pytest.skip("no route to a non-loopback address on this machine")
+    assert peer_listen_default([f"tcp/{own}:7447"]) == PEER_LISTEN_DEFAULT
+    assert peer_listen_default(["tcp/[fe80::1%lo]:7447"]) == PEER_LISTEN_DEFAULT
