@@ -99,7 +99,7 @@ class Pacing:
             if t < newest:
                 self.said = f"{topic}: the clock stepped back {(newest - t) / 1e9:.1f} s"
             else:
-                self.said = f"{topic}: a gap of {(t - newest) / 1e9:.0f} s, skipped"
+                self.said = f"{topic}: a gap of {(t - newest) / 1e9:.0f} s (at most max-gap waited)"
             self.warned += 1
             # On from the schedule (where the other topics are), or from this topic's
             # newest due time (and max_gap after it, for a gap) when that is later: a
