@@ -651,7 +651,7 @@ class LenientReader:
             )
             channel = self._channels.get(cid)
             if channel is None:
-                self._orphan_bytes += len(data) + HELD_MESSAGE_OVERHEAD_BYTES
+                self._orphan_bytes += _held_bytes(opcode, values)
                 if self._orphan_bytes > MAX_ORPHAN_BYTES:  # held in memory: bounded
                     self.salvage.orphans_dropped += 1
                 else:
