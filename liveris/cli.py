@@ -675,7 +675,7 @@ SECRET_LOG_TARGET = "zenoh::api::session"
 # tracing's levels by name and number; a directive of a target alone means trace
 _QUIET_LEVELS = frozenset({"off", "error", "warn", "info", "0", "1", "2", "3"})
 _QUIET_SECRET_DIRECTIVE = re.compile(
-    re.escape(SECRET_LOG_TARGET) + "=(?i:off|error|warn|info|[0-3])"
+    re.escape(SECRET_LOG_TARGET) + "=(?i:" + "|".join(sorted(_QUIET_LEVELS)) + ")"
 )
 
 
