@@ -24,8 +24,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import zenoh
 
-from liveris.bus import BusOptions
-from services.optimizer.core import Link, Optimizer, OptimizerConfig
+from liveris.kernel.options import BusOptions
+from liveris.kernel.ris import Link
+from services.optimizer.core import Optimizer, OptimizerConfig
 
 POSE = ((1.2, -0.01, 2.0), (0.01, 0.02, 0.03))
 BURST = 5

@@ -34,9 +34,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 from bench.pipeline import pct
-from liveris.bus import BusOptions
-from liveris.fakes.flight_controller import FakeFlightController
-from liveris.procs import ProcessGroup, free_port, open_session
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import ProcessGroup, free_port, open_session
+from liveris.lab.fakes.flight_controller import FakeFlightController
 from schemas import RisApplied, RisLatched, UavState
 
 MS = 1_000_000

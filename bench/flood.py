@@ -24,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import zenoh
 
-from liveris.bus import BusOptions
-from liveris.procs import ProcessGroup, cpu_s, free_port
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import ProcessGroup, cpu_s, free_port
 from schemas import RisPose, UavState
 
 G = 9.80665

@@ -112,7 +112,7 @@ KINDS = ("zip-bomb", "schemas", "channels", "orphans", "unchunked")
 
 def child(argv: list[str]) -> int:
     """recover in this process, then its own peak resident set on the last line."""
-    from liveris.cli import main as liveris
+    from liveris.apps.cli import main as liveris
 
     try:
         rc = liveris(["recover", *argv])

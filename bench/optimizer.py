@@ -22,8 +22,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from liveris.scenarios import SCENARIOS
-from services.optimizer.core import SOLVERS, ChannelModel, Link, grid_geometry
+from liveris.kernel.ris import SOLVERS, ChannelModel, Link, grid_geometry
+from liveris.kernel.scenarios import SCENARIOS
 
 TARGETS_US = {(120, "paper"): 50.0, (120, "exact"): 100.0, (4096, "exact"): 5000.0}
 

@@ -44,9 +44,11 @@ import itertools
 
 import zenoh
 
-from liveris.bus import BusOptions, query_status, wait_until_set
-from liveris.fakes.flight_controller import FakeFlightController
-from liveris.procs import ProcessGroup, cpu_s, free_port, rss_mb
+from liveris.kernel.inbox import wait_until_set
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import ProcessGroup, cpu_s, free_port, rss_mb
+from liveris.kernel.service import query_status
+from liveris.lab.fakes.flight_controller import FakeFlightController
 from schemas import RisApplied, RisConfig, RisLatched, RisPose, UavState
 
 WIRE_FLOOR_MS = 34 * 10 / 115200 * 1e3  # "!0x" + 30 hex + "\n" at 115200 Bd, 8N1
@@ -110,7 +112,7 @@ def fake_fc_process(link: str, log_path: str) -> int:
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    from liveris.fakes.transport import PtyTransport
+    from liveris.lab.fakes.transport import PtyTransport
 
     fc = FakeFlightController(transport=PtyTransport(link))
     fc.write_log = []

@@ -30,9 +30,9 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
+from liveris.kernel.mcap_io import FlightWriter, read_recording, recover
 from schemas import McsPose, RisApplied, RisConfig, RisLatched, RisPose, UavState, VnaS21
 from schemas.messages import bits_to_hex
-from services.recorder.mcap_io import FlightWriter, read_recording, recover
 
 MS = 1_000_000
 G = 9.80665

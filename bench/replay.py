@@ -25,10 +25,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import zenoh
 
-from liveris.bus import BusOptions, query_status
-from liveris.procs import ProcessGroup, cpu_s, free_port
+from liveris.kernel.mcap_io import FlightWriter
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import ProcessGroup, cpu_s, free_port
+from liveris.kernel.service import query_status
 from schemas import RisConfig, UavState
-from services.recorder.mcap_io import FlightWriter
 
 G = 9.80665
 

@@ -26,9 +26,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.pipeline import latch_of_each_applied
-from liveris.evaluate import _interp_truth, hover_window, load
-from liveris.flight_demo import DemoPlan, run_demo
-from liveris.scenarios import get_scenario
+from liveris.analysis.evaluate import _interp_truth, hover_window, load
+from liveris.kernel.scenarios import get_scenario
+from liveris.lab.flight_demo import DemoPlan, run_demo
 from services.predictor.core import Predictor, PredictorConfig
 
 FIXED_MS = (0.0, 5.0, 10.0, 13.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0)
@@ -93,7 +93,7 @@ def main() -> int:
     results = {"auto (as flown)": error_cm(lambda seq: poses[seq].position_nwu_m)}
     for ms in FIXED_MS:
         results[f"fixed {ms:g} ms"] = replayed_error_cm(ms)
-    from liveris.report import ekf_lag
+    from liveris.analysis.report import ekf_lag
 
     lag = ekf_lag(rec)
     lag_ms = lag["lag_ms"] if lag else 0.0

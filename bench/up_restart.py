@@ -36,9 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import yaml
 import zenoh
 
-from liveris.bus import BusOptions
-from liveris.fakes.ris_board import FakeRisBoard
-from liveris.procs import children, free_port
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import children, free_port
+from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import keys
 from tests.tests_support import config  # a valid ris/config, a new pattern each seq
 
@@ -148,7 +148,7 @@ def main() -> int:
     rows: list[dict[str, float]] = []
     with Board(link=str(tmp / "ris.tty")) as board:
         path = compose(tmp, port, ns, tmp / "ris.tty")
-        argv = [sys.executable, "-m", "liveris.cli", "up", "-f", str(path), "--logs", str(tmp)]
+        argv = [sys.executable, "-m", "liveris", "up", "-f", str(path), "--logs", str(tmp)]
         up = subprocess.Popen(
             [*argv, "--restart-window", str(RESTART_WINDOW_S)],
             stdout=subprocess.DEVNULL,

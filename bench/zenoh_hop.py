@@ -30,8 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import zenoh
 
 from bench.pipeline import pct
-from liveris.bus import BusOptions
-from liveris.procs import ProcessGroup, free_port
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import ProcessGroup, free_port
 
 PING, PONG = "hop/ping", "hop/pong"
 

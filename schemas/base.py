@@ -23,6 +23,8 @@ import types
 import typing
 from typing import Any, ClassVar, Literal, Self, get_args, get_origin
 
+from liveris.errors import LiverisError
+
 Vec3 = tuple[float, float, float]
 
 # Wire encoding of every message: one UTF-8 JSON object per sample.
@@ -30,7 +32,7 @@ ENCODING_JSON = "application/json"
 SCHEMA_ENCODING = "jsonschema"
 
 
-class SchemaError(ValueError):
+class SchemaError(LiverisError, ValueError):
     """A message that does not match its schema; the text is one line naming the field."""
 
     def __init__(self, message_type: str, field: str | None, problem: str) -> None:

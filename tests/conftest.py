@@ -14,8 +14,9 @@ from typing import Any
 import pytest
 import zenoh
 
-from liveris.bus import BusOptions, Service, wait_alive
-from liveris.procs import free_port
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import free_port
+from liveris.kernel.service import Service, wait_alive
 
 
 class Bus:

@@ -1,7 +1,7 @@
 """Every verb that reads a file, over a corpus of bad files made here: each run either
 succeeds (a damaged recording that can still be read) or returns 2 with exactly one
 line on stderr (at the file descriptor: what C extensions print counts too). None
-raises. In-process through ``liveris.cli.main``, as a user's command line runs it."""
+raises. In-process through ``liveris.apps.cli.main``, as a user's command line runs it."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from tests_support import STATE, tiny_flight
 
-from liveris.cli import main
+from liveris.apps.cli import main
 
 REAL_BIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "ardupilot-test.BIN"
 

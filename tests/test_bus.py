@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 from conftest import Bus, running, until
 
-from liveris.bus import Fifo, Latest, Received, Service
+from liveris.kernel.inbox import Fifo, Latest
+from liveris.kernel.service import Received, Service
 from schemas import UavState, keys
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,7 +41,7 @@ def test_latest_keeps_the_newest_and_counts_the_rest() -> None:
 LOOP = """
 import signal, sys, threading, time
 sys.path.insert(0, {root!r})
-from liveris.bus import Fifo
+from liveris.kernel.inbox import Fifo
 inbox, stop = Fifo(), threading.Event()
 def handler(*_):
     time.sleep(0.05)
@@ -68,7 +69,7 @@ def test_a_signal_during_a_timed_fifo_wait_stops_the_loop() -> None:
 STOP_WAIT = """
 import signal, sys, threading
 sys.path.insert(0, {root!r})
-from liveris.bus import wait_until_set
+from liveris.kernel.inbox import wait_until_set
 stop = threading.Event()
 signal.signal(signal.SIGTERM, lambda *_: stop.set())
 
@@ -154,7 +155,7 @@ def test_a_round_trip_after_close_returns_nobody_and_before_open_fails(bus: Bus)
 
 
 def test_backlog_skips_what_a_stall_released_and_nothing_else() -> None:
-    from liveris.bus import Backlog
+    from liveris.kernel.inbox import Backlog
 
     ms = 1_000_000
     b = Backlog(max_jump_s=0.05, settle_s=1.0)
@@ -195,7 +196,7 @@ def test_backlog_skips_what_a_stall_released_and_nothing_else() -> None:
 
 
 def test_sequence_gaps_count_what_a_publisher_numbered_and_never_came() -> None:
-    from liveris.bus import SequenceGaps
+    from liveris.kernel.inbox import SequenceGaps
 
     g = SequenceGaps()
     for sn in (0, 1, 2, 5, 6, 6, 4, 10):  # 3, 4 lost; 6 again, 4 late: nothing; 7-9 lost

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from tests_support import STATE
 
-from liveris.cli import main
+from liveris.apps.cli import main
 from schemas import RisConfig
 
 
@@ -191,7 +191,7 @@ def test_bad_config_is_one_line_and_exit_2(
 
 
 def test_recover_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from services.recorder.mcap_io import FlightWriter
+    from liveris.kernel.mcap_io import FlightWriter
 
     src = tmp_path / "a.mcap"
     with open(src, "wb") as f:
@@ -278,7 +278,7 @@ def test_demo_out_that_cannot_be_made_is_one_line(
 
 
 def test_two_demos_in_one_second_get_folders_of_their_own(tmp_path: Path) -> None:
-    from liveris.cli import _new_run_folder
+    from liveris.apps.cli import _new_run_folder
 
     stamp = tmp_path / "runs" / "20261216-120000"
     made = [_new_run_folder(stamp) for _ in range(3)]
@@ -287,7 +287,7 @@ def test_two_demos_in_one_second_get_folders_of_their_own(tmp_path: Path) -> Non
 
 
 def test_a_dangling_runs_link_is_said_so(tmp_path: Path) -> None:
-    from liveris.cli import UsageError, _new_run_folder
+    from liveris.apps.cli import UsageError, _new_run_folder
 
     (tmp_path / "runs").symlink_to(tmp_path / "gone")
     with pytest.raises(UsageError, match="cannot make .*runs"):

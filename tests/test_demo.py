@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 from tests_support import tiny_flight
 
-from liveris import flight_demo
-from liveris.evaluate import load
-from liveris.flight_demo import DemoPlan, run_demo
-from liveris.procs import ProcessGroup
-from liveris.scenarios import get_scenario
+from liveris.analysis.evaluate import load
+from liveris.kernel.procs import ProcessGroup
+from liveris.kernel.scenarios import get_scenario
+from liveris.lab import flight_demo
+from liveris.lab.flight_demo import DemoPlan, run_demo
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
 

@@ -16,10 +16,10 @@ import yaml
 import zenoh
 from conftest import free_port, until
 
-from liveris.bus import BusOptions, bus_options
-from liveris.cli import build_parser, main
-from liveris.config import ConfigError, load_toml
-from liveris.up import expand, load_compose, local_argv, mounts, selected, start_order
+from liveris.apps.cli import build_parser, main
+from liveris.apps.up import expand, load_compose, local_argv, mounts, selected, start_order
+from liveris.kernel.config import ConfigError, load_toml
+from liveris.kernel.options import BusOptions, bus_options
 from schemas import keys
 
 ROOT = Path(__file__).resolve().parents[1]

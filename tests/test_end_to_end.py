@@ -11,15 +11,16 @@ import pytest
 import zenoh
 from conftest import free_port, until
 
-from liveris.bus import BusOptions
-from liveris.fakes.flight_controller import FakeFlightController
-from liveris.fakes.ris_board import FakeRisBoard
-from liveris.procs import ProcessGroup
-from liveris.scenarios import SCENARIOS
+from liveris.kernel.mcap_io import read_messages
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import ProcessGroup
+from liveris.kernel.ris import Link
+from liveris.kernel.scenarios import SCENARIOS
+from liveris.lab.fakes.flight_controller import FakeFlightController
+from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import RisApplied, RisConfig, UavState
-from services.optimizer.core import Link, Optimizer, OptimizerConfig
+from services.optimizer.core import Optimizer, OptimizerConfig
 from services.predictor.core import propagate
-from services.recorder.mcap_io import read_messages
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
 

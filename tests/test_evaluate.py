@@ -9,8 +9,7 @@ from pathlib import Path
 import pytest
 from tests_support import tiny_flight
 
-from liveris.cli import main
-from liveris.evaluate import (
+from liveris.analysis.evaluate import (
     Recording,
     label_vna,
     load,
@@ -18,6 +17,7 @@ from liveris.evaluate import (
     predictions,
     s21_summary,
 )
+from liveris.apps.cli import main
 from schemas import McsPose, RisApplied, RisLatched, UavState, VnaS21
 
 MS = 1_000_000
@@ -118,7 +118,7 @@ def _alternating_flight(rng, offset_ns: int):
 def test_sync_recovers_an_injected_offset_within_one_sample(offset_ms: int) -> None:
     import numpy as np
 
-    from liveris.sync import find_offset
+    from liveris.analysis.sync import find_offset
 
     rng = np.random.default_rng(offset_ms & 0xFFFF)
     t_ref, x, t_sig, y = _alternating_flight(rng, offset_ms * MS)
@@ -128,7 +128,7 @@ def test_sync_recovers_an_injected_offset_within_one_sample(offset_ms: int) -> N
 
 
 def test_sync_refuses_what_cannot_be_correlated() -> None:
-    from liveris.sync import find_offset
+    from liveris.analysis.sync import find_offset
 
     with pytest.raises(ValueError, match="too few"):
         find_offset([0, 1], [0, 1], [0, 1], [0, 1])
@@ -140,8 +140,8 @@ def test_ekf_lag_is_found_from_motion_capture(
 ) -> None:
     """span_s: only the middle of the flight is correlated (30 min by default, 4 s
     here): past an hour at 1 ms steps the correlation refused, and the figure was gone."""
-    from liveris import report
-    from liveris.report import ekf_lag
+    from liveris.analysis import report
+    from liveris.analysis.report import ekf_lag
 
     if span_s is not None:
         monkeypatch.setattr(report, "EKF_LAG_SPAN_NS", round(span_s * 1e9))
@@ -276,7 +276,7 @@ def test_a_sample_stamped_far_from_the_flight_is_skipped_not_the_flight(
 
 
 def test_a_correlation_over_too_long_a_span_is_refused_not_allocated() -> None:
-    from liveris.sync import MAX_GRID_POINTS, find_offset
+    from liveris.analysis.sync import MAX_GRID_POINTS, find_offset
 
     t = [0, 20_000_000, 40_000_000, 60_000_000, 2**62]
     with pytest.raises(ValueError, match="spans"):
@@ -286,7 +286,7 @@ def test_a_correlation_over_too_long_a_span_is_refused_not_allocated() -> None:
 
 def test_a_topic_in_two_stretches_hours_apart_is_kept() -> None:
     """A boot latch 13 h before the flight was dropped by a 12 h bound."""
-    from liveris.evaluate import _drop_far_times
+    from liveris.analysis.evaluate import _drop_far_times
 
     rec = Recording([], [], [], [], [], [], [], [], {})
     hour = 3600 * 10**9

@@ -22,22 +22,23 @@ import zenoh
 from conftest import Bus, free_port, running, until
 from tests_support import config
 
-from liveris.bus import BusOptions, query_status
-from liveris.fakes.flight_controller import FakeFlightController
-from liveris.fakes.noise import noisy_stream
-from liveris.fakes.ris_board import FakeRisBoard
-from liveris.fakes.transport import PtyTransport
-from liveris.procs import Proc, ProcessGroup
-from liveris.scenarios import get_scenario
-from liveris.sim.services import SimVnaService
-from liveris.sim.vna import VnaConfig, VnaModel
+from liveris.kernel.mcap_io import read_messages, recover
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import Proc, ProcessGroup
+from liveris.kernel.scenarios import get_scenario
+from liveris.kernel.service import query_status
+from liveris.lab.fakes.flight_controller import FakeFlightController
+from liveris.lab.fakes.noise import noisy_stream
+from liveris.lab.fakes.ris_board import FakeRisBoard
+from liveris.lab.fakes.transport import PtyTransport
+from liveris.lab.sim.services import SimVnaService
+from liveris.lab.sim.vna import VnaConfig, VnaModel
 from schemas import RisPose, UavState
 from services.mav_ingest.core import IngestConfig
 from services.mav_ingest.service import MavIngestService
 from services.optimizer.service import OptimizerService, OptimizerSettings
 from services.predictor.core import PredictorConfig
 from services.predictor.service import PredictorService
-from services.recorder.mcap_io import read_messages, recover
 from services.ris_driver.core import DriverConfig
 from services.ris_driver.service import RisDriverService
 

@@ -7,7 +7,7 @@ import os
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from liveris.fakes.noise import noisy_stream
+from liveris.lab.fakes.noise import noisy_stream
 from services.mav_ingest.framing import FrameSync, x25
 
 

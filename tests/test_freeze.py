@@ -15,10 +15,11 @@ import pytest
 import zenoh
 from conftest import free_port, until
 
-from liveris.bus import BusOptions, query_status
-from liveris.fakes.flight_controller import FakeFlightController
-from liveris.fakes.ris_board import FakeRisBoard
-from liveris.procs import ProcessGroup, open_session
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import ProcessGroup, open_session
+from liveris.kernel.service import query_status
+from liveris.lab.fakes.flight_controller import FakeFlightController
+from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import RisApplied, UavState
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")

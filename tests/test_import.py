@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from conftest import Bus, running, until
 
-from liveris.cli import main
-from liveris.evaluate import load
-from liveris.importer import SourceFormatError, build, read_bin, read_mcs, read_vna, write
+from liveris.analysis.evaluate import load
+from liveris.analysis.importer import SourceFormatError, build, read_bin, read_mcs, read_vna, write
+from liveris.apps.cli import main
 from services.predictor.core import PredictorConfig
 from services.predictor.service import PredictorService
 from services.recorder.replay import ReplayService
@@ -130,7 +130,7 @@ def test_real_dataflash_log() -> None:
 
 @needs_bin
 def test_fc_clock_is_aligned_to_motion_capture(tmp_path: Path) -> None:
-    from liveris.importer import align_fc_to_mcs
+    from liveris.analysis.importer import align_fc_to_mcs
     from services.predictor.core import predict_last_ekf
 
     states = read_bin(REAL_BIN)
@@ -249,7 +249,7 @@ def test_a_touchstone_sweep_with_a_byte_order_mark_reads(tmp_path: Path) -> None
 
 
 def test_a_motion_capture_pose_out_of_bounds_names_its_line(tmp_path: Path) -> None:
-    from liveris.importer import read_mcs
+    from liveris.analysis.importer import read_mcs
 
     f = tmp_path / "mcs.csv"
     f.write_text("t_s,x_m,y_m,z_m,roll_rad,pitch_rad,yaw_rad\n0,0,0,2,0,0,0\n0.01,1e6,0,2,0,0,0\n")

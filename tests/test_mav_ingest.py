@@ -10,7 +10,7 @@ from types import SimpleNamespace
 import pytest
 from conftest import Bus, running, until
 
-from liveris.fakes.flight_controller import FakeFlightController, Kinematics
+from liveris.lab.fakes.flight_controller import FakeFlightController, Kinematics
 from schemas import UavState
 from services.mav_ingest.core import ClockSync, IngestConfig, StateAssembler
 from services.mav_ingest.service import MavIngestService
@@ -365,7 +365,7 @@ def _timesync(tc1: int, ts1: int, source: tuple[int, int]) -> _Mav:
 def test_only_the_flight_controllers_answer_to_our_own_request_is_taken() -> None:
     """Any TIMESYNC with tc1 != 0 was taken: another component's, a reply echoing ts1
     in another unit or 0, a reply to a request from before a reboot."""
-    from liveris.bus import BusOptions
+    from liveris.kernel.options import BusOptions
     from services.mav_ingest.service import MavIngestService
 
     svc = MavIngestService(IngestConfig(device="/dev/null"), BusOptions())
@@ -394,7 +394,7 @@ def _heartbeat(mav_type: int, autopilot: int, source: tuple[int, int]) -> _Mav:
 def test_a_companion_computers_heartbeat_is_not_the_flight_controller() -> None:
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-    from liveris.bus import BusOptions
+    from liveris.kernel.options import BusOptions
     from services.mav_ingest.service import MavIngestService
 
     svc = MavIngestService(IngestConfig(device="/dev/null"), BusOptions())

@@ -8,17 +8,16 @@ import math
 import numpy as np
 import pytest
 
-from liveris.scenarios import SCENARIOS
-from services.optimizer.core import (
+from liveris.kernel.ris import (
     ChannelModel,
     Link,
-    Optimizer,
-    OptimizerConfig,
     RisGeometry,
     h_effective,
     solve_exact,
     solve_paper,
 )
+from liveris.kernel.scenarios import SCENARIOS
+from services.optimizer.core import Optimizer, OptimizerConfig
 
 A = 0.5012
 C_LIGHT = 299_792_458.0

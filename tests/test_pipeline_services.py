@@ -11,10 +11,12 @@ import pytest
 import zenoh
 from conftest import Bus, free_port, running, until
 
-from liveris.bus import BusOptions, query_status
-from liveris.scenarios import SCENARIOS
+from liveris.kernel.options import BusOptions
+from liveris.kernel.ris import Link
+from liveris.kernel.scenarios import SCENARIOS
+from liveris.kernel.service import query_status
 from schemas import RisConfig, RisPose, UavState
-from services.optimizer.core import Link, Optimizer, OptimizerConfig
+from services.optimizer.core import Optimizer, OptimizerConfig
 from services.optimizer.service import OptimizerService, OptimizerSettings, parse_mode
 from services.predictor.core import PredictorConfig, propagate
 from services.predictor.service import PredictorService

@@ -12,9 +12,9 @@ from conftest import Bus, running, until
 from mcap.reader import make_reader
 from tests_support import config as support_config
 
-from liveris.bus import Received, Service
+from liveris.kernel.mcap_io import FlightWriter, RecordingError, read_messages, recover
+from liveris.kernel.service import Received, Service
 from schemas import RisConfig, UavState
-from services.recorder.mcap_io import FlightWriter, RecordingError, read_messages, recover
 from services.recorder.replay import ReplayService
 from services.recorder.service import RecorderConfig, RecorderService
 
@@ -260,7 +260,7 @@ def test_out_names_a_new_file_every_time(tmp_path: Path) -> None:
     import datetime
     import re
 
-    from services.recorder.mcap_io import open_recording, recording_candidates
+    from liveris.kernel.mcap_io import open_recording, recording_candidates
 
     taken = tmp_path / "f.mcap"
     taken.write_bytes(b"an earlier flight")
@@ -287,7 +287,7 @@ def test_replay_reads_its_file_before_opening_a_session(
 ) -> None:
     import zenoh
 
-    from liveris.cli import main
+    from liveris.apps.cli import main
 
     def no_session(*_: object) -> None:
         raise AssertionError("a zenoh session was opened for a file that is no recording")

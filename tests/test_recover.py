@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from liveris.cli import main
+from liveris.apps.cli import main
+from liveris.kernel.mcap_io import FlightWriter, read_recording, recover
 from schemas import UavState
-from services.recorder.mcap_io import FlightWriter, read_recording, recover
 
 PER_CHUNK = 50
 G = 9.80665
@@ -282,7 +282,7 @@ def test_an_unchunked_file_is_read_as_it_is_walked(tmp_path: Path) -> None:
     messages: 963 MB); its messages come as they are found."""
     from mcap.writer import Writer
 
-    from services.recorder.lenient import Entry, LenientReader
+    from liveris.kernel.mcap_lenient import Entry, LenientReader
 
     path = tmp_path / "unchunked.mcap"
     with open(path, "wb") as f:
@@ -316,7 +316,7 @@ def test_what_a_forged_file_would_make_recover_hold_is_bounded(
     called intact."""
     import struct
 
-    from services.recorder import lenient
+    from liveris.kernel import mcap_lenient as lenient
 
     monkeypatch.setattr(lenient, "MAX_ORPHAN_BYTES", 10 * (lenient.HELD_MESSAGE_OVERHEAD_BYTES + 2))
     monkeypatch.setattr(lenient, "MAX_DEFINITION_BYTES", 100)
@@ -348,7 +348,7 @@ def test_large_chunks_checked_then_read_again_keep_what_small_ones_keep(
     """Chunks past MAX_PARSED_CHUNK_BYTES are checked whole, then parsed again as they
     are taken (made 0 here so every chunk goes that way): a flipped bit still costs
     exactly its chunk."""
-    from services.recorder import lenient
+    from liveris.kernel import mcap_lenient as lenient
 
     path = flight(tmp_path / "f.mcap")
     spans = chunk_spans(path)
@@ -380,7 +380,7 @@ def test_a_damaged_header_costs_an_unchunked_file_nothing(
     messages waiting for a chunk that never came, then dropped every later one as
     "outside the chunks of a chunked file" (50 002 of 150 000 lost). Past the bound on
     what waits, the file is taken as unchunked (the bound made small here)."""
-    from services.recorder import lenient
+    from liveris.kernel import mcap_lenient as lenient
 
     monkeypatch.setattr(lenient, "MAX_HELD_RECORDS", 50)
     data = bytearray(_unchunked(tmp_path / "u.mcap", 300).read_bytes())

@@ -10,7 +10,7 @@ import serial
 from conftest import Bus, running, until
 from tests_support import config
 
-from liveris.fakes.ris_board import FakeRisBoard
+from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import RisApplied, RisConfig
 from services.ris_driver.core import DriverConfig, DriverCore
 from services.ris_driver.service import RisDriverService, fallback_hex

@@ -20,14 +20,14 @@ import zenoh
 from conftest import free_port, until
 from tests_support import config
 
-from liveris.bus import BusOptions, bus_options
-from liveris.cli import build_parser, main
-from liveris.config import load_toml
-from liveris.fakes.flight_controller import FakeFlightController
-from liveris.fakes.ris_board import FakeRisBoard
-from liveris.procs import ProcessGroup, open_session
+from liveris.apps.cli import build_parser, main
+from liveris.kernel.config import load_toml
+from liveris.kernel.mcap_io import read_messages
+from liveris.kernel.options import BusOptions, bus_options
+from liveris.kernel.procs import ProcessGroup, open_session
+from liveris.lab.fakes.flight_controller import FakeFlightController
+from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import RisApplied, keys
-from services.recorder.mcap_io import read_messages
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys, /proc")
 ROOT = Path(__file__).resolve().parents[1]
@@ -160,7 +160,7 @@ def test_the_secure_rig_flies_and_only_the_optimizer_moves_the_ris(
         for extra in ([], ["--json"]):
             cmd = ["status", "--connect", rig.endpoint, "--no-multicast-scouting", *extra]
             run = subprocess.run(
-                [sys.executable, "-m", "liveris.cli", *cmd], capture_output=True, text=True
+                [sys.executable, "-m", "liveris", *cmd], capture_output=True, text=True
             )
             err = run.stderr.strip().splitlines()
             assert run.returncode == 2 and run.stdout == "", (run.stdout, run.stderr)
@@ -310,7 +310,7 @@ def test_a_peer_listens_only_on_loopback_unless_told(tmp_path: Path) -> None:
     ],
 )
 def test_the_password_printing_target_is_held_at_info(rust_log: str, capped: bool) -> None:
-    from liveris.cli import SECRET_LOG_TARGET, log_filter_without_secrets
+    from liveris.apps.cli import SECRET_LOG_TARGET, log_filter_without_secrets
 
     out = log_filter_without_secrets(rust_log)
     if not capped:
@@ -323,7 +323,7 @@ def test_the_password_printing_target_is_held_at_info(rust_log: str, capped: boo
 @pytest.mark.parametrize("quiet", ["off", "error", "warn"])
 def test_a_quieter_level_of_the_users_own_for_that_target_stays(quiet: str) -> None:
     """zenoh::api::session=off beside zenoh=debug was made info: louder than asked."""
-    from liveris.cli import SECRET_LOG_TARGET, log_filter_without_secrets
+    from liveris.apps.cli import SECRET_LOG_TARGET, log_filter_without_secrets
 
     out = log_filter_without_secrets(f"zenoh=debug,{SECRET_LOG_TARGET}={quiet}")
     assert out.split(",") == ["zenoh=debug", f"{SECRET_LOG_TARGET}={quiet}"], out

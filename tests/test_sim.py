@@ -10,16 +10,17 @@ import numpy as np
 import pytest
 from conftest import Bus, running, until
 
-from liveris.fakes.ris_board import FakeRisBoard
-from liveris.fakes.transport import PtyTransport
-from liveris.scenarios import SCENARIOS
-from liveris.sim.services import SimUavService, SimUavSettings, SimVnaService
-from liveris.sim.vehicle import Biquad, VehicleConfig, VehicleSim
-from liveris.sim.vna import VnaConfig, VnaModel
+from liveris.kernel.ris import Link
+from liveris.kernel.scenarios import SCENARIOS
+from liveris.lab.fakes.ris_board import FakeRisBoard
+from liveris.lab.fakes.transport import PtyTransport
+from liveris.lab.sim.services import SimUavService, SimUavSettings, SimVnaService
+from liveris.lab.sim.vehicle import Biquad, VehicleConfig, VehicleSim
+from liveris.lab.sim.vna import VnaConfig, VnaModel
 from schemas import McsPose, UavState, VnaS21
 from services.mav_ingest.core import IngestConfig
 from services.mav_ingest.service import MavIngestService
-from services.optimizer.core import Link, Optimizer, OptimizerConfig
+from services.optimizer.core import Optimizer, OptimizerConfig
 
 G = 9.80665
 

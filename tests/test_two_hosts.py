@@ -16,11 +16,11 @@ from pathlib import Path
 import pytest
 from conftest import free_port, until
 
-from liveris.fakes.flight_controller import FakeFlightController
-from liveris.fakes.ris_board import FakeRisBoard
-from liveris.procs import ProcessGroup
+from liveris.kernel.mcap_io import read_recording
+from liveris.kernel.procs import ProcessGroup
+from liveris.lab.fakes.flight_controller import FakeFlightController
+from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import keys
-from services.recorder.mcap_io import read_recording
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="network namespaces")
 
@@ -108,7 +108,7 @@ def test_a_recorder_on_the_ground_records_the_pi_services(
 
 
 def test_a_peer_listens_towards_a_router_on_another_host_and_on_loopback() -> None:
-    from liveris.bus import PEER_LISTEN_DEFAULT, peer_listen_default
+    from liveris.kernel.options import PEER_LISTEN_DEFAULT, peer_listen_default
 
     assert peer_listen_default([]) == PEER_LISTEN_DEFAULT
     assert peer_listen_default(["tcp/127.0.0.1:7447", "tcp/[::1]:7447"]) == PEER_LISTEN_DEFAULT
@@ -130,7 +130,7 @@ def test_no_listener_where_the_router_is_this_host_or_needs_a_scope() -> None:
     zenoh refused to start ("Invalid argument")."""
     import socket
 
-    from liveris.bus import PEER_LISTEN_DEFAULT, peer_listen_default
+    from liveris.kernel.options import PEER_LISTEN_DEFAULT, peer_listen_default
 
     assert peer_listen_default(["tcp/[::ffff:127.0.0.1]:7447"]) == PEER_LISTEN_DEFAULT
     try:

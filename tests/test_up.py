@@ -21,10 +21,10 @@ import yaml
 import zenoh
 from conftest import free_port, until
 
-from liveris.bus import BusOptions
-from liveris.cli import main
-from liveris.procs import children
-from liveris.up import RestartPolicy
+from liveris.apps.cli import main
+from liveris.apps.up import RestartPolicy
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import children
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="/proc")
 
@@ -114,7 +114,7 @@ def rig(tmp_path: Path) -> Rig:
 @contextmanager
 def liveris_up(rig: Rig, *extra: str) -> Iterator[subprocess.Popen[bytes]]:
     compose = rig.dir / "compose.yaml"
-    argv = [sys.executable, "-m", "liveris.cli", "up", "-f", str(compose)]
+    argv = [sys.executable, "-m", "liveris", "up", "-f", str(compose)]
     argv += ["--logs", str(rig.dir / "logs"), *extra]
     with open(rig.dir / "up.err", "wb") as err, open(rig.dir / "up.out", "wb") as out:
         proc = subprocess.Popen(argv, stdout=out, stderr=err)

@@ -5,8 +5,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
+from liveris.kernel.mcap_io import FlightWriter
 from schemas import McsPose, RisApplied, RisConfig, RisLatched, UavState, VnaS21, bits_to_hex
-from services.recorder.mcap_io import FlightWriter
 
 MS = 1_000_000
 G = 9.80665

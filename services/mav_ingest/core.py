@@ -13,8 +13,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from liveris.config import MAX_BAUD, MAX_SECONDS, require_positive
-from liveris.frames import GRAVITY_M_S2, V3
+from liveris.kernel.config import MAX_BAUD, MAX_SECONDS, require_positive
+from liveris.kernel.frames import GRAVITY_M_S2, V3
 from schemas.messages import UavState
 
 MSG_ATTITUDE = 30

@@ -18,8 +18,10 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
-from liveris.bus import BusOptions, Service, log
-from liveris.config import build, section
+from liveris.kernel.config import build, section
+from liveris.kernel.logs import log
+from liveris.kernel.options import BusOptions
+from liveris.kernel.service import Service
 from schemas import UavState, keys
 from services.mav_ingest.core import (
     MAV_CMD_SET_MESSAGE_INTERVAL,

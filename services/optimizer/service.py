@@ -17,27 +17,16 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from liveris.bus import (
-    Backlog,
-    BusOptions,
-    Received,
-    Service,
-    add_lossless_argument,
-    wait_until_set,
-)
-from liveris.config import build, require_positive, section
-from liveris.frames import V3
-from liveris.scenarios import get_scenario
+from liveris.kernel.config import build, require_positive, section
+from liveris.kernel.frames import V3
+from liveris.kernel.inbox import Backlog, wait_until_set
+from liveris.kernel.options import BusOptions, add_lossless_argument
+from liveris.kernel.ris import DEFAULT_CARRIER_HZ, Link, RisGeometry
+from liveris.kernel.scenarios import get_scenario
+from liveris.kernel.service import Received, Service
 from schemas import keys
 from schemas.messages import RisConfig, RisMode, RisPose, Solver
-from services.optimizer.core import (
-    DEFAULT_CARRIER_HZ,
-    MODES,
-    Link,
-    Optimizer,
-    OptimizerConfig,
-    RisGeometry,
-)
+from services.optimizer.core import MODES, Optimizer, OptimizerConfig
 
 NAME = "optimizer"
 PAPER_SCHEDULE: tuple[RisMode, ...] = ("alternate", "active", "alternate", "active", "alternate")

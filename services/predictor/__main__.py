@@ -1,5 +1,5 @@
 import sys
 
-from liveris.cli import main
+from liveris.apps.cli import main
 
 sys.exit(main(["predictor", *sys.argv[1:]]))

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from liveris.config import require_positive
-from liveris.frames import (
+from liveris.kernel.config import require_positive
+from liveris.kernel.frames import (
     G_NED_M_S2,
     GRAVITY_M_S2,
     V3,

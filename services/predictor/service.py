@@ -6,8 +6,10 @@ import argparse
 from collections.abc import Callable
 from typing import Any
 
-from liveris.bus import BusOptions, Received, Service, add_lossless_argument, wait_until_set
-from liveris.config import ConfigError, build, section
+from liveris.kernel.config import ConfigError, build, section
+from liveris.kernel.inbox import wait_until_set
+from liveris.kernel.options import BusOptions, add_lossless_argument
+from liveris.kernel.service import Received, Service
 from schemas import keys
 from schemas.base import SchemaError
 from schemas.messages import RisApplied, RisPose, UavState

@@ -17,44 +17,23 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import sys
 import time
 from typing import Any
 
 import zenoh
 
-from liveris.bus import BusOptions, Service, log
-from liveris.config import seconds
+from liveris.kernel.config import seconds
+from liveris.kernel.logs import log
+from liveris.kernel.mcap_io import RecordingError, read_recording
+from liveris.kernel.mcap_lenient import LOST_CHANNEL_PREFIX
+from liveris.kernel.options import BusOptions
+from liveris.kernel.progress import Progress
+from liveris.kernel.service import Service
 from schemas.base import ENCODING_JSON
-from services.recorder.lenient import LOST_CHANNEL_PREFIX
-from services.recorder.mcap_io import RecordingError, read_recording
 
 NAME = "replay"
 # Samples and the flush query must share one priority lane to stay in order.
 PRIORITY = zenoh.Priority.DATA
-
-
-class Progress:
-    """One status line on stderr, redrawn at most 4 times a second."""
-
-    def __init__(self, total: int, label: str) -> None:
-        self.total, self.label = total, label
-        self._last = 0.0
-        self.tty = sys.stderr.isatty()
-
-    def update(self, done: int, force: bool = False) -> None:
-        now = time.monotonic()
-        if not force and now - self._last < 0.25:
-            return
-        self._last = now
-        frac = done / self.total if self.total else 1.0
-        bar = "#" * int(30 * frac)
-        line = f"{self.label} [{bar:<30}] {100 * frac:5.1f}% {done}/{self.total}"
-        if self.tty:
-            sys.stderr.write("\r" + line + ("\n" if force else ""))
-        elif force:
-            sys.stderr.write(line + "\n")
-        sys.stderr.flush()
 
 
 MAX_PACING_WARNINGS = 3  # then one count at the end

@@ -16,10 +16,13 @@ from pathlib import Path
 from typing import Any, Literal
 
 from liveris import __version__
-from liveris.bus import BusOptions, Fifo, Received, Service, log
-from liveris.config import build, section
 from liveris.errors import RunError
-from services.recorder.mcap_io import FlightWriter, open_recording
+from liveris.kernel.config import build, section
+from liveris.kernel.inbox import Fifo
+from liveris.kernel.logs import log
+from liveris.kernel.mcap_io import FlightWriter, open_recording
+from liveris.kernel.options import BusOptions
+from liveris.kernel.service import Received, Service
 
 NAME = "recorder"
 POLL_S = 0.05

@@ -23,7 +23,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
-from liveris.config import MAX_BAUD, require_positive
+from liveris.kernel.config import MAX_BAUD, require_positive
 from schemas.messages import RisApplied, RisConfig
 
 OK_REPLY = b"#OK"

@@ -10,12 +10,14 @@ from typing import Any
 
 import serial
 
-from liveris.bus import BusOptions, Received, Service
-from liveris.config import build, section
-from liveris.scenarios import get_scenario
+from liveris.kernel.config import build, section
+from liveris.kernel.options import BusOptions
+from liveris.kernel.ris import Link, RisGeometry, bits_to_str
+from liveris.kernel.scenarios import get_scenario
+from liveris.kernel.service import Received, Service
 from schemas import keys
 from schemas.messages import RisConfig, bits_to_hex
-from services.optimizer.core import Link, Optimizer, OptimizerConfig, RisGeometry, bits_to_str
+from services.optimizer.core import Optimizer, OptimizerConfig
 from services.ris_driver.core import (
     QUERY_PATTERN,
     RESYNC,

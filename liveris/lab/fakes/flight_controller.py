@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from liveris.fakes.transport import PtyTransport, Transport
+from liveris.lab.fakes.transport import PtyTransport, Transport
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink

@@ -33,6 +33,8 @@ from typing import Any, NamedTuple
 from mcap.opcode import Opcode
 from mcap.records import Channel, Message, Metadata, Schema
 
+from liveris.errors import LiverisError
+
 MAGIC = b"\x89MCAP0\r\n"
 FRAME_BYTES = 9  # opcode (1) and record length (8)
 # Ours are chunks of about 1 MB; a length of 4 GiB or more is damage, not data, and the
@@ -86,7 +88,7 @@ _FRAME = struct.Struct("<BQ")
 _CANDIDATE = re.compile(rb"(?=[\x01-\x0f][\x00-\xff]{4}\x00\x00\x00\x00)", re.DOTALL)
 
 
-class RecordingError(ValueError):
+class RecordingError(LiverisError, ValueError):
     """A file that cannot be read as a recording at all; the text is one line naming it."""
 
 

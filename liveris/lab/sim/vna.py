@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from liveris.frames import V3, euler_zyx_to_matrix
-from services.optimizer.core import SPEED_OF_LIGHT_M_S, RisGeometry
+from liveris.kernel.frames import V3, euler_zyx_to_matrix
+from liveris.kernel.ris import SPEED_OF_LIGHT_M_S, RisGeometry
 
 DEFAULT_FREQS_HZ = np.linspace(5.225e9, 5.875e9, 201)
 

@@ -43,17 +43,18 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from liveris.frames import euler_zyx_to_matrix, frd_to_flu, ned_to_nwu
-from liveris.sync import find_offset
+from liveris.analysis.sync import find_offset
+from liveris.errors import LiverisError
+from liveris.kernel.frames import euler_zyx_to_matrix, frd_to_flu, ned_to_nwu
+from liveris.kernel.mcap_io import FlightWriter, create_new
 from schemas.base import SchemaError
 from schemas.messages import McsPose, RisApplied, RisLatched, UavState, VnaS21
 from services.predictor.core import DEFAULT_LEVER_ARM_FRD_M, predict_last_ekf
-from services.recorder.mcap_io import FlightWriter, create_new
 
 S = 1_000_000_000
 
 
-class SourceFormatError(ValueError):
+class SourceFormatError(LiverisError, ValueError):
     """A source file that cannot be read as its format says; one line, names the file."""
 
 

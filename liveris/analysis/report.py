@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from liveris.evaluate import (
+from liveris.analysis.evaluate import (
     Recording,
     error_metrics,
     hover_window,
@@ -20,7 +20,8 @@ from liveris.evaluate import (
     trimmed_window,
     truth_series,
 )
-from liveris.sync import find_offset
+from liveris.analysis.sync import find_offset
+from liveris.kernel.mcap_io import RecordingError
 
 METHOD_TITLE = {"forward": "Forward Propagation", "last_ekf": "Last EKF Est."}
 ROWS = [
@@ -43,11 +44,11 @@ def choose_window(
         if w is not None:
             return w
     if not rec.states:
-        raise ValueError("the recording holds no uav/state")
+        raise RecordingError("the recording holds no uav/state")
     w = trimmed_window(rec, skip_start_s, skip_end_s)
     if w[1] <= w[0]:
         span = (rec.states[-1].t_ref_ns - rec.states[0].t_ref_ns) / 1e9
-        raise ValueError(
+        raise RecordingError(
             f"the recording ({span:.1f} s) is shorter than --skip-start-s + "
             f"--skip-end-s ({skip_start_s + skip_end_s:.1f} s)"
         )
@@ -119,8 +120,8 @@ def evaluate_flight(
     rec = load(path, progress=True)
     try:
         window = choose_window(rec, window_mode, skip_start_s, skip_end_s)
-    except ValueError as exc:  # say too what was skipped: it may be why nothing is left
-        raise ValueError(f"{path}: {exc}{_what_was_skipped(rec)}") from None
+    except RecordingError as exc:  # say too what was skipped: it may be why nothing is left
+        raise RecordingError(f"{path}: {exc}{_what_was_skipped(rec)}") from None
     truth, reference = truth_series(rec)
     pred: dict[str, Any] = {}
     series: dict[str, Any] = {"truth": truth, "window": window, "rec": rec}

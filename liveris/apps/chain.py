@@ -16,7 +16,9 @@ import threading
 from contextlib import ExitStack
 from typing import Any
 
-from liveris.bus import BusOptions, Service, log
+from liveris.kernel.logs import log
+from liveris.kernel.options import BusOptions
+from liveris.kernel.service import Service
 from services.mav_ingest import service as mav_ingest
 from services.optimizer import service as optimizer
 from services.predictor import service as predictor

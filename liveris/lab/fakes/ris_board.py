@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from liveris.fakes.transport import PtyTransport
+from liveris.lab.fakes.transport import PtyTransport
 
 BUFFER_CHARS = 128
 ALLOWED = set(b"0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZ-=!?")

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import zenoh
 
-    from liveris.bus import BusOptions
+    from liveris.kernel.options import BusOptions
 
 
 def cpu_s(pid: int) -> float:
@@ -46,8 +46,8 @@ def children(pid: int) -> dict[str, int]:
         except OSError:  # gone meanwhile
             continue
         state, ppid = stat.rsplit(")", 1)[1].split()[:2]
-        if int(ppid) == pid and state != "Z" and b"liveris.cli" in argv[:-1]:
-            out[argv[argv.index(b"liveris.cli") + 1].decode()] = int(entry.name)
+        if int(ppid) == pid and state != "Z" and b"liveris" in argv[:-1]:
+            out[argv[argv.index(b"liveris") + 1].decode()] = int(entry.name)
     return out
 
 
@@ -63,7 +63,7 @@ RESTART_MARK = "--- restarted"  # the line in a log between one run and the next
 _LIMITED = (
     "import resource, sys; n = int(sys.argv.pop(1)); "
     "resource.setrlimit(resource.RLIMIT_FSIZE, (n, n)); "
-    "from liveris.cli import main; sys.exit(main(sys.argv[1:]))"
+    "import runpy; runpy.run_module('liveris', run_name='__main__')"
 )
 
 
@@ -132,7 +132,7 @@ class ProcessGroup:
         """``liveris ARGS`` as a process; ``file_size_limit`` (bytes, RLIMIT_FSIZE) makes
         a write past it fail with EFBIG, as a full disk would, and needs no privileges.
         ``wrapper`` goes before the command and must exec it (``ip netns exec NS``)."""
-        argv = [*wrapper, sys.executable, "-m", "liveris.cli", *args]
+        argv = [*wrapper, sys.executable, "-m", "liveris", *args]
         if file_size_limit is not None:
             argv = [*wrapper, sys.executable, "-c", _LIMITED, str(file_size_limit), *args]
         proc = self._spawn(name, argv, "wb")
@@ -177,7 +177,7 @@ class ProcessGroup:
         """Wait until the named processes (by default every one started) show their
         liveliness tokens, their subscriptions then in place; returns why not (one died,
         or the deadline passed), or None."""
-        from liveris.bus import wait_alive
+        from liveris.kernel.service import wait_alive
 
         deadline = time.monotonic() + timeout_s
         missing = list(names if names is not None else (p.name for p in self.procs))

@@ -17,10 +17,11 @@ from pathlib import Path
 
 import zenoh
 
-from liveris.bus import BusOptions, query_status
-from liveris.evaluate import hover_window, load, prediction_errors, s21_summary
-from liveris.procs import ProcessGroup, free_port
-from liveris.scenarios import Scenario
+from liveris.analysis.evaluate import hover_window, load, prediction_errors, s21_summary
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import ProcessGroup, free_port
+from liveris.kernel.scenarios import Scenario
+from liveris.kernel.service import query_status
 from schemas import keys
 
 EXIT_FAILED = 1

@@ -16,10 +16,12 @@ import typing
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
+from liveris.errors import LiverisError
+
 T = TypeVar("T")
 
 
-class ConfigError(ValueError):
+class ConfigError(LiverisError, ValueError):
     """One line naming the file, the field and what is wrong."""
 
 
@@ -37,6 +39,8 @@ def load_toml(path: str | Path | None) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid TOML (not UTF-8)") from None
     except RecursionError:  # tomllib parses nested arrays and tables recursively
         raise ConfigError(f"{path}: not valid TOML (nested too deep)") from None
+    except ValueError as exc:  # an integer of more digits than int() converts
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
 
 
 def _convert(where: str, tp: Any, value: Any) -> Any:
@@ -47,6 +51,8 @@ def _convert(where: str, tp: Any, value: Any) -> Any:
             return None
         return _convert(where, args[0], value)
     if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):  # built from its own table (liveris.kernel.declare)
+            return value
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a table")
         return build(tp, value, where)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from liveris.frames import V3
+from liveris.kernel.config import ConfigError
+from liveris.kernel.frames import V3
 
 
 @dataclass(frozen=True, slots=True)
@@ -28,5 +29,5 @@ def get_scenario(name: str) -> Scenario:
     key = ALIASES.get(name.lower(), name.lower())
     if key not in SCENARIOS:
         known = ", ".join([*SCENARIOS, *ALIASES])
-        raise ValueError(f"unknown scenario {name!r} (known: {known})")
+        raise ConfigError(f"unknown scenario {name!r} (known: {known})")
     return SCENARIOS[key]

@@ -15,20 +15,16 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from liveris.errors import RunError
-from liveris.scenarios import SCENARIOS, get_scenario
+from liveris.errors import LiverisError, RunError, UsageError
+from liveris.kernel.scenarios import SCENARIOS, get_scenario
 
 if TYPE_CHECKING:
-    from liveris.bus import BusOptions
+    from liveris.kernel.options import BusOptions
     from services.optimizer.service import OptimizerService
     from services.predictor.service import PredictorService
 
 EXIT_FAILED = 1
 EXIT_USAGE = 2
-
-
-class UsageError(Exception):
-    """Bad input from the user: printed as one line, exit code 2."""
 
 
 def finite_float(text: str) -> float:
@@ -47,8 +43,8 @@ def _print_json(obj: object) -> None:
 
 # --- solve ----------------------------------------------------------------------------
 def cmd_solve(args: argparse.Namespace) -> int:
+    from liveris.kernel.ris import SOLVERS, ChannelModel, Link, RisGeometry, bits_to_str
     from schemas.messages import bits_to_hex
-    from services.optimizer.core import SOLVERS, ChannelModel, Link, RisGeometry, bits_to_str
 
     scenario = get_scenario(args.scenario)
     x, y, z, roll, pitch, yaw = args.ris_pose
@@ -150,12 +146,12 @@ def _new_run_folder(stamp: Path) -> Path:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     if args.offline:
-        from liveris.demo import run_offline_demo
+        from liveris.lab.demo import run_offline_demo
 
         return run_offline_demo(get_scenario(args.scenario), args.duration, args.seed)
     import datetime
 
-    from liveris.flight_demo import DemoPlan, run_demo
+    from liveris.lab.flight_demo import DemoPlan, run_demo
 
     if not 5 <= args.duration <= 3600:
         raise UsageError(f"--duration must be 5 to 3600 s of hover, got {args.duration}")
@@ -195,7 +191,7 @@ SERVICES = {
     "ris-driver": "services.ris_driver.service",
     "recorder": "services.recorder.service",
     "replay": "services.recorder.replay",
-    "chain": "liveris.chain",
+    "chain": "liveris.apps.chain",
 }
 SERVICE_HELP = {
     "mav-ingest": "MAVLink from the flight controller -> uav/state",
@@ -209,8 +205,9 @@ SERVICE_HELP = {
 
 
 def cmd_service(args: argparse.Namespace) -> int:
-    from liveris.bus import bus_options, setup_logging
-    from liveris.config import load_toml
+    from liveris.kernel.config import load_toml
+    from liveris.kernel.logs import setup_logging
+    from liveris.kernel.options import bus_options
 
     setup_logging(args.verbose)
     doc = load_toml(args.config)
@@ -269,8 +266,9 @@ def cmd_predict_optimize(args: argparse.Namespace) -> int:
     without a bus hop, and is still published on ris/pose_pred (same contract)."""
     from contextlib import ExitStack
 
-    from liveris.bus import bus_options, setup_logging
-    from liveris.config import load_toml
+    from liveris.kernel.config import load_toml
+    from liveris.kernel.logs import setup_logging
+    from liveris.kernel.options import bus_options
 
     setup_logging(args.verbose)
     doc = load_toml(args.config)
@@ -285,7 +283,7 @@ def cmd_predict_optimize(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from liveris.report import run_eval
+    from liveris.analysis.report import run_eval
 
     paths = [Path(f) for f in args.files]
     for p in paths:
@@ -305,7 +303,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    from liveris.importer import SourceFormatError, build, write
+    from liveris.analysis.importer import SourceFormatError, build, write
 
     if not any((args.bin, args.mcs, args.vna, args.ris_log)):
         raise UsageError("give at least one of --bin, --mcs, --vna, --ris-log")
@@ -350,7 +348,7 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    from services.recorder.mcap_io import recover
+    from liveris.kernel.mcap_io import recover
 
     src, dst = Path(args.file), Path(args.output)
     if not src.is_file():
@@ -377,7 +375,9 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from liveris.bus import BusOptions, log, setup_logging, wait_until_set
+    from liveris.kernel.inbox import wait_until_set
+    from liveris.kernel.logs import log, setup_logging
+    from liveris.kernel.options import BusOptions
 
     setup_logging(args.verbose)
     options = BusOptions(
@@ -408,7 +408,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from liveris.up import RestartPolicy, run_up
+    from liveris.apps.up import RestartPolicy, run_up
 
     path = Path(args.file)
     if not path.is_file():
@@ -426,8 +426,9 @@ def cmd_status(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from liveris.bus import bus_options, query_status
-    from liveris.config import load_toml
+    from liveris.kernel.config import load_toml
+    from liveris.kernel.options import bus_options
+    from liveris.kernel.service import query_status
     from schemas import keys
 
     doc = load_toml(args.config)
@@ -453,7 +454,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from liveris.config import seconds
+    from liveris.kernel.config import seconds
 
     parser = argparse.ArgumentParser(
         prog="liveris", description="LIVE-RIS: keep a drone-mounted RIS pointed at its receiver"
@@ -490,8 +491,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     import importlib
 
-    from liveris.bus import add_bus_arguments
-    from liveris.sim.services import SIMULATORS
+    from liveris.kernel.options import add_bus_arguments
+    from liveris.lab.sim.services import SIMULATORS
 
     verbs = {
         verb: (
@@ -729,21 +730,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     func: Callable[[argparse.Namespace], int] = args.func
     import zenoh
 
-    from liveris.bus import zenoh_error_text
+    from liveris.kernel.logs import zenoh_error_text
 
     try:
         return func(args)
-    except (UsageError, ValueError) as exc:
+    except LiverisError as exc:
+        # Only the user's errors are one line; anything else is a bug, and shows as one.
         print(f"liveris {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return exc.exit_code
     except zenoh.ZError as exc:
         # A router that is not there, credentials it refuses, an endpoint it cannot
         # parse: the user's setting is wrong, and zenoh's text says which.
         print(f"liveris {args.command}: error: zenoh: {zenoh_error_text(exc)}", file=sys.stderr)
         return EXIT_USAGE
-    except RunError as exc:
-        print(f"liveris {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_FAILED
     except KeyboardInterrupt:
         return 130
 

@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from liveris.config import require_positive
-from liveris.frames import GRAVITY_M_S2, euler_zyx_to_matrix
+from liveris.kernel.config import require_positive
+from liveris.kernel.frames import GRAVITY_M_S2, euler_zyx_to_matrix
 
 G_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
 

@@ -1,6 +1,6 @@
 """MCAP files of LIVE-RIS flights: writing topics with their JSON Schema records,
 reading them back and salvaging damaged ones, both through the lenient reader
-(services/recorder/lenient.py). No zenoh here."""
+(liveris/kernel/mcap_lenient.py). No zenoh here."""
 
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ from typing import IO
 from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, Writer
 
+from liveris.kernel.mcap_lenient import Entry, LenientReader, RecordingError, Salvage
 from schemas import keys
 from schemas.base import SCHEMA_ENCODING
-from services.recorder.lenient import Entry, LenientReader, RecordingError, Salvage
 
 MESSAGE_ENCODING_JSON = "json"
 # Payloads that are not JSON (a plain-text put on ris/mode) keep their bytes as they came.

@@ -15,15 +15,18 @@ from typing import Any
 
 import numpy as np
 
-from liveris.bus import BusOptions, Received, Service, log, wait_until_set
-from liveris.config import build, section
-from liveris.fakes.flight_controller import FakeFlightController, Kinematics
-from liveris.fakes.ris_board import FakeRisBoard
-from liveris.fakes.transport import open_transport
-from liveris.frames import euler_ned_to_nwu, ned_to_nwu
-from liveris.scenarios import get_scenario
-from liveris.sim.vehicle import VehicleConfig, VehicleSim
-from liveris.sim.vna import VnaConfig, VnaModel
+from liveris.kernel.config import ConfigError, build, section
+from liveris.kernel.frames import euler_ned_to_nwu, ned_to_nwu
+from liveris.kernel.inbox import wait_until_set
+from liveris.kernel.logs import log
+from liveris.kernel.options import BusOptions
+from liveris.kernel.scenarios import get_scenario
+from liveris.kernel.service import Received, Service
+from liveris.lab.fakes.flight_controller import FakeFlightController, Kinematics
+from liveris.lab.fakes.ris_board import FakeRisBoard
+from liveris.lab.fakes.transport import open_transport
+from liveris.lab.sim.vehicle import VehicleConfig, VehicleSim
+from liveris.lab.sim.vna import VnaConfig, VnaModel
 from schemas import keys
 from schemas.messages import McsPose, RisLatched, VnaS21, hex_to_bits
 
@@ -219,7 +222,7 @@ def add_ris_arguments(p: argparse.ArgumentParser) -> None:
 
 def make_ris(args: argparse.Namespace, _doc: dict[str, Any], bus: BusOptions) -> SimRisService:
     if args.n_elements < 1 or args.baud <= 0 or min(args.latency_timer_ms, args.processing_ms) < 0:
-        raise ValueError(
+        raise ConfigError(
             "sim-ris: --n-elements, --baud must be positive, latency and processing >= 0"
         )
     board = FakeRisBoard(

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-from liveris.procs import Proc, ProcessGroup
+from liveris.errors import LiverisError, UsageError
+from liveris.kernel.procs import Proc, ProcessGroup
 
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::([-?])([^}]*))?\}")
 MAX_VALUE_CHARS = 4096  # no path, image name or argument of a service is longer
@@ -45,12 +46,12 @@ def expand(text: str, env: dict[str, str]) -> str:
         if value:
             return value
         if op == "?":
-            raise ValueError(f"{name}: {arg or 'must be set'}")
+            raise UsageError(f"{name}: {arg or 'must be set'}")
         return arg if op == "-" else ""
 
     out = _VAR.sub(one, text)
     if "${" in out:
-        raise ValueError(f"cannot expand {text!r}: an unterminated or unknown ${{...}}")
+        raise UsageError(f"cannot expand {text!r}: an unterminated or unknown ${{...}}")
     return out
 
 
@@ -61,13 +62,13 @@ def load_compose(path: Path) -> dict[str, Any]:
         with open(path, encoding="utf-8") as f:
             doc = yaml.safe_load(f)
     except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
+        raise UsageError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
     except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+        raise UsageError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except RecursionError:
-        raise ValueError(f"{path}: nested too deep to be a compose file") from None
+        raise UsageError(f"{path}: nested too deep to be a compose file") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("services"), dict):
-        raise ValueError(f"{path}: not a compose file (no services)")
+        raise UsageError(f"{path}: not a compose file (no services)")
     for name, svc in doc["services"].items():
         _check_service(path, name, svc)
     return doc
@@ -77,17 +78,17 @@ def _check_service(path: Path, name: object, svc: object) -> None:
     """The shapes this module reads, so that a wrong one is one line, not a traceback."""
     where = f"{path}: service {name!r}"
     if not isinstance(svc, dict):
-        raise ValueError(f"{where}: expected a mapping, got {type(svc).__name__}")
+        raise UsageError(f"{where}: expected a mapping, got {type(svc).__name__}")
     for key in ("command", "volumes", "devices", "profiles"):
         value = svc.get(key)
         if value is not None and not isinstance(value, list):
-            raise ValueError(f"{where}: {key} must be a list, got {type(value).__name__}")
+            raise UsageError(f"{where}: {key} must be a list, got {type(value).__name__}")
 
     def plain(key: str, value: object) -> None:
         # Checked before anything is turned into text: str() of a YAML alias bomb (a few
         # hundred bytes of anchors) never ends.
         if isinstance(value, dict | list) or len(str(value)) > MAX_VALUE_CHARS:
-            raise ValueError(f"{where}: {key} must hold short plain values")
+            raise UsageError(f"{where}: {key} must hold short plain values")
 
     for key in ("command", "profiles", "devices"):
         for item in svc.get(key) or []:
@@ -113,9 +114,9 @@ def mounts(
             host, _, rest = expand(str(entry), env).partition(":")
             container = rest.split(":")[0]
         if not host or not container:
-            raise ValueError(f"{name}: cannot read the mount {entry!r}")
+            raise UsageError(f"{name}: cannot read the mount {entry!r}")
         if not host.startswith(("/", ".", "~")):  # compose's rule, so no guessing here
-            raise ValueError(
+            raise UsageError(
                 f"{name}: {host!r} is a named volume to compose; give a path (/…, ./… or ~/…)"
             )
         host = os.path.expanduser(host)
@@ -140,11 +141,11 @@ def local_argv(name: str, svc: dict[str, Any], base: Path, env: dict[str, str]) 
         if "--config" in command:
             at = command.index("--config") + 1
             if at >= len(command):
-                raise ValueError(f"{name}: --config without a file in {command}")
+                raise UsageError(f"{name}: --config without a file in {command}")
             args += ["--zenoh-config", host(command[at])]
         return args
     if not command or command[0] != "liveris":
-        raise ValueError(f"{name}: command is not a liveris invocation: {command}")
+        raise UsageError(f"{name}: command is not a liveris invocation: {command}")
     return [host(a) for a in command[1:]]
 
 
@@ -195,9 +196,9 @@ def check_command(name: str, argv: list[str]) -> None:
     """The service's arguments parsed, and its settings built from them and its config
     file, as the service will: a bad one is one line before anything starts (not five
     restarts of a service that exits at once)."""
-    from liveris.bus import bus_options
-    from liveris.cli import build_parser, predict_optimize
-    from liveris.config import load_toml
+    from liveris.apps.cli import build_parser, predict_optimize
+    from liveris.kernel.config import load_toml
+    from liveris.kernel.options import bus_options
 
     err = io.StringIO()
     try:
@@ -205,7 +206,7 @@ def check_command(name: str, argv: list[str]) -> None:
             args = build_parser().parse_args(argv)
     except SystemExit:
         lines = err.getvalue().strip().splitlines()
-        raise ValueError(f"{name}: {lines[-1] if lines else argv}") from None
+        raise UsageError(f"{name}: {lines[-1] if lines else argv}") from None
     if args.command not in CHECKED_BY_BUILDING:
         return
     try:
@@ -215,8 +216,8 @@ def check_command(name: str, argv: list[str]) -> None:
             predict_optimize(args, doc, bus)
         else:
             args.make(args, doc, bus)
-    except ValueError as exc:
-        raise ValueError(f"{name}: {exc}") from None
+    except LiverisError as exc:
+        raise UsageError(f"{name}: {exc}") from None
 
 
 @dataclass(frozen=True, slots=True)
@@ -231,11 +232,11 @@ class RestartPolicy:
 
     def __post_init__(self) -> None:
         if self.max_restarts < 0:
-            raise ValueError(f"max restarts: must be >= 0, got {self.max_restarts}")
+            raise UsageError(f"max restarts: must be >= 0, got {self.max_restarts}")
         if not self.window_s > 0:
-            raise ValueError(f"restart window: must be > 0 s, got {self.window_s}")
+            raise UsageError(f"restart window: must be > 0 s, got {self.window_s}")
         if not 0 <= self.first_backoff_s <= self.max_backoff_s:
-            raise ValueError("back-off: need 0 <= first <= max")
+            raise UsageError("back-off: need 0 <= first <= max")
 
     def delay_s(self, t_restarts_ns: Sequence[int], t_now_ns: int, immediate: bool) -> float | None:
         """Seconds to wait before the next restart of a service restarted at these
@@ -362,7 +363,7 @@ def run_up(
     env = dict(os.environ)
     services = selected(doc, *profiles)
     if not services:
-        raise ValueError(f"no service in profile {', '.join(profiles)}")
+        raise UsageError(f"no service in profile {', '.join(profiles)}")
     plan = start_order([(n, local_argv(n, services[n], path.parent, env)) for n in services])
     for name, argv in plan:
         print(f"{name}: liveris {' '.join(argv)}")

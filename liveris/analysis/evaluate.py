@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 
+from liveris.kernel.mcap_io import Salvage, read_recording
 from schemas import keys
 from schemas.base import TIME_MAX_NS, SchemaError
 from schemas.messages import McsPose, RisApplied, RisLatched, RisPose, UavState, VnaS21
 from services.optimizer.service import parse_mode
 from services.predictor.core import Predictor, PredictorConfig, propagate
-from services.recorder.mcap_io import Salvage, read_recording
 
 SIM_PHASE = "sim/phase"
 
@@ -147,7 +147,7 @@ class _ReadProgress:
 
     def __call__(self, done: int, total: int) -> None:
         if self.bar is None:
-            from services.recorder.replay import Progress
+            from liveris.kernel.progress import Progress
 
             self.bar = Progress(total, f"read {self.name}")
         if self.bar.tty:

@@ -1,0 +1,260 @@
+"""Bus options: how a process joins the Zenoh bus (mode, endpoints, namespace,
+credentials), read from the command line over the ``[zenoh]`` table of the config file."""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import json
+import socket
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from liveris.kernel.logs import log
+
+# Where a peer listens unless told: zenoh's own default is every interface, and a peer
+# that anyone on the network could connect to takes their puts past any router's access
+# control. On loopback, peers on one host link to each other directly (the short path
+# the critical path wants). See peer_listen_default for peers on two hosts.
+PEER_LISTEN_DEFAULT = ("tcp/127.0.0.1:0",)
+
+
+def peer_listen_default(connect: Iterable[str]) -> tuple[str, ...]:
+    """Loopback, and for each router on another host the local address this host reaches
+    it by. A zenoh router never forwards between two peers: peers on loopback alone, on
+    the Pi and on the laptop, never linked, and a recorder on the laptop received
+    nothing. The address faces the router's network, whose members may join the bus
+    through the router anyway (docs/security.md)."""
+    out = list(PEER_LISTEN_DEFAULT)
+    for endpoint in connect:
+        local = _local_address_towards(endpoint)
+        if local == "":
+            log.warning(
+                "no local address towards %s: listening on loopback only, so peers on "
+                "other hosts cannot link to this one (--listen says where)",
+                endpoint,
+            )
+        elif local is not None:
+            listen = f"tcp/[{local}]:0" if ":" in local else f"tcp/{local}:0"
+            if listen not in out:
+                out.append(listen)
+    return tuple(out)
+
+
+def _local_address_towards(endpoint: str) -> str | None:
+    """This host's address on the route to an endpoint's host (any of zenoh's IP
+    protocols: tcp, udp, tls, quic, ws); None for a loopback one, "" when there is
+    none to be found (a name that does not resolve, no route)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto not in ("tcp", "udp", "tls", "quic", "ws") or not rest:
+        return None
+    rest = rest.split("#", 1)[0].split("?", 1)[0]
+    host, _, port = rest.rpartition(":")
+    host = host.strip("[]")
+    try:
+        family, _, _, _, address = socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)[0]
+        if _loopback(address[0]):
+            return None
+        with socket.socket(family, socket.SOCK_DGRAM) as probe:
+            probe.connect(address)  # a UDP connect sends nothing: it only picks the route
+            local = probe.getsockname()[0]
+    except (OSError, ValueError, IndexError):
+        return ""
+    if _loopback(local) or local.split("%")[0] == address[0].split("%")[0]:
+        return None  # the router is this host (named by its own address)
+    if ipaddress.ip_address(local.split("%")[0]).is_link_local:
+        return ""  # a listener needs the scope zenoh's endpoint cannot carry here
+    return local
+
+
+def _loopback(address: str) -> bool:
+    ip = ipaddress.ip_address(address.split("%")[0])
+    mapped = getattr(ip, "ipv4_mapped", None)
+    return ip.is_loopback or (mapped is not None and mapped.is_loopback)
+
+
+@dataclass(frozen=True, slots=True)
+class BusOptions:
+    """How a process joins the bus (the common command-line options)."""
+
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    mode: str = "peer"
+    namespace: str = ""
+    # None: on only without an endpoint to connect to. Peers find each other through
+    # a router they are given; scouting as well would have them connect out to any peer
+    # that announces itself on the LAN (one that did had its pattern latched).
+    multicast_scouting: bool | None = None
+    # zenoh's low-latency unicast transport (no batching, no QoS lanes); every node
+    # on a link must agree, router included.
+    low_latency: bool = False
+    # user/password authentication against a router (deploy/zenoh/router-secure.json5)
+    user: str | None = None
+    password: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("peer", "client", "router"):
+            raise ValueError(f"zenoh.mode: must be peer, client or router, got {self.mode!r}")
+        if self.namespace.startswith("/") or self.namespace.endswith("/"):
+            raise ValueError("zenoh.namespace: no leading or trailing '/'")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("zenoh.mode: client needs at least one --connect endpoint")
+        if self.low_latency and self.mode == "peer":
+            # Peers that link to each other left the mesh with dead links in zenoh's
+            # low-latency transport (bench/pipeline.py: 1 run in 3 to 8 carried nothing).
+            raise ValueError("zenoh.low_latency: needs mode client (peers lose links with it)")
+        if self.user is not None and self.mode == "peer":
+            # Peers link to each other directly: past the router's access control, and
+            # with a password (peers keep no dictionary) nothing reaches them at all.
+            raise ValueError(
+                "zenoh.mode: with authentication a service must be a client of the router, "
+                "not a peer"
+            )
+
+    @property
+    def scouts(self) -> bool:
+        """Whether this session looks for others by multicast."""
+        return not self.connect if self.multicast_scouting is None else self.multicast_scouting
+
+    def key(self, key: str) -> str:
+        return f"{self.namespace}/{key}" if self.namespace else key
+
+    def strip(self, key: str) -> str:
+        prefix = f"{self.namespace}/" if self.namespace else ""
+        return key[len(prefix) :] if prefix and key.startswith(prefix) else key
+
+    def zenoh_config(self) -> zenoh.Config:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(self.mode))
+        if self.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        listen = self.listen or (peer_listen_default(self.connect) if self.mode == "peer" else ())
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(self.scouts))
+        if self.connect:
+            # A restarted router is rejoined within a second: zenoh's default back-off
+            # grows to 4 s, longer than a flight can wait for its link.
+            conf.insert_json5(
+                "connect/retry",
+                json.dumps(
+                    {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 1.5}
+                ),
+            )
+        if self.user is not None:
+            conf.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
+            conf.insert_json5("transport/auth/usrpwd/password", json.dumps(self.password or ""))
+        if self.low_latency:
+            conf.insert_json5("transport/unicast/lowlatency", "true")
+            conf.insert_json5("transport/unicast/qos/enabled", "false")
+        return conf
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("bus")
+    g.add_argument("--config", help="TOML configuration file")
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to listen on (repeatable)",
+    )
+    g.add_argument(
+        "--mode",
+        choices=("peer", "client"),
+        default=None,
+        help="zenoh session mode (default peer; client with a password_file)",
+    )
+    g.add_argument("--namespace", default=None, help="prefix of every key expression")
+    g.add_argument(
+        "--no-multicast-scouting",
+        action="store_true",
+        help="do not look for peers by multicast (the default with --connect; "
+        "[zenoh] multicast_scouting = true turns it on)",
+    )
+    g.add_argument(
+        "--low-latency",
+        action="store_true",
+        help="zenoh's low-latency transport (clients only; the router needs it too)",
+    )
+
+
+def add_lossless_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--lossless",
+        action="store_true",
+        help="never shed outputs under load (replays); live flights want the newest",
+    )
+
+
+def bus_options(
+    args: argparse.Namespace,
+    doc: dict[str, Any],
+    service: str = "",
+    client_with_router: bool = False,
+) -> BusOptions:
+    """Command line over the [zenoh] table of the config file over defaults. With a
+    ``password_file`` the zenoh user defaults to the service's name, and "{service}" in
+    the path is replaced by it, so one file serves every service on a host; the mode
+    then defaults to client, as authentication and access control live in the router.
+    ``client_with_router``: given a router (``connect``) and no mode, a client (a tool
+    that asks the router, and scouts nothing)."""
+    from liveris.kernel.config import ConfigError, section
+
+    table = section(doc, "zenoh")
+    known = {
+        "connect",
+        "listen",
+        "mode",
+        "namespace",
+        "multicast_scouting",
+        "low_latency",
+        "user",
+        "password_file",
+    }
+    for k in table:
+        if k not in known:
+            raise ConfigError(f"zenoh.{k}: unknown setting (known: {', '.join(sorted(known))})")
+    scouting = table.get("multicast_scouting")
+    if scouting is not None and not isinstance(scouting, bool):
+        raise ConfigError(f"zenoh.multicast_scouting: expected true or false, got {scouting!r}")
+    user = table.get("user") or (service if table.get("password_file") else None)
+    connect = tuple(args.connect or table.get("connect", ()))
+    client_by_default = user is not None or (client_with_router and bool(connect))
+    try:
+        return BusOptions(
+            connect=connect,
+            listen=tuple(args.listen or table.get("listen", ())),
+            mode=args.mode or table.get("mode") or ("client" if client_by_default else "peer"),
+            namespace=args.namespace if args.namespace is not None else table.get("namespace", ""),
+            multicast_scouting=False if args.no_multicast_scouting else scouting,
+            low_latency=args.low_latency or bool(table.get("low_latency", False)),
+            user=user,
+            password=_read_password(table.get("password_file"), service),
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def _read_password(path: str | None, service: str) -> str | None:
+    """Passwords live in their own file (mode 600), never in the config or the command."""
+    from liveris.kernel.config import ConfigError
+
+    if path is None:
+        return None
+    path = path.replace("{service}", service)
+    try:
+        return open(path).read().strip()
+    except OSError as exc:
+        raise ConfigError(f"zenoh.password_file: cannot read {path} ({exc.strerror})") from None

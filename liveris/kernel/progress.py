@@ -1,0 +1,29 @@
+"""Progress of a long job (a replay, an evaluation, an import) on stderr."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+
+class Progress:
+    """One status line on stderr, redrawn at most 4 times a second."""
+
+    def __init__(self, total: int, label: str) -> None:
+        self.total, self.label = total, label
+        self._last = 0.0
+        self.tty = sys.stderr.isatty()
+
+    def update(self, done: int, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last < 0.25:
+            return
+        self._last = now
+        frac = done / self.total if self.total else 1.0
+        bar = "#" * int(30 * frac)
+        line = f"{self.label} [{bar:<30}] {100 * frac:5.1f}% {done}/{self.total}"
+        if self.tty:
+            sys.stderr.write("\r" + line + ("\n" if force else ""))
+        elif force:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()

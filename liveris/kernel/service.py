@@ -1,0 +1,425 @@
+"""What every service shell shares: the Zenoh session, liveliness, status, and the
+subscriptions that feed the inboxes (liveris.kernel.inbox)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from liveris.kernel.inbox import Fifo, Inbox, Latest, SequenceGaps, Serialised
+from liveris.kernel.logs import log
+from liveris.kernel.options import BusOptions
+from schemas import keys
+from schemas.base import ENCODING_JSON, Message, SchemaError
+
+
+@dataclass(slots=True)
+class Counters:
+    messages_in: int = 0
+    messages_out: int = 0
+    dropped: int = 0
+    malformed: int = 0
+    refused: int = 0
+    errors: int = 0  # handlers that failed, devices that would not open, timeouts
+    last_error: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """A sample as the inbox keeps it: key (namespace stripped), payload, local rx time,
+    and the decoded message when the subscription names a message type."""
+
+    key: str
+    payload: bytes
+    t_rx_ns: int
+    msg: Any = None
+
+
+class Service:
+    """A running service: session, liveliness token, status queryable, stop event.
+
+    Use as a context manager; ``close`` is safe twice. Subclasses' loops run
+    ``while not self.stop.is_set()`` and wait on inboxes with a deadline.
+    """
+
+    def __init__(self, name: str, bus: BusOptions) -> None:
+        self.name = name
+        self.bus = bus
+        self.counters = Counters()
+        self.stop = threading.Event()
+        self._session: zenoh.Session | None = None
+        self._entities: list[Any] = []
+        self._inboxes: list[Inbox[Any]] = []
+        self._serialised: dict[int, Serialised] = {}  # handle_inline's, by their lock
+        self._next_sn: dict[int, list[Any]] = {}  # id(publisher) -> [its id, next number]
+        self._gaps = SequenceGaps()
+        self._status_hooks: list[Callable[[], dict[str, Any]]] = []
+        self._lock = threading.Lock()
+        self._started_ns = time.time_ns()
+        self._malformed_logged = 0
+
+    # --- lifetime -------------------------------------------------------------------
+    def __enter__(self) -> Service:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def open(self) -> None:
+        """Open the session, let the subclass declare its publishers and subscriptions
+        (``declare``), then declare the status queryable and, last, the liveliness token.
+
+        Declarations leave a session in order on each link, so whoever sees the token
+        (or gets a status answer) has already seen every subscription: from then on
+        nothing it publishes to this service is lost to a route not yet in place. A
+        failed declaration closes the session; nothing is left half-open."""
+        self._session = zenoh.open(self.bus.zenoh_config())
+        try:
+            self.declare()
+            self._entities.append(
+                self._session.declare_queryable(
+                    self.bus.key(f"{keys.STATUS_PREFIX}/{self.name}"), self._on_status_query
+                )
+            )
+            self._entities.append(self._session.liveliness().declare_token(self.alive_key()))
+        except BaseException:
+            self.close()
+            raise
+
+    def declare(self) -> None:
+        """Declare the service's publishers and subscriptions (the session is open)."""
+
+    def alive_key(self) -> str:
+        return self.bus.key(f"{keys.ALIVE_PREFIX}/{self.name}")
+
+    def close(self) -> None:
+        self.stop.set()
+        session, self._session = self._session, None
+        try:
+            for inbox in self._inboxes:
+                inbox.wake()
+        finally:
+            # Whatever failed above, the session closes: its callback threads are not
+            # daemons, and one left running keeps the process from ever exiting.
+            if session is not None:
+                self._close_session(session)
+
+    def _close_session(self, session: zenoh.Session) -> None:
+        t0 = time.monotonic()
+        for entity in reversed(self._entities):
+            try:
+                entity.undeclare()
+            except Exception as exc:  # closing goes on; a stop must not fail halfway
+                log.warning("%s: undeclare failed: %s", self.name, exc)
+        self._entities.clear()
+        t1 = time.monotonic()
+        try:
+            session.close()
+        except Exception as exc:
+            log.warning("%s: session close failed: %s", self.name, exc)
+        t2 = time.monotonic()
+        # zenoh gives a close up to 10 s: say so when a stop was slow, and where.
+        (log.warning if t2 - t0 > 1.0 else log.debug)(
+            "%s: closed (undeclare %.3f s, session %.3f s)", self.name, t1 - t0, t2 - t1
+        )
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError(f"{self.name}: session is not open")
+        return self._session
+
+    def install_signal_handlers(self) -> None:
+        """SIGINT/SIGTERM set the stop event; the loop leaves its blocks cleanly."""
+
+        def handler(signum: int, _frame: object) -> None:
+            log.info("%s: %s, stopping", self.name, signal.Signals(signum).name)
+            self.stop.set()
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+    # --- bus ------------------------------------------------------------------------
+    def publisher(
+        self, key: str, *, express: bool = True, lossless: bool = False
+    ) -> zenoh.Publisher:
+        """express: no batching, each sample leaves at once (latency over throughput).
+        lossless: BLOCK rather than DROP when the network is congested, for streams
+        every consumer needs whole (uav/state, ris/applied); latest-wins streams drop."""
+        pub = self.session.declare_publisher(
+            self.bus.key(key),
+            encoding=zenoh.Encoding(ENCODING_JSON),
+            congestion_control=zenoh.CongestionControl.BLOCK
+            if lossless
+            else zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME,
+            express=express,
+        )
+        self._entities.append(pub)
+        return self.numbered(pub)
+
+    def numbered(self, pub: zenoh.Publisher) -> zenoh.Publisher:
+        """Number the samples ``put``/``publish`` send on pub: zenoh's source info then
+        carries the publisher's id and each sample's number, and every subscriber
+        counts the gaps (status ``lost``). A DROP publisher sheds under congestion and
+        says nothing, so this is where what it shed becomes visible."""
+        self._next_sn[id(pub)] = [pub.id, 0]
+        return pub
+
+    def round_trip(
+        self, timeout_s: float, priority: zenoh.Priority = zenoh.Priority.REAL_TIME
+    ) -> list[str]:
+        """Ask every liveris service's status, behind everything this session has
+        published at that priority (same links, same lane), and wait for the answers: a
+        service answers only after its zenoh thread has handled what came before.
+        Returns who answered (this service aside). Also settles the routes of new
+        publishers: samples put right after a publisher matched were sometimes lost.
+        A service closed meanwhile has nobody left to wait for: no answer, no error."""
+        try:
+            statuses = query_status(
+                self.session,
+                self.bus.key(f"{keys.STATUS_PREFIX}/**"),
+                timeout_s,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=priority,
+            )
+            return sorted(st["service"] for st in statuses if st.get("service") != self.name)
+        except (RuntimeError, zenoh.ZError):
+            if self.stop.is_set():
+                return []
+            raise
+
+    def count_in(self) -> None:
+        with self._lock:
+            self.counters.messages_in += 1
+
+    def _receive(self, sample: zenoh.Sample, cls: type[Message] | None) -> Received | None:
+        """A sample as services see it: stamped, namespace stripped, and decoded when
+        the key has a message type; a malformed one is counted and goes no further."""
+        t_rx_ns = time.time_ns()
+        key_rel = self.bus.strip(str(sample.key_expr))
+        payload = sample.payload.to_bytes()
+        info = sample.source_info
+        if info is not None:
+            source = info.source_id
+            with self._lock:
+                self._gaps.see(key_rel, (str(source.zid), source.eid), info.source_sn)
+        msg = None
+        if cls is not None:
+            self.count_in()
+            try:
+                msg = cls.decode(payload)
+            except SchemaError as exc:
+                self.malformed(f"{key_rel}: {exc}")
+                return None
+        return Received(key_rel, payload, t_rx_ns, msg)
+
+    def subscribe(
+        self,
+        key: str,
+        inbox: Inbox[Received],
+        cls: type[Message] | None = None,
+    ) -> None:
+        """Feed samples of key into inbox. With cls, decoding happens here, at the edge:
+        a malformed sample is counted even if a latest-wins inbox would have dropped it,
+        and never reaches the service loop."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            item = self._receive(sample, cls)
+            if item is not None:
+                try:
+                    inbox.put(item)
+                except Exception as exc:  # an inbox that handles at once must not kill
+                    self.error(f"{key}: handler failed: {type(exc).__name__}: {exc}")
+
+        self._inboxes.append(inbox)
+        # In zenoh's own thread: the callback only decodes and enqueues, and a hop
+        # through a separate Python callback thread cost a scheduling delay.
+        self._entities.append(
+            self.session.declare_subscriber(
+                self.bus.key(key), zenoh.handlers.Callback(on_sample, indirect=False)
+            )
+        )
+
+    def serialised(self, lock: threading.Lock) -> Serialised:
+        """The group of inline handlers that share ``lock``; code outside them that
+        takes the lock must go through its ``run``, or what waits is left waiting."""
+        return self._serialised.setdefault(id(lock), Serialised(lock))
+
+    def handle_inline(
+        self,
+        key: str,
+        cls: type[Message] | None,
+        handler: Callable[[Received], None],
+        policy: str = "latest",
+        lock: threading.Lock | None = None,
+        throughput: bool = False,
+    ) -> None:
+        """Handle samples of key in zenoh's delivery thread: no hand-off to another
+        Python thread, so a hop costs zenoh's own latency plus the handler's. For short
+        handlers only (the predictor, the optimizer), never for blocking I/O.
+
+        A sample that arrives while another is being handled waits in a latest-wins
+        slot (``policy="latest"``: an older waiting one is dropped and counted) or a
+        lossless FIFO, and is handled right after. ``lock`` serialises handlers that
+        share state across keys.
+
+        ``throughput``: handle in zenoh-python's own Python thread instead (replays).
+        Under a flood that takes 25-30 % less CPU per message and raises a service's
+        rate 1.3-1.4 times (bench/flood.py); when idle the hand-off costs a thread
+        wake-up per sample, which is why the latency path does not use it.
+        """
+        pending: Latest[Received] | Fifo[Received] = Latest() if policy == "latest" else Fifo()
+        group = self.serialised(lock or threading.Lock())
+        self._inboxes.append(pending)
+
+        def run(item: Received) -> None:
+            try:
+                handler(item)
+            except SchemaError as exc:  # valid, but what it makes is no message (a pose
+                self.malformed(f"{key}: {exc}")  # whose config would be out of range)
+            except Exception as exc:  # a bad sample must never kill zenoh's thread
+                self.error(f"{key}: handler failed: {type(exc).__name__}: {exc}")
+
+        group.add(pending, run)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            item = self._receive(sample, cls)
+            if item is not None:
+                pending.put(item)
+                group.drain()
+
+        self._entities.append(
+            self.session.declare_subscriber(
+                self.bus.key(key), zenoh.handlers.Callback(on_sample, indirect=throughput)
+            )
+        )
+
+    def publish(self, pub: zenoh.Publisher, msg: Message) -> None:
+        self.put(pub, msg.encode())
+
+    def put(self, pub: zenoh.Publisher, payload: bytes | str) -> None:
+        numbering = self._next_sn.get(id(pub))
+        info = None
+        if numbering is not None:
+            with self._lock:
+                sn = numbering[1]
+                numbering[1] = sn + 1
+            info = zenoh.SourceInfo(numbering[0], sn)
+        try:
+            pub.put(payload, source_info=info)
+        except (zenoh.ZError, RuntimeError):
+            # closing: the publisher went away under this last sample, or is being
+            # undeclared by close() on another thread ("Already mutably borrowed")
+            if self.stop.is_set():
+                return
+            raise
+        with self._lock:
+            self.counters.messages_out += 1
+
+    def malformed(self, text: str) -> None:
+        with self._lock:
+            self.counters.malformed += 1
+            self.counters.last_error = text
+            n = self.counters.malformed
+        self._log_some(n, "malformed message", text)
+
+    def refused(self, text: str) -> None:
+        """A valid message the service would not act on (a stale or future config)."""
+        with self._lock:
+            self.counters.refused += 1
+            self.counters.last_error = text
+            n = self.counters.refused
+        self._log_some(n, "refused", text)
+
+    def _log_some(self, n: int, what: str, text: str) -> None:
+        # First ten, then every hundredth: a flood must not flood the log.
+        if n <= 10 or n % 100 == 0:
+            log.warning("%s: %s #%d: %s", self.name, what, n, text)
+
+    def error(self, text: str) -> None:
+        with self._lock:
+            self.counters.errors += 1
+            self.counters.last_error = text
+            n = self.counters.errors
+        self._log_some(n, "error", text)
+
+    # --- status ---------------------------------------------------------------------
+    def add_status(self, hook: Callable[[], dict[str, Any]]) -> None:
+        self._status_hooks.append(hook)
+
+    def status(self) -> dict[str, Any]:
+        with self._lock:
+            c = self.counters
+            out: dict[str, Any] = {
+                "service": self.name,
+                "uptime_s": round((time.time_ns() - self._started_ns) / 1e9, 3),
+                "messages_in": c.messages_in,
+                "messages_out": c.messages_out,
+                "dropped": c.dropped + sum(i.overwritten for i in self._inboxes),
+                "malformed": c.malformed,
+                "refused": c.refused,
+                "errors": c.errors,
+                # what publishers numbered and never reached this service, per key
+                "lost": sum(self._gaps.lost.values()),
+                "lost_by_key": dict(self._gaps.lost),
+                "last_error": c.last_error,
+            }
+        for hook in self._status_hooks:
+            out.update(hook())
+        return out
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(
+                self.bus.key(f"{keys.STATUS_PREFIX}/{self.name}"),
+                json.dumps(self.status(), default=str),
+                encoding=zenoh.Encoding(ENCODING_JSON),
+            )
+        except Exception as exc:  # a failed reply must never take the service down
+            log.warning("%s: status reply failed: %s", self.name, exc)
+
+
+def query_status(
+    session: zenoh.Session, selector: str, timeout_s: float = 2.0, **get_options: Any
+) -> Iterator[dict]:
+    """The JSON status of every service that answers (zenoh get options pass through)."""
+    for reply in session.get(selector, timeout=timeout_s, **get_options):
+        if reply.ok is not None:
+            yield json.loads(reply.ok.payload.to_bytes())
+
+
+def wait_alive(
+    session: zenoh.Session, bus: BusOptions, names: Iterable[str], timeout_s: float
+) -> list[str]:
+    """Wait until the named services' liveliness tokens are seen from this session:
+    their subscriptions are then in place (``Service.open``). Returns the names still
+    missing at the deadline, so a caller can say who did not come up."""
+    prefix = bus.key(f"{keys.ALIVE_PREFIX}/")
+    missing = set(names)
+    cond = threading.Condition()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            with cond:
+                missing.discard(str(sample.key_expr).removeprefix(prefix))
+                cond.notify_all()
+
+    sub = session.liveliness().declare_subscriber(f"{prefix}**", on_token, history=True)
+    try:
+        with cond:
+            cond.wait_for(lambda: not missing, timeout_s)
+            return sorted(missing)
+    finally:
+        sub.undeclare()
