@@ -35,15 +35,5 @@ MESSAGE_OF_KEY: dict[str, type[Message]] = {
     VNA_S21: VnaS21,
 }
 
-# Who publishes and who subscribes what, per service verb: the compose check wires
-# these up (every subscribed key needs a publisher, or is an operator's input).
-TOPOLOGY: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "mav-ingest": ((UAV_STATE,), ()),
-    "predictor": ((RIS_POSE_PRED,), (UAV_STATE,)),
-    "optimizer": ((RIS_CONFIG,), (RIS_POSE_PRED, RIS_MODE)),
-    "predict-optimize": ((RIS_POSE_PRED, RIS_CONFIG), (UAV_STATE, RIS_MODE)),
-    "ris-driver": ((RIS_APPLIED,), (RIS_CONFIG,)),
-    "chain": ((UAV_STATE, RIS_POSE_PRED, RIS_CONFIG, RIS_APPLIED), (RIS_MODE,)),
-    "recorder": ((), ()),  # everything there is, nothing it needs
-}
+# Keys that an operator puts by hand (no service publishes them).
 OPERATOR_INPUTS = frozenset({RIS_MODE})

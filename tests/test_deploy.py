@@ -17,13 +17,18 @@ import zenoh
 from conftest import free_port, until
 
 from liveris.apps.cli import build_parser, main
+from liveris.apps.registry import spec_of, topology
 from liveris.apps.up import expand, load_compose, local_argv, mounts, selected, start_order
 from liveris.kernel.config import ConfigError, load_toml
 from liveris.kernel.options import BusOptions, bus_options
+from liveris.kernel.runner import prepare
 from schemas import keys
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "compose.yaml"
+# The services of a deployment, from their declarations: the simulators and the
+# replay have no account on the secure router.
+TOPOLOGY = {v: t for v, t in topology().items() if not v.startswith("sim-") and v != "replay"}
 ENV = {"LIVERIS_ROUTER": "127.0.0.1"}
 
 
@@ -58,8 +63,8 @@ def test_devices_and_config_paths_are_consistent() -> None:
         args = parser.parse_args(argv)
         config = Path(args.config)
         assert config.is_file(), f"{name}: {config} is not in the repository"
-        doc = load_toml(config)
-        args.make(args, doc, bus_options(args, doc, args.command))  # valid configuration
+        load_toml(config)  # valid TOML
+        prepare(spec_of(args.command), args)  # valid configuration
     assert "pi" in load_compose(COMPOSE)["services"]["mav-ingest"]["profiles"]
     assert "ground" in load_compose(COMPOSE)["services"]["recorder"]["profiles"]
 
@@ -67,9 +72,9 @@ def test_devices_and_config_paths_are_consistent() -> None:
 def test_key_expressions_wire_up() -> None:
     services = liveris_services()
     verbs = [s["command"][1] for s in services.values()]
-    published = {k for v in verbs for k in keys.TOPOLOGY[v][0]}
+    published = {k for v in verbs for k in TOPOLOGY[v][0]}
     for v in verbs:
-        for key in keys.TOPOLOGY[v][1]:
+        for key in TOPOLOGY[v][1]:
             assert key in published or key in keys.OPERATOR_INPUTS, f"{v} waits for {key}"
 
 
@@ -92,7 +97,7 @@ def test_access_control_lets_each_service_put_exactly_its_outputs() -> None:
     }
     users = {s["id"]: s["usernames"] for s in ac["subjects"]}
     credentials = (ROOT / "deploy" / "zenoh" / "credentials.txt").read_text().split()
-    for verb, (outputs, _) in keys.TOPOLOGY.items():
+    for verb, (outputs, _) in TOPOLOGY.items():
         assert users.get(verb) == [verb], f"no ACL subject for {verb}"
         assert any(line.startswith(f"{verb}:") for line in credentials), verb
         allowed = set()

@@ -25,6 +25,7 @@ from tests_support import config
 from liveris.kernel.mcap_io import read_messages, recover
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import Proc, ProcessGroup
+from liveris.kernel.ris import RisSettings
 from liveris.kernel.scenarios import get_scenario
 from liveris.kernel.service import query_status
 from liveris.lab.fakes.flight_controller import FakeFlightController
@@ -32,7 +33,7 @@ from liveris.lab.fakes.noise import noisy_stream
 from liveris.lab.fakes.ris_board import FakeRisBoard
 from liveris.lab.fakes.transport import PtyTransport
 from liveris.lab.sim.services import SimVnaService
-from liveris.lab.sim.vna import VnaConfig, VnaModel
+from liveris.lab.sim.vna import VnaConfig
 from schemas import RisPose, UavState
 from services.mav_ingest.core import IngestConfig
 from services.mav_ingest.service import MavIngestService
@@ -480,12 +481,10 @@ def test_hostile_payloads_on_every_subscribed_key(
     poses = bus.collect("ris/pose_pred")
     with FakeRisBoard(model_wire_time=False) as board:
         svcs = [
-            PredictorService(PredictorConfig(t_pred_auto=True), bus.options),
+            PredictorService(PredictorConfig(t_pred_s="auto"), bus.options),
             OptimizerService(OptimizerSettings(), bus.options),
             RisDriverService(DriverConfig(device=board.device, fallback_after_s=5.0), bus.options),
-            SimVnaService(
-                VnaModel(VnaConfig(), s.tx_nwu_m, s.rx_nwu_m, s.ris_target_nwu_m), bus.options
-            ),
+            SimVnaService(VnaConfig(ris=RisSettings(scenario=s.name)), bus.options),
         ]
         with running(svcs[0]), running(svcs[1]), running(svcs[2]), running(svcs[3]):
             assert until(lambda: svcs[2].core.board_hex is not None, 5)

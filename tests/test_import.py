@@ -15,7 +15,7 @@ from liveris.analysis.importer import SourceFormatError, build, read_bin, read_m
 from liveris.apps.cli import main
 from services.predictor.core import PredictorConfig
 from services.predictor.service import PredictorService
-from services.recorder.replay import ReplayService
+from services.recorder.replay import ReplayService, ReplaySettings
 
 REAL_BIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "ardupilot-test.BIN"
 needs_bin = pytest.mark.skipif(not REAL_BIN.is_file(), reason="shared/data not present")
@@ -165,7 +165,10 @@ def test_import_cli_and_replay_through_the_predictor(
         running(PredictorService(PredictorConfig(), bus.options)),
         running(
             ReplayService(
-                str(out), bus.options, speed=None, topics=["uav/state"], wait_subscribers_s=5.0
+                ReplaySettings(
+                    str(out), speed="max", topics=("uav/state",), wait_subscribers_s=5.0
+                ),
+                bus.options,
             )
         ),
     ):

@@ -12,7 +12,7 @@ import zenoh
 from conftest import Bus, free_port, running, until
 
 from liveris.kernel.options import BusOptions
-from liveris.kernel.ris import Link
+from liveris.kernel.ris import Link, RisSettings
 from liveris.kernel.scenarios import SCENARIOS
 from liveris.kernel.service import query_status
 from schemas import RisConfig, RisPose, UavState
@@ -40,7 +40,9 @@ def state(seq: int) -> UavState:
 def test_predictor_and_optimizer_services(bus: Bus) -> None:
     poses, configs = bus.collect("ris/pose_pred"), bus.collect("ris/config")
     pred = PredictorService(PredictorConfig(), bus.options)
-    opt = OptimizerService(OptimizerSettings(scenario="ii", solver="exact"), bus.options)
+    opt = OptimizerService(
+        OptimizerSettings(ris=RisSettings(scenario="ii", solver="exact")), bus.options
+    )
     with running(pred), running(opt):
         seq = 0
         while not until(lambda: len(configs) > 0, 0.05) and seq < 200:
@@ -106,7 +108,7 @@ def test_malformed_states_are_counted_not_fatal(bus: Bus) -> None:
 
 def test_mode_switch_at_run_time(bus: Bus) -> None:
     configs = bus.collect("ris/config")
-    opt = OptimizerService(OptimizerSettings(scenario="ii"), bus.options)
+    opt = OptimizerService(OptimizerSettings(ris=RisSettings(scenario="ii")), bus.options)
     pose = propagate(state(0), 0.013)
     with running(opt):
         assert until(lambda: (bus.put("ris/pose_pred", pose.encode()), len(configs) > 0)[1], 5)
@@ -175,8 +177,11 @@ def test_a_mode_put_during_a_pose_burst_always_takes_effect(bus: Bus, poses_from
         listen=(endpoint,), connect=(bus.endpoint,), namespace=ns, multicast_scouting=False
     )
     direct = BusOptions(connect=(endpoint,), mode="client", namespace=ns, multicast_scouting=False)
-    opt = OptimizerService(OptimizerSettings(scenario="ii"), peer)
-    opt.subscribe_poses = poses_from == "another link"
+    opt = OptimizerService(
+        OptimizerSettings(ris=RisSettings(scenario="ii")),
+        peer,
+        subscribe_poses=poses_from == "another link",
+    )
     modes: list[str] = []
     stop = threading.Event()
     with (

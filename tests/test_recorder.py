@@ -15,7 +15,7 @@ from tests_support import config as support_config
 from liveris.kernel.mcap_io import FlightWriter, RecordingError, read_messages, recover
 from liveris.kernel.service import Received, Service
 from schemas import RisConfig, UavState
-from services.recorder.replay import ReplayService
+from services.recorder.replay import ReplayService, ReplaySettings
 from services.recorder.service import RecorderConfig, RecorderService
 
 G = 9.80665
@@ -164,14 +164,14 @@ def test_replay_publishes_with_original_timing(bus: Bus, tmp_path: Path) -> None
             w.add("uav/state", state(i).encode(), log_time_ns=10**9 + i * 20_000_000)
         w.finish()
     got = bus.collect("uav/state")
-    replay = ReplayService(str(src), bus.options, speed=1.0, topics=["uav/state"])
+    replay = ReplayService(ReplaySettings(str(src), topics=("uav/state",)), bus.options)
     with running(replay):
         assert until(lambda: len(got) == 20, 5.0)
     assert [UavState.decode(p).seq for _, p in got] == list(range(20))
     span_s = (got[-1][0] - got[0][0]) / 1e9
     assert 0.35 < span_s < 0.6  # 19 intervals of 20 ms at real time
     got.clear()
-    fast = ReplayService(str(src), bus.options, speed=None, topics=None)
+    fast = ReplayService(ReplaySettings(str(src), speed="max"), bus.options)
     with running(fast):
         assert until(lambda: len(got) == 20, 5.0)
     assert (got[-1][0] - got[0][0]) / 1e9 < 0.2
@@ -208,7 +208,9 @@ def test_replay_ends_only_when_the_services_have_taken_every_sample(
             w.add("uav/state", state(i).encode(), log_time_ns=10**9 + i * 20_000_000)
         w.finish()
     with running(SlowConsumer(bus)) as consumer:
-        replay = ReplayService(str(src), bus.options, speed=None, topics=["uav/state"])
+        replay = ReplayService(
+            ReplaySettings(str(src), speed="max", topics=("uav/state",)), bus.options
+        )
         with replay:
             replay.run()  # returns after its end-of-replay round trip
             assert consumer.handled == n  # at once: nothing is still in flight
@@ -313,7 +315,7 @@ def test_replay_of_a_cut_recording_publishes_what_is_left(bus: Bus, tmp_path: Pa
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(src.read_bytes()[: second_chunk + 50])  # killed while writing it
     got = bus.collect("uav/state")
-    replay = ReplayService(str(cut), bus.options, speed=None, topics=None)
+    replay = ReplayService(ReplaySettings(str(cut), speed="max"), bus.options)
     with running(replay):
         assert until(lambda: len(got) == 20, 5.0)
     assert [UavState.decode(p).seq for _, p in got] == list(range(20))
@@ -331,7 +333,7 @@ def test_replay_skips_a_gap_where_the_recording_clock_stepped(bus: Bus, tmp_path
             w.add("uav/state", state(i).encode(), log_time_ns=t)
         w.finish()
     got = bus.collect("uav/state")
-    replay = ReplayService(str(src), bus.options, speed=1.0, topics=None, max_gap_s=1.0)
+    replay = ReplayService(ReplaySettings(str(src), max_gap_s=1.0), bus.options)
     with running(replay):
         assert until(lambda: len(got) == 20, 10.0)
     assert [UavState.decode(p).seq for _, p in got] == list(range(20))
@@ -354,7 +356,7 @@ def test_replay_keeps_file_order_and_pace_where_the_recording_clock_stepped_back
             w.add("uav/state", state(i).encode(), log_time_ns=t)
         w.finish()
     got = bus.collect("uav/state")
-    replay = ReplayService(str(src), bus.options, speed=1.0, topics=None)
+    replay = ReplayService(ReplaySettings(str(src)), bus.options)
     with running(replay):
         assert until(lambda: len(got) == 30, 10.0)
     assert [UavState.decode(p).seq for _, p in got] == list(range(30))

@@ -13,7 +13,7 @@ from tests_support import config
 from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import RisApplied, RisConfig
 from services.ris_driver.core import DriverConfig, DriverCore
-from services.ris_driver.service import RisDriverService, fallback_hex
+from services.ris_driver.service import RisDriverService
 
 MS = 1_000_000
 
@@ -212,8 +212,8 @@ def test_driver_rejects_malformed_and_applies_fallback(bus: Bus) -> None:
                 for _, p in applied
                 if RisApplied.decode(p).source == "fallback"
             ]
-            assert fb[0].hex == fallback_hex(conf)  # the scenario (ii) static pattern
-            assert board.pattern == fallback_hex(conf)
+            assert fb[0].hex == conf.fallback_hex()  # the scenario (ii) static pattern
+            assert board.pattern == conf.fallback_hex()
             assert svc.status()["fallback_active"]
 
 

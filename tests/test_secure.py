@@ -310,7 +310,7 @@ def test_a_peer_listens_only_on_loopback_unless_told(tmp_path: Path) -> None:
     ],
 )
 def test_the_password_printing_target_is_held_at_info(rust_log: str, capped: bool) -> None:
-    from liveris.apps.cli import SECRET_LOG_TARGET, log_filter_without_secrets
+    from liveris.kernel.logs import SECRET_LOG_TARGET, log_filter_without_secrets
 
     out = log_filter_without_secrets(rust_log)
     if not capped:
@@ -323,7 +323,7 @@ def test_the_password_printing_target_is_held_at_info(rust_log: str, capped: boo
 @pytest.mark.parametrize("quiet", ["off", "error", "warn"])
 def test_a_quieter_level_of_the_users_own_for_that_target_stays(quiet: str) -> None:
     """zenoh::api::session=off beside zenoh=debug was made info: louder than asked."""
-    from liveris.apps.cli import SECRET_LOG_TARGET, log_filter_without_secrets
+    from liveris.kernel.logs import SECRET_LOG_TARGET, log_filter_without_secrets
 
     out = log_filter_without_secrets(f"zenoh=debug,{SECRET_LOG_TARGET}={quiet}")
     assert out.split(",") == ["zenoh=debug", f"{SECRET_LOG_TARGET}={quiet}"], out

@@ -13,7 +13,6 @@ from conftest import Bus, running, until
 from liveris.kernel.ris import Link
 from liveris.kernel.scenarios import SCENARIOS
 from liveris.lab.fakes.ris_board import FakeRisBoard
-from liveris.lab.fakes.transport import PtyTransport
 from liveris.lab.sim.services import SimUavService, SimUavSettings, SimVnaService
 from liveris.lab.sim.vehicle import Biquad, VehicleConfig, VehicleSim
 from liveris.lab.sim.vna import VnaConfig, VnaModel
@@ -101,7 +100,7 @@ def test_imu_filter_is_a_20_hz_butterworth(f_hz: float) -> None:
 
 def test_sim_uav_speaks_mavlink_and_publishes_mocap(bus: Bus) -> None:
     states, mcs = bus.collect("uav/state"), bus.collect("mcs/pose")
-    sim = SimUavService(SimUavSettings(VehicleConfig(ground_s=30)), bus.options, PtyTransport())
+    sim = SimUavService(SimUavSettings(VehicleConfig(ground_s=30)), bus.options)
     with running(sim):
         ingest = MavIngestService(IngestConfig(device=sim.transport.device), bus.options)
         with running(ingest):
@@ -176,7 +175,7 @@ def test_sim_vna_publishes_at_50_hz(bus: Bus) -> None:
     s21 = bus.collect("vna/s21")
     s = SCENARIOS["ii"]
     model = VnaModel(VnaConfig(), s.tx_nwu_m, s.rx_nwu_m, s.ris_target_nwu_m)
-    with running(SimVnaService(model, bus.options)):
+    with running(SimVnaService(model.config, bus.options)):
         pose = McsPose(t_ns=0, position_nwu_m=s.ris_target_nwu_m, attitude_nwu_rad=(0, 0, 0))
         assert until(lambda: (bus.put("mcs/pose", pose.encode()), len(s21) > 5)[1], 5)
         n, t0 = len(s21), s21[-1][0]
@@ -199,7 +198,7 @@ def test_sim_vna_survives_a_flood_of_poses_and_latches(bus: Bus) -> None:
     interval = sys.getswitchinterval()
     sys.setswitchinterval(1e-6)  # hand the GIL over as often as possible: the race shows
     try:
-        with running(SimVnaService(model, bus.options)) as vna:
+        with running(SimVnaService(model.config, bus.options)) as vna:
             t_end = time.monotonic() + 3.0
             k = 0
             while time.monotonic() < t_end:
@@ -227,7 +226,7 @@ def test_sim_vna_counts_a_pattern_for_another_board(
     """A latched hex of the wrong length printed a traceback per sample, counted nothing."""
     s = SCENARIOS["ii"]
     model = VnaModel(VnaConfig(), s.tx_nwu_m, s.rx_nwu_m, s.ris_target_nwu_m)
-    with running(SimVnaService(model, bus.options)) as vna:
+    with running(SimVnaService(model.config, bus.options)) as vna:
         for _ in range(3):
             bus.put("ris/latched", '{"t_ns": 1, "hex": "FFFF"}')
         assert until(lambda: vna.status()["malformed"] == 3)

@@ -30,7 +30,7 @@ from schemas import keys
 from schemas.base import TIME_MAX_NS, SchemaError
 from schemas.messages import McsPose, RisApplied, RisLatched, RisPose, UavState, VnaS21
 from services.optimizer.service import parse_mode
-from services.predictor.core import Predictor, PredictorConfig, propagate
+from services.predictor.core import DEFAULT_T_PRED_S, Predictor, PredictorConfig, propagate
 
 SIM_PHASE = "sim/phase"
 
@@ -193,7 +193,7 @@ PredRow = tuple[int, tuple[float, float, float], tuple[float, float, float]]
 def predictions(
     rec: Recording,
     window: tuple[int, int],
-    t_pred_s: float = 0.013,
+    t_pred_s: float = DEFAULT_T_PRED_S,
     config: PredictorConfig | None = None,
 ) -> dict[str, list[PredRow]]:
     """(t_target_ns, position_nwu_m, attitude_nwu_rad) per method inside the window.
@@ -288,7 +288,7 @@ def error_metrics(rows: list[PredRow], truth: list[McsPose]) -> tuple[dict[str, 
 def prediction_errors(
     rec: Recording,
     window: tuple[int, int],
-    t_pred_s: float = 0.013,
+    t_pred_s: float = DEFAULT_T_PRED_S,
     config: PredictorConfig | None = None,
 ) -> dict[str, dict[str, float]]:
     truth, _ = truth_series(rec, config)

@@ -47,9 +47,10 @@ from liveris.analysis.sync import find_offset
 from liveris.errors import LiverisError
 from liveris.kernel.frames import euler_zyx_to_matrix, frd_to_flu, ned_to_nwu
 from liveris.kernel.mcap_io import FlightWriter, create_new
+from liveris.kernel.ris import DEFAULT_CARRIER_HZ, DEFAULT_LEVER_ARM_FRD_M
 from schemas.base import SchemaError
 from schemas.messages import McsPose, RisApplied, RisLatched, UavState, VnaS21
-from services.predictor.core import DEFAULT_LEVER_ARM_FRD_M, predict_last_ekf
+from services.predictor.core import predict_last_ekf
 
 S = 1_000_000_000
 
@@ -379,7 +380,7 @@ class VnaSample(NamedTuple):
 
 
 def read_vna(
-    paths: Sequence[str | Path], carrier_hz: float = 5.385e9, period_s: float = 0.02
+    paths: Sequence[str | Path], carrier_hz: float = DEFAULT_CARRIER_HZ, period_s: float = 0.02
 ) -> list[VnaSample]:
     paths = [Path(p) for p in paths]
     if all(p.suffix.lower() == ".s2p" for p in paths):

@@ -1,64 +1,72 @@
-"""``liveris chain``: mav-ingest, predictor, optimizer and ris-driver in one process.
+"""``liveris chain`` and ``liveris predict-optimize``: services in one process.
 
-The same four service objects as the separate processes, wired by direct calls: each
-state goes from the serial parser through the predictor and the optimizer to the
-driver's inbox in one thread, and every message is still published on its key
-(uav/state, ris/pose_pred, ris/config, ris/applied), so the recorder, the evaluation
-and any other subscriber see exactly the bus they see from five processes. What it
-saves is the three bus hops of the critical path (0.5-0.9 ms each on the benchmark
-machine, see BENCHMARKS.md); what it costs is isolation: one crash stops all four.
+The same service objects as the separate processes, wired through their constructors
+by direct calls: each state goes from the serial parser through the predictor and the
+optimizer to the driver's inbox in one thread, and every message is still published
+on its key (uav/state, ris/pose_pred, ris/config, ris/applied), so the recorder, the
+evaluation and any other subscriber see exactly the bus they see from five processes.
+What it saves is the three bus hops of the critical path (0.5-0.9 ms each on the
+benchmark machine, see BENCHMARKS.md); what it costs is isolation: one crash stops
+all. Settings, flags and keys are the parts' own declarations (each from its own TOML
+table); only the two serial devices get names of their own.
 """
 
 from __future__ import annotations
 
-import argparse
 import threading
 from contextlib import ExitStack
-from typing import Any
+from dataclasses import dataclass
 
+from liveris.kernel.declare import ServiceSpec, composite_keys, table
+from liveris.kernel.inbox import wait_until_set
 from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
 from liveris.kernel.service import Service
 from services.mav_ingest import service as mav_ingest
+from services.mav_ingest.core import IngestConfig
 from services.optimizer import service as optimizer
+from services.optimizer.service import OptimizerSettings
 from services.predictor import service as predictor
+from services.predictor.core import PredictorConfig
 from services.ris_driver import service as ris_driver
-
-NAME = "chain"
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("flight controller (mav-ingest)")
-    g.add_argument("--fc-device", help="serial device, pty, or udpin:/udpout:/tcp: address")
-    g.add_argument("--fc-baud", type=int, help="default 500000")
-    g.add_argument("--rate-hz", type=float, help="requested stream rate (default 50)")
-    g.add_argument("--imu", choices=("auto", "highres", "scaled"))
-    g = p.add_argument_group("RIS board (ris-driver)")
-    g.add_argument("--ris-device", help="RIS board serial device (default /dev/ttyUSB0)")
-    g.add_argument("--ris-baud", type=int, help="default 115200")
-    g.add_argument("--n-elements", type=int, help="element count of the board (default 120)")
-    g.add_argument("--max-rate-hz", type=float, help="default 50")
-    g.add_argument("--fallback", help="static, off or hex digits (default static)")
-    # predictor and optimizer options are theirs, unchanged (--scenario also names the
-    # driver's static fallback, as it would in a deployment's shared config file;
-    # --lossless, which both take, is added once and means the same to both)
-    predictor.add_arguments(p)
-    optimizer.add_arguments(p, lossless=False)
+from services.ris_driver.core import DriverConfig
 
 
-def _view(args: argparse.Namespace, **names: Any) -> argparse.Namespace:
-    """args as one service's make() expects them, with its own option names."""
-    return argparse.Namespace(**{**vars(args), **names})
+@dataclass(frozen=True, slots=True)
+class PredictOptimizeSettings:
+    predictor: PredictorConfig = table("predictor", PredictorConfig)
+    optimizer: OptimizerSettings = table("optimizer", OptimizerSettings)
 
 
-def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> Chain:
-    ingest = mav_ingest.make(_view(args, device=args.fc_device, baud=args.fc_baud), doc, bus)
-    driver = ris_driver.make(
-        _view(args, device=args.ris_device, baud=args.ris_baud, scenario=args.scenario), doc, bus
-    )
-    return Chain(
-        ingest, predictor.make(args, doc, bus), optimizer.make(args, doc, bus), driver, bus
-    )
+@dataclass(frozen=True, slots=True)
+class ChainSettings:
+    mav_ingest: IngestConfig = table("mav_ingest", IngestConfig)
+    predictor: PredictorConfig = table("predictor", PredictorConfig)
+    optimizer: OptimizerSettings = table("optimizer", OptimizerSettings)
+    ris_driver: DriverConfig = table("ris_driver", DriverConfig)
+
+
+class PredictOptimize(Service):
+    """The predictor handing its poses to the optimizer; the pose is still published
+    on ris/pose_pred (same contract), one bus hop less."""
+
+    def __init__(self, settings: PredictOptimizeSettings, bus: BusOptions) -> None:
+        super().__init__("predict-optimize", bus)
+        self.opt = optimizer.OptimizerService(settings.optimizer, bus, subscribe_poses=False)
+        self.pred = predictor.PredictorService(settings.predictor, bus, on_pose=self.opt.take_pose)
+        self._stack = ExitStack()
+
+    def open(self) -> None:
+        # The consumer first, so that the first pose already has somewhere to go.
+        for svc in (self.opt, self.pred):
+            self._stack.enter_context(svc)
+
+    def close(self) -> None:
+        self.stop.set()
+        self._stack.close()
+
+    def run(self) -> None:
+        wait_until_set(self.stop)  # samples are handled in zenoh's threads
 
 
 class Chain(Service):
@@ -66,22 +74,18 @@ class Chain(Service):
     loop in a thread. Each service keeps its own session, liveliness token and status,
     so ``liveris status`` lists them as if they were separate."""
 
-    def __init__(
-        self,
-        ingest: mav_ingest.MavIngestService,
-        pred: predictor.PredictorService,
-        opt: optimizer.OptimizerService,
-        driver: ris_driver.RisDriverService,
-        bus: BusOptions,
-    ) -> None:
-        super().__init__(NAME, bus)
-        self.ingest, self.pred, self.opt, self.driver = ingest, pred, opt, driver
-        ingest.on_state = pred.take_state
-        pred.subscribe_states = False
-        pred.on_pose = opt.take_pose
-        opt.subscribe_poses = False
-        opt.on_config = driver.take_config
-        driver.subscribe_configs = False
+    def __init__(self, settings: ChainSettings, bus: BusOptions) -> None:
+        super().__init__("chain", bus)
+        self.driver = ris_driver.RisDriverService(settings.ris_driver, bus, subscribe_configs=False)
+        self.opt = optimizer.OptimizerService(
+            settings.optimizer, bus, on_config=self.driver.take_config, subscribe_poses=False
+        )
+        self.pred = predictor.PredictorService(
+            settings.predictor, bus, on_pose=self.opt.take_pose, subscribe_states=False
+        )
+        self.ingest = mav_ingest.MavIngestService(
+            settings.mav_ingest, bus, on_state=self.pred.take_state
+        )
         self._stack = ExitStack()
 
     def open(self) -> None:
@@ -119,3 +123,34 @@ class Chain(Service):
         self.stop.wait()
         self.ingest.stop.set()
         self.driver.stop.set()
+
+
+_PREDICT_OPTIMIZE_KEYS = composite_keys((predictor.SPEC, optimizer.SPEC))
+PREDICT_OPTIMIZE = ServiceSpec(
+    verb="predict-optimize",
+    summary="predictor and optimizer in one process (one bus hop less)",
+    settings=PredictOptimizeSettings,
+    table=None,
+    publishes=_PREDICT_OPTIMIZE_KEYS[0],
+    subscribes=_PREDICT_OPTIMIZE_KEYS[1],
+    make=PredictOptimize,
+    feedback=predictor.SPEC.feedback,
+)
+
+_CHAIN_PARTS = (mav_ingest.SPEC, predictor.SPEC, optimizer.SPEC, ris_driver.SPEC)
+CHAIN = ServiceSpec(
+    verb="chain",
+    summary="mav-ingest, predictor, optimizer and ris-driver in one process (no bus hops)",
+    settings=ChainSettings,
+    table=None,
+    publishes=composite_keys(_CHAIN_PARTS)[0],
+    subscribes=composite_keys(_CHAIN_PARTS)[1],
+    make=Chain,
+    feedback=predictor.SPEC.feedback,
+    renames={
+        ("mav_ingest", "device"): "--fc-device",
+        ("mav_ingest", "baud"): "--fc-baud",
+        ("ris_driver", "device"): "--ris-device",
+        ("ris_driver", "baud"): "--ris-baud",
+    },
+)

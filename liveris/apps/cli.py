@@ -1,30 +1,27 @@
-"""The ``liveris`` command. Exactly one place (``main``) turns failures into exit codes:
-bad input is a one-line error on stderr and exit code 2."""
+"""The ``liveris`` command: the services of the registry (each started by
+liveris.kernel.runner from its declaration) and the one-shot tools. Failures become
+exit codes in one place, liveris.kernel.runner.guarded: a LiverisError is one line
+(exit 2, or 1 for a run that failed), anything else a traceback."""
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import faulthandler
 import json
 import math
-import re
 import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from liveris.errors import LiverisError, RunError, UsageError
-from liveris.kernel.scenarios import SCENARIOS, get_scenario
+from liveris.apps.registry import SERVICES, spec_of
+from liveris.errors import RunError, UsageError
+from liveris.kernel.declare import flag_of, flags_of, from_args
+from liveris.kernel.options import add_bus_arguments
+from liveris.kernel.runner import add_service_arguments, guarded, run
 
 if TYPE_CHECKING:
-    from liveris.kernel.options import BusOptions
-    from services.optimizer.service import OptimizerService
-    from services.predictor.service import PredictorService
-
-EXIT_FAILED = 1
-EXIT_USAGE = 2
+    from services.predictor.core import PredictorConfig
 
 
 def finite_float(text: str) -> float:
@@ -43,19 +40,18 @@ def _print_json(obj: object) -> None:
 
 # --- solve ----------------------------------------------------------------------------
 def cmd_solve(args: argparse.Namespace) -> int:
-    from liveris.kernel.ris import SOLVERS, ChannelModel, Link, RisGeometry, bits_to_str
+    from liveris.kernel.ris import SOLVERS, ChannelModel, RisSettings, bits_to_str
     from schemas.messages import bits_to_hex
 
-    scenario = get_scenario(args.scenario)
+    ris = from_args(RisSettings, "ris", args)
+    scenario, geometry = ris.preset, ris.geometry
     x, y, z, roll, pitch, yaw = args.ris_pose
-    link = Link(scenario.tx_nwu_m, scenario.rx_nwu_m, args.carrier_hz)
-    geometry = RisGeometry()
-    h = ChannelModel(geometry, link).cascaded((x, y, z), (roll, pitch, yaw))
-    sol = SOLVERS[args.solver](h, geometry.amplitude_180)
+    h = ChannelModel(geometry, ris.link()).cascaded((x, y, z), (roll, pitch, yaw))
+    sol = SOLVERS[ris.solver](h, geometry.amplitude_180)
     bits = bits_to_str(sol.bits)
     out = {
         "scenario": scenario.name,
-        "solver": args.solver,
+        "solver": ris.solver,
         "bits": bits,
         "hex": bits_to_hex(bits),
         "h_eff_db": sol.h_eff_db,
@@ -66,7 +62,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(out)
     else:
-        print(f"scenario ({scenario.name}) {scenario.title}, solver {args.solver}")
+        print(f"scenario ({scenario.name}) {scenario.title}, solver {ris.solver}")
         print(f"  pattern  !0x{out['hex']}")
         print(f"  |h_eff|  {sol.h_eff_db:.2f} dB   (off-state {out['h_eff_off_db']:.2f} dB)")
         print(f"  C        {sol.c_rad:.4f} rad")
@@ -78,6 +74,8 @@ def cmd_propagate(args: argparse.Namespace) -> int:
     from schemas import SchemaError, UavState
     from services.predictor.core import propagate
 
+    config = _predictor_config(args)
+
     try:
         payload = Path(args.state).read_bytes()
     except OSError as exc:
@@ -88,18 +86,28 @@ def cmd_propagate(args: argparse.Namespace) -> int:
         raise UsageError(f"{args.state}: {exc}") from None
     except RecursionError:  # until Message.decode turns deep nesting into SchemaError
         raise UsageError(f"{args.state}: UavState: nested too deep") from None
-    if not 0 <= args.t_pred <= 1:
-        raise UsageError(f"--t-pred must be within [0, 1] s, got {args.t_pred}")
-    pose = propagate(state, args.t_pred, args.method)
+    t_pred_s = config.fixed_t_pred_s
+    pose = propagate(state, t_pred_s, config.method)
     if args.json:
         print(pose.encode().decode())
     else:
-        print(f"RIS pose at t + {args.t_pred * 1e3:.1f} ms ({args.method}), seq {pose.seq}")
+        print(f"RIS pose at t + {t_pred_s * 1e3:.1f} ms ({config.method}), seq {pose.seq}")
         print("  position NWU  [{:.4f}, {:.4f}, {:.4f}] m".format(*pose.position_nwu_m))
         print("  attitude NWU  [{:.5f}, {:.5f}, {:.5f}] rad".format(*pose.attitude_nwu_rad))
         print("  position NED  [{:.4f}, {:.4f}, {:.4f}] m".format(*pose.position_ned_m))
         print("  attitude NED  [{:.5f}, {:.5f}, {:.5f}] rad".format(*pose.attitude_ned_rad))
     return 0
+
+
+def _predictor_config(args: argparse.Namespace, auto: bool = False) -> PredictorConfig:
+    """The predictor's settings of a command (--t-pred, --method), checked as the
+    predictor checks them; ``auto`` only where a driver measures delays."""
+    from services.predictor.core import PredictorConfig
+
+    config = from_args(PredictorConfig, "predictor", args)
+    if config.auto and not auto:
+        raise UsageError("--t-pred auto needs a driver's measured delays: give seconds")
+    return config
 
 
 # --- schema ---------------------------------------------------------------------------
@@ -145,10 +153,15 @@ def _new_run_folder(stamp: Path) -> Path:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from liveris.kernel.ris import RisSettings
+
+    # Checked here, before any process starts (a bad one was "predictor died").
+    ris = from_args(RisSettings, "ris", args)
+    predictor = _predictor_config(args, auto=True)
     if args.offline:
         from liveris.lab.demo import run_offline_demo
 
-        return run_offline_demo(get_scenario(args.scenario), args.duration, args.seed)
+        return run_offline_demo(ris.preset, args.duration, args.seed)
     import datetime
 
     from liveris.lab.flight_demo import DemoPlan, run_demo
@@ -170,116 +183,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
     else:
         out = _new_run_folder(Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     plan = DemoPlan(
-        scenario=get_scenario(args.scenario),
+        scenario=ris.preset,
         out=out,
         hover_s=args.duration,
         flight=args.flight,
         schedule=args.schedule,
-        solver=args.solver,
+        solver=ris.solver,
         seed=args.seed,
-        t_pred=args.t_pred,
+        t_pred=str(predictor.t_pred_s),
     )
     return run_demo(plan)
-
-
-# --- services -------------------------------------------------------------------------
-# verb -> module with add_arguments(parser) and make(args, config_doc, bus) -> Service
-SERVICES = {
-    "mav-ingest": "services.mav_ingest.service",
-    "predictor": "services.predictor.service",
-    "optimizer": "services.optimizer.service",
-    "ris-driver": "services.ris_driver.service",
-    "recorder": "services.recorder.service",
-    "replay": "services.recorder.replay",
-    "chain": "liveris.apps.chain",
-}
-SERVICE_HELP = {
-    "mav-ingest": "MAVLink from the flight controller -> uav/state",
-    "predictor": "uav/state -> predicted RIS pose on ris/pose_pred",
-    "optimizer": "ris/pose_pred -> RIS pattern on ris/config",
-    "ris-driver": "ris/config -> RIS board over serial -> ris/applied",
-    "recorder": "everything on the bus -> MCAP file",
-    "replay": "an MCAP recording back onto the bus",
-    "chain": "mav-ingest, predictor, optimizer and ris-driver in one process (no bus hops)",
-}
-
-
-def cmd_service(args: argparse.Namespace) -> int:
-    from liveris.kernel.config import load_toml
-    from liveris.kernel.logs import setup_logging
-    from liveris.kernel.options import bus_options
-
-    setup_logging(args.verbose)
-    doc = load_toml(args.config)
-    set_rt_priority(args.rt_priority)
-    service = args.make(args, doc, bus_options(args, doc, args.command))
-    with service:
-        service.install_signal_handlers()
-        service.run()
-    return 0
-
-
-def set_rt_priority(priority: int | None) -> None:
-    """SCHED_FIFO for this process, before any thread exists, so that zenoh's threads
-    (started with the session) inherit it: a busy core then delays the service by a
-    wake-up, not by other processes' time slices."""
-    import os
-
-    if priority is None:
-        return
-    if not 1 <= priority <= 99:
-        raise UsageError(f"--rt-priority must be within 1..99, got {priority}")
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except PermissionError:
-        raise UsageError(
-            "--rt-priority: not permitted (needs CAP_SYS_NICE or an rtprio ulimit)"
-        ) from None
-
-
-def add_process_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-v", "--verbose", action="store_true")
-    p.add_argument(
-        "--rt-priority",
-        type=int,
-        metavar="N",
-        help="run under SCHED_FIFO at priority N (1-99): real-time scheduling",
-    )
-
-
-def predict_optimize(
-    args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions
-) -> tuple[PredictorService, OptimizerService]:
-    """The predictor handing its poses to the optimizer, both built, none opened."""
-    from services.optimizer import service as optimizer
-    from services.predictor import service as predictor
-
-    pred = predictor.make(args, doc, bus)
-    opt = optimizer.make(args, doc, bus)
-    opt.subscribe_poses = False
-    pred.on_pose = opt.take_pose
-    return pred, opt
-
-
-def cmd_predict_optimize(args: argparse.Namespace) -> int:
-    """predictor and optimizer in one process: the pose goes from one to the other
-    without a bus hop, and is still published on ris/pose_pred (same contract)."""
-    from contextlib import ExitStack
-
-    from liveris.kernel.config import load_toml
-    from liveris.kernel.logs import setup_logging
-    from liveris.kernel.options import bus_options
-
-    setup_logging(args.verbose)
-    doc = load_toml(args.config)
-    set_rt_priority(args.rt_priority)
-    pred, opt = predict_optimize(args, doc, bus_options(args, doc, "predict-optimize"))
-    with ExitStack() as stack:
-        stack.enter_context(opt)
-        stack.enter_context(pred)
-        pred.install_signal_handlers()
-        pred.run()
-    return 0
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -297,7 +210,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         args.window,
         args.skip_start_s,
         args.skip_end_s,
-        args.t_pred,
+        _predictor_config(args).fixed_t_pred_s,
         not args.no_figures,
     )
 
@@ -388,7 +301,6 @@ def cmd_router(args: argparse.Namespace) -> int:
         low_latency=args.low_latency,
     )
     stop = threading.Event()
-    import signal
 
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -453,17 +365,35 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from liveris.kernel.config import seconds
-
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line, or only service ``only``'s (what ``main`` runs)."""
     parser = argparse.ArgumentParser(
         prog="liveris", description="LIVE-RIS: keep a drone-mounted RIS pointed at its receiver"
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    scen_help = f"scenario preset ({', '.join(SCENARIOS)})"
+    for verb in [only] if only else SERVICES:
+        spec = spec_of(verb)
+        p = sub.add_parser(verb, help=spec.summary, description=spec.summary)
+        add_service_arguments(p, spec)
+        p.set_defaults(func=lambda args, spec=spec: run(spec, args))
+    if only:
+        return parser
+    _add_commands(sub)
+    return parser
+
+
+def _add_commands(sub: Any) -> None:
+    """The verbs that are not services: one-shot tools, the lab, the deployment."""
+    from liveris.kernel.config import seconds
+    from liveris.kernel.ris import RisSettings
+    from services.predictor.core import PredictorConfig
+
+    ris_flags = {f.option: f for f in flags_of(RisSettings, "ris")}
+    t_pred = flag_of(PredictorConfig, "t_pred_s", "predictor")
 
     p = sub.add_parser("solve", help="RIS pattern for one RIS pose in a scenario")
-    p.add_argument("--scenario", default="ii", help=scen_help)
+    for flag in ris_flags.values():
+        flag.add_to(p)
     p.add_argument(
         "--ris-pose",
         nargs=6,
@@ -472,15 +402,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"),
         help="RIS centre position NWU (m) and ZYX Euler attitude of FLU in NWU (rad)",
     )
-    p.add_argument("--solver", choices=("paper", "exact"), default="paper")
-    p.add_argument("--carrier-hz", type=finite_float, default=5.385e9)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_solve)
 
     p = sub.add_parser("propagate", help="predicted RIS pose for one UavState JSON file")
     p.add_argument("--state", required=True, help="UavState JSON file")
-    p.add_argument("--t-pred", type=finite_float, default=0.013, help="horizon in s")
-    p.add_argument("--method", choices=("forward", "last_ekf"), default="forward")
+    t_pred.add_to(p)
+    flag_of(PredictorConfig, "method", "predictor").add_to(p)
     p.add_argument("--json", action="store_true", help="print the RisPose JSON")
     p.set_defaults(func=cmd_propagate)
 
@@ -488,40 +416,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", nargs="?", help="message type, e.g. UavState (default: all)")
     p.add_argument("--out", help="write NAME.schema.json files into this folder")
     p.set_defaults(func=cmd_schema)
-
-    import importlib
-
-    from liveris.kernel.options import add_bus_arguments
-    from liveris.lab.sim.services import SIMULATORS
-
-    verbs = {
-        verb: (
-            importlib.import_module(m).add_arguments,
-            importlib.import_module(m).make,
-            SERVICE_HELP[verb],
-        )
-        for verb, m in SERVICES.items()
-    }
-    for verb, (add_arguments, make, help_text) in {**verbs, **SIMULATORS}.items():
-        p = sub.add_parser(verb, help=help_text)
-        add_arguments(p)
-        add_bus_arguments(p)
-        add_process_arguments(p)
-        p.set_defaults(func=cmd_service, make=make, zenoh_log=True)
-
-    from services.optimizer.service import add_arguments as add_optimizer_arguments
-    from services.predictor.service import add_arguments as add_predictor_arguments
-
-    p = sub.add_parser(
-        "predict-optimize",
-        help="predictor and optimizer in one process (one bus hop less)",
-        conflict_handler="resolve",  # both take --lossless, and mean the same by it
-    )
-    add_predictor_arguments(p)
-    add_optimizer_arguments(p)
-    add_bus_arguments(p)
-    add_process_arguments(p)
-    p.set_defaults(func=cmd_predict_optimize, zenoh_log=True)
 
     p = sub.add_parser("eval", help="the paper's tables and figures from a recording")
     p.add_argument("files", nargs="+", metavar="FLIGHT.mcap", help="one flight, or two to compare")
@@ -537,9 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--skip-start-s", type=seconds, default=10.0, help="take-off excluded (paper: 10 s)"
     )
     p.add_argument("--skip-end-s", type=seconds, default=10.0, help="landing excluded")
-    p.add_argument(
-        "--t-pred", type=finite_float, default=0.013, help="horizon of the recomputed method, s"
-    )
+    t_pred.add_to(p)  # the horizon of the recomputed method
     p.add_argument("--no-figures", action="store_true")
     p.set_defaults(func=cmd_eval)
 
@@ -643,7 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_status)
 
     p = sub.add_parser("demo", help="fly the paper's experiment in the simulated lab")
-    p.add_argument("--scenario", default="ii", help=scen_help)
+    ris_flags["--scenario"].add_to(p)
     p.add_argument(
         "--duration",
         type=finite_float,
@@ -657,94 +549,26 @@ def build_parser() -> argparse.ArgumentParser:
         help="paper: five phases alternate/active/.../alternate",
     )
     p.add_argument("--flight", choices=("active", "static"), default="active")
-    p.add_argument("--solver", choices=("paper", "exact"), default="paper")
+    ris_flags["--solver"].add_to(p)
     p.add_argument("--out", help="output folder (default runs/<date-time>)")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--t-pred", default="0.013", help="prediction horizon, s, or auto")
+    t_pred.add_to(p)
     p.add_argument(
         "--offline",
         action="store_true",
         help="no processes: both cores on a synthetic hover, in this process",
     )
     p.set_defaults(func=cmd_demo)
-    return parser
-
-
-# zenoh's session logs its whole configuration at debug level, user passwords
-# included; no other target prints them (checked at trace level, router and client).
-SECRET_LOG_TARGET = "zenoh::api::session"
-# tracing's levels by name and number; a directive of a target alone means trace
-_QUIET_LEVELS = frozenset({"off", "error", "warn", "info", "0", "1", "2", "3"})
-_QUIET_SECRET_DIRECTIVE = re.compile(
-    re.escape(SECRET_LOG_TARGET) + "=(?i:" + "|".join(sorted(_QUIET_LEVELS)) + ")"
-)
-
-
-def log_filter_without_secrets(rust_log: str) -> str:
-    """RUST_LOG with the target that prints passwords held at info whenever some
-    directive could let its debug line through, the user's own directives for that
-    target included."""
-    directives = [d.strip() for d in rust_log.split(",") if d.strip()]
-    verbose = False
-    for d in directives:
-        level = d.rsplit("=", 1)[1] if "=" in d else d
-        # "zenoh" alone (a target, no level) enables everything of it, like trace
-        verbose |= level.strip().lower() not in _QUIET_LEVELS
-    if not verbose:
-        return rust_log
-
-    def secret(d: str) -> bool:
-        return d.split("=", 1)[0].strip().startswith(SECRET_LOG_TARGET)
-
-    # The user's own quieter level for it stays (zenoh::api::session=off became info),
-    # spelled exactly: tracing drops a directive it cannot parse ("...session =off"),
-    # and the louder one for "zenoh" then applied, passwords and all.
-    quiet = [d for d in directives if _QUIET_SECRET_DIRECTIVE.fullmatch(d)]
-    kept = [d for d in directives if not secret(d)]
-    return ",".join([*kept, *quiet] if quiet else [*kept, f"{SECRET_LOG_TARGET}=info"])
-
-
-def _init_zenoh_log() -> None:
-    """zenoh's own errors (a transport closed, a link refused) into the service's log,
-    where they are otherwise never seen (zenoh writes them to stdout); ``RUST_LOG``
-    (e.g. ``zenoh=debug``) overrides, without the configuration dump that would put
-    passwords into the log. Only for the services: a command's stdout is its output."""
-    import os
-
-    import zenoh
-
-    if os.environ.get("RUST_LOG"):
-        os.environ["RUST_LOG"] = log_filter_without_secrets(os.environ["RUST_LOG"])
-    zenoh.init_log_from_env_or("error")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    # `kill -USR1 <pid>` prints every thread's Python stack to stderr: how a service
-    # that does not stop is diagnosed (ProcessGroup does it before SIGKILL).
-    with contextlib.suppress(OSError, ValueError):  # stderr without a file (in tests)
-        faulthandler.register(signal.SIGUSR1, all_threads=True)
-    if getattr(args, "zenoh_log", False):
-        _init_zenoh_log()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # `liveris <service> ...` builds that service's parser alone: a predictor process
+    # imports no other service, no simulator and no analysis.
+    only = argv[0] if argv and argv[0] in SERVICES else None
+    args = build_parser(only).parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
-    import zenoh
-
-    from liveris.kernel.logs import zenoh_error_text
-
-    try:
-        return func(args)
-    except LiverisError as exc:
-        # Only the user's errors are one line; anything else is a bug, and shows as one.
-        print(f"liveris {args.command}: error: {exc}", file=sys.stderr)
-        return exc.exit_code
-    except zenoh.ZError as exc:
-        # A router that is not there, credentials it refuses, an endpoint it cannot
-        # parse: the user's setting is wrong, and zenoh's text says which.
-        print(f"liveris {args.command}: error: zenoh: {zenoh_error_text(exc)}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        return 130
+    return guarded(args.command, lambda: func(args), zenoh_log=getattr(args, "zenoh_log", False))
 
 
 if __name__ == "__main__":

@@ -163,15 +163,16 @@ def start_order(plan: list[tuple[str, list[str]]]) -> list[tuple[str, list[str]]
     """The router, the recorder, then every consumer before the services that feed it:
     nothing a service publishes at start is lost for want of a subscriber, and stopping
     in the reverse order lets the recorder take the last of everything."""
-    from schemas import keys
+    from liveris.apps.registry import topology
 
+    graph = topology()
     publisher: dict[str, str] = {}  # the first (single-service) publisher of each key
-    for verb, (outs, _) in keys.TOPOLOGY.items():
+    for verb, (outs, _) in graph.items():
         for k in outs:
             publisher.setdefault(k, verb)
 
     def depth(verb: str) -> int:  # hops from the flight controller
-        ins = [k for k in keys.TOPOLOGY.get(verb, ((), ()))[1] if k in publisher]
+        ins = [k for k in graph.get(verb, ((), ()))[1] if k in publisher]
         return 1 + max((depth(publisher[k]) for k in ins if publisher[k] != verb), default=-1)
 
     def rank(item: tuple[str, list[str]]) -> tuple[int, int]:
@@ -185,37 +186,25 @@ def start_order(plan: list[tuple[str, list[str]]]) -> list[tuple[str, list[str]]
     return sorted(plan, key=rank)  # stable: file order among equals
 
 
-# Built here to check their settings: nothing of theirs opens a device, a file or a
-# session before open() (the simulators' and replay's do: not checked this way).
-CHECKED_BY_BUILDING = frozenset(
-    {"mav-ingest", "predictor", "optimizer", "ris-driver", "recorder", "chain", "predict-optimize"}
-)
-
-
 def check_command(name: str, argv: list[str]) -> None:
-    """The service's arguments parsed, and its settings built from them and its config
-    file, as the service will: a bad one is one line before anything starts (not five
-    restarts of a service that exits at once)."""
-    from liveris.apps.cli import build_parser, predict_optimize
-    from liveris.kernel.config import load_toml
-    from liveris.kernel.options import bus_options
+    """The service's arguments parsed, and its settings and bus options read from them
+    and its config file, as the service will: a bad one is one line before anything
+    starts (not five restarts of a service that exits at once). Nothing is opened."""
+    from liveris.apps.cli import build_parser
+    from liveris.apps.registry import SERVICES, spec_of
+    from liveris.kernel.runner import prepare
 
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            args = build_parser().parse_args(argv)
+            args = build_parser(argv[0] if argv and argv[0] in SERVICES else None).parse_args(argv)
     except SystemExit:
         lines = err.getvalue().strip().splitlines()
         raise UsageError(f"{name}: {lines[-1] if lines else argv}") from None
-    if args.command not in CHECKED_BY_BUILDING:
+    if args.command not in SERVICES:
         return
     try:
-        doc = load_toml(args.config)
-        bus = bus_options(args, doc, args.command)
-        if args.command == "predict-optimize":
-            predict_optimize(args, doc, bus)
-        else:
-            args.make(args, doc, bus)
+        prepare(spec_of(args.command), args)
     except LiverisError as exc:
         raise UsageError(f"{name}: {exc}") from None
 

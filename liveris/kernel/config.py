@@ -49,7 +49,15 @@ def _convert(where: str, tp: Any, value: Any) -> Any:
         args = [a for a in get_args(tp) if a is not type(None)]
         if value is None:
             return None
-        return _convert(where, args[0], value)
+        if len(args) == 1:
+            return _convert(where, args[0], value)
+        # float | Literal["auto"]: the first alternative that takes the value
+        for arg in sorted(args, key=lambda a: get_origin(a) is not Literal):
+            try:
+                return _convert(where, arg, value)
+            except ConfigError:
+                pass
+        raise ConfigError(f"{where}: {' or '.join(map(_describe, args))}, got {value!r}")
     if dataclasses.is_dataclass(tp):
         if isinstance(value, tp):  # built from its own table (liveris.kernel.declare)
             return value
@@ -92,6 +100,14 @@ def _convert(where: str, tp: Any, value: Any) -> Any:
             for i, (a, v) in enumerate(zip(args, value, strict=True))
         )
     raise TypeError(f"{where}: unsupported config type {tp}")
+
+
+def _describe(tp: Any) -> str:
+    if get_origin(tp) is Literal:
+        return " or ".join(map(str, get_args(tp)))
+    return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(
+        tp, str(tp)
+    )
 
 
 def build(cls: type[T], table: dict[str, Any], section: str) -> T:

@@ -190,14 +190,6 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def add_lossless_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--lossless",
-        action="store_true",
-        help="never shed outputs under load (replays); live flights want the newest",
-    )
-
-
 def bus_options(
     args: argparse.Namespace,
     doc: dict[str, Any],

@@ -15,12 +15,15 @@ Solvers:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 
+from liveris.kernel.declare import setting
 from liveris.kernel.frames import V3, euler_zyx_to_matrix, frd_to_flu
+from liveris.kernel.scenarios import SCENARIOS, Scenario, get_scenario
+from schemas.messages import Solver
 
 SPEED_OF_LIGHT_M_S = 299_792_458.0
 DEFAULT_CARRIER_HZ = 5.385e9
@@ -31,6 +34,8 @@ TWO_PI = 2 * math.pi
 PAPER_C_RAD = np.arange(8) * (math.pi / 4)
 
 ElementOrder = Literal["row_major", "column_major"]
+# The paper's RIS centre: 265 mm below the body origin, no x-y offset (body FRD).
+DEFAULT_LEVER_ARM_FRD_M: V3 = (0.0, 0.0, 0.265)
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,7 +52,7 @@ class RisGeometry:
     cols: int = 10
     pitch_x_m: float = 0.020
     pitch_y_m: float = 0.013
-    lever_arm_frd_m: V3 = (0.0, 0.0, 0.265)
+    lever_arm_frd_m: V3 = DEFAULT_LEVER_ARM_FRD_M
     order: ElementOrder = "row_major"
     amplitude_180: float = DEFAULT_AMPLITUDE_180
 
@@ -225,3 +230,54 @@ SOLVERS = {"paper": solve_paper, "exact": solve_exact}
 def bits_to_str(bits: np.ndarray) -> str:
     # ASCII '0' + bit, as bytes: a character-by-character join cost 4 % of a replay.
     return (np.asarray(bits, dtype=np.uint8) + 48).tobytes().decode("ascii")
+
+
+def static_bits(
+    geometry: RisGeometry, link: Link, solver: Solver, position_nwu_m: V3, yaw_nwu_rad: float
+) -> np.ndarray:
+    """Static mode's pattern: the optimum for the RIS level at a fixed pose."""
+    h = ChannelModel(geometry, link).cascaded(position_nwu_m, (0.0, 0.0, yaw_nwu_rad))
+    return SOLVERS[solver](h, geometry.amplitude_180).bits
+
+
+@dataclass(frozen=True, slots=True)
+class RisSettings:
+    """The RIS, its link and how its pattern is solved: the ``[ris]`` table, one for
+    the optimizer, the driver's static fallback and the simulated lab, so that they
+    cannot disagree on where the antennas are or which pattern is the static one."""
+
+    scenario: str = setting(
+        "ii", help=f"scenario preset ({', '.join(SCENARIOS)}): antennas and the RIS target"
+    )
+    # Explicit antenna positions (NWU, m) override the scenario's.
+    tx_nwu_m: V3 | None = None
+    rx_nwu_m: V3 | None = None
+    carrier_hz: float = setting(DEFAULT_CARRIER_HZ, help="carrier frequency, Hz")
+    solver: Solver = setting("paper", help="paper: the 8 common phases of eq. (15); exact")
+    # Static mode's pose: the scenario's RIS target, level, at this yaw.
+    static_yaw_nwu_rad: float = 0.0
+    geometry: RisGeometry = field(default_factory=RisGeometry)
+
+    def __post_init__(self) -> None:
+        try:
+            get_scenario(self.scenario)
+        except ValueError as exc:
+            raise ValueError(f"scenario: {exc}") from None
+        self.link()  # positions and carrier checked here, not at the first pose
+
+    @property
+    def preset(self) -> Scenario:
+        return get_scenario(self.scenario)
+
+    def link(self) -> Link:
+        s = self.preset
+        return Link(self.tx_nwu_m or s.tx_nwu_m, self.rx_nwu_m or s.rx_nwu_m, self.carrier_hz)
+
+    def static_bits(self) -> np.ndarray:
+        return static_bits(
+            self.geometry,
+            self.link(),
+            self.solver,
+            self.preset.ris_target_nwu_m,
+            self.static_yaw_nwu_rad,
+        )

@@ -65,6 +65,10 @@ class Service:
         self._lock = threading.Lock()
         self._started_ns = time.time_ns()
         self._malformed_logged = 0
+        # What declare() put on the bus (relative keys): the tests hold them against
+        # the service's declaration (ServiceSpec).
+        self.published_keys: list[str] = []
+        self.subscribed_keys: list[str] = []
 
     # --- lifetime -------------------------------------------------------------------
     def __enter__(self) -> Service:
@@ -165,6 +169,7 @@ class Service:
             express=express,
         )
         self._entities.append(pub)
+        self.published_keys.append(key)
         return self.numbered(pub)
 
     def numbered(self, pub: zenoh.Publisher) -> zenoh.Publisher:
@@ -244,6 +249,7 @@ class Service:
                     self.error(f"{key}: handler failed: {type(exc).__name__}: {exc}")
 
         self._inboxes.append(inbox)
+        self.subscribed_keys.append(key)
         # In zenoh's own thread: the callback only decodes and enqueues, and a hop
         # through a separate Python callback thread cost a scheduling delay.
         self._entities.append(
@@ -293,6 +299,7 @@ class Service:
                 self.error(f"{key}: handler failed: {type(exc).__name__}: {exc}")
 
         group.add(pending, run)
+        self.subscribed_keys.append(key)
 
         def on_sample(sample: zenoh.Sample) -> None:
             item = self._receive(sample, cls)

@@ -12,11 +12,11 @@ import math
 import numpy as np
 
 from liveris.kernel.frames import G_NED_M_S2, euler_zyx_to_matrix
-from liveris.kernel.ris import Link, h_effective
+from liveris.kernel.ris import DEFAULT_LEVER_ARM_FRD_M, Link, h_effective
 from liveris.kernel.scenarios import Scenario
 from schemas.messages import UavState
 from services.optimizer.core import Optimizer, OptimizerConfig
-from services.predictor.core import DEFAULT_LEVER_ARM_FRD_M, DEFAULT_T_PRED_S, propagate
+from services.predictor.core import DEFAULT_T_PRED_S, propagate
 
 RATE_HZ = 50.0
 

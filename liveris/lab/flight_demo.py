@@ -23,6 +23,8 @@ from liveris.kernel.procs import ProcessGroup, free_port
 from liveris.kernel.scenarios import Scenario
 from liveris.kernel.service import query_status
 from schemas import keys
+from schemas.messages import Solver
+from services.predictor.core import DEFAULT_T_PRED_S
 
 EXIT_FAILED = 1
 SCHEDULES = {
@@ -39,12 +41,12 @@ class DemoPlan:
     hover_s: float = 25.0
     flight: str = "active"  # active | static
     schedule: str = "paper"  # paper | none (active or static throughout)
-    solver: str = "paper"
+    solver: Solver = "paper"
     seed: int = 1
     ground_s: float = 3.0
     climb_s: float = 3.0
     descend_s: float = 3.0
-    t_pred: str = "0.013"  # or "auto"
+    t_pred: str = str(DEFAULT_T_PRED_S)  # or "auto"
 
     @property
     def phases(self) -> tuple[str, ...]:

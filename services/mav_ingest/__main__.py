@@ -1,5 +1,8 @@
+"""``python -m services.mav_ingest``: this service alone (liveris.kernel.runner)."""
+
 import sys
 
-from liveris.apps.cli import main
+from liveris.kernel.runner import main
+from services.mav_ingest.service import SPEC
 
-sys.exit(main(["mav-ingest", *sys.argv[1:]]))
+sys.exit(main(SPEC))

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from liveris.kernel.config import MAX_BAUD, MAX_SECONDS, require_positive
+from liveris.kernel.declare import setting
 from liveris.kernel.frames import GRAVITY_M_S2, V3
 from schemas.messages import UavState
 
@@ -29,10 +30,12 @@ REBOOT_JUMP_NS = 1_000_000_000
 
 @dataclass(frozen=True, slots=True)
 class IngestConfig:
-    device: str = "/dev/ttyACM0"  # serial/pty path, or udpin:/udpout:/tcp: address
-    baud: int = 500000
-    rate_hz: float = 50.0
-    imu: Literal["auto", "highres", "scaled"] = "auto"
+    device: str = setting("/dev/ttyACM0", help="serial device, pty, or udpin:/udpout:/tcp: address")
+    baud: int = setting(500000, help="serial line rate")
+    rate_hz: float = setting(50.0, help="requested stream rate, Hz")
+    imu: Literal["auto", "highres", "scaled"] = setting(
+        "auto", help="HIGHRES_IMU, SCALED_IMU, or auto: HIGHRES_IMU when it comes"
+    )
     # Link counted as lost when no HEARTBEAT for this long (ArduPilot sends 1 Hz).
     heartbeat_timeout_s: float = 3.0
     # HIGHRES_IMU not seen this long after it was requested: fall back to SCALED_IMU.

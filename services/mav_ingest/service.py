@@ -9,7 +9,6 @@ robust parser and skipped; a device that vanishes is reopened when it comes back
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import os
 import select
@@ -18,7 +17,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
-from liveris.kernel.config import build, section
+from liveris.kernel.declare import ServiceSpec
 from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
 from liveris.kernel.service import Service
@@ -54,7 +53,14 @@ REQUEST_RETRY_S = 1.0
 
 
 class MavIngestService(Service):
-    def __init__(self, config: IngestConfig, bus: BusOptions) -> None:
+    def __init__(
+        self,
+        config: IngestConfig,
+        bus: BusOptions,
+        on_state: Callable[[UavState, int], None] | None = None,
+    ) -> None:
+        """``on_state``: a predictor in this process (liveris chain), given each state
+        before it is published, without a bus hop."""
         super().__init__(NAME, bus)
         self.config = config
         self.clock = ClockSync()
@@ -69,9 +75,7 @@ class MavIngestService(Service):
         self.sync = FrameSync(_crc_extra)
         self._next_timesync = 0.0
         self._timesync_sent: deque[int] = deque(maxlen=8)  # ts1 of unanswered requests
-        # Called with each state before it is published: a predictor in this process
-        # (liveris chain) takes it without a bus hop.
-        self.on_state: Callable[[UavState, int], None] | None = None
+        self.on_state = on_state
         self.stats = {
             "heartbeats": 0,
             "reboots": 0,
@@ -307,16 +311,12 @@ class MavIngestService(Service):
                 self.stop.wait(REOPEN_S)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--device", help="serial device, pty, or udpin:/udpout:/tcp: address")
-    p.add_argument("--baud", type=int, help="default 500000")
-    p.add_argument("--rate-hz", type=float, help="requested stream rate (default 50)")
-    p.add_argument("--imu", choices=("auto", "highres", "scaled"))
-
-
-def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> MavIngestService:
-    table = dict(section(doc, "mav_ingest"))
-    for arg in ("device", "baud", "rate_hz", "imu"):
-        if getattr(args, arg) is not None:
-            table[arg] = getattr(args, arg)
-    return MavIngestService(build(IngestConfig, table, "mav_ingest"), bus)
+SPEC = ServiceSpec(
+    verb=NAME,
+    summary="MAVLink from the flight controller -> uav/state",
+    settings=IngestConfig,
+    table="mav_ingest",
+    publishes=(keys.UAV_STATE,),
+    subscribes=(),
+    make=MavIngestService,
+)

@@ -18,6 +18,7 @@ from liveris.kernel.ris import (
     RisGeometry,
     bits_to_str,
     h_effective,
+    static_bits,
 )
 from schemas.messages import ConfigKind, RisMode, Solver, bits_to_hex
 
@@ -58,7 +59,7 @@ class OptimizerConfig:
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
-            raise ValueError(f"solver: must be paper or exact, got {self.solver!r}")
+            raise ValueError(f"solver: must be {' or '.join(SOLVERS)}, got {self.solver!r}")
         if self.mode not in MODES:
             raise ValueError(f"mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
 
@@ -80,10 +81,13 @@ class Optimizer:
         self._amp = config.geometry.amplitude_180
         self.mode: RisMode = config.mode
         self._toggle = 0
-        static_h = self.channel.cascaded(
-            config.static_position_nwu_m, (0.0, 0.0, config.static_yaw_nwu_rad)
+        self.static_bits = static_bits(
+            config.geometry,
+            config.link,
+            config.solver,
+            config.static_position_nwu_m,
+            config.static_yaw_nwu_rad,
         )
-        self.static_bits = self._solve(static_h, self._amp).bits
         self.off_bits = np.zeros(config.geometry.n_elements, dtype=bool)
 
     def set_mode(self, mode: str) -> None:

@@ -9,23 +9,21 @@ timed from the first pose; after the last phase the optimizer holds the last mod
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any, Literal
+from dataclasses import dataclass
+from typing import Literal
 
-from liveris.kernel.config import build, require_positive, section
-from liveris.kernel.frames import V3
+from liveris.kernel.config import require_positive
+from liveris.kernel.declare import ServiceSpec, lossless, setting, table
 from liveris.kernel.inbox import Backlog, wait_until_set
-from liveris.kernel.options import BusOptions, add_lossless_argument
-from liveris.kernel.ris import DEFAULT_CARRIER_HZ, Link, RisGeometry
-from liveris.kernel.scenarios import get_scenario
+from liveris.kernel.options import BusOptions
+from liveris.kernel.ris import RisSettings
 from liveris.kernel.service import Received, Service
 from schemas import keys
-from schemas.messages import RisConfig, RisMode, RisPose, Solver
+from schemas.messages import RisConfig, RisMode, RisPose
 from services.optimizer.core import MODES, Optimizer, OptimizerConfig
 
 NAME = "optimizer"
@@ -34,40 +32,31 @@ PAPER_SCHEDULE: tuple[RisMode, ...] = ("alternate", "active", "alternate", "acti
 
 @dataclass(frozen=True, slots=True)
 class OptimizerSettings:
-    scenario: str = "ii"
-    # Explicit antenna positions (NWU, m) override the scenario's.
-    tx_nwu_m: V3 | None = None
-    rx_nwu_m: V3 | None = None
-    carrier_hz: float = DEFAULT_CARRIER_HZ
-    solver: Solver = "paper"
-    mode: RisMode = "active"
-    schedule: Literal["none", "paper"] = "none"
-    phase_s: float = 10.0
-    static_yaw_nwu_rad: float = 0.0
-    geometry: RisGeometry = field(default_factory=RisGeometry)
+    ris: RisSettings = table("ris", RisSettings)
+    mode: RisMode = setting("active", flag="--ris-mode", help="initial mode")
+    schedule: Literal["none", "paper"] = setting(
+        "none", help="built-in mode schedule (paper: the paper's five phases)"
+    )
+    phase_s: float = setting(10.0, help="schedule phase length, s")
+    lossless: bool = lossless()
     # A pose that arrives this much later than the one before, relative to their own
     # times, belongs to a backlog (a frozen predictor or optimizer resumed) and is
     # skipped: with 13 ms of prediction it is long past when it is handled.
     max_pose_lag_jump_s: float = 0.05
 
     def __post_init__(self) -> None:
-        try:
-            get_scenario(self.scenario)
-        except ValueError as exc:
-            raise ValueError(f"scenario: {exc}") from None
         if not (math.isfinite(self.phase_s) and self.phase_s > 0):
             raise ValueError(f"phase_s: must be positive, got {self.phase_s}")
         require_positive(self, "max_pose_lag_jump_s", at_most=10.0)
 
     def core_config(self) -> OptimizerConfig:
-        s = get_scenario(self.scenario)
         return OptimizerConfig(
-            link=Link(self.tx_nwu_m or s.tx_nwu_m, self.rx_nwu_m or s.rx_nwu_m, self.carrier_hz),
-            geometry=self.geometry,
-            solver=self.solver,
+            link=self.ris.link(),
+            geometry=self.ris.geometry,
+            solver=self.ris.solver,
             mode=PAPER_SCHEDULE[0] if self.schedule == "paper" else self.mode,
-            static_position_nwu_m=s.ris_target_nwu_m,
-            static_yaw_nwu_rad=self.static_yaw_nwu_rad,
+            static_position_nwu_m=self.ris.preset.ris_target_nwu_m,
+            static_yaw_nwu_rad=self.ris.static_yaw_nwu_rad,
         )
 
 
@@ -91,20 +80,26 @@ def parse_mode(payload: bytes) -> str:
 
 
 class OptimizerService(Service):
-    def __init__(self, settings: OptimizerSettings, bus: BusOptions) -> None:
+    def __init__(
+        self,
+        settings: OptimizerSettings,
+        bus: BusOptions,
+        on_config: Callable[[RisConfig, int], None] | None = None,
+        subscribe_poses: bool = True,
+    ) -> None:
+        """``on_config``: a driver in this process, given each config before it is
+        published; ``subscribe_poses`` False: a predictor in this process hands the
+        poses over (``take_pose``: predict-optimize, chain)."""
         super().__init__(NAME, bus)
         self.settings = settings
         self.optimizer = Optimizer(settings.core_config())
-        # False when a predictor in this process hands poses over directly.
-        self.subscribe_poses = True
-        # Called with each config before it is published, by a driver in this process.
-        self.on_config: Callable[[RisConfig, int], None] | None = None
+        self.subscribe_poses = subscribe_poses
+        self.on_config = on_config
+        self.lossless = settings.lossless
         self._state_lock = threading.Lock()  # poses and mode switches touch one optimizer
         self.schedule = PAPER_SCHEDULE if settings.schedule == "paper" else ()
         self._schedule_t0_ns: int | None = None
         self.backlog = Backlog(settings.max_pose_lag_jump_s)
-
-    lossless = False  # BLOCK instead of DROP (replays, where every output is wanted)
 
     def declare(self) -> None:
         # --lossless is for replays: throughput over latency, so zenoh may batch.
@@ -127,8 +122,8 @@ class OptimizerService(Service):
             lambda: {
                 "mode": self.optimizer.mode,
                 "backlog_skipped": self.backlog.skipped,
-                "solver": self.settings.solver,
-                "scenario": self.settings.scenario,
+                "solver": self.settings.ris.solver,
+                "scenario": self.settings.ris.scenario,
                 "schedule": "paper" if self.schedule else "none",
             }
         )
@@ -189,27 +184,12 @@ class OptimizerService(Service):
         wait_until_set(self.stop)  # samples are handled in zenoh's threads
 
 
-def add_arguments(p: argparse.ArgumentParser, lossless: bool = True) -> None:
-    if lossless:  # False when a predictor's arguments already added it
-        add_lossless_argument(p)
-    p.add_argument("--scenario", help="scenario preset i, ii, iii (default ii)")
-    p.add_argument("--solver", choices=("paper", "exact"))
-    p.add_argument("--ris-mode", choices=MODES, help="initial mode (default active)")
-    p.add_argument("--schedule", choices=("none", "paper"), help="built-in mode schedule")
-    p.add_argument("--phase-s", type=float, help="schedule phase length, s (default 10)")
-
-
-def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> OptimizerService:
-    table = dict(section(doc, NAME))
-    for arg, key in (
-        ("scenario", "scenario"),
-        ("solver", "solver"),
-        ("ris_mode", "mode"),
-        ("schedule", "schedule"),
-        ("phase_s", "phase_s"),
-    ):
-        if getattr(args, arg) is not None:
-            table[key] = getattr(args, arg)
-    svc = OptimizerService(build(OptimizerSettings, table, NAME), bus)
-    svc.lossless = args.lossless
-    return svc
+SPEC = ServiceSpec(
+    verb=NAME,
+    summary="ris/pose_pred -> RIS pattern on ris/config",
+    settings=OptimizerSettings,
+    table=NAME,
+    publishes=(keys.RIS_CONFIG,),
+    subscribes=(keys.RIS_POSE_PRED, keys.RIS_MODE),
+    make=OptimizerService,
+)

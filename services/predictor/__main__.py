@@ -1,5 +1,8 @@
+"""``python -m services.predictor``: this service alone (liveris.kernel.runner)."""
+
 import sys
 
-from liveris.apps.cli import main
+from liveris.kernel.runner import main
+from services.predictor.service import SPEC
 
-sys.exit(main(["predictor", *sys.argv[1:]]))
+sys.exit(main(SPEC))

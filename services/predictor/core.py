@@ -13,10 +13,12 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 
 from liveris.kernel.config import require_positive
+from liveris.kernel.declare import lossless, setting
 from liveris.kernel.frames import (
     G_NED_M_S2,
     GRAVITY_M_S2,
@@ -31,10 +33,9 @@ from liveris.kernel.frames import (
     quat_to_euler_zyx,
     rotvec_to_quat,
 )
+from liveris.kernel.ris import DEFAULT_LEVER_ARM_FRD_M
 from schemas.messages import PoseMethod, RisPose, UavState
 
-# The paper's RIS centre: 265 mm below the body origin, no x-y offset (body FRD).
-DEFAULT_LEVER_ARM_FRD_M: V3 = (0.0, 0.0, 0.265)
 # Tuned by hand in the paper for its Pi + serial chain (section "Experimental Setup").
 DEFAULT_T_PRED_S = 0.013
 ZERO3: V3 = (0.0, 0.0, 0.0)
@@ -283,22 +284,46 @@ class DelayEstimator:
 
 @dataclass(frozen=True, slots=True)
 class PredictorConfig:
-    t_pred_s: float = DEFAULT_T_PRED_S
-    # Use the measured delay's running median instead (t_pred_s until enough samples).
-    t_pred_auto: bool = False
+    # "auto": the running median of the delay the driver measures (DEFAULT_T_PRED_S
+    # until enough samples, docs/frames.md).
+    t_pred_s: float | Literal["auto"] = setting(
+        DEFAULT_T_PRED_S,
+        flag="--t-pred",
+        metavar="S|auto",
+        help="prediction horizon, s, or auto: the running median of the delay the driver measures",
+    )
     # Added to the measured delay in auto mode: how far the EKF's estimate trails the
     # truth, which nothing on board can see (liveris eval estimates it from mocap).
-    ekf_lag_s: float = 0.0
-    method: PoseMethod = "forward"
+    ekf_lag_s: float = setting(
+        0.0,
+        flag="--ekf-lag",
+        help="with --t-pred auto: the EKF's lag behind the truth, s, added to the measured "
+        "delay (liveris eval reports it)",
+    )
+    method: PoseMethod = setting("forward", help="forward (the paper's) or the last EKF pose")
+    lossless: bool = lossless()
     lever_arm_frd_m: V3 = DEFAULT_LEVER_ARM_FRD_M
     stationarity: StationarityConfig = StationarityConfig()
 
+    @property
+    def auto(self) -> bool:
+        return self.t_pred_s == "auto"
+
+    @property
+    def fixed_t_pred_s(self) -> float:
+        """The horizon, or auto's until the driver has measured enough delays."""
+        return DEFAULT_T_PRED_S if self.t_pred_s == "auto" else float(self.t_pred_s)
+
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.t_pred_s) and 0 <= self.t_pred_s <= 1.0):
-            raise ValueError(f"t_pred_s: must be within [0, 1] s, got {self.t_pred_s}")
+        if self.t_pred_s != "auto" and not (
+            isinstance(self.t_pred_s, int | float)
+            and math.isfinite(self.t_pred_s)
+            and 0 <= self.t_pred_s <= 1.0
+        ):
+            raise ValueError(f"t_pred_s: must be within [0, 1] s, or auto, got {self.t_pred_s}")
         if not (math.isfinite(self.ekf_lag_s) and 0 <= self.ekf_lag_s <= 0.5):
             raise ValueError(f"ekf_lag_s: must be within [0, 0.5] s, got {self.ekf_lag_s}")
-        if self.method not in ("forward", "last_ekf"):
+        if self.method not in get_args(PoseMethod):
             raise ValueError(f"method: must be forward or last_ekf, got {self.method!r}")
         if len(self.lever_arm_frd_m) != 3 or not all(map(math.isfinite, self.lever_arm_frd_m)):
             raise ValueError("lever_arm_frd_m: must be three finite numbers")
@@ -355,7 +380,7 @@ class Predictor:
         c = self.config
         return propagate(
             state,
-            c.t_pred_s if t_pred_s is None else t_pred_s,
+            c.fixed_t_pred_s if t_pred_s is None else t_pred_s,
             c.method,
             c.lever_arm_frd_m,
             self.bias_estimator.bias,

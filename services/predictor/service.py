@@ -2,43 +2,42 @@
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Callable
-from typing import Any
 
-from liveris.kernel.config import ConfigError, build, section
+from liveris.kernel.declare import ServiceSpec
 from liveris.kernel.inbox import wait_until_set
-from liveris.kernel.options import BusOptions, add_lossless_argument
+from liveris.kernel.options import BusOptions
 from liveris.kernel.service import Received, Service
 from schemas import keys
 from schemas.base import SchemaError
 from schemas.messages import RisApplied, RisPose, UavState
-from services.predictor.core import (
-    DEFAULT_T_PRED_S,
-    DelayEstimator,
-    Predictor,
-    PredictorConfig,
-)
+from services.predictor.core import DelayEstimator, Predictor, PredictorConfig
 
 NAME = "predictor"
 
 
 class PredictorService(Service):
-    def __init__(self, config: PredictorConfig, bus: BusOptions) -> None:
+    def __init__(
+        self,
+        config: PredictorConfig,
+        bus: BusOptions,
+        on_pose: Callable[[RisPose, int], None] | None = None,
+        subscribe_states: bool = True,
+    ) -> None:
+        """``on_pose``: an optimizer in this process, given each pose before it is
+        published; ``subscribe_states`` False: a mav-ingest in this process hands the
+        states over (``take_state``, liveris chain)."""
         super().__init__(NAME, bus)
         self.config = config
         self.predictor = Predictor(config)
         self.delays = (
-            DelayEstimator(config.t_pred_s, offset_s=config.ekf_lag_s)
-            if config.t_pred_auto
+            DelayEstimator(config.fixed_t_pred_s, offset_s=config.ekf_lag_s)
+            if config.auto
             else None
         )
-        # Called with each pose before it is published, by an optimizer in this process.
-        self.on_pose: Callable[[RisPose, int], None] | None = None
-        # False when a mav-ingest in this process hands states over (liveris chain).
-        self.subscribe_states = True
-
-    lossless = False  # BLOCK instead of DROP (replays, where every output is wanted)
+        self.on_pose = on_pose
+        self.subscribe_states = subscribe_states
+        self.lossless = config.lossless
 
     def declare(self) -> None:
         # --lossless is for replays: throughput over latency, so zenoh may batch.
@@ -56,7 +55,7 @@ class PredictorService(Service):
         self.add_status(
             lambda: {
                 "t_pred_s": self.t_pred_s(),
-                "t_pred_auto": self.config.t_pred_auto,
+                "t_pred_auto": self.config.auto,
                 "delay_samples": self.delays.n if self.delays is not None else 0,
                 "method": self.config.method,
                 "stationary": est.stationary,
@@ -71,7 +70,7 @@ class PredictorService(Service):
             self.delays.add(item.msg.delay_ns)
 
     def t_pred_s(self) -> float:
-        return self.delays.t_pred_s() if self.delays is not None else self.config.t_pred_s
+        return self.delays.t_pred_s() if self.delays is not None else self.config.fixed_t_pred_s
 
     def handle(self, item: Received) -> None:
         self.predict(item.msg, item.t_rx_ns)
@@ -96,40 +95,13 @@ class PredictorService(Service):
         wait_until_set(self.stop)  # samples are handled in zenoh's threads
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_lossless_argument(p)
-    p.add_argument(
-        "--t-pred",
-        help="prediction horizon in s (default 0.013), or auto: the "
-        "running median of the delay the driver measures",
-    )
-    p.add_argument("--method", choices=("forward", "last_ekf"), help="default forward")
-    p.add_argument(
-        "--ekf-lag",
-        type=float,
-        help="with --t-pred auto: the EKF's lag behind "
-        "the truth, s, added to the measured delay (liveris eval reports it)",
-    )
-
-
-def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> PredictorService:
-    table = dict(section(doc, NAME))
-    if args.t_pred is not None:
-        table["t_pred_s"] = args.t_pred
-    if table.get("t_pred_s") == "auto":
-        table["t_pred_auto"] = True
-        table["t_pred_s"] = DEFAULT_T_PRED_S
-    elif isinstance(table.get("t_pred_s"), str):
-        try:
-            table["t_pred_s"] = float(table["t_pred_s"])
-        except ValueError:
-            raise ConfigError(
-                f"predictor.t_pred_s: a number or auto, got {table['t_pred_s']!r}"
-            ) from None
-    if args.method is not None:
-        table["method"] = args.method
-    if args.ekf_lag is not None:
-        table["ekf_lag_s"] = args.ekf_lag
-    svc = PredictorService(build(PredictorConfig, table, NAME), bus)
-    svc.lossless = args.lossless
-    return svc
+SPEC = ServiceSpec(
+    verb=NAME,
+    summary="uav/state -> predicted RIS pose on ris/pose_pred",
+    settings=PredictorConfig,
+    table=NAME,
+    publishes=(keys.RIS_POSE_PRED,),
+    subscribes=(keys.UAV_STATE,),
+    make=PredictorService,
+    feedback=(keys.RIS_APPLIED,),  # with --t-pred auto: the driver's measured delays
+)

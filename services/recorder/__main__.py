@@ -1,5 +1,8 @@
+"""``python -m services.recorder``: this service alone (liveris.kernel.runner)."""
+
 import sys
 
-from liveris.apps.cli import main
+from liveris.kernel.runner import main
+from services.recorder.service import SPEC
 
-sys.exit(main(["recorder", *sys.argv[1:]]))
+sys.exit(main(SPEC))

@@ -14,15 +14,14 @@ for.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import math
 import time
-from typing import Any
+from dataclasses import dataclass
+from typing import Literal
 
 import zenoh
 
-from liveris.kernel.config import seconds
+from liveris.kernel.config import MAX_SECONDS, require_positive
+from liveris.kernel.declare import ServiceSpec, setting
 from liveris.kernel.logs import log
 from liveris.kernel.mcap_io import RecordingError, read_recording
 from liveris.kernel.mcap_lenient import LOST_CHANNEL_PREFIX
@@ -93,20 +92,50 @@ class Pacing:
         return base_s + (t - base_ns) / 1e9 / self.speed
 
 
+@dataclass(frozen=True, slots=True)
+class ReplaySettings:
+    file: str = setting(positional=True, help="MCAP recording")
+    speed: float | Literal["max"] = setting(1.0, help="1.0 = real time, or max")
+    topics: tuple[str, ...] | None = setting(None, help="only these topics, e.g. uav/state")
+    wait_subscribers_s: float = setting(
+        2.0,
+        flag="--wait-subscribers",
+        metavar="S",
+        help="wait up to S seconds for a subscriber of each topic",
+    )
+    max_gap_s: float = setting(
+        10.0,
+        flag="--max-gap",
+        metavar="S",
+        help="a longer silence in the recording (a clock that stepped) is skipped",
+    )
+    flush_timeout_s: float = setting(
+        60.0,
+        flag="--flush-timeout",
+        metavar="S",
+        help="at the end, wait up to S seconds for the services to take every sample",
+    )
+
+    def __post_init__(self) -> None:
+        if self.speed != "max" and not 1e-3 <= self.speed <= 1e6:
+            raise ValueError(f"speed: from 0.001 to 1e6, or max, got {self.speed}")
+        require_positive(
+            self,
+            "wait_subscribers_s",
+            "max_gap_s",
+            "flush_timeout_s",
+            allow_zero=True,
+            at_most=MAX_SECONDS,
+        )
+
+
 class ReplayService(Service):
-    def __init__(
-        self,
-        path: str,
-        bus: BusOptions,
-        speed: float | None,
-        topics: list[str] | None,
-        wait_subscribers_s: float = 2.0,
-        flush_timeout_s: float = 60.0,
-        max_gap_s: float = 10.0,
-    ) -> None:
+    def __init__(self, settings: ReplaySettings, bus: BusOptions) -> None:
+        path, topics = settings.file, list(settings.topics) if settings.topics else None
         super().__init__(NAME, bus)
-        self.path, self.speed, self.topics = path, speed, topics
-        self.max_gap_s = max_gap_s  # a longer silence in the recording is skipped
+        self.path, self.topics = path, topics
+        self.speed = None if settings.speed == "max" else settings.speed
+        self.max_gap_s = settings.max_gap_s  # a longer silence in the recording is skipped
         # Read and checked here, before any session opens: a bad file is one line.
         # In file order, as the recorder took them: sorted by log time, a clock that
         # stepped back interleaved two stretches of the flight.
@@ -118,8 +147,8 @@ class ReplayService(Service):
             raise RecordingError(f"{path}: no messages{what} to replay ({salvage.describe()})")
         if not salvage.intact:
             log.warning("%s: read past damage in %s: %s", NAME, path, salvage.describe())
-        self.wait_subscribers_s = wait_subscribers_s
-        self.flush_timeout_s = flush_timeout_s
+        self.wait_subscribers_s = settings.wait_subscribers_s
+        self.flush_timeout_s = settings.flush_timeout_s
         self.flushed_by: list[str] = []  # services that confirmed the end
         self.published = 0
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -177,58 +206,17 @@ class ReplayService(Service):
         )
 
 
-def parse_speed(text: str) -> float | None:
-    if text == "max":
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"speed must be a number or max, got {text!r}") from None
-    if not (math.isfinite(value) and 1e-3 <= value <= 1e6):
-        raise argparse.ArgumentTypeError(f"speed must be from 0.001 to 1e6, or max, got {text!r}")
-    return value
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", help="MCAP recording")
-    p.add_argument("--speed", type=parse_speed, default=1.0, help="1.0 = real time, or max")
-    p.add_argument("--topics", nargs="+", help="only these topics, e.g. uav/state")
-    p.add_argument(
-        "--wait-subscribers",
-        type=seconds,
-        default=2.0,
-        metavar="S",
-        help="wait up to S seconds for a subscriber of each topic",
-    )
-    p.add_argument(
-        "--max-gap",
-        type=seconds,
-        default=10.0,
-        metavar="S",
-        help="a longer silence in the recording (a clock that stepped) is skipped",
-    )
-    p.add_argument(
-        "--flush-timeout",
-        type=seconds,
-        default=60.0,
-        metavar="S",
-        help="at the end, wait up to S seconds for the services to take every sample",
-    )
-
-
-def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> ReplayService:
-    # Through a router, as a client unless told otherwise: as a peer it would link to
-    # each service directly once it heard of them, and the samples it put while the
-    # routes moved to those links were lost (the first 0.1 s of a replay started right
-    # after the file was read, once in three short runs of bench/replay.py).
-    if bus.connect and args.mode is None and "mode" not in doc.get("zenoh", {}):
-        bus = dataclasses.replace(bus, mode="client")
-    return ReplayService(
-        args.file,
-        bus,
-        args.speed,
-        args.topics,
-        args.wait_subscribers,
-        args.flush_timeout,
-        args.max_gap,
-    )
+# Through a router, as a client unless told otherwise: as a peer it would link to each
+# service directly once it heard of them, and the samples it put while the routes moved
+# to those links were lost (the first 0.1 s of a replay started right after the file
+# was read, once in three short runs of bench/replay.py).
+SPEC = ServiceSpec(
+    verb=NAME,
+    summary="an MCAP recording back onto the bus",
+    settings=ReplaySettings,
+    table=NAME,
+    publishes=(),  # whatever the recording holds
+    subscribes=(),
+    make=ReplayService,
+    client_with_router=True,
+)

@@ -7,7 +7,6 @@ at most that much, and SIGTERM/SIGINT drain the queue and finish the file proper
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import threading
 import time
@@ -16,8 +15,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 from liveris import __version__
-from liveris.errors import RunError
-from liveris.kernel.config import build, section
+from liveris.errors import RunError, UsageError
+from liveris.kernel.declare import ServiceSpec, setting
 from liveris.kernel.inbox import Fifo
 from liveris.kernel.logs import log
 from liveris.kernel.mcap_io import FlightWriter, open_recording
@@ -30,8 +29,12 @@ POLL_S = 0.05
 
 @dataclass(frozen=True, slots=True)
 class RecorderConfig:
-    out: str = "flight.mcap"
-    flush_s: float = 1.0
+    out: str = setting(
+        "flight.mcap",
+        help="MCAP file to write (if taken, flight-2.mcap, ...), or a folder for "
+        "flight-<date-time>.mcap",
+    )
+    flush_s: float = setting(1.0, help="chunk flush period, s")
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     chunk_size: int = 1 << 20
     key: str = "**"  # what to record, relative to the namespace
@@ -62,7 +65,7 @@ class RecorderService(Service):
         try:
             self.path, self._file = open_recording(self.config.out)
         except OSError as exc:
-            raise ValueError(
+            raise UsageError(
                 f"cannot create a recording for --out {self.config.out}: {exc}"
             ) from None
         log.info("%s: recording to %s", self.name, self.path)
@@ -142,18 +145,12 @@ class RecorderService(Service):
         log.info("%s: %d messages in %s", self.name, writer.messages, self.path)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--out",
-        help="MCAP file to write (default flight.mcap; if taken, flight-2.mcap, ...), or a "
-        "folder for flight-<date-time>.mcap",
-    )
-    p.add_argument("--flush-s", type=float, help="chunk flush period, s (default 1)")
-
-
-def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> RecorderService:
-    table = dict(section(doc, NAME))
-    for arg in ("out", "flush_s"):
-        if getattr(args, arg) is not None:
-            table[arg] = getattr(args, arg)
-    return RecorderService(build(RecorderConfig, table, NAME), bus)
+SPEC = ServiceSpec(
+    verb=NAME,
+    summary="everything on the bus -> MCAP file",
+    settings=RecorderConfig,
+    table=NAME,
+    publishes=(),
+    subscribes=(),  # everything there is, nothing it needs
+    make=RecorderService,
+)

@@ -1,5 +1,8 @@
+"""``python -m services.ris_driver``: this service alone (liveris.kernel.runner)."""
+
 import sys
 
-from liveris.apps.cli import main
+from liveris.kernel.runner import main
+from services.ris_driver.service import SPEC
 
-sys.exit(main(["ris-driver", *sys.argv[1:]]))
+sys.exit(main(SPEC))

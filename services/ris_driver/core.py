@@ -24,7 +24,9 @@ from dataclasses import dataclass
 from typing import Literal
 
 from liveris.kernel.config import MAX_BAUD, require_positive
-from schemas.messages import RisApplied, RisConfig
+from liveris.kernel.declare import setting, table
+from liveris.kernel.ris import RisSettings, bits_to_str
+from schemas.messages import RisApplied, RisConfig, bits_to_hex
 
 OK_REPLY = b"#OK"
 PATTERN_REPLY_RE = re.compile(rb"#0X([0-9A-F]+)")
@@ -47,10 +49,10 @@ RESYNC = b"\r"
 
 @dataclass(frozen=True, slots=True)
 class DriverConfig:
-    device: str = "/dev/ttyUSB0"
-    baud: int = 115200
-    n_elements: int = 120
-    max_rate_hz: float = 50.0
+    device: str = setting("/dev/ttyUSB0", help="RIS board serial device")
+    baud: int = setting(115200, help="serial line rate")
+    n_elements: int = setting(120, help="element count of the board")
+    max_rate_hz: float = setting(50.0, help="most patterns a second sent to the board")
     # The board answers in about 3.3 ms of wire time plus up to the 16 ms FTDI latency
     # timer; 100 ms is far beyond a healthy answer.
     reply_timeout_s: float = 0.1
@@ -60,9 +62,10 @@ class DriverConfig:
     # times are mav-ingest's host clock: run it beside the driver (as compose does) or
     # keep the clocks synchronised (chrony) well within this.
     fallback_after_s: float = 0.08
-    # "static" (the scenario's static pattern), "off", or explicit hex digits
-    fallback: str = "static"
-    scenario: str = "ii"
+    # "static" (the optimizer's static pattern: both from [ris]), "off", or hex digits
+    fallback: str = setting(
+        "static", help="static (the optimizer's static pattern), off, or hex digits"
+    )
     # A target (or source) time further ahead than this is refused: no pose is
     # predicted that far (t_pred is 13 ms; auto gives 10-30 ms), so it is a bad clock
     # or a forged message, and would keep its pattern "fresh" for that long.
@@ -70,6 +73,8 @@ class DriverConfig:
     # Retries of a command that timed out when nothing newer is waiting.
     max_retries: int = 2
     query_on_start: bool = True
+    # The RIS and its link: the static fallback is the optimizer's static pattern.
+    ris: RisSettings = table("ris", RisSettings)
 
     def __post_init__(self) -> None:
         if self.n_elements < 1:
@@ -91,6 +96,19 @@ class DriverConfig:
                 )
         if self.max_retries < 0:
             raise ValueError("max_retries: must be >= 0")
+        if self.fallback == "static" and self.n_elements != self.ris.geometry.n_elements:
+            raise ValueError(
+                f"fallback: static is a pattern of the [ris] geometry's "
+                f"{self.ris.geometry.n_elements} elements, the board has {self.n_elements}; "
+                "give hex digits"
+            )
+
+    def fallback_hex(self) -> str:
+        if self.fallback == "off":
+            return "0" * n_hex_digits(self.n_elements)
+        if self.fallback == "static":
+            return bits_to_hex(bits_to_str(self.ris.static_bits()))
+        return self.fallback.upper()
 
 
 @dataclass(frozen=True, slots=True)

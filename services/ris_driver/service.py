@@ -2,47 +2,27 @@
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import threading
 import time
-from typing import Any
 
 import serial
 
-from liveris.kernel.config import build, section
+from liveris.kernel.declare import ServiceSpec
 from liveris.kernel.options import BusOptions
-from liveris.kernel.ris import Link, RisGeometry, bits_to_str
-from liveris.kernel.scenarios import get_scenario
 from liveris.kernel.service import Received, Service
 from schemas import keys
-from schemas.messages import RisConfig, bits_to_hex
-from services.optimizer.core import Optimizer, OptimizerConfig
+from schemas.messages import RisConfig
 from services.ris_driver.core import (
     QUERY_PATTERN,
     RESYNC,
     DriverConfig,
     DriverCore,
-    n_hex_digits,
     parse_pattern_reply,
 )
 
 NAME = "ris-driver"
 REOPEN_S = 0.5  # how often a vanished serial device is looked for again
-
-
-def fallback_hex(config: DriverConfig) -> str:
-    if config.fallback == "off":
-        return "0" * n_hex_digits(config.n_elements)
-    if config.fallback != "static":
-        return config.fallback.upper()
-    s = get_scenario(config.scenario)
-    if config.n_elements != RisGeometry().n_elements:
-        raise ValueError("fallback: static needs the default 120-element geometry; give hex")
-    opt = Optimizer(
-        OptimizerConfig(link=Link(s.tx_nwu_m, s.rx_nwu_m), static_position_nwu_m=s.ris_target_nwu_m)
-    )
-    return bits_to_hex(bits_to_str(opt.static_bits))
 
 
 class RisDriverService(Service):
@@ -53,13 +33,16 @@ class RisDriverService(Service):
     fallbacks, retries). Only the loop reads replies. ``_line`` serialises the core and
     every write, and nothing is written while a command waits for its ``#OK``."""
 
-    def __init__(self, config: DriverConfig, bus: BusOptions) -> None:
+    def __init__(
+        self, config: DriverConfig, bus: BusOptions, subscribe_configs: bool = True
+    ) -> None:
+        """``subscribe_configs`` False: an optimizer in this process hands the configs
+        over (``take_config``, liveris chain)."""
         super().__init__(NAME, bus)
         self.config = config
-        self.core = DriverCore(config, fallback_hex(config), time.time_ns())
+        self.core = DriverCore(config, config.fallback_hex(), time.time_ns())
         self.port: serial.Serial | None = None
-        # False when an optimizer in this process hands configs over (liveris chain).
-        self.subscribe_configs = True
+        self.subscribe_configs = subscribe_configs
         self._line = threading.Lock()
         self._wake = threading.Event()  # a command went out, or a config came in
         self._sent_ns: int | None = None  # when the command in flight was written
@@ -234,18 +217,12 @@ class RisDriverService(Service):
                 self._lost_port(exc)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--device", help="RIS board serial device (default /dev/ttyUSB0)")
-    p.add_argument("--baud", type=int, help="default 115200")
-    p.add_argument("--n-elements", type=int, help="element count of the board (default 120)")
-    p.add_argument("--max-rate-hz", type=float, help="default 50")
-    p.add_argument("--fallback", help="static, off or hex digits (default static)")
-    p.add_argument("--scenario", help="scenario of the static fallback (default ii)")
-
-
-def make(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> RisDriverService:
-    table = dict(section(doc, "ris_driver"))
-    for arg in ("device", "baud", "n_elements", "max_rate_hz", "fallback", "scenario"):
-        if getattr(args, arg) is not None:
-            table[arg] = getattr(args, arg)
-    return RisDriverService(build(DriverConfig, table, "ris_driver"), bus)
+SPEC = ServiceSpec(
+    verb=NAME,
+    summary="ris/config -> RIS board over serial -> ris/applied",
+    settings=DriverConfig,
+    table="ris_driver",
+    publishes=(keys.RIS_APPLIED,),
+    subscribes=(keys.RIS_CONFIG,),
+    make=RisDriverService,
+)

@@ -5,7 +5,7 @@ against them unchanged, and publish what only a lab would know: motion-capture t
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import threading
 import time
@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from liveris.kernel.config import ConfigError, build, section
+from liveris.kernel.config import require_positive
+from liveris.kernel.declare import ServiceSpec, setting
 from liveris.kernel.frames import euler_ned_to_nwu, ned_to_nwu
 from liveris.kernel.inbox import wait_until_set
 from liveris.kernel.logs import log
@@ -41,7 +42,21 @@ def _tuple3(v: np.ndarray) -> tuple[float, float, float]:
 @dataclass(frozen=True, slots=True)
 class SimUavSettings:
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
-    highres_imu: bool = True
+    highres_imu: bool = setting(
+        True, flag="--scaled-imu", help="no HIGHRES_IMU, like older flight controllers"
+    )
+    # Where the flight controller is: a pty (with a symlink at link), or one of these.
+    link: str | None = setting(
+        None, help="make a pty and a symlink to it at this path (default: a pty, its path printed)"
+    )
+    device: str | None = setting(None, help="a real serial device instead of a pty")
+    udp: str | None = setting(None, metavar="HOST:PORT", help="send to a ground station's udpin")
+    tcp: str | None = setting(None, metavar="HOST:PORT", help="listen for a tcp: client")
+    baud: int = setting(500000, help="serial line rate of --device")
+    seed: int | None = setting(None, help="random seed of the flight (default: vehicle.seed)")
+    scenario: str | None = setting(
+        None, help="hover below this scenario's RIS target (default: vehicle.target_nwu_m)"
+    )
     mcs_rate_hz: float = 100.0
     mcs_position_noise_m: float = 0.0002  # Vicon: < 0.2 mm RMS
     mcs_attitude_noise_rad: float = 0.0005
@@ -49,19 +64,37 @@ class SimUavSettings:
     def __post_init__(self) -> None:
         if not (0 < self.mcs_rate_hz <= 1000):
             raise ValueError(f"mcs_rate_hz: must be in (0, 1000], got {self.mcs_rate_hz}")
+        if sum(x is not None for x in (self.link, self.device, self.udp, self.tcp)) > 1:
+            raise ValueError("link: choose one of --link, --device, --udp, --tcp")
+        if self.scenario is not None:
+            try:
+                get_scenario(self.scenario)
+            except ValueError as exc:
+                raise ValueError(f"scenario: {exc}") from None
+
+    def vehicle_config(self) -> VehicleConfig:
+        """The vehicle with the command line's seed and hover target over its table."""
+        v = self.vehicle
+        if self.seed is not None:
+            v = dataclasses.replace(v, seed=self.seed)
+        if self.scenario is not None:
+            v = dataclasses.replace(v, target_nwu_m=get_scenario(self.scenario).ris_target_nwu_m)
+        return v
 
 
 class SimUavService(Service):
     """A flight controller flying the vehicle model, plus the motion-capture system."""
 
-    def __init__(self, settings: SimUavSettings, bus: BusOptions, transport: Any) -> None:
+    def __init__(self, settings: SimUavSettings, bus: BusOptions) -> None:
         super().__init__("sim-uav", bus)
         self.settings = settings
-        self.sim = VehicleSim(settings.vehicle)
+        vehicle = settings.vehicle_config()
+        self.sim = VehicleSim(vehicle)
         self._lock = threading.Lock()
-        self.transport = transport
-        self.fc = FakeFlightController(self._script, settings.highres_imu, transport=transport)
-        self.rng = np.random.default_rng(settings.vehicle.seed + 1000)
+        s = settings
+        self.transport = open_transport(s.link, s.device, s.baud, s.udp, s.tcp)
+        self.fc = FakeFlightController(self._script, s.highres_imu, transport=self.transport)
+        self.rng = np.random.default_rng(vehicle.seed + 1000)
         self.phase = ""
 
     def _advance(self) -> Any:
@@ -138,41 +171,54 @@ class SimUavService(Service):
             self.stop.wait(max(0.0, next_t - time.monotonic()))
 
 
-def add_uav_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_mutually_exclusive_group()
-    g.add_argument(
-        "--link",
-        help="make a pty and a symlink to it at this path (default: a pty, its path printed)",
-    )
-    g.add_argument("--device", help="a real serial device instead of a pty")
-    g.add_argument("--udp", metavar="HOST:PORT", help="send to a ground station's udpin")
-    g.add_argument("--tcp", metavar="HOST:PORT", help="listen for a tcp: client")
-    p.add_argument("--baud", type=int, default=500000)
-    p.add_argument("--seed", type=int, help="random seed of the flight (default 1)")
-    p.add_argument("--scenario", help="hover below this scenario's RIS target (default ii)")
-    p.add_argument("--scaled-imu", action="store_true", help="no HIGHRES_IMU, like older FCs")
-
-
-def make_uav(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> SimUavService:
-    table = dict(section(doc, "sim_uav"))
-    vehicle = dict(table.pop("vehicle", {}))
-    if args.seed is not None:
-        vehicle["seed"] = args.seed
-    if args.scenario is not None:
-        vehicle["target_nwu_m"] = list(get_scenario(args.scenario).ris_target_nwu_m)
-    if args.scaled_imu:
-        table["highres_imu"] = False
-    table["vehicle"] = vehicle
-    settings = build(SimUavSettings, table, "sim_uav")
-    transport = open_transport(args.link, args.device, args.baud, args.udp, args.tcp)
-    return SimUavService(settings, bus, transport)
+SIM_UAV = ServiceSpec(
+    verb="sim-uav",
+    summary="simulated ArduPilot flight controller + mocap",
+    settings=SimUavSettings,
+    table="sim_uav",
+    publishes=(keys.MCS_POSE, SIM_PHASE),
+    subscribes=(),
+    make=SimUavService,
+)
 
 
 # --- sim-ris ------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class SimRisSettings:
+    link: str | None = setting(None, help="symlink to the board's pty at this path")
+    n_elements: int = setting(120, help="element count of the board")
+    model_wire_time: bool = setting(
+        True,
+        flag="--no-wire-time",
+        help="answer at once (benchmarks: the wire time is reported separately)",
+    )
+    baud: int = setting(115200, help="wire time is modelled at this rate")
+    latency_timer_ms: float = setting(
+        0.0, help="FTDI latency timer holding replies back (16 on a stock adapter)"
+    )
+    processing_ms: float = setting(
+        0.2,
+        help="the board's time from the command's last byte to the latch (benchmarks: 0, "
+        "so the latch is stamped when the last byte is read)",
+    )
+
+    def __post_init__(self) -> None:
+        if self.n_elements < 1 or self.baud <= 0:
+            raise ValueError("n_elements, baud: must be positive")
+        require_positive(self, "latency_timer_ms", "processing_ms", allow_zero=True, at_most=1e4)
+
+
 class SimRisService(Service):
-    def __init__(self, board: FakeRisBoard, bus: BusOptions) -> None:
+    def __init__(self, settings: SimRisSettings, bus: BusOptions) -> None:
         super().__init__("sim-ris", bus)
-        self.board = board
+        self.board = FakeRisBoard(
+            settings.n_elements,
+            settings.baud,
+            model_wire_time=settings.model_wire_time,
+            latency_timer_s=settings.latency_timer_ms / 1e3,
+            processing_s=settings.processing_ms / 1e3,
+            link=settings.link,
+        )
 
     def declare(self) -> None:
         pub = self.publisher(keys.RIS_LATCHED)
@@ -196,44 +242,15 @@ class SimRisService(Service):
         wait_until_set(self.stop)
 
 
-def add_ris_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--link", help="symlink to the board's pty at this path")
-    p.add_argument("--n-elements", type=int, default=120)
-    p.add_argument(
-        "--no-wire-time",
-        action="store_true",
-        help="answer at once (benchmarks: the wire time is reported separately)",
-    )
-    p.add_argument("--baud", type=int, default=115200, help="wire time is modelled at this rate")
-    p.add_argument(
-        "--latency-timer-ms",
-        type=float,
-        default=0.0,
-        help="FTDI latency timer holding replies back (16 on a stock adapter)",
-    )
-    p.add_argument(
-        "--processing-ms",
-        type=float,
-        default=0.2,
-        help="the board's time from the command's last byte to the latch (benchmarks: 0, "
-        "so the latch is stamped when the last byte is read)",
-    )
-
-
-def make_ris(args: argparse.Namespace, _doc: dict[str, Any], bus: BusOptions) -> SimRisService:
-    if args.n_elements < 1 or args.baud <= 0 or min(args.latency_timer_ms, args.processing_ms) < 0:
-        raise ConfigError(
-            "sim-ris: --n-elements, --baud must be positive, latency and processing >= 0"
-        )
-    board = FakeRisBoard(
-        args.n_elements,
-        args.baud,
-        model_wire_time=not args.no_wire_time,
-        latency_timer_s=args.latency_timer_ms / 1e3,
-        processing_s=args.processing_ms / 1e3,
-        link=args.link,
-    )
-    return SimRisService(board, bus)
+SIM_RIS = ServiceSpec(
+    verb="sim-ris",
+    summary="simulated RIS board on a pty",
+    settings=SimRisSettings,
+    table="sim_ris",
+    publishes=(keys.RIS_LATCHED,),
+    subscribes=(),
+    make=SimRisService,
+)
 
 
 # --- sim-vna ------------------------------------------------------------------------
@@ -245,10 +262,13 @@ class SimVnaService(Service):
 
     SWEEP_LAG_NS = 10_000_000
 
-    def __init__(self, model: VnaModel, bus: BusOptions, n_elements: int = 120) -> None:
+    def __init__(self, config: VnaConfig, bus: BusOptions) -> None:
         super().__init__("sim-vna", bus)
-        self.model = model
-        self.n_elements = n_elements
+        link = config.ris.link()
+        target_nwu_m = config.ris.preset.ris_target_nwu_m
+        geometry = config.ris.geometry
+        self.model = VnaModel(config, link.tx_nwu_m, link.rx_nwu_m, target_nwu_m, geometry)
+        self.n_elements = n_elements = config.ris.geometry.n_elements
         # the board boots all off
         self.latched: deque[tuple[int, np.ndarray]] = deque(
             [(0, np.zeros(n_elements, dtype=bool))], maxlen=256
@@ -321,23 +341,12 @@ class _CallbackInbox:
         pass  # nothing waits on it
 
 
-def add_vna_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="ii", help="antenna positions (default ii)")
-    p.add_argument("--seed", type=int, help="element spread and noise seed")
-
-
-def make_vna(args: argparse.Namespace, doc: dict[str, Any], bus: BusOptions) -> SimVnaService:
-    table = dict(section(doc, "sim_vna"))
-    if args.seed is not None:
-        table["seed"] = args.seed
-    config = build(VnaConfig, table, "sim_vna")
-    s = get_scenario(args.scenario)
-    return SimVnaService(VnaModel(config, s.tx_nwu_m, s.rx_nwu_m, s.ris_target_nwu_m), bus)
-
-
-# Registry for the CLI: verb -> (add_arguments, make)
-SIMULATORS = {
-    "sim-uav": (add_uav_arguments, make_uav, "simulated ArduPilot flight controller + mocap"),
-    "sim-ris": (add_ris_arguments, make_ris, "simulated RIS board on a pty"),
-    "sim-vna": (add_vna_arguments, make_vna, "simulated channel and VNA -> vna/s21"),
-}
+SIM_VNA = ServiceSpec(
+    verb="sim-vna",
+    summary="simulated channel and VNA -> vna/s21",
+    settings=VnaConfig,
+    table="sim_vna",
+    publishes=(keys.VNA_S21,),
+    subscribes=(keys.RIS_LATCHED, keys.MCS_POSE),
+    make=SimVnaService,
+)

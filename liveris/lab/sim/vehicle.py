@@ -30,6 +30,7 @@ import numpy as np
 
 from liveris.kernel.config import require_positive
 from liveris.kernel.frames import GRAVITY_M_S2, euler_zyx_to_matrix
+from liveris.kernel.ris import DEFAULT_LEVER_ARM_FRD_M
 
 G_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
 
@@ -57,7 +58,7 @@ class VehicleConfig:
     ground_after_s: float = 2.0
     ground_clearance_m: float = 0.30  # body origin above the floor when landed
     target_nwu_m: tuple[float, float, float] = (1.2, 0.0, 2.0)  # RIS centre
-    lever_arm_frd_m: tuple[float, float, float] = (0.0, 0.0, 0.265)
+    lever_arm_frd_m: tuple[float, float, float] = DEFAULT_LEVER_ARM_FRD_M
     yaw_rad: float = 0.0  # NED yaw held in flight
     # --- controllers
     pos_kp: float = 6.0  # 1/s^2

@@ -18,16 +18,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from liveris.kernel.declare import setting, table
 from liveris.kernel.frames import V3, euler_zyx_to_matrix
-from liveris.kernel.ris import SPEED_OF_LIGHT_M_S, RisGeometry
+from liveris.kernel.ris import DEFAULT_CARRIER_HZ, SPEED_OF_LIGHT_M_S, RisGeometry, RisSettings
 
 DEFAULT_FREQS_HZ = np.linspace(5.225e9, 5.875e9, 201)
 
 
 @dataclass(frozen=True, slots=True)
 class VnaConfig:
-    seed: int = 2
-    carrier_hz: float = 5.385e9
+    seed: int = setting(2, help="element spread and noise seed")
+    carrier_hz: float = DEFAULT_CARRIER_HZ
     f_start_hz: float = 5.225e9
     f_stop_hz: float = 5.875e9
     points: int = 201
@@ -43,6 +44,9 @@ class VnaConfig:
     system_loss_db: float = 20.0
     noise_floor_db: float = -100.0
     rate_hz: float = 50.0
+    # Where the antennas and the RIS target are: the optimizer's own [ris] table (the
+    # model of the channel differs on purpose, the room does not).
+    ris: RisSettings = table("ris", RisSettings)
 
     def __post_init__(self) -> None:
         if self.points < 1 or not self.f_start_hz < self.f_stop_hz:

@@ -1,0 +1,289 @@
+"""One declaration per service: its settings type, its flags and its keys.
+
+A service's settings are one frozen dataclass, read once at the edge (docs/layout.md):
+
+- a field made with ``setting(default, help=...)`` has a command-line flag, named after
+  the field (``max_rate_hz`` is ``--max-rate-hz``) unless ``flag=`` names it; its
+  type, and its ``choices`` when the annotation is a ``Literal``, come from the
+  annotation; its help says the default;
+- a field made with ``table(name, cls)`` is another settings dataclass read from the
+  top-level TOML table ``[name]``: the ``[ris]`` table is one for the optimizer and the
+  driver, so that the driver's static fallback is the optimizer's static pattern; a
+  composite (``liveris chain``) holds its parts this way, each from its own table;
+- any other field is a TOML setting only.
+
+From a ``ServiceSpec`` the runner builds the parser, reads the TOML file and the flags
+into the settings (a bad value is one line naming ``table.field`` before anything
+starts), and the apps assemble ``chain``, ``up``'s checks and the topology table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+import typing
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, Generic, Literal, TypeVar, get_args, get_origin
+
+from liveris.kernel.config import ConfigError, build, section
+
+if typing.TYPE_CHECKING:
+    from liveris.kernel.options import BusOptions
+    from liveris.kernel.service import Service
+
+C = TypeVar("C")
+_SETTING = "liveris.setting"
+_TABLE = "liveris.table"
+
+
+@dataclass(frozen=True, slots=True)
+class _Setting:
+    help: str
+    flag: str | None
+    metavar: str | None
+    positional: bool
+
+
+def setting(
+    default: Any = dataclasses.MISSING,
+    *,
+    help: str,
+    flag: str | None = None,
+    metavar: str | None = None,
+    positional: bool = False,
+) -> Any:
+    """A field with a command-line flag (a positional argument with ``positional``)."""
+    meta = {_SETTING: _Setting(help, flag, metavar, positional)}
+    if positional:
+        return dataclasses.field(metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def table(name: str, cls: type) -> Any:
+    """A field read from the top-level TOML table ``[name]`` (shared, or a part)."""
+    return dataclasses.field(default_factory=cls, metadata={_TABLE: name})
+
+
+def lossless() -> Any:
+    """The ``lossless`` setting of a service that may shed outputs: BLOCK instead of
+    DROP, and every input taken (replays, where every output is wanted)."""
+    return setting(
+        False, help="never shed outputs under load (replays); live flights want the newest"
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class Flag:
+    """One command-line flag and the (table, field) settings it sets."""
+
+    option: str
+    dest: str
+    annotation: Any
+    help: str
+    metavar: str | None
+    positional: bool
+    targets: tuple[tuple[str, str], ...]
+    default: Any = None
+
+    def add_to(self, parser: argparse.ArgumentParser | Any) -> None:
+        kwargs = _argparse_kwargs(self.annotation, self.default)
+        if self.metavar:
+            kwargs["metavar"] = self.metavar
+        if self.positional:
+            parser.add_argument(self.dest, help=self.help, **kwargs)
+        else:
+            parser.add_argument(
+                self.option, dest=self.dest, help=self.help, default=argparse.SUPPRESS, **kwargs
+            )
+
+
+def _plain(annotation: Any) -> Any:
+    """X for X | None."""
+    if get_origin(annotation) in (typing.Union, types.UnionType):
+        args = [a for a in get_args(annotation) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return annotation
+
+
+def _argparse_kwargs(annotation: Any, default: Any) -> dict[str, Any]:
+    tp = _plain(annotation)
+    if tp is bool:  # the flag turns the default over (--scaled-imu: highres_imu false)
+        return {"action": "store_const", "const": not default}
+    if get_origin(tp) is Literal:
+        return {"choices": get_args(tp)}
+    if get_origin(tp) is tuple:
+        return {"nargs": "+", "type": get_args(tp)[0]}
+    if get_origin(tp) in (typing.Union, types.UnionType):
+        return {"type": _number_or_words(tp)}
+    if tp in (int, float, str):
+        return {"type": tp}
+    raise TypeError(f"no flag for a setting of type {annotation}")
+
+
+def _number_or_words(tp: Any) -> Callable[[str], Any]:
+    """float | Literal["auto"]: one of the words, else a number."""
+    words = [w for a in get_args(tp) if get_origin(a) is Literal for w in get_args(a)]
+    numeric = [a for a in get_args(tp) if a in (int, float)]
+
+    def parse(text: str) -> Any:
+        if text in words:
+            return text
+        try:
+            return numeric[0](text)
+        except (ValueError, IndexError):
+            raise argparse.ArgumentTypeError(
+                f"expected a number or {' or '.join(words)}, got {text!r}"
+            ) from None
+
+    parse.__name__ = "number"
+    return parse
+
+
+def _default_text(f: dataclasses.Field[Any]) -> str:
+    if f.default is dataclasses.MISSING or f.default is None or isinstance(f.default, bool):
+        return ""
+    return (
+        f" (default {f.default:g})" if isinstance(f.default, float) else f" (default {f.default})"
+    )
+
+
+def flags_of(
+    cls: type, name: str, renames: Mapping[tuple[str, str], str] | None = None
+) -> list[Flag]:
+    """The flags of settings ``cls`` read from table ``name``, its tables' included;
+    two fields that derive the same flag share it (it sets both), and must agree on
+    its type (``renames`` gives one of them its own name, e.g. ``--fc-device``)."""
+    renames = renames or {}
+    hints = typing.get_type_hints(cls)
+    found: list[Flag] = []
+    for f in dataclasses.fields(cls):
+        if _TABLE in f.metadata:
+            found += flags_of(hints[f.name], f.metadata[_TABLE], renames)
+            continue
+        meta = f.metadata.get(_SETTING)
+        if meta is None:
+            continue
+        option = renames.get((name, f.name)) or meta.flag or "--" + f.name.replace("_", "-")
+        found.append(
+            Flag(
+                option=option,
+                dest=f.name if meta.positional else option.lstrip("-").replace("-", "_"),
+                annotation=hints[f.name],
+                help=meta.help + _default_text(f),
+                metavar=meta.metavar,
+                positional=meta.positional,
+                targets=((name, f.name),),
+                default=f.default,
+            )
+        )
+    merged: dict[str, Flag] = {}
+    for flag in found:
+        other = merged.get(flag.option)
+        if other is None:
+            merged[flag.option] = flag
+        elif other.annotation != flag.annotation or other.help != flag.help:
+            # one flag for two settings only where they mean the same (--lossless)
+            raise TypeError(
+                f"{flag.option}: {other.targets[0]} and {flag.targets[0]} differ; rename one"
+            )
+        else:
+            targets = tuple(dict.fromkeys(other.targets + flag.targets))
+            merged[flag.option] = dataclasses.replace(other, targets=targets)
+    return list(merged.values())
+
+
+def flag_of(cls: type, field_name: str, name: str = "") -> Flag:
+    """One field's flag, for a command that takes a single setting of a service
+    (``liveris propagate --t-pred``: the predictor's own flag, type and default)."""
+    for flag in flags_of(cls, name):
+        if flag.targets[0][1] == field_name:
+            return flag
+    raise KeyError(field_name)
+
+
+def given_from(flags: list[Flag], args: argparse.Namespace) -> dict[tuple[str, str], Any]:
+    """What the command line gave, by (table, field): a flag left out is absent, so
+    the TOML table's value or the default stands."""
+    return {
+        target: getattr(args, flag.dest)
+        for flag in flags
+        if hasattr(args, flag.dest)
+        for target in flag.targets
+    }
+
+
+def load(
+    cls: type[C],
+    name: str | None,
+    doc: Mapping[str, Any],
+    given: Mapping[tuple[str, str], Any] | None = None,
+) -> C:
+    """Settings ``cls`` from TOML table ``name`` of ``doc`` and its tables, with the
+    command line's values (``given``, by (table, field)) over them."""
+    given = given or {}
+    own = dict(section(dict(doc), name)) if name else {}
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    for f in fields.values():
+        if _TABLE in f.metadata:
+            sub = f.metadata[_TABLE]
+            for key in own:
+                if key == f.name or key in {g.name for g in dataclasses.fields(hints[f.name])}:
+                    raise ConfigError(
+                        f"{name}.{key}: a setting of [{sub}] (shared), not of [{name}]"
+                    )
+            own[f.name] = load(hints[f.name], sub, doc, given)
+    for (tbl, key), value in given.items():
+        if tbl == name:
+            own[key] = value
+    return build(cls, own, name or cls.__name__)
+
+
+def from_args(cls: type[C], name: str, args: argparse.Namespace) -> C:
+    """Settings ``cls`` from the flags of it that a command took (``liveris solve
+    --solver``), checked as the service checks them."""
+    return load(cls, name, {}, given_from(flags_of(cls, name), args))
+
+
+@dataclass(frozen=True)
+class ServiceSpec(Generic[C]):
+    """What the runner needs to start a service, and the apps to compose one."""
+
+    verb: str
+    summary: str
+    settings: type[C]
+    # The service's own TOML table (None: a composite, whose parts have theirs).
+    table: str | None
+    publishes: tuple[str, ...]
+    subscribes: tuple[str, ...]
+    make: Callable[[C, BusOptions], Service]
+    # Subscribed for a feedback loop, not as an input: the predictor's ris/applied
+    # (the driver's delays, --t-pred auto). Neither needs a publisher nor orders a start.
+    feedback: tuple[str, ...] = ()
+    renames: Mapping[tuple[str, str], str] = dataclasses.field(default_factory=dict)
+    # Given a router and no mode, a client (the replay: a peer links to each service
+    # once it hears of them, and samples put while the routes moved were lost).
+    client_with_router: bool = False
+
+    def flags(self) -> list[Flag]:
+        return flags_of(self.settings, self.table or "", self.renames)
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        for flag in self.flags():
+            flag.add_to(parser)
+
+    def load(self, doc: Mapping[str, Any], args: argparse.Namespace) -> C:
+        return load(self.settings, self.table, doc, given_from(self.flags(), args))
+
+
+def composite_keys(
+    parts: tuple[ServiceSpec[Any], ...],
+) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """What services run in one process publish, and subscribe to from outside: a key
+    one of them publishes reaches the others by direct call."""
+    publishes = tuple(dict.fromkeys(k for p in parts for k in p.publishes))
+    subscribes = tuple(dict.fromkeys(k for p in parts for k in p.subscribes if k not in publishes))
+    return publishes, subscribes

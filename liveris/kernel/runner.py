@@ -1,0 +1,113 @@
+"""Start one service: its flags, its settings and its bus read once at the edge, then
+its process; and the one place that turns a failure into an exit code.
+
+``python -m services.<name>`` runs ``main(SPEC)`` with that service's declaration
+alone, so a service process imports the kernel and its own package, nothing of the
+analysis, the lab or the apps (docs/layout.md); ``liveris <verb>`` runs the same
+``run``."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import faulthandler
+import os
+import signal
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from liveris.errors import LiverisError, UsageError
+from liveris.kernel.config import load_toml
+from liveris.kernel.declare import ServiceSpec
+from liveris.kernel.logs import init_zenoh_log, setup_logging, zenoh_error_text
+from liveris.kernel.options import BusOptions, add_bus_arguments, bus_options
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+def add_process_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="run under SCHED_FIFO at priority N (1-99): real-time scheduling",
+    )
+
+
+def add_service_arguments(p: argparse.ArgumentParser, spec: ServiceSpec[Any]) -> None:
+    spec.add_arguments(p)
+    add_bus_arguments(p)
+    add_process_arguments(p)
+    p.set_defaults(zenoh_log=True)
+
+
+def prepare(spec: ServiceSpec[Any], args: argparse.Namespace) -> tuple[Any, BusOptions]:
+    """The settings and the bus options, every value checked: what ``liveris up``
+    checks before it starts anything, and what ``run`` starts the service with."""
+    doc = load_toml(args.config)
+    settings = spec.load(doc, args)
+    bus = bus_options(args, doc, spec.verb, client_with_router=spec.client_with_router)
+    return settings, bus
+
+
+def run(spec: ServiceSpec[Any], args: argparse.Namespace) -> int:
+    setup_logging(args.verbose)
+    settings, bus = prepare(spec, args)
+    set_rt_priority(args.rt_priority)
+    service = spec.make(settings, bus)
+    with service:
+        service.install_signal_handlers()
+        service.run()
+    return 0
+
+
+def set_rt_priority(priority: int | None) -> None:
+    """SCHED_FIFO for this process, before any thread exists, so that zenoh's threads
+    (started with the session) inherit it: a busy core then delays the service by a
+    wake-up, not by other processes' time slices."""
+    if priority is None:
+        return
+    if not 1 <= priority <= 99:
+        raise UsageError(f"--rt-priority must be within 1..99, got {priority}")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError:
+        raise UsageError(
+            "--rt-priority: not permitted (needs CAP_SYS_NICE or an rtprio ulimit)"
+        ) from None
+
+
+def guarded(command: str, fn: Callable[[], int], zenoh_log: bool = False) -> int:
+    """``fn()``'s exit code; a ``LiverisError`` (the user's) is one line and its
+    code, anything else a traceback (a bug, shown as one)."""
+    # `kill -USR1 <pid>` prints every thread's Python stack to stderr: how a service
+    # that does not stop is diagnosed (ProcessGroup does it before SIGKILL).
+    with contextlib.suppress(OSError, ValueError):  # stderr without a file (in tests)
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
+    if zenoh_log:
+        init_zenoh_log()
+    import zenoh
+
+    try:
+        return fn()
+    except LiverisError as exc:
+        print(f"liveris {command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except zenoh.ZError as exc:
+        # A router that is not there, credentials it refuses, an endpoint it cannot
+        # parse: the user's setting is wrong, and zenoh's text says which.
+        print(f"liveris {command}: error: zenoh: {zenoh_error_text(exc)}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+
+
+def main(spec: ServiceSpec[Any], argv: Sequence[str] | None = None) -> int:
+    """``python -m services.<name>``: this one service."""
+    parser = argparse.ArgumentParser(prog=f"liveris {spec.verb}", description=spec.summary)
+    add_service_arguments(parser, spec)
+    args = parser.parse_args(argv)
+    return guarded(spec.verb, lambda: run(spec, args), zenoh_log=True)

@@ -1,0 +1,159 @@
+"""One declaration per service (liveris.kernel.declare): the flags, the TOML tables and
+the keys all come from it, and what a service does on the bus is what it declares."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import Bus
+
+from liveris.apps.chain import CHAIN, PREDICT_OPTIMIZE
+from liveris.apps.registry import SERVICES, spec_of
+from liveris.kernel.config import ConfigError
+from liveris.kernel.declare import load
+from schemas import keys
+from services.mav_ingest.core import IngestConfig
+from services.optimizer.service import OptimizerSettings
+from services.predictor.core import PredictorConfig
+from services.ris_driver.core import DriverConfig
+
+
+def parse(verb: str, *argv: str) -> argparse.Namespace:
+    spec = spec_of(verb)
+    p = argparse.ArgumentParser()
+    spec.add_arguments(p)
+    return p.parse_args(list(argv))
+
+
+def test_registry_verbs_are_their_declarations_verbs() -> None:
+    for verb in SERVICES:
+        assert spec_of(verb).verb == verb
+
+
+def test_choices_come_from_the_literal(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        parse("optimizer", "--solver", "magic")
+    assert "choose from 'paper', 'exact'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parse("mav-ingest", "--imu", "fast")
+    assert "choose from 'auto', 'highres', 'scaled'" in capsys.readouterr().err
+
+
+def test_a_flag_left_out_leaves_the_toml_value() -> None:
+    doc = {"predictor": {"t_pred_s": 0.02, "method": "last_ekf"}}
+    cfg = spec_of("predictor").load(doc, parse("predictor", "--t-pred", "0.01"))
+    assert cfg.t_pred_s == 0.01 and cfg.method == "last_ekf"
+
+
+def test_t_pred_has_one_spelling_auto_or_seconds(capsys: pytest.CaptureFixture[str]) -> None:
+    assert spec_of("predictor").load({}, parse("predictor", "--t-pred", "auto")).auto
+    assert load(PredictorConfig, "predictor", {"predictor": {"t_pred_s": "auto"}}).auto
+    with pytest.raises(SystemExit):
+        parse("predictor", "--t-pred", "foo")
+    assert "expected a number or auto, got 'foo'" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match=r"predictor\.t_pred_s: must be within \[0, 1\]"):
+        spec_of("predictor").load({}, parse("predictor", "--t-pred", "2"))
+    with pytest.raises(ConfigError, match="t_pred_auto: unknown setting"):
+        load(PredictorConfig, "predictor", {"predictor": {"t_pred_auto": True}})
+
+
+def test_a_negative_bool_flag_turns_the_default_over() -> None:
+    cfg = spec_of("sim-uav").load({}, parse("sim-uav", "--scaled-imu"))
+    assert cfg.highres_imu is False
+    assert spec_of("sim-uav").load({}, parse("sim-uav")).highres_imu is True
+
+
+def test_one_flag_for_two_parts_sets_both() -> None:
+    cfg = PREDICT_OPTIMIZE.load({}, parse("predict-optimize", "--lossless"))
+    assert cfg.predictor.lossless and cfg.optimizer.lossless
+    options = [f.option for f in CHAIN.flags()]
+    assert len(options) == len(set(options))
+    chain = CHAIN.load(
+        {},
+        parse("chain", "--fc-device", "/dev/fc", "--ris-device", "/dev/ris", "--solver", "exact"),
+    )
+    assert chain.mav_ingest.device == "/dev/fc" and chain.ris_driver.device == "/dev/ris"
+    # one [ris] for the optimizer and the driver in the chain too
+    assert chain.optimizer.ris.solver == "exact" == chain.ris_driver.ris.solver
+
+
+def test_a_setting_in_the_wrong_table_says_where_it_lives() -> None:
+    with pytest.raises(ConfigError, match=r"optimizer\.scenario: a setting of \[ris\]"):
+        load(OptimizerSettings, "optimizer", {"optimizer": {"scenario": "i"}})
+    with pytest.raises(ConfigError, match=r"ris_driver\.ris: a setting of \[ris\]"):
+        load(DriverConfig, "ris_driver", {"ris_driver": {"ris": {}}})
+
+
+def test_the_driver_fallback_is_the_optimizer_static_pattern(tmp_path: Path) -> None:
+    """The two read one [ris] table: with a carrier, a solver and antennas not the
+    defaults, the driver's static fallback still is the optimizer's static pattern (it
+    used the default carrier and solver before, and disagreed)."""
+    doc = {
+        "ris": {
+            "scenario": "iii",
+            "carrier_hz": 5.8e9,
+            "solver": "exact",
+            "tx_nwu_m": [-1.5, 0.5, 0.9],
+            "static_yaw_nwu_rad": 0.4,
+        },
+        "ris_driver": {"device": str(tmp_path / "none")},
+    }
+    opt = load(OptimizerSettings, "optimizer", doc)
+    drv = load(DriverConfig, "ris_driver", doc)
+    from schemas.messages import bits_to_hex
+    from services.optimizer.core import Optimizer
+    from services.ris_driver.core import n_hex_digits
+
+    static = Optimizer(opt.core_config()).static_bits
+    expected = bits_to_hex("".join("1" if b else "0" for b in static))
+    assert drv.fallback_hex() == expected
+    assert len(expected) == n_hex_digits(drv.n_elements)
+    # and the defaults' pattern differs: the test would catch the old default geometry
+    assert load(DriverConfig, "ris_driver", {}).fallback_hex() != expected
+
+
+def test_a_static_fallback_for_another_board_is_refused() -> None:
+    with pytest.raises(ConfigError, match="ris_driver.fallback: static is a pattern of"):
+        load(DriverConfig, "ris_driver", {"ris_driver": {"n_elements": 64}})
+    load(DriverConfig, "ris_driver", {"ris_driver": {"n_elements": 64, "fallback": "off"}})
+
+
+def _keys_of(services: list[Any]) -> tuple[set[str], set[str]]:
+    pubs = {k for s in services for k in s.published_keys}
+    subs = {k for s in services for k in s.subscribed_keys}
+    return pubs, subs
+
+
+@pytest.mark.parametrize("verb", ["mav-ingest", "predictor", "optimizer", "ris-driver"])
+def test_a_service_declares_on_the_bus_what_its_spec_says(
+    bus: Bus, tmp_path: Path, verb: str
+) -> None:
+    settings: dict[str, Any] = {
+        "mav-ingest": IngestConfig(device=str(tmp_path / "none")),
+        "predictor": PredictorConfig(t_pred_s="auto"),  # the feedback input too
+        "optimizer": OptimizerSettings(),
+        "ris-driver": DriverConfig(device=str(tmp_path / "none")),
+    }
+    spec = spec_of(verb)
+    with spec.make(settings[verb], bus.options) as svc:
+        pubs, subs = _keys_of([svc])
+    assert pubs == set(spec.publishes)
+    assert set(spec.subscribes) <= subs <= set(spec.subscribes) | set(spec.feedback)
+
+
+def test_the_chain_declares_what_its_parts_do_minus_the_direct_calls(
+    bus: Bus, tmp_path: Path
+) -> None:
+    doc = {
+        "mav_ingest": {"device": str(tmp_path / "fc")},
+        "ris_driver": {"device": str(tmp_path / "ris")},
+    }
+    chain = CHAIN.make(CHAIN.load(doc, parse("chain")), bus.options)
+    parts = [chain.ingest, chain.pred, chain.opt, chain.driver]
+    with chain:
+        pubs, subs = _keys_of(parts)
+    assert pubs == set(CHAIN.publishes)
+    assert subs == set(CHAIN.subscribes) == {keys.RIS_MODE}

@@ -1,0 +1,148 @@
+"""The layers of docs/layout.md, from the imports themselves: no module imports a layer
+above its own, no service imports another service, and starting a service loads
+neither the analysis nor the lab nor the apps."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+# Bottom to top; a module may import its own layer and those below it.
+LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("base", ("liveris", "liveris.errors")),
+    ("schemas", ("schemas",)),
+    ("kernel", ("liveris.kernel",)),
+    ("services", ("services",)),
+    ("analysis", ("liveris.analysis",)),
+    ("lab", ("liveris.lab",)),
+    ("apps", ("liveris.apps", "liveris.__main__")),
+)
+PACKAGES = ("liveris", "schemas", "services")
+
+
+def layer_of(module: str) -> int:
+    best, rank = -1, -1
+    for i, (_, prefixes) in enumerate(LAYERS):
+        for p in prefixes:
+            # the longest matching prefix decides: "liveris.kernel.x" is the kernel's
+            if (module == p or module.startswith(p + ".")) and len(p) > best:
+                best, rank = len(p), i
+    assert rank >= 0, f"{module}: in no layer of docs/layout.md"
+    return rank
+
+
+def modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts.pop()
+            out[".".join(parts)] = path
+    return out
+
+
+def imports(module: str, path: Path) -> list[tuple[int, str]]:
+    """(line, module imported) of every import, function-level ones included: a lazy
+    import is still an arrow."""
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                target = ".".join([*base, *([node.module] if node.module else [])])
+            else:
+                target = node.module or ""
+            known = modules()
+            # "from liveris.analysis import report" imports a module, not a name
+            for a in node.names:
+                sub = f"{target}.{a.name}"
+                out.append((node.lineno, sub if sub in known else target))
+    return [(n, m) for n, m in out if m.split(".")[0] in PACKAGES]
+
+
+def test_every_module_is_in_a_layer() -> None:
+    for module in modules():
+        layer_of(module)
+
+
+def test_no_module_imports_a_layer_above_its_own() -> None:
+    upward = []
+    for module, path in modules().items():
+        mine = layer_of(module)
+        for line, target in imports(module, path):
+            if layer_of(target) > mine:
+                theirs = LAYERS[layer_of(target)][0]
+                upward.append(
+                    f"{path.relative_to(ROOT)}:{line}: {module} ({LAYERS[mine][0]}) "
+                    f"imports {target} ({theirs})"
+                )
+    assert not upward, "\n".join(upward)
+
+
+def test_no_service_imports_another_service() -> None:
+    sideways = []
+    for module, path in modules().items():
+        if not module.startswith("services."):
+            continue
+        own = module.split(".")[1]
+        for line, target in imports(module, path):
+            parts = target.split(".")
+            if parts[0] == "services" and len(parts) > 1 and parts[1] != own:
+                sideways.append(f"{path.relative_to(ROOT)}:{line}: imports {target}")
+    assert not sideways, "\n".join(sideways)
+
+
+def test_the_check_sees_an_upward_import(tmp_path: Path) -> None:
+    """The walk itself: a kernel module importing the lab is found."""
+    fake = tmp_path / "bad.py"
+    fake.write_text("from liveris.lab.sim import services\n")
+    found = imports("liveris.kernel.bad", fake)
+    assert found and layer_of(found[0][1]) > layer_of("liveris.kernel.bad")
+
+
+SERVICE_ENTRIES = (
+    "services.mav_ingest",
+    "services.predictor",
+    "services.optimizer",
+    "services.ris_driver",
+    "services.recorder",
+)
+ABOVE_SERVICES = ("liveris.analysis", "liveris.lab", "liveris.apps")
+
+
+@pytest.mark.parametrize("package", SERVICE_ENTRIES)
+def test_starting_a_service_loads_no_analysis_lab_or_apps(package: str) -> None:
+    """What `python -m services.<name> --help` has imported once its parser exists:
+    the kernel and its own package, none of the layers above and no other service."""
+    own = package
+    code = (
+        "import sys, runpy\n"
+        f"sys.argv = ['{package}', '--help']\n"
+        "try:\n"
+        f"    runpy.run_module('{package}', run_name='__main__')\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "print('\\n'.join(sorted(sys.modules)))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    loaded = out.stdout.split("\n")
+    wrong = [
+        m
+        for m in loaded
+        if m.startswith(ABOVE_SERVICES)
+        or (m.startswith("services.") and not (m == own or m.startswith(own + ".")))
+    ]
+    assert not wrong, f"{package} loaded {wrong}"
+    assert any(m.startswith("liveris.kernel") for m in loaded)
