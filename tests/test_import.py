@@ -130,7 +130,7 @@ def test_real_dataflash_log() -> None:
 
 @needs_bin
 def test_fc_clock_is_aligned_to_motion_capture(tmp_path: Path) -> None:
-    from liveris.analysis.importer import align_fc_to_mcs
+    from liveris.analysis.sync import position_offset
     from services.predictor.core import predict_last_ekf
 
     states = read_bin(REAL_BIN)
@@ -146,7 +146,8 @@ def test_fc_clock_is_aligned_to_motion_capture(tmp_path: Path) -> None:
         rows.append(f"{(ti + 300_000_000) / 1e9:.4f},{x},{y},{z},0,0,0")
     (tmp_path / "m.csv").write_text("\n".join(rows) + "\n")
     mcs = read_mcs(tmp_path / "m.csv", tracks="ris")
-    off, peak = align_fc_to_mcs(states, mcs)
+    found = position_offset(states, mcs, max_lag_s=1.0)
+    off, peak = found.offset_ns, found.peak
     one_sample_ns = np.median(np.diff(t_fc))  # NKF1 here comes every 40-80 ms
     assert abs(off - 300_000_000) <= one_sample_ns
     # 24 irregular records over 1 s: a clear but not perfect match (0.85 measured)

@@ -32,6 +32,9 @@ from schemas.messages import McsPose, RisApplied, RisLatched, RisPose, UavState,
 from services.optimizer.service import parse_mode
 from services.predictor.core import DEFAULT_T_PRED_S, Predictor, PredictorConfig, propagate
 
+# The paper's names of the two methods, in its tables and figures.
+METHOD_TITLE = {"forward": "Forward Propagation", "last_ekf": "Last EKF Est."}
+
 SIM_PHASE = "sim/phase"
 
 

@@ -43,14 +43,13 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from liveris.analysis.sync import find_offset
+from liveris.analysis.sync import position_offset, switching_offset
 from liveris.errors import LiverisError
-from liveris.kernel.frames import euler_zyx_to_matrix, frd_to_flu, ned_to_nwu
+from liveris.kernel.frames import euler_zyx_to_matrix, frd_to_flu
 from liveris.kernel.mcap_io import FlightWriter, create_new
 from liveris.kernel.ris import DEFAULT_CARRIER_HZ, DEFAULT_LEVER_ARM_FRD_M
 from schemas.base import SchemaError
 from schemas.messages import McsPose, RisApplied, RisLatched, UavState, VnaS21
-from services.predictor.core import predict_last_ekf
 
 S = 1_000_000_000
 
@@ -511,20 +510,6 @@ def _shift(msgs: list[Any], offset_ns: int, *fields: str) -> list[Any]:
     return out
 
 
-def align_fc_to_mcs(states: list[UavState], mcs: list[McsPose]) -> tuple[int, float]:
-    """Offset of the flight-controller clock against motion capture, by position."""
-    ekf = [predict_last_ekf(s.position_ned_m, s.attitude_ned_rad) for s in states]
-    P = np.array([ned_to_nwu(p.position_ned_m) for p in ekf])
-    axis = int(np.argmax(P.std(axis=0)))
-    t_fc = np.array([s.t_ref_ns for s in states], dtype=np.int64)
-    t_m = np.array([m.t_ns for m in mcs], dtype=np.int64)
-    y = np.array([m.position_nwu_m[axis] for m in mcs])
-    # reference: motion capture; signal: EKF. Offset puts EKF times on the mocap clock.
-    span = max(1.0, (t_fc[-1] - t_fc[0]) / S / 2)
-    off = find_offset(t_m, y, t_fc, P[:, axis], max_lag_s=min(span, 30.0), ref_is_step=False)
-    return off.offset_ns, off.peak
-
-
 def build(
     bin_path: str | None,
     mcs_path: str | None,
@@ -552,8 +537,10 @@ def build(
         if fc_offset_s is not None:
             off = round(fc_offset_s * S)
         elif imp.mcs:
+            span_s = max(1.0, (states[-1].t_ref_ns - states[0].t_ref_ns) / S / 2) if states else 1.0
             try:
-                off, peak = align_fc_to_mcs(states, imp.mcs)
+                found = position_offset(states, imp.mcs, max_lag_s=min(span_s, 30.0))
+                off, peak = found.offset_ns, found.peak
             except ValueError as exc:
                 raise SourceFormatError(
                     f"cannot align --bin to --mcs ({exc}); give --fc-offset-s"
@@ -566,16 +553,9 @@ def build(
     if vna_paths:
         vna = read_vna(vna_paths, period_s=vna_period_s)
         if imp.latched:
-            t_ref = np.array([x.t_ns for x in imp.latched], dtype=np.int64)
-            x = np.array([0.0 if set(x.hex) == {"0"} else 1.0 for x in imp.latched])
             try:
-                off = find_offset(
-                    t_ref,
-                    x,
-                    np.array([v.t_ns for v in vna], dtype=np.int64),
-                    np.array([v.s21_db for v in vna]),
-                    max_lag_s=max(2.0, abs(vna_offset_s) + 2.0),
-                ).offset_ns
+                lag_s = max(2.0, abs(vna_offset_s) + 2.0)
+                off = switching_offset(imp.latched, vna, max_lag_s=lag_s).offset_ns
             except ValueError as exc:
                 raise SourceFormatError(f"cannot align --vna to --ris-log ({exc})") from None
         else:

@@ -10,20 +10,20 @@ from typing import Any
 import numpy as np
 
 from liveris.analysis.evaluate import (
+    METHOD_TITLE,
     Recording,
     error_metrics,
     hover_window,
-    label_vna,
     load,
     predictions,
     s21_summary,
     trimmed_window,
     truth_series,
 )
-from liveris.analysis.sync import find_offset
+from liveris.analysis.figures import figure_errors, figure_pose, figure_s21
+from liveris.analysis.sync import position_offset, switching_offset
 from liveris.kernel.mcap_io import RecordingError
 
-METHOD_TITLE = {"forward": "Forward Propagation", "last_ekf": "Last EKF Est."}
 ROWS = [
     ("roll_err_avg_rad", "Φ_err avg", "rad"),
     ("pitch_err_avg_rad", "Θ_err avg", "rad"),
@@ -59,15 +59,9 @@ def sync_offset(rec: Recording) -> dict[str, Any] | None:
     """Offset of the VNA clock against the pattern log, from the optimal/off switching."""
     if len(rec.vna) < 10 or len(rec.latched) < 4:
         return None
-    t_ref = np.array([x.t_ns for x in rec.latched], dtype=np.int64)
-    x = np.array([0.0 if set(x.hex) == {"0"} else 1.0 for x in rec.latched])
-    if x.std() == 0:
-        return None  # nothing switched: nothing to align on
-    t_sig = np.array([v.t_ns for v in rec.vna], dtype=np.int64)
-    y = np.array([v.s21_db for v in rec.vna])
     try:
-        off = find_offset(t_ref, x, t_sig, y, max_lag_s=2.0)
-    except ValueError:
+        off = switching_offset(rec.latched, rec.vna, max_lag_s=2.0)
+    except ValueError:  # nothing switched, or nothing overlaps: nothing to align on
         return None
     return {"offset_ms": off.offset_ns / 1e6, "peak": off.peak, "resolution_ms": off.step_ns / 1e6}
 
@@ -80,8 +74,6 @@ def ekf_lag(rec: Recording) -> dict[str, float] | None:
     the two at 1 ms resolution: the part of t_pred no on-board measurement sees."""
     if len(rec.states) < 50 or len(rec.mcs) < 50:
         return None
-    from services.predictor.core import propagate
-
     # The middle EKF_LAG_SPAN_NS of the flight: at 1 ms steps the correlation's grid
     # is bounded (find_offset refuses past an hour), and a long recording still has one.
     # the median state time: two flights with a long pause between centre on a flight
@@ -91,23 +83,8 @@ def ekf_lag(rec: Recording) -> dict[str, float] | None:
     mcs = [m for m in rec.mcs if lo - 10**9 <= m.t_ns <= hi + 10**9]
     if len(states) < 50 or len(mcs) < 50:
         return None
-    ekf = [propagate(s, 0.0, "last_ekf") for s in states]
-    P = np.array([p.position_nwu_m for p in ekf])
-    axis = int(np.argmax(P.std(axis=0)))
-    t_ekf = np.array([s.t_ref_ns for s in states], dtype=np.int64)
-    t_mcs = np.array([m.t_ns for m in mcs], dtype=np.int64)
-    y = np.array([m.position_nwu_m[axis] for m in mcs])
     try:
-        off = find_offset(
-            t_mcs,
-            y,
-            t_ekf,
-            P[:, axis],
-            max_lag_s=0.2,
-            step_ns=1_000_000,
-            ref_is_step=False,
-            edges=False,
-        )
+        off = position_offset(states, mcs, max_lag_s=0.2, step_ns=1_000_000, edges=False)
     except ValueError:
         return None
     # EKF(t) = truth(t - lag): the EKF's sample at t lines up with the truth at t - lag
@@ -164,96 +141,6 @@ def _skipped_text(skipped: dict[str, int]) -> str:
 
 
 # --- figures ---------------------------------------------------------------------------
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")  # files only: no display on a Pi or in CI
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def figure_s21(series: dict[str, Any], path: Path, title: str) -> Path | None:
-    rec: Recording = series["rec"]
-    if not rec.vna:
-        return None
-    plt = _plt()
-    t0 = rec.vna[0].t_ns
-    colors = {"optimal": "tab:green", "off": "tab:purple", "static": "tab:pink"}
-    fig, ax = plt.subplots(figsize=(10, 3.5))
-    labelled = label_vna(rec)
-    t = np.array([(v.t_ns - t0) / 1e9 for v, _, _ in labelled])
-    y = np.array([v.s21_db for v, _, _ in labelled])
-    ax.plot(t, y, color="0.75", lw=0.6, label="measured")
-    for kind, color in colors.items():
-        mask = np.array([k == kind for _, k, _ in labelled])
-        if mask.any():
-            ax.plot(t[mask], y[mask], ".", ms=2, color=color, label=kind)
-    w = series["window"]
-    ax.axvspan(
-        (w[0] - t0) / 1e9, (w[1] - t0) / 1e9, color="tab:blue", alpha=0.05, label="evaluated"
-    )
-    ax.set(xlabel="time (s)", ylabel="S21 (dB)", title=title)
-    ax.legend(loc="lower right", fontsize=8, ncol=5)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def figure_pose(series: dict[str, Any], path: Path, title: str) -> Path | None:
-    if "forward" not in series and "last_ekf" not in series:
-        return None
-    plt = _plt()
-    truth = series["truth"]
-    t0 = series["window"][0]
-    fig, axes = plt.subplots(2, 3, figsize=(12, 5.5), sharex=True)
-    tt = np.array([(m.t_ns - t0) / 1e9 for m in truth])
-    P = np.array([m.position_nwu_m for m in truth])
-    E = np.array([m.attitude_nwu_rad for m in truth])
-    inside = (tt >= 0) & (tt <= (series["window"][1] - t0) / 1e9)
-    names = [("roll (rad)", "pitch (rad)", "yaw (rad)"), ("x (m)", "y (m)", "z (m)")]
-    for i in range(3):
-        axes[0, i].plot(tt[inside], E[inside, i], color="gold", lw=1.5, label="truth")
-        axes[1, i].plot(tt[inside], P[inside, i], color="gold", lw=1.5, label="truth")
-    for method, color in (("forward", "tab:blue"), ("last_ekf", "tab:orange")):
-        s = series.get(method)
-        if not s:
-            continue
-        ts = (s["t_ns"] - t0) / 1e9
-        for i in range(3):
-            axes[0, i].plot(ts, s["att"][:, i], color=color, lw=0.8, label=METHOD_TITLE[method])
-            axes[1, i].plot(ts, s["pos"][:, i], color=color, lw=0.8, label=METHOD_TITLE[method])
-    for r in range(2):
-        for i in range(3):
-            axes[r, i].set_ylabel(names[r][i])
-            axes[1, i].set_xlabel("time in window (s)")
-    axes[0, 0].legend(fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def figure_errors(series: dict[str, Any], path: Path, title: str) -> Path | None:
-    if "forward" not in series and "last_ekf" not in series:
-        return None
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    for method, color in (("forward", "tab:blue"), ("last_ekf", "tab:orange")):
-        s = series.get(method)
-        if s:
-            ax.hist(s["pos_err_cm"], bins=40, alpha=0.55, color=color, label=METHOD_TITLE[method])
-    ax.set(xlabel="RIS position error (cm)", ylabel="samples", title=title)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-# --- report --------------------------------------------------------------------------
 def _fmt(v: Any, unit: str) -> str:
     if v is None:
         return "-"

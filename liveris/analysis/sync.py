@@ -8,9 +8,15 @@ clock offset. The same routine aligns motion capture with the EKF on position. P
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+
+from liveris.kernel.frames import ned_to_nwu
+from schemas.messages import McsPose, UavState
+from services.predictor.core import predict_last_ekf
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,3 +96,45 @@ def find_offset(
     if not np.isfinite(best[0]):
         raise ValueError("find_offset: the series do not overlap or are constant")
     return Offset(best[1] * step_ns, best[0], step_ns)
+
+
+def switching_offset(latched: Sequence[Any], vna: Sequence[Any], max_lag_s: float) -> Offset:
+    """The VNA's clock against the pattern log (``t_ns`` and ``hex`` of each latched
+    pattern; ``t_ns`` and ``s21_db`` of each sweep), on the optimal/off switching."""
+    if len(latched) < 2:
+        raise ValueError("too few patterns to align on")
+    x = np.array([0.0 if set(p.hex) == {"0"} else 1.0 for p in latched])
+    if x.std() == 0:
+        raise ValueError("the pattern never switched between off and on: nothing to align on")
+    return find_offset(
+        np.array([p.t_ns for p in latched], dtype=np.int64),
+        x,
+        np.array([v.t_ns for v in vna], dtype=np.int64),
+        np.array([v.s21_db for v in vna]),
+        max_lag_s=max_lag_s,
+    )
+
+
+def position_offset(
+    states: Sequence[UavState],
+    mcs: Sequence[McsPose],
+    max_lag_s: float,
+    step_ns: int | None = None,
+    edges: bool = True,
+) -> Offset:
+    """Motion capture's clock against the EKF's (offset puts EKF times on the mocap
+    clock), on the RIS position along the axis that moved most: the EKF's RIS centre
+    (its pose through the lever arm) against the tracked RIS."""
+    ekf = [predict_last_ekf(s.position_ned_m, s.attitude_ned_rad) for s in states]
+    P = np.array([ned_to_nwu(p.position_ned_m) for p in ekf])
+    axis = int(np.argmax(P.std(axis=0)))
+    return find_offset(
+        np.array([m.t_ns for m in mcs], dtype=np.int64),
+        np.array([m.position_nwu_m[axis] for m in mcs]),
+        np.array([s.t_ref_ns for s in states], dtype=np.int64),
+        P[:, axis],
+        max_lag_s=max_lag_s,
+        step_ns=step_ns,
+        ref_is_step=False,
+        edges=edges,
+    )
