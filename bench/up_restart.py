@@ -40,7 +40,7 @@ from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import children, free_port
 from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import keys
-from tests.tests_support import config  # a valid ris/config, a new pattern each seq
+from tests.support.recordings import config  # a valid ris/config, a new pattern each seq
 
 CONFIG_PERIOD_S = 0.02  # 50 Hz, the optimizer's rate
 RESTART_WINDOW_S = 1.0

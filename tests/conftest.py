@@ -1,97 +1,23 @@
-"""Shared test helpers: isolated in-process Zenoh peers on loopback, service threads."""
+"""pytest fixtures; the helpers themselves are in tests/support."""
 
 from __future__ import annotations
 
-import contextlib
 import os
 import sys
-import threading
-import time
-import uuid
-from collections.abc import Callable, Iterator
-from typing import Any
+from collections.abc import Iterator
 
 import pytest
-import zenoh
 
-from liveris.kernel.options import BusOptions
-from liveris.kernel.procs import free_port
-from liveris.kernel.service import Service, wait_alive
-
-
-class Bus:
-    """An in-process Zenoh router on a free loopback port (the test's own session), and
-    options for services that join it as clients.
-
-    Clients, not peers: peers that meet here link to each other directly as well, and
-    every test would run on a mesh that forms while it publishes (a pose the optimizer
-    got and the test's subscriber did not, once in two full runs under load). Clients
-    have one route, through this router; peers meeting at a router are what the
-    end-to-end test runs. Multicast scouting is off and every test has its own
-    namespace, so tests never see each other or anything else.
-    """
-
-    def __init__(self) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.namespace = f"test{uuid.uuid4().hex[:8]}"
-        self.options = BusOptions(
-            connect=(self.endpoint,),
-            mode="client",
-            namespace=self.namespace,
-            multicast_scouting=False,
-        )
-        hub = BusOptions(
-            listen=(self.endpoint,),
-            mode="router",
-            namespace=self.namespace,
-            multicast_scouting=False,
-        )
-        self.session = zenoh.open(hub.zenoh_config())
-        self._subs: list[Any] = []
-        _BUSES[self.namespace] = self
-
-    def key(self, key: str) -> str:
-        return f"{self.namespace}/{key}"
-
-    def put(self, key: str, payload: bytes | str) -> None:
-        self.session.put(self.key(key), payload)
-
-    def collect(self, key: str) -> list[tuple[int, bytes]]:
-        """Start collecting (t_rx_ns, payload) of a key; the list fills in the background."""
-        got: list[tuple[int, bytes]] = []
-        sub = self.session.declare_subscriber(
-            self.key(key), lambda s: got.append((time.time_ns(), s.payload.to_bytes()))
-        )
-        self._subs.append(sub)
-        return got
-
-    def close(self) -> None:
-        _BUSES.pop(self.namespace, None)
-        for sub in self._subs:
-            with contextlib.suppress(Exception):
-                sub.undeclare()
-        self.session.close()
-
-
-# Every open Bus by namespace, for running() to find the one a service is on.
-_BUSES: dict[str, Bus] = {}
-
-
-# zenoh-python runs each default (indirect) callback in a non-daemon thread of this name.
-ZENOH_CALLBACK_THREAD = "pyo3-closure"
-
-
-def _zenoh_callback_threads() -> set[threading.Thread]:
-    return {t for t in threading.enumerate() if ZENOH_CALLBACK_THREAD in t.name}
+from tests.support import Bus, until, zenoh_callback_threads
 
 
 @pytest.fixture(autouse=True)
 def no_zenoh_callback_thread_left() -> Iterator[None]:
     """A zenoh callback thread still running after a test means a session was never
     closed; pytest would then hang at exit, after every test had passed."""
-    before = _zenoh_callback_threads()
+    before = zenoh_callback_threads()
     yield
-    left = lambda: _zenoh_callback_threads() - before  # noqa: E731
+    left = lambda: zenoh_callback_threads() - before  # noqa: E731
     assert until(lambda: not left(), 2.0), (
         f"{len(left())} zenoh callback thread(s) still running: a session was not closed"
     )
@@ -100,7 +26,7 @@ def no_zenoh_callback_thread_left() -> Iterator[None]:
 def pytest_unconfigure(config: pytest.Config) -> None:
     """After the report: exit rather than wait forever on a leaked callback thread (the
     test that leaked it has already failed above)."""
-    if _zenoh_callback_threads():
+    if zenoh_callback_threads():
         print("zenoh callback threads still running: exiting without joining them")
         sys.stdout.flush()
         sys.stderr.flush()
@@ -112,57 +38,3 @@ def bus() -> Iterator[Bus]:
     b = Bus()
     yield b
     b.close()
-
-
-@contextlib.contextmanager
-def running(service: Service) -> Iterator[Service]:
-    """Open the service and run its loop in a thread; close and join on exit.
-
-    On a test's bus, returns once the bus sees the service's liveliness token, so its
-    subscriptions are in place: a sample put before then could have been dropped."""
-    service.open()
-    bus = _BUSES.get(service.bus.namespace)
-    own_session = service._session is not None  # a Chain has none of its own
-    if bus is not None and own_session and wait_alive(bus.session, bus.options, [service.name], 5):
-        service.close()  # a failed test must not leave its session's threads behind
-        raise AssertionError(f"{service.name}: its liveliness token never reached the bus")
-    errors: list[BaseException] = []
-
-    def target() -> None:
-        try:
-            service.run()  # type: ignore[attr-defined]
-        except BaseException as exc:  # surfaced in the test, not lost in the thread
-            errors.append(exc)
-
-    thread = threading.Thread(target=target, name=service.name, daemon=True)
-    thread.start()
-    try:
-        yield service
-    finally:
-        service.close()
-        thread.join(timeout=5)
-    assert not thread.is_alive(), f"{service.name} did not stop"
-    if errors:
-        raise errors[0]
-
-
-def until(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    """Wait for a condition with a deadline (polling an event source, not a sleep)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
-
-
-def connected(
-    bus: Bus, key: str, payload_fn: Callable[[], bytes], got: list, timeout_s: float = 5.0
-) -> bool:
-    """Publish until the first sample comes through: the route is then established."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        bus.put(key, payload_fn())
-        if until(lambda: len(got) > 0, 0.05):
-            return True
-    return False

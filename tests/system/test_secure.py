@@ -17,8 +17,6 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import free_port, until
-from tests_support import config
 
 from liveris.apps.cli import build_parser, main
 from liveris.kernel.config import load_toml
@@ -28,9 +26,10 @@ from liveris.kernel.procs import ProcessGroup, open_session
 from liveris.lab.fakes.flight_controller import FakeFlightController
 from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import RisApplied, keys
+from tests.support import ROOT, free_port, until
+from tests.support.recordings import config
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys, /proc")
-ROOT = Path(__file__).resolve().parents[1]
 SERVICES = ("recorder", "ris-driver", "optimizer", "predictor", "mav-ingest")
 # guest: valid credentials, but no subject in the access control: denied everything
 USERS = (*SERVICES, "operator", "guest")

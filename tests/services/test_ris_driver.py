@@ -7,13 +7,13 @@ import json
 
 import pytest
 import serial
-from conftest import Bus, running, until
-from tests_support import config
 
 from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import RisApplied, RisConfig
 from services.ris_driver.core import DriverConfig, DriverCore
 from services.ris_driver.service import RisDriverService
+from tests.support import Bus, running, until
+from tests.support.recordings import config
 
 MS = 1_000_000
 

@@ -8,7 +8,6 @@ import math
 
 import numpy as np
 import pytest
-from conftest import Bus, running, until
 
 from liveris.kernel.ris import Link
 from liveris.kernel.scenarios import SCENARIOS
@@ -20,6 +19,7 @@ from schemas import McsPose, UavState, VnaS21
 from services.mav_ingest.core import IngestConfig
 from services.mav_ingest.service import MavIngestService
 from services.optimizer.core import Optimizer, OptimizerConfig
+from tests.support import Bus, running, until
 
 G = 9.80665
 

@@ -14,13 +14,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from conftest import free_port, until
 
 from liveris.kernel.mcap_io import read_recording
 from liveris.kernel.procs import ProcessGroup
 from liveris.lab.fakes.flight_controller import FakeFlightController
 from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import keys
+from tests.support import free_port, until
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="network namespaces")
 

@@ -8,13 +8,13 @@ import sys
 from pathlib import Path
 
 import pytest
-from tests_support import tiny_flight
 
 from liveris.analysis.evaluate import load
 from liveris.kernel.procs import ProcessGroup
 from liveris.kernel.scenarios import get_scenario
 from liveris.lab import flight_demo
 from liveris.lab.flight_demo import DemoPlan, run_demo
+from tests.support.recordings import tiny_flight
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
 

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import Bus, running, until
 
 from liveris.analysis.evaluate import load
 from liveris.analysis.importer import SourceFormatError, build, read_bin, read_mcs, read_vna, write
@@ -16,8 +15,9 @@ from liveris.apps.cli import main
 from services.predictor.core import PredictorConfig
 from services.predictor.service import PredictorService
 from services.recorder.replay import ReplayService, ReplaySettings
+from tests.support import SHARED, Bus, running, until
 
-REAL_BIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "ardupilot-test.BIN"
+REAL_BIN = SHARED / "data" / "ardupilot-test.BIN"
 needs_bin = pytest.mark.skipif(not REAL_BIN.is_file(), reason="shared/data not present")
 
 

@@ -8,12 +8,12 @@ import time
 from types import SimpleNamespace
 
 import pytest
-from conftest import Bus, running, until
 
 from liveris.lab.fakes.flight_controller import FakeFlightController, Kinematics
 from schemas import UavState
 from services.mav_ingest.core import ClockSync, IngestConfig, StateAssembler
 from services.mav_ingest.service import MavIngestService
+from tests.support import Bus, running, until
 
 G = 9.80665
 MS = 1_000_000

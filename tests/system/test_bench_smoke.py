@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.support import ROOT
+
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
 
 

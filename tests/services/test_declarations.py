@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import Bus
 
 from liveris.apps.chain import CHAIN, PREDICT_OPTIMIZE
 from liveris.apps.registry import SERVICES, spec_of
@@ -19,6 +18,7 @@ from services.mav_ingest.core import IngestConfig
 from services.optimizer.service import OptimizerSettings
 from services.predictor.core import PredictorConfig
 from services.ris_driver.core import DriverConfig
+from tests.support import Bus
 
 
 def parse(verb: str, *argv: str) -> argparse.Namespace:

@@ -14,7 +14,6 @@ from pathlib import Path
 import pytest
 import yaml
 import zenoh
-from conftest import free_port, until
 
 from liveris.apps.cli import build_parser, main
 from liveris.apps.registry import spec_of, topology
@@ -23,8 +22,8 @@ from liveris.kernel.config import ConfigError, load_toml
 from liveris.kernel.options import BusOptions, bus_options
 from liveris.kernel.runner import prepare
 from schemas import keys
+from tests.support import ROOT, free_port, until
 
-ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "compose.yaml"
 # The services of a deployment, from their declarations: the simulators and the
 # replay have no account on the secure router.

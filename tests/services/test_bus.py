@@ -7,16 +7,13 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
-from conftest import Bus, running, until
 
 from liveris.kernel.inbox import Fifo, Latest
 from liveris.kernel.service import Received, Service
 from schemas import UavState, keys
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.support import ROOT, Bus, running, until
 
 
 def test_fifo_keeps_every_item_in_order_across_threads() -> None:

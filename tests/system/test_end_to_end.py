@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import free_port, until
 
 from liveris.kernel.mcap_io import read_messages
 from liveris.kernel.options import BusOptions
@@ -21,6 +20,7 @@ from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import RisApplied, RisConfig, UavState
 from services.optimizer.core import Optimizer, OptimizerConfig
 from services.predictor.core import propagate
+from tests.support import free_port, until
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
 

@@ -8,15 +8,15 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import Bus, running, until
 from mcap.reader import make_reader
-from tests_support import config as support_config
 
 from liveris.kernel.mcap_io import FlightWriter, RecordingError, read_messages, recover
 from liveris.kernel.service import Received, Service
 from schemas import RisConfig, UavState
 from services.recorder.replay import ReplayService, ReplaySettings
 from services.recorder.service import RecorderConfig, RecorderService
+from tests.support import Bus, running, until
+from tests.support.recordings import config as support_config
 
 G = 9.80665
 

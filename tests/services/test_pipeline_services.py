@@ -9,7 +9,6 @@ import time
 
 import pytest
 import zenoh
-from conftest import Bus, free_port, running, until
 
 from liveris.kernel.options import BusOptions
 from liveris.kernel.ris import Link, RisSettings
@@ -20,6 +19,7 @@ from services.optimizer.core import Optimizer, OptimizerConfig
 from services.optimizer.service import OptimizerService, OptimizerSettings, parse_mode
 from services.predictor.core import PredictorConfig, propagate
 from services.predictor.service import PredictorService
+from tests.support import Bus, free_port, running, until
 
 G = 9.80665
 

@@ -12,11 +12,12 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from tests_support import STATE, tiny_flight
 
 from liveris.apps.cli import main
+from tests.support import SHARED
+from tests.support.recordings import STATE, tiny_flight
 
-REAL_BIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "ardupilot-test.BIN"
+REAL_BIN = SHARED / "data" / "ardupilot-test.BIN"
 
 
 def mcap_corpus(d: Path) -> dict[str, bytes]:

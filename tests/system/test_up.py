@@ -19,12 +19,12 @@ from pathlib import Path
 import pytest
 import yaml
 import zenoh
-from conftest import free_port, until
 
 from liveris.apps.cli import main
 from liveris.apps.up import RestartPolicy
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import children
+from tests.support import ROOT, free_port, until
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="/proc")
 
@@ -51,7 +51,7 @@ def test_back_off_doubles_and_the_board_driver_comes_back_at_once() -> None:
 
 
 def test_a_bad_policy_is_one_line_and_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
-    root = Path(__file__).resolve().parents[1]
+    root = ROOT
     for bad in (["--max-restarts", "-1"], ["--restart-window", "0"]):
         assert main(["up", "-f", str(root / "compose.yaml"), "--dry-run", *bad]) == 2
         err = capsys.readouterr().err

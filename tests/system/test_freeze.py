@@ -13,7 +13,6 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import free_port, until
 
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import ProcessGroup, open_session
@@ -21,6 +20,7 @@ from liveris.kernel.service import query_status
 from liveris.lab.fakes.flight_controller import FakeFlightController
 from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import RisApplied, UavState
+from tests.support import free_port, until
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
 MS = 1_000_000

@@ -7,7 +7,6 @@ import math
 from pathlib import Path
 
 import pytest
-from tests_support import tiny_flight
 
 from liveris.analysis.evaluate import (
     Recording,
@@ -19,6 +18,7 @@ from liveris.analysis.evaluate import (
 )
 from liveris.apps.cli import main
 from schemas import McsPose, RisApplied, RisLatched, UavState, VnaS21
+from tests.support.recordings import tiny_flight
 
 MS = 1_000_000
 G = 9.80665
@@ -263,7 +263,7 @@ def test_a_sample_stamped_far_from_the_flight_is_skipped_not_the_flight(
     """One schema-valid state at 2**62 ns made the flight -4.6e9 s long (eval refused
     it) or, as the last state, asked the correlation for a 33.6 TiB grid (a numpy
     traceback). It is skipped and counted; the flight evaluates as without it."""
-    from tests_support import STATE
+    from tests.support.recordings import STATE
 
     far = UavState.decode(json.dumps(dict(STATE, t_rx_ns=2**62)).encode()).encode()
     mcap = tiny_flight(tmp_path / "f.mcap", extra=[("uav/state", far)])

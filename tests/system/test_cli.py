@@ -9,10 +9,10 @@ import sys
 from pathlib import Path
 
 import pytest
-from tests_support import STATE
 
 from liveris.apps.cli import main
 from schemas import RisConfig
+from tests.support.recordings import STATE
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
@@ -210,7 +210,7 @@ def test_recover_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
 
 def test_eval_cli_on_a_recorded_flight(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """eval's JSON has the documented shape; figures and report are written."""
-    from tests_support import tiny_flight
+    from tests.support.recordings import tiny_flight
 
     mcap = tiny_flight(tmp_path / "f.mcap")
     code, out, _ = run(

@@ -19,8 +19,6 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import Bus, free_port, running, until
-from tests_support import config
 
 from liveris.kernel.mcap_io import read_messages, recover
 from liveris.kernel.options import BusOptions
@@ -42,6 +40,8 @@ from services.predictor.core import PredictorConfig
 from services.predictor.service import PredictorService
 from services.ris_driver.core import DriverConfig
 from services.ris_driver.service import RisDriverService
+from tests.support import Bus, free_port, running, until
+from tests.support.recordings import config
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
 MS = 1_000_000
