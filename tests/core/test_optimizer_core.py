@@ -201,3 +201,14 @@ def test_decision_hex_has_element_0_as_msb() -> None:
 def test_geometry_is_validated(kw: dict, needle: str) -> None:
     with pytest.raises(ValueError, match=needle):
         RisGeometry(**kw)
+
+
+def test_the_solvers_are_the_schema_vocabulary() -> None:
+    """One vocabulary: the flags' choices come from schemas.messages.Solver, the
+    solvers are looked up by it."""
+    from typing import get_args
+
+    from liveris.kernel.ris import SOLVERS
+    from schemas.messages import Solver
+
+    assert list(SOLVERS) == list(get_args(Solver))
