@@ -34,19 +34,35 @@ def finite_float(text: str) -> float:
     return value
 
 
+def _folder(path: str) -> Path:
+    """An output folder, made if missing: a file there, or a path that cannot be one, is
+    one line before anything is computed."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out {out}: cannot make the folder ({exc.strerror or exc})") from None
+    return out
+
+
 def _print_json(obj: object) -> None:
     print(json.dumps(obj, allow_nan=False))
 
 
 # --- solve ----------------------------------------------------------------------------
 def cmd_solve(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from liveris.kernel.ris import SOLVERS, ChannelModel, RisSettings, bits_to_str
     from schemas.messages import bits_to_hex
 
     ris = from_args(RisSettings, "ris", args)
     scenario, geometry = ris.preset, ris.geometry
     x, y, z, roll, pitch, yaw = args.ris_pose
-    h = ChannelModel(geometry, ris.link()).cascaded((x, y, z), (roll, pitch, yaw))
+    with np.errstate(all="ignore"):  # a pose 1e308 m away: said below, not warned
+        h = ChannelModel(geometry, ris.link()).cascaded((x, y, z), (roll, pitch, yaw))
+    if not np.isfinite(h).all() or not h.any():
+        raise UsageError("--ris-pose: no channel at that pose (too far, or on an antenna)")
     sol = SOLVERS[ris.solver](h, geometry.amplitude_180)
     bits = bits_to_str(sol.bits)
     out = {
@@ -120,8 +136,7 @@ def cmd_schema(args: argparse.Namespace) -> int:
         if name not in by_name:
             raise UsageError(f"unknown message {name!r} (known: {', '.join(by_name)})")
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
+        out = _folder(args.out)
         for name in names:
             (out / f"{name}.schema.json").write_text(
                 json.dumps(by_name[name].json_schema(), indent=2) + "\n"
@@ -158,16 +173,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
     # Checked here, before any process starts (a bad one was "predictor died").
     ris = from_args(RisSettings, "ris", args)
     predictor = _predictor_config(args, auto=True)
+    if not 5 <= args.duration <= 3600:
+        raise UsageError(f"--duration must be 5 to 3600 s of hover, got {args.duration}")
+    if not 0 <= args.seed < 2**63:
+        raise UsageError(f"--seed must be in 0..2**63-1, got {args.seed}")
     if args.offline:
         from liveris.lab.demo import run_offline_demo
 
-        return run_offline_demo(ris.preset, args.duration, args.seed)
+        return run_offline_demo(ris, args.duration, args.seed, predictor.fixed_t_pred_s)
     import datetime
 
     from liveris.lab.flight_demo import DemoPlan, run_demo
 
-    if not 5 <= args.duration <= 3600:
-        raise UsageError(f"--duration must be 5 to 3600 s of hover, got {args.duration}")
     if args.out is not None and not args.out.strip():
         raise UsageError("--out: an empty path (leave it out for runs/<date-time>)")
     if args.out:
@@ -202,7 +219,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     for p in paths:
         if not p.is_file():
             raise UsageError(f"no such file: {p}")
-    out = Path(args.out) if args.out else None
+    out = _folder(args.out) if args.out else None
     return run_eval(
         paths,
         out,
@@ -217,11 +234,23 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_import(args: argparse.Namespace) -> int:
     from liveris.analysis.importer import SourceFormatError, build, write
+    from liveris.kernel.config import MAX_SECONDS
 
     if not any((args.bin, args.mcs, args.vna, args.ris_log)):
         raise UsageError("give at least one of --bin, --mcs, --vna, --ris-log")
-    if not 1 <= args.ris_elements <= 4096:
-        raise UsageError(f"--ris-elements must be within 1..4096, got {args.ris_elements}")
+    for flag, value in (
+        ("--mcs-offset-s", args.mcs_offset_s),
+        ("--vna-offset-s", args.vna_offset_s),
+        ("--fc-offset-s", args.fc_offset_s),
+    ):
+        if value is not None and abs(value) > MAX_SECONDS:
+            raise UsageError(f"{flag}: at most {MAX_SECONDS:g} s either way, got {value:g}")
+    from liveris.kernel.ris import MAX_ELEMENTS
+
+    if not 1 <= args.ris_elements <= MAX_ELEMENTS:
+        raise UsageError(
+            f"--ris-elements must be within 1..{MAX_ELEMENTS}, got {args.ris_elements}"
+        )
     if Path(args.output).exists():  # before the sources are read: they may take a while
         raise UsageError(f"-o {args.output} exists: refusing to overwrite it")
     try:
@@ -307,16 +336,28 @@ def cmd_router(args: argparse.Namespace) -> int:
     conf = options.zenoh_config()
     if args.zenoh_config:
         # a full zenoh configuration (auth, access control): the file decides
-        try:
-            conf = zenoh.Config.from_file(args.zenoh_config)
-        except Exception as exc:  # zenoh reports parse errors as its own exception type
-            raise UsageError(f"--zenoh-config {args.zenoh_config}: {exc}") from None
+        conf = router_config(args.zenoh_config)
         if args.listen:
             conf.insert_json5("listen/endpoints", json.dumps(args.listen))
     with zenoh.open(conf) as session:
         log.info("router %s up (%s)", session.zid(), args.zenoh_config or ", ".join(options.listen))
         wait_until_set(stop)
     return 0
+
+
+def router_config(path: str) -> Any:
+    """A router's zenoh configuration file, read as the router will (liveris up checks
+    it before it starts anything)."""
+    import zenoh
+
+    from liveris.kernel.logs import zenoh_error_text
+
+    if not Path(path).is_file():
+        raise UsageError(f"--zenoh-config {path}: no such file")
+    try:
+        return zenoh.Config.from_file(path)
+    except Exception as exc:  # zenoh reports parse errors as its own exception type
+        raise UsageError(f"--zenoh-config {path}: {zenoh_error_text(exc)}") from None
 
 
 def cmd_up(args: argparse.Namespace) -> int:
@@ -365,6 +406,13 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reraise(exc: BaseException) -> Callable[[argparse.Namespace], int]:
+    def fail(_args: argparse.Namespace) -> int:
+        raise exc
+
+    return fail
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The whole command line, or only service ``only``'s (what ``main`` runs)."""
     parser = argparse.ArgumentParser(
@@ -372,7 +420,15 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for verb in [only] if only else SERVICES:
-        spec = spec_of(verb)
+        try:
+            spec = spec_of(verb)
+        except ImportError as exc:
+            if only:
+                raise
+            # A broken module (a simulator's) takes its own verb down, not the others.
+            p = sub.add_parser(verb, help=f"(cannot be loaded: {exc})")
+            p.set_defaults(func=_reraise(exc))
+            continue
         p = sub.add_parser(verb, help=spec.summary, description=spec.summary)
         add_service_arguments(p, spec)
         p.set_defaults(func=lambda args, spec=spec: run(spec, args))

@@ -144,7 +144,7 @@ def local_argv(name: str, svc: dict[str, Any], base: Path, env: dict[str, str]) 
                 raise UsageError(f"{name}: --config without a file in {command}")
             args += ["--zenoh-config", host(command[at])]
         return args
-    if not command or command[0] != "liveris":
+    if len(command) < 2 or command[0] != "liveris":
         raise UsageError(f"{name}: command is not a liveris invocation: {command}")
     return [host(a) for a in command[1:]]
 
@@ -190,7 +190,7 @@ def check_command(name: str, argv: list[str]) -> None:
     """The service's arguments parsed, and its settings and bus options read from them
     and its config file, as the service will: a bad one is one line before anything
     starts (not five restarts of a service that exits at once). Nothing is opened."""
-    from liveris.apps.cli import build_parser
+    from liveris.apps.cli import build_parser, router_config
     from liveris.apps.registry import SERVICES, spec_of
     from liveris.kernel.runner import prepare
 
@@ -201,10 +201,11 @@ def check_command(name: str, argv: list[str]) -> None:
     except SystemExit:
         lines = err.getvalue().strip().splitlines()
         raise UsageError(f"{name}: {lines[-1] if lines else argv}") from None
-    if args.command not in SERVICES:
-        return
     try:
-        prepare(spec_of(args.command), args)
+        if args.command == "router" and args.zenoh_config:
+            router_config(args.zenoh_config)
+        elif args.command in SERVICES:
+            prepare(spec_of(args.command), args)
     except LiverisError as exc:
         raise UsageError(f"{name}: {exc}") from None
 

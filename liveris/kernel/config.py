@@ -57,7 +57,7 @@ def _convert(where: str, tp: Any, value: Any) -> Any:
                 return _convert(where, arg, value)
             except ConfigError:
                 pass
-        raise ConfigError(f"{where}: {' or '.join(map(_describe, args))}, got {value!r}")
+        raise ConfigError(f"{where}: {' or '.join(map(_describe, args))}, got {_show(value)}")
     if dataclasses.is_dataclass(tp):
         if isinstance(value, tp):  # built from its own table (liveris.kernel.declare)
             return value
@@ -66,31 +66,35 @@ def _convert(where: str, tp: Any, value: Any) -> Any:
         return build(tp, value, where)
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+            raise ConfigError(f"{where}: expected true or false, got {_show(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+            raise ConfigError(f"{where}: expected an integer, got {_show(value)}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
+            raise ConfigError(f"{where}: expected a number, got {_show(value)}")
+        try:
+            value = float(value)
+        except OverflowError:  # an integer of 400 digits
+            raise ConfigError(f"{where}: too large to be a number") from None
         if not math.isfinite(value):
             raise ConfigError(f"{where}: must be finite, got {value}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
+            raise ConfigError(f"{where}: expected a string, got {_show(value)}")
         return value
     if origin is Literal:
         if value not in get_args(tp):
             allowed = ", ".join(map(str, get_args(tp)))
-            raise ConfigError(f"{where}: expected one of {allowed}, got {value!r}")
+            raise ConfigError(f"{where}: expected one of {allowed}, got {_show(value)}")
         return value
     if origin is tuple:
         args = get_args(tp)
         if not isinstance(value, list):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
+            raise ConfigError(f"{where}: expected a list, got {_show(value)}")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_convert(f"{where}[{i}]", args[0], v) for i, v in enumerate(value))
         if len(value) != len(args):
@@ -117,7 +121,7 @@ def build(cls: type[T], table: dict[str, Any], section: str) -> T:
     for key in table:
         if key not in fields:
             known = ", ".join(fields)
-            raise ConfigError(f"{section}.{key}: unknown setting (known: {known})")
+            raise ConfigError(f"{section}.{printable(key)}: unknown setting (known: {known})")
     kwargs = {k: _convert(f"{section}.{k}", hints[k], v) for k, v in table.items()}
     try:
         return cls(**kwargs)
@@ -127,6 +131,18 @@ def build(cls: type[T], table: dict[str, Any], section: str) -> T:
         text = str(exc)
         # Dataclass checks name their own field; prefix the section once.
         raise ConfigError(f"{section}.{text}" if not text.startswith(section) else text) from None
+
+
+def _show(value: Any) -> str:
+    """A value in an error line: repr (one line), cut to a readable length."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def printable(key: str) -> str:
+    """A TOML key as one line: a quoted key may hold a newline or control characters,
+    which would make a one-line error two (or forge a line of the log)."""
+    return key if key.isprintable() and len(key) <= 64 else repr(key[:64])
 
 
 def require_positive(

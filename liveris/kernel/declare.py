@@ -27,7 +27,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Generic, Literal, TypeVar, get_args, get_origin
 
-from liveris.kernel.config import ConfigError, build, section
+from liveris.kernel.config import ConfigError, build, printable, section
 
 if typing.TYPE_CHECKING:
     from liveris.kernel.options import BusOptions
@@ -230,10 +230,11 @@ def load(
     for f in fields.values():
         if _TABLE in f.metadata:
             sub = f.metadata[_TABLE]
+            theirs = {g.name for g in dataclasses.fields(hints[f.name])}
             for key in own:
-                if key == f.name or key in {g.name for g in dataclasses.fields(hints[f.name])}:
+                if key == f.name or (key in theirs and key not in fields):
                     raise ConfigError(
-                        f"{name}.{key}: a setting of [{sub}] (shared), not of [{name}]"
+                        f"{name}.{printable(key)}: a setting of [{sub}] (shared), not of [{name}]"
                     )
             own[f.name] = load(hints[f.name], sub, doc, given)
     for (tbl, key), value in given.items():
@@ -267,9 +268,12 @@ class ServiceSpec(Generic[C]):
     # Given a router and no mode, a client (the replay: a peer links to each service
     # once it hears of them, and samples put while the routes moved were lost).
     client_with_router: bool = False
+    # Flags of a shared table that mean nothing to this service (sim-vna: --solver).
+    without: frozenset[str] = frozenset()
 
     def flags(self) -> list[Flag]:
-        return flags_of(self.settings, self.table or "", self.renames)
+        found = flags_of(self.settings, self.table or "", self.renames)
+        return [f for f in found if f.option not in self.without]
 
     def add_arguments(self, parser: argparse.ArgumentParser) -> None:
         for flag in self.flags():

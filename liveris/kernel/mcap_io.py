@@ -5,6 +5,7 @@ reading them back and salvaging damaged ones, both through the lenient reader
 from __future__ import annotations
 
 import datetime
+import errno
 import itertools
 import json
 from collections.abc import Callable, Iterable, Iterator
@@ -68,7 +69,10 @@ def create_new(path: str | Path) -> IO[bytes]:
     """Open a new file for writing, its folder created if missing. Never an existing
     file: O_EXCL refuses one even when it appears between a check and the open."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:  # a file where the folder would be: not "this name is taken"
+        raise NotADirectoryError(errno.ENOTDIR, "not a folder", str(path.parent)) from None
     return open(path, "xb")
 
 

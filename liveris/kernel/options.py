@@ -6,10 +6,11 @@ from __future__ import annotations
 import argparse
 import ipaddress
 import json
+import re
 import socket
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
 
@@ -76,6 +77,10 @@ def _loopback(address: str) -> bool:
     return ip.is_loopback or (mapped is not None and mapped.is_loopback)
 
 
+_NAMESPACE = re.compile(r"[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*")
+_ENDPOINT = re.compile(r"[a-z][a-z0-9+\-]*/\S+")
+
+
 @dataclass(frozen=True, slots=True)
 class BusOptions:
     """How a process joins the bus (the common command-line options)."""
@@ -100,6 +105,20 @@ class BusOptions:
             raise ValueError(f"zenoh.mode: must be peer, client or router, got {self.mode!r}")
         if self.namespace.startswith("/") or self.namespace.endswith("/"):
             raise ValueError("zenoh.namespace: no leading or trailing '/'")
+        # A namespace is a plain prefix: with a wildcard a service would publish on,
+        # and listen to, every rig's keys; zenoh refuses other odd ones only later.
+        if self.namespace and not _NAMESPACE.fullmatch(self.namespace):
+            raise ValueError(
+                f"zenoh.namespace: letters, digits and - _ . chunks between '/', "
+                f"got {self.namespace[:40]!r}"
+            )
+        for what, endpoints in (("connect", self.connect), ("listen", self.listen)):
+            for e in endpoints:
+                if not _ENDPOINT.fullmatch(e):
+                    raise ValueError(
+                        f"zenoh.{what}: an endpoint is PROTOCOL/ADDRESS, e.g. "
+                        f"tcp/127.0.0.1:7447, got {e[:60]!r}"
+                    )
         if self.mode == "client" and not self.connect:
             raise ValueError("zenoh.mode: client needs at least one --connect endpoint")
         if self.low_latency and self.mode == "peer":
@@ -190,6 +209,20 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+@dataclass(frozen=True, slots=True)
+class ZenohTable:
+    """The [zenoh] table of a config file, as written (the command line goes over it)."""
+
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    mode: Literal["peer", "client", "router"] | None = None
+    namespace: str = ""
+    multicast_scouting: bool | None = None
+    low_latency: bool = False
+    user: str | None = None
+    password_file: str | None = None
+
+
 def bus_options(
     args: argparse.Namespace,
     doc: dict[str, Any],
@@ -202,38 +235,23 @@ def bus_options(
     then defaults to client, as authentication and access control live in the router.
     ``client_with_router``: given a router (``connect``) and no mode, a client (a tool
     that asks the router, and scouts nothing)."""
-    from liveris.kernel.config import ConfigError, section
+    from liveris.kernel.config import ConfigError, build, section
 
-    table = section(doc, "zenoh")
-    known = {
-        "connect",
-        "listen",
-        "mode",
-        "namespace",
-        "multicast_scouting",
-        "low_latency",
-        "user",
-        "password_file",
-    }
-    for k in table:
-        if k not in known:
-            raise ConfigError(f"zenoh.{k}: unknown setting (known: {', '.join(sorted(known))})")
-    scouting = table.get("multicast_scouting")
-    if scouting is not None and not isinstance(scouting, bool):
-        raise ConfigError(f"zenoh.multicast_scouting: expected true or false, got {scouting!r}")
-    user = table.get("user") or (service if table.get("password_file") else None)
-    connect = tuple(args.connect or table.get("connect", ()))
+    z = build(ZenohTable, dict(section(doc, "zenoh")), "zenoh")  # types checked, one line
+    scouting = z.multicast_scouting
+    user = z.user or (service if z.password_file else None)
+    connect = tuple(args.connect or z.connect)
     client_by_default = user is not None or (client_with_router and bool(connect))
     try:
         return BusOptions(
             connect=connect,
-            listen=tuple(args.listen or table.get("listen", ())),
-            mode=args.mode or table.get("mode") or ("client" if client_by_default else "peer"),
-            namespace=args.namespace if args.namespace is not None else table.get("namespace", ""),
+            listen=tuple(args.listen or z.listen),
+            mode=args.mode or z.mode or ("client" if client_by_default else "peer"),
+            namespace=args.namespace if args.namespace is not None else z.namespace,
             multicast_scouting=False if args.no_multicast_scouting else scouting,
-            low_latency=args.low_latency or bool(table.get("low_latency", False)),
+            low_latency=args.low_latency or z.low_latency,
             user=user,
-            password=_read_password(table.get("password_file"), service),
+            password=_read_password(z.password_file, service),
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None

@@ -34,6 +34,12 @@ TWO_PI = 2 * math.pi
 PAPER_C_RAD = np.arange(8) * (math.pi / 4)
 
 ElementOrder = Literal["row_major", "column_major"]
+# The most elements a board may have: 1024 hex digits a command, far past any 1-bit
+# RIS built (the paper's has 120), and a channel of a few MB at most.
+MAX_ELEMENTS = 4096
+# Carriers from 1 MHz to 1 THz: past that the wavelength or the 1/nu^2 factor of eq. (2)
+# is no number a channel is made of.
+CARRIER_RANGE_HZ = (1e6, 1e12)
 # The paper's RIS centre: 265 mm below the body origin, no x-y offset (body FRD).
 DEFAULT_LEVER_ARM_FRD_M: V3 = (0.0, 0.0, 0.265)
 
@@ -57,8 +63,10 @@ class RisGeometry:
     amplitude_180: float = DEFAULT_AMPLITUDE_180
 
     def __post_init__(self) -> None:
-        if self.rows < 1 or self.cols < 1:
-            raise ValueError(f"geometry.rows/cols: must be >= 1, got {self.rows} x {self.cols}")
+        if self.rows < 1 or self.cols < 1 or self.rows * self.cols > MAX_ELEMENTS:
+            raise ValueError(
+                f"geometry.rows/cols: 1 to {MAX_ELEMENTS} elements, got {self.rows} x {self.cols}"
+            )
         for name in ("pitch_x_m", "pitch_y_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -109,8 +117,9 @@ class Link:
             v = getattr(self, name)
             if len(v) != 3 or not all(math.isfinite(c) for c in v):
                 raise ValueError(f"{name}: must be three finite numbers")
-        if not (math.isfinite(self.carrier_hz) and self.carrier_hz > 0):
-            raise ValueError(f"carrier_hz: must be positive, got {self.carrier_hz}")
+        lo, hi = CARRIER_RANGE_HZ
+        if not (math.isfinite(self.carrier_hz) and lo <= self.carrier_hz <= hi):
+            raise ValueError(f"carrier_hz: must be in [{lo:g}, {hi:g}] Hz, got {self.carrier_hz}")
 
 
 class ChannelModel:

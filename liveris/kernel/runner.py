@@ -31,10 +31,22 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-v", "--verbose", action="store_true")
     p.add_argument(
         "--rt-priority",
-        type=int,
+        type=_priority,
         metavar="N",
         help="run under SCHED_FIFO at priority N (1-99): real-time scheduling",
     )
+
+
+def _priority(text: str) -> int:
+    """argparse type of --rt-priority: SCHED_FIFO's 1..99, refused while parsing (so
+    liveris up refuses it before it starts anything)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 1 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"must be within 1..99, got {value}")
+    return value
 
 
 def add_service_arguments(p: argparse.ArgumentParser, spec: ServiceSpec[Any]) -> None:

@@ -12,8 +12,7 @@ import math
 import numpy as np
 
 from liveris.kernel.frames import G_NED_M_S2, euler_zyx_to_matrix
-from liveris.kernel.ris import DEFAULT_LEVER_ARM_FRD_M, Link, h_effective
-from liveris.kernel.scenarios import Scenario
+from liveris.kernel.ris import DEFAULT_LEVER_ARM_FRD_M, RisSettings, h_effective
 from schemas.messages import UavState
 from services.optimizer.core import Optimizer, OptimizerConfig
 from services.predictor.core import DEFAULT_T_PRED_S, propagate
@@ -52,18 +51,28 @@ def _truth(sway_p: _Sway, sway_e: _Sway, base_ned: np.ndarray, t: float):
     return p, v, e, f_body, w
 
 
-def run_offline_demo(scenario: Scenario, duration_s: float, seed: int) -> int:
+def run_offline_demo(
+    ris: RisSettings, duration_s: float, seed: int, t_pred_s: float = DEFAULT_T_PRED_S
+) -> int:
+    """Both cores on a synthetic hover of ``duration_s``, the RIS and solver of ``ris``."""
+    scenario = ris.preset
     rng = np.random.default_rng(seed)
     lever = np.array(DEFAULT_LEVER_ARM_FRD_M)
     target_ned = np.array(scenario.ris_target_nwu_m) * np.array([1, -1, -1])
     base_ned = target_ned - lever  # level: the lever arm points straight down
     sway_p = _Sway(rng, np.array([0.04, 0.04, 0.015]))
     sway_e = _Sway(rng, np.array([0.02, 0.02, 0.01]))
-    link = Link(scenario.tx_nwu_m, scenario.rx_nwu_m)
-    opt = Optimizer(OptimizerConfig(link=link, static_position_nwu_m=scenario.ris_target_nwu_m))
+    opt = Optimizer(
+        OptimizerConfig(
+            link=ris.link(),
+            geometry=ris.geometry,
+            solver=ris.solver,
+            static_position_nwu_m=scenario.ris_target_nwu_m,
+        )
+    )
     channel = opt.channel
     amp = opt.config.geometry.amplitude_180
-    T = DEFAULT_T_PRED_S
+    T = t_pred_s
     n = int(duration_s * RATE_HZ)
     err_cm: dict[str, list[float]] = {"forward": [], "last_ekf": []}
     gain_db: dict[str, list[float]] = {"forward": [], "last_ekf": [], "static": [], "off": []}

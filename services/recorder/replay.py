@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import zenoh
@@ -117,6 +118,8 @@ class ReplaySettings:
     )
 
     def __post_init__(self) -> None:
+        if not Path(self.file).is_file():  # read when the service is built; said before
+            raise ValueError(f"file: no such file: {self.file}")
         if self.speed != "max" and not 1e-3 <= self.speed <= 1e6:
             raise ValueError(f"speed: from 0.001 to 1e6, or max, got {self.speed}")
         require_positive(

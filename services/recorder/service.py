@@ -14,6 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import zenoh
+
 from liveris import __version__
 from liveris.errors import RunError, UsageError
 from liveris.kernel.declare import ServiceSpec, setting
@@ -44,6 +46,10 @@ class RecorderConfig:
             raise ValueError(f"flush_s: must be in (0, 10], got {self.flush_s}")
         if self.chunk_size < 1024:
             raise ValueError(f"chunk_size: must be at least 1024, got {self.chunk_size}")
+        try:
+            zenoh.KeyExpr(self.key)
+        except Exception:  # zenoh's own error type: not a key expression
+            raise ValueError(f"key: not a key expression: {self.key[:60]!r}") from None
 
 
 class RecorderService(Service):

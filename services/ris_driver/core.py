@@ -25,7 +25,7 @@ from typing import Literal
 
 from liveris.kernel.config import MAX_BAUD, require_positive
 from liveris.kernel.declare import setting, table
-from liveris.kernel.ris import RisSettings, bits_to_str
+from liveris.kernel.ris import MAX_ELEMENTS, RisSettings, bits_to_str
 from schemas.messages import RisApplied, RisConfig, bits_to_hex
 
 OK_REPLY = b"#OK"
@@ -77,8 +77,8 @@ class DriverConfig:
     ris: RisSettings = table("ris", RisSettings)
 
     def __post_init__(self) -> None:
-        if self.n_elements < 1:
-            raise ValueError(f"n_elements: must be >= 1, got {self.n_elements}")
+        if not 1 <= self.n_elements <= MAX_ELEMENTS:
+            raise ValueError(f"n_elements: must be in 1..{MAX_ELEMENTS}, got {self.n_elements}")
         if not 0 < self.baud <= MAX_BAUD:
             raise ValueError(f"baud: must be in 1..{MAX_BAUD}, got {self.baud}")
         require_positive(self, "max_rate_hz", at_most=10_000.0)

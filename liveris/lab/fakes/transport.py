@@ -12,6 +12,8 @@ import threading
 import tty
 from pathlib import Path
 
+from liveris.errors import UsageError
+
 
 class Transport:
     description = ""
@@ -28,14 +30,23 @@ class Transport:
 
 class PtyTransport(Transport):
     def __init__(self, link: str | None = None) -> None:
+        self.link = Path(link) if link else None
+        # Only a link (a pty's, left by an earlier run) is replaced: a file or folder
+        # at that path is someone's, and stays.
+        if self.link is not None and self.link.exists() and not self.link.is_symlink():
+            raise UsageError(f"--link {link}: exists and is not a symlink; not replacing it")
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         self.device = os.ttyname(self._slave)
-        self.link = Path(link) if link else None
         if self.link is not None:
-            with contextlib.suppress(FileNotFoundError):
-                self.link.unlink()
-            self.link.symlink_to(self.device)
+            try:
+                with contextlib.suppress(FileNotFoundError):
+                    if self.link.is_symlink():
+                        self.link.unlink()
+                self.link.symlink_to(self.device)
+            except OSError as exc:
+                self.close()
+                raise UsageError(f"--link {link}: cannot make the link ({exc.strerror})") from None
         self.description = str(self.link or self.device)
         self._lock = threading.Lock()
 

@@ -15,12 +15,14 @@ from typing import Any
 
 import numpy as np
 
-from liveris.kernel.config import require_positive
+from liveris.errors import UsageError
+from liveris.kernel.config import MAX_BAUD, require_positive
 from liveris.kernel.declare import ServiceSpec, setting
 from liveris.kernel.frames import euler_ned_to_nwu, ned_to_nwu
 from liveris.kernel.inbox import wait_until_set
 from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
+from liveris.kernel.ris import MAX_ELEMENTS
 from liveris.kernel.scenarios import get_scenario
 from liveris.kernel.service import Received, Service
 from liveris.lab.fakes.flight_controller import FakeFlightController, Kinematics
@@ -66,6 +68,13 @@ class SimUavSettings:
             raise ValueError(f"mcs_rate_hz: must be in (0, 1000], got {self.mcs_rate_hz}")
         if sum(x is not None for x in (self.link, self.device, self.udp, self.tcp)) > 1:
             raise ValueError("link: choose one of --link, --device, --udp, --tcp")
+        for name in ("udp", "tcp"):
+            if getattr(self, name) is not None:
+                host_port(name, getattr(self, name))
+        if self.seed is not None and not 0 <= self.seed < 2**63:
+            raise ValueError(f"seed: must be in 0..2**63-1, got {self.seed}")
+        if not 0 < self.baud <= MAX_BAUD:
+            raise ValueError(f"baud: must be in 1..{MAX_BAUD}, got {self.baud}")
         if self.scenario is not None:
             try:
                 get_scenario(self.scenario)
@@ -82,6 +91,14 @@ class SimUavSettings:
         return v
 
 
+def host_port(name: str, text: str) -> tuple[str, int]:
+    """HOST:PORT of --udp/--tcp, checked before anything opens."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"{name}: expected HOST:PORT with a port 1-65535, got {text!r}")
+    return host, int(port)
+
+
 class SimUavService(Service):
     """A flight controller flying the vehicle model, plus the motion-capture system."""
 
@@ -92,7 +109,10 @@ class SimUavService(Service):
         self.sim = VehicleSim(vehicle)
         self._lock = threading.Lock()
         s = settings
-        self.transport = open_transport(s.link, s.device, s.baud, s.udp, s.tcp)
+        try:
+            self.transport = open_transport(s.link, s.device, s.baud, s.udp, s.tcp)
+        except (OSError, ValueError, OverflowError) as exc:  # SerialException is an OSError
+            raise UsageError(f"cannot open the flight controller's link: {exc}") from None
         self.fc = FakeFlightController(self._script, s.highres_imu, transport=self.transport)
         self.rng = np.random.default_rng(vehicle.seed + 1000)
         self.phase = ""
@@ -203,8 +223,8 @@ class SimRisSettings:
     )
 
     def __post_init__(self) -> None:
-        if self.n_elements < 1 or self.baud <= 0:
-            raise ValueError("n_elements, baud: must be positive")
+        if not 1 <= self.n_elements <= MAX_ELEMENTS or self.baud <= 0:
+            raise ValueError(f"n_elements, baud: 1..{MAX_ELEMENTS} elements, a positive baud")
         require_positive(self, "latency_timer_ms", "processing_ms", allow_zero=True, at_most=1e4)
 
 
@@ -349,4 +369,5 @@ SIM_VNA = ServiceSpec(
     publishes=(keys.VNA_S21,),
     subscribes=(keys.RIS_LATCHED, keys.MCS_POSE),
     make=SimVnaService,
+    without=frozenset({"--solver"}),  # the VNA measures, it solves nothing
 )

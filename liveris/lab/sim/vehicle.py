@@ -91,6 +91,8 @@ class VehicleConfig:
     ekf_att_std_rad: float = 0.002
 
     def __post_init__(self) -> None:
+        if not 0 <= self.seed < 2**63:
+            raise ValueError(f"seed: must be in 0..2**63-1, got {self.seed}")
         require_positive(
             self,
             "dt_s",

@@ -20,7 +20,7 @@ import numpy as np
 
 from liveris.kernel.declare import setting, table
 from liveris.kernel.frames import V3, euler_zyx_to_matrix
-from liveris.kernel.ris import DEFAULT_CARRIER_HZ, SPEED_OF_LIGHT_M_S, RisGeometry, RisSettings
+from liveris.kernel.ris import SPEED_OF_LIGHT_M_S, RisGeometry, RisSettings
 
 DEFAULT_FREQS_HZ = np.linspace(5.225e9, 5.875e9, 201)
 
@@ -28,7 +28,6 @@ DEFAULT_FREQS_HZ = np.linspace(5.225e9, 5.875e9, 201)
 @dataclass(frozen=True, slots=True)
 class VnaConfig:
     seed: int = setting(2, help="element spread and noise seed")
-    carrier_hz: float = DEFAULT_CARRIER_HZ
     f_start_hz: float = 5.225e9
     f_stop_hz: float = 5.875e9
     points: int = 201
@@ -48,9 +47,18 @@ class VnaConfig:
     # model of the channel differs on purpose, the room does not).
     ris: RisSettings = table("ris", RisSettings)
 
+    @property
+    def carrier_hz(self) -> float:
+        """The link's carrier ([ris] carrier_hz): the frequency S21 is reported at."""
+        return self.ris.carrier_hz
+
     def __post_init__(self) -> None:
-        if self.points < 1 or not self.f_start_hz < self.f_stop_hz:
-            raise ValueError("points/f_start_hz/f_stop_hz: an increasing band of >= 1 point")
+        if not 1 <= self.points <= 100_001 or not self.f_start_hz < self.f_stop_hz:
+            raise ValueError(
+                "points/f_start_hz/f_stop_hz: an increasing band of 1 to 100001 points"
+            )
+        if not 0 <= self.seed < 2**63:
+            raise ValueError(f"seed: must be in 0..2**63-1, got {self.seed}")
         if not (0 < self.horn_hpbw_deg < 180):
             raise ValueError(f"horn_hpbw_deg: must be in (0, 180), got {self.horn_hpbw_deg}")
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):

@@ -1,0 +1,151 @@
+"""Hostile input on every edge the command line has: one line on stderr and exit code 2
+(only a LiverisError is turned into a line, so each of these was a traceback, or worse,
+until its check was added), and nothing of the user's harmed."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from liveris.apps.cli import main
+from liveris.apps.registry import spec_of
+from liveris.kernel.declare import load
+from liveris.lab.sim.vna import VnaConfig
+from tests.support import ROOT
+
+POSE = ["--ris-pose", "1.2", "0", "2", "0", "0", "0"]
+NINES = "9" * 400
+
+
+def one_line_exit_2(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:  # argparse refuses it while parsing
+        code = exc.code  # type: ignore[assignment]
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.strip().splitlines() if ln and not ln.startswith("usage:")]
+    lines = [ln for ln in lines if not ln.startswith(" ")]  # argparse's usage wraps
+    assert code == 2, err
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["solve", "--ris-pose", "1e308", "0", "2", "0", "0", "0", "--json"], "no channel"),
+        (["solve", *POSE, "--carrier-hz", "1e308", "--json"], "ris.carrier_hz: must be in"),
+        (["demo", "--offline", "--duration", "0"], "--duration"),
+        (["demo", "--offline", "--duration", "5", "--seed", "-1"], "--seed"),
+        (["demo", "--t-pred", "foo"], "expected a number or auto"),
+        (["demo", "--t-pred", "5"], "predictor.t_pred_s: must be within"),
+        (["sim-uav", "--seed", "-1"], "sim_uav.seed"),
+        (["sim-uav", "--udp", "garbage"], "sim_uav.udp: expected HOST:PORT"),
+        (["sim-uav", "--tcp", "127.0.0.1:abc"], "sim_uav.tcp: expected HOST:PORT"),
+        (["sim-vna", "--seed", "-1"], "sim_vna.seed"),
+        (["predictor", "--namespace", "a*b"], "zenoh.namespace"),
+        (["predictor", "--connect", "garbage"], "zenoh.connect: an endpoint is"),
+        (["predictor", "--rt-priority", "500"], "--rt-priority"),
+        (["import", "--ris-log", "x.csv", "--mcs-offset-s", "1e308", "-o", "o.mcap"], "--mcs"),
+    ],
+)
+def test_bad_command_lines(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, argv: list[str], needle: str
+) -> None:
+    argv = [str(tmp_path / a) if a in ("x.csv", "o.mcap") else a for a in argv]
+    assert needle in one_line_exit_2(capsys, *argv)
+
+
+@pytest.mark.parametrize(
+    ("toml", "verb", "needle"),
+    [
+        (f"[predictor]\nt_pred_s = {NINES}\n", "predictor", "predictor.t_pred_s: a number"),
+        (f"[ris]\ncarrier_hz = {NINES}\n", "optimizer", "ris.carrier_hz: too large"),
+        ("[zenoh]\nconnect = 5\n", "predictor", "zenoh.connect: expected a list"),
+        ("[zenoh]\nnamespace = 5\n", "optimizer", "zenoh.namespace: expected a string"),
+        ("[zenoh]\npassword_file = 5\n", "ris-driver", "zenoh.password_file: expected a str"),
+        ('[zenoh]\nlow_latency = "no"\n', "predictor", "zenoh.low_latency: expected true"),
+        ("[ris.geometry]\nrows = 100000\ncols = 100000\n", "optimizer", "geometry.rows/cols"),
+        ('[ris_driver]\nn_elements = 1000000000000\nfallback = "off"\n', "ris-driver", "n_elem"),
+        (f"[sim_vna]\npoints = {NINES[:50]}\n", "sim-vna", "sim_vna.points"),
+        ('[recorder]\nkey = ""\n', "recorder", "recorder.key: not a key expression"),
+        ('[predictor]\n"evil\\nliveris predictor: started OK" = 1\n', "predictor", "'evil\\n"),
+    ],
+)
+def test_bad_config_files(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, toml: str, verb: str, needle: str
+) -> None:
+    f = tmp_path / "bad.toml"
+    f.write_text(toml)
+    assert needle in one_line_exit_2(capsys, verb, "--config", str(f))
+
+
+def test_the_vna_carrier_is_the_links(tmp_path: Path) -> None:
+    """sim-vna reads [ris] for its antennas and carrier; --carrier-hz reaches its model,
+    and --solver, which it has no use for, is not one of its flags."""
+    spec = spec_of("sim-vna")
+    assert "--solver" not in [f.option for f in spec.flags()]
+    cfg = load(VnaConfig, "sim_vna", {"ris": {"carrier_hz": 5.6e9}})
+    assert cfg.carrier_hz == 5.6e9
+
+
+def test_outputs_under_a_file_are_refused_not_hung(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """A recorder whose --out lay under a regular file tried flight-2, -3, ... forever;
+    eval and schema --out a file were tracebacks."""
+    a_file = tmp_path / "a-file"
+    a_file.write_text("mine\n")
+    code = subprocess.run(
+        [sys.executable, "-m", "liveris", "recorder", "--out", str(a_file / "x.mcap")],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        cwd=ROOT,
+    )
+    assert code.returncode == 2 and "Traceback" not in code.stderr, code.stderr
+    assert len(code.stderr.strip().splitlines()) == 1, code.stderr
+    assert "--out" in one_line_exit_2(capsys, "schema", "--out", str(a_file))
+    assert a_file.read_text() == "mine\n"
+
+
+def test_a_pty_link_never_replaces_a_file(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """sim-ris --link over a regular file made it a symlink to a pty, and removed it at
+    the end: a user's recording was lost that way."""
+    precious = tmp_path / "flight.mcap"
+    precious.write_bytes(b"\x89MCAP0\r\n recorded data")
+    line = one_line_exit_2(capsys, "sim-ris", "--link", str(precious))
+    assert "not a symlink" in line
+    assert precious.read_bytes() == b"\x89MCAP0\r\n recorded data" and not precious.is_symlink()
+
+
+def test_a_router_configuration_that_does_not_parse_is_one_line(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    bad = tmp_path / "zc.json5"
+    bad.write_text("{{{{")
+    line = one_line_exit_2(capsys, "router", "--zenoh-config", str(bad))
+    assert ".rs:" not in line
+
+
+def test_up_refuses_bad_commands_before_starting_anything(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    cases = {
+        "rt": '["liveris", "predictor", "--rt-priority", "500"]',
+        "connect": '["liveris", "predictor", "--connect", "garbage"]',
+        "replay": f'["liveris", "replay", "{tmp_path / "none.mcap"}"]',
+        "seed": '["liveris", "sim-uav", "--seed", "-1"]',
+        "router": f'["liveris", "router", "--zenoh-config", "{tmp_path / "none.json5"}"]',
+        "bare": '["liveris"]',
+    }
+    for name, command in cases.items():
+        compose = tmp_path / f"{name}.yaml"
+        compose.write_text(f"services:\n  svc:\n    image: live-ris\n    command: {command}\n")
+        line = one_line_exit_2(capsys, "up", "-f", str(compose), "--logs", str(tmp_path / "l"))
+        assert line.startswith("liveris up: error: svc"), (name, line)
