@@ -31,6 +31,12 @@ def spec_of(verb: str) -> ServiceSpec[Any]:
     return spec
 
 
+def known_tables() -> set[str]:
+    """Every top-level table a service reads, and [zenoh]: any other in a config file
+    is a misspelling ([optimiser], [ris-driver]) that no service would ever read."""
+    return {"zenoh"}.union(*(spec_of(verb).tables() for verb in SERVICES))
+
+
 def topology() -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
     """verb -> (keys it publishes, keys it needs from others)."""
     return {verb: (s.publishes, s.subscribes) for verb in SERVICES for s in [spec_of(verb)]}

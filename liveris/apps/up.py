@@ -191,7 +191,8 @@ def check_command(name: str, argv: list[str]) -> None:
     and its config file, as the service will: a bad one is one line before anything
     starts (not five restarts of a service that exits at once). Nothing is opened."""
     from liveris.apps.cli import build_parser, router_config
-    from liveris.apps.registry import SERVICES, spec_of
+    from liveris.apps.registry import SERVICES, known_tables, spec_of
+    from liveris.kernel.config import load_toml
     from liveris.kernel.runner import prepare
 
     err = io.StringIO()
@@ -206,6 +207,10 @@ def check_command(name: str, argv: list[str]) -> None:
             router_config(args.zenoh_config)
         elif args.command in SERVICES:
             prepare(spec_of(args.command), args)
+            unknown = sorted(set(load_toml(args.config)) - known_tables())
+            if unknown:
+                known = ", ".join(sorted(known_tables()))
+                raise UsageError(f"{args.config}: no service reads [{unknown[0]}] (known: {known})")
     except LiverisError as exc:
         raise UsageError(f"{name}: {exc}") from None
 

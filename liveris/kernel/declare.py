@@ -275,12 +275,26 @@ class ServiceSpec(Generic[C]):
         found = flags_of(self.settings, self.table or "", self.renames)
         return [f for f in found if f.option not in self.without]
 
+    def tables(self) -> set[str]:
+        return tables_of(self.settings, self.table)
+
     def add_arguments(self, parser: argparse.ArgumentParser) -> None:
         for flag in self.flags():
             flag.add_to(parser)
 
     def load(self, doc: Mapping[str, Any], args: argparse.Namespace) -> C:
         return load(self.settings, self.table, doc, given_from(self.flags(), args))
+
+
+def tables_of(cls: type, name: str | None) -> set[str]:
+    """The top-level TOML tables settings ``cls`` read: its own, its shared ones and
+    its parts'."""
+    hints = typing.get_type_hints(cls)
+    out = {name} if name else set()
+    for f in dataclasses.fields(cls):
+        if _TABLE in f.metadata:
+            out |= tables_of(hints[f.name], f.metadata[_TABLE])
+    return out
 
 
 def composite_keys(

@@ -149,3 +149,19 @@ def test_up_refuses_bad_commands_before_starting_anything(
         compose.write_text(f"services:\n  svc:\n    image: live-ris\n    command: {command}\n")
         line = one_line_exit_2(capsys, "up", "-f", str(compose), "--logs", str(tmp_path / "l"))
         assert line.startswith("liveris up: error: svc"), (name, line)
+
+
+def test_up_refuses_a_table_no_service_reads(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """A single service cannot know the tables of the others in a shared file, but
+    liveris up knows them all: [optimiser] is a misspelling, read by no one."""
+    config = tmp_path / "pi.toml"
+    config.write_text('[optimiser]\nschedule = "paper"\n')
+    compose = tmp_path / "compose.yaml"
+    compose.write_text(
+        "services:\n  opt:\n    image: live-ris\n"
+        f'    command: ["liveris", "optimizer", "--config", "{config}"]\n'
+    )
+    line = one_line_exit_2(capsys, "up", "-f", str(compose), "--logs", str(tmp_path / "l"))
+    assert "no service reads [optimiser]" in line
