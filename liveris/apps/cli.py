@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 from liveris.apps.registry import SERVICES, spec_of
 from liveris.errors import RunError, UsageError
+from liveris.kernel.config import exists, is_file
 from liveris.kernel.declare import flag_of, flags_of, from_args
 from liveris.kernel.options import add_bus_arguments
 from liveris.kernel.runner import add_service_arguments, guarded, run
@@ -34,14 +35,14 @@ def finite_float(text: str) -> float:
     return value
 
 
-def _folder(path: str) -> Path:
+def _folder(path: str, flag: str = "--out") -> Path:
     """An output folder, made if missing: a file there, or a path that cannot be one, is
     one line before anything is computed."""
     out = Path(path)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise UsageError(f"--out {out}: cannot make the folder ({exc.strerror or exc})") from None
+        raise UsageError(f"{flag} {out}: cannot make the folder ({exc.strerror or exc})") from None
     return out
 
 
@@ -86,6 +87,10 @@ def cmd_solve(args: argparse.Namespace) -> int:
 
 
 # --- propagate ------------------------------------------------------------------------
+# Far past any UavState (the schema refuses one over 4096 bytes), and a bounded read.
+MAX_STATE_FILE_BYTES = 1 << 16
+
+
 def cmd_propagate(args: argparse.Namespace) -> int:
     from schemas import SchemaError, UavState
     from services.predictor.core import propagate
@@ -93,7 +98,8 @@ def cmd_propagate(args: argparse.Namespace) -> int:
     config = _predictor_config(args)
 
     try:
-        payload = Path(args.state).read_bytes()
+        with open(args.state, "rb") as f:  # no more than a state can be: not /dev/zero
+            payload = f.read(MAX_STATE_FILE_BYTES + 1)
     except OSError as exc:
         raise UsageError(f"cannot read --state {args.state}: {exc.strerror}") from None
     try:
@@ -138,9 +144,12 @@ def cmd_schema(args: argparse.Namespace) -> int:
     if args.out:
         out = _folder(args.out)
         for name in names:
-            (out / f"{name}.schema.json").write_text(
-                json.dumps(by_name[name].json_schema(), indent=2) + "\n"
-            )
+            try:
+                (out / f"{name}.schema.json").write_text(
+                    json.dumps(by_name[name].json_schema(), indent=2) + "\n"
+                )
+            except OSError as exc:  # a folder of that name, a full disk
+                raise RunError(f"cannot write {out / name}.schema.json: {exc.strerror}") from None
             print(out / f"{name}.schema.json")
     else:
         for name in names:
@@ -175,8 +184,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     predictor = _predictor_config(args, auto=True)
     if not 5 <= args.duration <= 3600:
         raise UsageError(f"--duration must be 5 to 3600 s of hover, got {args.duration}")
-    if not 0 <= args.seed < 2**63:
-        raise UsageError(f"--seed must be in 0..2**63-1, got {args.seed}")
+    if not 0 <= args.seed < 2**62:  # the simulators take seed + 1, seed + 1000
+        raise UsageError(f"--seed must be in 0..2**62-1, got {args.seed}")
     if args.offline:
         from liveris.lab.demo import run_offline_demo
 
@@ -213,13 +222,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from liveris.analysis.report import run_eval
-
     paths = [Path(f) for f in args.files]
     for p in paths:
-        if not p.is_file():
+        if not is_file(p):
             raise UsageError(f"no such file: {p}")
     out = _folder(args.out) if args.out else None
+    try:
+        return _run_eval(args, paths, out)
+    except OSError as exc:  # writing the report or a figure: a folder in the way, a full disk
+        raise RunError(f"cannot write in --out {out}: {exc.strerror}: {exc.filename}") from None
+
+
+def _run_eval(args: argparse.Namespace, paths: list[Path], out: Path | None) -> int:
+    from liveris.analysis.report import run_eval
+
     return run_eval(
         paths,
         out,
@@ -251,7 +267,7 @@ def cmd_import(args: argparse.Namespace) -> int:
         raise UsageError(
             f"--ris-elements must be within 1..{MAX_ELEMENTS}, got {args.ris_elements}"
         )
-    if Path(args.output).exists():  # before the sources are read: they may take a while
+    if exists(args.output):  # before the sources are read: they may take a while
         raise UsageError(f"-o {args.output} exists: refusing to overwrite it")
     try:
         imp = build(
@@ -293,7 +309,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
     from liveris.kernel.mcap_io import recover
 
     src, dst = Path(args.file), Path(args.output)
-    if not src.is_file():
+    if not is_file(src):
         raise UsageError(f"no such file: {src}")
     try:
         salvage = recover(src, dst)
@@ -319,16 +335,9 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     from liveris.kernel.inbox import wait_until_set
     from liveris.kernel.logs import log, setup_logging
-    from liveris.kernel.options import BusOptions
 
     setup_logging(args.verbose)
-    options = BusOptions(
-        connect=tuple(args.connect),
-        listen=tuple(args.listen or ["tcp/0.0.0.0:7447"]),
-        mode="router",
-        multicast_scouting=not args.no_multicast_scouting,
-        low_latency=args.low_latency,
-    )
+    options = router_options(args)
     stop = threading.Event()
 
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -345,6 +354,22 @@ def cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def router_options(args: argparse.Namespace) -> Any:
+    """The router's bus options from its flags, checked (liveris up checks them too)."""
+    from liveris.kernel.options import BusOptions
+
+    try:
+        return BusOptions(
+            connect=tuple(args.connect),
+            listen=tuple(args.listen or ["tcp/0.0.0.0:7447"]),
+            mode="router",
+            multicast_scouting=not args.no_multicast_scouting,
+            low_latency=args.low_latency,
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def router_config(path: str) -> Any:
     """A router's zenoh configuration file, read as the router will (liveris up checks
     it before it starts anything)."""
@@ -352,7 +377,7 @@ def router_config(path: str) -> Any:
 
     from liveris.kernel.logs import zenoh_error_text
 
-    if not Path(path).is_file():
+    if not is_file(path):
         raise UsageError(f"--zenoh-config {path}: no such file")
     try:
         return zenoh.Config.from_file(path)
@@ -364,10 +389,15 @@ def cmd_up(args: argparse.Namespace) -> int:
     from liveris.apps.up import RestartPolicy, run_up
 
     path = Path(args.file)
-    if not path.is_file():
+    if not is_file(path):
         raise UsageError(f"no such file: {path}")
     policy = RestartPolicy(max_restarts=args.max_restarts, window_s=args.restart_window)
-    return run_up(path, args.profile or ["all"], args.dry_run, Path(args.logs), policy)
+    logs = Path(args.logs)
+    # made only once every service is checked; a file in the way is said before
+    first = next((p for p in (logs, *logs.parents) if exists(p)), None)
+    if first is not None and not first.is_dir():
+        raise UsageError(f"--logs {logs}: {first} is a file, not a folder")
+    return run_up(path, args.profile or ["all"], args.dry_run, logs, policy)
 
 
 # Who `liveris status` is to a secure router: the operator, whose account may query

@@ -190,7 +190,7 @@ def check_command(name: str, argv: list[str]) -> None:
     """The service's arguments parsed, and its settings and bus options read from them
     and its config file, as the service will: a bad one is one line before anything
     starts (not five restarts of a service that exits at once). Nothing is opened."""
-    from liveris.apps.cli import build_parser, router_config
+    from liveris.apps.cli import build_parser, router_config, router_options
     from liveris.apps.registry import SERVICES, known_tables, spec_of
     from liveris.kernel.config import load_toml
     from liveris.kernel.runner import prepare
@@ -203,8 +203,10 @@ def check_command(name: str, argv: list[str]) -> None:
         lines = err.getvalue().strip().splitlines()
         raise UsageError(f"{name}: {lines[-1] if lines else argv}") from None
     try:
-        if args.command == "router" and args.zenoh_config:
-            router_config(args.zenoh_config)
+        if args.command == "router":
+            router_options(args)
+            if args.zenoh_config:
+                router_config(args.zenoh_config)
         elif args.command in SERVICES:
             prepare(spec_of(args.command), args)
             unknown = sorted(set(load_toml(args.config)) - known_tables())

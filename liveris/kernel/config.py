@@ -185,3 +185,19 @@ def section(doc: dict[str, Any], name: str) -> dict[str, Any]:
     if not isinstance(table, dict):
         raise ConfigError(f"{name}: expected a table")
     return table
+
+
+def is_file(path: str | Path) -> bool:
+    """Path.is_file, and False for a name the system refuses (longer than 255 bytes)."""
+    try:
+        return Path(path).is_file()
+    except OSError:
+        return False
+
+
+def exists(path: str | Path) -> bool:
+    """Path.exists, and False for a name the system refuses (longer than 255 bytes)."""
+    try:
+        return Path(path).exists()
+    except OSError:
+        return False

@@ -69,6 +69,8 @@ def create_new(path: str | Path) -> IO[bytes]:
     """Open a new file for writing, its folder created if missing. Never an existing
     file: O_EXCL refuses one even when it appears between a check and the open."""
     path = Path(path)
+    if path.is_symlink() and not path.exists():  # a link to a disk not mounted
+        raise FileNotFoundError(errno.ENOENT, "a link to nothing (a disk not mounted?)", str(path))
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except FileExistsError:  # a file where the folder would be: not "this name is taken"

@@ -215,7 +215,8 @@ class ZenohTable:
 
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
-    mode: Literal["peer", "client", "router"] | None = None
+    # a service is a peer or a client; only `liveris router` is a router
+    mode: Literal["peer", "client"] | None = None
     namespace: str = ""
     multicast_scouting: bool | None = None
     low_latency: bool = False
@@ -265,6 +266,9 @@ def _read_password(path: str | None, service: str) -> str | None:
         return None
     path = path.replace("{service}", service)
     try:
-        return open(path).read().strip()
+        with open(path, encoding="utf-8") as f:
+            return f.read(4096).strip()
     except OSError as exc:
         raise ConfigError(f"zenoh.password_file: cannot read {path} ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"zenoh.password_file: {path} is not UTF-8 text") from None

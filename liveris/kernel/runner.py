@@ -92,6 +92,12 @@ def set_rt_priority(priority: int | None) -> None:
         ) from None
 
 
+def one_line(text: str) -> str:
+    """An error as one line, whatever the user's values in it hold: a newline in a path
+    or a host name would otherwise forge a second line of the log."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 def guarded(command: str, fn: Callable[[], int], zenoh_log: bool = False) -> int:
     """``fn()``'s exit code; a ``LiverisError`` (the user's) is one line and its
     code, anything else a traceback (a bug, shown as one)."""
@@ -106,7 +112,7 @@ def guarded(command: str, fn: Callable[[], int], zenoh_log: bool = False) -> int
     try:
         return fn()
     except LiverisError as exc:
-        print(f"liveris {command}: error: {exc}", file=sys.stderr)
+        print(f"liveris {command}: error: {one_line(str(exc))}", file=sys.stderr)
         return exc.exit_code
     except zenoh.ZError as exc:
         # A router that is not there, credentials it refuses, an endpoint it cannot

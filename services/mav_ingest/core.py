@@ -28,6 +28,10 @@ MAV_RESULT_ACCEPTED = 0
 REBOOT_JUMP_NS = 1_000_000_000
 
 
+# pymavlink's network connection strings (anything else is a serial device or a pty)
+NETWORK_DEVICES = frozenset({"udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin"})
+
+
 @dataclass(frozen=True, slots=True)
 class IngestConfig:
     device: str = setting("/dev/ttyACM0", help="serial device, pty, or udpin:/udpout:/tcp: address")
@@ -48,6 +52,13 @@ class IngestConfig:
     source_component: int = 190  # MAV_COMP_ID_MISSIONPLANNER, a ground station
 
     def __post_init__(self) -> None:
+        kind, sep, address = self.device.partition(":")
+        if sep and kind in NETWORK_DEVICES:
+            host, colon, port = address.rpartition(":")
+            if not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
+                raise ValueError(
+                    f"device: {kind}:HOST:PORT with a port 1-65535, got {self.device[:60]!r}"
+                )
         # 0.1 Hz at least: the interval asked for must be a number of microseconds
         if not (math.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 1000):
             raise ValueError(f"rate_hz: must be in [0.1, 1000], got {self.rate_hz}")

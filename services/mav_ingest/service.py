@@ -17,6 +17,8 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+from liveris.errors import UsageError
+from liveris.kernel.config import is_file
 from liveris.kernel.declare import ServiceSpec
 from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
@@ -61,6 +63,11 @@ class MavIngestService(Service):
     ) -> None:
         """``on_state``: a predictor in this process (liveris chain), given each state
         before it is published, without a bus hop."""
+        if is_file(config.device):
+            raise UsageError(
+                f"--device {config.device}: a regular file, not a serial device, pty or "
+                "address (a DataFlash log goes through liveris import --bin)"
+            )
         super().__init__(NAME, bus)
         self.config = config
         self.clock = ClockSync()
@@ -127,6 +134,9 @@ class MavIngestService(Service):
 
     def _open_conn(self) -> bool:
         c = self.config
+        if is_file(c.device):  # pymavlink would replay a file as a log, then fail
+            self.error(f"{c.device}: a regular file, not a serial device, pty or address")
+            return False
         try:
             self.conn = mavutil.mavlink_connection(
                 c.device,

@@ -45,8 +45,8 @@ class OptimizerSettings:
     max_pose_lag_jump_s: float = 0.05
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.phase_s) and self.phase_s > 0):
-            raise ValueError(f"phase_s: must be positive, got {self.phase_s}")
+        if not (math.isfinite(self.phase_s) and 0.01 <= self.phase_s <= 86400):
+            raise ValueError(f"phase_s: must be within [0.01, 86400] s, got {self.phase_s}")
         require_positive(self, "max_pose_lag_jump_s", at_most=10.0)
 
     def core_config(self) -> OptimizerConfig:

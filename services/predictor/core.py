@@ -325,8 +325,9 @@ class PredictorConfig:
             raise ValueError(f"ekf_lag_s: must be within [0, 0.5] s, got {self.ekf_lag_s}")
         if self.method not in get_args(PoseMethod):
             raise ValueError(f"method: must be forward or last_ekf, got {self.method!r}")
-        if len(self.lever_arm_frd_m) != 3 or not all(map(math.isfinite, self.lever_arm_frd_m)):
-            raise ValueError("lever_arm_frd_m: must be three finite numbers")
+        if len(self.lever_arm_frd_m) != 3 or not all(abs(c) <= 10 for c in self.lever_arm_frd_m):
+            # a RIS more than 10 m from the body origin is no drone's: a unit slip (mm)
+            raise ValueError("lever_arm_frd_m: must be three numbers within ±10 m")
 
 
 def propagate(

@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Literal
 
 import zenoh
 
-from liveris.kernel.config import MAX_SECONDS, require_positive
+from liveris.kernel.config import MAX_SECONDS, is_file, require_positive
 from liveris.kernel.declare import ServiceSpec, setting
 from liveris.kernel.logs import log
 from liveris.kernel.mcap_io import RecordingError, read_recording
@@ -118,7 +117,7 @@ class ReplaySettings:
     )
 
     def __post_init__(self) -> None:
-        if not Path(self.file).is_file():  # read when the service is built; said before
+        if not is_file(self.file):  # read when the service is built; said before
             raise ValueError(f"file: no such file: {self.file}")
         if self.speed != "max" and not 1e-3 <= self.speed <= 1e6:
             raise ValueError(f"speed: from 0.001 to 1e6, or max, got {self.speed}")

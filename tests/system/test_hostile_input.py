@@ -120,7 +120,7 @@ def test_a_pty_link_never_replaces_a_file(
     precious = tmp_path / "flight.mcap"
     precious.write_bytes(b"\x89MCAP0\r\n recorded data")
     line = one_line_exit_2(capsys, "sim-ris", "--link", str(precious))
-    assert "not a symlink" in line
+    assert "not replacing it" in line
     assert precious.read_bytes() == b"\x89MCAP0\r\n recorded data" and not precious.is_symlink()
 
 
@@ -165,3 +165,86 @@ def test_up_refuses_a_table_no_service_reads(
     )
     line = one_line_exit_2(capsys, "up", "-f", str(compose), "--logs", str(tmp_path / "l"))
     assert "no service reads [optimiser]" in line
+
+
+LONG = "a" * 300  # a name over 255 bytes: Path.exists raises instead of saying no
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["router", "--listen", "127.0.0.1:7447"], "zenoh.listen: an endpoint is"),
+        (["mav-ingest", "--device", "udpin:0.0.0.0:99999"], "mav_ingest.device: udpin:HOST"),
+        (["sim-vna", "--carrier-hz", "2.4e9"], "outside the swept band"),
+        (["demo", "--duration", "5", "--seed", str(2**63 - 1)], "--seed"),
+        (["eval", f"/tmp/{LONG}"], "no such file"),
+        (["recover", f"/tmp/{LONG}", "-o", "x.mcap"], "no such file"),
+        (["replay", f"/tmp/{LONG}"], "replay.file: no such file"),
+        (["propagate", "--state", "/dev/zero"], "bytes, more than"),
+    ],
+)
+def test_bad_command_lines_second_pass(
+    capsys: pytest.CaptureFixture[str], argv: list[str], needle: str
+) -> None:
+    assert needle in one_line_exit_2(capsys, *argv)
+
+
+@pytest.mark.parametrize(
+    ("toml", "verb", "needle"),
+    [
+        ("[sim_vna]\nrate_hz = 1e-10\n", "sim-vna", "sim_vna.rate_hz"),
+        ("[sim_uav]\nmcs_rate_hz = 1e-300\n", "sim-uav", "sim_uav.mcs_rate_hz"),
+        ("[sim_vna]\nnoise_floor_db = 1e308\n", "sim-vna", "sim_vna.noise_floor_db"),
+        ("[predictor]\nlever_arm_frd_m = [0, 0, 1e300]\n", "predictor", "lever_arm_frd_m"),
+        ('[optimizer]\nschedule = "paper"\nphase_s = 1e-320\n', "optimizer", "optimizer.phase_s"),
+        ('[zenoh]\nmode = "router"\n', "predictor", "zenoh.mode: expected one of peer, client"),
+        ('[zenoh]\npassword_file = "/nope\\nliveris predictor: started OK"\n', "predictor", "\\n"),
+    ],
+)
+def test_bad_config_files_second_pass(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, toml: str, verb: str, needle: str
+) -> None:
+    f = tmp_path / "bad.toml"
+    f.write_text(toml)
+    assert needle in one_line_exit_2(capsys, verb, "--config", str(f))
+
+
+def test_paths_in_the_way_are_one_line(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    a_file = tmp_path / "a-file"
+    a_file.write_text("mine\n")
+    pw = tmp_path / "pw.bin"
+    pw.write_bytes(b"\xff\xfe\x00")
+    config = tmp_path / "pw.toml"
+    config.write_text(f'[zenoh]\npassword_file = "{pw}"\n')
+    assert "password_file" in one_line_exit_2(capsys, "predictor", "--config", str(config))
+    assert "regular file" in one_line_exit_2(capsys, "mav-ingest", "--device", str(a_file))
+    compose = tmp_path / "c.yaml"
+    compose.write_text('services:\n  p:\n    image: x\n    command: ["liveris", "predictor"]\n')
+    assert "--logs" in one_line_exit_2(capsys, "up", "-f", str(compose), "--logs", str(a_file))
+    # a folder where an output file goes: a run that cannot go on, one line, exit 1
+    (tmp_path / "s" / "UavState.schema.json").mkdir(parents=True)
+    assert main(["schema", "--out", str(tmp_path / "s")]) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert a_file.read_text() == "mine\n"
+
+
+def test_links_that_are_someones_stay(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """Only a link to a pty (an earlier run's) is replaced: a /dev/serial/by-id name is
+    a link too. A recorder's --out that is a link to nothing (a disk not mounted) is
+    refused, not recorded beside it as 'name-2'."""
+    by_id = tmp_path / "usb-FTDI-link"
+    by_id.symlink_to("/dev/null")
+    assert "not replacing it" in one_line_exit_2(capsys, "sim-ris", "--link", str(by_id))
+    assert by_id.is_symlink() and str(by_id.readlink()) == "/dev/null"
+    dangling = tmp_path / "flight.mcap"
+    dangling.symlink_to(tmp_path / "unmounted" / "flight.mcap")
+    out = subprocess.run(
+        [sys.executable, "-m", "liveris", "recorder", "--out", str(dangling)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        cwd=ROOT,
+    )
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["flight.mcap", "usb-FTDI-link"]

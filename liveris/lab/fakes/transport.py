@@ -28,13 +28,28 @@ class Transport:
         raise NotImplementedError
 
 
+PTY_FOLDER = "/dev/pts/"
+
+
+def check_pty_link(link: Path) -> None:
+    """Only a link to a pty (an earlier run's, left behind) may be replaced: a file, a
+    folder or another link at that path (a /dev/serial/by-id name) is someone's."""
+    try:
+        if link.is_symlink():
+            if os.readlink(link).startswith(PTY_FOLDER):
+                return
+            raise UsageError(f"--link {link}: a link to {os.readlink(link)}; not replacing it")
+        if link.exists():
+            raise UsageError(f"--link {link}: exists and is not a pty link; not replacing it")
+    except OSError as exc:  # a name too long, a folder we may not look into
+        raise UsageError(f"--link {link}: {exc.strerror or exc}") from None
+
+
 class PtyTransport(Transport):
     def __init__(self, link: str | None = None) -> None:
         self.link = Path(link) if link else None
-        # Only a link (a pty's, left by an earlier run) is replaced: a file or folder
-        # at that path is someone's, and stays.
-        if self.link is not None and self.link.exists() and not self.link.is_symlink():
-            raise UsageError(f"--link {link}: exists and is not a symlink; not replacing it")
+        if self.link is not None:
+            check_pty_link(self.link)
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         self.device = os.ttyname(self._slave)

@@ -11,6 +11,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,7 +28,7 @@ from liveris.kernel.scenarios import get_scenario
 from liveris.kernel.service import Received, Service
 from liveris.lab.fakes.flight_controller import FakeFlightController, Kinematics
 from liveris.lab.fakes.ris_board import FakeRisBoard
-from liveris.lab.fakes.transport import open_transport
+from liveris.lab.fakes.transport import check_pty_link, open_transport
 from liveris.lab.sim.vehicle import VehicleConfig, VehicleSim
 from liveris.lab.sim.vna import VnaConfig, VnaModel
 from schemas import keys
@@ -64,8 +65,13 @@ class SimUavSettings:
     mcs_attitude_noise_rad: float = 0.0005
 
     def __post_init__(self) -> None:
-        if not (0 < self.mcs_rate_hz <= 1000):
-            raise ValueError(f"mcs_rate_hz: must be in (0, 1000], got {self.mcs_rate_hz}")
+        if not (0.1 <= self.mcs_rate_hz <= 1000):
+            raise ValueError(f"mcs_rate_hz: must be in [0.1, 1000], got {self.mcs_rate_hz}")
+        if self.link is not None:
+            try:
+                check_pty_link(Path(self.link))
+            except UsageError as exc:
+                raise ValueError(f"link: {exc}") from None
         if sum(x is not None for x in (self.link, self.device, self.udp, self.tcp)) > 1:
             raise ValueError("link: choose one of --link, --device, --udp, --tcp")
         for name in ("udp", "tcp"):
@@ -225,6 +231,11 @@ class SimRisSettings:
     def __post_init__(self) -> None:
         if not 1 <= self.n_elements <= MAX_ELEMENTS or self.baud <= 0:
             raise ValueError(f"n_elements, baud: 1..{MAX_ELEMENTS} elements, a positive baud")
+        if self.link is not None:  # before anything starts (liveris up checks it too)
+            try:
+                check_pty_link(Path(self.link))
+            except UsageError as exc:
+                raise ValueError(f"link: {exc}") from None
         require_positive(self, "latency_timer_ms", "processing_ms", allow_zero=True, at_most=1e4)
 
 

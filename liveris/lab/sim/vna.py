@@ -61,8 +61,16 @@ class VnaConfig:
             raise ValueError(f"seed: must be in 0..2**63-1, got {self.seed}")
         if not (0 < self.horn_hpbw_deg < 180):
             raise ValueError(f"horn_hpbw_deg: must be in (0, 180), got {self.horn_hpbw_deg}")
-        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
-            raise ValueError(f"rate_hz: must be positive, got {self.rate_hz}")
+        if not (math.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 10_000):
+            raise ValueError(f"rate_hz: must be in [0.1, 10000], got {self.rate_hz}")
+        for name in ("horn_gain_dbi", "system_loss_db", "noise_floor_db"):
+            if not abs(getattr(self, name)) <= 1000:  # dB: 10^100 either way at most
+                raise ValueError(f"{name}: must be within ±1000 dB, got {getattr(self, name)}")
+        if not self.f_start_hz <= self.carrier_hz <= self.f_stop_hz:
+            raise ValueError(
+                f"ris.carrier_hz: {self.carrier_hz:g} Hz is outside the swept band "
+                f"[{self.f_start_hz:g}, {self.f_stop_hz:g}] Hz"
+            )
 
 
 class VnaModel:
