@@ -223,6 +223,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     paths = [Path(f) for f in args.files]
+    if len(paths) > 2:  # the report compares two; a third was dropped from --json
+        raise UsageError(f"one flight, or two to compare; got {len(paths)} files")
     for p in paths:
         if not is_file(p):
             raise UsageError(f"no such file: {p}")

@@ -323,6 +323,8 @@ class PredictorConfig:
             raise ValueError(f"t_pred_s: must be within [0, 1] s, or auto, got {self.t_pred_s}")
         if not (math.isfinite(self.ekf_lag_s) and 0 <= self.ekf_lag_s <= 0.5):
             raise ValueError(f"ekf_lag_s: must be within [0, 0.5] s, got {self.ekf_lag_s}")
+        if self.ekf_lag_s and self.t_pred_s != "auto":  # it would be silently ignored
+            raise ValueError("ekf_lag_s: only with t_pred_s = auto (--t-pred auto)")
         if self.method not in get_args(PoseMethod):
             raise ValueError(f"method: must be forward or last_ekf, got {self.method!r}")
         if len(self.lever_arm_frd_m) != 3 or not all(abs(c) <= 10 for c in self.lever_arm_frd_m):

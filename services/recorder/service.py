@@ -18,6 +18,7 @@ import zenoh
 
 from liveris import __version__
 from liveris.errors import RunError, UsageError
+from liveris.kernel.config import exists
 from liveris.kernel.declare import ServiceSpec, setting
 from liveris.kernel.inbox import Fifo
 from liveris.kernel.logs import log
@@ -44,6 +45,11 @@ class RecorderConfig:
     def __post_init__(self) -> None:
         if not (0 < self.flush_s <= 10):
             raise ValueError(f"flush_s: must be in (0, 10], got {self.flush_s}")
+        out = Path(self.out)
+        folder = out if self.out.endswith(("/", "\\")) else out.parent
+        first = next((p for p in (folder, *folder.parents) if exists(p)), None)
+        if first is not None and not first.is_dir():  # said before anything starts
+            raise ValueError(f"out: {first} is a file, not a folder")
         if self.chunk_size < 1024:
             raise ValueError(f"chunk_size: must be at least 1024, got {self.chunk_size}")
         try:

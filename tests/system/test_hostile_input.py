@@ -248,3 +248,18 @@ def test_links_that_are_someones_stay(capsys: pytest.CaptureFixture[str], tmp_pa
     )
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["flight.mcap", "usb-FTDI-link"]
+
+
+def test_settings_that_would_be_ignored_or_fail_at_open_are_refused(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    a_file = tmp_path / "a-file"
+    a_file.write_text("mine\n")
+    # --ekf-lag is added to the measured delay: with a fixed horizon it did nothing
+    assert "ekf_lag_s: only with" in one_line_exit_2(capsys, "predictor", "--ekf-lag", "0.02")
+    # a recorder --out under a file is a setting liveris up can refuse before starting
+    line = one_line_exit_2(capsys, "recorder", "--out", str(a_file / "x.mcap"))
+    assert "recorder.out:" in line and "is a file" in line
+    # eval compares two flights; a third was dropped from --json without a word
+    f = str(a_file)
+    assert "two to compare" in one_line_exit_2(capsys, "eval", f, f, f)
