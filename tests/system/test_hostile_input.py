@@ -18,6 +18,7 @@ from tests.support import ROOT
 
 POSE = ["--ris-pose", "1.2", "0", "2", "0", "0", "0"]
 NINES = "9" * 400
+LONG = "a" * 300  # a name over 255 bytes: Path.exists raises instead of saying no
 
 
 def one_line_exit_2(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
@@ -50,6 +51,14 @@ def one_line_exit_2(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
         (["predictor", "--connect", "garbage"], "zenoh.connect: an endpoint is"),
         (["predictor", "--rt-priority", "500"], "--rt-priority"),
         (["import", "--ris-log", "x.csv", "--mcs-offset-s", "1e308", "-o", "o.mcap"], "--mcs"),
+        (["router", "--listen", "127.0.0.1:7447"], "zenoh.listen: an endpoint is"),
+        (["mav-ingest", "--device", "udpin:0.0.0.0:99999"], "mav_ingest.device: udpin:HOST"),
+        (["sim-vna", "--carrier-hz", "2.4e9"], "outside the swept band"),
+        (["demo", "--duration", "5", "--seed", str(2**63 - 1)], "--seed"),
+        (["eval", f"/tmp/{LONG}"], "no such file"),
+        (["recover", f"/tmp/{LONG}", "-o", "x.mcap"], "no such file"),
+        (["replay", f"/tmp/{LONG}"], "replay.file: no such file"),
+        (["propagate", "--state", "/dev/zero"], "bytes, more than"),
     ],
 )
 def test_bad_command_lines(
@@ -73,6 +82,13 @@ def test_bad_command_lines(
         (f"[sim_vna]\npoints = {NINES[:50]}\n", "sim-vna", "sim_vna.points"),
         ('[recorder]\nkey = ""\n', "recorder", "recorder.key: not a key expression"),
         ('[predictor]\n"evil\\nliveris predictor: started OK" = 1\n', "predictor", "'evil\\n"),
+        ("[sim_vna]\nrate_hz = 1e-10\n", "sim-vna", "sim_vna.rate_hz"),
+        ("[sim_uav]\nmcs_rate_hz = 1e-300\n", "sim-uav", "sim_uav.mcs_rate_hz"),
+        ("[sim_vna]\nnoise_floor_db = 1e308\n", "sim-vna", "sim_vna.noise_floor_db"),
+        ("[predictor]\nlever_arm_frd_m = [0, 0, 1e300]\n", "predictor", "lever_arm_frd_m"),
+        ('[optimizer]\nschedule = "paper"\nphase_s = 1e-320\n', "optimizer", "optimizer.phase_s"),
+        ('[zenoh]\nmode = "router"\n', "predictor", "zenoh.mode: expected one of peer, client"),
+        ('[zenoh]\npassword_file = "/nope\\nliveris predictor: started OK"\n', "predictor", "\\n"),
     ],
 )
 def test_bad_config_files(
@@ -165,48 +181,6 @@ def test_up_refuses_a_table_no_service_reads(
     )
     line = one_line_exit_2(capsys, "up", "-f", str(compose), "--logs", str(tmp_path / "l"))
     assert "no service reads [optimiser]" in line
-
-
-LONG = "a" * 300  # a name over 255 bytes: Path.exists raises instead of saying no
-
-
-@pytest.mark.parametrize(
-    ("argv", "needle"),
-    [
-        (["router", "--listen", "127.0.0.1:7447"], "zenoh.listen: an endpoint is"),
-        (["mav-ingest", "--device", "udpin:0.0.0.0:99999"], "mav_ingest.device: udpin:HOST"),
-        (["sim-vna", "--carrier-hz", "2.4e9"], "outside the swept band"),
-        (["demo", "--duration", "5", "--seed", str(2**63 - 1)], "--seed"),
-        (["eval", f"/tmp/{LONG}"], "no such file"),
-        (["recover", f"/tmp/{LONG}", "-o", "x.mcap"], "no such file"),
-        (["replay", f"/tmp/{LONG}"], "replay.file: no such file"),
-        (["propagate", "--state", "/dev/zero"], "bytes, more than"),
-    ],
-)
-def test_bad_command_lines_second_pass(
-    capsys: pytest.CaptureFixture[str], argv: list[str], needle: str
-) -> None:
-    assert needle in one_line_exit_2(capsys, *argv)
-
-
-@pytest.mark.parametrize(
-    ("toml", "verb", "needle"),
-    [
-        ("[sim_vna]\nrate_hz = 1e-10\n", "sim-vna", "sim_vna.rate_hz"),
-        ("[sim_uav]\nmcs_rate_hz = 1e-300\n", "sim-uav", "sim_uav.mcs_rate_hz"),
-        ("[sim_vna]\nnoise_floor_db = 1e308\n", "sim-vna", "sim_vna.noise_floor_db"),
-        ("[predictor]\nlever_arm_frd_m = [0, 0, 1e300]\n", "predictor", "lever_arm_frd_m"),
-        ('[optimizer]\nschedule = "paper"\nphase_s = 1e-320\n', "optimizer", "optimizer.phase_s"),
-        ('[zenoh]\nmode = "router"\n', "predictor", "zenoh.mode: expected one of peer, client"),
-        ('[zenoh]\npassword_file = "/nope\\nliveris predictor: started OK"\n', "predictor", "\\n"),
-    ],
-)
-def test_bad_config_files_second_pass(
-    capsys: pytest.CaptureFixture[str], tmp_path: Path, toml: str, verb: str, needle: str
-) -> None:
-    f = tmp_path / "bad.toml"
-    f.write_text(toml)
-    assert needle in one_line_exit_2(capsys, verb, "--config", str(f))
 
 
 def test_paths_in_the_way_are_one_line(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
