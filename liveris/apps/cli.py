@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 from liveris.apps.registry import SERVICES, spec_of
 from liveris.errors import RunError, UsageError
-from liveris.kernel.config import exists, is_file
+from liveris.kernel.config import exists, file_in_the_way, is_file
 from liveris.kernel.declare import flag_of, flags_of, from_args
 from liveris.kernel.options import add_bus_arguments
 from liveris.kernel.runner import add_service_arguments, guarded, run
@@ -396,9 +396,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     policy = RestartPolicy(max_restarts=args.max_restarts, window_s=args.restart_window)
     logs = Path(args.logs)
     # made only once every service is checked; a file in the way is said before
-    first = next((p for p in (logs, *logs.parents) if exists(p)), None)
-    if first is not None and not first.is_dir():
-        raise UsageError(f"--logs {logs}: {first} is a file, not a folder")
+    if (in_the_way := file_in_the_way(logs)) is not None:
+        raise UsageError(f"--logs {logs}: {in_the_way} is a file, not a folder")
     return run_up(path, args.profile or ["all"], args.dry_run, logs, policy)
 
 

@@ -187,6 +187,23 @@ def section(doc: dict[str, Any], name: str) -> dict[str, Any]:
     return table
 
 
+def host_port(text: str) -> tuple[str, int]:
+    """HOST:PORT (a network address of a flight controller or a ground station), port
+    1-65535; ValueError otherwise."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"expected HOST:PORT with a port 1-65535, got {text[:60]!r}")
+    return host, int(port)
+
+
+def file_in_the_way(folder: str | Path) -> Path | None:
+    """The file that stands where ``folder`` or one of its parents would be (so a
+    folder cannot be made there), or None."""
+    folder = Path(folder)
+    first = next((p for p in (folder, *folder.parents) if exists(p)), None)
+    return first if first is not None and not first.is_dir() else None
+
+
 def is_file(path: str | Path) -> bool:
     """Path.is_file, and False for a name the system refuses (longer than 255 bytes)."""
     try:

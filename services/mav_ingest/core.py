@@ -13,7 +13,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from liveris.kernel.config import MAX_BAUD, MAX_SECONDS, require_positive
+from liveris.kernel.config import MAX_BAUD, MAX_SECONDS, host_port, require_positive
 from liveris.kernel.declare import setting
 from liveris.kernel.frames import GRAVITY_M_S2, V3
 from schemas.messages import UavState
@@ -54,11 +54,10 @@ class IngestConfig:
     def __post_init__(self) -> None:
         kind, sep, address = self.device.partition(":")
         if sep and kind in NETWORK_DEVICES:
-            host, colon, port = address.rpartition(":")
-            if not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
-                raise ValueError(
-                    f"device: {kind}:HOST:PORT with a port 1-65535, got {self.device[:60]!r}"
-                )
+            try:
+                host_port(address)
+            except ValueError as exc:
+                raise ValueError(f"device: {kind}:HOST:PORT, {exc}") from None
         # 0.1 Hz at least: the interval asked for must be a number of microseconds
         if not (math.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 1000):
             raise ValueError(f"rate_hz: must be in [0.1, 1000], got {self.rate_hz}")

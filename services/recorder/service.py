@@ -18,7 +18,7 @@ import zenoh
 
 from liveris import __version__
 from liveris.errors import RunError, UsageError
-from liveris.kernel.config import exists
+from liveris.kernel.config import file_in_the_way
 from liveris.kernel.declare import ServiceSpec, setting
 from liveris.kernel.inbox import Fifo
 from liveris.kernel.logs import log
@@ -47,9 +47,8 @@ class RecorderConfig:
             raise ValueError(f"flush_s: must be in (0, 10], got {self.flush_s}")
         out = Path(self.out)
         folder = out if self.out.endswith(("/", "\\")) else out.parent
-        first = next((p for p in (folder, *folder.parents) if exists(p)), None)
-        if first is not None and not first.is_dir():  # said before anything starts
-            raise ValueError(f"out: {first} is a file, not a folder")
+        if (in_the_way := file_in_the_way(folder)) is not None:  # said before it starts
+            raise ValueError(f"out: {in_the_way} is a file, not a folder")
         if self.chunk_size < 1024:
             raise ValueError(f"chunk_size: must be at least 1024, got {self.chunk_size}")
         try:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from liveris.errors import UsageError
-from liveris.kernel.config import MAX_BAUD, require_positive
+from liveris.kernel.config import MAX_BAUD, host_port, require_positive
 from liveris.kernel.declare import ServiceSpec, setting
 from liveris.kernel.frames import euler_ned_to_nwu, ned_to_nwu
 from liveris.kernel.inbox import wait_until_set
@@ -39,6 +39,14 @@ SIM_PHASE = "sim/phase"  # {"phase": ..., "t_ns": ...} on every flight-plan chan
 
 def _tuple3(v: np.ndarray) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _check_link(link: str) -> None:
+    """A settings check (ValueError, named link) of a pty link's path."""
+    try:
+        check_pty_link(Path(link))
+    except UsageError as exc:
+        raise ValueError(f"link: {exc}") from None
 
 
 # --- sim-uav ------------------------------------------------------------------------
@@ -68,15 +76,15 @@ class SimUavSettings:
         if not (0.1 <= self.mcs_rate_hz <= 1000):
             raise ValueError(f"mcs_rate_hz: must be in [0.1, 1000], got {self.mcs_rate_hz}")
         if self.link is not None:
-            try:
-                check_pty_link(Path(self.link))
-            except UsageError as exc:
-                raise ValueError(f"link: {exc}") from None
+            _check_link(self.link)
         if sum(x is not None for x in (self.link, self.device, self.udp, self.tcp)) > 1:
             raise ValueError("link: choose one of --link, --device, --udp, --tcp")
         for name in ("udp", "tcp"):
             if getattr(self, name) is not None:
-                host_port(name, getattr(self, name))
+                try:
+                    host_port(getattr(self, name))
+                except ValueError as exc:
+                    raise ValueError(f"{name}: {exc}") from None
         if self.seed is not None and not 0 <= self.seed < 2**63:
             raise ValueError(f"seed: must be in 0..2**63-1, got {self.seed}")
         if not 0 < self.baud <= MAX_BAUD:
@@ -95,14 +103,6 @@ class SimUavSettings:
         if self.scenario is not None:
             v = dataclasses.replace(v, target_nwu_m=get_scenario(self.scenario).ris_target_nwu_m)
         return v
-
-
-def host_port(name: str, text: str) -> tuple[str, int]:
-    """HOST:PORT of --udp/--tcp, checked before anything opens."""
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ValueError(f"{name}: expected HOST:PORT with a port 1-65535, got {text!r}")
-    return host, int(port)
 
 
 class SimUavService(Service):
@@ -232,10 +232,7 @@ class SimRisSettings:
         if not 1 <= self.n_elements <= MAX_ELEMENTS or self.baud <= 0:
             raise ValueError(f"n_elements, baud: 1..{MAX_ELEMENTS} elements, a positive baud")
         if self.link is not None:  # before anything starts (liveris up checks it too)
-            try:
-                check_pty_link(Path(self.link))
-            except UsageError as exc:
-                raise ValueError(f"link: {exc}") from None
+            _check_link(self.link)
         require_positive(self, "latency_timer_ms", "processing_ms", allow_zero=True, at_most=1e4)
 
 
