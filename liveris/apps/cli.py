@@ -231,6 +231,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     out = _folder(args.out) if args.out else None
     try:
         return _run_eval(args, paths, out)
+    except BrokenPipeError:  # stdout's reader went away: not --out's fault
+        raise
     except OSError as exc:  # writing the report or a figure: a folder in the way, a full disk
         raise RunError(f"cannot write in --out {out}: {exc.strerror}: {exc.filename}") from None
 

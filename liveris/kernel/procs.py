@@ -132,9 +132,11 @@ class ProcessGroup:
         """``liveris ARGS`` as a process; ``file_size_limit`` (bytes, RLIMIT_FSIZE) makes
         a write past it fail with EFBIG, as a full disk would, and needs no privileges.
         ``wrapper`` goes before the command and must exec it (``ip netns exec NS``)."""
-        argv = [*wrapper, sys.executable, "-m", "liveris", *args]
+        # -P: the working directory is not put on the path, so a folder there named
+        # schemas/ (liveris schema --out schemas/json makes one) cannot stand in for ours
+        argv = [*wrapper, sys.executable, "-P", "-m", "liveris", *args]
         if file_size_limit is not None:
-            argv = [*wrapper, sys.executable, "-c", _LIMITED, str(file_size_limit), *args]
+            argv = [*wrapper, sys.executable, "-P", "-c", _LIMITED, str(file_size_limit), *args]
         proc = self._spawn(name, argv, "wb")
         self.procs.append(proc)
         return proc

@@ -25,6 +25,7 @@ from liveris.kernel.options import BusOptions, add_bus_arguments, bus_options
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, as a shell reports a writer killed by it
 
 
 def add_process_arguments(p: argparse.ArgumentParser) -> None:
@@ -119,6 +120,11 @@ def guarded(command: str, fn: Callable[[], int], zenoh_log: bool = False) -> int
         # parse: the user's setting is wrong, and zenoh's text says which.
         print(f"liveris {command}: error: zenoh: {zenoh_error_text(exc)}", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:
+        # the reader of the output went away (| head): nothing more to say to it, and
+        # the interpreter's own flush at exit must not fail on it either
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
 

@@ -237,3 +237,32 @@ def test_settings_that_would_be_ignored_or_fail_at_open_are_refused(
     # eval compares two flights; a third was dropped from --json without a word
     f = str(a_file)
     assert "two to compare" in one_line_exit_2(capsys, "eval", f, f, f)
+
+
+def test_a_schemas_folder_where_the_lab_runs_does_not_stand_in_for_ours(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """liveris schema --out schemas/json makes ./schemas; the demo's processes started
+    as python -m liveris then imported it instead of the package, and died."""
+    from liveris.kernel.procs import ProcessGroup
+    from tests.support import until
+
+    (tmp_path / "schemas" / "json").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path)
+    with ProcessGroup(tmp_path / "logs") as group:
+        proc = group.start("schema", "schema", "UavState")
+        assert until(lambda: proc.popen.poll() is not None, 30)
+        assert proc.popen.returncode == 0, proc.log_tail()
+
+
+def test_output_into_a_closed_pipe_is_no_traceback() -> None:
+    """liveris schema | head: the reader goes away; the writer stops without a word."""
+    out = subprocess.run(
+        f"{sys.executable} -m liveris schema | head -c 10",
+        shell=True,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
+    assert out.stdout == '{\n  "$sche' and out.stderr == "", out.stderr
