@@ -16,10 +16,12 @@ from pathlib import Path
 import pytest
 
 from liveris.kernel.mcap_io import read_recording
-from liveris.kernel.procs import ProcessGroup
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import ProcessGroup, open_session
+from liveris.kernel.service import query_status
 from liveris.lab.fakes.flight_controller import FakeFlightController
 from liveris.lab.fakes.ris_board import FakeRisBoard
-from schemas import keys
+from schemas import UavState, keys
 from tests.support import free_port, until
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="network namespaces")
@@ -98,13 +100,28 @@ def test_a_recorder_on_the_ground_records_the_pi_services(
         def configs() -> int:
             return sum(1 for _, h in board.log.latched if h != "0" * 30)
 
-        assert until(lambda: configs() >= 50, 40), group.log_tails(15)
+        def recorded_states() -> int:  # the recorder's own count, from its status
+            st = list(query_status(me, f"{namespace}/{keys.STATUS_PREFIX}/recorder", 2.0))
+            return st[0]["topics"].get(keys.UAV_STATE, 0) if st else 0
+
+        with open_session(
+            BusOptions(connect=(f"tcp/127.0.0.1:{port}",), mode="client", multicast_scouting=False)
+        ) as me:
+            assert until(lambda: configs() >= 50, 40), group.log_tails(15)
+            # A ground peer links to a Pi peer only once it hears of it (a router never
+            # forwards between peers): the first states of a service just started may
+            # not be recorded. What is asserted is the flight once the link is up.
+            assert until(lambda: recorded_states() >= 50, 20), group.log_tails(15)
         group.stop(only=[recorder])  # SIGTERM: the file is finished
     messages, salvage = read_recording(out)
     topics = {m.topic for m in messages}
     wanted = {keys.UAV_STATE, keys.RIS_POSE_PRED, keys.RIS_CONFIG, keys.RIS_APPLIED}
     assert wanted <= topics, (topics, salvage.describe())
-    assert sum(m.topic == keys.UAV_STATE for m in messages) >= 50
+    seqs = [UavState.decode(m.payload).seq for m in messages if m.topic == keys.UAV_STATE]
+    assert len(seqs) >= 50
+    # nothing lost once the link was up: every state from the first recorded on
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), seqs[:5]
+    print(f"ground recorder: first state recorded is seq {seqs[0]} (those before it: start-up)")
 
 
 def test_a_peer_listens_towards_a_router_on_another_host_and_on_loopback() -> None:
