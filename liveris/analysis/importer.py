@@ -134,10 +134,14 @@ def read_bin(path: str | Path) -> list[UavState]:
         raise SourceFormatError(f"{path}: no XKF1 or NKF1 records")
     if not imu:
         raise SourceFormatError(f"{path}: no IMU records")
-    t_imu = [t for t, _, _ in imu]
+    # One array, one search for all: searchsorted on the list converted it again for
+    # every EKF record (time grew with the square of the log).
+    t_imu = np.array([t for t, _, _ in imu], dtype=np.int64)
+    t_ekf = np.array([t for t, _ in records], dtype=np.int64)
+    latest_imu = np.maximum(np.searchsorted(t_imu, t_ekf, side="right") - 1, 0)
     states = []
     for seq, (t_ns, m) in enumerate(records):
-        i = max(0, int(np.searchsorted(t_imu, t_ns, side="right")) - 1)
+        i = int(latest_imu[seq])
         t_i, acc, gyr = imu[i]
         try:
             if not abs(t_ns) < TIME_END_NS:
