@@ -650,12 +650,15 @@ def _add_commands(sub: Any) -> None:
     p.set_defaults(func=cmd_demo)
 
 
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    """``liveris <service> ...`` builds that service's parser alone: a predictor process
+    imports no other service, no simulator and no analysis."""
+    argv = list(argv)
+    return build_parser(argv[0] if argv and argv[0] in SERVICES else None).parse_args(argv)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    # `liveris <service> ...` builds that service's parser alone: a predictor process
-    # imports no other service, no simulator and no analysis.
-    only = argv[0] if argv and argv[0] in SERVICES else None
-    args = build_parser(only).parse_args(argv)
+    args = parse_args(sys.argv[1:] if argv is None else argv)
     func: Callable[[argparse.Namespace], int] = args.func
     return guarded(args.command, lambda: func(args), zenoh_log=getattr(args, "zenoh_log", False))
 

@@ -190,7 +190,7 @@ def check_command(name: str, argv: list[str]) -> None:
     """The service's arguments parsed, and its settings and bus options read from them
     and its config file, as the service will: a bad one is one line before anything
     starts (not five restarts of a service that exits at once). Nothing is opened."""
-    from liveris.apps.cli import build_parser, router_config, router_options
+    from liveris.apps.cli import parse_args, router_config, router_options
     from liveris.apps.registry import SERVICES, known_tables, spec_of
     from liveris.kernel.config import load_toml
     from liveris.kernel.runner import prepare
@@ -198,7 +198,7 @@ def check_command(name: str, argv: list[str]) -> None:
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            args = build_parser(argv[0] if argv and argv[0] in SERVICES else None).parse_args(argv)
+            args = parse_args(argv)
     except SystemExit:
         lines = err.getvalue().strip().splitlines()
         raise UsageError(f"{name}: {lines[-1] if lines else argv}") from None
