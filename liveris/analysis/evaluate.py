@@ -53,6 +53,7 @@ class Recording:
     skipped: dict[str, int] = field(default_factory=dict)  # malformed samples per topic
     skip_reasons: dict[str, str] = field(default_factory=dict)  # the first, per topic
     salvage: Salvage | None = None  # what reading the file found wrong with it
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)  # MCAP records
 
     def skip(self, topic: str, reason: str) -> None:
         self.skipped[topic] = self.skipped.get(topic, 0) + 1
@@ -87,7 +88,7 @@ def load(path: str | Path, progress: bool = False) -> Recording:
         keys.RIS_APPLIED: (RisApplied, rec.applied),
     }
     bar = _ReadProgress(Path(path).name) if progress else None
-    messages, rec.salvage = read_recording(path, progress=bar)
+    messages, rec.salvage = read_recording(path, progress=bar, metadata=rec.metadata)
     if bar is not None:
         bar.clear()
     for m in messages:

@@ -43,7 +43,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from liveris.analysis.sync import position_offset, switching_offset
+from liveris.analysis.sync import position_offset, rate_offset, switching_offset
 from liveris.errors import LiverisError
 from liveris.kernel.frames import euler_zyx_to_matrix, frd_to_flu
 from liveris.kernel.mcap_io import FlightWriter, create_new
@@ -66,6 +66,9 @@ class Imported:
     latched: list[RisLatched] = field(default_factory=list)
     applied: list[RisApplied] = field(default_factory=list)
     offsets_ms: dict[str, float] = field(default_factory=dict)
+    # How the flight controller's clock was put on the motion capture's (written as
+    # metadata: eval warns when a prediction-error table rests on an automatic one).
+    fc_alignment: dict[str, str] = field(default_factory=dict)
 
 
 # --- DataFlash ---------------------------------------------------------------------------
@@ -514,6 +517,62 @@ def _shift(msgs: list[Any], offset_ns: int, *fields: str) -> list[Any]:
     return out
 
 
+# ArduPilot's default INS_GYRO_FILTER (Copter 4.x): the low-pass on the logged gyro.
+DEFAULT_GYRO_FILTER_HZ = 20.0
+FC_ALIGNMENTS = ("rates", "position")
+# Below this the rates do not match at any offset: a wrong file, or no flight in it.
+MIN_RATE_PEAK = 0.5
+
+
+def _align_fc(
+    states: list[UavState], mcs: list[McsPose], how: str, gyro_filter_hz: float
+) -> tuple[int, dict[str, str]]:
+    """The offset that puts the flight controller's times on the motion capture's, and
+    what it rests on. ``rates`` (the default) correlates the gyro with the motion
+    capture's differentiated attitude, which the EKF's lag does not shift; ``position``
+    correlates positions, which absorbs that lag into the offset (docs/lab-data.md)."""
+    if how == "position":
+        span_s = max(1.0, (states[-1].t_ref_ns - states[0].t_ref_ns) / S / 2)
+        try:
+            found = position_offset(states, mcs, max_lag_s=min(span_s, 30.0))
+        except ValueError as exc:
+            raise SourceFormatError(
+                f"cannot align --bin to --mcs ({exc}); give --fc-offset-s"
+            ) from None
+        return found.offset_ns, {
+            "fc_alignment": "positions (absorbs the EKF's lag)",
+            "fc_alignment_peak": f"{found.peak:.3f}",
+        }
+    try:
+        al = rate_offset(
+            np.array([s.t_fc_imu_ns for s in states], dtype=np.int64),
+            np.array([s.gyro_body_rad_s for s in states]),
+            np.array([m.t_ns for m in mcs], dtype=np.int64),
+            np.array([m.attitude_nwu_rad for m in mcs]),
+            gyro_filter_hz=gyro_filter_hz,
+        )
+    except ValueError as exc:
+        raise SourceFormatError(
+            f"cannot align --bin to --mcs ({exc}); give --fc-offset-s"
+        ) from None
+    if al.peak < MIN_RATE_PEAK:
+        raise SourceFormatError(
+            f"cannot align --bin to --mcs: the gyro matches the motion capture's rates at "
+            f"{al.peak:.2f} at best (a different flight?); give --fc-offset-s"
+        )
+    out = {
+        "fc_alignment": "angular rates",
+        "fc_alignment_peak": f"{al.peak:.3f}",
+        "fc_alignment_segments": str(al.segments),
+        "gyro_filter_hz": f"{gyro_filter_hz:g}",
+    }
+    if al.uncertainty_ns >= 0:
+        out["fc_alignment_uncertainty_ms"] = f"{al.uncertainty_ns / 1e6:.3f}"
+    if math.isfinite(al.drift_ppm):
+        out["fc_clock_drift_ppm"] = f"{al.drift_ppm:.1f}"
+    return al.offset_ns, out
+
+
 def build(
     bin_path: str | None,
     mcs_path: str | None,
@@ -526,6 +585,8 @@ def build(
     fc_offset_s: float | None = None,
     vna_period_s: float = 0.02,
     ris_elements: int = 120,
+    fc_align: str = "rates",
+    gyro_filter_hz: float | None = None,
 ) -> Imported:
     imp = Imported()
     if ris_log:
@@ -540,16 +601,13 @@ def build(
         states = read_bin(bin_path)
         if fc_offset_s is not None:
             off = round(fc_offset_s * S)
+            imp.fc_alignment = {"fc_alignment": "given (--fc-offset-s)"}
         elif imp.mcs:
-            span_s = max(1.0, (states[-1].t_ref_ns - states[0].t_ref_ns) / S / 2) if states else 1.0
-            try:
-                found = position_offset(states, imp.mcs, max_lag_s=min(span_s, 30.0))
-                off, peak = found.offset_ns, found.peak
-            except ValueError as exc:
-                raise SourceFormatError(
-                    f"cannot align --bin to --mcs ({exc}); give --fc-offset-s"
-                ) from None
-            imp.offsets_ms["fc_correlation"] = peak
+            if fc_align not in FC_ALIGNMENTS:
+                raise SourceFormatError(f"fc_align: one of {', '.join(FC_ALIGNMENTS)}")
+            off, imp.fc_alignment = _align_fc(
+                states, imp.mcs, fc_align, gyro_filter_hz or DEFAULT_GYRO_FILTER_HZ
+            )
         else:
             off = 0
         imp.states = _shift_states(states, off)
@@ -594,6 +652,7 @@ def write(imp: Imported, out: str | Path, metadata: dict[str, str]) -> dict[str,
                 metadata={
                     **metadata,
                     **{f"offset_{k}_ms": str(v) for k, v in imp.offsets_ms.items()},
+                    **imp.fc_alignment,
                 },
             )
             for t, topic, m in items:

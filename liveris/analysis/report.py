@@ -91,6 +91,38 @@ def ekf_lag(rec: Recording) -> dict[str, float] | None:
     return {"lag_ms": -off.offset_ns / 1e6, "peak": off.peak}
 
 
+# What ``liveris import`` wrote about the flight controller's clock (importer.py).
+AUTOMATIC_ALIGNMENTS = ("angular rates", "positions (absorbs the EKF's lag)")
+
+
+def fc_alignment(rec: Recording) -> dict[str, str] | None:
+    """How the recording's flight-controller clock was put on the motion capture's,
+    when an import says so: the prediction errors rest on it."""
+    meta = rec.metadata.get("liveris", {})
+    found = {k: v for k, v in meta.items() if k.startswith(("fc_alignment", "fc_clock"))}
+    if "offset_fc_ms" in meta:
+        found["offset_fc_ms"] = meta["offset_fc_ms"]
+    return found or None
+
+
+def alignment_warning(result: dict[str, Any]) -> str | None:
+    """One line when a prediction-error table rests on an automatic clock alignment."""
+    a = result.get("fc_alignment")
+    if not a or not result["prediction"] or a.get("fc_alignment") not in AUTOMATIC_ALIGNMENTS:
+        return None
+    how = a["fc_alignment"]
+    text = (
+        f"the prediction errors rest on an automatic alignment of the flight "
+        f"controller's clock ({float(a.get('offset_fc_ms', 'nan')):+.3f} ms from {how}"
+    )
+    if "fc_alignment_uncertainty_ms" in a:
+        text += f", +/- {a['fc_alignment_uncertainty_ms']} ms"
+    text += ")"
+    if how.startswith("positions"):
+        text += "; it absorbs the EKF's lag, so Last EKF Est. reads too well"
+    return text + "; give --fc-offset-s to liveris import where the offset is known"
+
+
 def evaluate_flight(
     path: Path, window_mode: str, skip_start_s: float, skip_end_s: float, t_pred_s: float
 ) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -123,6 +155,7 @@ def evaluate_flight(
         "topics": rec.counts,
         "skipped": dict(rec.skipped),
         "damage": None if rec.salvage is None or rec.salvage.intact else rec.salvage.describe(),
+        "fc_alignment": fc_alignment(rec),
     }
     return result, series
 
@@ -169,6 +202,8 @@ def markdown(results: list[dict[str, Any]], figures: list[list[Path]], out: Path
                 vals = " | ".join(_fmt(r["prediction"][m][key], unit) for m in methods)
                 lines.append(f"| {label} | {vals} |")
             lines.append("")
+            if warning := alignment_warning(r):
+                lines += [f"**Note:** {warning[0].upper()}{warning[1:]}.", ""]
         if r["s21"]:
             s = r["s21"]
             lines += [
@@ -279,8 +314,11 @@ def run_eval(
 
 
 def _warn_damage(results: list[dict[str, Any]]) -> None:
-    """One line on stderr per damaged file, once the evaluation has succeeded."""
+    """One line on stderr per damaged file or automatic clock alignment, once the
+    evaluation has succeeded."""
     for r in results:
+        if warning := alignment_warning(r):
+            print(f"liveris eval: warning: {r['file']}: {warning}", file=sys.stderr)
         if r["damage"]:
             print(
                 f"liveris eval: warning: read past damage in {r['file']}: {r['damage']}",

@@ -8,6 +8,7 @@ clock offset. The same routine aligns motion capture with the EKF on position. P
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -137,4 +138,267 @@ def position_offset(
         step_ns=step_ns,
         ref_is_step=False,
         edges=edges,
+    )
+
+
+# --- the flight controller's clock against motion capture, on angular rates -------------
+@dataclass(frozen=True, slots=True)
+class Alignment:
+    """A clock offset with what it rests on: ``offset_ns`` added to the flight
+    controller's times puts them on the motion capture's clock."""
+
+    offset_ns: int
+    uncertainty_ns: int  # 1-sigma, from the spread of the segments' own offsets
+    peak: float  # normalised correlation of the rates at the offset
+    segments: int  # independent parts of the flight the uncertainty comes from
+    drift_ppm: float  # the segments' offsets against time: the clocks' rate difference
+    gyro_filter_hz: float  # the gyro's low-pass, applied to the reference too (0: none)
+    method: str
+
+
+# The rates are compared on this grid: fine enough for the correlation's sub-step
+# refinement, coarse enough for a flight of minutes (an hour is 720 000 points).
+RATE_STEP_NS = 5_000_000
+# A segment gives its own offset: 8 of them at least 5 s long give the uncertainty.
+SEGMENTS = 8
+SEGMENT_MIN_S = 5.0
+# The refined search: around the coarse peak, at this resolution.
+FINE_SPAN_NS = 30_000_000
+FINE_STEP_NS = 250_000
+# A segment whose rates match worse than this has nothing to say (on the ground).
+SEGMENT_MIN_PEAK = 0.3
+
+
+def butterworth_delay_ns(cutoff_hz: float) -> int:
+    """Group delay at low frequency of a 2nd-order Butterworth low-pass: sqrt(2)/omega_c
+    (ArduPilot's INS_GYRO_FILTER; 11.3 ms at its default 20 Hz)."""
+    return round(math.sqrt(2) / (2 * math.pi * cutoff_hz) * 1e9)
+
+
+def butterworth_lowpass(y: np.ndarray, cutoff_hz: float, fs_hz: float) -> np.ndarray:
+    """y (N, channels) through a 2nd-order Butterworth low-pass (bilinear transform,
+    started at steady state): the filter the flight controller runs on its gyro, so
+    that the reference carries the same phase as the gyro at every frequency (its delay
+    grows from 11.3 ms at DC to 11.9 ms at 5 Hz for 20 Hz: one constant is not it)."""
+    k = math.tan(math.pi * min(cutoff_hz, 0.45 * fs_hz) / fs_hz)
+    q = 1 / math.sqrt(2)
+    norm = 1 / (1 + k / q + k * k)
+    b0, b1, b2 = k * k * norm, 2 * k * k * norm, k * k * norm
+    a1, a2 = 2 * (k * k - 1) * norm, (1 - k / q + k * k) * norm
+    out = np.empty_like(y)
+    x0 = y[0]
+    z1 = x0 * (b1 + b2) - x0 * (a1 + a2)  # unit DC gain: y0 = x0
+    z2 = x0 * b2 - x0 * a2
+    for n in range(len(y)):
+        x = y[n]
+        v = b0 * x + z1
+        z1 = b1 * x - a1 * v + z2
+        z2 = b2 * x - a2 * v
+        out[n] = v
+    return out
+
+
+def _euler_zyx_matrices(E: np.ndarray) -> np.ndarray:
+    """R (N, 3, 3) body -> world of roll, pitch, yaw (ZYX), vectorised."""
+    cr, sr = np.cos(E[:, 0]), np.sin(E[:, 0])
+    cp, sp = np.cos(E[:, 1]), np.sin(E[:, 1])
+    cy, sy = np.cos(E[:, 2]), np.sin(E[:, 2])
+    return np.stack(
+        [
+            np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], axis=-1),
+            np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], axis=-1),
+            np.stack([-sp, cp * sr, cp * cr], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+def body_rates_from_attitude(
+    t_ns: np.ndarray, att_rad: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Body angular rates (rad/s, the attitude's own body frame) between consecutive
+    attitudes, at the midpoints: omega = vee(R_k^T R_k+1 - R_k+1^T R_k) / (2 dt), exact to
+    first order in the rotation between samples (mrad at 100 Hz)."""
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    R = _euler_zyx_matrices(np.asarray(att_rad, dtype=float))
+    dt_s = np.diff(t_ns) / 1e9
+    D = np.einsum("nji,njk->nik", R[:-1], R[1:])  # R_k^T R_k+1
+    w = np.stack(
+        [D[:, 2, 1] - D[:, 1, 2], D[:, 0, 2] - D[:, 2, 0], D[:, 1, 0] - D[:, 0, 1]], axis=1
+    )
+    w = w / (2 * dt_s[:, None])
+    mid = t_ns[:-1] + np.diff(t_ns) // 2
+    return mid, w
+
+
+def _on_grid(t_ns: np.ndarray, y: np.ndarray, t0: int, n: int, max_gap_ns: int) -> np.ndarray:
+    """y (N, 3) interpolated onto t0 + k * RATE_STEP_NS; NaN inside gaps of the samples
+    longer than max_gap_ns and outside them (never a value the sensor did not see)."""
+    grid = t0 + np.arange(n, dtype=np.int64) * RATE_STEP_NS
+    x = (grid - t_ns[0]).astype(float)
+    xs = (t_ns - t_ns[0]).astype(float)
+    out = np.column_stack([np.interp(x, xs, y[:, i]) for i in range(y.shape[1])])
+    i = np.searchsorted(t_ns, grid, side="right")
+    inside = (i > 0) & (i < len(t_ns))
+    gap = np.ones(n, dtype=bool)
+    gap[inside] = (t_ns[i[inside]] - t_ns[i[inside] - 1]) > max_gap_ns
+    out[gap] = np.nan
+    return out
+
+
+def _sample_period_ns(t_ns: np.ndarray) -> int:
+    d = np.diff(t_ns)
+    d = d[d > 0]
+    if len(d) == 0:
+        raise ValueError("times do not increase")
+    return int(np.median(d))
+
+
+def _normalised(y: np.ndarray) -> np.ndarray:
+    """Each axis less its mean (the gyro's bias), scaled to unit variance, gaps as 0."""
+    y = y - np.nanmean(y, axis=0)
+    s = np.nanstd(y)
+    return np.nan_to_num(y / s if s > 0 else y)
+
+
+def _coarse_lag(g: np.ndarray, m: np.ndarray, min_overlap: int) -> tuple[int, float]:
+    """The lag j (grid steps) maximising sum g[n] m[n + j] over all lags at which the
+    two overlap by min_overlap valid points, by FFT; the correlation is per overlap."""
+    n = len(g) + len(m) - 1
+    size = 1 << (n - 1).bit_length()
+    spec = np.zeros(size // 2 + 1, dtype=complex)
+    for a in range(3):
+        spec += np.conj(np.fft.rfft(g[:, a], size)) * np.fft.rfft(m[:, a], size)
+    c = np.fft.irfft(spec, size)
+    vg = (g != 0).any(axis=1).astype(float)
+    vm = (m != 0).any(axis=1).astype(float)
+    overlap = np.rint(np.fft.irfft(np.conj(np.fft.rfft(vg, size)) * np.fft.rfft(vm, size), size))
+    lags = np.concatenate([np.arange(0, len(m)), np.arange(-(len(g) - 1), 0)])
+    idx = np.concatenate([np.arange(0, len(m)), np.arange(size - (len(g) - 1), size)])
+    cc, ov = c[idx], overlap[idx]
+    ok = ov >= min_overlap
+    if not ok.any():
+        raise ValueError("the gyro and the motion capture do not overlap in time")
+    r = np.where(ok, cc / np.maximum(ov, 1) / 3, -np.inf)
+    k = int(np.argmax(r))
+    return int(lags[k]), float(r[k])
+
+
+def _fine_offset(
+    t_g: np.ndarray, g: np.ndarray, t_m: np.ndarray, m: np.ndarray, around_ns: int
+) -> tuple[float, float]:
+    """(offset ns, peak) near around_ns: the correlation of g(t) with m(t + offset) on
+    FINE_STEP_NS lags, refined by a parabola through the best three.
+
+    Normalised by the two series' own spreads, not by each lag's interpolated one:
+    interpolating between noisy samples averages their noise away, so a per-lag
+    normalisation favours lags between samples (it moved the peak by 1.6 ms)."""
+    lags = np.arange(-FINE_SPAN_NS, FINE_SPAN_NS + 1, FINE_STEP_NS, dtype=np.int64) + around_ns
+    xs = (t_m - t_m[0]).astype(float)
+    g_ok = np.isfinite(g).all(axis=1)
+    m_ok = np.isfinite(m).all(axis=1)
+    if g_ok.sum() < 10 or m_ok.sum() < 10:
+        raise ValueError("too few valid samples to correlate")
+    g = g - g[g_ok].mean(axis=0)
+    m = m - m[m_ok].mean(axis=0)
+    scale = math.sqrt(float((g[g_ok] ** 2).sum(axis=1).mean() * (m[m_ok] ** 2).sum(axis=1).mean()))
+    r = np.full(len(lags), -np.inf)
+    for k, lag in enumerate(lags):
+        x = (t_g + lag - t_m[0]).astype(float)
+        inside = (x >= 0) & (x <= xs[-1]) & g_ok
+        if inside.sum() < 10:
+            continue
+        mm = np.column_stack([np.interp(x[inside], xs, m[:, a]) for a in range(3)])
+        ok = np.isfinite(mm).all(axis=1)
+        if ok.sum() < 10 or scale == 0:
+            continue
+        r[k] = float((g[inside][ok] * mm[ok]).sum(axis=1).mean() / scale)
+    k = int(np.argmax(r))
+    if not np.isfinite(r[k]):
+        raise ValueError("the rates do not overlap near the coarse offset")
+    shift = 0.0
+    if 0 < k < len(r) - 1 and np.isfinite(r[k - 1]) and np.isfinite(r[k + 1]):
+        den = r[k - 1] - 2 * r[k] + r[k + 1]
+        if den < 0:
+            shift = 0.5 * (r[k - 1] - r[k + 1]) / den
+    return float(lags[k]) + shift * FINE_STEP_NS, float(r[k])
+
+
+def rate_offset(
+    t_gyro_ns: np.ndarray,
+    gyro_frd_rad_s: np.ndarray,
+    t_mcs_ns: np.ndarray,
+    attitude_nwu_rad: np.ndarray,
+    gyro_filter_hz: float | None = 20.0,
+    max_lag_s: float | None = None,
+) -> Alignment:
+    """The flight controller's clock against motion capture, on the body's angular
+    rates: the gyro's (body FRD) against the motion capture's differentiated attitude
+    (body FLU). Unlike positions, the rates carry none of the EKF's lag. What the gyro
+    does carry, its low-pass (``gyro_filter_hz``; None: none), is applied to the
+    reference too, so both have the same phase. The flight is cut into segments, each
+    aligned on its own: their spread gives the uncertainty, their trend the drift."""
+    t_g = np.asarray(t_gyro_ns, dtype=np.int64)
+    t_a = np.asarray(t_mcs_ns, dtype=np.int64)
+    if len(t_g) < 20 or len(t_a) < 20:
+        raise ValueError("too few gyro or motion-capture samples to align on")
+    order = np.argsort(t_g, kind="stable")
+    t_g, gyro = t_g[order], np.asarray(gyro_frd_rad_s, dtype=float)[order]
+    keep = np.concatenate([[True], np.diff(t_g) > 0])  # an IMU sample repeated per state
+    t_g, gyro = t_g[keep], gyro[keep]
+    gyro_flu = gyro * np.array([1.0, -1.0, -1.0])
+    t_m, rates = body_rates_from_attitude(t_a, attitude_nwu_rad)
+    n_g = int((t_g[-1] - t_g[0]) // RATE_STEP_NS) + 1
+    n_m = int((t_m[-1] - t_m[0]) // RATE_STEP_NS) + 1
+    if max(n_g, n_m) > MAX_GRID_POINTS:
+        raise ValueError("a series spans more than five hours of 5 ms steps")
+    # Gaps: a motion capture that lost the body, a log with a hole: 3 periods empty.
+    G = _on_grid(t_g, gyro_flu, int(t_g[0]), n_g, 3 * _sample_period_ns(t_g) + RATE_STEP_NS)
+    M = _on_grid(t_m, rates, int(t_m[0]), n_m, 3 * _sample_period_ns(t_m) + RATE_STEP_NS)
+    if gyro_filter_hz:
+        gap = np.isnan(M).any(axis=1)
+        filled = _on_grid(t_m, rates, int(t_m[0]), n_m, 1 << 62)
+        M = butterworth_lowpass(filled, gyro_filter_hz, 1e9 / RATE_STEP_NS)
+        M[gap] = np.nan
+    grid_g = int(t_g[0]) + np.arange(n_g, dtype=np.int64) * RATE_STEP_NS
+    grid_m = int(t_m[0]) + np.arange(n_m, dtype=np.int64) * RATE_STEP_NS
+    lag, _ = _coarse_lag(_normalised(G), _normalised(M), min_overlap=min(n_g, n_m) // 2)
+    coarse_ns = int(grid_m[0]) + lag * RATE_STEP_NS - int(grid_g[0])
+    if max_lag_s is not None and abs(coarse_ns) > max_lag_s * 1e9:
+        raise ValueError(f"the best match is {coarse_ns / 1e9:.2f} s off, past {max_lag_s} s")
+    whole, peak = _fine_offset(grid_g, G, grid_m, M, coarse_ns)
+    # Segments over the part the two share, each with its own refined offset.
+    lo = max(int(grid_g[0]), int(grid_m[0]) - round(whole))
+    hi = min(int(grid_g[-1]), int(grid_m[-1]) - round(whole))
+    k = int(min(SEGMENTS, (hi - lo) / 1e9 // SEGMENT_MIN_S))
+    seg_t, seg_off = [], []
+    for j in range(k):
+        a, b = lo + (hi - lo) * j // k, lo + (hi - lo) * (j + 1) // k
+        sel = (grid_g >= a) & (grid_g < b)
+        try:
+            off, r = _fine_offset(grid_g[sel], G[sel], grid_m, M, round(whole))
+        except ValueError:
+            continue
+        if r > SEGMENT_MIN_PEAK:  # on the ground, rotors off, nothing moves: no say
+            seg_t.append((a + b) / 2)
+            seg_off.append(off)
+    offset, uncertainty, drift_ppm = whole, math.nan, math.nan
+    if len(seg_off) >= 3:
+        # The median and its standard error (1.2533 * 1.4826 * MAD / sqrt(n)): a segment
+        # with a landing in it can be 5 ms out, and one such must not move the result.
+        so, st = np.array(seg_off), np.array(seg_t)
+        offset = float(np.median(so))
+        mad = float(np.median(np.abs(so - offset)))
+        uncertainty = 1.2533 * 1.4826 * mad / math.sqrt(len(so))
+        inliers = np.abs(so - offset) <= max(3 * 1.4826 * mad, FINE_STEP_NS)
+        if inliers.sum() >= 3:
+            drift_ppm = float(np.polyfit((st[inliers] - st.mean()) / 1e9, so[inliers], 1)[0] / 1e3)
+    return Alignment(
+        offset_ns=round(offset),
+        uncertainty_ns=round(uncertainty) if math.isfinite(uncertainty) else -1,
+        peak=peak,
+        segments=len(seg_off),
+        drift_ppm=drift_ppm,
+        gyro_filter_hz=gyro_filter_hz or 0.0,
+        method="angular rates",
     )

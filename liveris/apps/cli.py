@@ -285,6 +285,8 @@ def cmd_import(args: argparse.Namespace) -> int:
             fc_offset_s=args.fc_offset_s,
             vna_period_s=args.vna_period_s,
             ris_elements=args.ris_elements,
+            fc_align=args.fc_align,
+            gyro_filter_hz=args.gyro_filter_hz,
         )
     except SourceFormatError as exc:
         raise UsageError(str(exc)) from None
@@ -302,10 +304,13 @@ def cmd_import(args: argparse.Namespace) -> int:
         raise RunError(f"cannot write {args.output}: {exc}") from None
     print(f"wrote {args.output}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
     for name, value in imp.offsets_ms.items():
-        if name.endswith("correlation"):
-            print(f"  {name}: {value:.2f}")
-        else:
-            print(f"  clock offset {name}: {value:+.1f} ms")
+        how = ""
+        if name == "fc" and (a := imp.fc_alignment):
+            how = f" (from {a['fc_alignment']}"
+            if "fc_alignment_uncertainty_ms" in a:
+                how += f", +/- {a['fc_alignment_uncertainty_ms']} ms"
+            how += ")"
+        print(f"  clock offset {name}: {value:+.3f} ms{how}")
     return 0
 
 
@@ -563,7 +568,21 @@ def _add_commands(sub: Any) -> None:
         "--fc-offset-s",
         type=finite_float,
         default=None,
-        help="flight-controller clock offset (default: found from mocap)",
+        help="flight-controller clock offset (default: found from mocap, see --fc-align)",
+    )
+    p.add_argument(
+        "--fc-align",
+        choices=("rates", "position"),
+        default="rates",
+        help="how the flight controller's clock is found from mocap: the gyro against the "
+        "mocap's attitude rates (unbiased), or positions (absorbs the EKF's lag)",
+    )
+    p.add_argument(
+        "--gyro-filter-hz",
+        type=finite_float,
+        default=None,
+        help="the flight controller's gyro low-pass (default: the log's INS_GYRO_FILTER, "
+        "else 20 Hz); applied to the mocap rates too, so the two have the same phase",
     )
     p.add_argument("-o", "--output", required=True, help="the MCAP file to write")
     p.set_defaults(func=cmd_import)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
-from mcap.records import Channel, Schema
+from mcap.records import Channel, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from liveris.kernel.mcap_lenient import Entry, LenientReader, RecordingError, Salvage
@@ -201,19 +201,22 @@ def read_recording(
     topics: Iterable[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
     sort: bool = True,
+    metadata: dict[str, dict[str, str]] | None = None,
 ) -> tuple[list[Recorded], Salvage]:
     """The messages of a recording in log-time order (file order without ``sort``), read
     leniently: a cut or damaged file gives what is left of it, and the Salvage says what
-    was skipped. Raises RecordingError (one line) when the file is not a recording."""
+    was skipped. Raises RecordingError (one line) when the file is not a recording.
+    ``metadata``, when given, receives the file's metadata records by name."""
     wanted = set(topics) if topics else None
     reader = LenientReader(path, progress)
-    out = [
-        Recorded(
-            item.channel.topic, item.message.data, item.message.log_time, item.message.publish_time
-        )
-        for item in reader
-        if isinstance(item, Entry) and (wanted is None or item.channel.topic in wanted)
-    ]
+    out = []
+    for item in reader:
+        if isinstance(item, Entry):
+            if wanted is None or item.channel.topic in wanted:
+                m = item.message
+                out.append(Recorded(item.channel.topic, m.data, m.log_time, m.publish_time))
+        elif isinstance(item, Metadata) and metadata is not None:
+            metadata.setdefault(item.name, dict(item.metadata))
     if sort:
         out.sort(key=lambda m: m.log_time_ns)  # stable: file order among equal times
     return out, reader.salvage

@@ -106,3 +106,10 @@ def test_recover_bench(tmp_path: Path) -> None:
     assert [r["damage"] for r in doc["rows"]] == ["flip1", "flip5", "flip20", "zero5k", "cut"]
     # whatever recover keeps is a message of the original, byte for byte
     assert all(r["corrupt_max"] == 0 for r in doc["rows"])
+
+
+def test_alignment_bench(tmp_path: Path) -> None:
+    out = run(
+        "bench/alignment.py", "--seeds", "1", "--lags-ms", "20", "--hover-s", "8", tmp=tmp_path
+    )
+    assert "median |error|: rates" in out

@@ -1,0 +1,121 @@
+"""The flight controller's clock is put on the motion capture's without absorbing the
+EKF's lag: simulated lab flights whose clock offsets and EKF lag are known by
+construction (liveris/lab/lab_files.py), imported as a lab imports its files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from liveris.analysis.evaluate import error_metrics, load, predictions, truth_series
+from liveris.analysis.importer import build, write
+from liveris.analysis.report import alignment_warning, evaluate_flight
+from liveris.analysis.sync import body_rates_from_attitude, rate_offset
+from liveris.lab.lab_files import LabFlightConfig, simulate
+from liveris.lab.lab_files import write as write_lab
+from liveris.lab.sim.vehicle import VehicleConfig
+
+
+def _lab(tmp_path: Path, name: str, **kw: float) -> tuple[LabFlightConfig, Path, Path]:
+    vehicle = VehicleConfig(
+        seed=int(kw.pop("seed", 4)), hover_s=12.0, ekf_lag_s=kw.pop("ekf_lag_s", 0.020)
+    )
+    config = LabFlightConfig(vehicle=vehicle, **kw)
+    return (config, *write_lab(simulate(config), tmp_path / name))
+
+
+@pytest.mark.parametrize(
+    ("fc_clock_s", "mcs_clock_s", "ekf_lag_s"),
+    [(20.0, 19.987, 0.020), (312.5, 3.0, 0.060)],  # -13 ms; -309.5 s with a 60 ms lag
+)
+def test_the_offset_is_found_whatever_the_ekf_lag(
+    tmp_path: Path, fc_clock_s: float, mcs_clock_s: float, ekf_lag_s: float
+) -> None:
+    config, bin_path, mcs_path = _lab(
+        tmp_path, "f", fc_clock_s=fc_clock_s, mcs_clock_s=mcs_clock_s, ekf_lag_s=ekf_lag_s
+    )
+    imp = build(str(bin_path), str(mcs_path), None, None)
+    true_ms = config.true_fc_offset_s * 1e3
+    assert imp.fc_alignment["fc_alignment"] == "angular rates"
+    # Within half a millisecond, a fortieth of the lag the position method absorbed.
+    assert imp.offsets_ms["fc"] == pytest.approx(true_ms, abs=0.5)
+    uncertainty_ms = float(imp.fc_alignment["fc_alignment_uncertainty_ms"])
+    assert 0 < uncertainty_ms < 0.5
+    if abs(true_ms) > 1000:
+        return  # past what the position method searches (a minute's log: +/- 11 s)
+    # The positions carry the EKF's lag into the offset: the failure this replaces.
+    by_position = build(str(bin_path), str(mcs_path), None, None, fc_align="position")
+    assert by_position.offsets_ms["fc"] - true_ms < -0.8 * ekf_lag_s * 1e3
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory: pytest.TempPathFactory) -> tuple[LabFlightConfig, Path, Path]:
+    """The default flight: FC 13 ms ahead of motion capture, EKF 20 ms behind truth."""
+    return _lab(tmp_path_factory.mktemp("lab"), "f")
+
+
+def test_forward_propagation_still_beats_last_ekf_after_the_import(
+    tmp_path: Path, lab: tuple[LabFlightConfig, Path, Path]
+) -> None:
+    """The paper's main result survives an automatic alignment: the same errors as with
+    the offset known, and forward propagation ahead of the last EKF estimate."""
+    config, bin_path, mcs_path = lab
+
+    def errors(**kw: object) -> dict[str, float]:
+        out = tmp_path / f"{len(list(tmp_path.glob('*.mcap')))}.mcap"
+        write(build(str(bin_path), str(mcs_path), None, None, **kw), out, {})  # type: ignore[arg-type]
+        rec = load(out)
+        t0, t1 = rec.states[0].t_ref_ns, rec.states[-1].t_ref_ns
+        truth, _ = truth_series(rec)
+        rows = predictions(rec, (t0 + 3 * 10**9, t1 - 3 * 10**9), 0.013)
+        return {m: error_metrics(r, truth)[0]["pos_err_avg_cm"] for m, r in rows.items()}
+
+    known = errors(fc_offset_s=config.true_fc_offset_s)
+    auto = errors()
+    by_position = errors(fc_align="position")
+    for method in ("forward", "last_ekf"):
+        assert auto[method] == pytest.approx(known[method], rel=0.02)
+    assert auto["last_ekf"] / auto["forward"] > 1.08  # 1.13 with the offset known
+    # The old alignment made the two read alike: the result vanished.
+    assert by_position["last_ekf"] / by_position["forward"] < 1.03
+
+
+def test_eval_warns_when_the_table_rests_on_an_automatic_alignment(
+    tmp_path: Path, lab: tuple[LabFlightConfig, Path, Path]
+) -> None:
+    _, bin_path, mcs_path = lab
+    for name, kw in (("auto", {}), ("given", {"fc_offset_s": -0.013})):
+        write(build(str(bin_path), str(mcs_path), None, None, **kw), tmp_path / f"{name}.mcap", {})
+    auto, _ = evaluate_flight(tmp_path / "auto.mcap", "trim", 3.0, 3.0, 0.013)
+    given, _ = evaluate_flight(tmp_path / "given.mcap", "trim", 3.0, 3.0, 0.013)
+    warning = alignment_warning(auto)
+    assert warning is not None and "angular rates" in warning and "+/-" in warning
+    assert alignment_warning(given) is None
+
+
+def test_body_rates_of_a_constant_rotation() -> None:
+    """A body spinning at a known rate about a tilted axis: the differentiated attitude
+    gives that rate in the body frame (derived by hand: a yaw rate seen from a body
+    rolled by phi is (0, sin phi, cos phi) * rate)."""
+    rate, phi = 0.7, 0.3
+    t_ns = np.arange(0, 2_000_000_000, 10_000_000, dtype=np.int64)
+    yaw = rate * t_ns / 1e9
+    att = np.column_stack([np.full_like(yaw, phi), np.zeros_like(yaw), yaw])
+    _, w = body_rates_from_attitude(t_ns, att)
+    np.testing.assert_allclose(
+        w, np.tile([0, np.sin(phi) * rate, np.cos(phi) * rate], (len(w), 1)), atol=1e-4
+    )
+
+
+def test_unrelated_rates_are_refused(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    t = np.arange(0, 20_000_000_000, 10_000_000, dtype=np.int64)
+    al = rate_offset(
+        t,
+        rng.standard_normal((len(t), 3)),
+        t,
+        np.cumsum(rng.standard_normal((len(t), 3)) * 1e-3, axis=0),
+    )
+    assert al.peak < 0.5  # what build refuses as "a different flight?"
