@@ -179,6 +179,57 @@ def trimmed_window(rec: Recording, skip_start_s: float, skip_end_s: float) -> tu
     return t0 + round(skip_start_s * 1e9), t1 - round(skip_end_s * 1e9)
 
 
+# A stream is interrupted where it goes quiet for GAP_PERIODS of its median period and at
+# least GAP_MIN_S: a flight controller link that dropped, a motion capture that lost the
+# body. Interpolating across one invents data: a 10.8 s gap in a descent read as a
+# 168 cm prediction error.
+GAP_PERIODS = 5
+GAP_MIN_S = 0.1
+Gap = tuple[int, int]  # (t_ns of the last sample before, t_ns of the first after)
+
+
+def find_gaps(t_ns: Iterable[int]) -> list[Gap]:
+    """The silences of one stream, in time order."""
+    t = np.sort(np.fromiter(t_ns, dtype=np.int64))
+    if len(t) < 3:
+        return []
+    d = np.diff(t)
+    period = float(np.median(d[d > 0])) if (d > 0).any() else 0.0
+    limit = max(GAP_PERIODS * period, GAP_MIN_S * 1e9)
+    return [(int(t[i]), int(t[i + 1])) for i in np.flatnonzero(d > limit)]
+
+
+# The streams whose silences matter, with each sample's own time.
+GAP_STREAMS: tuple[tuple[str, str], ...] = (
+    (keys.UAV_STATE, "states"),
+    (keys.MCS_POSE, "mcs"),
+    (keys.VNA_S21, "vna"),
+)
+
+
+def _sample_time(x: Any) -> int:
+    return x.t_ref_ns if isinstance(x, UavState) else x.t_ns
+
+
+def stream_gaps(rec: Recording) -> dict[str, list[Gap]]:
+    """The gaps of every periodic stream of the recording, by topic (empty: none)."""
+    out = {}
+    for topic, attr in GAP_STREAMS:
+        gaps = find_gaps(_sample_time(x) for x in getattr(rec, attr))
+        if gaps:
+            out[topic] = gaps
+    return out
+
+
+def inside_gaps(t_ns: np.ndarray, gaps: Iterable[Gap]) -> np.ndarray:
+    """Which times fall strictly inside one of the gaps."""
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    mask = np.zeros(len(t_ns), dtype=bool)
+    for a, b in gaps:
+        mask |= (t_ns > a) & (t_ns < b)
+    return mask
+
+
 def _interp_truth(mcs: list[McsPose], t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     tm = np.array([m.t_ns for m in mcs], dtype=np.int64)
     P = np.array([m.position_nwu_m for m in mcs])
@@ -255,10 +306,20 @@ def truth_series(
     return out, "EKF (no motion capture in the recording)"
 
 
-def error_metrics(rows: list[PredRow], truth: list[McsPose]) -> tuple[dict[str, float], dict]:
-    """The paper's absolute errors; also the per-sample series for figures."""
+def error_metrics(
+    rows: list[PredRow], truth: list[McsPose], exclude: Iterable[Gap] = ()
+) -> tuple[dict[str, float], dict]:
+    """The paper's absolute errors; also the per-sample series for figures. Targets
+    inside an ``exclude`` gap (of the truth, or of the states it was predicted from)
+    are left out and counted (``n_in_gaps``): the truth there is interpolation."""
     t_lo, t_hi = truth[0].t_ns, truth[-1].t_ns
     rows = [x for x in rows if t_lo <= x[0] <= t_hi]
+    gaps = list(exclude)
+    in_gaps = 0
+    if gaps and rows:
+        bad = inside_gaps(np.array([x[0] for x in rows], dtype=np.int64), gaps)
+        in_gaps = int(bad.sum())
+        rows = [x for x, b in zip(rows, bad, strict=True) if not b]
     if not rows:
         return {}, {}
     t = np.array([x[0] for x in rows], dtype=np.int64)
@@ -269,6 +330,7 @@ def error_metrics(rows: list[PredRow], truth: list[McsPose]) -> tuple[dict[str, 
     d_pos = np.linalg.norm(pos - pos_true, axis=1) * 100
     metrics = {
         "n": len(rows),
+        "n_in_gaps": in_gaps,
         "pos_err_avg_cm": float(d_pos.mean()),
         "pos_err_max_cm": float(d_pos.max()),
         "roll_err_avg_rad": float(d_att[:, 0].mean()),
@@ -299,11 +361,45 @@ def prediction_errors(
     if not truth:
         return {}
     out = {}
+    exclude = excluded_gaps(rec)
     for method, rows in predictions(rec, window, t_pred_s, config).items():
-        metrics, _ = error_metrics(rows, truth)
+        metrics, _ = error_metrics(rows, truth, exclude)
         if metrics:
             out[method] = metrics
     return out
+
+
+# After the flight controller's link comes back, its first states are what queued in
+# the meantime, stamped on arrival: positions up to 1.8 s old read as fresh. Left out
+# with the gap, as the paper's tables are of a link that works.
+LINK_SETTLE_S = 1.0
+
+
+def excluded_gaps(rec: Recording) -> list[Gap]:
+    """The spans prediction errors leave out: the truth's gaps, and the states' with
+    LINK_SETTLE_S after each."""
+    gaps = stream_gaps(rec)
+    settle = round(LINK_SETTLE_S * 1e9)
+    return gaps.get(keys.MCS_POSE, []) + [(a, b + settle) for a, b in gaps.get(keys.UAV_STATE, [])]
+
+
+def longest_unbroken(rec: Recording) -> tuple[int, int] | None:
+    """The longest span in which neither the states nor the truth has a gap: what a
+    correlation of the two may use (across a gap it correlates an interpolation)."""
+    if not rec.states:
+        return None
+    lo = rec.states[0].t_ref_ns
+    hi = rec.states[-1].t_ref_ns
+    if rec.mcs:
+        lo, hi = max(lo, rec.mcs[0].t_ns), min(hi, rec.mcs[-1].t_ns)
+    edges = [lo]
+    for a, b in sorted(excluded_gaps(rec)):
+        if lo < b and a < hi:
+            edges += [max(a, lo), min(b, hi)]
+    edges.append(hi)
+    spans = [(edges[i], edges[i + 1]) for i in range(0, len(edges) - 1, 2)]
+    best = max(spans, key=lambda x: x[1] - x[0])
+    return best if best[1] > best[0] else None
 
 
 def _latched_kinds(rec: Recording) -> list[tuple[str | None, str | None]]:

@@ -11,18 +11,23 @@ import numpy as np
 
 from liveris.analysis.evaluate import (
     METHOD_TITLE,
+    Gap,
     Recording,
     error_metrics,
+    excluded_gaps,
     hover_window,
     load,
+    longest_unbroken,
     predictions,
     s21_summary,
+    stream_gaps,
     trimmed_window,
     truth_series,
 )
 from liveris.analysis.figures import figure_errors, figure_pose, figure_s21
 from liveris.analysis.sync import position_offset, switching_offset
 from liveris.kernel.mcap_io import RecordingError
+from schemas import keys
 
 ROWS = [
     ("roll_err_avg_rad", "Φ_err avg", "rad"),
@@ -67,6 +72,7 @@ def sync_offset(rec: Recording) -> dict[str, Any] | None:
 
 
 EKF_LAG_SPAN_NS = 30 * 60 * 10**9
+EKF_LAG_MAX_S = 0.2
 
 
 def ekf_lag(rec: Recording) -> dict[str, float] | None:
@@ -77,16 +83,26 @@ def ekf_lag(rec: Recording) -> dict[str, float] | None:
     # The middle EKF_LAG_SPAN_NS of the flight: at 1 ms steps the correlation's grid
     # is bounded (find_offset refuses past an hour), and a long recording still has one.
     # the median state time: two flights with a long pause between centre on a flight
-    mid = int(np.median([s.t_ref_ns for s in rec.states]))
-    lo, hi = mid - EKF_LAG_SPAN_NS // 2, mid + EKF_LAG_SPAN_NS // 2
+    # Only where neither stream has a gap: a 10.8 s one put the lag at the search limit.
+    unbroken = longest_unbroken(rec)
+    if unbroken is None:
+        return None
+    inside = [s.t_ref_ns for s in rec.states if unbroken[0] <= s.t_ref_ns <= unbroken[1]]
+    if len(inside) < 50:
+        return None
+    mid = int(np.median(inside))
+    lo = max(mid - EKF_LAG_SPAN_NS // 2, unbroken[0])
+    hi = min(mid + EKF_LAG_SPAN_NS // 2, unbroken[1])
     states = [s for s in rec.states if lo <= s.t_ref_ns <= hi]
     mcs = [m for m in rec.mcs if lo - 10**9 <= m.t_ns <= hi + 10**9]
     if len(states) < 50 or len(mcs) < 50:
         return None
     try:
-        off = position_offset(states, mcs, max_lag_s=0.2, step_ns=1_000_000, edges=False)
+        off = position_offset(states, mcs, max_lag_s=EKF_LAG_MAX_S, step_ns=1_000_000, edges=False)
     except ValueError:
         return None
+    if abs(off.offset_ns) >= EKF_LAG_MAX_S * 1e9 - 1_000_000:
+        return None  # at the search's edge: no peak inside it, nothing measured
     # EKF(t) = truth(t - lag): the EKF's sample at t lines up with the truth at t - lag
     return {"lag_ms": -off.offset_ns / 1e6, "peak": off.peak}
 
@@ -134,8 +150,10 @@ def evaluate_flight(
     truth, reference = truth_series(rec)
     pred: dict[str, Any] = {}
     series: dict[str, Any] = {"truth": truth, "window": window, "rec": rec}
+    gaps = stream_gaps(rec)
+    exclude = excluded_gaps(rec)
     for method, rows in predictions(rec, window, t_pred_s).items():
-        metrics, s = error_metrics(rows, truth) if truth else ({}, {})
+        metrics, s = error_metrics(rows, truth, exclude) if truth else ({}, {})
         if metrics:
             pred[method] = metrics
             series[method] = s
@@ -156,8 +174,45 @@ def evaluate_flight(
         "skipped": dict(rec.skipped),
         "damage": None if rec.salvage is None or rec.salvage.intact else rec.salvage.describe(),
         "fc_alignment": fc_alignment(rec),
+        "gaps": gaps_summary(gaps, rec.states[0].t_ref_ns if rec.states else 0),
     }
     return result, series
+
+
+def gaps_summary(gaps: dict[str, list[Gap]], t0_ns: int) -> dict[str, dict[str, Any]]:
+    """Per topic: how many gaps, their total and longest, the longest few as
+    [start, end] in seconds from the first state (the report's time axis)."""
+    out = {}
+    for topic, spans in gaps.items():
+        lengths = [(b - a) / 1e9 for a, b in spans]
+        longest = sorted(spans, key=lambda g: g[0] - g[1])[:GAPS_LISTED]
+        out[topic] = {
+            "count": len(spans),
+            "total_s": round(sum(lengths), 3),
+            "longest_s": round(max(lengths), 3),
+            "spans_s": [
+                [round((a - t0_ns) / 1e9, 3), round((b - t0_ns) / 1e9, 3)] for a, b in longest
+            ],
+        }
+    return out
+
+
+GAPS_LISTED = 5
+
+
+def gap_lines(result: dict[str, Any]) -> list[str]:
+    """One line per interrupted stream, for the text output, report.md and stderr."""
+    lines = []
+    for topic, g in result.get("gaps", {}).items():
+        spans = ", ".join(f"{a:.1f}-{b:.1f} s" for a, b in g["spans_s"])
+        lines.append(
+            f"{topic}: {g['count']} gap(s), {g['total_s']:.1f} s in all, longest "
+            f"{g['longest_s']:.1f} s ({spans}); left out of the prediction errors"
+            if topic in (keys.MCS_POSE, keys.UAV_STATE)
+            else f"{topic}: {g['count']} gap(s), {g['total_s']:.1f} s in all, longest "
+            f"{g['longest_s']:.1f} s ({spans})"
+        )
+    return lines
 
 
 def _what_was_skipped(rec: Recording) -> str:
@@ -227,6 +282,8 @@ def markdown(results: list[dict[str, Any]], figures: list[list[Path]], out: Path
             ]
         if r["skipped"]:
             lines += [f"Skipped malformed samples: {_skipped_text(r['skipped'])}.", ""]
+        if gl := gap_lines(r):
+            lines += ["Gaps (times from the first state):", ""] + [f"- {x}" for x in gl] + [""]
         if r["damage"]:
             lines += [f"The file was damaged and read past it: {r['damage']}.", ""]
         lines += [f"![{f.stem}]({f.relative_to(out)})" for f in figs] + [""]
@@ -317,6 +374,8 @@ def _warn_damage(results: list[dict[str, Any]]) -> None:
     """One line on stderr per damaged file or automatic clock alignment, once the
     evaluation has succeeded."""
     for r in results:
+        for line in gap_lines(r):
+            print(f"liveris eval: warning: {r['file']}: {line}", file=sys.stderr)
         if warning := alignment_warning(r):
             print(f"liveris eval: warning: {r['file']}: {warning}", file=sys.stderr)
         if r["damage"]:

@@ -296,3 +296,117 @@ def test_a_topic_in_two_stretches_hours_apart_is_kept() -> None:
     rec.latched.append(RisLatched(t_ns=2**62, hex="F" * 30))  # and one no flight has
     _drop_far_times(rec)
     assert len(rec.latched) == 40 and rec.skipped == {"ris/latched": 1}
+
+
+def _flight_with_a_gap(
+    lag_ns: int,
+    state_gap_s: tuple[float, float] | None = None,
+    mcs_gap_s: tuple[float, float] | None = None,
+    backlog_s: float = 0.0,
+) -> Recording:
+    """A slow sway over 40 s (the truth's north position, 0.8 m amplitude) seen by
+    motion capture at 100 Hz and by an EKF at 50 Hz that trails it by lag_ns. Inside
+    state_gap_s the flight controller's link is down; for backlog_s after it the
+    states are the backlog of the link, 1.8 s old and stamped on arrival (as seen under
+    CPU starvation). Inside mcs_gap_s the motion capture lost the body."""
+
+    def x(t_ns: float) -> float:
+        t = t_ns / 1e9
+        return 1.2 + 0.8 * math.sin(2 * math.pi * t / 40) + 0.02 * math.sin(2 * math.pi * 1.3 * t)
+
+    def v(t_ns: float) -> float:
+        t = t_ns / 1e9
+        w1, w2 = 2 * math.pi / 40, 2 * math.pi * 1.3
+        return 0.8 * w1 * math.cos(w1 * t) + 0.02 * w2 * math.cos(w2 * t)
+
+    def out(t: int, gap: tuple[float, float] | None) -> bool:
+        return gap is not None and gap[0] * 1e9 < t < gap[1] * 1e9
+
+    def age(t: int) -> int:
+        late = state_gap_s is not None and 0 <= t - state_gap_s[1] * 1e9 < backlog_s * 1e9
+        return lag_ns + (1_800 * MS if late else 0)
+
+    rec = Recording([], [], [], [], [], [], [], [], {})
+    rec.mcs = [
+        McsPose(t_ns=t, position_nwu_m=(x(t), 0.0, 2.0), attitude_nwu_rad=(0.0, 0.0, 0.0))
+        for t in range(0, 40 * 10**9, 10 * MS)
+        if not out(t, mcs_gap_s)
+    ]
+    rec.states = [
+        UavState(
+            seq=k,
+            t_rx_ns=t,
+            position_ned_m=(x(t - age(t)), 0.0, -2.265),
+            velocity_ned_m_s=(v(t - age(t)), 0, 0),
+            attitude_ned_rad=(0, 0, 0),
+            accel_body_m_s2=(0, 0, -G),
+            gyro_body_rad_s=(0, 0, 0),
+        )
+        for k, t in enumerate(range(20 * MS, 40 * 10**9, 20 * MS))
+        if not out(t, state_gap_s)
+    ]
+    return rec
+
+
+def _errors(rec: Recording, exclude: bool) -> dict[str, dict[str, float]]:
+    from liveris.analysis.evaluate import error_metrics, excluded_gaps, truth_series
+
+    window = (rec.states[0].t_ref_ns, rec.states[-1].t_ref_ns)
+    truth, _ = truth_series(rec)
+    rows = predictions(rec, window, 0.013)
+    gaps = excluded_gaps(rec) if exclude else []
+    return {m: error_metrics(r, truth, gaps)[0] for m, r in rows.items()}
+
+
+def test_a_link_that_dropped_is_found_and_left_out_with_its_backlog() -> None:
+    from liveris.analysis.evaluate import stream_gaps
+    from liveris.analysis.report import ekf_lag
+
+    rec = _flight_with_a_gap(30 * MS, state_gap_s=(9.0, 19.8), backlog_s=0.5)
+    # the samples at 9.0 s and 19.8 s, and none between, by construction
+    assert stream_gaps(rec) == {"uav/state": [(9_000 * MS, 19_800 * MS)]}
+    kept, naive = _errors(rec, exclude=True), _errors(rec, exclude=False)
+    for method in ("forward", "last_ekf"):
+        # the EKF trails by 30 ms at most 0.29 m/s: under 1.3 cm (+ 13 ms ahead)
+        assert kept[method]["pos_err_max_cm"] < 1.5
+        # the last state before the gap, and the 50 of LINK_SETTLE_S after it
+        assert kept[method]["n_in_gaps"] == 51
+        # what eval reported before: 1.8 s old positions at up to 0.13 m/s
+        assert naive[method]["pos_err_max_cm"] > 15
+    lag = ekf_lag(rec)
+    assert lag is not None and lag["lag_ms"] == pytest.approx(30, abs=1.0)
+
+
+def test_a_motion_capture_that_lost_the_body_is_left_out() -> None:
+    rec = _flight_with_a_gap(30 * MS, mcs_gap_s=(9.0, 19.8))
+    kept, naive = _errors(rec, exclude=True), _errors(rec, exclude=False)
+    for method in ("forward", "last_ekf"):
+        assert kept[method]["pos_err_max_cm"] < 1.5
+        # the states at 9.00, 9.02, ... 19.78 s: their targets (13 ms on) are in the gap
+        assert kept[method]["n_in_gaps"] == 540
+        # the truth interpolated over 10.8 s of a 0.8 m sway: tens of centimetres
+        assert naive[method]["pos_err_max_cm"] > 20
+
+
+def test_eval_says_which_streams_had_gaps(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from liveris.kernel.mcap_io import FlightWriter
+
+    rec = _flight_with_a_gap(30 * MS, state_gap_s=(9.0, 19.8), backlog_s=0.5)
+    path = tmp_path / "gap.mcap"
+    with open(path, "wb") as f:
+        w = FlightWriter(f)
+        items = [(m.t_ns, "mcs/pose", m) for m in rec.mcs] + [
+            (s.t_rx_ns, "uav/state", s) for s in rec.states
+        ]
+        for t, topic, m in sorted(items, key=lambda x: x[0]):
+            w.add(topic, m.encode(), t)
+        w.finish()
+    assert main(["eval", str(path), "--json", "--window", "trim"]) == 0
+    out, err = capsys.readouterr()
+    doc = json.loads(out)
+    assert doc["gaps"]["uav/state"]["count"] == 1
+    assert doc["gaps"]["uav/state"]["longest_s"] == pytest.approx(10.8, abs=0.001)
+    assert doc["prediction"]["forward"]["pos_err_max_cm"] < 1.5
+    assert "uav/state: 1 gap(s), 10.8 s in all" in err and "left out" in err
