@@ -284,6 +284,7 @@ def error_metrics(rows: list[PredRow], truth: list[McsPose]) -> tuple[dict[str, 
         "pos_true": pos_true,
         "att_true": att_true,
         "pos_err_cm": d_pos,
+        "att_err_rad": d_att,
     }
     return metrics, series
 

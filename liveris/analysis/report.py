@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import datetime
 import json
+import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -20,9 +23,10 @@ from liveris.analysis.evaluate import (
     trimmed_window,
     truth_series,
 )
-from liveris.analysis.figures import figure_errors, figure_pose, figure_s21
+from liveris.analysis.figures import DEFAULT_FIGURE_FORMATS, FIGURES, Flight
 from liveris.analysis.sync import position_offset, switching_offset
 from liveris.kernel.mcap_io import RecordingError
+from liveris.kernel.ris import CARRIER_RANGE_HZ, DEFAULT_CARRIER_HZ
 
 ROWS = [
     ("roll_err_avg_rad", "Φ_err avg", "rad"),
@@ -33,6 +37,13 @@ ROWS = [
     ("yaw_err_max_rad", "Ψ_err max", "rad"),
     ("pos_err_avg_cm", "p_err avg", "cm"),
     ("pos_err_max_cm", "p_err max", "cm"),
+]
+# The paper's table "S21 magnitude and gains", with the off-state average it compares to.
+S21_ROWS = [
+    ("avg_db", "S21 avg (optimised)", "dB"),
+    ("off_avg_db", "S21 avg (off)", "dB"),
+    ("gain_avg_db", "S21 gain avg", "dB"),
+    ("gain_max_db", "S21 gain max", "dB"),
 ]
 
 
@@ -101,7 +112,14 @@ def evaluate_flight(
         raise RecordingError(f"{path}: {exc}{_what_was_skipped(rec)}") from None
     truth, reference = truth_series(rec)
     pred: dict[str, Any] = {}
-    series: dict[str, Any] = {"truth": truth, "window": window, "rec": rec}
+    t0 = time_zero_ns(rec, window)
+    series: dict[str, Any] = {
+        "truth": truth,
+        "window": window,
+        "rec": rec,
+        "t0_ns": t0,
+        "reference": reference,
+    }
     for method, rows in predictions(rec, window, t_pred_s).items():
         metrics, s = error_metrics(rows, truth) if truth else ({}, {})
         if metrics:
@@ -111,10 +129,7 @@ def evaluate_flight(
     result = {
         "file": str(path),
         "reference": reference,
-        "window_s": [
-            (window[0] - rec.states[0].t_ref_ns) / 1e9 if rec.states else 0.0,
-            (window[1] - rec.states[0].t_ref_ns) / 1e9 if rec.states else 0.0,
-        ],
+        "window_s": [(window[0] - t0) / 1e9, (window[1] - t0) / 1e9],
         "prediction": pred,
         "s21": s21_summary(rec, window) if rec.vna else None,
         "sync_offset_ms": sync["offset_ms"] if sync else None,
@@ -140,21 +155,147 @@ def _skipped_text(skipped: dict[str, int]) -> str:
     return ", ".join(f"{topic} {n}" for topic, n in sorted(skipped.items()))
 
 
-# --- figures ---------------------------------------------------------------------------
+def time_zero_ns(rec: Recording, window: tuple[int, int]) -> int:
+    """The zero of every time in the report and on every figure's time axis: the
+    recording's first uav/state (the window's start when there is none)."""
+    return rec.states[0].t_ref_ns if rec.states else window[0]
+
+
+# --- which flight ----------------------------------------------------------------------
+METADATA_NAME = "liveris"  # the metadata record FlightWriter writes
+
+
+def recording_metadata(path: Path) -> dict[str, str]:
+    """The recording's "liveris" metadata (the recorder's, or the importer's sources):
+    through the summary's index when the file has one, else from the records before its
+    first message, where FlightWriter writes it (a killed recorder leaves no summary)."""
+    out: dict[str, str] = {}
+    try:
+        from mcap.reader import make_reader
+
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            if reader.get_summary() is not None:
+                for m in reader.iter_metadata():
+                    if m.name == METADATA_NAME:
+                        out.update(m.metadata)
+                return out
+    except Exception:  # the strict reader raises its own kinds of error on damage
+        out.clear()
+    from liveris.kernel.mcap_lenient import Entry, LenientReader, Metadata
+
+    for item in LenientReader(path):
+        if isinstance(item, Entry):
+            break
+        if isinstance(item, Metadata) and item.name == METADATA_NAME:
+            out.update(item.metadata)
+    return out
+
+
+def flight_names(paths: Sequence[Path]) -> list[str]:
+    """Each flight's own name: its file's stem; where two share one (runs/a/flight.mcap
+    and runs/b/flight.mcap), the folder's name before it; the same file twice, numbered."""
+    stems = [p.stem for p in paths]
+    names = [
+        p.stem if stems.count(p.stem) == 1 else f"{p.absolute().parent.name}/{p.stem}"
+        for p in paths
+    ]
+    if len(set(names)) < len(names):
+        names = [f"{n} #{i + 1}" for i, n in enumerate(names)]
+    return names
+
+
+def flight_detail(meta: dict[str, str]) -> str:
+    """What a recording's metadata says of its flight, in a few words."""
+    parts = []
+    if meta.get("scenario"):
+        parts.append(f"scenario {meta['scenario']}")
+    if meta.get("flight"):
+        parts.append(f"{meta['flight']} flight")
+    started = meta.get("started_ns", "")
+    if started.isdigit():
+        try:
+            when = datetime.datetime.fromtimestamp(int(started) / 1e9, datetime.UTC)
+            parts.append(f"recorded {when:%Y-%m-%d %H:%M} UTC")
+        except (OverflowError, OSError, ValueError):  # a time no calendar holds
+            pass
+    sources = [Path(meta[k]).name for k in ("bin", "mcs", "vna", "ris_log") if meta.get(k)]
+    if sources:
+        parts.append("imported from " + ", ".join(sources))
+    return ", ".join(parts)
+
+
+def carrier_of(meta: dict[str, str]) -> tuple[float, str]:
+    """(carrier_hz, note): the recording's, else the default of [ris] carrier_hz."""
+    try:
+        hz = float(meta.get("carrier_hz", "nan"))
+    except ValueError:
+        hz = math.nan
+    lo, hi = CARRIER_RANGE_HZ
+    if math.isfinite(hz) and lo <= hz <= hi:
+        return hz, ""
+    return DEFAULT_CARRIER_HZ, "the default [ris] carrier_hz: not in the recording"
+
+
+def flight_of(name: str, meta: dict[str, str]) -> Flight:
+    hz, note = carrier_of(meta)
+    return Flight(name=name, detail=flight_detail(meta), carrier_hz=hz, carrier_note=note)
+
+
+# --- report ----------------------------------------------------------------------------
 def _fmt(v: Any, unit: str) -> str:
     if v is None:
         return "-"
     return f"{v:.2f} {unit}" if unit in ("cm", "dB") else f"{v:.4f} {unit}"
 
 
-def markdown(results: list[dict[str, Any]], figures: list[list[Path]], out: Path) -> str:
+def comparison(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Every row of the paper's two tables for each flight, side by side ([a, b])."""
+    pred = {
+        method: {
+            key: [(r["prediction"].get(method) or {}).get(key) for r in results]
+            for key, _, _ in ROWS
+        }
+        for method in METHOD_TITLE
+        if any(method in r["prediction"] for r in results)
+    }
+    s21 = {key: [(r["s21"] or {}).get(key) for r in results] for key, _, _ in S21_ROWS}
+    s = s21["avg_db"]
+    return {
+        "flights": [r["name"] for r in results],
+        "prediction": pred,
+        "s21": s21,
+        "s21_avg_db": s,
+        "difference_db": s[0] - s[1] if None not in s else None,
+    }
+
+
+def _figure_lines(figs: list[list[Path]], out: Path) -> list[str]:
+    """The PNG shown, the vector files linked."""
+    lines = []
+    for paths in figs:
+        png = [f for f in paths if f.suffix == ".png"]
+        vectors = [f for f in paths if f.suffix != ".png"]
+        links = " · ".join(f"[{f.suffix[1:].upper()}]({f.relative_to(out)})" for f in vectors)
+        if png:
+            lines.append(f"![{png[0].stem}]({png[0].relative_to(out)})")
+        if links:
+            lines.append(f"{paths[0].stem}: {links}")
+        lines.append("")
+    return lines
+
+
+def markdown(results: list[dict[str, Any]], figures: list[list[list[Path]]], out: Path) -> str:
     lines = ["# LIVE-RIS flight evaluation", ""]
     for r, figs in zip(results, figures, strict=True):
         lines += [
-            f"## {Path(r['file']).name}",
+            f"## {r['name']}",
+            "",
+            f"File `{r['file']}`" + (f" ({r['detail']})" if r.get("detail") else "") + ".",
             "",
             f"Reference: {r['reference']}; evaluated window "
-            f"{r['window_s'][0]:.1f} to {r['window_s'][1]:.1f} s from the first state.",
+            f"{r['window_s'][0]:.1f} to {r['window_s'][1]:.1f} s since the first uav/state "
+            "(the zero of every figure's time axis).",
             "",
         ]
         if r["prediction"]:
@@ -171,17 +312,9 @@ def markdown(results: list[dict[str, Any]], figures: list[list[Path]], out: Path
             lines.append("")
         if r["s21"]:
             s = r["s21"]
-            lines += [
-                "S21 magnitude and gains",
-                "",
-                "| | |",
-                "|---|---:|",
-                f"| S21 avg (optimised) | {_fmt(s['avg_db'], 'dB')} |",
-                f"| S21 avg (off) | {_fmt(s['off_avg_db'], 'dB')} |",
-                f"| S21 gain avg | {_fmt(s['gain_avg_db'], 'dB')} |",
-                f"| S21 gain max | {_fmt(s['gain_max_db'], 'dB')} |",
-                "",
-            ]
+            lines += ["S21 magnitude and gains", "", "| | |", "|---|---:|"]
+            lines += [f"| {label} | {_fmt(s[key], unit)} |" for key, label, unit in S21_ROWS]
+            lines.append("")
         if r["sync"]:
             lines += [
                 f"VNA clock offset against the pattern log: "
@@ -194,18 +327,30 @@ def markdown(results: list[dict[str, Any]], figures: list[list[Path]], out: Path
             lines += [f"Skipped malformed samples: {_skipped_text(r['skipped'])}.", ""]
         if r["damage"]:
             lines += [f"The file was damaged and read past it: {r['damage']}.", ""]
-        lines += [f"![{f.stem}]({f.relative_to(out)})" for f in figs] + [""]
-    if len(results) == 2 and all(r["s21"] for r in results):
-        a, b = results
-        lines += [
-            "## Comparison",
-            "",
-            "| | " + " | ".join(Path(r["file"]).name for r in results) + " |",
-            "|---|---:|---:|",
-            f"| S21 avg | {_fmt(a['s21']['avg_db'], 'dB')} | {_fmt(b['s21']['avg_db'], 'dB')} |",
-            "",
-        ]
+        lines += _figure_lines(figs, out)
+    if len(results) == 2:
+        lines += _comparison_lines(comparison(results))
     return "\n".join(lines)
+
+
+def _comparison_lines(c: dict[str, Any]) -> list[str]:
+    rows: list[tuple[str, str, list[Any]]] = [
+        (f"{label}, {METHOD_TITLE[method]}", unit, c["prediction"][method][key])
+        for method in c["prediction"]
+        for key, label, unit in ROWS
+    ]
+    rows += [(label, unit, c["s21"][key]) for key, label, unit in S21_ROWS]
+    lines = [
+        "## Comparison",
+        "",
+        "| | " + " | ".join(c["flights"]) + " |",
+        "|---|---:|---:|",
+    ]
+    lines += [
+        f"| {label} | " + " | ".join(_fmt(v, unit) for v in vals) + " |"
+        for label, unit, vals in rows
+    ]
+    return [*lines, ""]
 
 
 def run_eval(
@@ -217,28 +362,28 @@ def run_eval(
     skip_end_s: float,
     t_pred_s: float,
     figures: bool,
+    formats: Sequence[str] = DEFAULT_FIGURE_FORMATS,
 ) -> int:
     results, all_figs = [], []
-    for i, path in enumerate(paths):
+    for i, (path, name) in enumerate(zip(paths, flight_names(paths), strict=True)):
         result, series = evaluate_flight(path, window_mode, skip_start_s, skip_end_s, t_pred_s)
+        meta = recording_metadata(path)
+        flight = flight_of(name, meta)
+        result = {"name": name, "detail": flight.detail, "metadata": meta, **result}
         results.append(result)
-        figs: list[Path] = []
+        figs: list[list[Path]] = []
         if out is not None and figures:
             out.mkdir(parents=True, exist_ok=True)
             stem = path.stem if len(paths) == 1 else f"{i + 1}-{path.stem}"
-            for fn, name in ((figure_s21, "s21"), (figure_pose, "pose"), (figure_errors, "errors")):
-                f = fn(series, out / f"{stem}-{name}.png", f"{path.name}: {name}")
-                if f is not None:
-                    figs.append(f)
+            for suffix, fn in FIGURES:
+                written = fn(series, out / f"{stem}-{suffix}", flight, formats)
+                if written:
+                    figs.append(written)
         all_figs.append(figs)
     doc: dict[str, Any] = dict(results[0])
     if len(results) == 2:
         doc["flights"] = results
-        s = [r["s21"]["avg_db"] if r["s21"] else None for r in results]
-        doc["comparison"] = {
-            "s21_avg_db": s,
-            "difference_db": s[0] - s[1] if None not in s else None,
-        }
+        doc["comparison"] = comparison(results)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.md").write_text(markdown(results, all_figs, out))
@@ -248,7 +393,7 @@ def run_eval(
         _warn_damage(results)
         return 0
     for r in results:
-        print(f"\n{r['file']}  (reference: {r['reference']})")
+        print(f"\n{r['name']}: {r['file']}  (reference: {r['reference']})")
         if r["prediction"]:
             methods = [m for m in ("forward", "last_ekf") if m in r["prediction"]]
             print(f"  {'':12s}" + "".join(f"{METHOD_TITLE[m]:>22s}" for m in methods))

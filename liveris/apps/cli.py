@@ -225,19 +225,27 @@ def cmd_eval(args: argparse.Namespace) -> int:
     paths = [Path(f) for f in args.files]
     if len(paths) > 2:  # the report compares two; a third was dropped from --json
         raise UsageError(f"one flight, or two to compare; got {len(paths)} files")
+    from liveris.analysis.figures import parse_figure_formats
+
+    try:
+        formats = parse_figure_formats(args.figure_formats)
+    except ValueError as exc:
+        raise UsageError(f"--figure-formats: {exc}") from None
     for p in paths:
         if not is_file(p):
             raise UsageError(f"no such file: {p}")
     out = _folder(args.out) if args.out else None
     try:
-        return _run_eval(args, paths, out)
+        return _run_eval(args, paths, out, formats)
     except BrokenPipeError:  # stdout's reader went away: not --out's fault
         raise
     except OSError as exc:  # writing the report or a figure: a folder in the way, a full disk
         raise RunError(f"cannot write in --out {out}: {exc.strerror}: {exc.filename}") from None
 
 
-def _run_eval(args: argparse.Namespace, paths: list[Path], out: Path | None) -> int:
+def _run_eval(
+    args: argparse.Namespace, paths: list[Path], out: Path | None, formats: tuple[str, ...]
+) -> int:
     from liveris.analysis.report import run_eval
 
     return run_eval(
@@ -249,6 +257,7 @@ def _run_eval(args: argparse.Namespace, paths: list[Path], out: Path | None) -> 
         args.skip_end_s,
         _predictor_config(args).fixed_t_pred_s,
         not args.no_figures,
+        formats,
     )
 
 
@@ -508,7 +517,7 @@ def _add_commands(sub: Any) -> None:
 
     p = sub.add_parser("eval", help="the paper's tables and figures from a recording")
     p.add_argument("files", nargs="+", metavar="FLIGHT.mcap", help="one flight, or two to compare")
-    p.add_argument("--out", help="folder for report.md, results.json and PNG figures")
+    p.add_argument("--out", help="folder for report.md, results.json and the figures")
     p.add_argument("--json", action="store_true", help="print the tables as one JSON object")
     p.add_argument(
         "--window",
@@ -522,6 +531,12 @@ def _add_commands(sub: Any) -> None:
     p.add_argument("--skip-end-s", type=seconds, default=10.0, help="landing excluded")
     t_pred.add_to(p)  # the horizon of the recomputed method
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument(
+        "--figure-formats",
+        default="png,pdf",
+        metavar="FMT[,FMT]",
+        help="each figure in these formats: png (300 dpi), pdf, svg (default png,pdf)",
+    )
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("import", help="a recording from lab data (.bin, mocap, VNA, RIS log)")
