@@ -23,6 +23,9 @@ from liveris.analysis.evaluate import METHOD_TITLE, Recording, label_vna
 FIGURE_FORMATS = ("png", "pdf", "svg")
 DEFAULT_FIGURE_FORMATS = ("png", "pdf")
 PRINT_DPI = 300  # a journal's minimum for raster figures
+# Drawn at the size they print, so that 8 pt text is 8 pt on paper: the width of the
+# paper's two-column figures (IEEEtran journal \textwidth, about 7.16 in).
+TEXT_WIDTH_IN = 7.16
 TIME_LABEL = "time since first uav/state (s)"
 # The paper's colours: Fig. "RIS pose prediction results" (truth yellow, forward
 # propagation blue, last EKF orange) and Fig. "S21 magnitudes and RIS positions"
@@ -96,6 +99,12 @@ def _plt() -> Any:
             "svg.fonttype": "none",  # text stays text: searchable, editable
             "pdf.fonttype": 42,  # TrueType in the PDF, as publishers ask
             "savefig.dpi": PRINT_DPI,
+            "font.size": 8,
+            "axes.labelsize": 7,
+            "xtick.labelsize": 7,
+            "ytick.labelsize": 7,
+            "legend.fontsize": 6,
+            "lines.linewidth": 0.8,
         }
     )
     import matplotlib.pyplot as plt
@@ -136,7 +145,7 @@ def _mark_phases(axes: Sequence[Any], series: dict[str, Any], lo_ns: int, hi_ns:
             transform=top.get_xaxis_transform(),
             ha="center",
             va="bottom",
-            fontsize=7,
+            fontsize=6,
             color="0.3",
         )
     w0, w1 = series["window"]
@@ -147,7 +156,7 @@ def _mark_phases(axes: Sequence[Any], series: dict[str, Any], lo_ns: int, hi_ns:
 
 
 def _finish(fig: Any, title: str, base: Path, formats: Sequence[str], plt: Any) -> list[Path]:
-    fig.suptitle(title, fontsize=10)
+    fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     paths = _save(fig, base, formats, title)
     plt.close(fig)
@@ -173,7 +182,7 @@ def figure_s21(
     t0 = series["t0_ns"]
     truth = series["truth"]
     fig, (ax, axp) = plt.subplots(
-        2, 1, figsize=(10, 5.5), sharex=True, gridspec_kw={"height_ratios": [3, 2]}
+        2, 1, figsize=(TEXT_WIDTH_IN, 4.6), sharex=True, gridspec_kw={"height_ratios": [3, 2]}
     )
     labelled = label_vna(rec)
     t = _t([v.t_ns for v, _, _ in labelled], t0)
@@ -200,16 +209,16 @@ def figure_s21(
         P = np.array([m.position_nwu_m for m in truth])
         for i, name in enumerate(POSITION_AXES):
             axp.plot(tt, P[:, i], color=AXIS_COLOR[i], lw=0.8, label=name)
-        axp.legend(fontsize=7, ncol=3, loc="upper right")
+        axp.legend(ncol=3, loc="upper right")
     lo = min(t0, rec.vna[0].t_ns)
     hi = max(rec.vna[-1].t_ns, rec.states[-1].t_ref_ns if rec.states else t0)
     _mark_phases((ax, axp), series, lo, max(hi, truth[-1].t_ns) if truth else hi)
-    ax.set_ylabel("|S21| at the carrier (dB)", fontsize=8)
-    axp.set_ylabel(f"RIS position, NWU (m)\n({series['reference']})", fontsize=8)
+    ax.set_ylabel("|S21| at the carrier (dB)")
+    axp.set_ylabel(f"RIS position, NWU (m)\n({series['reference']})")
     axp.set_xlabel(TIME_LABEL)
-    ax.legend(loc="lower right", fontsize=7, ncol=5)
+    ax.legend(loc="lower right", ncol=5)
     title = (
-        f"S21 and RIS position over the flight: {flight.label}\n"
+        f"S21 and RIS position over the flight\n{flight.label}\n"
         f"{_carrier_text(flight)}; "
         + ("flight phases shaded, " if rec.phases else "")
         + "evaluated window dashed"
@@ -228,7 +237,7 @@ def figure_pose(
     truth = series["truth"]
     t0 = series["t0_ns"]
     w0, w1 = series["window"]
-    fig, axes = plt.subplots(2, 3, figsize=(12, 5.5), sharex=True)
+    fig, axes = plt.subplots(2, 3, figsize=(TEXT_WIDTH_IN, 4.2), sharex=True)
     tm = np.array([m.t_ns for m in truth], dtype=np.int64)
     inside = (tm >= w0) & (tm <= w1)
     tt = _t(tm[inside], t0)
@@ -246,13 +255,13 @@ def figure_pose(
             axes[0, i].plot(ts, s["att"][:, i], color=color, lw=0.8, label=METHOD_TITLE[method])
             axes[1, i].plot(ts, s["pos"][:, i], color=color, lw=0.8, label=METHOD_TITLE[method])
     for i in range(3):
-        axes[0, i].set_ylabel(f"RIS {ATTITUDE_AXES[i]}, NWU (rad)", fontsize=8)
-        axes[1, i].set_ylabel(f"RIS {POSITION_AXES[i]}, NWU (m)", fontsize=8)
-        axes[1, i].set_xlabel(TIME_LABEL, fontsize=8)
+        axes[0, i].set_ylabel(f"RIS {ATTITUDE_AXES[i]}, NWU (rad)")
+        axes[1, i].set_ylabel(f"RIS {POSITION_AXES[i]}, NWU (m)")
     for r in range(2):
         _mark_phases(axes[r], series, w0, w1)
-    axes[0, 0].legend(fontsize=7)
-    title = f"RIS pose, predicted and true, in the evaluated window: {flight.label}"
+    fig.supxlabel(TIME_LABEL, fontsize=7)
+    axes[0, 0].legend()
+    title = f"RIS pose, predicted and true, in the evaluated window\n{flight.label}"
     return _finish(fig, title, base, formats, plt)
 
 
@@ -265,19 +274,20 @@ def figure_error_time(
     if not errors:
         return []
     plt = _plt()
-    fig, axes = plt.subplots(4, 1, figsize=(10, 7.5), sharex=True)
+    fig, axes = plt.subplots(4, 1, figsize=(TEXT_WIDTH_IN, 6.0), sharex=True)
     for method, e in errors.items():
         kw = {"color": METHOD_COLOR[method], "lw": 0.7, "label": METHOD_TITLE[method]}
         axes[0].plot(e["t_s"], e["pos_err_cm"], **kw)
         for i in range(3):
             axes[i + 1].plot(e["t_s"], e["att_err_rad"][:, i], **kw)
-    axes[0].set_ylabel("RIS position\nerror (cm)", fontsize=8)
+    axes[0].set_ylabel("RIS position\nerror (cm)")
     for i in range(3):
-        axes[i + 1].set_ylabel(f"RIS {ATTITUDE_AXES[i]}\nerror (rad)", fontsize=8)
+        axes[i + 1].set_ylabel(f"RIS {ATTITUDE_AXES[i]}\nerror (rad)")
     axes[-1].set_xlabel(TIME_LABEL)
     _mark_phases(axes, series, *series["window"])
-    axes[0].legend(fontsize=7, loc="upper right")
-    title = f"RIS pose prediction error over time against the {series['reference']}: {flight.label}"
+    axes[0].legend(loc="upper right")
+    reference = series["reference"]
+    title = f"RIS pose prediction error over time, against the {reference}\n{flight.label}"
     return _finish(fig, title, base, formats, plt)
 
 
@@ -289,7 +299,7 @@ def figure_errors(
     if not errors:
         return []
     plt = _plt()
-    fig, axes = plt.subplots(1, 4, figsize=(13, 3.5))
+    fig, axes = plt.subplots(1, 4, figsize=(TEXT_WIDTH_IN, 2.6))
     columns: list[tuple[str, Callable[[dict[str, np.ndarray]], np.ndarray]]] = [
         ("RIS position error (cm)", lambda e: e["pos_err_cm"])
     ]
@@ -305,14 +315,15 @@ def figure_errors(
             ax.hist(
                 get(e),
                 bins=edges,
-                alpha=0.55,
+                histtype="stepfilled",  # one outline per method, not 40 bars
+                alpha=0.5,
                 color=METHOD_COLOR[method],
                 label=METHOD_TITLE[method],
             )
-        ax.set_xlabel(label, fontsize=8)
+        ax.set_xlabel(label)
     axes[0].set_ylabel("predictions")
-    axes[0].legend(fontsize=7)
-    title = f"RIS pose prediction errors, evaluated window: {flight.label}"
+    axes[0].legend()
+    title = f"RIS pose prediction errors in the evaluated window\n{flight.label}"
     return _finish(fig, title, base, formats, plt)
 
 

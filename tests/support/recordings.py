@@ -44,17 +44,22 @@ def tiny_flight(
     extra: Iterable[tuple[str, bytes]] = (),
     chunk_size: int = 1 << 20,
     finish: bool = True,
+    start_ns: int = 0,
+    north_m: float = 0.01,
+    yaw_ned_rad: float = 0.0,
+    metadata: dict[str, str] | None = None,
 ) -> Path:
-    """A still hover 1 cm off the truth, alternating optimal (-60 dB) and off (-75 dB);
-    extra samples (topic, payload) go in first. Without finish, what a killed recorder
-    leaves (every chunk flushed, no summary)."""
+    """A still hover north_m (1 cm) north of the truth, yawed yaw_ned_rad from it,
+    alternating optimal (-60 dB) and off (-75 dB), its first state at start_ns; extra
+    samples (topic, payload) go in first. Without finish, what a killed recorder leaves
+    (every chunk flushed, no summary)."""
     n = int(seconds * 50)
     with open(path, "wb") as f:
-        w = FlightWriter(f, chunk_size=chunk_size)
+        w = FlightWriter(f, chunk_size=chunk_size, metadata=metadata)
         for topic, payload in extra:
             w.add(topic, payload, 0)
         for k in range(2 * n):
-            t = k * 10 * MS
+            t = start_ns + k * 10 * MS
             w.add(
                 "mcs/pose",
                 McsPose(
@@ -63,15 +68,15 @@ def tiny_flight(
                 t,
             )
         for k in range(n):
-            t = k * 20 * MS
+            t = start_ns + k * 20 * MS
             w.add(
                 "uav/state",
                 UavState(
                     seq=k,
                     t_rx_ns=t,
-                    position_ned_m=(0.01, 0.0, -2.265),
+                    position_ned_m=(north_m, 0.0, -2.265),
                     velocity_ned_m_s=(0.0, 0.0, 0.0),
-                    attitude_ned_rad=(0.0, 0.0, 0.0),
+                    attitude_ned_rad=(0.0, 0.0, yaw_ned_rad),
                     accel_body_m_s2=(0.0, 0.0, -G),
                     gyro_body_rad_s=(0.0, 0.0, 0.0),
                 ).encode(),
