@@ -73,6 +73,16 @@ def phase_spans(phases: Sequence[tuple[int, str]], end_ns: int) -> list[tuple[in
     ]
 
 
+def mode_changes(modes: Sequence[tuple[int, str]]) -> list[tuple[int, str]]:
+    """(t_ns, mode) where the RIS mode changed: the demo repeats its last put while it
+    descends, and each repeat is no new phase of the flight plan."""
+    out: list[tuple[int, str]] = []
+    for t, mode in sorted(modes):
+        if not out or out[-1][1] != mode:
+            out.append((t, mode))
+    return out
+
+
 def error_time_series(series: dict[str, Any]) -> dict[str, dict[str, np.ndarray]]:
     """Per method: t_s on the figures' time axis, position error (cm) and per-axis
     absolute attitude errors (rad, roll/pitch/yaw) of each prediction (the paper's
@@ -192,7 +202,7 @@ def figure_s21(
         mask = np.array([k == kind for _, k, _ in labelled])
         if mask.any():
             ax.plot(t[mask], y[mask], ".", ms=2, color=color, label=f"RIS {kind}")
-    for t_ns, mode in rec.modes:
+    for t_ns, mode in mode_changes(rec.modes):
         ax.axvline(_t(t_ns, t0), color="0.2", lw=0.6, ls=":")
         ax.text(
             _t(t_ns, t0),
@@ -209,14 +219,15 @@ def figure_s21(
         P = np.array([m.position_nwu_m for m in truth])
         for i, name in enumerate(POSITION_AXES):
             axp.plot(tt, P[:, i], color=AXIS_COLOR[i], lw=0.8, label=name)
-        axp.legend(ncol=3, loc="upper right")
+        axp.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0))
     lo = min(t0, rec.vna[0].t_ns)
     hi = max(rec.vna[-1].t_ns, rec.states[-1].t_ref_ns if rec.states else t0)
     _mark_phases((ax, axp), series, lo, max(hi, truth[-1].t_ns) if truth else hi)
     ax.set_ylabel("|S21| at the carrier (dB)")
     axp.set_ylabel(f"RIS position, NWU (m)\n({series['reference']})")
     axp.set_xlabel(TIME_LABEL)
-    ax.legend(loc="lower right", ncol=5)
+    # beside the axes: inside, it covered the mode labels or the data
+    ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0))
     title = (
         f"S21 and RIS position over the flight\n{flight.label}\n"
         f"{_carrier_text(flight)}; "
@@ -320,6 +331,8 @@ def figure_errors(
                 color=METHOD_COLOR[method],
                 label=METHOD_TITLE[method],
             )
+            # the table's average, dashed
+            ax.axvline(float(np.mean(get(e))), color=METHOD_COLOR[method], lw=0.8, ls="--")
         ax.set_xlabel(label)
     axes[0].set_ylabel("predictions")
     axes[0].legend()

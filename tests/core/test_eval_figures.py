@@ -16,6 +16,7 @@ import pytest
 from liveris.analysis.figures import (
     DEFAULT_FIGURE_FORMATS,
     error_time_series,
+    mode_changes,
     parse_figure_formats,
     phase_spans,
 )
@@ -154,6 +155,11 @@ def test_phase_spans_run_to_the_next_phase() -> None:
     spans = phase_spans([(5, "hover"), (1, "climb"), (9, "descend"), (20, "landed")], 12)
     assert spans == [(1, 5, "climb"), (5, 9, "hover"), (9, 12, "descend")]
     assert phase_spans([], 12) == []
+
+
+def test_only_changes_of_the_ris_mode_are_marked() -> None:
+    modes = [(3, "active"), (1, "alternate"), (5, "active"), (7, "alternate"), (8, "alternate")]
+    assert mode_changes(modes) == [(1, "alternate"), (3, "active"), (7, "alternate")]
 
 
 def test_error_over_time_against_the_hand_values(tmp_path: Path) -> None:
