@@ -149,11 +149,11 @@ def _mark_phases(axes: Sequence[Any], series: dict[str, Any], lo_ns: int, hi_ns:
             ax.axvspan(_t(a, t0), _t(b, t0), color="0.5", alpha=0.06 if i % 2 else 0.12, lw=0)
         top = axes[0]
         top.text(
-            (_t(a, t0) + _t(b, t0)) / 2,
+            _t(a, t0),
             1.0,
-            name,
+            f" {name}",
             transform=top.get_xaxis_transform(),
-            ha="center",
+            ha="left",  # from its start: centred, a short phase's name ran into the next
             va="bottom",
             fontsize=6,
             color="0.3",
