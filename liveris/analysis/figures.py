@@ -340,10 +340,10 @@ def figure_errors(
     return _finish(fig, title, base, formats, plt)
 
 
-# (file suffix, figure) in the report's order
-FIGURES: tuple[tuple[str, Callable[..., list[Path]]], ...] = (
-    ("s21", figure_s21),
-    ("pose", figure_pose),
-    ("errors-time", figure_error_time),
-    ("errors", figure_errors),
+# (file suffix, caption, figure) in the report's order
+FIGURES: tuple[tuple[str, str, Callable[..., list[Path]]], ...] = (
+    ("s21", "S21 and RIS position over the flight", figure_s21),
+    ("pose", "RIS pose, predicted and true", figure_pose),
+    ("errors-time", "RIS pose prediction error over time", figure_error_time),
+    ("errors", "Histograms of the RIS pose prediction errors", figure_errors),
 )

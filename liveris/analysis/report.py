@@ -270,22 +270,23 @@ def comparison(results: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _figure_lines(figs: list[list[Path]], out: Path) -> list[str]:
-    """The PNG shown, the vector files linked."""
+def _figure_lines(figs: list[tuple[str, list[Path]]], out: Path) -> list[str]:
+    """Each figure's PNG shown and its vector files linked, under its caption."""
     lines = []
-    for paths in figs:
+    for caption, paths in figs:
         png = [f for f in paths if f.suffix == ".png"]
         vectors = [f for f in paths if f.suffix != ".png"]
         links = " · ".join(f"[{f.suffix[1:].upper()}]({f.relative_to(out)})" for f in vectors)
-        if png:
-            lines.append(f"![{png[0].stem}]({png[0].relative_to(out)})")
-        if links:
-            lines.append(f"{paths[0].stem}: {links}")
+        lines.append(f"**{caption}**" + (f" ({links})" if links else ""))
         lines.append("")
+        if png:
+            lines += [f"![{caption}]({png[0].relative_to(out)})", ""]
     return lines
 
 
-def markdown(results: list[dict[str, Any]], figures: list[list[list[Path]]], out: Path) -> str:
+def markdown(
+    results: list[dict[str, Any]], figures: list[list[tuple[str, list[Path]]]], out: Path
+) -> str:
     lines = ["# LIVE-RIS flight evaluation", ""]
     for r, figs in zip(results, figures, strict=True):
         lines += [
@@ -371,14 +372,14 @@ def run_eval(
         flight = flight_of(name, meta)
         result = {"name": name, "detail": flight.detail, "metadata": meta, **result}
         results.append(result)
-        figs: list[list[Path]] = []
+        figs: list[tuple[str, list[Path]]] = []
         if out is not None and figures:
             out.mkdir(parents=True, exist_ok=True)
             stem = path.stem if len(paths) == 1 else f"{i + 1}-{path.stem}"
-            for suffix, fn in FIGURES:
+            for suffix, caption, fn in FIGURES:
                 written = fn(series, out / f"{stem}-{suffix}", flight, formats)
                 if written:
-                    figs.append(written)
+                    figs.append((caption, written))
         all_figs.append(figs)
     doc: dict[str, Any] = dict(results[0])
     if len(results) == 2:
