@@ -311,16 +311,20 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 def cmd_recover(args: argparse.Namespace) -> int:
     from liveris.kernel.mcap_io import recover
+    from liveris.kernel.progress import ReadProgress
 
     src, dst = Path(args.file), Path(args.output)
     if not is_file(src):
         raise UsageError(f"no such file: {src}")
+    bar = ReadProgress(src.name, "recover")
     try:
-        salvage = recover(src, dst)
+        salvage = recover(src, dst, progress=bar)
     except FileExistsError:
         raise UsageError(f"-o {dst} exists: refusing to overwrite it") from None
     except OSError as exc:  # reading fails as RecordingError; this is the output
         raise RunError(f"cannot write {dst}: {exc}") from None
+    finally:
+        bar.clear()
     per_topic = ", ".join(f"{t} {n}" for t, n in sorted(salvage.topics.items()))
     print(f"recovered {salvage.messages} messages into {dst} ({per_topic})")
     for line in salvage.damage_lines():

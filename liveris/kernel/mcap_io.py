@@ -224,11 +224,13 @@ def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iter
     yield from read_recording(path, topics)[0]
 
 
-def recover(src: str | Path, dst: str | Path) -> Salvage:
+def recover(
+    src: str | Path, dst: str | Path, progress: Callable[[int, int], None] | None = None
+) -> Salvage:
     """Copy every record that checks out of a damaged or unfinished file into a new,
     finished one. dst must not exist (nothing is ever overwritten); it is removed again
-    when nothing could be recovered (RecordingError)."""
-    reader = LenientReader(src)
+    when nothing could be recovered (RecordingError). ``progress(bytes read, size)``."""
+    reader = LenientReader(src, progress)
     with create_new(dst) as fout:
         try:
             out = Writer(fout, compression=CompressionType.ZSTD)

@@ -350,6 +350,8 @@ class LenientReader:
     def __iter__(self) -> Iterator[Item]:
         with self._mapped() as view:
             yield from self._walk(view)
+        if self._progress is not None:
+            self._progress(self.salvage.size, self.salvage.size)
         yield from self._settle(chunked=bool(self._chunked))
         if self._outside:
             self._damage(
@@ -399,7 +401,7 @@ class LenientReader:
                 )
             if pos:
                 self._damage(0, pos, "not an MCAP record", None)
-        done = 0
+        done = shown = 0
         while pos < size:
             if bytes(view[pos : pos + 8]) == MAGIC:  # the closing magic, or a second file
                 pos += 8
@@ -415,8 +417,10 @@ class LenientReader:
                 return
             pos = end
             done += 1
-            if self._progress is not None and done % 256 == 0:
+            # every 256 records, or every MiB: a recorder's chunk is about one
+            if self._progress is not None and (done % 256 == 0 or pos - shown >= 1 << 20):
                 self._progress(pos, size)
+                shown = pos
 
     def _skip(self, view: memoryview, pos: int, bad: _BadRecordError) -> int:
         """Step over a damaged record: by its own frame when that is sound, else to the

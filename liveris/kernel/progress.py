@@ -27,3 +27,23 @@ class Progress:
         elif force:
             sys.stderr.write(line + "\n")
         sys.stderr.flush()
+
+
+class ReadProgress:
+    """A reader's progress callback (bytes read, file size): a bar on a terminal only,
+    cleared when done so that what follows (an error among them) is the one line left."""
+
+    def __init__(self, name: str, verb: str = "read") -> None:
+        self.label = f"{verb} {name}"
+        self.bar: Progress | None = None
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.bar is None:
+            self.bar = Progress(total, self.label)
+        if self.bar.tty:
+            self.bar.update(done)
+
+    def clear(self) -> None:
+        if self.bar is not None and self.bar.tty:
+            sys.stderr.write("\r\x1b[K")
+            sys.stderr.flush()

@@ -12,6 +12,7 @@ from mcap.reader import make_reader
 from liveris.apps.cli import main
 from liveris.kernel.mcap_io import FlightWriter, read_recording, recover
 from schemas import UavState
+from tests.support.recordings import tiny_flight
 
 PER_CHUNK = 50
 G = 9.80665
@@ -487,3 +488,58 @@ def test_a_records_length_that_swallows_later_chunks_is_not_taken(tmp_path: Path
     struct.pack_into("<Q", data, stored_at, stored + (length * 16))
     got = seqs(damaged(tmp_path, data))
     assert got == kept_chunks(spans, off, off + length), len(got)
+
+
+RUN = {"namespace": "lab", "liveris_version": "0.1.0", "started_ns": "5"}
+
+
+def contents(path: Path) -> tuple[list, list, list, list]:
+    """What mcap's own reader sees: schemas, channels (by content, not id), metadata
+    records and messages (topic, log time, publish time, sequence, payload)."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        schemas = sorted((s.name, s.encoding, s.data) for s in summary.schemas.values())
+        by_id = {s.id: s.name for s in summary.schemas.values()}
+        channels = sorted(
+            (c.topic, c.message_encoding, by_id.get(c.schema_id, ""))
+            for c in summary.channels.values()
+        )
+        metadata = [(m.name, m.metadata) for m in reader.iter_metadata()]
+        messages = sorted(
+            (ch.topic, m.log_time, m.publish_time, m.sequence, m.data)
+            for _, ch, m in reader.iter_messages()
+        )
+    return schemas, channels, metadata, messages
+
+
+def test_recover_of_an_intact_file_is_the_same_recording(tmp_path: Path) -> None:
+    src = tiny_flight(
+        tmp_path / "f.mcap", extra=[("ris/mode", b"alternate")], chunk_size=4096, metadata=RUN
+    )
+    schemas, channels, metadata, messages = contents(src)
+    # by construction: 5 typed topics and ris/mode (plain text, no schema); 6 x 150 + 1
+    assert (len(schemas), len(channels), len(messages)) == (5, 6, 901)
+    assert metadata == [("liveris", RUN)]
+    report = recover(src, tmp_path / "fixed.mcap")
+    assert report.intact
+    assert contents(tmp_path / "fixed.mcap") == (schemas, channels, metadata, messages)
+
+
+def test_recover_of_a_cut_file_keeps_the_metadata_written_before_the_cut(tmp_path: Path) -> None:
+    src = tiny_flight(tmp_path / "f.mcap", chunk_size=4096, finish=False, metadata=RUN)
+    cut = damaged(tmp_path, src.read_bytes()[: src.stat().st_size * 2 // 3])
+    report = recover(cut, tmp_path / "fixed.mcap")
+    assert report.cut_at is not None and report.messages > 0
+    _, _, metadata, messages = contents(tmp_path / "fixed.mcap")
+    assert metadata == [("liveris", RUN)] and len(messages) == report.messages
+
+
+def test_recover_shows_its_progress_over_the_bytes_read(tmp_path: Path) -> None:
+    src = tiny_flight(tmp_path / "f.mcap", chunk_size=4096)
+    seen: list[tuple[int, int]] = []
+    recover(src, tmp_path / "fixed.mcap", progress=lambda done, total: seen.append((done, total)))
+    size = src.stat().st_size
+    assert seen and all(total == size for _, total in seen)
+    assert [d for d, _ in seen] == sorted(d for d, _ in seen) and seen[-1][0] <= size

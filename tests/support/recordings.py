@@ -44,13 +44,14 @@ def tiny_flight(
     extra: Iterable[tuple[str, bytes]] = (),
     chunk_size: int = 1 << 20,
     finish: bool = True,
+    metadata: dict[str, str] | None = None,
 ) -> Path:
     """A still hover 1 cm off the truth, alternating optimal (-60 dB) and off (-75 dB);
     extra samples (topic, payload) go in first. Without finish, what a killed recorder
     leaves (every chunk flushed, no summary)."""
     n = int(seconds * 50)
     with open(path, "wb") as f:
-        w = FlightWriter(f, chunk_size=chunk_size)
+        w = FlightWriter(f, chunk_size=chunk_size, metadata=metadata)
         for topic, payload in extra:
             w.add(topic, payload, 0)
         for k in range(2 * n):
