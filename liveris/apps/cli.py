@@ -336,6 +336,25 @@ def cmd_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_info(args: argparse.Namespace) -> int:
+    from liveris.analysis.info import describe, recording_info
+    from liveris.kernel.progress import ReadProgress
+
+    path = Path(args.file)
+    if not is_file(path):
+        raise UsageError(f"no such file: {path}")
+    bar = ReadProgress(path.name)
+    try:
+        info = recording_info(path, progress=bar)
+    finally:
+        bar.clear()
+    if args.json:
+        _print_json(info.to_dict())
+    else:
+        print("\n".join(describe(info)))
+    return 0
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     import threading
 
@@ -576,6 +595,11 @@ def _add_commands(sub: Any) -> None:
     p.add_argument("file", help="the broken MCAP file")
     p.add_argument("-o", "--output", required=True, help="the repaired file to write")
     p.set_defaults(func=cmd_recover)
+
+    p = sub.add_parser("info", help="what a recording holds: topics, rates, gaps, metadata")
+    p.add_argument("file", metavar="FLIGHT.mcap", help="a recording (a damaged one too)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("router", help="a Zenoh router (zenoh-python in router mode)")
     p.add_argument(

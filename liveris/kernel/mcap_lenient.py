@@ -175,6 +175,7 @@ class Salvage:
     definitions_dropped: int = 0  # schemas and channels past MAX_DEFINITION_BYTES
     cut_at: int | None = None  # where a record that runs past the end of the file starts
     first_log_time_ns: int | None = None
+    chunks: dict[str, int] = field(default_factory=dict)  # compression ("none") -> taken
 
     @property
     def intact(self) -> bool:
@@ -620,6 +621,8 @@ class LenientReader:
 
     def _take(self, opcode: int, values: list) -> Iterator[Item]:
         if opcode == Opcode.CHUNK:
+            kind = values[4] or "none"
+            self.salvage.chunks[kind] = self.salvage.chunks.get(kind, 0) + 1
             content = values[5]
             if isinstance(content, memoryview):
                 content = self._inner_records(content)

@@ -1,0 +1,226 @@
+"""What a recording holds, like ``mcap info`` and ``ros2 bag info``: its span, per topic
+the count, schema, encoding, median rate and gaps, the chunks' compression, the
+metadata records, and what the lenient reader had to skip on a damaged file.
+
+One pass through the lenient reader (liveris/kernel/mcap_lenient.py); only the log
+times are kept, 8 bytes a message, never the payloads. No zenoh here."""
+
+from __future__ import annotations
+
+import datetime
+from array import array
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.records import Channel, Metadata, Schema
+
+from liveris.kernel.mcap_lenient import Entry, LenientReader, Salvage
+
+# A gap is a silence longer than GAP_FACTOR median periods of its topic, and at least
+# MIN_GAP_NS: at 100 Hz five lost samples are 50 ms, which a scheduling hiccup makes.
+GAP_FACTOR = 5.0
+MIN_GAP_NS = 100_000_000
+MOST_GAPS = 5  # per topic, the largest; the rest are counted
+
+
+@dataclass(frozen=True, slots=True)
+class Gap:
+    start_ns: int  # log time of the last message before the silence
+    length_ns: int
+
+
+@dataclass(frozen=True, slots=True)
+class TopicInfo:
+    topic: str
+    messages: int
+    schema: str  # "" without one
+    encoding: str
+    first_ns: int
+    last_ns: int
+    median_rate_hz: float | None  # None under two messages, or all at one time
+    gaps: tuple[Gap, ...]  # the largest first, at most MOST_GAPS
+    gap_count: int
+
+
+@dataclass(frozen=True, slots=True)
+class RecordingInfo:
+    path: str
+    size_bytes: int
+    messages: int
+    start_ns: int | None
+    end_ns: int | None
+    topics: tuple[TopicInfo, ...]
+    chunks: dict[str, int]  # compression -> chunks read
+    metadata: tuple[tuple[str, dict[str, str]], ...]
+    salvage: Salvage = field(repr=False)
+
+    @property
+    def duration_s(self) -> float:
+        if self.start_ns is None or self.end_ns is None:
+            return 0.0
+        return (self.end_ns - self.start_ns) / 1e9
+
+    def to_dict(self) -> dict[str, Any]:
+        s = self.salvage
+        t0 = self.start_ns or 0
+        return {
+            "path": self.path,
+            "size_bytes": self.size_bytes,
+            "messages": self.messages,
+            "start_ns": self.start_ns,
+            "end_ns": self.end_ns,
+            "duration_s": self.duration_s,
+            "compression": self.chunks,
+            "topics": [
+                {
+                    "topic": t.topic,
+                    "messages": t.messages,
+                    "schema": t.schema,
+                    "encoding": t.encoding,
+                    "first_ns": t.first_ns,
+                    "last_ns": t.last_ns,
+                    "median_rate_hz": t.median_rate_hz,
+                    "gap_count": t.gap_count,
+                    "gaps": [
+                        {
+                            "start_ns": g.start_ns,
+                            "start_s": (g.start_ns - t0) / 1e9,
+                            "length_s": g.length_ns / 1e9,
+                        }
+                        for g in t.gaps
+                    ],
+                }
+                for t in self.topics
+            ],
+            "metadata": [{"name": n, "metadata": m} for n, m in self.metadata],
+            "intact": s.intact,
+            "finished": s.finished,
+            "damage": s.describe() if not s.intact else None,
+            "skipped": [
+                {"offset": d.offset, "bytes": d.length, "reason": d.reason} for d in s.damage
+            ],
+            "lost_channels": {str(k): v for k, v in s.lost_channels.items()},
+        }
+
+
+def gaps_of(times_ns: np.ndarray) -> tuple[float | None, list[Gap], int]:
+    """(median rate in Hz, the largest gaps first, how many) of sorted log times."""
+    if len(times_ns) < 2:
+        return None, [], 0
+    periods = np.diff(times_ns)  # sorted: never negative, in uint64 too
+    median_ns = float(np.median(periods))
+    if median_ns <= 0:
+        return None, [], 0
+    longer = np.flatnonzero(periods > max(GAP_FACTOR * median_ns, MIN_GAP_NS))
+    order = longer[np.argsort(-periods[longer], kind="stable")][:MOST_GAPS]
+    gaps = [Gap(int(times_ns[i]), int(periods[i])) for i in order]
+    return 1e9 / median_ns, gaps, len(longer)
+
+
+def recording_info(
+    path: str | Path, progress: Callable[[int, int], None] | None = None
+) -> RecordingInfo:
+    """One lenient pass over the file; RecordingError (one line) when it is no recording."""
+    reader = LenientReader(path, progress)
+    schemas: dict[int, str] = {}
+    channels: dict[str, tuple[str, str]] = {}  # topic -> (schema name, encoding)
+    times: dict[str, array] = {}
+    metadata: list[tuple[str, dict[str, str]]] = []
+    for item in reader:
+        if isinstance(item, Entry):
+            topic = item.channel.topic
+            got = times.get(topic)
+            if got is None:
+                got = times[topic] = array("Q")  # MCAP times are u64
+                ch = item.channel
+                channels.setdefault(topic, (schemas.get(ch.schema_id, ""), ch.message_encoding))
+            got.append(item.message.log_time)
+        elif isinstance(item, Schema):
+            schemas[item.id] = item.name
+        elif isinstance(item, Channel):
+            channels.setdefault(
+                item.topic, (schemas.get(item.schema_id, ""), item.message_encoding)
+            )
+        elif isinstance(item, Metadata):
+            metadata.append((item.name, dict(item.metadata)))
+    topics = []
+    start = end = None
+    for topic in sorted(times):
+        t = np.sort(np.frombuffer(times.pop(topic), dtype=np.uint64))
+        rate, gaps, count = gaps_of(t)
+        schema, encoding = channels[topic]
+        first, last = int(t[0]), int(t[-1])
+        start = first if start is None else min(start, first)
+        end = last if end is None else max(end, last)
+        topics.append(
+            TopicInfo(topic, len(t), schema, encoding, first, last, rate, tuple(gaps), count)
+        )
+    s = reader.salvage
+    return RecordingInfo(
+        str(path),
+        s.size,
+        s.messages,
+        start,
+        end,
+        tuple(topics),
+        dict(s.chunks),
+        tuple(metadata),
+        s,
+    )
+
+
+def _clock(t_ns: int) -> str:
+    try:
+        when = datetime.datetime.fromtimestamp(t_ns / 1e9, datetime.UTC)
+    except (OverflowError, ValueError, OSError):
+        return f"{t_ns} ns"
+    return when.strftime("%Y-%m-%d %H:%M:%S.%f")[:-3] + " UTC"
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n} B" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024  # type: ignore[assignment]
+    raise AssertionError("unreachable")
+
+
+def describe(info: RecordingInfo) -> list[str]:
+    """The text of ``liveris info``, one list item a line."""
+    s = info.salvage
+    out = [f"file:        {info.path} ({_size(info.size_bytes)})"]
+    out.append(f"messages:    {info.messages}")
+    if info.start_ns is not None and info.end_ns is not None:
+        out.append(f"start:       {_clock(info.start_ns)} ({info.start_ns} ns)")
+        out.append(f"end:         {_clock(info.end_ns)} ({info.end_ns} ns)")
+        out.append(f"duration:    {info.duration_s:.3f} s")
+    chunks = ", ".join(f"{k}: {n} chunks" for k, n in sorted(info.chunks.items()))
+    out.append(f"compression: {chunks or 'no chunks'}")
+    out.append("state:       " + ("intact" if s.intact else f"damaged: {s.describe()}"))
+    if not s.intact:
+        if len(s.damage) > 3:  # describe() names the first three
+            out += [f"  skipped {line}" for line in s.damage_lines()]
+        out.append("  (read leniently; liveris recover FILE -o FIXED.mcap writes what is left)")
+    width = max((len(t.topic) for t in info.topics), default=5)
+    out.append(f"topics:      {len(info.topics)}")
+    t0 = info.start_ns or 0
+    for t in info.topics:
+        rate = f"{t.median_rate_hz:9.2f} Hz" if t.median_rate_hz is not None else "        - Hz"
+        out.append(
+            f"  {t.topic:<{width}}  {t.messages:8d} msgs {rate}  "
+            f"{t.schema or '(no schema)'}  [{t.encoding or '?'}]"
+        )
+        if t.gap_count:
+            shown = ", ".join(
+                f"{g.length_ns / 1e9:.2f} s at {(g.start_ns - t0) / 1e9:+.2f} s" for g in t.gaps
+            )
+            more = f" and {t.gap_count - len(t.gaps)} more" if t.gap_count > len(t.gaps) else ""
+            out.append(f"  {'':<{width}}  {t.gap_count} gap(s): {shown}{more}")
+    out.append(f"metadata:    {len(info.metadata)}")
+    for name, values in info.metadata:
+        out.append(f"  {name}:")
+        out += [f"    {k} = {v}" for k, v in values.items()]
+    return out
