@@ -56,6 +56,11 @@ class PredictOptimize(Service):
         self.pred = predictor.PredictorService(settings.predictor, bus, on_pose=self.opt.take_pose)
         self._stack = ExitStack()
 
+    def show_settings(self, settings: object) -> None:
+        assert isinstance(settings, PredictOptimizeSettings)
+        self.opt.show_settings(settings.optimizer)  # each part answers its own status
+        self.pred.show_settings(settings.predictor)
+
     def open(self) -> None:
         # The consumer first, so that the first pose already has somewhere to go.
         for svc in (self.opt, self.pred):
@@ -87,6 +92,13 @@ class Chain(Service):
             settings.mav_ingest, bus, on_state=self.pred.take_state
         )
         self._stack = ExitStack()
+
+    def show_settings(self, settings: object) -> None:
+        assert isinstance(settings, ChainSettings)
+        self.driver.show_settings(settings.ris_driver)  # each part answers its own status
+        self.opt.show_settings(settings.optimizer)
+        self.pred.show_settings(settings.predictor)
+        self.ingest.show_settings(settings.mav_ingest)
 
     def open(self) -> None:
         # Consumers first, so that the first state already has somewhere to go.

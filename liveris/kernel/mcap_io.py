@@ -90,10 +90,33 @@ def recording_candidates(out: str, now: datetime.datetime) -> Iterator[Path]:
         yield first.with_name(f"{first.stem}-{k}{first.suffix}")
 
 
-def open_recording(out: str) -> tuple[Path, IO[bytes]]:
+def part_path(first: Path, index: int) -> Path:
+    """Part ``index`` (1, 2, ...) of a split recording: ``<stem>-0001<suffix>``, so that
+    the parts sort in order (up to 9999 of them)."""
+    return first.with_name(f"{first.stem}-{index:04d}{first.suffix}")
+
+
+def open_recording(out: str, split: bool = False) -> tuple[Path, IO[bytes]]:
     """A new recording file for ``--out``: a recorder restarted with the same arguments
-    (compose does that) writes the next free name and never truncates a recording."""
+    (compose does that) writes the next free name and never truncates a recording.
+    ``split``: the first part of a split recording (``part_path``) under the first free
+    name."""
     for path in recording_candidates(out, datetime.datetime.now()):
+        if split:
+            path = part_path(path, 1)
+        try:
+            return path, create_new(path)
+        except FileExistsError:
+            continue
+    raise AssertionError("unreachable: the candidates never end")
+
+
+def open_next_part(previous: Path) -> tuple[Path, IO[bytes]]:
+    """The part after ``previous`` (``-0001`` -> ``-0002``), or the first free one after
+    it: never a file that exists, and still in order."""
+    stem, _, number = previous.stem.rpartition("-")
+    for k in itertools.count(int(number) + 1):
+        path = previous.with_name(f"{stem}-{k:04d}{previous.suffix}")
         try:
             return path, create_new(path)
         except FileExistsError:
@@ -118,14 +141,18 @@ class FlightWriter:
         compression: str = "zstd",
         chunk_size: int = 1 << 20,
         metadata: dict[str, str] | None = None,
+        sequence: dict[str, int] | None = None,
     ) -> None:
+        """``sequence``: each topic's next sequence number (a split recording's next
+        part goes on counting where the last one stopped)."""
+        self._out = out
         # The MCAP writer never closes a chunk by itself: add() does it through flush().
         self._writer = Writer(out, chunk_size=1 << 62, compression=COMPRESSION[compression])
         self._writer.start(profile=PROFILE, library="live-ris")
         if metadata:
             self._writer.add_metadata("liveris", metadata)
         self._channels: dict[str, int] = {}
-        self._sequence: dict[str, int] = {}
+        self._sequence: dict[str, int] = dict(sequence or {})
         self._chunk_size = chunk_size
         self._chunk_bytes = 0
         self.messages = 0
@@ -175,6 +202,22 @@ class FlightWriter:
         self._chunk_bytes += len(payload) + MESSAGE_OVERHEAD_BYTES
         if self._chunk_bytes > self._chunk_size:
             self.flush()
+
+    @property
+    def sequence(self) -> dict[str, int]:
+        """Each topic's next sequence number."""
+        return dict(self._sequence)
+
+    @property
+    def pending_bytes(self) -> int:
+        """About what the chunk in progress will add to the file, uncompressed."""
+        return self._chunk_bytes
+
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        """A Metadata record, pushed to the file at once (a killed recorder keeps it);
+        the chunk in progress stays open and comes after it."""
+        self._writer.add_metadata(name, values)
+        self._out.flush()
 
     def flush(self) -> None:
         """Close the chunk in progress and push it to the file: a killed recorder

@@ -71,6 +71,7 @@ def run(spec: ServiceSpec[Any], args: argparse.Namespace) -> int:
     settings, bus = prepare(spec, args)
     set_rt_priority(args.rt_priority)
     service = spec.make(settings, bus)
+    service.show_settings(settings)  # before open: the first status answer has them
     with service:
         service.install_signal_handlers()
         service.run()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -13,6 +14,8 @@ from typing import Any
 
 import zenoh
 
+from liveris import __version__
+from liveris.kernel.declare import public_settings
 from liveris.kernel.inbox import Fifo, Inbox, Latest, SequenceGaps, Serialised
 from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
@@ -69,6 +72,25 @@ class Service:
         # the service's declaration (ServiceSpec).
         self.published_keys: list[str] = []
         self.subscribed_keys: list[str] = []
+        self._settings: dict[str, Any] | None = None
+
+    def show_settings(self, settings: object) -> None:
+        """Answer status queries with these settings too (secrets left out), and the
+        bus this service is on: the recorder writes them into the flight's metadata."""
+        bus = self.bus
+        self._settings = {
+            "settings": public_settings(settings),
+            "bus": {
+                "mode": bus.mode,
+                "namespace": bus.namespace,
+                "connect": list(bus.connect),
+                "listen": list(bus.listen),
+                "low_latency": bus.low_latency,
+                "authenticated": bus.password is not None,
+            },
+            "host": socket.gethostname(),
+            "liveris_version": __version__,
+        }
 
     # --- lifetime -------------------------------------------------------------------
     def __enter__(self) -> Service:
@@ -383,6 +405,8 @@ class Service:
                 "lost_by_key": dict(self._gaps.lost),
                 "last_error": c.last_error,
             }
+        if self._settings is not None:
+            out.update(self._settings)
         for hook in self._status_hooks:
             out.update(hook())
         return out

@@ -1,16 +1,27 @@
-"""recorder shell: every key under the namespace -> MCAP.
+"""recorder shell: every key under the namespace (but the excluded) -> MCAP.
 
 Lossless by design: the subscription feeds an unbounded FIFO that the writer drains;
 chunks are flushed at least every ``flush_s`` so a recorder killed with SIGKILL loses
 at most that much, and SIGTERM/SIGINT drain the queue and finish the file properly.
+
+A recording may be split by size or duration: each part is a finished MCAP of its own
+(its schemas, its channels, every metadata record known when it began), and each
+message is in exactly one part (docs/recording.md). The run's settings go in as
+metadata the moment they are known: the recorder's own at the start, each service's
+when its liveliness token is seen and its status answers.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
+import math
+import platform
+import socket
 import threading
 import time
 from dataclasses import dataclass
+from importlib import metadata as package_metadata
 from pathlib import Path
 from typing import Any, Literal
 
@@ -19,53 +30,139 @@ import zenoh
 from liveris import __version__
 from liveris.errors import RunError, UsageError
 from liveris.kernel.config import file_in_the_way
-from liveris.kernel.declare import ServiceSpec, setting
+from liveris.kernel.declare import ServiceSpec, public_settings, setting
 from liveris.kernel.inbox import Fifo
 from liveris.kernel.logs import log
-from liveris.kernel.mcap_io import FlightWriter, open_recording
+from liveris.kernel.mcap_io import FlightWriter, open_next_part, open_recording
 from liveris.kernel.options import BusOptions
 from liveris.kernel.service import Received, Service
+from schemas import keys
 
 NAME = "recorder"
 POLL_S = 0.05
+STATUS_TIMEOUT_S = 5.0  # a service's answer with its settings
+# Metadata record names: the run, and one per service whose settings were seen.
+RUN_RECORD = "liveris"
+SETTINGS_RECORD = "liveris.settings."  # + the service's name
 
 
 @dataclass(frozen=True, slots=True)
 class RecorderConfig:
     out: str = setting(
-        "flight.mcap",
-        help="MCAP file to write (if taken, flight-2.mcap, ...), or a folder for "
-        "flight-<date-time>.mcap",
+        "./",
+        help="a folder for flight-<date-time>.mcap, or the MCAP file to write (if "
+        "taken, flight-2.mcap, ...); split parts add -0001, -0002, ...",
     )
     flush_s: float = setting(1.0, help="chunk flush period, s")
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     chunk_size: int = 1 << 20
-    key: str = "**"  # what to record, relative to the namespace
+    key: str = setting("**", help="what to record: a key expression relative to the namespace")
+    exclude: tuple[str, ...] = setting(
+        (),
+        metavar="KEYEXPR",
+        help="key expressions (relative to the namespace) not to record, e.g. 'sim/**'",
+    )
+    split_size_mb: float = setting(
+        0.0, help="start a new part when this one reaches this many MB (0: never)"
+    )
+    split_duration_s: float = setting(
+        0.0, help="start a new part after this many seconds of messages (0: never)"
+    )
 
     def __post_init__(self) -> None:
         if not (0 < self.flush_s <= 10):
             raise ValueError(f"flush_s: must be in (0, 10], got {self.flush_s}")
+        for name in ("split_size_mb", "split_duration_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0 <= value <= 1e9):
+                raise ValueError(f"{name}: must be 0 (off) or positive, got {value}")
+        if 0 < self.split_size_mb < 0.1:
+            raise ValueError(f"split_size_mb: at least 0.1 MB, got {self.split_size_mb}")
+        if 0 < self.split_duration_s < 1:
+            raise ValueError(f"split_duration_s: at least 1 s, got {self.split_duration_s}")
         out = Path(self.out)
         folder = out if self.out.endswith(("/", "\\")) else out.parent
         if (in_the_way := file_in_the_way(folder)) is not None:  # said before it starts
             raise ValueError(f"out: {in_the_way} is a file, not a folder")
         if self.chunk_size < 1024:
             raise ValueError(f"chunk_size: must be at least 1024, got {self.chunk_size}")
-        try:
-            zenoh.KeyExpr(self.key)
-        except Exception:  # zenoh's own error type: not a key expression
-            raise ValueError(f"key: not a key expression: {self.key[:60]!r}") from None
+        for name, exprs in (("key", (self.key,)), ("exclude", self.exclude)):
+            for expr in exprs:
+                try:
+                    zenoh.KeyExpr(expr)
+                except Exception:  # zenoh's own error type: not a key expression
+                    raise ValueError(f"{name}: not a key expression: {expr[:60]!r}") from None
+
+    @property
+    def split(self) -> bool:
+        return bool(self.split_size_mb or self.split_duration_s)
+
+
+def _version(package: str) -> str:
+    try:
+        return package_metadata.version(package)
+    except package_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def flatten(values: dict[str, Any], prefix: str = "") -> dict[str, str]:
+    """A nested JSON object as the string map of an MCAP Metadata record: ``ris.solver``
+    for nested keys, strings as they are, anything else as JSON."""
+    out: dict[str, str] = {}
+    for k, v in values.items():
+        if isinstance(v, dict) and v:
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v if isinstance(v, str) else json.dumps(v)
+    return out
+
+
+def settings_record(status: dict[str, Any]) -> dict[str, str]:
+    """What a service's status answer says about how it runs (Service.show_settings),
+    without its counters."""
+    return flatten(
+        {k: status[k] for k in ("host", "liveris_version", "bus", "settings") if k in status}
+    )
+
+
+class _Excluding(Fifo[Received]):
+    """The recorder's inbox: what an exclude pattern matches is never queued."""
+
+    def __init__(self, bus: BusOptions, exclude: tuple[str, ...]) -> None:
+        super().__init__()
+        self._exclude = [zenoh.KeyExpr(bus.key(e)) for e in exclude]
+        self._bus = bus
+        self._verdict: dict[str, bool] = {}  # key -> excluded (a flight has few keys)
+        self.excluded = 0
+
+    def put(self, item: Received) -> None:
+        out = self._verdict.get(item.key)
+        if out is None:
+            full = zenoh.KeyExpr(self._bus.key(item.key))
+            if len(self._verdict) > 10_000:  # a flood of made-up keys: bounded
+                self._verdict.clear()
+            out = self._verdict[item.key] = any(e.includes(full) for e in self._exclude)
+        if out:
+            self.excluded += 1
+            return
+        super().put(item)
 
 
 class RecorderService(Service):
     def __init__(self, config: RecorderConfig, bus: BusOptions) -> None:
         super().__init__(NAME, bus)
         self.config = config
-        self.inbox: Fifo[Received] = Fifo()
+        self.inbox = _Excluding(bus, config.exclude)
         self.writer: FlightWriter | None = None
         self._file: Any = None
-        self.path: Path | None = None  # the file actually written (config.out may be taken)
+        self.path: Path | None = None  # the file being written (config.out may be taken)
+        self.parts: list[Path] = []  # every file of this recording, in order
+        self._part_first_ns: int | None = None  # receive time of the part's first message
         self._last_flush = time.monotonic()
+        # Metadata records in the order they were written, each one into every part.
+        self.metadata: list[tuple[str, dict[str, str]]] = []
+        self._asked: Fifo[str] = Fifo()  # services whose token was seen: ask their status
+        self._answers: Fifo[dict[str, Any]] = Fifo()  # their status answers
         # Written by the writer thread, read by the status queryable in zenoh's thread:
         # both under this lock, so an answer is one consistent snapshot.
         self._counts_lock = threading.Lock()
@@ -74,45 +171,142 @@ class RecorderService(Service):
 
     def open(self) -> None:
         try:
-            self.path, self._file = open_recording(self.config.out)
+            self.path, self._file = open_recording(self.config.out, self.config.split)
         except OSError as exc:
             raise UsageError(
                 f"cannot create a recording for --out {self.config.out}: {exc}"
             ) from None
+        self.parts.append(self.path)
         log.info("%s: recording to %s", self.name, self.path)
-        self.writer = FlightWriter(
-            self._file,
-            self.config.compression,
-            self.config.chunk_size,
-            metadata={
-                "namespace": self.bus.namespace,
-                "liveris_version": __version__,
-                "started_ns": str(time.time_ns()),
-            },
-        )
+        self.metadata = [
+            (RUN_RECORD, self._run_record()),
+            (SETTINGS_RECORD + NAME, flatten({"settings": public_settings(self.config)})),
+        ]
+        self.writer = self._new_writer({})
         try:
             super().open()
         except BaseException:
             self._file.close()  # the header alone: still a readable recording
             raise
 
+    def _run_record(self) -> dict[str, str]:
+        return {
+            "namespace": self.bus.namespace,
+            "liveris_version": __version__,
+            "zenoh_version": _version("eclipse-zenoh"),
+            "mcap_version": _version("mcap"),
+            "python_version": platform.python_version(),
+            "host": socket.gethostname(),
+            "started_ns": str(time.time_ns()),
+        }
+
+    def _new_writer(self, sequence: dict[str, int]) -> FlightWriter:
+        writer = FlightWriter(
+            self._file, self.config.compression, self.config.chunk_size, sequence=sequence
+        )
+        for name, values in self.metadata:
+            writer.add_metadata(name, values)
+        return writer
+
     def declare(self) -> None:
         self.subscribe(self.config.key, self.inbox)
         self.add_status(self._status)
+        # Every service's token, those up before this one too (history): each is asked
+        # for its settings once it is seen, by the writer loop (never in zenoh's thread).
+        prefix = self.bus.key(f"{keys.ALIVE_PREFIX}/")
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                name = str(sample.key_expr).removeprefix(prefix)
+                if name != self.name:
+                    self._asked.put(name)
+
+        self._entities.append(
+            self.session.liveliness().declare_subscriber(f"{prefix}**", on_token, history=True)
+        )
 
     def _status(self) -> dict[str, Any]:
         with self._counts_lock:
             recorded, topics = self.recorded, dict(self.per_topic)
         return {
             "out": str(self.path),
+            "parts": len(self.parts),
             "recorded": recorded,
             "queued": self.inbox.qsize(),
+            "excluded": self.inbox.excluded,
             "topics": topics,
         }
 
+    def _ask_settings(self) -> None:
+        while (name := self._asked.get(0.0)) is not None:
+
+            def on_reply(reply: zenoh.Reply) -> None:
+                if reply.ok is None:
+                    return
+                try:
+                    status = json.loads(reply.ok.payload.to_bytes())
+                except ValueError:  # not ours: a status is JSON
+                    return
+                if isinstance(status, dict) and isinstance(status.get("service"), str):
+                    self._answers.put(status)
+
+            try:
+                self.session.get(
+                    self.bus.key(f"{keys.STATUS_PREFIX}/{name}"),
+                    on_reply,
+                    timeout=STATUS_TIMEOUT_S,
+                )
+            except (RuntimeError, zenoh.ZError) as exc:  # closing
+                log.debug("%s: status of %s not asked: %s", self.name, name, exc)
+
+    def _take_answers(self) -> None:
+        """A metadata record per service whose settings are new (a restart with other
+        settings writes another); into the part being written, and every later one."""
+        assert self.writer is not None
+        while (status := self._answers.get(0.0)) is not None:
+            if "settings" not in status:
+                continue  # a service started without its declaration (a test's)
+            name = SETTINGS_RECORD + status["service"]
+            values = settings_record(status)
+            if (name, values) in self.metadata:
+                continue
+            self.metadata.append((name, values))
+            self.writer.add_metadata(name, values)
+            log.info("%s: settings of %s recorded", self.name, status["service"])
+
+    def _split_due(self, t_rx_ns: int) -> bool:
+        assert self.writer is not None
+        c = self.config
+        if self._part_first_ns is None:
+            return False  # nothing in this part yet
+        if c.split_duration_s and t_rx_ns - self._part_first_ns >= c.split_duration_s * 1e9:
+            return True
+        size = self._file.tell() + self.writer.pending_bytes
+        return bool(c.split_size_mb) and size >= c.split_size_mb * 1e6
+
+    def _next_part(self) -> None:
+        """Finish this part and go on in the next: the message that made it due is the
+        next part's first, so none is in two parts or in none."""
+        assert self.writer is not None and self.path is not None
+        sequence = self.writer.sequence
+        self.writer.finish()
+        self._file.close()
+        log.info("%s: %d messages in %s", self.name, self.writer.messages, self.path)
+        self.writer = None
+        self.path, self._file = open_next_part(self.path)
+        self.parts.append(self.path)
+        self.writer = self._new_writer(sequence)
+        self._part_first_ns = None
+        self._last_flush = time.monotonic()
+
     def _write(self, item: Received) -> None:
         assert self.writer is not None
+        if self.config.split and self._split_due(item.t_rx_ns):
+            self._next_part()
+            assert self.writer is not None
         self.writer.add(item.key, item.payload, item.t_rx_ns)
+        if self._part_first_ns is None:
+            self._part_first_ns = item.t_rx_ns
         with self._counts_lock:
             self.per_topic[item.key] = self.per_topic.get(item.key, 0) + 1
             self.recorded += 1
@@ -125,7 +319,10 @@ class RecorderService(Service):
                 item = self.inbox.get(POLL_S)
                 if item is not None:
                     self._write(item)
+                self._ask_settings()
+                self._take_answers()
                 if time.monotonic() - self._last_flush >= self.config.flush_s:
+                    assert self.writer is not None
                     self.writer.flush()
                     self._last_flush = time.monotonic()
         except OSError as exc:
@@ -136,7 +333,8 @@ class RecorderService(Service):
         recover, the rest cannot be kept, and the recorder stops rather than pretend."""
         writer, self.writer = self.writer, None
         with contextlib.suppress(OSError):
-            self._file.close()  # its buffered tail cannot be written either
+            if self._file is not None:
+                self._file.close()  # its buffered tail cannot be written either
         on_disk = writer.on_disk if writer is not None else 0
         return RunError(f"cannot write {self.path}: {exc}; {on_disk} messages recorded up to there")
 
@@ -146,8 +344,11 @@ class RecorderService(Service):
         if writer is None:
             return  # closed already, or failed and said so
         try:
+            self._take_answers()
             while (item := self.inbox.get(0.0)) is not None:
                 self._write(item)
+            writer = self.writer
+            assert writer is not None
             writer.finish()
             self._file.close()
         except OSError as exc:

@@ -5,12 +5,15 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Metadata
 
 from liveris.kernel.mcap_io import FlightWriter, RecordingError, read_messages, recover
+from liveris.kernel.mcap_lenient import LenientReader
 from liveris.kernel.service import Received, Service
 from schemas import RisConfig, UavState
 from services.recorder.replay import ReplayService, ReplaySettings
@@ -419,3 +422,155 @@ def test_a_dropout_in_one_topic_comes_back_on_the_others_schedule() -> None:
     # back on the schedule as of the sample before it: off by at most that sample's
     # interval (b's 100 ms), not 5 s
     assert pace.warned == 1 and late <= 0.1 + 1e-9, late
+
+
+# --- splits, exclusions, the run's settings as metadata ---------------------------------
+def _warm_up(bus: Bus, rec: RecorderService) -> int:
+    """Put on warm/up until the recorder has one: the route is then in place, and what
+    follows on the bus is recorded whole. Returns how many it recorded."""
+    while not until(lambda: rec.status()["recorded"] > 0, 0.02):
+        bus.put("warm/up", b"{}")
+    return rec.status()["recorded"]
+
+
+def _states_in(part: Path) -> list[int]:
+    """The uav/state seqs of one part, read with mcap's own reader (not ours)."""
+    with open(part, "rb") as f:
+        reader = make_reader(f)
+        return [
+            json.loads(m.data)["seq"]
+            for _, ch, m in reader.iter_messages(log_time_order=False)
+            if ch.topic == "uav/state"
+        ]
+
+
+def _finished_with_metadata(part: Path) -> list[str]:
+    with open(part, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()  # a finished file: its summary is there
+        assert summary is not None and summary.statistics is not None
+        return [m.name for m in reader.iter_metadata()]
+
+
+def test_a_split_recording_holds_every_message_once_in_finished_parts(
+    bus: Bus, tmp_path: Path
+) -> None:
+    n = 600
+    cfg = RecorderConfig(
+        out=str(tmp_path) + "/", split_size_mb=0.1, chunk_size=16_384, compression="none"
+    )
+    rec = RecorderService(cfg, bus.options)
+    with running(rec):
+        warm = _warm_up(bus, rec)
+        pad = "x" * 600  # ~1 KB a state: 0.1 MB parts of about 100
+        for seq in range(n):
+            obj = state(seq).to_dict()
+            obj["pad"] = pad
+            bus.put("uav/state", json.dumps(obj).encode())
+        assert until(lambda: rec.status()["recorded"] >= warm + n, 10.0)
+    parts = sorted(tmp_path.glob("*.mcap"))
+    assert parts == rec.parts and len(parts) >= 4, parts
+    assert all(p.name.endswith(f"-{k:04d}.mcap") for k, p in enumerate(parts, 1))
+    seqs = [_states_in(p) for p in parts]
+    assert [s for part in seqs for s in part] == list(range(n))  # in order, each once
+    for p in parts:
+        assert _finished_with_metadata(p)[:2] == ["liveris", "liveris.settings.recorder"]
+        assert p.stat().st_size < 0.1e6 + 20_000  # a part is cut at its size, about
+
+
+def test_parts_by_duration_follow_the_receive_times(bus: Bus, tmp_path: Path) -> None:
+    out = tmp_path / "f.mcap"
+    rec = RecorderService(RecorderConfig(out=str(out), split_duration_s=1.0), bus.options)
+    with running(rec):
+        # scripted arrivals 0.1 s apart: parts of exactly ten
+        for seq in range(35):
+            rec.inbox.put(Received("uav/state", state(seq).encode(), 10**18 + seq * 10**8))
+        assert until(lambda: rec.status()["recorded"] == 35, 5.0)
+    assert [p.name for p in rec.parts] == [f"f-{k:04d}.mcap" for k in (1, 2, 3, 4)]
+    assert [_states_in(p) for p in rec.parts] == [
+        list(range(0, 10)),
+        list(range(10, 20)),
+        list(range(20, 30)),
+        list(range(30, 35)),
+    ]
+    with open(rec.parts[1], "rb") as f:  # sequence numbers go on across the parts
+        assert [m.sequence for _, _, m in make_reader(f).iter_messages()] == list(range(10, 20))
+
+
+def test_a_split_recording_never_writes_over_a_part(bus: Bus, tmp_path: Path) -> None:
+    taken = tmp_path / "f-0001.mcap"
+    taken.write_bytes(b"somebody's flight")
+    (tmp_path / "f-2-0002.mcap").write_bytes(b"another one")
+    out = tmp_path / "f.mcap"
+    rec = RecorderService(RecorderConfig(out=str(out), split_duration_s=1.0), bus.options)
+    with running(rec):
+        for seq in range(25):
+            rec.inbox.put(Received("uav/state", state(seq).encode(), 10**18 + seq * 10**8))
+        assert until(lambda: rec.status()["recorded"] == 25, 5.0)
+    assert [p.name for p in rec.parts] == ["f-2-0001.mcap", "f-2-0003.mcap", "f-2-0004.mcap"]
+    assert taken.read_bytes() == b"somebody's flight"
+    assert (tmp_path / "f-2-0002.mcap").read_bytes() == b"another one"
+
+
+def test_excluded_keys_are_not_recorded(bus: Bus, tmp_path: Path) -> None:
+    out = tmp_path / "f.mcap"
+    cfg = RecorderConfig(out=str(out), exclude=("sim/**", "ris/mode"))
+    rec = RecorderService(cfg, bus.options)
+    with running(rec):
+        warm = _warm_up(bus, rec)
+        for seq in range(20):
+            bus.put("sim/phase", b'{"phase": "hover"}')
+            bus.put("ris/mode", "active")
+            bus.put("uav/state", state(seq).encode())
+        assert until(lambda: rec.status()["recorded"] >= warm + 20, 5.0)
+        assert until(lambda: rec.status()["excluded"] == 40, 5.0)
+    topics = {m.topic for m in read_messages(out)}
+    assert topics == {"warm/up", "uav/state"}
+
+
+@dataclass(frozen=True)
+class _Settings:
+    solver: str = "paper"
+    t_pred_s: float = 0.05
+    password: str = "hunter2"
+    password_file: str = "/run/secrets/zenoh"
+
+
+def test_every_services_settings_are_in_the_recording_as_soon_as_seen(
+    bus: Bus, tmp_path: Path
+) -> None:
+    out = tmp_path / "f.mcap"
+    before = Service("early", bus.options)
+    before.show_settings(_Settings(solver="gradient"))
+    after = Service("late", bus.options)
+    after.show_settings(_Settings(t_pred_s=0.1))
+    rec = RecorderService(RecorderConfig(out=str(out)), bus.options)
+    with before, running(rec):
+        names = ("liveris.settings.early", "liveris.settings.late")
+        assert until(lambda: names[0] in dict(rec.metadata), 5.0)
+        with after:  # a service that comes up after the recorder: its token is seen
+            assert until(lambda: names[1] in dict(rec.metadata), 5.0)
+        # already in the file while the recorder runs: a SIGKILL now would keep them
+        live = {m.name: m.metadata for m in LenientReader(out) if isinstance(m, Metadata)}
+        assert set(names) <= set(live)
+    with open(out, "rb") as f:
+        records = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert records == live
+    early, late = records[names[0]], records[names[1]]
+    assert early["settings.solver"] == "gradient" and late["settings.t_pred_s"] == "0.1"
+    assert early["bus.namespace"] == bus.namespace and "host" in early
+    assert not any(
+        "password" in k or "hunter2" in v for r in records.values() for k, v in r.items()
+    )
+    run = records["liveris"]
+    assert {
+        "namespace",
+        "liveris_version",
+        "zenoh_version",
+        "mcap_version",
+        "python_version",
+        "host",
+        "started_ns",
+    } <= set(run)
+    own = records["liveris.settings.recorder"]
+    assert own["settings.out"] == str(out) and own["settings.exclude"] == "[]"
