@@ -56,6 +56,8 @@ MAX_ORPHAN_BYTES = 256 << 20
 HELD_MESSAGE_OVERHEAD_BYTES = 256
 MAX_HELD_RECORDS = 100_000
 MAX_HELD_BYTES = 32 << 20
+# The walked part of a mapped file is let go of every so often (LenientReader._release).
+RELEASE_BYTES = 64 << 20
 MAX_PARSED_CHUNK_BYTES = 8 << 20  # a chunk kept parsed: at most some 60 MB of records
 COMPRESSIONS = ("", "zstd", "lz4")
 
@@ -346,6 +348,8 @@ class LenientReader:
         self._undecided_bytes = 0
         self._outside = 0  # records outside the chunks of a chunked file, left out
         self._definition_bytes = 0  # schemas' and channels' bytes kept (bounded)
+        self._buf: mmap.mmap | None = None  # the mapping, while walked
+        self._released = 0  # pages before this offset let go of
         self._orphan_bytes = 0
 
     def __iter__(self) -> Iterator[Item]:
@@ -384,8 +388,10 @@ class LenientReader:
             # A slice still referenced somewhere would make close() raise: then the
             # mapping goes with its last reference instead.
             stack.callback(_close_quietly, buf)
+            self._buf, self._released = buf, 0
             with memoryview(buf) as view:
                 yield view
+            self._buf = None
 
     # --- the walk ---------------------------------------------------------------------
     def _walk(self, view: memoryview) -> Iterator[Item]:
@@ -422,6 +428,18 @@ class LenientReader:
             if self._progress is not None and (done % 256 == 0 or pos - shown >= 1 << 20):
                 self._progress(pos, size)
                 shown = pos
+            if pos - self._released >= RELEASE_BYTES:
+                self._release(pos)
+
+    def _release(self, pos: int) -> None:
+        """Let go of the pages of the file already walked: they stay in the page cache,
+        but counted in this process's memory a 1 GB file read as 1.1 GB of RSS. The walk
+        never goes back; were it to, the pages would be read in again."""
+        end = pos - pos % mmap.PAGESIZE
+        if self._buf is not None and end > self._released and hasattr(mmap, "MADV_DONTNEED"):
+            with contextlib.suppress(OSError, ValueError):
+                self._buf.madvise(mmap.MADV_DONTNEED, self._released, end - self._released)
+        self._released = end
 
     def _skip(self, view: memoryview, pos: int, bad: _BadRecordError) -> int:
         """Step over a damaged record: by its own frame when that is sound, else to the
