@@ -293,7 +293,7 @@ class RecorderService(Service):
         self._file.close()
         log.info("%s: %d messages in %s", self.name, self.writer.messages, self.path)
         self.writer = None
-        self.path, self._file = open_next_part(self.path)
+        self.path, self._file = open_next_part(self.path)  # OSError: _run_error says so
         self.parts.append(self.path)
         self.writer = self._new_writer(sequence)
         self._part_first_ns = None
@@ -335,8 +335,13 @@ class RecorderService(Service):
         with contextlib.suppress(OSError):
             if self._file is not None:
                 self._file.close()  # its buffered tail cannot be written either
-        on_disk = writer.on_disk if writer is not None else 0
-        return RunError(f"cannot write {self.path}: {exc}; {on_disk} messages recorded up to there")
+        if writer is None:  # between two parts: the ones before are finished
+            kept = f"{len(self.parts)} finished part(s) before it"
+        else:
+            kept = f"{writer.on_disk} messages recorded up to there"
+        if exc.filename:  # the next part could not be made
+            return RunError(f"cannot create {exc.filename}: {exc.strerror}; {kept}")
+        return RunError(f"cannot write {self.path}: {exc}; {kept}")
 
     def close(self) -> None:
         super().close()  # no new samples after this

@@ -2,20 +2,25 @@
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 from mcap.reader import make_reader
 from mcap.records import Metadata
 
+from liveris.errors import RunError
 from liveris.kernel.mcap_io import FlightWriter, RecordingError, read_messages, recover
 from liveris.kernel.mcap_lenient import LenientReader
 from liveris.kernel.service import Received, Service
 from schemas import RisConfig, UavState
+from services.recorder import service as recorder_service
 from services.recorder.replay import ReplayService, ReplaySettings
 from services.recorder.service import RecorderConfig, RecorderService
 from tests.support import Bus, running, until
@@ -574,3 +579,21 @@ def test_every_services_settings_are_in_the_recording_as_soon_as_seen(
     } <= set(run)
     own = records["liveris.settings.recorder"]
     assert own["settings.out"] == str(out) and own["settings.exclude"] == "[]"
+
+
+def test_a_part_that_cannot_be_made_stops_the_recorder_in_one_line(
+    bus: Bus, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def full_disk(previous: Path) -> tuple[Path, Any]:
+        nxt = previous.with_name("f-0002.mcap")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(nxt))
+
+    monkeypatch.setattr(recorder_service, "open_next_part", full_disk)
+    out = tmp_path / "f.mcap"
+    rec = RecorderService(RecorderConfig(out=str(out), split_duration_s=1.0), bus.options)
+    fails = pytest.raises(RunError, match=r"^cannot create .*f-0002.mcap: No space .*1 finished")
+    with fails, running(rec):
+        for seq in range(15):
+            rec.inbox.put(Received("uav/state", state(seq).encode(), 10**18 + seq * 10**8))
+        until(lambda: rec.writer is None, 5.0)
+    assert _states_in(tmp_path / "f-0001.mcap") == list(range(10))
