@@ -6,7 +6,7 @@ at most that much, and SIGTERM/SIGINT drain the queue and finish the file proper
 
 A recording may be split by size or duration: each part is a finished MCAP of its own
 (its schemas, its channels, every metadata record known when it began), and each
-message is in exactly one part (docs/recording.md). The run's settings go in as
+message is in exactly one part (README.md, "recorder"). The run's settings go in as
 metadata the moment they are known: the recorder's own at the start, each service's
 when its liveliness token is seen and its status answers.
 """
