@@ -325,16 +325,20 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 def cmd_recover(args: argparse.Namespace) -> int:
     from liveris.kernel.mcap_io import recover
+    from liveris.kernel.progress import ReadProgress
 
     src, dst = Path(args.file), Path(args.output)
     if not is_file(src):
         raise UsageError(f"no such file: {src}")
+    bar = ReadProgress(src.name, "recover")
     try:
-        salvage = recover(src, dst)
+        salvage = recover(src, dst, progress=bar)
     except FileExistsError:
         raise UsageError(f"-o {dst} exists: refusing to overwrite it") from None
     except OSError as exc:  # reading fails as RecordingError; this is the output
         raise RunError(f"cannot write {dst}: {exc}") from None
+    finally:
+        bar.clear()
     per_topic = ", ".join(f"{t} {n}" for t, n in sorted(salvage.topics.items()))
     print(f"recovered {salvage.messages} messages into {dst} ({per_topic})")
     for line in salvage.damage_lines():
@@ -343,6 +347,25 @@ def cmd_recover(args: argparse.Namespace) -> int:
         print(f"  {n} messages of channel {cid}, whose Channel record was lost: lost-channel/{cid}")
     if not salvage.finished and salvage.cut_at is None:
         print("  the input was not finished (no footer, as a killed recorder leaves it)")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from liveris.analysis.info import describe, recording_info
+    from liveris.kernel.progress import ReadProgress
+
+    path = Path(args.file)
+    if not is_file(path):
+        raise UsageError(f"no such file: {path}")
+    bar = ReadProgress(path.name)
+    try:
+        info = recording_info(path, progress=bar)
+    finally:
+        bar.clear()
+    if args.json:
+        _print_json(info.to_dict())
+    else:
+        print("\n".join(describe(info)))
     return 0
 
 
@@ -606,6 +629,11 @@ def _add_commands(sub: Any) -> None:
     p.add_argument("file", help="the broken MCAP file")
     p.add_argument("-o", "--output", required=True, help="the repaired file to write")
     p.set_defaults(func=cmd_recover)
+
+    p = sub.add_parser("info", help="what a recording holds: topics, rates, gaps, metadata")
+    p.add_argument("file", metavar="FLIGHT.mcap", help="a recording (a damaged one too)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("router", help="a Zenoh router (zenoh-python in router mode)")
     p.add_argument(
