@@ -418,8 +418,8 @@ def _latched_kinds(rec: Recording) -> list[tuple[str | None, str | None]]:
                 kind = a.kind or ("fallback" if a.source == "fallback" else None)
                 mode = a.mode
                 break
-        if set(lat.hex) == {"0"}:
-            kind = "off"
+        if set(lat.hex) == {"0"} and kind in (None, "fallback"):
+            kind = "off"  # an optimum that is all zeros says so (kind optimal)
         out.append((kind, mode))
     return out
 

@@ -17,7 +17,8 @@ Sources and their formats:
                    ``.s2p`` files, one sweep each, time from a ``! t_s = ...`` comment or
                    ``--vna-period-s`` times the file's index.
   --ris-log FILE   the RIS controller's applied patterns: CSV ``t_s,hex`` (optional
-                   ``kind``, ``mode``) -> ris/latched and ris/applied.
+                   ``kind``, ``mode``; inferred from the patterns when absent,
+                   docs/lab-data.md) -> ris/latched and ris/applied.
 
 Clocks: the recording runs on the RIS log's clock when there is one, else on the
 motion capture's, else on the flight controller's. The flight controller is aligned
@@ -457,11 +458,7 @@ def read_ris_log(
             )
         hex_ = m.group(1)
         try:
-            kind = (
-                cells[header.index("kind")].strip()
-                if "kind" in header
-                else ("off" if set(hex_) == {"0"} else "optimal")
-            )
+            kind = cells[header.index("kind")].strip() if "kind" in header else None
             mode = cells[header.index("mode")].strip() if "mode" in header else None
             latched.append(RisLatched(t_ns=t, hex=hex_))
             applied.append(
@@ -480,7 +477,56 @@ def read_ris_log(
             raise SourceFormatError(f"{path}:{line}: {exc}") from None
     if not latched:
         raise SourceFormatError(f"{path}: no patterns")
+    if "kind" not in header or "mode" not in header:
+        kinds = infer_kinds([a.t_applied_ns for a in applied], [a.hex for a in applied])
+        applied = [
+            RisApplied.from_dict({**a.to_dict(), "kind": a.kind or kind, "mode": a.mode or mode})
+            for a, (kind, mode) in zip(applied, kinds, strict=True)
+        ]
     return latched, applied
+
+
+# The optimizer's alternation toggles optimum and off on every update (50 Hz, docs/
+# channel-and-solver.md, Modes): toggles at most this far apart, ALT_MIN_TOGGLES in a
+# row, are alternation. The paper's phases are 10 s of it.
+ALT_MAX_STEP_NS = 100_000_000
+ALT_MIN_TOGGLES = 3
+
+
+def infer_kinds(t_ns: Sequence[int], hexes: Sequence[str]) -> list[tuple[str, str]]:
+    """(kind, mode) of each pattern of a log that does not say (docs/lab-data.md,
+    The RIS log): inside a run of optimum/off toggles, mode ``alternate`` and kind
+    ``off`` for the all-zero pattern, ``optimal`` for the other; outside one, an
+    all-zero pattern between two others is an optimum that is all zeros (``active``,
+    ``optimal``), a run of them is the off mode; every other pattern is ``active``."""
+    zero = [set(h) == {"0"} for h in hexes]
+    n = len(zero)
+    toggle = [
+        zero[j] != zero[j + 1] and t_ns[j + 1] - t_ns[j] <= ALT_MAX_STEP_NS for j in range(n - 1)
+    ]
+    alternating = [False] * n
+    j = 0
+    while j < n - 1:
+        if not toggle[j]:
+            j += 1
+            continue
+        end = j
+        while end < n - 1 and toggle[end]:
+            end += 1
+        if end - j >= ALT_MIN_TOGGLES:
+            for i in range(j, end + 1):
+                alternating[i] = True
+        j = end
+    out = []
+    for i in range(n):
+        if alternating[i]:
+            out.append(("off" if zero[i] else "optimal", "alternate"))
+        elif not zero[i]:
+            out.append(("optimal", "active"))
+        else:
+            between = 0 < i < n - 1 and not zero[i - 1] and not zero[i + 1]
+            out.append(("optimal", "active") if between else ("off", "off"))
+    return out
 
 
 # --- alignment ------------------------------------------------------------------------------

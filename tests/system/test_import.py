@@ -259,3 +259,43 @@ def test_a_motion_capture_pose_out_of_bounds_names_its_line(tmp_path: Path) -> N
     f.write_text("t_s,x_m,y_m,z_m,roll_rad,pitch_rad,yaw_rad\n0,0,0,2,0,0,0\n0.01,1e6,0,2,0,0,0\n")
     with pytest.raises(SourceFormatError, match=r"mcs\.csv:3: McsPose\.position_nwu_m"):
         read_mcs(f, "ris")
+
+
+def test_a_ris_log_of_t_s_and_hex_alone_gives_the_s21_table(tmp_path: Path) -> None:
+    """The format the README documents: the modes come from the patterns. _lab_files
+    alternates for 6 s, then holds the optimum for 6 s, ...: optimal -58 dB, off -72 dB
+    (+ 1 dB noise), so the table must read about -58, -72 and a 14 dB gain."""
+    from liveris.analysis.evaluate import s21_summary
+
+    ris, vna = _lab_files(tmp_path, vna_offset_s=0.0)
+    out = tmp_path / "lab.mcap"
+    write(build(None, None, [str(vna)], str(ris)), out, {})
+    rec = load(out)
+    s = s21_summary(rec, (0, 10**12))
+    assert s["avg_db"] == pytest.approx(-58.0, abs=0.2)
+    assert s["off_avg_db"] == pytest.approx(-72.0, abs=0.2)
+    assert s["gain_avg_db"] == pytest.approx(14.0, abs=0.3)
+    assert s["n_active"] == pytest.approx(600, abs=10)  # two 6 s holds at 50 Hz
+
+
+def test_the_kinds_a_ris_log_does_not_state_are_inferred() -> None:
+    from liveris.analysis.importer import infer_kinds
+
+    on, off = "7" * 30, "0" * 30
+    t = [k * 20_000_000 for k in range(12)]
+    # an alternation, then the optimum held, with one optimum that is all zeros
+    hexes = [on, off, on, off, on, off, on, "1" * 30, "1" * 30, off, "1" * 30, "1" * 30]
+    kinds = infer_kinds(t, hexes)
+    assert kinds[:7] == [("optimal", "alternate"), ("off", "alternate")] * 3 + [
+        ("optimal", "alternate")
+    ]
+    assert kinds[7] == ("optimal", "active")
+    assert kinds[9] == ("optimal", "active")  # all zeros between two others: the optimum
+    # a run of zeros is the off mode; two toggles are no alternation
+    assert (
+        infer_kinds(t[:4], [off, off, on, on]) == [("off", "off")] * 2 + [("optimal", "active")] * 2
+    )
+    assert infer_kinds(t[:3], [on, off, on])[1] == ("optimal", "active")
+    # toggles 0.5 s apart (a log of changes only, the mode put by hand) are no alternation
+    slow = [k * 500_000_000 for k in range(6)]
+    assert {m for _, m in infer_kinds(slow, [on, off] * 3)} == {"active", "off"}
