@@ -238,6 +238,12 @@ class Message:
     # makes what is computed from it non-finite (a pose at 1e200 m gave NaN dB).
     LIMITS: ClassVar[tuple[tuple[str, float], ...]] = ()
 
+    # The field holding the message's own time: encoded a second time as ``stamp``,
+    # {sec, nsec} as Foxglove's schemas hold times. A time in ns since the epoch is
+    # past 2**53, where a JSON reader with only doubles (JavaScript, so Foxglove)
+    # rounds it to 256 ns; sec and nsec each stay below 2**53 and are read exactly.
+    STAMP_FIELD: ClassVar[str | None] = None
+
     def __post_init__(self) -> None:
         for name, checker in _checkers(type(self)):
             object.__setattr__(self, name, checker(getattr(self, name)))
@@ -255,13 +261,20 @@ class Message:
         return {name: getattr(self, name) for name in _field_names(type(self))}
 
     def encode(self) -> bytes:
-        return _ENCODER.encode(self.to_dict()).encode()
+        d = self.to_dict()
+        if self.STAMP_FIELD is not None and d[self.STAMP_FIELD] is not None:
+            sec, nsec = divmod(d[self.STAMP_FIELD], NS_PER_S)
+            d[STAMP] = {"sec": sec, "nsec": nsec}
+        return _ENCODER.encode(d).encode()
 
     @classmethod
     def from_dict(cls, obj: Any) -> Self:
         name = cls.__name__
         if not isinstance(obj, dict):
             raise SchemaError(name, None, f"expected a JSON object, got {type(obj).__name__}")
+        if STAMP in obj and cls.STAMP_FIELD is not None:
+            obj = dict(obj)
+            _check_stamp(name, obj.pop(STAMP), obj.get(cls.STAMP_FIELD), cls.STAMP_FIELD)
         names, required = _field_sets(cls)
         if not obj.keys() <= names:
             raise SchemaError(name, sorted(obj.keys() - names)[0], "unknown field")
@@ -314,6 +327,18 @@ class Message:
             props[f.name] = prop
             if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
                 required.append(f.name)
+        if cls.STAMP_FIELD is not None:  # written on every message, optional on reading
+            props[STAMP] = {
+                "type": "object",
+                "description": f"{cls.STAMP_FIELD} as seconds and nanoseconds, exact in "
+                "any JSON reader (the ns integer is past 2**53)",
+                "properties": {
+                    "sec": {"type": "integer", "minimum": 0, "maximum": TIME_MAX_NS // NS_PER_S},
+                    "nsec": {"type": "integer", "minimum": 0, "maximum": NS_PER_S - 1},
+                },
+                "required": ["sec", "nsec"],
+                "additionalProperties": False,
+            }
         return {
             "$schema": "https://json-schema.org/draft/2020-12/schema",
             "title": cls.SCHEMA_NAME,
@@ -323,6 +348,25 @@ class Message:
             "required": required,
             "additionalProperties": False,
         }
+
+
+STAMP = "stamp"
+NS_PER_S = 1_000_000_000
+
+
+def _check_stamp(msg_type: str, stamp: Any, t_ns: Any, field: str) -> None:
+    """A stamp must be {sec, nsec} and say the same time as its field: a message
+    whose two times disagree is refused, not resolved one way or the other."""
+    if (
+        not isinstance(stamp, dict)
+        or stamp.keys() != {"sec", "nsec"}
+        or not all(type(v) is int for v in stamp.values())
+    ):
+        raise SchemaError(msg_type, STAMP, "expected {sec, nsec} integers")
+    if not 0 <= stamp["nsec"] < NS_PER_S:
+        raise SchemaError(msg_type, STAMP, "nsec must be in 0..999999999")
+    if type(t_ns) is not int or stamp["sec"] * NS_PER_S + stamp["nsec"] != t_ns:
+        raise SchemaError(msg_type, STAMP, f"says another time than {field}")
 
 
 def _components(value: Any) -> tuple[float, ...]:
@@ -369,12 +413,17 @@ _CONTAINERS: dict[type, int] = {}
 
 
 def _max_containers(cls: type) -> int:
-    """The object itself and one array per vector field."""
+    """The object itself, its stamp, and one array per vector field."""
     n = _CONTAINERS.get(cls)
     if n is None:
         hints = _hints(cls)
-        n = _CONTAINERS[cls] = 1 + sum(
-            get_origin(_unwrap_optional(hints[f.name])[0]) is tuple for f in dataclasses.fields(cls)
+        n = _CONTAINERS[cls] = (
+            1
+            + (cls.STAMP_FIELD is not None)
+            + sum(
+                get_origin(_unwrap_optional(hints[f.name])[0]) is tuple
+                for f in dataclasses.fields(cls)
+            )
         )
     return n
 

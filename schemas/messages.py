@@ -32,6 +32,7 @@ class UavState(Message):
     """The flight controller's EKF state and filtered IMU sample (key uav/state)."""
 
     SCHEMA_NAME = "liveris.UavState"
+    STAMP_FIELD = "t_rx_ns"
 
     seq: int = field(metadata=describe("Sample counter of the publishing mav_ingest"))
     t_rx_ns: int = field(metadata=describe("Local time the newest part was received"))
@@ -80,6 +81,7 @@ class RisPose(Message):
     """Predicted pose of the RIS centre at t_target_ns (key ris/pose_pred)."""
 
     SCHEMA_NAME = "liveris.RisPose"
+    STAMP_FIELD = "t_target_ns"  # the time the pose is for
     LIMITS = (
         ("position_nwu_m", POSITION_LIMIT_M),
         ("attitude_nwu_rad", TWO_PI),
@@ -118,6 +120,7 @@ class RisConfig(Message):
     """A RIS pattern chosen for a pose (key ris/config)."""
 
     SCHEMA_NAME = "liveris.RisConfig"
+    STAMP_FIELD = "t_target_ns"  # none on a config without a pose (off, static)
     LIMITS = (("h_eff_db", LEVEL_LIMIT_DB), ("c_rad", TWO_PI))
     MAX_PAYLOAD_BYTES = PATTERN_PAYLOAD_BYTES
 
@@ -158,6 +161,7 @@ class RisApplied(Message):
     """A pattern the RIS board acknowledged with #OK (key ris/applied)."""
 
     SCHEMA_NAME = "liveris.RisApplied"
+    STAMP_FIELD = "t_applied_ns"
     MAX_PAYLOAD_BYTES = PATTERN_PAYLOAD_BYTES
 
     seq: int = field(metadata=describe("seq of the config it came from (-1: none)"))
@@ -190,6 +194,7 @@ class RisLatched(Message):
     """A pattern the (simulated) board latched (key ris/latched)."""
 
     SCHEMA_NAME = "liveris.RisLatched"
+    STAMP_FIELD = "t_ns"
     MAX_PAYLOAD_BYTES = PATTERN_PAYLOAD_BYTES
 
     t_ns: int = field(metadata=describe("Local time the board latched the pattern"))
@@ -205,6 +210,7 @@ class McsPose(Message):
     """Motion-capture truth of the RIS centre (key mcs/pose)."""
 
     SCHEMA_NAME = "liveris.McsPose"
+    STAMP_FIELD = "t_ns"
     LIMITS = (
         ("position_nwu_m", POSITION_LIMIT_M),
         ("attitude_nwu_rad", TWO_PI),
@@ -229,6 +235,7 @@ class VnaS21(Message):
     """One VNA sweep of the time-gated RIS path (key vna/s21)."""
 
     SCHEMA_NAME = "liveris.VnaS21"
+    STAMP_FIELD = "t_ns"
     LIMITS = (("s21_db", LEVEL_LIMIT_DB), ("s21_band_avg_db", LEVEL_LIMIT_DB))
 
     t_ns: int = field(metadata=describe("Local time of the sweep"))

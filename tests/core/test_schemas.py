@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import re
+from typing import Any
 
 import pytest
 
@@ -204,8 +206,8 @@ def test_hostile_payloads_raise_schema_error_only(cls: type, payload: bytes) -> 
 
 def test_a_payload_is_bounded_by_its_shape() -> None:
     ok = UavState.from_dict(STATE).encode()
-    assert UavState.decode(ok)  # six arrays/objects: the object and five vectors
-    with pytest.raises(SchemaError, match="7 arrays/objects, at most 6"):
+    assert UavState.decode(ok)  # seven arrays/objects: the object, five vectors, the stamp
+    with pytest.raises(SchemaError, match="8 arrays/objects, at most 7"):
         UavState.decode(ok.replace(b'"seq":7', b'"seq":[7]'))
     with pytest.raises(SchemaError, match="more than 4096"):
         UavState.decode(ok + b" " * 4096)
@@ -278,3 +280,88 @@ def test_an_integer_too_large_for_a_float_is_a_schema_error(cls: type, field: st
         cls.from_dict(obj)
     with pytest.raises(SchemaError, match=f"^{cls.__name__}.{field}.*out of range"):
         cls.decode(json.dumps(obj))
+
+
+def _examples() -> dict[type, Any]:
+    from tests.support.recordings import config
+
+    def state(t: int) -> UavState:
+        return UavState.from_dict({**STATE, "t_rx_ns": t})
+
+    def pose(t: int) -> RisPose:
+        return RisPose(
+            seq=1,
+            t_target_ns=t,
+            position_nwu_m=(1.2, 0.0, 2.0),
+            attitude_nwu_rad=(0.0, 0.0, 0.0),
+            position_ned_m=(1.2, 0.0, -2.0),
+            attitude_ned_rad=(0.0, 0.0, 0.0),
+            method="forward",
+        )
+
+    def applied(t: int) -> RisApplied:
+        return RisApplied(
+            seq=1, hex="0" * 30, t_sent_ns=t - 5, t_applied_ns=t, rtt_ns=5, source="config"
+        )
+
+    return {
+        UavState: state,
+        RisPose: pose,
+        RisConfig: lambda t: config(1, t_target_ns=t),
+        RisApplied: applied,
+        RisLatched: lambda t: RisLatched(t_ns=t, hex="0" * 30),
+        McsPose: lambda t: McsPose(
+            t_ns=t, position_nwu_m=(0.0, 0.0, 2.0), attitude_nwu_rad=(0.0, 0.0, 0.0)
+        ),
+        VnaS21: lambda t: VnaS21(t_ns=t, s21_db=-60.0),
+    }
+
+
+EXAMPLES = _examples()
+
+
+@pytest.mark.parametrize("cls", list(EXAMPLES), ids=lambda c: c.__name__)
+def test_every_message_has_a_stamp_a_double_only_reader_reads_exactly(cls: type) -> None:
+    """JavaScript's JSON (and so Foxglove's) has doubles only: a time of 2026 in ns,
+    1.78e18, is past 2**53 and comes back rounded; its stamp's sec and nsec do not."""
+    field = cls.STAMP_FIELD
+    t_ns = 1_781_234_567_891_234_567  # 2026-06-12, odd to the last nanosecond
+    assert field is not None and t_ns > 2**53
+    msg = EXAMPLES[cls](t_ns)
+    as_js = json.loads(msg.encode(), parse_int=float)  # every number a double
+    assert int(as_js[field]) != t_ns  # what the issue saw: rounded
+    stamp = as_js["stamp"]
+    assert int(stamp["sec"]) * 1_000_000_000 + int(stamp["nsec"]) == t_ns
+    assert stamp == {"sec": 1_781_234_567, "nsec": 891_234_567}
+    # read back: the stamp is checked against its field, and a message without one
+    # (a recording made before stamps) still reads
+    assert cls.decode(msg.encode()) == msg
+    assert cls.from_dict(msg.to_dict()) == msg
+    schema = cls.json_schema()
+    assert "stamp" in schema["properties"] and "stamp" not in schema["required"]
+
+
+def test_a_config_without_a_target_time_has_no_stamp() -> None:
+    from tests.support.recordings import config
+
+    off = config(1)  # an off or static config is for no pose
+    assert "stamp" not in json.loads(off.encode())
+    with pytest.raises(SchemaError, match="says another time than t_target_ns"):
+        RisConfig.from_dict({**off.to_dict(), "stamp": {"sec": 1, "nsec": 0}})
+
+
+@pytest.mark.parametrize(
+    ("stamp", "needle"),
+    [
+        ({"sec": 5, "nsec": 1}, "says another time than t_rx_ns"),
+        ({"sec": 4, "nsec": 1_000_000_000}, "nsec must be in"),
+        ({"sec": 5}, "expected {sec, nsec}"),
+        ({"sec": 5.0, "nsec": 0}, "expected {sec, nsec}"),
+        ([5, 0], "expected {sec, nsec}"),
+        ({"sec": True, "nsec": 0}, "expected {sec, nsec}"),
+    ],
+)
+def test_a_stamp_that_disagrees_is_refused(stamp: object, needle: str) -> None:
+    obj = {**STATE, "stamp": stamp}
+    with pytest.raises(SchemaError, match=f"UavState.stamp: {re.escape(needle)}"):
+        UavState.decode(json.dumps(obj))
