@@ -28,25 +28,24 @@ from ``--mcs-offset-s`` / ``--vna-offset-s`` (default 0: the same clock).
 
 from __future__ import annotations
 
-import contextlib
 import csv
-import ctypes
-import io
 import math
-import os
 import re
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 
+from liveris.analysis import dataflash
+from liveris.analysis.dataflash import Damage
 from liveris.analysis.sync import position_offset, switching_offset
 from liveris.errors import LiverisError
 from liveris.kernel.frames import euler_zyx_to_matrix, frd_to_flu
 from liveris.kernel.mcap_io import FlightWriter, create_new
+from liveris.kernel.progress import Progress
 from liveris.kernel.ris import DEFAULT_CARRIER_HZ, DEFAULT_LEVER_ARM_FRD_M
 from schemas.base import SchemaError
 from schemas.messages import McsPose, RisApplied, RisLatched, UavState, VnaS21
@@ -66,109 +65,148 @@ class Imported:
     latched: list[RisLatched] = field(default_factory=list)
     applied: list[RisApplied] = field(default_factory=list)
     offsets_ms: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # damage read past, for stderr
+
+
+class ImportProgress:
+    """The bars of an import on stderr, one per phase (the .bin's bytes scanned, the
+    messages written): on a terminal one line redrawn in place. The final lines are
+    drawn by ``finish`` once the import has succeeded, and a line cut short by an error
+    is wiped on leaving the ``with`` block, so that an error is the one line left."""
+
+    def __init__(self) -> None:
+        self.bars: dict[str, Progress] = {}
+
+    def phase(self, label: str) -> Callable[[int, int], None]:
+        def update(done: int, total: int) -> None:
+            bar = self.bars.get(label)
+            if bar is None:
+                self.clear()  # the last phase's line, longer than this one's may be
+                bar = self.bars[label] = Progress(total, label)
+            bar.total = total
+            if bar.tty:
+                bar.update(done)
+
+        return update
+
+    def clear(self) -> None:
+        if self.bars and sys.stderr.isatty():
+            sys.stderr.write("\r\x1b[K")
+            sys.stderr.flush()
+
+    def finish(self) -> None:
+        self.clear()
+        for bar in self.bars.values():
+            bar.update(bar.total, force=True)
+        self.bars.clear()
+
+    def __enter__(self) -> ImportProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.clear()
 
 
 # --- DataFlash ---------------------------------------------------------------------------
-DATAFLASH_HEAD = b"\xa3\x95"  # every DataFlash record starts with these two bytes
+_EKF_COLUMNS = ("TimeUS", "C", "Roll", "Pitch", "Yaw", "VN", "VE", "VD", "PN", "PE", "PD")
+_IMU_COLUMNS = ("TimeUS", "I", "AccX", "AccY", "AccZ", "GyrX", "GyrY", "GyrZ")
+# The largest TimeUS whose nanoseconds an int64 holds (TIME_END_NS, below)
+_MAX_TIME_US = ((1 << 63) - 1) // 1000
 
 
-class _Discard(io.TextIOBase):
-    def write(self, text: str) -> int:
-        return len(text)
-
-
-@contextlib.contextmanager
-def _silenced() -> Iterator[None]:
-    """Nothing printed, by Python or C: pymavlink prints a line per bad byte it skips
-    (178 624 of them on a file that is not a log), its C indexer to the process's own
-    stdout and stderr, which Python's redirects do not reach."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = (os.dup(1), os.dup(2))
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        os.dup2(devnull, 2)
-        with contextlib.redirect_stdout(_Discard()), contextlib.redirect_stderr(_Discard()):
-            yield
-    finally:
-        with contextlib.suppress(OSError, AttributeError):  # C's buffers: into /dev/null too
-            ctypes.CDLL(None).fflush(None)
-        os.dup2(saved[0], 1)
-        os.dup2(saved[1], 2)
-        for fd in (*saved, devnull):
-            os.close(fd)
+class BinRead(NamedTuple):
+    states: list[UavState]
+    damage: Damage  # what the reader passed over: a warning, not an error
 
 
 def read_bin(path: str | Path) -> list[UavState]:
-    os.environ.setdefault("MAVLINK20", "1")
-    from pymavlink import DFReader
+    return read_bin_log(path).states
 
+
+def read_bin_log(path: str | Path, progress: dataflash.Progress | None = None) -> BinRead:
+    """uav/state from a DataFlash log (the module docstring); ``progress(done, total)``
+    over the bytes scanned."""
     try:
-        with open(path, "rb") as f:
-            head = f.read(len(DATAFLASH_HEAD))
-    except OSError as exc:
-        raise SourceFormatError(f"{path}: cannot read ({exc.strerror})") from None
-    if head != DATAFLASH_HEAD:
-        raise SourceFormatError(f"{path}: not a DataFlash log (no record header at its start)")
-    ekf: dict[str, list[tuple[int, Any]]] = {"XKF1": [], "NKF1": []}
-    imu: list[tuple[int, tuple, tuple]] = []
-    # pymavlink raises anything on what it cannot parse: one line here instead.
-    with _silenced():
-        try:
-            log = DFReader.DFReader_binary(str(path), zero_time_base=False)
-            while (m := log.recv_match(type=["XKF1", "NKF1", "IMU"])) is not None:
-                kind = m.get_type()
-                t_ns = int(m.TimeUS) * 1000
-                if kind in ekf:
-                    if getattr(m, "C", 0) == 0:  # core 0, the primary lane
-                        ekf[kind].append((t_ns, m))
-                elif getattr(m, "I", 0) == 0:
-                    imu.append((t_ns, (m.AccX, m.AccY, m.AccZ), (m.GyrX, m.GyrY, m.GyrZ)))
-        except Exception as exc:
-            raise SourceFormatError(
-                f"{path}: not a readable DataFlash log ({type(exc).__name__}: {exc})"[:300]
-            ) from None
-    records = ekf["XKF1"] or ekf["NKF1"]
-    if not records:
+        log = dataflash.read(
+            path,
+            {"XKF1": _EKF_COLUMNS, "NKF1": _EKF_COLUMNS, "IMU": _IMU_COLUMNS},
+            keep={"XKF1": ("C", 0), "NKF1": ("C", 0), "IMU": ("I", 0)},  # core 0, IMU 0
+            progress=progress,
+        )
+    except dataflash.DataFlashError as exc:
+        raise SourceFormatError(str(exc)) from None
+    kind = "XKF1" if log.columns.get("XKF1") else "NKF1"
+    ekf = log.columns.get(kind)
+    if not ekf:
         raise SourceFormatError(f"{path}: no XKF1 or NKF1 records")
+    imu = log.columns.get("IMU")
     if not imu:
         raise SourceFormatError(f"{path}: no IMU records")
-    # One array, one search for all: searchsorted on the list converted it again for
-    # every EKF record (time grew with the square of the log).
-    t_imu = np.array([t for t, _, _ in imu], dtype=np.int64)
-    t_ekf = np.array([t for t, _ in records], dtype=np.int64)
+    t_ekf = _times_ns(ekf, kind, path)
+    t_imu = _times_ns(imu, "IMU", path)
     latest_imu = np.maximum(np.searchsorted(t_imu, t_ekf, side="right") - 1, 0)
+    acc = _columns(imu, "IMU", ("AccX", "AccY", "AccZ"), path)[latest_imu]
+    gyr = _columns(imu, "IMU", ("GyrX", "GyrY", "GyrZ"), path)[latest_imu]
+    pos = _columns(ekf, kind, ("PN", "PE", "PD"), path)
+    vel = _columns(ekf, kind, ("VN", "VE", "VD"), path)
+    att = np.radians(_columns(ekf, kind, ("Roll", "Pitch", "Yaw"), path))
+    att[:, 2] = np.arctan2(np.sin(att[:, 2]), np.cos(att[:, 2]))  # yaw in (-pi, pi]
     states = []
-    for seq, (t_ns, m) in enumerate(records):
-        i = int(latest_imu[seq])
-        t_i, acc, gyr = imu[i]
+    # Python lists: the schema's checks take exact floats and ints, not numpy scalars.
+    rows = zip(
+        t_ekf.tolist(),
+        pos.tolist(),
+        vel.tolist(),
+        att.tolist(),
+        acc.tolist(),
+        gyr.tolist(),
+        t_imu[latest_imu].tolist(),
+        strict=True,
+    )
+    for seq, (t_ns, p, v, a, f, w, t_i) in enumerate(rows):
         try:
-            if not abs(t_ns) < TIME_END_NS:
-                raise ValueError(f"TimeUS {t_ns // 1000} out of range")
-            yaw = math.radians(m.Yaw)
             states.append(
                 UavState(
                     seq=seq,
                     t_rx_ns=t_ns,
-                    position_ned_m=(m.PN, m.PE, m.PD),
-                    velocity_ned_m_s=(m.VN, m.VE, m.VD),
-                    attitude_ned_rad=(
-                        math.radians(m.Roll),
-                        math.radians(m.Pitch),
-                        math.atan2(math.sin(yaw), math.cos(yaw)),
-                    ),
-                    accel_body_m_s2=tuple(acc),
-                    gyro_body_rad_s=tuple(gyr),
+                    position_ned_m=p,
+                    velocity_ned_m_s=v,
+                    attitude_ned_rad=a,
+                    accel_body_m_s2=f,
+                    gyro_body_rad_s=w,
                     t_fc_position_ns=t_ns,
                     t_fc_attitude_ns=t_ns,
                     t_fc_imu_ns=t_i,
                     t_sample_ns=t_ns,
                 )
             )
-        except (ValueError, TypeError) as exc:  # NaN, a missing field, a time past range
-            raise SourceFormatError(f"{path}: {m.get_type()} record {seq}: {exc}") from None
-    return states
+        except (ValueError, TypeError) as exc:  # NaN, a value out of the schema's bounds
+            raise SourceFormatError(f"{path}: {kind} record {seq}: {exc}") from None
+    return BinRead(states, log.damage)
+
+
+def _times_ns(cols: dict[str, np.ndarray], kind: str, path: str | Path) -> np.ndarray:
+    t_us = cols.get("TimeUS")
+    if t_us is None or t_us.dtype.kind not in "iu":
+        raise SourceFormatError(f"{path}: {kind} records without an integer TimeUS")
+    far = t_us > _MAX_TIME_US
+    if t_us.dtype.kind == "i":
+        far |= t_us < -_MAX_TIME_US
+    if bad := np.flatnonzero(far).tolist()[:1]:
+        raise SourceFormatError(
+            f"{path}: {kind} record {bad[0]}: TimeUS {int(t_us[bad[0]])} out of range"
+        )
+    return t_us.astype(np.int64) * 1000
+
+
+def _columns(
+    cols: dict[str, np.ndarray], kind: str, names: Sequence[str], path: str | Path
+) -> np.ndarray:
+    """The named columns side by side as float64, (records, len(names))."""
+    missing = [n for n in names if n not in cols or cols[n].ndim != 1]
+    if missing:
+        raise SourceFormatError(f"{path}: {kind} records without a column {missing[0]}")
+    return np.column_stack([cols[n].astype(np.float64) for n in names])
 
 
 # --- CSV helpers -------------------------------------------------------------------------
@@ -526,6 +564,7 @@ def build(
     fc_offset_s: float | None = None,
     vna_period_s: float = 0.02,
     ris_elements: int = 120,
+    progress: ImportProgress | None = None,
 ) -> Imported:
     imp = Imported()
     if ris_log:
@@ -537,7 +576,10 @@ def build(
         if ris_log:
             imp.offsets_ms["mcs"] = mcs_offset_s * 1e3
     if bin_path:
-        states = read_bin(bin_path)
+        update = progress.phase(f"read {Path(bin_path).name}") if progress else None
+        states, damage = read_bin_log(bin_path, update)
+        if damage:
+            imp.warnings.append(f"{bin_path}: read past damage: {damage.describe()}")
         if fc_offset_s is not None:
             off = round(fc_offset_s * S)
         elif imp.mcs:
@@ -569,7 +611,12 @@ def build(
     return imp
 
 
-def write(imp: Imported, out: str | Path, metadata: dict[str, str]) -> dict[str, int]:
+def write(
+    imp: Imported,
+    out: str | Path,
+    metadata: dict[str, str],
+    progress: ImportProgress | None = None,
+) -> dict[str, int]:
     """The recording, into a new file (never over one: FileExistsError), its folder
     made if missing; a write that fails leaves no half file behind."""
     topics = [
@@ -594,11 +641,17 @@ def write(imp: Imported, out: str | Path, metadata: dict[str, str]) -> dict[str,
                 metadata={
                     **metadata,
                     **{f"offset_{k}_ms": str(v) for k, v in imp.offsets_ms.items()},
+                    **({"import_warnings": "; ".join(imp.warnings)} if imp.warnings else {}),
                 },
             )
-            for t, topic, m in items:
+            update = progress.phase(f"write {Path(out).name}") if progress else None
+            for i, (t, topic, m) in enumerate(items):
                 w.add(topic, m.encode(), t)
+                if update is not None and i % 4096 == 0:
+                    update(i, len(items))
             w.finish()
+            if update is not None:
+                update(len(items), len(items))
         except BaseException:
             Path(out).unlink(missing_ok=True)  # created above: ours to remove
             raise

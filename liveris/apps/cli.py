@@ -253,7 +253,7 @@ def _run_eval(args: argparse.Namespace, paths: list[Path], out: Path | None) -> 
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    from liveris.analysis.importer import SourceFormatError, build, write
+    from liveris.analysis.importer import ImportProgress, SourceFormatError, build, write
     from liveris.kernel.config import MAX_SECONDS
 
     if not any((args.bin, args.mcs, args.vna, args.ris_log)):
@@ -273,33 +273,38 @@ def cmd_import(args: argparse.Namespace) -> int:
         )
     if exists(args.output):  # before the sources are read: they may take a while
         raise UsageError(f"-o {args.output} exists: refusing to overwrite it")
-    try:
-        imp = build(
-            args.bin,
-            args.mcs,
-            args.vna,
-            args.ris_log,
-            mcs_tracks=args.mcs_tracks,
-            mcs_offset_s=args.mcs_offset_s,
-            vna_offset_s=args.vna_offset_s,
-            fc_offset_s=args.fc_offset_s,
-            vna_period_s=args.vna_period_s,
-            ris_elements=args.ris_elements,
-        )
-    except SourceFormatError as exc:
-        raise UsageError(str(exc)) from None
-    sources = {
-        "bin": args.bin or "",
-        "mcs": args.mcs or "",
-        "vna": " ".join(args.vna or []),
-        "ris_log": args.ris_log or "",
-    }
-    try:
-        counts = write(imp, args.output, sources)
-    except FileExistsError:
-        raise UsageError(f"-o {args.output} exists: refusing to overwrite it") from None
-    except OSError as exc:
-        raise RunError(f"cannot write {args.output}: {exc}") from None
+    with ImportProgress() as progress:  # wiped if an error ends the import
+        try:
+            imp = build(
+                args.bin,
+                args.mcs,
+                args.vna,
+                args.ris_log,
+                mcs_tracks=args.mcs_tracks,
+                mcs_offset_s=args.mcs_offset_s,
+                vna_offset_s=args.vna_offset_s,
+                fc_offset_s=args.fc_offset_s,
+                vna_period_s=args.vna_period_s,
+                ris_elements=args.ris_elements,
+                progress=progress,
+            )
+        except SourceFormatError as exc:
+            raise UsageError(str(exc)) from None
+        sources = {
+            "bin": args.bin or "",
+            "mcs": args.mcs or "",
+            "vna": " ".join(args.vna or []),
+            "ris_log": args.ris_log or "",
+        }
+        try:
+            counts = write(imp, args.output, sources, progress)
+        except FileExistsError:
+            raise UsageError(f"-o {args.output} exists: refusing to overwrite it") from None
+        except OSError as exc:
+            raise RunError(f"cannot write {args.output}: {exc}") from None
+        progress.finish()
+    for warning in imp.warnings:
+        print(f"liveris import: warning: {warning}", file=sys.stderr)
     print(f"wrote {args.output}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
     for name, value in imp.offsets_ms.items():
         if name.endswith("correlation"):
