@@ -4,7 +4,12 @@ Sources and their formats:
   --bin LOG.bin    ArduPilot DataFlash: EKF3 ``XKF1`` (core 0) or EKF2 ``NKF1``
                    (TimeUS, Roll/Pitch/Yaw deg, VN VE VD, PN PE PD) and ``IMU``
                    (instance 0: GyrX/Y/Z rad/s, AccX/Y/Z m/s^2) -> uav/state, one per EKF
-                   record with the newest IMU sample at or before it.
+                   record with the newest IMU sample at or before it. Read by our own
+                   reader (analysis/dataflash.py): pymavlink's DFReader makes a Python
+                   object of every record, about 5 MB/s; this one streams the file at
+                   about 100 MB/s in bounded memory (BENCHMARKS.md). Damage (bytes that
+                   are no record, a last record cut short) is read past like pymavlink
+                   does and reported in one warning line.
   --mcs FILE.csv   motion capture, NWU. Vicon Tracker export (lines: ``Objects``, rate
                    in Hz, object name, ``Frame,Sub Frame,RX,RY,RZ,TX,TY,TZ``, units; RX/RY/RZ
                    read as roll/pitch/yaw (fixed-axis XYZ = ZYX Euler) in the units row's
