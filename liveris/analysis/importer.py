@@ -117,6 +117,7 @@ _EKF_COLUMNS = ("TimeUS", "C", "Roll", "Pitch", "Yaw", "VN", "VE", "VD", "PN", "
 _IMU_COLUMNS = ("TimeUS", "I", "AccX", "AccY", "AccZ", "GyrX", "GyrY", "GyrZ")
 # The largest TimeUS whose nanoseconds an int64 holds (TIME_END_NS, below)
 _MAX_TIME_US = ((1 << 63) - 1) // 1000
+_BLOCK = 8192  # states made from this many rows of arrays at a time
 
 
 class BinRead(NamedTuple):
@@ -140,6 +141,7 @@ def read_bin_log(path: str | Path, progress: dataflash.Progress | None = None) -
         )
     except dataflash.DataFlashError as exc:
         raise SourceFormatError(str(exc)) from None
+    damage = log.damage
     kind = "XKF1" if log.columns.get("XKF1") else "NKF1"
     ekf = log.columns.get(kind)
     if not ekf:
@@ -156,38 +158,40 @@ def read_bin_log(path: str | Path, progress: dataflash.Progress | None = None) -
     vel = _columns(ekf, kind, ("VN", "VE", "VD"), path)
     att = np.radians(_columns(ekf, kind, ("Roll", "Pitch", "Yaw"), path))
     att[:, 2] = np.arctan2(np.sin(att[:, 2]), np.cos(att[:, 2]))  # yaw in (-pi, pi]
-    states = []
-    # Python lists: the schema's checks take exact floats and ints, not numpy scalars.
-    rows = zip(
-        t_ekf.tolist(),
-        pos.tolist(),
-        vel.tolist(),
-        att.tolist(),
-        acc.tolist(),
-        gyr.tolist(),
-        t_imu[latest_imu].tolist(),
-        strict=True,
-    )
-    for seq, (t_ns, p, v, a, f, w, t_i) in enumerate(rows):
-        try:
-            states.append(
-                UavState(
-                    seq=seq,
-                    t_rx_ns=t_ns,
-                    position_ned_m=p,
-                    velocity_ned_m_s=v,
-                    attitude_ned_rad=a,
-                    accel_body_m_s2=f,
-                    gyro_body_rad_s=w,
-                    t_fc_position_ns=t_ns,
-                    t_fc_attitude_ns=t_ns,
-                    t_fc_imu_ns=t_i,
-                    t_sample_ns=t_ns,
+    values = np.hstack([pos, vel, att, acc, gyr])
+    t_fc_imu = t_imu[latest_imu]
+    del log, ekf, imu, acc, gyr, pos, vel, att
+    states: list[UavState] = []
+    # Python lists, the schema's checks take exact floats and ints rather than numpy
+    # scalars; a block at a time, so that only the states are held, not a list of every
+    # row beside them (180 MB at 500 MB of log).
+    for start in range(0, len(t_ekf), _BLOCK):
+        rows = zip(
+            t_ekf[start : start + _BLOCK].tolist(),
+            values[start : start + _BLOCK].tolist(),
+            t_fc_imu[start : start + _BLOCK].tolist(),
+            strict=True,
+        )
+        for seq, (t_ns, v, t_i) in enumerate(rows, start):
+            try:
+                states.append(
+                    UavState(
+                        seq=seq,
+                        t_rx_ns=t_ns,
+                        position_ned_m=v[0:3],
+                        velocity_ned_m_s=v[3:6],
+                        attitude_ned_rad=v[6:9],
+                        accel_body_m_s2=v[9:12],
+                        gyro_body_rad_s=v[12:15],
+                        t_fc_position_ns=t_ns,
+                        t_fc_attitude_ns=t_ns,
+                        t_fc_imu_ns=t_i,
+                        t_sample_ns=t_ns,
+                    )
                 )
-            )
-        except (ValueError, TypeError) as exc:  # NaN, a value out of the schema's bounds
-            raise SourceFormatError(f"{path}: {kind} record {seq}: {exc}") from None
-    return BinRead(states, log.damage)
+            except (ValueError, TypeError) as exc:  # NaN, a value out of the schema's bounds
+                raise SourceFormatError(f"{path}: {kind} record {seq}: {exc}") from None
+    return BinRead(states, damage)
 
 
 def _times_ns(cols: dict[str, np.ndarray], kind: str, path: str | Path) -> np.ndarray:
