@@ -39,6 +39,10 @@ _FMT_BODY = struct.Struct("<BB4s16s64s")  # Type, Length, Name, Format, Columns
 # Decode the records found so far and release the pages behind them this often: the
 # reader's memory is this window, whatever the size of the log.
 WINDOW_BYTES = 1 << 24
+# Records gathered at once: the gather's index is 8 bytes per byte gathered, so that a
+# window of nothing but wanted records does not need eight windows of index.
+GATHER_RECORDS = 1 << 15
+MAX_REASONS = 8  # bad FMT records described; the rest only counted
 
 # Format character -> (numpy type, multiplier), as pymavlink's DFReader.FORMAT_TO_STRUCT
 # (and ArduPilot's AP_Logger LogStructure.h): c/C/e/E are hundredths, L is 1e-7 degrees.
@@ -135,7 +139,8 @@ class Damage:
     skipped_bytes: int = 0  # bytes that were no record of a known type, passed over
     skipped_runs: int = 0  # in this many places
     truncated_bytes: int = 0  # a last record cut short by the end of the file
-    bad_formats: tuple[str, ...] = ()  # why each unusable FMT record defines nothing
+    bad_formats: int = 0  # FMT records that define no usable layout
+    bad_format_reasons: tuple[str, ...] = ()  # why, for the first MAX_REASONS of them
 
     def __bool__(self) -> bool:
         return bool(self.skipped_bytes or self.truncated_bytes or self.bad_formats)
@@ -148,10 +153,10 @@ class Damage:
         if self.truncated_bytes:
             parts.append(f"dropped a last record cut short after {self.truncated_bytes} bytes")
         if self.bad_formats:
-            n = len(self.bad_formats)
+            n = self.bad_formats
             parts.append(
                 f"{n} FMT record{'s' * (n > 1)} defining no usable layout "
-                f"({self.bad_formats[0]}{', ...' * (n > 1)})"
+                f"({self.bad_format_reasons[0]}{', ...' * (n > 1)})"
             )
         return "; ".join(parts)
 
@@ -182,7 +187,8 @@ class _Walk:
     layouts: list[Layout | None] = field(default_factory=lambda: [None] * 256)
     pending: list[array | None] = field(default_factory=lambda: [None] * 256)
     chunks: dict[str, list[_Chunk]] = field(default_factory=dict)
-    bad_formats: list[str] = field(default_factory=list)
+    bad_formats: int = 0
+    bad_format_reasons: list[str] = field(default_factory=list)
     last: dict[str, Layout] = field(default_factory=dict)  # each wanted name's newest
     released: int = 0  # the pages before this byte are handed back
 
@@ -198,7 +204,9 @@ class _Walk:
         except ValueError as exc:
             # Defines nothing: a definition from damaged bytes must not change how the
             # records of a type that is known are walked (pymavlink ignores it too).
-            self.bad_formats.append(str(exc))
+            self.bad_formats += 1
+            if len(self.bad_format_reasons) < MAX_REASONS:
+                self.bad_format_reasons.append(str(exc))
             return
         if new == self.layouts[type_id]:
             return  # the same definition again
@@ -213,19 +221,22 @@ class _Walk:
         offs, lay = self.pending[type_id], self.layouts[type_id]
         if not offs or lay is None:
             return
-        o = np.frombuffer(offs, dtype=np.int64)
-        rows = self.buf[o[:, None] + np.arange(lay.length)]
-        rec = rows.view(lay.dtype())[:, 0]
-        mask = None
-        if lay.name in self.keep and (col := self.keep[lay.name][0]) in lay.columns:
-            mask = rec[col] == self.keep[lay.name][1]
-            rec, o = rec[mask], o[mask]
-        cols = self.wanted[lay.name]
-        out = {}
-        for c in lay.columns if cols is None else [c for c in cols if c in lay.columns]:
-            div = lay.divisor(c)
-            out[c] = rec[c].astype(np.float64) / div if div else np.ascontiguousarray(rec[c])
-        self.chunks.setdefault(lay.name, []).append(_Chunk(o.copy(), out))
+        dtype, within = lay.dtype(), np.arange(lay.length)
+        wanted = self.wanted[lay.name]
+        cols = lay.columns if wanted is None else [c for c in wanted if c in lay.columns]
+        keep = self.keep.get(lay.name)
+        offsets = np.frombuffer(offs, dtype=np.int64)
+        for start in range(0, len(offsets), GATHER_RECORDS):
+            o = offsets[start : start + GATHER_RECORDS]
+            rec = self.buf[o[:, None] + within].view(dtype)[:, 0]
+            if keep is not None and keep[0] in lay.columns:
+                mask = rec[keep[0]] == keep[1]
+                rec, o = rec[mask], o[mask]
+            out = {}
+            for c in cols:
+                div = lay.divisor(c)
+                out[c] = rec[c].astype(np.float64) / div if div else np.ascontiguousarray(rec[c])
+            self.chunks.setdefault(lay.name, []).append(_Chunk(o.copy(), out))
         self.pending[type_id] = array("q")
 
     def release(self, mm: mmap.mmap, pos: int) -> None:
@@ -332,4 +343,5 @@ def _scan(mm: mmap.mmap, size: int, walk: _Walk, progress: Progress | None) -> t
     walk.decode_all()
     if progress is not None:
         progress(size, size)
-    return records, Damage(skipped, runs, truncated, tuple(walk.bad_formats))
+    reasons = tuple(walk.bad_format_reasons)
+    return records, Damage(skipped, runs, truncated, walk.bad_formats, reasons)

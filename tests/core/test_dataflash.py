@@ -158,6 +158,7 @@ def test_windows_read_what_one_read_does(tmp_path: Path, monkeypatch: pytest.Mon
     path.write_bytes(flight(400).data)
     whole = read(path, dict.fromkeys(WANTED))
     monkeypatch.setattr(dataflash, "WINDOW_BYTES", 4096)  # decoded and released often
+    monkeypatch.setattr(dataflash, "GATHER_RECORDS", 3)
     seen: list[tuple[int, int]] = []
     windows = read(path, dict.fromkeys(WANTED), progress=lambda d, t: seen.append((d, t)))
     size = path.stat().st_size
@@ -290,9 +291,12 @@ def test_hostile_fmt_records(tmp_path: Path) -> None:
     assert got.columns["IMU"]["TimeUS"].tolist() == [1000, 1300]
     assert "ZERO" not in got.columns and "SHRT" not in got.columns
     assert got.damage.skipped_bytes == 2 * 11 and got.damage.skipped_runs == 1
-    assert len(got.damage.bad_formats) == 3
-    assert "ZERO: format '' is 3 bytes, its length says 0" in got.damage.bad_formats
-    assert "SHRT: format 'Q' is 11 bytes, its length says 3" in got.damage.bad_formats
+    assert got.damage.bad_formats == 3
+    assert got.damage.bad_format_reasons == (
+        "ZERO: format '' is 3 bytes, its length says 0",
+        "SHRT: format 'Q' is 11 bytes, its length says 3",
+        "IMU: format 'Q' is 11 bytes, its length says 0",
+    )
     with pytest.raises(SourceFormatError, match=r"hostile\.BIN: XKF1 records without a column PN"):
         read_bin(path)
 
