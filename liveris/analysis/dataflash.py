@@ -70,7 +70,7 @@ FORMAT_CHARS: dict[str, tuple[str, float | None]] = {
     "Q": ("<u8", None),
 }
 
-Progress = Callable[[int, int], None]  # (bytes scanned, bytes in the file)
+ProgressFn = Callable[[int, int], None]  # (bytes scanned, bytes in the file)
 
 
 class DataFlashError(LiverisError, ValueError):
@@ -269,7 +269,7 @@ def read(
     wanted: Mapping[str, Collection[str] | None],
     *,
     keep: Mapping[str, tuple[str, int]] | None = None,
-    progress: Progress | None = None,
+    progress: ProgressFn | None = None,
 ) -> DataFlashLog:
     """The ``wanted`` message types' columns (None: all of them) of a log, each in file
     order; ``keep`` = {name: (column, value)} keeps only the records with that value
@@ -296,7 +296,7 @@ def read(
     return DataFlashLog(size, records, columns, layouts, damage)
 
 
-def _scan(mm: mmap.mmap, size: int, walk: _Walk, progress: Progress | None) -> tuple[int, Damage]:
+def _scan(mm: mmap.mmap, size: int, walk: _Walk, progress: ProgressFn | None) -> tuple[int, Damage]:
     """Record to record from the start, by each type's FMT length (the one loop in
     Python here: it only notes offsets)."""
     lengths, pending = walk.lengths, walk.pending

@@ -129,7 +129,7 @@ def read_bin(path: str | Path) -> list[UavState]:
     return read_bin_log(path).states
 
 
-def read_bin_log(path: str | Path, progress: dataflash.Progress | None = None) -> BinRead:
+def read_bin_log(path: str | Path, progress: dataflash.ProgressFn | None = None) -> BinRead:
     """uav/state from a DataFlash log (the module docstring); ``progress(done, total)``
     over the bytes scanned."""
     try:
