@@ -20,25 +20,35 @@ from liveris.lab.sim.vehicle import VehicleConfig
 
 def _lab(tmp_path: Path, name: str, **kw: float) -> tuple[LabFlightConfig, Path, Path]:
     vehicle = VehicleConfig(
-        seed=int(kw.pop("seed", 4)), hover_s=12.0, ekf_lag_s=kw.pop("ekf_lag_s", 0.020)
+        seed=int(kw.pop("seed", 4)),
+        hover_s=12.0,
+        ekf_lag_s=kw.pop("ekf_lag_s", 0.020),
+        imu_filter_hz=kw.pop("imu_filter_hz", 20.0),
     )
     config = LabFlightConfig(vehicle=vehicle, **kw)
     return (config, *write_lab(simulate(config), tmp_path / name))
 
 
 @pytest.mark.parametrize(
-    ("fc_clock_s", "mcs_clock_s", "ekf_lag_s"),
-    [(20.0, 19.987, 0.020), (312.5, 3.0, 0.060)],  # -13 ms; -309.5 s with a 60 ms lag
+    ("fc_clock_s", "mcs_clock_s", "ekf_lag_s", "gyro_filter_hz"),
+    # -13 ms; -309.5 s with a 60 ms lag and the gyro filtered at 40 Hz (the log says so)
+    [(20.0, 19.987, 0.020, 20.0), (312.5, 3.0, 0.060, 40.0)],
 )
 def test_the_offset_is_found_whatever_the_ekf_lag(
-    tmp_path: Path, fc_clock_s: float, mcs_clock_s: float, ekf_lag_s: float
+    tmp_path: Path, fc_clock_s: float, mcs_clock_s: float, ekf_lag_s: float, gyro_filter_hz: float
 ) -> None:
     config, bin_path, mcs_path = _lab(
-        tmp_path, "f", fc_clock_s=fc_clock_s, mcs_clock_s=mcs_clock_s, ekf_lag_s=ekf_lag_s
+        tmp_path,
+        "f",
+        fc_clock_s=fc_clock_s,
+        mcs_clock_s=mcs_clock_s,
+        ekf_lag_s=ekf_lag_s,
+        imu_filter_hz=gyro_filter_hz,
     )
     imp = build(str(bin_path), str(mcs_path), None, None)
     true_ms = config.true_fc_offset_s * 1e3
     assert imp.fc_alignment["fc_alignment"] == "angular rates"
+    assert imp.fc_alignment["gyro_filter_hz"] == f"{gyro_filter_hz:g}"  # INS_GYRO_FILTER
     # Within half a millisecond, a fortieth of the lag the position method absorbed.
     assert imp.offsets_ms["fc"] == pytest.approx(true_ms, abs=0.5)
     uncertainty_ms = float(imp.fc_alignment["fc_alignment_uncertainty_ms"])
