@@ -266,6 +266,29 @@ def flight_names(paths: Sequence[Path]) -> list[str]:
     return names
 
 
+# The services whose settings say what the flight flew (the recorder writes them as
+# "liveris.settings.<service>"): the first that has a value wins.
+SETTINGS_RECORD = "liveris.settings."
+FACTS = (
+    ("scenario", ("optimizer", "sim-vna", "ris-driver"), "settings.ris.scenario"),
+    ("carrier_hz", ("optimizer", "sim-vna", "ris-driver"), "settings.ris.carrier_hz"),
+    ("solver", ("optimizer",), "settings.ris.solver"),
+    ("t_pred_s", ("predictor",), "settings.t_pred_s"),
+)
+
+
+def run_facts(metadata: dict[str, dict[str, str]]) -> dict[str, str]:
+    """The recording's "liveris" record with what the services' settings records add:
+    the scenario, the carrier, the solver and t_pred the flight was flown with."""
+    out = dict(metadata.get(METADATA_NAME, {}))
+    for fact, services, key in FACTS:
+        for service in services:
+            value = metadata.get(SETTINGS_RECORD + service, {}).get(key)
+            if value not in (None, "null") and fact not in out:
+                out[fact] = value
+    return out
+
+
 def flight_detail(meta: dict[str, str]) -> str:
     """What a recording's metadata says of its flight, in a few words."""
     parts = []
@@ -433,7 +456,7 @@ def run_eval(
     results, all_figs = [], []
     for i, (path, name) in enumerate(zip(paths, flight_names(paths), strict=True)):
         result, series = evaluate_flight(path, window_mode, skip_start_s, skip_end_s, t_pred_s)
-        meta = series["rec"].metadata.get(METADATA_NAME, {})
+        meta = run_facts(series["rec"].metadata)
         flight = flight_of(name, meta)
         result = {"name": name, "detail": flight.detail, "metadata": meta, **result}
         results.append(result)

@@ -235,3 +235,24 @@ def test_no_figures_loads_no_matplotlib(tmp_path: Path) -> None:
     )
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_the_run_facts_come_from_the_services_settings_records() -> None:
+    from liveris.analysis.report import carrier_of, run_facts
+
+    metadata = {
+        "liveris": {"namespace": "lab", "started_ns": str(1_700_000_000 * S)},
+        "liveris.settings.sim-vna": {"settings.ris.scenario": "iii"},
+        "liveris.settings.optimizer": {
+            "settings.ris.scenario": "ii",
+            "settings.ris.carrier_hz": "5800000000.0",
+            "settings.ris.solver": "exact",
+        },
+        "liveris.settings.predictor": {"settings.t_pred_s": '"auto"'},
+    }
+    facts = run_facts(metadata)
+    # the optimizer's word first: it chose the patterns
+    assert facts["scenario"] == "ii" and facts["solver"] == "exact"
+    assert carrier_of(facts) == (5.8e9, "")
+    assert flight_detail(facts).startswith("scenario ii, recorded 2023-11-14")
+    assert run_facts({}) == {}
