@@ -35,10 +35,11 @@ from ``--mcs-offset-s`` / ``--vna-offset-s`` (default 0: the same clock).
 from __future__ import annotations
 
 import csv
+import heapq
 import math
 import re
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -47,14 +48,26 @@ import numpy as np
 
 from liveris.analysis import dataflash
 from liveris.analysis.dataflash import Damage
-from liveris.analysis.sync import position_offset, rate_offset, switching_offset
+from liveris.analysis.sync import (
+    DRIFT_WARN_PPM,
+    position_offset,
+    rate_offset,
+    switching_offset,
+)
 from liveris.errors import LiverisError
 from liveris.kernel.frames import euler_zyx_to_matrix, frd_to_flu
 from liveris.kernel.mcap_io import FlightWriter, create_new
 from liveris.kernel.progress import Progress
 from liveris.kernel.ris import DEFAULT_CARRIER_HZ, DEFAULT_LEVER_ARM_FRD_M
-from schemas.base import SchemaError
-from schemas.messages import McsPose, RisApplied, RisLatched, UavState, VnaS21
+from schemas.base import TIME_MAX_NS, SchemaError
+from schemas.messages import (
+    POSITION_LIMIT_M,
+    McsPose,
+    RisApplied,
+    RisLatched,
+    UavState,
+    VnaS21,
+)
 
 S = 1_000_000_000
 
@@ -65,7 +78,7 @@ class SourceFormatError(LiverisError, ValueError):
 
 @dataclass
 class Imported:
-    states: list[UavState] = field(default_factory=list)
+    states: StateColumns = field(default_factory=lambda: StateColumns.empty())
     mcs: list[McsPose] = field(default_factory=list)
     vna: list[VnaS21] = field(default_factory=list)
     latched: list[RisLatched] = field(default_factory=list)
@@ -120,27 +133,119 @@ class ImportProgress:
 _EKF_COLUMNS = ("TimeUS", "C", "Roll", "Pitch", "Yaw", "VN", "VE", "VD", "PN", "PE", "PD")
 _IMU_COLUMNS = ("TimeUS", "I", "AccX", "AccY", "AccZ", "GyrX", "GyrY", "GyrZ")
 # The largest TimeUS whose nanoseconds an int64 holds (TIME_END_NS, below)
-_MAX_TIME_US = ((1 << 63) - 1) // 1000
-_BLOCK = 8192  # states made from this many rows of arrays at a time
+_MAX_TIME_US = TIME_MAX_NS // 1000  # the latest a message may carry (schemas/base.py)
+
+
+class StateColumns:
+    """uav/state of a log as columns, one row per EKF record: 17 numbers a state rather
+    than an object of about a kilobyte (a 500 MB log holds up to 840 000 of them); the
+    messages are made one at a time, when written. ``offset_ns`` puts the flight
+    controller's times on the recording's clock (t_rx_ns, t_sample_ns); t_fc_* stay on
+    the flight controller's."""
+
+    __slots__ = ("offset_ns", "t_fc_imu_ns", "t_fc_ns", "values")
+
+    def __init__(
+        self,
+        t_fc_ns: np.ndarray,
+        t_fc_imu_ns: np.ndarray,
+        values: np.ndarray,
+        offset_ns: int | np.ndarray = 0,  # one offset, or one per state (a drifting clock)
+    ) -> None:
+        self.t_fc_ns = t_fc_ns  # (N,) int64, the EKF record's TimeUS in ns
+        self.t_fc_imu_ns = t_fc_imu_ns  # (N,) int64, the IMU sample's
+        self.values = values  # (N, 15): position, velocity, attitude (NED), accel, gyro (FRD)
+        self.offset_ns = offset_ns
+
+    @classmethod
+    def empty(cls) -> StateColumns:
+        return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 15)))
+
+    def __len__(self) -> int:
+        return len(self.t_fc_ns)
+
+    @property
+    def t_ref_ns(self) -> np.ndarray:
+        return self.t_fc_ns + self.offset_ns
+
+    def shifted(self, offset_ns: int | np.ndarray) -> StateColumns:
+        return StateColumns(self.t_fc_ns, self.t_fc_imu_ns, self.values, self.offset_ns + offset_ns)
+
+    def message(self, i: int) -> UavState:
+        v = self.values[i].tolist()  # exact Python floats, as the schema's checks take
+        t_fc = int(self.t_fc_ns[i])
+        off = self.offset_ns
+        t = t_fc + (off if isinstance(off, int) else int(off[i]))
+        return UavState(
+            seq=i,
+            t_rx_ns=t,
+            position_ned_m=v[0:3],
+            velocity_ned_m_s=v[3:6],
+            attitude_ned_rad=v[6:9],
+            accel_body_m_s2=v[9:12],
+            gyro_body_rad_s=v[12:15],
+            t_fc_position_ns=t_fc,
+            t_fc_attitude_ns=t_fc,
+            t_fc_imu_ns=int(self.t_fc_imu_ns[i]),
+            t_sample_ns=t,
+        )
+
+    def __iter__(self) -> Iterator[UavState]:
+        return (self.message(i) for i in range(len(self)))
 
 
 class BinRead(NamedTuple):
-    states: list[UavState]
+    states: StateColumns
     damage: Damage  # what the reader passed over: a warning, not an error
     # Every IMU (instance 0) sample, for the clock alignment: the states hold one per
     # EKF record, a tenth of them.
     t_imu_ns: np.ndarray
     gyro_frd_rad_s: np.ndarray
     params: dict[str, float]  # PARM records, the last value of each name
+    left_out: dict[str, int]  # records left out as damaged, by why: a warning too
 
 
 def read_bin(path: str | Path) -> list[UavState]:
-    return read_bin_log(path).states
+    return list(read_bin_log(path).states)
+
+
+# A record whose time is this far from the median of its 9 neighbours' is damage (a
+# flipped bit of TimeUS): pymavlink returns it, and a state 1e6 s off the rest.
+TIME_SPIKE_US = 1_000_000
+_NEIGHBOURS = 9
+
+
+def _time_spikes(t_us: np.ndarray) -> np.ndarray:
+    """Which records' times lie far from their neighbours' (True: left out)."""
+    if len(t_us) < 3:
+        return np.zeros(len(t_us), dtype=bool)
+    half = _NEIGHBOURS // 2
+    padded = np.pad(t_us.astype(np.float64), half, mode="edge")
+    windows = np.lib.stride_tricks.sliding_window_view(padded, _NEIGHBOURS)
+    med = np.median(windows, axis=1)
+    return np.abs(t_us - med) > TIME_SPIKE_US
+
+
+def _out_of_bounds(values: np.ndarray, bounds: Sequence[float]) -> np.ndarray:
+    """Rows with a value not finite or past its column's bound (the schema's LIMITS)."""
+    with np.errstate(invalid="ignore"):
+        return ~(
+            np.isfinite(values).all(axis=1) & (np.abs(values) <= np.asarray(bounds)).all(axis=1)
+        )
+
+
+def _keep(left_out: dict[str, int], kind: str, bad: np.ndarray, why: str) -> np.ndarray:
+    if n := int(bad.sum()):
+        key = f"{kind} records {why}"
+        left_out[key] = left_out.get(key, 0) + n
+    return ~bad
 
 
 def read_bin_log(path: str | Path, progress: dataflash.ProgressFn | None = None) -> BinRead:
     """uav/state from a DataFlash log (the module docstring); ``progress(done, total)``
-    over the bytes scanned."""
+    over the bytes scanned. A record that frames but holds damage (a time far from its
+    neighbours', a value not finite or past the schema's bounds) is left out and counted,
+    as the bytes that frame no record are: one warning, not the end of the import."""
     try:
         log = dataflash.read(
             path,
@@ -163,51 +268,52 @@ def read_bin_log(path: str | Path, progress: dataflash.ProgressFn | None = None)
     imu = log.columns.get("IMU")
     if not imu:
         raise SourceFormatError(f"{path}: no IMU records")
-    t_ekf = _times_ns(ekf, kind, path)
-    t_imu = _times_ns(imu, "IMU", path)
-    latest_imu = np.maximum(np.searchsorted(t_imu, t_ekf, side="right") - 1, 0)
-    acc = _columns(imu, "IMU", ("AccX", "AccY", "AccZ"), path)[latest_imu]
-    gyro_all = _columns(imu, "IMU", ("GyrX", "GyrY", "GyrZ"), path)
-    gyr = gyro_all[latest_imu]
     params = _params(log.columns.get("PARM"))
-    pos = _columns(ekf, kind, ("PN", "PE", "PD"), path)
-    vel = _columns(ekf, kind, ("VN", "VE", "VD"), path)
-    att = np.radians(_columns(ekf, kind, ("Roll", "Pitch", "Yaw"), path))
-    att[:, 2] = np.arctan2(np.sin(att[:, 2]), np.cos(att[:, 2]))  # yaw in (-pi, pi]
-    values = np.hstack([pos, vel, att, acc, gyr])
-    t_fc_imu = t_imu[latest_imu]
-    del log, ekf, imu, acc, gyr, pos, vel, att  # gyro_all: kept for the alignment
-    states: list[UavState] = []
-    # Python lists, the schema's checks take exact floats and ints rather than numpy
-    # scalars; a block at a time, so that only the states are held, not a list of every
-    # row beside them (180 MB at 500 MB of log).
-    for start in range(0, len(t_ekf), _BLOCK):
-        rows = zip(
-            t_ekf[start : start + _BLOCK].tolist(),
-            values[start : start + _BLOCK].tolist(),
-            t_fc_imu[start : start + _BLOCK].tolist(),
-            strict=True,
-        )
-        for seq, (t_ns, v, t_i) in enumerate(rows, start):
-            try:
-                states.append(
-                    UavState(
-                        seq=seq,
-                        t_rx_ns=t_ns,
-                        position_ned_m=v[0:3],
-                        velocity_ned_m_s=v[3:6],
-                        attitude_ned_rad=v[6:9],
-                        accel_body_m_s2=v[9:12],
-                        gyro_body_rad_s=v[12:15],
-                        t_fc_position_ns=t_ns,
-                        t_fc_attitude_ns=t_ns,
-                        t_fc_imu_ns=t_i,
-                        t_sample_ns=t_ns,
-                    )
-                )
-            except (ValueError, TypeError) as exc:  # NaN, a value out of the schema's bounds
-                raise SourceFormatError(f"{path}: {kind} record {seq}: {exc}") from None
-    return BinRead(states, damage, t_imu, gyro_all, params)
+    left_out: dict[str, int] = {}
+    t_ekf_us = _time_us(ekf, kind, path)
+    t_imu_us = _time_us(imu, "IMU", path)
+    imu_values = _columns(imu, "IMU", ("AccX", "AccY", "AccZ", "GyrX", "GyrY", "GyrZ"), path)
+    ok = _keep(
+        left_out,
+        "IMU",
+        _time_spikes(t_imu_us) | (t_imu_us < 0),
+        "with a time far from their neighbours'",
+    )
+    ok &= _keep(
+        left_out,
+        "IMU",
+        _out_of_bounds(imu_values, [1000.0] * 3 + [100.0] * 3) & ok,
+        "with values out of range",
+    )
+    order = np.argsort(t_imu_us[ok], kind="stable")
+    t_imu = t_imu_us[ok][order] * 1000
+    imu_values = imu_values[ok][order]
+    if not len(t_imu):
+        raise SourceFormatError(f"{path}: no IMU record with usable values")
+    with np.errstate(invalid="ignore", over="ignore"):
+        pos = _columns(ekf, kind, ("PN", "PE", "PD"), path)
+        vel = _columns(ekf, kind, ("VN", "VE", "VD"), path)
+        att = np.radians(_columns(ekf, kind, ("Roll", "Pitch", "Yaw"), path))
+        att[:, 2] = np.arctan2(np.sin(att[:, 2]), np.cos(att[:, 2]))  # yaw in (-pi, pi]
+    ekf_values = np.hstack([pos, vel, att])
+    del pos, vel, att
+    bounds = [POSITION_LIMIT_M] * 3 + [100.0] * 3 + [2 * math.pi] * 3
+    ok = _keep(
+        left_out,
+        kind,
+        _time_spikes(t_ekf_us) | (t_ekf_us < 0),
+        "with a time far from their neighbours'",
+    )
+    ok &= _keep(left_out, kind, _out_of_bounds(ekf_values, bounds) & ok, "with values out of range")
+    order = np.argsort(t_ekf_us[ok], kind="stable")
+    t_ekf = t_ekf_us[ok][order] * 1000
+    ekf_values = ekf_values[ok][order]
+    if not len(t_ekf):
+        raise SourceFormatError(f"{path}: no {kind} record with usable values")
+    latest_imu = np.maximum(np.searchsorted(t_imu, t_ekf, side="right") - 1, 0)
+    values = np.hstack([ekf_values, imu_values[latest_imu]])
+    states = StateColumns(t_ekf, t_imu[latest_imu], values)
+    return BinRead(states, damage, t_imu, imu_values[:, 3:6], params, left_out)
 
 
 def _params(parm: dict[str, np.ndarray] | None) -> dict[str, float]:
@@ -223,18 +329,15 @@ def _params(parm: dict[str, np.ndarray] | None) -> dict[str, float]:
     return out
 
 
-def _times_ns(cols: dict[str, np.ndarray], kind: str, path: str | Path) -> np.ndarray:
+def _time_us(cols: dict[str, np.ndarray], kind: str, path: str | Path) -> np.ndarray:
+    """TimeUS as int64, a time past what int64 ns hold as -1 (left out as damage)."""
     t_us = cols.get("TimeUS")
     if t_us is None or t_us.dtype.kind not in "iu":
         raise SourceFormatError(f"{path}: {kind} records without an integer TimeUS")
     far = t_us > _MAX_TIME_US
     if t_us.dtype.kind == "i":
-        far |= t_us < -_MAX_TIME_US
-    if bad := np.flatnonzero(far).tolist()[:1]:
-        raise SourceFormatError(
-            f"{path}: {kind} record {bad[0]}: TimeUS {int(t_us[bad[0]])} out of range"
-        )
-    return t_us.astype(np.int64) * 1000
+        far |= t_us < 0
+    return np.where(far, -1, t_us).astype(np.int64)
 
 
 def _columns(
@@ -244,7 +347,8 @@ def _columns(
     missing = [n for n in names if n not in cols or cols[n].ndim != 1]
     if missing:
         raise SourceFormatError(f"{path}: {kind} records without a column {missing[0]}")
-    return np.column_stack([cols[n].astype(np.float64) for n in names])
+    with np.errstate(invalid="ignore", over="ignore"):  # a signalling NaN: left out later
+        return np.column_stack([cols[n].astype(np.float64) for n in names])
 
 
 # --- CSV helpers -------------------------------------------------------------------------
@@ -602,18 +706,6 @@ def infer_kinds(t_ns: Sequence[int], hexes: Sequence[str]) -> list[tuple[str, st
 
 
 # --- alignment ------------------------------------------------------------------------------
-def _shift_states(states: list[UavState], offset_ns: int) -> list[UavState]:
-    out = []
-    for s in states:
-        d = s.to_dict()
-        d["t_rx_ns"] += offset_ns
-        d["t_sample_ns"] = (
-            d["t_sample_ns"] if d["t_sample_ns"] is not None else s.t_rx_ns
-        ) + offset_ns
-        out.append(UavState.from_dict(d))
-    return out
-
-
 def _vna_message(v: VnaSample, offset_ns: int) -> VnaS21:
     try:
         return VnaS21(t_ns=v.t_ns + offset_ns, s21_db=v.s21_db)
@@ -645,7 +737,7 @@ MIN_RATE_PEAK = 0.5
 
 
 def _align_fc(
-    states: list[UavState],
+    columns: StateColumns,
     gyro: tuple[np.ndarray, np.ndarray],
     mcs: list[McsPose],
     how: str,
@@ -656,6 +748,7 @@ def _align_fc(
     capture's differentiated attitude, which the EKF's lag does not shift; ``position``
     correlates positions, which absorbs that lag into the offset (docs/lab-data.md)."""
     if how == "position":
+        states = list(columns)  # the old way, kept for comparison: objects are fine here
         span_s = max(1.0, (states[-1].t_ref_ns - states[0].t_ref_ns) / S / 2)
         try:
             found = position_offset(states, mcs, max_lag_s=min(span_s, 30.0))
@@ -663,7 +756,7 @@ def _align_fc(
             raise SourceFormatError(
                 f"cannot align --bin to --mcs ({exc}); give --fc-offset-s"
             ) from None
-        return found.offset_ns, {
+        return int(found.offset_ns), {
             "fc_alignment": "positions (absorbs the EKF's lag)",
             "fc_alignment_peak": f"{found.peak:.3f}",
         }
@@ -673,7 +766,7 @@ def _align_fc(
             gyro[1],
             np.array([m.t_ns for m in mcs], dtype=np.int64),
             np.array([m.attitude_nwu_rad for m in mcs]),
-            gyro_filter_hz=gyro_filter_hz,
+            gyro_filter_hz=gyro_filter_hz or None,  # INS_GYRO_FILTER 0: no filter
         )
     except ValueError as exc:
         raise SourceFormatError(
@@ -688,12 +781,13 @@ def _align_fc(
         "fc_alignment": "angular rates",
         "fc_alignment_peak": f"{al.peak:.3f}",
         "fc_alignment_segments": str(al.segments),
-        "gyro_filter_hz": f"{gyro_filter_hz:g}",
+        "gyro_filter_hz": f"{gyro_filter_hz:g}",  # 0: none
     }
     if al.uncertainty_ns >= 0:
         out["fc_alignment_uncertainty_ms"] = f"{al.uncertainty_ns / 1e6:.3f}"
     if math.isfinite(al.drift_ppm):
         out["fc_clock_drift_ppm"] = f"{al.drift_ppm:.1f}"
+        out["fc_clock_drift_sigma_ppm"] = f"{al.drift_sigma_ppm:.1f}"
     return al.offset_ns, out
 
 
@@ -724,24 +818,45 @@ def build(
             imp.offsets_ms["mcs"] = mcs_offset_s * 1e3
     if bin_path:
         update = progress.phase(f"read {Path(bin_path).name}") if progress else None
-        states, damage, t_imu, gyro, params = read_bin_log(bin_path, update)
-        if damage:
-            imp.warnings.append(f"{bin_path}: read past damage: {damage.describe()}")
+        states, damage, t_imu, gyro, params, left_out = read_bin_log(bin_path, update)
+        if damage or left_out:
+            parts = [damage.describe()] if damage else []
+            parts += [f"left out {n} {why}" for why, n in left_out.items()]
+            imp.warnings.append(f"{bin_path}: read past damage: {'; '.join(parts)}")
         if fc_offset_s is not None:
             off = round(fc_offset_s * S)
             imp.fc_alignment = {"fc_alignment": "given (--fc-offset-s)"}
         elif imp.mcs:
             if fc_align not in FC_ALIGNMENTS:
                 raise SourceFormatError(f"fc_align: one of {', '.join(FC_ALIGNMENTS)}")
-            if gyro_filter_hz is None:
-                gyro_filter_hz = params.get(GYRO_FILTER_PARAM, DEFAULT_GYRO_FILTER_HZ)
+            if gyro_filter_hz is None and fc_align == "rates":
+                gyro_filter_hz = params.get(GYRO_FILTER_PARAM)
+                if gyro_filter_hz is None:
+                    gyro_filter_hz = DEFAULT_GYRO_FILTER_HZ
+                    imp.warnings.append(
+                        f"{bin_path}: no {GYRO_FILTER_PARAM} in the log: the gyro's low-pass "
+                        f"taken as ArduPilot's default {DEFAULT_GYRO_FILTER_HZ:g} Hz; at another "
+                        "cut-off the offset is off by the difference of their delays (40 Hz: "
+                        "5.6 ms): give --gyro-filter-hz"
+                    )
             off, imp.fc_alignment = _align_fc(
-                states, (t_imu, gyro), imp.mcs, fc_align, gyro_filter_hz
+                states, (t_imu, gyro), imp.mcs, fc_align, gyro_filter_hz or 0.0
             )
+            drift = float(imp.fc_alignment.get("fc_clock_drift_ppm", "nan"))
+            sigma = float(imp.fc_alignment.get("fc_clock_drift_sigma_ppm", "nan"))
+            if abs(drift) > max(DRIFT_WARN_PPM, 3 * sigma):
+                span_s = (int(states.t_fc_ns[-1]) - int(states.t_fc_ns[0])) / S
+                imp.warnings.append(
+                    f"--bin and --mcs: their clocks drift apart by {drift:.0f} ppm: the one "
+                    f"offset is off by about {abs(drift) * 1e-3 * span_s / 2:.1f} ms at either "
+                    "end of the log; import its parts with --fc-offset-s each"
+                )
         else:
             off = 0
-        imp.states = _shift_states(states, off)
-        imp.offsets_ms["fc"] = off / 1e6
+        imp.states = states.shifted(off)
+        imp.offsets_ms["fc"] = (
+            float(np.median(off)) / 1e6 if not isinstance(off, int) else off / 1e6
+        )
     if vna_paths:
         vna = read_vna(vna_paths, period_s=vna_period_s)
         if imp.latched:
@@ -765,21 +880,31 @@ def write(
 ) -> dict[str, int]:
     """The recording, into a new file (never over one: FileExistsError), its folder
     made if missing; a write that fails leaves no half file behind."""
-    topics = [
-        ("uav/state", imp.states, "t_rx_ns"),
+    others = [
         ("mcs/pose", imp.mcs, "t_ns"),
         ("vna/s21", imp.vna, "t_ns"),
         ("ris/latched", imp.latched, "t_ns"),
         ("ris/applied", imp.applied, "t_applied_ns"),
     ]
-    items = sorted(
-        ((getattr(m, f), topic, m) for topic, msgs, f in topics for m in msgs), key=lambda x: x[0]
+    small = sorted(
+        ((getattr(m, f), topic, m) for topic, msgs, f in others for m in msgs), key=lambda x: x[0]
     )
-    for t, topic, _ in items[:1] + items[-1:]:  # the clock offsets may have moved them
-        if not 0 <= t < TIME_END_NS:
+    t_states = imp.states.t_ref_ns
+    order = np.argsort(t_states, kind="stable")
+    ends = [(int(t_states[order[i]]), "uav/state") for i in (0, -1) if len(order)]
+    ends += [(t, topic) for t, topic, _ in small[:1] + small[-1:]]
+    for t, topic in ends:  # the clock offsets may have moved them
+        if not 0 <= t <= TIME_MAX_NS:
             raise SourceFormatError(
-                f"{topic}: at {t / S:.3f} s after the clock offsets, outside 0 to 2**63 ns"
+                f"{topic}: at {t / S:.3f} s after the clock offsets, outside 0 to 2**62 ns"
             )
+
+    def states() -> Iterator[tuple[int, str, Any]]:
+        # one message at a time, in time order: never a list of them all
+        for i in order.tolist():
+            yield int(t_states[i]), "uav/state", i
+
+    total = len(order) + len(small)
     with create_new(out) as fh:
         try:
             w = FlightWriter(
@@ -792,14 +917,18 @@ def write(
                 },
             )
             update = progress.phase(f"write {Path(out).name}") if progress else None
-            for i, (t, topic, m) in enumerate(items):
-                w.add(topic, m.encode(), t)
-                if update is not None and i % 4096 == 0:
-                    update(i, len(items))
+            merged = heapq.merge(states(), small, key=lambda x: x[0])  # stable: states first
+            for n, (t, topic, m) in enumerate(merged):
+                message = imp.states.message(m) if topic == "uav/state" else m
+                w.add(topic, message.encode(), t)
+                if update is not None and n % 4096 == 0:
+                    update(n, total)
             w.finish()
             if update is not None:
-                update(len(items), len(items))
+                update(total, total)
         except BaseException:
             Path(out).unlink(missing_ok=True)  # created above: ours to remove
             raise
-    return {topic: len(msgs) for topic, msgs, _ in topics if msgs}
+    counts = {"uav/state": len(imp.states)} if len(imp.states) else {}
+    counts.update({topic: len(msgs) for topic, msgs, _ in others if msgs})
+    return counts

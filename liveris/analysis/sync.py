@@ -147,26 +147,35 @@ class Alignment:
     """A clock offset with what it rests on: ``offset_ns`` added to the flight
     controller's times puts them on the motion capture's clock."""
 
-    offset_ns: int
+    offset_ns: int  # the whole flight's
     uncertainty_ns: int  # 1-sigma, from the spread of the segments' own offsets
     peak: float  # normalised correlation of the rates at the offset
     segments: int  # independent parts of the flight the uncertainty comes from
     drift_ppm: float  # the segments' offsets against time: the clocks' rate difference
+    drift_sigma_ppm: float  # its 1-sigma, from the fit's residuals
+    t_mid_ns: int  # the middle of the part aligned, flight-controller clock
     gyro_filter_hz: float  # the gyro's low-pass, applied to the reference too (0: none)
     method: str
 
 
-# The rates are compared on this grid: fine enough for the correlation's sub-step
-# refinement, coarse enough for a flight of minutes (an hour is 720 000 points).
-RATE_STEP_NS = 5_000_000
+# The rates are compared as means over bins: 10 ms for the coarse search over every
+# lag, 1 ms for the fine one. Point samples on a grid coarser than the data aliased the
+# rates' high frequencies, differently for the two series, and moved the peak by up to
+# 2.8 ms (a 250 Hz capture on a 5 ms grid).
+COARSE_STEP_NS = 10_000_000
+FINE_BIN_NS = 1_000_000
 # A segment gives its own offset: 8 of them at least 5 s long give the uncertainty.
-SEGMENTS = 8
+SEGMENTS = 16
 SEGMENT_MIN_S = 5.0
 # The refined search: around the coarse peak, at this resolution.
-FINE_SPAN_NS = 30_000_000
+FINE_SPAN_NS = 15_000_000
 FINE_STEP_NS = 250_000
 # A segment whose rates match worse than this has nothing to say (on the ground).
 SEGMENT_MIN_PEAK = 0.3
+# A drift this large is told from the segments' scatter on a flight of a minute (which
+# itself moves a segment's offset by a millisecond with the flight's phase, so that
+# smaller drifts cannot be): a clock this far off is warned about, not corrected.
+DRIFT_WARN_PPM = 500.0
 
 
 def butterworth_delay_ns(cutoff_hz: float) -> int:
@@ -229,21 +238,6 @@ def body_rates_from_attitude(
     w = w / (2 * dt_s[:, None])
     mid = t_ns[:-1] + np.diff(t_ns) // 2
     return mid, w
-
-
-def _on_grid(t_ns: np.ndarray, y: np.ndarray, t0: int, n: int, max_gap_ns: int) -> np.ndarray:
-    """y (N, 3) interpolated onto t0 + k * RATE_STEP_NS; NaN inside gaps of the samples
-    longer than max_gap_ns and outside them (never a value the sensor did not see)."""
-    grid = t0 + np.arange(n, dtype=np.int64) * RATE_STEP_NS
-    x = (grid - t_ns[0]).astype(float)
-    xs = (t_ns - t_ns[0]).astype(float)
-    out = np.column_stack([np.interp(x, xs, y[:, i]) for i in range(y.shape[1])])
-    i = np.searchsorted(t_ns, grid, side="right")
-    inside = (i > 0) & (i < len(t_ns))
-    gap = np.ones(n, dtype=bool)
-    gap[inside] = (t_ns[i[inside]] - t_ns[i[inside] - 1]) > max_gap_ns
-    out[gap] = np.nan
-    return out
 
 
 def _sample_period_ns(t_ns: np.ndarray) -> int:
@@ -324,6 +318,62 @@ def _fine_offset(
     return float(lags[k]) + shift * FINE_STEP_NS, float(r[k])
 
 
+def _gyro_bins(t_ns: np.ndarray, w: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """The gyro's mean rate over each bin between edges: its integral (trapezoids) at
+    the edges, differenced. A mean over the bin, as the motion capture's rate is: the
+    two are then filtered alike, and neither aliases what lies above the bins' rate."""
+    x = (t_ns - t_ns[0]).astype(float)
+    dt = np.diff(x)[:, None]
+    c = np.vstack([np.zeros((1, 3)), np.cumsum((w[1:] + w[:-1]) / 2 * dt, axis=0)])
+    xe = (edges - t_ns[0]).astype(float)
+    ce = np.column_stack([np.interp(xe, x, c[:, i]) for i in range(3)])
+    return np.diff(ce, axis=0) / (np.diff(xe)[:, None])
+
+
+def _attitude_bins(t_ns: np.ndarray, att: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """The body's mean rate over each bin, from the attitude at its edges."""
+    x = (t_ns - t_ns[0]).astype(float)
+    unwrapped = np.unwrap(att, axis=0)
+    xe = (edges - t_ns[0]).astype(float)
+    ae = np.column_stack([np.interp(xe, x, unwrapped[:, i]) for i in range(3)])
+    return body_rates_from_attitude(edges, ae)[1]
+
+
+def _bins(
+    t_ns: np.ndarray, y: np.ndarray, start_ns: int, n: int, step_ns: int, of_attitude: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """(bin centres, mean rates) of n bins of step_ns from start_ns; NaN in a bin that
+    touches a gap of the samples (3 periods without one) or lies outside them."""
+    edges = start_ns + np.arange(n + 1, dtype=np.int64) * step_ns
+    rates = (_attitude_bins if of_attitude else _gyro_bins)(t_ns, y, edges)
+    gap_ns = 3 * _sample_period_ns(t_ns)
+    i = np.searchsorted(t_ns, edges, side="right")
+    outside = (i == 0) | (i >= len(t_ns))
+    in_gap = np.ones(len(edges), dtype=bool)
+    ok = ~outside
+    in_gap[ok] = (t_ns[i[ok]] - t_ns[i[ok] - 1]) > gap_ns
+    bad = in_gap[:-1] | in_gap[1:]
+    rates[bad] = np.nan
+    return edges[:-1] + step_ns // 2, rates
+
+
+def _filtered(rates: np.ndarray, cutoff_hz: float | None, fs_hz: float) -> np.ndarray:
+    """The reference through the gyro's low-pass, gaps bridged for the filter and
+    blanked again after."""
+    if not cutoff_hz:
+        return rates
+    gap = np.isnan(rates).any(axis=1)
+    if gap.all():
+        return rates
+    idx = np.arange(len(rates))
+    filled = np.column_stack(
+        [np.interp(idx, idx[~gap], rates[~gap, i]) for i in range(rates.shape[1])]
+    )
+    out = butterworth_lowpass(filled, cutoff_hz, fs_hz)
+    out[gap] = np.nan
+    return out
+
+
 def rate_offset(
     t_gyro_ns: np.ndarray,
     gyro_frd_rad_s: np.ndarray,
@@ -336,8 +386,10 @@ def rate_offset(
     rates: the gyro's (body FRD) against the motion capture's differentiated attitude
     (body FLU). Unlike positions, the rates carry none of the EKF's lag. What the gyro
     does carry, its low-pass (``gyro_filter_hz``; None: none), is applied to the
-    reference too, so both have the same phase. The flight is cut into segments, each
-    aligned on its own: their spread gives the uncertainty, their trend the drift."""
+    reference too, so both have the same phase. Both are mean rates over the same bins
+    (docs/lab-data.md). A coarse search over every lag at 10 ms, then a fine one at 1 ms
+    bins and 0.25 ms lags; the flight is cut into segments, each aligned on its own:
+    their median is the offset, their spread the uncertainty, their trend the drift."""
     t_g = np.asarray(t_gyro_ns, dtype=np.int64)
     t_a = np.asarray(t_mcs_ns, dtype=np.int64)
     if len(t_g) < 20 or len(t_a) < 20:
@@ -345,60 +397,78 @@ def rate_offset(
     order = np.argsort(t_g, kind="stable")
     t_g, gyro = t_g[order], np.asarray(gyro_frd_rad_s, dtype=float)[order]
     keep = np.concatenate([[True], np.diff(t_g) > 0])  # an IMU sample repeated per state
-    t_g, gyro = t_g[keep], gyro[keep]
-    gyro_flu = gyro * np.array([1.0, -1.0, -1.0])
-    t_m, rates = body_rates_from_attitude(t_a, attitude_nwu_rad)
-    n_g = int((t_g[-1] - t_g[0]) // RATE_STEP_NS) + 1
-    n_m = int((t_m[-1] - t_m[0]) // RATE_STEP_NS) + 1
+    t_g, gyro = t_g[keep], gyro[keep] * np.array([1.0, -1.0, -1.0])  # FRD -> FLU
+    order = np.argsort(t_a, kind="stable")
+    t_a, att = t_a[order], np.asarray(attitude_nwu_rad, dtype=float)[order]
+    keep = np.concatenate([[True], np.diff(t_a) > 0])
+    t_a, att = t_a[keep], att[keep]
+    if len(t_g) < 20 or len(t_a) < 20:
+        raise ValueError("too few gyro or motion-capture samples to align on")
+    # Coarse: every lag at which the two overlap by half, on 10 ms bins.
+    n_g = int((t_g[-1] - t_g[0]) // COARSE_STEP_NS)
+    n_m = int((t_a[-1] - t_a[0]) // COARSE_STEP_NS)
     if max(n_g, n_m) > MAX_GRID_POINTS:
-        raise ValueError("a series spans more than five hours of 5 ms steps")
-    # Gaps: a motion capture that lost the body, a log with a hole: 3 periods empty.
-    G = _on_grid(t_g, gyro_flu, int(t_g[0]), n_g, 3 * _sample_period_ns(t_g) + RATE_STEP_NS)
-    M = _on_grid(t_m, rates, int(t_m[0]), n_m, 3 * _sample_period_ns(t_m) + RATE_STEP_NS)
-    if gyro_filter_hz:
-        gap = np.isnan(M).any(axis=1)
-        filled = _on_grid(t_m, rates, int(t_m[0]), n_m, 1 << 62)
-        M = butterworth_lowpass(filled, gyro_filter_hz, 1e9 / RATE_STEP_NS)
-        M[gap] = np.nan
-    grid_g = int(t_g[0]) + np.arange(n_g, dtype=np.int64) * RATE_STEP_NS
-    grid_m = int(t_m[0]) + np.arange(n_m, dtype=np.int64) * RATE_STEP_NS
+        raise ValueError("a series spans more than 11 hours of 10 ms steps")
+    if min(n_g, n_m) < 20:
+        raise ValueError("the gyro or the motion capture spans less than 0.2 s")
+    fs = 1e9 / COARSE_STEP_NS
+    cg, G = _bins(t_g, gyro, int(t_g[0]), n_g, COARSE_STEP_NS, of_attitude=False)
+    cm, M = _bins(t_a, att, int(t_a[0]), n_m, COARSE_STEP_NS, of_attitude=True)
+    M = _filtered(M, gyro_filter_hz, fs)
     lag, _ = _coarse_lag(_normalised(G), _normalised(M), min_overlap=min(n_g, n_m) // 2)
-    coarse_ns = int(grid_m[0]) + lag * RATE_STEP_NS - int(grid_g[0])
+    coarse_ns = int(cm[0]) + lag * COARSE_STEP_NS - int(cg[0])
     if max_lag_s is not None and abs(coarse_ns) > max_lag_s * 1e9:
         raise ValueError(f"the best match is {coarse_ns / 1e9:.2f} s off, past {max_lag_s} s")
-    whole, peak = _fine_offset(grid_g, G, grid_m, M, coarse_ns)
-    # Segments over the part the two share, each with its own refined offset.
-    lo = max(int(grid_g[0]), int(grid_m[0]) - round(whole))
-    hi = min(int(grid_g[-1]), int(grid_m[-1]) - round(whole))
+    # Fine: 1 ms bins over the span the two share at the coarse offset.
+    lo = max(int(t_g[0]), int(t_a[0]) - coarse_ns) + COARSE_STEP_NS
+    hi = min(int(t_g[-1]), int(t_a[-1]) - coarse_ns) - COARSE_STEP_NS
+    n = int((hi - lo) // FINE_BIN_NS)
+    if n < 100:
+        raise ValueError("the gyro and the motion capture overlap by less than 0.1 s")
+    if n > MAX_GRID_POINTS:  # an hour and more of overlap: the middle hour is plenty
+        lo += (n - MAX_GRID_POINTS) // 2 * FINE_BIN_NS
+        n = MAX_GRID_POINTS
+    cg, G = _bins(t_g, gyro, lo, n, FINE_BIN_NS, of_attitude=False)
+    m_lo = lo + coarse_ns - 2 * FINE_SPAN_NS
+    cm, M = _bins(t_a, att, m_lo, n + 4 * FINE_SPAN_NS // FINE_BIN_NS, FINE_BIN_NS, True)
+    M = _filtered(M, gyro_filter_hz, 1e9 / FINE_BIN_NS)
+    whole, peak = _fine_offset(cg, G, cm, M, coarse_ns)
     k = int(min(SEGMENTS, (hi - lo) / 1e9 // SEGMENT_MIN_S))
     seg_t, seg_off = [], []
     for j in range(k):
         a, b = lo + (hi - lo) * j // k, lo + (hi - lo) * (j + 1) // k
-        sel = (grid_g >= a) & (grid_g < b)
+        sel = (cg >= a) & (cg < b)
         try:
-            off, r = _fine_offset(grid_g[sel], G[sel], grid_m, M, round(whole))
+            off, r = _fine_offset(cg[sel], G[sel], cm, M, round(whole))
         except ValueError:
             continue
         if r > SEGMENT_MIN_PEAK:  # on the ground, rotors off, nothing moves: no say
             seg_t.append((a + b) / 2)
             seg_off.append(off)
-    offset, uncertainty, drift_ppm = whole, math.nan, math.nan
+    offset, uncertainty = whole, math.nan
+    drift_ppm = drift_sigma = math.nan
+    t_mid = (lo + hi) // 2
     if len(seg_off) >= 3:
-        # The median and its standard error (1.2533 * 1.4826 * MAD / sqrt(n)): a segment
-        # with a landing in it can be 5 ms out, and one such must not move the result.
-        so, st = np.array(seg_off), np.array(seg_t)
-        offset = float(np.median(so))
-        mad = float(np.median(np.abs(so - offset)))
+        # The whole flight's offset, with the standard error of the segments' (robust:
+        # 1.2533 * 1.4826 * MAD / sqrt(n); a segment with a landing in it can be 5 ms
+        # out). Their trend against time is the drift.
+        so, st = np.array(seg_off), (np.array(seg_t) - t_mid) / 1e9
+        mad = float(np.median(np.abs(so - np.median(so))))
         uncertainty = 1.2533 * 1.4826 * mad / math.sqrt(len(so))
-        inliers = np.abs(so - offset) <= max(3 * 1.4826 * mad, FINE_STEP_NS)
-        if inliers.sum() >= 3:
-            drift_ppm = float(np.polyfit((st[inliers] - st.mean()) / 1e9, so[inliers], 1)[0] / 1e3)
+        if len(so) >= 4:
+            slope, icpt = np.polyfit(st, so, 1)
+            resid = so - (slope * st + icpt)
+            spread = 1.4826 * float(np.median(np.abs(resid)))
+            drift_ppm = float(slope / 1e3)
+            drift_sigma = spread / math.sqrt(float(((st - st.mean()) ** 2).sum())) / 1e3
     return Alignment(
         offset_ns=round(offset),
         uncertainty_ns=round(uncertainty) if math.isfinite(uncertainty) else -1,
         peak=peak,
         segments=len(seg_off),
         drift_ppm=drift_ppm,
+        drift_sigma_ppm=drift_sigma,
+        t_mid_ns=int(t_mid),
         gyro_filter_hz=gyro_filter_hz or 0.0,
         method="angular rates",
     )

@@ -334,18 +334,35 @@ def test_not_a_log_is_one_line_and_exit_2(
             read(src, {})
 
 
-def test_bad_values_name_the_record(tmp_path: Path) -> None:
+def test_a_record_with_damaged_values_is_left_out_and_counted(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A record that frames but holds a NaN, a time past what ns hold or a time a
+    bit-flip threw far from its neighbours' (pymavlink returns all three) is left out
+    and counted: the other records are read, the import warns once and succeeds."""
     log = flight(6)
-    data = bytearray(log.data)
+    clean = tmp_path / "clean.BIN"
+    clean.write_bytes(log.data)
+    n = len(read_bin(clean))
     xkf1 = _records(log, T_XKF1)
     pn = 3 + 8 + 1 + 2 + 2 + 2 + 4 * 4  # TimeUS C Roll Pitch Yaw VN VE VD dPD, then PN
-    data[xkf1[3] + pn : xkf1[3] + pn + 4] = np.float32("nan").tobytes()  # core 0, step 2
-    path = tmp_path / "nan.BIN"
-    path.write_bytes(bytes(data))
-    with pytest.raises(SourceFormatError, match=r"nan\.BIN: XKF1 record 1: UavState\.position"):
-        read_bin(path)
-    data = bytearray(log.data)
-    data[xkf1[0] + 3 : xkf1[0] + 11] = (2**63).to_bytes(8, "little")
-    path.write_bytes(bytes(data))
-    with pytest.raises(SourceFormatError, match=rf"XKF1 record 0: TimeUS {2**63} out of range"):
-        read_bin(path)
+    cases = [
+        (xkf1[3] + pn, np.float32("nan").tobytes(), "with values out of range"),  # core 0
+        (xkf1[0] + 3, (2**63).to_bytes(8, "little"), "with a time far from their neighbours'"),
+        (xkf1[3] + 3, (10**12).to_bytes(8, "little"), "with a time far from their neighbours'"),
+    ]
+    for k, (at, value, why) in enumerate(cases):
+        data = bytearray(log.data)
+        data[at : at + len(value)] = value
+        path = tmp_path / f"bad{k}.BIN"
+        path.write_bytes(bytes(data))
+        read = read_bin_log(path)
+        assert read.left_out == {f"XKF1 records {why}": 1}
+        assert len(read.states) == n - 1
+        times = read.states.t_ref_ns
+        assert (np.diff(times) > 0).all()  # what is left is in order, the spike gone
+        out = tmp_path / f"bad{k}.mcap"
+        assert main(["import", "--bin", str(path), "-o", str(out)]) == 0
+        err = capsys.readouterr().err.strip().splitlines()
+        warnings = [line for line in err if line.startswith("liveris import: warning")]
+        assert len(warnings) == 1 and f"left out 1 XKF1 records {why}" in warnings[0]

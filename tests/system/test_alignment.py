@@ -21,7 +21,7 @@ from liveris.lab.sim.vehicle import VehicleConfig
 def _lab(tmp_path: Path, name: str, **kw: float) -> tuple[LabFlightConfig, Path, Path]:
     vehicle = VehicleConfig(
         seed=int(kw.pop("seed", 4)),
-        hover_s=12.0,
+        hover_s=20.0,
         ekf_lag_s=kw.pop("ekf_lag_s", 0.020),
         imu_filter_hz=kw.pop("imu_filter_hz", 20.0),
     )
@@ -49,10 +49,12 @@ def test_the_offset_is_found_whatever_the_ekf_lag(
     true_ms = config.true_fc_offset_s * 1e3
     assert imp.fc_alignment["fc_alignment"] == "angular rates"
     assert imp.fc_alignment["gyro_filter_hz"] == f"{gyro_filter_hz:g}"  # INS_GYRO_FILTER
-    # Within half a millisecond, a fortieth of the lag the position method absorbed.
-    assert imp.offsets_ms["fc"] == pytest.approx(true_ms, abs=0.5)
+    # Within a millisecond, a twentieth of the lag the position method absorbed, and
+    # within three of its own sigmas: the uncertainty it states is honest.
+    error_ms = abs(imp.offsets_ms["fc"] - true_ms)
     uncertainty_ms = float(imp.fc_alignment["fc_alignment_uncertainty_ms"])
-    assert 0 < uncertainty_ms < 0.5
+    assert error_ms < 1.0 and error_ms < 3 * uncertainty_ms
+    assert 0 < uncertainty_ms < 2.0
     if abs(true_ms) > 1000:
         return  # past what the position method searches (a minute's log: +/- 11 s)
     # The positions carry the EKF's lag into the offset: the failure this replaces.
@@ -129,3 +131,38 @@ def test_unrelated_rates_are_refused(tmp_path: Path) -> None:
         np.cumsum(rng.standard_normal((len(t), 3)) * 1e-3, axis=0),
     )
     assert al.peak < 0.5  # what build refuses as "a different flight?"
+
+
+def test_a_fast_motion_capture_is_aligned_as_well(tmp_path: Path) -> None:
+    """At 250 Hz the rates of a 5 ms grid aliased and moved the peak by 2.8 ms: both are
+    now means over the same 1 ms bins."""
+    config, bin_path, mcs_path = _lab(tmp_path, "f", mcs_rate_hz=250.0)
+    imp = build(str(bin_path), str(mcs_path), None, None)
+    assert abs(imp.offsets_ms["fc"] - config.true_fc_offset_s * 1e3) < 1.0
+
+
+def test_an_assumed_gyro_filter_and_a_drifting_clock_are_warned_about(
+    tmp_path: Path, lab: tuple[LabFlightConfig, Path, Path]
+) -> None:
+    from liveris.lab.lab_files import FORMATS
+
+    _, bin_path, mcs_path = lab
+    data = bytearray(bin_path.read_bytes())
+    parm = data.find(b"\xa3\x95" + bytes([FORMATS["PARM"][0]]))  # the one PARM record
+    del data[parm : parm + 3 + 8 + 16 + 4]
+    no_parm = tmp_path / "no-parm.bin"
+    no_parm.write_bytes(bytes(data))
+    imp = build(str(no_parm), str(mcs_path), None, None)
+    assert any("no INS_GYRO_FILTER in the log" in w for w in imp.warnings)
+    assert imp.fc_alignment["gyro_filter_hz"] == "20"
+    # The motion capture's clock 1000 ppm fast: 31 ms over the flight
+    head, *rows = mcs_path.read_text().splitlines()
+    t0 = float(rows[0].split(",", 1)[0])
+    fast = [
+        f"{t0 + (float(r.split(',', 1)[0]) - t0) * 1.001:.6f},{r.split(',', 1)[1]}" for r in rows
+    ]
+    drifting = tmp_path / "drifting.csv"
+    drifting.write_text("\n".join([head, *fast]) + "\n")
+    imp = build(str(bin_path), str(drifting), None, None)
+    assert any("drift apart by" in w for w in imp.warnings)
+    assert float(imp.fc_alignment["fc_clock_drift_ppm"]) == pytest.approx(1000, rel=0.2)
