@@ -201,7 +201,7 @@ class BinRead(NamedTuple):
     # EKF record, a tenth of them.
     t_imu_ns: np.ndarray
     gyro_frd_rad_s: np.ndarray
-    params: dict[str, float]  # PARM records, the last value of each name
+    params: dict[str, float]  # the PARM records wanted (GYRO_FILTER_PARAM), the last value
     left_out: dict[str, int]  # records left out as damaged, by why: a warning too
 
 
@@ -255,7 +255,14 @@ def read_bin_log(path: str | Path, progress: dataflash.ProgressFn | None = None)
                 "IMU": _IMU_COLUMNS,
                 "PARM": ("Name", "Value"),
             },
-            keep={"XKF1": ("C", 0), "NKF1": ("C", 0), "IMU": ("I", 0)},  # core 0, IMU 0
+            # core 0, IMU 0, and the one parameter wanted: a log records every parameter
+            # at its start, and again on every change
+            keep={
+                "XKF1": ("C", 0),
+                "NKF1": ("C", 0),
+                "IMU": ("I", 0),
+                "PARM": ("Name", GYRO_FILTER_PARAM.encode()),  # type: ignore[dict-item]
+            },
             progress=progress,
         )
     except dataflash.DataFlashError as exc:
