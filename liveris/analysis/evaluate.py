@@ -18,7 +18,7 @@ import itertools
 import json
 import math
 import sys
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -160,6 +160,16 @@ class _ReadProgress:
     def clear(self) -> None:
         if self.bar is not None and self.bar.tty:
             sys.stderr.write("\r\x1b[K")
+
+
+def phase_spans(phases: Sequence[tuple[int, str]], end_ns: int) -> list[tuple[int, int, str]]:
+    """(start_ns, end_ns, phase) of each flight phase: from its sim/phase sample to the
+    next one's, the last one to end_ns; phases starting after end_ns are left out."""
+    ordered = sorted(phases)
+    ends = [t for t, _ in ordered[1:]] + [end_ns] if ordered else []
+    return [
+        (t, min(e, end_ns), name) for (t, name), e in zip(ordered, ends, strict=True) if t < end_ns
+    ]
 
 
 def hover_window(rec: Recording, margin_s: float = 2.0) -> tuple[int, int] | None:

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from liveris.analysis.evaluate import METHOD_TITLE, Recording, label_vna
+from liveris.analysis.evaluate import METHOD_TITLE, Recording, label_vna, phase_spans
 
 FIGURE_FORMATS = ("png", "pdf", "svg")
 DEFAULT_FIGURE_FORMATS = ("png", "pdf")
@@ -61,16 +61,6 @@ def parse_figure_formats(text: str) -> tuple[str, ...]:
             f"unknown format {bad[0]!r}: give a comma-separated list of {', '.join(FIGURE_FORMATS)}"
         )
     return tuple(dict.fromkeys(names))  # each once, in the order given
-
-
-def phase_spans(phases: Sequence[tuple[int, str]], end_ns: int) -> list[tuple[int, int, str]]:
-    """(start_ns, end_ns, phase) of each flight phase: from its sim/phase sample to the
-    next one's, the last one to end_ns; phases starting after end_ns are left out."""
-    ordered = sorted(phases)
-    ends = [t for t, _ in ordered[1:]] + [end_ns] if ordered else []
-    return [
-        (t, min(e, end_ns), name) for (t, name), e in zip(ordered, ends, strict=True) if t < end_ns
-    ]
 
 
 def mode_changes(modes: Sequence[tuple[int, str]]) -> list[tuple[int, str]]:
