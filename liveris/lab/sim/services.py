@@ -29,6 +29,8 @@ from liveris.kernel.service import Received, Service
 from liveris.lab.fakes.flight_controller import FakeFlightController, Kinematics
 from liveris.lab.fakes.ris_board import FakeRisBoard
 from liveris.lab.fakes.transport import check_pty_link, open_transport
+from liveris.lab.sim.paths import flight_trajectory, load_waypoints
+from liveris.lab.sim.trajectory import TrajectoryKind, YawMode
 from liveris.lab.sim.vehicle import VehicleConfig, VehicleSim
 from liveris.lab.sim.vna import VnaConfig, VnaModel
 from schemas import keys
@@ -68,6 +70,36 @@ class SimUavSettings:
     scenario: str | None = setting(
         None, help="hover below this scenario's RIS target (default: vehicle.target_nwu_m)"
     )
+    # What to fly (docs/simulation.md, Trajectories); None: the vehicle table's value.
+    trajectory: TrajectoryKind | None = setting(
+        None,
+        help="after a settling hover: a pass through the target, a circle or a figure 8 "
+        "around it, --waypoints, or the --path flown before (default: vehicle.trajectory, "
+        "hover)",
+    )
+    speed_m_s: float | None = setting(
+        None, help="cruise speed, 0.2 to 2 m/s (default: vehicle.speed_m_s, 0.5)"
+    )
+    yaw: YawMode | None = setting(
+        None,
+        help="fixed: vehicle.yaw_rad, or the waypoints' or recording's yaw; travel: face the "
+        "direction of travel (default: vehicle.yaw_mode, fixed)",
+    )
+    laps: int | None = setting(
+        None, help="passes, laps or figures 8 of the trajectory (default: vehicle.laps, 1)"
+    )
+    waypoints: str | None = setting(
+        None,
+        metavar="FILE",
+        help="CSV or TOML: north_m, west_m, up_m (the RIS centre), optional yaw_deg and "
+        "t_s or speed_m_s; implies --trajectory waypoints",
+    )
+    path: str | None = setting(
+        None,
+        metavar="FILE",
+        help="a recording (.mcap, its mcs/pose) or a DataFlash log (.bin) to fly again; "
+        "implies --trajectory recorded",
+    )
     mcs_rate_hz: float = 100.0
     mcs_position_noise_m: float = 0.0002  # Vicon: < 0.2 mm RMS
     mcs_attitude_noise_rad: float = 0.0005
@@ -94,15 +126,34 @@ class SimUavSettings:
                 get_scenario(self.scenario)
             except ValueError as exc:
                 raise ValueError(f"scenario: {exc}") from None
+        v = self.vehicle_config()  # the vehicle's checks, the flags' values in
+        if v.trajectory == "waypoints" and v.waypoints:
+            load_waypoints(v.waypoints, v.lever_arm_frd_m)
+        if v.trajectory == "recorded" and v.path and not Path(v.path).is_file():
+            raise ValueError(f"path (--path): {v.path}: no such file")
 
     def vehicle_config(self) -> VehicleConfig:
-        """The vehicle with the command line's seed and hover target over its table."""
+        """The vehicle with the command line's seed, hover target and trajectory over
+        its table."""
         v = self.vehicle
         if self.seed is not None:
             v = dataclasses.replace(v, seed=self.seed)
         if self.scenario is not None:
             v = dataclasses.replace(v, target_nwu_m=get_scenario(self.scenario).ris_target_nwu_m)
-        return v
+        given: dict[str, Any] = {
+            "trajectory": self.trajectory,
+            "speed_m_s": self.speed_m_s,
+            "yaw_mode": self.yaw,
+            "laps": self.laps,
+            "waypoints": self.waypoints,
+            "path": self.path,
+        }
+        if self.trajectory is None and self.waypoints is not None:
+            given["trajectory"] = "waypoints"
+        if self.trajectory is None and self.path is not None:
+            given["trajectory"] = "recorded"
+        given = {k: x for k, x in given.items() if x is not None}
+        return dataclasses.replace(v, **given) if given else v
 
 
 class SimUavService(Service):
@@ -112,7 +163,11 @@ class SimUavService(Service):
         super().__init__("sim-uav", bus)
         self.settings = settings
         vehicle = settings.vehicle_config()
-        self.sim = VehicleSim(vehicle)
+        try:
+            trajectory = flight_trajectory(vehicle)
+        except ValueError as exc:  # a recording that cannot be flown: read only now
+            raise UsageError(str(exc)) from None
+        self.sim = VehicleSim(vehicle, trajectory)
         self._lock = threading.Lock()
         s = settings
         try:
@@ -150,6 +205,7 @@ class SimUavService(Service):
         self.add_status(
             lambda: {
                 "phase": self.phase,
+                "trajectory": self.sim.config.trajectory,
                 "t_s": round(self.sim.t_s, 3),
                 "device": self.transport.description,
                 "sent": self.fc.sent,

@@ -16,8 +16,13 @@ IMU at 1/dt: true specific force and body rate + turn-on bias + random-walk bias
 EKF: the true state ``ekf_lag_s`` ago plus coloured errors (Gauss-Markov,
   ``ekf_tau_s``); the position error is re-drawn at each 5 Hz position aiding and in
   between drifts with the velocity error, so it shows the familiar 5 Hz steps.
+  In motion the EKF degrades: its lag and an extra position error grow with the
+  reference's speed and acceleration (docs/simulation.md, EKF).
 Flight plan: on the ground (rotors off: a chance for bias estimation), climb to the
-  hover point below the RIS target, hover, descend, ground again.
+  hover point below the RIS target, hover, descend, ground again; with a trajectory
+  (liveris/lab/sim/trajectory.py), a settling hover, the trajectory's phases and the
+  hover at its end come between climb and descent, and the position loop feeds the
+  reference's velocity and acceleration forward (docs/simulation.md, Trajectories).
 """
 
 from __future__ import annotations
@@ -31,6 +36,18 @@ import numpy as np
 from liveris.kernel.config import require_positive
 from liveris.kernel.frames import GRAVITY_M_S2, euler_zyx_to_matrix
 from liveris.kernel.ris import DEFAULT_LEVER_ARM_FRD_M
+from liveris.lab.sim.trajectory import (
+    SPEED_MAX_M_S,
+    SPEED_MIN_M_S,
+    TRAJECTORIES,
+    RecordedPath,
+    Shape,
+    Trajectory,
+    TrajectoryKind,
+    Waypoint,
+    YawMode,
+    build,
+)
 
 G_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
 
@@ -60,6 +77,20 @@ class VehicleConfig:
     target_nwu_m: tuple[float, float, float] = (1.2, 0.0, 2.0)  # RIS centre
     lever_arm_frd_m: tuple[float, float, float] = DEFAULT_LEVER_ARM_FRD_M
     yaw_rad: float = 0.0  # NED yaw held in flight
+    # --- trajectory (docs/simulation.md, Trajectories); "hover": the plan above
+    trajectory: TrajectoryKind = "hover"
+    speed_m_s: float = 0.5
+    yaw_mode: YawMode = "fixed"
+    laps: int = 1
+    waypoints: str | None = None  # a CSV or TOML file (liveris/lab/sim/paths.py)
+    path: str | None = None  # a recording (.mcap) or a DataFlash log (.bin)
+    settle_s: float = 3.0  # hover before the trajectory
+    traj_accel_m_s2: float = 2.0  # ramps: below ArduPilot WPNAV_ACCEL's 2.5 m/s², for gusts
+    traj_yaw_rate_rad_s: float = math.radians(60)  # ArduPilot ATC_SLEW_YAW's 60 deg/s
+    line_length_m: float = 3.0
+    line_heading_rad: float = 0.0
+    radius_m: float = 1.5
+    figure8_half_length_m: float = 2.0
     # --- controllers
     pos_kp: float = 6.0  # 1/s^2
     pos_kd: float = 4.5  # 1/s
@@ -89,6 +120,11 @@ class VehicleConfig:
     ekf_pos_std_m: float = 0.002
     ekf_vel_std_m_s: float = 0.005
     ekf_att_std_rad: float = 0.002
+    # --- EKF in motion: lag and an extra position error, per unit of the reference's
+    # speed and acceleration (docs/simulation.md, EKF)
+    ekf_lag_s_per_m_s: float = 0.005
+    ekf_pos_std_m_per_m_s: float = 0.010
+    ekf_pos_std_m_per_m_s2: float = 0.002
 
     def __post_init__(self) -> None:
         if not 0 <= self.seed < 2**63:
@@ -107,12 +143,71 @@ class VehicleConfig:
             "att_omega_n",
         )
         require_positive(self, "ground_s", "ground_after_s", "ekf_lag_s", allow_zero=True)
+        require_positive(
+            self,
+            "settle_s",
+            "ekf_lag_s_per_m_s",
+            "ekf_pos_std_m_per_m_s",
+            "ekf_pos_std_m_per_m_s2",
+            allow_zero=True,
+        )
+        require_positive(
+            self,
+            "traj_accel_m_s2",
+            "traj_yaw_rate_rad_s",
+            "line_length_m",
+            "radius_m",
+            "figure8_half_length_m",
+        )
+        if self.trajectory not in TRAJECTORIES:
+            raise ValueError(
+                f"trajectory: one of {', '.join(TRAJECTORIES)}, got {self.trajectory!r}"
+            )
+        if self.yaw_mode not in ("fixed", "travel"):
+            raise ValueError(f"yaw_mode: fixed or travel, got {self.yaw_mode!r}")
+        if not SPEED_MIN_M_S <= self.speed_m_s <= SPEED_MAX_M_S:
+            raise ValueError(
+                f"speed_m_s (--speed-m-s): must be in {SPEED_MIN_M_S:g}..{SPEED_MAX_M_S:g} m/s,"
+                f" got {self.speed_m_s}"
+            )
+        if type(self.laps) is not int or not 1 <= self.laps <= 1000:
+            raise ValueError(f"laps (--laps): must be in 1..1000, got {self.laps}")
+        if self.trajectory == "waypoints" and not self.waypoints:
+            raise ValueError("waypoints (--waypoints): --trajectory waypoints needs a file")
+        if self.trajectory == "recorded" and not self.path:
+            raise ValueError("path (--path): --trajectory recorded needs a recording or a .bin")
+        if self.trajectory in ("line", "circle", "figure8"):
+            self.build_trajectory()  # one that the vehicle cannot fly is refused here
         if self.imu_filter_hz >= 0.5 / self.dt_s:
             raise ValueError("imu_filter_hz: must be below the Nyquist rate of dt_s")
 
     @property
     def duration_s(self) -> float:
+        """The hover plan's; VehicleSim.duration_s has the trajectory's too."""
         return self.ground_s + self.climb_s + self.hover_s + self.descend_s + self.ground_after_s
+
+    @property
+    def shape(self) -> Shape:
+        return Shape(
+            kind=self.trajectory,
+            speed_m_s=self.speed_m_s,
+            yaw_mode=self.yaw_mode,
+            yaw_rad=self.yaw_rad,
+            laps=self.laps,
+            accel_m_s2=self.traj_accel_m_s2,
+            yaw_rate_rad_s=self.traj_yaw_rate_rad_s,
+            line_length_m=self.line_length_m,
+            line_heading_rad=self.line_heading_rad,
+            radius_m=self.radius_m,
+            figure8_half_length_m=self.figure8_half_length_m,
+        )
+
+    def build_trajectory(
+        self, waypoints: tuple[Waypoint, ...] = (), recorded: RecordedPath | None = None
+    ) -> Trajectory | None:
+        """The trajectory from the hover point (None: a hover); waypoints and a recorded
+        path are read by the shell (liveris/lab/sim/paths.py)."""
+        return build(self.shape, self.hover_ned_m, waypoints, recorded)
 
     @property
     def hover_start_s(self) -> float:
@@ -194,8 +289,16 @@ class Outputs:
 
 
 class VehicleSim:
-    def __init__(self, config: VehicleConfig = VehicleConfig()) -> None:
+    def __init__(
+        self, config: VehicleConfig = VehicleConfig(), trajectory: Trajectory | None = None
+    ) -> None:
+        """``trajectory``: the one to fly (default: config.build_trajectory(), which
+        needs no file: a hover, line, circle or figure8)."""
         c = self.config = config
+        if trajectory is None and c.trajectory in ("line", "circle", "figure8"):
+            trajectory = c.build_trajectory()
+        self.trajectory = trajectory
+        self._plan(trajectory)
         self.rng = np.random.default_rng(c.seed)
         self.t_s = 0.0
         self.k = 0
@@ -218,7 +321,13 @@ class VehicleSim:
         self.ekf_err_e = np.zeros(3)
         self._ekf_gm_p = np.zeros(3)
         self._next_aiding_s = 0.0
-        lag_steps = max(1, round(c.ekf_lag_s / c.dt_s) + 1)
+        # In motion (a separate generator: a hover draws exactly what it always drew)
+        self._motion_rng = np.random.default_rng([c.seed, 7])
+        self._ekf_motion_unit = np.zeros(3)
+        self._ref_speed_m_s = 0.0
+        self._ref_accel_m_s2 = 0.0
+        self._ekf_lag_now_s = c.ekf_lag_s
+        lag_steps = max(1, round(self._max_lag_s / c.dt_s) + 1)
         self._history: deque[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = deque(
             maxlen=lag_steps
         )
@@ -227,15 +336,58 @@ class VehicleSim:
         self._imu_step(False, np.zeros(12))  # a valid reading from the first sample on
 
     # --- plan -----------------------------------------------------------------------
-    def phase(self, t_s: float | None = None) -> str:
+    def _plan(self, traj: Trajectory | None) -> None:
         c = self.config
+        names = ["ground", "climb", "hover"]
+        durations = [c.ground_s, c.climb_s]
+        self._end_ned_m = c.hover_ned_m
+        self._end_yaw_rad = c.yaw_rad
+        self._max_lag_s = c.ekf_lag_s
+        if traj is None:
+            durations.append(c.hover_s)
+        else:
+            durations.append(c.settle_s)
+            for name, d in traj.phases():
+                names.append(name)
+                durations.append(d)
+            names.append("hover")
+            durations.append(c.hover_s)
+            self._traj_t0_s = c.ground_s + c.climb_s + c.settle_s
+            self._traj_t1_s = self._traj_t0_s + traj.duration_s
+            # the reference at every step of the trajectory, computed once
+            self._ref_k0 = math.floor(self._traj_t0_s / c.dt_s)
+            k1 = math.ceil(self._traj_t1_s / c.dt_s) + 1
+            t = np.arange(self._ref_k0, k1 + 1) * c.dt_s - self._traj_t0_s
+            self._ref = traj.sample(t)
+            self._ref_speed = np.linalg.norm(self._ref.velocity_ned_m_s, axis=1)
+            self._ref_accel = np.linalg.norm(self._ref.accel_ned_m_s2, axis=1)
+            end = traj.end
+            self._end_ned_m = end.position_ned_m[0]
+            self._end_yaw_rad = float(end.yaw_rad[0])
+            self._max_lag_s = c.ekf_lag_s + c.ekf_lag_s_per_m_s * float(self._ref_speed.max())
+        names.append("descend")
+        durations.append(c.descend_s)
+        self._edges = np.cumsum(durations)
+        self._names = tuple(names)
+        self._descend_t0_s = float(self._edges[-2])
+        self.duration_s = float(self._edges[-1]) + c.ground_after_s
+        e = self._end_ned_m
+        self._ground_end_ned_m = np.array([e[0], e[1], -c.ground_clearance_m])
+
+    def phase(self, t_s: float | None = None) -> str:
         t = self.t_s if t_s is None else t_s
-        edges = np.cumsum([c.ground_s, c.climb_s, c.hover_s, c.descend_s])
-        names = ("ground", "climb", "hover", "descend")
-        for edge, name in zip(edges, names, strict=True):
+        for edge, name in zip(self._edges, self._names, strict=True):
             if t < edge:
                 return name
         return "landed"
+
+    def phases(self) -> list[tuple[str, float]]:
+        """(name, start time) of each phase of the plan, "landed" last."""
+        starts = [0.0, *(float(e) for e in self._edges)]
+        return list(zip((*self._names, "landed"), starts, strict=True))
+
+    def _in_trajectory(self) -> bool:
+        return self.trajectory is not None and self._traj_t0_s <= self.t_s < self._traj_t1_s
 
     def _target(self) -> np.ndarray:
         c = self.config
@@ -245,9 +397,24 @@ class VehicleSim:
             f = (self.t_s - c.ground_s) / c.climb_s
             return ground + (hover - ground) * (0.5 - 0.5 * math.cos(math.pi * f))
         if phase == "descend":
-            f = (self.t_s - c.hover_start_s - c.hover_s) / c.descend_s
-            return hover + (ground - hover) * (0.5 - 0.5 * math.cos(math.pi * f))
+            if self.trajectory is None:
+                f = (self.t_s - c.hover_start_s - c.hover_s) / c.descend_s
+            else:
+                f = (self.t_s - self._descend_t0_s) / c.descend_s
+            end, down = self._end_ned_m, self._ground_end_ned_m
+            return end + (down - end) * (0.5 - 0.5 * math.cos(math.pi * f))
+        if phase == "landed":
+            return self._ground_end_ned_m
+        if phase == "hover" and self.trajectory is not None and self.t_s >= self._traj_t1_s:
+            return self._end_ned_m
         return hover if phase == "hover" else ground
+
+    def _yaw_target(self) -> float:
+        if self.trajectory is None or self.t_s < self._traj_t0_s:
+            return self.config.yaw_rad
+        if self.t_s >= self._traj_t1_s:
+            return self._end_yaw_rad
+        return float(self._ref.yaw_rad[self.k - self._ref_k0])
 
     # --- dynamics -------------------------------------------------------------------
     def _step(self) -> None:
@@ -257,13 +424,28 @@ class VehicleSim:
         flying = phase in ("climb", "hover", "descend")
         self.wind = _ou_step(self.wind, c.gust_tau_s, np.array(c.gust_std_m_s), dt, n[0:3])
         self.torque = _ou_step(self.torque, c.torque_tau_s, c.torque_std_rad_s2, dt, n[3:6])
+        flying = flying or phase in self._names[3:-1]  # the trajectory and its hover
+        self._ref_speed_m_s = self._ref_accel_m_s2 = 0.0
+        if flying and self._in_trajectory():
+            # ArduPilot's position controller (AC_PosControl) feeds the reference's
+            # velocity and acceleration forward of its position and velocity errors
+            # (docs/simulation.md, Trajectories).
+            j = self.k - self._ref_k0
+            ref = self._ref
+            a_cmd = (
+                c.pos_kp * (ref.position_ned_m[j] - self.p)
+                + c.pos_kd * (ref.velocity_ned_m_s[j] - self.v)
+                + ref.accel_ned_m_s2[j]
+            )
+            self._ref_speed_m_s = float(self._ref_speed[j])
+            self._ref_accel_m_s2 = float(self._ref_accel[j])
+        elif flying:
+            a_cmd = c.pos_kp * (self._target() - self.p) - c.pos_kd * self.v
         if flying:
-            target = self._target()
-            a_cmd = c.pos_kp * (target - self.p) - c.pos_kd * self.v
             yaw = self.e[2]
             ax_b = math.cos(yaw) * a_cmd[0] + math.sin(yaw) * a_cmd[1]
             ay_b = -math.sin(yaw) * a_cmd[0] + math.cos(yaw) * a_cmd[1]
-            e_cmd = np.array([ay_b / GRAVITY_M_S2, -ax_b / GRAVITY_M_S2, c.yaw_rad])
+            e_cmd = np.array([ay_b / GRAVITY_M_S2, -ax_b / GRAVITY_M_S2, self._yaw_target()])
             e_cmd[:2] = np.clip(e_cmd[:2], -0.35, 0.35)
             w2, zw = c.att_omega_n**2, 2 * c.att_zeta * c.att_omega_n
             dde = w2 * (e_cmd - self.e) - zw * self.de + self.torque
@@ -276,11 +458,11 @@ class VehicleSim:
             self.a = R @ np.array([0.0, 0.0, -thrust]) + G_NED + drag
             self.v = self.v + self.a * dt
             self.p = self.p + self.v * dt
-            if phase == "descend" and self.p[2] > c.ground_ned_m[2]:
-                self.p[2], self.v[:] = c.ground_ned_m[2], 0.0
+            if phase == "descend" and self.p[2] > self._ground_end_ned_m[2]:
+                self.p[2], self.v[:] = self._ground_end_ned_m[2], 0.0
         else:  # on the floor: rotors off, held still
             self.p = c.ground_ned_m.copy() if phase == "ground" else self.p
-            self.p[2] = c.ground_ned_m[2]
+            self.p[2] = self._ground_end_ned_m[2]
             self.v[:] = 0.0
             self.de[:] = 0.0
             self.e[2] = c.yaw_rad if phase == "ground" else self.e[2]
@@ -309,6 +491,8 @@ class VehicleSim:
 
     def _ekf_step(self, dt: float, n: np.ndarray) -> None:
         c = self.config
+        speed, accel = self._ref_speed_m_s, self._ref_accel_m_s2
+        self._ekf_lag_now_s = c.ekf_lag_s + c.ekf_lag_s_per_m_s * speed
         self.ekf_err_v = _ou_step(self.ekf_err_v, c.ekf_tau_s, c.ekf_vel_std_m_s, dt, n[0:3])
         self.ekf_err_e = _ou_step(self.ekf_err_e, c.ekf_tau_s, c.ekf_att_std_rad, dt, n[3:6])
         self._ekf_gm_p = _ou_step(
@@ -316,7 +500,16 @@ class VehicleSim:
         )
         self.ekf_err_p_drift = self.ekf_err_p_drift + self.ekf_err_v * dt
         if self.t_s >= self._next_aiding_s:  # a motion-capture fix: the drift is reset
+            # In motion, a second error of each fix, Gauss-Markov from fix to fix, its
+            # std growing with speed and acceleration (docs/simulation.md, EKF).
+            phi = math.exp(-1 / (c.ekf_aiding_hz * c.ekf_tau_s))
+            self._ekf_motion_unit = phi * self._ekf_motion_unit + math.sqrt(
+                1 - phi * phi
+            ) * self._motion_rng.standard_normal(3)
+            extra_std = c.ekf_pos_std_m_per_m_s * speed + c.ekf_pos_std_m_per_m_s2 * accel
             self.ekf_err_p_held = self._ekf_gm_p.copy()
+            if extra_std > 0:
+                self.ekf_err_p_held += extra_std * self._ekf_motion_unit
             self.ekf_err_p_drift = np.zeros(3)
             self._next_aiding_s += 1 / c.ekf_aiding_hz
 
@@ -326,7 +519,8 @@ class VehicleSim:
             self._step()
 
     def outputs(self) -> Outputs:
-        p_lag, v_lag, e_lag, w_lag = self._history[0]
+        lag_steps = max(1, round(self._ekf_lag_now_s / self.config.dt_s) + 1)
+        p_lag, v_lag, e_lag, w_lag = self._history[max(0, len(self._history) - lag_steps)]
         lever = euler_zyx_to_matrix(*self.e) @ np.array(self.config.lever_arm_frd_m)
         return Outputs(
             t_s=self.t_s,
