@@ -186,8 +186,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
         raise UsageError(f"--duration must be 5 to 3600 s of hover, got {args.duration}")
     if not 0 <= args.seed < 2**62:  # the simulators take seed + 1, seed + 1000
         raise UsageError(f"--seed must be in 0..2**62-1, got {args.seed}")
+    flown = _demo_trajectory(args)
     if args.offline:
         from liveris.lab.demo import run_offline_demo
+
+        if flown:
+            raise UsageError(f"--{flown[0][0].replace('_', '-')}: the offline demo is a hover")
 
         return run_offline_demo(ris, args.duration, args.seed, predictor.fixed_t_pred_s)
     import datetime
@@ -217,8 +221,38 @@ def cmd_demo(args: argparse.Namespace) -> int:
         solver=ris.solver,
         seed=args.seed,
         t_pred=str(predictor.t_pred_s),
+        trajectory=flown,
     )
+    try:  # a recording to fly again is read here, before any process starts
+        plan.airborne_s()
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     return run_demo(plan)
+
+
+DEMO_TRAJECTORY_FLAGS = ("trajectory", "speed_m_s", "yaw", "laps", "waypoints", "path")
+
+
+def _demo_trajectory(args: argparse.Namespace) -> tuple[tuple[str, Any], ...]:
+    """The demo's trajectory flags as sim-uav's vehicle fields, checked as sim-uav
+    checks them (one line naming the flag)."""
+    given = {k: getattr(args, k) for k in DEMO_TRAJECTORY_FLAGS if hasattr(args, k)}
+    if not given:
+        return ()
+    from liveris.kernel.config import ConfigError
+    from liveris.lab.sim.services import SimUavSettings
+
+    try:
+        vehicle = from_args(SimUavSettings, "sim_uav", args).vehicle_config()
+    except ConfigError as exc:
+        raise UsageError(str(exc).removeprefix("sim_uav.")) from None
+    fields = ("trajectory", "speed_m_s", "yaw_mode", "laps", "waypoints", "path")
+    out = [(f, getattr(vehicle, f)) for f in fields]
+    return tuple(
+        (f, str(Path(v).resolve()) if f in ("waypoints", "path") else v)
+        for f, v in out
+        if v is not None
+    )
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -705,6 +739,7 @@ def _add_commands(sub: Any) -> None:
         help="paper: five phases alternate/active/.../alternate",
     )
     p.add_argument("--flight", choices=("active", "static"), default="active")
+    _add_demo_trajectory_flags(p)
     ris_flags["--solver"].add_to(p)
     p.add_argument("--out", help="output folder (default runs/<date-time>)")
     p.add_argument("--seed", type=int, default=1)
@@ -715,6 +750,25 @@ def _add_commands(sub: Any) -> None:
         help="no processes: both cores on a synthetic hover, in this process",
     )
     p.set_defaults(func=cmd_demo)
+
+
+def _add_demo_trajectory_flags(p: argparse.ArgumentParser) -> None:
+    """sim-uav's trajectory flags (docs/simulation.md, Trajectories), without loading
+    the simulator to build the parser."""
+    from liveris.lab.sim.trajectory import TRAJECTORIES
+
+    s = argparse.SUPPRESS
+    p.add_argument(
+        "--trajectory",
+        choices=TRAJECTORIES,
+        default=s,
+        help="after a settling hover, before the hover (default hover)",
+    )
+    p.add_argument("--speed-m-s", type=finite_float, default=s, help="0.2 to 2 (default 0.5)")
+    p.add_argument("--yaw", choices=("fixed", "travel"), default=s, help="(default fixed)")
+    p.add_argument("--laps", type=int, default=s, help="of the trajectory (default 1)")
+    p.add_argument("--waypoints", metavar="FILE", default=s, help="CSV or TOML of waypoints")
+    p.add_argument("--path", metavar="FILE", default=s, help="a .mcap or .bin to fly again")
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:

@@ -14,6 +14,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -22,6 +23,8 @@ from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import ProcessGroup, free_port
 from liveris.kernel.scenarios import Scenario
 from liveris.kernel.service import query_status
+from liveris.lab.sim.paths import flight_trajectory
+from liveris.lab.sim.vehicle import VehicleConfig
 from schemas import keys
 from schemas.messages import Solver
 from services.predictor.core import DEFAULT_T_PRED_S
@@ -47,12 +50,39 @@ class DemoPlan:
     climb_s: float = 3.0
     descend_s: float = 3.0
     t_pred: str = str(DEFAULT_T_PRED_S)  # or "auto"
+    # What the vehicle flies after a settling hover (VehicleConfig's fields of the same
+    # names; docs/simulation.md, Trajectories): (("trajectory", "figure8"), ...)
+    trajectory: tuple[tuple[str, Any], ...] = ()
 
     @property
     def phases(self) -> tuple[str, ...]:
         if self.schedule == "none":
             return (self.flight,)
         return SCHEDULES[self.flight]
+
+    def vehicle(self) -> VehicleConfig:
+        """The vehicle sim-uav flies (sim.toml's table)."""
+        return VehicleConfig(
+            seed=self.seed,
+            ground_s=self.ground_s,
+            climb_s=self.climb_s,
+            hover_s=self.hover_s,
+            descend_s=self.descend_s,
+            ground_after_s=1.0,
+            target_nwu_m=self.scenario.ris_target_nwu_m,
+            **dict(self.trajectory),
+        )
+
+    def airborne_s(self) -> float:
+        """From the first hover to the descent: the span the schedule's phases share
+        (the hover, or the settling hover, the trajectory and the hover after it)."""
+        vehicle = self.vehicle()
+        traj = flight_trajectory(vehicle)
+        return self.hover_s if traj is None else vehicle.settle_s + traj.duration_s + self.hover_s
+
+
+def _toml_value(v: Any) -> str:
+    return json.dumps(v) if isinstance(v, str) else repr(v)
 
 
 def _write_sim_config(plan: DemoPlan) -> Path:
@@ -64,6 +94,7 @@ def _write_sim_config(plan: DemoPlan) -> Path:
         f"seed = {plan.seed}\nground_s = {plan.ground_s}\nclimb_s = {plan.climb_s}\n"
         f"hover_s = {plan.hover_s}\ndescend_s = {plan.descend_s}\nground_after_s = 1.0\n"
         f"target_nwu_m = [{t[0]}, {t[1]}, {t[2]}]\n"
+        + "".join(f"{k} = {_toml_value(v)}\n" for k, v in plan.trajectory)
     )
     return path
 
@@ -106,9 +137,15 @@ def run_demo(plan: DemoPlan) -> int:
     fc_tty, ris_tty = plan.out / "fc.tty", plan.out / "ris.tty"
     sim_cfg = _write_sim_config(plan)
     name = plan.scenario.name
+    kind = dict(plan.trajectory).get("trajectory", "hover")
+    flown = (
+        f"{plan.hover_s:.0f} s hover"
+        if kind == "hover"
+        else f"{kind}, then {plan.hover_s:.0f} s hover"
+    )
     print(
         f"demo: scenario ({name}) {plan.scenario.title}, {plan.flight} flight, "
-        f"{plan.hover_s:.0f} s hover, phases {'/'.join(plan.phases)}; output in {plan.out}"
+        f"{flown}, phases {'/'.join(plan.phases)}; output in {plan.out}"
     )
     router = zenoh.open(
         BusOptions(listen=(endpoint,), mode="router", multicast_scouting=False).zenoh_config()
@@ -168,7 +205,7 @@ def run_demo(plan: DemoPlan) -> int:
     if failed:
         print(f"demo: FAILED: {failed}", file=sys.stderr)
         return EXIT_FAILED
-    return summarize(recording, plan.out)
+    return summarize(recording, plan.out, "hover" if kind == "hover" else f"hover, {kind}, hover")
 
 
 def _fly(
@@ -177,6 +214,9 @@ def _fly(
     """Drive the modes along the flight; returns why it failed, or None."""
     deadline = time.monotonic() + 30 + plan.ground_s + plan.climb_s
     put_mode = lambda mode: session.put(bus.key("ris/mode"), mode)  # noqa: E731
+    # The schedule's phases share the hover, or the settling hover, the trajectory and
+    # the hover after it: the flight plan's names between climb and descent.
+    airborne_s = plan.airborne_s()
     hover_t0: float | None = None
     phase_i = -1
     last_print = 0.0
@@ -188,11 +228,12 @@ def _fly(
         if watch.phase == "hover" and hover_t0 is None:
             hover_t0 = now
         if hover_t0 is not None:
-            i = min(int((now - hover_t0) / (plan.hover_s / len(plan.phases))), len(plan.phases) - 1)
-            if i != phase_i and watch.phase == "hover":
+            i = min(int((now - hover_t0) / (airborne_s / len(plan.phases))), len(plan.phases) - 1)
+            if i != phase_i and watch.phase not in ("ground", "climb", "descend", "landed"):
                 phase_i = i
                 put_mode(plan.phases[i])
-                print(f"demo: hover phase {i + 1}/{len(plan.phases)}: {plan.phases[i]}")
+                during = "" if watch.phase == "hover" else f" during {watch.phase}"
+                print(f"demo: hover phase {i + 1}/{len(plan.phases)}: {plan.phases[i]}{during}")
         elif now > deadline:
             return "the simulated vehicle never reached the hover"
         if watch.phase in ("descend", "landed") and phase_i >= 0:
@@ -215,7 +256,9 @@ def _fly(
     return None
 
 
-def summarize(mcap_path: Path, out_dir: Path) -> int:
+def summarize(mcap_path: Path, out_dir: Path, flown: str = "hover") -> int:
+    """The demo's figures over the window from the first hover to the descent
+    (``flown`` names what it holds)."""
     rec = load(mcap_path)
     window = hover_window(rec)
     if window is None:
@@ -240,7 +283,7 @@ def summarize(mcap_path: Path, out_dir: Path) -> int:
             "skipped malformed samples: "
             + ", ".join(f"{t} {n} ({rec.skip_reasons[t]})" for t, n in sorted(rec.skipped.items()))
         )
-    print("\nRIS position prediction error vs motion capture (hover)")
+    print(f"\nRIS position prediction error vs motion capture ({flown})")
     for method in ("forward", "last_ekf"):
         p = pred.get(method)
         if p:
@@ -256,7 +299,7 @@ def summarize(mcap_path: Path, out_dir: Path) -> int:
     def db(x: object) -> str:
         return f"{x:.2f} dB" if isinstance(x, float) else "-"
 
-    print("\nS21 at the carrier (hover)")
+    print(f"\nS21 at the carrier ({flown})")
     levels = [
         ("active", s21["active_avg_db"]),
         ("static", s21["static_avg_db"]),

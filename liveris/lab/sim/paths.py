@@ -116,8 +116,10 @@ def load_recorded(path: str | Path, lever_arm_frd_m: Sequence[float]) -> Recorde
 
         try:
             states = read_bin(p)
-        except (SourceFormatError, OSError) as exc:
-            raise ValueError(f"{where}: {exc}") from None
+        except SourceFormatError as exc:  # names the file
+            raise ValueError(f"path (--path): {exc}") from None
+        except OSError as exc:
+            raise ValueError(f"{where}: {exc.strerror or exc}") from None
         t = np.array([s.t_rx_ns for s in states], dtype=np.int64)
         pos = np.array([s.position_ned_m for s in states], dtype=float).reshape(-1, 3)
         yaw = np.array([s.attitude_ned_rad[2] for s in states], dtype=float)
@@ -141,8 +143,10 @@ def load_recorded(path: str | Path, lever_arm_frd_m: Sequence[float]) -> Recorde
                 t_l.append(pose.t_ns)
                 pos_l.append(body)
                 yaw_l.append(-yaw_nwu)
-        except (RecordingError, OSError) as exc:
-            raise ValueError(f"{where}: {exc}") from None
+        except RecordingError as exc:  # names the file
+            raise ValueError(f"path (--path): {exc}") from None
+        except OSError as exc:
+            raise ValueError(f"{where}: {exc.strerror or exc}") from None
         t = np.array(t_l, dtype=np.int64)
         pos = np.array(pos_l, dtype=float).reshape(-1, 3)
         yaw = np.array(yaw_l, dtype=float)
