@@ -231,3 +231,136 @@ def test_sim_vna_counts_a_pattern_for_another_board(
             bus.put("ris/latched", '{"t_ns": 1, "hex": "FFFF"}')
         assert until(lambda: vna.status()["malformed"] == 3)
     assert "Traceback" not in capfd.readouterr().err
+
+
+# --- trajectories (docs/simulation.md, Trajectories) ---------------------------------
+CALM = {"gust_std_m_s": (0.0, 0.0, 0.0), "torque_std_rad_s2": 0.0}
+SHORT = {"ground_s": 0.5, "climb_s": 2.0, "settle_s": 2.0, "hover_s": 1.0}
+
+
+def fly_trajectory(c: VehicleConfig, until_phase_ends: str, rate_hz: float = 100.0):
+    """(outputs, reference at each) through the end of the phase named."""
+    sim = VehicleSim(c)
+    starts = dict((n, t) for n, t in reversed(sim.phases()))  # a name's first start
+    names = [n for n, _ in sim.phases()]
+    t_end = sim.phases()[names.index(until_phase_ends) + 1][1]
+    out, ref = [], []
+    for k in range(1, int(t_end * rate_hz)):
+        sim.advance_to(k / rate_hz)
+        out.append(sim.outputs())
+        j = min(max(sim.k - sim._ref_k0, 0), len(sim._ref.yaw_rad) - 1)
+        ref.append((sim._ref.position_ned_m[j], sim._ref.velocity_ned_m_s[j]))
+    return sim, starts, out, ref
+
+
+def test_trajectory_flight_plan_names_each_phase() -> None:
+    sim = VehicleSim(VehicleConfig(trajectory="line", **SHORT))
+    assert [n for n, _ in sim.phases()] == [
+        "ground", "climb", "hover", "line-out", "line", "line-back", "hover", "descend", "landed"
+    ]  # fmt: skip
+    assert sim.duration_s == pytest.approx(sim.phases()[-1][1] + sim.config.ground_after_s)
+
+
+def test_line_is_tracked_with_the_pd_loops_ramp_error() -> None:
+    """At a constant velocity v the error e = p_ref - p obeys (small angles, the attitude
+    loop settled) e'' + kd e' + kp e = k_drag v: the drag that nothing feeds forward
+    leaves e = k_drag v / kp behind, along the track."""
+    v = 1.0
+    c = VehicleConfig(trajectory="line", speed_m_s=v, line_length_m=16.0, **SHORT, **CALM)
+    _, starts, out, ref = fly_trajectory(c, "line-out")
+    t0 = starts["line-out"] + 5.0  # the cruise, 3.4 s after the ramp: the loop settled
+    cruise = [(o, r) for o, r in zip(out, ref, strict=True) if t0 <= o.t_s < t0 + 2.0]
+    e = np.array([r[0] - o.true_position_ned_m for o, r in cruise])
+    assert np.allclose([np.linalg.norm(r[1]) for _, r in cruise], v)
+    assert np.median(e[:, 0]) == pytest.approx(c.drag_per_s * v / c.pos_kp, rel=0.03)
+    assert np.abs(e[:, 1:]).max() < 0.002
+
+
+def test_circle_is_tracked_as_the_closed_loop_says() -> None:
+    """Linearised: p'' = H(s) (kp e + kd e' + a_ref) - k_drag p', H the attitude loop's
+    w^2 / (s^2 + 2 zeta w s + w^2); so e / p_ref = (s^2 (1 - H) + k_drag s) / (s^2 +
+    k_drag s + H (kp + kd s)), at s = j v / r on the circle."""
+    r, v = 1.5, 1.0
+    c = VehicleConfig(trajectory="circle", speed_m_s=v, radius_m=r, laps=2, **SHORT, **CALM)
+    _, starts, out, ref = fly_trajectory(c, "circle")
+    s = 1j * v / r
+    w, z = c.att_omega_n, c.att_zeta
+    h = w**2 / (s**2 + 2 * z * w * s + w**2)
+    k = c.drag_per_s
+    gain = abs((s**2 * (1 - h) + k * s) / (s**2 + k * s + h * (c.pos_kp + c.pos_kd * s)))
+    t0 = starts["circle"] + 2 * math.pi * r / v  # the second lap
+    e = [
+        np.linalg.norm(rf[0] - o.true_position_ned_m)
+        for o, rf in zip(out, ref, strict=True)
+        if t0 <= o.t_s < t0 + 5.0
+    ]
+    assert np.median(e) == pytest.approx(r * gain, rel=0.05)  # 4.8 cm
+    assert np.ptp(e) < 0.1 * r * gain  # steady: the same error all round
+
+
+@pytest.fixture(scope="module")
+def travel_flight():
+    """40 m of line at 1 m/s, 2 rad from north, facing the way it goes: its first 20 m."""
+    c = VehicleConfig(
+        trajectory="line",
+        speed_m_s=1.0,
+        yaw_mode="travel",
+        line_length_m=40.0,
+        line_heading_rad=2.0,
+        **SHORT,
+    )
+    return c, *fly_trajectory(c, "line-out", rate_hz=1000.0)
+
+
+def test_travel_yaw_faces_the_velocity_in_flight(travel_flight) -> None:
+    _, _, starts, out, _ = travel_flight
+    t0 = starts["line-out"] + 6.0  # a turn of 2 rad (3 s), the ramp (0.8 s): the cruise
+    cruise = [o for o in out if t0 <= o.t_s < t0 + 15.0]
+    heading = [math.atan2(o.true_velocity_ned_m_s[1], o.true_velocity_ned_m_s[0]) for o in cruise]
+    yaw = [o.true_attitude_ned_rad[2] for o in cruise]
+    assert np.median(yaw) == pytest.approx(2.0, abs=0.01)  # the line's heading
+    # the gusts swing the velocity (up to 0.15 m/s across the track at 1 m/s), the yaw
+    # holds the reference's: it faces the way the vehicle goes, give or take that
+    miss = np.abs(np.subtract(yaw, heading))
+    assert np.median(miss) < 0.05 and miss.max() < 0.2
+
+
+def test_ekf_degrades_with_speed_as_its_model_says(travel_flight) -> None:
+    """At 1 m/s the lag is ekf_lag_s + 5 ms/(m/s) and each fix carries a second error,
+    std 10 mm/(m/s): per axis sqrt(2^2 + 10^2) = 10.2 mm against the hover's 2 mm."""
+    c, _, starts, out, _ = travel_flight
+    v = 1.0
+    t0 = starts["line-out"] + 6.0
+    idx = [i for i, o in enumerate(out) if t0 <= o.t_s < t0 + 15.0]
+    ekf = np.array([out[i].ekf_position_ned_m for i in idx])
+    true = np.array([out[i].true_position_ned_m for i in idx])
+    vel = np.array([out[i].true_velocity_ned_m_s for i in idx])
+    along = vel.mean(axis=0) / np.linalg.norm(vel.mean(axis=0))
+    lag_s = -np.mean((ekf - true) @ along) / np.mean(np.linalg.norm(vel, axis=1))
+    assert lag_s == pytest.approx(c.ekf_lag_s + c.ekf_lag_s_per_m_s * v, abs=0.002)
+    shift = round((c.ekf_lag_s + c.ekf_lag_s_per_m_s * v) * 1000)  # samples at 1 kHz
+    lagged = np.array([out[i - shift].true_position_ned_m for i in idx])
+    std = (ekf - lagged).std(axis=0)
+    want = math.hypot(c.ekf_pos_std_m, c.ekf_pos_std_m_per_m_s * v)
+    assert np.sqrt(np.mean(std**2)) == pytest.approx(want, rel=0.25)
+    # hover: test_hover_wanders_like_reference_section_5 finds ekf_pos_std_m there
+
+
+def test_tracking_with_gusts_stays_within_the_documented_bound() -> None:
+    """docs/simulation.md, Trajectories: the calm flight's error plus the hover's wander
+    (sigma_xy <= 5 cm a axis): the horizontal error stays under e_calm + 3 * 5 * sqrt(2)
+    cm; at 2 m/s on the circle e_calm is the closed loop's r |E(j v / r)| = 4.6 cm."""
+    r, v = 1.5, 2.0
+    c = VehicleConfig(trajectory="circle", speed_m_s=v, radius_m=r, **SHORT)
+    _, starts, out, ref = fly_trajectory(c, "circle")
+    s = 1j * v / r
+    w, z = c.att_omega_n, c.att_zeta
+    h = w**2 / (s**2 + 2 * z * w * s + w**2)
+    k = c.drag_per_s
+    e_calm = r * abs((s**2 * (1 - h) + k * s) / (s**2 + k * s + h * (c.pos_kp + c.pos_kd * s)))
+    e = [
+        np.linalg.norm((rf[0] - o.true_position_ned_m)[:2])
+        for o, rf in zip(out, ref, strict=True)
+        if o.t_s >= starts["circle-in"]
+    ]
+    assert max(e) < e_calm + 3 * 0.05 * math.sqrt(2)
