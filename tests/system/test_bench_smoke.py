@@ -113,3 +113,8 @@ def test_alignment_bench(tmp_path: Path) -> None:
         "bench/alignment.py", "--seeds", "1", "--lags-ms", "20", "--hover-s", "8", tmp=tmp_path
     )
     assert "median |error|: rates" in out
+
+
+def test_trajectory_bench(tmp_path: Path) -> None:
+    out = run("bench/trajectory.py", "--short", "--seeds", "1", tmp=tmp_path)
+    assert out.splitlines()[1].startswith("line") and out.splitlines()[2].startswith("circle")
