@@ -91,7 +91,7 @@ def simulate(config: LabFlightConfig = LabFlightConfig()) -> LabFlight:
     c = config
     sim = VehicleSim(c.vehicle)
     dt_s = c.vehicle.dt_s
-    steps = round(c.vehicle.duration_s / dt_s)
+    steps = round(sim.duration_s / dt_s)  # with its trajectory, if it flies one
     every = {
         "ekf": max(1, round(1 / (c.ekf_rate_hz * dt_s))),
         "imu": max(1, round(1 / (c.imu_rate_hz * dt_s))),
