@@ -215,23 +215,36 @@ TIME_SPIKE_US = 1_000_000
 _NEIGHBOURS = 9
 
 
+# Rows checked at a time: the checks' temporaries stay a few tens of MB whatever the log
+# (a 500 MB log of IMU records at 500 Hz holds 8.4 million of them).
+_CHUNK = 1 << 20
+
+
 def _time_spikes(t_us: np.ndarray) -> np.ndarray:
     """Which records' times lie far from their neighbours' (True: left out)."""
-    if len(t_us) < 3:
-        return np.zeros(len(t_us), dtype=bool)
+    n = len(t_us)
+    out = np.zeros(n, dtype=bool)
+    if n < 3:
+        return out
     half = _NEIGHBOURS // 2
-    padded = np.pad(t_us.astype(np.float64), half, mode="edge")
-    windows = np.lib.stride_tricks.sliding_window_view(padded, _NEIGHBOURS)
-    med = np.median(windows, axis=1)
-    return np.abs(t_us - med) > TIME_SPIKE_US
+    padded = np.pad(t_us, half, mode="edge")
+    for a in range(0, n, _CHUNK):
+        b = min(n, a + _CHUNK)
+        windows = np.lib.stride_tricks.sliding_window_view(padded[a : b + 2 * half], _NEIGHBOURS)
+        med = np.median(windows, axis=1)
+        out[a:b] = np.abs(t_us[a:b] - med) > TIME_SPIKE_US
+    return out
 
 
 def _out_of_bounds(values: np.ndarray, bounds: Sequence[float]) -> np.ndarray:
     """Rows with a value not finite or past its column's bound (the schema's LIMITS)."""
+    out = np.zeros(len(values), dtype=bool)
+    limit = np.asarray(bounds)
     with np.errstate(invalid="ignore"):
-        return ~(
-            np.isfinite(values).all(axis=1) & (np.abs(values) <= np.asarray(bounds)).all(axis=1)
-        )
+        for a in range(0, len(values), _CHUNK):
+            v = values[a : a + _CHUNK]
+            out[a : a + _CHUNK] = ~(np.isfinite(v).all(axis=1) & (np.abs(v) <= limit).all(axis=1))
+    return out
 
 
 def _keep(left_out: dict[str, int], kind: str, bad: np.ndarray, why: str) -> np.ndarray:
@@ -279,7 +292,11 @@ def read_bin_log(path: str | Path, progress: dataflash.ProgressFn | None = None)
     left_out: dict[str, int] = {}
     t_ekf_us = _time_us(ekf, kind, path)
     t_imu_us = _time_us(imu, "IMU", path)
-    imu_values = _columns(imu, "IMU", ("AccX", "AccY", "AccZ", "GyrX", "GyrY", "GyrZ"), path)
+    # float32, as the log holds them: the IMU is most of a log's wanted records
+    imu_values = _columns(
+        imu, "IMU", ("AccX", "AccY", "AccZ", "GyrX", "GyrY", "GyrZ"), path, np.float32
+    )
+    del imu, log.columns["IMU"]  # the reader's columns, as large again: gone now
     ok = _keep(
         left_out,
         "IMU",
@@ -303,7 +320,7 @@ def read_bin_log(path: str | Path, progress: dataflash.ProgressFn | None = None)
         att = np.radians(_columns(ekf, kind, ("Roll", "Pitch", "Yaw"), path))
         att[:, 2] = np.arctan2(np.sin(att[:, 2]), np.cos(att[:, 2]))  # yaw in (-pi, pi]
     ekf_values = np.hstack([pos, vel, att])
-    del pos, vel, att
+    del pos, vel, att, ekf, log
     bounds = [POSITION_LIMIT_M] * 3 + [100.0] * 3 + [2 * math.pi] * 3
     ok = _keep(
         left_out,
@@ -318,7 +335,7 @@ def read_bin_log(path: str | Path, progress: dataflash.ProgressFn | None = None)
     if not len(t_ekf):
         raise SourceFormatError(f"{path}: no {kind} record with usable values")
     latest_imu = np.maximum(np.searchsorted(t_imu, t_ekf, side="right") - 1, 0)
-    values = np.hstack([ekf_values, imu_values[latest_imu]])
+    values = np.hstack([ekf_values, imu_values[latest_imu].astype(np.float64)])
     states = StateColumns(t_ekf, t_imu[latest_imu], values)
     return BinRead(states, damage, t_imu, imu_values[:, 3:6], params, left_out)
 
@@ -348,14 +365,18 @@ def _time_us(cols: dict[str, np.ndarray], kind: str, path: str | Path) -> np.nda
 
 
 def _columns(
-    cols: dict[str, np.ndarray], kind: str, names: Sequence[str], path: str | Path
+    cols: dict[str, np.ndarray],
+    kind: str,
+    names: Sequence[str],
+    path: str | Path,
+    dtype: type = np.float64,
 ) -> np.ndarray:
-    """The named columns side by side as float64, (records, len(names))."""
+    """The named columns side by side, (records, len(names))."""
     missing = [n for n in names if n not in cols or cols[n].ndim != 1]
     if missing:
         raise SourceFormatError(f"{path}: {kind} records without a column {missing[0]}")
     with np.errstate(invalid="ignore", over="ignore"):  # a signalling NaN: left out later
-        return np.column_stack([cols[n].astype(np.float64) for n in names])
+        return np.column_stack([cols[n].astype(dtype) for n in names])
 
 
 # --- CSV helpers -------------------------------------------------------------------------
