@@ -331,9 +331,60 @@ def figure_errors(
 
 
 # (file suffix, caption, figure) in the report's order
+TRACKING_COLOR = {
+    "flown": "0.3",
+    "forward": METHOD_COLOR["forward"],
+    "last_ekf": METHOD_COLOR["last_ekf"],
+    "static": "tab:pink",
+    "off": "tab:purple",
+}
+
+
+def figure_tracking(
+    series: dict[str, Any], base: Path, flight: Flight, formats: Sequence[str]
+) -> list[Path]:
+    """The tracking loss over the flight (phases shaded) and its distribution per
+    method (docs/tracking.md); the off-state left out of the time panel, whose scale it
+    would set."""
+    from liveris.analysis.tracking import METHOD_TITLE as TITLE
+
+    tracking = series.get("tracking")
+    if not tracking:
+        return []
+    plt = _plt()
+    t_ns, losses = tracking["t_ns"], tracking["loss_db"]
+    t0 = series["t0_ns"]
+    fig, (ax, cdf) = plt.subplots(
+        1, 2, figsize=(TEXT_WIDTH_IN, 2.8), gridspec_kw={"width_ratios": [2.2, 1]}
+    )
+    for method, values in losses.items():
+        ok = np.isfinite(values)
+        if not ok.any():
+            continue
+        kw = {"color": TRACKING_COLOR[method], "label": TITLE[method]}
+        if method != "off":
+            ax.plot(_t(t_ns[ok], t0), values[ok], lw=0.6, **kw)
+        v = np.sort(values[ok])
+        cdf.plot(v, np.arange(1, len(v) + 1) / len(v), lw=0.9, **kw)
+    ax.set(xlabel=TIME_LABEL, ylabel="tracking loss (dB)")
+    ax.set_ylim(bottom=0)
+    _mark_phases(
+        [ax], {**series, "window": (int(t_ns[0]), int(t_ns[-1]))}, int(t_ns[0]), int(t_ns[-1])
+    )
+    cdf.set(xlabel="tracking loss (dB)", ylabel="fraction of instants", xscale="symlog")
+    cdf.set_xlim(left=0)
+    cdf.legend(loc="lower right")
+    title = (
+        f"Tracking loss: the optimum at the true pose less the pattern on the board "
+        f"({tracking['at']})\n{flight.label}"
+    )
+    return _finish(fig, title, base, formats, plt)
+
+
 FIGURES: tuple[tuple[str, str, Callable[..., list[Path]]], ...] = (
     ("s21", "S21 and RIS position over the flight", figure_s21),
     ("pose", "RIS pose, predicted and true", figure_pose),
     ("errors-time", "RIS pose prediction error over time", figure_error_time),
     ("errors", "Histograms of the RIS pose prediction errors", figure_errors),
+    ("tracking", "Tracking loss over the flight and its distribution", figure_tracking),
 )

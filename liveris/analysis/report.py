@@ -29,8 +29,11 @@ from liveris.analysis.evaluate import (
 )
 from liveris.analysis.figures import DEFAULT_FIGURE_FORMATS, FIGURES, Flight
 from liveris.analysis.sync import position_offset, switching_offset
+from liveris.analysis.tracking import METHOD_TITLE as TRACKING_TITLE
+from liveris.analysis.tracking import METHODS as TRACKING_METHODS
+from liveris.analysis.tracking import recording_tracking
 from liveris.kernel.mcap_io import RecordingError
-from liveris.kernel.ris import CARRIER_RANGE_HZ, DEFAULT_CARRIER_HZ
+from liveris.kernel.ris import CARRIER_RANGE_HZ, DEFAULT_CARRIER_HZ, RisGeometry, RisSettings
 from schemas import keys
 
 ROWS = [
@@ -189,9 +192,65 @@ def evaluate_flight(
         "skipped": dict(rec.skipped),
         "damage": None if rec.salvage is None or rec.salvage.intact else rec.salvage.describe(),
         "fc_alignment": fc_alignment(rec),
+        "tracking": _tracking_result(rec, window, t_pred_s, series),
         "gaps": gaps_summary(gaps, rec.states[0].t_ref_ns if rec.states else 0),
     }
     return result, series
+
+
+def _tracking_result(
+    rec: Recording, window: tuple[int, int], t_pred_s: float, series: dict[str, Any]
+) -> dict[str, Any] | None:
+    """The tracking loss (docs/tracking.md) per method and flight phase; the series
+    for the figures go into ``series``."""
+    ris, note = ris_settings_of(rec.metadata)
+    # The whole flight, not only the window of the paper's tables: the loss is reported
+    # per phase (ground, climb, hover, each leg of a trajectory).
+    span = (rec.states[0].t_ref_ns, rec.states[-1].t_ref_ns) if rec.states else window
+    tracking = recording_tracking(rec, ris, t_pred_s, span)
+    if tracking is None:
+        return None
+    series["tracking"] = tracking
+    return {
+        "at": tracking["at"],
+        "t_pred_s": t_pred_s,
+        "scenario": ris.scenario,
+        "solver": ris.solver,
+        "note": note or None,
+        "methods": tracking["summary"],
+    }
+
+
+def tracking_lines(result: dict[str, Any]) -> list[str]:
+    """The tracking-loss table of report.md: a row per phase, mean / p95 / max dB of
+    each method."""
+    t = result.get("tracking")
+    if not t:
+        return []
+    methods = [m for m in TRACKING_METHODS if m in t["methods"]]
+    segments = list(dict.fromkeys(seg for m in methods for seg in t["methods"][m]))
+    head = "| phase | " + " | ".join(TRACKING_TITLE[m] for m in methods) + " |"
+    lines = [
+        f"Tracking loss: the optimum's |h_eff| at the true pose less the |h_eff| of the "
+        f"pattern on the board, dB (mean / p95 / max, at {t['at']}; scenario "
+        f"{t['scenario']}, t_pred {t['t_pred_s'] * 1e3:g} ms"
+        + (f"; {t['note']}" if t["note"] else "")
+        + "). As flown: only while the optimum was on the board.",
+        "",
+        head,
+        "|---|" + "---:|" * len(methods),
+    ]
+    for seg in segments:
+        cells = []
+        for m in methods:
+            st = t["methods"][m].get(seg)
+            cells.append(
+                "-"
+                if not st or st["mean_db"] is None
+                else f"{st['mean_db']:.2f} / {st['p95_db']:.2f} / {st['max_db']:.2f}"
+            )
+        lines.append(f"| {seg} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def gaps_summary(gaps: dict[str, list[Gap]], t0_ns: int) -> dict[str, dict[str, Any]]:
@@ -275,6 +334,46 @@ FACTS = (
     ("solver", ("optimizer",), "settings.ris.solver"),
     ("t_pred_s", ("predictor",), "settings.t_pred_s"),
 )
+
+
+def ris_settings_of(metadata: dict[str, dict[str, str]]) -> tuple[RisSettings, str]:
+    """The [ris] table the flight was flown with, from the optimizer's (else the
+    simulated VNA's, the driver's) settings record; else the defaults, and a note
+    saying so: the tracking loss is computed for the scenario's antennas."""
+    for service in ("optimizer", "sim-vna", "ris-driver"):
+        record = metadata.get(SETTINGS_RECORD + service)
+        if not record:
+            continue
+        ris = {
+            k.removeprefix("settings.ris."): v
+            for k, v in record.items()
+            if k.startswith("settings.ris.")
+        }
+        try:
+
+            def value(key: str, ris: dict[str, str] = ris) -> Any:
+                try:
+                    return json.loads(ris[key])
+                except ValueError:
+                    return ris[key]  # a string is recorded as it is
+
+            geometry = {
+                k.removeprefix("geometry."): value(k) for k in ris if k.startswith("geometry.")
+            }
+            if "lever_arm_frd_m" in geometry:
+                geometry["lever_arm_frd_m"] = tuple(geometry["lever_arm_frd_m"])
+            kw: dict[str, Any] = {
+                k: value(k)
+                for k in ("scenario", "carrier_hz", "solver", "static_yaw_nwu_rad")
+                if k in ris
+            }
+            for k in ("tx_nwu_m", "rx_nwu_m"):
+                if ris.get(k) not in (None, "null"):
+                    kw[k] = tuple(value(k))
+            return RisSettings(geometry=RisGeometry(**geometry), **kw), ""
+        except (KeyError, TypeError, ValueError) as exc:
+            return RisSettings(), f"the recording's [ris] settings unreadable ({exc}): defaults"
+    return RisSettings(), "no [ris] settings in the recording: the defaults (scenario ii)"
 
 
 def run_facts(metadata: dict[str, dict[str, str]]) -> dict[str, str]:
@@ -412,6 +511,7 @@ def markdown(
             ]
         if r["skipped"]:
             lines += [f"Skipped malformed samples: {_skipped_text(r['skipped'])}.", ""]
+        lines += tracking_lines(r)
         if gl := gap_lines(r):
             lines += ["Gaps (times from the first state):", ""] + [f"- {x}" for x in gl] + [""]
         if r["damage"]:
@@ -497,6 +597,14 @@ def run_eval(
                 f"  S21 avg {_fmt(s['avg_db'], 'dB')}, gain avg {_fmt(s['gain_avg_db'], 'dB')},"
                 f" gain max {_fmt(s['gain_max_db'], 'dB')}"
             )
+        if r.get("tracking"):
+            whole = r["tracking"]["methods"]
+            parts = [
+                f"{TRACKING_TITLE[m]} {whole[m]['all']['mean_db']:.2f}"
+                for m in TRACKING_METHODS
+                if m in whole and whole[m].get("all", {}).get("mean_db") is not None
+            ]
+            print(f"  tracking loss, mean dB: {', '.join(parts)}")
         if r["sync"]:
             print(f"  VNA clock offset {r['sync']['offset_ms']:.0f} ms")
         if r["ekf_lag_ms"] is not None:
