@@ -118,3 +118,8 @@ def test_alignment_bench(tmp_path: Path) -> None:
 def test_trajectory_bench(tmp_path: Path) -> None:
     out = run("bench/trajectory.py", "--short", "--seeds", "1", tmp=tmp_path)
     assert out.splitlines()[1].startswith("line") and out.splitlines()[2].startswith("circle")
+
+
+def test_tracking_sweep_bench(tmp_path: Path) -> None:
+    doc = json.loads(run("bench/tracking_sweep.py", "--short", "--json", tmp=tmp_path))
+    assert {r["t_pred"] for r in doc["rows"]} == {"0", "13", "auto"}
