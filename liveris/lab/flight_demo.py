@@ -19,6 +19,9 @@ from typing import Any
 import zenoh
 
 from liveris.analysis.evaluate import hover_window, load, prediction_errors, s21_summary
+from liveris.analysis.report import ris_settings_of
+from liveris.analysis.tracking import METHOD_TITLE as TRACKING_TITLE
+from liveris.analysis.tracking import recording_tracking
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import ProcessGroup, free_port
 from liveris.kernel.scenarios import Scenario
@@ -266,10 +269,14 @@ def summarize(mcap_path: Path, out_dir: Path, flown: str = "hover") -> int:
         return EXIT_FAILED
     pred = prediction_errors(rec, window)
     s21 = s21_summary(rec, window)
+    ris, _ = ris_settings_of(rec.metadata)
+    span = (rec.states[0].t_ref_ns, rec.states[-1].t_ref_ns)
+    track = recording_tracking(rec, ris, DEFAULT_T_PRED_S, span)
     summary = {
         "recording": str(mcap_path),
         "prediction": pred,
         "s21": s21,
+        "tracking": track["summary"] if track else None,
         "topics": rec.counts,
         "skipped": rec.skipped,
     }
@@ -310,5 +317,21 @@ def summarize(mcap_path: Path, out_dir: Path, flown: str = "hover") -> int:
         f"  gain of optimal over off in alternation: avg {db(s21['gain_avg_db'])}  "
         f"max {db(s21['gain_max_db'])}"
     )
+    if track:
+        _print_tracking(track["summary"])
     print(f"\nsummary: {out_dir / 'summary.json'}")
+    print(f"the full report: liveris eval {mcap_path} --out {out_dir / 'report'}")
     return 0
+
+
+def _print_tracking(summary: dict) -> None:
+    """Mean tracking loss per flight phase (docs/tracking.md) of the methods compared."""
+    methods = [m for m in ("forward", "last_ekf", "static") if m in summary]
+    print("\ntracking loss at the true pose, mean dB per phase (docs/tracking.md)")
+    print("  " + f"{'phase':12s}" + "".join(f"{TRACKING_TITLE[m]:>22s}" for m in methods))
+    for phase in summary[methods[0]]:
+        cells = []
+        for m in methods:
+            v = summary[m].get(phase, {}).get("mean_db")
+            cells.append(f"{v:22.3f}" if v is not None else f"{'-':>22s}")
+        print("  " + f"{phase:12s}" + "".join(cells))
