@@ -1,11 +1,16 @@
 """RIS pose prediction (paper section "RIS Pose Prediction", eqs. 3-13). Pure: no I/O.
 
-Forward propagation from the last EKF state over t_pred with bias-corrected IMU data:
-  attitude  q(t+T) = q (x) exp(w T)                                  (eqs. 5-6)
-  position  p(t+T) = p + v T + 1/2 a_w T^2,  a_w = R(q (x) exp(w T/2)) f + g_ned
-            (midpoint rotation eqs. 7-8, then eqs. 9-11; gravity in the physical form of
-            docs/frames.md, Gravity and specific force, instead of the paper's R (a - rho))
+Forward propagation from the last EKF state over t_pred with bias-corrected IMU data,
+each part of the state over its own age plus t_pred (docs/frames.md, Forward
+propagation): with T_q = age_q + T and T_p = age_p + T,
+  attitude  q(t+T) = q (x) exp(w T_q)                                (eqs. 5-6)
+  position  p(t+T) = p + v T_p + 1/2 a_w T_p^2,
+            a_w = R(q (x) exp(w (age_q - age_p + T_p/2))) f + g_ned
+            (the attitude at the midpoint of the position's interval, eqs. 7-8, then
+            eqs. 9-11; gravity in the physical form of docs/frames.md, Gravity and
+            specific force, instead of the paper's R (a - rho))
   RIS       p_ris  = p(t+T) + R(q(t+T)) l_ris_frd                    (eqs. 12-13)
+With both ages 0 (a state without flight-controller times) this is the paper's form.
 """
 
 from __future__ import annotations
@@ -76,14 +81,22 @@ def predict_forward(
     t_pred_s: float,
     lever_arm_frd_m: V3 = DEFAULT_LEVER_ARM_FRD_M,
     bias: ImuBias = ImuBias(),
+    position_age_s: float = 0.0,
+    attitude_age_s: float = 0.0,
 ) -> Pose:
-    """Open-loop forward propagation of the RIS pose over t_pred_s."""
+    """Open-loop forward propagation of the RIS pose to t_pred_s after the reference
+    time; the position and attitude parts were sampled ``position_age_s`` and
+    ``attitude_age_s`` before it, and are each propagated over their age plus t_pred_s
+    (docs/frames.md, Forward propagation)."""
     w = _sub(gyro_body_rad_s, bias.gyro_body_rad_s)  # eq. (3)
     f = _sub(accel_body_m_s2, bias.accel_body_m_s2)  # eq. (4)
     q = euler_zyx_to_quat(*attitude_ned_rad)
-    T = t_pred_s
-    q_pred = quat_normalize(quat_mul(q, rotvec_to_quat((w[0] * T, w[1] * T, w[2] * T))))
-    half = T / 2
+    Tq = attitude_age_s + t_pred_s  # the attitude's own horizon, eqs. (5)-(6)
+    T = position_age_s + t_pred_s  # the position's, eq. (11)
+    q_pred = quat_normalize(quat_mul(q, rotvec_to_quat((w[0] * Tq, w[1] * Tq, w[2] * Tq))))
+    # The attitude at the midpoint of the position's interval (eqs. 7-8), counted from
+    # the attitude's own time: T/2 when both parts are of one age.
+    half = (attitude_age_s - position_age_s) + T / 2
     q_half = quat_normalize(quat_mul(q, rotvec_to_quat((w[0] * half, w[1] * half, w[2] * half))))
     fw = quat_rotate(q_half, f)
     a = (fw[0] + G_NED_M_S2[0], fw[1] + G_NED_M_S2[1], fw[2] + G_NED_M_S2[2])
@@ -283,6 +296,85 @@ class DelayEstimator:
 
 
 @dataclass(frozen=True, slots=True)
+class PartAges:
+    """How long before a state's reference time (the newer of its attitude and IMU
+    parts, the time t_sample_ns maps) its position and attitude parts were sampled, by
+    their flight-controller times; 0 where a time is missing (an imported state, an
+    old recording), which propagates the whole state over t_pred as one age."""
+
+    position_ns: int = 0
+    attitude_ns: int = 0
+
+
+def _reference_fc_ns(state: UavState) -> int | None:
+    """The flight-controller time of t_ref_ns: mav-ingest maps the newer of the attitude
+    and IMU times to t_sample_ns (docs/mavlink.md, Assembling UavState)."""
+    a, i = state.t_fc_attitude_ns, state.t_fc_imu_ns
+    if a is None or i is None:
+        return a if i is None else i
+    return max(a, i)
+
+
+def part_ages(state: UavState) -> PartAges:
+    ref = _reference_fc_ns(state)
+    if ref is None:
+        return PartAges()
+    p, a = state.t_fc_position_ns, state.t_fc_attitude_ns
+    return PartAges(0 if p is None else ref - p, 0 if a is None else ref - a)
+
+
+@dataclass(frozen=True, slots=True)
+class StaleState:
+    """Why a state is not used: ``part_age`` (its position or attitude part lags the
+    newest part of the same state) or ``stale`` (the part was sampled too long before
+    mav-ingest read the state)."""
+
+    kind: Literal["part_age", "stale"]
+    text: str
+
+
+def stale_part(state: UavState, max_part_age_ns: int) -> StaleState | None:
+    """A position or attitude part older than ``max_part_age_ns``, judged two ways
+    (docs/frames.md, Parts of one state): behind the newest part of the same state (by
+    flight-controller times alone), and before the state was read (t_rx_ns), with each
+    part's time mapped to local time by the state's own mapping (t_sample_ns against the
+    reference part's flight-controller time). None when neither says so, or a state
+    lacks the times to tell."""
+    parts = (("position", state.t_fc_position_ns), ("attitude", state.t_fc_attitude_ns))
+    known = [t for t in (*(t for _, t in parts), state.t_fc_imu_ns) if t is not None]
+    if not known:
+        return None
+    newest = max(known)
+    for name, t in parts:
+        if t is not None and newest - t > max_part_age_ns:
+            return StaleState(
+                "part_age", f"{name} part {(newest - t) / 1e6:.0f} ms older than the newest part"
+            )
+    ref = _reference_fc_ns(state)
+    if state.t_sample_ns is None or ref is None:
+        return None  # no mapping to local time: the relative check is all there is
+    local_minus_fc_ns = state.t_sample_ns - ref
+    for name, t in parts:
+        if t is not None:
+            age = state.t_rx_ns - (t + local_minus_fc_ns)
+            if age > max_part_age_ns:
+                return StaleState(
+                    "stale", f"{name} part sampled {age / 1e6:.0f} ms before the state was read"
+                )
+    return None
+
+
+# The parts of a healthy stream lag the newest one by 4-8 ms (median), 19-50 ms at p99;
+# under CPU starvation positions up to 1.8 s old came out with fresh attitudes. 100 ms
+# is twice the worst p99, so a healthy link loses no state, and 18 times below those
+# outliers; it is also the assembler's stall time (mav-ingest's pairing stops waiting
+# for a partner that late). Read that long after its sample, a state is past the
+# driver's 80 ms freshness bound too (docs/ris-board.md): its pattern would be refused
+# anyway. Over 100 ms, 1 m/s^2 of unmodelled acceleration moves the position 5 mm.
+DEFAULT_MAX_PART_AGE_S = 0.1
+
+
+@dataclass(frozen=True, slots=True)
 class PredictorConfig:
     # "auto": the running median of the delay the driver measures (DEFAULT_T_PRED_S
     # until enough samples, docs/frames.md).
@@ -299,6 +391,11 @@ class PredictorConfig:
         flag="--ekf-lag",
         help="with --t-pred auto: the EKF's lag behind the truth, s, added to the measured "
         "delay (liveris eval reports it)",
+    )
+    max_part_age_s: float = setting(
+        DEFAULT_MAX_PART_AGE_S,
+        help="a state whose position or attitude part is older than this, behind its newest "
+        "part or before it was read, is refused, s",
     )
     method: PoseMethod = setting("forward", help="forward (the paper's) or the last EKF pose")
     lossless: bool = lossless()
@@ -325,6 +422,7 @@ class PredictorConfig:
             raise ValueError(f"ekf_lag_s: must be within [0, 0.5] s, got {self.ekf_lag_s}")
         if self.ekf_lag_s and self.t_pred_s != "auto":  # it would be silently ignored
             raise ValueError("ekf_lag_s: only with t_pred_s = auto (--t-pred auto)")
+        require_positive(self, "max_part_age_s", at_most=10.0)
         if self.method not in get_args(PoseMethod):
             raise ValueError(f"method: must be forward or last_ekf, got {self.method!r}")
         if len(self.lever_arm_frd_m) != 3 or not all(abs(c) <= 10 for c in self.lever_arm_frd_m):
@@ -340,8 +438,10 @@ def propagate(
     bias: ImuBias = ImuBias(),
     stationary: bool = False,
 ) -> RisPose:
-    """One UavState in, the RIS pose at t_ref + t_pred out."""
+    """One UavState in, the RIS pose at t_ref + t_pred out, each part propagated over
+    its own age plus t_pred (``part_ages``)."""
     if method == "forward":
+        ages = part_ages(state)
         pose = predict_forward(
             state.position_ned_m,
             state.velocity_ned_m_s,
@@ -351,6 +451,8 @@ def propagate(
             t_pred_s,
             lever_arm_frd_m,
             bias,
+            ages.position_ns / 1e9,
+            ages.attitude_ns / 1e9,
         )
     else:
         pose = predict_last_ekf(state.position_ned_m, state.attitude_ned_rad, lever_arm_frd_m)
@@ -377,6 +479,16 @@ class Predictor:
     def __init__(self, config: PredictorConfig = PredictorConfig()) -> None:
         self.config = config
         self.bias_estimator = BiasEstimator(config.stationarity)
+        self.max_part_age_ns = round(config.max_part_age_s * 1e9)
+        self.refused = {"part_age": 0, "stale": 0}
+
+    def check(self, state: UavState) -> StaleState | None:
+        """Whether a state may be used (``stale_part``); a refused one is counted and
+        must reach neither ``step`` nor the bias estimator."""
+        why = stale_part(state, self.max_part_age_ns)
+        if why is not None:
+            self.refused[why.kind] += 1
+        return why
 
     def step(self, state: UavState, t_pred_s: float | None = None) -> RisPose:
         stationary = self.bias_estimator.update(state)
@@ -393,16 +505,21 @@ class Predictor:
 
 __all__ = [
     "DEFAULT_LEVER_ARM_FRD_M",
+    "DEFAULT_MAX_PART_AGE_S",
     "DEFAULT_T_PRED_S",
     "GRAVITY_M_S2",
     "BiasEstimator",
     "ImuBias",
+    "PartAges",
     "Pose",
     "Predictor",
     "PredictorConfig",
+    "StaleState",
     "StationarityConfig",
     "expected_specific_force_body",
+    "part_ages",
     "predict_forward",
     "predict_last_ekf",
     "propagate",
+    "stale_part",
 ]

@@ -60,6 +60,10 @@ class PredictorService(Service):
                 "method": self.config.method,
                 "stationary": est.stationary,
                 "stationary_phases": est.phases,
+                # refused states (also in "refused"): a part behind the state's newest,
+                # or sampled too long before the state was read
+                "refused_part_age": self.predictor.refused["part_age"],
+                "refused_stale": self.predictor.refused["stale"],
                 "gyro_bias_body_rad_s": est.bias.gyro_body_rad_s,
                 "accel_bias_body_m_s2": est.bias.accel_body_m_s2,
             }
@@ -81,6 +85,10 @@ class PredictorService(Service):
         self.predict(state, t_rx_ns)
 
     def predict(self, state: UavState, t_rx_ns: int) -> None:
+        why = self.predictor.check(state)
+        if why is not None:  # not used at all: no pose, no bias sample
+            self.refused(f"{keys.UAV_STATE} seq {state.seq}: {why.text}")
+            return
         try:
             pose = self.predictor.step(state, self.t_pred_s())
         except SchemaError as exc:  # a state whose prediction is no message (a time too late)

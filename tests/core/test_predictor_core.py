@@ -251,3 +251,139 @@ def test_delay_estimator_adds_the_ekf_lag_only_to_measured_delays() -> None:
     for d_ms in (9, 8):
         est.add(d_ms * 1_000_000)
     assert est.t_pred_s() == pytest.approx(0.008 + 0.022)
+
+
+# --- parts of one state are not of one age (docs/frames.md, Parts of one state) -------
+
+S = 1_000_000_000  # ns
+T_SAMPLE_NS = 5 * S  # t_sample_ns: the reference part's flight-controller time, mapped
+
+
+def aged(pos_ms: float, att_ms: float, imu_ms: float, **kw: object) -> UavState:
+    """A state whose parts carry flight-controller times (ms of boot clock); the newer of
+    attitude and IMU is mapped to T_SAMPLE_NS and read 1 ms later."""
+    base: dict = dict(
+        t_fc_position_ns=round(pos_ms * 1e6),
+        t_fc_attitude_ns=round(att_ms * 1e6),
+        t_fc_imu_ns=round(imu_ms * 1e6),
+        t_sample_ns=T_SAMPLE_NS,
+        t_rx_ns=T_SAMPLE_NS + 1_000_000,
+    )
+    base.update(kw)
+    return state(**base)
+
+
+@pytest.mark.parametrize(("att_ms", "imu_ms"), [(1000.0, 1000.0), (999.0, 1000.0)])
+def test_a_position_8_ms_older_is_propagated_over_8_ms_plus_t_pred(
+    att_ms: float, imu_ms: float
+) -> None:
+    # Constant velocity, level, no rotation: p(t) = p0 + v (t - t_pos), and the target
+    # is t_ref + T with t_ref the newer of attitude and IMU (1000 ms), 8 ms after the
+    # position was sampled: p = p0 + v (0.008 + T). The attitude does not move.
+    v, T = (2.0, -1.0, 0.5), 0.013
+    pose = propagate(aged(992.0, att_ms, imu_ms, velocity_ned_m_s=v), T)
+    h = 0.008 + T
+    assert pose.position_ned_m == pytest.approx(
+        (1.0 + 2.0 * h, 2.0 - 1.0 * h, -3.0 + 0.5 * h + L), abs=1e-12
+    )
+    assert pose.attitude_ned_rad == pytest.approx((0, 0, 0), abs=1e-15)
+    assert pose.t_target_ns == T_SAMPLE_NS + 13_000_000  # the common target time
+    assert pose.t_pred_ns == 13_000_000
+
+
+def test_a_yaw_rate_turns_the_attitude_over_its_own_age_plus_t_pred() -> None:
+    # Attitude sampled at 994 ms, the IMU (the reference) at 1000 ms: the yaw at the
+    # target is psi0 + r (0.006 + T). Level with the lever arm along body z: the
+    # yaw moves no position, and f = (0, 0, -g) stays the gravity reaction.
+    r, psi0, T = 0.5, 0.3, 0.013
+    pose = propagate(
+        aged(1000.0, 994.0, 1000.0, attitude_ned_rad=(0, 0, psi0), gyro_body_rad_s=(0, 0, r)), T
+    )
+    assert pose.attitude_ned_rad == pytest.approx((0, 0, psi0 + r * (0.006 + T)), abs=1e-12)
+    assert pose.position_ned_m == pytest.approx((1.0, 2.0, -3.0 + L), abs=1e-12)
+
+
+def test_the_acceleration_is_rotated_at_the_midpoint_of_the_positions_own_interval() -> None:
+    # Level, yawing at r from yaw 0 at the attitude's time (2 ms before the reference),
+    # forward specific force a; the position is 8 ms old, so it spans [-8 ms, T] around
+    # the reference, T_p = 0.021 s, midpoint at T_p / 2 - 8 ms = 2.5 ms after the
+    # reference, 4.5 ms after the attitude's sample: a_w = a (cos 4.5r, sin 4.5r) and
+    # p = 1/2 a_w T_p^2 (eqs. 9-11); the yaw at the target is r (0.002 + T).
+    r, a, T = 2.0, 1.0, 0.013
+    st = aged(
+        992.0,
+        998.0,
+        1000.0,
+        position_ned_m=(0, 0, 0),
+        accel_body_m_s2=(a, 0, -G),
+        gyro_body_rad_s=(0, 0, r),
+    )
+    pose = propagate(st, T)
+    Tp, mid = 0.021, 0.0045
+    ex = 0.5 * Tp * Tp * a * math.cos(r * mid)
+    ey = 0.5 * Tp * Tp * a * math.sin(r * mid)
+    assert pose.position_ned_m == pytest.approx((ex, ey, L), abs=1e-14)
+    assert pose.attitude_ned_rad == pytest.approx((0, 0, r * 0.015), abs=1e-12)
+
+
+def test_without_flight_controller_times_the_output_is_as_before() -> None:
+    # An imported state, an old recording: one age for the whole state, the paper's
+    # form; the same when all three times are equal.
+    kw = dict(
+        velocity_ned_m_s=(0.4, -0.2, 0.1),
+        attitude_ned_rad=(0.1, -0.2, 0.3),
+        accel_body_m_s2=(0.5, -0.3, -9.5),
+        gyro_body_rad_s=(0.2, -0.1, 0.4),
+    )
+    plain = propagate(state(**kw), 0.013)
+    paper = predict_forward(
+        (1.0, 2.0, -3.0), kw["velocity_ned_m_s"], kw["attitude_ned_rad"],  # type: ignore[arg-type]
+        kw["accel_body_m_s2"], kw["gyro_body_rad_s"], 0.013,  # type: ignore[arg-type]
+    )  # fmt: skip
+    assert plain.position_ned_m == paper.position_ned_m  # exactly, not approximately
+    assert plain.attitude_ned_rad == paper.attitude_ned_rad
+    same_age = propagate(state(**kw, t_fc_position_ns=7, t_fc_attitude_ns=7, t_fc_imu_ns=7), 0.013)
+    assert same_age.position_ned_m == paper.position_ned_m
+    assert same_age.attitude_ned_rad == paper.attitude_ned_rad
+    assert plain.t_target_ns == 10**9 + 13_000_000  # t_rx_ns + T without t_sample_ns
+
+
+def test_a_part_older_than_the_bound_is_refused_and_counted() -> None:
+    pred = Predictor(PredictorConfig(max_part_age_s=0.1))
+    # read the moment the newest part was sampled, so that only the lag behind it counts
+    at_once = T_SAMPLE_NS
+    assert pred.check(aged(900.0, 1000.0, 1000.0, t_rx_ns=at_once)) is None  # at the bound
+    why = pred.check(aged(899.0, 1000.0, 1000.0))  # 101 ms behind the attitude
+    assert why is not None and why.kind == "part_age"
+    assert why.text == "position part 101 ms older than the newest part"
+    why = pred.check(aged(1000.0, 850.0, 1000.0))  # an attitude 150 ms behind the IMU
+    assert why is not None and why.kind == "part_age" and why.text.startswith("attitude")
+    # A position newer than the attitude and IMU: the attitude is then 120 ms behind it.
+    assert pred.check(aged(1120.0, 1000.0, 1000.0)).kind == "part_age"  # type: ignore[union-attr]
+    assert pred.refused == {"part_age": 3, "stale": 0}
+
+
+def test_a_state_read_long_after_its_parts_were_sampled_is_refused() -> None:
+    pred = Predictor(PredictorConfig(max_part_age_s=0.1))
+    # All parts of one age, mapped to 5 s, read 150 ms later (a frozen mav-ingest
+    # draining its serial buffer): every part is 150 ms old.
+    why = pred.check(aged(1000.0, 1000.0, 1000.0, t_rx_ns=T_SAMPLE_NS + 150_000_000))
+    assert why is not None and why.kind == "stale"
+    assert why.text == "position part sampled 150 ms before the state was read"
+    # 60 ms behind the attitude and read 60 ms after the attitude: neither bound alone,
+    # but the position was sampled 120 ms before the read.
+    why = pred.check(aged(940.0, 1000.0, 1000.0, t_rx_ns=T_SAMPLE_NS + 60_000_000))
+    assert why is not None and why.kind == "stale" and "120 ms" in why.text
+    # 40 + 50 ms: 90 ms, inside the bound.
+    assert pred.check(aged(960.0, 1000.0, 1000.0, t_rx_ns=T_SAMPLE_NS + 50_000_000)) is None
+    # Without t_sample_ns the state says nothing of its local time: only the relative
+    # check can be made.
+    assert pred.check(aged(1000.0, 1000.0, 1000.0, t_sample_ns=None, t_rx_ns=9 * S)) is None
+    assert pred.check(state(t_rx_ns=9 * S)) is None  # no times at all
+    assert pred.refused == {"part_age": 0, "stale": 2}
+
+
+def test_max_part_age_is_validated() -> None:
+    with pytest.raises(ValueError, match="max_part_age_s"):
+        PredictorConfig(max_part_age_s=0.0)
+    assert PredictorConfig().max_part_age_s == 0.1

@@ -3,6 +3,7 @@ uav/state in, ris/pose_pred and ris/config out, numbers checked against the core
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 import time
@@ -104,6 +105,38 @@ def test_malformed_states_are_counted_not_fatal(bus: Bus) -> None:
         assert deadline_ok
         assert until(lambda: pred.status()["malformed"] >= 3)
         assert pred.status()["last_error"].startswith("uav/state: UavState")
+
+
+def test_a_state_with_a_stale_part_is_refused_and_counted(bus: Bus) -> None:
+    """Positions 1.8 s old once came out with fresh attitudes (CPU starvation): such a
+    state gives no pose, and the status says why (docs/frames.md, Parts of one state)."""
+    poses = bus.collect("ris/pose_pred")
+    pred = PredictorService(PredictorConfig(), bus.options)
+
+    def timed(seq: int, position_behind_ms: int) -> UavState:
+        t_fc = 5 * 10**9 + seq * 20_000_000  # boot clock, past the 1.8 s
+        return dataclasses.replace(
+            state(seq),
+            t_fc_position_ns=t_fc - position_behind_ms * 1_000_000,
+            t_fc_attitude_ns=t_fc,
+            t_fc_imu_ns=t_fc,
+            t_sample_ns=state(seq).t_rx_ns,
+        )
+
+    with running(pred):
+        seq = 0
+        while not until(lambda: len(poses) > 0, 0.05) and seq < 200:
+            bus.put("uav/state", timed(seq, 5).encode())  # until the routes are up
+            seq += 1
+        bus.put("uav/state", timed(seq, 1800).encode())
+        bus.put("uav/state", timed(seq + 1, 5).encode())  # handled after it, in order
+        assert until(lambda: any(RisPose.decode(p).seq == seq + 1 for _, p in poses), 2.0)
+        assert all(RisPose.decode(p).seq != seq for _, p in poses)
+        st = pred.status()
+        assert st["refused"] == 1 and st["refused_part_age"] == 1 and st["refused_stale"] == 0
+        assert st["last_error"] == (
+            f"uav/state seq {seq}: position part 1800 ms older than the newest part"
+        )
 
 
 def test_mode_switch_at_run_time(bus: Bus) -> None:
