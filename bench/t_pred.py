@@ -8,9 +8,9 @@ true local time of the sample a pattern came from (the simulated flight controll
 boot time, from sim/phase, plus the sample's flight-controller time). Note what it
 is not: the EKF's own lag behind the truth (20 ms in the simulator), which no
 measurement on the RIS side can see, and which the best fixed t_pred also absorbs. The system's
-own estimate is the driver's ``delay_ns`` (TIMESYNC-mapped sample time to #OK less
-its wire time). Prediction error here is what matters for a pattern: the RIS pose
-it was computed for against the truth when the board actually latched it.
+own estimate is the driver's ``delay_ns`` (TIMESYNC-mapped sample time to the
+command's write plus its wire time). Prediction error here is what matters for a
+pattern: the RIS pose it was computed for against the truth when the board actually latched it.
 """
 
 from __future__ import annotations

@@ -179,8 +179,8 @@ class RisApplied(Message):
     delay_ns: int | None = field(
         default=None,
         metadata=describe(
-            "Source sample to latch: t_applied_ns less the reply's wire time, "
-            "minus t_source_ns (what t_pred should be)"
+            "Source sample to latch: t_sent_ns plus the command's wire time at the "
+            "baud rate, minus t_source_ns (what t_pred should be)"
         ),
     )
 

@@ -156,8 +156,8 @@ class DriverCore:
         self.last_config_ns = now_ns
         self.fallback_applied = False
         self.board_hex: str | None = None
-        # "#OK\n" arrives this long after the board latched (4 bytes at the baud rate).
-        self.reply_wire_ns = round(4 * 10 / config.baud * 1e9)
+        # One byte is 10 bits on the wire (8N1, docs/ris-board.md, Serial link).
+        self.ns_per_byte = 10 / config.baud * 1e9
         self.delays_ns: deque[int] = deque(maxlen=500)
         self.stats = {
             "sent": 0,
@@ -254,7 +254,7 @@ class DriverCore:
         cfg = cmd.config
         delay = None
         if cfg is not None and cfg.t_source_ns is not None:
-            delay = now_ns - self.reply_wire_ns - cfg.t_source_ns
+            delay = self.latch_ns(cmd, t_sent_ns) - cfg.t_source_ns
             self.delays_ns.append(delay)
         return RisApplied(
             seq=cfg.seq if cfg else -1,
@@ -269,6 +269,13 @@ class DriverCore:
             t_source_ns=cfg.t_source_ns if cfg else None,
             delay_ns=delay,
         )
+
+    def latch_ns(self, cmd: Command, t_sent_ns: int) -> int:
+        """When the board latched a command written at t_sent_ns: it latches once the
+        whole command has arrived, its wire time at the baud rate after the write
+        (docs/ris-board.md, Timing). Not the #OK's arrival less the reply's wire time:
+        the adapter's latency timer holds the reply back up to 16 ms after the latch."""
+        return t_sent_ns + round(len(cmd.wire) * self.ns_per_byte)
 
     def delay_stats_ms(self) -> dict[str, float | None]:
         """The measured sample-to-latch delay: what t_pred should be."""

@@ -223,11 +223,28 @@ def test_core_measures_the_delay_from_sample_to_latch() -> None:
     c = RisConfig(**{**c.to_dict(), "t_source_ns": 100 * MS})
     core.offer(c, 105 * MS)
     core.next_command(105 * MS)
-    a = core.on_ok(105 * MS, 109 * MS)
-    # #OK (4 bytes at 115200 Bd) comes 0.347 ms after the latch
-    assert a.delay_ns == 9 * MS - round(4 * 10 / 115200 * 1e9)
+    # #OK read 20 ms after the write (a 16 ms latency timer held it): the board latched
+    # when the 34-byte command ("!0x", 30 digits, "\n") had arrived, 34 * 10 / 115200 s
+    # = 2.951389 ms after the write at 105 ms, whenever its reply came.
+    a = core.on_ok(105 * MS, 125 * MS)
+    assert a.delay_ns == 5 * MS + 2_951_389
     assert a.t_source_ns == 100 * MS
-    assert core.delay_stats_ms()["delay_p50_ms"] == pytest.approx(8.653, abs=1e-3)
+    assert core.delay_stats_ms()["delay_p50_ms"] == pytest.approx(7.951389, abs=1e-6)
+
+
+def test_a_13_byte_command_at_115200_baud_adds_its_wire_time() -> None:
+    # 36 elements: "!0x" + 9 digits + "\n" = 13 bytes, 13 * 10 / 115200 s = 1.128472 ms.
+    core = DriverCore(DriverConfig(n_elements=36, fallback="off"), "0" * 9, now_ns=0)
+    c = RisConfig(**{**config(1, "1" * 36).to_dict(), "t_source_ns": 100 * MS})
+    assert core.offer(c, 103 * MS) is None
+    cmd = core.next_command(103 * MS)
+    assert cmd is not None and len(cmd.wire) == 13
+    assert core.on_ok(104 * MS, 110 * MS).delay_ns == 4 * MS + 1_128_472
+    # at 9600 Bd the same command takes 13.541667 ms on the wire
+    slow = DriverCore(DriverConfig(n_elements=36, fallback="off", baud=9600), "0" * 9, now_ns=0)
+    slow.offer(c, 103 * MS)
+    slow.next_command(103 * MS)
+    assert slow.on_ok(104 * MS, 130 * MS).delay_ns == 4 * MS + 13_541_667
 
 
 def test_driver_refuses_configs_from_the_future_and_the_past(bus: Bus) -> None:
