@@ -3,6 +3,7 @@
     python bench/pipeline.py latency [--topology router|client|p2p] [--seconds 60] [--rate-hz 50]
     python bench/pipeline.py headroom [--rates 50,100,200,500,1000] [--seconds 60]
     python bench/pipeline.py latency --short          # a few seconds, the CI smoke run
+    python bench/pipeline.py latency --driver-max-rate-hz 50   # the old default cap
 
 Latency is from the last byte of the MAVLink IMU frame that completes a state, written
 into mav-ingest's pty by the fake flight controller, to the '\\n' of the matching
@@ -50,8 +51,10 @@ from liveris.kernel.procs import ProcessGroup, cpu_s, free_port, rss_mb
 from liveris.kernel.service import query_status
 from liveris.lab.fakes.flight_controller import FakeFlightController
 from schemas import RisApplied, RisConfig, RisLatched, RisPose, UavState
+from services.ris_driver.core import DriverConfig
 
 WIRE_FLOOR_MS = 34 * 10 / 115200 * 1e3  # "!0x" + 30 hex + "\n" at 115200 Bd, 8N1
+DRIVER_DEFAULT_RATE_HZ = DriverConfig().max_rate_hz
 SERVICES = ("mav-ingest", "predictor", "optimizer", "ris-driver", "recorder")
 RUNNING: list = []  # (process group, fake FC process) of runs, stopped whatever happens
 
@@ -210,7 +213,9 @@ def run_pipeline(
             if group.dead() or fc_proc.poll() is not None or time.monotonic() > deadline:
                 raise SystemExit(f"no fakes' ptys; logs in {group.log_dir}")
             time.sleep(0.05)
-        drv_rate = driver_rate_hz or max(50.0, rate_hz * 1.25)
+        # The driver's own default cap (100 Hz), or 1.25 times a faster stream's rate
+        # (headroom); --driver-max-rate-hz 50 is the old default, equal to the stream's.
+        drv_rate = driver_rate_hz or max(DRIVER_DEFAULT_RATE_HZ, rate_hz * 1.25)
         procs = {
             "recorder": group.start(
                 "recorder",
@@ -408,7 +413,17 @@ def run_pipeline(
             for a, b in itertools.pairwise(produced)
             if b == a + 1 and state[b][2] - state[a][2] < 0.25e9 / rate_hz
         ),
-        "e2e_ms": {"p50": pct(e2e, 0.5), "p99": pct(e2e, 0.99), "max": max(e2e, default=0)},
+        "driver_max_rate_hz": drv_rate,
+        "e2e_ms": {
+            "p50": pct(e2e, 0.5),
+            "p90": pct(e2e, 0.9),
+            "p99": pct(e2e, 0.99),
+            "max": max(e2e, default=0),
+        },
+        # rx->write, state parsed to command written: where a wait for a token shows
+        "rx_write_ms": {
+            q: pct(hops["rx->write"], f) for q, f in (("p50", 0.5), ("p90", 0.9), ("p99", 0.99))
+        },
         "hop_p50_ms": {h: statistics.median(v) if v else None for h, v in hops.items()},
         "wire_floor_ms": WIRE_FLOOR_MS,
         "cpu_percent": {n: round(v, 1) for n, v in cpu.items()},
@@ -442,6 +457,12 @@ def _main() -> int:
         "--chain", action="store_true", help="liveris chain: ingest to driver in one process"
     )
     p.add_argument("--rt-priority", type=int, help="SCHED_FIFO priority of the services")
+    p.add_argument(
+        "--driver-max-rate-hz",
+        type=float,
+        help=f"the driver's rate cap (default its own, {DRIVER_DEFAULT_RATE_HZ:g} Hz; "
+        "50 was the old default)",
+    )
     h = sub.add_parser("headroom")
     h.add_argument("--rates", default="50,100,200,500,1000")
     h.add_argument("--seconds", type=float, default=60.0)
@@ -472,6 +493,7 @@ def _main() -> int:
             combined=args.combined,
             chain=args.chain,
             rt_priority=args.rt_priority,
+            driver_rate_hz=args.driver_max_rate_hz,
         )
         print(json.dumps(r) if args.json else _latency_text(r))
         return 0
@@ -504,7 +526,7 @@ def _main() -> int:
 
 
 def _latency_text(r: dict) -> str:
-    e, h = r["e2e_ms"], r["hop_p50_ms"]
+    e, h, w = r["e2e_ms"], r["hop_p50_ms"], r["rx_write_ms"]
     hops = ", ".join(f"{k} {v:.3f}" for k, v in h.items() if v is not None)
     cpu = ", ".join(f"{k} {v}" for k, v in r["cpu_percent"].items())
     rss = ", ".join(f"{k} {v:.0f}" for k, v in r["rss_mb"].items())
@@ -513,8 +535,10 @@ def _latency_text(r: dict) -> str:
         f"commands (expected {r['commands_expected']}; states without one "
         f"{r['states_without_command']}), gaps {r['state_gaps']}, "
         f"reordered {r['reordered']}, burst states {r['burst_states']}\n"
-        f"  end to end ms: p50 {e['p50']:.3f}  p99 {e['p99']:.3f}  max {e['max']:.3f}"
-        f"   (board wire time {r['wire_floor_ms']:.2f} ms not included)\n"
+        f"  end to end ms: p50 {e['p50']:.3f}  p90 {e['p90']:.3f}  p99 {e['p99']:.3f}"
+        f"  max {e['max']:.3f}   (board wire time {r['wire_floor_ms']:.2f} ms not included;"
+        f" driver cap {r['driver_max_rate_hz']:g} Hz)\n"
+        f"  rx->write ms: p50 {w['p50']:.3f}  p90 {w['p90']:.3f}  p99 {w['p99']:.3f}\n"
         f"  hop p50 ms: {hops}\n  driver: {r['driver']}\n"
         f"  lost on the way: {r['lost'] or 'none'}; "
         f"shed by the services: {r['dropped'] or 'none'}\n"

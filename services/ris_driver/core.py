@@ -18,6 +18,7 @@ Configs without times (a hand-made one) count from their arrival.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from collections import deque
 from dataclasses import dataclass
@@ -52,7 +53,14 @@ class DriverConfig:
     device: str = setting("/dev/ttyUSB0", help="RIS board serial device")
     baud: int = setting(115200, help="serial line rate")
     n_elements: int = setting(120, help="element count of the board")
-    max_rate_hz: float = setting(50.0, help="most patterns a second sent to the board")
+    # Twice the 50 Hz stream: the bucket (burst 2) then refills a whole token in half a
+    # period, so a sample that comes up to 10 ms early, or two in one period, never waits
+    # for one. At an equal cap the bucket sat at its floor and every early sample waited
+    # (FC frame to command p99 8.0 ms against 2.4 ms; BENCHMARKS.md, The driver's rate
+    # cap). The board is protected by the handshake (one command in flight, each
+    # exchange at least 3.3 ms of wire time; docs/ris-board.md, Timing); the cap bounds
+    # a backlog or a faster stream at 100 patterns a second.
+    max_rate_hz: float = setting(100.0, help="most patterns a second sent to the board")
     # The board answers in about 3.3 ms of wire time plus up to the 16 ms FTDI latency
     # timer; 100 ms is far beyond a healthy answer.
     reply_timeout_s: float = 0.1
@@ -142,7 +150,9 @@ class DriverCore:
         # A token bucket, not a minimum interval: with 50 Hz in and a 50 Hz cap, a strict
         # 20 ms gap made every sample that came a little early wait for its slot (the
         # measured sample-to-latch delay was 16 ms instead of 7). Two tokens absorb the
-        # jitter; the long-run rate still never exceeds max_rate_hz.
+        # jitter only while the bucket refills faster than the stream spends it: at equal
+        # rates it sits at its floor, hence the default cap of twice the stream's rate.
+        # The long-run rate never exceeds max_rate_hz.
         self.rate_per_ns = config.max_rate_hz / 1e9
         self.burst = 2.0
         self.tokens = 1.0
@@ -235,7 +245,9 @@ class DriverCore:
     def next_deadline_ns(self, now_ns: int) -> int:
         """When next_command could next return something without new input."""
         self._refill(now_ns)
-        slot = now_ns + max(0, round((1.0 - self.tokens) / self.rate_per_ns))
+        # Rounded up: a token 1e-10 short rounded to "now", and the loop asked again at
+        # once without time having passed for the refill.
+        slot = now_ns + max(0, math.ceil((1.0 - self.tokens) / self.rate_per_ns))
         if self.pending is not None:
             return max(now_ns, slot)
         if not self.fallback_applied:

@@ -23,7 +23,7 @@ def cfg(seq: int, bits: str | None = None, t_target_ns: int | None = None) -> Ri
 
 
 def test_core_sends_newest_never_pipelines_and_caps_the_rate() -> None:
-    core = DriverCore(DriverConfig(), "F" * 30, now_ns=0)
+    core = DriverCore(DriverConfig(max_rate_hz=50.0), "F" * 30, now_ns=0)
     core.offer(cfg(1), 1 * MS)
     core.offer(cfg(2), 2 * MS)  # replaces 1 before it was sent
     cmd = core.next_command(3 * MS)
@@ -49,6 +49,63 @@ def test_core_rate_never_exceeds_the_cap_over_a_second() -> None:
     assert len(sent) <= 50 + 2  # 50 Hz, plus the two-token burst at the start
     assert len(sent) >= 49
     assert min(b - a for a, b in itertools.pairwise(sent)) >= 19
+
+
+def test_core_default_cap_never_exceeds_100_per_second() -> None:
+    core = DriverCore(DriverConfig(), "0" * 30, now_ns=0)
+    sent = 0
+    for t_ms in range(1000):  # a config every millisecond, answered at once
+        core.offer(cfg(t_ms), t_ms * MS)
+        if core.next_command(t_ms * MS) is not None:
+            sent += 1
+            core.on_ok(t_ms * MS, t_ms * MS)
+    assert 99 <= sent <= 100 + 2  # 100 Hz from one token, at most two more in a burst
+
+
+def sends_at_offer(core: DriverCore, arrivals_ms: list[float]) -> list[float]:
+    """How long each config of a stream waited for the line or a token, ms; each is
+    answered 3.3 ms after it goes out (the wire time of command and reply)."""
+    waits, t_free_ns = [], 0
+    for k, t_ms in enumerate(arrivals_ms):
+        t = round(t_ms * MS)
+        if core.in_flight is not None and t_free_ns <= t:
+            core.on_ok(t_free_ns - 3_300_000, t_free_ns)  # the reply came first
+        core.offer(cfg(k), t)
+        if core.in_flight is not None:  # it came while the line was busy
+            core.on_ok(t_free_ns - 3_300_000, t_free_ns)
+        t_send = max(t, t_free_ns)
+        while core.next_command(t_send) is None:
+            t_send = core.next_deadline_ns(t_send)
+        t_free_ns = t_send + 3_300_000
+        waits.append((t_send - t) / MS)
+    return waits
+
+
+def test_an_early_sample_waited_for_a_token_at_an_equal_cap_and_no_longer() -> None:
+    # 50 Hz, the third sample 3 ms early. Old cap 50 Hz, burst 2, one token at start:
+    # 1 -> 0 at 0 ms; 0 + 20 ms x 0.05/ms = 1 -> 0 at 20 ms; at 37 ms 0.85: it waits
+    # until 40 ms, 3 ms. New default 100 Hz: 1 -> 0, then 2 -> 1 at 20 ms, 2 at 37 ms.
+    arrivals = [0.0, 20.0, 37.0, 60.0]
+    old = sends_at_offer(DriverCore(DriverConfig(max_rate_hz=50.0), "0" * 30, 0), arrivals)
+    assert old == pytest.approx([0, 0, 3, 0], abs=1e-5)  # to the ns the deadline rounds up
+    assert sends_at_offer(DriverCore(DriverConfig(), "0" * 30, 0), arrivals) == [0, 0, 0, 0]
+
+
+def test_a_jittery_50_hz_stream_never_waits_at_the_default_cap() -> None:
+    # Arrivals on a 20 ms grid moved by up to +-4.9 ms, the bucket at its floor after
+    # the first (as at the start, or once a stream a little faster than the cap by the
+    # driver's clock has drained it). At the default 100 Hz consecutive arrivals are at
+    # least 10.2 ms apart, and 10 ms refill a whole token after any send: none waits
+    # (brute force over 3000 samples). At an equal 50 Hz cap a sample earlier on the
+    # grid than the one before finds less than a token and waits.
+    import random
+
+    rng = random.Random(7)
+    arrivals = [20.0 * k + rng.uniform(-4.9, 4.9) for k in range(1, 3001)]
+    t0 = round(arrivals[0] * MS)
+    assert max(sends_at_offer(DriverCore(DriverConfig(), "0" * 30, t0), arrivals)) == 0
+    old = sends_at_offer(DriverCore(DriverConfig(max_rate_hz=50.0), "0" * 30, t0), arrivals)
+    assert sum(w > 1e-5 for w in old) > 300 and max(old) <= 9.8 + 1e-5
 
 
 def test_core_fallback_after_100_ms_without_config_and_only_once() -> None:
