@@ -93,11 +93,11 @@ def test_an_early_sample_waited_for_a_token_at_an_equal_cap_and_no_longer() -> N
 
 def test_a_jittery_50_hz_stream_never_waits_at_the_default_cap() -> None:
     # Arrivals on a 20 ms grid moved by up to +-4.9 ms, the bucket at its floor after
-    # the first (as at the start, or once a stream a little faster than the cap by the
-    # driver's clock has drained it). At the default 100 Hz consecutive arrivals are at
-    # least 10.2 ms apart, and 10 ms refill a whole token after any send: none waits
-    # (brute force over 3000 samples). At an equal 50 Hz cap a sample earlier on the
-    # grid than the one before finds less than a token and waits.
+    # the first (as after two configs at once, or once a stream a little faster than
+    # the cap by the driver's clock has drained it). At the default 100 Hz consecutive
+    # arrivals are at least 10.2 ms apart, and 10 ms refill a whole token after any
+    # send: none waits (brute force over 3000 samples). At an equal 50 Hz cap a sample
+    # earlier on the grid than the one before finds less than a token and waits.
     import random
 
     rng = random.Random(7)
