@@ -23,7 +23,7 @@ def cfg(seq: int, bits: str | None = None, t_target_ns: int | None = None) -> Ri
 
 
 def test_core_sends_newest_never_pipelines_and_caps_the_rate() -> None:
-    core = DriverCore(DriverConfig(), "F" * 30, now_ns=0)
+    core = DriverCore(DriverConfig(max_rate_hz=50.0), "F" * 30, now_ns=0)
     core.offer(cfg(1), 1 * MS)
     core.offer(cfg(2), 2 * MS)  # replaces 1 before it was sent
     cmd = core.next_command(3 * MS)
@@ -49,6 +49,63 @@ def test_core_rate_never_exceeds_the_cap_over_a_second() -> None:
     assert len(sent) <= 50 + 2  # 50 Hz, plus the two-token burst at the start
     assert len(sent) >= 49
     assert min(b - a for a, b in itertools.pairwise(sent)) >= 19
+
+
+def test_core_default_cap_never_exceeds_100_per_second() -> None:
+    core = DriverCore(DriverConfig(), "0" * 30, now_ns=0)
+    sent = 0
+    for t_ms in range(1000):  # a config every millisecond, answered at once
+        core.offer(cfg(t_ms), t_ms * MS)
+        if core.next_command(t_ms * MS) is not None:
+            sent += 1
+            core.on_ok(t_ms * MS, t_ms * MS)
+    assert 99 <= sent <= 100 + 2  # 100 Hz from one token, at most two more in a burst
+
+
+def sends_at_offer(core: DriverCore, arrivals_ms: list[float]) -> list[float]:
+    """How long each config of a stream waited for the line or a token, ms; each is
+    answered 3.3 ms after it goes out (the wire time of command and reply)."""
+    waits, t_free_ns = [], 0
+    for k, t_ms in enumerate(arrivals_ms):
+        t = round(t_ms * MS)
+        if core.in_flight is not None and t_free_ns <= t:
+            core.on_ok(t_free_ns - 3_300_000, t_free_ns)  # the reply came first
+        core.offer(cfg(k), t)
+        if core.in_flight is not None:  # it came while the line was busy
+            core.on_ok(t_free_ns - 3_300_000, t_free_ns)
+        t_send = max(t, t_free_ns)
+        while core.next_command(t_send) is None:
+            t_send = core.next_deadline_ns(t_send)
+        t_free_ns = t_send + 3_300_000
+        waits.append((t_send - t) / MS)
+    return waits
+
+
+def test_an_early_sample_waited_for_a_token_at_an_equal_cap_and_no_longer() -> None:
+    # 50 Hz, the third sample 3 ms early. Old cap 50 Hz, burst 2, one token at start:
+    # 1 -> 0 at 0 ms; 0 + 20 ms x 0.05/ms = 1 -> 0 at 20 ms; at 37 ms 0.85: it waits
+    # until 40 ms, 3 ms. New default 100 Hz: 1 -> 0, then 2 -> 1 at 20 ms, 2 at 37 ms.
+    arrivals = [0.0, 20.0, 37.0, 60.0]
+    old = sends_at_offer(DriverCore(DriverConfig(max_rate_hz=50.0), "0" * 30, 0), arrivals)
+    assert old == pytest.approx([0, 0, 3, 0], abs=1e-5)  # to the ns the deadline rounds up
+    assert sends_at_offer(DriverCore(DriverConfig(), "0" * 30, 0), arrivals) == [0, 0, 0, 0]
+
+
+def test_a_jittery_50_hz_stream_never_waits_at_the_default_cap() -> None:
+    # Arrivals on a 20 ms grid moved by up to +-4.9 ms, the bucket at its floor after
+    # the first (as after two configs at once, or once a stream a little faster than
+    # the cap by the driver's clock has drained it). At the default 100 Hz consecutive
+    # arrivals are at least 10.2 ms apart, and 10 ms refill a whole token after any
+    # send: none waits (brute force over 3000 samples). At an equal 50 Hz cap a sample
+    # earlier on the grid than the one before finds less than a token and waits.
+    import random
+
+    rng = random.Random(7)
+    arrivals = [20.0 * k + rng.uniform(-4.9, 4.9) for k in range(1, 3001)]
+    t0 = round(arrivals[0] * MS)
+    assert max(sends_at_offer(DriverCore(DriverConfig(), "0" * 30, t0), arrivals)) == 0
+    old = sends_at_offer(DriverCore(DriverConfig(max_rate_hz=50.0), "0" * 30, t0), arrivals)
+    assert sum(w > 1e-5 for w in old) > 300 and max(old) <= 9.8 + 1e-5
 
 
 def test_core_fallback_after_100_ms_without_config_and_only_once() -> None:
@@ -223,11 +280,28 @@ def test_core_measures_the_delay_from_sample_to_latch() -> None:
     c = RisConfig(**{**c.to_dict(), "t_source_ns": 100 * MS})
     core.offer(c, 105 * MS)
     core.next_command(105 * MS)
-    a = core.on_ok(105 * MS, 109 * MS)
-    # #OK (4 bytes at 115200 Bd) comes 0.347 ms after the latch
-    assert a.delay_ns == 9 * MS - round(4 * 10 / 115200 * 1e9)
+    # #OK read 20 ms after the write (a 16 ms latency timer held it): the board latched
+    # when the 34-byte command ("!0x", 30 digits, "\n") had arrived, 34 * 10 / 115200 s
+    # = 2.951389 ms after the write at 105 ms, whenever its reply came.
+    a = core.on_ok(105 * MS, 125 * MS)
+    assert a.delay_ns == 5 * MS + 2_951_389
     assert a.t_source_ns == 100 * MS
-    assert core.delay_stats_ms()["delay_p50_ms"] == pytest.approx(8.653, abs=1e-3)
+    assert core.delay_stats_ms()["delay_p50_ms"] == pytest.approx(7.951389, abs=1e-6)
+
+
+def test_a_13_byte_command_at_115200_baud_adds_its_wire_time() -> None:
+    # 36 elements: "!0x" + 9 digits + "\n" = 13 bytes, 13 * 10 / 115200 s = 1.128472 ms.
+    core = DriverCore(DriverConfig(n_elements=36, fallback="off"), "0" * 9, now_ns=0)
+    c = RisConfig(**{**config(1, "1" * 36).to_dict(), "t_source_ns": 100 * MS})
+    assert core.offer(c, 103 * MS) is None
+    cmd = core.next_command(103 * MS)
+    assert cmd is not None and len(cmd.wire) == 13
+    assert core.on_ok(104 * MS, 110 * MS).delay_ns == 4 * MS + 1_128_472
+    # at 9600 Bd the same command takes 13.541667 ms on the wire
+    slow = DriverCore(DriverConfig(n_elements=36, fallback="off", baud=9600), "0" * 9, now_ns=0)
+    slow.offer(c, 103 * MS)
+    slow.next_command(103 * MS)
+    assert slow.on_ok(104 * MS, 130 * MS).delay_ns == 4 * MS + 13_541_667
 
 
 def test_driver_refuses_configs_from_the_future_and_the_past(bus: Bus) -> None:
