@@ -56,6 +56,18 @@ def test_a_pattern_is_labelled_by_the_applied_record_of_its_own_latch() -> None:
     assert labels == [("off", None), ("static", "static"), ("off", "off"), ("optimal", "active")]
 
 
+def test_an_optimum_of_all_zeros_is_labelled_by_what_the_driver_applied() -> None:
+    """Scenario (i): where the optimum itself is all zeros, its samples are the active
+    average's, not the off-state's; a pattern with no applied record stays off."""
+    rec = Recording([], [], [], [], [], [], [], [], {})
+    zeros = "0" * 30
+    rec.latched = [RisLatched(t_ns=100 * MS, hex=zeros), RisLatched(t_ns=200 * MS, hex=zeros)]
+    rec.applied = [applied(101, zeros, "optimal", "active")]  # the second has none
+    rec.vna = [VnaS21(t_ns=t * MS, s21_db=-60.0) for t in (150, 250)]
+    labels = [(kind, mode) for _, kind, mode in label_vna(rec)]
+    assert labels == [("optimal", "active"), ("off", None)]
+
+
 def test_s21_gain_pairs_optimal_with_the_next_off_sample() -> None:
     rec = Recording([], [], [], [], [], [], [], [], {})
     # Alternation at 50 Hz: optimal at 100, 140, 180 ms; off at 120, 160, 200 ms (from
