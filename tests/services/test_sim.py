@@ -166,7 +166,9 @@ def test_s21_optimal_beats_off_when_steering() -> None:
 
 def test_s21_noise_floor() -> None:
     s = SCENARIOS["ii"]
-    model = VnaModel(VnaConfig(system_loss_db=200.0), s.tx_nwu_m, s.rx_nwu_m, s.ris_target_nwu_m)
+    model = VnaModel(
+        VnaConfig(system_loss_db=200.0, residual=False), s.tx_nwu_m, s.rx_nwu_m, s.ris_target_nwu_m
+    )
     x = model.s21(s.ris_target_nwu_m, (0, 0, 0), np.zeros(120, bool))
     assert 10 * math.log10(np.mean(np.abs(x) ** 2)) == pytest.approx(-100, abs=1.0)
 
@@ -183,7 +185,10 @@ def test_sim_vna_publishes_at_50_hz(bus: Bus) -> None:
         rate = (len(s21) - n) / ((s21[-1][0] - t0) / 1e9)
     assert 45 <= rate <= 55
     v = VnaS21.decode(s21[-1][1])
-    assert v.s21_db == pytest.approx(-71, abs=3)  # all off: the board boots with no pattern
+    # All off (the board boots with no pattern): the elements' -71.2 dB with the gate's
+    # residual, body -74.2 and direct path -77.8 dB (docs/simulation.md, What the gate
+    # keeps), -66.4 dB at seed 2's phases.
+    assert v.s21_db == pytest.approx(-66.4, abs=3)
 
 
 def test_sim_vna_survives_a_flood_of_poses_and_latches(bus: Bus) -> None:

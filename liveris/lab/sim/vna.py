@@ -8,7 +8,11 @@ Deliberately not the optimizer's model (reality is not either):
   - the board's states are not ideal: state 1 reflects -3 dB and pi + ``phase_slope``
     (f - ``f180_hz``) (the open board's 180 deg point is 5.53 GHz), each element with
     a fixed random amplitude and phase spread;
-  - a fixed system loss (cables, connectors, time-gate) and a complex noise floor.
+  - a fixed system loss (cables, connectors, time-gate) and a complex noise floor;
+  - what the time gate keeps besides the elements (docs/simulation.md, What the gate
+    keeps): the drone body as a point scatterer, the direct Tx-Rx path through the
+    horns' patterns, and a static room residual, each weighted by the gate at its
+    delay relative to the RIS path.
 """
 
 from __future__ import annotations
@@ -19,10 +23,22 @@ from dataclasses import dataclass
 import numpy as np
 
 from liveris.kernel.declare import setting, table
-from liveris.kernel.frames import V3, euler_zyx_to_matrix
+from liveris.kernel.frames import V3, euler_zyx_to_matrix, frd_to_flu
 from liveris.kernel.ris import SPEED_OF_LIGHT_M_S, RisGeometry, RisSettings
 
 DEFAULT_FREQS_HZ = np.linspace(5.225e9, 5.875e9, 201)
+# Static reflections the gate keeps besides the body and the direct path: a few, each
+# its own delay inside the gate (docs/simulation.md, What the gate keeps).
+ROOM_PATHS = 3
+
+
+def gate_weight(excess_delay_s: float, width_ns: float, rejection_db: float) -> float:
+    """Amplitude a path keeps through the time gate, by its delay relative to the gate's
+    centre (the RIS path at the target): 1 within half the width, the rejection beyond
+    (docs/simulation.md, What the gate keeps: a rectangle, its edges not modelled)."""
+    if abs(excess_delay_s) <= width_ns * 1e-9 / 2:
+        return 1.0
+    return 10 ** (rejection_db / 20)
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,6 +59,19 @@ class VnaConfig:
     system_loss_db: float = 20.0
     noise_floor_db: float = -100.0
     rate_hz: float = 50.0
+    # What the time gate keeps (docs/simulation.md, What the gate keeps). The gate is
+    # the paper's 61-71 ns, centred on the RIS path's delay at the target.
+    gate_width_ns: float = 10.0
+    gate_rejection_db: float = -50.0  # what a path outside the gate keeps
+    residual: bool = setting(
+        True, flag="--no-residual", help="leave out the gate's residual (body, direct, room)"
+    )
+    # The drone's bistatic RCS (frame, arms, motors, battery, legs), isotropic.
+    body_rcs_dbsm: float = -15.0
+    # The horns' wide-angle level below the peak (cos^q alone falls to nothing).
+    horn_sidelobe_db: float = -25.0
+    # Static reflections in the gate (mount, floor, stands), at S21 after the loss.
+    room_residual_db: float = -90.0
     # Where the antennas and the RIS target are: the optimizer's own [ris] table (the
     # model of the channel differs on purpose, the room does not).
     ris: RisSettings = table("ris", RisSettings)
@@ -63,6 +92,22 @@ class VnaConfig:
             raise ValueError(f"horn_hpbw_deg: must be in (0, 180), got {self.horn_hpbw_deg}")
         if not (math.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 10_000):
             raise ValueError(f"rate_hz: must be in [0.1, 10000], got {self.rate_hz}")
+        if not (math.isfinite(self.gate_width_ns) and 0 < self.gate_width_ns <= 1000):
+            raise ValueError(f"gate_width_ns: must be in (0, 1000], got {self.gate_width_ns}")
+        if not (-200 <= self.gate_rejection_db <= 0):
+            raise ValueError(
+                f"gate_rejection_db: must be in [-200, 0] dB, got {self.gate_rejection_db}"
+            )
+        if not (-200 <= self.horn_sidelobe_db <= 0):
+            raise ValueError(
+                f"horn_sidelobe_db: must be in [-200, 0] dB, got {self.horn_sidelobe_db}"
+            )
+        if not (-200 <= self.body_rcs_dbsm <= 20):
+            raise ValueError(f"body_rcs_dbsm: must be in [-200, 20] dBsm, got {self.body_rcs_dbsm}")
+        if not (-300 <= self.room_residual_db <= 0):
+            raise ValueError(
+                f"room_residual_db: must be in [-300, 0] dB, got {self.room_residual_db}"
+            )
         for name in ("horn_gain_dbi", "system_loss_db", "noise_floor_db"):
             if not abs(getattr(self, name)) <= 1000:  # dB: 10^100 either way at most
                 raise ValueError(f"{name}: must be within ±1000 dB, got {getattr(self, name)}")
@@ -109,10 +154,62 @@ class VnaModel:
         self.loss = 10 ** (-c.system_loss_db / 20)
         self.noise_std = 10 ** (c.noise_floor_db / 20) / math.sqrt(2)
         self.rng = rng
+        # The gate's centre: the RIS path's delay at the target.
+        self.gate_center_s = (
+            float(np.linalg.norm(aim - self.tx) + np.linalg.norm(aim - self.rx))
+            / SPEED_OF_LIGHT_M_S
+        )
+        self.sidelobe = 10 ** (c.horn_sidelobe_db / 10)
+        # RIS centre = body origin + R lever (FLU): the body is at the centre - R lever.
+        self.lever_flu = np.asarray(frd_to_flu(geometry.lever_arm_frd_m), dtype=float)
+        self.body_sqrt_rcs_m = 10 ** (c.body_rcs_dbsm / 20)
+        # A draw of its own, so the elements' spread and the noise stay the seed's.
+        res_rng = np.random.default_rng((c.seed, 1))
+        self.body_phase_rad = float(res_rng.uniform(0, 2 * math.pi))
+        self.static_residual = self._direct() + self._room(res_rng) if c.residual else 0.0
 
     def _horn(self, axis: np.ndarray, direction: np.ndarray) -> np.ndarray:
         cos_t = np.clip(direction @ axis, 0.0, 1.0)
-        return self.g0 * cos_t**self.q
+        return self.g0 * np.maximum(cos_t**self.q, self.sidelobe)
+
+    def _gate(self, path_m: float) -> float:
+        c = self.config
+        excess_s = path_m / SPEED_OF_LIGHT_M_S - self.gate_center_s
+        return gate_weight(excess_s, c.gate_width_ns, c.gate_rejection_db)
+
+    def _direct(self) -> np.ndarray:
+        """The Tx-Rx line of sight (Friis), through both horns' patterns at its angle."""
+        v = self.rx - self.tx
+        d = float(np.linalg.norm(v))
+        g = math.sqrt(float(self._horn(self.tx_axis, v / d) * self._horn(self.rx_axis, -v / d)))
+        lam = 2 * math.pi / self.k
+        return self.loss * self._gate(d) * g * lam / (4 * math.pi * d) * np.exp(1j * self.k * d)
+
+    def _room(self, rng: np.random.Generator) -> np.ndarray:
+        """ROOM_PATHS static reflections inside the gate, complex Gaussian amplitudes of
+        total mean power ``room_residual_db``, each with its delay's phase over the band."""
+        half_s = self.config.gate_width_ns * 1e-9 / 2
+        tau_s = self.gate_center_s + rng.uniform(-half_s, half_s, ROOM_PATHS)
+        std = 10 ** (self.config.room_residual_db / 20) / math.sqrt(2 * ROOM_PATHS)
+        a = std * (rng.standard_normal(ROOM_PATHS) + 1j * rng.standard_normal(ROOM_PATHS))
+        return (a[None, :] * np.exp(1j * self.k[:, None] * SPEED_OF_LIGHT_M_S * tau_s)).sum(1)
+
+    def residual(self, position_nwu_m: V3, attitude_nwu_rad: V3) -> np.ndarray:
+        """What the gate keeps besides the elements, over the band: independent of the
+        pattern. The body: radar equation, sqrt(G_t G_r) lambda sqrt(sigma) /
+        ((4 pi)^1.5 d_h d_g) at the body origin, with a fixed scattering phase."""
+        if not self.config.residual:
+            return np.zeros(self.freqs_hz.size, dtype=complex)
+        R = euler_zyx_to_matrix(*attitude_nwu_rad)
+        body = np.asarray(position_nwu_m, dtype=float) - R @ self.lever_flu
+        vh, vg = body - self.tx, body - self.rx
+        dh, dg = float(np.linalg.norm(vh)), float(np.linalg.norm(vg))
+        g = math.sqrt(float(self._horn(self.tx_axis, vh / dh) * self._horn(self.rx_axis, vg / dg)))
+        lam = 2 * math.pi / self.k
+        amp = self.loss * self._gate(dh + dg) * g * lam * self.body_sqrt_rcs_m
+        amp = amp / ((4 * math.pi) ** 1.5 * dh * dg)
+        body_s21 = amp * np.exp(1j * (self.k * (dh + dg) + self.body_phase_rad))
+        return body_s21 + self.static_residual
 
     def s21(
         self, position_nwu_m: V3, attitude_nwu_rad: V3, bits: np.ndarray, noise: bool = True
@@ -131,6 +228,7 @@ class VnaModel:
         phase = np.exp(1j * self.k[:, None] * (dh + dg)[None, :])
         gamma = np.where(np.asarray(bits, dtype=bool)[None, :], self.gamma[1], self.gamma[0])
         s = self.loss * (path * phase * gamma * gains[None, :]).sum(axis=1)
+        s = s + self.residual(position_nwu_m, attitude_nwu_rad)
         if noise:
             n = self.rng.standard_normal((2, s.size)) * self.noise_std
             s = s + n[0] + 1j * n[1]
