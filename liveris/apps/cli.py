@@ -222,12 +222,23 @@ def cmd_demo(args: argparse.Namespace) -> int:
         seed=args.seed,
         t_pred=str(predictor.t_pred_s),
         trajectory=flown,
+        hover_yaw_nwu_deg=args.hover_yaw_deg,
     )
     try:  # a recording to fly again is read here, before any process starts
         plan.airborne_s()
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     return run_demo(plan)
+
+
+def _hover_yaw_deg(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of degrees, got {text!r}") from None
+    if not -180 <= v <= 180:
+        raise argparse.ArgumentTypeError(f"must be in [-180, 180] deg, got {v:g}")
+    return v
 
 
 DEMO_TRAJECTORY_FLAGS = ("trajectory", "speed_m_s", "yaw", "laps", "waypoints", "path")
@@ -739,6 +750,13 @@ def _add_commands(sub: Any) -> None:
         help="paper: five phases alternate/active/.../alternate",
     )
     p.add_argument("--flight", choices=("active", "static"), default="active")
+    p.add_argument(
+        "--hover-yaw-deg",
+        type=_hover_yaw_deg,
+        default=0.0,
+        help="heading the vehicle holds, NWU deg; the static pattern stays solved for "
+        "yaw 0 (default 0)",
+    )
     _add_demo_trajectory_flags(p)
     ris_flags["--solver"].add_to(p)
     p.add_argument("--out", help="output folder (default runs/<date-time>)")

@@ -9,6 +9,7 @@ processes are stopped with SIGTERM, and the recording is evaluated.
 from __future__ import annotations
 
 import json
+import math
 import sys
 import threading
 import time
@@ -53,6 +54,10 @@ class DemoPlan:
     # What the vehicle flies after a settling hover (VehicleConfig's fields of the same
     # names; docs/simulation.md, Trajectories): (("trajectory", "figure8"), ...)
     trajectory: tuple[tuple[str, Any], ...] = ()
+    # The heading the vehicle holds, NWU (counter-clockwise): the static pattern stays
+    # solved for [ris] static_yaw_nwu_rad (0). docs/scenarios.md, Why the static
+    # flight loses: a heading the static pattern was not solved for.
+    hover_yaw_nwu_deg: float = 0.0
 
     @property
     def phases(self) -> tuple[str, ...]:
@@ -70,8 +75,13 @@ class DemoPlan:
             descend_s=self.descend_s,
             ground_after_s=1.0,
             target_nwu_m=self.scenario.ris_target_nwu_m,
+            yaw_rad=self.yaw_ned_rad,
             **dict(self.trajectory),
         )
+
+    @property
+    def yaw_ned_rad(self) -> float:
+        return -math.radians(self.hover_yaw_nwu_deg)  # NED yaw turns clockwise
 
     def airborne_s(self) -> float:
         """From the first hover to the descent: the span the schedule's phases share
@@ -93,7 +103,7 @@ def _write_sim_config(plan: DemoPlan) -> Path:
         "[sim_uav.vehicle]\n"
         f"seed = {plan.seed}\nground_s = {plan.ground_s}\nclimb_s = {plan.climb_s}\n"
         f"hover_s = {plan.hover_s}\ndescend_s = {plan.descend_s}\nground_after_s = 1.0\n"
-        f"target_nwu_m = [{t[0]}, {t[1]}, {t[2]}]\n"
+        f"target_nwu_m = [{t[0]}, {t[1]}, {t[2]}]\nyaw_rad = {plan.yaw_ned_rad!r}\n"
         + "".join(f"{k} = {_toml_value(v)}\n" for k, v in plan.trajectory)
     )
     return path
