@@ -100,3 +100,17 @@ def test_perturbed_moves_one_axis() -> None:
     assert bench.perturbed((1.2, 0.0, 2.0), "z", 0.1) == ((1.2, 0.0, 2.1), (0.0, 0.0, 0.0))  # type: ignore[attr-defined]
     _, att = bench.perturbed((1.2, 0.0, 2.0), "yaw", 30.0)  # type: ignore[attr-defined]
     assert att == (0.0, 0.0, pytest.approx(math.pi / 6))
+
+
+def test_demo_hover_yaw_is_the_vehicles_ned_yaw(tmp_path: Path) -> None:
+    from liveris.kernel.scenarios import get_scenario
+    from liveris.lab.flight_demo import DemoPlan
+
+    plan = DemoPlan(scenario=get_scenario("ii"), out=tmp_path, hover_yaw_nwu_deg=25.0)
+    assert plan.vehicle().yaw_rad == pytest.approx(-math.radians(25.0))  # NED: clockwise
+
+
+def test_demo_hover_yaw_out_of_range_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    from tests.system.test_hostile_input import one_line_exit_2
+
+    assert "--hover-yaw-deg" in one_line_exit_2(capsys, "demo", "--hover-yaw-deg", "400")
