@@ -16,6 +16,7 @@ from liveris.analysis.evaluate import (
     METHOD_TITLE,
     Gap,
     Recording,
+    _latched_kinds,
     error_metrics,
     excluded_gaps,
     hover_window,
@@ -78,11 +79,43 @@ def sync_offset(rec: Recording) -> dict[str, Any] | None:
     """Offset of the VNA clock against the pattern log, from the optimal/off switching."""
     if len(rec.vna) < 10 or len(rec.latched) < 4:
         return None
+    latched, vna = rec.latched, rec.vna
+    # The alternation only, when the log says where it was: elsewhere S21 moves with the
+    # pose (a trajectory swings it by 40 dB), and on a figure-8 flight the whole flight's
+    # switching correlated best 1.7 s off.
+    kinds = _latched_kinds(rec)
+    alternating = [
+        lat for lat, (_, mode) in zip(latched, kinds, strict=True) if mode == "alternate"
+    ]
+    if len(alternating) >= 4:
+        spans = _runs([lat.t_ns for lat in alternating], ALTERNATION_GAP_NS)
+        latched = alternating
+        vna = [
+            v
+            for v in vna
+            if any(a - ALTERNATION_GAP_NS <= v.t_ns <= b + ALTERNATION_GAP_NS for a, b in spans)
+        ]
+        if len(vna) < 10:
+            return None
     try:
-        off = switching_offset(rec.latched, rec.vna, max_lag_s=2.0)
+        off = switching_offset(latched, vna, max_lag_s=2.0)
     except ValueError:  # nothing switched, or nothing overlaps: nothing to align on
         return None
     return {"offset_ms": off.offset_ns / 1e6, "peak": off.peak, "resolution_ms": off.step_ns / 1e6}
+
+
+ALTERNATION_GAP_NS = 200_000_000  # latches further apart end a run of alternation
+
+
+def _runs(t_ns: list[int], gap_ns: int) -> list[tuple[int, int]]:
+    """[first, last] of each run of times no further apart than gap_ns."""
+    out: list[tuple[int, int]] = []
+    for t in sorted(t_ns):
+        if out and t - out[-1][1] <= gap_ns:
+            out[-1] = (out[-1][0], t)
+        else:
+            out.append((t, t))
+    return out
 
 
 EKF_LAG_SPAN_NS = 30 * 60 * 10**9
