@@ -21,7 +21,7 @@ import numpy as np
 
 from liveris.kernel.ris import SOLVERS, ChannelModel, RisSettings, solve_exact
 from schemas.base import SchemaError
-from schemas.messages import hex_to_bits
+from schemas.messages import UavState, hex_to_bits
 from services.predictor.core import Predictor, PredictorConfig, propagate
 
 # Where a pattern's loss cannot be measured (its |h_eff| is 0): counted as this.
@@ -150,24 +150,31 @@ METHOD_TITLE = {
 }
 
 
-def _recomputed_board(
-    rec: Any, method: str, ris: RisSettings, t_pred_s: float, latch_ns: dict[int, int]
+def recomputed_board(
+    states: Sequence[UavState],
+    method: str,
+    ris: RisSettings,
+    t_pred_s: float,
+    latch_ns: Mapping[int, int],
+    default_delay_ns: int | None = None,
 ) -> Board | None:
     """The patterns ``method`` would have put on the board: predicted from each state
     (the predictor core, bias estimation included, as eval's tables), solved as the
     optimizer solves (``ris.solver``), latched when the flown pattern from the same
-    state was (its measured source-to-latch delay), else t_pred after the state."""
-    if not rec.states:
+    state was (its measured source-to-latch delay, ``latch_ns`` by seq), else
+    ``default_delay_ns`` after the state (the median measured, else t_pred)."""
+    if not states:
         return None
     channel = ChannelModel(ris.geometry, ris.link())
     solve = SOLVERS[ris.solver]
     amp = ris.geometry.amplitude_180
     predictor = Predictor(PredictorConfig(t_pred_s=t_pred_s))
-    default_delay_ns = (
-        int(np.median(list(latch_ns.values()))) if latch_ns else round(t_pred_s * 1e9)
-    )
+    if default_delay_ns is None:
+        default_delay_ns = (
+            int(np.median(list(latch_ns.values()))) if latch_ns else round(t_pred_s * 1e9)
+        )
     times, rows = [], []
-    for st in rec.states:
+    for st in states:
         try:
             pose = (
                 predictor.step(st, t_pred_s)
@@ -242,7 +249,7 @@ def recording_tracking(
         if a.delay_ns is not None and a.source == "config" and 0 <= a.delay_ns < 10**9
     }
     for method in ("forward", "last_ekf"):
-        board = _recomputed_board(rec, method, ris, t_pred_s, latch_ns)
+        board = recomputed_board(rec.states, method, ris, t_pred_s, latch_ns)
         if board is not None:
             boards[method] = board
     boards["static"] = Board.constant(ris.static_bits())

@@ -13,12 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from liveris.analysis.evaluate import phase_spans
-from liveris.analysis.tracking import Board, Truth, loss_db, summarize
+from liveris.analysis.tracking import Board, Truth, loss_db, recomputed_board, summarize
 from liveris.kernel.frames import euler_ned_to_nwu, ned_to_nwu
-from liveris.kernel.ris import SOLVERS, ChannelModel, RisSettings
+from liveris.kernel.ris import ChannelModel, RisSettings
 from liveris.lab.sim.vehicle import VehicleConfig, VehicleSim
 from schemas.messages import UavState
-from services.predictor.core import Predictor, PredictorConfig, propagate
 
 STATE_RATE_HZ = 50.0  # the flight controller's stream (docs/mavlink.md)
 
@@ -70,26 +69,6 @@ def fly(vehicle: VehicleConfig, step_ms: float = 5.0) -> Flight:
     return Flight(states, Truth(t, p, np.array(att)), phases, speed)
 
 
-def board_of(
-    flight: Flight, method: str, ris: RisSettings, t_pred_s: float, latency_s: float
-) -> Board:
-    """The patterns ``method`` puts on the board, each latched latency_s after its state."""
-    channel = ChannelModel(ris.geometry, ris.link())
-    solve = SOLVERS[ris.solver]
-    amp = ris.geometry.amplitude_180
-    predictor = Predictor(PredictorConfig(t_pred_s=t_pred_s))
-    rows = []
-    for st in flight.states:
-        pose = (
-            predictor.step(st, t_pred_s)
-            if method == "forward"
-            else propagate(st, t_pred_s, "last_ekf")
-        )
-        rows.append(solve(channel.cascaded(pose.position_nwu_m, pose.attitude_nwu_rad), amp).bits)
-    t = np.array([st.t_ref_ns for st in flight.states], dtype=np.int64) + round(latency_s * 1e9)
-    return Board(t, np.array(rows, dtype=bool))
-
-
 def tracking(
     flight: Flight,
     ris: RisSettings,
@@ -102,7 +81,11 @@ def tracking(
     boards = {}
     for method in methods:
         if method in ("forward", "last_ekf"):
-            boards[method] = board_of(flight, method, ris, t_pred_s, latency_s)
+            board = recomputed_board(
+                flight.states, method, ris, t_pred_s, {}, round(latency_s * 1e9)
+            )
+            assert board is not None  # a flight has states
+            boards[method] = board
         elif method == "static":
             boards[method] = Board.constant(ris.static_bits())
         elif method == "off":
