@@ -17,7 +17,6 @@ import bisect
 import itertools
 import json
 import math
-import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +24,9 @@ from typing import Any
 
 import numpy as np
 
+from liveris.analysis.gaps import silences
 from liveris.kernel.mcap_io import Salvage, read_recording
+from liveris.kernel.progress import ReadProgress
 from schemas import keys
 from schemas.base import TIME_MAX_NS, SchemaError
 from schemas.messages import McsPose, RisApplied, RisLatched, RisPose, UavState, VnaS21
@@ -87,7 +88,7 @@ def load(path: str | Path, progress: bool = False) -> Recording:
         keys.RIS_LATCHED: (RisLatched, rec.latched),
         keys.RIS_APPLIED: (RisApplied, rec.applied),
     }
-    bar = _ReadProgress(Path(path).name) if progress else None
+    bar = ReadProgress(Path(path).name) if progress else None
     messages, rec.salvage = read_recording(path, progress=bar, metadata=rec.metadata)
     if bar is not None:
         bar.clear()
@@ -141,27 +142,6 @@ def _drop_far_times(rec: Recording) -> None:
                 rec.skip(topic, "a time days from the rest of its topic's")
 
 
-class _ReadProgress:
-    """A bar over the bytes read, on a terminal only; cleared when done, so that what
-    follows (an error among them) is the one line left."""
-
-    def __init__(self, name: str) -> None:
-        self.name = name
-        self.bar: Any = None
-
-    def __call__(self, done: int, total: int) -> None:
-        if self.bar is None:
-            from liveris.kernel.progress import Progress
-
-            self.bar = Progress(total, f"read {self.name}")
-        if self.bar.tty:
-            self.bar.update(done)
-
-    def clear(self) -> None:
-        if self.bar is not None and self.bar.tty:
-            sys.stderr.write("\r\x1b[K")
-
-
 def phase_spans(phases: Sequence[tuple[int, str]], end_ns: int) -> list[tuple[int, int, str]]:
     """(start_ns, end_ns, phase) of each flight phase: from its sim/phase sample to the
     next one's, the last one to end_ns; phases starting after end_ns are left out."""
@@ -189,24 +169,15 @@ def trimmed_window(rec: Recording, skip_start_s: float, skip_end_s: float) -> tu
     return t0 + round(skip_start_s * 1e9), t1 - round(skip_end_s * 1e9)
 
 
-# A stream is interrupted where it goes quiet for GAP_PERIODS of its median period and at
-# least GAP_MIN_S: a flight controller link that dropped, a motion capture that lost the
-# body. Interpolating across one invents data: a 10.8 s gap in a descent read as a
-# 168 cm prediction error.
-GAP_PERIODS = 5
-GAP_MIN_S = 0.1
 Gap = tuple[int, int]  # (t_ns of the last sample before, t_ns of the first after)
 
 
 def find_gaps(t_ns: Iterable[int]) -> list[Gap]:
-    """The silences of one stream, in time order."""
+    """The silences of one stream, in time order (analysis/gaps.py: interpolating across
+    one invents data; a 10.8 s gap in a descent read as a 168 cm prediction error)."""
     t = np.sort(np.fromiter(t_ns, dtype=np.int64))
-    if len(t) < 3:
-        return []
-    d = np.diff(t)
-    period = float(np.median(d[d > 0])) if (d > 0).any() else 0.0
-    limit = max(GAP_PERIODS * period, GAP_MIN_S * 1e9)
-    return [(int(t[i]), int(t[i + 1])) for i in np.flatnonzero(d > limit)]
+    _, at = silences(t)
+    return [(int(t[i]), int(t[i + 1])) for i in at]
 
 
 # The streams whose silences matter, with each sample's own time.

@@ -17,12 +17,9 @@ from typing import Any
 import numpy as np
 from mcap.records import Channel, Metadata, Schema
 
+from liveris.analysis.gaps import silences
 from liveris.kernel.mcap_lenient import Entry, LenientReader, Salvage
 
-# A gap is a silence longer than GAP_FACTOR median periods of its topic, and at least
-# MIN_GAP_NS: at 100 Hz five lost samples are 50 ms, which a scheduling hiccup makes.
-GAP_FACTOR = 5.0
-MIN_GAP_NS = 100_000_000
 MOST_GAPS = 5  # per topic, the largest; the rest are counted
 
 
@@ -108,13 +105,10 @@ class RecordingInfo:
 
 def gaps_of(times_ns: np.ndarray) -> tuple[float | None, list[Gap], int]:
     """(median rate in Hz, the largest gaps first, how many) of sorted log times."""
-    if len(times_ns) < 2:
+    median_ns, longer = silences(times_ns)  # the rule eval uses too (analysis/gaps.py)
+    if median_ns is None:
         return None, [], 0
     periods = np.diff(times_ns)  # sorted: never negative, in uint64 too
-    median_ns = float(np.median(periods))
-    if median_ns <= 0:
-        return None, [], 0
-    longer = np.flatnonzero(periods > max(GAP_FACTOR * median_ns, MIN_GAP_NS))
     order = longer[np.argsort(-periods[longer], kind="stable")][:MOST_GAPS]
     gaps = [Gap(int(times_ns[i]), int(periods[i])) for i in order]
     return 1e9 / median_ns, gaps, len(longer)

@@ -13,7 +13,7 @@ The exact solver): 0 dB is perfect tracking, and no pattern can read below 0.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -205,6 +205,7 @@ def recording_tracking(
         _interp_truth,
         _latched_kinds,
         excluded_gaps,
+        inside_gaps,
         phase_spans,
     )
 
@@ -216,9 +217,9 @@ def recording_tracking(
         t = np.array([v.t_ns for v in rec.vna if lo <= v.t_ns <= hi], dtype=np.int64)
     else:
         t = np.arange(lo, hi, GRID_NS, dtype=np.int64)
-    gaps = [g for g in excluded_gaps(rec)]
+    gaps = excluded_gaps(rec)
     if gaps and len(t):
-        t = t[~_inside(t, gaps)]
+        t = t[~inside_gaps(t, gaps)]
     if len(t) == 0:
         return None
     pos, att = _interp_truth(rec.mcs, t)
@@ -265,10 +266,3 @@ def recording_tracking(
         "summary": summarize(t, losses, segments),
         "at": "VNA sweeps" if rec.vna else f"every {GRID_NS / 1e6:g} ms",
     }
-
-
-def _inside(t: np.ndarray, gaps: Iterable[tuple[int, int]]) -> np.ndarray:
-    mask = np.zeros(len(t), dtype=bool)
-    for a, b in gaps:
-        mask |= (t > a) & (t < b)
-    return mask
