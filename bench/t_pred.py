@@ -26,7 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.pipeline import latch_of_each_applied
-from liveris.analysis.evaluate import _interp_truth, hover_window, load
+from liveris.analysis.evaluate import hover_window, interp_truth, load
 from liveris.kernel.scenarios import get_scenario
 from liveris.lab.flight_demo import DemoPlan, run_demo
 from services.predictor.core import Predictor, PredictorConfig
@@ -72,7 +72,7 @@ def main() -> int:
     poses = {p.seq: p for p in rec.poses}
     auto_ms = np.median([poses[r[0]].t_pred_ns / 1e6 for r in rows if r[0] in poses])
     t_latch = np.array([r[1] for r in rows], dtype=np.int64)
-    truth_pos, _ = _interp_truth(rec.mcs, t_latch)
+    truth_pos, _ = interp_truth(rec.mcs, t_latch)
 
     def error_cm(get_pos) -> float:
         pos = np.array([get_pos(seq) for seq, *_ in rows])

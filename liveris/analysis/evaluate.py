@@ -211,7 +211,7 @@ def inside_gaps(t_ns: np.ndarray, gaps: Iterable[Gap]) -> np.ndarray:
     return mask
 
 
-def _interp_truth(mcs: list[McsPose], t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def interp_truth(mcs: list[McsPose], t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     tm = np.array([m.t_ns for m in mcs], dtype=np.int64)
     P = np.array([m.position_nwu_m for m in mcs])
     E = np.array([m.attitude_nwu_rad for m in mcs])
@@ -304,7 +304,7 @@ def error_metrics(
     if not rows:
         return {}, {}
     t = np.array([x[0] for x in rows], dtype=np.int64)
-    pos_true, att_true = _interp_truth(truth, t)
+    pos_true, att_true = interp_truth(truth, t)
     pos = np.array([x[1] for x in rows])
     att = np.array([x[2] for x in rows])
     d_att = np.abs((att - att_true + math.pi) % (2 * math.pi) - math.pi)
@@ -384,7 +384,7 @@ def longest_unbroken(rec: Recording) -> tuple[int, int] | None:
     return best if best[1] > best[0] else None
 
 
-def _latched_kinds(rec: Recording) -> list[tuple[str | None, str | None]]:
+def latched_kinds(rec: Recording) -> list[tuple[str | None, str | None]]:
     """(kind, mode) of each latched pattern: from the ris/applied whose #OK followed
     that latch (the board latches, then answers), not from the pattern's bits, which
     can mean different things at different times (static = optimal near the target)."""
@@ -407,7 +407,7 @@ def _latched_kinds(rec: Recording) -> list[tuple[str | None, str | None]]:
 
 def label_vna(rec: Recording) -> list[tuple[VnaS21, str | None, str | None]]:
     """(sample, kind, mode) of the pattern latched when each sweep was taken."""
-    kinds = _latched_kinds(rec)
+    kinds = latched_kinds(rec)
     lt = [x.t_ns for x in rec.latched]
     out = []
     for v in rec.vna:

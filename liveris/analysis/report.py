@@ -16,10 +16,10 @@ from liveris.analysis.evaluate import (
     METHOD_TITLE,
     Gap,
     Recording,
-    _latched_kinds,
     error_metrics,
     excluded_gaps,
     hover_window,
+    latched_kinds,
     load,
     longest_unbroken,
     predictions,
@@ -83,7 +83,7 @@ def sync_offset(rec: Recording) -> dict[str, Any] | None:
     # The alternation only, when the log says where it was: elsewhere S21 moves with the
     # pose (a trajectory swings it by 40 dB), and on a figure-8 flight the whole flight's
     # switching correlated best 1.7 s off.
-    kinds = _latched_kinds(rec)
+    kinds = latched_kinds(rec)
     alternating = [
         lat for lat, (_, mode) in zip(latched, kinds, strict=True) if mode == "alternate"
     ]

@@ -202,10 +202,10 @@ def recording_tracking(
     the off-state there half the time, by design); ``forward`` and ``last_ekf`` are
     recomputed from uav/state; ``static`` and ``off`` are held throughout."""
     from liveris.analysis.evaluate import (
-        _interp_truth,
-        _latched_kinds,
         excluded_gaps,
         inside_gaps,
+        interp_truth,
+        latched_kinds,
         phase_spans,
     )
 
@@ -222,7 +222,7 @@ def recording_tracking(
         t = t[~inside_gaps(t, gaps)]
     if len(t) == 0:
         return None
-    pos, att = _interp_truth(rec.mcs, t)
+    pos, att = interp_truth(rec.mcs, t)
     truth = Truth(t, pos, att)
     m = ris.geometry.n_elements
     boards: dict[str, Board] = {}
@@ -238,7 +238,7 @@ def recording_tracking(
         if bits is not None:
             order = np.argsort(lt, kind="stable")
             boards["flown"] = Board(lt[order], bits[order])
-            kinds = _latched_kinds(rec)
+            kinds = latched_kinds(rec)
             optimal = np.array(
                 [k == "optimal" and mode != "alternate" for k, mode in kinds], dtype=bool
             )[order]
