@@ -19,6 +19,13 @@ from typing import Any
 
 import numpy as np
 
+from liveris.analysis.evaluate import (
+    excluded_gaps,
+    inside_gaps,
+    interp_truth,
+    latched_kinds,
+    phase_spans,
+)
 from liveris.kernel.ris import SOLVERS, ChannelModel, RisSettings, solve_exact
 from schemas.base import SchemaError
 from schemas.messages import UavState, hex_to_bits
@@ -201,14 +208,6 @@ def recording_tracking(
     that was latched, counted only while the optimum was on the board (alternation puts
     the off-state there half the time, by design); ``forward`` and ``last_ekf`` are
     recomputed from uav/state; ``static`` and ``off`` are held throughout."""
-    from liveris.analysis.evaluate import (
-        excluded_gaps,
-        inside_gaps,
-        interp_truth,
-        latched_kinds,
-        phase_spans,
-    )
-
     if not rec.mcs or not rec.states:
         return None
     lo = max(window[0], rec.mcs[0].t_ns)
