@@ -16,6 +16,7 @@ SERVICES: dict[str, str] = {
     "optimizer": "services.optimizer.service:SPEC",
     "ris-driver": "services.ris_driver.service:SPEC",
     "recorder": "services.recorder.service:SPEC",
+    "view": "services.view.service:SPEC",
     "replay": "services.recorder.replay:SPEC",
     "chain": "liveris.apps.chain:CHAIN",
     "predict-optimize": "liveris.apps.chain:PREDICT_OPTIMIZE",
