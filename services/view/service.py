@@ -150,4 +150,5 @@ SPEC = ServiceSpec(
     publishes=(),
     subscribes=(),  # whatever there is, nothing it needs
     make=ViewService,
+    without=frozenset({"--solver", "--carrier-hz"}),  # it draws the RIS, it solves nothing
 )
