@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import json
 import threading
-from typing import Any
-
-import foxglove
+from typing import TYPE_CHECKING, Any
 
 from liveris.errors import RunError
 from liveris.kernel.declare import ServiceSpec
@@ -29,6 +27,9 @@ from schemas.messages import RisApplied, RisPose, hex_to_bits
 from services.view import core
 from services.view.core import ViewConfig
 
+if TYPE_CHECKING:
+    import foxglove
+
 NAME = "view"
 TOPIC_TRANSFORMS = "view/transforms"
 TOPIC_RIS = "view/ris"
@@ -36,7 +37,17 @@ TOPIC_LINK = "view/link"
 STOP_POLL_S = 0.5
 
 
+def _foxglove() -> Any:
+    """foxglove-sdk, loaded when a view starts, not when its declaration is read: the
+    CLI, `liveris up` and `liveris status` read every service's, and need not load a
+    second Rust extension for it."""
+    import foxglove
+
+    return foxglove
+
+
 def _channel(ctx: foxglove.Context, topic: str, name: str, schema: dict[str, Any]) -> Any:
+    foxglove = _foxglove()
     return foxglove.Channel(
         topic,
         schema=foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode()),
@@ -54,7 +65,7 @@ class ViewService(Service):
         self._ris_nwu_m = config.ris.preset.ris_target_nwu_m  # until a pose comes
         self._bits: str | None = None
         self._state_lock = threading.Lock()  # the handlers' (Service._lock is the counters')
-        self._context = foxglove.Context()  # its own: two views in one process stay apart
+        self._context = _foxglove().Context()  # its own: two views in one process stay apart
         self._server: Any = None
         self._channels: dict[str, Any] = {}
         self.show_settings(config)
@@ -80,7 +91,7 @@ class ViewService(Service):
             ctx, TOPIC_LINK, core.SCENE_UPDATE, core.SCENE_UPDATE_SCHEMA
         )
         try:
-            self._server = foxglove.start_server(
+            self._server = _foxglove().start_server(
                 name=f"liveris {self.bus.namespace or ''}".strip(),
                 host=self.config.host,
                 port=self.config.port,
