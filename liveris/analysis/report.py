@@ -404,8 +404,9 @@ def ris_settings_of(metadata: dict[str, dict[str, str]]) -> tuple[RisSettings, s
                 if ris.get(k) not in (None, "null"):
                     kw[k] = tuple(value(k))
             return RisSettings(geometry=RisGeometry(**geometry), **kw), ""
-        except (KeyError, TypeError, ValueError) as exc:
-            return RisSettings(), f"the recording's [ris] settings unreadable ({exc}): defaults"
+        except (KeyError, TypeError, ValueError, AttributeError, RecursionError) as exc:
+            reason = "nested too deep" if isinstance(exc, RecursionError) else str(exc)[:80]
+            return RisSettings(), f"the recording's [ris] settings unreadable ({reason}): defaults"
     return RisSettings(), "no [ris] settings in the recording: the defaults (scenario ii)"
 
 

@@ -63,17 +63,32 @@ class RisGeometry:
     amplitude_180: float = DEFAULT_AMPLITUDE_180
 
     def __post_init__(self) -> None:
+        for name in ("rows", "cols"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise ValueError(f"geometry.{name}: a whole number, got {value!r:.40}")
         if self.rows < 1 or self.cols < 1 or self.rows * self.cols > MAX_ELEMENTS:
             raise ValueError(
                 f"geometry.rows/cols: 1 to {MAX_ELEMENTS} elements, got {self.rows} x {self.cols}"
             )
         for name in ("pitch_x_m", "pitch_y_m"):
             value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"geometry.{name}: must be a positive length, got {value}")
+            # below a metre: an element is a fraction of a wavelength, never a building
+            if not (isinstance(value, int | float) and math.isfinite(value) and 0 < value <= 1):
+                raise ValueError(f"geometry.{name}: a length in (0, 1] m, got {value!r:.40}")
         if self.order not in ("row_major", "column_major"):
             raise ValueError(f"geometry.order: row_major or column_major, got {self.order!r}")
-        if not (0 <= self.amplitude_180 <= 1):
+        lever = self.lever_arm_frd_m
+        if not (
+            isinstance(lever, tuple | list)
+            and len(lever) == 3
+            and all(isinstance(c, int | float) and math.isfinite(c) and abs(c) <= 10 for c in lever)
+        ):
+            raise ValueError(
+                f"geometry.lever_arm_frd_m: three numbers within ±10 m, got {lever!r:.60}"
+            )
+        a = self.amplitude_180
+        if not (isinstance(a, int | float) and not isinstance(a, bool) and 0 <= a <= 1):
             raise ValueError(f"geometry.amplitude_180: must be in [0, 1], got {self.amplitude_180}")
 
     @property
@@ -268,10 +283,22 @@ class RisSettings:
     geometry: RisGeometry = field(default_factory=RisGeometry)
 
     def __post_init__(self) -> None:
+        # Every field checked here, whatever its source: a recording's metadata is read
+        # back into this table by `liveris eval`, and a value no flag could give (a
+        # solver "garbage", a scenario 5) failed only at the first solve.
+        if not isinstance(self.scenario, str):
+            raise ValueError(f"scenario: a name, got {self.scenario!r:.40}")
         try:
             get_scenario(self.scenario)
         except ValueError as exc:
             raise ValueError(f"scenario: {exc}") from None
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver: one of {', '.join(SOLVERS)}, got {self.solver!r:.40}")
+        yaw = self.static_yaw_nwu_rad
+        if not (isinstance(yaw, int | float) and not isinstance(yaw, bool) and math.isfinite(yaw)):
+            raise ValueError(f"static_yaw_nwu_rad: a finite angle, got {yaw!r:.40}")
+        if not isinstance(self.geometry, RisGeometry):
+            raise ValueError("geometry: a [ris.geometry] table")
         self.link()  # positions and carrier checked here, not at the first pose
 
     @property

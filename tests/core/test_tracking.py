@@ -165,3 +165,26 @@ def test_eval_reports_the_tracking_loss(tmp_path: Path, capsys: pytest.CaptureFi
     assert set(t["methods"]) == {"forward", "last_ekf", "static", "off"}
     assert t["note"].startswith("no [ris] settings in the recording")
     assert t["methods"]["forward"]["all"]["n"] > 0
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "needle"),
+    [
+        ("settings.ris.solver", "garbage", "solver: one of paper, exact"),
+        ("settings.ris.scenario", "5", "scenario: a name"),
+        ("settings.ris.static_yaw_nwu_rad", '"abc"', "static_yaw_nwu_rad: a finite angle"),
+        ("settings.ris.geometry.rows", "1.5", "geometry.rows: a whole number"),
+        ("settings.ris.geometry.pitch_x_m", "1e300", "geometry.pitch_x_m: a length"),
+        ("settings.ris.carrier_hz", "[" * 100_000, "nested too deep"),
+    ],
+)
+def test_settings_a_recording_garbles_fall_back_to_the_defaults_and_say_so(
+    key: str, value: str, needle: str
+) -> None:
+    """A recording's [ris] record with a value no flag could give: eval computes with
+    the defaults and notes why, where it crashed at the first solve."""
+    from liveris.analysis.report import ris_settings_of
+
+    meta = {"liveris.settings.optimizer": {"settings.ris.scenario": "iii", key: value}}
+    ris, note = ris_settings_of(meta)
+    assert ris == RisSettings() and needle in note
