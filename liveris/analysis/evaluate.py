@@ -31,7 +31,13 @@ from schemas import keys
 from schemas.base import TIME_MAX_NS, SchemaError
 from schemas.messages import McsPose, RisApplied, RisLatched, RisPose, UavState, VnaS21
 from services.optimizer.service import parse_mode
-from services.predictor.core import DEFAULT_T_PRED_S, Predictor, PredictorConfig, propagate
+from services.predictor.core import (
+    DEFAULT_T_PRED_S,
+    Predictor,
+    PredictorConfig,
+    propagate,
+    stale_part,
+)
 
 # The paper's names of the two methods, in its tables and figures.
 METHOD_TITLE = {"forward": "Forward Propagation", "last_ekf": "Last EKF Est."}
@@ -245,7 +251,12 @@ def predictions(
     missing = [m for m, r in rows.items() if not r]
     if missing and rec.states:
         predictor = Predictor(config)
+        max_age_ns = round(config.max_part_age_s * 1e9)
         for st in rec.states:
+            if (stale := stale_part(st, max_age_ns)) is not None:
+                # what the predictor refuses, as it does in flight: no pose, no bias sample
+                rec.skip(keys.UAV_STATE, f"refused by the predictor: {stale.text}"[:120])
+                continue
             try:  # every sample: the bias estimator needs them
                 fwd = predictor.step(st, t_pred_s)
                 last = (

@@ -36,6 +36,7 @@ from liveris.analysis.tracking import recording_tracking
 from liveris.kernel.mcap_io import RecordingError
 from liveris.kernel.ris import CARRIER_RANGE_HZ, DEFAULT_CARRIER_HZ, RisGeometry, RisSettings
 from schemas import keys
+from services.predictor.core import PredictorConfig
 
 ROWS = [
     ("roll_err_avg_rad", "Φ_err avg", "rad"),
@@ -194,7 +195,8 @@ def evaluate_flight(
         window = choose_window(rec, window_mode, skip_start_s, skip_end_s)
     except RecordingError as exc:  # say too what was skipped: it may be why nothing is left
         raise RecordingError(f"{path}: {exc}{_what_was_skipped(rec)}") from None
-    truth, reference = truth_series(rec)
+    config, _ = predictor_config_of(rec.metadata, t_pred_s)
+    truth, reference = truth_series(rec, config)
     pred: dict[str, Any] = {}
     gaps = stream_gaps(rec)
     exclude = excluded_gaps(rec)
@@ -206,7 +208,7 @@ def evaluate_flight(
         "t0_ns": t0,
         "reference": reference,
     }
-    for method, rows in predictions(rec, window, t_pred_s).items():
+    for method, rows in predictions(rec, window, t_pred_s, config).items():
         metrics, s = error_metrics(rows, truth, exclude) if truth else ({}, {})
         if metrics:
             pred[method] = metrics
@@ -225,14 +227,18 @@ def evaluate_flight(
         "skipped": dict(rec.skipped),
         "damage": None if rec.salvage is None or rec.salvage.intact else rec.salvage.describe(),
         "fc_alignment": fc_alignment(rec),
-        "tracking": _tracking_result(rec, window, t_pred_s, series),
+        "tracking": _tracking_result(rec, window, t_pred_s, series, config),
         "gaps": gaps_summary(gaps, rec.states[0].t_ref_ns if rec.states else 0),
     }
     return result, series
 
 
 def _tracking_result(
-    rec: Recording, window: tuple[int, int], t_pred_s: float, series: dict[str, Any]
+    rec: Recording,
+    window: tuple[int, int],
+    t_pred_s: float,
+    series: dict[str, Any],
+    config: PredictorConfig,
 ) -> dict[str, Any] | None:
     """The tracking loss (docs/tracking.md) per method and flight phase; the series
     for the figures go into ``series``."""
@@ -240,7 +246,7 @@ def _tracking_result(
     # The whole flight, not only the window of the paper's tables: the loss is reported
     # per phase (ground, climb, hover, each leg of a trajectory).
     span = (rec.states[0].t_ref_ns, rec.states[-1].t_ref_ns) if rec.states else window
-    tracking = recording_tracking(rec, ris, t_pred_s, span)
+    tracking = recording_tracking(rec, ris, t_pred_s, span, config)
     if tracking is None:
         return None
     series["tracking"] = tracking
@@ -408,6 +414,27 @@ def ris_settings_of(metadata: dict[str, dict[str, str]]) -> tuple[RisSettings, s
             reason = "nested too deep" if isinstance(exc, RecursionError) else str(exc)[:80]
             return RisSettings(), f"the recording's [ris] settings unreadable ({reason}): defaults"
     return RisSettings(), "no [ris] settings in the recording: the defaults (scenario ii)"
+
+
+def predictor_config_of(
+    metadata: dict[str, dict[str, str]], t_pred_s: float
+) -> tuple[PredictorConfig, str]:
+    """The predictor's settings the flight was flown with (its settings record: the
+    lever arm and the part-age bound), at eval's t_pred; else the defaults, and a note.
+    A flight with a 1 m lever arm read as 73 cm of prediction error on the defaults."""
+    record = metadata.get(SETTINGS_RECORD + "predictor")
+    if not record:
+        return PredictorConfig(t_pred_s=t_pred_s), ""
+    kw: dict[str, Any] = {}
+    try:
+        if "settings.lever_arm_frd_m" in record:
+            kw["lever_arm_frd_m"] = tuple(json.loads(record["settings.lever_arm_frd_m"]))
+        if "settings.max_part_age_s" in record:
+            kw["max_part_age_s"] = float(json.loads(record["settings.max_part_age_s"]))
+        return PredictorConfig(t_pred_s=t_pred_s, **kw), ""
+    except (TypeError, ValueError, RecursionError) as exc:
+        reason = "nested too deep" if isinstance(exc, RecursionError) else str(exc)[:80]
+        return PredictorConfig(t_pred_s=t_pred_s), f"predictor settings unreadable ({reason})"
 
 
 def run_facts(metadata: dict[str, dict[str, str]]) -> dict[str, str]:

@@ -29,7 +29,7 @@ from liveris.analysis.evaluate import (
 from liveris.kernel.ris import SOLVERS, ChannelModel, RisSettings, solve_exact
 from schemas.base import SchemaError
 from schemas.messages import UavState, hex_to_bits
-from services.predictor.core import Predictor, PredictorConfig, propagate
+from services.predictor.core import Predictor, PredictorConfig, propagate, stale_part
 
 # Where a pattern's loss cannot be measured (its |h_eff| is 0): counted as this.
 MAX_LOSS_DB = 200.0
@@ -164,6 +164,7 @@ def recomputed_board(
     t_pred_s: float,
     latch_ns: Mapping[int, int],
     default_delay_ns: int | None = None,
+    config: PredictorConfig | None = None,
 ) -> Board | None:
     """The patterns ``method`` would have put on the board: predicted from each state
     (the predictor core, bias estimation included, as eval's tables), solved as the
@@ -175,18 +176,22 @@ def recomputed_board(
     channel = ChannelModel(ris.geometry, ris.link())
     solve = SOLVERS[ris.solver]
     amp = ris.geometry.amplitude_180
-    predictor = Predictor(PredictorConfig(t_pred_s=t_pred_s))
+    config = config or PredictorConfig(t_pred_s=t_pred_s)
+    predictor = Predictor(config)
+    max_age_ns = round(config.max_part_age_s * 1e9)
     if default_delay_ns is None:
         default_delay_ns = (
             int(np.median(list(latch_ns.values()))) if latch_ns else round(t_pred_s * 1e9)
         )
     times, rows = [], []
     for st in states:
+        if stale_part(st, max_age_ns) is not None:
+            continue  # refused in flight: no pattern from it either
         try:
             pose = (
                 predictor.step(st, t_pred_s)
                 if method == "forward"
-                else propagate(st, t_pred_s, "last_ekf")
+                else propagate(st, t_pred_s, "last_ekf", config.lever_arm_frd_m)
             )
         except (SchemaError, ValueError):
             continue
@@ -201,7 +206,11 @@ def recomputed_board(
 
 
 def recording_tracking(
-    rec: Any, ris: RisSettings, t_pred_s: float, window: tuple[int, int]
+    rec: Any,
+    ris: RisSettings,
+    t_pred_s: float,
+    window: tuple[int, int],
+    config: PredictorConfig | None = None,
 ) -> dict[str, Any] | None:
     """Tracking loss of a recording with motion capture: at each VNA sweep inside the
     window (else every GRID_NS), per method and flight phase. ``flown`` is the pattern
@@ -249,7 +258,7 @@ def recording_tracking(
         if a.delay_ns is not None and a.source == "config" and 0 <= a.delay_ns < 10**9
     }
     for method in ("forward", "last_ekf"):
-        board = recomputed_board(rec.states, method, ris, t_pred_s, latch_ns)
+        board = recomputed_board(rec.states, method, ris, t_pred_s, latch_ns, config=config)
         if board is not None:
             boards[method] = board
     boards["static"] = Board.constant(ris.static_bits())

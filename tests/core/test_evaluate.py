@@ -422,3 +422,46 @@ def test_eval_says_which_streams_had_gaps(
     assert doc["gaps"]["uav/state"]["longest_s"] == pytest.approx(10.8, abs=0.001)
     assert doc["prediction"]["forward"]["pos_err_max_cm"] < 1.5
     assert "uav/state: 1 gap(s), 10.8 s in all" in err and "left out" in err
+
+
+def test_eval_predicts_with_the_flights_own_lever_arm_and_refusals(tmp_path: Path) -> None:
+    """A flight with a 1 m lever arm (the predictor's settings record says so), still and
+    exact: with the defaults (0.265 m) eval read 73 cm of error; and a state whose
+    position part is 1.8 s old is refused as the predictor refuses it in flight."""
+    from liveris.analysis.report import evaluate_flight
+    from liveris.kernel.mcap_io import FlightWriter
+
+    lever_m = 1.0
+    body_ned = (1.2, 0.0, -2.0 - lever_m)
+    path = tmp_path / "lever.mcap"
+    with open(path, "wb") as f:
+        w = FlightWriter(f)
+        w.add_metadata(
+            "liveris.settings.predictor",
+            {"settings.lever_arm_frd_m": json.dumps([0.0, 0.0, lever_m])},
+        )
+        for k in range(200):
+            t = k * 10 * MS
+            pose = McsPose(t_ns=t, position_nwu_m=(1.2, 0.0, 2.0), attitude_nwu_rad=(0.0, 0.0, 0.0))
+            w.add("mcs/pose", pose.encode(), t)
+            if k % 2 == 0:
+                stale = k == 100  # its position part 1.8 s older than its attitude
+                st = UavState(
+                    seq=k,
+                    t_rx_ns=t,
+                    position_ned_m=body_ned,
+                    velocity_ned_m_s=(0, 0, 0),
+                    attitude_ned_rad=(0, 0, 0),
+                    accel_body_m_s2=(0, 0, -G),
+                    gyro_body_rad_s=(0, 0, 0),
+                    t_fc_position_ns=10**10 + t - (1800 * MS if stale else 0),
+                    t_fc_attitude_ns=10**10 + t,
+                    t_fc_imu_ns=10**10 + t,
+                    t_sample_ns=t,
+                )
+                w.add("uav/state", st.encode(), t)
+        w.finish()
+    result, _ = evaluate_flight(path, "trim", 0.0, 0.0, 0.013)
+    for method in ("forward", "last_ekf"):
+        assert result["prediction"][method]["pos_err_max_cm"] < 1e-6
+    assert result["skipped"] == {"uav/state": 1}
