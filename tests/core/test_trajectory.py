@@ -257,3 +257,37 @@ def test_a_dataflash_log_is_flown_again(tmp_path: Path) -> None:
     assert height.max() == pytest.approx(-vehicle.hover_ned_m[2], abs=0.1)
     tr = build(Shape(kind="recorded"), CENTRE, recorded=path)
     assert tr.duration_s > path.t_s[-1]
+
+
+@pytest.mark.parametrize(
+    ("rows", "needle"),
+    [
+        (["1.2,0,-5"], "takes the body to -"),  # a waypoint under the floor
+        (["1000,0,2"], "goes 999 m from the hover point"),
+        ([f"1.2,0,{2 + 0.001 * (k % 2)}" for k in range(10_001)], "10001 waypoints, more than"),
+    ],
+)
+def test_waypoints_no_lab_could_fly_are_one_line(tmp_path: Path, rows: list, needle: str) -> None:
+    from liveris.lab.sim.paths import flight_trajectory
+    from liveris.lab.sim.vehicle import VehicleConfig
+
+    f = tmp_path / "wp.csv"
+    f.write_text("north_m,west_m,up_m\n" + "\n".join(rows) + "\n")
+    with pytest.raises(ValueError, match=r"^waypoints \(--waypoints\): .*" + needle):
+        flight_trajectory(VehicleConfig(trajectory="waypoints", waypoints=str(f)))
+
+
+def test_a_recorded_jump_and_a_flight_of_hours_are_refused(tmp_path: Path) -> None:
+    from liveris.lab.sim.vehicle import VehicleConfig
+
+    # 5 m in 10 ms: 200 m/s² where no quadcopter goes past 1 g
+    t = np.array([0.0, 1.0, 1.01, 2.0])
+    pos = np.array([[1.2, 0, -1.7], [1.2, 0, -1.7], [6.2, 0, -1.7], [6.2, 0, -1.7]])
+    from liveris.lab.sim.paths import RecordedPath
+
+    with pytest.raises(ValueError, match=r"^path \(--path\): the recorded path needs"):
+        build(Shape(kind="recorded"), CENTRE, recorded=RecordedPath(t, pos, np.zeros(4)))
+    with pytest.raises(ValueError, match="more than the 3600 s a simulated flight may last"):
+        VehicleConfig(trajectory="line", speed_m_s=2.0, laps=1000)
+    with pytest.raises(ValueError, match=r"^line_length_m: at most 100 m"):
+        VehicleConfig(trajectory="line", line_length_m=1e9)

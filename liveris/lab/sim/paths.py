@@ -31,6 +31,10 @@ WAYPOINT_OPTIONAL = ("yaw_deg", "t_s", "speed_m_s")  # yaw_deg: NWU, counter-clo
 AIRBORNE_ABOVE_LOWEST_M = 0.3
 
 
+# A plan, not a recording: a million waypoints took 3.3 GB per 100 000 to build.
+MAX_WAYPOINTS = 10_000
+
+
 def load_waypoints(path: str | Path, lever_arm_frd_m: Sequence[float]) -> tuple[Waypoint, ...]:
     """Waypoints from a CSV (a header row, then one waypoint a row) or a TOML file
     (``[[waypoint]]`` tables), with the keys WAYPOINT_POSITION and any of
@@ -60,6 +64,8 @@ def load_waypoints(path: str | Path, lever_arm_frd_m: Sequence[float]) -> tuple[
         if missing:
             raise ValueError(f"{where}: no column {', '.join(missing)} in the header")
         rows = [(f"line {reader.line_num}", r) for r in reader]
+    if len(rows) > MAX_WAYPOINTS:
+        raise ValueError(f"{where}: {len(rows)} waypoints, more than {MAX_WAYPOINTS}")
     if not rows:
         raise ValueError(f"{where}: no waypoints")
     lever = np.asarray(lever_arm_frd_m, dtype=float)
@@ -176,5 +182,7 @@ def flight_trajectory(vehicle: VehicleConfig) -> Trajectory | None:
         return vehicle.build_trajectory(waypoints, recorded)
     except ValueError as exc:
         if vehicle.trajectory != "waypoints":
+            raise
+        if str(exc).startswith("waypoints (--waypoints)"):
             raise
         raise ValueError(f"waypoints (--waypoints): {vehicle.waypoints}: {exc}") from None

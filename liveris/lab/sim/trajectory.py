@@ -31,6 +31,14 @@ TrajectoryKind = Literal["hover", "line", "circle", "figure8", "waypoints", "rec
 YawMode = Literal["fixed", "travel"]
 TRAJECTORIES: tuple[str, ...] = ("hover", "line", "circle", "figure8", "waypoints", "recorded")
 SPEED_MIN_M_S, SPEED_MAX_M_S = 0.2, 2.0
+# As --duration: an hour of flight at most.
+MAX_TRAJECTORY_S = 3600.0
+# The body origin's height when landed (VehicleConfig.ground_clearance_m): lower is
+# under the floor.
+MIN_HEIGHT_M = 0.3
+# How far from the hover point a trajectory may go: a motion-capture volume is metres.
+MAX_REACH_M = 100.0
+RECORDED_MAX_ACCEL_M_S2 = 9.81
 # The recorded path's own time runs at rate 1 once these ramps are over.
 RECORDED_RAMP_S = 1.0
 # Resampling and smoothing of a recorded path: 20 Hz, moving average over 0.25 s. The
@@ -477,17 +485,42 @@ def build(
     if not b.segments:
         return None
     out = Trajectory(tuple(b.segments), c, s.yaw_rad)
-    if s.kind in ("line", "circle", "figure8"):
-        peak = float(
-            np.linalg.norm(
-                out.sample(np.arange(0, out.duration_s, 0.01)).accel_ned_m_s2, axis=1
-            ).max()
+    # The same envelope for every kind: a waypoint under the floor or a recorded jump of
+    # 5 m in 10 ms was flown (the vehicle went 5 m underground, or saturated its tilt).
+    flag = {"waypoints": "", "recorded": "path (--path): "}.get(s.kind, "speed_m_s (--speed-m-s): ")
+    if out.duration_s > MAX_TRAJECTORY_S:
+        raise ValueError(
+            f"{flag}the {s.kind} takes {out.duration_s:.0f} s, more than the "
+            f"{MAX_TRAJECTORY_S:g} s a simulated flight may last"
         )
-        if peak > s.max_accel_m_s2:
-            raise ValueError(
-                f"speed_m_s (--speed-m-s): the {s.kind} at {v:g} m/s needs {peak:.1f} m/s², more "
-                f"than the {s.max_accel_m_s2:g} m/s² the vehicle may use; fly it slower or larger"
-            )
+    ref = out.sample(np.arange(0, out.duration_s, 0.01))
+    what = (
+        f"the {s.kind} at {v:g} m/s"
+        if s.kind in ("line", "circle", "figure8")
+        else (f"the {s.kind} path")
+    )
+    peak = float(np.linalg.norm(ref.accel_ned_m_s2, axis=1).max())
+    # A recorded path carries its estimator's noise into the spline's acceleration; it
+    # was flown, so only what no quadcopter does (past 1 g) is refused: a jump of 5 m
+    # in 10 ms needed 200 m/s².
+    limit = RECORDED_MAX_ACCEL_M_S2 if s.kind == "recorded" else s.max_accel_m_s2
+    if peak > limit:
+        raise ValueError(
+            f"{flag}{what} needs {peak:.1f} m/s², more than the "
+            f"{limit:g} m/s² the vehicle may use; fly it slower or larger"
+        )
+    reach_m = float(np.linalg.norm(ref.position_ned_m - c, axis=1).max())
+    if reach_m > MAX_REACH_M:
+        raise ValueError(
+            f"{flag}{what} goes {reach_m:.0f} m from the hover point, more than the "
+            f"{MAX_REACH_M:g} m of a lab"
+        )
+    lowest_m = -float(ref.position_ned_m[:, 2].max())  # NED: up is -z
+    if lowest_m < MIN_HEIGHT_M:
+        raise ValueError(
+            f"{flag}{what} takes the body to {lowest_m:.2f} m above the floor, below "
+            f"the {MIN_HEIGHT_M:g} m it stands on its legs at"
+        )
     return out
 
 

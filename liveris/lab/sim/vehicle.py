@@ -52,6 +52,10 @@ from liveris.lab.sim.trajectory import (
 G_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
 
 
+# A trajectory's size: an indoor lab's, with room (a motion-capture volume is metres).
+MAX_SHAPE_M = 100.0
+
+
 @dataclass(frozen=True, slots=True)
 class VehicleConfig:
     """Defaults from literature values where there are any (docs/simulation.md,
@@ -159,6 +163,9 @@ class VehicleConfig:
             "radius_m",
             "figure8_half_length_m",
         )
+        for name in ("line_length_m", "radius_m", "figure8_half_length_m"):
+            if getattr(self, name) > MAX_SHAPE_M:  # a lab, not a county: 1e9 m took 4 TiB
+                raise ValueError(f"{name}: at most {MAX_SHAPE_M:g} m, got {getattr(self, name):g}")
         if self.trajectory not in TRAJECTORIES:
             raise ValueError(
                 f"trajectory: one of {', '.join(TRAJECTORIES)}, got {self.trajectory!r}"
