@@ -125,6 +125,9 @@ def test_residual_off_leaves_the_elements_alone() -> None:
         ("horn_sidelobe_db", 1.0),
         ("body_rcs_dbsm", 40.0),
         ("room_residual_db", 1e308),
+        ("horn_hpbw_deg", 1e-300),  # divided by zero
+        ("state1_amplitude", -5.0),
+        ("element_amplitude_spread", 1e308),  # overflowed
     ],
 )
 def test_bad_residual_settings_name_the_field(

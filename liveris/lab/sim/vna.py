@@ -88,8 +88,16 @@ class VnaConfig:
             )
         if not 0 <= self.seed < 2**63:
             raise ValueError(f"seed: must be in 0..2**63-1, got {self.seed}")
-        if not (0 < self.horn_hpbw_deg < 180):
-            raise ValueError(f"horn_hpbw_deg: must be in (0, 180), got {self.horn_hpbw_deg}")
+        # a horn narrower than a degree is no horn (1e-300 divided by zero)
+        if not (1 <= self.horn_hpbw_deg < 180):
+            raise ValueError(f"horn_hpbw_deg: must be in [1, 180), got {self.horn_hpbw_deg}")
+        if not (0 <= self.state1_amplitude <= 1):  # a passive element reflects at most all
+            raise ValueError(f"state1_amplitude: must be in [0, 1], got {self.state1_amplitude}")
+        if not (0 <= self.element_amplitude_spread <= 1):
+            raise ValueError(
+                "element_amplitude_spread: a relative std in [0, 1], got "
+                f"{self.element_amplitude_spread}"
+            )
         if not (math.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 10_000):
             raise ValueError(f"rate_hz: must be in [0.1, 10000], got {self.rate_hz}")
         if not (math.isfinite(self.gate_width_ns) and 0 < self.gate_width_ns <= 1000):
