@@ -255,7 +255,7 @@ def _tracking_result(
         "t_pred_s": t_pred_s,
         "scenario": ris.scenario,
         "solver": ris.solver,
-        "note": note or None,
+        "note": "; ".join(filter(None, [note, *tracking["notes"]])) or None,
         "methods": tracking["summary"],
     }
 

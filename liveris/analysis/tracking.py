@@ -235,6 +235,7 @@ def recording_tracking(
     m = ris.geometry.n_elements
     boards: dict[str, Board] = {}
     valid: dict[str, np.ndarray] = {}
+    notes: list[str] = []
     if rec.latched:
         lt = np.array([x.t_ns for x in rec.latched], dtype=np.int64)
         try:
@@ -243,6 +244,10 @@ def recording_tracking(
             )
         except (ValueError, SchemaError):
             bits = None
+            notes.append(
+                f"the latched patterns do not fit the [ris] geometry's {m} elements: "
+                "as flown left out"
+            )
         if bits is not None:
             order = np.argsort(lt, kind="stable")
             boards["flown"] = Board(lt[order], bits[order])
@@ -273,4 +278,5 @@ def recording_tracking(
         "segments": segments,
         "summary": summarize(t, losses, segments),
         "at": "VNA sweeps" if rec.vna else f"every {GRID_NS / 1e6:g} ms",
+        "notes": notes,
     }

@@ -188,3 +188,11 @@ def test_settings_a_recording_garbles_fall_back_to_the_defaults_and_say_so(
     meta = {"liveris.settings.optimizer": {"settings.ris.scenario": "iii", key: value}}
     ris, note = ris_settings_of(meta)
     assert ris == RisSettings() and needle in note
+
+
+def test_patterns_that_do_not_fit_the_board_are_left_out_and_said_so() -> None:
+    rec, ris, _ = _hover_recording(0.6)
+    rec.latched = [RisLatched(t_ns=x.t_ns, hex="F" * 5) for x in rec.latched]  # 20 bits
+    out = recording_tracking(rec, ris, 0.013, (0, 2 * 10**9))
+    assert out is not None and "flown" not in out["summary"]
+    assert any("do not fit the [ris] geometry's 8 elements" in n for n in out["notes"])
