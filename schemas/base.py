@@ -263,8 +263,7 @@ class Message:
     def encode(self) -> bytes:
         d = self.to_dict()
         if self.STAMP_FIELD is not None and d[self.STAMP_FIELD] is not None:
-            sec, nsec = divmod(d[self.STAMP_FIELD], NS_PER_S)
-            d[STAMP] = {"sec": sec, "nsec": nsec}
+            d[STAMP] = stamp_of(d[self.STAMP_FIELD])
         return _ENCODER.encode(d).encode()
 
     @classmethod
@@ -352,6 +351,12 @@ class Message:
 
 STAMP = "stamp"
 NS_PER_S = 1_000_000_000
+
+
+def stamp_of(t_ns: int) -> dict[str, int]:
+    """A time in ns as {sec, nsec}, as Foxglove's schemas hold times."""
+    sec, nsec = divmod(t_ns, NS_PER_S)
+    return {"sec": sec, "nsec": nsec}
 
 
 def _check_stamp(msg_type: str, stamp: Any, t_ns: Any, field: str) -> None:

@@ -20,7 +20,7 @@ from typing import Any
 from liveris.kernel.declare import setting, table
 from liveris.kernel.frames import V3, euler_ned_to_nwu, euler_zyx_to_quat, ned_to_nwu
 from liveris.kernel.ris import RisGeometry, RisSettings
-from schemas.base import NS_PER_S, Message
+from schemas.base import Message, stamp_of
 from schemas.messages import McsPose, RisPose, UavState
 
 WORLD = "world"  # NWU, the motion capture's frame
@@ -59,9 +59,7 @@ class ViewConfig:
             raise ValueError("host: must not be empty")
 
 
-def stamp(t_ns: int) -> dict[str, int]:
-    sec, nsec = divmod(t_ns, NS_PER_S)
-    return {"sec": sec, "nsec": nsec}
+stamp = stamp_of  # the bus's own {sec, nsec} (schemas/base.py)
 
 
 def own_time_ns(msg: Message) -> int | None:
