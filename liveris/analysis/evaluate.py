@@ -17,7 +17,7 @@ import bisect
 import itertools
 import json
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,7 +28,7 @@ from liveris.analysis.gaps import silences
 from liveris.kernel.mcap_io import Salvage, read_recording
 from liveris.kernel.progress import ReadProgress
 from schemas import keys
-from schemas.base import TIME_MAX_NS, SchemaError
+from schemas.base import TIME_MAX_NS
 from schemas.messages import McsPose, RisApplied, RisLatched, RisPose, UavState, VnaS21
 from services.optimizer.service import parse_mode
 from services.predictor.core import (
@@ -250,32 +250,48 @@ def predictions(
             rows[p.method].append((p.t_target_ns, p.position_nwu_m, p.attitude_nwu_rad))
     missing = [m for m, r in rows.items() if not r]
     if missing and rec.states:
-        predictor = Predictor(config)
-        max_age_ns = round(config.max_part_age_s * 1e9)
-        for st in rec.states:
-            if (stale := stale_part(st, max_age_ns)) is not None:
-                # what the predictor refuses, as it does in flight: no pose, no bias sample
-                rec.skip(keys.UAV_STATE, f"refused by the predictor: {stale.text}"[:120])
+        methods = ("forward", "last_ekf") if "last_ekf" in missing else ("forward",)
+
+        def skip(reason: str) -> None:
+            rec.skip(keys.UAV_STATE, reason[:120])
+
+        for _, poses in recomputed_poses(rec.states, t_pred_s, config, methods, skip):
+            if not window[0] <= poses["forward"].t_target_ns <= window[1]:
                 continue
-            try:  # every sample: the bias estimator needs them
-                fwd = predictor.step(st, t_pred_s)
-                last = (
-                    propagate(st, t_pred_s, "last_ekf", config.lever_arm_frd_m)
-                    if "last_ekf" in missing
-                    else None
-                )
-            except SchemaError as exc:  # a time so late that its target is no time
-                rec.skip(keys.UAV_STATE, f"no prediction: {exc}"[:120])
-                continue
-            if not window[0] <= fwd.t_target_ns <= window[1]:
-                continue
-            if "forward" in missing:
-                rows["forward"].append((fwd.t_target_ns, fwd.position_nwu_m, fwd.attitude_nwu_rad))
-            if last is not None:
-                rows["last_ekf"].append(
-                    (last.t_target_ns, last.position_nwu_m, last.attitude_nwu_rad)
-                )
+            for method in missing:
+                p = poses[method]
+                rows[method].append((p.t_target_ns, p.position_nwu_m, p.attitude_nwu_rad))
     return rows
+
+
+def recomputed_poses(
+    states: Iterable[UavState],
+    t_pred_s: float,
+    config: PredictorConfig,
+    methods: Sequence[str] = ("forward", "last_ekf"),
+    skip: Callable[[str], None] | None = None,
+) -> Iterator[tuple[UavState, dict[str, RisPose]]]:
+    """Each state's pose per method, as the predictor makes them in flight: a state it
+    refuses (a stale part) gives none, nor a bias sample; ``forward`` steps the bias
+    estimator over every state used. ``skip`` hears why a state gave none."""
+    predictor = Predictor(config)
+    max_age_ns = round(config.max_part_age_s * 1e9)
+    for st in states:
+        if (stale := stale_part(st, max_age_ns)) is not None:
+            if skip is not None:
+                skip(f"refused by the predictor: {stale.text}")
+            continue
+        try:
+            poses = {}
+            if "forward" in methods:
+                poses["forward"] = predictor.step(st, t_pred_s)
+            if "last_ekf" in methods:
+                poses["last_ekf"] = propagate(st, t_pred_s, "last_ekf", config.lever_arm_frd_m)
+        except ValueError as exc:  # SchemaError: a time so late its target is no time
+            if skip is not None:
+                skip(f"no prediction: {exc}")
+            continue
+        yield st, poses
 
 
 def truth_series(

@@ -25,11 +25,12 @@ from liveris.analysis.evaluate import (
     interp_truth,
     latched_kinds,
     phase_spans,
+    recomputed_poses,
 )
 from liveris.kernel.ris import SOLVERS, ChannelModel, RisSettings, solve_exact
 from schemas.base import SchemaError
 from schemas.messages import UavState, hex_to_bits
-from services.predictor.core import Predictor, PredictorConfig, propagate, stale_part
+from services.predictor.core import PredictorConfig
 
 # Where a pattern's loss cannot be measured (its |h_eff| is 0): counted as this.
 MAX_LOSS_DB = 200.0
@@ -177,24 +178,13 @@ def recomputed_board(
     solve = SOLVERS[ris.solver]
     amp = ris.geometry.amplitude_180
     config = config or PredictorConfig(t_pred_s=t_pred_s)
-    predictor = Predictor(config)
-    max_age_ns = round(config.max_part_age_s * 1e9)
     if default_delay_ns is None:
         default_delay_ns = (
             int(np.median(list(latch_ns.values()))) if latch_ns else round(t_pred_s * 1e9)
         )
     times, rows = [], []
-    for st in states:
-        if stale_part(st, max_age_ns) is not None:
-            continue  # refused in flight: no pattern from it either
-        try:
-            pose = (
-                predictor.step(st, t_pred_s)
-                if method == "forward"
-                else propagate(st, t_pred_s, "last_ekf", config.lever_arm_frd_m)
-            )
-        except (SchemaError, ValueError):
-            continue
+    for st, poses in recomputed_poses(states, t_pred_s, config, (method,)):
+        pose = poses[method]
         h = channel.cascaded(pose.position_nwu_m, pose.attitude_nwu_rad)
         rows.append(solve(h, amp).bits)
         times.append(st.t_ref_ns + latch_ns.get(st.seq, default_delay_ns))
