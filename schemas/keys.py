@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from schemas.base import Message
 from schemas.messages import (
+    LogRecord,
     McsPose,
     RisApplied,
     RisConfig,
@@ -23,6 +24,8 @@ MCS_POSE = "mcs/pose"
 VNA_S21 = "vna/s21"
 ALIVE_PREFIX = "liveris/alive"
 STATUS_PREFIX = "liveris/status"
+# Each service's warnings and errors, one key per service: liveris/log/<service>.
+LOG_PREFIX = "liveris/log"
 
 # Topic -> message type, for the recorder's schema records and for decoding.
 MESSAGE_OF_KEY: dict[str, type[Message]] = {
@@ -37,3 +40,19 @@ MESSAGE_OF_KEY: dict[str, type[Message]] = {
 
 # Keys that an operator puts by hand (no service publishes them).
 OPERATOR_INPUTS = frozenset({RIS_MODE})
+
+
+def log_key(service: str) -> str:
+    return f"{LOG_PREFIX}/{service}"
+
+
+def message_of(topic: str) -> type[Message] | None:
+    """The message type a topic (a key without the namespace) carries, if it is ours."""
+    cls = MESSAGE_OF_KEY.get(topic)
+    if (
+        cls is None
+        and topic.startswith(LOG_PREFIX + "/")
+        and "/" not in topic[len(LOG_PREFIX) + 1 :]
+    ):
+        return LogRecord
+    return cls

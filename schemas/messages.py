@@ -6,10 +6,11 @@ that wrote it.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Literal
 
-from schemas.base import BITS_RE, HEX_RE, Message, SchemaError, Vec3, describe
+from schemas.base import _ENCODER, BITS_RE, HEX_RE, Message, SchemaError, Vec3, describe
 
 PoseMethod = Literal["forward", "last_ekf"]
 RisMode = Literal["active", "off", "static", "alternate"]
@@ -243,6 +244,39 @@ class VnaS21(Message):
     s21_band_avg_db: float | None = field(
         default=None, metadata=describe("|S21| power-averaged over the band, dB")
     )
+
+
+LogLevel = Literal["debug", "info", "warning", "error", "critical"]
+LOG_TEXT_MAX_CHARS = 1000  # a line, not a dump: the payload limit is 4 KiB
+SERVICE_NAME_RE = re.compile(r"[a-z][a-z0-9_-]{0,63}")
+
+
+@dataclass(frozen=True, slots=True)
+class LogRecord(Message):
+    """A service's warning or error, as it logged it (key liveris/log/<service>)."""
+
+    SCHEMA_NAME = "liveris.LogRecord"
+    STAMP_FIELD = "t_ns"
+
+    t_ns: int = field(metadata=describe("Local time the line was logged"))
+    service: str = field(metadata=describe("Name of the service that logged it"))
+    level: LogLevel = field(metadata=describe("Python logging level, lower case"))
+    text: str = field(metadata=describe("The line, without the service's name before it"))
+
+    def check(self) -> None:
+        if not SERVICE_NAME_RE.fullmatch(self.service):
+            raise SchemaError("LogRecord", "service", "must be a service name ([a-z0-9_-])")
+        if len(self.text) > LOG_TEXT_MAX_CHARS:
+            raise SchemaError("LogRecord", "text", f"longer than {LOG_TEXT_MAX_CHARS} characters")
+
+    def encode(self) -> bytes:
+        # The decoder counts brackets to refuse deep nesting before parsing (schemas/base.py);
+        # a line's own brackets go as \u escapes, which every JSON reader reads as the same text.
+        out = Message.encode(self).decode()  # (slots dataclass: no zero-argument super)
+        plain = _ENCODER.encode(self.text)
+        head, sep, tail = out.rpartition(plain)  # after service and level, before the stamp
+        escaped = plain.replace("[", "\\u005b").replace("{", "\\u007b")
+        return (head + escaped + tail).encode() if sep else out.encode()
 
 
 def bits_to_hex(bits: str) -> str:

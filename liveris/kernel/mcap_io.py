@@ -162,7 +162,7 @@ class FlightWriter:
         channel = self._channels.get(topic)
         if channel is not None:
             return channel
-        cls = keys.MESSAGE_OF_KEY.get(topic)
+        cls = keys.message_of(topic)
         if cls is not None:
             schema_id = self._writer.register_schema(
                 cls.SCHEMA_NAME, SCHEMA_ENCODING, json.dumps(cls.json_schema()).encode()

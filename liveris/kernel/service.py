@@ -4,6 +4,7 @@ subscriptions that feed the inboxes (liveris.kernel.inbox)."""
 from __future__ import annotations
 
 import json
+import logging
 import signal
 import socket
 import threading
@@ -21,6 +22,7 @@ from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
 from schemas import keys
 from schemas.base import ENCODING_JSON, Message, SchemaError
+from schemas.messages import LOG_TEXT_MAX_CHARS, LogRecord
 
 
 @dataclass(slots=True)
@@ -33,6 +35,45 @@ class Counters:
     errors: int = 0  # handlers that failed, devices that would not open, timeouts
     last_error: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+
+
+class BusLogHandler(logging.Handler):
+    """A service's own warnings and errors (the lines it logs as ``"<name>: ..."``), also
+    on liveris/log/<name>, so that a recorder keeps them with the flight and a view
+    shows them. A DROP publisher at background priority: a log line never waits for,
+    or delays, a sample of the critical path."""
+
+    def __init__(self, name: str, publisher: zenoh.Publisher) -> None:
+        super().__init__(logging.WARNING)
+        self.prefix = f"{name}: "
+        self.service = name
+        self.publisher = publisher
+        self.sent = 0
+        self._busy = threading.local()  # a failing put that logs must not recurse
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if getattr(self._busy, "on", False):
+            return
+        try:
+            text = record.getMessage()
+        except Exception:  # a bad format string is logging's to report, not ours
+            return
+        if not text.startswith(self.prefix):
+            return  # another service's line, in a process that runs several
+        self._busy.on = True
+        try:
+            msg = LogRecord(
+                t_ns=int(record.created * 1e9),
+                service=self.service,
+                level=record.levelname.lower(),  # type: ignore[arg-type]
+                text=text[len(self.prefix) :][:LOG_TEXT_MAX_CHARS],
+            )
+            self.publisher.put(msg.encode())
+            self.sent += 1
+        except Exception:  # closing, or a level logging invented: the line is on stderr
+            pass
+        finally:
+            self._busy.on = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,6 +114,7 @@ class Service:
         self.published_keys: list[str] = []
         self.subscribed_keys: list[str] = []
         self._settings: dict[str, Any] | None = None
+        self._log_handler: BusLogHandler | None = None
 
     def show_settings(self, settings: object) -> None:
         """Answer status queries with these settings too (secrets left out), and the
@@ -111,6 +153,7 @@ class Service:
         self._session = zenoh.open(self.bus.zenoh_config())
         try:
             self.declare()
+            self._declare_log()
             self._entities.append(
                 self._session.declare_queryable(
                     self.bus.key(f"{keys.STATUS_PREFIX}/{self.name}"), self._on_status_query
@@ -124,11 +167,25 @@ class Service:
     def declare(self) -> None:
         """Declare the service's publishers and subscriptions (the session is open)."""
 
+    def _declare_log(self) -> None:
+        pub = self.session.declare_publisher(
+            self.bus.key(keys.log_key(self.name)),
+            encoding=zenoh.Encoding(ENCODING_JSON),
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.BACKGROUND,
+        )
+        self._entities.append(pub)
+        self._log_handler = BusLogHandler(self.name, pub)
+        log.addHandler(self._log_handler)
+
     def alive_key(self) -> str:
         return self.bus.key(f"{keys.ALIVE_PREFIX}/{self.name}")
 
     def close(self) -> None:
         self.stop.set()
+        handler, self._log_handler = self._log_handler, None
+        if handler is not None:  # first: what closing logs goes to stderr only
+            log.removeHandler(handler)
         session, self._session = self._session, None
         try:
             for inbox in self._inboxes:

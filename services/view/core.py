@@ -14,14 +14,17 @@ T = diag(1, -1, -1): position ``(x, -y, -z)``, ZYX angles ``(roll, -pitch, -yaw)
 
 from __future__ import annotations
 
+import bisect
+import math
+from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from liveris.kernel.declare import setting, table
 from liveris.kernel.frames import V3, euler_ned_to_nwu, euler_zyx_to_quat, ned_to_nwu
-from liveris.kernel.ris import RisGeometry, RisSettings
+from liveris.kernel.ris import Link, RisGeometry, RisSettings
 from schemas.base import Message, stamp_of
-from schemas.messages import McsPose, RisPose, UavState
+from schemas.messages import LogRecord, McsPose, RisApplied, RisPose, UavState, hex_to_bits
 
 WORLD = "world"  # NWU, the motion capture's frame
 UAV_EKF = "uav_ekf"  # the body as the EKF has it (uav/state), FLU
@@ -30,6 +33,29 @@ RIS_TRUTH = "ris_truth"  # the RIS centre as captured (mcs/pose), FLU
 
 FRAME_TRANSFORMS = "foxglove.FrameTransforms"
 SCENE_UPDATE = "foxglove.SceneUpdate"
+LOG = "foxglove.Log"
+
+# What the view draws, beside the bus's own topics (which go out as they came).
+TOPIC_TRANSFORMS = "view/transforms"
+TOPIC_RIS = "view/ris"
+TOPIC_LINK = "view/link"
+TOPIC_LOG = "view/log"
+TOPIC_PRED_ERROR = "view/pred_error"
+TOPIC_LATENCY = "view/latency"
+STATUS_TOPIC_PREFIX = "view/status"  # view/status/<service>, one per service that answers
+PRED_ERROR = "liveris.view.PredError"
+LATENCY = "liveris.view.Latency"
+STATUS = "liveris.view.Status"
+
+# Scenes are redrawn at most this often: a pattern comes at up to 100 Hz (the driver's
+# cap), a pose at 50 Hz, faster than any screen needs and 120 cubes each.
+MAX_SCENE_HZ = 20.0
+# Truth samples further apart than this are a gap: no error is read across one.
+MAX_TRUTH_GAP_NS = 100_000_000
+TRUTH_KEPT_NS = 1_000_000_000  # predictions older than the truth kept are dropped
+MAX_PENDING_PREDICTIONS = 1000
+# foxglove.Log levels (LogLevel enum)
+LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "critical": 5}
 
 # Tile colours (r, g, b, a): bit 1 is the 180 deg state.
 COLOUR_BIT_1 = (0.95, 0.55, 0.1, 1.0)
@@ -50,6 +76,12 @@ LINE_STRIP = 0  # foxglove.LinePrimitive type
 class ViewConfig:
     host: str = setting("127.0.0.1", help="address the Foxglove WebSocket server binds to")
     port: int = setting(8765, help="its TCP port (0: any free one)")
+    max_scene_hz: float = setting(
+        MAX_SCENE_HZ, help="most redraws a second of the RIS tiles and the link"
+    )
+    status_period_s: float = setting(
+        1.0, help="how often the services' status is asked for the plots (0: never)"
+    )
     ris: RisSettings = table("ris", RisSettings)
 
     def __post_init__(self) -> None:
@@ -57,6 +89,12 @@ class ViewConfig:
             raise ValueError(f"port: must be in 0..65535, got {self.port}")
         if not self.host:
             raise ValueError("host: must not be empty")
+        if not (0.1 <= self.max_scene_hz <= 1000.0):
+            raise ValueError(f"max_scene_hz: must be in 0.1..1000, got {self.max_scene_hz:g}")
+        if not (self.status_period_s == 0 or 0.1 <= self.status_period_s <= 3600):
+            raise ValueError(
+                f"status_period_s: must be 0 or in 0.1..3600, got {self.status_period_s:g}"
+            )
 
 
 stamp = stamp_of  # the bus's own {sec, nsec} (schemas/base.py)
@@ -279,3 +317,273 @@ SCENE_UPDATE_SCHEMA = _object(
     },
     SCENE_UPDATE,
 )
+LOG_SCHEMA = _object(
+    {
+        "timestamp": _TIME,
+        "level": {"type": "integer", "minimum": 0, "maximum": 5},
+        "message": {"type": "string"},
+        "name": {"type": "string"},
+        "file": {"type": "string"},
+        "line": {"type": "integer", "minimum": 0},
+    },
+    LOG,
+)
+_DEG = {"type": "number", "description": "degrees"}
+PRED_ERROR_SCHEMA = _object(
+    {
+        "timestamp": _TIME,
+        "method": {"type": "string", "enum": ["forward", "last_ekf"]},
+        "position_error_cm": {"type": "number", "description": "|predicted - true| RIS centre"},
+        "roll_error_deg": _DEG,
+        "pitch_error_deg": _DEG,
+        "yaw_error_deg": _DEG,
+    },
+    PRED_ERROR,
+)
+_MS = {"type": ["number", "null"], "description": "milliseconds"}
+LATENCY_SCHEMA = _object(
+    {
+        "timestamp": _TIME,
+        "source": {"type": "string"},
+        "end_to_end_ms": _MS | {"description": "source sample received -> board's #OK read"},
+        "delay_ms": _MS | {"description": "source sample -> latch (what t_pred should be)"},
+        "board_rtt_ms": _MS | {"description": "command's first byte -> board's #OK"},
+    },
+    LATENCY,
+)
+STATUS_SCHEMA = {
+    "title": STATUS,
+    "type": "object",
+    "description": "A service's status answer, its numbers only (liveris status --json)",
+    "properties": {"timestamp": _TIME, "service": {"type": "string"}},
+    "additionalProperties": {"type": ["number", "integer"]},
+    "required": ["timestamp", "service"],
+}
+# Topic -> (schema name, JSON Schema) of everything the painter draws. Status topics
+# are made as services answer: STATUS_TOPIC_PREFIX/<service>, all with STATUS_SCHEMA.
+DRAWN: dict[str, tuple[str, dict[str, Any]]] = {
+    TOPIC_TRANSFORMS: (FRAME_TRANSFORMS, FRAME_TRANSFORMS_SCHEMA),
+    TOPIC_RIS: (SCENE_UPDATE, SCENE_UPDATE_SCHEMA),
+    TOPIC_LINK: (SCENE_UPDATE, SCENE_UPDATE_SCHEMA),
+    TOPIC_LOG: (LOG, LOG_SCHEMA),
+    TOPIC_PRED_ERROR: (PRED_ERROR, PRED_ERROR_SCHEMA),
+    TOPIC_LATENCY: (LATENCY, LATENCY_SCHEMA),
+}
+
+
+def schema_of(topic: str) -> tuple[str, dict[str, Any]]:
+    if topic.startswith(STATUS_TOPIC_PREFIX + "/"):
+        return STATUS, STATUS_SCHEMA
+    return DRAWN[topic]
+
+
+# --- the painter: bus messages in, what Foxglove draws out --------------------------
+class Drawn(NamedTuple):
+    topic: str
+    obj: dict[str, Any]
+    t_ns: int  # the log time: the bus message's own time
+
+
+def log_entry(record: LogRecord) -> dict[str, Any]:
+    """foxglove.Log of a service's warning or error."""
+    return {
+        "timestamp": stamp(record.t_ns),
+        "level": LOG_LEVELS.get(record.level, 0),
+        "message": record.text,
+        "name": record.service,
+        "file": "",
+        "line": 0,
+    }
+
+
+def _ms(t_ns: int | None) -> float | None:
+    return None if t_ns is None else t_ns / 1e6
+
+
+def latency_entry(applied: RisApplied) -> dict[str, Any]:
+    end_to_end = None if applied.t_source_ns is None else applied.t_applied_ns - applied.t_source_ns
+    return {
+        "timestamp": stamp(applied.t_applied_ns),
+        "source": applied.source,
+        "end_to_end_ms": _ms(end_to_end),
+        "delay_ms": _ms(applied.delay_ns),
+        "board_rtt_ms": _ms(applied.rtt_ns),
+    }
+
+
+def status_entry(status: dict[str, Any], t_ns: int) -> dict[str, Any] | None:
+    """A status answer's numbers, nested ones as ``outer.inner``, for the plots; the
+    settings and bus description are left out (they are text, and do not move)."""
+    service = status.get("service")
+    if not isinstance(service, str) or not service:
+        return None
+    out: dict[str, Any] = {"timestamp": stamp(t_ns), "service": service}
+
+    def walk(obj: dict[str, Any], prefix: str, depth: int) -> None:
+        for k, v in obj.items():
+            if k in ("settings", "bus") and not prefix:
+                continue
+            if isinstance(v, bool):
+                out[prefix + k] = int(v)
+            elif isinstance(v, int | float) and math.isfinite(v):
+                out[prefix + k] = v
+            elif isinstance(v, dict) and depth < 2:
+                walk(v, f"{prefix}{k}.", depth + 1)
+
+    walk(status, "", 0)
+    return out
+
+
+def _wrapped(d: float) -> float:
+    return (d + math.pi) % (2 * math.pi) - math.pi
+
+
+class _Truth(NamedTuple):
+    t_ns: int
+    position_nwu_m: V3
+    attitude_nwu_rad: V3
+
+
+def truth_at(a: _Truth, b: _Truth, t_ns: int) -> tuple[V3, V3]:
+    """The truth between two captures, linear in time; angles along the short way."""
+    f = (t_ns - a.t_ns) / (b.t_ns - a.t_ns) if b.t_ns != a.t_ns else 0.0
+    pos = tuple(
+        pa + f * (pb - pa) for pa, pb in zip(a.position_nwu_m, b.position_nwu_m, strict=True)
+    )
+    att = tuple(
+        ea + f * _wrapped(eb - ea)
+        for ea, eb in zip(a.attitude_nwu_rad, b.attitude_nwu_rad, strict=True)
+    )
+    return pos, att  # type: ignore[return-value]
+
+
+def pred_error_entry(pose: RisPose, pos_true: V3, att_true: V3) -> dict[str, Any]:
+    """The paper's absolute errors (Table I) of one prediction at its target time."""
+    d_att = [abs(_wrapped(p - t)) for p, t in zip(pose.attitude_nwu_rad, att_true, strict=True)]
+    return {
+        "timestamp": stamp(pose.t_target_ns),
+        "method": pose.method,
+        "position_error_cm": math.dist(pose.position_nwu_m, pos_true) * 100,
+        "roll_error_deg": math.degrees(d_att[0]),
+        "pitch_error_deg": math.degrees(d_att[1]),
+        "yaw_error_deg": math.degrees(d_att[2]),
+    }
+
+
+class _Throttled:
+    """Latest wins, at most once a period of message time; what a period held back
+    goes out when the next message or ``flush`` finds the period over."""
+
+    def __init__(self, period_ns: int) -> None:
+        self.period_ns = period_ns
+        self.last_ns: int | None = None
+        self.pending: Drawn | None = None
+
+    def offer(self, drawn: Drawn) -> Drawn | None:
+        if self.last_ns is None or drawn.t_ns - self.last_ns >= self.period_ns:
+            self.last_ns, self.pending = drawn.t_ns, None
+            return drawn
+        self.pending = drawn
+        return None
+
+    def due(self, t_ns: int) -> Drawn | None:
+        p = self.pending
+        if p is None or self.last_ns is None or t_ns - self.last_ns < self.period_ns:
+            return None
+        self.last_ns, self.pending = t_ns, None
+        return p
+
+
+class Painter:
+    """What the view draws from the bus: one object, fed every message in order, for
+    the live view and for a recording alike (``liveris eval --foxglove``), so both give
+    the same picture. Pure: no clock of its own, times are the messages'."""
+
+    def __init__(
+        self, geometry: RisGeometry, link: Link, ris_nwu_m: V3, max_scene_hz: float = MAX_SCENE_HZ
+    ) -> None:
+        self.geometry = geometry
+        self.link = link
+        self.ris_nwu_m = ris_nwu_m  # the link's RIS end until a prediction comes
+        self.bits: str | None = None
+        period_ns = round(1e9 / max_scene_hz)
+        self._scenes = {TOPIC_RIS: _Throttled(period_ns), TOPIC_LINK: _Throttled(period_ns)}
+        self._truth: deque[_Truth] = deque()
+        self._pending: deque[RisPose] = deque(maxlen=MAX_PENDING_PREDICTIONS)
+        self.refused = 0  # patterns of the wrong length for this board
+
+    def take(self, msg: Message, t_ns: int) -> list[Drawn]:
+        """What one bus message adds; t_ns is its own time (or its receipt's)."""
+        out: list[Drawn] = []
+        tf = transforms_of(msg)
+        if tf is not None:
+            out.append(Drawn(TOPIC_TRANSFORMS, tf, t_ns))
+        if isinstance(msg, RisPose):
+            self.ris_nwu_m = msg.position_nwu_m
+            link = link_scene(self.link.tx_nwu_m, self.link.rx_nwu_m, self.ris_nwu_m, t_ns)
+            out += self._scene(Drawn(TOPIC_LINK, link, t_ns))
+            self._pending.append(msg)
+            out += self._errors()
+        elif isinstance(msg, McsPose):
+            self._add_truth(msg)
+            out += self._errors()
+        elif isinstance(msg, RisApplied):
+            out.append(Drawn(TOPIC_LATENCY, latency_entry(msg), t_ns))
+            try:
+                self.bits = hex_to_bits(msg.hex, self.geometry.n_elements)
+            except ValueError:
+                self.refused += 1
+                return out
+            out += self._scene(Drawn(TOPIC_RIS, ris_scene(self.geometry, self.bits, t_ns), t_ns))
+        elif isinstance(msg, LogRecord):
+            out.append(Drawn(TOPIC_LOG, log_entry(msg), t_ns))
+        out += self.flush(t_ns)
+        return out
+
+    def flush(self, t_ns: int) -> list[Drawn]:
+        """Scenes held back whose period is over by t_ns (the live view calls this as
+        time passes, so that the last pattern shows when the patterns stop)."""
+        return [d for th in self._scenes.values() if (d := th.due(t_ns)) is not None]
+
+    def status(self, statuses: list[dict[str, Any]], t_ns: int) -> list[Drawn]:
+        out = []
+        for st in statuses:
+            entry = status_entry(st, t_ns)
+            if entry is not None:
+                out.append(Drawn(f"{STATUS_TOPIC_PREFIX}/{entry['service']}", entry, t_ns))
+        return out
+
+    def _scene(self, drawn: Drawn) -> list[Drawn]:
+        d = self._scenes[drawn.topic].offer(drawn)
+        return [] if d is None else [d]
+
+    def _add_truth(self, m: McsPose) -> None:
+        truth = self._truth
+        if truth and m.t_ns <= truth[-1].t_ns:
+            return  # out of order or repeated: the truth must go forward in time
+        truth.append(_Truth(m.t_ns, m.position_nwu_m, m.attitude_nwu_rad))
+        while truth[-1].t_ns - truth[0].t_ns > TRUTH_KEPT_NS:
+            truth.popleft()
+
+    def _errors(self) -> list[Drawn]:
+        """Errors of the predictions whose target time the truth now brackets."""
+        truth, out = self._truth, []
+        if len(truth) < 2:
+            return out
+        times = [x.t_ns for x in truth]
+        waiting: deque[RisPose] = deque(maxlen=MAX_PENDING_PREDICTIONS)
+        for pose in self._pending:
+            t = pose.t_target_ns
+            if t > times[-1]:
+                waiting.append(pose)  # its truth has not come yet
+                continue
+            i = bisect.bisect_left(times, t)
+            if i == 0 and t < times[0]:
+                continue  # older than the truth kept: never to be known
+            a, b = truth[max(i - 1, 0)], truth[i]
+            if b.t_ns - a.t_ns > MAX_TRUTH_GAP_NS:
+                continue  # inside a gap of the capture: interpolation, not truth
+            pos, att = truth_at(a, b, t)
+            out.append(Drawn(TOPIC_PRED_ERROR, pred_error_entry(pose, pos, att), t))
+        self._pending = waiting
+        return out

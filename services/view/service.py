@@ -1,40 +1,42 @@
 """view shell: the bus, live, over the Foxglove WebSocket protocol (foxglove-sdk).
 
 Every bus topic goes out as it came, JSON with its JSON Schema (schemas/), so that any
-field can be plotted; the poses also as ``foxglove.FrameTransforms`` and the RIS, its
-pattern on the board and the scenario's link as ``foxglove.SceneUpdate`` (core.py).
-All are JSON-encoded channels: Foxglove takes its well-known schemas by name in JSON as
-in protobuf. Services log with Python's logging and put no log on the bus, so there is
-no ``foxglove.Log`` channel.
+field can be plotted; beside them what the painter (core.py) draws: the frames as
+``foxglove.FrameTransforms``, the RIS and the scenario's link as ``foxglove.SceneUpdate``,
+the services' warnings and errors as ``foxglove.Log``, and for the plots the prediction
+error, the latency and every service's status numbers. All are JSON-encoded channels:
+Foxglove takes its well-known schemas by name in JSON as in protobuf.
 
 Samples are handled in zenoh's thread: a foxglove log only queues the message for each
-client (a slow client loses its oldest data, never blocks the bus).
+client (a slow client loses its oldest data, never blocks the bus). The loop redraws
+what the scene throttle held back and asks for the status once a period.
 """
 
 from __future__ import annotations
 
 import json
 import threading
+import time
 from typing import TYPE_CHECKING, Any
+
+import zenoh
 
 from liveris.errors import RunError
 from liveris.kernel.declare import ServiceSpec
 from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
-from liveris.kernel.service import Received, Service
+from liveris.kernel.service import Received, Service, query_status
 from schemas import keys
-from schemas.messages import RisApplied, RisPose, hex_to_bits
+from schemas.messages import LogRecord
 from services.view import core
-from services.view.core import ViewConfig
+from services.view.core import Drawn, Painter, ViewConfig
 
 if TYPE_CHECKING:
     import foxglove
 
 NAME = "view"
-TOPIC_TRANSFORMS = "view/transforms"
-TOPIC_RIS = "view/ris"
-TOPIC_LINK = "view/link"
 STOP_POLL_S = 0.5
+LOG_KEYS = f"{keys.LOG_PREFIX}/*"
 
 
 def _foxglove() -> Any:
@@ -61,10 +63,13 @@ class ViewService(Service):
         super().__init__(NAME, bus)
         self.config = config
         self.geometry = config.ris.geometry
-        self.link = config.ris.link()
-        self._ris_nwu_m = config.ris.preset.ris_target_nwu_m  # until a pose comes
-        self._bits: str | None = None
-        self._state_lock = threading.Lock()  # the handlers' (Service._lock is the counters')
+        self.painter = Painter(
+            self.geometry,
+            config.ris.link(),
+            config.ris.preset.ris_target_nwu_m,
+            max_scene_hz=config.max_scene_hz,
+        )
+        self._state_lock = threading.Lock()  # the handlers' and the loop's (painter, channels)
         self._context = _foxglove().Context()  # its own: two views in one process stay apart
         self._server: Any = None
         self._channels: dict[str, Any] = {}
@@ -77,25 +82,27 @@ class ViewService(Service):
             raise RuntimeError(f"{self.name}: server is not running")
         return int(self._server.port)
 
+    def _channel_for(self, topic: str) -> Any:
+        """The channel of a topic, advertised the first time it has something."""
+        channel = self._channels.get(topic)
+        if channel is None:
+            cls = keys.message_of(topic)
+            name, schema = (
+                (cls.SCHEMA_NAME, cls.json_schema()) if cls is not None else core.schema_of(topic)
+            )
+            channel = self._channels[topic] = _channel(self._context, topic, name, schema)
+        return channel
+
     def open(self) -> None:
-        ctx = self._context
-        for key, cls in keys.MESSAGE_OF_KEY.items():
-            self._channels[key] = _channel(ctx, key, cls.SCHEMA_NAME, cls.json_schema())
-        self._channels[TOPIC_TRANSFORMS] = _channel(
-            ctx, TOPIC_TRANSFORMS, core.FRAME_TRANSFORMS, core.FRAME_TRANSFORMS_SCHEMA
-        )
-        self._channels[TOPIC_RIS] = _channel(
-            ctx, TOPIC_RIS, core.SCENE_UPDATE, core.SCENE_UPDATE_SCHEMA
-        )
-        self._channels[TOPIC_LINK] = _channel(
-            ctx, TOPIC_LINK, core.SCENE_UPDATE, core.SCENE_UPDATE_SCHEMA
-        )
+        # The fixed ones from the start, so that a client sees them before data comes.
+        for topic in (*keys.MESSAGE_OF_KEY, *core.DRAWN):
+            self._channel_for(topic)
         try:
             self._server = _foxglove().start_server(
                 name=f"liveris {self.bus.namespace or ''}".strip(),
                 host=self.config.host,
                 port=self.config.port,
-                context=ctx,
+                context=self._context,
             )
         except Exception as exc:  # the SDK's own error: a port taken, an address not ours
             raise RunError(
@@ -111,34 +118,51 @@ class ViewService(Service):
     def declare(self) -> None:
         for key, cls in keys.MESSAGE_OF_KEY.items():
             self.handle_inline(key, cls, self._on_message, policy="fifo", lock=self._state_lock)
+        self.handle_inline(
+            LOG_KEYS, LogRecord, self._on_message, policy="fifo", lock=self._state_lock
+        )
 
     def _on_message(self, item: Received) -> None:
         t_ns = core.own_time_ns(item.msg) or item.t_rx_ns
-        self._channels[item.key].log(item.payload, log_time=t_ns)
-        tf = core.transforms_of(item.msg)
-        if tf is not None:
-            self._log(TOPIC_TRANSFORMS, tf, t_ns)
-        if isinstance(item.msg, RisPose):
-            self._ris_nwu_m = item.msg.position_nwu_m
-            link = core.link_scene(self.link.tx_nwu_m, self.link.rx_nwu_m, self._ris_nwu_m, t_ns)
-            self._log(TOPIC_LINK, link, t_ns)
-        elif isinstance(item.msg, RisApplied):
-            try:
-                self._bits = hex_to_bits(item.msg.hex, self.geometry.n_elements)
-            except ValueError as exc:
-                self.malformed(f"{item.key}: {exc}")
-                return
-            self._log(TOPIC_RIS, core.ris_scene(self.geometry, self._bits, t_ns), t_ns)
+        self._channel_for(item.key).log(item.payload, log_time=t_ns)
+        refused = self.painter.refused
+        self._send(self.painter.take(item.msg, t_ns))
+        if self.painter.refused != refused:
+            self.malformed(f"{item.key}: pattern of the wrong length for this RIS")
 
-    def _log(self, topic: str, obj: dict[str, Any], t_ns: int) -> None:
-        self._channels[topic].log(obj, log_time=t_ns)
-        with self._lock:
-            self.counters.messages_out += 1
+    def _send(self, drawn: list[Drawn]) -> None:
+        for d in drawn:
+            self._channel_for(d.topic).log(d.obj, log_time=d.t_ns)
+        if drawn:
+            with self._lock:
+                self.counters.messages_out += len(drawn)
 
     def run(self) -> None:
-        # Nothing to do but serve: the handlers run in zenoh's thread.
-        while not self.stop.is_set():
-            self.stop.wait(STOP_POLL_S)
+        # The handlers run in zenoh's thread; this loop redraws held-back scenes (on
+        # the bus's clock: the messages' times are this host's) and polls the status.
+        period_s = self.config.status_period_s
+        next_status = time.monotonic()
+        tick_s = min(STOP_POLL_S, 1.0 / self.config.max_scene_hz)
+        while not self.stop.wait(tick_s):
+            self._locked(lambda: self._send(self.painter.flush(time.time_ns())))
+            if period_s and time.monotonic() >= next_status:
+                next_status = time.monotonic() + period_s
+                self._poll_status(min(period_s, 2.0))
+
+    def _poll_status(self, timeout_s: float) -> None:
+        try:
+            statuses = list(
+                query_status(self.session, self.bus.key(f"{keys.STATUS_PREFIX}/**"), timeout_s)
+            )
+        except (RuntimeError, ValueError, zenoh.ZError) as exc:  # closing, or a bad answer
+            if not self.stop.is_set():
+                self.error(f"status query failed: {exc}")
+            return
+        self._locked(lambda: self._send(self.painter.status(statuses, time.time_ns())))
+
+    def _locked(self, fn: Any) -> None:
+        # Through the handlers' group: a sample that waited meanwhile is handled after.
+        self.serialised(self._state_lock).run(fn)
 
     def _stop_server(self) -> None:
         server, self._server = self._server, None

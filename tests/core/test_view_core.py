@@ -8,8 +8,8 @@ import math
 
 import pytest
 
-from liveris.kernel.ris import RisGeometry
-from schemas.messages import McsPose, RisPose, UavState
+from liveris.kernel.ris import Link, RisGeometry
+from schemas.messages import LogRecord, McsPose, RisApplied, RisPose, UavState, bits_to_hex
 from services.view import core
 
 
@@ -129,3 +129,133 @@ def test_the_link_runs_tx_ris_rx_in_world() -> None:
         {"x": 1.2, "y": 0.0, "z": 2.0},
         {"x": 1.55, "y": 0.0, "z": 0.75},
     ]
+
+
+# --- the painter -------------------------------------------------------------------
+LINK = Link(tx_nwu_m=(-1.0, 0.0, 1.0), rx_nwu_m=(1.0, 0.0, 1.0))
+MS = 1_000_000
+
+
+def painter(max_scene_hz: float = core.MAX_SCENE_HZ) -> core.Painter:
+    return core.Painter(RisGeometry(), LINK, (0.0, 0.0, 2.0), max_scene_hz=max_scene_hz)
+
+
+def predicted(t_ns: int, position: tuple[float, float, float], yaw: float = 0.0) -> RisPose:
+    return RisPose(
+        seq=1,
+        t_target_ns=t_ns,
+        position_nwu_m=position,
+        attitude_nwu_rad=(0.0, 0.0, yaw),
+        position_ned_m=(position[0], -position[1], -position[2]),
+        attitude_ned_rad=(0.0, 0.0, -yaw),
+        method="forward",
+    )
+
+
+def captured(t_ns: int, position: tuple[float, float, float], yaw: float = 0.0) -> McsPose:
+    return McsPose(t_ns=t_ns, position_nwu_m=position, attitude_nwu_rad=(0.0, 0.0, yaw))
+
+
+def errors(drawn: list[core.Drawn]) -> list[dict]:
+    return [d.obj for d in drawn if d.topic == core.TOPIC_PRED_ERROR]
+
+
+def test_a_prediction_is_scored_against_the_truth_at_its_target_time() -> None:
+    p = painter()
+    # truth moves 1 cm north in 10 ms and yaws across +-pi (3.1 -> -3.1 rad: 0.083 the
+    # short way); at 5 ms it is at 0.5 cm north, yaw 3.1 + 0.0416 = 3.1416
+    assert errors(p.take(captured(1000 * MS, (0.0, 0.0, 2.0), 3.1), 1000 * MS)) == []
+    # predicted before its truth came: scored when the truth brackets it
+    assert errors(p.take(predicted(1005 * MS, (0.035, 0.04, 2.0), -3.13), 1005 * MS)) == []
+    (err,) = errors(p.take(captured(1010 * MS, (0.01, 0.0, 2.0), -3.1), 1010 * MS))
+    assert err["timestamp"] == {"sec": 1, "nsec": 5 * MS}
+    assert err["position_error_cm"] == pytest.approx(5.0)  # (3 cm, 4 cm, 0): 5 cm
+    # -3.13 - 3.14159 = -6.27159, wrapped +0.011593 rad = 0.6642 deg
+    assert err["yaw_error_deg"] == pytest.approx(0.6642, abs=1e-4)
+    assert err["roll_error_deg"] == 0 and err["method"] == "forward"
+    # a prediction whose truth is already kept is scored at once
+    (err,) = errors(p.take(predicted(1002 * MS, (0.002, 0.0, 2.0), 3.1), 1011 * MS))
+    assert err["position_error_cm"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_no_error_is_read_across_a_gap_of_the_truth_or_before_it() -> None:
+    p = painter()
+    p.take(captured(1000 * MS, (0.0, 0.0, 2.0)), 1000 * MS)
+    p.take(captured(1200 * MS, (0.0, 0.0, 2.0)), 1200 * MS)  # 200 ms: a gap
+    assert errors(p.take(predicted(1100 * MS, (0.0, 0.0, 2.0)), 1200 * MS)) == []
+    assert errors(p.take(predicted(900 * MS, (0.0, 0.0, 2.0)), 1200 * MS)) == []  # before it
+    assert errors(p.take(captured(1210 * MS, (0.0, 0.0, 2.0)), 1210 * MS)) == []  # not kept
+
+
+def test_scenes_are_throttled_and_the_last_pattern_always_shows() -> None:
+    p = painter(max_scene_hz=20.0)  # at most one scene per 50 ms
+    bits = ["1" * k + "0" * (120 - k) for k in range(100)]
+    shown = []
+    for k, b in enumerate(bits):  # 100 patterns at 100 Hz (message time)
+        applied = RisApplied(
+            seq=k,
+            hex=bits_to_hex(b),
+            t_sent_ns=0,
+            t_applied_ns=k * 10 * MS,
+            rtt_ns=0,
+            source="config",
+        )
+        shown += [d for d in p.take(applied, k * 10 * MS) if d.topic == core.TOPIC_RIS]
+    # at 0, 50, ..., 950 ms: 20 of 100, each the pattern of its time
+    assert [d.t_ns // MS for d in shown] == list(range(0, 1000, 50))
+    one = core.colour(core.COLOUR_BIT_1)
+    cubes = shown[-1].obj["entities"][0]["cubes"]
+    assert sum(c["color"] == one for c in cubes) == 95
+    # the last (99 ones, at 990 ms) was held back: out once its period is over
+    assert p.flush(999 * MS) == []
+    (last,) = p.flush(1000 * MS)
+    cubes = last.obj["entities"][0]["cubes"]
+    assert last.topic == core.TOPIC_RIS and sum(c["color"] == one for c in cubes) == 99
+    assert p.flush(2000 * MS) == []  # and only once
+
+
+def test_logs_latency_and_status_for_the_plots() -> None:
+    p = painter()
+    (log,) = p.take(LogRecord(t_ns=3 * MS, service="ris-driver", level="error", text="no #OK"), 3)
+    assert log.topic == core.TOPIC_LOG
+    assert log.obj == {
+        "timestamp": {"sec": 0, "nsec": 3 * MS},
+        "level": 4,  # foxglove.LogLevel ERROR
+        "message": "no #OK",
+        "name": "ris-driver",
+        "file": "",
+        "line": 0,
+    }
+    applied = RisApplied(
+        seq=1,
+        hex="0" * 30,
+        t_sent_ns=20 * MS,
+        t_applied_ns=31 * MS,
+        rtt_ns=11 * MS,
+        source="config",
+        t_source_ns=2 * MS,
+        delay_ns=19 * MS,
+    )
+    lat = next(d.obj for d in p.take(applied, 31 * MS) if d.topic == core.TOPIC_LATENCY)
+    assert (lat["end_to_end_ms"], lat["delay_ms"], lat["board_rtt_ms"]) == (29.0, 19.0, 11.0)
+    status = {
+        "service": "predictor",
+        "messages_in": 10,
+        "rate_in_hz": 50.1,
+        "last_error": "x",
+        "fallback": True,
+        "settings": {"t_pred_s": 0.013},
+        "bus": {"namespace": "demo"},
+        "board": {"rtt_ms": 11.5, "deep": {"deeper": {"x": 1}}},
+        "nan": float("nan"),
+    }
+    (st,) = p.status([status, {"no": "service"}], 5 * MS)
+    assert st.topic == "view/status/predictor"
+    assert st.obj == {
+        "timestamp": {"sec": 0, "nsec": 5 * MS},
+        "service": "predictor",
+        "messages_in": 10,
+        "rate_in_hz": 50.1,
+        "fallback": 1,
+        "board.rtt_ms": 11.5,
+    }

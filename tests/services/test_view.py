@@ -9,10 +9,15 @@ import math
 import time
 from typing import Any
 
+import pytest
+
+from liveris.kernel.logs import log
+from liveris.kernel.service import Service
 from schemas import keys
-from schemas.messages import RisApplied, RisPose, UavState, bits_to_hex
+from schemas.messages import McsPose, RisApplied, RisPose, UavState, bits_to_hex
 from services.view import core
-from services.view.service import TOPIC_LINK, TOPIC_RIS, TOPIC_TRANSFORMS, ViewService
+from services.view.core import TOPIC_LINK, TOPIC_RIS, TOPIC_TRANSFORMS
+from services.view.service import ViewService
 from tests.support import Bus, free_port, running
 from tests.support.foxglove_ws import FoxgloveClient, MessageData
 
@@ -42,6 +47,25 @@ def pose(t_ns: int) -> RisPose:
         attitude_ned_rad=(0.1, 0.2, -0.7),
         method="forward",
     )
+
+
+MS = 1_000_000
+
+
+def predicted(t_ns: int, position: tuple[float, float, float]) -> RisPose:
+    return RisPose(
+        seq=1,
+        t_target_ns=t_ns,
+        position_nwu_m=position,
+        attitude_nwu_rad=(0.0, 0.0, 0.0),
+        position_ned_m=(position[0], -position[1], -position[2]),
+        attitude_ned_rad=(0.0, 0.0, 0.0),
+        method="forward",
+    )
+
+
+def captured(t_ns: int, position: tuple[float, float, float]) -> McsPose:
+    return McsPose(t_ns=t_ns, position_nwu_m=position, attitude_nwu_rad=(0.0, 0.0, 0.0))
 
 
 def applied(bits: str, t_ns: int) -> RisApplied:
@@ -135,3 +159,63 @@ def test_view_serves_the_bus_to_a_foxglove_client(bus: Bus) -> None:
         assert [m for m in got[TOPIC_TRANSFORMS] if m[0] == t_ns]  # logged at the pose's time
         # uav/state: NED (0.5, 0.25, -1.5) is NWU (0.5, -0.25, 1.5)
         assert frames["uav_ekf"]["translation"] == {"x": 0.5, "y": -0.25, "z": 1.5}
+
+
+def receive_until(
+    client: FoxgloveClient, subs: dict[int, str], done: Any, deadline: float, again: Any
+) -> dict[str, list[Any]]:
+    """Messages by topic until done(got); again() publishes (a subscription takes effect
+    when the server has read it, so the script publishes until what it wants shows)."""
+    got: dict[str, list[Any]] = {t: [] for t in subs.values()}
+    while not done(got):
+        assert time.monotonic() < deadline, {t: len(v) for t, v in got.items()}
+        again()
+        round_end = min(time.monotonic() + 0.2, deadline)
+        while time.monotonic() < round_end:
+            try:
+                m = client.receive(round_end)
+            except TimeoutError:
+                break
+            if isinstance(m, MessageData) and m.subscription_id in subs:
+                got[subs[m.subscription_id]].append(json.loads(m.payload))
+    return got
+
+
+def test_view_shows_the_services_logs_status_and_prediction_error(bus: Bus) -> None:
+    port = free_port()
+    view = ViewService(core.ViewConfig(port=port, status_period_s=0.2), bus.options)
+    # another service, in its own session: its warnings go to the bus as it logs them
+    other = Service("predictor", bus.options)
+    status_topic = f"{core.STATUS_TOPIC_PREFIX}/predictor"
+    with running(view), other, FoxgloveClient("127.0.0.1", port) as client:
+        deadline = time.monotonic() + DEADLINE_S
+        wanted = {core.TOPIC_LOG, core.TOPIC_PRED_ERROR, status_topic, keys.log_key("predictor")}
+        while not wanted <= {c["topic"] for c in client.channels.values()}:
+            other_log_line = "predictor: board said [NOK] {1}"
+            log.warning(other_log_line)  # advertises liveris/log/predictor on the first
+            client.receive(deadline)
+        assert client.channel_of(core.TOPIC_LOG)["schemaName"] == "foxglove.Log"
+        subs = client.subscribe(
+            [core.TOPIC_LOG, core.TOPIC_PRED_ERROR, status_topic, keys.log_key("predictor")]
+        )
+        t0 = time.time_ns()
+
+        def again() -> None:
+            log.warning(other_log_line)
+            # the truth moves 2 cm north in 10 ms: at the prediction's target time, 5 ms,
+            # it is at (0.01, 0, 2), and the prediction (0.01, 0.03, 2) is 3 cm west of it
+            bus.put(keys.MCS_POSE, captured(t0, (0.0, 0.0, 2.0)).encode())
+            bus.put(keys.RIS_POSE_PRED, predicted(t0 + 5 * MS, (0.01, 0.03, 2.0)).encode())
+            bus.put(keys.MCS_POSE, captured(t0 + 10 * MS, (0.02, 0.0, 2.0)).encode())
+
+        got = receive_until(client, subs, lambda g: all(g.values()), deadline, again)
+        line = got[core.TOPIC_LOG][0]
+        assert (line["name"], line["level"], line["message"]) == (
+            "predictor",
+            3,  # foxglove.LogLevel WARNING
+            "board said [NOK] {1}",
+        )
+        assert got[keys.log_key("predictor")][0]["text"] == "board said [NOK] {1}"
+        assert got[core.TOPIC_PRED_ERROR][0]["position_error_cm"] == pytest.approx(3.0)
+        st = got[status_topic][-1]
+        assert st["service"] == "predictor" and "messages_in" in st and "settings" not in st
