@@ -166,6 +166,10 @@ class RecorderService(Service):
         # Written by the writer thread, read by the status queryable in zenoh's thread:
         # both under this lock, so an answer is one consistent snapshot.
         self._counts_lock = threading.Lock()
+        # One pass of the loop at a time with close(): a close from another thread (a
+        # test's, a chain's) waits for the pass in progress (at most POLL_S), never
+        # pulls the writer from under it.
+        self._loop_lock = threading.Lock()
         self.per_topic: dict[str, int] = {}
         self.recorded = 0
 
@@ -316,15 +320,18 @@ class RecorderService(Service):
         assert self.writer is not None
         try:
             while not self.stop.is_set():
-                item = self.inbox.get(POLL_S)
-                if item is not None:
-                    self._write(item)
-                self._ask_settings()
-                self._take_answers()
-                if time.monotonic() - self._last_flush >= self.config.flush_s:
-                    assert self.writer is not None
-                    self.writer.flush()
-                    self._last_flush = time.monotonic()
+                # the take too: an item taken here is written before close() drains the rest
+                with self._loop_lock:
+                    if self.writer is None:
+                        break  # closed while this pass waited
+                    item = self.inbox.get(POLL_S)
+                    if item is not None:
+                        self._write(item)
+                    self._ask_settings()
+                    self._take_answers()
+                    if time.monotonic() - self._last_flush >= self.config.flush_s:
+                        self.writer.flush()
+                        self._last_flush = time.monotonic()
         except OSError as exc:
             raise self._run_error(exc) from None
 
@@ -345,6 +352,10 @@ class RecorderService(Service):
 
     def close(self) -> None:
         super().close()  # no new samples after this
+        with self._loop_lock:
+            self._finish()
+
+    def _finish(self) -> None:
         writer = self.writer
         if writer is None:
             return  # closed already, or failed and said so
