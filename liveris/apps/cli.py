@@ -280,12 +280,50 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if not is_file(p):
             raise UsageError(f"no such file: {p}")
     out = _folder(args.out) if args.out else None
+    if args.foxglove is not None:
+        _foxglove_target(args.foxglove, paths)
+    if args.foxglove is not None:  # first: it needs no more of a flight than a reader
+        _write_foxglove(paths[0], Path(args.foxglove))
     try:
         return _run_eval(args, paths, out, formats)
     except BrokenPipeError:  # stdout's reader went away: not --out's fault
         raise
     except OSError as exc:  # writing the report or a figure: a folder in the way, a full disk
         raise RunError(f"cannot write in --out {out}: {exc.strerror}: {exc.filename}") from None
+
+
+def _foxglove_target(target: str, paths: list[Path]) -> None:
+    """Checked before the evaluation runs: a mistake here is said at once."""
+    if len(paths) != 1:
+        raise UsageError(f"--foxglove: one flight at a time, got {len(paths)}")
+    dst = Path(target)
+    if dst.exists() or dst.is_symlink():
+        raise UsageError(f"--foxglove {dst}: exists (nothing is ever overwritten)")
+    if dst.resolve() == paths[0].resolve():
+        raise UsageError(f"--foxglove {dst}: is the recording itself")
+
+
+def _write_foxglove(src: Path, dst: Path) -> None:
+    from liveris.analysis.foxglove_file import write_foxglove
+    from liveris.kernel.mcap_io import RecordingError
+
+    try:
+        d = write_foxglove(src, dst)
+    except FileExistsError:
+        raise UsageError(f"--foxglove {dst}: exists (nothing is ever overwritten)") from None
+    except RecordingError as exc:
+        raise RunError(str(exc)) from None
+    except OSError as exc:  # a full disk, a folder in the way: the half-written copy is gone
+        raise RunError(f"--foxglove {dst}: cannot write: {exc.strerror}") from None
+    print(
+        f"foxglove: {d.path} ({d.copied} messages of the recording, {d.drawn} drawn; open "
+        f"with the layout deploy/foxglove/liveris.json)",
+        file=sys.stderr,
+    )
+    if d.undrawn:
+        print(f"foxglove: {d.undrawn} messages did not decode: copied, not drawn", file=sys.stderr)
+    if d.note:
+        print(f"foxglove: {d.note}", file=sys.stderr)
 
 
 def _run_eval(
@@ -614,6 +652,11 @@ def _add_commands(sub: Any) -> None:
         default="png,pdf",
         metavar="FMT[,FMT]",
         help="each figure in these formats: png (300 dpi), pdf, svg (default png,pdf)",
+    )
+    p.add_argument(
+        "--foxglove",
+        metavar="OUT.mcap",
+        help="also write the flight with what liveris view draws, for Foxglove (a new file)",
     )
     p.set_defaults(func=cmd_eval)
 

@@ -179,6 +179,15 @@ class FlightWriter:
         self._channels[topic] = channel
         return channel
 
+    def register(self, topic: str, schema_name: str, schema: bytes) -> None:
+        """A JSON channel whose JSON Schema is not from schemas/ (what a view draws)."""
+        if topic in self._channels:
+            raise ValueError(f"{topic}: already has a channel")
+        schema_id = self._writer.register_schema(schema_name, SCHEMA_ENCODING, schema)
+        self._channels[topic] = self._writer.register_channel(
+            topic, MESSAGE_ENCODING_JSON, schema_id
+        )
+
     def add(
         self, topic: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None
     ) -> None:

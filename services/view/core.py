@@ -163,7 +163,15 @@ def _pose(position: V3) -> dict[str, Any]:
     return {"position": vector(position), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
 
 
+# foxglove.SceneEntity's primitive lists: each is there, empty when unused, since a
+# JSON reader has no protobuf defaults to fall back on.
+PRIMITIVES = ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models")
+
+
 def _entity(t_ns: int, frame: str, entity_id: str, **primitives: Any) -> dict[str, Any]:
+    unknown = primitives.keys() - set(PRIMITIVES)
+    if unknown:
+        raise ValueError(f"not a scene primitive: {sorted(unknown)}")
     return {
         "timestamp": stamp(t_ns),
         "frame_id": frame,
@@ -171,7 +179,7 @@ def _entity(t_ns: int, frame: str, entity_id: str, **primitives: Any) -> dict[st
         "lifetime": {"sec": 0, "nsec": 0},  # stays until replaced
         "frame_locked": True,  # follows its frame as the frame moves
         "metadata": [],
-        **primitives,
+        **{name: primitives.get(name, []) for name in PRIMITIVES},
     }
 
 
@@ -305,6 +313,8 @@ _ENTITY = {
         "spheres": _array(_SHAPE),
         "lines": _array(_LINE),
         "texts": _array(_TEXT),
+        # always empty here: foxglove.ArrowPrimitive, CylinderPrimitive, ...
+        **{k: _array({"type": "object"}) for k in ("arrows", "cylinders", "triangles", "models")},
     },
     "required": ["timestamp", "frame_id", "id"],
 }

@@ -11,6 +11,7 @@ import pytest
 from liveris.kernel.ris import Link, RisGeometry
 from schemas.messages import LogRecord, McsPose, RisApplied, RisPose, UavState, bits_to_hex
 from services.view import core
+from tests.support import foxglove_schemas
 
 
 def axis_quat(axis: str, angle: float) -> tuple[float, float, float, float]:
@@ -259,3 +260,73 @@ def test_logs_latency_and_status_for_the_plots() -> None:
         "fallback": 1,
         "board.rtt_ms": 11.5,
     }
+
+
+def _check_against(schema: dict, desc: object, where: str) -> None:
+    """Every property of our JSON Schema is a field of Foxglove's definition, of its kind."""
+    from google.protobuf.descriptor import FieldDescriptor as F
+
+    numbers = {F.TYPE_DOUBLE, F.TYPE_FLOAT}
+    integers = {
+        F.TYPE_INT32,
+        F.TYPE_INT64,
+        F.TYPE_UINT32,
+        F.TYPE_UINT64,
+        F.TYPE_FIXED32,
+        F.TYPE_ENUM,
+    }
+    for name, sub in schema.get("properties", {}).items():
+        field = desc.fields_by_name.get(name)  # type: ignore[attr-defined]
+        assert field is not None, f"{where}.{name}: not in Foxglove's definition"
+        if sub.get("type") == "array":
+            assert foxglove_schemas._repeated(field), f"{where}.{name}: not repeated"
+            sub = sub["items"]
+        kind = sub.get("type")
+        if kind == "object":
+            assert field.message_type is not None, f"{where}.{name}: not a message"
+            if field.message_type.full_name in (
+                "google.protobuf.Timestamp",
+                "google.protobuf.Duration",
+            ):
+                assert set(sub["properties"]) == {"sec", "nsec"}
+            else:
+                _check_against(sub, field.message_type, f"{where}.{name}")
+        else:
+            want = {
+                "number": numbers,
+                "integer": integers,
+                "string": {F.TYPE_STRING},
+                "boolean": {F.TYPE_BOOL},
+            }
+            assert field.type in want[kind], f"{where}.{name}: {kind} is not its type {field.type}"
+
+
+def test_our_json_schemas_of_foxglove_types_agree_with_foxglove() -> None:
+    checked = set()
+    for name, schema in core.DRAWN.values():
+        if name.startswith("foxglove."):
+            _check_against(schema, foxglove_schemas.message_class(name).DESCRIPTOR, name)
+            checked.add(name)
+    assert checked == {"foxglove.FrameTransforms", "foxglove.SceneUpdate", "foxglove.Log"}
+
+
+def test_what_the_painter_draws_is_valid_for_foxglove() -> None:
+    """Each drawn message parsed by protobuf against Foxglove's own definitions."""
+    p = painter()
+    drawn = p.take(predicted(1000 * MS, (0.0, 0.0, 2.0), 0.3), 1000 * MS)
+    drawn += p.take(captured(1000 * MS, (0.0, 0.0, 2.0)), 1000 * MS)
+    applied = RisApplied(
+        seq=1, hex="F" * 30, t_sent_ns=0, t_applied_ns=0, rtt_ns=0, source="config"
+    )
+    drawn += p.take(applied, 1000 * MS)
+    drawn += p.flush(2000 * MS)
+    drawn += p.take(LogRecord(t_ns=1, service="view", level="critical", text="x"), 1)
+    kinds = set()
+    for d in drawn:
+        name = core.schema_of(d.topic)[0]
+        if name.startswith("foxglove."):
+            foxglove_schemas.check(name, d.obj)
+            kinds.add(d.topic)
+    assert kinds == {core.TOPIC_TRANSFORMS, core.TOPIC_RIS, core.TOPIC_LINK, core.TOPIC_LOG}
+    with pytest.raises(Exception, match="no field named"):  # the check does refuse
+        foxglove_schemas.check("foxglove.Log", {"bogus": 1})

@@ -1,0 +1,106 @@
+"""``liveris eval FLIGHT.mcap --foxglove OUT.mcap``: a recording (or an imported flight)
+with what ``liveris view`` draws beside its own topics, so that Foxglove shows it with
+the layout it shows a live flight with (deploy/foxglove/liveris.json).
+
+Here, not in the recorder: an imported flight never passed through a recorder; the
+recorder on the Pi stays the short path that keeps the flight and nothing else; and
+a recording is redrawn whenever the drawing improves, without ever being rewritten.
+The drawing is the view's own painter (services/view/core.py), fed the recording's
+messages in log-time order, so the two give the same picture. The status numbers are
+the one thing a recording does not hold: they are asked of running services.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO
+
+from liveris import __version__
+from liveris.analysis.report import ris_settings_of
+from liveris.kernel.mcap_io import FlightWriter, Recorded, create_new, read_recording
+from liveris.kernel.mcap_lenient import LOST_CHANNEL_PREFIX
+from schemas import keys
+from schemas.base import SchemaError
+from services.view import core
+from services.view.core import Drawn, Painter
+
+METADATA_NAME = "liveris.foxglove"
+
+
+@dataclass(frozen=True, slots=True)
+class Drawing:
+    path: Path
+    copied: int  # the recording's own messages, as they were
+    drawn: int  # what the painter added
+    undrawn: int  # messages of a liveris topic that did not decode: copied, not drawn
+    note: str  # where the [ris] settings came from, when not from the recording
+
+
+def write_foxglove(src: Path, dst: Path, max_scene_hz: float = core.MAX_SCENE_HZ) -> Drawing:
+    """Copy src into the new file dst (never an existing one) with the drawn channels
+    added. The raw channels keep their payloads, log and publish times."""
+    metadata: dict[str, dict[str, str]] = {}
+    messages, salvage = read_recording(src, metadata=metadata)
+    ris, note = ris_settings_of(metadata)
+    painter = Painter(ris.geometry, ris.link(), ris.preset.ris_target_nwu_m, max_scene_hz)
+    out = create_new(dst)
+    try:
+        copied, drawn, undrawn = _copy_and_draw(out, src, metadata, messages, painter, max_scene_hz)
+    except BaseException:
+        out.close()
+        dst.unlink(missing_ok=True)  # ours, half-written: the recording itself is untouched
+        raise
+    out.close()
+    if not salvage.intact:
+        note = "; ".join(x for x in (note, f"the recording: {salvage.describe()}") if x)
+    return Drawing(dst, copied, drawn, undrawn, note)
+
+
+def _copy_and_draw(
+    out: IO[bytes],
+    src: Path,
+    metadata: dict[str, dict[str, str]],
+    messages: list[Recorded],
+    painter: Painter,
+    max_scene_hz: float,
+) -> tuple[int, int, int]:
+    writer = FlightWriter(out)
+    for name, record in metadata.items():
+        writer.add_metadata(name, record)
+    facts = {
+        "source": src.name,
+        "liveris_version": __version__,
+        "max_scene_hz": f"{max_scene_hz:g}",
+    }
+    writer.add_metadata(METADATA_NAME, facts)
+    for topic in core.DRAWN:
+        name, schema = core.schema_of(topic)
+        writer.register(topic, name, json.dumps(schema).encode())
+    copied = drawn = undrawn = 0
+
+    def draw(items: list[Drawn]) -> int:
+        for d in items:
+            writer.add(d.topic, json.dumps(d.obj).encode(), d.t_ns)
+        return len(items)
+
+    last_ns = 0
+    for m in messages:
+        writer.add(m.topic, m.payload, m.log_time_ns, m.publish_time_ns)
+        copied += 1
+        last_ns = max(last_ns, m.log_time_ns)
+        # a channel whose record was lost (lost-channel/<id>) is copied, not drawn
+        cls = None if m.topic.startswith(LOST_CHANNEL_PREFIX) else keys.message_of(m.topic)
+        if cls is None:
+            continue
+        try:
+            msg = cls.decode(m.payload)
+        except SchemaError:
+            undrawn += 1
+            continue
+        drawn += draw(painter.take(msg, core.own_time_ns(msg) or m.log_time_ns))
+    # what the throttle still held: the last pattern of the flight, at its due time
+    drawn += draw(painter.flush(last_ns + round(1e9 / max_scene_hz)))
+    writer.finish()
+    return copied, drawn, undrawn

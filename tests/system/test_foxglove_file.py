@@ -1,0 +1,183 @@
+"""`liveris eval FLIGHT.mcap --foxglove OUT.mcap` as users run it (the console script),
+read back with mcap's own reader, not ours, and each well-known channel checked
+against Foxglove's own schema definitions (tests/support/foxglove_schemas.py)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from liveris.kernel.mcap_io import FlightWriter
+from schemas import keys
+from schemas.messages import LogRecord, McsPose, RisApplied, RisPose, UavState, bits_to_hex
+from services.view import core
+from tests.support import foxglove_schemas
+
+LIVERIS = str(Path(sys.executable).with_name("liveris"))
+MS = 1_000_000
+T0_NS = 1_765_000_000_000_000_000  # a flight in December 2025
+G = 9.80665
+N_STATES = 100  # 2 s at 50 Hz
+OFFSET_NWU_M = (0.03, -0.04, 0.0)  # each prediction 5 cm from the truth (3-4-5)
+WHOLE_FLIGHT = ("--skip-start-s", "0", "--skip-end-s", "0")
+LAST_BITS = "1" * 7 + "0" * 100 + "1" * 13
+
+
+def bits_of(k: int) -> str:
+    return LAST_BITS if k == N_STATES - 1 else format(k, "b").rjust(120, "0")
+
+
+def flight(path: Path) -> Path:
+    """A 2 s hover, truth at 100 Hz, every prediction 5 cm off the truth at its target
+    time, a pattern per state, and a warning from the driver."""
+    with open(path, "wb") as f:
+        w = FlightWriter(f)
+        for k in range(2 * N_STATES + 4):
+            t = T0_NS + k * 10 * MS
+            truth = McsPose(t_ns=t, position_nwu_m=(0.0, 0.0, 2.0), attitude_nwu_rad=(0, 0, 0.5))
+            w.add(keys.MCS_POSE, truth.encode(), t)
+        for k in range(N_STATES):
+            t = T0_NS + k * 20 * MS
+            state = UavState(
+                seq=k,
+                t_rx_ns=t,
+                position_ned_m=(0.0, 0.0, -2.0),
+                velocity_ned_m_s=(0.0, 0.0, 0.0),
+                attitude_ned_rad=(0.0, 0.0, -0.5),
+                accel_body_m_s2=(0.0, 0.0, -G),
+                gyro_body_rad_s=(0.0, 0.0, 0.0),
+            )
+            w.add(keys.UAV_STATE, state.encode(), t)
+            x, y, z = OFFSET_NWU_M
+            pose = RisPose(
+                seq=k,
+                t_target_ns=t + 13 * MS,
+                position_nwu_m=(x, y, 2.0 + z),
+                attitude_nwu_rad=(0.0, 0.0, 0.5),
+                position_ned_m=(x, -y, -2.0 - z),
+                attitude_ned_rad=(0.0, 0.0, -0.5),
+                method="forward",
+            )
+            w.add(keys.RIS_POSE_PRED, pose.encode(), t + 1 * MS)
+            applied = RisApplied(
+                seq=k,
+                hex=bits_to_hex(bits_of(k)),
+                t_sent_ns=t + 2 * MS,
+                t_applied_ns=t + 4 * MS,
+                rtt_ns=2 * MS,
+                source="config",
+                t_source_ns=t,
+            )
+            w.add(keys.RIS_APPLIED, applied.encode(), t + 4 * MS)
+        warning = LogRecord(
+            t_ns=T0_NS + 5 * MS, service="ris-driver", level="warning", text="late [#OK]"
+        )
+        w.add(keys.log_key("ris-driver"), warning.encode(), T0_NS + 5 * MS)
+        w.add("other/topic", b'{"x": 1}', T0_NS)  # a topic of no schema: copied
+        w.finish()
+    return path
+
+
+def read(path: Path) -> list[tuple[str, str, str, str, bytes, int]]:
+    """(topic, schema name, schema encoding, message encoding, data, log time), by
+    mcap's own reader."""
+    with open(path, "rb") as f:
+        return [
+            (
+                c.topic,
+                s.name if s else "",
+                s.encoding if s else "",
+                c.message_encoding,
+                m.data,
+                m.log_time,
+            )
+            for s, c, m in make_reader(f).iter_messages(log_time_order=True)
+        ]
+
+
+def liveris(*argv: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([LIVERIS, *argv], capture_output=True, text=True, timeout=120)
+
+
+def test_a_recorded_flight_opens_in_foxglove_with_what_the_view_draws(tmp_path: Path) -> None:
+    src = flight(tmp_path / "flight.mcap")
+    digest = hashlib.sha256(src.read_bytes()).hexdigest()
+    dst = tmp_path / "flight.foxglove.mcap"
+    r = liveris("eval", str(src), "--foxglove", str(dst), "--no-figures", *WHOLE_FLIGHT)
+    assert r.returncode == 0, r.stderr
+    assert f"foxglove: {dst}" in r.stderr
+    assert hashlib.sha256(src.read_bytes()).hexdigest() == digest  # the recording untouched
+
+    before, after = read(src), read(dst)
+    # every message of the recording is there as it was: payload, log time, schema
+    drawn_topics = set(core.DRAWN)
+    assert Counter(m for m in after if m[0] not in drawn_topics) == Counter(before)
+
+    by_topic: dict[str, list[tuple[str, str, str, bytes, int]]] = {}
+    for topic, *rest in after:
+        by_topic.setdefault(topic, []).append(tuple(rest))  # type: ignore[arg-type]
+    expected = {
+        core.TOPIC_TRANSFORMS: "foxglove.FrameTransforms",
+        core.TOPIC_RIS: "foxglove.SceneUpdate",
+        core.TOPIC_LINK: "foxglove.SceneUpdate",
+        core.TOPIC_LOG: "foxglove.Log",
+        core.TOPIC_PRED_ERROR: core.PRED_ERROR,
+        core.TOPIC_LATENCY: core.LATENCY,
+    }
+    for topic, schema_name in expected.items():
+        assert topic in by_topic, topic
+        for name, schema_encoding, encoding, data, _ in by_topic[topic]:
+            assert (name, schema_encoding, encoding) == (schema_name, "jsonschema", "json")
+            if name.startswith("foxglove."):
+                foxglove_schemas.check(name, json.loads(data))  # Foxglove's own definition
+
+    # the frames: one per state, prediction and capture
+    frames = Counter(
+        tf["child_frame_id"]
+        for *_, data, _ in by_topic[core.TOPIC_TRANSFORMS]
+        for tf in json.loads(data)["transforms"]
+    )
+    assert frames == {"uav_ekf": N_STATES, "ris_pred": N_STATES, "ris_truth": 2 * N_STATES + 4}
+    # 2 s of patterns at 50 Hz drawn at most at 20 Hz: 41 scenes at most; a pattern held
+    # back goes out with the next message 50 ms on (one every 10 ms): 2000 / 60 at least
+    scenes = by_topic[core.TOPIC_RIS]
+    assert 33 <= len(scenes) <= 41
+    # and the last one drawn is the last applied, bit for bit
+    one = core.colour(core.COLOUR_BIT_1)
+    (entity,) = json.loads(scenes[-1][3])["entities"]
+    assert "".join("1" if c["color"] == one else "0" for c in entity["cubes"]) == LAST_BITS
+    # every prediction 5 cm off the truth at its target time; the last one's target
+    # (t + 13 ms after the last state) is still within the truth
+    errors = [json.loads(x[3]) for x in by_topic[core.TOPIC_PRED_ERROR]]
+    assert len(errors) == N_STATES
+    assert all(e["position_error_cm"] == pytest.approx(5.0) for e in errors)
+    assert all(e["yaw_error_deg"] == pytest.approx(0.0, abs=1e-9) for e in errors)
+    # end to end: state received -> board's #OK, 4 ms each
+    lat = [json.loads(x[3])["end_to_end_ms"] for x in by_topic[core.TOPIC_LATENCY]]
+    assert lat == [4.0] * N_STATES
+    (log,) = [json.loads(x[3]) for x in by_topic[core.TOPIC_LOG]]
+    assert (log["name"], log["level"], log["message"]) == ("ris-driver", 3, "late [#OK]")
+
+
+def test_foxglove_never_overwrites_and_takes_one_flight(tmp_path: Path) -> None:
+    src = flight(tmp_path / "flight.mcap")
+    dst = tmp_path / "taken.mcap"
+    dst.write_bytes(b"the user's")
+    for argv, says in (
+        (("eval", str(src), "--foxglove", str(dst)), "exists"),
+        (("eval", str(src), "--foxglove", str(src)), "exists"),
+        (("eval", str(src), str(src), "--foxglove", str(tmp_path / "new.mcap")), "one flight"),
+    ):
+        r = liveris(*argv, "--no-figures")
+        assert r.returncode == 2, r.stderr
+        (line,) = r.stderr.splitlines()
+        assert says in line and "Traceback" not in r.stderr
+    assert dst.read_bytes() == b"the user's"
+    assert not (tmp_path / "new.mcap").exists()
