@@ -4,8 +4,9 @@
 #   no Docker: liveris up --profile pi    (the same file, as local processes)
 # Variables, all optional: LIVERIS_ROUTER, LIVERIS_ROUTER_CONFIG, LIVERIS_FC_DEVICE,
 # LIVERIS_FC_BAUD, LIVERIS_RIS_DEVICE, LIVERIS_SERIAL_GID, LIVERIS_DATA, LIVERIS_UID,
-# LIVERIS_GID (docs/deployment.md). There is no top-level `name:`: docker-compose 1.29
-# (Debian, Raspberry Pi OS) rejects the file with one; give `-p live-ris` instead.
+# LIVERIS_GID, LIVERIS_VIEW_HOST, LIVERIS_VIEW_PORT (docs/deployment.md). There is no
+# top-level `name:`: docker-compose 1.29 (Debian, Raspberry Pi OS) rejects the file
+# with one; give `-p live-ris` instead.
 # Any service can move: change its profile. Keys and messages: README.md.
 
 x-liveris: &liveris
@@ -78,3 +79,13 @@ services:
     volumes:
       - ./deploy/config:/etc/liveris:ro
       - "${LIVERIS_DATA:-./runs}:/data"
+
+  view:
+    <<: *liveris
+    profiles: [ground, view]
+    # Foxglove's WebSocket on the laptop (README, "Watching a flight in Foxglove"). On
+    # loopback unless LIVERIS_VIEW_HOST says otherwise: whoever reaches the port sees
+    # the whole bus.
+    command: ["liveris", "view", "--config", "/etc/liveris/ground.toml",
+              "--host", "${LIVERIS_VIEW_HOST:-127.0.0.1}", "--port", "${LIVERIS_VIEW_PORT:-8765}",
+              "--connect", "tcp/${LIVERIS_ROUTER:-127.0.0.1}:7447"]

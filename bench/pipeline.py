@@ -4,6 +4,7 @@
     python bench/pipeline.py headroom [--rates 50,100,200,500,1000] [--seconds 60]
     python bench/pipeline.py latency --short          # a few seconds, the CI smoke run
     python bench/pipeline.py latency --driver-max-rate-hz 50   # the old default cap
+    python bench/pipeline.py latency --view    # liveris view beside, a Foxglove client on it
 
 Latency is from the last byte of the MAVLink IMU frame that completes a state, written
 into mav-ingest's pty by the fake flight controller, to the '\\n' of the matching
@@ -24,6 +25,10 @@ Headroom: a rate is sustained when no state is missing or out of order, every st
 in the measured span reached the board as a command, and p99 is within 2.5 ms.
 
 Cost: CPU (utime + stime from /proc) and resident memory of every service process.
+
+With ``--view``, ``liveris view`` runs beside the services (a peer, like the recorder)
+and a Foxglove WebSocket client (tests/support/foxglove_ws.py) subscribes to every
+channel it offers and reads all it is sent: what the view costs when someone watches.
 """
 
 from __future__ import annotations
@@ -109,6 +114,58 @@ class Stamps:
         return len(self.raw[key])
 
 
+class Viewer:
+    """A Foxglove client on the view: subscribes to every channel, reads everything."""
+
+    def __init__(self, port: int) -> None:
+        from tests.support.foxglove_ws import FoxgloveClient, MessageData
+
+        self._data_type = MessageData
+        self.port = port
+        self.messages = 0
+        self.subscribed = 0
+        self.error: str | None = None
+        self._stop = threading.Event()
+        deadline = time.monotonic() + 30
+        while True:  # the view's server comes up after its process starts
+            try:
+                self.client = FoxgloveClient("127.0.0.1", port)
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise SystemExit(f"no Foxglove server on port {port}") from None
+                time.sleep(0.1)
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        seen: set[int] = set()
+        try:
+            while not self._stop.is_set():
+                try:
+                    m = self.client.receive(time.monotonic() + 0.5)
+                except TimeoutError:
+                    continue
+                if isinstance(m, self._data_type):
+                    self.messages += 1
+                    continue
+                new = [c for c in self.client.channels if c not in seen]
+                if new:  # channels come as the view meets topics: take each as it comes
+                    seen.update(new)
+                    topics = [self.client.channels[c]["topic"] for c in new]
+                    self.client.subscribe(topics)
+                    self.subscribed += len(new)
+        except (OSError, ConnectionError) as exc:
+            if not self._stop.is_set():
+                self.error = str(exc)
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self.thread.join(timeout=5)
+        self.client.close()
+        return {"channels": self.subscribed, "messages": self.messages, "error": self.error}
+
+
 def fake_fc_process(link: str, log_path: str) -> int:
     """Helper process: the fake flight controller on a pty; its write log on SIGTERM."""
     import signal
@@ -136,7 +193,10 @@ def run_pipeline(
     combined: bool = False,
     chain: bool = False,
     rt_priority: int | None = None,
+    view: bool = False,
 ) -> dict:
+    if view and topology == "p2p":
+        raise SystemExit("--view: with --topology router or client (it joins like the recorder)")
     port = free_port()
     ns = f"bench{port}"
     ports = {name: free_port() for name in SERVICES}
@@ -226,6 +286,13 @@ def run_pipeline(
                 *common,
             ),
         }
+        viewer = None
+        if view:
+            view_port = free_port()
+            procs["view"] = group.start(
+                "view", "view", "--port", str(view_port), *endpoints["recorder"], *common
+            )
+            viewer = Viewer(view_port)
         if not chain:
             procs["ris-driver"] = group.start(
                 "ris-driver",
@@ -325,6 +392,7 @@ def run_pipeline(
                     "fallbacks",
                 )
                 driver_stats = {k: st.get(k) for k in keys_}
+        viewed = viewer.stop() if viewer is not None else None
         for sub in stamps.subs:
             sub.undeclare()
         session.close()
@@ -391,7 +459,8 @@ def run_pipeline(
         "topology": topology
         + (" + predict-optimize" if combined else "")
         + (" + chain (ingest..driver in one process)" if chain else "")
-        + (f", SCHED_FIFO {rt_priority}" if rt_priority else ""),
+        + (f", SCHED_FIFO {rt_priority}" if rt_priority else "")
+        + (" + view, watched" if view else ""),
         "rate_hz": rate_hz,
         "seconds": round(wall, 1),
         "commands": len(e2e),
@@ -429,6 +498,7 @@ def run_pipeline(
         "cpu_percent": {n: round(v, 1) for n, v in cpu.items()},
         "cpu_percent_five": round(sum(cpu.values()), 1),
         "rss_mb": {n: round(v, 1) for n, v in rss.items()},
+        "view": viewed,  # what the Foxglove client on the view took
     }
 
 
@@ -457,6 +527,9 @@ def _main() -> int:
         "--chain", action="store_true", help="liveris chain: ingest to driver in one process"
     )
     p.add_argument("--rt-priority", type=int, help="SCHED_FIFO priority of the services")
+    p.add_argument(
+        "--view", action="store_true", help="liveris view beside, a Foxglove client reading it"
+    )
     p.add_argument(
         "--driver-max-rate-hz",
         type=float,
@@ -494,6 +567,7 @@ def _main() -> int:
             chain=args.chain,
             rt_priority=args.rt_priority,
             driver_rate_hz=args.driver_max_rate_hz,
+            view=args.view,
         )
         print(json.dumps(r) if args.json else _latency_text(r))
         return 0
@@ -544,6 +618,7 @@ def _latency_text(r: dict) -> str:
         f"shed by the services: {r['dropped'] or 'none'}\n"
         f"  CPU % of one core: {cpu}; all together "
         f"{r['cpu_percent_five']}\n  RSS MB: {rss}"
+        + (f"\n  view: {r['view']}" if r.get("view") else "")
     )
 
 

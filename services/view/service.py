@@ -36,6 +36,7 @@ if TYPE_CHECKING:
 
 NAME = "view"
 STOP_POLL_S = 0.5
+STATUS_TIMEOUT_S = 2.0  # for the status answers: a loaded service answers late, not never
 LOG_KEYS = f"{keys.LOG_PREFIX}/*"
 
 
@@ -139,15 +140,24 @@ class ViewService(Service):
 
     def run(self) -> None:
         # The handlers run in zenoh's thread; this loop redraws held-back scenes (on
-        # the bus's clock: the messages' times are this host's) and polls the status.
-        period_s = self.config.status_period_s
-        next_status = time.monotonic()
+        # the bus's clock: the messages' times are this host's), and its own thread
+        # asks for the status, whose answers take up to their timeout to gather.
+        poller = None
+        if self.config.status_period_s:
+            poller = threading.Thread(target=self._status_loop, name="view-status", daemon=True)
+            poller.start()
         tick_s = min(STOP_POLL_S, 1.0 / self.config.max_scene_hz)
         while not self.stop.wait(tick_s):
             self._locked(lambda: self._send(self.painter.flush(time.time_ns())))
-            if period_s and time.monotonic() >= next_status:
-                next_status = time.monotonic() + period_s
-                self._poll_status(min(period_s, 2.0))
+        if poller is not None:
+            poller.join(timeout=STATUS_TIMEOUT_S + 1)
+
+    def _status_loop(self) -> None:
+        period_s = self.config.status_period_s
+        while not self.stop.is_set():
+            t0 = time.monotonic()
+            self._poll_status(STATUS_TIMEOUT_S)
+            self.stop.wait(max(0.0, period_s - (time.monotonic() - t0)))
 
     def _poll_status(self, timeout_s: float) -> None:
         try:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -15,11 +16,13 @@ from liveris.kernel.logs import log
 from liveris.kernel.service import Service
 from schemas import keys
 from schemas.messages import McsPose, RisApplied, RisPose, UavState, bits_to_hex
+from services.recorder.replay import ReplayService, ReplaySettings
 from services.view import core
 from services.view.core import TOPIC_LINK, TOPIC_RIS, TOPIC_TRANSFORMS
 from services.view.service import ViewService
 from tests.support import Bus, free_port, running
 from tests.support.foxglove_ws import FoxgloveClient, MessageData
+from tests.support.recordings import LAST_BITS, N_STATES, drawn_flight
 
 DEADLINE_S = 10.0
 ATTITUDE_NWU_RAD = (0.1, -0.2, 0.7)
@@ -219,3 +222,38 @@ def test_view_shows_the_services_logs_status_and_prediction_error(bus: Bus) -> N
         assert got[core.TOPIC_PRED_ERROR][0]["position_error_cm"] == pytest.approx(3.0)
         st = got[status_topic][-1]
         assert st["service"] == "predictor" and "messages_in" in st and "settings" not in st
+
+
+def test_a_replayed_recording_shows_in_the_view(bus: Bus, tmp_path: Path) -> None:
+    """liveris replay into liveris view: the recording's last pattern on the tiles, its
+    errors on the plot, its warning in the log, as eval --foxglove draws them."""
+    src = drawn_flight(tmp_path / "flight.mcap")
+    port = free_port()
+    view = ViewService(core.ViewConfig(port=port, status_period_s=0.2), bus.options)
+    with running(view), FoxgloveClient("127.0.0.1", port) as client:
+        deadline = time.monotonic() + DEADLINE_S
+        own_status = f"{core.STATUS_TOPIC_PREFIX}/view"
+        while own_status not in {c["topic"] for c in client.channels.values()}:
+            client.receive(deadline)
+        subs = client.subscribe([own_status, core.TOPIC_RIS, core.TOPIC_PRED_ERROR, core.TOPIC_LOG])
+        # the view's own status comes every 0.2 s: once one arrives, the subscriptions
+        # sent with it are in place, and nothing the replay puts is missed
+        receive_until(client, subs, lambda g: g[own_status], deadline, lambda: None)
+        replay = ReplayService(ReplaySettings(str(src), speed="max"), bus.options)
+        with running(replay):
+            one = core.colour(core.COLOUR_BIT_1)
+
+            def done(g: dict[str, list[Any]]) -> bool:
+                if not (g[core.TOPIC_LOG] and len(g[core.TOPIC_PRED_ERROR]) == N_STATES):
+                    return False
+                scenes = g[core.TOPIC_RIS]
+                if not scenes:
+                    return False
+                (entity,) = scenes[-1]["entities"]
+                return "".join("1" if c["color"] == one else "0" for c in entity["cubes"]) == (
+                    LAST_BITS
+                )
+
+            got = receive_until(client, subs, done, deadline, lambda: None)
+    assert all(e["position_error_cm"] == pytest.approx(5.0) for e in got[core.TOPIC_PRED_ERROR])
+    assert got[core.TOPIC_LOG][0]["message"] == "late [#OK]"

@@ -58,6 +58,7 @@ class FoxgloveClient:
             None,
         )
         self.channels: dict[int, dict[str, Any]] = {}  # advertised, by channel id
+        self._next_sub = 1  # subscription ids are the client's, unique per connection
 
     def close(self) -> None:
         self.sock.close()
@@ -135,7 +136,8 @@ class FoxgloveClient:
 
     def subscribe(self, topics: list[str]) -> dict[int, str]:
         """Subscribe to advertised topics; returns subscription id -> topic."""
-        subs = {i + 1: t for i, t in enumerate(topics)}
+        subs = {self._next_sub + i: t for i, t in enumerate(topics)}
+        self._next_sub += len(topics)
         self.send_json(
             {
                 "op": "subscribe",

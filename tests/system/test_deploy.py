@@ -103,7 +103,9 @@ def test_access_control_lets_each_service_put_exactly_its_outputs() -> None:
         for policy in ac["policies"]:
             if verb in policy["subjects"]:
                 allowed |= {k for rule in policy["rules"] for k in put_rules.get(rule, ())}
-        assert allowed == {k for o in outputs for k in (o, f"*/{o}")}, verb
+        # its outputs, and its warnings and errors (liveris/log/<service>)
+        mine = (*outputs, f"{keys.LOG_PREFIX}/*")
+        assert allowed == {k for o in mine for k in (o, f"*/{o}")}, verb
 
 
 def test_up_starts_consumers_before_their_sources() -> None:
@@ -194,13 +196,14 @@ def test_up_dry_run_maps_the_variables_to_host_paths(
 
 def test_up_takes_several_profiles_as_compose_does(capsys: pytest.CaptureFixture[str]) -> None:
     """The router on the Pi (the secure setup): the router profile beside pi; the
-    laptop then runs the recorder profile alone."""
+    laptop then runs the recorder profile alone (and the view's)."""
     pi = ["mav-ingest", "predictor", "optimizer", "ris-driver"]
     for profiles, expected in (
         (["pi", "router"], {"router", *pi}),
         (["recorder"], {"recorder"}),
-        (["ground"], {"router", "recorder"}),
-        (["all"], {"router", "recorder", *pi}),
+        (["ground"], {"router", "recorder", "view"}),
+        (["view"], {"view"}),
+        (["all"], {"router", "recorder", "view", *pi}),
     ):
         argv = ["up", "-f", str(COMPOSE), "--dry-run"]
         assert main([*argv, *(a for p in profiles for a in ("--profile", p))]) == 0

@@ -14,75 +14,13 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from liveris.kernel.mcap_io import FlightWriter
-from schemas import keys
-from schemas.messages import LogRecord, McsPose, RisApplied, RisPose, UavState, bits_to_hex
 from services.view import core
 from tests.support import foxglove_schemas
+from tests.support.recordings import LAST_BITS, N_STATES
+from tests.support.recordings import drawn_flight as flight
 
 LIVERIS = str(Path(sys.executable).with_name("liveris"))
-MS = 1_000_000
-T0_NS = 1_765_000_000_000_000_000  # a flight in December 2025
-G = 9.80665
-N_STATES = 100  # 2 s at 50 Hz
-OFFSET_NWU_M = (0.03, -0.04, 0.0)  # each prediction 5 cm from the truth (3-4-5)
 WHOLE_FLIGHT = ("--skip-start-s", "0", "--skip-end-s", "0")
-LAST_BITS = "1" * 7 + "0" * 100 + "1" * 13
-
-
-def bits_of(k: int) -> str:
-    return LAST_BITS if k == N_STATES - 1 else format(k, "b").rjust(120, "0")
-
-
-def flight(path: Path) -> Path:
-    """A 2 s hover, truth at 100 Hz, every prediction 5 cm off the truth at its target
-    time, a pattern per state, and a warning from the driver."""
-    with open(path, "wb") as f:
-        w = FlightWriter(f)
-        for k in range(2 * N_STATES + 4):
-            t = T0_NS + k * 10 * MS
-            truth = McsPose(t_ns=t, position_nwu_m=(0.0, 0.0, 2.0), attitude_nwu_rad=(0, 0, 0.5))
-            w.add(keys.MCS_POSE, truth.encode(), t)
-        for k in range(N_STATES):
-            t = T0_NS + k * 20 * MS
-            state = UavState(
-                seq=k,
-                t_rx_ns=t,
-                position_ned_m=(0.0, 0.0, -2.0),
-                velocity_ned_m_s=(0.0, 0.0, 0.0),
-                attitude_ned_rad=(0.0, 0.0, -0.5),
-                accel_body_m_s2=(0.0, 0.0, -G),
-                gyro_body_rad_s=(0.0, 0.0, 0.0),
-            )
-            w.add(keys.UAV_STATE, state.encode(), t)
-            x, y, z = OFFSET_NWU_M
-            pose = RisPose(
-                seq=k,
-                t_target_ns=t + 13 * MS,
-                position_nwu_m=(x, y, 2.0 + z),
-                attitude_nwu_rad=(0.0, 0.0, 0.5),
-                position_ned_m=(x, -y, -2.0 - z),
-                attitude_ned_rad=(0.0, 0.0, -0.5),
-                method="forward",
-            )
-            w.add(keys.RIS_POSE_PRED, pose.encode(), t + 1 * MS)
-            applied = RisApplied(
-                seq=k,
-                hex=bits_to_hex(bits_of(k)),
-                t_sent_ns=t + 2 * MS,
-                t_applied_ns=t + 4 * MS,
-                rtt_ns=2 * MS,
-                source="config",
-                t_source_ns=t,
-            )
-            w.add(keys.RIS_APPLIED, applied.encode(), t + 4 * MS)
-        warning = LogRecord(
-            t_ns=T0_NS + 5 * MS, service="ris-driver", level="warning", text="late [#OK]"
-        )
-        w.add(keys.log_key("ris-driver"), warning.encode(), T0_NS + 5 * MS)
-        w.add("other/topic", b'{"x": 1}', T0_NS)  # a topic of no schema: copied
-        w.finish()
-    return path
 
 
 def read(path: Path) -> list[tuple[str, str, str, str, bytes, int]]:
