@@ -38,6 +38,9 @@ NAME = "view"
 STOP_POLL_S = 0.5
 STATUS_TIMEOUT_S = 2.0  # for the status answers: a loaded service answers late, not never
 LOG_KEYS = f"{keys.LOG_PREFIX}/*"
+LIVERIS_PREFIX = keys.ALIVE_PREFIX.split("/")[0] + "/"  # liveris/alive, status, log
+MAX_CHANNELS = 256  # a flood of new keys must not grow the server without bound
+MAX_OTHER_PAYLOAD_BYTES = 1 << 20
 
 
 def _foxglove() -> Any:
@@ -47,6 +50,15 @@ def _foxglove() -> Any:
     import foxglove
 
     return foxglove
+
+
+def _json_object(payload: bytes) -> bool:
+    if len(payload) > MAX_OTHER_PAYLOAD_BYTES:
+        return False
+    try:
+        return isinstance(json.loads(payload), dict)
+    except (ValueError, RecursionError):  # not JSON, not UTF-8, nested past the limit
+        return False
 
 
 def _channel(ctx: foxglove.Context, topic: str, name: str, schema: dict[str, Any]) -> Any:
@@ -122,6 +134,24 @@ class ViewService(Service):
         self.handle_inline(
             LOG_KEYS, LogRecord, self._on_message, policy="fifo", lock=self._state_lock
         )
+        # and every other topic (sim/phase, a user's own), as it came
+        self.handle_inline("**", None, self._on_other, policy="fifo", lock=self._state_lock)
+
+    def _on_other(self, item: Received) -> None:
+        key = item.key
+        if keys.message_of(key) is not None or key.startswith(LIVERIS_PREFIX):
+            return  # handled above, or the services' liveliness and status
+        channel = self._channels.get(key)
+        if channel is None:
+            if not _json_object(item.payload):
+                return  # Foxglove takes JSON; text (ris/mode) is for zenoh's tools
+            if len(self._channels) >= MAX_CHANNELS:
+                self.refused(f"{key}: more than {MAX_CHANNELS} topics, not shown")
+                return
+            channel = self._channels[key] = _foxglove().Channel(
+                key, schema=None, message_encoding="json", context=self._context
+            )
+        channel.log(item.payload, log_time=item.t_rx_ns)
 
     def _on_message(self, item: Received) -> None:
         t_ns = core.own_time_ns(item.msg) or item.t_rx_ns

@@ -257,3 +257,28 @@ def test_a_replayed_recording_shows_in_the_view(bus: Bus, tmp_path: Path) -> Non
             got = receive_until(client, subs, done, deadline, lambda: None)
     assert all(e["position_error_cm"] == pytest.approx(5.0) for e in got[core.TOPIC_PRED_ERROR])
     assert got[core.TOPIC_LOG][0]["message"] == "late [#OK]"
+
+
+def test_every_other_json_topic_is_offered_as_it_came(bus: Bus) -> None:
+    port = free_port()
+    view = ViewService(core.ViewConfig(port=port, status_period_s=0), bus.options)
+    phase = b'{"t_ns": 5, "phase": "hover"}'
+    with running(view), FoxgloveClient("127.0.0.1", port) as client:
+        deadline = time.monotonic() + DEADLINE_S
+        while "sim/phase" not in {c["topic"] for c in client.channels.values()}:
+            bus.put("ris/mode", b"alternate")  # text: nothing Foxglove can parse
+            bus.put("sim/phase", phase)
+            try:
+                client.receive(min(deadline, time.monotonic() + 0.2))
+            except TimeoutError:
+                assert time.monotonic() < deadline, "sim/phase never offered"
+        ch = client.channel_of("sim/phase")
+        assert (ch["encoding"], ch["schema"]) == ("json", "")
+        subs = client.subscribe(["sim/phase"])
+        got = receive_until(
+            client, subs, lambda g: g["sim/phase"], deadline, lambda: bus.put("sim/phase", phase)
+        )
+        assert got["sim/phase"][0] == json.loads(phase)
+        topics = {c["topic"] for c in client.channels.values()}
+        assert "ris/mode" not in topics
+        assert not any(t.startswith((keys.ALIVE_PREFIX, keys.STATUS_PREFIX)) for t in topics)
