@@ -68,15 +68,30 @@ class FrameSync:
         return ("ok" if crc == (buf[end] | buf[end + 1] << 8) else "bad"), total
 
     def feed(self, data: bytes) -> Iterator[bytes]:
+        """The whole validated frames in ``data`` (and what came before it)."""
+        for chunk, is_frame in self.segments(data):
+            if is_frame:
+                yield chunk
+
+    def segments(self, data: bytes) -> Iterator[tuple[bytes, bool]]:
+        """Every byte fed, in order, once it is decided: ``(frame, True)`` for each
+        validated frame, ``(run, False)`` for a run of bytes that are none (noise, a
+        damaged frame, a frame of a message this dialect does not know). Joined they
+        are the stream as it came, but for an incomplete frame still waiting in the
+        buffer: what mav-ingest forwards to ground stations (docs/mavlink.md)."""
         buf = self.buf
         buf += data
         i, n = 0, len(buf)
+        skipped = 0  # start of the run of bytes that are no frame, up to i
         while i < n:
             status, total = self._check(buf, i, n)
             if status == "ok":
+                if skipped < i:
+                    yield bytes(buf[skipped:i]), False
                 self.frames += 1
-                yield bytes(buf[i : i + total])
+                yield bytes(buf[i : i + total]), True
                 i += total
+                skipped = i
                 continue
             if status == "bad":
                 i += 1  # a false start or noise: look again one byte on
@@ -91,4 +106,6 @@ class FrameSync:
                     break
             else:
                 break  # wait for more bytes
+        if skipped < i:
+            yield bytes(buf[skipped:i]), False
         del buf[:i]

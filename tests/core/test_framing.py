@@ -42,3 +42,36 @@ def test_split_feeds_and_every_undamaged_cycle() -> None:
             if m.get_type() == "HIGHRES_IMU":
                 got.add(m.time_usec // 1000)
     assert s.intact <= got
+
+
+def test_segments_join_into_the_stream_as_it_came() -> None:
+    """What is forwarded to ground stations: every byte once, in order, each frame
+    whole in its own segment (signature included), noise and frames of messages the
+    dialect does not know passed on as runs of their own."""
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    attitude = mav.attitude_encode(5, 0.1, 0.2, 0.3, 0, 0, 0).pack(mav)
+    signer = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    signer.signing.secret_key = bytes(range(32))
+    signer.signing.link_id = 1
+    signer.signing.sign_outgoing = True
+    signed = signer.heartbeat_encode(2, 3, 0, 0, 4).pack(signer)
+    assert len(signed) == 12 + 9 + 13  # header, payload, CRC, signature
+    # a frame of message id 0xABCDEF, unknown to ardupilotmega: a length-3 payload
+    unknown = bytes([0xFD, 3, 0, 0, 7, 1, 1, 0xEF, 0xCD, 0xAB, 1, 2, 3, 0x12, 0x34])
+    noise = bytes([0x00, 0xFE, 0x55])
+    stream = attitude + noise + signed + unknown + attitude
+    fs = FrameSync(extra)
+    got: list[tuple[bytes, bool]] = []
+    for i in range(0, len(stream), 7):  # arbitrary chunking must not matter
+        got += fs.segments(stream[i : i + 7])
+    assert b"".join(chunk for chunk, _ in got) == stream
+    assert [chunk for chunk, ok in got if ok] == [attitude, signed, attitude]
+    # between the frames: the runs that are none (a run may end at a read's end)
+    runs, run = [], b""
+    for chunk, ok in got:
+        if ok:
+            runs, run = [*runs, run], b""
+        else:
+            run += chunk
+    assert runs == [b"", noise, unknown]
+    assert fs.buf == b""
