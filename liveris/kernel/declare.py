@@ -115,7 +115,8 @@ def _argparse_kwargs(annotation: Any, default: Any) -> dict[str, Any]:
     if get_origin(tp) is Literal:
         return {"choices": get_args(tp)}
     if get_origin(tp) is tuple:
-        return {"nargs": "+", "type": get_args(tp)[0]}
+        # repeatable: --out A --out B is both, as --out A B (the last alone lost one)
+        return {"nargs": "+", "type": get_args(tp)[0], "action": "extend"}
     if get_origin(tp) in (typing.Union, types.UnionType):
         return {"type": _number_or_words(tp)}
     if tp in (int, float, str):

@@ -60,6 +60,12 @@ def test_t_pred_has_one_spelling_auto_or_seconds(capsys: pytest.CaptureFixture[s
         load(PredictorConfig, "predictor", {"predictor": {"t_pred_auto": True}})
 
 
+def test_a_list_flag_given_twice_keeps_both() -> None:
+    """--exclude A --exclude B excludes both (the last alone was kept)."""
+    args = parse("recorder", "--exclude", "sim/**", "vna/*", "--exclude", "mcs/pose")
+    assert spec_of("recorder").load({}, args).exclude == ("sim/**", "vna/*", "mcs/pose")
+
+
 def test_a_negative_bool_flag_turns_the_default_over() -> None:
     cfg = spec_of("sim-uav").load({}, parse("sim-uav", "--scaled-imu"))
     assert cfg.highres_imu is False
