@@ -31,6 +31,39 @@ REBOOT_JUMP_NS = 1_000_000_000
 # pymavlink's network connection strings (anything else is a serial device or a pty)
 NETWORK_DEVICES = frozenset({"udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin"})
 
+# --out forms, as MAVProxy's --out reads them (its udp: is udpout for an output).
+OUTPUT_KINDS: dict[str, Literal["udpout", "udpin"]] = {
+    "udpout": "udpout",
+    "udp": "udpout",
+    "udpin": "udpin",
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Output:
+    """A ground station's link (docs/mavlink.md, Ground stations): ``udpout`` sends to
+    HOST:PORT and takes what comes back from there; ``udpin`` listens on HOST:PORT and
+    sends to whoever last sent to it."""
+
+    kind: Literal["udpout", "udpin"]
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"{self.kind}:{self.host}:{self.port}"
+
+
+def parse_output(text: str) -> Output:
+    """``udpout:HOST:PORT`` (or ``udp:``) or ``udpin:HOST:PORT``; ValueError otherwise."""
+    kind, sep, address = text.partition(":")
+    if not sep or kind not in OUTPUT_KINDS:
+        raise ValueError(
+            f"{text[:60]!r}: expected udpout:HOST:PORT or udpin:HOST:PORT "
+            "(tcp and serial outputs are not supported)"
+        )
+    host, port = host_port(address)
+    return Output(OUTPUT_KINDS[kind], host.removeprefix("[").removesuffix("]"), port)
+
 
 @dataclass(frozen=True, slots=True)
 class IngestConfig:
@@ -39,6 +72,12 @@ class IngestConfig:
     rate_hz: float = setting(50.0, help="requested stream rate, Hz")
     imu: Literal["auto", "highres", "scaled"] = setting(
         "auto", help="HIGHRES_IMU, SCALED_IMU, or auto: HIGHRES_IMU when it comes"
+    )
+    out: tuple[str, ...] = setting(
+        (),
+        help="forward MAVLink both ways to a ground station, as MAVProxy's --out: "
+        "udpout:HOST:PORT or udpin:HOST:PORT (repeatable)",
+        metavar="udpout:HOST:PORT",
     )
     # Link counted as lost when no HEARTBEAT for this long (ArduPilot sends 1 Hz).
     heartbeat_timeout_s: float = 3.0
@@ -58,6 +97,15 @@ class IngestConfig:
                 host_port(address)
             except ValueError as exc:
                 raise ValueError(f"device: {kind}:HOST:PORT, {exc}") from None
+        seen = set()
+        for text in self.out:
+            try:
+                output = parse_output(text)
+            except ValueError as exc:
+                raise ValueError(f"out: {exc}") from None
+            if output in seen:  # twice the traffic to one station, or a port bound twice
+                raise ValueError(f"out: {output} given twice")
+            seen.add(output)
         # 0.1 Hz at least: the interval asked for must be a number of microseconds
         if not (math.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 1000):
             raise ValueError(f"rate_hz: must be in [0.1, 1000], got {self.rate_hz}")
@@ -77,6 +125,10 @@ class IngestConfig:
         # below 0.1 s a stream that pauses for a frame is "lost" many times a second
         if self.stream_timeout_s < 0.1:
             raise ValueError(f"stream_timeout_s: must be at least 0.1, got {self.stream_timeout_s}")
+
+    @property
+    def outputs(self) -> tuple[Output, ...]:
+        return tuple(parse_output(text) for text in self.out)
 
     @property
     def interval_us(self) -> int:

@@ -5,6 +5,9 @@ and an IMU message at ``rate_hz`` with MAV_CMD_SET_MESSAGE_INTERVAL (asked again
 a reboot, which clears them), keeps a TIMESYNC clock mapping, and publishes one
 uav/state per IMU/attitude pair. Garbage and bad CRCs are counted by pymavlink's
 robust parser and skipped; a device that vanishes is reopened when it comes back.
+With ``out``, every byte from the flight controller goes on to the ground stations,
+after the states it completed are published, and what they send back goes to the
+flight controller; this one thread makes every write to the flight controller.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from services.mav_ingest.core import (
     StateAssembler,
 )
 from services.mav_ingest.framing import FrameSync
+from services.mav_ingest.outputs import GroundLink, open_links
 
 os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: MAVLink 2 framing
 from pymavlink import mavutil
@@ -68,7 +72,14 @@ class MavIngestService(Service):
                 f"--device {config.device}: a regular file, not a serial device, pty or "
                 "address (a DataFlash log goes through liveris import --bin)"
             )
-        super().__init__(NAME, bus)
+        # before the session: a bad --out is a usage error, with nothing to close
+        self.links: list[GroundLink] = open_links(config.outputs)
+        try:
+            super().__init__(NAME, bus)
+        except BaseException:
+            for link in self.links:
+                link.close()
+            raise
         self.config = config
         self.clock = ClockSync()
         self.assembler = StateAssembler(self.clock)
@@ -92,6 +103,8 @@ class MavIngestService(Service):
             "timesync": 0,
             "timesync_ignored": 0,  # not ours: another sender, or no request of ours
             "stream_lost": 0,
+            # what ground stations sent while the link was down: never sent late
+            "upstream_discarded": 0,
         }
 
     def declare(self) -> None:
@@ -117,12 +130,15 @@ class MavIngestService(Service):
             "frames": self.sync.frames,
             "bad_bytes": self.sync.bad_bytes,
             "waiting_for_position": self.assembler.waiting_for_position,
+            "outputs": [link.status() for link in self.links],
             **self.stats,
         }
 
     def close(self) -> None:
         super().close()
         self._close_conn()
+        for link in self.links:
+            link.close()
 
     # --- link -----------------------------------------------------------------------
     def _close_conn(self) -> None:
@@ -153,6 +169,8 @@ class MavIngestService(Service):
         self.target = None
         self.acked.clear()
         self.requested_at.clear()
+        for link in self.links:  # an arm or a mode sent seconds ago is not sent now
+            self.stats["upstream_discarded"] += len(link.receive())
         return True
 
     def _request_rates(self, now: float) -> None:
@@ -276,25 +294,38 @@ class MavIngestService(Service):
                 self.target = None
                 self.acked.clear()
                 self.requested_at.clear()
-        for msg in self._receive(RECV_TIMEOUT_S):
-            self._handle(msg, time.monotonic())
-
-    def _receive(self, timeout_s: float) -> list[Any]:
-        """Bytes from the link through the resynchronising framer, decoded."""
         conn = self.conn
         fd = getattr(conn, "fd", None)
         if fd is None:
             fd = conn.port.fileno()
-        if not select.select([fd], [], [], timeout_s)[0]:
-            return []
+        ready = select.select([fd, *self.links], [], [], RECV_TIMEOUT_S)[0]
+        if fd in ready:
+            segments = self._receive(conn)
+            for msg in self._decode(conn, segments):
+                self._handle(msg, time.monotonic())
+            # after the states those bytes completed went out: never on their path
+            for link in self.links:
+                link.send(chunk for chunk, _ in segments)
+        for link in self.links:
+            if link in ready:
+                for datagram in link.receive():
+                    conn.write(datagram)
+
+    def _receive(self, conn: Any) -> list[tuple[bytes, bool]]:
+        """The bytes read from the link, through the resynchronising framer."""
         data = conn.recv(4096)
         if not data:
             if getattr(conn, "fd", None) is not None:
                 # a tty that is readable but gives nothing has gone (EOF/EIO)
                 raise OSError("the device returned no data")
             return []
+        return list(self.sync.segments(bytes(data)))
+
+    def _decode(self, conn: Any, segments: list[tuple[bytes, bool]]) -> list[Any]:
         out = []
-        for frame in self.sync.feed(bytes(data)):
+        for frame, is_frame in segments:
+            if not is_frame:
+                continue
             try:
                 out.append(conn.mav.decode(bytearray(frame)))
             except Exception as exc:

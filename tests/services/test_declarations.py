@@ -61,7 +61,15 @@ def test_t_pred_has_one_spelling_auto_or_seconds(capsys: pytest.CaptureFixture[s
 
 
 def test_a_list_flag_given_twice_keeps_both() -> None:
-    """--exclude A --exclude B excludes both (the last alone was kept)."""
+    """--out A --out B forwards to both, as MAVProxy's --out (the last alone was kept);
+    the TOML list stands when the flag is left out."""
+    args = parse("mav-ingest", "--out", "udpout:10.0.0.2:14550", "--out", "udpin:0.0.0.0:14551")
+    cfg = spec_of("mav-ingest").load({"mav_ingest": {"out": ["udp:10.0.0.9:1"]}}, args)
+    assert cfg.out == ("udpout:10.0.0.2:14550", "udpin:0.0.0.0:14551")
+    cfg = spec_of("mav-ingest").load(
+        {"mav_ingest": {"out": ["udp:10.0.0.9:1"]}}, parse("mav-ingest")
+    )
+    assert cfg.out == ("udp:10.0.0.9:1",)
     args = parse("recorder", "--exclude", "sim/**", "vna/*", "--exclude", "mcs/pose")
     assert spec_of("recorder").load({}, args).exclude == ("sim/**", "vna/*", "mcs/pose")
 

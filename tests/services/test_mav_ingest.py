@@ -4,12 +4,16 @@ byte-level fake flight controller on a pty."""
 from __future__ import annotations
 
 import math
+import select
+import socket
+import threading
 import time
 from types import SimpleNamespace
 
 import pytest
 
 from liveris.lab.fakes.flight_controller import FakeFlightController, Kinematics
+from liveris.lab.fakes.transport import PtyTransport, Transport
 from schemas import UavState
 from services.mav_ingest.core import ClockSync, IngestConfig, StateAssembler
 from services.mav_ingest.service import MavIngestService
@@ -215,6 +219,16 @@ def test_a_round_trip_over_500_ms_is_not_taken() -> None:
 def test_ingest_config_is_validated() -> None:
     with pytest.raises(ValueError, match="rate_hz"):
         IngestConfig(rate_hz=0)
+    for out, needle in [
+        ("tcp:127.0.0.1:5760", "out: 'tcp:127.0.0.1:5760': expected udpout:HOST:PORT"),
+        ("/dev/ttyUSB0", "expected udpout:HOST:PORT or udpin:HOST:PORT"),
+        ("udpout:127.0.0.1", "out: expected HOST:PORT"),
+        ("udpout:127.0.0.1:0", "a port 1-65535"),
+    ]:
+        with pytest.raises(ValueError, match=needle):
+            IngestConfig(out=(out,))
+    with pytest.raises(ValueError, match="out: udpout:a:1 given twice"):
+        IngestConfig(out=("udpout:a:1", "udp:a:1"))  # MAVProxy's udp: is udpout
 
 
 def script(t_s: float) -> Kinematics:
@@ -404,3 +418,195 @@ def test_a_companion_computers_heartbeat_is_not_the_flight_controller() -> None:
     assert svc.target is None
     svc._handle(_heartbeat(mavlink.MAV_TYPE_QUADROTOR, apm, (1, 1)), 0.0)
     assert svc.target == (1, 1)
+
+
+class _Tap(Transport):
+    """The fake flight controller's pty, keeping every byte it wrote and read."""
+
+    def __init__(self) -> None:
+        self.inner = PtyTransport()
+        self.device = self.inner.device
+        self.description = self.inner.description
+        self.written = bytearray()
+        self.read_bytes = bytearray()
+        self._lock = threading.Lock()  # its two threads write: keep their order
+
+    def write(self, data: bytes) -> None:
+        with self._lock:
+            self.inner.write(data)
+            self.written += data
+
+    def read(self, timeout_s: float) -> bytes:
+        data = self.inner.read(timeout_s)
+        self.read_bytes += data
+        return data
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+class _GroundStation:
+    """A fake ground station: a UDP socket that keeps every datagram and its source."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.got: list[bytes] = []
+        self.source: tuple[str, int] | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._rx, daemon=True)
+        self._thread.start()
+
+    def _rx(self) -> None:
+        while not self._stop.is_set():
+            if select.select([self.sock], [], [], 0.05)[0]:
+                data, self.source = self.sock.recvfrom(65535)
+                self.got.append(data)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.sock.close()
+
+
+def _frames(stream: bytes) -> list[bytes]:
+    """Each frame of a clean stream as pymavlink's own parser cuts it."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    return [m.get_msgbuf() for m in parser.parse_buffer(stream) or []]
+
+
+def test_ground_station_gets_every_byte_and_its_commands_reach_the_fc(bus: Bus) -> None:
+    """--out udpout: every frame the flight controller wrote arrives at the ground
+    station whole and byte for byte (a signed frame, a message id the dialect does
+    not know and line noise included), and a COMMAND_LONG (arm) and a PARAM_SET it
+    sends back to the address they came from reach the flight controller as sent,
+    between mav-ingest's own requests, never inside one."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    states = bus.collect("uav/state")
+    gcs = _GroundStation()
+    tap = _Tap()
+    with FakeFlightController(script, transport=tap) as fc:
+        config = IngestConfig(device=fc.device, out=(f"udpout:127.0.0.1:{gcs.port}",))
+        svc = MavIngestService(config, bus.options)
+        with running(svc):
+            assert until(lambda: len(states) >= 20 and gcs.source is not None, 5.0)
+            # a signed SYSTEM_TIME, a frame of message id 0xABCDEF, and noise
+            signer = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+            signer.signing.secret_key = bytes(range(32))
+            signer.signing.sign_outgoing = True
+            signed = signer.system_time_encode(1, 2).pack(signer)
+            unknown = bytes([0xFD, 3, 0, 0, 7, 1, 1, 0xEF, 0xCD, 0xAB, 1, 2, 3, 0x12, 0x34])
+            noise = bytes([0x00, 0xFE, 0x55])
+            tap.write(signed + unknown + noise)
+            n = len(tap.written)
+            # the ground station answers where the frames came from
+            station = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+            arm = station.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(station)
+            param = station.param_set_encode(1, 1, b"SYSID_MYGCS", 250.0, 9).pack(station)
+            gcs.sock.sendto(arm, gcs.source)
+            gcs.sock.sendto(param, gcs.source)
+            # someone else, sending to the same port: not for the flight controller
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+                disarm = station.command_long_encode(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0)
+                stranger.sendto(disarm.pack(station), gcs.source)
+            assert until(lambda: arm in tap.read_bytes and param in tap.read_bytes, 5.0)
+            assert until(lambda: (400, 1.0, 0.0, 0.0) in fc.commands, 2.0)
+            assert until(lambda: sum(map(len, gcs.got)) >= n + 500, 5.0)
+            assert until(lambda: svc.status()["outputs"][0]["foreign"] == 1, 2.0)
+            status = svc.status()["outputs"][0]
+        written = bytes(tap.written)
+    gcs.close()
+    got = b"".join(gcs.got)
+    start = written.find(gcs.got[0])
+    assert start >= 0 and got == written[start : start + len(got)]  # every byte, in order
+    head, blob, tail = written[start : start + len(got)].partition(signed + unknown + noise)
+    assert blob
+    frames = [*_frames(head), signed, *_frames(tail)]
+    # whole frames, one a datagram, and between them the bytes that are none
+    assert [d for d in gcs.got if d in frames] == frames
+    assert unknown + noise in b"".join(d for d in gcs.got if d not in frames)
+    kinds = {mavlink.MAVLink(None).decode(bytearray(f)).get_type() for f in frames}
+    assert {"HEARTBEAT", "ATTITUDE", "HIGHRES_IMU", "LOCAL_POSITION_NED", "COMMAND_ACK"} <= kinds
+    assert status["received"] == 2 and status["errors"] == 0 and status["dropped"] == 0
+    # what reached the FC is whole frames only: its writes never interleave
+    upstream = bytes(tap.read_bytes)
+    assert b"".join(_frames(upstream)) == upstream
+    assert disarm.pack(station) not in upstream
+
+
+def test_dead_ground_stations_do_not_stop_the_states(bus: Bus) -> None:
+    """Nobody on the port (ICMP unreachable), a station that never reads (its buffer
+    full), and an address with no route: uav/state goes on, every state in order."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        closed_port = s.getsockname()[1]
+    deaf = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    deaf.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1)  # the kernel's minimum
+    deaf.bind(("127.0.0.1", 0))
+    outs = (
+        f"udpout:127.0.0.1:{closed_port}",
+        f"udpout:127.0.0.1:{deaf.getsockname()[1]}",
+        "udpout:192.0.2.1:14550",  # TEST-NET-1: routed nowhere, or no route at all
+    )
+    states = bus.collect("uav/state")
+    with FakeFlightController(script) as fc:
+        svc = MavIngestService(IngestConfig(device=fc.device, rate_hz=100.0, out=outs), bus.options)
+        with running(svc):
+
+            def tried() -> list[int]:
+                return [o["sent"] + o["errors"] for o in svc.status()["outputs"]]
+
+            # past the deaf station's buffer many times over
+            assert until(lambda: min(tried()) >= 300, 15.0), svc.status()["outputs"]
+            n = len(states)
+            assert until(lambda: len(states) >= n + 50, 5.0)
+    deaf.close()
+    seqs = [UavState.decode(p).seq for _, p in states]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
+def test_a_full_socket_buffer_drops_the_datagram_and_counts_it() -> None:
+    from services.mav_ingest.core import parse_output
+    from services.mav_ingest.outputs import GroundLink
+
+    link = GroundLink(parse_output("udpout:127.0.0.1:9"))
+
+    class Full:
+        def sendto(self, data: bytes, peer: object) -> int:
+            raise BlockingIOError
+
+    real, link.sock = link.sock, Full()  # type: ignore[assignment]
+    link.send([b"a", b"b"])
+    link.sock = real
+    link.close()
+    assert (link.sent, link.dropped, link.errors) == (0, 2, 0)
+
+
+def test_udpin_answers_whoever_sent_last(bus: Bus) -> None:
+    """--out udpin:HOST:PORT: nothing goes out until a station sends (as MAVProxy's
+    udpin); then the frames go to it, and what it sends reaches the flight controller."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    tap = _Tap()
+    with FakeFlightController(script, transport=tap) as fc:
+        config = IngestConfig(device=fc.device, out=(f"udpin:127.0.0.1:{port}",))
+        svc = MavIngestService(config, bus.options)
+        with running(svc), socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
+            assert until(lambda: svc.status()["outputs"][0]["dropped"] > 0, 5.0)
+            assert svc.status()["outputs"][0]["sent"] == 0  # no station yet
+            station = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+            hb = station.heartbeat_encode(6, 8, 0, 0, 4).pack(station)  # a GCS's heartbeat
+            gcs.sendto(hb, ("127.0.0.1", port))
+            assert select.select([gcs], [], [], 5.0)[0]
+            first = gcs.recv(65535)
+            assert until(lambda: hb in tap.read_bytes, 5.0)
+            assert first in bytes(tap.written)
+            assert svc.status()["outputs"][0]["peer"] == f"127.0.0.1:{gcs.getsockname()[1]}"

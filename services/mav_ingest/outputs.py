@@ -1,0 +1,124 @@
+"""mav_ingest's ground-station links (``--out``): the flight controller's bytes out,
+unchanged, and what the ground stations send back, for the flight controller.
+
+Sockets are non-blocking and a send that would block is dropped and counted: a ground
+station that is slow, gone or unreachable never holds up the loop that publishes
+uav/state (docs/mavlink.md, Ground stations). Sockets are unconnected, so the ICMP
+"port unreachable" of a station not yet listening never surfaces as an error.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+from collections.abc import Iterable
+from typing import Any
+
+from liveris.errors import UsageError
+from services.mav_ingest.core import Output
+
+# Datagrams taken from one station per wake-up, so that a flood from a ground station
+# cannot keep the loop from the flight controller's next frames.
+MAX_UPSTREAM_PER_WAKE = 64
+MAX_DATAGRAM = 65535
+
+
+class GroundLink:
+    """One ``--out``: a UDP socket and its counters."""
+
+    def __init__(self, output: Output) -> None:
+        self.output = output
+        try:
+            family, _, _, _, address = socket.getaddrinfo(
+                output.host, output.port, type=socket.SOCK_DGRAM
+            )[0]
+        except socket.gaierror as exc:
+            raise UsageError(f"--out {output}: {exc.strerror}") from None
+        self.sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            if output.kind == "udpin":
+                self.sock.bind(address)
+                self.peer: Any = None  # whoever sent last; nothing goes out before
+            else:
+                self.peer = address
+        except OSError as exc:
+            self.sock.close()
+            raise UsageError(f"--out {output}: {exc.strerror or exc}") from None
+        self.sock.setblocking(False)
+        self.sent = 0  # datagrams
+        self.dropped = 0  # a full socket buffer, or no station yet on a udpin
+        self.errors = 0  # any other failed send (no route to the host ...)
+        self.received = 0  # datagrams passed on to the flight controller
+        self.foreign = 0  # datagrams from another address than the station's
+        self.last_error: str | None = None
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def send(self, chunks: Iterable[bytes]) -> None:
+        peer = self.peer
+        for chunk in chunks:
+            if peer is None:
+                self.dropped += 1
+                continue
+            try:
+                self.sock.sendto(chunk, peer)
+                self.sent += 1
+            except BlockingIOError:
+                self.dropped += 1
+            except OSError as exc:
+                self.errors += 1
+                self.last_error = exc.strerror or str(exc)
+
+    def receive(self) -> list[bytes]:
+        """What the station sent since the last call (a bounded number)."""
+        out = []
+        for _ in range(MAX_UPSTREAM_PER_WAKE):
+            try:
+                data, source = self.sock.recvfrom(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:  # an ICMP error reported on a later receive
+                self.errors += 1
+                self.last_error = exc.strerror or str(exc)
+                break
+            if self.output.kind == "udpin":
+                self.peer = source
+            elif source[:2] != self.peer[:2]:
+                # a udpout takes only its own station's replies: the port is open to
+                # anyone who finds it, and what comes in goes to the flight controller
+                self.foreign += 1
+                continue
+            self.received += 1
+            out.append(data)
+        return out
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "out": str(self.output),
+            "peer": None if self.peer is None else f"{self.peer[0]}:{self.peer[1]}",
+            "sent": self.sent,
+            "dropped": self.dropped,
+            "errors": self.errors,
+            "received": self.received,
+            "foreign": self.foreign,
+            "last_error": self.last_error,
+        }
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self.sock.close()
+
+
+def open_links(outputs: Iterable[Output]) -> list[GroundLink]:
+    """Every output's socket, or a UsageError (a name that does not resolve, a port
+    taken) with none left open."""
+    links: list[GroundLink] = []
+    try:
+        for output in outputs:
+            links.append(GroundLink(output))
+    except UsageError:
+        for link in links:
+            link.close()
+        raise
+    return links
