@@ -103,6 +103,7 @@ class MavIngestService(Service):
             "timesync": 0,
             "timesync_ignored": 0,  # not ours: another sender, or no request of ours
             "stream_lost": 0,
+            "acks_not_ours": 0,  # SET_MESSAGE_INTERVAL acks addressed to another sender
             # what ground stations sent while the link was down: never sent late
             "upstream_discarded": 0,
         }
@@ -238,6 +239,12 @@ class MavIngestService(Service):
                 )
             return
         if kind == "COMMAND_ACK" and msg.command == MAV_CMD_SET_MESSAGE_INTERVAL:
+            # ArduPilot addresses an ack to the command's sender (MAVLink 2 extension
+            # fields, 0 when absent): a ground station's own request is not ours
+            to = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0))
+            if to != (0, 0) and to != (self.config.source_system, self.config.source_component):
+                self.stats["acks_not_ours"] += 1
+                return
             # The ack does not say which message: credit the oldest unanswered request.
             for msg_id in sorted(self.requested_at, key=self.requested_at.__getitem__):
                 if msg_id not in self.acked:

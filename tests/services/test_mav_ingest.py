@@ -401,6 +401,21 @@ def test_only_the_flight_controllers_answer_to_our_own_request_is_taken() -> Non
     assert svc.stats["timesync"] == 1 and svc.clock.rtt_ns is not None
 
 
+def test_a_ground_stations_interval_ack_is_not_credited_to_ours() -> None:
+    """With --out, the flight controller's ack to a station's SET_MESSAGE_INTERVAL
+    comes to mav-ingest too; addressed to the station, it is not one of ours."""
+    from liveris.kernel.options import BusOptions
+
+    svc = MavIngestService(IngestConfig(device="/dev/null"), BusOptions())
+    svc.requested_at = {32: 1.0, 30: 2.0}
+    ack = {"command": 511, "result": 0}
+    svc._handle(_Mav("COMMAND_ACK", (1, 1), **ack, target_system=255, target_component=230), 0)
+    assert svc.acked == {} and svc.stats["acks_not_ours"] == 1
+    svc._handle(_Mav("COMMAND_ACK", (1, 1), **ack, target_system=255, target_component=190), 0)
+    svc._handle(_Mav("COMMAND_ACK", (1, 1), **ack, target_system=0, target_component=0), 0)
+    assert svc.acked == {32: 0, 30: 0}  # ours, and one of an old firmware without targets
+
+
 def _heartbeat(mav_type: int, autopilot: int, source: tuple[int, int]) -> _Mav:
     return _Mav("HEARTBEAT", source, type=mav_type, autopilot=autopilot)
 
