@@ -72,14 +72,9 @@ class MavIngestService(Service):
                 f"--device {config.device}: a regular file, not a serial device, pty or "
                 "address (a DataFlash log goes through liveris import --bin)"
             )
-        # before the session: a bad --out is a usage error, with nothing to close
+        super().__init__(NAME, bus)
+        # at start, before any session: a bad --out is a usage error (exit 2)
         self.links: list[GroundLink] = open_links(config.outputs)
-        try:
-            super().__init__(NAME, bus)
-        except BaseException:
-            for link in self.links:
-                link.close()
-            raise
         self.config = config
         self.clock = ClockSync()
         self.assembler = StateAssembler(self.clock)

@@ -123,3 +123,10 @@ def test_trajectory_bench(tmp_path: Path) -> None:
 def test_tracking_sweep_bench(tmp_path: Path) -> None:
     doc = json.loads(run("bench/tracking_sweep.py", "--short", "--json", tmp=tmp_path))
     assert {r["t_pred"] for r in doc["rows"]} == {"0", "13", "auto", "auto+lag"}
+
+
+def test_forwarding_bench(tmp_path: Path) -> None:
+    doc = json.loads(run("bench/forwarding.py", "--short", "--json", tmp=tmp_path))
+    s = doc["summary"]
+    assert all(v["samples"] > 50 for v in s.values()), s
+    assert s["1 output"]["forward_p50_ms"] is not None and s["0 outputs"]["forward_p50_ms"] is None
