@@ -422,8 +422,6 @@ def cmd_info(args: argparse.Namespace) -> int:
 def cmd_router(args: argparse.Namespace) -> int:
     import threading
 
-    import zenoh
-
     from liveris.kernel.inbox import wait_until_set
     from liveris.kernel.logs import log, setup_logging
 
@@ -439,7 +437,9 @@ def cmd_router(args: argparse.Namespace) -> int:
         conf = router_config(args.zenoh_config)
         if args.listen:
             conf.insert_json5("listen/endpoints", json.dumps(args.listen))
-    with zenoh.open(conf) as session:
+        else:  # its endpoints checked, and named in a failure, as the file's
+            options = _router_file_listen(options, conf, args.zenoh_config)
+    with options.open(conf) as session:
         log.info("router %s up (%s)", session.zid(), args.zenoh_config or ", ".join(options.listen))
         wait_until_set(stop)
     return 0
@@ -457,6 +457,20 @@ def router_options(args: argparse.Namespace) -> Any:
             multicast_scouting=not args.no_multicast_scouting,
             low_latency=args.low_latency,
         )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _router_file_listen(options: Any, conf: Any, path: str) -> Any:
+    """The router's options with the listen endpoints of its zenoh configuration file."""
+    import dataclasses
+
+    listen = json.loads(conf.get_json("listen/endpoints"))
+    if not (isinstance(listen, list) and all(isinstance(e, str) for e in listen)):
+        return options  # per-mode endpoints: zenoh's own error names them
+    named = (options.named[0], f"--zenoh-config {path}: listen")
+    try:
+        return dataclasses.replace(options, listen=tuple(listen), named=named)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 

@@ -4,6 +4,8 @@ credentials), read from the command line over the ``[zenoh]`` table of the confi
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import difflib
 import ipaddress
 import json
 import re
@@ -14,7 +16,9 @@ from typing import Any, Literal
 
 import zenoh
 
-from liveris.kernel.logs import log
+from liveris.errors import UsageError
+from liveris.kernel.config import printable
+from liveris.kernel.logs import log, zenoh_error_text
 
 # Where a peer listens unless told: zenoh's own default is every interface, and a peer
 # that anyone on the network could connect to takes their puts past any router's access
@@ -78,7 +82,60 @@ def _loopback(address: str) -> bool:
 
 
 _NAMESPACE = re.compile(r"[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*")
-_ENDPOINT = re.compile(r"[a-z][a-z0-9+\-]*/\S+")
+
+# The link protocols of the zenoh build installed (eclipse-zenoh 1.x from PyPI): its
+# serial, unixpipe and vsock links are left out of that build, and an endpoint of
+# theirs only failed when the session opened. The IP ones take HOST:PORT.
+IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+PROTOCOLS = (*IP_PROTOCOLS, "unixsock-stream")
+# compose's service names, which its DNS resolves, may hold "_"
+_HOST_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_\-]{0,62}(?:\.[A-Za-z0-9_\-]{1,63})*\.?")
+
+
+def endpoint_problem(endpoint: str, listen: bool = False) -> str | None:
+    """What is wrong with a zenoh endpoint, ``PROTO/ADDRESS[?METADATA][#CONFIG]``, or
+    None. Checked before the session opens: zenoh said "invalid port value" without
+    naming the endpoint, or a peer went on retrying a port that cannot exist. A listener
+    may take port 0 (any free one); a connection needs a port."""
+    proto, sep, rest = endpoint.partition("/")
+    address = rest.split("#", 1)[0].split("?", 1)[0]
+    if proto.endswith(":") and rest.startswith("/"):  # tcp://host:port, as a URL
+        return f"not a URL: did you mean {proto[:-1]}/{rest.lstrip('/')}?"
+    if not sep or not proto or not address or any(c.isspace() for c in endpoint):
+        guess = f"tcp/{endpoint}" if _host_port_problem(endpoint, listen) is None else None
+        hint = f": did you mean {guess}?" if guess else ", e.g. tcp/127.0.0.1:7447"
+        return f"not a zenoh endpoint (PROTO/ADDRESS){hint}"
+    if proto in ("serial", "unixpipe", "vsock"):
+        return f"this zenoh build has no {proto} links (it has {', '.join(PROTOCOLS)})"
+    if proto not in PROTOCOLS:
+        close = difflib.get_close_matches(proto, PROTOCOLS, n=1)
+        hint = f"did you mean {close[0]}/{rest}?" if close else f"known: {', '.join(PROTOCOLS)}"
+        return f"unknown protocol {proto!r}: {hint}"
+    if proto in IP_PROTOCOLS:
+        return _host_port_problem(address, listen, proto)
+    return None
+
+
+def _host_port_problem(address: str, listen: bool, proto: str = "tcp") -> str | None:
+    host, sep, port = address.rpartition(":")
+    if not sep or not host:
+        return "expected HOST:PORT"
+    if host.startswith("["):
+        ip = host[1:-1].split("%", 1)[0] if host.endswith("]") else ""
+        try:
+            if ipaddress.ip_address(ip).version != 6:
+                raise ValueError
+        except ValueError:
+            return f"not an IPv6 address in brackets: {host[:60]!r}"
+    elif ":" in host:  # an IPv6 address and a port cannot be told apart unbracketed
+        return f"an IPv6 address goes in brackets: did you mean {proto}/[{host}]:{port}?"
+    elif not _HOST_NAME.fullmatch(host):
+        return f"not a host name or address: {host[:60]!r}"
+    lowest = 0 if listen else 1
+    if not (port.isascii() and port.isdigit() and lowest <= int(port) <= 65535):
+        any_free = " (0: any free one)" if listen else ""
+        return f"the port must be {lowest} to 65535{any_free}, got {port[:20]!r}"
+    return None
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,6 +156,9 @@ class BusOptions:
     # user/password authentication against a router (deploy/zenoh/router-secure.json5)
     user: str | None = None
     password: str | None = None
+    # Where connect and listen were given, for the errors: their flags, or the [zenoh]
+    # table's keys for endpoints from a config file.
+    named: tuple[str, str] = dataclasses.field(default=("--connect", "--listen"), compare=False)
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client", "router"):
@@ -112,13 +172,13 @@ class BusOptions:
                 f"zenoh.namespace: letters, digits and - _ . chunks between '/', "
                 f"got {self.namespace[:40]!r}"
             )
-        for what, endpoints in (("connect", self.connect), ("listen", self.listen)):
+        for name, endpoints, listen in (
+            (self.named[0], self.connect, False),
+            (self.named[1], self.listen, True),
+        ):
             for e in endpoints:
-                if not _ENDPOINT.fullmatch(e):
-                    raise ValueError(
-                        f"zenoh.{what}: an endpoint is PROTOCOL/ADDRESS, e.g. "
-                        f"tcp/127.0.0.1:7447, got {e[:60]!r}"
-                    )
+                if (problem := endpoint_problem(e, listen)) is not None:
+                    raise ValueError(f"{name} {printable(e)}: {problem}")
         if self.mode == "client" and not self.connect:
             raise ValueError("zenoh.mode: client needs at least one --connect endpoint")
         if self.low_latency and self.mode == "peer":
@@ -170,6 +230,50 @@ class BusOptions:
             conf.insert_json5("transport/unicast/lowlatency", "true")
             conf.insert_json5("transport/unicast/qos/enabled", "false")
         return conf
+
+    def listening(self) -> tuple[str, ...]:
+        """The endpoints the session listens on (given, or a peer's default)."""
+        if self.listen:
+            return self.listen
+        return peer_listen_default(self.connect) if self.mode == "peer" else ()
+
+    def open(self, conf: zenoh.Config | None = None) -> zenoh.Session:
+        """The zenoh session (of ``conf``, by default these options' own): a failure
+        is one line naming the endpoint and its flag, not zenoh's text with its
+        build's source paths (a port in use, a router not there)."""
+        try:
+            return zenoh.open(self.zenoh_config() if conf is None else conf)
+        except zenoh.ZError as exc:
+            raise UsageError(self.open_failure(zenoh_error_text(exc))) from None
+
+    def open_failure(self, text: str) -> str:
+        """zenoh's reason a session did not open, as the user's endpoint and flag."""
+        if "listener" in text or "bind" in text.lower():
+            what, endpoints, verb = self.named[1], self.listening(), "cannot listen"
+        elif "Unable to connect" in text:
+            what, endpoints, verb = self.named[0], self.connect, "cannot connect"
+        else:
+            return f"cannot open the zenoh session: {text}"
+        named = [e for e in endpoints if _mentions(text, e)] or list(endpoints)
+        reason = next((r for k, r in _OS_REASONS.items() if k in text), None)
+        if verb == "cannot connect":
+            reason = "nothing answers there (is the router running?)"
+        return f"{what} {printable(', '.join(named))}: {verb}: {reason or text}"
+
+
+# The socket errors zenoh passes on, in the words of the user's setting.
+_OS_REASONS = {
+    "os error 98": "address in use (another router, or a service on that port?)",
+    "os error 99": "not an address of this host",
+    "os error 13": "permission denied (a port below 1024 needs privileges)",
+    "Missing TLS": "no TLS certificate and key configured",
+}
+
+
+def _mentions(text: str, endpoint: str) -> bool:
+    """Whether zenoh's error names this endpoint (or its address, as it may)."""
+    address = endpoint.partition("/")[2].split("#", 1)[0].split("?", 1)[0]
+    return any(re.search(re.escape(a) + r"(?![\w.])", text) for a in (endpoint, address) if a)
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -245,6 +349,10 @@ def bus_options(
     client_by_default = user is not None or (client_with_router and bool(connect))
     try:
         return BusOptions(
+            named=(
+                "zenoh.connect" if z.connect and not args.connect else "--connect",
+                "zenoh.listen" if z.listen and not args.listen else "--listen",
+            ),
             connect=connect,
             listen=tuple(args.listen or z.listen),
             mode=args.mode or z.mode or ("client" if client_by_default else "peer"),

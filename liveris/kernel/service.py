@@ -108,7 +108,7 @@ class Service:
         (or gets a status answer) has already seen every subscription: from then on
         nothing it publishes to this service is lost to a route not yet in place. A
         failed declaration closes the session; nothing is left half-open."""
-        self._session = zenoh.open(self.bus.zenoh_config())
+        self._session = self.bus.open()  # a failure is one line naming the flag
         try:
             self.declare()
             self._entities.append(

@@ -1,0 +1,165 @@
+"""Every network mistake is one line and exit code 2, run as users run it: the command
+as a process, its stderr read whole. Each of these was a zenoh traceback, a line that
+named no flag, or a service that went on retrying what could never work."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from liveris.kernel.options import endpoint_problem
+from tests.support import ROOT
+
+
+def one_line_exit_2(*argv: str, cwd: Path = ROOT) -> str:
+    """The single line a command prints on stderr before exiting with code 2."""
+    out = subprocess.run(
+        [sys.executable, "-m", "liveris", *argv],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=cwd,
+    )
+    assert out.returncode == 2, out.stderr
+    assert "Traceback" not in out.stderr and ".rs:" not in out.stderr, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1, out.stderr
+    return lines[0]
+
+
+@pytest.fixture
+def held_port() -> Iterator[tuple[socket.socket, int]]:
+    """A loopback port this test holds (bound, not listening): nothing else can take
+    it, a listener on it is refused, and a connection to it finds no one."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        yield s, s.getsockname()[1]
+
+
+@pytest.fixture
+def flight(tmp_path: Path) -> Path:
+    from tests.support.recordings import tiny_flight
+
+    return tiny_flight(tmp_path / "f.mcap")
+
+
+# Each service the way compose.yaml starts it, so the bad endpoint is all that is wrong.
+SERVICE_ARGV = {
+    "mav-ingest": ["mav-ingest", "--device", "udpin:127.0.0.1:14550"],
+    "predictor": ["predictor"],
+    "optimizer": ["optimizer"],
+    "ris-driver": ["ris-driver", "--device", "/dev/null"],
+    "recorder": ["recorder", "--out", "OUT"],
+    "view": ["view"],
+    "replay": ["replay", "FLIGHT"],
+}
+
+
+@pytest.mark.parametrize("service", sorted(SERVICE_ARGV))
+def test_an_endpoint_without_its_protocol_is_one_line_in_every_service(
+    service: str, tmp_path: Path, flight: Path
+) -> None:
+    argv = [
+        {"OUT": str(tmp_path / "x.mcap"), "FLIGHT": str(flight)}.get(a, a)
+        for a in SERVICE_ARGV[service]
+    ]
+    line = one_line_exit_2(*argv, "--connect", "127.0.0.1:7447")
+    assert line == (
+        f"liveris {service}: error: --connect 127.0.0.1:7447: not a zenoh endpoint "
+        "(PROTO/ADDRESS): did you mean tcp/127.0.0.1:7447?"
+    )
+    assert not (tmp_path / "x.mcap").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["router", "--listen", "0.0.0.0:7447"], "--listen 0.0.0.0:7447: not a zenoh endpoint"),
+        (["router", "--listen", "tcp/0.0.0.0:99999"], "--listen tcp/0.0.0.0:99999: the port"),
+        (["router", "--connect", "tcp/10.0.0.1:0"], "--connect tcp/10.0.0.1:0: the port must be 1"),
+        (["predictor", "--connect", "tpc/127.0.0.1:7447"], "did you mean tcp/127.0.0.1:7447?"),
+        (["predictor", "--connect", "tcp://10.0.0.1:7447"], "did you mean tcp/10.0.0.1:7447?"),
+        (["predictor", "--connect", "tcp/::1:7447"], "did you mean tcp/[::1]:7447?"),
+        (["predictor", "--listen", "serial/dev/ttyUSB0"], "--listen serial/dev/ttyUSB0: this"),
+        (["status", "--connect", "127.0.0.1:7447"], "--connect 127.0.0.1:7447: not a zenoh"),
+    ],
+)
+def test_endpoints_zenoh_cannot_use_are_refused_before_opening(
+    argv: list[str], needle: str
+) -> None:
+    assert needle in one_line_exit_2(*argv)
+
+
+def test_an_endpoint_from_the_config_file_names_its_key(tmp_path: Path) -> None:
+    config = tmp_path / "c.toml"
+    config.write_text('[zenoh]\nconnect = ["127.0.0.1:7447"]\n')
+    line = one_line_exit_2("predictor", "--config", str(config))
+    assert "error: zenoh.connect 127.0.0.1:7447: not a zenoh endpoint" in line
+
+
+@pytest.mark.parametrize("verb", ["router", "predictor"])
+def test_a_port_in_use_is_one_line_naming_listen(
+    verb: str, held_port: tuple[socket.socket, int]
+) -> None:
+    held, port = held_port
+    held.listen()  # as another router would
+    line = one_line_exit_2(verb, "--listen", f"tcp/127.0.0.1:{port}")
+    assert line.startswith(
+        f"liveris {verb}: error: --listen tcp/127.0.0.1:{port}: cannot listen: address in use"
+    ), line
+
+
+def test_a_router_files_busy_port_names_the_file(
+    tmp_path: Path, held_port: tuple[socket.socket, int]
+) -> None:
+    held, port = held_port
+    held.listen()
+    conf = tmp_path / "router.json5"
+    conf.write_text(f'{{ mode: "router", listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }} }}\n')
+    line = one_line_exit_2("router", "--zenoh-config", str(conf))
+    assert f"--zenoh-config {conf}: listen tcp/127.0.0.1:{port}: cannot listen" in line
+
+
+def test_replay_with_no_router_is_one_line(
+    flight: Path, held_port: tuple[socket.socket, int]
+) -> None:
+    """Exit 2 as for any setting that cannot be carried out as given (the router named
+    is not there), not 1, which is for a run that started and could not go on."""
+    _, port = held_port
+    line = one_line_exit_2("replay", str(flight), "--connect", f"tcp/127.0.0.1:{port}")
+    assert line == (
+        f"liveris replay: error: --connect tcp/127.0.0.1:{port}: cannot connect: "
+        "nothing answers there (is the router running?)"
+    )
+
+
+@pytest.mark.parametrize(
+    ("endpoint", "listen", "ok"),
+    [
+        ("tcp/127.0.0.1:7447", False, True),
+        ("tcp/router.local:7447", False, True),
+        ("tcp/ris_router:7447", False, True),  # a compose service name
+        ("tcp/[::1]:7447", False, True),
+        ("tcp/[fe80::1%eth0]:7447", False, True),
+        ("udp/127.0.0.1:7447#iface=lo", False, True),
+        ("tcp/127.0.0.1:7447?prio=1-7", False, True),
+        ("tcp/0.0.0.0:0", True, True),
+        ("unixsock-stream//tmp/zenoh.sock", True, True),
+        ("tcp/0.0.0.0:0", False, False),  # no port to connect to
+        ("tcp/127.0.0.1:65536", True, False),
+        ("tcp/127.0.0.1:\u0663", False, False),  # an Arabic-Indic three: int() takes it
+        ("tcp/127.0.0.1", False, False),
+        ("tcp/[127.0.0.1]:7447", False, False),
+        ("tcp/bad host:7447", False, False),
+        ("tcp/", False, False),
+        ("/127.0.0.1:7447", False, False),
+        ("quic/127.0.0.1:7447", False, True),
+    ],
+)
+def test_endpoint_forms(endpoint: str, listen: bool, ok: bool) -> None:
+    assert (endpoint_problem(endpoint, listen) is None) == ok, endpoint_problem(endpoint, listen)
