@@ -438,7 +438,7 @@ def cmd_router(args: argparse.Namespace) -> int:
         if args.listen:
             conf.insert_json5("listen/endpoints", json.dumps(args.listen))
         else:  # its endpoints checked, and named in a failure, as the file's
-            options = _router_file_listen(options, conf, args.zenoh_config)
+            options = router_file_listen(options, conf, args.zenoh_config)
     with options.open(conf) as session:
         log.info("router %s up (%s)", session.zid(), args.zenoh_config or ", ".join(options.listen))
         wait_until_set(stop)
@@ -461,8 +461,9 @@ def router_options(args: argparse.Namespace) -> Any:
         raise UsageError(str(exc)) from None
 
 
-def _router_file_listen(options: Any, conf: Any, path: str) -> Any:
-    """The router's options with the listen endpoints of its zenoh configuration file."""
+def router_file_listen(options: Any, conf: Any, path: str) -> Any:
+    """The router's options with the listen endpoints of its zenoh configuration file,
+    checked (liveris up checks them too)."""
     import dataclasses
 
     listen = json.loads(conf.get_json("listen/endpoints"))

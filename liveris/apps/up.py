@@ -190,9 +190,8 @@ def check_command(name: str, argv: list[str]) -> None:
     """The service's arguments parsed, and its settings and bus options read from them
     and its config file, as the service will: a bad one is one line before anything
     starts (not five restarts of a service that exits at once). Nothing is opened."""
-    from liveris.apps.cli import parse_args, router_config, router_options
-    from liveris.apps.registry import SERVICES, known_tables, spec_of
-    from liveris.kernel.config import load_toml
+    from liveris.apps.cli import parse_args, router_config, router_file_listen, router_options
+    from liveris.apps.registry import SERVICES, spec_of
     from liveris.kernel.runner import prepare
 
     err = io.StringIO()
@@ -204,15 +203,13 @@ def check_command(name: str, argv: list[str]) -> None:
         raise UsageError(f"{name}: {lines[-1] if lines else argv}") from None
     try:
         if args.command == "router":
-            router_options(args)
+            options = router_options(args)
             if args.zenoh_config:
-                router_config(args.zenoh_config)
+                conf = router_config(args.zenoh_config)
+                if not args.listen:
+                    router_file_listen(options, conf, args.zenoh_config)
         elif args.command in SERVICES:
-            prepare(spec_of(args.command), args)
-            unknown = sorted(set(load_toml(args.config)) - known_tables())
-            if unknown:
-                known = ", ".join(sorted(known_tables()))
-                raise UsageError(f"{args.config}: no service reads [{unknown[0]}] (known: {known})")
+            prepare(spec_of(args.command), args)  # a table no service reads included
     except LiverisError as exc:
         raise UsageError(f"{name}: {exc}") from None
 

@@ -3,12 +3,14 @@
 A file has one table per service (``[predictor]``, ``[optimizer]``, ``[ris_driver]``,
 ``[mav_ingest]``, ``[recorder]``) and ``[zenoh]`` for the bus; keys are the
 dataclass fields. Unknown keys, wrong types and invalid values raise ConfigError
-naming ``section.field``; the CLI turns that into one line and exit code 2.
+naming ``section.field``, and a table that no service reads names those that are
+(``TABLES``); the CLI turns that into one line and exit code 2.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import tomllib
 import types
@@ -25,9 +27,56 @@ class ConfigError(LiverisError, ValueError):
     """One line naming the file, the field and what is wrong."""
 
 
+# Every top-level table a service reads (liveris.apps.registry.known_tables, which
+# tests/services/test_declarations.py holds this against): one file may serve every
+# service of a host, so a service knows the others' tables too. Any other is a
+# misspelling ([predicter], [ris-driver]) that nothing would ever read.
+TABLES = frozenset(
+    {
+        "zenoh",
+        "mav_ingest",
+        "predictor",
+        "optimizer",
+        "ris",
+        "ris_driver",
+        "recorder",
+        "view",
+        "replay",
+        "sim_uav",
+        "sim_ris",
+        "sim_vna",
+    }
+)
+
+
 def load_toml(path: str | Path | None) -> dict[str, Any]:
+    """A configuration file, its top-level tables checked against ``TABLES``."""
     if path is None:
         return {}
+    doc = _read_toml(path)
+    for key, value in doc.items():
+        if key not in TABLES:
+            raise ConfigError(f"{path}: {unknown_key(key, value, sorted(TABLES))}")
+    return doc
+
+
+def unknown_key(
+    key: str, value: Any, tables: list[str], settings: Any = (), within: str = ""
+) -> str:
+    """The error of a key that no one reads: an unknown table names the known ones (and
+    the likeliest meant), an unknown setting the known settings."""
+    name = f"{within}.{printable(key)}" if within else printable(key)
+    if isinstance(value, dict):
+        known = ", ".join(f"[{within + '.' if within else ''}{t}]" for t in tables) or "none"
+        close = difflib.get_close_matches(key, tables, n=1)
+        meant = f"; did you mean [{within + '.' if within else ''}{close[0]}]?" if close else ""
+        return f"unknown table [{name}]{meant} (known: {known})"
+    if not within:
+        return f"{name}: a setting outside any table (tables: {', '.join(tables)})"
+    return f"{name}: unknown setting (known: {', '.join(settings)})"
+
+
+def _read_toml(path: str | Path) -> dict[str, Any]:
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
@@ -106,6 +155,14 @@ def _convert(where: str, tp: Any, value: Any) -> Any:
     raise TypeError(f"{where}: unsupported config type {tp}")
 
 
+def _plain_type(tp: Any) -> Any:
+    """X for X | None (a table that may be left out)."""
+    args = [a for a in get_args(tp) if a is not type(None)]
+    if get_origin(tp) in (typing.Union, types.UnionType) and len(args) == 1:
+        return args[0]
+    return tp
+
+
 def _describe(tp: Any) -> str:
     if get_origin(tp) is Literal:
         return " or ".join(map(str, get_args(tp)))
@@ -118,10 +175,16 @@ def build(cls: type[T], table: dict[str, Any], section: str) -> T:
     """cls(**table) with every field checked; errors name section.field."""
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    for key in table:
+    for key, value in table.items():
         if key not in fields:
-            known = ", ".join(fields)
-            raise ConfigError(f"{section}.{printable(key)}: unknown setting (known: {known})")
+            # its own nested tables; one of declare.table's is a top-level table
+            tables = [
+                k
+                for k, f in fields.items()
+                if dataclasses.is_dataclass(_plain_type(hints[k]))
+                and "liveris.table" not in f.metadata
+            ]
+            raise ConfigError(unknown_key(key, value, tables, fields, section))
     kwargs = {k: _convert(f"{section}.{k}", hints[k], v) for k, v in table.items()}
     try:
         return cls(**kwargs)

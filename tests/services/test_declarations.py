@@ -10,8 +10,8 @@ from typing import Any
 import pytest
 
 from liveris.apps.chain import CHAIN, PREDICT_OPTIMIZE
-from liveris.apps.registry import SERVICES, spec_of
-from liveris.kernel.config import ConfigError
+from liveris.apps.registry import SERVICES, known_tables, spec_of
+from liveris.kernel.config import TABLES, ConfigError
 from liveris.kernel.declare import load
 from schemas import keys
 from services.mav_ingest.core import IngestConfig
@@ -31,6 +31,12 @@ def parse(verb: str, *argv: str) -> argparse.Namespace:
 def test_registry_verbs_are_their_declarations_verbs() -> None:
     for verb in SERVICES:
         assert spec_of(verb).verb == verb
+
+
+def test_the_kernels_tables_are_those_the_services_read() -> None:
+    """A service refuses a table outside TABLES, so the list must be every table some
+    service reads: one missing would refuse a good file, one extra hide a misspelling."""
+    assert set(TABLES) == known_tables()
 
 
 def test_choices_come_from_the_literal(capsys: pytest.CaptureFixture[str]) -> None:

@@ -11,7 +11,9 @@ from pathlib import Path
 import pytest
 
 from liveris.apps.cli import main
+from liveris.kernel.config import load_toml
 from schemas import RisConfig
+from tests.support import ROOT
 from tests.support.recordings import STATE
 
 
@@ -181,6 +183,17 @@ def test_python_dash_m_services(folder: str) -> None:
         ('[zenoh]\nmode = "client"\n', "predictor", "client needs at least one --connect"),
         ("[zenoh]\nmodes = 1\n", "predictor", "zenoh.modes: unknown setting"),
         ("[predictor\n", "predictor", "not valid TOML"),
+        # a misspelt table was read by no one, and its settings silently left at defaults
+        ("[predicter]\nt_pred_s = 0.02\n", "predictor", "unknown table [predicter]; did you"),
+        (
+            "[predictor.stationarty]\nwindow_samples = 5\n",
+            "predictor",
+            "unknown table [predictor.stationarty]; did you mean [predictor.stationarity]? "
+            "(known: [predictor.stationarity])",
+        ),
+        ("[ris.geometri]\nrows = 2\n", "optimizer", "unknown table [ris.geometri]; did you"),
+        ("[optimizer.ris]\nsolver = 1\n", "optimizer", "optimizer.ris: a setting of [ris]"),
+        ("t_pred_s = 0.02\n", "predictor", "t_pred_s: a setting outside any table"),
     ],
 )
 def test_bad_config_is_one_line_and_exit_2(
@@ -296,3 +309,26 @@ def test_a_dangling_runs_link_is_said_so(tmp_path: Path) -> None:
     (tmp_path / "runs").symlink_to(tmp_path / "gone")
     with pytest.raises(UsageError, match="cannot make .*runs"):
         _new_run_folder(tmp_path / "runs" / "20261216-120000")
+
+
+def test_a_misspelt_table_is_one_line_naming_the_known_ones(tmp_path: Path) -> None:
+    """As users run it: the service as a process, its stderr whole."""
+    f = tmp_path / "pi.toml"
+    f.write_text("[predicter]\nt_pred_s = 0.02\n")
+    out = subprocess.run(
+        [sys.executable, "-m", "liveris", "predictor", "--config", str(f)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert out.stderr.splitlines() == [
+        f"liveris predictor: error: {f}: unknown table [predicter]; did you mean [predictor]? "
+        "(known: [mav_ingest], [optimizer], [predictor], [recorder], [replay], [ris], "
+        "[ris_driver], [sim_ris], [sim_uav], [sim_vna], [view], [zenoh])"
+    ]
+
+
+@pytest.mark.parametrize("config", sorted((ROOT / "deploy" / "config").glob("*.toml")))
+def test_the_deployed_config_files_load(config: Path) -> None:
+    load_toml(config)  # every table one some service reads

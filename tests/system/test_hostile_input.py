@@ -170,8 +170,7 @@ def test_up_refuses_bad_commands_before_starting_anything(
 def test_up_refuses_a_table_no_service_reads(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
-    """A single service cannot know the tables of the others in a shared file, but
-    liveris up knows them all: [optimiser] is a misspelling, read by no one."""
+    """[optimiser] is a misspelling, read by no one: refused before anything starts."""
     config = tmp_path / "pi.toml"
     config.write_text('[optimiser]\nschedule = "paper"\n')
     compose = tmp_path / "compose.yaml"
@@ -180,7 +179,7 @@ def test_up_refuses_a_table_no_service_reads(
         f'    command: ["liveris", "optimizer", "--config", "{config}"]\n'
     )
     line = one_line_exit_2(capsys, "up", "-f", str(compose), "--logs", str(tmp_path / "l"))
-    assert "no service reads [optimiser]" in line
+    assert "unknown table [optimiser]; did you mean [optimizer]?" in line
 
 
 def test_paths_in_the_way_are_one_line(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
