@@ -283,7 +283,24 @@ class ServiceSpec(Generic[C]):
             flag.add_to(parser)
 
     def load(self, doc: Mapping[str, Any], args: argparse.Namespace) -> C:
-        return load(self.settings, self.table, doc, given_from(self.flags(), args))
+        flags = self.flags()
+        given = given_from(flags, args)
+        try:
+            return load(self.settings, self.table, doc, given)
+        except ConfigError as exc:
+            raise ConfigError(as_flag(str(exc), flags, given)) from None
+
+
+def as_flag(text: str, flags: list[Flag], given: Mapping[tuple[str, str], Any]) -> str:
+    """An error about a setting the command line gave, naming its flag (``--device``)
+    rather than its TOML key (``mav_ingest.device``): what the user typed."""
+    for flag in flags:
+        for table_name, field in flag.targets:
+            prefix = f"{table_name}.{field}"
+            named = text.startswith((f"{prefix}:", f"{prefix}["))
+            if named and (table_name, field) in given and not flag.positional:
+                return flag.option + text[len(prefix) :]
+    return text
 
 
 # Never shown, recorded or sent: a password (zenoh's usrpwd), a key or a token.

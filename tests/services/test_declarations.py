@@ -60,8 +60,11 @@ def test_t_pred_has_one_spelling_auto_or_seconds(capsys: pytest.CaptureFixture[s
     with pytest.raises(SystemExit):
         parse("predictor", "--t-pred", "foo")
     assert "expected a number or auto, got 'foo'" in capsys.readouterr().err
-    with pytest.raises(ConfigError, match=r"predictor\.t_pred_s: must be within \[0, 1\]"):
+    # the error names what the user wrote: the flag, or the file's key
+    with pytest.raises(ConfigError, match=r"^--t-pred: must be within \[0, 1\]"):
         spec_of("predictor").load({}, parse("predictor", "--t-pred", "2"))
+    with pytest.raises(ConfigError, match=r"^predictor\.t_pred_s: must be within \[0, 1\]"):
+        spec_of("predictor").load({"predictor": {"t_pred_s": 2.0}}, parse("predictor"))
     with pytest.raises(ConfigError, match="t_pred_auto: unknown setting"):
         load(PredictorConfig, "predictor", {"predictor": {"t_pred_auto": True}})
 

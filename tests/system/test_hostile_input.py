@@ -43,16 +43,16 @@ def one_line_exit_2(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
         (["demo", "--offline", "--duration", "5", "--seed", "-1"], "--seed"),
         (["demo", "--t-pred", "foo"], "expected a number or auto"),
         (["demo", "--t-pred", "5"], "predictor.t_pred_s: must be within"),
-        (["sim-uav", "--seed", "-1"], "sim_uav.seed"),
-        (["sim-uav", "--udp", "garbage"], "sim_uav.udp: expected HOST:PORT"),
-        (["sim-uav", "--tcp", "127.0.0.1:abc"], "sim_uav.tcp: expected HOST:PORT"),
-        (["sim-vna", "--seed", "-1"], "sim_vna.seed"),
+        (["sim-uav", "--seed", "-1"], "--seed: must be in"),
+        (["sim-uav", "--udp", "garbage"], "--udp: expected HOST:PORT"),
+        (["sim-uav", "--tcp", "127.0.0.1:abc"], "--tcp: expected HOST:PORT"),
+        (["sim-vna", "--seed", "-1"], "--seed: must be in"),
         (["predictor", "--namespace", "a*b"], "zenoh.namespace"),
         (["predictor", "--connect", "garbage"], "--connect garbage: not a zenoh endpoint"),
         (["predictor", "--rt-priority", "500"], "--rt-priority"),
         (["import", "--ris-log", "x.csv", "--mcs-offset-s", "1e308", "-o", "o.mcap"], "--mcs"),
         (["router", "--listen", "127.0.0.1:7447"], "did you mean tcp/127.0.0.1:7447?"),
-        (["mav-ingest", "--device", "udpin:0.0.0.0:99999"], "mav_ingest.device: udpin:HOST"),
+        (["mav-ingest", "--device", "udpin:0.0.0.0:99999"], "--device: udpin:HOST"),
         (["sim-vna", "--carrier-hz", "2.4e9"], "outside the swept band"),
         (["demo", "--duration", "5", "--seed", str(2**63 - 1)], "--seed"),
         (["eval", f"/tmp/{LONG}"], "no such file"),
@@ -229,10 +229,10 @@ def test_settings_that_would_be_ignored_or_fail_at_open_are_refused(
     a_file = tmp_path / "a-file"
     a_file.write_text("mine\n")
     # --ekf-lag is added to the measured delay: with a fixed horizon it did nothing
-    assert "ekf_lag_s: only with" in one_line_exit_2(capsys, "predictor", "--ekf-lag", "0.02")
+    assert "--ekf-lag: only with" in one_line_exit_2(capsys, "predictor", "--ekf-lag", "0.02")
     # a recorder --out under a file is a setting liveris up can refuse before starting
     line = one_line_exit_2(capsys, "recorder", "--out", str(a_file / "x.mcap"))
-    assert "recorder.out:" in line and "is a file" in line
+    assert "--out:" in line and "is a file" in line
     # eval compares two flights; a third was dropped from --json without a word
     f = str(a_file)
     assert "two to compare" in one_line_exit_2(capsys, "eval", f, f, f)
