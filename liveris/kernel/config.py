@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import re
 import tomllib
 import types
 import typing
@@ -250,12 +251,21 @@ def section(doc: dict[str, Any], name: str) -> dict[str, Any]:
     return table
 
 
+# A host name or an IPv4 address (compose's service names, which its DNS resolves,
+# may hold "_").
+HOST_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_\-]{0,62}(?:\.[A-Za-z0-9_\-]{1,63})*\.?")
+
+
 def host_port(text: str) -> tuple[str, int]:
-    """HOST:PORT (a network address of a flight controller or a ground station), port
-    1-65535; ValueError otherwise."""
+    """HOST:PORT (a network address of a flight controller or a ground station): a
+    name or an IPv4 address (pymavlink's and the fakes' sockets are IPv4), port
+    1-65535; ValueError otherwise, before any socket is made (pymavlink's int() of the
+    port failed at every reopen, for ever)."""
     host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+    if not (sep and host and port.isascii() and port.isdigit() and 0 < int(port) < 65536):
         raise ValueError(f"expected HOST:PORT with a port 1-65535, got {text[:60]!r}")
+    if not HOST_NAME.fullmatch(host):
+        raise ValueError(f"expected HOST:PORT with a host name or IPv4 address, got {text[:60]!r}")
     return host, int(port)
 
 

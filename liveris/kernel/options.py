@@ -17,7 +17,7 @@ from typing import Any, Literal
 import zenoh
 
 from liveris.errors import UsageError
-from liveris.kernel.config import printable
+from liveris.kernel.config import HOST_NAME, printable
 from liveris.kernel.logs import log, zenoh_error_text
 
 # Where a peer listens unless told: zenoh's own default is every interface, and a peer
@@ -88,8 +88,6 @@ _NAMESPACE = re.compile(r"[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*")
 # theirs only failed when the session opened. The IP ones take HOST:PORT.
 IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 PROTOCOLS = (*IP_PROTOCOLS, "unixsock-stream")
-# compose's service names, which its DNS resolves, may hold "_"
-_HOST_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_\-]{0,62}(?:\.[A-Za-z0-9_\-]{1,63})*\.?")
 
 
 def endpoint_problem(endpoint: str, listen: bool = False) -> str | None:
@@ -129,7 +127,7 @@ def _host_port_problem(address: str, listen: bool, proto: str = "tcp") -> str | 
             return f"not an IPv6 address in brackets: {host[:60]!r}"
     elif ":" in host:  # an IPv6 address and a port cannot be told apart unbracketed
         return f"an IPv6 address goes in brackets: did you mean {proto}/[{host}]:{port}?"
-    elif not _HOST_NAME.fullmatch(host):
+    elif not HOST_NAME.fullmatch(host):
         return f"not a host name or address: {host[:60]!r}"
     lowest = 0 if listen else 1
     if not (port.isascii() and port.isdigit() and lowest <= int(port) <= 65535):

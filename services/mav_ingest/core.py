@@ -8,6 +8,7 @@ SCALED_IMU's mG and mrad/s become m/s^2 and rad/s.
 
 from __future__ import annotations
 
+import difflib
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -29,12 +30,89 @@ REBOOT_JUMP_NS = 1_000_000_000
 
 
 # pymavlink's network connection strings (anything else is a serial device or a pty)
-NETWORK_DEVICES = frozenset({"udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin"})
+NETWORK_DEVICES = ("udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin")
+
+
+@dataclass(frozen=True, slots=True)
+class Device:
+    """Where the flight controller is: a serial device (or pty) at a line rate, or a
+    pymavlink network address ``kind:HOST:PORT``."""
+
+    kind: str  # "serial", or one of NETWORK_DEVICES
+    path: str = ""
+    baud: int | None = None  # a serial device's own ",BAUD", over the baud setting
+    host: str = ""
+    port: int = 0
+
+    @property
+    def address(self) -> str:
+        """pymavlink's connection string of a network device."""
+        return f"{self.kind}:{self.host}:{self.port}"
+
+
+def parse_device(text: str) -> Device:
+    """``udpin:HOST:PORT`` (and udpout, udp, udpbcast, tcp, tcpin), or a serial path,
+    optionally ``PATH,BAUD`` as MAVProxy writes it; ValueError naming the form. Checked
+    at start: pymavlink took any other "a:b" for a UDP address and failed at every
+    reopen, and split "PATH,BAUD" into a baud that was a string."""
+    kind, sep, rest = text.partition(":")
+    if sep and kind in NETWORK_DEVICES:
+        try:
+            host, port = host_port(rest)
+        except ValueError as exc:
+            raise ValueError(f"{kind}:HOST:PORT, {exc}") from None
+        return Device(kind, host=host, port=port)
+    if not text.strip() or text != text.strip():
+        raise ValueError(f"a serial device path or {_NETWORK_FORMS}, got {text[:60]!r}")
+    if sep and not text.startswith(("/", ".")):  # "udpn:...", "0.0.0.0:14550"
+        close = difflib.get_close_matches(kind, NETWORK_DEVICES, n=1)
+        guess = f"{close[0]}:{rest}" if close else f"udpin:{text}" if _is_host_port(text) else None
+        hint = f": did you mean {guess}?" if guess else ""
+        raise ValueError(f"not {_NETWORK_FORMS}, nor a serial path: {text[:60]!r}{hint}")
+    path, comma, baud = text.rpartition(",")
+    if not comma:
+        return Device("serial", path=text)
+    if not (baud.isascii() and baud.isdigit() and 0 < int(baud) <= MAX_BAUD and path):
+        raise ValueError(f"PATH,BAUD with a baud in 1..{MAX_BAUD}, got {text[:60]!r}")
+    return Device("serial", path=path, baud=int(baud))
+
+
+_NETWORK_FORMS = "/".join(f"{k}:" for k in NETWORK_DEVICES) + "HOST:PORT"
+
+
+def _is_host_port(text: str) -> bool:
+    try:
+        host_port(text)
+    except ValueError:
+        return False
+    return True
+
+
+class Backoff:
+    """Seconds to wait before each next attempt to open a device: doubling from
+    ``first_s`` to ``max_s``, and from ``first_s`` again once a link has worked. A
+    device plugged in late is found within a second or two; one never plugged in costs
+    a log line every ``max_s``, not two a second."""
+
+    def __init__(self, first_s: float = 0.5, max_s: float = 8.0) -> None:
+        self.first_s = first_s
+        self.max_s = max_s
+        self.attempt = 0  # failed attempts since the link last worked
+
+    def next_s(self) -> float:
+        self.attempt += 1
+        return min(self.first_s * 2.0 ** (self.attempt - 1), self.max_s)
+
+    def reset(self) -> None:
+        self.attempt = 0
 
 
 @dataclass(frozen=True, slots=True)
 class IngestConfig:
-    device: str = setting("/dev/ttyACM0", help="serial device, pty, or udpin:/udpout:/tcp: address")
+    device: str = setting(
+        "/dev/ttyACM0",
+        help="serial device or pty (PATH,BAUD sets its baud), or udpin:/udpout:/tcp:HOST:PORT",
+    )
     baud: int = setting(500000, help="serial line rate")
     rate_hz: float = setting(50.0, help="requested stream rate, Hz")
     imu: Literal["auto", "highres", "scaled"] = setting(
@@ -52,12 +130,10 @@ class IngestConfig:
     source_component: int = 190  # MAV_COMP_ID_MISSIONPLANNER, a ground station
 
     def __post_init__(self) -> None:
-        kind, sep, address = self.device.partition(":")
-        if sep and kind in NETWORK_DEVICES:
-            try:
-                host_port(address)
-            except ValueError as exc:
-                raise ValueError(f"device: {kind}:HOST:PORT, {exc}") from None
+        try:
+            parse_device(self.device)
+        except ValueError as exc:
+            raise ValueError(f"device: {exc}") from None
         # 0.1 Hz at least: the interval asked for must be a number of microseconds
         if not (math.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 1000):
             raise ValueError(f"rate_hz: must be in [0.1, 1000], got {self.rate_hz}")

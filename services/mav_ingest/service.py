@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import os
 import select
+import socket
 import time
 from collections import deque
 from collections.abc import Callable
@@ -31,9 +32,11 @@ from services.mav_ingest.core import (
     MSG_HIGHRES_IMU,
     MSG_LOCAL_POSITION_NED,
     MSG_SCALED_IMU,
+    Backoff,
     ClockSync,
     IngestConfig,
     StateAssembler,
+    parse_device,
 )
 from services.mav_ingest.framing import FrameSync
 
@@ -48,7 +51,10 @@ def _crc_extra(msgid: int) -> int | None:
     return entry.crc_extra if entry is not None else None
 
 
-REOPEN_S = 0.5
+# A device that is not there is looked for again after 0.5 s, then 1, 2, 4 and every
+# 8 s: a cable plugged back in mid-flight is found in a second or two.
+REOPEN_FIRST_S = 0.5
+REOPEN_MAX_S = 8.0
 RECV_TIMEOUT_S = 0.05
 # Send rate requests again if the flight controller has not acknowledged them.
 REQUEST_RETRY_S = 1.0
@@ -63,13 +69,18 @@ class MavIngestService(Service):
     ) -> None:
         """``on_state``: a predictor in this process (liveris chain), given each state
         before it is published, without a bus hop."""
-        if is_file(config.device):
+        if is_file(parse_device(config.device).path):
             raise UsageError(
                 f"--device {config.device}: a regular file, not a serial device, pty or "
                 "address (a DataFlash log goes through liveris import --bin)"
             )
+        self.device = parse_device(config.device)  # its form checked by IngestConfig
+        if self.device.kind == "udpin":
+            _check_local_host(self.device.host, config.device)
         super().__init__(NAME, bus)
         self.config = config
+        self.backoff = Backoff(REOPEN_FIRST_S, REOPEN_MAX_S)
+        self._retry_s = REOPEN_FIRST_S
         self.clock = ClockSync()
         self.assembler = StateAssembler(self.clock)
         self.conn: Any = None
@@ -92,6 +103,7 @@ class MavIngestService(Service):
             "timesync": 0,
             "timesync_ignored": 0,  # not ours: another sender, or no request of ours
             "stream_lost": 0,
+            "open_failed": 0,  # attempts to open the device, each one log line
         }
 
     def declare(self) -> None:
@@ -133,27 +145,62 @@ class MavIngestService(Service):
                 conn.close()
 
     def _open_conn(self) -> bool:
-        c = self.config
-        if is_file(c.device):  # pymavlink would replay a file as a log, then fail
-            self.error(f"{c.device}: a regular file, not a serial device, pty or address")
+        c, device = self.config, self.device
+        if is_file(device.path):  # pymavlink would replay a file as a log, then fail
+            self._open_failed("a regular file, not a serial device, pty or address")
+            return False
+        if device.kind == "serial" and not os.path.exists(device.path):
+            self._open_failed("no such device (yet: it is looked for until it is there)")
             return False
         try:
-            self.conn = mavutil.mavlink_connection(
-                c.device,
-                baud=c.baud,
-                source_system=c.source_system,
-                source_component=c.source_component,
-                robust_parsing=True,
-                autoreconnect=False,
-            )
+            if device.kind == "serial":
+                # pymavlink's own choice took a path with ":" (/dev/serial/by-path/...)
+                # for a UDP address
+                self.conn = mavutil.mavserial(
+                    device.path,
+                    baud=device.baud or c.baud,
+                    source_system=c.source_system,
+                    source_component=c.source_component,
+                    autoreconnect=False,
+                )
+            else:
+                self.conn = mavutil.mavlink_connection(
+                    device.address,
+                    source_system=c.source_system,
+                    source_component=c.source_component,
+                    robust_parsing=True,
+                    autoreconnect=False,
+                )
         except Exception as exc:  # pymavlink raises anything from OSError to SerialException
-            self.error(f"cannot open {c.device}: {exc}")
             self.conn = None
+            self._open_failed(_open_error_text(exc))
             return False
         self.target = None
         self.acked.clear()
         self.requested_at.clear()
         return True
+
+    def _open_failed(self, why: str) -> None:
+        """One log line per attempt, with the wait before the next: Service.error
+        would thin them out after ten, and a device plugged in an hour later must still
+        show in the log that it is being looked for."""
+        self._retry_s = self.backoff.next_s()
+        self.stats["open_failed"] += 1
+        text = f"cannot open {self.config.device}: {why}"
+        with self._lock:
+            self.counters.errors += 1
+            self.counters.last_error = text
+        log.warning(
+            "%s: %s (attempt %d; again in %g s)",
+            self.name,
+            text,
+            self.backoff.attempt,
+            self._retry_s,
+        )
+
+    def pause(self, seconds: float) -> None:
+        """The wait between attempts (a test's own clock replaces it)."""
+        self.stop.wait(seconds)
 
     def _request_rates(self, now: float) -> None:
         assert self.conn is not None and self.target is not None
@@ -306,7 +353,7 @@ class MavIngestService(Service):
         while not self.stop.is_set():
             if self.conn is None:
                 if not self._open_conn():
-                    self.stop.wait(REOPEN_S)
+                    self.pause(self._retry_s)
                     continue
                 self.stats["reopened"] += 1
             try:
@@ -318,7 +365,29 @@ class MavIngestService(Service):
                 # an OSError); pymavlink may wrap it oddly. Reopen when it is back.
                 self.error(f"{self.config.device}: {exc}; reopening")
                 self._close_conn()
-                self.stop.wait(REOPEN_S)
+                self.pause(self.backoff.next_s())
+                continue
+            if self.target is not None:
+                self.backoff.reset()  # the flight controller answered: the link works
+
+
+def _check_local_host(host: str, device: str) -> None:
+    """udpin's host is one of this machine's addresses (or 0.0.0.0): a name that does
+    not resolve is a mistake to say at once, not a device to wait for."""
+    try:
+        socket.getaddrinfo(host, None, socket.AF_INET, socket.SOCK_DGRAM)
+    except (OSError, UnicodeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise UsageError(f"--device {device}: {host}: {why}") from None
+
+
+def _open_error_text(exc: BaseException) -> str:
+    """pyserial's "[Errno 13] could not open port X: [Errno 13] Permission denied: 'X'"
+    as its reason alone."""
+    if isinstance(exc, OSError) and exc.errno is not None and exc.strerror:
+        return exc.strerror
+    text = str(exc)
+    return text.rsplit(": [Errno", 1)[-1].split("] ", 1)[-1] if "[Errno" in text else text
 
 
 SPEC = ServiceSpec(

@@ -4,6 +4,7 @@ byte-level fake flight controller on a pty."""
 from __future__ import annotations
 
 import math
+import re
 import time
 from types import SimpleNamespace
 
@@ -11,7 +12,7 @@ import pytest
 
 from liveris.lab.fakes.flight_controller import FakeFlightController, Kinematics
 from schemas import UavState
-from services.mav_ingest.core import ClockSync, IngestConfig, StateAssembler
+from services.mav_ingest.core import ClockSync, IngestConfig, StateAssembler, parse_device
 from services.mav_ingest.service import MavIngestService
 from tests.support import Bus, running, until
 
@@ -404,3 +405,78 @@ def test_a_companion_computers_heartbeat_is_not_the_flight_controller() -> None:
     assert svc.target is None
     svc._handle(_heartbeat(mavlink.MAV_TYPE_QUADROTOR, apm, (1, 1)), 0.0)
     assert svc.target == (1, 1)
+
+
+def test_a_device_not_there_yet_is_looked_for_with_back_off(
+    bus: Bus, tmp_path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A flight controller plugged in after mav-ingest started: looked for after 0.5,
+    1, 2, 4, then every 8 s, one log line each (it was every 0.5 s, two lines a second,
+    for as long as it stayed unplugged). The waits are the test's own: no time passes."""
+    link = tmp_path / "ttyFC"  # a udev name, there once the cable is in
+    svc = MavIngestService(IngestConfig(device=str(link)), bus.options)
+    waits: list[float] = []
+    plugged: list[FakeFlightController] = []
+
+    def pause(seconds: float) -> None:
+        waits.append(seconds)
+        if len(waits) == 7:  # plugged in during the seventh wait
+            plugged.append(FakeFlightController(script).__enter__())
+            link.symlink_to(plugged[0].device)
+
+    svc.pause = pause  # type: ignore[method-assign]
+    states = bus.collect("uav/state")
+    caplog.set_level("WARNING", logger="liveris")
+    try:
+        with running(svc):
+            assert until(lambda: len(states) >= 5, 10.0)
+            assert svc.backoff.attempt == 0  # the link works: from 0.5 s again next time
+    finally:
+        for fc in plugged:
+            fc.close()
+    assert waits == [0.5, 1.0, 2.0, 4.0, 8.0, 8.0, 8.0]
+    lines = [r.getMessage() for r in caplog.records if "cannot open" in r.getMessage()]
+    assert len(lines) == 7, lines
+    assert lines[0] == (
+        f"mav-ingest: cannot open {link}: no such device (yet: it is looked for until it is "
+        "there) (attempt 1; again in 0.5 s)"
+    )
+    assert svc.stats["open_failed"] == 7 and svc.stats["reopened"] == 1
+
+
+@pytest.mark.parametrize(
+    ("device", "expected"),
+    [
+        ("/dev/ttyACM0", ("serial", "/dev/ttyACM0", None, "", 0)),
+        ("/dev/ttyACM0,57600", ("serial", "/dev/ttyACM0", 57600, "", 0)),
+        # by-path names hold ":" (pymavlink took them for UDP addresses)
+        (
+            "/dev/serial/by-path/pci-0:1:1.0",
+            ("serial", "/dev/serial/by-path/pci-0:1:1.0", None, "", 0),
+        ),
+        ("udpin:0.0.0.0:14550", ("udpin", "", None, "0.0.0.0", 14550)),
+        ("udpout:192.168.1.10:14550", ("udpout", "", None, "192.168.1.10", 14550)),
+        ("tcp:fc.local:5760", ("tcp", "", None, "fc.local", 5760)),
+    ],
+)
+def test_device_forms(device: str, expected: tuple) -> None:
+    d = parse_device(device)
+    assert (d.kind, d.path, d.baud, d.host, d.port) == expected
+
+
+@pytest.mark.parametrize(
+    ("device", "needle"),
+    [
+        ("udpin:0.0.0.0:notaport", "udpin:HOST:PORT, expected HOST:PORT with a port 1-65535"),
+        ("udpin:0.0.0.0:0", "with a port 1-65535"),
+        ("tcp:::1:5760", "a host name or IPv4 address"),
+        ("udpn:0.0.0.0:14550", "did you mean udpin:0.0.0.0:14550?"),
+        ("0.0.0.0:14550", "did you mean udpin:0.0.0.0:14550?"),
+        ("/dev/ttyACM0,fast", "PATH,BAUD with a baud in 1..12000000"),
+        ("/dev/ttyACM0,0", "PATH,BAUD"),
+        ("", "a serial device path or"),
+    ],
+)
+def test_device_mistakes(device: str, needle: str) -> None:
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        parse_device(device)

@@ -163,3 +163,38 @@ def test_replay_with_no_router_is_one_line(
 )
 def test_endpoint_forms(endpoint: str, listen: bool, ok: bool) -> None:
     assert (endpoint_problem(endpoint, listen) is None) == ok, endpoint_problem(endpoint, listen)
+
+
+@pytest.mark.parametrize(
+    ("argv", "line"),
+    [
+        (
+            ["sim-uav", "--udp", "nohost"],
+            "liveris sim-uav: error: --udp: expected HOST:PORT with a port 1-65535, got 'nohost'",
+        ),
+        (
+            ["mav-ingest", "--device", "udpin:0.0.0.0:notaport"],
+            "liveris mav-ingest: error: --device: udpin:HOST:PORT, expected HOST:PORT with a "
+            "port 1-65535, got '0.0.0.0:notaport'",
+        ),
+        (
+            ["mav-ingest", "--device", "0.0.0.0:14550"],
+            "liveris mav-ingest: error: --device: not udpin:/udpout:/udp:/udpbcast:/tcp:/tcpin:"
+            "HOST:PORT, nor a serial path: '0.0.0.0:14550': did you mean udpin:0.0.0.0:14550?",
+        ),
+        (
+            ["mav-ingest", "--device", "/dev/ttyACM0,fast"],
+            "liveris mav-ingest: error: --device: PATH,BAUD with a baud in 1..12000000, got "
+            "'/dev/ttyACM0,fast'",
+        ),
+    ],
+)
+def test_a_bad_device_address_is_one_line_at_start(argv: list[str], line: str) -> None:
+    """Each was retried for ever (pymavlink's int() of the port, at every reopen) or
+    said "not enough values to unpack"."""
+    assert one_line_exit_2(*argv, "--no-multicast-scouting") == line
+
+
+def test_a_udpin_host_that_does_not_resolve_is_one_line() -> None:
+    line = one_line_exit_2("mav-ingest", "--device", "udpin:nohost.invalid:14550")
+    assert line.startswith("liveris mav-ingest: error: --device udpin:nohost.invalid:14550: ")
