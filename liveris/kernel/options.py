@@ -255,7 +255,10 @@ class BusOptions:
         named = [e for e in endpoints if _mentions(text, e)] or list(endpoints)
         reason = next((r for k, r in _OS_REASONS.items() if k in text), None)
         if verb == "cannot connect":
+            # zenoh says the same of a router that refused the credentials
             reason = "nothing answers there (is the router running?)"
+            if self.user is not None:
+                reason = f"no router answers there, or it refused the password of {self.user!r}"
         return f"{what} {printable(', '.join(named))}: {verb}: {reason or text}"
 
 

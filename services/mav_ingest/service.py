@@ -69,12 +69,12 @@ class MavIngestService(Service):
     ) -> None:
         """``on_state``: a predictor in this process (liveris chain), given each state
         before it is published, without a bus hop."""
-        if is_file(parse_device(config.device).path):
+        self.device = parse_device(config.device)  # its form checked by IngestConfig
+        if is_file(self.device.path):
             raise UsageError(
                 f"--device {config.device}: a regular file, not a serial device, pty or "
                 "address (a DataFlash log goes through liveris import --bin)"
             )
-        self.device = parse_device(config.device)  # its form checked by IngestConfig
         if self.device.kind == "udpin":
             _check_local_host(self.device.host, config.device)
         super().__init__(NAME, bus)

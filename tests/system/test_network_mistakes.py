@@ -198,3 +198,16 @@ def test_a_bad_device_address_is_one_line_at_start(argv: list[str], line: str) -
 def test_a_udpin_host_that_does_not_resolve_is_one_line() -> None:
     line = one_line_exit_2("mav-ingest", "--device", "udpin:nohost.invalid:14550")
     assert line.startswith("liveris mav-ingest: error: --device udpin:nohost.invalid:14550: ")
+
+
+def test_a_refused_password_is_not_said_to_be_a_missing_router() -> None:
+    """zenoh says "Unable to connect" of both (checked against a router with a
+    dictionary): with credentials, the line says it may be either."""
+    from liveris.kernel.options import BusOptions
+
+    bus = BusOptions(connect=("tcp/10.0.0.1:7447",), mode="client", user="recorder", password="x")
+    text = "Unable to connect to any of [Single(tcp/10.0.0.1:7447)]!"
+    assert bus.open_failure(text) == (
+        "--connect tcp/10.0.0.1:7447: cannot connect: no router answers there, or it "
+        "refused the password of 'recorder'"
+    )
