@@ -3,13 +3,16 @@
 A file has one table per service (``[predictor]``, ``[optimizer]``, ``[ris_driver]``,
 ``[mav_ingest]``, ``[recorder]``) and ``[zenoh]`` for the bus; keys are the
 dataclass fields. Unknown keys, wrong types and invalid values raise ConfigError
-naming ``section.field``; the CLI turns that into one line and exit code 2.
+naming ``section.field``, and a table that no service reads names those that are
+(``TABLES``); the CLI turns that into one line and exit code 2.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
+import re
 import tomllib
 import types
 import typing
@@ -25,9 +28,56 @@ class ConfigError(LiverisError, ValueError):
     """One line naming the file, the field and what is wrong."""
 
 
+# Every top-level table a service reads (liveris.apps.registry.known_tables, which
+# tests/services/test_declarations.py holds this against): one file may serve every
+# service of a host, so a service knows the others' tables too. Any other is a
+# misspelling ([predicter], [ris-driver]) that nothing would ever read.
+TABLES = frozenset(
+    {
+        "zenoh",
+        "mav_ingest",
+        "predictor",
+        "optimizer",
+        "ris",
+        "ris_driver",
+        "recorder",
+        "view",
+        "replay",
+        "sim_uav",
+        "sim_ris",
+        "sim_vna",
+    }
+)
+
+
 def load_toml(path: str | Path | None) -> dict[str, Any]:
+    """A configuration file, its top-level tables checked against ``TABLES``."""
     if path is None:
         return {}
+    doc = _read_toml(path)
+    for key, value in doc.items():
+        if key not in TABLES:
+            raise ConfigError(f"{path}: {unknown_key(key, value, sorted(TABLES))}")
+    return doc
+
+
+def unknown_key(
+    key: str, value: Any, tables: list[str], settings: Any = (), within: str = ""
+) -> str:
+    """The error of a key that no one reads: an unknown table names the known ones (and
+    the likeliest meant), an unknown setting the known settings."""
+    name = f"{within}.{printable(key)}" if within else printable(key)
+    if isinstance(value, dict):
+        known = ", ".join(f"[{within + '.' if within else ''}{t}]" for t in tables) or "none"
+        close = difflib.get_close_matches(key, tables, n=1)
+        meant = f"; did you mean [{within + '.' if within else ''}{close[0]}]?" if close else ""
+        return f"unknown table [{name}]{meant} (known: {known})"
+    if not within:
+        return f"{name}: a setting outside any table (tables: {', '.join(tables)})"
+    return f"{name}: unknown setting (known: {', '.join(settings)})"
+
+
+def _read_toml(path: str | Path) -> dict[str, Any]:
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
@@ -106,6 +156,14 @@ def _convert(where: str, tp: Any, value: Any) -> Any:
     raise TypeError(f"{where}: unsupported config type {tp}")
 
 
+def _plain_type(tp: Any) -> Any:
+    """X for X | None (a table that may be left out)."""
+    args = [a for a in get_args(tp) if a is not type(None)]
+    if get_origin(tp) in (typing.Union, types.UnionType) and len(args) == 1:
+        return args[0]
+    return tp
+
+
 def _describe(tp: Any) -> str:
     if get_origin(tp) is Literal:
         return " or ".join(map(str, get_args(tp)))
@@ -118,10 +176,16 @@ def build(cls: type[T], table: dict[str, Any], section: str) -> T:
     """cls(**table) with every field checked; errors name section.field."""
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    for key in table:
+    for key, value in table.items():
         if key not in fields:
-            known = ", ".join(fields)
-            raise ConfigError(f"{section}.{printable(key)}: unknown setting (known: {known})")
+            # its own nested tables; one of declare.table's is a top-level table
+            tables = [
+                k
+                for k, f in fields.items()
+                if dataclasses.is_dataclass(_plain_type(hints[k]))
+                and "liveris.table" not in f.metadata
+            ]
+            raise ConfigError(unknown_key(key, value, tables, fields, section))
     kwargs = {k: _convert(f"{section}.{k}", hints[k], v) for k, v in table.items()}
     try:
         return cls(**kwargs)
@@ -187,12 +251,21 @@ def section(doc: dict[str, Any], name: str) -> dict[str, Any]:
     return table
 
 
+# A host name or an IPv4 address (compose's service names, which its DNS resolves,
+# may hold "_").
+HOST_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_\-]{0,62}(?:\.[A-Za-z0-9_\-]{1,63})*\.?")
+
+
 def host_port(text: str) -> tuple[str, int]:
-    """HOST:PORT (a network address of a flight controller or a ground station), port
-    1-65535; ValueError otherwise."""
+    """HOST:PORT (a network address of a flight controller or a ground station): a
+    name or an IPv4 address (pymavlink's and the fakes' sockets are IPv4), port
+    1-65535; ValueError otherwise, before any socket is made (pymavlink's int() of the
+    port failed at every reopen, for ever)."""
     host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+    if not (sep and host and port.isascii() and port.isdigit() and 0 < int(port) < 65536):
         raise ValueError(f"expected HOST:PORT with a port 1-65535, got {text[:60]!r}")
+    if not HOST_NAME.fullmatch(host):
+        raise ValueError(f"expected HOST:PORT with a host name or IPv4 address, got {text[:60]!r}")
     return host, int(port)
 
 
