@@ -19,6 +19,7 @@ from liveris.kernel.declare import public_settings
 from liveris.kernel.inbox import Fifo, Inbox, Latest, SequenceGaps, Serialised
 from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
+from liveris.kernel.rates import RateMeter
 from schemas import keys
 from schemas.base import ENCODING_JSON, Message, SchemaError
 
@@ -67,6 +68,9 @@ class Service:
         self._status_hooks: list[Callable[[], dict[str, Any]]] = []
         self._lock = threading.Lock()
         self._started_ns = time.time_ns()
+        # On the monotonic clock: a wall-clock step must not read as a burst or a stall.
+        self._rate_in = RateMeter(time.monotonic_ns())
+        self._rate_out = RateMeter(time.monotonic_ns())
         self._malformed_logged = 0
         # What declare() put on the bus (relative keys): the tests hold them against
         # the service's declaration (ServiceSpec).
@@ -230,6 +234,13 @@ class Service:
     def count_in(self) -> None:
         with self._lock:
             self.counters.messages_in += 1
+            self._rate_in.tick(time.monotonic_ns())
+
+    def count_out(self) -> None:
+        """A message sent other than by ``put`` (the view's, to Foxglove)."""
+        with self._lock:
+            self.counters.messages_out += 1
+            self._rate_out.tick(time.monotonic_ns())
 
     def _receive(self, sample: zenoh.Sample, cls: type[Message] | None) -> Received | None:
         """A sample as services see it: stamped, namespace stripped, and decoded when
@@ -354,8 +365,7 @@ class Service:
             if self.stop.is_set():
                 return
             raise
-        with self._lock:
-            self.counters.messages_out += 1
+        self.count_out()
 
     def malformed(self, text: str) -> None:
         with self._lock:
@@ -404,12 +414,25 @@ class Service:
                 "lost": sum(self._gaps.lost.values()),
                 "lost_by_key": dict(self._gaps.lost),
                 "last_error": c.last_error,
+                **self._rates(),
             }
         if self._settings is not None:
             out.update(self._settings)
         for hook in self._status_hooks:
             out.update(hook())
         return out
+
+    def _rates(self) -> dict[str, Any]:
+        """Rates over the last seconds (liveris.kernel.rates) and the age of the last
+        message each way (None before the first); under ``_lock``."""
+        now = time.monotonic_ns()
+        age_in, age_out = self._rate_in.age_s(now), self._rate_out.age_s(now)
+        return {
+            "rate_in_hz": round(self._rate_in.rate_hz(now), 3),
+            "rate_out_hz": round(self._rate_out.rate_hz(now), 3),
+            "last_in_age_s": None if age_in is None else round(age_in, 3),
+            "last_out_age_s": None if age_out is None else round(age_out, 3),
+        }
 
     def _on_status_query(self, query: zenoh.Query) -> None:
         try:

@@ -169,6 +169,7 @@ class DriverCore:
         # One byte is 10 bits on the wire (8N1, docs/ris-board.md, Serial link).
         self.ns_per_byte = 10 / config.baud * 1e9
         self.delays_ns: deque[int] = deque(maxlen=500)
+        self.rtts_ns: deque[int] = deque(maxlen=500)  # command written to its #OK read
         self.stats = {
             "sent": 0,
             "acked": 0,
@@ -260,6 +261,7 @@ class DriverCore:
         self.in_flight = None
         self.board_hex = cmd.hex
         self.stats["acked"] += 1
+        self.rtts_ns.append(now_ns - t_sent_ns)
         if cmd.source == "fallback":
             self.fallback_applied = True
             self.stats["fallbacks"] += 1
@@ -295,6 +297,18 @@ class DriverCore:
         if not d:
             return {"delay_p50_ms": None, "delay_p90_ms": None, "delay_p99_ms": None}
         return {f"delay_p{q}_ms": d[min(len(d) - 1, len(d) * q // 100)] / 1e6 for q in (50, 90, 99)}
+
+    def rtt_stats_ms(self) -> dict[str, float | None]:
+        """The board's round trip, write to #OK, over the last acks: the serial link's
+        health at a glance (docs/ris-board.md, Timing)."""
+        r = self.rtts_ns
+        if not r:
+            return {"board_rtt_last_ms": None, "board_rtt_p50_ms": None, "board_rtt_max_ms": None}
+        return {
+            "board_rtt_last_ms": r[-1] / 1e6,
+            "board_rtt_p50_ms": sorted(r)[len(r) // 2] / 1e6,
+            "board_rtt_max_ms": max(r) / 1e6,
+        }
 
     def on_timeout(self) -> None:
         """No #OK in time: the shell resynchronises; retry unless something newer waits."""

@@ -60,6 +60,7 @@ class RisDriverService(Service):
                 "connected": self.port is not None,
                 "board_hex": self.core.board_hex,
                 "fallback_active": self.core.fallback_applied,
+                **self.core.rtt_stats_ms(),
                 **self.core.stats,
             }
         )

@@ -132,8 +132,7 @@ class ViewService(Service):
 
     def _log(self, topic: str, obj: dict[str, Any], t_ns: int) -> None:
         self._channels[topic].log(obj, log_time=t_ns)
-        with self._lock:
-            self.counters.messages_out += 1
+        self.count_out()
 
     def run(self) -> None:
         # Nothing to do but serve: the handlers run in zenoh's thread.

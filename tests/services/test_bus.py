@@ -256,3 +256,46 @@ def test_what_a_drop_publisher_sheds_is_counted_by_its_subscriber(bus: Bus) -> N
     assert f.status()["messages_out"] == n
     assert st["lost_by_key"].get("flood", 0) > 0, "nothing was shed: the test shows nothing"
     assert st["messages_in"] + st["lost"] == n, st
+
+
+class _Echo(Service):
+    """Counts what it gets on "in" and puts it back on "out"."""
+
+    def declare(self) -> None:
+        self.pub = self.publisher("out")
+        self.handle_inline("in", None, self.on_in)
+
+    def on_in(self, item: Received) -> None:
+        self.count_in()
+        self.put(self.pub, item.payload)
+
+    def run(self) -> None:
+        while not self.stop.wait(0.1):
+            pass
+
+
+def test_the_status_reply_has_the_rates_and_ages_every_consumer_sees(bus: Bus) -> None:
+    """rate_in_hz, rate_out_hz, last_in_age_s, last_out_age_s: computed in the service,
+    read here through its status queryable as `liveris status` and the view read it."""
+    from liveris.kernel.service import query_status
+
+    t_made = time.monotonic()
+    with running(_Echo("echo", bus.options)) as svc:
+        selector = bus.key(f"{keys.STATUS_PREFIX}/echo")
+        [before] = query_status(bus.session, selector, 5.0)
+        assert before["last_in_age_s"] is None and before["last_out_age_s"] is None
+        assert before["rate_in_hz"] == 0.0 and before["rate_out_hz"] == 0.0
+        got = bus.collect("out")
+        t_open = time.monotonic()
+        for _ in range(10):
+            bus.put("in", b"x")
+        assert until(lambda: len(got) == 10, 5)
+        [st] = query_status(bus.session, selector, 5.0)
+        t_reply = time.monotonic()
+        assert svc.status()["messages_out"] == 10
+    # 10 each way within the 5 s window, over at most the service's age and at least
+    # the time it had been open by the first put (or the window's 4.75 s)
+    for key in ("rate_in_hz", "rate_out_hz"):
+        assert 10 / min(5.0, t_reply - t_made) <= st[key] <= 10 / min(4.75, t_open - t_made), st
+    for key in ("last_in_age_s", "last_out_age_s"):  # the last came after the first put
+        assert 0 <= st[key] <= t_reply - t_open, st

@@ -252,6 +252,10 @@ def test_driver_applies_configs_and_publishes_applied(bus: Bus) -> None:
             assert board.log.dropped_busy == 0  # the driver never pipelined
             status = svc.status()
             assert status["acked"] >= 5 and status["connected"]
+            # the board's round trip as the status shows it: at least the wire time
+            assert status["board_rtt_last_ms"] >= 3.2 and status["board_rtt_p50_ms"] >= 3.2
+            assert status["board_rtt_max_ms"] >= status["board_rtt_p50_ms"]
+            assert status["fallback_active"] is False
 
 
 def test_driver_rejects_malformed_and_applies_fallback(bus: Bus) -> None:
@@ -287,6 +291,20 @@ def test_core_measures_the_delay_from_sample_to_latch() -> None:
     assert a.delay_ns == 5 * MS + 2_951_389
     assert a.t_source_ns == 100 * MS
     assert core.delay_stats_ms()["delay_p50_ms"] == pytest.approx(7.951389, abs=1e-6)
+
+
+def test_core_keeps_the_boards_round_trips() -> None:
+    core = DriverCore(DriverConfig(), "0" * 30, now_ns=0)
+    assert core.rtt_stats_ms()["board_rtt_last_ms"] is None
+    for sent_ms, rtt_ms in ((100, 20), (200, 10), (300, 30)):
+        core.offer(cfg(sent_ms), sent_ms * MS)
+        assert core.next_command(sent_ms * MS) is not None
+        core.on_ok(sent_ms * MS, (sent_ms + rtt_ms) * MS)
+    assert core.rtt_stats_ms() == {
+        "board_rtt_last_ms": 30.0,
+        "board_rtt_p50_ms": 20.0,  # the middle of 10, 20, 30
+        "board_rtt_max_ms": 30.0,
+    }
 
 
 def test_a_13_byte_command_at_115200_baud_adds_its_wire_time() -> None:
