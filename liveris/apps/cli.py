@@ -18,7 +18,6 @@ from liveris.apps.registry import SERVICES, spec_of
 from liveris.errors import RunError, UsageError
 from liveris.kernel.config import exists, file_in_the_way, is_file
 from liveris.kernel.declare import flag_of, flags_of, from_args
-from liveris.kernel.options import add_bus_arguments
 from liveris.kernel.runner import add_service_arguments, guarded, run
 
 if TYPE_CHECKING:
@@ -490,42 +489,6 @@ def cmd_up(args: argparse.Namespace) -> int:
     return run_up(path, args.profile or ["all"], args.dry_run, logs, policy)
 
 
-# Who `liveris status` is to a secure router: the operator, whose account may query
-# every service's status and liveliness (deploy/zenoh/router-secure.json5).
-STATUS_USER = "operator"
-
-
-def cmd_status(args: argparse.Namespace) -> int:
-
-    import zenoh
-
-    from liveris.kernel.config import load_toml
-    from liveris.kernel.options import bus_options
-    from liveris.kernel.service import query_status
-    from schemas import keys
-
-    doc = load_toml(args.config)
-    # Given a router, ask it: a peer would also scout the LAN by multicast and list
-    # another rig's services as if they were this one's.
-    bus = bus_options(args, doc, STATUS_USER, client_with_router=True)
-    with zenoh.open(bus.zenoh_config()) as session:
-        tokens = session.liveliness().get(bus.key(f"{keys.ALIVE_PREFIX}/**"), timeout=args.timeout)
-        alive = sorted(str(r.ok.key_expr) for r in tokens if r.ok is not None)
-        statuses = list(query_status(session, bus.key(f"{keys.STATUS_PREFIX}/**"), args.timeout))
-    if args.json:
-        _print_json({"alive": alive, "status": statuses})
-        return 0
-    print("alive: " + (", ".join(a.rsplit("/", 1)[-1] for a in alive) or "none"))
-    for st in sorted(statuses, key=lambda s: s.get("service", "")):
-        print(
-            f"  {st.get('service', '?'):11s} in {st.get('messages_in', 0):7d}  "
-            f"out {st.get('messages_out', 0):7d}  dropped {st.get('dropped', 0):5d}  "
-            f"lost {st.get('lost', 0):5d}  malformed {st.get('malformed', 0):4d}  "
-            f"refused {st.get('refused', 0):4d}  last error: {st.get('last_error')}"
-        )
-    return 0
-
-
 def _reraise(exc: BaseException) -> Callable[[argparse.Namespace], int]:
     def fail(_args: argparse.Namespace) -> int:
         raise exc
@@ -729,11 +692,9 @@ def _add_commands(sub: Any) -> None:
     p.add_argument("--restart-window", type=seconds, default=60.0, help="seconds")
     p.set_defaults(func=cmd_up)
 
-    p = sub.add_parser("status", help="which services are alive and their counters")
-    add_bus_arguments(p)
-    p.add_argument("--timeout", type=seconds, default=2.0, help="seconds to wait")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_status)
+    from liveris.apps.bus_tools import add_commands
+
+    add_commands(sub)  # status, echo, hz
 
     p = sub.add_parser("demo", help="fly the paper's experiment in the simulated lab")
     ris_flags["--scenario"].add_to(p)

@@ -151,9 +151,9 @@ def test_the_secure_rig_flies_and_only_the_optimizer_moves_the_ris(
         alive = {a.rsplit("/", 1)[-1] for a in json.loads(capsys.readouterr().out)["alive"]}
         assert alive >= set(SERVICES), alive
         assert main(["status", "--config", str(rig.config)]) == 0
-        rows = [ln.split() for ln in capsys.readouterr().out.splitlines()[1:]]
+        header, *rows = [ln.split() for ln in capsys.readouterr().out.splitlines()[1:]]
         # what each service shed and lost is on its line
-        assert {r[0] for r in rows} >= set(SERVICES) and all("lost" in r for r in rows), rows
+        assert {"dropped", "lost"} <= set(header) and {r[0] for r in rows} >= set(SERVICES), rows
         # As a user runs it: what zenoh itself writes to the descriptors counts too (it
         # logged an ERROR line with its source path on stdout, spoiling --json).
         for extra in ([], ["--json"]):

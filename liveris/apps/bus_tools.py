@@ -1,0 +1,369 @@
+"""The operator's view of a running bus: ``liveris status`` (who is alive, their
+rates and counters, ``--watch`` like top, ``--expect`` for scripts and health checks),
+``liveris echo KEY`` and ``liveris hz KEY`` (like ``ros2 topic echo`` and ``hz``).
+Every figure of a service comes from its own status reply (liveris.kernel.service),
+so every consumer of the status queryable sees the same."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from liveris.errors import RunError, UsageError
+from liveris.kernel.options import BusOptions
+
+# Who `liveris status` is to a secure router: the operator, whose account may query
+# every service's status and liveliness (deploy/zenoh/router-secure.json5).
+STATUS_USER = "operator"
+CLEAR = "\x1b[H\x1b[2J"  # cursor home, clear the screen: a refresh in place, as top does
+
+
+def bus_of(args: argparse.Namespace, user: str = STATUS_USER) -> BusOptions:
+    from liveris.kernel.config import load_toml
+    from liveris.kernel.options import bus_options
+
+    # Given a router, ask it: a peer would also scout the LAN by multicast and list
+    # another rig's services as if they were this one's.
+    return bus_options(args, load_toml(args.config), user, client_with_router=True)
+
+
+# --- status ---------------------------------------------------------------------------
+def expected_services(args: argparse.Namespace) -> list[str]:
+    """--expect's names, and the liveris services of --expect-profile's compose
+    profiles (the file's router is no liveris service)."""
+    names = [n.strip() for item in args.expect for n in item.split(",") if n.strip()]
+    if args.expect_profile:
+        from liveris.apps.up import load_compose, local_argv, selected
+
+        path = Path(args.file)
+        if not path.is_file():
+            raise UsageError(f"-f {path}: no such file")
+        doc = load_compose(path)
+        services = selected(doc, *args.expect_profile)
+        if not services:
+            raise UsageError(f"no service in profile {', '.join(args.expect_profile)}")
+        for name, svc in services.items():
+            argv = local_argv(name, svc, path.parent, {})
+            if argv[0] != "router":
+                names.append(argv[0])
+    return sorted(set(names))
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from liveris.kernel.census import take_census
+
+    if args.interval <= 0:
+        raise UsageError(f"--interval must be positive, got {args.interval:g}")
+    expected = expected_services(args)
+    bus = bus_of(args)
+    tty = sys.stdout.isatty()
+    with zenoh.open(bus.zenoh_config()) as session:
+        if not args.watch:
+            census = take_census(session, bus, args.timeout, expected)
+            _show(census, bus, expected, args.json)
+            sys.stdout.flush()  # here, where a reader gone away is caught (| head)
+            return _verdict(census, expected)
+        try:
+            while True:
+                t0 = time.monotonic()
+                census = take_census(session, bus, args.timeout, expected)
+                if tty and not args.json:
+                    sys.stdout.write(CLEAR)
+                _show(census, bus, expected, args.json)
+                if not tty and not args.json:
+                    print()
+                sys.stdout.flush()
+                time.sleep(max(0.0, args.interval - (time.monotonic() - t0)))
+        except KeyboardInterrupt:  # how a watch ends: not a failure
+            return 0
+
+
+def _verdict(census: Any, expected: list[str]) -> int:
+    missing = census.missing(expected)
+    if missing:
+        raise RunError("missing: " + ", ".join(_why_missing(census, n) for n in missing))
+    if not census.alive and not expected:
+        raise RunError("no service is alive")
+    return 0
+
+
+def _why_missing(census: Any, name: str) -> str:
+    return name if name not in census.alive else f"{name} (alive, no status answer)"
+
+
+def _show(census: Any, bus: BusOptions, expected: list[str], as_json: bool) -> None:
+    from schemas import keys
+
+    if as_json:
+        alive = sorted(bus.key(f"{keys.ALIVE_PREFIX}/{n}") for n in census.alive)
+        statuses = [census.statuses[n] for n in sorted(census.statuses)]
+        print(
+            json.dumps(
+                {"alive": alive, "status": statuses, "missing": census.missing(expected)},
+                default=str,
+            )
+        )
+        return
+    print("\n".join(status_table(census.alive, census.statuses, expected)))
+
+
+COLUMNS = (
+    ("service", 16),
+    ("in_hz", 8),
+    ("out_hz", 8),
+    ("last_in", 8),
+    ("last_out", 8),
+    ("dropped", 8),
+    ("lost", 6),
+    ("malformed", 9),
+    ("refused", 7),
+    ("errors", 6),
+)
+
+
+def status_table(
+    alive: Iterable[str], statuses: dict[str, dict[str, Any]], expected: Iterable[str] = ()
+) -> list[str]:
+    """The status as a terminal table: one row per service, its own details after
+    the counters (the driver's board round trip and fallback), its last error below."""
+    alive = set(alive)
+    names = sorted(alive | set(statuses) | set(expected))
+    lines = ["alive: " + (", ".join(sorted(alive)) or "none")]
+    lines.append(" ".join(f"{h:>{w}s}" if i else f"{h:{w}s}" for i, (h, w) in enumerate(COLUMNS)))
+    for name in names:
+        st = statuses.get(name)
+        if st is None:
+            what = "alive, no status answer" if name in alive else "MISSING"
+            lines.append(f"{name:16s} {what}")
+            continue
+        cells = [
+            _hz(st.get("rate_in_hz")),
+            _hz(st.get("rate_out_hz")),
+            _age(st.get("last_in_age_s")),
+            _age(st.get("last_out_age_s")),
+            *(str(st.get(k, 0)) for k in ("dropped", "lost", "malformed", "refused", "errors")),
+        ]
+        row = f"{name:16s} " + " ".join(
+            f"{c:>{w}s}" for c, (_, w) in zip(cells, COLUMNS[1:], strict=True)
+        )
+        if name not in alive:
+            row += "  (no token)"
+        if detail := _details(st):
+            row += "  " + detail
+        lines.append(row)
+        if st.get("last_error"):
+            lines.append(f"{'':16s} last error: {st['last_error']}")
+    return lines
+
+
+def _hz(v: object) -> str:
+    return "-" if not isinstance(v, int | float) else f"{v:.1f}"
+
+
+def _age(v: object) -> str:
+    """Seconds since the last message, or - when there was none."""
+    if not isinstance(v, int | float):
+        return "-"
+    return f"{v * 1e3:.0f}ms" if v < 1 else f"{v:.1f}s"
+
+
+def _details(st: dict[str, Any]) -> str:
+    """What one service alone reports that an operator looks for."""
+    out = []
+    if "board_rtt_last_ms" in st:  # the driver: its board and its fallback
+        rtt, p50 = st.get("board_rtt_last_ms"), st.get("board_rtt_p50_ms")
+        out.append(
+            "board rtt -"
+            if rtt is None
+            else f"board rtt {rtt:.1f} ms (median {p50:.1f}, max {st['board_rtt_max_ms']:.1f})"
+        )
+        out.append("fallback ON" if st.get("fallback_active") else "fallback off")
+        out.append(f"fallbacks {st.get('fallbacks', 0)}")
+        if st.get("connected") is False:
+            out.append("board NOT CONNECTED")
+    if "clock_source" in st:  # mav-ingest
+        out.append(f"clock {st['clock_source']}")
+    if "out" in st and isinstance(st["out"], str):  # the recorder's file
+        out.append(st["out"])
+    return ", ".join(out)
+
+
+# --- echo and hz ----------------------------------------------------------------------
+def _subscribe(args: argparse.Namespace) -> tuple[BusOptions, str]:
+    """The bus and the key, relative to the namespace as every key in README's table."""
+    key = args.key.strip("/")
+    if not key:
+        raise UsageError("KEY: an empty key expression")
+    return bus_of(args), key
+
+
+def _decode(rel_key: str, payload: bytes) -> tuple[Any, str | None]:
+    """(what to print, why it is malformed or None): a key of schemas.keys decoded and
+    validated by its message type, other JSON as it is, anything else as text."""
+    from schemas import keys
+    from schemas.base import SchemaError
+
+    cls = keys.MESSAGE_OF_KEY.get(rel_key)
+    if cls is not None:
+        try:
+            return cls.decode(payload).to_dict(), None
+        except SchemaError as exc:
+            return None, str(exc)
+        except RecursionError:
+            return None, f"{cls.__name__}: nested too deep"
+    try:
+        return json.loads(payload), None
+    except ValueError:
+        return payload.decode("utf-8", "replace"), None
+
+
+def cmd_echo(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from liveris.kernel.inbox import Fifo
+
+    if args.count is not None and args.count < 1:
+        raise UsageError(f"--count must be at least 1, got {args.count}")
+    bus, key = _subscribe(args)
+    wildcard = "*" in key
+    inbox: Fifo[tuple[str, bytes]] = Fifo()
+    deadline = None if args.timeout is None else time.monotonic() + args.timeout
+    printed = 0
+    with zenoh.open(bus.zenoh_config()) as session:
+        sub = session.declare_subscriber(
+            bus.key(key),
+            lambda s: inbox.put((bus.strip(str(s.key_expr)), s.payload.to_bytes())),
+        )
+        try:
+            while args.count is None or printed < args.count:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    raise RunError(
+                        f"{printed} of {args.count} samples of {key} in {args.timeout:g} s"
+                    )
+                item = inbox.get(0.5 if left is None else min(0.5, left))
+                if item is None:
+                    continue
+                rel, payload = item
+                msg, bad = _decode(rel, payload)
+                if bad is not None:
+                    print(f"liveris echo: {rel}: malformed: {bad}", file=sys.stderr)
+                    continue
+                line = {"key": rel, "message": msg} if wildcard else msg
+                print(json.dumps(line, allow_nan=False, default=str), flush=True)
+                printed += 1
+        except KeyboardInterrupt:
+            pass
+        finally:
+            sub.undeclare()
+    return 0
+
+
+def cmd_hz(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from liveris.kernel.rates import Periods
+
+    if args.window < 1:
+        raise UsageError(f"--window must be at least 1, got {args.window}")
+    if args.interval <= 0:
+        raise UsageError(f"--interval must be positive, got {args.interval:g}")
+    bus, key = _subscribe(args)
+    periods = Periods(args.window)
+    lock = threading.Lock()
+    got = threading.Event()
+
+    def on_sample(_s: zenoh.Sample) -> None:
+        with lock:
+            periods.arrive(time.monotonic_ns())
+        got.set()
+
+    reports = 0
+    with zenoh.open(bus.zenoh_config()) as session:
+        sub = session.declare_subscriber(bus.key(key), on_sample)
+        try:
+            next_at = time.monotonic() + args.interval
+            while args.reports is None or reports < args.reports:
+                time.sleep(max(0.0, next_at - time.monotonic()))
+                next_at += args.interval
+                with lock:
+                    stats = periods.stats()
+                if stats is None:
+                    if not got.is_set():
+                        print(f"{key}: no samples yet", flush=True)
+                    continue
+                print(
+                    f"{key}: average rate {stats.rate_hz:.3f} Hz  min {stats.min_s:.6f} s  "
+                    f"max {stats.max_s:.6f} s  std dev {stats.std_s:.6f} s  "
+                    f"window {stats.window}",
+                    flush=True,
+                )
+                reports += 1
+        except KeyboardInterrupt:
+            pass
+        finally:
+            sub.undeclare()
+    return 0
+
+
+KEY_HELP = "a key expression under the namespace, e.g. uav/state"
+
+
+def add_commands(sub: Any) -> None:
+    from liveris.kernel.config import seconds
+    from liveris.kernel.options import add_bus_arguments
+
+    p = sub.add_parser("status", help="which services are alive, their rates and counters")
+    add_bus_arguments(p)
+    p.add_argument(
+        "--timeout",
+        type=seconds,
+        default=3.0,
+        help="seconds to wait at most for the expected services and their answers",
+    )
+    p.add_argument(
+        "--expect",
+        action="append",
+        default=[],
+        metavar="NAME[,NAME]",
+        help="services that must answer, else exit 1 (repeatable)",
+    )
+    p.add_argument(
+        "--expect-profile",
+        action="append",
+        default=[],
+        metavar="PROFILE",
+        help="expect the liveris services of this profile of -f (repeatable; all: every one)",
+    )
+    p.add_argument("-f", "--file", default="compose.yaml", help="for --expect-profile")
+    p.add_argument("--watch", action="store_true", help="refresh in place until Ctrl-C")
+    p.add_argument(
+        "--interval", type=seconds, default=1.0, help="seconds between --watch refreshes"
+    )
+    p.add_argument("--json", action="store_true", help="one JSON object (per refresh)")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("echo", help="print the samples of a key, decoded, one JSON line each")
+    p.add_argument("key", metavar="KEY", help=KEY_HELP)
+    add_bus_arguments(p)
+    p.add_argument("--count", type=int, default=None, help="stop after N samples")
+    p.add_argument(
+        "--timeout", type=seconds, default=None, help="exit 1 if --count samples took longer"
+    )
+    p.set_defaults(func=cmd_echo)
+
+    p = sub.add_parser("hz", help="the rate of a key, like ros2 topic hz")
+    p.add_argument("key", metavar="KEY", help=KEY_HELP)
+    add_bus_arguments(p)
+    p.add_argument("--window", type=int, default=10000, help="periods the figures are over")
+    p.add_argument("--interval", type=seconds, default=1.0, help="seconds between reports")
+    p.add_argument("--reports", type=int, default=None, help="stop after N reports")
+    p.set_defaults(func=cmd_hz)

@@ -1,0 +1,155 @@
+"""Who is on the bus: every service's liveliness token and status, complete in peer
+mode too (``liveris status``, compose health checks).
+
+A peer session opens before its links to the other peers: open returns once its own
+listeners are up (and, given one, the router joined), and the peers it learns of by
+scouting or from the router are linked a few milliseconds later. A liveliness get or
+a status get sent at once reaches only the nodes linked by then, and ``liveris status``
+listed a random subset. So the census watches the links (transport events) and the
+tokens (a liveliness subscriber with history, which is also told of the tokens behind
+a link made later), and asks only once nothing new has come for ``settle_s``: then a
+liveliness get (answered by every linked node, after its current tokens) and a status
+get; a service whose token was seen and whose status did not come is asked again until
+the deadline. Given the services expected, it waits for them too, up to the deadline."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from liveris.kernel.options import BusOptions
+from schemas import keys
+
+# Links made at open come within ~10 ms of it here (bench/census.py); 0.3 s of nothing
+# new leaves room for a loaded machine, and is what every answer costs at least.
+SETTLE_S = 0.3
+
+
+@dataclass(slots=True)
+class Census:
+    alive: set[str] = field(default_factory=set)  # names of the tokens seen
+    statuses: dict[str, dict[str, Any]] = field(default_factory=dict)  # by service
+
+    def missing(self, expected: Iterable[str]) -> list[str]:
+        """Expected services with no token, or no status answer."""
+        return sorted(n for n in expected if n not in self.alive or n not in self.statuses)
+
+
+class _Watch:
+    """Transports and tokens as they come, and when anything last changed."""
+
+    def __init__(self, session: zenoh.Session, bus: BusOptions) -> None:
+        self.prefix = bus.key(f"{keys.ALIVE_PREFIX}/")
+        self.alive: set[str] = set()
+        self.cond = threading.Condition()
+        self.changed = time.monotonic()
+        self._entities = [
+            session.info.declare_transport_events_listener(self._on_transport, history=True),
+            session.liveliness().declare_subscriber(
+                f"{self.prefix}**", self._on_token, history=True
+            ),
+        ]
+
+    def _touch(self) -> None:
+        self.changed = time.monotonic()
+        self.cond.notify_all()
+
+    def _on_transport(self, event: zenoh.TransportEvent) -> None:
+        with self.cond:
+            self._touch()  # a new link: its tokens are on their way
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).removeprefix(self.prefix)
+        with self.cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(name)
+            else:
+                self.alive.discard(name)
+            self._touch()
+
+    def settle(self, start: float, settle_s: float, expected: set[str], deadline: float) -> float:
+        """Wait until nothing new has come for settle_s and the expected are all seen,
+        or the deadline; returns the time of the last change."""
+        with self.cond:
+            while True:
+                now = time.monotonic()
+                quiet_at = max(self.changed, start) + settle_s
+                if now >= deadline or (now >= quiet_at and expected <= self.alive):
+                    return self.changed
+                self.cond.wait(min(deadline, quiet_at if now < quiet_at else deadline) - now)
+
+    def close(self) -> None:
+        for entity in self._entities:
+            entity.undeclare()
+
+
+def take_census(
+    session: zenoh.Session,
+    bus: BusOptions,
+    timeout_s: float,
+    expected: Iterable[str] = (),
+    settle_s: float = SETTLE_S,
+) -> Census:
+    """Every service on the bus with its status, once the links have settled; the
+    expected ones waited for up to ``timeout_s`` (then ``Census.missing`` names them)."""
+    start = time.monotonic()
+    deadline = start + max(timeout_s, settle_s)
+    expected = set(expected)
+    census = Census()
+    watch = _Watch(session, bus)
+    try:
+        while True:
+            asked_at = watch.settle(start, settle_s, expected, deadline)
+            left = max(0.05, deadline - time.monotonic())
+            census.alive = _tokens(session, watch, left) | watch.alive
+            for st in _statuses(session, bus, census.alive - set(census.statuses), left):
+                census.statuses[str(st.get("service", "?"))] = st
+            if time.monotonic() >= deadline:
+                return census
+            with watch.cond:
+                settled = watch.changed == asked_at
+            if settled and not census.missing(census.alive | expected):
+                return census
+            with watch.cond:  # missing answers are asked again, not in a spin
+                watch.cond.wait(min(settle_s, max(0.0, deadline - time.monotonic())))
+    finally:
+        watch.close()
+
+
+def _tokens(session: zenoh.Session, watch: _Watch, timeout_s: float) -> set[str]:
+    replies = session.liveliness().get(f"{watch.prefix}**", timeout=timeout_s)
+    return {str(r.ok.key_expr).removeprefix(watch.prefix) for r in replies if r.ok is not None}
+
+
+def _statuses(
+    session: zenoh.Session, bus: BusOptions, names: set[str], timeout_s: float
+) -> list[dict[str, Any]]:
+    """The status of each named service, or of all when none is named yet (the
+    services without a token answer too: the caller shows them)."""
+    selector = (
+        bus.key(f"{keys.STATUS_PREFIX}/**")
+        if not names or len(names) > 1
+        else bus.key(f"{keys.STATUS_PREFIX}/{next(iter(names))}")
+    )
+    out = []
+    for reply in session.get(
+        selector,
+        timeout=timeout_s,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    ):
+        if reply.ok is None:
+            continue
+        try:
+            st = json.loads(reply.ok.payload.to_bytes())
+        except ValueError:
+            continue  # not a liveris status: someone else's queryable under our key
+        if isinstance(st, dict):
+            out.append(st)
+    return out

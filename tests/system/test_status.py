@@ -1,0 +1,293 @@
+"""The operator's commands as they are run, in processes: ``liveris status`` over
+services that are peers (complete, every time), its exit codes and ``--watch``, a
+pipe closed early, ``liveris echo`` and ``liveris hz``."""
+
+from __future__ import annotations
+
+import json
+import os
+import pty
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from liveris.kernel.options import BusOptions
+from liveris.kernel.procs import ProcessGroup, open_session
+from liveris.lab.fakes.ris_board import FakeRisBoard
+from schemas import UavState
+from tests.support import ROOT, free_port, until
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
+
+LIVERIS = [sys.executable, "-P", "-m", "liveris"]
+SERVICES = {"predictor", "optimizer", "recorder", "ris-driver"}
+RUNS = 20
+
+
+@dataclass
+class Rig:
+    """Services as peer processes; ``flags`` are how a command joins them."""
+
+    flags: list[str]
+    options: BusOptions
+    namespace: str
+
+
+def state(seq: int) -> UavState:
+    return UavState(
+        seq=seq,
+        t_rx_ns=time.time_ns(),
+        position_ned_m=(1.0, 2.0, -3.0),
+        velocity_ned_m_s=(0.1, 0.0, 0.0),
+        attitude_ned_rad=(0.01, 0.02, 0.03),
+        accel_body_m_s2=(0.0, 0.0, -9.81),
+        gyro_body_rad_s=(0.0, 0.0, 0.0),
+    )
+
+
+@pytest.fixture(params=["router", "multicast"])
+def rig(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Rig]:
+    """router: the services are peers that meet at a router, as in deployment;
+    multicast: no router, every process a peer in the default mode (scouting)."""
+    ns = f"st{uuid.uuid4().hex[:8]}"
+    if request.param == "router":
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        flags = ["--connect", endpoint, "--no-multicast-scouting", "--namespace", ns]
+        options = BusOptions(connect=(endpoint,), namespace=ns, multicast_scouting=False)
+    else:
+        flags = ["--namespace", ns]
+        options = BusOptions(namespace=ns)
+    with FakeRisBoard() as board, ProcessGroup(tmp_path / "logs") as group:
+        if request.param == "router":
+            group.start("router", "router", "--listen", endpoint, "--no-multicast-scouting")
+        common = ["--mode", "peer", *flags]
+        group.start("recorder", "recorder", "--out", str(tmp_path / "f.mcap"), *common)
+        group.start("ris-driver", "ris-driver", "--device", board.device, *common)
+        group.start("optimizer", "optimizer", *common)
+        group.start("predictor", "predictor", *common)
+        with zenoh.open(options.zenoh_config()) as session:
+            why = group.wait_up(session, options, sorted(SERVICES))
+        assert why is None, why
+        yield Rig(["--mode", "peer", *flags], options, ns)
+        assert not group.dead(), group.log_tails(10)
+
+
+def status(*args: str, timeout_s: float = 60) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [*LIVERIS, "status", *args], capture_output=True, text=True, timeout=timeout_s, cwd=ROOT
+    )
+
+
+def test_status_of_peers_is_complete_every_time(rig: Rig) -> None:
+    """It listed a random subset: asked at once, a new peer session reached only the
+    peers it had linked to by then. Here with a flight's load on the bus."""
+    stop = threading.Event()
+
+    def fly() -> None:  # states into the predictor, 100 Hz, from a session of its own
+        with zenoh.open(rig.options.zenoh_config()) as session:
+            pub = session.declare_publisher(rig.options.key("uav/state"))
+            seq = 0
+            while not stop.wait(0.01):
+                pub.put(state(seq).encode())
+                seq += 1
+
+    flight = threading.Thread(target=fly)
+    flight.start()
+    try:
+        for run in range(RUNS):
+            r = status(*rig.flags, "--json")
+            assert r.returncode == 0, (run, r.stdout, r.stderr)
+            out = json.loads(r.stdout)
+            alive = {a.rsplit("/", 1)[-1] for a in out["alive"]}
+            assert alive == SERVICES, (run, alive)
+            assert {s["service"] for s in out["status"]} == SERVICES, (run, out["status"])
+            assert out["missing"] == []
+    finally:
+        stop.set()
+        flight.join()
+
+
+def test_status_shows_what_an_operator_needs_per_service(rig: Rig) -> None:
+    r = status(*rig.flags, "--json", "--expect", ",".join(sorted(SERVICES)))
+    assert r.returncode == 0, r.stderr
+    by_name = {s["service"]: s for s in json.loads(r.stdout)["status"]}
+    for st in by_name.values():
+        for field in ("rate_in_hz", "rate_out_hz", "last_in_age_s", "last_out_age_s"):
+            assert field in st, (st["service"], field)
+    driver = by_name["ris-driver"]
+    # No configs come: the driver has put its fallback on the board, and timed it.
+    assert driver["fallback_active"] is True and driver["acked"] >= 1
+    assert driver["board_rtt_last_ms"] > 0
+
+    r = status(*rig.flags, "--expect", ",".join(sorted(SERVICES)))
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0] == "alive: " + ", ".join(sorted(SERVICES))
+    header = lines[1].split()
+    assert header[:5] == ["service", "in_hz", "out_hz", "last_in", "last_out"]
+    assert {"dropped", "lost", "malformed"} <= set(header)
+    rows = {ln.split()[0]: ln for ln in lines[2:] if not ln.startswith(" ")}
+    assert set(rows) == SERVICES
+    assert "board rtt" in rows["ris-driver"] and "fallback ON" in rows["ris-driver"]
+
+
+def test_status_exits_1_naming_what_is_missing(rig: Rig) -> None:
+    r = status(*rig.flags, "--expect", "predictor,mav-ingest", "--timeout", "1")
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    assert r.stderr.strip().splitlines() == ["liveris status: error: missing: mav-ingest"]
+    assert "mav-ingest       MISSING" in r.stdout
+    # the compose file's pi profile: the four services of the drone, two of them absent
+    r = status(*rig.flags, "--expect-profile", "pi", "-f", str(ROOT / "compose.yaml"))
+    assert r.returncode == 1
+    assert r.stderr.strip() == "liveris status: error: missing: mav-ingest"
+    r = status(*rig.flags, "--expect-profile", "ground", "-f", str(ROOT / "compose.yaml"))
+    assert r.returncode == 0, r.stderr  # the recorder (the router is no liveris service)
+
+
+def test_status_with_nothing_alive_exits_1() -> None:
+    ns = f"none{uuid.uuid4().hex[:6]}"
+    r = status("--namespace", ns, "--no-multicast-scouting", "--timeout", "0.5")
+    assert r.returncode == 1
+    assert r.stdout.splitlines()[0] == "alive: none"
+    assert r.stderr.strip() == "liveris status: error: no service is alive"
+
+
+def _stop_with_ctrl_c(proc: subprocess.Popen[bytes]) -> int:
+    proc.send_signal(signal.SIGINT)
+    return proc.wait(timeout=20)
+
+
+def test_watch_prints_successive_tables_into_a_pipe_and_ctrl_c_exits_0(rig: Rig) -> None:
+    proc = subprocess.Popen(
+        [*LIVERIS, "status", *rig.flags, "--watch", "--interval", "0.2"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        assert proc.stdout is not None
+        tables = 0
+        deadline = time.monotonic() + 30
+        while tables < 3 and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            assert b"\x1b" not in line  # no escape codes in a file or a pipe
+            tables += line.startswith(b"alive: ")
+        assert tables == 3
+    finally:
+        code = _stop_with_ctrl_c(proc)
+    assert code == 0, proc.stderr.read() if proc.stderr else ""
+
+
+def test_watch_refreshes_in_place_on_a_terminal(rig: Rig) -> None:
+    leader, follower = pty.openpty()
+    proc = subprocess.Popen(
+        [*LIVERIS, "status", *rig.flags, "--watch", "--interval", "0.2"],
+        stdout=follower,
+        stderr=subprocess.PIPE,
+    )
+    os.close(follower)
+    seen = b""
+    try:
+        deadline = time.monotonic() + 30
+        while seen.count(b"\x1b[H\x1b[2J") < 3 and time.monotonic() < deadline:
+            if select.select([leader], [], [], 1.0)[0]:
+                seen += os.read(leader, 65536)
+        assert seen.count(b"\x1b[H\x1b[2J") >= 3, seen[-500:]
+        assert b"predictor" in seen
+    finally:
+        code = _stop_with_ctrl_c(proc)
+        os.close(leader)
+    assert code == 0
+
+
+@pytest.mark.parametrize("watch", [[], ["--watch", "--interval", "0.1"]])
+def test_a_reader_that_goes_away_is_no_error(rig: Rig, watch: list[str]) -> None:
+    """`liveris status | head -1` raised BrokenPipeError."""
+    proc = subprocess.Popen(
+        [*LIVERIS, "status", *rig.flags, *watch], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+    head = subprocess.run(["head", "-1"], stdin=proc.stdout, capture_output=True, timeout=60)
+    assert proc.stdout is not None
+    proc.stdout.close()  # head's end is the only reader left, and it has gone
+    code = proc.wait(timeout=30)
+    err = proc.stderr.read().decode() if proc.stderr else ""
+    assert head.stdout.startswith(b"alive: ")
+    assert "Error" not in err and "Traceback" not in err, err
+    assert code in (0, 141), (code, err)  # 141: 128 + SIGPIPE, as a shell reports it
+    if watch:
+        assert code == 141  # a watch writes on, and learns of it
+
+
+# --- echo and hz ----------------------------------------------------------------------
+@pytest.fixture
+def router(tmp_path: Path) -> Iterator[tuple[list[str], BusOptions]]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    ns = f"eh{uuid.uuid4().hex[:8]}"
+    with ProcessGroup(tmp_path / "logs") as group:
+        group.start("router", "router", "--listen", endpoint, "--no-multicast-scouting")
+        flags = ["--connect", endpoint, "--namespace", ns]
+        options = BusOptions(connect=(endpoint,), mode="client", namespace=ns)
+        open_session(options).close()  # the router listens: a command may connect
+        yield flags, options
+
+
+def _matched(pub: zenoh.Publisher, proc: subprocess.Popen[str]) -> None:
+    """The command's subscriber has reached the publisher (or the command died)."""
+    assert until(lambda: pub.matching_status.matching or proc.poll() is not None, 30)
+    assert proc.poll() is None, proc.communicate()
+
+
+def test_echo_prints_each_sample_decoded_and_counts_to_n(
+    router: tuple[list[str], BusOptions],
+) -> None:
+    flags, options = router
+    proc = subprocess.Popen(
+        [*LIVERIS, "echo", "uav/state", *flags, "--count", "3", "--timeout", "30"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    other = BusOptions(connect=options.connect, mode="client", namespace="another-rig")
+    with open_session(options) as session, open_session(other) as elsewhere:
+        pub = session.declare_publisher(options.key("uav/state"))
+        _matched(pub, proc)
+        sent = [state(1), state(2), state(3)]
+        elsewhere.put(other.key("uav/state"), state(99).encode())  # not this namespace
+        pub.put(b'{"seq": "x"}')  # malformed: said on stderr, not printed, not counted
+        for s in sent:
+            pub.put(s.encode())
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert [UavState.from_dict(json.loads(line)) for line in out.splitlines()] == sent
+    assert err.count("malformed") == 1 and "uav/state" in err
+
+
+def test_hz_reports_the_rate_of_a_key(router: tuple[list[str], BusOptions]) -> None:
+    flags, options = router
+    proc = subprocess.Popen(
+        [*LIVERIS, "hz", "ris/config", *flags, "--interval", "0.3", "--reports", "5"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    with open_session(options) as session:
+        pub = session.declare_publisher(options.key("ris/config"))
+        _matched(pub, proc)
+        for _ in range(21):  # 21 samples, 20 periods, whatever their timing
+            pub.put(b"{}")
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    last = out.splitlines()[-1].split()
+    assert last[0] == "ris/config:" and last[1:3] == ["average", "rate"], out
+    assert last[-2:] == ["window", "20"], out
+    rate_hz, min_s, max_s = float(last[3]), float(last[6]), float(last[9])
+    assert 0 <= min_s <= max_s and min_s <= 1 / rate_hz <= max_s, out
