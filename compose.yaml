@@ -18,6 +18,15 @@ x-liveris: &liveris
   stop_signal: SIGTERM
   stop_grace_period: 10s
 
+# Healthy: the service's liveliness token is seen and it answers its status queryable
+# (`liveris status --expect NAME` exits 1 otherwise). With a password_file the check
+# logs in as `operator` (its password file beside the service's).
+x-health: &health
+  interval: 30s
+  timeout: 20s
+  retries: 3
+  start_period: 30s
+
 services:
   router:
     image: eclipse/zenoh:1.10.2
@@ -40,18 +49,30 @@ services:
       - "${LIVERIS_FC_DEVICE:-/dev/ttyACM0}:/dev/liveris-fc" # UART wiring: /dev/serial0
     group_add:
       - "${LIVERIS_SERIAL_GID:-dialout}" # the group that owns the device on the host
+    healthcheck:
+      <<: *health
+      test: ["CMD", "liveris", "status", "--config", "/etc/liveris/pi.toml",
+             "--connect", "tcp/${LIVERIS_ROUTER:-127.0.0.1}:7447", "--expect", "mav-ingest"]
 
   predictor:
     <<: *liveris
     profiles: [pi]
     command: ["liveris", "predictor", "--config", "/etc/liveris/pi.toml",
               "--connect", "tcp/${LIVERIS_ROUTER:-127.0.0.1}:7447"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "liveris", "status", "--config", "/etc/liveris/pi.toml",
+             "--connect", "tcp/${LIVERIS_ROUTER:-127.0.0.1}:7447", "--expect", "predictor"]
 
   optimizer:
     <<: *liveris
     profiles: [pi]
     command: ["liveris", "optimizer", "--config", "/etc/liveris/pi.toml",
               "--connect", "tcp/${LIVERIS_ROUTER:-127.0.0.1}:7447"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "liveris", "status", "--config", "/etc/liveris/pi.toml",
+             "--connect", "tcp/${LIVERIS_ROUTER:-127.0.0.1}:7447", "--expect", "optimizer"]
 
   ris-driver:
     <<: *liveris
@@ -63,6 +84,10 @@ services:
       - "${LIVERIS_RIS_DEVICE:-/dev/ttyUSB0}:/dev/liveris-ris"
     group_add:
       - "${LIVERIS_SERIAL_GID:-dialout}"
+    healthcheck:
+      <<: *health
+      test: ["CMD", "liveris", "status", "--config", "/etc/liveris/pi.toml",
+             "--connect", "tcp/${LIVERIS_ROUTER:-127.0.0.1}:7447", "--expect", "ris-driver"]
 
   recorder:
     <<: *liveris
@@ -78,3 +103,7 @@ services:
     volumes:
       - ./deploy/config:/etc/liveris:ro
       - "${LIVERIS_DATA:-./runs}:/data"
+    healthcheck:
+      <<: *health
+      test: ["CMD", "liveris", "status", "--config", "/etc/liveris/ground.toml",
+             "--connect", "tcp/${LIVERIS_ROUTER:-127.0.0.1}:7447", "--expect", "recorder"]

@@ -8,6 +8,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from liveris.apps.registry import spec_of, topology
 from liveris.apps.up import expand, load_compose, local_argv, mounts, selected, start_order
 from liveris.kernel.config import ConfigError, load_toml
 from liveris.kernel.options import BusOptions, bus_options
+from liveris.kernel.procs import ProcessGroup, open_session
 from liveris.kernel.runner import prepare
 from schemas import keys
 from tests.support import ROOT, free_port, until
@@ -49,6 +51,54 @@ def test_every_command_is_a_valid_liveris_invocation(capsys: pytest.CaptureFixtu
             main([argv[0], "--help"])
         assert ex.value.code == 0
     capsys.readouterr()
+
+
+def health_argv(name: str, svc: dict, env: dict[str, str]) -> list[str]:
+    """A service's health check as liveris arguments, container paths mapped to the host
+    as ``liveris up`` maps its command."""
+    test = svc["healthcheck"]["test"]
+    assert test[:2] == ["CMD", "liveris"], (name, test)
+    return local_argv(name, {**svc, "command": test[1:]}, ROOT, env)
+
+
+def test_every_service_checks_its_own_health_with_liveris_status() -> None:
+    parser = build_parser()
+    for name, svc in liveris_services().items():
+        argv = health_argv(name, svc, ENV)
+        check, own = parser.parse_args(argv), parser.parse_args(local_argv(name, svc, ROOT, ENV))
+        assert check.command == "status" and check.expect == [own.command], name
+        # on the service's own bus, from its own config file
+        assert (check.config, check.connect) == (own.config, own.connect), name
+        assert check.timeout < _seconds(svc["healthcheck"]["timeout"]), name
+
+
+def _seconds(text: str) -> float:
+    assert text.endswith("s") and text[:-1].isdigit(), text
+    return float(text[:-1])
+
+
+def test_the_health_check_passes_with_the_service_up_and_fails_without(tmp_path: Path) -> None:
+    port = free_port()
+    env = {"LIVERIS_ROUTER": "127.0.0.1"}
+    svc = liveris_services()["recorder"]
+    # the file's port, moved to a free one: the check as compose runs it, on this bus
+    argv = [a.replace(":7447", f":{port}") for a in health_argv("recorder", svc, env)]
+    own = [a.replace(":7447", f":{port}") for a in local_argv("recorder", svc, ROOT, env)]
+    own[own.index("--out") + 1] = str(tmp_path) + "/"
+    check = lambda: subprocess.run(  # noqa: E731
+        [sys.executable, "-P", "-m", "liveris", *argv], capture_output=True, text=True
+    )
+    with ProcessGroup(tmp_path / "logs") as group:
+        group.start("router", "router", "--listen", f"tcp/127.0.0.1:{port}")
+        recorder = group.start("recorder", *own)
+        options = BusOptions(connect=(f"tcp/127.0.0.1:{port}",), mode="client")
+        with open_session(options) as session:
+            assert group.wait_up(session, options, ["recorder"]) is None
+        run = check()
+        assert run.returncode == 0, (run.stdout, run.stderr)
+        group.stop(only=[recorder])
+        run = check()
+        assert run.returncode == 1 and "missing: recorder" in run.stderr, run.stderr
 
 
 def test_devices_and_config_paths_are_consistent() -> None:
@@ -279,6 +329,9 @@ def test_a_real_compose_takes_the_file_and_reads_it_as_up_does(
         ours = [expand(str(a), env) for a in svc["command"]]
         assert [str(a) for a in resolved[name]["command"]] == ours, name
         assert _compose_mounts(resolved[name]) == sorted(mounts(name, svc, ROOT, env)), name
+        if "healthcheck" in svc:  # compose runs the same check liveris up's tests run
+            ours = [expand(str(a), env) for a in svc["healthcheck"]["test"]]
+            assert [str(a) for a in resolved[name]["healthcheck"]["test"]] == ours, name
     user = resolved["recorder"]["user"]
     assert user == f"{env.get('LIVERIS_UID', '1000')}:{env.get('LIVERIS_GID', '1000')}"
 
