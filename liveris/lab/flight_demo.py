@@ -163,6 +163,13 @@ def run_demo(plan: DemoPlan) -> int:
     router = zenoh.open(
         BusOptions(listen=(endpoint,), mode="router", multicast_scouting=False).zenoh_config()
     )
+    # Where to attach during the flight (liveris status, echo, view; zenoh-cli): the
+    # port is a free one, and every key is under the namespace.
+    print(
+        f"demo: bus {endpoint} namespace {bus.namespace} (attach: liveris status "
+        f"--connect {endpoint} --namespace {bus.namespace} --watch)",
+        flush=True,
+    )
     failed: str | None = None
     recording = plan.out / "flight.mcap"
     try:

@@ -4,6 +4,7 @@ forward propagation beats the last EKF estimate on position error."""
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -38,7 +39,24 @@ def test_short_demo_flight(
     old = tiny_flight(tmp_path / "flight.mcap").read_bytes()
     fly = flight_demo._fly
 
+    before_flight: list[str] = []
+
     def fly_with_a_stray_sample(plan, group, session, bus, watch):  # type: ignore[no-untyped-def]
+        # What the demo printed is enough to attach, as an operator would, during the flight
+        before_flight.append(capsys.readouterr().out)
+        [line] = [ln for ln in before_flight[0].splitlines() if ln.startswith("demo: bus ")]
+        attach = line.split("(attach: ")[1].rstrip(")").split()
+        assert attach[:2] == ["liveris", "status"] and "--watch" in attach
+        attach.remove("--watch")
+        expect = "recorder,sim-ris,sim-vna,ris-driver,optimizer,predictor,mav-ingest"
+        run = subprocess.run(
+            [sys.executable, "-m", *attach, "--expect", expect, "--timeout", "10"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert run.returncode == 0, (line, run.stdout, run.stderr)
+        assert line.split()[2:5] == [attach[3], "namespace", "demo"]
         session.put(bus.key("uav/state"), b"not json")  # recorded, and skipped when evaluated
         return fly(plan, group, session, bus, watch)
 
@@ -52,7 +70,7 @@ def test_short_demo_flight(
         descend_s=2.0,
     )
     assert run_demo(plan) == 0
-    printed = capsys.readouterr().out
+    printed = before_flight[0] + capsys.readouterr().out
     assert "hover phase 5/5: alternate" in printed and "last EKF / forward" in printed
     assert "skipped malformed samples: uav/state 1 (UavState: not valid JSON" in printed
     assert (tmp_path / "flight.mcap").read_bytes() == old
