@@ -26,8 +26,9 @@ import zenoh
 from liveris.kernel.options import BusOptions
 from schemas import keys
 
-# Links made at open come within ~10 ms of it here (bench/census.py); 0.3 s of nothing
-# new leaves room for a loaded machine, and is what every answer costs at least.
+# The last link and token after open came 6-11 ms after it (medians), 41 ms at worst in
+# 40 runs (bench/census.py, BENCHMARKS.md); 0.3 s of nothing new leaves room for a loaded
+# machine, and is what every answer costs at least.
 SETTLE_S = 0.3
 
 

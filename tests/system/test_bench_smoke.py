@@ -123,3 +123,8 @@ def test_trajectory_bench(tmp_path: Path) -> None:
 def test_tracking_sweep_bench(tmp_path: Path) -> None:
     doc = json.loads(run("bench/tracking_sweep.py", "--short", "--json", tmp=tmp_path))
     assert {r["t_pred"] for r in doc["rows"]} == {"0", "13", "auto", "auto+lag"}
+
+
+def test_census_bench(tmp_path: Path) -> None:
+    doc = json.loads(run("bench/census.py", "--short", "--json", tmp=tmp_path))
+    assert doc["runs"] == 3 and doc["status_complete"] == 3, doc
