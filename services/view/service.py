@@ -164,9 +164,7 @@ class ViewService(Service):
     def _send(self, drawn: list[Drawn]) -> None:
         for d in drawn:
             self._channel_for(d.topic).log(d.obj, log_time=d.t_ns)
-        if drawn:
-            with self._lock:
-                self.counters.messages_out += len(drawn)
+            self.count_out()
 
     def run(self) -> None:
         # The handlers run in zenoh's thread; this loop redraws held-back scenes (on

@@ -130,3 +130,8 @@ def test_forwarding_bench(tmp_path: Path) -> None:
     s = doc["summary"]
     assert all(v["samples"] > 50 for v in s.values()), s
     assert s["1 output"]["forward_p50_ms"] is not None and s["0 outputs"]["forward_p50_ms"] is None
+
+
+def test_census_bench(tmp_path: Path) -> None:
+    doc = json.loads(run("bench/census.py", "--short", "--json", tmp=tmp_path))
+    assert doc["runs"] == 3 and doc["status_complete"] == 3, doc
