@@ -8,6 +8,8 @@ import re
 from pathlib import Path
 from typing import Any
 
+from liveris.kernel.options import BusOptions
+from liveris.kernel.service import Service
 from schemas import keys
 from services.view import core, layout
 
@@ -49,7 +51,10 @@ def test_every_plotted_path_is_a_field_the_view_serves() -> None:
         if cls is not None:
             props = cls.json_schema()["properties"]
         elif topic.startswith(core.STATUS_TOPIC_PREFIX + "/"):
-            continue  # checked against a status answer below
+            # what the view makes of a service's status answer (last_in_age_s is null
+            # before the first message: a number once there is one)
+            props = core.status_entry(Service(topic.rsplit("/", 1)[1], BusOptions()).status(), 0)
+            assert topic.rsplit("/", 1)[1] in layout.RATE_SERVICES
         else:
             props = core.schema_of(topic)[1]["properties"]
         assert m["leaf"] in props, value
