@@ -56,7 +56,6 @@ def expected_services(args: argparse.Namespace) -> list[str]:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    import zenoh
 
     from liveris.kernel.census import take_census
 
@@ -65,7 +64,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     expected = expected_services(args)
     bus = bus_of(args)
     tty = sys.stdout.isatty()
-    with zenoh.open(bus.zenoh_config()) as session:
+    with bus.open() as session:
         if not args.watch:
             census = take_census(session, bus, args.timeout, expected)
             _show(census, bus, expected, args.json)
@@ -226,7 +225,6 @@ def _decode(rel_key: str, payload: bytes) -> tuple[Any, str | None]:
 
 
 def cmd_echo(args: argparse.Namespace) -> int:
-    import zenoh
 
     from liveris.kernel.inbox import Fifo
 
@@ -237,7 +235,7 @@ def cmd_echo(args: argparse.Namespace) -> int:
     inbox: Fifo[tuple[str, bytes]] = Fifo()
     deadline = None if args.timeout is None else time.monotonic() + args.timeout
     printed = 0
-    with zenoh.open(bus.zenoh_config()) as session:
+    with bus.open() as session:
         sub = session.declare_subscriber(
             bus.key(key),
             lambda s: inbox.put((bus.strip(str(s.key_expr)), s.payload.to_bytes())),
@@ -287,7 +285,7 @@ def cmd_hz(args: argparse.Namespace) -> int:
         got.set()
 
     reports = 0
-    with zenoh.open(bus.zenoh_config()) as session:
+    with bus.open() as session:
         sub = session.declare_subscriber(bus.key(key), on_sample)
         try:
             next_at = time.monotonic() + args.interval
