@@ -170,6 +170,11 @@ def run_demo(plan: DemoPlan) -> int:
         f"--connect {endpoint} --namespace {bus.namespace} --watch)",
         flush=True,
     )
+    print(
+        f"demo: to watch in Foxglove: liveris view --connect {endpoint} --namespace "
+        f"{bus.namespace}, then ws://127.0.0.1:8765 with the layout deploy/foxglove/liveris.json",
+        flush=True,
+    )
     failed: str | None = None
     recording = plan.out / "flight.mcap"
     try:
