@@ -256,7 +256,8 @@ class BusOptions:
         reason = next((r for k, r in _OS_REASONS.items() if k in text), None)
         if verb == "cannot connect":
             # zenoh says the same of a router that refused the credentials
-            reason = "nothing answers there (is the router running?)"
+            # and of one whose authentication wants what was not given
+            reason = "nothing answers there (is the router running? does it want a password?)"
             if self.user is not None:
                 reason = f"no router answers there, or it refused the password of {self.user!r}"
         return f"{what} {printable(', '.join(named))}: {verb}: {reason or text}"

@@ -134,7 +134,7 @@ def test_replay_with_no_router_is_one_line(
     line = one_line_exit_2("replay", str(flight), "--connect", f"tcp/127.0.0.1:{port}")
     assert line == (
         f"liveris replay: error: --connect tcp/127.0.0.1:{port}: cannot connect: "
-        "nothing answers there (is the router running?)"
+        "nothing answers there (is the router running? does it want a password?)"
     )
 
 

@@ -163,7 +163,10 @@ def test_the_secure_rig_flies_and_only_the_optimizer_moves_the_ris(
             )
             err = run.stderr.strip().splitlines()
             assert run.returncode == 2 and run.stdout == "", (run.stdout, run.stderr)
-            assert len(err) == 1 and "zenoh" in err[0] and " at /" not in err[0], err
+            # one line, naming the flag and the likely cause (zenoh says the same of a
+            # refused login as of no router)
+            assert len(err) == 1 and " at /" not in err[0], err
+            assert f"--connect {rig.endpoint}" in err[0] and "password" in err[0], err
 
         # No more states: the driver falls back to "off" and waits for configs.
         group.stop(only=[mav])
