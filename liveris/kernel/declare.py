@@ -271,6 +271,9 @@ class ServiceSpec(Generic[C]):
     client_with_router: bool = False
     # Flags of a shared table that mean nothing to this service (sim-vna: --solver).
     without: frozenset[str] = frozenset()
+    # How much nicer than the flight's services it runs by default (--nice): the view,
+    # which shares a host with them, yields them the CPU.
+    nice: int = 0
 
     def flags(self) -> list[Flag]:
         found = flags_of(self.settings, self.table or "", self.renames)

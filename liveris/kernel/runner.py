@@ -15,6 +15,7 @@ import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 from liveris.errors import LiverisError, UsageError
@@ -36,6 +37,13 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="run under SCHED_FIFO at priority N (1-99): real-time scheduling",
     )
+    p.add_argument(
+        "--nice",
+        type=_niceness,
+        metavar="N",
+        help="run N steps nicer (0-19): yield the CPU to the flight's services on a "
+        "shared host (the view's default is 10, the others' 0)",
+    )
 
 
 def _priority(text: str) -> int:
@@ -47,6 +55,16 @@ def _priority(text: str) -> int:
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
     if not 1 <= value <= 99:
         raise argparse.ArgumentTypeError(f"must be within 1..99, got {value}")
+    return value
+
+
+def _niceness(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 0 <= value <= 19:
+        raise argparse.ArgumentTypeError(f"must be within 0..19, got {value}")
     return value
 
 
@@ -70,6 +88,7 @@ def run(spec: ServiceSpec[Any], args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
     settings, bus = prepare(spec, args)
     set_rt_priority(args.rt_priority)
+    set_nicer(spec.nice if args.nice is None else args.nice)
     service = spec.make(settings, bus)
     service.show_settings(settings)  # before open: the first status answer has them
     with service:
@@ -92,6 +111,20 @@ def set_rt_priority(priority: int | None) -> None:
         raise UsageError(
             "--rt-priority: not permitted (needs CAP_SYS_NICE or an rtprio ulimit)"
         ) from None
+
+
+def set_nicer(steps: int) -> None:
+    """Every thread of this process ``steps`` nicer, before zenoh's and the SDK's threads
+    exist (they inherit it). Linux keeps a niceness per thread, and numpy's BLAS has
+    started its own at import: each is set, not only the calling one."""
+    if not steps:
+        return
+    tasks = Path("/proc/self/task")
+    tids = [int(t.name) for t in tasks.iterdir()] if tasks.is_dir() else [0]
+    for tid in tids:
+        with contextlib.suppress(OSError):  # a thread that ended meanwhile
+            now = os.getpriority(os.PRIO_PROCESS, tid)
+            os.setpriority(os.PRIO_PROCESS, tid, min(now + steps, 19))
 
 
 def one_line(text: str) -> str:

@@ -224,4 +224,5 @@ SPEC = ServiceSpec(
     subscribes=(),  # whatever there is, nothing it needs
     make=ViewService,
     without=frozenset({"--solver", "--carrier-hz"}),  # it draws the RIS, it solves nothing
+    nice=10,  # it must never slow the critical path on a host they share (BENCHMARKS.md)
 )

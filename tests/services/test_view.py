@@ -282,3 +282,37 @@ def test_every_other_json_topic_is_offered_as_it_came(bus: Bus) -> None:
         topics = {c["topic"] for c in client.channels.values()}
         assert "ris/mode" not in topics
         assert not any(t.startswith((keys.ALIVE_PREFIX, keys.STATUS_PREFIX)) for t in topics)
+
+
+def test_the_view_process_runs_nicer_than_the_flight_s_services(tmp_path: Path) -> None:
+    """Every thread of it (zenoh's, the SDK's): they start after the niceness is set."""
+    import os
+    import subprocess
+    import sys
+
+    exe = str(Path(sys.executable).with_name("liveris"))
+    argv = [
+        exe,
+        "view",
+        "--port",
+        "0",
+        "--namespace",
+        f"nice{os.getpid()}",
+        "--no-multicast-scouting",
+    ]
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    for extra, expected in (([], min(base + 10, 19)), (["--nice", "0"], base)):
+        proc = subprocess.Popen([*argv, *extra], stderr=subprocess.PIPE, text=True)
+        try:
+            assert proc.stderr is not None
+            for line in proc.stderr:  # the server is up: every thread has started
+                if "Foxglove WebSocket on" in line:
+                    break
+            tasks = Path(f"/proc/{proc.pid}/task")
+            nices = {
+                int((t / "stat").read_text().rsplit(")", 1)[1].split()[16]) for t in tasks.iterdir()
+            }
+            assert nices == {expected}, (extra, nices)
+        finally:
+            proc.terminate()
+            proc.wait(timeout=15)
