@@ -27,7 +27,7 @@ from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
 from liveris.kernel.service import Received, Service, query_status
 from schemas import keys
-from schemas.messages import LogRecord
+from schemas.base import SchemaError
 from services.view import core
 from services.view.core import Drawn, Painter, ViewConfig
 
@@ -37,7 +37,6 @@ if TYPE_CHECKING:
 NAME = "view"
 STOP_POLL_S = 0.5
 STATUS_TIMEOUT_S = 2.0  # for the status answers: a loaded service answers late, not never
-LOG_KEYS = f"{keys.LOG_PREFIX}/*"
 LIVERIS_PREFIX = keys.ALIVE_PREFIX.split("/")[0] + "/"  # liveris/alive, status, log
 MAX_CHANNELS = 256  # a flood of new keys must not grow the server without bound
 MAX_OTHER_PAYLOAD_BYTES = 1 << 20
@@ -129,18 +128,25 @@ class ViewService(Service):
             raise
 
     def declare(self) -> None:
-        for key, cls in keys.MESSAGE_OF_KEY.items():
-            self.handle_inline(key, cls, self._on_message, policy="fifo", lock=self._state_lock)
-        self.handle_inline(
-            LOG_KEYS, LogRecord, self._on_message, policy="fifo", lock=self._state_lock
-        )
-        # and every other topic (sim/phase, a user's own), as it came
-        self.handle_inline("**", None, self._on_other, policy="fifo", lock=self._state_lock)
+        # One subscription to everything, dispatched here: one delivery per sample (a
+        # subscription per key beside a catch-all took each sample twice, and the view's
+        # CPU is what a shared host's flight loses).
+        self.handle_inline("**", None, self._on_any, policy="fifo", lock=self._state_lock)
 
-    def _on_other(self, item: Received) -> None:
+    def _on_any(self, item: Received) -> None:
         key = item.key
-        if keys.message_of(key) is not None or key.startswith(LIVERIS_PREFIX):
-            return  # handled above, or the services' liveliness and status
+        cls = keys.message_of(key)
+        if cls is not None:
+            self.count_in()
+            try:
+                msg = cls.decode(item.payload)
+            except SchemaError as exc:
+                self.malformed(f"{key}: {exc}")
+                return
+            self._on_message(Received(key, item.payload, item.t_rx_ns, msg))
+            return
+        if key.startswith(LIVERIS_PREFIX):
+            return  # the services' liveliness and status
         channel = self._channels.get(key)
         if channel is None:
             if not _json_object(item.payload):
