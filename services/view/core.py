@@ -53,6 +53,7 @@ MAX_SCENE_HZ = 20.0
 # Truth samples further apart than this are a gap: no error is read across one.
 MAX_TRUTH_GAP_NS = 100_000_000
 TRUTH_KEPT_NS = 1_000_000_000  # predictions older than the truth kept are dropped
+MAX_TRUTH_KEPT = 1024  # and at most this many captures (1 s of a 1 kHz capture)
 MAX_PENDING_PREDICTIONS = 1000
 # foxglove.Log levels (LogLevel enum)
 LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "critical": 5}
@@ -518,7 +519,7 @@ class Painter:
         self.bits: str | None = None
         period_ns = round(1e9 / max_scene_hz)
         self._scenes = {TOPIC_RIS: _Throttled(period_ns), TOPIC_LINK: _Throttled(period_ns)}
-        self._truth: deque[_Truth] = deque()
+        self._truth: deque[_Truth] = deque(maxlen=MAX_TRUTH_KEPT)
         self._pending: deque[RisPose] = deque(maxlen=MAX_PENDING_PREDICTIONS)
         self.refused = 0  # patterns of the wrong length for this board
 

@@ -95,9 +95,13 @@ class ViewService(Service):
         return int(self._server.port)
 
     def _channel_for(self, topic: str) -> Any:
-        """The channel of a topic, advertised the first time it has something."""
+        """The channel of a topic, advertised the first time it has something; None past
+        MAX_CHANNELS (a flood of log or status names must not grow the server)."""
         channel = self._channels.get(topic)
         if channel is None:
+            if len(self._channels) >= MAX_CHANNELS:
+                self.refused(f"{topic}: more than {MAX_CHANNELS} topics, not shown")
+                return None
             cls = keys.message_of(topic)
             name, schema = (
                 (cls.SCHEMA_NAME, cls.json_schema()) if cls is not None else core.schema_of(topic)
@@ -161,7 +165,9 @@ class ViewService(Service):
 
     def _on_message(self, item: Received) -> None:
         t_ns = core.own_time_ns(item.msg) or item.t_rx_ns
-        self._channel_for(item.key).log(item.payload, log_time=t_ns)
+        raw = self._channel_for(item.key)
+        if raw is not None:
+            raw.log(item.payload, log_time=t_ns)
         refused = self.painter.refused
         self._send(self.painter.take(item.msg, t_ns))
         if self.painter.refused != refused:
@@ -169,7 +175,9 @@ class ViewService(Service):
 
     def _send(self, drawn: list[Drawn]) -> None:
         for d in drawn:
-            self._channel_for(d.topic).log(d.obj, log_time=d.t_ns)
+            channel = self._channel_for(d.topic)
+            if channel is not None:
+                channel.log(d.obj, log_time=d.t_ns)
             self.count_out()
 
     def run(self) -> None:

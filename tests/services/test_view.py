@@ -275,6 +275,7 @@ def test_every_other_json_topic_is_offered_as_it_came(bus: Bus) -> None:
         ch = client.channel_of("sim/phase")
         assert (ch["encoding"], ch["schema"]) == ("json", "")
         subs = client.subscribe(["sim/phase"])
+        deadline = time.monotonic() + DEADLINE_S  # its own: the advertisement took some
         got = receive_until(
             client, subs, lambda g: g["sim/phase"], deadline, lambda: bus.put("sim/phase", phase)
         )
