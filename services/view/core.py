@@ -1,4 +1,5 @@
-"""view core: bus messages as Foxglove's well-known schemas, as plain JSON objects.
+"""view core: bus messages as Foxglove's well-known schemas, as plain JSON objects
+(docs/foxglove.md).
 
 Pure: no zenoh, no foxglove. The objects are the JSON encoding of Foxglove's schemas
 (``foxglove.FrameTransforms``, ``foxglove.SceneUpdate``; times as ``{sec, nsec}``,
