@@ -25,7 +25,15 @@ from liveris.kernel.declare import setting, table
 from liveris.kernel.frames import V3, euler_ned_to_nwu, euler_zyx_to_quat, ned_to_nwu
 from liveris.kernel.ris import Link, RisGeometry, RisSettings
 from schemas.base import Message, stamp_of
-from schemas.messages import LogRecord, McsPose, RisApplied, RisPose, UavState, hex_to_bits
+from schemas.messages import (
+    SERVICE_NAME_RE,
+    LogRecord,
+    McsPose,
+    RisApplied,
+    RisPose,
+    UavState,
+    hex_to_bits,
+)
 
 WORLD = "world"  # NWU, the motion capture's frame
 UAV_EKF = "uav_ekf"  # the body as the EKF has it (uav/state), FLU
@@ -55,6 +63,7 @@ MAX_SCENE_HZ = 20.0
 MAX_TRUTH_GAP_NS = 100_000_000
 TRUTH_KEPT_NS = 1_000_000_000  # predictions older than the truth kept are dropped
 MAX_TRUTH_KEPT = 1024  # and at most this many captures (1 s of a 1 kHz capture)
+NEW_TIMELINE_NS = 1_000_000_000  # a time this far behind the last starts afresh
 MAX_PENDING_PREDICTIONS = 1000
 # foxglove.Log levels (LogLevel enum)
 LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "critical": 5}
@@ -423,24 +432,40 @@ def latency_entry(applied: RisApplied) -> dict[str, Any]:
     }
 
 
-def status_entry(status: dict[str, Any], t_ns: int) -> dict[str, Any] | None:
+MAX_STATUS_FIELDS = 200  # a service's own are a few dozen
+
+
+def _plottable(v: Any) -> bool:
+    """A number a JSON reader holds as it is: a finite float, an int within 2**53."""
+    if isinstance(v, float):
+        return math.isfinite(v)
+    return isinstance(v, int) and abs(v) < 2**53
+
+
+def status_entry(status: Any, t_ns: int) -> dict[str, Any] | None:
     """A status answer's numbers, nested ones as ``outer.inner``, for the plots; the
-    settings and bus description are left out (they are text, and do not move)."""
+    settings and bus description are left out (they are text, and do not move). None
+    for what is no service's answer: not an object, or no service name."""
+    if not isinstance(status, dict):
+        return None
     service = status.get("service")
-    if not isinstance(service, str) or not service:
+    if not isinstance(service, str) or not SERVICE_NAME_RE.fullmatch(service):
         return None
     out: dict[str, Any] = {"timestamp": stamp(t_ns), "service": service}
 
     def walk(obj: dict[str, Any], prefix: str, depth: int) -> None:
         for k, v in obj.items():
+            name = prefix + str(k)
+            if name in out or len(out) >= MAX_STATUS_FIELDS:
+                continue  # "timestamp" and "service" are the answer's own, not its fields
             if k in ("settings", "bus") and not prefix:
                 continue
             if isinstance(v, bool):
-                out[prefix + k] = int(v)
-            elif isinstance(v, int | float) and math.isfinite(v):
-                out[prefix + k] = v
+                out[name] = int(v)
+            elif _plottable(v):
+                out[name] = v
             elif isinstance(v, dict) and depth < 2:
-                walk(v, f"{prefix}{k}.", depth + 1)
+                walk(v, f"{name}.", depth + 1)
 
     walk(status, "", 0)
     return out
@@ -491,8 +516,16 @@ class _Throttled:
         self.last_ns: int | None = None
         self.pending: Drawn | None = None
 
+    def _over(self, t_ns: int) -> bool:
+        # Times of different topics go back a little (a pose is for 13 ms ahead); a second
+        # back is a new timeline (a clock stepped back, or the last one was stamped in the
+        # future), and waiting for the old one would hold every scene back.
+        if self.last_ns is None:
+            return True
+        return t_ns - self.last_ns >= self.period_ns or self.last_ns - t_ns > NEW_TIMELINE_NS
+
     def offer(self, drawn: Drawn) -> Drawn | None:
-        if self.last_ns is None or drawn.t_ns - self.last_ns >= self.period_ns:
+        if self._over(drawn.t_ns):
             self.last_ns, self.pending = drawn.t_ns, None
             return drawn
         self.pending = drawn
@@ -500,7 +533,7 @@ class _Throttled:
 
     def due(self, t_ns: int) -> Drawn | None:
         p = self.pending
-        if p is None or self.last_ns is None or t_ns - self.last_ns < self.period_ns:
+        if p is None or not self._over(t_ns):
             return None
         self.last_ns, self.pending = t_ns, None
         return p
@@ -572,7 +605,9 @@ class Painter:
     def _add_truth(self, m: McsPose) -> None:
         truth = self._truth
         if truth and m.t_ns <= truth[-1].t_ns:
-            return  # out of order or repeated: the truth must go forward in time
+            if truth[-1].t_ns - m.t_ns <= NEW_TIMELINE_NS:
+                return  # out of order or repeated: the truth must go forward in time
+            truth.clear()  # a new timeline (see _Throttled)
         truth.append(_Truth(m.t_ns, m.position_nwu_m, m.attitude_nwu_rad))
         while truth[-1].t_ns - truth[0].t_ns > TRUTH_KEPT_NS:
             truth.popleft()

@@ -25,7 +25,7 @@ from liveris.errors import RunError
 from liveris.kernel.declare import ServiceSpec
 from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
-from liveris.kernel.service import Received, Service, query_status
+from liveris.kernel.service import Received, Service
 from schemas import keys
 from schemas.base import SchemaError
 from services.view import core
@@ -52,12 +52,18 @@ def _foxglove() -> Any:
 
 
 def _json_object(payload: bytes) -> bool:
+    """A JSON object a browser parses as it is: no NaN or Infinity (Python's extension),
+    at most MAX_OTHER_PAYLOAD_BYTES. Text (ris/mode) is for zenoh's tools."""
     if len(payload) > MAX_OTHER_PAYLOAD_BYTES:
         return False
     try:
-        return isinstance(json.loads(payload), dict)
+        return isinstance(json.loads(payload, parse_constant=_no_constant), dict)
     except (ValueError, RecursionError):  # not JSON, not UTF-8, nested past the limit
         return False
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON")
 
 
 def _channel(ctx: foxglove.Context, topic: str, name: str, schema: dict[str, Any]) -> Any:
@@ -85,6 +91,7 @@ class ViewService(Service):
         self._context = _foxglove().Context()  # its own: two views in one process stay apart
         self._server: Any = None
         self._channels: dict[str, Any] = {}
+        self._message_clock: tuple[int, int] | None = None  # (its time, monotonic ns)
         self.show_settings(config)
 
     @property
@@ -151,10 +158,10 @@ class ViewService(Service):
             return
         if key.startswith(LIVERIS_PREFIX):
             return  # the services' liveliness and status
+        if not _json_object(item.payload):
+            return  # Foxglove takes JSON (each sample: a key carries what it likes)
         channel = self._channels.get(key)
         if channel is None:
-            if not _json_object(item.payload):
-                return  # Foxglove takes JSON; text (ris/mode) is for zenoh's tools
             if len(self._channels) >= MAX_CHANNELS:
                 self.refused(f"{key}: more than {MAX_CHANNELS} topics, not shown")
                 return
@@ -165,6 +172,7 @@ class ViewService(Service):
 
     def _on_message(self, item: Received) -> None:
         t_ns = core.own_time_ns(item.msg) or item.t_rx_ns
+        self._message_clock = (t_ns, time.monotonic_ns())
         raw = self._channel_for(item.key)
         if raw is not None:
             raw.log(item.payload, log_time=t_ns)
@@ -190,26 +198,54 @@ class ViewService(Service):
             poller.start()
         tick_s = min(STOP_POLL_S, 1.0 / self.config.max_scene_hz)
         while not self.stop.wait(tick_s):
-            self._locked(lambda: self._send(self.painter.flush(time.time_ns())))
+            self._locked(self._flush)
         if poller is not None:
             poller.join(timeout=STATUS_TIMEOUT_S + 1)
+
+    def _flush(self) -> None:
+        """What the throttle held, on the messages' own clock: the last message's time
+        plus what has passed since it came. Not this host's clock, which a Pi's may be
+        seconds from: the last pattern would wait for the difference."""
+        if self._message_clock is not None:
+            t_ns, at_ns = self._message_clock
+            self._send(self.painter.flush(t_ns + time.monotonic_ns() - at_ns))
 
     def _status_loop(self) -> None:
         period_s = self.config.status_period_s
         while not self.stop.is_set():
             t0 = time.monotonic()
-            self._poll_status(STATUS_TIMEOUT_S)
+            try:
+                self._poll_status(STATUS_TIMEOUT_S)
+            except Exception as exc:  # the plots' thread must outlive any answer
+                self.error(f"status poll failed: {type(exc).__name__}: {exc}")
             self.stop.wait(max(0.0, period_s - (time.monotonic() - t0)))
 
     def _poll_status(self, timeout_s: float) -> None:
+        """Each service's answer on its own: a bad one is counted, the others plotted.
+        An answer is a service's when its key is liveris/status/<the name it gives>."""
+        statuses = []
         try:
-            statuses = list(
-                query_status(self.session, self.bus.key(f"{keys.STATUS_PREFIX}/**"), timeout_s)
+            replies = list(
+                self.session.get(self.bus.key(f"{keys.STATUS_PREFIX}/**"), timeout=timeout_s)
             )
-        except (RuntimeError, ValueError, zenoh.ZError) as exc:  # closing, or a bad answer
+        except (RuntimeError, zenoh.ZError) as exc:  # closing
             if not self.stop.is_set():
                 self.error(f"status query failed: {exc}")
             return
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            key = self.bus.strip(str(reply.ok.key_expr))
+            try:
+                answer = json.loads(reply.ok.payload.to_bytes())
+            except (ValueError, RecursionError):  # not JSON, not UTF-8, nested too deep
+                self.malformed(f"{key}: status answer is not JSON")
+                continue
+            name = answer.get("service") if isinstance(answer, dict) else None
+            if key != f"{keys.STATUS_PREFIX}/{name}":
+                self.malformed(f"{key}: status answer not of the service it names")
+                continue
+            statuses.append(answer)
         self._locked(lambda: self._send(self.painter.status(statuses, time.time_ns())))
 
     def _locked(self, fn: Any) -> None:

@@ -330,3 +330,38 @@ def test_what_the_painter_draws_is_valid_for_foxglove() -> None:
     assert kinds == {core.TOPIC_TRANSFORMS, core.TOPIC_RIS, core.TOPIC_LINK, core.TOPIC_LOG}
     with pytest.raises(Exception, match="no field named"):  # the check does refuse
         foxglove_schemas.check("foxglove.Log", {"bogus": 1})
+
+
+def test_what_is_no_service_s_status_is_left_out() -> None:
+    p = painter()
+    bogus: list = [
+        [1, 2],  # not an object
+        {"service": "x/../y"},  # no service's name
+        {"no": "service"},
+    ]
+    assert p.status(bogus, 0) == []
+    (st,) = p.status(
+        [{"service": "x", "timestamp": 5, "big": 10**400, "inf": float("inf"), "n": 3}], 7
+    )
+    # its own timestamp and name stay; numbers no JSON reader holds are left out
+    assert st.obj == {"timestamp": {"sec": 0, "nsec": 7}, "service": "x", "n": 3}
+
+
+def test_one_message_stamped_in_the_future_does_not_freeze_the_drawing() -> None:
+    p = painter()
+    hour = 3600 * 10**9
+    ones, zeros = "F" * 30, "0" * 30
+
+    def applied(hex_: str, t_ns: int) -> list[core.Drawn]:
+        a = RisApplied(seq=1, hex=hex_, t_sent_ns=0, t_applied_ns=t_ns, rtt_ns=0, source="config")
+        return [d for d in p.take(a, t_ns) if d.topic == core.TOPIC_RIS]
+
+    assert applied(ones, 1000 * MS + hour)  # a clock an hour ahead, once
+    (scene,) = applied(zeros, 1000 * MS)  # then the real one: drawn at once
+    assert {c["color"]["r"] for c in scene.obj["entities"][0]["cubes"]} == {core.COLOUR_BIT_0[0]}
+    # the truth likewise: one capture an hour ahead, then the real ones go on
+    p.take(captured(1000 * MS + hour, (0.0, 0.0, 2.0)), 0)
+    p.take(captured(1000 * MS, (0.0, 0.0, 2.0)), 0)
+    p.take(predicted(1005 * MS, (0.0, 0.03, 2.0)), 0)
+    (err,) = errors(p.take(captured(1010 * MS, (0.0, 0.0, 2.0)), 0))
+    assert err["position_error_cm"] == pytest.approx(3.0)

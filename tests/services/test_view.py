@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import zenoh
 
 from liveris.kernel.logs import log
 from liveris.kernel.service import Service
@@ -20,7 +21,7 @@ from services.recorder.replay import ReplayService, ReplaySettings
 from services.view import core
 from services.view.core import TOPIC_LINK, TOPIC_RIS, TOPIC_TRANSFORMS
 from services.view.service import ViewService
-from tests.support import Bus, free_port, running
+from tests.support import Bus, free_port, running, until
 from tests.support.foxglove_ws import FoxgloveClient, MessageData
 from tests.support.recordings import LAST_BITS, N_STATES, drawn_flight
 
@@ -280,6 +281,17 @@ def test_every_other_json_topic_is_offered_as_it_came(bus: Bus) -> None:
             client, subs, lambda g: g["sim/phase"], deadline, lambda: bus.put("sim/phase", phase)
         )
         assert got["sim/phase"][0] == json.loads(phase)
+        # a key carries what it likes: what is no JSON object is not sent on its channel
+        for bad in (b"\xff\xfe", b"NaN", b'{"a": NaN}', b"[" * 100_000, b"[1, 2]"):
+            bus.put("sim/phase", bad)
+        got = receive_until(
+            client,
+            subs,
+            lambda g: g["sim/phase"],
+            time.monotonic() + DEADLINE_S,
+            lambda: bus.put("sim/phase", b'{"last": 1}'),
+        )
+        assert got["sim/phase"][0] == {"last": 1}  # the bad ones before it never came
         topics = {c["topic"] for c in client.channels.values()}
         assert "ris/mode" not in topics
         assert not any(t.startswith((keys.ALIVE_PREFIX, keys.STATUS_PREFIX)) for t in topics)
@@ -317,3 +329,37 @@ def test_the_view_process_runs_nicer_than_the_flight_s_services(tmp_path: Path) 
         finally:
             proc.terminate()
             proc.wait(timeout=15)
+
+
+def test_bogus_status_answers_are_counted_and_the_plots_go_on(bus: Bus) -> None:
+    """A queryable under liveris/status that answers a list, nesting past the parser's
+    limit, a number too big and a hundred names that are not their keys': the view's
+    own status is still plotted, and no channel is made for the names."""
+    port = free_port()
+    view = ViewService(core.ViewConfig(port=port, status_period_s=0.2), bus.options)
+
+    def answer(query: zenoh.Query) -> None:
+        # each on a key of its own (zenoh keeps one reply per key)
+        evil = bus.key(f"{keys.STATUS_PREFIX}/evil")
+        query.reply(f"{evil}/list", b"[1, 2]")
+        query.reply(f"{evil}/deep", b"[" * 100_000)
+        query.reply(evil, b'{"service": "evil", "n": 1' + b"0" * 400 + b"}")
+        for k in range(100):
+            query.reply(f"{evil}/k{k}", json.dumps({"service": f"name{k}"}).encode())
+
+    evil = bus.session.declare_queryable(bus.key(f"{keys.STATUS_PREFIX}/evil/**"), answer)
+    try:
+        with running(view), FoxgloveClient("127.0.0.1", port) as client:
+            deadline = time.monotonic() + DEADLINE_S
+            own = f"{core.STATUS_TOPIC_PREFIX}/view"
+            while own not in {c["topic"] for c in client.channels.values()}:
+                client.receive(deadline)
+            subs = client.subscribe([own])
+            got = receive_until(client, subs, lambda g: len(g[own]) >= 3, deadline, lambda: None)
+            assert got[own][-1]["service"] == "view"
+            topics = {c["topic"] for c in client.channels.values()}
+            assert not any(t.startswith(f"{core.STATUS_TOPIC_PREFIX}/name") for t in topics)
+            # each poll: the list, the nesting and the hundred names refused and counted
+            assert until(lambda: view.status()["malformed"] >= 102, DEADLINE_S), view.status()
+    finally:
+        evil.undeclare()
