@@ -505,7 +505,14 @@ def test_hostile_payloads_on_every_subscribed_key(
             for keys_ in subscribed.values():
                 for key in keys_:
                     for payload in HOSTILE.values():
-                        bus.put(key, payload)
+                        # BLOCK: under DROP a 5 MB put is shed by the sender's queue
+                        # when the machine is loaded, and no service could count it
+                        bus.session.put(
+                            bus.key(key),
+                            payload,
+                            priority=zenoh.Priority.DATA,
+                            congestion_control=zenoh.CongestionControl.BLOCK,
+                        )
             # Asked behind the puts (same link, same lane): the answers come once every
             # hostile sample has been handled.
             for svc in svcs:
