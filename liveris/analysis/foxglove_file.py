@@ -12,6 +12,7 @@ the one thing a recording does not hold: they are asked of running services.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,11 +49,22 @@ def write_foxglove(src: Path, dst: Path, max_scene_hz: float = core.MAX_SCENE_HZ
     out = create_new(dst)
     try:
         copied, drawn, undrawn = _copy_and_draw(out, src, metadata, messages, painter, max_scene_hz)
+        out.close()  # its last flush can fail too (a full disk)
     except BaseException:
-        out.close()
+        with contextlib.suppress(OSError):
+            out.close()
         dst.unlink(missing_ok=True)  # ours, half-written: the recording itself is untouched
         raise
-    out.close()
+    if painter.refused:
+        note = "; ".join(
+            x
+            for x in (
+                note,
+                f"{painter.refused} patterns not drawn: not of the {ris.geometry.n_elements} "
+                f"elements of the RIS drawn (the flight's [ris] geometry is not recorded)",
+            )
+            if x
+        )
     if not salvage.intact:
         note = "; ".join(x for x in (note, f"the recording: {salvage.describe()}") if x)
     return Drawing(dst, copied, drawn, undrawn, note)
@@ -68,7 +80,8 @@ def _copy_and_draw(
 ) -> tuple[int, int, int]:
     writer = FlightWriter(out)
     for name, record in metadata.items():
-        writer.add_metadata(name, record)
+        if name != METADATA_NAME:  # that of an earlier drawing: replaced by this one's
+            writer.add_metadata(name, record)
     facts = {
         "source": src.name,
         "liveris_version": __version__,
@@ -87,6 +100,8 @@ def _copy_and_draw(
 
     last_ns = 0
     for m in messages:
+        if m.topic in core.DRAWN or m.topic.startswith(core.STATUS_TOPIC_PREFIX + "/"):
+            continue  # a file drawn before: drawn again, not twice
         writer.add(m.topic, m.payload, m.log_time_ns, m.publish_time_ns)
         copied += 1
         last_ns = max(last_ns, m.log_time_ns)

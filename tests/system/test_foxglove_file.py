@@ -4,7 +4,9 @@ against Foxglove's own schema definitions (tests/support/foxglove_schemas.py).""
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import io
 import json
 import subprocess
 import sys
@@ -14,6 +16,11 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from liveris.analysis import foxglove_file
+from liveris.analysis.foxglove_file import METADATA_NAME, write_foxglove
+from liveris.kernel.mcap_io import FlightWriter
+from schemas import keys
+from schemas.messages import RisApplied
 from services.view import core
 from tests.support import foxglove_schemas
 from tests.support.recordings import LAST_BITS, N_STATES
@@ -119,3 +126,53 @@ def test_foxglove_never_overwrites_and_takes_one_flight(tmp_path: Path) -> None:
         assert says in line and "Traceback" not in r.stderr
     assert dst.read_bytes() == b"the user's"
     assert not (tmp_path / "new.mcap").exists()
+
+
+def test_a_drawn_file_drawn_again_has_each_drawing_once(tmp_path: Path) -> None:
+    src = flight(tmp_path / "flight.mcap")
+    once, twice = tmp_path / "once.mcap", tmp_path / "twice.mcap"
+    write_foxglove(src, once)
+    write_foxglove(once, twice)
+    assert Counter(m[0] for m in read(twice)) == Counter(m[0] for m in read(once))
+    with open(twice, "rb") as f:
+        names = [m.name for m in make_reader(f).iter_metadata()]
+    assert names.count(METADATA_NAME) == 1
+
+
+def test_a_copy_that_fails_at_its_last_write_is_removed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A full disk at the last flush (on close): the half-written copy is not left to be
+    taken for a drawing, nor to refuse the next try with "exists"."""
+    src = flight(tmp_path / "flight.mcap")
+    dst = tmp_path / "full.mcap"
+
+    class FullAtClose(io.BufferedWriter):
+        failed = False
+
+        def close(self) -> None:
+            if not FullAtClose.failed:
+                FullAtClose.failed = True
+                raise OSError(errno.ENOSPC, "No space left on device")
+            super().close()
+
+    monkeypatch.setattr(foxglove_file, "create_new", lambda p: FullAtClose(io.FileIO(p, "xb")))
+    with pytest.raises(OSError, match="No space left"):
+        write_foxglove(src, dst)
+    assert not dst.exists()
+
+
+def test_patterns_of_another_board_are_counted_not_silently_left_out(tmp_path: Path) -> None:
+    """An imported flight of a 64-element board (its geometry not recorded) drawn on the
+    default 120 elements: no tiles, and the note says why."""
+    src = tmp_path / "small.mcap"
+    with open(src, "wb") as f:
+        w = FlightWriter(f)
+        for k in range(3):
+            a = RisApplied(
+                seq=k, hex="F" * 16, t_sent_ns=k, t_applied_ns=k, rtt_ns=0, source="config"
+            )
+            w.add(keys.RIS_APPLIED, a.encode(), k)
+        w.finish()
+    d = write_foxglove(src, tmp_path / "out.mcap")
+    assert "3 patterns not drawn: not of the 120 elements" in d.note
