@@ -46,13 +46,15 @@ def log_key(service: str) -> str:
     return f"{LOG_PREFIX}/{service}"
 
 
+def log_service(topic: str) -> str | None:
+    """The service whose log a topic is (liveris/log/<service>), if it is one."""
+    head, sep, name = topic.rpartition("/")
+    return name if sep and head == LOG_PREFIX and name else None
+
+
 def message_of(topic: str) -> type[Message] | None:
     """The message type a topic (a key without the namespace) carries, if it is ours."""
     cls = MESSAGE_OF_KEY.get(topic)
-    if (
-        cls is None
-        and topic.startswith(LOG_PREFIX + "/")
-        and "/" not in topic[len(LOG_PREFIX) + 1 :]
-    ):
+    if cls is None and log_service(topic) is not None:
         return LogRecord
     return cls

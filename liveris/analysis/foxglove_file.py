@@ -24,6 +24,7 @@ from liveris.kernel.mcap_io import FlightWriter, Recorded, create_new, read_reco
 from liveris.kernel.mcap_lenient import LOST_CHANNEL_PREFIX
 from schemas import keys
 from schemas.base import SchemaError
+from schemas.messages import LogRecord
 from services.view import core
 from services.view.core import Drawn, Painter
 
@@ -113,6 +114,9 @@ def _copy_and_draw(
             msg = cls.decode(m.payload)
         except SchemaError:
             undrawn += 1
+            continue
+        if isinstance(msg, LogRecord) and msg.service != keys.log_service(m.topic):
+            undrawn += 1  # a line under another service's name (docs/security.md)
             continue
         drawn += draw(painter.take(msg, core.own_time_ns(msg) or m.log_time_ns))
     # what the throttle still held: the last pattern of the flight, at its due time

@@ -28,6 +28,7 @@ from liveris.kernel.options import BusOptions
 from liveris.kernel.service import Received, Service
 from schemas import keys
 from schemas.base import SchemaError
+from schemas.messages import LogRecord
 from services.view import core
 from services.view.core import Drawn, Painter, ViewConfig
 
@@ -153,6 +154,9 @@ class ViewService(Service):
                 msg = cls.decode(item.payload)
             except SchemaError as exc:
                 self.malformed(f"{key}: {exc}")
+                return
+            if isinstance(msg, LogRecord) and msg.service != keys.log_service(key):
+                self.malformed(f"{key}: a log record of {msg.service!r}, not of its key's")
                 return
             self._on_message(Received(key, item.payload, item.t_rx_ns, msg))
             return

@@ -16,7 +16,7 @@ import zenoh
 from liveris.kernel.logs import log
 from liveris.kernel.service import Service
 from schemas import keys
-from schemas.messages import McsPose, RisApplied, RisPose, UavState, bits_to_hex
+from schemas.messages import LogRecord, McsPose, RisApplied, RisPose, UavState, bits_to_hex
 from services.recorder.replay import ReplayService, ReplaySettings
 from services.view import core
 from services.view.core import TOPIC_LINK, TOPIC_RIS, TOPIC_TRANSFORMS
@@ -363,3 +363,23 @@ def test_bogus_status_answers_are_counted_and_the_plots_go_on(bus: Bus) -> None:
             assert until(lambda: view.status()["malformed"] >= 102, DEADLINE_S), view.status()
     finally:
         evil.undeclare()
+
+
+def test_a_log_line_under_another_service_s_name_is_refused(bus: Bus) -> None:
+    port = free_port()
+    view = ViewService(core.ViewConfig(port=port, status_period_s=0), bus.options)
+    forged = LogRecord(t_ns=1, service="ris-driver", level="critical", text="board on fire")
+    honest = LogRecord(t_ns=2, service="predictor", level="warning", text="late")
+    with running(view), FoxgloveClient("127.0.0.1", port) as client:
+        deadline = time.monotonic() + DEADLINE_S
+        while core.TOPIC_LOG not in {c["topic"] for c in client.channels.values()}:
+            client.receive(deadline)
+        subs = client.subscribe([core.TOPIC_LOG])
+
+        def again() -> None:
+            bus.put(keys.log_key("predictor"), forged.encode())  # not the predictor's
+            bus.put(keys.log_key("predictor"), honest.encode())
+
+        got = receive_until(client, subs, lambda g: g[core.TOPIC_LOG], deadline, again)
+        assert {e["message"] for e in got[core.TOPIC_LOG]} == {"late"}
+        assert view.status()["malformed"] >= 1

@@ -153,8 +153,14 @@ def test_access_control_lets_each_service_put_exactly_its_outputs() -> None:
         for policy in ac["policies"]:
             if verb in policy["subjects"]:
                 allowed |= {k for rule in policy["rules"] for k in put_rules.get(rule, ())}
-        # its outputs, and its warnings and errors (liveris/log/<service>)
-        mine = (*outputs, f"{keys.LOG_PREFIX}/*")
+        # its outputs, and its own warnings and errors (liveris/log/<service>); a
+        # composite's, its parts' too: no one may write under another's name
+        parts = [
+            p
+            for p, (outs, _) in TOPOLOGY.items()
+            if p != verb and outs and set(outs) <= set(outputs) and spec_of(p).table is not None
+        ]
+        mine = (*outputs, *(keys.log_key(v) for v in (verb, *parts)))
         assert allowed == {k for o in mine for k in (o, f"*/{o}")}, verb
 
 
