@@ -380,6 +380,12 @@ def test_a_log_line_under_another_service_s_name_is_refused(bus: Bus) -> None:
             bus.put(keys.log_key("predictor"), forged.encode())  # not the predictor's
             bus.put(keys.log_key("predictor"), honest.encode())
 
-        got = receive_until(client, subs, lambda g: g[core.TOPIC_LOG], deadline, again)
-        assert {e["message"] for e in got[core.TOPIC_LOG]} == {"late"}
+        def honest_seen(g: dict[str, list[Any]]) -> bool:
+            return any(e["name"] == "predictor" for e in g[core.TOPIC_LOG])
+
+        got = receive_until(client, subs, honest_seen, deadline, again)
+        # the view's own warning about the forgery is there too, as the view's
+        names = {(e["name"], e["message"]) for e in got[core.TOPIC_LOG]}
+        assert ("predictor", "late") in names
+        assert not any(name == "ris-driver" for name, _ in names), names
         assert view.status()["malformed"] >= 1
