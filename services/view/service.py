@@ -21,10 +21,11 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
-from liveris.errors import RunError
+from liveris.errors import UsageError
 from liveris.kernel.declare import ServiceSpec
 from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
+from liveris.kernel.runner import one_line
 from liveris.kernel.service import Received, Service
 from schemas import keys
 from schemas.base import SchemaError
@@ -50,6 +51,23 @@ def _foxglove() -> Any:
     import foxglove
 
     return foxglove
+
+
+# The SDK's reasons a server did not start, in the words of the user's flags.
+_SERVE_REASONS = (
+    ("os error 98", "--port", "in use (another view, or another server on that port?)"),
+    ("os error 99", "--host", "not an address of this host"),
+    ("os error 13", "--port", "permission denied (a port below 1024 needs privileges)"),
+    ("lookup address", "--host", "no such host"),
+)
+
+
+def _serve_failure(host: str, port: int, text: str) -> str:
+    for needle, flag, reason in _SERVE_REASONS:
+        if needle in text:
+            value = port if flag == "--port" else host
+            return f"{flag} {value}: cannot serve Foxglove on {host}:{port}: {reason}"
+    return f"--host {host} --port {port}: cannot serve Foxglove: {one_line(text)}"
 
 
 def _json_object(payload: bytes) -> bool:
@@ -129,9 +147,7 @@ class ViewService(Service):
                 context=self._context,
             )
         except Exception as exc:  # the SDK's own error: a port taken, an address not ours
-            raise RunError(
-                f"cannot serve on {self.config.host}:{self.config.port}: {exc}"
-            ) from None
+            raise UsageError(_serve_failure(self.config.host, self.config.port, str(exc))) from None
         log.info("%s: Foxglove WebSocket on ws://%s:%d", self.name, self.config.host, self.port)
         try:
             super().open()

@@ -211,3 +211,16 @@ def test_a_refused_password_is_not_said_to_be_a_missing_router() -> None:
         "--connect tcp/10.0.0.1:7447: cannot connect: no router answers there, or it "
         "refused the password of 'recorder'"
     )
+
+
+def test_a_view_that_cannot_serve_names_the_flag(held_port: tuple[socket.socket, int]) -> None:
+    _, port = held_port
+    bus = ["--namespace", "nowhere", "--no-multicast-scouting"]
+    line = one_line_exit_2("view", "--port", str(port), *bus)
+    assert line.startswith(f"liveris view: error: --port {port}: cannot serve Foxglove on ")
+    assert line.endswith(": in use (another view, or another server on that port?)")
+    line = one_line_exit_2("view", "--host", "nohost.invalid", *bus)
+    assert line == (
+        "liveris view: error: --host nohost.invalid: cannot serve Foxglove on "
+        "nohost.invalid:8765: no such host"
+    )
