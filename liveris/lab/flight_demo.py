@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import sys
 import threading
 import time
@@ -141,6 +142,10 @@ class _Watch:
             sub.undeclare()
 
 
+def _interrupted(signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def run_demo(plan: DemoPlan) -> int:
     plan.out.mkdir(parents=True, exist_ok=True)
     port = free_port()
@@ -177,6 +182,10 @@ def run_demo(plan: DemoPlan) -> int:
     )
     failed: str | None = None
     recording = plan.out / "flight.mcap"
+    # SIGTERM (a `kill`, a CI timeout) as Ctrl-C: the group below stops its processes
+    # (the recorder finishing the file) instead of leaving them running under init.
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _interrupted) if main else None
     try:
         with ProcessGroup(plan.out / "logs") as group:
             session = zenoh.open(bus.zenoh_config())
@@ -226,6 +235,8 @@ def run_demo(plan: DemoPlan) -> int:
                 for p in group.procs:
                     print(f"--- {p.name} (log {p.log_path})\n{p.log_tail(8)}", file=sys.stderr)
     finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
         router.close()
     if failed:
         print(f"demo: FAILED: {failed}", file=sys.stderr)

@@ -4,6 +4,8 @@ forward propagation beats the last EKF estimate on position error."""
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +17,7 @@ from liveris.kernel.procs import ProcessGroup
 from liveris.kernel.scenarios import get_scenario
 from liveris.lab import flight_demo
 from liveris.lab.flight_demo import DemoPlan, run_demo
+from tests.support import until
 from tests.support.recordings import tiny_flight
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
@@ -109,3 +112,42 @@ def test_demo_fails_loudly_when_a_service_dies(
     )
     assert run_demo(plan) == 1
     assert "demo: FAILED: sim-vna died" in capsys.readouterr().err
+
+
+def test_a_terminated_demo_stops_its_processes(tmp_path: Path) -> None:
+    """kill (SIGTERM) as Ctrl-C: the demo's eight processes were left running."""
+    out = tmp_path / "run"
+    exe = str(Path(sys.executable).with_name("liveris"))
+    proc = subprocess.Popen(
+        [exe, "demo", "--duration", "60", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+
+    def ours() -> list[int]:
+        """Processes whose command line names the demo's folder (its services')."""
+        pids = []
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit() and int(d.name) != proc.pid:
+                try:
+                    if str(out).encode() in (d / "cmdline").read_bytes():
+                        pids.append(int(d.name))
+                except OSError:
+                    continue
+        return pids
+
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:  # the services are starting once the bus is printed
+            if line.startswith("demo: bus "):
+                break
+        assert until(lambda: len(ours()) >= 3, 30), ours()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 130
+        assert until(lambda: not ours(), 15), ours()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for pid in ours():
+            os.kill(pid, signal.SIGKILL)
