@@ -14,6 +14,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from liveris.kernel.backoff import Backoff  # noqa: F401  (the service's, and tests')
 from liveris.kernel.config import MAX_BAUD, MAX_SECONDS, host_port, require_positive
 from liveris.kernel.declare import setting
 from liveris.kernel.frames import GRAVITY_M_S2, V3
@@ -86,25 +87,6 @@ def _is_host_port(text: str) -> bool:
     except ValueError:
         return False
     return True
-
-
-class Backoff:
-    """Seconds to wait before each next attempt to open a device: doubling from
-    ``first_s`` to ``max_s``, and from ``first_s`` again once a link has worked. A
-    device plugged in late is found within a second or two; one never plugged in costs
-    a log line every ``max_s``, not two a second."""
-
-    def __init__(self, first_s: float = 0.5, max_s: float = 8.0) -> None:
-        self.first_s = first_s
-        self.max_s = max_s
-        self.attempt = 0  # failed attempts since the link last worked
-
-    def next_s(self) -> float:
-        self.attempt += 1
-        return min(self.first_s * 2.0 ** (self.attempt - 1), self.max_s)
-
-    def reset(self) -> None:
-        self.attempt = 0
 
 
 # --out forms, as MAVProxy's --out reads them (its udp: is udpout for an output).

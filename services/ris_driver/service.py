@@ -8,7 +8,9 @@ import time
 
 import serial
 
+from liveris.kernel.backoff import Backoff
 from liveris.kernel.declare import ServiceSpec
+from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
 from liveris.kernel.service import Received, Service
 from schemas import keys
@@ -22,7 +24,10 @@ from services.ris_driver.core import (
 )
 
 NAME = "ris-driver"
-REOPEN_S = 0.5  # how often a vanished serial device is looked for again
+# A board not there (yet) is looked for after 0.5, 1, 2, 4, then every 8 s; a port that
+# worked and vanished (a USB glitch) from 0.5 s again.
+REOPEN_FIRST_S = 0.5
+REOPEN_MAX_S = 8.0
 
 
 class RisDriverService(Service):
@@ -44,6 +49,8 @@ class RisDriverService(Service):
         self.port: serial.Serial | None = None
         self.subscribe_configs = subscribe_configs
         self._line = threading.Lock()
+        self.backoff = Backoff(REOPEN_FIRST_S, REOPEN_MAX_S)
+        self._retry_s = REOPEN_FIRST_S
         self._wake = threading.Event()  # a command went out, or a config came in
         self._sent_ns: int | None = None  # when the command in flight was written
         self._write_error: Exception | None = None
@@ -86,13 +93,34 @@ class RisDriverService(Service):
                 write_timeout=1.0,
             )
         except (serial.SerialException, OSError) as exc:
-            self.error(f"cannot open {self.config.device}: {exc}")
+            self._open_failed(str(exc))
             return False
+        self.backoff.reset()  # from REOPEN_FIRST_S again when this one goes
         with self._line:
             self.port = port
             if self.config.query_on_start:
                 self._query_pattern()
         return True
+
+    def _open_failed(self, why: str) -> None:
+        """One log line per attempt, with the wait before the next (Service.error thins
+        them out after ten: a board plugged in an hour later must still show)."""
+        self._retry_s = self.backoff.next_s()
+        text = f"cannot open {self.config.device}: {why}"
+        with self._lock:
+            self.counters.errors += 1
+            self.counters.last_error = text
+        log.warning(
+            "%s: %s (attempt %d; again in %g s)",
+            self.name,
+            text,
+            self.backoff.attempt,
+            self._retry_s,
+        )
+
+    def pause(self, seconds: float) -> None:
+        """The wait between attempts (a test's own clock replaces it)."""
+        self.stop.wait(seconds)
 
     def _lost_port(self, exc: Exception) -> None:
         self.error(f"{self.config.device}: {exc}; reopening")
@@ -193,7 +221,7 @@ class RisDriverService(Service):
         # published: the board holds that pattern, and the record must say so.
         while not self.stop.is_set() or self._sent_ns is not None:
             if self.port is None and not self._open_port():
-                self.stop.wait(REOPEN_S)
+                self.pause(self._retry_s)
                 continue
             try:
                 with self._line:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+from pathlib import Path
 
 import pytest
 import serial
@@ -339,3 +340,35 @@ def test_driver_refuses_configs_from_the_future_and_the_past(bus: Bus) -> None:
             st = svc.status()
             assert (st["future"], st["stale"], st["malformed"]) == (20, 20, 0)
             assert not board.log.latched  # nothing reached the board
+
+
+def test_a_board_not_there_yet_is_looked_for_with_back_off(
+    bus: Bus, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Looked for after 0.5, 1, 2, 4, then every 8 s, one log line each (it was every
+    0.5 s, its lines thinned out after ten). The waits are the test's own."""
+    link = tmp_path / "ttyRIS"  # a udev name, there once the cable is in
+    svc = RisDriverService(DriverConfig(device=str(link)), bus.options)
+    waits: list[float] = []
+    boards: list[FakeRisBoard] = []
+
+    def pause(seconds: float) -> None:
+        waits.append(seconds)
+        if len(waits) == 7:  # plugged in during the seventh wait
+            boards.append(FakeRisBoard().__enter__())
+            link.symlink_to(boards[0].device)
+
+    svc.pause = pause  # type: ignore[method-assign]
+    caplog.set_level("WARNING", logger="liveris")
+    try:
+        with running(svc):
+            assert until(lambda: svc.port is not None, 10.0)
+            assert svc.backoff.attempt == 0  # the port works: from 0.5 s again next time
+    finally:
+        for b in boards:
+            b.close()
+    assert waits == [0.5, 1.0, 2.0, 4.0, 8.0, 8.0, 8.0]
+    lines = [r.getMessage() for r in caplog.records if "cannot open" in r.getMessage()]
+    assert len(lines) == 7, lines
+    assert lines[0].startswith(f"ris-driver: cannot open {link}: ")
+    assert lines[0].endswith("(attempt 1; again in 0.5 s)")
