@@ -3,6 +3,9 @@ each service as its own process)."""
 
 import sys
 
-from liveris.apps.cli import main
+try:  # the command's imports take a tenth of a second in which Ctrl-C may come
+    from liveris.apps.cli import main
+except KeyboardInterrupt:
+    sys.exit(130)  # liveris.kernel.runner.EXIT_INTERRUPTED, not imported yet
 
 sys.exit(main())

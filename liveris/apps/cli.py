@@ -18,7 +18,7 @@ from liveris.apps.registry import SERVICES, spec_of
 from liveris.errors import RunError, UsageError
 from liveris.kernel.config import exists, file_in_the_way, is_file
 from liveris.kernel.declare import flag_of, flags_of, from_args
-from liveris.kernel.runner import add_service_arguments, guarded, run
+from liveris.kernel.runner import EXIT_INTERRUPTED, add_service_arguments, guarded, run
 
 if TYPE_CHECKING:
     from services.predictor.core import PredictorConfig
@@ -816,7 +816,10 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = parse_args(sys.argv[1:] if argv is None else argv)
+    try:  # building the parser imports every service: a second in which Ctrl-C comes
+        args = parse_args(sys.argv[1:] if argv is None else argv)
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
     func: Callable[[argparse.Namespace], int] = args.func
     return guarded(args.command, lambda: func(args), zenoh_log=getattr(args, "zenoh_log", False))
 

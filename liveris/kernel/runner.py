@@ -140,11 +140,11 @@ def guarded(command: str, fn: Callable[[], int], zenoh_log: bool = False) -> int
     # that does not stop is diagnosed (ProcessGroup does it before SIGKILL).
     with contextlib.suppress(OSError, ValueError):  # stderr without a file (in tests)
         faulthandler.register(signal.SIGUSR1, all_threads=True)
-    if zenoh_log:
-        init_zenoh_log()
-    import zenoh
+    import zenoh  # loaded already, by the parser's imports
 
-    try:
+    try:  # a Ctrl-C from here on is an interruption, not a traceback
+        if zenoh_log:
+            init_zenoh_log()
         return fn()
     except LiverisError as exc:
         print(f"liveris {command}: error: {one_line(str(exc))}", file=sys.stderr)
@@ -167,5 +167,8 @@ def main(spec: ServiceSpec[Any], argv: Sequence[str] | None = None) -> int:
     """``python -m services.<name>``: this one service."""
     parser = argparse.ArgumentParser(prog=f"liveris {spec.verb}", description=spec.summary)
     add_service_arguments(parser, spec)
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
     return guarded(spec.verb, lambda: run(spec, args), zenoh_log=True)

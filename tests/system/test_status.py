@@ -295,3 +295,35 @@ def test_hz_reports_the_rate_of_a_key(router: tuple[list[str], BusOptions]) -> N
     assert last[-2:] == ["window", "20"], out
     rate_hz, min_s, max_s = float(last[3]), float(last[6]), float(last[9])
     assert 0 <= min_s <= max_s and min_s <= 1 / rate_hz <= max_s, out
+
+
+def _maps(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/maps").read_text()
+    except OSError:  # gone
+        return "gone"
+
+
+@pytest.mark.parametrize("command", [["status"], ["echo", "misc/x"]])
+def test_ctrl_c_while_the_parser_is_built_is_no_traceback(command: list[str]) -> None:
+    """Building the parser imports every service (a second on a Pi) before the command's
+    guard: a Ctrl-C then was a KeyboardInterrupt traceback. numpy is first loaded there
+    (the CLI module does not import it), so its library in the process's maps says the
+    parser is being built."""
+    proc = subprocess.Popen(
+        [*LIVERIS, *command, "--namespace", f"c{uuid.uuid4().hex[:6]}", "--no-multicast-scouting"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        assert until(lambda: "_multiarray_umath" in _maps(proc.pid), 30)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert "Traceback" not in err, err
+    assert proc.returncode in (0, 130), (proc.returncode, err)
