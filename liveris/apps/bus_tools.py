@@ -17,6 +17,7 @@ from typing import Any
 
 from liveris.errors import RunError, UsageError
 from liveris.kernel.options import BusOptions
+from liveris.kernel.runner import one_line
 
 # Who `liveris status` is to a secure router: the operator, whose account may query
 # every service's status and liveliness (deploy/zenoh/router-secure.json5).
@@ -102,6 +103,7 @@ def _show(census: Any, bus: BusOptions, expected: list[str], as_json: bool) -> N
     from schemas import keys
 
     if as_json:
+        _say_skipped(census.skipped)
         alive = sorted(bus.key(f"{keys.ALIVE_PREFIX}/{n}") for n in census.alive)
         statuses = [census.statuses[n] for n in sorted(census.statuses)]
         print(
@@ -112,6 +114,18 @@ def _show(census: Any, bus: BusOptions, expected: list[str], as_json: bool) -> N
         )
         return
     print("\n".join(status_table(census.alive, census.statuses, expected)))
+    _say_skipped(census.skipped)
+
+
+def _say_skipped(skipped: dict[str, str]) -> None:
+    """One line on stderr for the replies that were no service's status: a foreign or
+    hostile node is named, and does not take the table (or a health check) down."""
+    if skipped:
+        what = "; ".join(f"{key}: {why}" for key, why in sorted(skipped.items()))
+        print(
+            f"liveris status: skipped {len(skipped)} status replies: {one_line(what)}",
+            file=sys.stderr,
+        )
 
 
 COLUMNS = (
@@ -132,25 +146,27 @@ def status_table(
     alive: Iterable[str], statuses: dict[str, dict[str, Any]], expected: Iterable[str] = ()
 ) -> list[str]:
     """The status as a terminal table: one row per service, its own details after
-    the counters (the driver's board round trip and fallback), its last error below."""
+    the counters (the driver's board round trip and fallback), its last error below.
+    Every string from the bus is made printable: a name or an error holding escape
+    codes or a newline would clear the terminal or forge a row."""
     alive = set(alive)
     names = sorted(alive | set(statuses) | set(expected))
-    lines = ["alive: " + (", ".join(sorted(alive)) or "none")]
+    lines = ["alive: " + (", ".join(one_line(n) for n in sorted(alive)) or "none")]
     lines.append(" ".join(f"{h:>{w}s}" if i else f"{h:{w}s}" for i, (h, w) in enumerate(COLUMNS)))
     for name in names:
         st = statuses.get(name)
         if st is None:
             what = "alive, no status answer" if name in alive else "MISSING"
-            lines.append(f"{name:16s} {what}")
+            lines.append(f"{one_line(name):16s} {what}")
             continue
         cells = [
             _hz(st.get("rate_in_hz")),
             _hz(st.get("rate_out_hz")),
             _age(st.get("last_in_age_s")),
             _age(st.get("last_out_age_s")),
-            *(str(st.get(k, 0)) for k in ("dropped", "lost", "malformed", "refused", "errors")),
+            *(_count(st.get(k, 0)) for k in ("dropped", "lost", "malformed", "refused", "errors")),
         ]
-        row = f"{name:16s} " + " ".join(
+        row = f"{one_line(name):16s} " + " ".join(
             f"{c:>{w}s}" for c, (_, w) in zip(cells, COLUMNS[1:], strict=True)
         )
         if name not in alive:
@@ -159,39 +175,54 @@ def status_table(
             row += "  " + detail
         lines.append(row)
         if st.get("last_error"):
-            lines.append(f"{'':16s} last error: {st['last_error']}")
+            lines.append(f"{'':16s} last error: {one_line(str(st['last_error']))}")
     return lines
 
 
+def _number(v: object) -> bool:
+    # bool is an int to Python, and a status's true is no figure
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
 def _hz(v: object) -> str:
-    return "-" if not isinstance(v, int | float) else f"{v:.1f}"
+    return f"{v:.1f}" if _number(v) else "-"
 
 
 def _age(v: object) -> str:
     """Seconds since the last message, or - when there was none."""
-    if not isinstance(v, int | float):
+    if not _number(v):
         return "-"
-    return f"{v * 1e3:.0f}ms" if v < 1 else f"{v:.1f}s"
+    return f"{v * 1e3:.0f}ms" if v < 1 else f"{v:.1f}s"  # type: ignore[operator]
+
+
+def _count(v: object) -> str:
+    return str(v) if isinstance(v, int) and not isinstance(v, bool) else "?"
+
+
+def _ms(v: object) -> str:
+    return f"{v:.1f}" if _number(v) else "-"
 
 
 def _details(st: dict[str, Any]) -> str:
-    """What one service alone reports that an operator looks for."""
+    """What one service alone reports that an operator looks for; any value of any
+    type (a foreign or older node's), numbers alone formatted as numbers."""
     out = []
     if "board_rtt_last_ms" in st:  # the driver: its board and its fallback
-        rtt, p50 = st.get("board_rtt_last_ms"), st.get("board_rtt_p50_ms")
+        rtt = st["board_rtt_last_ms"]
         out.append(
-            "board rtt -"
-            if rtt is None
-            else f"board rtt {rtt:.1f} ms (median {p50:.1f}, max {st['board_rtt_max_ms']:.1f})"
+            f"board rtt {_ms(rtt)} ms (median {_ms(st.get('board_rtt_p50_ms'))}, "
+            f"max {_ms(st.get('board_rtt_max_ms'))})"
+            if _number(rtt)
+            else "board rtt -"
         )
-        out.append("fallback ON" if st.get("fallback_active") else "fallback off")
-        out.append(f"fallbacks {st.get('fallbacks', 0)}")
+        out.append("fallback ON" if st.get("fallback_active") is True else "fallback off")
+        out.append(f"fallbacks {_count(st.get('fallbacks', 0))}")
         if st.get("connected") is False:
             out.append("board NOT CONNECTED")
     if "clock_source" in st:  # mav-ingest
-        out.append(f"clock {st['clock_source']}")
+        out.append(f"clock {one_line(str(st['clock_source']))}")
     if "out" in st and isinstance(st["out"], str):  # the recorder's file
-        out.append(st["out"])
+        out.append(one_line(st["out"]))
     return ", ".join(out)
 
 
@@ -206,7 +237,9 @@ def _subscribe(args: argparse.Namespace) -> tuple[BusOptions, str]:
 
 def _decode(rel_key: str, payload: bytes) -> tuple[Any, str | None]:
     """(what to print, why it is malformed or None): a key of schemas.keys decoded and
-    validated by its message type, other JSON as it is, anything else as text."""
+    validated by its message type; on any other key strict JSON as it is, else UTF-8
+    text as a JSON string (escaped, so no control code reaches the terminal), else
+    malformed. NaN, 1e999 and nesting too deep for json are no strict JSON."""
     from schemas import keys
     from schemas.base import SchemaError
 
@@ -219,9 +252,22 @@ def _decode(rel_key: str, payload: bytes) -> tuple[Any, str | None]:
         except RecursionError:
             return None, f"{cls.__name__}: nested too deep"
     try:
-        return json.loads(payload), None
-    except ValueError:
-        return payload.decode("utf-8", "replace"), None
+        msg = json.loads(payload)
+        json.dumps(msg, allow_nan=False)  # what echo prints must parse again
+        return msg, None
+    except (ValueError, RecursionError):
+        pass
+    try:
+        return payload.decode("utf-8"), None
+    except UnicodeDecodeError:
+        return None, f"neither JSON nor UTF-8 text ({len(payload)} bytes)"
+
+
+def _line(rel_key: str, msg: Any, wildcard: bool) -> str:
+    """One JSON line; ValueError or RecursionError when it cannot be one."""
+    return json.dumps(
+        {"key": rel_key, "message": msg} if wildcard else msg, allow_nan=False, default=str
+    )
 
 
 def cmd_echo(args: argparse.Namespace) -> int:
@@ -243,6 +289,13 @@ def cmd_echo(args: argparse.Namespace) -> int:
         try:
             while args.count is None or printed < args.count:
                 left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0 and args.count is None:
+                    # a time box, not a promise of samples: how many came is the answer
+                    print(
+                        f"liveris echo: {printed} samples of {key} in {args.timeout:g} s",
+                        file=sys.stderr,
+                    )
+                    break
                 if left is not None and left <= 0:
                     raise RunError(
                         f"{printed} of {args.count} samples of {key} in {args.timeout:g} s"
@@ -252,11 +305,19 @@ def cmd_echo(args: argparse.Namespace) -> int:
                     continue
                 rel, payload = item
                 msg, bad = _decode(rel, payload)
-                if bad is not None:
-                    print(f"liveris echo: {rel}: malformed: {bad}", file=sys.stderr)
+                if bad is None:
+                    try:
+                        line = _line(rel, msg, wildcard)
+                    except (ValueError, RecursionError) as exc:
+                        bad = f"cannot be printed as JSON: {type(exc).__name__}"
+                if bad is not None:  # said, not printed, not counted; echo goes on
+                    print(
+                        f"liveris echo: {one_line(rel)}: malformed: {one_line(bad)}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                     continue
-                line = {"key": rel, "message": msg} if wildcard else msg
-                print(json.dumps(line, allow_nan=False, default=str), flush=True)
+                print(line, flush=True)
                 printed += 1
         except KeyboardInterrupt:
             pass
@@ -294,9 +355,10 @@ def cmd_hz(args: argparse.Namespace) -> int:
                 next_at += args.interval
                 with lock:
                     stats = periods.stats()
+                reports += 1  # a silent key is reported too: --reports N ends after N
                 if stats is None:
-                    if not got.is_set():
-                        print(f"{key}: no samples yet", flush=True)
+                    why = "one sample, no period yet" if got.is_set() else "no samples yet"
+                    print(f"{key}: {why}", flush=True)
                     continue
                 print(
                     f"{key}: average rate {stats.rate_hz:.3f} Hz  min {stats.min_s:.6f} s  "
@@ -304,7 +366,6 @@ def cmd_hz(args: argparse.Namespace) -> int:
                     f"window {stats.window}",
                     flush=True,
                 )
-                reports += 1
         except KeyboardInterrupt:
             pass
         finally:
@@ -354,7 +415,10 @@ def add_commands(sub: Any) -> None:
     add_bus_arguments(p)
     p.add_argument("--count", type=int, default=None, help="stop after N samples")
     p.add_argument(
-        "--timeout", type=seconds, default=None, help="exit 1 if --count samples took longer"
+        "--timeout",
+        type=seconds,
+        default=None,
+        help="exit 1 if --count samples took longer; without --count, stop after it",
     )
     p.set_defaults(func=cmd_echo)
 

@@ -36,6 +36,8 @@ SETTLE_S = 0.3
 class Census:
     alive: set[str] = field(default_factory=set)  # names of the tokens seen
     statuses: dict[str, dict[str, Any]] = field(default_factory=dict)  # by service
+    # Replies that are no service's status, by their key: why each was left out
+    skipped: dict[str, str] = field(default_factory=dict)
 
     def missing(self, expected: Iterable[str]) -> list[str]:
         """Expected services with no token, or no status answer."""
@@ -109,8 +111,12 @@ def take_census(
             asked_at = watch.settle(start, settle_s, expected, deadline)
             left = max(0.05, deadline - time.monotonic())
             census.alive = _tokens(session, watch, left) | watch.alive
-            for st in _statuses(session, bus, census.alive - set(census.statuses), left):
-                census.statuses[str(st.get("service", "?"))] = st
+            names = census.alive - set(census.statuses)
+            for key, st, why in _statuses(session, bus, names, left):
+                if st is None:
+                    census.skipped[key] = why
+                else:
+                    census.statuses[st["service"]] = st
             if time.monotonic() >= deadline:
                 return census
             with watch.cond:
@@ -130,15 +136,17 @@ def _tokens(session: zenoh.Session, watch: _Watch, timeout_s: float) -> set[str]
 
 def _statuses(
     session: zenoh.Session, bus: BusOptions, names: set[str], timeout_s: float
-) -> list[dict[str, Any]]:
-    """The status of each named service, or of all when none is named yet (the
-    services without a token answer too: the caller shows them)."""
+) -> list[tuple[str, dict[str, Any] | None, str]]:
+    """(key, status, "") for each reply that is the status of the service it names
+    (the services without a token answer too: the caller shows them), (key, None, why)
+    for any other: a node that answers under another's key, or not in JSON, must not
+    pass for it nor stop the census (services/view/service.py reads them alike)."""
     selector = (
         bus.key(f"{keys.STATUS_PREFIX}/**")
         if not names or len(names) > 1
         else bus.key(f"{keys.STATUS_PREFIX}/{next(iter(names))}")
     )
-    out = []
+    out: list[tuple[str, dict[str, Any] | None, str]] = []
     for reply in session.get(
         selector,
         timeout=timeout_s,
@@ -147,10 +155,15 @@ def _statuses(
     ):
         if reply.ok is None:
             continue
+        key = bus.strip(str(reply.ok.key_expr))
         try:
             st = json.loads(reply.ok.payload.to_bytes())
-        except ValueError:
-            continue  # not a liveris status: someone else's queryable under our key
-        if isinstance(st, dict):
-            out.append(st)
+        except (ValueError, RecursionError):  # not JSON, not UTF-8, nested too deep
+            out.append((key, None, "not JSON"))
+            continue
+        name = st.get("service") if isinstance(st, dict) else None
+        if not isinstance(name, str) or key != f"{keys.STATUS_PREFIX}/{name}":
+            out.append((key, None, "not the status of the service it names"))
+            continue
+        out.append((key, st, ""))
     return out

@@ -297,6 +297,147 @@ def test_hz_reports_the_rate_of_a_key(router: tuple[list[str], BusOptions]) -> N
     assert 0 <= min_s <= max_s and min_s <= 1 / rate_hz <= max_s, out
 
 
+# --- hostile and foreign input --------------------------------------------------------
+def _reply_with(session: zenoh.Session, options: BusOptions, name: str, payload: bytes) -> list:
+    """A node's token and a status queryable under liveris/status/<name> answering
+    ``payload``, whatever it is."""
+    key = options.key(f"liveris/status/{name}")
+    return [
+        session.declare_queryable(key, lambda q: q.reply(key, payload)),
+        session.liveliness().declare_token(options.key(f"liveris/alive/{name}")),
+    ]
+
+
+def test_status_shows_foreign_replies_escaped_and_skips_those_not_their_own(
+    router: tuple[list[str], BusOptions],
+) -> None:
+    """A driver-like reply with a null median and a string max raised TypeError, a
+    deeply nested one RecursionError, escape codes reached the terminal raw, and a
+    node answering under its own key as "predictor" took the predictor's row."""
+    flags, options = router
+    driver = {
+        "service": "ris-driver",
+        "board_rtt_last_ms": 3.0,
+        "board_rtt_p50_ms": None,
+        "board_rtt_max_ms": "x",
+        "fallbacks": [1],
+        "dropped": "\x1b[2J",
+        "rate_in_hz": True,
+        "last_error": "oops\x1b[2J\nris-driver forged row",
+    }
+    with open_session(options) as session:
+        entities = [
+            *_reply_with(session, options, "ris-driver", json.dumps(driver).encode()),
+            *_reply_with(session, options, "shadow", b'{"service": "predictor"}'),
+            *_reply_with(session, options, "deep", b"[" * 100000 + b"]" * 100000),
+        ]
+        try:
+            table = status(*flags, "--expect", "ris-driver", "--timeout", "1")
+            as_json = status(*flags, "--json", "--expect", "ris-driver", "--timeout", "1")
+        finally:
+            for entity in entities:
+                entity.undeclare()
+    for r in (table, as_json):
+        assert r.returncode == 0, (r.stdout, r.stderr)
+        assert "Traceback" not in r.stderr
+        assert r.stderr.splitlines() == [
+            "liveris status: skipped 2 status replies: liveris/status/deep: not JSON; "
+            "liveris/status/shadow: not the status of the service it names"
+        ], r.stderr
+    assert [s["service"] for s in json.loads(as_json.stdout)["status"]] == ["ris-driver"]
+    assert "\x1b" not in table.stdout
+    lines = table.stdout.splitlines()
+    assert lines[0] == "alive: deep, ris-driver, shadow"
+    rows = lines[2:]
+    assert [ln.split()[0] for ln in rows] == ["deep", "ris-driver", "last", "shadow"], rows
+    assert rows[0].split(None, 1)[1] == "alive, no status answer"
+    # in_hz "-" (true is no rate), the counters "?" (not integers) or 0 (absent)
+    cells = rows[1].split()
+    assert cells[1:10] == ["-", "-", "-", "-", "?", "0", "0", "0", "0"], cells
+    assert "board rtt 3.0 ms (median -, max -), fallback off, fallbacks ?" in rows[1]
+    assert rows[2].strip() == "last error: oops\\x1b[2J\\nris-driver forged row"
+    assert "predictor" not in table.stdout
+
+
+def _strict(text: str) -> object:
+    def refuse(constant: str) -> None:
+        raise AssertionError(f"not strict JSON: {constant}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_echo_goes_on_past_samples_json_cannot_print(
+    router: tuple[list[str], BusOptions],
+) -> None:
+    """On keys without a message type NaN, 1e999 and deep nesting raised ValueError or
+    RecursionError: now text is printed as a JSON string, bytes that are no text are one
+    line on stderr, and echo goes on."""
+    flags, options = router
+    proc = subprocess.Popen(
+        [*LIVERIS, "echo", "**", *flags, "--count", "5", "--timeout", "30"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deep = "[" * 100000 + "]" * 100000
+    with open_session(options) as session:
+        misc = session.declare_publisher(options.key("misc/x"))
+        mode = session.declare_publisher(options.key("ris/mode"))
+        _matched(misc, proc)
+        _matched(mode, proc)
+        misc.put(b"NaN")
+        misc.put(b"[1e999]")
+        misc.put(deep.encode())
+        misc.put(b"\xff\x00\x1b[2J")  # no UTF-8: not printed, not counted
+        mode.put(b'{"mode": NaN}')
+        misc.put(b'{"a": [1, "\\u001b"]}')
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
+    assert [_strict(line) for line in out.splitlines()] == [
+        {"key": "misc/x", "message": "NaN"},
+        {"key": "misc/x", "message": "[1e999]"},
+        {"key": "misc/x", "message": deep},
+        {"key": "ris/mode", "message": '{"mode": NaN}'},
+        {"key": "misc/x", "message": {"a": [1, "\x1b"]}},
+    ]
+    assert "\x1b" not in out
+    assert err.splitlines() == [
+        "liveris echo: misc/x: malformed: neither JSON nor UTF-8 text (6 bytes)"
+    ]
+
+
+def test_echo_with_a_timeout_and_no_count_stops_after_it(
+    router: tuple[list[str], BusOptions],
+) -> None:
+    """It exited 1 with "0 of None samples": a time box alone is no failure."""
+    flags, _ = router
+    r = subprocess.run(
+        [*LIVERIS, "echo", "misc/x", *flags, "--timeout", "0.5"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == ""
+    assert r.stderr.splitlines() == ["liveris echo: 0 samples of misc/x in 0.5 s"]
+
+
+def test_hz_of_a_silent_key_reports_so_and_stops_after_its_reports(
+    router: tuple[list[str], BusOptions],
+) -> None:
+    """It never exited: a report of no samples did not count."""
+    flags, _ = router
+    r = subprocess.run(
+        [*LIVERIS, "hz", "misc/x", *flags, "--interval", "0.1", "--reports", "2"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines() == ["misc/x: no samples yet"] * 2
+
+
 def _maps(pid: int) -> str:
     try:
         return Path(f"/proc/{pid}/maps").read_text()
