@@ -93,6 +93,21 @@ class GroundLink:
             out.append(data)
         return out
 
+    def discard(self) -> int:
+        """Drop everything queued, however much (the link to the flight controller was
+        down: an arm from seconds ago must not be sent now); how many datagrams."""
+        n = 0
+        while True:
+            try:
+                self.sock.recv(1)  # a datagram is taken whole whatever the size asked
+            except BlockingIOError:
+                return n
+            except OSError as exc:  # an ICMP error reported on a later receive
+                self.errors += 1
+                self.last_error = exc.strerror or str(exc)
+                continue
+            n += 1
+
     def status(self) -> dict[str, Any]:
         return {
             "out": str(self.output),

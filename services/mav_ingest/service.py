@@ -191,7 +191,7 @@ class MavIngestService(Service):
         self.acked.clear()
         self.requested_at.clear()
         for link in self.links:  # an arm or a mode sent seconds ago is not sent now
-            self.stats["upstream_discarded"] += len(link.receive())
+            self.stats["upstream_discarded"] += link.discard()
         return True
 
     def _open_failed(self, why: str) -> None:

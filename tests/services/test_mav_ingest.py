@@ -628,6 +628,46 @@ def test_udpin_answers_whoever_sent_last(bus: Bus) -> None:
             assert svc.status()["outputs"][0]["peer"] == f"127.0.0.1:{gcs.getsockname()[1]}"
 
 
+def test_nothing_a_station_sent_during_an_outage_reaches_the_new_link(bus: Bus, tmp_path) -> None:
+    """The flight controller's link goes down; the station goes on sending (100
+    heartbeats, more than one wake takes, then an ARM). When the link is back, none of
+    it reaches the flight controller: the ARM is seconds old. What the station sends
+    after the reopen does reach it."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    link = tmp_path / "ttyFC"
+    gcs = _GroundStation()
+    first = FakeFlightController(script).__enter__()
+    link.symlink_to(first.device)
+    config = IngestConfig(device=str(link), out=(f"udpout:127.0.0.1:{gcs.port}",))
+    svc = MavIngestService(config, bus.options)
+    station = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+    heartbeat = station.heartbeat_encode(6, 8, 0, 0, 4).pack(station)
+    arm = station.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(station)
+    later = station.param_set_encode(1, 1, b"SYSID_MYGCS", 250.0, 9).pack(station)
+    tap = _Tap()
+    with running(svc):
+        assert until(lambda: gcs.source is not None and svc.target is not None, 5.0)
+        first.close()  # the cable is pulled
+        link.unlink()
+        assert until(lambda: svc.conn is None, 5.0)
+        assert gcs.source is not None
+        for _ in range(100):
+            gcs.sock.sendto(heartbeat, gcs.source)
+        gcs.sock.sendto(arm, gcs.source)  # on loopback: queued once sendto returns
+        with FakeFlightController(script, transport=tap):
+            link.symlink_to(tap.device)
+            # reopened, then the new flight controller's heartbeat
+            assert until(lambda: svc.stats["reopened"] == 2 and svc.target is not None, 10.0)
+            gcs.sock.sendto(later, gcs.source)
+            # one socket, in order: once this is through, anything older would be too
+            assert until(lambda: later in tap.read_bytes, 5.0)
+            discarded = svc.stats["upstream_discarded"]
+    gcs.close()
+    assert arm not in tap.read_bytes and heartbeat not in tap.read_bytes
+    assert discarded == 101
+
+
 def test_a_device_not_there_yet_is_looked_for_with_back_off(
     bus: Bus, tmp_path, caplog: pytest.LogCaptureFixture
 ) -> None:
