@@ -107,6 +107,38 @@ class Backoff:
         self.attempt = 0
 
 
+# The longest MAVLink 2 frame: a 255-byte payload, 10 header, 2 CRC, 13 signature bytes.
+MAX_FRAME_BYTES = 280
+# A ground station sends a frame (or a few) per datagram: anything bigger is no station's.
+MAX_UPSTREAM_DATAGRAM_BYTES = 2048
+
+
+class UpstreamBudget:
+    """The bytes the serial line to the flight controller can take now: a token bucket
+    filled at the line's rate (``baud / 10``, 8N1), holding at most ``window_s`` of it
+    and at least one largest frame. A datagram that does not fit is dropped, so what
+    goes up never outruns the line, and a write never waits in the kernel's full output
+    buffer longer than ``window_s``: the loop that writes also reads the flight
+    controller (docs/mavlink.md, Ground stations)."""
+
+    def __init__(self, baud: int, window_s: float) -> None:
+        self.bytes_per_s = baud / 10.0
+        self.capacity_bytes = max(float(MAX_FRAME_BYTES), self.bytes_per_s * window_s)
+        self.tokens_bytes = self.capacity_bytes
+        self._t_s: float | None = None
+
+    def take(self, n_bytes: int, now_s: float) -> bool:
+        """Whether ``n_bytes`` may be written at ``now_s`` (monotonic), counting them."""
+        if self._t_s is not None:
+            filled = self.tokens_bytes + max(0.0, now_s - self._t_s) * self.bytes_per_s
+            self.tokens_bytes = min(self.capacity_bytes, filled)
+        self._t_s = now_s
+        if n_bytes > self.tokens_bytes:
+            return False
+        self.tokens_bytes -= n_bytes
+        return True
+
+
 # --out forms, as MAVProxy's --out reads them (its udp: is udpout for an output).
 OUTPUT_KINDS: dict[str, Literal["udpout", "udpin"]] = {
     "udpout": "udpout",

@@ -15,7 +15,7 @@ from collections.abc import Iterable
 from typing import Any
 
 from liveris.errors import UsageError
-from services.mav_ingest.core import Output
+from services.mav_ingest.core import MAX_UPSTREAM_DATAGRAM_BYTES, Output
 
 # Datagrams taken from one station per wake-up, so that a flood from a ground station
 # cannot keep the loop from the flight controller's next frames.
@@ -48,8 +48,10 @@ class GroundLink:
         self.sent = 0  # datagrams
         self.dropped = 0  # a full socket buffer, or no station yet on a udpin
         self.errors = 0  # any other failed send (no route to the host ...)
-        self.received = 0  # datagrams passed on to the flight controller
+        self.received = 0  # datagrams taken from the station for the flight controller
+        self.upstream_dropped = 0  # of those, over what the line could take (UpstreamBudget)
         self.foreign = 0  # datagrams from another address than the station's
+        self.oversize = 0  # over MAX_UPSTREAM_DATAGRAM_BYTES: no station's frames
         self.last_error: str | None = None
 
     def fileno(self) -> int:
@@ -89,6 +91,9 @@ class GroundLink:
                 # anyone who finds it, and what comes in goes to the flight controller
                 self.foreign += 1
                 continue
+            if len(data) > MAX_UPSTREAM_DATAGRAM_BYTES:
+                self.oversize += 1
+                continue
             self.received += 1
             out.append(data)
         return out
@@ -117,6 +122,8 @@ class GroundLink:
             "errors": self.errors,
             "received": self.received,
             "foreign": self.foreign,
+            "oversize": self.oversize,
+            "upstream_dropped": self.upstream_dropped,
             "last_error": self.last_error,
         }
 

@@ -39,6 +39,7 @@ from services.mav_ingest.core import (
     ClockSync,
     IngestConfig,
     StateAssembler,
+    UpstreamBudget,
     parse_device,
 )
 from services.mav_ingest.framing import FrameSync
@@ -90,6 +91,8 @@ class MavIngestService(Service):
         self.clock = ClockSync()
         self.assembler = StateAssembler(self.clock)
         self.conn: Any = None
+        self.budget: UpstreamBudget | None = None  # a serial line's; a network takes all
+        self._first_link = 0  # whose datagrams go up first this wake: each in turn
         self.target: tuple[int, int] | None = None  # (system, component) of the FC
         self.last_heartbeat = 0.0
         self.last_stream = 0.0
@@ -190,6 +193,8 @@ class MavIngestService(Service):
         self.target = None
         self.acked.clear()
         self.requested_at.clear()
+        if device.kind == "serial":
+            self.budget = UpstreamBudget(device.baud or c.baud, RECV_TIMEOUT_S)
         for link in self.links:  # an arm or a mode sent seconds ago is not sent now
             self.stats["upstream_discarded"] += link.discard()
         return True
@@ -355,10 +360,21 @@ class MavIngestService(Service):
             # after the states those bytes completed went out: never on their path
             for link in self.links:
                 link.send(chunk for chunk, _ in segments)
-        for link in self.links:
-            if link in ready:
-                for datagram in link.receive():
+        self._forward_up(conn, ready)
+
+    def _forward_up(self, conn: Any, ready: list[Any]) -> None:
+        """What the stations sent, to the flight controller, as much as the line takes
+        (a flooding station first in the list would otherwise leave none for the next)."""
+        n = len(self.links)
+        self._first_link = (self._first_link + 1) % n if n else 0
+        for link in self.links[self._first_link :] + self.links[: self._first_link]:
+            if link not in ready:
+                continue
+            for datagram in link.receive():
+                if self.budget is None or self.budget.take(len(datagram), time.monotonic()):
                     conn.write(datagram)
+                else:
+                    link.upstream_dropped += 1
 
     def _receive(self, conn: Any) -> list[tuple[bytes, bool]]:
         """The bytes read from the link, through the resynchronising framer."""

@@ -603,6 +603,69 @@ def test_a_full_socket_buffer_drops_the_datagram_and_counts_it() -> None:
     assert (link.sent, link.dropped, link.errors) == (0, 2, 0)
 
 
+def test_the_upstream_budget_is_what_the_line_carries() -> None:
+    """57600 baud, 8N1: 5760 bytes a second; 50 ms of it is 288 bytes, at least a
+    280-byte frame. Each number below is that arithmetic by hand."""
+    from services.mav_ingest.core import UpstreamBudget
+
+    b = UpstreamBudget(57600, 0.05)
+    assert b.take(280, 10.0)  # a full bucket: 288, 8 left
+    assert not b.take(10, 10.0)
+    assert b.take(10, 10.001)  # 8 + 5.76 = 13.76, 3.76 left
+    assert not b.take(100, 10.01)  # 3.76 + 51.84 = 55.6
+    assert b.take(55, 10.01)
+    assert not b.take(289, 20.0)  # ten seconds idle still holds only 288
+    assert b.take(288, 20.0)
+    slow = UpstreamBudget(9600, 0.05)  # 48 bytes of line: the floor, one largest frame
+    assert slow.take(280, 0.0) and not slow.take(1, 0.0)
+    assert not slow.take(48, 0.049) and slow.take(47, 0.049)  # 960 B/s x 49 ms = 47.04
+
+
+def test_a_flooding_station_gets_only_what_the_line_carries(bus: Bus) -> None:
+    """A station floods its udpout with 200-byte datagrams (and a few of 3000 bytes, no
+    station's) into a 57600-baud line: uav/state goes on, every state in order; what
+    reaches the flight controller is at most 5760 bytes a second plus the 288 of a full
+    bucket; the rest is counted; a command sent after the flood still gets through."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    junk, big = bytes([0x55]) * 200, bytes([0x66]) * 3000
+    gcs = _GroundStation()
+    tap = _Tap()
+    states = bus.collect("uav/state")
+    t0 = time.monotonic()
+    with FakeFlightController(script, transport=tap) as fc:
+        out = (f"udpout:127.0.0.1:{gcs.port}",)
+        svc = MavIngestService(IngestConfig(device=fc.device, baud=57600, out=out), bus.options)
+        with running(svc):
+            assert until(lambda: len(states) >= 10 and gcs.source is not None, 5.0)
+            assert gcs.source is not None
+            for _ in range(3):  # into an empty socket: none lost before it is read
+                gcs.sock.sendto(big, gcs.source)
+            assert until(lambda: svc.status()["outputs"][0]["oversize"] == 3, 5.0)
+            n = len(states)
+            while len(states) < n + 100:  # two seconds of states at 50 Hz
+                gcs.sock.sendto(junk, gcs.source)
+            station = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+            arm = station.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(station)
+
+            def through() -> bool:
+                gcs.sock.sendto(arm, gcs.source)  # as a station repeats an unanswered command
+                return until(lambda: (400, 1.0, 0.0, 0.0) in fc.commands, 0.2)
+
+            assert until(through, 5.0)
+    elapsed_s = time.monotonic() - t0
+    gcs.close()
+    link = svc.links[0]
+    n_up = tap.read_bytes.count(junk)
+    assert big not in tap.read_bytes and link.oversize == 3
+    assert n_up * 200 <= 5760 * elapsed_s + 288
+    assert link.upstream_dropped > 100 * n_up  # thousands sent, a few dozen a second through
+    # written = taken - dropped; the fake may not have read the last of them
+    assert n_up + tap.read_bytes.count(arm) <= link.received - link.upstream_dropped
+    seqs = [UavState.decode(p).seq for _, p in states]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
 def test_udpin_answers_whoever_sent_last(bus: Bus) -> None:
     """--out udpin:HOST:PORT: nothing goes out until a station sends (as MAVProxy's
     udpin); then the frames go to it, and what it sends reaches the flight controller."""
