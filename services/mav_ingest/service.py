@@ -80,8 +80,8 @@ class MavIngestService(Service):
                 f"--device {config.device}: a regular file, not a serial device, pty or "
                 "address (a DataFlash log goes through liveris import --bin)"
             )
-        if self.device.kind == "udpin":
-            _check_local_host(self.device.host, config.device)
+        if self.device.kind != "serial":
+            _check_host(self.device.kind, self.device.host, config.device)
         super().__init__(NAME, bus)
         # at start, before any session: a bad --out is a usage error (exit 2)
         self.links: list[GroundLink] = open_links(config.outputs)
@@ -420,11 +420,20 @@ class MavIngestService(Service):
                 self.backoff.reset()  # the flight controller answered: the link works
 
 
-def _check_local_host(host: str, device: str) -> None:
-    """udpin's host is one of this machine's addresses (or 0.0.0.0): a name that does
-    not resolve is a mistake to say at once, not a device to wait for."""
+# pymavlink's network forms that bind HOST:PORT (its udp: listens, as udpin: does).
+LISTENING_DEVICES = ("udpin", "udp", "tcpin")
+
+
+def _check_host(kind: str, host: str, device: str) -> None:
+    """A name that does not resolve, or a listening address not of this machine
+    (EADDRNOTAVAIL), is a mistake to say at once, not a device to wait for: pymavlink
+    would fail the same way at every reopen, forever."""
     try:
-        socket.getaddrinfo(host, None, socket.AF_INET, socket.SOCK_DGRAM)
+        family, _, _, _, address = socket.getaddrinfo(host, None, type=socket.SOCK_DGRAM)[0]
+        if kind in LISTENING_DEVICES:
+            # port 0: the address is checked, not whether the port is free now
+            with socket.socket(family, socket.SOCK_DGRAM) as probe:
+                probe.bind((address[0], 0))
     except (OSError, UnicodeError) as exc:
         why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
         raise UsageError(f"--device {device}: {host}: {why}") from None

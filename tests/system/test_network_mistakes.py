@@ -4,6 +4,8 @@ named no flag, or a service that went on retrying what could never work."""
 
 from __future__ import annotations
 
+import errno
+import os
 import socket
 import subprocess
 import sys
@@ -198,6 +200,39 @@ def test_a_bad_device_address_is_one_line_at_start(argv: list[str], line: str) -
 def test_a_udpin_host_that_does_not_resolve_is_one_line() -> None:
     line = one_line_exit_2("mav-ingest", "--device", "udpin:nohost.invalid:14550")
     assert line.startswith("liveris mav-ingest: error: --device udpin:nohost.invalid:14550: ")
+
+
+@pytest.mark.parametrize(
+    ("argv", "prefix"),
+    [
+        (["mav-ingest", "--device", "udpout:nohost.invalid:14550"], "--device udpout:"),
+        (["mav-ingest", "--device", "udp:nohost.invalid:14550"], "--device udp:"),
+        (["mav-ingest", "--device", "tcp:nohost.invalid:5760"], "--device tcp:"),
+        (["sim-uav", "--udp", "nohost.invalid:14550"], "--udp "),
+        (["sim-uav", "--tcp", "nohost.invalid:5760"], "--tcp "),
+    ],
+)
+def test_a_host_that_does_not_resolve_is_one_line(argv: list[str], prefix: str) -> None:
+    """Each ran with no error, its every send failing in silence, as --out refuses."""
+    line = one_line_exit_2(*argv)
+    assert line.startswith(f"liveris {argv[0]}: error: {prefix}"), line
+    assert "nohost.invalid" in line
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["mav-ingest", "--device", "udpin:192.0.2.1:14550"],
+        ["mav-ingest", "--device", "tcpin:192.0.2.1:5760"],
+        ["sim-uav", "--tcp", "192.0.2.1:5760"],
+    ],
+)
+def test_a_listening_address_not_of_this_machine_is_one_line(argv: list[str]) -> None:
+    """192.0.2.1 (TEST-NET-1) is no interface's: the bind can never work (EADDRNOTAVAIL),
+    so it is said at start, not retried forever."""
+    line = one_line_exit_2(*argv)
+    assert line.startswith(f"liveris {argv[0]}: error: {argv[1]} {argv[2]}: "), line
+    assert line.endswith(os.strerror(errno.EADDRNOTAVAIL)), line
 
 
 def test_a_refused_password_is_not_said_to_be_a_missing_router() -> None:

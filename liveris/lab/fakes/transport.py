@@ -105,12 +105,23 @@ class SerialTransport(Transport):
         self._port.close()
 
 
+def _resolve(flag: str, address: str) -> tuple[str, int]:
+    """HOST:PORT as an IPv4 address: a name that does not resolve is a one-line usage
+    error at start (every later send would fail, silently)."""
+    host, port = address.rsplit(":", 1)
+    try:
+        return socket.getaddrinfo(host, int(port), socket.AF_INET)[0][4][:2]
+    except (OSError, UnicodeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise UsageError(f"{flag} {address}: {host}: {why}") from None
+
+
 class UdpTransport(Transport):
     """Sends to host:port; answers come back to the same socket (mav-ingest: udpin)."""
 
     def __init__(self, address: str) -> None:
-        host, port = address.rsplit(":", 1)
-        self._peer = (host, int(port))
+        self._peer = _resolve("--udp", address)
+        host = self._peer[0]
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind(("127.0.0.1" if host.startswith("127.") else "0.0.0.0", 0))
         self.description = f"udp to {address}"
@@ -133,8 +144,13 @@ class TcpServerTransport(Transport):
     """Listens on host:port for one client at a time (mav-ingest: tcp:host:port)."""
 
     def __init__(self, address: str) -> None:
-        host, port = address.rsplit(":", 1)
-        self._server = socket.create_server((host, int(port)))
+        server = _resolve("--tcp", address)
+        try:
+            self._server = socket.create_server(server)
+        except OSError as exc:  # the address not of this machine, the port taken
+            # create_server's strerror carries the address again: the errno's text alone
+            why = os.strerror(exc.errno) if exc.errno else str(exc)
+            raise UsageError(f"--tcp {address}: {why}") from None
         self._client: socket.socket | None = None
         self.description = f"tcp server {address}"
         self._lock = threading.Lock()
