@@ -39,6 +39,7 @@ from services.mav_ingest.core import (
     ClockSync,
     IngestConfig,
     StateAssembler,
+    UpstreamBudget,
     parse_device,
 )
 from services.mav_ingest.framing import FrameSync
@@ -79,8 +80,8 @@ class MavIngestService(Service):
                 f"--device {config.device}: a regular file, not a serial device, pty or "
                 "address (a DataFlash log goes through liveris import --bin)"
             )
-        if self.device.kind == "udpin":
-            _check_local_host(self.device.host, config.device)
+        if self.device.kind != "serial":
+            _check_host(self.device.kind, self.device.host, config.device)
         super().__init__(NAME, bus)
         # at start, before any session: a bad --out is a usage error (exit 2)
         self.links: list[GroundLink] = open_links(config.outputs)
@@ -90,6 +91,8 @@ class MavIngestService(Service):
         self.clock = ClockSync()
         self.assembler = StateAssembler(self.clock)
         self.conn: Any = None
+        self.budget: UpstreamBudget | None = None  # a serial line's; a network takes all
+        self._first_link = 0  # whose datagrams go up first this wake: each in turn
         self.target: tuple[int, int] | None = None  # (system, component) of the FC
         self.last_heartbeat = 0.0
         self.last_stream = 0.0
@@ -190,8 +193,10 @@ class MavIngestService(Service):
         self.target = None
         self.acked.clear()
         self.requested_at.clear()
+        if device.kind == "serial":
+            self.budget = UpstreamBudget(device.baud or c.baud, RECV_TIMEOUT_S)
         for link in self.links:  # an arm or a mode sent seconds ago is not sent now
-            self.stats["upstream_discarded"] += len(link.receive())
+            self.stats["upstream_discarded"] += link.discard()
         return True
 
     def _open_failed(self, why: str) -> None:
@@ -355,10 +360,21 @@ class MavIngestService(Service):
             # after the states those bytes completed went out: never on their path
             for link in self.links:
                 link.send(chunk for chunk, _ in segments)
-        for link in self.links:
-            if link in ready:
-                for datagram in link.receive():
+        self._forward_up(conn, ready)
+
+    def _forward_up(self, conn: Any, ready: list[Any]) -> None:
+        """What the stations sent, to the flight controller, as much as the line takes
+        (a flooding station first in the list would otherwise leave none for the next)."""
+        n = len(self.links)
+        self._first_link = (self._first_link + 1) % n if n else 0
+        for link in self.links[self._first_link :] + self.links[: self._first_link]:
+            if link not in ready:
+                continue
+            for datagram in link.receive():
+                if self.budget is None or self.budget.take(len(datagram), time.monotonic()):
                     conn.write(datagram)
+                else:
+                    link.upstream_dropped += 1
 
     def _receive(self, conn: Any) -> list[tuple[bytes, bool]]:
         """The bytes read from the link, through the resynchronising framer."""
@@ -404,11 +420,20 @@ class MavIngestService(Service):
                 self.backoff.reset()  # the flight controller answered: the link works
 
 
-def _check_local_host(host: str, device: str) -> None:
-    """udpin's host is one of this machine's addresses (or 0.0.0.0): a name that does
-    not resolve is a mistake to say at once, not a device to wait for."""
+# pymavlink's network forms that bind HOST:PORT (its udp: listens, as udpin: does).
+LISTENING_DEVICES = ("udpin", "udp", "tcpin")
+
+
+def _check_host(kind: str, host: str, device: str) -> None:
+    """A name that does not resolve, or a listening address not of this machine
+    (EADDRNOTAVAIL), is a mistake to say at once, not a device to wait for: pymavlink
+    would fail the same way at every reopen, forever."""
     try:
-        socket.getaddrinfo(host, None, socket.AF_INET, socket.SOCK_DGRAM)
+        family, _, _, _, address = socket.getaddrinfo(host, None, type=socket.SOCK_DGRAM)[0]
+        if kind in LISTENING_DEVICES:
+            # port 0: the address is checked, not whether the port is free now
+            with socket.socket(family, socket.SOCK_DGRAM) as probe:
+                probe.bind((address[0], 0))
     except (OSError, UnicodeError) as exc:
         why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
         raise UsageError(f"--device {device}: {host}: {why}") from None

@@ -603,6 +603,69 @@ def test_a_full_socket_buffer_drops_the_datagram_and_counts_it() -> None:
     assert (link.sent, link.dropped, link.errors) == (0, 2, 0)
 
 
+def test_the_upstream_budget_is_what_the_line_carries() -> None:
+    """57600 baud, 8N1: 5760 bytes a second; 50 ms of it is 288 bytes, at least a
+    280-byte frame. Each number below is that arithmetic by hand."""
+    from services.mav_ingest.core import UpstreamBudget
+
+    b = UpstreamBudget(57600, 0.05)
+    assert b.take(280, 10.0)  # a full bucket: 288, 8 left
+    assert not b.take(10, 10.0)
+    assert b.take(10, 10.001)  # 8 + 5.76 = 13.76, 3.76 left
+    assert not b.take(100, 10.01)  # 3.76 + 51.84 = 55.6
+    assert b.take(55, 10.01)
+    assert not b.take(289, 20.0)  # ten seconds idle still holds only 288
+    assert b.take(288, 20.0)
+    slow = UpstreamBudget(9600, 0.05)  # 48 bytes of line: the floor, one largest frame
+    assert slow.take(280, 0.0) and not slow.take(1, 0.0)
+    assert not slow.take(48, 0.049) and slow.take(47, 0.049)  # 960 B/s x 49 ms = 47.04
+
+
+def test_a_flooding_station_gets_only_what_the_line_carries(bus: Bus) -> None:
+    """A station floods its udpout with 200-byte datagrams (and a few of 3000 bytes, no
+    station's) into a 57600-baud line: uav/state goes on, every state in order; what
+    reaches the flight controller is at most 5760 bytes a second plus the 288 of a full
+    bucket; the rest is counted; a command sent after the flood still gets through."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    junk, big = bytes([0x55]) * 200, bytes([0x66]) * 3000
+    gcs = _GroundStation()
+    tap = _Tap()
+    states = bus.collect("uav/state")
+    t0 = time.monotonic()
+    with FakeFlightController(script, transport=tap) as fc:
+        out = (f"udpout:127.0.0.1:{gcs.port}",)
+        svc = MavIngestService(IngestConfig(device=fc.device, baud=57600, out=out), bus.options)
+        with running(svc):
+            assert until(lambda: len(states) >= 10 and gcs.source is not None, 5.0)
+            assert gcs.source is not None
+            for _ in range(3):  # into an empty socket: none lost before it is read
+                gcs.sock.sendto(big, gcs.source)
+            assert until(lambda: svc.status()["outputs"][0]["oversize"] == 3, 5.0)
+            n = len(states)
+            while len(states) < n + 100:  # two seconds of states at 50 Hz
+                gcs.sock.sendto(junk, gcs.source)
+            station = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+            arm = station.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(station)
+
+            def through() -> bool:
+                gcs.sock.sendto(arm, gcs.source)  # as a station repeats an unanswered command
+                return until(lambda: (400, 1.0, 0.0, 0.0) in fc.commands, 0.2)
+
+            assert until(through, 5.0)
+    elapsed_s = time.monotonic() - t0
+    gcs.close()
+    link = svc.links[0]
+    n_up = tap.read_bytes.count(junk)
+    assert big not in tap.read_bytes and link.oversize == 3
+    assert n_up * 200 <= 5760 * elapsed_s + 288
+    assert link.upstream_dropped > 100 * n_up  # thousands sent, a few dozen a second through
+    # written = taken - dropped; the fake may not have read the last of them
+    assert n_up + tap.read_bytes.count(arm) <= link.received - link.upstream_dropped
+    seqs = [UavState.decode(p).seq for _, p in states]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
 def test_udpin_answers_whoever_sent_last(bus: Bus) -> None:
     """--out udpin:HOST:PORT: nothing goes out until a station sends (as MAVProxy's
     udpin); then the frames go to it, and what it sends reaches the flight controller."""
@@ -626,6 +689,46 @@ def test_udpin_answers_whoever_sent_last(bus: Bus) -> None:
             assert until(lambda: hb in tap.read_bytes, 5.0)
             assert first in bytes(tap.written)
             assert svc.status()["outputs"][0]["peer"] == f"127.0.0.1:{gcs.getsockname()[1]}"
+
+
+def test_nothing_a_station_sent_during_an_outage_reaches_the_new_link(bus: Bus, tmp_path) -> None:
+    """The flight controller's link goes down; the station goes on sending (100
+    heartbeats, more than one wake takes, then an ARM). When the link is back, none of
+    it reaches the flight controller: the ARM is seconds old. What the station sends
+    after the reopen does reach it."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    link = tmp_path / "ttyFC"
+    gcs = _GroundStation()
+    first = FakeFlightController(script).__enter__()
+    link.symlink_to(first.device)
+    config = IngestConfig(device=str(link), out=(f"udpout:127.0.0.1:{gcs.port}",))
+    svc = MavIngestService(config, bus.options)
+    station = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+    heartbeat = station.heartbeat_encode(6, 8, 0, 0, 4).pack(station)
+    arm = station.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(station)
+    later = station.param_set_encode(1, 1, b"SYSID_MYGCS", 250.0, 9).pack(station)
+    tap = _Tap()
+    with running(svc):
+        assert until(lambda: gcs.source is not None and svc.target is not None, 5.0)
+        first.close()  # the cable is pulled
+        link.unlink()
+        assert until(lambda: svc.conn is None, 5.0)
+        assert gcs.source is not None
+        for _ in range(100):
+            gcs.sock.sendto(heartbeat, gcs.source)
+        gcs.sock.sendto(arm, gcs.source)  # on loopback: queued once sendto returns
+        with FakeFlightController(script, transport=tap):
+            link.symlink_to(tap.device)
+            # reopened, then the new flight controller's heartbeat
+            assert until(lambda: svc.stats["reopened"] == 2 and svc.target is not None, 10.0)
+            gcs.sock.sendto(later, gcs.source)
+            # one socket, in order: once this is through, anything older would be too
+            assert until(lambda: later in tap.read_bytes, 5.0)
+            discarded = svc.stats["upstream_discarded"]
+    gcs.close()
+    assert arm not in tap.read_bytes and heartbeat not in tap.read_bytes
+    assert discarded == 101
 
 
 def test_a_device_not_there_yet_is_looked_for_with_back_off(
