@@ -46,26 +46,24 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _priority(text: str) -> int:
-    """argparse type of --rt-priority: SCHED_FIFO's 1..99, refused while parsing (so
-    liveris up refuses it before it starts anything)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if not 1 <= value <= 99:
-        raise argparse.ArgumentTypeError(f"must be within 1..99, got {value}")
-    return value
+def _int_within(lo: int, hi: int) -> Callable[[str], int]:
+    """argparse type of an int in lo..hi, refused while parsing (so liveris up refuses
+    it before it starts anything)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be within {lo}..{hi}, got {value}")
+        return value
+
+    return parse
 
 
-def _niceness(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if not 0 <= value <= 19:
-        raise argparse.ArgumentTypeError(f"must be within 0..19, got {value}")
-    return value
+_priority = _int_within(1, 99)  # SCHED_FIFO's
+_niceness = _int_within(0, 19)
 
 
 def add_service_arguments(p: argparse.ArgumentParser, spec: ServiceSpec[Any]) -> None:

@@ -16,6 +16,7 @@ from typing import Any
 import zenoh
 
 from liveris import __version__
+from liveris.kernel.backoff import Backoff
 from liveris.kernel.declare import public_settings
 from liveris.kernel.inbox import Fifo, Inbox, Latest, SequenceGaps, Serialised
 from liveris.kernel.logs import log
@@ -443,6 +444,18 @@ class Service:
         # First ten, then every hundredth: a flood must not flood the log.
         if n <= 10 or n % 100 == 0:
             log.warning("%s: %s #%d: %s", self.name, what, n, text)
+
+    def open_failed(self, device: str, why: str, backoff: Backoff) -> float:
+        """A device that would not open: counted, and one log line per attempt with the
+        wait before the next, which it returns. Not ``error``: that thins its lines out
+        after ten, and a device plugged in an hour later must still show it is looked for."""
+        retry_s = backoff.next_s()
+        text = f"cannot open {device}: {why}"
+        with self._lock:
+            self.counters.errors += 1
+            self.counters.last_error = text
+        log.warning("%s: %s (attempt %d; again in %g s)", self.name, text, backoff.attempt, retry_s)
+        return retry_s
 
     def error(self, text: str) -> None:
         with self._lock:

@@ -200,22 +200,8 @@ class MavIngestService(Service):
         return True
 
     def _open_failed(self, why: str) -> None:
-        """One log line per attempt, with the wait before the next: Service.error
-        would thin them out after ten, and a device plugged in an hour later must still
-        show in the log that it is being looked for."""
-        self._retry_s = self.backoff.next_s()
         self.stats["open_failed"] += 1
-        text = f"cannot open {self.config.device}: {why}"
-        with self._lock:
-            self.counters.errors += 1
-            self.counters.last_error = text
-        log.warning(
-            "%s: %s (attempt %d; again in %g s)",
-            self.name,
-            text,
-            self.backoff.attempt,
-            self._retry_s,
-        )
+        self._retry_s = self.open_failed(self.config.device, why, self.backoff)
 
     def pause(self, seconds: float) -> None:
         """The wait between attempts (a test's own clock replaces it)."""

@@ -10,7 +10,6 @@ import serial
 
 from liveris.kernel.backoff import Backoff
 from liveris.kernel.declare import ServiceSpec
-from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
 from liveris.kernel.service import Received, Service
 from schemas import keys
@@ -93,7 +92,7 @@ class RisDriverService(Service):
                 write_timeout=1.0,
             )
         except (serial.SerialException, OSError) as exc:
-            self._open_failed(str(exc))
+            self._retry_s = self.open_failed(self.config.device, str(exc), self.backoff)
             return False
         self.backoff.reset()  # from REOPEN_FIRST_S again when this one goes
         with self._line:
@@ -101,22 +100,6 @@ class RisDriverService(Service):
             if self.config.query_on_start:
                 self._query_pattern()
         return True
-
-    def _open_failed(self, why: str) -> None:
-        """One log line per attempt, with the wait before the next (Service.error thins
-        them out after ten: a board plugged in an hour later must still show)."""
-        self._retry_s = self.backoff.next_s()
-        text = f"cannot open {self.config.device}: {why}"
-        with self._lock:
-            self.counters.errors += 1
-            self.counters.last_error = text
-        log.warning(
-            "%s: %s (attempt %d; again in %g s)",
-            self.name,
-            text,
-            self.backoff.attempt,
-            self._retry_s,
-        )
 
     def pause(self, seconds: float) -> None:
         """The wait between attempts (a test's own clock replaces it)."""
