@@ -14,7 +14,6 @@ the deadline. Given the services expected, it waits for them too, up to the dead
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from collections.abc import Iterable
@@ -24,6 +23,7 @@ from typing import Any
 import zenoh
 
 from liveris.kernel.options import BusOptions
+from liveris.kernel.service import status_replies
 from schemas import keys
 
 # The last link and token after open came 6-11 ms after it (medians), 41 ms at worst in
@@ -137,33 +137,11 @@ def _tokens(session: zenoh.Session, watch: _Watch, timeout_s: float) -> set[str]
 def _statuses(
     session: zenoh.Session, bus: BusOptions, names: set[str], timeout_s: float
 ) -> list[tuple[str, dict[str, Any] | None, str]]:
-    """(key, status, "") for each reply that is the status of the service it names
-    (the services without a token answer too: the caller shows them), (key, None, why)
-    for any other: a node that answers under another's key, or not in JSON, must not
-    pass for it nor stop the census (services/view/service.py reads them alike)."""
+    """Every status reply, judged (liveris.kernel.service.status_replies): the services
+    without a token answer too, and the caller shows them."""
     selector = (
         bus.key(f"{keys.STATUS_PREFIX}/**")
         if not names or len(names) > 1
         else bus.key(f"{keys.STATUS_PREFIX}/{next(iter(names))}")
     )
-    out: list[tuple[str, dict[str, Any] | None, str]] = []
-    for reply in session.get(
-        selector,
-        timeout=timeout_s,
-        target=zenoh.QueryTarget.ALL,
-        consolidation=zenoh.ConsolidationMode.NONE,
-    ):
-        if reply.ok is None:
-            continue
-        key = bus.strip(str(reply.ok.key_expr))
-        try:
-            st = json.loads(reply.ok.payload.to_bytes())
-        except (ValueError, RecursionError):  # not JSON, not UTF-8, nested too deep
-            out.append((key, None, "not JSON"))
-            continue
-        name = st.get("service") if isinstance(st, dict) else None
-        if not isinstance(name, str) or key != f"{keys.STATUS_PREFIX}/{name}":
-            out.append((key, None, "not the status of the service it names"))
-            continue
-        out.append((key, st, ""))
-    return out
+    return status_replies(session, bus, selector, timeout_s)

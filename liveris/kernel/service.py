@@ -515,6 +515,36 @@ class Service:
             log.warning("%s: status reply failed: %s", self.name, exc)
 
 
+def status_replies(
+    session: zenoh.Session, bus: BusOptions, selector: str, timeout_s: float
+) -> list[tuple[str, dict[str, Any] | None, str]]:
+    """(key, status, "") for each reply that is the status of the service it names,
+    (key, None, why) for any other: a node that answers under another's key, or not in
+    JSON, must pass neither for a service nor stop whoever asks (liveris status, the
+    view). Keys without the namespace; every reply, none consolidated away."""
+    out: list[tuple[str, dict[str, Any] | None, str]] = []
+    for reply in session.get(
+        selector,
+        timeout=timeout_s,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    ):
+        if reply.ok is None:
+            continue
+        key = bus.strip(str(reply.ok.key_expr))
+        try:
+            st = json.loads(reply.ok.payload.to_bytes())
+        except (ValueError, RecursionError):  # not JSON, not UTF-8, nested too deep
+            out.append((key, None, "not JSON"))
+            continue
+        name = st.get("service") if isinstance(st, dict) else None
+        if not isinstance(name, str) or key != f"{keys.STATUS_PREFIX}/{name}":
+            out.append((key, None, "not the status of the service it names"))
+            continue
+        out.append((key, st, ""))
+    return out
+
+
 def query_status(
     session: zenoh.Session, selector: str, timeout_s: float = 2.0, **get_options: Any
 ) -> Iterator[dict]:

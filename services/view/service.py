@@ -26,7 +26,7 @@ from liveris.kernel.declare import ServiceSpec
 from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
 from liveris.kernel.runner import one_line
-from liveris.kernel.service import Received, Service
+from liveris.kernel.service import Received, Service, status_replies
 from schemas import keys
 from schemas.base import SchemaError
 from schemas.messages import LogRecord
@@ -241,31 +241,21 @@ class ViewService(Service):
             self.stop.wait(max(0.0, period_s - (time.monotonic() - t0)))
 
     def _poll_status(self, timeout_s: float) -> None:
-        """Each service's answer on its own: a bad one is counted, the others plotted.
-        An answer is a service's when its key is liveris/status/<the name it gives>."""
-        statuses = []
+        """Each service's answer on its own: a bad one is counted, the others plotted."""
         try:
-            replies = list(
-                self.session.get(self.bus.key(f"{keys.STATUS_PREFIX}/**"), timeout=timeout_s)
+            replies = status_replies(
+                self.session, self.bus, self.bus.key(f"{keys.STATUS_PREFIX}/**"), timeout_s
             )
         except (RuntimeError, zenoh.ZError) as exc:  # closing
             if not self.stop.is_set():
                 self.error(f"status query failed: {exc}")
             return
-        for reply in replies:
-            if reply.ok is None:
-                continue
-            key = self.bus.strip(str(reply.ok.key_expr))
-            try:
-                answer = json.loads(reply.ok.payload.to_bytes())
-            except (ValueError, RecursionError):  # not JSON, not UTF-8, nested too deep
-                self.malformed(f"{key}: status answer is not JSON")
-                continue
-            name = answer.get("service") if isinstance(answer, dict) else None
-            if key != f"{keys.STATUS_PREFIX}/{name}":
-                self.malformed(f"{key}: status answer not of the service it names")
-                continue
-            statuses.append(answer)
+        statuses = []
+        for key, st, why in replies:
+            if st is None:
+                self.malformed(f"{key}: status answer {why}")
+            else:
+                statuses.append(st)
         self._locked(lambda: self._send(self.painter.status(statuses, time.time_ns())))
 
     def _locked(self, fn: Any) -> None:
