@@ -253,7 +253,7 @@ class BusOptions:
         else:
             return f"cannot open the zenoh session: {text}"
         named = [e for e in endpoints if _mentions(text, e)] or list(endpoints)
-        reason = next((r for k, r in _OS_REASONS.items() if k in text), None)
+        reason = os_reason(text)
         if verb == "cannot connect":
             # zenoh says the same of a router that refused the credentials
             # and of one whose authentication wants what was not given
@@ -265,11 +265,17 @@ class BusOptions:
 
 # The socket errors zenoh passes on, in the words of the user's setting.
 _OS_REASONS = {
-    "os error 98": "address in use (another router, or a service on that port?)",
+    "os error 98": "address in use (another router or service on that port?)",
     "os error 99": "not an address of this host",
     "os error 13": "permission denied (a port below 1024 needs privileges)",
     "Missing TLS": "no TLS certificate and key configured",
 }
+
+
+def os_reason(text: str) -> str | None:
+    """The socket error in a library's text (zenoh's, foxglove-sdk's), in the words of a
+    user's setting."""
+    return next((r for k, r in _OS_REASONS.items() if k in text), None)
 
 
 def _mentions(text: str, endpoint: str) -> bool:

@@ -24,7 +24,7 @@ import zenoh
 from liveris.errors import UsageError
 from liveris.kernel.declare import ServiceSpec
 from liveris.kernel.logs import log
-from liveris.kernel.options import BusOptions
+from liveris.kernel.options import BusOptions, os_reason
 from liveris.kernel.runner import one_line
 from liveris.kernel.service import Received, Service, status_replies
 from schemas import keys
@@ -53,21 +53,18 @@ def _foxglove() -> Any:
     return foxglove
 
 
-# The SDK's reasons a server did not start, in the words of the user's flags.
-_SERVE_REASONS = (
-    ("os error 98", "--port", "in use (another view, or another server on that port?)"),
-    ("os error 99", "--host", "not an address of this host"),
-    ("os error 13", "--port", "permission denied (a port below 1024 needs privileges)"),
-    ("lookup address", "--host", "no such host"),
-)
-
-
 def _serve_failure(host: str, port: int, text: str) -> str:
-    for needle, flag, reason in _SERVE_REASONS:
-        if needle in text:
-            value = port if flag == "--port" else host
-            return f"{flag} {value}: cannot serve Foxglove on {host}:{port}: {reason}"
-    return f"--host {host} --port {port}: cannot serve Foxglove: {one_line(text)}"
+    """The SDK's reason a server did not start, naming the flag (options.os_reason)."""
+    reason = os_reason(text)
+    if "lookup address" in text:
+        flag, value, reason = "--host", host, "no such host"
+    elif "os error 99" in text:
+        flag, value = "--host", host
+    elif reason is not None:
+        flag, value = "--port", str(port)
+    else:
+        return f"--host {host} --port {port}: cannot serve Foxglove: {one_line(text)}"
+    return f"{flag} {value}: cannot serve Foxglove on {host}:{port}: {reason}"
 
 
 def _json_object(payload: bytes) -> bool:

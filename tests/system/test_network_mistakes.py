@@ -253,7 +253,7 @@ def test_a_view_that_cannot_serve_names_the_flag(held_port: tuple[socket.socket,
     bus = ["--namespace", "nowhere", "--no-multicast-scouting"]
     line = one_line_exit_2("view", "--port", str(port), *bus)
     assert line.startswith(f"liveris view: error: --port {port}: cannot serve Foxglove on ")
-    assert line.endswith(": in use (another view, or another server on that port?)")
+    assert line.endswith(": address in use (another router or service on that port?)")
     line = one_line_exit_2("view", "--host", "nohost.invalid", *bus)
     assert line == (
         "liveris view: error: --host nohost.invalid: cannot serve Foxglove on "
