@@ -56,19 +56,15 @@ def write_foxglove(src: Path, dst: Path, max_scene_hz: float = core.MAX_SCENE_HZ
             out.close()
         dst.unlink(missing_ok=True)  # ours, half-written: the recording itself is untouched
         raise
+    notes = [note] if note else []
     if painter.refused:
-        note = "; ".join(
-            x
-            for x in (
-                note,
-                f"{painter.refused} patterns not drawn: not of the {ris.geometry.n_elements} "
-                f"elements of the RIS drawn (the flight's [ris] geometry is not recorded)",
-            )
-            if x
+        notes.append(
+            f"{painter.refused} patterns not drawn: not of the {ris.geometry.n_elements} "
+            f"elements of the RIS drawn (the flight's [ris] geometry is not recorded)"
         )
     if not salvage.intact:
-        note = "; ".join(x for x in (note, f"the recording: {salvage.describe()}") if x)
-    return Drawing(dst, copied, drawn, undrawn, note)
+        notes.append(f"the recording: {salvage.describe()}")
+    return Drawing(dst, copied, drawn, undrawn, "; ".join(notes))
 
 
 def _copy_and_draw(
