@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import zenoh
 
 from liveris.kernel.options import BusOptions
-from liveris.kernel.procs import ProcessGroup, free_port
+from liveris.kernel.procs import PeerRig, ProcessGroup
 from schemas import keys
 
 SERVICES = ("recorder", "optimizer", "predictor", "sim-vna")
@@ -68,17 +68,12 @@ def main() -> int:
     args = ap.parse_args()
     runs = 3 if args.short else args.runs
     ns = f"bench{uuid.uuid4().hex[:6]}"
-    if args.topology == "router":
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        flags = ["--connect", endpoint, "--no-multicast-scouting", "--namespace", ns]
-        options = BusOptions(connect=(endpoint,), namespace=ns, multicast_scouting=False)
-    else:
-        flags = ["--namespace", ns]
-        options = BusOptions(namespace=ns)
+    rig = PeerRig.make(args.topology, ns)
+    flags, options = list(rig.flags), rig.bus
     rows = []
     with tempfile.TemporaryDirectory() as tmp, ProcessGroup(Path(tmp) / "logs") as group:
-        if args.topology == "router":
-            group.start("router", "router", "--listen", endpoint, "--no-multicast-scouting")
+        if rig.router is not None:
+            group.start("router", "router", "--listen", rig.router, "--no-multicast-scouting")
         for name in SERVICES:
             extra = ["--out", f"{tmp}/"] if name == "recorder" else []
             group.start(name, name, *extra, "--mode", "peer", *flags)

@@ -58,6 +58,30 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@dataclass(frozen=True, slots=True)
+class PeerRig:
+    """Where the peers of a local rig meet: at a router on a free loopback port (as
+    deployed), or by multicast scouting alone. ``flags`` join a service to it; ``bus``
+    is the same for a session of one's own."""
+
+    router: str | None  # the router's endpoint, to start it on; None: multicast
+    flags: tuple[str, ...]
+    bus: BusOptions
+
+    @classmethod
+    def make(cls, topology: str, namespace: str) -> PeerRig:
+        from liveris.kernel.options import BusOptions
+
+        if topology == "router":
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
+            flags = ("--connect", endpoint, "--no-multicast-scouting", "--namespace", namespace)
+            bus = BusOptions(connect=(endpoint,), namespace=namespace, multicast_scouting=False)
+            return cls(endpoint, flags, bus)
+        if topology == "multicast":
+            return cls(None, ("--namespace", namespace), BusOptions(namespace=namespace))
+        raise ValueError(f"topology: router or multicast, got {topology!r}")
+
+
 RESTART_MARK = "--- restarted"  # the line in a log between one run and the next
 # Set in the child itself rather than in a preexec_fn, which is unsafe with threads.
 _LIMITED = (

@@ -22,7 +22,7 @@ import pytest
 import zenoh
 
 from liveris.kernel.options import BusOptions
-from liveris.kernel.procs import ProcessGroup, open_session
+from liveris.kernel.procs import PeerRig, ProcessGroup, open_session
 from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import UavState
 from tests.support import ROOT, free_port, until
@@ -59,17 +59,11 @@ def state(seq: int) -> UavState:
 def rig(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Rig]:
     """router: the services are peers that meet at a router, as in deployment;
     multicast: no router, every process a peer in the default mode (scouting)."""
-    ns = f"st{uuid.uuid4().hex[:8]}"
-    if request.param == "router":
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        flags = ["--connect", endpoint, "--no-multicast-scouting", "--namespace", ns]
-        options = BusOptions(connect=(endpoint,), namespace=ns, multicast_scouting=False)
-    else:
-        flags = ["--namespace", ns]
-        options = BusOptions(namespace=ns)
+    rig = PeerRig.make(request.param, f"st{uuid.uuid4().hex[:8]}")
+    flags, options = list(rig.flags), rig.bus
     with FakeRisBoard() as board, ProcessGroup(tmp_path / "logs") as group:
-        if request.param == "router":
-            group.start("router", "router", "--listen", endpoint, "--no-multicast-scouting")
+        if rig.router is not None:
+            group.start("router", "router", "--listen", rig.router, "--no-multicast-scouting")
         common = ["--mode", "peer", *flags]
         group.start("recorder", "recorder", "--out", str(tmp_path / "f.mcap"), *common)
         group.start("ris-driver", "ris-driver", "--device", board.device, *common)
@@ -78,7 +72,7 @@ def rig(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Rig]:
         with zenoh.open(options.zenoh_config()) as session:
             why = group.wait_up(session, options, sorted(SERVICES))
         assert why is None, why
-        yield Rig(["--mode", "peer", *flags], options, ns)
+        yield Rig(["--mode", "peer", *flags], options, options.namespace)
         assert not group.dead(), group.log_tails(10)
 
 
