@@ -14,7 +14,6 @@ the deadline. Given the services expected, it waits for them too, up to the dead
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -22,14 +21,10 @@ from typing import Any
 
 import zenoh
 
+from liveris.kernel.links import SETTLE_S, LinkWatch
 from liveris.kernel.options import BusOptions
 from liveris.kernel.service import status_replies
 from schemas import keys
-
-# The last link and token after open came 6-11 ms after it (medians), 41 ms at worst in
-# 40 runs (bench/census.py, BENCHMARKS.md); 0.3 s of nothing new leaves room for a loaded
-# machine, and is what every answer costs at least.
-SETTLE_S = 0.3
 
 
 @dataclass(slots=True)
@@ -44,28 +39,18 @@ class Census:
         return sorted(n for n in expected if n not in self.alive or n not in self.statuses)
 
 
-class _Watch:
+class _Watch(LinkWatch):
     """Transports and tokens as they come, and when anything last changed."""
 
     def __init__(self, session: zenoh.Session, bus: BusOptions) -> None:
+        super().__init__(session)
         self.prefix = bus.key(f"{keys.ALIVE_PREFIX}/")
         self.alive: set[str] = set()
-        self.cond = threading.Condition()
-        self.changed = time.monotonic()
-        self._entities = [
-            session.info.declare_transport_events_listener(self._on_transport, history=True),
+        self._entities.append(
             session.liveliness().declare_subscriber(
                 f"{self.prefix}**", self._on_token, history=True
-            ),
-        ]
-
-    def _touch(self) -> None:
-        self.changed = time.monotonic()
-        self.cond.notify_all()
-
-    def _on_transport(self, event: zenoh.TransportEvent) -> None:
-        with self.cond:
-            self._touch()  # a new link: its tokens are on their way
+            )
+        )
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).removeprefix(self.prefix)
@@ -74,22 +59,7 @@ class _Watch:
                 self.alive.add(name)
             else:
                 self.alive.discard(name)
-            self._touch()
-
-    def settle(self, start: float, settle_s: float, expected: set[str], deadline: float) -> float:
-        """Wait until nothing new has come for settle_s and the expected are all seen,
-        or the deadline; returns the time of the last change."""
-        with self.cond:
-            while True:
-                now = time.monotonic()
-                quiet_at = max(self.changed, start) + settle_s
-                if now >= deadline or (now >= quiet_at and expected <= self.alive):
-                    return self.changed
-                self.cond.wait(min(deadline, quiet_at if now < quiet_at else deadline) - now)
-
-    def close(self) -> None:
-        for entity in self._entities:
-            entity.undeclare()
+            self.touch()
 
 
 def take_census(
@@ -108,7 +78,7 @@ def take_census(
     watch = _Watch(session, bus)
     try:
         while True:
-            asked_at = watch.settle(start, settle_s, expected, deadline)
+            asked_at = watch.settle(start, settle_s, deadline, lambda: expected <= watch.alive)
             left = max(0.05, deadline - time.monotonic())
             census.alive = _tokens(session, watch, left) | watch.alive
             names = census.alive - set(census.statuses)

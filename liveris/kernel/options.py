@@ -221,6 +221,12 @@ class BusOptions:
                     {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 1.5}
                 ),
             )
+        if self.mode == "router" and self.user is None:
+            # Its sessions, read-only: a peer that joins waits until it is linked to
+            # every peer listed there before its first sample (liveris.kernel.links).
+            conf.insert_json5(
+                "adminspace", json.dumps({"enabled": True, "permissions": {"read": True}})
+            )
         if self.user is not None:
             conf.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
             conf.insert_json5("transport/auth/usrpwd/password", json.dumps(self.password or ""))

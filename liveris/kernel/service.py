@@ -19,6 +19,7 @@ from liveris import __version__
 from liveris.kernel.backoff import Backoff
 from liveris.kernel.declare import public_settings
 from liveris.kernel.inbox import Fifo, Inbox, Latest, SequenceGaps, Serialised
+from liveris.kernel.links import settle_links
 from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
 from liveris.kernel.rates import RateMeter
@@ -154,11 +155,25 @@ class Service:
         Declarations leave a session in order on each link, so whoever sees the token
         (or gets a status answer) has already seen every subscription: from then on
         nothing it publishes to this service is lost to a route not yet in place. A
-        failed declaration closes the session; nothing is left half-open."""
+        peer waits for its links to settle first (liveris.kernel.links): its first
+        samples (the board's first pattern, the first state) would otherwise reach
+        nobody it is not linked to yet. A failed declaration closes the session;
+        nothing is left half-open."""
         self._session = self.bus.open()  # a failure is one line naming the flag
         try:
             self.declare()
             self._declare_log()
+            if self.bus.mode != "client":  # a client's one link, its router's, is up
+                settled = settle_links(
+                    self._session, self.bus.key(f"{keys.ALIVE_PREFIX}/**"), self.bus.connect
+                )
+                log.debug(
+                    "%s: linked to %d peer(s) of %s in %.3f s",
+                    self.name,
+                    len(settled.peers),
+                    "?" if settled.expected is None else len(settled.expected),
+                    settled.waited_s,
+                )
             self._entities.append(
                 self._session.declare_queryable(
                     self.bus.key(f"{keys.STATUS_PREFIX}/{self.name}"), self._on_status_query
