@@ -93,17 +93,28 @@ _LIMITED = (
 
 def open_session(bus: BusOptions, timeout_s: float = 20.0) -> zenoh.Session:
     """A session on a router whose process was just started: a client is refused until
-    the router listens, so the port is polled (zenoh has no wait for that)."""
+    the router listens, so the port is polled (zenoh has no wait for that); a peer opens
+    at once, unlinked, and is returned once its links have settled as a service's are
+    (liveris.kernel.links), or it would miss what the first services publish."""
     import zenoh
+
+    from liveris.kernel.links import settle_links
+    from schemas import keys
 
     deadline = time.monotonic() + timeout_s
     while True:
         try:
-            return zenoh.open(bus.zenoh_config())
+            session = zenoh.open(bus.zenoh_config())
+            break
         except zenoh.ZError:
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.1)
+    if bus.mode != "client":
+        left = max(0.1, deadline - time.monotonic())
+        key = bus.key(f"{keys.ALIVE_PREFIX}/**")
+        settle_links(session, key, bus.connect, max_s=left, connect_max_s=left)
+    return session
 
 
 @dataclass
