@@ -21,7 +21,7 @@ from liveris.kernel.procs import ProcessGroup, open_session
 from liveris.kernel.service import query_status
 from liveris.lab.fakes.flight_controller import FakeFlightController
 from liveris.lab.fakes.ris_board import FakeRisBoard
-from schemas import UavState, keys
+from schemas import RisApplied, UavState, keys
 from tests.support import free_port, until
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="network namespaces")
@@ -66,7 +66,8 @@ def test_a_recorder_on_the_ground_records_the_pi_services(
 ) -> None:
     """A zenoh router never forwards between two peers: with every peer listening on
     loopback alone, the recorder on the laptop recorded nothing from the Pi's services.
-    A peer given a router on another host listens on its address towards it too."""
+    A peer given a router on another host listens on its address towards it too, and
+    is linked to the recorder before its first sample."""
     ns, host_ip = pi_namespace
     port = free_port()
     namespace = f"two{uuid.uuid4().hex[:6]}"
@@ -83,35 +84,42 @@ def test_a_recorder_on_the_ground_records_the_pi_services(
         )
         on_pi = ["ip", "netns", "exec", ns]
         recorder = group.start("recorder", "recorder", "--out", str(out), *ground)
-        group.start(
-            "ris-driver",
-            "ris-driver",
-            "--device",
-            board.device,
-            "--fallback",
-            "off",
-            *pi,
-            wrapper=on_pi,
+        bus = BusOptions(
+            connect=(f"tcp/127.0.0.1:{port}",),
+            mode="client",
+            namespace=namespace,
+            multicast_scouting=False,
         )
-        group.start("optimizer", "optimizer", "--scenario", "ii", *pi, wrapper=on_pi)
-        group.start("predictor", "predictor", *pi, wrapper=on_pi)
-        group.start("mav-ingest", "mav-ingest", "--device", fc.device, *pi, wrapper=on_pi)
+        me = open_session(bus)
+        try:
+            # The recorder on the router first, as before a flight: each Pi service
+            # then links to it before its first sample.
+            assert group.wait_up(me, bus, ["recorder"]) is None, group.log_tails(15)
+            group.start(
+                "ris-driver",
+                "ris-driver",
+                "--device",
+                board.device,
+                "--fallback",
+                "off",
+                *pi,
+                wrapper=on_pi,
+            )
+            group.start("optimizer", "optimizer", "--scenario", "ii", *pi, wrapper=on_pi)
+            group.start("predictor", "predictor", *pi, wrapper=on_pi)
+            group.start("mav-ingest", "mav-ingest", "--device", fc.device, *pi, wrapper=on_pi)
 
-        def configs() -> int:
-            return sum(1 for _, h in board.log.latched if h != "0" * 30)
+            def configs() -> int:
+                return sum(1 for _, h in board.log.latched if h != "0" * 30)
 
-        def recorded_states() -> int:  # the recorder's own count, from its status
-            st = list(query_status(me, f"{namespace}/{keys.STATUS_PREFIX}/recorder", 2.0))
-            return st[0]["topics"].get(keys.UAV_STATE, 0) if st else 0
+            def recorded_states() -> int:  # the recorder's own count, from its status
+                st = list(query_status(me, f"{namespace}/{keys.STATUS_PREFIX}/recorder", 2.0))
+                return st[0]["topics"].get(keys.UAV_STATE, 0) if st else 0
 
-        with open_session(
-            BusOptions(connect=(f"tcp/127.0.0.1:{port}",), mode="client", multicast_scouting=False)
-        ) as me:
             assert until(lambda: configs() >= 50, 40), group.log_tails(15)
-            # A ground peer links to a Pi peer only once it hears of it (a router never
-            # forwards between peers): the first states of a service just started may
-            # not be recorded. What is asserted is the flight once the link is up.
             assert until(lambda: recorded_states() >= 50, 20), group.log_tails(15)
+        finally:
+            me.close()
         group.stop(only=[recorder])  # SIGTERM: the file is finished
     messages, salvage = read_recording(out)
     topics = {m.topic for m in messages}
@@ -119,9 +127,13 @@ def test_a_recorder_on_the_ground_records_the_pi_services(
     assert wanted <= topics, (topics, salvage.describe())
     seqs = [UavState.decode(m.payload).seq for m in messages if m.topic == keys.UAV_STATE]
     assert len(seqs) >= 50
-    # nothing lost once the link was up: every state from the first recorded on
-    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), seqs[:5]
-    print(f"ground recorder: first state recorded is seq {seqs[0]} (those before it: start-up)")
+    # Every state from mav-ingest's first (seq 1): a peer waits, before it publishes,
+    # until it is linked to the router's peers. Before, the first recorded was seq 1, 6
+    # or 19: a router never forwards between peers, and the link came up to 0.4 s late.
+    assert seqs == list(range(1, 1 + len(seqs))), seqs[:5]
+    # and the board's first pattern (the fallback, latched before any config)
+    applied = [RisApplied.decode(m.payload) for m in messages if m.topic == keys.RIS_APPLIED]
+    assert [a.hex for a in applied] == [h for _, h in board.log.latched][: len(applied)]
 
 
 def test_a_peer_listens_towards_a_router_on_another_host_and_on_loopback() -> None:
