@@ -4,11 +4,12 @@
 router joined; the peers it learns of from the router (gossip) are linked a few
 milliseconds later, on a loaded machine several hundred. A zenoh router never forwards
 between two peers, so until that link is made a peer's samples reach nobody behind it:
-the first pattern a fresh ris-driver latched went unreported 7 times in 20 (a subscriber
-open before it, the machine loaded), and a put right after open was lost 8 times in 30
-(zenoh alone). A peer that opens before its router listens (started beside it) is not even linked to
-the router: zenoh retries the link in the background and open returns at once. So a
-service waits, before its first sample, for ``settle_links``:
+a put right after open was lost to a peer already on the bus 15 to 21 times in 30
+(``bench/first_samples.py``), and a test saw a ris-driver's first pattern latched and
+never reported. A peer that opens before its router listens (started beside it) is not
+even linked to the router: zenoh retries in the background, open returns at once, and
+its first samples were lost every time. So a service waits, before its first sample,
+for ``settle_links``:
 
 1. given endpoints to connect to, a link to one of them (up to ``CONNECT_MAX_S``);
 2. the peers to link to: the router's (its admin space lists its sessions: a
@@ -19,8 +20,9 @@ service waits, before its first sample, for ``settle_links``:
    before: their subscriptions are then known here, and a first sample is routed to
    them.
 
-Whatever is still missing ``SETTLE_MAX_S`` after that is named in a warning, and the service
-goes on: nothing it publishes reaches a node it is not linked to."""
+Whatever is still missing ``SETTLE_MAX_S`` after that is named in a warning, and the
+service goes on: nothing it publishes reaches a node it is not linked to. It costs a
+joining peer 3-5 ms (the router's list, one round trip)."""
 
 from __future__ import annotations
 
