@@ -32,7 +32,6 @@ import zenoh
 from liveris.kernel.links import settle_links
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import free_port, open_session
-from schemas import keys
 
 KEY = "bench/first"
 
@@ -54,8 +53,7 @@ def one(bus: BusOptions, got: threading.Event, settle: bool, tag: str) -> tuple[
         )
         waited_s = 0.0
         if settle:
-            settled = settle_links(peer, bus.key(f"{keys.ALIVE_PREFIX}/**"), bus.connect)
-            waited_s = settled.waited_s
+            waited_s = settle_links(peer, bus).waited_s
         pub.put(b"first")
         return got.wait(1.0), waited_s
 
@@ -101,8 +99,7 @@ def router_late(runs: int) -> dict[str, dict[str, float]]:
                     with open_session(bus) as me:
                         me.declare_subscriber(bus.key(KEY), lambda _s, got=got: got.set())
                         if settle:
-                            key = bus.key(f"{keys.ALIVE_PREFIX}/**")
-                            waits.append(settle_links(peer, key, bus.connect).waited_s)
+                            waits.append(settle_links(peer, bus).waited_s)
                         pub.put(b"first")
                         lost += not got.wait(1.0)
                 finally:

@@ -35,6 +35,8 @@ from dataclasses import dataclass, field
 import zenoh
 
 from liveris.kernel.logs import log
+from liveris.kernel.options import BusOptions
+from schemas import keys
 
 # The last link after open came 6-11 ms after it (medians), 41 ms at worst in 40 runs
 # (bench/census.py, BENCHMARKS.md); 0.3 s of nothing new leaves room for a loaded
@@ -135,15 +137,18 @@ def router_peers(session: zenoh.Session, timeout_s: float) -> set[str] | None:
 
 def settle_links(
     session: zenoh.Session,
-    flush_key: str,
-    connect: tuple[str, ...] = (),
+    bus: BusOptions,
     max_s: float = SETTLE_MAX_S,
     connect_max_s: float = CONNECT_MAX_S,
 ) -> Settled:
-    """Block until this session is linked to every peer it will be, and knows what they
-    declared (``flush_key``: a liveliness key expression to ask, the services' tokens).
-    ``connect``: the endpoints it was told to connect to, one of which is waited for
-    (up to ``connect_max_s``); the peers then up to ``max_s``."""
+    """Block until this session (of ``bus``) is linked to every peer it will be, and
+    knows what they declared; a link to one of ``bus.connect`` is waited for up to
+    ``connect_max_s``, the peers then up to ``max_s``. A client's one link, its
+    router's, is up once open returns: nothing to wait for."""
+    if bus.mode == "client":
+        return Settled(frozenset(), None, 0.0)
+    connect = bus.connect
+    flush_key = bus.key(f"{keys.ALIVE_PREFIX}/**")  # the services' tokens
     start = time.monotonic()
     watch = LinkWatch(session)
     try:

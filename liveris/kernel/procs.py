@@ -99,7 +99,6 @@ def open_session(bus: BusOptions, timeout_s: float = 20.0) -> zenoh.Session:
     import zenoh
 
     from liveris.kernel.links import settle_links
-    from schemas import keys
 
     deadline = time.monotonic() + timeout_s
     while True:
@@ -110,10 +109,8 @@ def open_session(bus: BusOptions, timeout_s: float = 20.0) -> zenoh.Session:
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.1)
-    if bus.mode != "client":
-        left = max(0.1, deadline - time.monotonic())
-        key = bus.key(f"{keys.ALIVE_PREFIX}/**")
-        settle_links(session, key, bus.connect, max_s=left, connect_max_s=left)
+    left = max(0.1, deadline - time.monotonic())
+    settle_links(session, bus, max_s=left, connect_max_s=left)
     return session
 
 

@@ -163,17 +163,14 @@ class Service:
         try:
             self.declare()
             self._declare_log()
-            if self.bus.mode != "client":  # a client's one link, its router's, is up
-                settled = settle_links(
-                    self._session, self.bus.key(f"{keys.ALIVE_PREFIX}/**"), self.bus.connect
-                )
-                log.debug(
-                    "%s: linked to %d peer(s) of %s in %.3f s",
-                    self.name,
-                    len(settled.peers),
-                    "?" if settled.expected is None else len(settled.expected),
-                    settled.waited_s,
-                )
+            settled = settle_links(self._session, self.bus)
+            log.debug(
+                "%s: linked to %d peer(s) of %s in %.3f s",
+                self.name,
+                len(settled.peers),
+                "?" if settled.expected is None else len(settled.expected),
+                settled.waited_s,
+            )
             self._entities.append(
                 self._session.declare_queryable(
                     self.bus.key(f"{keys.STATUS_PREFIX}/{self.name}"), self._on_status_query

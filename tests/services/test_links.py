@@ -18,7 +18,6 @@ from liveris.kernel.links import SETTLE_S, Settled, router_peers, settle_links
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import open_session
 from liveris.kernel.service import Service
-from schemas import keys
 from tests.support import ROOT, free_port
 
 KEY = "links/first"
@@ -112,7 +111,7 @@ def test_a_peer_it_cannot_link_to_is_named_and_the_service_goes_on(
     conf.insert_json5("scouting/gossip/enabled", "false")
     caplog.set_level("WARNING", logger="liveris")
     with zenoh.open(conf) as hidden, zenoh.open(router.zenoh_config()) as me:
-        settled = settle_links(me, router.key(f"{keys.ALIVE_PREFIX}/**"), router.connect, 0.5)
+        settled = settle_links(me, router, max_s=0.5)
     assert isinstance(settled, Settled) and settled.connected
     assert settled.unlinked == {str(hidden.zid())}
     assert 0.5 <= settled.waited_s < 2.0
@@ -130,7 +129,7 @@ def test_without_the_routers_list_links_are_waited_for_until_quiet() -> None:
     conf.insert_json5("scouting/multicast/enabled", "false")
     bus = BusOptions(connect=(endpoint,), multicast_scouting=False)
     with zenoh.open(conf), zenoh.open(bus.zenoh_config()) as me:
-        settled = settle_links(me, f"{keys.ALIVE_PREFIX}/**", bus.connect)
+        settled = settle_links(me, bus)
     assert settled.expected is None and settled.connected
     assert SETTLE_S <= settled.waited_s < 2.0
 
