@@ -91,9 +91,11 @@ class LinkWatch:
         settle_s: float,
         deadline: float,
         ready: Callable[[], bool] = lambda: True,
+        stop: threading.Event | None = None,
     ) -> float:
         """Wait until nothing new has come for settle_s and ``ready()`` holds (called
-        with ``cond`` held), or the deadline (monotonic s); returns the time of the last
+        with ``cond`` held), or the deadline (monotonic s), or ``stop`` is set (looked
+        at every 0.1 s: a signal handler sets it); returns the time of the last
         change."""
         with self.cond:
             while True:
@@ -101,7 +103,10 @@ class LinkWatch:
                 quiet_at = max(self.changed, start) + settle_s
                 if now >= deadline or (now >= quiet_at and ready()):
                     return self.changed
-                self.cond.wait(min(deadline, quiet_at if now < quiet_at else deadline) - now)
+                if stop is not None and stop.is_set():
+                    return self.changed
+                until = min(deadline, quiet_at if now < quiet_at else deadline)
+                self.cond.wait(min(until - now, 0.1) if stop is not None else until - now)
 
     def close(self) -> None:
         for entity in self._entities:
@@ -119,20 +124,38 @@ class Settled:
 
 def router_peers(session: zenoh.Session, timeout_s: float) -> set[str] | None:
     """The peers of the routers this session is linked to, itself left out; None when
-    it has no router or none answers its admin space."""
+    it has no router or none answers its admin space. Only the router's own answer
+    counts (any session may answer on its key), and only as a list of sessions."""
     own = str(session.zid())
     peers: set[str] | None = None
     for router in session.info.routers_zid():
-        for reply in session.get(f"@/{router}/router", timeout=timeout_s):
-            if reply.ok is None:
+        # every answer: zenoh's default keeps one per key, maybe not the router's
+        answers = session.get(
+            f"@/{router}/router",
+            timeout=timeout_s,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+        for reply in answers:
+            replier = reply.replier_id
+            if reply.ok is None or replier is None or str(replier.zid) != str(router):
                 continue
-            try:
-                sessions = json.loads(reply.ok.payload.to_bytes())["sessions"]
-                found = {str(s["peer"]) for s in sessions if s.get("whatami") == "peer"}
-            except (ValueError, KeyError, TypeError):
-                continue  # not a router's answer: as if none came
-            peers = (peers or set()) | (found - {own})
+            found = _listed_peers(reply.ok.payload.to_bytes())
+            if found is not None:
+                peers = (peers or set()) | (found - {own})
     return peers
+
+
+def _listed_peers(payload: bytes) -> set[str] | None:
+    """The zids of the peers in a router's admin answer; None if it is not one."""
+    try:
+        sessions = json.loads(payload)["sessions"]
+    except (ValueError, KeyError, TypeError, RecursionError):
+        return None
+    if not isinstance(sessions, list) or not all(
+        isinstance(s, dict) and isinstance(s.get("peer"), str) for s in sessions
+    ):
+        return None
+    return {s["peer"] for s in sessions if s.get("whatami") == "peer"}
 
 
 def settle_links(
@@ -140,11 +163,13 @@ def settle_links(
     bus: BusOptions,
     max_s: float = SETTLE_MAX_S,
     connect_max_s: float = CONNECT_MAX_S,
+    stop: threading.Event | None = None,
 ) -> Settled:
     """Block until this session (of ``bus``) is linked to every peer it will be, and
     knows what they declared; a link to one of ``bus.connect`` is waited for up to
     ``connect_max_s``, the peers then up to ``max_s``. A client's one link, its
-    router's, is up once open returns: nothing to wait for."""
+    router's, is up once open returns: nothing to wait for. ``stop`` set (a signal)
+    ends the wait."""
     if bus.mode == "client":
         return Settled(frozenset(), None, 0.0)
     connect = bus.connect
@@ -152,17 +177,21 @@ def settle_links(
     start = time.monotonic()
     watch = LinkWatch(session)
     try:
+        linked = lambda: bool(watch.peers or watch.routers)  # noqa: E731
         if connect:
-            linked = lambda: bool(watch.peers or watch.routers)  # noqa: E731
-            watch.settle(start, 0.0, start + connect_max_s, linked)
+            with watch.cond:
+                waits = not linked()
+            if waits:
+                log.info("waiting for %s (up to %.0f s)", ", ".join(connect), connect_max_s)
+            watch.settle(start, 0.0, start + connect_max_s, linked, stop)
         with watch.cond:
-            connected = bool(watch.peers or watch.routers) or not connect
+            connected = linked() or not connect
         deadline = time.monotonic() + max_s
         expected = router_peers(session, max(0.05, deadline - time.monotonic()))
         if expected is None:
-            watch.settle(start, SETTLE_S, deadline)
+            watch.settle(start, SETTLE_S, deadline, stop=stop)
         else:
-            watch.settle(start, 0.0, deadline, lambda: expected <= watch.peers)
+            watch.settle(start, 0.0, deadline, lambda: expected <= watch.peers, stop)
         left = max(0.05, deadline - time.monotonic())
         for _ in session.liveliness().get(flush_key, timeout=left):
             pass  # the answers are not the point: that they all came is
@@ -171,6 +200,8 @@ def settle_links(
     finally:
         watch.close()
     unlinked = frozenset(expected - peers) if expected is not None else frozenset()
+    if stop is not None and stop.is_set():
+        return Settled(peers, None, time.monotonic() - start, frozenset(), connected)
     if not connected:
         log.warning(
             "nothing answers at %s after %.1f s: going on, linked to nobody (the link is "

@@ -89,8 +89,10 @@ def run(spec: ServiceSpec[Any], args: argparse.Namespace) -> int:
     set_nicer(spec.nice if args.nice is None else args.nice)
     service = spec.make(settings, bus)
     service.show_settings(settings)  # before open: the first status answer has them
+    # Before open, which may wait up to 10 s for the router: a stop meanwhile ends the
+    # wait, and the service closes as after a run (a recording finished, exit 0).
+    service.install_signal_handlers()
     with service:
-        service.install_signal_handlers()
         service.run()
     return 0
 

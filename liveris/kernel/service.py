@@ -163,7 +163,7 @@ class Service:
         try:
             self.declare()
             self._declare_log()
-            settled = settle_links(self._session, self.bus)
+            settled = settle_links(self._session, self.bus, stop=self.stop)
             log.debug(
                 "%s: linked to %d peer(s) of %s in %.3f s",
                 self.name,

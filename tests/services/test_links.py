@@ -5,20 +5,23 @@ router never forwards between two peers."""
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import threading
 import uuid
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 import zenoh
 
 from liveris.kernel.links import SETTLE_S, Settled, router_peers, settle_links
+from liveris.kernel.mcap_io import read_recording
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import open_session
 from liveris.kernel.service import Service
-from tests.support import ROOT, free_port
+from tests.support import ROOT, free_port, until
 
 KEY = "links/first"
 
@@ -153,3 +156,62 @@ def test_the_routers_we_ship_list_their_peers(config: str) -> None:
         zenoh.open(bus.zenoh_config()) as second,
     ):
         assert router_peers(second, 2.0) == {str(first.zid())}
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [b'{"sessions": ["x"]}', b'{"sessions": {"a": 1}}', b'{"sessions": [1]}', b"[" * 100_000],
+)
+def test_a_garbage_admin_answer_is_no_list_of_peers(payload: bytes) -> None:
+    """Before: an answer whose sessions were not objects raised AttributeError out of
+    open, and the service exited 1. Now it is as if the router had not answered."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("router"))
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    bus = BusOptions(connect=(endpoint,), multicast_scouting=False)
+    with zenoh.open(conf) as fake_router:
+        key = f"@/{fake_router.zid()}/router"
+        fake_router.declare_queryable(key, lambda q: q.reply(key, payload))
+        with open_session(bus) as me:
+            assert router_peers(me, 2.0) is None
+            with _FirstSample("victim", bus) as svc:
+                assert svc.session.info.routers_zid()
+
+
+def test_only_the_routers_own_answer_lists_its_peers(router: BusOptions) -> None:
+    """Any session may answer on the router's admin key: a client claiming a peer that
+    does not exist (or garbage) is not the router, and is not believed."""
+    client = BusOptions(connect=router.connect, mode="client", multicast_scouting=False)
+    with open_session(client) as liar, open_session(router) as first:
+        key = f"@/{liar.info.routers_zid()[0]}/router"
+        fake = {"sessions": [{"peer": "ab" * 16, "whatami": "peer"}]}
+        liar.declare_queryable(key, lambda q: q.reply(key, json.dumps(fake)))
+        with zenoh.open(router.zenoh_config()) as second:
+            assert router_peers(second, 2.0) == {str(first.zid())}
+
+
+def test_sigterm_while_a_service_waits_for_its_router_stops_it_cleanly(tmp_path: Path) -> None:
+    """Before: signal handlers came after open, which now waits up to 10 s for the
+    router; a SIGTERM then killed the recorder (exit 143) with its file unfinished."""
+    out = tmp_path / "flight.mcap"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nothing listens there
+    cmd = [sys.executable, "-m", "liveris", "recorder", "--out", str(out), "--connect", endpoint]
+    proc = subprocess.Popen(
+        [*cmd, "--no-multicast-scouting"], stderr=subprocess.PIPE, text=True, cwd=ROOT
+    )
+    lines: list[str] = []
+    assert proc.stderr is not None
+    threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True).start()
+    try:
+        # the handlers are in place once it says it waits
+        assert until(lambda: any("waiting for" in line for line in lines), 20), lines
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    _, salvage = read_recording(out)
+    assert salvage.intact, salvage.describe()
