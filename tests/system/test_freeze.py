@@ -100,7 +100,8 @@ def test_a_frozen_process_never_puts_a_stale_pattern_on_the_board(
             me.close()
         codes = group.stop()
         latched = [h for _, h in board.log.latched]
-    assert all(c == 0 for c in codes.values()), (codes, group.log_tails())
+    # a string, which pytest shows whole: which process, and its log's end
+    assert all(c == 0 for c in codes.values()), f"{codes}\n{group.log_tails(20)}"
     # What ris/applied reports is what the board latched, in order: nothing unreported
     # (the last reports may come after this test's session closed).
     assert latched[: len(applied)] == [a.hex for a in applied]
