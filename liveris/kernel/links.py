@@ -177,6 +177,13 @@ def settle_links(
     start = time.monotonic()
     watch = LinkWatch(session)
     try:
+        # zenoh's own view first: the watch hears of the links already open a moment
+        # late (asked outside the watch's lock, which zenoh's callbacks take)
+        routers = {str(z) for z in session.info.routers_zid()}
+        peers_now = {str(z) for z in session.info.peers_zid()}
+        with watch.cond:
+            watch.routers |= routers
+            watch.peers |= peers_now
         linked = lambda: bool(watch.peers or watch.routers)  # noqa: E731
         if connect:
             with watch.cond:
