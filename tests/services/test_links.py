@@ -36,6 +36,16 @@ class _FirstSample(Service):
         self.declared.set()
 
 
+def _router_without_admin_space() -> tuple[zenoh.Config, BusOptions]:
+    """zenoh's default router on a free port (no admin space), and a peer's options."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("router"))
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf, BusOptions(connect=(endpoint,), multicast_scouting=False)
+
+
 @pytest.fixture
 def router() -> Iterator[BusOptions]:
     """A router with liveris's configuration, and the options of a peer on it."""
@@ -125,12 +135,7 @@ def test_a_peer_it_cannot_link_to_is_named_and_the_service_goes_on(
 def test_without_the_routers_list_links_are_waited_for_until_quiet() -> None:
     """A router that does not answer its admin space (zenohd's default): nothing to
     expect, so the links are waited for until none has come for SETTLE_S."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("router"))
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    bus = BusOptions(connect=(endpoint,), multicast_scouting=False)
+    conf, bus = _router_without_admin_space()
     with zenoh.open(conf), zenoh.open(bus.zenoh_config()) as me:
         settled = settle_links(me, bus)
     assert settled.expected is None and settled.connected
@@ -165,12 +170,7 @@ def test_the_routers_we_ship_list_their_peers(config: str) -> None:
 def test_a_garbage_admin_answer_is_no_list_of_peers(payload: bytes) -> None:
     """Before: an answer whose sessions were not objects raised AttributeError out of
     open, and the service exited 1. Now it is as if the router had not answered."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("router"))
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    bus = BusOptions(connect=(endpoint,), multicast_scouting=False)
+    conf, bus = _router_without_admin_space()
     with zenoh.open(conf) as fake_router:
         key = f"@/{fake_router.zid()}/router"
         fake_router.declare_queryable(key, lambda q: q.reply(key, payload))
