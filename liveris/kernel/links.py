@@ -61,6 +61,13 @@ class LinkWatch:
         self._entities: list[zenoh.TransportEventsListener | zenoh.LivelinessSubscriber] = [
             session.info.declare_transport_events_listener(self._on_transport, history=True)
         ]
+        # zenoh's own view too: the listener's history of the links already open came
+        # a moment late (asked outside the lock, which zenoh's callbacks take)
+        routers = {str(z) for z in session.info.routers_zid()}
+        peers = {str(z) for z in session.info.peers_zid()}
+        with self.cond:
+            self.routers |= routers
+            self.peers |= peers
 
     def touch(self) -> None:
         """Something new came (the caller holds ``cond``)."""
@@ -177,13 +184,6 @@ def settle_links(
     start = time.monotonic()
     watch = LinkWatch(session)
     try:
-        # zenoh's own view first: the watch hears of the links already open a moment
-        # late (asked outside the watch's lock, which zenoh's callbacks take)
-        routers = {str(z) for z in session.info.routers_zid()}
-        peers_now = {str(z) for z in session.info.peers_zid()}
-        with watch.cond:
-            watch.routers |= routers
-            watch.peers |= peers_now
         linked = lambda: bool(watch.peers or watch.routers)  # noqa: E731
         if connect:
             with watch.cond:
