@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import mmap
 import struct
+import sys
 from array import array
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -70,6 +72,19 @@ FORMAT_CHARS: dict[str, tuple[str, float | None]] = {
     "Q": ("<u8", None),
 }
 
+# What a wanted column may be declared as, by the format characters that give it: a
+# number to compute with (scaled ones included), an integer (times, instance and core
+# numbers, compared exactly), or text. An array (``a``) is none of them.
+Kind = Literal["number", "integer", "text"]
+KIND_CHARS: dict[str, frozenset[str]] = {
+    "number": frozenset("bBghHiIfdcCeELMqQ"),
+    "integer": frozenset("bBhHiIMqQ"),
+    "text": frozenset("nNZ"),
+}
+_CHAR_KIND = {"a": "an array", "n": "text", "N": "text", "Z": "text"}
+# A wanted type's columns (None: all of them); given as {column: kind}, each is checked
+Wanted = Mapping[str, Kind] | Collection[str] | None
+
 ProgressFn = Callable[[int, int], None]  # (bytes scanned, bytes in the file)
 
 
@@ -103,6 +118,22 @@ class Layout:
                 "itemsize": self.length,
             }
         )
+
+    def misdeclared(self, kinds: Mapping[str, Kind]) -> str | None:
+        """Why a column this layout has is not of the kind wanted of it, or None: a log
+        that gives PN as text or TimeUS as an array holds no value the reader can use
+        (numpy would turn text "1.5" into a number without a word)."""
+        for column, kind in kinds.items():
+            if column not in self.columns:
+                continue  # missing columns are the importer's to name
+            char = self.format[self.columns.index(column)]
+            if char not in KIND_CHARS[kind]:
+                what = _CHAR_KIND.get(char, "a scaled or floating-point number")
+                return (
+                    f"{self.name}: column {column} is declared {char!r} ({what}), "
+                    f"{'an' if kind == 'integer' else 'a'} {kind} expected"
+                )
+        return None
 
     def divisor(self, column: str) -> float | None:
         """pymavlink divides by 1/multiplier rather than multiplying (its note: more
@@ -181,7 +212,7 @@ class _Walk:
     """The walk's state: which types are known, and the wanted records not yet decoded."""
 
     buf: np.ndarray
-    wanted: Mapping[str, Collection[str] | None]
+    wanted: Mapping[str, Wanted]
     keep: Mapping[str, tuple[str, int]]
     lengths: list[int] = field(default_factory=lambda: [0] * 256)
     layouts: list[Layout | None] = field(default_factory=lambda: [None] * 256)
@@ -204,18 +235,27 @@ class _Walk:
         except ValueError as exc:
             # Defines nothing: a definition from damaged bytes must not change how the
             # records of a type that is known are walked (pymavlink ignores it too).
-            self.bad_formats += 1
-            if len(self.bad_format_reasons) < MAX_REASONS:
-                self.bad_format_reasons.append(str(exc))
+            self._bad_format(str(exc))
             return
         if new == self.layouts[type_id]:
             return  # the same definition again
         self.decode(type_id)  # what came before, by the layout it was written with
+        wanted = self.wanted.get(new.name, ())
+        why = new.misdeclared(wanted) if isinstance(wanted, Mapping) else None
+        if why is not None:
+            # A layout that frames its records but gives a wanted column the wrong kind:
+            # its records are walked over and left out, the others of the name read.
+            self._bad_format(why)
         self.layouts[type_id] = new
         self.lengths[type_id] = new.length
-        self.pending[type_id] = array("q") if new.name in self.wanted else None
-        if new.name in self.wanted:
+        self.pending[type_id] = array("q") if new.name in self.wanted and why is None else None
+        if new.name in self.wanted and why is None:
             self.last[new.name] = new
+
+    def _bad_format(self, why: str) -> None:
+        self.bad_formats += 1
+        if len(self.bad_format_reasons) < MAX_REASONS:
+            self.bad_format_reasons.append(why)
 
     def decode(self, type_id: int) -> None:
         offs, lay = self.pending[type_id], self.layouts[type_id]
@@ -266,15 +306,18 @@ class _Walk:
 
 def read(
     path: str | Path,
-    wanted: Mapping[str, Collection[str] | None],
+    wanted: Mapping[str, Wanted],
     *,
     keep: Mapping[str, tuple[str, int]] | None = None,
     progress: ProgressFn | None = None,
 ) -> DataFlashLog:
     """The ``wanted`` message types' columns (None: all of them) of a log, each in file
-    order; ``keep`` = {name: (column, value)} keeps only the records with that value
-    (where the type has the column: EKF core 0, IMU instance 0). Scaled formats come
-    back as float64 in their units, like pymavlink's; strings as numpy bytes."""
+    order; columns given with their kind ({column: "number"}) are checked against the
+    type's format, and a definition of the wrong kind is a bad format (its records left
+    out, counted in ``Damage``); ``keep`` = {name: (column, value)} keeps only the
+    records with that value (where the type has the column: EKF core 0, IMU instance 0).
+    Scaled formats come back as float64 in their units, like pymavlink's; strings as
+    numpy bytes."""
     try:
         with open(path, "rb") as f:
             size = f.seek(0, 2)
@@ -292,7 +335,13 @@ def read(
         finally:
             del buf, walk  # the buffer exported from the map: released before it closes
     finally:
-        mm.close()
+        try:
+            mm.close()
+        except BufferError:
+            # A view of the map is still held by the traceback of an error under way:
+            # raising here would hide that error. The map closes when it is collected.
+            if sys.exc_info()[0] is None:
+                raise
     return DataFlashLog(size, records, columns, layouts, damage)
 
 

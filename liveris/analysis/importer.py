@@ -130,8 +130,19 @@ class ImportProgress:
 
 
 # --- DataFlash ---------------------------------------------------------------------------
-_EKF_COLUMNS = ("TimeUS", "C", "Roll", "Pitch", "Yaw", "VN", "VE", "VD", "PN", "PE", "PD")
-_IMU_COLUMNS = ("TimeUS", "I", "AccX", "AccY", "AccZ", "GyrX", "GyrY", "GyrZ")
+# The columns read, and the kind each must be declared as (dataflash.KIND_CHARS): a
+# definition that gives one another kind is left out as damage
+_EKF_COLUMNS: dict[str, dataflash.Kind] = {
+    "TimeUS": "integer",
+    "C": "integer",
+    **dict.fromkeys(("Roll", "Pitch", "Yaw", "VN", "VE", "VD", "PN", "PE", "PD"), "number"),
+}
+_IMU_COLUMNS: dict[str, dataflash.Kind] = {
+    "TimeUS": "integer",
+    "I": "integer",
+    **dict.fromkeys(("AccX", "AccY", "AccZ", "GyrX", "GyrY", "GyrZ"), "number"),
+}
+_PARM_COLUMNS: dict[str, dataflash.Kind] = {"Name": "text", "Value": "number"}
 # The largest TimeUS whose nanoseconds an int64 holds (TIME_END_NS, below)
 _MAX_TIME_US = TIME_MAX_NS // 1000  # the latest a message may carry (schemas/base.py)
 
@@ -266,7 +277,7 @@ def read_bin_log(path: str | Path, progress: dataflash.ProgressFn | None = None)
                 "XKF1": _EKF_COLUMNS,
                 "NKF1": _EKF_COLUMNS,
                 "IMU": _IMU_COLUMNS,
-                "PARM": ("Name", "Value"),
+                "PARM": _PARM_COLUMNS,
             },
             # core 0, IMU 0, and the one parameter wanted: a log records every parameter
             # at its start, and again on every change
@@ -284,10 +295,11 @@ def read_bin_log(path: str | Path, progress: dataflash.ProgressFn | None = None)
     kind = "XKF1" if log.columns.get("XKF1") else "NKF1"
     ekf = log.columns.get(kind)
     if not ekf:
-        raise SourceFormatError(f"{path}: no XKF1 or NKF1 records")
+        why = _why_none(damage, "XKF1", "NKF1")
+        raise SourceFormatError(f"{path}: no XKF1 or NKF1 records{why}")
     imu = log.columns.get("IMU")
     if not imu:
-        raise SourceFormatError(f"{path}: no IMU records")
+        raise SourceFormatError(f"{path}: no IMU records{_why_none(damage, 'IMU')}")
     params = _params(log.columns.get("PARM"))
     left_out: dict[str, int] = {}
     t_ekf_us = _time_us(ekf, kind, path)
@@ -338,6 +350,15 @@ def read_bin_log(path: str | Path, progress: dataflash.ProgressFn | None = None)
     values = np.hstack([ekf_values, imu_values[latest_imu].astype(np.float64)])
     states = StateColumns(t_ekf, t_imu[latest_imu], values)
     return BinRead(states, damage, t_imu, imu_values[:, 3:6], params, left_out)
+
+
+def _why_none(damage: Damage, *names: str) -> str:
+    """The reason a type's records were all left out, where a definition of it was bad
+    (a column of the wrong kind), for the error that says there are none."""
+    for why in damage.bad_format_reasons:
+        if why.split(":", 1)[0] in names:
+            return f" with a usable layout ({why})"
+    return ""
 
 
 def _params(parm: dict[str, np.ndarray] | None) -> dict[str, float]:

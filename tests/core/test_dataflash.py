@@ -366,3 +366,79 @@ def test_a_record_with_damaged_values_is_left_out_and_counted(
         err = capsys.readouterr().err.strip().splitlines()
         warnings = [line for line in err if line.startswith("liveris import: warning")]
         assert len(warnings) == 1 and f"left out 1 XKF1 records {why}" in warnings[0]
+
+
+def _ekf_log(fmt: str, pn: object = 3.0, time_us: object = None, core: object = 0) -> LogBytes:
+    """Three XKF1 records (and IMU) under an XKF1 definition of format ``fmt``."""
+    log = LogBytes()
+    log.fmt(T_IMU, "IMU", *IMU)
+    log.fmt(T_XKF1, "XKF1", fmt, XKF1[1])
+    for k in range(3):
+        t_us = 1000 * (k + 1)
+        log.rec(T_IMU, t_us, 0, 0.0, 0.0, 0.0, 0.0, 0.0, -9.8, 0, 0, 25.0, 1, 1, 400, 1000)
+        t = t_us + 500 if time_us is None else time_us
+        log.rec(T_XKF1, t, core, 0, 0, 0, 0.0, 0.0, 0.0, 0.0, pn, 2.0, 3.0, 0, 0, 0, 0)
+    return log
+
+
+def _declared(char: str, at: int) -> str:
+    return XKF1[0][:at] + char + XKF1[0][at + 1 :]
+
+
+@pytest.mark.parametrize(
+    ("log", "needle"),
+    [
+        (
+            _ekf_log(_declared("a", 0), time_us=[7] * 32),
+            "column TimeUS is declared 'a' (an array), an integer expected",
+        ),
+        (
+            _ekf_log(_declared("a", 1), core=[0] * 32),
+            "column C is declared 'a' (an array), an integer expected",
+        ),
+        (
+            _ekf_log(_declared("Z", 9), pn=b"hello"),
+            "column PN is declared 'Z' (text), a number expected",
+        ),
+        # numpy would read the text "1.5" as the number 1.5 without a word
+        (_ekf_log(_declared("Z", 9), pn=b"1.5"), "column PN is declared 'Z' (text)"),
+        (
+            _ekf_log(_declared("f", 0), time_us=1500.0),
+            "column TimeUS is declared 'f' (a scaled or floating-point number), an integer",
+        ),
+    ],
+)
+def test_a_wanted_column_of_the_wrong_kind_is_one_line_and_exit_2(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str], log: LogBytes, needle: str
+) -> None:
+    src = tmp_path / "kind.BIN"
+    src.write_bytes(log.data)
+    assert main(["import", "--bin", str(src), "-o", str(tmp_path / "o.mcap")]) == 2
+    out, err = capfd.readouterr()
+    (line,) = err.strip().splitlines()
+    assert not out and line.startswith(
+        f"liveris import: error: {src}: no XKF1 or NKF1 records with a usable layout (XKF1: "
+    )
+    assert needle in line
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_a_second_definition_of_another_kind_is_left_out_with_a_warning(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """Two type ids both named XKF1, PN a float in one and an array in the other: the
+    second's records are walked over and left out, the first's imported."""
+    log = _ekf_log(XKF1[0])
+    log.fmt(210, "XKF1", _declared("a", 9), XKF1[1])
+    log.rec(210, 9000, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0.0, [5] * 32, 2.0, 3.0, 0, 0, 0, 0)
+    src = tmp_path / "two.BIN"
+    src.write_bytes(log.data)
+    read = read_bin_log(src)
+    assert [s.position_ned_m for s in read.states] == [(3.0, 2.0, 3.0)] * 3
+    assert read.damage.bad_format_reasons == (
+        "XKF1: column PN is declared 'a' (an array), a number expected",
+    )
+    assert read.damage.skipped_bytes == 0  # its record framed, not taken for damage
+    assert main(["import", "--bin", str(src), "-o", str(tmp_path / "o.mcap")]) == 0
+    warnings = [ln for ln in capfd.readouterr().err.splitlines() if "warning" in ln]
+    assert len(warnings) == 1 and "column PN is declared 'a'" in warnings[0]
