@@ -53,7 +53,7 @@ import zenoh
 from liveris.kernel.inbox import wait_until_set
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import ProcessGroup, cpu_s, free_port, rss_mb
-from liveris.kernel.service import query_status
+from liveris.kernel.service import status_replies
 from liveris.lab.fakes.flight_controller import FakeFlightController
 from schemas import RisApplied, RisConfig, RisLatched, RisPose, UavState
 from services.ris_driver.core import DriverConfig
@@ -377,8 +377,7 @@ def run_pipeline(
         # the driver's own account of what it did not send, and why; every service's
         # count of what was published to it and never came, and of what it shed
         driver_stats, lost, shed = {}, {}, {}
-        for st in query_status(session, f"{ns}/liveris/status/**", 2.0):
-            name = st.get("service", "?")
+        for name, st in status_replies(session, BusOptions(namespace=ns), 2.0).one.items():
             lost[name] = st.get("lost_by_key", {})
             shed[name] = st.get("dropped", 0)
             if name == "ris-driver":

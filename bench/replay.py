@@ -28,7 +28,7 @@ import zenoh
 from liveris.kernel.mcap_io import FlightWriter
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import ProcessGroup, cpu_s, free_port
-from liveris.kernel.service import query_status
+from liveris.kernel.service import status_replies
 from schemas import RisConfig, UavState
 
 G = 9.80665
@@ -132,8 +132,8 @@ def main() -> int:
         cpu["this script"] = round(time.process_time(), 2)
         # the services' own counters: where anything missing went
         counters = {
-            st["service"]: {k: st[k] for k in ("messages_in", "messages_out", "dropped")}
-            for st in query_status(me, f"{ns}/liveris/status/**", 2.0)
+            name: {k: st.get(k) for k in ("messages_in", "messages_out", "dropped")}
+            for name, st in status_replies(me, BusOptions(namespace=ns), 2.0).one.items()
         }
         me.close()
     wall_s = (t1 - t0) / 1e9  # includes the replay process's start and file read

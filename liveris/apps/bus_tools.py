@@ -87,9 +87,18 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def _verdict(census: Any, expected: list[str]) -> int:
+    """Exit 0 only if every expected service is alive and answered, once: a second
+    answer under its name (a forged node, another rig on the namespace) is no proof
+    that the service is there, so a health check fails on it."""
     missing = census.missing(expected)
-    if missing:
-        raise RunError("missing: " + ", ".join(_why_missing(census, n) for n in missing))
+    conflicting = census.conflicting(expected)
+    if missing or conflicting:
+        said = []
+        if missing:
+            said.append("missing: " + ", ".join(_why_missing(census, n) for n in missing))
+        if conflicting:
+            said.append("conflict: " + "; ".join(_conflict(census, n) for n in conflicting))
+        raise RunError(one_line("; ".join(said)))
     if not census.alive and not expected:
         raise RunError("no service is alive")
     return 0
@@ -99,22 +108,40 @@ def _why_missing(census: Any, name: str) -> str:
     return name if name not in census.alive else f"{name} (alive, no status answer)"
 
 
+def _conflict(census: Any, name: str) -> str:
+    answers = census.conflicts[name]
+    return f"{name} answered {len(answers)} times, by " + " and by ".join(
+        a.origin() for a in answers
+    )
+
+
 def _show(census: Any, bus: BusOptions, expected: list[str], as_json: bool) -> None:
     from schemas import keys
 
     if as_json:
         _say_skipped(census.skipped)
+        _say_conflicts(census, expected)
         alive = sorted(bus.key(f"{keys.ALIVE_PREFIX}/{n}") for n in census.alive)
         statuses = [census.statuses[n] for n in sorted(census.statuses)]
+        conflicts = {
+            name: [{"zid": a.zid, "eid": a.eid, "status": a.status} for a in answers]
+            for name, answers in sorted(census.conflicts.items())
+        }
         print(
             json.dumps(
-                {"alive": alive, "status": statuses, "missing": census.missing(expected)},
+                {
+                    "alive": alive,
+                    "status": statuses,
+                    "missing": census.missing(expected),
+                    "conflicts": conflicts,
+                },
                 default=str,
             )
         )
         return
-    print("\n".join(status_table(census.alive, census.statuses, expected)))
+    print("\n".join(status_table(census.alive, census.statuses, expected, census.conflicts)))
     _say_skipped(census.skipped)
+    _say_conflicts(census, expected)
 
 
 def _say_skipped(skipped: dict[str, str]) -> None:
@@ -126,6 +153,15 @@ def _say_skipped(skipped: dict[str, str]) -> None:
             f"liveris status: skipped {len(skipped)} status replies: {one_line(what)}",
             file=sys.stderr,
         )
+
+
+def _say_conflicts(census: Any, expected: list[str]) -> None:
+    """One line on stderr for the conflicts of services not expected (an expected
+    one's is the error line of the exit code)."""
+    names = sorted(set(census.conflicts) - set(expected))
+    if names:
+        what = "; ".join(_conflict(census, n) for n in names)
+        print(f"liveris status: conflict: {one_line(what)}", file=sys.stderr)
 
 
 COLUMNS = (
@@ -143,39 +179,59 @@ COLUMNS = (
 
 
 def status_table(
-    alive: Iterable[str], statuses: dict[str, dict[str, Any]], expected: Iterable[str] = ()
+    alive: Iterable[str],
+    statuses: dict[str, dict[str, Any]],
+    expected: Iterable[str] = (),
+    conflicts: dict[str, list[Any]] | None = None,
 ) -> list[str]:
     """The status as a terminal table: one row per service, its own details after
-    the counters (the driver's board round trip and fallback), its last error below.
-    Every string from the bus is made printable: a name or an error holding escape
-    codes or a newline would clear the terminal or forge a row."""
+    the counters (the driver's board round trip and fallback), its last error below;
+    a service answered more than once (``conflicts``: the judged answers) has a row per
+    answer, each saying where it came from, and none is its status. Every string from
+    the bus is made printable: a name or an error holding escape codes or a newline
+    would clear the terminal or forge a row."""
     alive = set(alive)
-    names = sorted(alive | set(statuses) | set(expected))
+    conflicts = conflicts or {}
+    names = sorted(alive | set(statuses) | set(expected) | set(conflicts))
     lines = ["alive: " + (", ".join(one_line(n) for n in sorted(alive)) or "none")]
     lines.append(" ".join(f"{h:>{w}s}" if i else f"{h:{w}s}" for i, (h, w) in enumerate(COLUMNS)))
     for name in names:
+        if name in conflicts:
+            answers = conflicts[name]
+            for k, answer in enumerate(answers, 1):
+                said = f"CONFLICT {k}/{len(answers)} from {answer.origin()}"
+                lines += _rows(name, answer.status, alive, said)
+            continue
         st = statuses.get(name)
         if st is None:
             what = "alive, no status answer" if name in alive else "MISSING"
             lines.append(f"{one_line(name):16s} {what}")
             continue
-        cells = [
-            _hz(st.get("rate_in_hz")),
-            _hz(st.get("rate_out_hz")),
-            _age(st.get("last_in_age_s")),
-            _age(st.get("last_out_age_s")),
-            *(_count(st.get(k, 0)) for k in ("dropped", "lost", "malformed", "refused", "errors")),
-        ]
-        row = f"{one_line(name):16s} " + " ".join(
-            f"{c:>{w}s}" for c, (_, w) in zip(cells, COLUMNS[1:], strict=True)
-        )
-        if name not in alive:
-            row += "  (no token)"
-        if detail := _details(st):
-            row += "  " + detail
-        lines.append(row)
-        if st.get("last_error"):
-            lines.append(f"{'':16s} last error: {one_line(str(st['last_error']))}")
+        lines += _rows(name, st, alive)
+    return lines
+
+
+def _rows(name: str, st: dict[str, Any], alive: set[str], said: str = "") -> list[str]:
+    """A service's row (and its last error's) from one status answer."""
+    cells = [
+        _hz(st.get("rate_in_hz")),
+        _hz(st.get("rate_out_hz")),
+        _age(st.get("last_in_age_s")),
+        _age(st.get("last_out_age_s")),
+        *(_count(st.get(k, 0)) for k in ("dropped", "lost", "malformed", "refused", "errors")),
+    ]
+    row = f"{one_line(name):16s} " + " ".join(
+        f"{c:>{w}s}" for c, (_, w) in zip(cells, COLUMNS[1:], strict=True)
+    )
+    if name not in alive:
+        row += "  (no token)"
+    if said:
+        row += "  " + one_line(said)
+    if detail := _details(st):
+        row += "  " + detail
+    lines = [row]
+    if st.get("last_error"):
+        lines.append(f"{'':16s} last error: {one_line(str(st['last_error']))}")
     return lines
 
 

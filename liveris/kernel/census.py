@@ -10,7 +10,12 @@ tokens (a liveliness subscriber with history, which is also told of the tokens b
 a link made later), and asks only once nothing new has come for ``settle_s``: then a
 liveliness get (answered by every linked node, after its current tokens) and a status
 get; a service whose token was seen and whose status did not come is asked again until
-the deadline. Given the services expected, it waits for them too, up to the deadline."""
+the deadline. Given the services expected, it waits for them too, up to the deadline.
+
+Every reply is judged (liveris.kernel.service.status_replies): a service answered by
+two queryables is a conflict, both answers kept, neither taken for it. A later round
+adds only the services not answered yet: a service restarted meanwhile (a new zenoh id)
+is no conflict."""
 
 from __future__ import annotations
 
@@ -23,20 +28,38 @@ import zenoh
 
 from liveris.kernel.links import SETTLE_S, LinkWatch
 from liveris.kernel.options import BusOptions
-from liveris.kernel.service import status_replies
+from liveris.kernel.service import StatusAnswer, Statuses, status_replies
 from schemas import keys
 
 
 @dataclass(slots=True)
 class Census:
     alive: set[str] = field(default_factory=set)  # names of the tokens seen
-    statuses: dict[str, dict[str, Any]] = field(default_factory=dict)  # by service
-    # Replies that are no service's status, by their key: why each was left out
-    skipped: dict[str, str] = field(default_factory=dict)
+    answers: Statuses = field(default_factory=Statuses)  # judged, by service
+
+    @property
+    def statuses(self) -> dict[str, dict[str, Any]]:
+        """The status of each service that answered once."""
+        return self.answers.one
+
+    @property
+    def conflicts(self) -> dict[str, list[StatusAnswer]]:
+        """Services answered by more than one queryable, with every answer."""
+        return self.answers.conflicts
+
+    @property
+    def skipped(self) -> dict[str, str]:
+        """Replies that are no service's status, by their key: why each was left out."""
+        return self.answers.skipped
 
     def missing(self, expected: Iterable[str]) -> list[str]:
         """Expected services with no token, or no status answer."""
-        return sorted(n for n in expected if n not in self.alive or n not in self.statuses)
+        return sorted(n for n in expected if n not in self.alive or n not in self.answers.answers)
+
+    def conflicting(self, expected: Iterable[str]) -> list[str]:
+        """Expected services that more than one queryable answered for."""
+        conflicts = self.conflicts
+        return sorted(n for n in expected if n in conflicts)
 
 
 class _Watch(LinkWatch):
@@ -81,12 +104,11 @@ def take_census(
             asked_at = watch.settle(start, settle_s, deadline, lambda: expected <= watch.alive)
             left = max(0.05, deadline - time.monotonic())
             census.alive = _tokens(session, watch, left) | watch.alive
-            names = census.alive - set(census.statuses)
-            for key, st, why in _statuses(session, bus, names, left):
-                if st is None:
-                    census.skipped[key] = why
-                else:
-                    census.statuses[st["service"]] = st
+            names = census.alive - set(census.answers.answers)
+            got = _statuses(session, bus, names, left)
+            census.skipped.update(got.skipped)
+            for name, answers in got.answers.items():
+                census.answers.answers.setdefault(name, answers)  # answered before: kept
             if time.monotonic() >= deadline:
                 return census
             with watch.cond:
@@ -106,12 +128,8 @@ def _tokens(session: zenoh.Session, watch: _Watch, timeout_s: float) -> set[str]
 
 def _statuses(
     session: zenoh.Session, bus: BusOptions, names: set[str], timeout_s: float
-) -> list[tuple[str, dict[str, Any] | None, str]]:
-    """Every status reply, judged (liveris.kernel.service.status_replies): the services
-    without a token answer too, and the caller shows them."""
-    selector = (
-        bus.key(f"{keys.STATUS_PREFIX}/**")
-        if not names or len(names) > 1
-        else bus.key(f"{keys.STATUS_PREFIX}/{next(iter(names))}")
-    )
-    return status_replies(session, bus, selector, timeout_s)
+) -> Statuses:
+    """Every status reply, judged: the services without a token answer too, and the
+    caller shows them."""
+    name = next(iter(names)) if len(names) == 1 else "**"
+    return status_replies(session, bus, timeout_s, name)

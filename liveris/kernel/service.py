@@ -9,7 +9,7 @@ import signal
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -282,24 +282,26 @@ class Service:
         """Ask every liveris service's status, behind everything this session has
         published at that priority (same links, same lane), and wait for the answers: a
         service answers only after its zenoh thread has handled what came before.
-        Returns who answered (this service aside). Also settles the routes of new
-        publishers: samples put right after a publisher matched were sometimes lost.
-        A service closed meanwhile has nobody left to wait for: no answer, no error."""
+        Returns who answered (this service aside), as the judge (``status_replies``)
+        took them: a reply that is no service's status is counted as malformed and
+        stops nobody. Also settles the routes of new publishers: samples put right
+        after a publisher matched were sometimes lost. A service closed meanwhile has
+        nobody left to wait for: no answer, no error."""
         try:
-            statuses = query_status(
+            answers = status_replies(
                 self.session,
-                self.bus.key(f"{keys.STATUS_PREFIX}/**"),
+                self.bus,
                 timeout_s,
-                target=zenoh.QueryTarget.ALL,
-                consolidation=zenoh.ConsolidationMode.NONE,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 priority=priority,
             )
-            return sorted(st["service"] for st in statuses if st.get("service") != self.name)
         except (RuntimeError, zenoh.ZError):
             if self.stop.is_set():
                 return []
             raise
+        for key, why in sorted(answers.skipped.items()):
+            self.malformed(f"{key}: status answer {why}")
+        return sorted(n for n in answers.answers if n != self.name)
 
     def count_in(self) -> None:
         with self._lock:
@@ -527,43 +529,117 @@ class Service:
             log.warning("%s: status reply failed: %s", self.name, exc)
 
 
+# A status is a few KB (the recorder's with its topics, the largest); a larger reply is
+# no status, and is not parsed.
+MAX_STATUS_BYTES = 1 << 20
+
+
+@dataclass(frozen=True, slots=True)
+class StatusAnswer:
+    """One reply to a status query, judged (``judge_status``): ``status`` is the status
+    of the service its key names, else None and ``why`` says why not. ``zid`` and
+    ``eid`` are the zenoh id and entity of the queryable that answered ("" and -1 when
+    zenoh did not say): which node it was, when two answer for one service."""
+
+    key: str  # without the namespace
+    status: dict[str, Any] | None
+    why: str
+    zid: str = ""
+    eid: int = -1
+
+    @property
+    def service(self) -> str:
+        return self.key.removeprefix(f"{keys.STATUS_PREFIX}/")
+
+    def origin(self) -> str:
+        """Where it came from, for a person: the node's zenoh id and, when the status
+        says it, its host."""
+        host = (self.status or {}).get("host")
+        where = f"zenoh id {self.zid or '?'}"
+        return f"{where}, host {host}" if isinstance(host, str) else where
+
+
+def judge_status(reply: zenoh.Reply, bus: BusOptions) -> StatusAnswer | None:
+    """The one judge of a status reply: the status of the service it names only if it
+    is JSON, an object, and its ``service`` is its key's (a node that answers under
+    another's key, or not in JSON, must pass neither for a service nor stop whoever
+    asks). None for an error reply, which carries no status at all."""
+    sample = reply.ok
+    if sample is None:
+        return None
+    key = bus.strip(str(sample.key_expr))
+    rid = reply.replier_id
+    zid, eid = ("", -1) if rid is None else (str(rid.zid), int(rid.eid))
+    payload = sample.payload.to_bytes()
+    if len(payload) > MAX_STATUS_BYTES:
+        return StatusAnswer(key, None, f"larger than {MAX_STATUS_BYTES} bytes", zid, eid)
+    try:
+        st = json.loads(payload)
+    except (ValueError, RecursionError):  # not JSON, not UTF-8, nested too deep
+        return StatusAnswer(key, None, "not JSON", zid, eid)
+    name = st.get("service") if isinstance(st, dict) else None
+    if not isinstance(name, str) or key != f"{keys.STATUS_PREFIX}/{name}":
+        return StatusAnswer(key, None, "not the status of the service it names", zid, eid)
+    return StatusAnswer(key, st, "", zid, eid)
+
+
+@dataclass(slots=True)
+class Statuses:
+    """Judged status answers, by service. A service answered once has its status in
+    ``one``; answered more than once (a second node under its name: a forger, another
+    rig on the namespace, a copy never stopped) it is a conflict: every answer is kept
+    and none is taken for the service (docs/security.md). Only the very same answer
+    from the very same queryable (one reply over two routes) counts once."""
+
+    answers: dict[str, list[StatusAnswer]] = field(default_factory=dict)
+    # Replies that are no service's status, by their key: why each was left out
+    skipped: dict[str, str] = field(default_factory=dict)
+
+    def add(self, answer: StatusAnswer) -> None:
+        if answer.status is None:
+            self.skipped[answer.key] = answer.why
+            return
+        mine = self.answers.setdefault(answer.service, [])
+        same = (answer.zid, answer.eid, answer.status)
+        if not (answer.zid and any((a.zid, a.eid, a.status) == same for a in mine)):
+            mine.append(answer)
+
+    @property
+    def one(self) -> dict[str, dict[str, Any]]:
+        """The status of every service answered once."""
+        return {
+            n: a[0].status
+            for n, a in self.answers.items()
+            if len(a) == 1 and a[0].status is not None
+        }
+
+    @property
+    def conflicts(self) -> dict[str, list[StatusAnswer]]:
+        """Every service answered more than once, with all its answers."""
+        return {n: a for n, a in self.answers.items() if len(a) > 1}
+
+
 def status_replies(
-    session: zenoh.Session, bus: BusOptions, selector: str, timeout_s: float
-) -> list[tuple[str, dict[str, Any] | None, str]]:
-    """(key, status, "") for each reply that is the status of the service it names,
-    (key, None, why) for any other: a node that answers under another's key, or not in
-    JSON, must pass neither for a service nor stop whoever asks (liveris status, the
-    view). Keys without the namespace; every reply, none consolidated away."""
-    out: list[tuple[str, dict[str, Any] | None, str]] = []
-    for reply in session.get(
-        selector,
-        timeout=timeout_s,
-        target=zenoh.QueryTarget.ALL,
-        consolidation=zenoh.ConsolidationMode.NONE,
-    ):
-        if reply.ok is None:
-            continue
-        key = bus.strip(str(reply.ok.key_expr))
-        try:
-            st = json.loads(reply.ok.payload.to_bytes())
-        except (ValueError, RecursionError):  # not JSON, not UTF-8, nested too deep
-            out.append((key, None, "not JSON"))
-            continue
-        name = st.get("service") if isinstance(st, dict) else None
-        if not isinstance(name, str) or key != f"{keys.STATUS_PREFIX}/{name}":
-            out.append((key, None, "not the status of the service it names"))
-            continue
-        out.append((key, st, ""))
+    session: zenoh.Session,
+    bus: BusOptions,
+    timeout_s: float,
+    name: str = "**",
+    **get_options: Any,
+) -> Statuses:
+    """Ask the status of the service ``name`` (every one: ``**``) and judge every reply
+    (``judge_status``), none consolidated away: the one way to read statuses (liveris
+    status, the view, a round trip, the demo). zenoh get options pass through."""
+    options: dict[str, Any] = {
+        "target": zenoh.QueryTarget.ALL,
+        "consolidation": zenoh.ConsolidationMode.NONE,
+        **get_options,
+    }
+    out = Statuses()
+    for reply in session.get(bus.key(f"{keys.STATUS_PREFIX}/{name}"), timeout=timeout_s, **options):
+        answer = judge_status(reply, bus)
+        if answer is not None:
+            out.add(answer)
     return out
-
-
-def query_status(
-    session: zenoh.Session, selector: str, timeout_s: float = 2.0, **get_options: Any
-) -> Iterator[dict]:
-    """The JSON status of every service that answers (zenoh get options pass through)."""
-    for reply in session.get(selector, timeout=timeout_s, **get_options):
-        if reply.ok is not None:
-            yield json.loads(reply.ok.payload.to_bytes())
 
 
 def wait_alive(

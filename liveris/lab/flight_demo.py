@@ -27,10 +27,9 @@ from liveris.analysis.tracking import recording_tracking
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import ProcessGroup, free_port
 from liveris.kernel.scenarios import Scenario
-from liveris.kernel.service import query_status
+from liveris.kernel.service import status_replies
 from liveris.lab.sim.paths import flight_trajectory
 from liveris.lab.sim.vehicle import VehicleConfig
-from schemas import keys
 from schemas.messages import Solver
 from services.predictor.core import DEFAULT_T_PRED_S
 
@@ -215,7 +214,8 @@ def run_demo(plan: DemoPlan) -> int:
             failed = group.wait_up(session, bus)
             # An --out folder used before holds flight.mcap already: the recorder then
             # writes flight-2.mcap, and says so in its status.
-            for st in query_status(session, bus.key(f"{keys.STATUS_PREFIX}/recorder"), 5.0):
+            st = status_replies(session, bus, 5.0, "recorder").one.get("recorder", {})
+            if isinstance(st.get("out"), str):
                 recording = Path(st["out"])
             if failed is None:
                 group.start("mav-ingest", "mav-ingest", "--device", str(fc_tty), *common)

@@ -238,21 +238,21 @@ class ViewService(Service):
             self.stop.wait(max(0.0, period_s - (time.monotonic() - t0)))
 
     def _poll_status(self, timeout_s: float) -> None:
-        """Each service's answer on its own: a bad one is counted, the others plotted."""
+        """Each service's answer on its own, as the judge took it (status_replies): a
+        reply that is no status is counted, a service answered twice (two nodes under
+        one name) is refused and neither answer plotted, the others are plotted."""
         try:
-            replies = status_replies(
-                self.session, self.bus, self.bus.key(f"{keys.STATUS_PREFIX}/**"), timeout_s
-            )
+            answers = status_replies(self.session, self.bus, timeout_s)
         except (RuntimeError, zenoh.ZError) as exc:  # closing
             if not self.stop.is_set():
                 self.error(f"status query failed: {exc}")
             return
-        statuses = []
-        for key, st, why in replies:
-            if st is None:
-                self.malformed(f"{key}: status answer {why}")
-            else:
-                statuses.append(st)
+        for key, why in sorted(answers.skipped.items()):
+            self.malformed(f"{key}: status answer {why}")
+        for name, conflict in sorted(answers.conflicts.items()):
+            origins = "; ".join(a.origin() for a in conflict)
+            self.refused(f"{name}: {len(conflict)} status answers ({origins}), none plotted")
+        statuses = list(answers.one.values())
         self._locked(lambda: self._send(self.painter.status(statuses, time.time_ns())))
 
     def _locked(self, fn: Any) -> None:

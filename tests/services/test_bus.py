@@ -7,6 +7,7 @@ import subprocess
 import sys
 import threading
 import time
+from typing import Any
 
 import pytest
 
@@ -151,6 +152,34 @@ def test_a_round_trip_after_close_returns_nobody_and_before_open_fails(bus: Bus)
     assert svc.round_trip(0.1) == []
 
 
+def test_a_round_trip_takes_only_status_answers_and_counts_the_rest(bus: Bus) -> None:
+    """One reply of "not json" under liveris/status/** (any node may declare one) was a
+    traceback in round_trip: mav-ingest and replay, which make one as they start,
+    exited 1, and `liveris up` restarted mav-ingest until it gave up."""
+    bad = {
+        "not-json": b"not json",
+        "a-list": b"[1, 2]",
+        "shadow": b'{"service": "predictor"}',  # a name that is not its key's
+        "nameless": b"{}",
+    }
+
+    def answering(name: str, payload: bytes) -> Any:
+        key = bus.key(f"{keys.STATUS_PREFIX}/{name}")
+        return bus.session.declare_queryable(key, lambda q: q.reply(key, payload))
+
+    entities = [answering(name, payload) for name, payload in bad.items()]
+    try:
+        with Service("asker", bus.options) as asker, Service("peer", bus.options):
+            assert asker.round_trip(2.0) == ["peer"]
+            assert asker.status()["malformed"] == len(bad)
+            assert asker.status()["last_error"] == (
+                "liveris/status/shadow: status answer not the status of the service it names"
+            )
+    finally:
+        for entity in entities:
+            entity.undeclare()
+
+
 def test_backlog_skips_what_a_stall_released_and_nothing_else() -> None:
     from liveris.kernel.inbox import Backlog
 
@@ -277,12 +306,11 @@ class _Echo(Service):
 def test_the_status_reply_has_the_rates_and_ages_every_consumer_sees(bus: Bus) -> None:
     """rate_in_hz, rate_out_hz, last_in_age_s, last_out_age_s: computed in the service,
     read here through its status queryable as `liveris status` and the view read it."""
-    from liveris.kernel.service import query_status
+    from liveris.kernel.service import status_replies
 
     t_made = time.monotonic()
     with running(_Echo("echo", bus.options)) as svc:
-        selector = bus.key(f"{keys.STATUS_PREFIX}/echo")
-        [before] = query_status(bus.session, selector, 5.0)
+        [before] = status_replies(bus.session, bus.options, 5.0, "echo").one.values()
         assert before["last_in_age_s"] is None and before["last_out_age_s"] is None
         assert before["rate_in_hz"] == 0.0 and before["rate_out_hz"] == 0.0
         got = bus.collect("out")
@@ -290,7 +318,7 @@ def test_the_status_reply_has_the_rates_and_ages_every_consumer_sees(bus: Bus) -
         for _ in range(10):
             bus.put("in", b"x")
         assert until(lambda: len(got) == 10, 5)
-        [st] = query_status(bus.session, selector, 5.0)
+        [st] = status_replies(bus.session, bus.options, 5.0, "echo").one.values()
         t_reply = time.monotonic()
         assert svc.status()["messages_out"] == 10
     # 10 each way within the 5 s window, over at most the service's age and at least

@@ -14,7 +14,7 @@ import zenoh
 from liveris.kernel.options import BusOptions
 from liveris.kernel.ris import Link, RisSettings
 from liveris.kernel.scenarios import SCENARIOS
-from liveris.kernel.service import query_status
+from liveris.kernel.service import status_replies
 from schemas import RisConfig, RisPose, UavState
 from services.optimizer.core import Optimizer, OptimizerConfig
 from services.optimizer.service import OptimizerService, OptimizerSettings, parse_mode
@@ -71,9 +71,7 @@ def test_predictor_and_optimizer_services(bus: Bus) -> None:
             assert c.bits == d.bits_str and c.h_eff_db == pytest.approx(d.h_eff_db)
             assert c.mode == "active" and c.solver == "exact"
         # Status and liveliness are visible with zenoh tooling.
-        statuses = {
-            st["service"]: st for st in query_status(bus.session, bus.key("liveris/status/**"))
-        }
+        statuses = status_replies(bus.session, bus.options, 2.0).one
         assert statuses["predictor"]["messages_in"] >= 10
         assert statuses["optimizer"]["messages_out"] >= 10
         alive = {

@@ -19,7 +19,7 @@ from liveris.errors import RunError
 from liveris.kernel.mcap_io import FlightWriter, RecordingError, read_messages, recover
 from liveris.kernel.mcap_lenient import LenientReader
 from liveris.kernel.service import Received, Service
-from schemas import RisConfig, UavState
+from schemas import RisConfig, UavState, keys
 from services.recorder import service as recorder_service
 from services.recorder.replay import ReplayService, ReplaySettings
 from services.recorder.service import RecorderConfig, RecorderService
@@ -215,6 +215,10 @@ def test_replay_ends_only_when_the_services_have_taken_every_sample(
         for i in range(n):
             w.add("uav/state", state(i).encode(), log_time_ns=10**9 + i * 20_000_000)
         w.finish()
+    # A node that answers status queries with no status: the replay stopped at its
+    # first round trip with a traceback (exit 1), before it published anything.
+    key = bus.key(f"{keys.STATUS_PREFIX}/stranger")
+    stranger = bus.session.declare_queryable(key, lambda q: q.reply(key, b"not json"))
     with running(SlowConsumer(bus)) as consumer:
         replay = ReplayService(
             ReplaySettings(str(src), speed="max", topics=("uav/state",)), bus.options
@@ -223,6 +227,8 @@ def test_replay_ends_only_when_the_services_have_taken_every_sample(
             replay.run()  # returns after its end-of-replay round trip
             assert consumer.handled == n  # at once: nothing is still in flight
             assert replay.flushed_by == ["slow-consumer"]
+            assert replay.status()["malformed"] == 2  # one a round trip
+    stranger.undeclare()
 
 
 def test_status_is_one_consistent_snapshot_while_the_writer_adds_topics(

@@ -25,7 +25,7 @@ from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import Proc, ProcessGroup
 from liveris.kernel.ris import RisSettings
 from liveris.kernel.scenarios import get_scenario
-from liveris.kernel.service import query_status
+from liveris.kernel.service import status_replies
 from liveris.lab.fakes.flight_controller import FakeFlightController
 from liveris.lab.fakes.noise import noisy_stream
 from liveris.lab.fakes.ris_board import FakeRisBoard
@@ -176,11 +176,8 @@ def test_router_restart_is_survived_within_3_s(tmp_path: Path) -> None:
         router = group.start("router", *router_args)
         group.start("predictor", "predictor", *common)
         group.start("recorder", "recorder", "--out", str(tmp_path / "f.mcap"), *common)
-        me = zenoh.open(
-            BusOptions(
-                connect=(f"tcp/127.0.0.1:{port}",), namespace=ns, multicast_scouting=False
-            ).zenoh_config()
-        )
+        bus = BusOptions(connect=(f"tcp/127.0.0.1:{port}",), namespace=ns, multicast_scouting=False)
+        me = zenoh.open(bus.zenoh_config())
         poses: list[int] = []
         me.declare_subscriber(
             f"{ns}/ris/pose_pred", lambda s: poses.append(RisPose.decode(s.payload.to_bytes()).seq)
@@ -199,9 +196,8 @@ def test_router_restart_is_survived_within_3_s(tmp_path: Path) -> None:
 
         def recorded() -> int:
             """States in the recorder's file so far (its status), -1 without an answer."""
-            for st in query_status(me, f"{ns}/liveris/status/recorder", 0.5):
-                return int(st["topics"].get("uav/state", 0))
-            return -1
+            st = status_replies(me, bus, 0.5, "recorder").one.get("recorder")
+            return -1 if st is None else int(st["topics"].get("uav/state", 0))
 
         # Both services take part before the kill: the recorder starts after the predictor.
         assert pump_until(lambda: len(poses) > 10 and recorded() > 5, 20)
@@ -233,11 +229,8 @@ class RecorderRig:
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.ns = f"rk{uuid.uuid4().hex[:6]}"
         group.start("router", "router", "--listen", self.endpoint, "--no-multicast-scouting")
-        self.session = zenoh.open(
-            BusOptions(
-                connect=(self.endpoint,), namespace=self.ns, multicast_scouting=False
-            ).zenoh_config()
-        )
+        self.bus = BusOptions(connect=(self.endpoint,), namespace=self.ns, multicast_scouting=False)
+        self.session = zenoh.open(self.bus.zenoh_config())
         self.pub = self.session.declare_publisher(
             f"{self.ns}/uav/state", congestion_control=zenoh.CongestionControl.BLOCK
         )
@@ -260,9 +253,7 @@ class RecorderRig:
         return proc
 
     def status(self) -> dict | None:
-        for st in query_status(self.session, f"{self.ns}/liveris/status/recorder", 0.5):
-            return st
-        return None
+        return status_replies(self.session, self.bus, 0.5, "recorder").one.get("recorder")
 
     def fly(self, seconds: float) -> list[int]:
         """Publish states at 50 Hz; returns their sequence numbers."""
@@ -516,18 +507,18 @@ def test_hostile_payloads_on_every_subscribed_key(
             # Asked behind the puts (same link, same lane): the answers come once every
             # hostile sample has been handled.
             for svc in svcs:
-                replies = list(
-                    query_status(
-                        bus.session,
-                        bus.key(f"liveris/status/{svc.name}"),
-                        10.0,
-                        priority=zenoh.Priority.DATA,
-                        congestion_control=zenoh.CongestionControl.BLOCK,
-                    )
+                answers = status_replies(
+                    bus.session,
+                    bus.options,
+                    10.0,
+                    svc.name,
+                    priority=zenoh.Priority.DATA,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
                 )
-                assert len(replies) == 1
+                assert list(answers.answers) == [svc.name] and not answers.conflicts
                 expected = len(subscribed[svc.name]) * len(HOSTILE)
-                assert replies[0]["malformed"] == expected, (svc.name, replies[0])
+                st = answers.one[svc.name]
+                assert st["malformed"] == expected, (svc.name, st)
             n = len(poses)  # the hostile ones put on ris/pose_pred above included
             bus.put("uav/state", _state(1))  # and the chain still works
             assert until(lambda: len(poses) > n and RisPose.decode(poses[-1][1]).seq == 1, 5)

@@ -16,7 +16,7 @@ import zenoh
 
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import ProcessGroup, open_session
-from liveris.kernel.service import query_status
+from liveris.kernel.service import status_replies
 from liveris.lab.fakes.flight_controller import FakeFlightController
 from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import RisApplied, UavState
@@ -95,7 +95,7 @@ def test_a_frozen_process_never_puts_a_stale_pattern_on_the_board(
             n_cont = len(applied)
             os.kill(proc.popen.pid, signal.SIGCONT)
             assert until(lambda: configs_after(n_cont) >= 20, 10), group.log_tails()
-            status = {st["service"]: st for st in query_status(me, f"{ns}/liveris/status/**", 2.0)}
+            status = status_replies(me, bus, 2.0).one
         finally:
             me.close()
         codes = group.stop()

@@ -23,6 +23,7 @@ from liveris.kernel.config import load_toml
 from liveris.kernel.mcap_io import read_messages
 from liveris.kernel.options import BusOptions, bus_options
 from liveris.kernel.procs import ProcessGroup, open_session
+from liveris.kernel.service import status_replies
 from liveris.lab.fakes.flight_controller import FakeFlightController
 from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import RisApplied, keys
@@ -81,15 +82,15 @@ class Rig:
 def round_trip_in(session: zenoh.Session, rig: Rig, service: str) -> int | None:
     """The service's messages_in, asked behind everything this session has put (same
     link, same priority): when the answer comes, those samples have been handled."""
-    for reply in session.get(
-        rig.key(f"{keys.STATUS_PREFIX}/{service}"),
-        timeout=5.0,
+    st = status_replies(
+        session,
+        BusOptions(namespace=rig.namespace),
+        5.0,
+        service,
         priority=zenoh.Priority.DATA,
         congestion_control=zenoh.CongestionControl.BLOCK,
-    ):
-        if reply.ok is not None:
-            return int(json.loads(reply.ok.payload.to_bytes())["messages_in"])
-    return None
+    ).one.get(service)
+    return None if st is None else int(st["messages_in"])
 
 
 def test_the_secure_rig_flies_and_only_the_optimizer_moves_the_ris(

@@ -9,6 +9,7 @@ import os
 import pty
 import select
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -351,6 +352,45 @@ def test_status_shows_foreign_replies_escaped_and_skips_those_not_their_own(
     assert "board rtt 3.0 ms (median -, max -), fallback off, fallbacks ?" in rows[1]
     assert rows[2].strip() == "last error: oops\\x1b[2J\\nris-driver forged row"
     assert "predictor" not in table.stdout
+
+
+def test_two_answers_for_one_service_are_a_conflict_and_fail_its_expectation(
+    router: tuple[list[str], BusOptions], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Two nodes under one name (a forged ris-driver beside the real one, or alone with
+    a dead one's name): the last answer was taken for the service, and `--expect
+    ris-driver`, the compose health check, passed. Both are real services' tokens and
+    queryables; each answer is shown with its node, and neither is the status."""
+    from liveris.apps.cli import main
+    from liveris.kernel.service import Service
+    from services.ris_driver.core import DriverConfig
+
+    flags, options = router
+    one, other = Service("ris-driver", options), Service("ris-driver", options)
+    for svc in (one, other):
+        svc.show_settings(DriverConfig())  # as the runner does: its host is said
+    with one, other, Service("predictor", options):
+        zids = sorted(str(s.session.info.zid()) for s in (one, other))
+        argv = ["status", *flags, "--timeout", "1"]
+        assert main([*argv, "--expect", "ris-driver,predictor"]) == 1
+        table, err = capsys.readouterr()
+        assert main([*argv, "--json"]) == 0  # not expected: said, and no failure
+        as_json, err_json = capsys.readouterr()
+    said = err.strip().splitlines()
+    assert len(said) == 1 and said[0].startswith(
+        "liveris status: error: conflict: ris-driver answered 2 times, by zenoh id "
+    ), said
+    assert all(z in said[0] for z in zids) and "predictor" not in said[0], said
+    assert said[0].count(f", host {socket.gethostname()}") == 2, said
+    rows = [ln for ln in table.splitlines()[2:] if ln.startswith("ris-driver")]
+    assert [r.split("CONFLICT ")[1][:3] for r in rows] == ["1/2", "2/2"], rows
+    assert sorted(z for r in rows for z in zids if z in r) == zids
+    doc = json.loads(as_json)
+    assert [s["service"] for s in doc["status"]] == ["predictor"]
+    assert sorted(a["zid"] for a in doc["conflicts"]["ris-driver"]) == zids
+    [line] = err_json.splitlines()
+    assert line.startswith("liveris status: conflict: ris-driver answered 2 times, by "), line
+    assert all(z in line for z in zids), line
 
 
 def _strict(text: str) -> object:

@@ -18,7 +18,7 @@ import pytest
 from liveris.kernel.mcap_io import read_recording
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import ProcessGroup, open_session
-from liveris.kernel.service import query_status
+from liveris.kernel.service import status_replies
 from liveris.lab.fakes.flight_controller import FakeFlightController
 from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import RisApplied, UavState, keys
@@ -113,8 +113,8 @@ def test_a_recorder_on_the_ground_records_the_pi_services(
                 return sum(1 for _, h in board.log.latched if h != "0" * 30)
 
             def recorded_states() -> int:  # the recorder's own count, from its status
-                st = list(query_status(me, f"{namespace}/{keys.STATUS_PREFIX}/recorder", 2.0))
-                return st[0]["topics"].get(keys.UAV_STATE, 0) if st else 0
+                st = status_replies(me, bus, 2.0, "recorder").one.get("recorder", {})
+                return st.get("topics", {}).get(keys.UAV_STATE, 0)
 
             assert until(lambda: configs() >= 50, 40), group.log_tails(15)
             assert until(lambda: recorded_states() >= 50, 20), group.log_tails(15)
