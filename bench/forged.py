@@ -1,6 +1,7 @@
-"""What forged recordings cost ``liveris recover``: wall time and peak memory.
+"""What forged input costs: forged recordings, ``liveris recover``'s wall time and peak
+memory; forged settings on the bus, the recorder's file and memory.
 
-    python bench/forged.py [--only KIND ...] [--json]
+    python bench/forged.py [--only KIND ...] [--names N] [--kb K] [--json]
 
 Each file is small on disk and built to make a reader hold a lot:
   zip-bomb    three zstd chunks of zeros, each claiming 2 GiB uncompressed
@@ -9,6 +10,15 @@ Each file is small on disk and built to make a reader hold a lot:
   orphans     one chunk of ~256 MiB of empty messages on a channel never defined
   unchunked   3 M messages written without chunks (99 MB on disk)
 recover runs in a child process, which reports its own peak resident set (ru_maxrss).
+
+On the bus, a recorder process (``liveris recorder``) beside a router, and one session
+declaring N tokens and status queryables (``--names``, default 500), each answering K KB
+of settings (``--kb``, default 20) under its own key, and one answering under its own
+key as the optimizer, with a forged host:
+  settings        twice (other names the second time), then 10 states; the file's
+                  growth and the recorder's resident set's, each time, the settings
+                  records written and the forged one's fate
+  settings-split  the same with --split-size-mb 2: how many parts 10 states make
 """
 
 from __future__ import annotations
@@ -22,7 +32,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import zstandard
@@ -108,6 +118,7 @@ def forged(kind: str) -> Iterator[bytes]:
 
 
 KINDS = ("zip-bomb", "schemas", "channels", "orphans", "unchunked")
+SETTINGS_KINDS = ("settings", "settings-split")
 
 
 def child(argv: list[str]) -> int:
@@ -144,23 +155,143 @@ def measure(kind: str, tmp: Path) -> dict[str, object]:
     }
 
 
+def _settled(sizes: Callable[[], int], quiet_s: float, timeout_s: float) -> int:
+    """Wait until ``sizes()`` has not changed for ``quiet_s`` (what the recorder writes
+    has stopped coming), at most ``timeout_s``; returns the last value."""
+    last, since, deadline = sizes(), time.monotonic(), time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        time.sleep(0.1)  # a bench polling the disk, not a test's synchronisation
+        now = sizes()
+        if now != last:
+            last, since = now, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            break
+    return last
+
+
+def measure_settings(kind: str, tmp: Path, names: int, kb: int) -> dict[str, object]:
+    import zenoh
+    from mcap.reader import make_reader
+
+    from liveris.kernel.options import BusOptions
+    from liveris.kernel.procs import ProcessGroup, free_port, open_session, rss_mb
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    bus = BusOptions(
+        connect=(endpoint,), mode="client", namespace=f"forged-{kind}", multicast_scouting=False
+    )
+    folder = tmp / kind
+    folder.mkdir()
+    split = ["--split-size-mb", "2"] if kind == "settings-split" else []
+    flags = ["--connect", endpoint, "--namespace", bus.namespace, "--no-multicast-scouting"]
+    with ProcessGroup(folder / "logs") as group:
+        group.start("router", "router", "--listen", endpoint, "--no-multicast-scouting")
+        me = open_session(bus)
+        rec = group.start("recorder", "recorder", "--out", f"{folder}/", *split, *flags)
+        if (why := group.wait_up(me, bus, ["recorder"])) is not None:
+            raise SystemExit(f"{why}\n{group.log_tails()}")
+
+        def on_disk() -> int:
+            return sum(p.stat().st_size for p in folder.glob("*.mcap"))
+
+        entities: list[object] = []
+
+        def flood(first: int) -> None:
+            for k in range(first, first + names + 1):
+                name = f"forged{k:05d}"
+                body = {
+                    "service": name,
+                    "host": f"host{k}",
+                    "settings": {"pad": "x" * (kb * 1000)},
+                }
+                if k == first + names:  # under its own key, saying it is the optimizer
+                    body = {"service": "optimizer", "host": "forged", "settings": {"x": 1}}
+                key = bus.key(f"liveris/status/{name}")
+                payload = json.dumps(body).encode()
+                entities.append(
+                    me.declare_queryable(key, lambda q, k=key, p=payload: q.reply(k, p))
+                )
+                entities.append(me.liveliness().declare_token(bus.key(f"liveris/alive/{name}")))
+
+        # Twice, other names each time: the first also grows the allocators' pools (about
+        # 20-40 MB in zenoh's threads, whatever is kept), the second shows what is kept.
+        rss0, size0 = rss_mb(rec.popen.pid), _settled(on_disk, 1.0, 10)
+        t0 = time.perf_counter()
+        flood(0)
+        size1 = _settled(on_disk, 2.0, 120)
+        flood_s = time.perf_counter() - t0
+        rss1 = rss_mb(rec.popen.pid)
+        flood(names + 1)
+        size1b = _settled(on_disk, 2.0, 120)
+        rss2 = rss_mb(rec.popen.pid)
+        pub = me.declare_publisher(
+            bus.key("uav/state"), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        for seq in range(10):
+            pub.put(json.dumps({"seq": seq, "pad": "x" * 1000}).encode())
+        size2 = _settled(on_disk, 2.0, 120)
+        for entity in entities:
+            entity.undeclare()  # type: ignore[attr-defined]
+        me.close()
+        group.stop(timeout_s=30)
+    parts = sorted(folder.glob("*.mcap"))
+    records, forged = 0, 0
+    for part in parts:
+        with open(part, "rb") as f:
+            for m in make_reader(f).iter_metadata():
+                records += m.name.startswith("liveris.settings.")
+                forged += m.name == "liveris.settings.optimizer"
+    return {
+        "kind": kind,
+        "names": names,
+        "kb": kb,
+        "flood_s": round(flood_s, 1),
+        "file_growth_mb": round((size1 - size0) / 1e6, 2),
+        "file_growth_2_mb": round((size1b - size1) / 1e6, 2),
+        "recorder_rss_growth_mb": round(rss1 - rss0, 1),
+        "recorder_rss_growth_2_mb": round(rss2 - rss1, 1),
+        "parts": len(parts),
+        "on_disk_mb": round(size2 / 1e6, 2),
+        "settings_records": records,
+        "forged_optimizer_records": forged,
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--only", nargs="+", choices=KINDS, default=list(KINDS))
+    every = (*KINDS, *SETTINGS_KINDS)
+    parser.add_argument("--only", nargs="+", choices=every, default=list(every))
+    parser.add_argument("--names", type=int, default=500, help="forged services (settings)")
+    parser.add_argument("--kb", type=int, default=20, help="KB of settings each (settings)")
     parser.add_argument("--json", action="store_true")
     if sys.argv[1:2] == ["--child"]:
         return child(sys.argv[2:])
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="liveris-forged-"))
-    rows = [measure(kind, tmp) for kind in args.only]
+    rows = [
+        measure_settings(kind, tmp, args.names, args.kb)
+        if kind in SETTINGS_KINDS
+        else measure(kind, tmp)
+        for kind in args.only
+    ]
     if args.json:
         print(json.dumps(rows, indent=1))
-    else:
-        for r in rows:
+        return 0
+    for r in rows:
+        if r["kind"] in SETTINGS_KINDS:
             print(
-                f"{r['kind']:10} {r['file_bytes']:>10} B  {r['seconds']:6.2f} s  "
-                f"peak {r['peak_mb']} MB  exit {r['exit']}  {str(r['said'])[:90]}"
+                f"{r['kind']:14} {r['names']} x {r['kb']} KB: file +{r['file_growth_mb']} MB "
+                f"(again: +{r['file_growth_2_mb']}), recorder +{r['recorder_rss_growth_mb']} "
+                f"MB (again: +{r['recorder_rss_growth_2_mb']}) in {r['flood_s']} s; "
+                f"10 states: {r['parts']} part(s), {r['on_disk_mb']} MB; "
+                f"{r['settings_records']} settings records, "
+                f"{r['forged_optimizer_records']} as the optimizer"
             )
+            continue
+        print(
+            f"{r['kind']:10} {r['file_bytes']:>10} B  {r['seconds']:6.2f} s  "
+            f"peak {r['peak_mb']} MB  exit {r['exit']}  {str(r['said'])[:90]}"
+        )
     return 0
 
 

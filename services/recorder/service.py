@@ -8,7 +8,10 @@ A recording may be split by size or duration: each part is a finished MCAP of it
 (its schemas, its channels, every metadata record known when it began), and each
 message is in exactly one part (README.md, "recorder"). The run's settings go in as
 metadata the moment they are known: the recorder's own at the start, each service's
-when its liveliness token is seen and its status answers.
+when its liveliness token is seen and its status answers, as the one judge of status
+answers takes them (liveris.kernel.service.judge_status) and within bounds: any node
+may declare a token and answer (docs/security.md), and every record is written again
+into every part.
 """
 
 from __future__ import annotations
@@ -35,12 +38,20 @@ from liveris.kernel.inbox import Fifo
 from liveris.kernel.logs import log
 from liveris.kernel.mcap_io import FlightWriter, open_next_part, open_recording
 from liveris.kernel.options import BusOptions
-from liveris.kernel.service import Received, Service
+from liveris.kernel.service import Received, Service, StatusAnswer, judge_status
 from schemas import keys
 
 NAME = "recorder"
 POLL_S = 0.05
 STATUS_TIMEOUT_S = 5.0  # a service's answer with its settings
+# What a recording keeps of the services' settings. A real record is under 3 KB (the
+# chain's, four services' settings in one, 2.7 KB) and a rig runs about ten services;
+# each record is written into every later part. Past these, an answer is refused,
+# counted in the status (settings_refused, by reason) and said once per reason.
+MAX_SETTINGS_RECORD_BYTES = 16 * 1024
+MAX_SETTINGS_SERVICES = 32
+MAX_SETTINGS_VERSIONS = 8  # records per service: restarts with other settings
+MAX_SETTINGS_BYTES = 256 * 1024  # every service's records together
 # Metadata record names: the run, and one per service whose settings were seen.
 RUN_RECORD = "liveris"
 SETTINGS_RECORD = "liveris.settings."  # + the service's name
@@ -125,6 +136,12 @@ def settings_record(status: dict[str, Any]) -> dict[str, str]:
     )
 
 
+def record_bytes(values: dict[str, str]) -> int:
+    """A metadata record's size as MCAP writes it: each key and value, UTF-8 with its
+    4-byte length."""
+    return sum(8 + len(k.encode()) + len(v.encode()) for k, v in values.items())
+
+
 class _Excluding(Fifo[Received]):
     """The recorder's inbox: what an exclude pattern matches is never queued."""
 
@@ -162,7 +179,13 @@ class RecorderService(Service):
         # Metadata records in the order they were written, each one into every part.
         self.metadata: list[tuple[str, dict[str, str]]] = []
         self._asked: Fifo[str] = Fifo()  # services whose token was seen: ask their status
-        self._answers: Fifo[dict[str, Any]] = Fifo()  # their status answers
+        # (name asked, an answer), or (name, None) once its query has ended
+        self._answers: Fifo[tuple[str, StatusAnswer | None]] = Fifo()
+        self._asking: set[str] = set()  # names whose query's end is not taken yet
+        self._versions: dict[str, list[dict[str, str]]] = {}  # service -> settings recorded
+        self._settings_bytes = 0
+        self.settings_refused: dict[str, int] = {}  # reason -> answers refused
+        self._part_head = 0  # bytes of the part that are its metadata, not messages
         # Written by the writer thread, read by the status queryable in zenoh's thread:
         # both under this lock, so an answer is one consistent snapshot.
         self._counts_lock = threading.Lock()
@@ -210,7 +233,17 @@ class RecorderService(Service):
         )
         for name, values in self.metadata:
             writer.add_metadata(name, values)
+        # A part's metadata is not what a split measures: records past the split size
+        # made every message a part of its own.
+        self._part_head = self._file.tell() + writer.pending_bytes
         return writer
+
+    def _add_metadata(self, name: str, values: dict[str, str]) -> None:
+        """A record into the part being written (its bytes are no message's)."""
+        assert self.writer is not None
+        before = self._file.tell() + self.writer.pending_bytes
+        self.writer.add_metadata(name, values)
+        self._part_head += self._file.tell() + self.writer.pending_bytes - before
 
     def declare(self) -> None:
         self.subscribe(self.config.key, self.inbox)
@@ -232,6 +265,7 @@ class RecorderService(Service):
     def _status(self) -> dict[str, Any]:
         with self._counts_lock:
             recorded, topics = self.recorded, dict(self.per_topic)
+            refused = dict(self.settings_refused)
         return {
             "out": str(self.path),
             "parts": len(self.parts),
@@ -239,44 +273,98 @@ class RecorderService(Service):
             "queued": self.inbox.qsize(),
             "excluded": self.inbox.excluded,
             "topics": topics,
+            "settings_refused": refused,
         }
 
     def _ask_settings(self) -> None:
+        """Ask each service whose token was seen for its status, with its settings: at
+        most one query per name at a time, and no new name past MAX_SETTINGS_SERVICES."""
         while (name := self._asked.get(0.0)) is not None:
+            if name in self._asking:
+                continue  # its answers are on their way
+            known = len(self._asking | set(self._versions))
+            if name not in self._versions and known >= MAX_SETTINGS_SERVICES:
+                self._refuse("services", f"{name}: past {MAX_SETTINGS_SERVICES} services")
+                continue
+            self._asking.add(name)
 
-            def on_reply(reply: zenoh.Reply) -> None:
-                if reply.ok is None:
-                    return
-                try:
-                    status = json.loads(reply.ok.payload.to_bytes())
-                except ValueError:  # not ours: a status is JSON
-                    return
-                if isinstance(status, dict) and isinstance(status.get("service"), str):
-                    self._answers.put(status)
+            def on_reply(reply: zenoh.Reply, name: str = name) -> None:
+                answer = judge_status(reply, self.bus)
+                if answer is not None:
+                    self._answers.put((name, answer))
+
+            def done(name: str = name) -> None:
+                self._answers.put((name, None))  # after its replies: this name is free
 
             try:
                 self.session.get(
                     self.bus.key(f"{keys.STATUS_PREFIX}/{name}"),
-                    on_reply,
+                    zenoh.handlers.Callback(on_reply, done),
+                    target=zenoh.QueryTarget.ALL,
+                    consolidation=zenoh.ConsolidationMode.NONE,  # a second node is seen
                     timeout=STATUS_TIMEOUT_S,
                 )
             except (RuntimeError, zenoh.ZError) as exc:  # closing
+                done()
                 log.debug("%s: status of %s not asked: %s", self.name, name, exc)
 
     def _take_answers(self) -> None:
-        """A metadata record per service whose settings are new (a restart with other
-        settings writes another); into the part being written, and every later one."""
+        """A metadata record per service and distinct settings (a restart with other
+        settings, or a second node under its name, writes another), into the part being
+        written and every later one: only a status under the name asked (the judge's),
+        and within the bounds above."""
         assert self.writer is not None
-        while (status := self._answers.get(0.0)) is not None:
+        while (item := self._answers.get(0.0)) is not None:
+            name, answer = item
+            if answer is None:
+                self._asking.discard(name)
+                continue
+            status = answer.status
+            if status is None or answer.service != name:
+                self._refuse("not_its_status", f"{answer.key}: {answer.why or 'another name'}")
+                continue
             if "settings" not in status:
                 continue  # a service started without its declaration (a test's)
-            name = SETTINGS_RECORD + status["service"]
-            values = settings_record(status)
-            if (name, values) in self.metadata:
+            try:
+                values = settings_record(status)
+            except RecursionError:  # nested past what can be flattened
+                self._refuse("too_large", f"settings of {name}: nested too deep")
                 continue
-            self.metadata.append((name, values))
-            self.writer.add_metadata(name, values)
-            log.info("%s: settings of %s recorded", self.name, status["service"])
+            versions = self._versions.get(name, [])
+            if values in versions:
+                continue  # recorded already: once per service and settings
+            record = (SETTINGS_RECORD + name, {**values, "zenoh_id": answer.zid})
+            size = record_bytes(record[1])
+            if size > MAX_SETTINGS_RECORD_BYTES:
+                why = f"{size} bytes, past {MAX_SETTINGS_RECORD_BYTES}"
+                self._refuse("too_large", f"settings of {name}: {why}")
+                continue
+            if len(versions) >= MAX_SETTINGS_VERSIONS:
+                why = f"past {MAX_SETTINGS_VERSIONS} records of its settings"
+                self._refuse("versions", f"settings of {name}: {why}")
+                continue
+            if self._settings_bytes + size > MAX_SETTINGS_BYTES:
+                why = f"past {MAX_SETTINGS_BYTES} bytes of settings in all"
+                self._refuse("total", f"settings of {name}: {why}")
+                continue
+            self._versions[name] = [*versions, values]
+            self._settings_bytes += size
+            self.metadata.append(record)
+            self._add_metadata(*record)
+            again = f" (record {len(versions) + 1})" if versions else ""
+            log.info("%s: settings of %s recorded%s", self.name, name, again)
+
+    def _refuse(self, reason: str, text: str) -> None:
+        """A service's settings not recorded: counted by reason, the first of each said."""
+        with self._counts_lock:
+            n = self.settings_refused.get(reason, 0) + 1
+            self.settings_refused[reason] = n
+        if n == 1:
+            log.warning(
+                "%s: settings refused: %s (the next ones are counted in settings_refused)",
+                self.name,
+                text,
+            )
 
     def _split_due(self, t_rx_ns: int) -> bool:
         assert self.writer is not None
@@ -285,7 +373,7 @@ class RecorderService(Service):
             return False  # nothing in this part yet
         if c.split_duration_s and t_rx_ns - self._part_first_ns >= c.split_duration_s * 1e9:
             return True
-        size = self._file.tell() + self.writer.pending_bytes
+        size = self._file.tell() + self.writer.pending_bytes - self._part_head
         return bool(c.split_size_mb) and size >= c.split_size_mb * 1e6
 
     def _next_part(self) -> None:

@@ -587,6 +587,142 @@ def test_every_services_settings_are_in_the_recording_as_soon_as_seen(
     assert own["settings.out"] == str(out) and own["settings.exclude"] == "[]"
 
 
+class _Nodes:
+    """Nodes on the test's bus as any session may make them: a liveliness token and a
+    status queryable under a name, answering whatever ``answer`` returns."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.bus = bus
+        self.entities: dict[str, list[Any]] = {}
+
+    def add(self, name: str, answer: Any) -> None:
+        key = self.bus.key(f"{keys.STATUS_PREFIX}/{name}")
+        self.entities[name] = [
+            self.bus.session.declare_queryable(key, lambda q: q.reply(key, answer())),
+            self.bus.session.liveliness().declare_token(self.bus.key(f"liveris/alive/{name}")),
+        ]
+
+    def token_again(self, name: str) -> None:
+        """As a restarted service's: the token goes and comes back."""
+        token = self.entities[name].pop()
+        token.undeclare()
+        self.entities[name].append(
+            self.bus.session.liveliness().declare_token(self.bus.key(f"liveris/alive/{name}"))
+        )
+
+    def close(self) -> None:
+        for entities in self.entities.values():
+            for entity in entities:
+                entity.undeclare()
+
+
+def _settings_of(name: str, **settings: Any) -> Any:
+    body = json.dumps({"service": name, "host": "here", "settings": settings}).encode()
+    return lambda: body
+
+
+def _settings_records(path: Path) -> list[tuple[str, dict[str, str]]]:
+    with open(path, "rb") as f:
+        return [
+            (m.name, m.metadata)
+            for m in make_reader(f).iter_metadata()
+            if m.name.startswith("liveris.settings.") and m.name != "liveris.settings.recorder"
+        ]
+
+
+def test_settings_are_taken_from_the_services_own_key_and_bounded(
+    bus: Bus, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A node answering under its own key as the optimizer, with a forged host, was
+    recorded as a second liveris.settings.optimizer; every name's settings were kept,
+    whatever their size: 500 names of 20 KB added 10 MB to the file, and as much again
+    to each part."""
+    caplog.set_level("WARNING", logger="liveris")
+    out = tmp_path / "f.mcap"
+    rec = RecorderService(RecorderConfig(out=str(out)), bus.options)
+    nodes = _Nodes(bus)
+    big = recorder_service.MAX_SETTINGS_RECORD_BYTES
+    many = recorder_service.MAX_SETTINGS_SERVICES
+    try:
+        with running(rec):
+            nodes.add("evil", _settings_of("optimizer", solver="forged"))
+            nodes.add("huge", _settings_of("huge", pad="x" * big))
+            assert until(lambda: sum(rec.status()["settings_refused"].values()) == 2, 5)
+            # their queries over (answered and refused), each name is a service's slot
+            for k in range(many + 8):
+                nodes.add(f"s{k:02d}", _settings_of(f"s{k:02d}", k=k))
+            assert until(lambda: len(rec.metadata) == 2 + many, 5)
+            assert until(lambda: rec.status()["settings_refused"].get("services") == 8, 5)
+            assert rec.status()["settings_refused"] == {
+                "not_its_status": 1,
+                "too_large": 1,
+                "services": 8,
+            }
+    finally:
+        nodes.close()
+    records = _settings_records(out)
+    names = [n.removeprefix("liveris.settings.") for n, _ in records]
+    assert len(names) == many and len(set(names)) == many, names
+    assert set(names) <= {f"s{k:02d}" for k in range(many + 8)}
+    assert all(r["host"] == "here" and len(r["zenoh_id"]) >= 16 for _, r in records)
+    refused = [r.getMessage() for r in caplog.records if "settings refused" in r.getMessage()]
+    assert len(refused) == 3, refused  # once per reason
+    assert "liveris/status/evil: not the status of the service it names" in refused[0]
+
+
+def test_a_restarted_service_with_other_settings_is_recorded_again_up_to_a_bound(
+    bus: Bus, tmp_path: Path
+) -> None:
+    """Each distinct answer was kept, and written into every later part, without end."""
+    out = tmp_path / "f.mcap"
+    rec = RecorderService(RecorderConfig(out=str(out)), bus.options)
+    nodes = _Nodes(bus)
+    run = [0]
+    nodes.add("predictor", lambda: _settings_of("predictor", t_pred_s=run[0] * 0.001)())
+    versions = recorder_service.MAX_SETTINGS_VERSIONS
+    try:
+        with running(rec):
+            assert until(lambda: len(rec.metadata) == 3, 5)
+            nodes.token_again("predictor")  # the same settings: nothing new
+            for k in range(1, versions + 2):
+                run[0] = k
+                nodes.token_again("predictor")
+                done = min(k + 1, versions)
+                assert until(
+                    lambda done=done, k=k: (
+                        len(rec.metadata) == 2 + done
+                        and rec.status()["settings_refused"].get("versions", 0)
+                        == max(0, k + 1 - done)
+                    ),
+                    5,
+                ), (k, rec.status()["settings_refused"])
+    finally:
+        nodes.close()
+    t_preds = [r["settings.t_pred_s"] for _, r in _settings_records(out)]
+    assert t_preds == [json.dumps(k * 0.001) for k in range(versions)]
+
+
+def test_parts_are_cut_by_their_messages_not_by_their_metadata(bus: Bus, tmp_path: Path) -> None:
+    """Settings records past the split size made every message a part of its own (69
+    parts of one message each filled a 200 MB disk in 0.3 s)."""
+    cfg = RecorderConfig(out=str(tmp_path) + "/", split_size_mb=0.1, compression="none")
+    rec = RecorderService(cfg, bus.options)
+    nodes = _Nodes(bus)
+    n = 12  # 12 KB each: 0.15 MB of settings, past the 0.1 MB of a part
+    try:
+        with running(rec):
+            for k in range(n):
+                nodes.add(f"s{k}", _settings_of(f"s{k}", pad="x" * 12_000))
+            assert until(lambda: len(rec.metadata) == 2 + n, 5)
+            for seq in range(30):  # 30 states of 0.3 KB: 9 KB, a tenth of a part
+                rec.inbox.put(Received("uav/state", state(seq).encode(), 10**18 + seq))
+            assert until(lambda: rec.status()["recorded"] == 30, 5)
+    finally:
+        nodes.close()
+    assert len(rec.parts) == 1, rec.parts
+    assert _states_in(rec.parts[0]) == list(range(30))
+
+
 def test_a_part_that_cannot_be_made_stops_the_recorder_in_one_line(
     bus: Bus, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
