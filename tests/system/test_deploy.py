@@ -136,6 +136,62 @@ def test_router_configurations_load() -> None:
         zenoh.Config.from_file(str(path))
 
 
+def _parts(verb: str) -> list[str]:
+    """A composite's parts (chain, predict-optimize): services whose outputs are all its."""
+    outputs = TOPOLOGY[verb][0]
+    return [
+        p
+        for p, (outs, _) in TOPOLOGY.items()
+        if p != verb and outs and set(outs) <= set(outputs) and spec_of(p).table is not None
+    ]
+
+
+def _allowed(ac: dict, verb: str, messages: list[str], flows: list[str]) -> set[str]:
+    """The keys the subject ``verb`` may send those messages on, by the policies' rules
+    that allow exactly those messages and flows."""
+    rules = {
+        r["id"]: set(r["key_exprs"])
+        for r in ac["rules"]
+        if r["messages"] == messages and r["flows"] == flows and r["permission"] == "allow"
+    }
+    return {
+        k
+        for policy in ac["policies"]
+        if verb in policy["subjects"]
+        for rule in policy["rules"]
+        for k in rules.get(rule, ())
+    }
+
+
+def test_access_control_lets_each_service_declare_exactly_its_own_token_and_status() -> None:
+    """Every subject might declare every liveliness token and status queryable: with the
+    recorder's password a forged ris-driver passed `liveris status --expect ris-driver`
+    (the compose health check) after the driver was killed."""
+    ac = json.loads((ROOT / "deploy" / "zenoh" / "router-secure.json5").read_text())[
+        "access_control"
+    ]
+    own = ["liveliness_token", "declare_queryable", "reply"]
+    for rule in ac["rules"]:  # no other rule lets a subject declare or answer anything
+        if set(rule["messages"]) & set(own) and "ingress" in rule["flows"]:
+            assert rule["messages"] == own and rule["flows"] == ["ingress"], rule["id"]
+    subjects = [s["id"] for s in ac["subjects"]]
+    for verb in TOPOLOGY:
+        keys_ = [
+            k
+            for name in (verb, *_parts(verb))
+            for k in (f"{keys.ALIVE_PREFIX}/{name}", f"{keys.STATUS_PREFIX}/{name}")
+        ]
+        assert _allowed(ac, verb, own, ["ingress"]) == {k for o in keys_ for k in (o, f"*/{o}")}
+    assert _allowed(ac, "operator", own, ["ingress"]) == set()  # it asks, declares nothing
+    watched = {f"{p}{k}/**" for k in (keys.ALIVE_PREFIX, keys.STATUS_PREFIX) for p in ("", "*/")}
+    for subject in subjects:  # everyone may watch and ask, and be told
+        asks = ["declare_liveliness_subscriber", "liveliness_query", "query"]
+        assert _allowed(ac, subject, asks, ["ingress"]) == watched, subject
+        told = ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+        told += ["declare_queryable", "query", "reply"]
+        assert _allowed(ac, subject, told, ["egress"]) == watched, subject
+
+
 def test_access_control_lets_each_service_put_exactly_its_outputs() -> None:
     conf = json.loads((ROOT / "deploy" / "zenoh" / "router-secure.json5").read_text())
     ac = conf["access_control"]
@@ -155,12 +211,7 @@ def test_access_control_lets_each_service_put_exactly_its_outputs() -> None:
                 allowed |= {k for rule in policy["rules"] for k in put_rules.get(rule, ())}
         # its outputs, and its own warnings and errors (liveris/log/<service>); a
         # composite's, its parts' too: no one may write under another's name
-        parts = [
-            p
-            for p, (outs, _) in TOPOLOGY.items()
-            if p != verb and outs and set(outs) <= set(outputs) and spec_of(p).table is not None
-        ]
-        mine = (*outputs, *(keys.log_key(v) for v in (verb, *parts)))
+        mine = (*outputs, *(keys.log_key(v) for v in (verb, *_parts(verb))))
         assert allowed == {k for o in mine for k in (o, f"*/{o}")}, verb
 
 

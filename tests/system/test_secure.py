@@ -23,7 +23,7 @@ from liveris.kernel.config import load_toml
 from liveris.kernel.mcap_io import read_messages
 from liveris.kernel.options import BusOptions, bus_options
 from liveris.kernel.procs import ProcessGroup, open_session
-from liveris.kernel.service import status_replies
+from liveris.kernel.service import Service, status_replies
 from liveris.lab.fakes.flight_controller import FakeFlightController
 from liveris.lab.fakes.ris_board import FakeRisBoard
 from schemas import RisApplied, keys
@@ -126,7 +126,7 @@ def test_the_secure_rig_flies_and_only_the_optimizer_moves_the_ris(
 
         group.start("recorder", "recorder", "--out", str(out), *common)
         up(["recorder"])
-        group.start(
+        driver = group.start(
             "ris-driver", "ris-driver", "--device", board.device, "--fallback", "off", *common
         )
         group.start("optimizer", "optimizer", "--scenario", "ii", *common)
@@ -207,6 +207,24 @@ def test_the_secure_rig_flies_and_only_the_optimizer_moves_the_ris(
         assert until(lambda: board.log.latched[-1][1] == "C" * 30, 5)
         latched = {h for _, h in board.log.latched}
         assert not latched & {"F" * 30, "A" * 30, "5" * 30}, latched
+
+        # A ris-driver with the recorder's account, its token and status declared as a
+        # service declares its own: the router lets neither through. Each service's
+        # own (the real driver's, above) it lets through.
+        forger = Service("ris-driver", rig.options("recorder"))
+        forger.open()
+        stack.callback(forger.close)
+        status = ["status", "--config", str(rig.config), "--expect", "ris-driver"]
+        capsys.readouterr()
+        assert main([*status, "--json"]) == 0, capsys.readouterr().err  # no conflict
+        doc = json.loads(capsys.readouterr().out)
+        assert doc["conflicts"] == {}
+        assert [s["service"] for s in doc["status"]].count("ris-driver") == 1
+        assert group.stop(only=[driver]) == {"ris-driver": 0}
+        # It passed the compose health check with the real driver dead.
+        assert main([*status, "--timeout", "1"]) == 1
+        said = capsys.readouterr().err.strip().splitlines()
+        assert said == ["liveris status: error: missing: ris-driver"], said
         stack.close()  # the sessions, before the router goes
         codes = group.stop()
     assert all(c == 0 for c in codes.values()), fail(str(codes))
