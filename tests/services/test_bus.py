@@ -161,6 +161,8 @@ def test_a_round_trip_takes_only_status_answers_and_counts_the_rest(bus: Bus) ->
         "a-list": b"[1, 2]",
         "shadow": b'{"service": "predictor"}',  # a name that is not its key's
         "nameless": b"{}",
+        # its own name, but no status is a MiB: not parsed
+        "too-big": b'{"service": "too-big", "pad": "' + b"x" * (1 << 20) + b'"}',
     }
 
     def answering(name: str, payload: bytes) -> Any:
@@ -173,7 +175,7 @@ def test_a_round_trip_takes_only_status_answers_and_counts_the_rest(bus: Bus) ->
             assert asker.round_trip(2.0) == ["peer"]
             assert asker.status()["malformed"] == len(bad)
             assert asker.status()["last_error"] == (
-                "liveris/status/shadow: status answer not the status of the service it names"
+                f"liveris/status/too-big: status answer larger than {1 << 20} bytes"
             )
     finally:
         for entity in entities:
