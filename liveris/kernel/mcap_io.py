@@ -4,10 +4,12 @@ reading them back and salvaging damaged ones, both through the lenient reader
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import errno
 import itertools
 import json
+import os
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,6 +78,28 @@ def create_new(path: str | Path) -> IO[bytes]:
     except FileExistsError:  # a file where the folder would be: not "this name is taken"
         raise NotADirectoryError(errno.ENOTDIR, "not a folder", str(path.parent)) from None
     return open(path, "xb")
+
+
+def remove_new(path: Path, out: IO[bytes]) -> bool:
+    """Close a file ``create_new`` made and remove it: for one that holds nothing of a
+    flight yet (a full disk at its header). Only while ``path`` still names that very
+    file, so nothing put there since is touched. True when it is gone."""
+    try:
+        ours = os.fstat(out.fileno())
+    except (OSError, ValueError):  # closed already: which file it was is unknown
+        ours = None
+    with contextlib.suppress(OSError):
+        out.close()  # its buffered bytes cannot be written either
+    if ours is None:
+        return False
+    try:
+        there = os.stat(path, follow_symlinks=False)
+        if (there.st_dev, there.st_ino) != (ours.st_dev, ours.st_ino):
+            return False
+        path.unlink()
+    except OSError:
+        return False
+    return True
 
 
 def recording_candidates(out: str, now: datetime.datetime) -> Iterator[Path]:

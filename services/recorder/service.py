@@ -33,7 +33,7 @@ from liveris.kernel.config import file_in_the_way
 from liveris.kernel.declare import ServiceSpec, public_settings, setting
 from liveris.kernel.inbox import Fifo
 from liveris.kernel.logs import log
-from liveris.kernel.mcap_io import FlightWriter, open_next_part, open_recording
+from liveris.kernel.mcap_io import FlightWriter, open_next_part, open_recording, remove_new
 from liveris.kernel.options import BusOptions
 from liveris.kernel.service import Received, Service
 from schemas import keys
@@ -180,13 +180,12 @@ class RecorderService(Service):
             raise UsageError(
                 f"cannot create a recording for --out {self.config.out}: {exc}"
             ) from None
-        self.parts.append(self.path)
-        log.info("%s: recording to %s", self.name, self.path)
         self.metadata = [
             (RUN_RECORD, self._run_record()),
             (SETTINGS_RECORD + NAME, flatten({"settings": public_settings(self.config)})),
         ]
-        self.writer = self._new_writer({})
+        self._begin_part({})
+        log.info("%s: recording to %s", self.name, self.path)
         try:
             super().open()
         except BaseException:
@@ -211,6 +210,30 @@ class RecorderService(Service):
         for name, values in self.metadata:
             writer.add_metadata(name, values)
         return writer
+
+    def _begin_part(self, sequence: dict[str, int]) -> None:
+        """A writer on the file just made, every metadata record in it. A disk too full
+        for that is one line (RunError), and the file, which holds nothing of the flight
+        yet, is removed: a recorder restarted on a full disk leaves none per try."""
+        assert self.path is not None
+        try:
+            self.writer = self._new_writer(sequence)
+        except OSError as exc:
+            raise self._nothing_recorded(exc) from None
+        self.parts.append(self.path)
+
+    def _nothing_recorded(self, exc: OSError) -> RunError:
+        """The part being written cannot be, and has no message in it: this process
+        made it and wrote only its header and metadata, so it goes (the parts before
+        it are finished and stay)."""
+        assert self.path is not None
+        removed = self._file is not None and remove_new(self.path, self._file)
+        self._file = None
+        if self.path in self.parts:
+            self.parts.remove(self.path)
+        kept = f"{len(self.parts)} finished part(s) before it" if self.parts else "nothing recorded"
+        gone = "the file is removed" if removed else "the file holds no message"
+        return RunError(f"cannot write {self.path}: {exc}; {kept}, {gone}")
 
     def declare(self) -> None:
         self.subscribe(self.config.key, self.inbox)
@@ -298,8 +321,7 @@ class RecorderService(Service):
         log.info("%s: %d messages in %s", self.name, self.writer.messages, self.path)
         self.writer = None
         self.path, self._file = open_next_part(self.path)  # OSError: _run_error says so
-        self.parts.append(self.path)
-        self.writer = self._new_writer(sequence)
+        self._begin_part(sequence)
         self._part_first_ns = None
         self._last_flush = time.monotonic()
 
@@ -339,6 +361,8 @@ class RecorderService(Service):
         """A full disk (or a file grown past its limit): what is on it stays readable by
         recover, the rest cannot be kept, and the recorder stops rather than pretend."""
         writer, self.writer = self.writer, None
+        if writer is not None and writer.messages == 0:  # a service's settings, say
+            return self._nothing_recorded(exc)
         with contextlib.suppress(OSError):
             if self._file is not None:
                 self._file.close()  # its buffered tail cannot be written either

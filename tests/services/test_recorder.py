@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import re
 import shutil
 import time
 from dataclasses import dataclass
@@ -18,6 +19,7 @@ from mcap.records import Metadata
 from liveris.errors import RunError
 from liveris.kernel.mcap_io import FlightWriter, RecordingError, read_messages, recover
 from liveris.kernel.mcap_lenient import LenientReader
+from liveris.kernel.options import BusOptions
 from liveris.kernel.service import Received, Service
 from schemas import RisConfig, UavState
 from services.recorder import service as recorder_service
@@ -596,4 +598,81 @@ def test_a_part_that_cannot_be_made_stops_the_recorder_in_one_line(
         for seq in range(15):
             rec.inbox.put(Received("uav/state", state(seq).encode(), 10**18 + seq * 10**8))
         until(lambda: rec.writer is None, 5.0)
+    assert _states_in(tmp_path / "f-0001.mcap") == list(range(10))
+
+
+def _no_room(*_: object) -> None:
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+@pytest.mark.parametrize("out", ["folder/", "flight.mcap"])
+def test_a_recorder_that_cannot_write_its_first_record_says_so_and_leaves_no_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, out: str
+) -> None:
+    """A full disk at the start: before, an ENOSPC traceback and an empty file per
+    start (liveris up starts it again and again); now one line and no file, and the
+    flight already there is untouched."""
+    earlier = tmp_path / ("folder/flight-earlier.mcap" if out.endswith("/") else out)
+    earlier.parent.mkdir(exist_ok=True)
+    earlier.write_bytes(b"an earlier flight")
+    monkeypatch.setattr(FlightWriter, "add_metadata", _no_room)
+    rec = RecorderService(RecorderConfig(out=str(tmp_path / out)), BusOptions(namespace="x"))
+    with pytest.raises(RunError) as raised:
+        rec.open()
+    assert re.fullmatch(
+        rf"cannot write {re.escape(str(earlier.parent))}/flight-[-\d]+\.mcap: \[Errno 28\] "
+        "No space left on device; nothing recorded, the file is removed",
+        str(raised.value),
+    ), raised.value
+    assert sorted(earlier.parent.iterdir()) == [earlier]
+    assert earlier.read_bytes() == b"an earlier flight"
+    assert rec.parts == [] and rec._session is None  # nothing opened on the bus either
+
+
+def test_settings_that_cannot_be_written_before_any_message_leave_no_file(
+    bus: Bus, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    written = FlightWriter.add_metadata
+    calls = []
+
+    def room_for_two(writer: FlightWriter, name: str, values: dict[str, str]) -> None:
+        calls.append(name)
+        if len(calls) > 2:  # the recorder's own two fit, a service's settings do not
+            _no_room()
+        written(writer, name, values)
+
+    monkeypatch.setattr(FlightWriter, "add_metadata", room_for_two)
+    out = tmp_path / "f.mcap"
+    early = Service("early", bus.options)
+    early.show_settings(_Settings())
+    rec = RecorderService(RecorderConfig(out=str(out)), bus.options)
+    fails = pytest.raises(RunError, match=r"f\.mcap: .*No space .*; nothing recorded, the file is")
+    with fails, early, running(rec):
+        assert until(lambda: rec.writer is None, 5.0)
+    assert not out.exists()
+
+
+def test_a_part_whose_first_records_cannot_be_written_is_removed(
+    bus: Bus, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    written = FlightWriter.add_metadata
+
+    def full_at_the_second_part(writer: FlightWriter, name: str, values: dict[str, str]) -> None:
+        if writer._out.name.endswith("-0002.mcap"):  # type: ignore[attr-defined]
+            _no_room()
+        written(writer, name, values)
+
+    monkeypatch.setattr(FlightWriter, "add_metadata", full_at_the_second_part)
+    out = tmp_path / "f.mcap"
+    rec = RecorderService(RecorderConfig(out=str(out), split_duration_s=1.0), bus.options)
+    fails = pytest.raises(
+        RunError,
+        match=r"^cannot write .*f-0002\.mcap: \[Errno 28\] No space left on device; "
+        r"1 finished part\(s\) before it, the file is removed$",
+    )
+    with fails, running(rec):
+        for seq in range(15):
+            rec.inbox.put(Received("uav/state", state(seq).encode(), 10**18 + seq * 10**8))
+        until(lambda: rec.writer is None, 5.0)
+    assert sorted(tmp_path.iterdir()) == [tmp_path / "f-0001.mcap"]
     assert _states_in(tmp_path / "f-0001.mcap") == list(range(10))

@@ -4,6 +4,7 @@ threads, waits with deadlines, the repository's paths. Fixtures are in conftest.
 from __future__ import annotations
 
 import contextlib
+import subprocess
 import threading
 import time
 import uuid
@@ -21,7 +22,17 @@ ROOT = Path(__file__).resolve().parents[2]
 # The read-only lab data beside the repository (skipped where it is not)
 SHARED = ROOT.parent / "shared"
 
-__all__ = ["ROOT", "SHARED", "Bus", "connected", "free_port", "running", "until"]
+__all__ = [
+    "ROOT",
+    "SHARED",
+    "Bus",
+    "connected",
+    "fill",
+    "free_port",
+    "running",
+    "small_tmpfs",
+    "until",
+]
 
 
 # zenoh-python runs each default (indirect) callback in a non-daemon thread of this name.
@@ -130,6 +141,41 @@ def until(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
             return True
         time.sleep(0.005)
     return predicate()
+
+
+@contextlib.contextmanager
+def small_tmpfs(path: Path, size: str) -> Iterator[Path]:
+    """A file system of ``size`` ("256k") mounted at ``path``: a disk that really fills
+    up (ENOSPC), as root; the test is skipped elsewhere."""
+    import pytest
+
+    path.mkdir()
+    try:
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+            check=True,
+            capture_output=True,
+        )
+    except (OSError, subprocess.CalledProcessError) as exc:
+        pytest.skip(f"cannot mount a tmpfs here: {exc}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+def fill(disk: Path) -> Path:
+    """Fill a file system to its last byte; returns the file that does it (remove it to
+    free the space)."""
+    filler = disk / "filler"
+    with open(filler, "wb", buffering=0) as f:
+        with contextlib.suppress(OSError):  # ENOSPC: full
+            while True:
+                f.write(b"\0" * 4096)
+        with contextlib.suppress(OSError):  # the last page's remainder
+            while True:
+                f.write(b"\0")
+    return filler
 
 
 def connected(

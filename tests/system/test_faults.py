@@ -9,12 +9,10 @@ import json
 import os
 import re
 import signal
-import subprocess
 import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -40,7 +38,7 @@ from services.predictor.core import PredictorConfig
 from services.predictor.service import PredictorService
 from services.ris_driver.core import DriverConfig
 from services.ris_driver.service import RisDriverService
-from tests.support import Bus, free_port, running, until
+from tests.support import Bus, fill, free_port, running, small_tmpfs, until
 from tests.support.recordings import config
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys")
@@ -335,23 +333,6 @@ def test_a_restarted_recorder_never_truncates_a_recording(tmp_path: Path) -> Non
         assert set(missing) <= set(seqs[-53:]), (len(missing), len(seqs))
 
 
-@contextlib.contextmanager
-def small_tmpfs(path: Path, size: str) -> Iterator[Path]:
-    path.mkdir()
-    try:
-        subprocess.run(
-            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
-            check=True,
-            capture_output=True,
-        )
-    except (OSError, subprocess.CalledProcessError) as exc:
-        pytest.skip(f"cannot mount a tmpfs here: {exc}")
-    try:
-        yield path
-    finally:
-        subprocess.run(["umount", "-l", str(path)], check=False)
-
-
 @pytest.mark.parametrize("disk", ["rlimit", "tmpfs"])
 def test_a_full_disk_stops_the_recorder_in_one_line(tmp_path: Path, disk: str) -> None:
     """The recorder says so in one line and exits non-zero; the services beside it keep
@@ -404,6 +385,39 @@ def test_a_full_disk_stops_the_recorder_in_one_line(tmp_path: Path, disk: str) -
         fixed = tmp_path / "fixed.mcap"
         recover(out, fixed)
         assert len(list(read_messages(fixed, ["lab/noise"]))) >= on_disk
+
+
+@pytest.mark.parametrize("disk", ["rlimit", "tmpfs"])
+def test_a_recorder_started_on_a_full_disk_says_so_in_one_line_and_leaves_no_file(
+    tmp_path: Path, disk: str
+) -> None:
+    """Before, an ENOSPC traceback from the first metadata record and an empty file,
+    at every start (liveris up starts it again and again)."""
+    with contextlib.ExitStack() as stack:
+        if disk == "tmpfs":
+            folder = stack.enter_context(small_tmpfs(tmp_path / "disk", "64k"))
+            left = [fill(folder)]
+            rec_kw: dict[str, int] = {}
+            errno_text = "No space left on device"
+        else:  # less than the header and the first metadata records, more than the log
+            folder = tmp_path / "data"
+            folder.mkdir()
+            left = []
+            rec_kw = {"file_size_limit": 400}
+            errno_text = "File too large"
+        group = stack.enter_context(ProcessGroup(tmp_path / "logs"))
+        rec = group.start(
+            "recorder", "recorder", "--out", f"{folder}/", "--no-multicast-scouting", **rec_kw
+        )
+        code = rec.popen.wait(30)
+        log = rec.log_path.read_text()
+        assert code == 1 and "Traceback" not in log, log
+        assert re.fullmatch(
+            rf"liveris recorder: error: cannot write {re.escape(str(folder))}/flight-[-\d]+"
+            rf"\.mcap: \[Errno \d+\] {errno_text}; nothing recorded, the file is removed\n",
+            log,
+        ), log
+        assert list(folder.iterdir()) == left
 
 
 def _pose_json(**patch: object) -> bytes:
