@@ -65,19 +65,22 @@ def cmd_status(args: argparse.Namespace) -> int:
     expected = expected_services(args)
     bus = bus_of(args)
     tty = sys.stdout.isatty()
+    up_logs = Path(args.up_logs)
     with bus.open() as session:
         if not args.watch:
             census = take_census(session, bus, args.timeout, expected)
-            _show(census, bus, expected, args.json)
+            up = up_state(up_logs)
+            _show(census, bus, expected, args.json, up)
             sys.stdout.flush()  # here, where a reader gone away is caught (| head)
-            return _verdict(census, expected)
+            return _verdict(census, expected, up)
         try:
             while True:
                 t0 = time.monotonic()
                 census = take_census(session, bus, args.timeout, expected)
+                up = up_state(up_logs)
                 if tty and not args.json:
                     sys.stdout.write(CLEAR)
-                _show(census, bus, expected, args.json)
+                _show(census, bus, expected, args.json, up)
                 if not tty and not args.json:
                     print()
                 sys.stdout.flush()
@@ -86,34 +89,112 @@ def cmd_status(args: argparse.Namespace) -> int:
             return 0
 
 
-def _verdict(census: Any, expected: list[str]) -> int:
+def _verdict(census: Any, expected: list[str], up: dict[str, Any] | None = None) -> int:
     missing = census.missing(expected)
     if missing:
-        raise RunError("missing: " + ", ".join(_why_missing(census, n) for n in missing))
+        said = up_services(up)
+        raise RunError(
+            "missing: " + ", ".join(_why_missing(census, n, said.get(n)) for n in missing)
+        )
     if not census.alive and not expected:
         raise RunError("no service is alive")
     return 0
 
 
-def _why_missing(census: Any, name: str) -> str:
-    return name if name not in census.alive else f"{name} (alive, no status answer)"
+def _why_missing(census: Any, name: str, up: dict[str, Any] | None = None) -> str:
+    why = [] if name not in census.alive else ["alive, no status answer"]
+    if up is not None and (said := up_detail(up)):
+        why.append(said)
+    return f"{name} ({'; '.join(why)})" if why else name
 
 
-def _show(census: Any, bus: BusOptions, expected: list[str], as_json: bool) -> None:
+# --- what liveris up says of its services ----------------------------------------------
+def up_state(log_dir: Path) -> dict[str, Any] | None:
+    """The state of the ``liveris up`` whose log folder this is (liveris.apps.up), or
+    None: none there, or one that cannot be read, said on stderr in one line (the bus's
+    own answers are shown all the same)."""
+    from liveris.apps.up import read_state
+    from liveris.errors import LiverisError
+
+    try:
+        return read_state(log_dir)
+    except LiverisError as exc:
+        print(f"liveris status: {one_line(str(exc))}", file=sys.stderr)
+        return None
+
+
+def up_services(up: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
+    """A running up's services by name; none of an up that no longer runs."""
+    if up is None or not up.get("running"):
+        return {}
+    return {s["name"]: s for s in up["services"]}
+
+
+def up_detail(entry: dict[str, Any], now_ns: int | None = None) -> str:
+    """What up says of one service, when there is anything to say: failed, waiting for
+    its restart, restarted before; "" for one that runs and never died."""
+    now_ns = time.time_ns() if now_ns is None else now_ns
+
+    def ago_s(key: str) -> str:
+        t = entry.get(key)
+        return f"{abs(t - now_ns) / 1e9:.0f} s" if type(t) is int else "?"
+
+    restarts = entry.get("restarts")
+    state = entry.get("state")
+    failed = entry.get("failed") is True
+    if not failed and state == "running" and not restarts:
+        return ""
+    out = ["FAILED"] if failed else []
+    if state == "restarting":
+        out.append(f"restarting in {ago_s('t_next_start_ns')}")
+    elif state == "running" and failed:
+        out.append(f"running again for {ago_s('t_started_ns')}")
+    elif state != "running":
+        out.append(one_line(str(state)))
+    out.append(f"{_count(restarts)} restarts")
+    if entry.get("last_exit"):
+        out.append(f"last {one_line(str(entry['last_exit']))} {ago_s('t_last_exit_ns')} ago")
+    return "up: " + ", ".join(out)
+
+
+def _up_line(up: dict[str, Any] | None) -> str | None:
+    if up is None:
+        return None
+    where = one_line(str(up.get("path")))
+    if not up.get("running"):
+        return f"up: pid {up['up_pid']} is not running ({where} is what it left)"
+    services = up["services"]
+    failed = [one_line(s["name"]) for s in services if s.get("failed") is True]
+    waiting = [
+        one_line(s["name"])
+        for s in services
+        if s.get("state") != "running" and s.get("failed") is not True
+    ]
+    text = f"up (pid {up['up_pid']}, {where}): {len(services)} services"
+    if failed:
+        text += f", failed: {', '.join(failed)}"
+    if waiting:
+        text += f", restarting: {', '.join(waiting)}"
+    return text
+
+
+def _show(
+    census: Any,
+    bus: BusOptions,
+    expected: list[str],
+    as_json: bool,
+    up: dict[str, Any] | None = None,
+) -> None:
     from schemas import keys
 
     if as_json:
         _say_skipped(census.skipped)
         alive = sorted(bus.key(f"{keys.ALIVE_PREFIX}/{n}") for n in census.alive)
         statuses = [census.statuses[n] for n in sorted(census.statuses)]
-        print(
-            json.dumps(
-                {"alive": alive, "status": statuses, "missing": census.missing(expected)},
-                default=str,
-            )
-        )
+        doc = {"alive": alive, "status": statuses, "missing": census.missing(expected)}
+        print(json.dumps({**doc, "up": up}, default=str))
         return
-    print("\n".join(status_table(census.alive, census.statuses, expected)))
+    print("\n".join(status_table(census.alive, census.statuses, expected, up)))
     _say_skipped(census.skipped)
 
 
@@ -143,21 +224,32 @@ COLUMNS = (
 
 
 def status_table(
-    alive: Iterable[str], statuses: dict[str, dict[str, Any]], expected: Iterable[str] = ()
+    alive: Iterable[str],
+    statuses: dict[str, dict[str, Any]],
+    expected: Iterable[str] = (),
+    up: dict[str, Any] | None = None,
 ) -> list[str]:
     """The status as a terminal table: one row per service, its own details after
-    the counters (the driver's board round trip and fallback), its last error below.
-    Every string from the bus is made printable: a name or an error holding escape
-    codes or a newline would clear the terminal or forge a row."""
+    the counters (the driver's board round trip and fallback), its last error below,
+    what ``liveris up`` says of it after those (a row of its own for a service up has
+    failed or is restarting). Every string from the bus is made printable: a name or an
+    error holding escape codes or a newline would clear the terminal or forge a row."""
     alive = set(alive)
-    names = sorted(alive | set(statuses) | set(expected))
+    said = up_services(up)
+    troubled = {
+        n for n, s in said.items() if s.get("failed") is True or s.get("state") != "running"
+    }
+    names = sorted(alive | set(statuses) | set(expected) | troubled)
     lines = ["alive: " + (", ".join(one_line(n) for n in sorted(alive)) or "none")]
+    if (line := _up_line(up)) is not None:
+        lines.append(line)
     lines.append(" ".join(f"{h:>{w}s}" if i else f"{h:{w}s}" for i, (h, w) in enumerate(COLUMNS)))
     for name in names:
         st = statuses.get(name)
+        by_up = up_detail(said[name]) if name in said else ""
         if st is None:
             what = "alive, no status answer" if name in alive else "MISSING"
-            lines.append(f"{one_line(name):16s} {what}")
+            lines.append(f"{one_line(name):16s} {what}" + (f"  {by_up}" if by_up else ""))
             continue
         cells = [
             _hz(st.get("rate_in_hz")),
@@ -173,6 +265,8 @@ def status_table(
             row += "  (no token)"
         if detail := _details(st):
             row += "  " + detail
+        if by_up:
+            row += "  " + by_up
         lines.append(row)
         if st.get("last_error"):
             lines.append(f"{'':16s} last error: {one_line(str(st['last_error']))}")
@@ -408,6 +502,13 @@ def add_commands(sub: Any) -> None:
         "--interval", type=seconds, default=1.0, help="seconds between --watch refreshes"
     )
     p.add_argument("--json", action="store_true", help="one JSON object (per refresh)")
+    p.add_argument(
+        "--up-logs",
+        default="runs/up-logs",
+        metavar="DIR",
+        help="the --logs of a liveris up on this machine: show what it says of its "
+        "services (failed, restarting); nothing when there is none",
+    )
     p.set_defaults(func=cmd_status)
 
     p = sub.add_parser("echo", help="print the samples of a key, decoded, one JSON line each")

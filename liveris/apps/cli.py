@@ -534,7 +534,11 @@ def cmd_up(args: argparse.Namespace) -> int:
     path = Path(args.file)
     if not is_file(path):
         raise UsageError(f"no such file: {path}")
-    policy = RestartPolicy(max_restarts=args.max_restarts, window_s=args.restart_window)
+    policy = RestartPolicy(
+        max_restarts=args.max_restarts,
+        window_s=args.restart_window,
+        failed_retry_s=args.failed_retry,
+    )
     logs = Path(args.logs)
     # made only once every service is checked; a file in the way is said before
     if (in_the_way := file_in_the_way(logs)) is not None:
@@ -744,10 +748,21 @@ def _add_commands(sub: Any) -> None:
         "--max-restarts",
         type=int,
         default=5,
-        help="give up (stop all, exit 1) when a service needs more restarts than this "
-        "within --restart-window",
+        help="mark a service failed when it needs more restarts than this within "
+        "--restart-window (the others run on)",
     )
-    p.add_argument("--restart-window", type=seconds, default=60.0, help="seconds")
+    p.add_argument(
+        "--restart-window",
+        type=seconds,
+        default=60.0,
+        help="seconds; a failed service that runs this long is no longer failed",
+    )
+    p.add_argument(
+        "--failed-retry",
+        type=seconds,
+        default=30.0,
+        help="seconds between the tries of a failed service",
+    )
     p.set_defaults(func=cmd_up)
 
     from liveris.apps.bus_tools import add_commands

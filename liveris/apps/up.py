@@ -4,13 +4,14 @@ devices, ``${VAR:-default}`` is expanded, and the eclipse/zenoh router becomes
 ``liveris router`` with the same configuration file.
 
 Like compose's ``restart: unless-stopped`` it restarts a service that died, with
-back-off, and keeps the others running; unlike compose it gives up on a service that
-keeps dying (docs/deployment.md)."""
+back-off, and keeps the others running; a service that keeps dying is marked failed and
+tried again less often, and never stops the others (docs/deployment.md)."""
 
 from __future__ import annotations
 
 import contextlib
 import io
+import json
 import os
 import queue
 import re
@@ -19,7 +20,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -35,6 +36,7 @@ MAX_VALUE_CHARS = 4096  # no path, image name or argument of a service is longer
 DRIVES_THE_BOARD = frozenset({"ris-driver", "chain"})
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 LOG_TAIL_LINES = 3
+STATE_FILE = "up-state.json"  # in the log folder: what `liveris status` shows of up
 
 
 def expand(text: str, env: dict[str, str]) -> str:
@@ -215,14 +217,28 @@ def check_command(name: str, argv: list[str]) -> None:
 
 
 @dataclass(frozen=True, slots=True)
+class Restart:
+    """What the policy says of a service that died: start it again in ``delay_s``; and
+    whether it is failed (then up says so, and ``liveris status`` shows it)."""
+
+    delay_s: float
+    failed: bool
+
+
+@dataclass(frozen=True, slots=True)
 class RestartPolicy:
-    """Back-off that doubles from ``first_backoff_s`` up to ``max_backoff_s``, and more
-    than ``max_restarts`` restarts of one service within ``window_s`` is giving up."""
+    """When a service that died starts again. The back-off doubles from
+    ``first_backoff_s`` to ``max_backoff_s`` with each restart within the last
+    ``window_s``; more than ``max_restarts`` of them mark the service failed, and a
+    failed one is tried again every ``failed_retry_s`` until a run of it lasts
+    ``window_s``. Nothing here stops a service: one that keeps dying never takes the
+    critical path or the recorder down with it (docs/deployment.md)."""
 
     max_restarts: int = 5
     window_s: float = 60.0
     first_backoff_s: float = 0.5
     max_backoff_s: float = 8.0
+    failed_retry_s: float = 30.0
 
     def __post_init__(self) -> None:
         if self.max_restarts < 0:
@@ -231,18 +247,33 @@ class RestartPolicy:
             raise UsageError(f"restart window: must be > 0 s, got {self.window_s}")
         if not 0 <= self.first_backoff_s <= self.max_backoff_s:
             raise UsageError("back-off: need 0 <= first <= max")
+        if not self.failed_retry_s > 0:  # 0 would start a failed service in a spin
+            raise UsageError(f"failed retry: must be > 0 s, got {self.failed_retry_s}")
 
-    def delay_s(self, t_restarts_ns: Sequence[int], t_now_ns: int, immediate: bool) -> float | None:
-        """Seconds to wait before the next restart of a service restarted at these
-        times, or None to give up. ``immediate``: no back-off the first time."""
+    def recent(self, t_restarts_ns: Sequence[int], t_now_ns: int) -> int:
+        """The restarts within the window."""
         window_ns = int(self.window_s * 1e9)
-        recent = sum(1 for t in t_restarts_ns if t_now_ns - t < window_ns)
-        if recent >= self.max_restarts:
-            return None
+        return sum(1 for t in t_restarts_ns if t_now_ns - t < window_ns)
+
+    def failed(self, t_restarts_ns: Sequence[int], t_now_ns: int, was_failed: bool) -> bool:
+        """A service is failed from its ``max_restarts + 1``-th restart within the
+        window until no restart is within it: its last run has lasted ``window_s``
+        (asked when it dies, and while it runs)."""
+        recent = self.recent(t_restarts_ns, t_now_ns)
+        return recent > 0 if was_failed else recent >= self.max_restarts
+
+    def next_restart(
+        self, t_restarts_ns: Sequence[int], t_now_ns: int, immediate: bool, was_failed: bool
+    ) -> Restart:
+        """For a service restarted at these times that died at ``t_now_ns``.
+        ``immediate``: no back-off the first time."""
+        if self.failed(t_restarts_ns, t_now_ns, was_failed):
+            return Restart(self.failed_retry_s, True)
+        recent = self.recent(t_restarts_ns, t_now_ns)
         backoffs = recent - 1 if immediate else recent  # back-offs served already
         if backoffs < 0:
-            return 0.0
-        return min(self.first_backoff_s * 2.0**backoffs, self.max_backoff_s)
+            return Restart(0.0, False)
+        return Restart(min(self.first_backoff_s * 2.0**backoffs, self.max_backoff_s), False)
 
 
 def _exit_text(proc: Proc) -> str:
@@ -260,12 +291,33 @@ def _log_line(proc: Proc) -> str:
     return f"log {proc.log_path} ends: {tail or '(empty)'}"
 
 
+@dataclass(slots=True)
+class Child:
+    """What up knows of one service across its runs (times monotonic, ns)."""
+
+    name: str
+    command: str  # its liveris verb
+    proc: Proc
+    t_started_ns: int = 0
+    t_restarts_ns: list[int] = field(default_factory=list)  # those within the window
+    restarts: int = 0
+    failed: bool = False
+    last_exit: str | None = None
+    t_last_exit_ns: int | None = None
+    t_due_ns: int | None = None  # a restart is pending
+
+    def state(self) -> str:
+        if self.t_due_ns is not None:
+            return "restarting"
+        return "running" if self.proc.popen.poll() is None else "stopped"
+
+
 class Supervisor:
     """Starts the plan, restarts what dies, stops everything in reverse start order on
-    a stop signal or when a service keeps dying. Each child has a thread blocked in its
-    wait(), so a death is seen the moment it happens; deaths, signals and restart
+    a stop signal, and nothing else stops a service. Each child has a thread blocked in
+    its wait(), so a death is seen the moment it happens; deaths, signals and restart
     deadlines all arrive through one queue (SimpleQueue: safe to put from a signal
-    handler)."""
+    handler). What it knows of each child is in ``<logs>/up-state.json`` (``state``)."""
 
     def __init__(
         self, group: ProcessGroup, policy: RestartPolicy, err: TextIO = sys.stderr
@@ -274,16 +326,21 @@ class Supervisor:
         self.policy = policy
         self.err = err
         self.events: queue.SimpleQueue[Proc | int] = queue.SimpleQueue()
-        self.args: dict[str, list[str]] = {}  # each service's liveris arguments
-        self.t_restarts_ns: dict[str, list[int]] = {}
-        self.t_started_ns: dict[str, int] = {}
-        self.due_ns: dict[str, tuple[int, Proc]] = {}  # pending restarts
+        self.children: dict[str, Child] = {}
+        self.state_path = group.log_dir / STATE_FILE
+        self._state_error: str | None = None  # said once, until a write works again
+        # monotonic -> wall clock, taken once: the same start is the same in every write
+        self._wall_offset_ns = time.time_ns() - time.monotonic_ns()
 
     def _say(self, text: str) -> None:
-        print(f"up: {text}", file=self.err, flush=True)
+        # stderr in a file on the full disk, or a terminal gone: the line is lost, and
+        # the services go on
+        with contextlib.suppress(OSError, ValueError):
+            print(f"up: {text}", file=self.err, flush=True)
 
-    def _start(self, proc: Proc) -> None:
-        self.t_started_ns[proc.name] = time.monotonic_ns()
+    def _watch(self, child: Child, proc: Proc) -> None:
+        child.proc = proc
+        child.t_started_ns = time.monotonic_ns()
 
         def wait() -> None:
             proc.popen.wait()
@@ -294,56 +351,191 @@ class Supervisor:
     def run(self, plan: list[tuple[str, list[str]]]) -> int:
         for sig in STOP_SIGNALS:
             signal.signal(sig, lambda signum, _frame: self.events.put(signum))
+        try:
+            self.start(plan)
+            self.loop()
+        finally:
+            self.stop()
+        return 0
+
+    def start(self, plan: list[tuple[str, list[str]]]) -> None:
         for name, argv in plan:
-            self.args[name] = argv
-            self._start(self.group.start(name, *argv))
-        code = self._loop()
+            proc = self.group.start(name, *argv)
+            self.children[name] = child = Child(name, argv[0], proc)
+            self._watch(child, proc)
+        self._write_state()
+
+    def stop(self) -> None:
         for p in reversed(self.group.procs):  # one at a time: sources first, recorder last
             self.group.stop(only=[p])
-        return code
+        with contextlib.suppress(OSError):
+            self.state_path.unlink(missing_ok=True)  # nothing of up's runs any more
 
-    def _loop(self) -> int:
+    def loop(self) -> None:
+        """Until a stop signal (its number put in ``events``)."""
         while True:
+            deadlines = [
+                t for c in self.children.values() if (t := self._deadline_ns(c)) is not None
+            ]
             timeout_s = None
-            if self.due_ns:
-                next_ns = min(t for t, _ in self.due_ns.values())
-                timeout_s = max(0.0, (next_ns - time.monotonic_ns()) / 1e9)
+            if deadlines:
+                timeout_s = max(0.0, (min(deadlines) - time.monotonic_ns()) / 1e9)
             try:
                 event = self.events.get(timeout=timeout_s)
             except queue.Empty:
                 event = None
             if isinstance(event, int):
-                return 0
-            if isinstance(event, Proc) and not self._schedule_restart(event):
-                return 1
+                return
             now_ns = time.monotonic_ns()
-            for name, (t_due_ns, proc) in list(self.due_ns.items()):
-                if t_due_ns <= now_ns:
-                    del self.due_ns[name]
-                    self.t_restarts_ns.setdefault(name, []).append(now_ns)
-                    self._start(self.group.restart(proc))
+            if isinstance(event, Proc):
+                self._died(self.children[event.name], event, now_ns)
+            for child in self.children.values():
+                if child.t_due_ns is not None and child.t_due_ns <= now_ns:
+                    self._restart(child, now_ns)
+                elif child.failed and child.t_due_ns is None:
+                    self._maybe_well(child, now_ns)
+            self._write_state()
 
-    def _schedule_restart(self, proc: Proc) -> bool:
-        """Schedule the restart of a service that died; False to give up."""
-        now_ns = time.monotonic_ns()
-        ran_s = (now_ns - self.t_started_ns[proc.name]) / 1e9
-        what = (
-            f"{proc.name} (pid {proc.popen.pid}) stopped, {_exit_text(proc)}, after {ran_s:.1f} s"
-        )
+    def _restart(self, child: Child, now_ns: int) -> None:
+        try:
+            proc = self.group.restart(child.proc)
+        except OSError as exc:  # out of processes or files: not the end of up
+            retry_s = self.policy.failed_retry_s
+            self._say(f"cannot restart {child.name}: {exc}; trying again in {retry_s:g} s")
+            child.t_due_ns = now_ns + int(retry_s * 1e9)
+            return
+        child.t_due_ns = None
+        child.t_restarts_ns.append(now_ns)
+        child.restarts += 1
+        self._watch(child, proc)
+
+    def _maybe_well(self, child: Child, now_ns: int) -> None:
+        """A failed service that has run the window since its last restart is well."""
+        if child.proc.popen.poll() is None and not self.policy.failed(
+            child.t_restarts_ns, now_ns, was_failed=True
+        ):
+            child.failed = False
+            self._say(
+                f"{child.name} has run {self.policy.window_s:g} s since its last restart: "
+                "no longer failed"
+            )
+
+    def _deadline_ns(self, child: Child) -> int | None:
+        """When the loop must look at this child again: its restart, or the end of the
+        window of a failed one that runs."""
+        if child.t_due_ns is not None:
+            return child.t_due_ns
+        if child.failed and child.t_restarts_ns:
+            return max(child.t_restarts_ns) + int(self.policy.window_s * 1e9)
+        return None
+
+    def _died(self, child: Child, proc: Proc, now_ns: int) -> None:
+        """Say so, and schedule its restart."""
+        ran_s = (now_ns - child.t_started_ns) / 1e9
+        exit_text = _exit_text(proc)
+        what = f"{proc.name} (pid {proc.popen.pid}) stopped, {exit_text}, after {ran_s:.1f} s"
+        window_ns = int(self.policy.window_s * 1e9)
+        child.t_restarts_ns = [t for t in child.t_restarts_ns if now_ns - t < window_ns]
         # A recorder restarts too: it never writes over a file (a taken --out becomes
         # <stem>-2, a folder gets a new flight-<time>.mcap).
-        restarts = self.t_restarts_ns.get(proc.name, [])
-        delay_s = self.policy.delay_s(restarts, now_ns, self.args[proc.name][0] in DRIVES_THE_BOARD)
-        if delay_s is None:
+        restart = self.policy.next_restart(
+            child.t_restarts_ns, now_ns, child.command in DRIVES_THE_BOARD, child.failed
+        )
+        when = "now" if restart.delay_s == 0 else f"in {restart.delay_s:g} s"
+        p = self.policy
+        if restart.failed and not child.failed:
             self._say(
-                f"{what}; that would be more than {self.policy.max_restarts} restarts within "
-                f"{self.policy.window_s:g} s: giving up, stopping the rest; {_log_line(proc)}"
+                f"{what}; {len(child.t_restarts_ns)} restarts within {p.window_s:g} s: marked "
+                f"failed, tried again every {p.failed_retry_s:g} s, the others run on; "
+                f"{_log_line(proc)}"
             )
-            return False
-        when = "now" if delay_s == 0 else f"in {delay_s:g} s"
-        self._say(f"{what}; restarting it {when}; {_log_line(proc)}")
-        self.due_ns[proc.name] = (now_ns + int(delay_s * 1e9), proc)
+        elif restart.failed:
+            self._say(f"{what}; failed, trying again {when}; {_log_line(proc)}")
+        else:
+            self._say(f"{what}; restarting it {when}; {_log_line(proc)}")
+        child.failed = restart.failed
+        child.last_exit = exit_text
+        child.t_last_exit_ns = now_ns
+        child.t_due_ns = now_ns + int(restart.delay_s * 1e9)
+
+    def state(self) -> dict[str, Any]:
+        """What ``liveris status`` shows of up: each service's state, restarts and
+        last exit; times are wall-clock ns, for another process to compare."""
+
+        def wall(t_ns: int | None) -> int | None:
+            return None if t_ns is None else t_ns + self._wall_offset_ns
+
+        services = []
+        for c in self.children.values():
+            state = c.state()
+            services.append(
+                {
+                    "name": c.name,
+                    "command": c.command,
+                    "state": state,
+                    "failed": c.failed,
+                    "pid": c.proc.popen.pid if state == "running" else None,
+                    "restarts": c.restarts,
+                    "last_exit": c.last_exit,
+                    "t_last_exit_ns": wall(c.t_last_exit_ns),
+                    "t_started_ns": wall(c.t_started_ns),
+                    "t_next_start_ns": wall(c.t_due_ns),
+                }
+            )
+        return {"up_pid": os.getpid(), "t_ns": time.time_ns(), "services": services}
+
+    def _write_state(self) -> None:
+        """Replaced whole (a reader never sees half of it); a disk that is full or gone
+        is said once and never stops up."""
+        tmp = self.state_path.with_name(f".{STATE_FILE}.tmp")
+        try:
+            tmp.write_text(json.dumps(self.state()) + "\n")
+            os.replace(tmp, self.state_path)
+        except OSError as exc:
+            if self._state_error is None:
+                self._say(f"cannot write {self.state_path} (liveris status uses it): {exc}")
+            self._state_error = str(exc)
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
+            return
+        self._state_error = None
+
+
+def read_state(log_dir: Path) -> dict[str, Any] | None:
+    """The state a running ``liveris up`` keeps in its log folder, with ``running``:
+    whether that up still runs (killed, it leaves the file behind); None without one.
+    A file that is not one is a UsageError."""
+    path = log_dir / STATE_FILE
+    try:
+        doc = json.loads(path.read_bytes())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, RecursionError) as exc:
+        raise UsageError(f"{path}: not a state of liveris up ({exc})") from None
+    if not (
+        isinstance(doc, dict)
+        and type(doc.get("up_pid")) is int
+        and isinstance(doc.get("services"), list)
+        and all(isinstance(s, dict) and isinstance(s.get("name"), str) for s in doc["services"])
+    ):
+        raise UsageError(f"{path}: not a state of liveris up")
+    doc["running"] = _pid_alive(doc["up_pid"])
+    doc["path"] = str(path)
+    return doc
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's: it runs
         return True
+    except OverflowError:
+        return False
+    return True
 
 
 def run_up(

@@ -178,7 +178,8 @@ class ProcessGroup:
         log is appended to, so that what it printed before it died is kept."""
         if proc.popen.poll() is None:
             raise ValueError(f"{proc.name} is still running")
-        with open(proc.log_path, "ab") as log:
+        # A full disk loses the mark, not the restart: the service's log is on it too.
+        with contextlib.suppress(OSError), open(proc.log_path, "ab") as log:
             log.write(f"{RESTART_MARK} after exit code {proc.popen.returncode}\n".encode())
         new = self._spawn(proc.name, proc.argv, "ab")
         self.procs[self.procs.index(proc)] = new

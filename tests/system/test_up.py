@@ -4,8 +4,12 @@ killed from outside. Its restart policy against hand-counted back-offs."""
 from __future__ import annotations
 
 import contextlib
+import errno
+import io
+import itertools
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -20,11 +24,13 @@ import pytest
 import yaml
 import zenoh
 
+from liveris.apps.bus_tools import status_table, up_detail
 from liveris.apps.cli import main
-from liveris.apps.up import RestartPolicy
+from liveris.apps.up import STATE_FILE, Restart, RestartPolicy, Supervisor, read_state
 from liveris.kernel.options import BusOptions
-from liveris.kernel.procs import children
-from tests.support import ROOT, free_port, until
+from liveris.kernel.procs import RESTART_MARK, Proc, ProcessGroup, children
+from tests.support import ROOT, fill, free_port, small_tmpfs, until
+from tests.support.up import up_argv
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="/proc")
 
@@ -33,26 +39,181 @@ S = 1_000_000_000  # ns
 
 # --- the policy ----------------------------------------------------------------------------
 def test_back_off_doubles_and_the_board_driver_comes_back_at_once() -> None:
-    policy = RestartPolicy(max_restarts=4, window_s=60, first_backoff_s=0.5, max_backoff_s=1.5)
+    policy = RestartPolicy(
+        max_restarts=4, window_s=60, first_backoff_s=0.5, max_backoff_s=1.5, failed_retry_s=20
+    )
     now = 1000 * S
     restarts: list[int] = []
     delays, immediate = [], []
     for _ in range(4):
-        delays.append(policy.delay_s(restarts, now, immediate=False))
-        immediate.append(policy.delay_s(restarts, now, immediate=True))
+        delays.append(policy.next_restart(restarts, now, immediate=False, was_failed=False))
+        immediate.append(policy.next_restart(restarts, now, immediate=True, was_failed=False))
         restarts.append(now)
-    assert delays == [0.5, 1.0, 1.5, 1.5]  # 0.5, 1, 2 capped at 1.5, 4 capped
-    assert immediate == [0.0, 0.5, 1.0, 1.5]
-    # the fifth restart within the window is one too many
-    assert policy.delay_s(restarts, now, immediate=True) is None
+    assert delays == [Restart(d, False) for d in (0.5, 1.0, 1.5, 1.5)]  # 2 and 4 capped
+    assert immediate == [Restart(d, False) for d in (0.0, 0.5, 1.0, 1.5)]
+    # the fifth restart within the window marks it failed: tried every 20 s, never given up
+    assert policy.next_restart(restarts, now, True, was_failed=False) == Restart(20.0, True)
     # restarts older than the window no longer count: a service that ran a while is new
-    assert policy.delay_s(restarts, now + 60 * S, immediate=True) == 0.0
-    assert policy.delay_s(restarts[:1], now + 59 * S, immediate=False) == 1.0
+    assert policy.next_restart(restarts, now + 60 * S, True, False) == Restart(0.0, False)
+    assert policy.next_restart(restarts[:1], now + 59 * S, False, False) == Restart(1.0, False)
+
+
+def test_a_failed_service_stays_failed_until_a_run_of_it_lasts_the_window() -> None:
+    policy = RestartPolicy(
+        max_restarts=2, window_s=10, first_backoff_s=1, max_backoff_s=2, failed_retry_s=30
+    )
+    assert policy.next_restart([0, 1 * S], 2 * S, False, False) == Restart(30.0, True)
+    # tried again at 32 s and dead at 33 s: the first two have left the window, the try
+    # has not; a service never failed would have had its second back-off (1 s * 2)
+    tries = [0, 1 * S, 32 * S]
+    assert policy.next_restart(tries, 33 * S, False, was_failed=True) == Restart(30.0, True)
+    assert policy.next_restart(tries, 33 * S, False, was_failed=False) == Restart(2.0, False)
+    # the try has run 10 s: well again (up asks while it runs), from the first back-off
+    assert policy.failed(tries, 42 * S - 1, was_failed=True)
+    assert not policy.failed(tries, 42 * S, was_failed=True)
+    assert policy.next_restart(tries, 42 * S, False, was_failed=True) == Restart(1.0, False)
+    # --max-restarts 0: a death is a failure
+    assert RestartPolicy(max_restarts=0).next_restart([], 0, True, False) == Restart(30.0, True)
+
+
+def test_ten_minutes_of_a_service_that_always_dies_at_once() -> None:
+    """The compose file's policy against times worked out by hand: a service that dies
+    0.3 s after each start is restarted after 0.5, 1, 2, 4 and 8 s, then every 30 s, for
+    as long as up runs (before, up stopped every service at the sixth death)."""
+    policy = RestartPolicy()
+    run_ns, end_ns = 300_000_000, 600 * S
+    t_start_ns, failed = 0, False
+    restarts: list[int] = []
+    marks: list[bool] = []
+    while True:
+        t_death_ns = t_start_ns + run_ns
+        restart = policy.next_restart(restarts, t_death_ns, False, failed)
+        failed = restart.failed
+        t_start_ns = t_death_ns + round(restart.delay_s * S)
+        if t_start_ns > end_ns:
+            break
+        restarts.append(t_start_ns)
+        marks.append(failed)
+    # 0.8, 2.1, 4.4, 8.7, 17.0, then 47.3 + 30.3 k up to 592.7 (k = 18)
+    expected = [0.8, 2.1, 4.4, 8.7, 17.0] + [47.3 + 30.3 * k for k in range(19)]
+    assert [t / S for t in restarts] == pytest.approx(expected, abs=1e-6)
+    assert marks == [False] * 5 + [True] * 19
+
+
+class Scripts(ProcessGroup):
+    """Python one-liners in the place of liveris services: the supervisor as it is,
+    without a second of imports at every start."""
+
+    def start(self, name: str, *args: str, **_: object) -> Proc:
+        proc = self._spawn(name, [sys.executable, "-c", *args], "wb")
+        self.procs.append(proc)
+        return proc
+
+
+def test_a_failed_service_is_tried_until_it_runs_the_window_and_nothing_else_stops(
+    tmp_path: Path,
+) -> None:
+    ready = tmp_path / "ready"  # until it exists, the flaky one exits 1 at once
+    flaky = f"import os, sys, time\nif not os.path.exists({str(ready)!r}): sys.exit(1)\n"
+    flaky += "time.sleep(60)"
+    steady = "import time; time.sleep(60)"
+    policy = RestartPolicy(
+        max_restarts=2, window_s=1.0, first_backoff_s=0.05, max_backoff_s=0.1, failed_retry_s=0.3
+    )
+    err = io.StringIO()
+    logs = tmp_path / "logs"
+    with Scripts(logs, own_session=True) as group:
+        sup = Supervisor(group, policy, err)
+        sup.start([("steady", [steady]), ("flaky", [flaky])])
+        loop = threading.Thread(target=sup.loop)
+        loop.start()
+        try:
+            starts: set[int] = set()  # each run of the flaky one, by its start time
+
+            def flaky_started(n: int) -> bool:
+                said = up_said(logs).get("flaky")
+                if said is not None:
+                    starts.add(said["t_started_ns"])
+                return len(starts) >= n
+
+            assert until(lambda: flaky_started(6), 20), err.getvalue()
+            said = up_said(logs)
+            assert said["flaky"]["failed"] is True, said
+            assert said["steady"] == {**said["steady"], "state": "running", "restarts": 0}
+            t = sorted(starts)
+            # a try every 0.3 s once failed (plus the time the script takes to die)
+            assert all(b - a >= 0.3 * S for a, b in itertools.pairwise(t[3:])), t
+            ready.touch()
+            assert until(lambda: up_said(logs)["flaky"]["failed"] is False, 10), err.getvalue()
+            assert up_said(logs)["flaky"]["state"] == "running"
+        finally:
+            sup.events.put(signal.SIGTERM)
+            loop.join(10)
+            sup.stop()
+    lines = err.getvalue().splitlines()
+    assert "flaky has run 1 s since its last restart: no longer failed" in lines[-1], lines
+    assert not any(ln.startswith("up: steady") for ln in lines), lines
+    assert not (logs / STATE_FILE).exists()
+    assert all(p.popen.poll() is not None for p in group.procs)
+
+
+class FullDisk(io.StringIO):
+    """An stderr on a full disk."""
+
+    def write(self, _: str) -> int:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+def test_up_goes_on_with_its_logs_its_state_and_its_stderr_on_a_full_disk(
+    tmp_path: Path,
+) -> None:
+    """The restart marks in the logs, the state file and up's own lines are lost; the
+    restarts are not, and nothing stops (./runs holds the data and up's logs)."""
+    policy = RestartPolicy(
+        max_restarts=1, window_s=60, first_backoff_s=0.05, max_backoff_s=0.1, failed_retry_s=0.1
+    )
+    with small_tmpfs(tmp_path / "disk", "64k") as disk, Scripts(disk / "logs") as group:
+        fill(disk)
+        sup = Supervisor(group, policy, FullDisk())
+        sup.start([("steady", ["import time; time.sleep(60)"]), ("dies", ["raise SystemExit(1)"])])
+        loop = threading.Thread(target=sup.loop)
+        loop.start()
+        try:
+            assert until(lambda: sup.children["dies"].restarts >= 3, 20)
+            assert loop.is_alive() and sup.children["steady"].proc.popen.poll() is None
+            assert sup.children["steady"].restarts == 0
+            assert not sup.state_path.exists()
+        finally:
+            sup.events.put(signal.SIGTERM)
+            loop.join(10)
+            sup.stop()
+
+
+def test_status_says_what_up_says_of_a_service() -> None:
+    now = 1000 * S
+    base = {"name": "x", "command": "x", "pid": None, "last_exit": "exit code 1"}
+    waiting = {**base, "state": "restarting", "failed": True, "restarts": 7}
+    waiting |= {"t_next_start_ns": now + 21 * S, "t_last_exit_ns": now - 9 * S}
+    again = {**base, "state": "running", "failed": True, "restarts": 8}
+    again |= {"t_started_ns": now - 4 * S, "t_last_exit_ns": now - 4 * S}
+    well = {**base, "state": "running", "failed": False, "restarts": 0, "last_exit": None}
+    assert up_detail(waiting, now) == (
+        "up: FAILED, restarting in 21 s, 7 restarts, last exit code 1 9 s ago"
+    )
+    assert up_detail(again, now) == (
+        "up: FAILED, running again for 4 s, 8 restarts, last exit code 1 4 s ago"
+    )
+    assert up_detail(well, now) == ""
+    # an up that no longer runs says nothing of its services
+    gone = {"up_pid": 1, "running": False, "path": "runs/up-logs/up-state.json"}
+    rows = status_table([], {}, ["x"], {**gone, "services": [waiting]})
+    assert rows[1] == "up: pid 1 is not running (runs/up-logs/up-state.json is what it left)"
+    assert rows[-1] == f"{'x':16s} MISSING"
 
 
 def test_a_bad_policy_is_one_line_and_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     root = ROOT
-    for bad in (["--max-restarts", "-1"], ["--restart-window", "0"]):
+    for bad in (["--max-restarts", "-1"], ["--restart-window", "0"], ["--failed-retry", "0"]):
         assert main(["up", "-f", str(root / "compose.yaml"), "--dry-run", *bad]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "error:" in err, err
@@ -112,19 +273,23 @@ def rig(tmp_path: Path) -> Rig:
 
 
 @contextmanager
-def liveris_up(rig: Rig, *extra: str) -> Iterator[subprocess.Popen[bytes]]:
-    compose = rig.dir / "compose.yaml"
-    argv = [sys.executable, "-m", "liveris", "up", "-f", str(compose)]
-    argv += ["--logs", str(rig.dir / "logs"), *extra]
+def liveris_up(
+    rig: Rig, *extra: str, policy: RestartPolicy | None = None
+) -> Iterator[subprocess.Popen[bytes]]:
+    """``policy``: its timings instead of the command line's (tests.support.up)."""
+    argv = [*up_argv(rig.dir / "compose.yaml", rig.dir / "logs", policy), *extra]
     with open(rig.dir / "up.err", "wb") as err, open(rig.dir / "up.out", "wb") as out:
         proc = subprocess.Popen(argv, stdout=out, stderr=err)
     try:
         yield proc
     finally:
+        # nothing outlives a failed test: its services, found while they are still up's
+        # (once up is gone they are init's)
+        left = children(proc.pid) if proc.poll() is None else {}
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        for pid in children(proc.pid).values():  # nothing outlives a failed test
+        for pid in left.values():
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
 
@@ -220,25 +385,68 @@ def test_a_killed_service_is_restarted_and_the_others_keep_running(rig: Rig) -> 
     assert data.startswith(MCAP_MAGIC) and data.endswith(MCAP_MAGIC)  # finished, not cut
 
 
-def test_a_service_that_keeps_dying_makes_up_give_up(rig: Rig) -> None:
-    # `liveris schema` exits 0 at once: what compose's unless-stopped would restart forever
+def up_said(logs: Path) -> dict[str, dict]:
+    """What up's state file says of each service, {} while it has none."""
+    state = read_state(logs)
+    return {} if state is None else {s["name"]: s for s in state["services"]}
+
+
+def test_a_service_that_keeps_dying_is_marked_failed_and_the_rest_run_on(
+    rig: Rig, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before, up stopped every service when one had needed more than --max-restarts
+    restarts within the window, and exited 1. Now that one is marked failed (on
+    stderr, in up's state, in liveris status) and tried again every --failed-retry
+    seconds, and nothing else stops."""
+    # exits 1 at once, each time: one of the files it writes is a folder
+    (rig.dir / "schemas" / "UavState.schema.json").mkdir(parents=True)
     rig.write(
         {
-            "dies": ["schema", "--out", str(rig.dir / "schema")],
+            "dies": ["schema", "--out", str(rig.dir / "schemas")],
             "predictor": ["predictor", *rig.bus],
-        },
-        router=False,
+        }
     )
-    with liveris_up(rig, "--max-restarts", "2", "--restart-window", "60") as up:
-        assert until(lambda: "predictor" in children(up.pid), 30), diagnosis(rig)
-        predictor = children(up.pid)["predictor"]
-        assert up.wait(60) == 1, diagnosis(rig)
-    lines = err_text(rig).splitlines()
-    dies = [ln for ln in lines if ln.startswith("up: dies ")]
-    assert len(dies) == 3, lines  # two restarts (after 0.5 s, 1 s), then no third
-    assert "restarting it in 0.5 s" in dies[0] and "restarting it in 1 s" in dies[1]
-    assert "exit code 0" in dies[2] and "giving up" in dies[2]
-    assert not alive(predictor)
+    # minutes of restarts in seconds: the back-off 0.05 s, 0.1 s, then a try every 0.5 s
+    policy = RestartPolicy(
+        max_restarts=2, window_s=60, first_backoff_s=0.05, max_backoff_s=0.1, failed_retry_s=0.5
+    )
+    logs = rig.dir / "logs"
+    with liveris_up(rig, policy=policy) as up, zenoh.open(rig.options.zenoh_config()) as me:
+        tokens = Tokens(me, rig.options)
+        assert until(lambda: "put" in tokens.events("predictor"), 30), diagnosis(rig)
+        pids = children(up.pid)
+        assert until(lambda: up_said(logs).get("dies", {}).get("restarts", 0) >= 4, 30), diagnosis(
+            rig
+        )
+        said = up_said(logs)
+        assert said["dies"]["failed"] is True and said["dies"]["last_exit"] == "exit code 1"
+        assert said["predictor"] == {**said["predictor"], "state": "running", "restarts": 0}
+        # liveris status, given up's log folder, names the failed service and why
+        code = main(
+            ["status", *rig.bus, "--timeout", "0.3", "--up-logs", str(logs), "--expect", "dies"]
+        )
+        out, err = capsys.readouterr()
+        assert code == 1, (out, err)
+        assert re.search(r"^dies +MISSING  up: FAILED, .*restarts, last exit code 1", out, re.M), (
+            out
+        )
+        assert re.search(r"^up \(pid \d+, .*\): 3 services, failed: dies$", out, re.M), out
+        assert "missing: dies (up: FAILED" in err, err
+        assert up.poll() is None
+        assert {n: children(up.pid).get(n) for n in ("router", "predictor")} == {
+            n: pids[n] for n in ("router", "predictor")
+        }
+        assert tokens.events("predictor") == ["put"]  # never off the bus
+        up.send_signal(signal.SIGTERM)
+        assert up.wait(30) == 0, diagnosis(rig)
+        tokens.sub.undeclare()
+    assert not alive(pids["predictor"]) and not alive(pids["router"])
+    assert read_state(logs) is None  # up is gone, and its state with it
+    dies = [ln for ln in err_text(rig).splitlines() if ln.startswith("up: dies ")]
+    assert "restarting it in 0.05 s" in dies[0] and "restarting it in 0.1 s" in dies[1], dies
+    assert "2 restarts within 60 s: marked failed, tried again every 0.5 s" in dies[2], dies
+    assert all("failed, trying again in 0.5 s" in ln for ln in dies[3:]), dies
+    assert not any("giving up" in ln or "stopping" in ln for ln in err_text(rig).splitlines())
 
 
 def test_a_killed_recorder_is_restarted_and_writes_beside_every_earlier_file(
@@ -274,6 +482,63 @@ def test_a_killed_recorder_is_restarted_and_writes_beside_every_earlier_file(
     assert out.read_bytes() == b"an earlier flight"
     assert second.read_bytes() == killed  # what the killed one wrote is all still there
     assert "recorder (pid" in err_text(rig) and "restarting it" in err_text(rig)
+
+
+def test_a_recorder_on_a_full_disk_is_tried_again_leaving_no_file_and_the_rest_run_on(
+    rig: Rig,
+) -> None:
+    """Before, each start of the recorder on a full disk died with an ENOSPC traceback
+    and left an empty file, and up stopped the flight after five. Now each says so in
+    one line and leaves nothing; once there is room again it records."""
+    with small_tmpfs(rig.dir / "disk", "256k") as disk:
+        data = disk / "runs"
+        data.mkdir()
+        earlier = data / "flight-earlier.mcap"
+        earlier.write_bytes(b"an earlier flight")
+        filler = fill(disk)
+        rig.write(
+            {
+                "recorder": ["recorder", "--out", f"{data}/", "--flush-s", "0.1", *rig.bus],
+                "predictor": ["predictor", *rig.bus],
+            }
+        )
+        policy = RestartPolicy(
+            max_restarts=1,
+            window_s=60,
+            first_backoff_s=0.05,
+            max_backoff_s=0.1,
+            failed_retry_s=0.5,
+        )
+        logs = rig.dir / "logs"
+        with liveris_up(rig, policy=policy) as up, zenoh.open(rig.options.zenoh_config()) as me:
+            tokens = Tokens(me, rig.options)
+            assert until(lambda: "put" in tokens.events("predictor"), 30), diagnosis(rig)
+            predictor = children(up.pid)["predictor"]
+            restarted = lambda: up_said(logs).get("recorder", {}).get("restarts", 0)  # noqa: E731
+            assert until(lambda: restarted() >= 3, 30), diagnosis(rig)
+            assert sorted(data.iterdir()) == [earlier]  # no file left by any try
+            assert up_said(logs)["recorder"]["failed"] is True
+            runs = (logs / "recorder.log").read_text().split(RESTART_MARK)[:3]  # those that ended
+            for run in runs:  # each one line, no traceback
+                errors = [ln for ln in run.splitlines() if "error" in ln.lower()]
+                assert len(errors) == 1 and "Traceback" not in run, run
+                assert re.fullmatch(
+                    rf"liveris recorder: error: cannot write {re.escape(str(data))}/flight-"
+                    r"\d{8}-\d{6}(-\d+)?\.mcap: \[Errno 28\] No space left on device; "
+                    "nothing recorded, the file is removed",
+                    errors[0],
+                ), errors[0]
+            filler.unlink()  # room again: the next try records
+            assert until(lambda: tokens.events("recorder")[-1:] == ["put"], 30), diagnosis(rig)
+            assert children(up.pid)["predictor"] == predictor
+            assert tokens.events("predictor") == ["put"]  # never off the bus
+            up.send_signal(signal.SIGTERM)
+            assert up.wait(30) == 0, diagnosis(rig)
+            tokens.sub.undeclare()
+        assert earlier.read_bytes() == b"an earlier flight"
+        (new,) = set(data.iterdir()) - {earlier}
+        flight = new.read_bytes()
+        assert flight.startswith(MCAP_MAGIC) and flight.endswith(MCAP_MAGIC)
 
 
 def test_a_bad_service_command_is_refused_before_anything_starts(
