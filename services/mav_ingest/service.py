@@ -1,13 +1,13 @@
 """mav_ingest shell: MAVLink 2 from the flight controller -> uav/state.
 
-Waits for the flight controller's HEARTBEAT, asks for LOCAL_POSITION_NED, ATTITUDE
-and an IMU message at ``rate_hz`` with MAV_CMD_SET_MESSAGE_INTERVAL (asked again after
-a reboot, which clears them), keeps a TIMESYNC clock mapping, and publishes one
-uav/state per IMU/attitude pair. Garbage and bad CRCs are counted by pymavlink's
-robust parser and skipped; a device that vanishes is reopened when it comes back.
-With ``out``, every byte from the flight controller goes on to the ground stations,
-after the states it completed are published, and what they send back goes to the
-flight controller; this one thread makes every write to the flight controller.
+Reads the flight controller's link, hands each decoded message to the link's pure
+core (``link.LinkSupervisor``: which flight controller, the rate requests and their
+retries, TIMESYNC, the states), publishes the states it completes and sends what it
+asks for. Bytes go through our own framer (``framing.FrameSync``) before pymavlink's
+decoder; a device that vanishes is reopened when it comes back. With ``out``, every
+byte from the flight controller goes on to the ground stations, after the states it
+completed are published, and what they send back goes to the flight controller; this
+one thread makes every write to the flight controller.
 """
 
 from __future__ import annotations
@@ -17,8 +17,7 @@ import os
 import select
 import socket
 import time
-from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from liveris.errors import UsageError
@@ -30,19 +29,13 @@ from liveris.kernel.service import Service
 from schemas import UavState, keys
 from services.mav_ingest.core import (
     MAV_CMD_SET_MESSAGE_INTERVAL,
-    MAV_RESULT_ACCEPTED,
-    MSG_ATTITUDE,
-    MSG_HIGHRES_IMU,
-    MSG_LOCAL_POSITION_NED,
-    MSG_SCALED_IMU,
     Backoff,
-    ClockSync,
     IngestConfig,
-    StateAssembler,
     UpstreamBudget,
     parse_device,
 )
 from services.mav_ingest.framing import FrameSync
+from services.mav_ingest.link import LinkSupervisor, Request, SetInterval
 from services.mav_ingest.outputs import GroundLink, open_links
 
 os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: MAVLink 2 framing
@@ -61,8 +54,6 @@ def _crc_extra(msgid: int) -> int | None:
 REOPEN_FIRST_S = 0.5
 REOPEN_MAX_S = 8.0
 RECV_TIMEOUT_S = 0.05
-# Send rate requests again if the flight controller has not acknowledged them.
-REQUEST_RETRY_S = 1.0
 
 
 class MavIngestService(Service):
@@ -88,31 +79,17 @@ class MavIngestService(Service):
         self.config = config
         self.backoff = Backoff(REOPEN_FIRST_S, REOPEN_MAX_S)
         self._retry_s = REOPEN_FIRST_S
-        self.clock = ClockSync()
-        self.assembler = StateAssembler(self.clock)
+        self.link = LinkSupervisor(config)
+        self.clock = self.link.clock
+        self.assembler = self.link.assembler
         self.conn: Any = None
         self.budget: UpstreamBudget | None = None  # a serial line's; a network takes all
         self._first_link = 0  # whose datagrams go up first this wake: each in turn
-        self.target: tuple[int, int] | None = None  # (system, component) of the FC
-        self.last_heartbeat = 0.0
-        self.last_stream = 0.0
-        self.acked: dict[int, int] = {}  # msg id -> MAV_RESULT
-        self.requested_at: dict[int, float] = {}
-        self.imu_msg = MSG_SCALED_IMU if config.imu == "scaled" else MSG_HIGHRES_IMU
         self.sync = FrameSync(_crc_extra)
-        self._next_timesync = 0.0
-        self._timesync_sent: deque[int] = deque(maxlen=8)  # ts1 of unanswered requests
         self.on_state = on_state
-        self.stats = {
-            "heartbeats": 0,
-            "reboots": 0,
+        self.shell_stats = {
             "reopened": 0,
-            "link_lost": 0,
             "bad_data": 0,
-            "timesync": 0,
-            "timesync_ignored": 0,  # not ours: another sender, or no request of ours
-            "stream_lost": 0,
-            "acks_not_ours": 0,  # SET_MESSAGE_INTERVAL acks addressed to another sender
             # what ground stations sent while the link was down: never sent late
             "upstream_discarded": 0,
             "open_failed": 0,  # attempts to open the device, each one log line
@@ -124,14 +101,21 @@ class MavIngestService(Service):
         # The recorder must get the first state too: settle the new publisher's routes.
         self.round_trip(1.0)
 
+    @property
+    def target(self) -> tuple[int, int] | None:
+        """(system, component) of the flight controller, once its heartbeat came."""
+        return self.link.target
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """The core's counters and the shell's."""
+        return {**self.link.stats, **self.shell_stats}
+
     def _status(self) -> dict[str, Any]:
         return {
             "device": self.config.device,
             "connected": self.conn is not None,
-            "flight_controller": list(self.target) if self.target else None,
-            "imu_message": self.assembler.imu_source,
-            # a copy first: the loop's thread clears and fills it while this answers
-            "rates_acked": {str(k): v for k, v in dict(self.acked).items()},
+            **self.link.status(),
             # "arrival": no TIMESYNC replies, sample times from the frames' earliest
             # arrivals (late by the link's least delay)
             "clock_source": self.clock.source,
@@ -142,7 +126,7 @@ class MavIngestService(Service):
             "bad_bytes": self.sync.bad_bytes,
             "waiting_for_position": self.assembler.waiting_for_position,
             "outputs": [link.status() for link in self.links],
-            **self.stats,
+            **self.shell_stats,
         }
 
     def close(self) -> None:
@@ -190,150 +174,63 @@ class MavIngestService(Service):
             self.conn = None
             self._open_failed(_open_error_text(exc))
             return False
-        self.target = None
-        self.acked.clear()
-        self.requested_at.clear()
+        self.link.opened()
         if device.kind == "serial":
             self.budget = UpstreamBudget(device.baud or c.baud, RECV_TIMEOUT_S)
         for link in self.links:  # an arm or a mode sent seconds ago is not sent now
-            self.stats["upstream_discarded"] += link.discard()
+            self.shell_stats["upstream_discarded"] += link.discard()
         return True
 
     def _open_failed(self, why: str) -> None:
-        self.stats["open_failed"] += 1
+        self.shell_stats["open_failed"] += 1
         self._retry_s = self.open_failed(self.config.device, why, self.backoff)
 
     def pause(self, seconds: float) -> None:
         """The wait between attempts (a test's own clock replaces it)."""
         self.stop.wait(seconds)
 
-    def _request_rates(self, now: float) -> None:
-        assert self.conn is not None and self.target is not None
-        for msg_id in (MSG_LOCAL_POSITION_NED, MSG_ATTITUDE, self.imu_msg):
-            if self.acked.get(msg_id) == MAV_RESULT_ACCEPTED:
-                continue
-            if now - self.requested_at.get(msg_id, -1e9) < REQUEST_RETRY_S:
-                continue
-            # param3 must be 0 (docs/mavlink.md, Stream set-up); ArduPilot answers COMMAND_ACK.
-            self.conn.mav.command_long_send(
-                *self.target,
-                MAV_CMD_SET_MESSAGE_INTERVAL,
-                0,
-                float(msg_id),
-                float(self.config.interval_us),
-                0,
-                0,
-                0,
-                0,
-                0,
-            )
-            self.requested_at[msg_id] = now
-
-    def _on_reboot(self) -> None:
-        self.stats["reboots"] += 1
-        log.info("%s: flight controller rebooted; requesting rates again", self.name)
-        self.acked.clear()
-        self.requested_at.clear()
-        self._timesync_sent.clear()  # a reply to a request from before the reboot
-
-    def _check_imu_fallback(self, now: float) -> None:
-        if self.config.imu != "auto" or self.imu_msg != MSG_HIGHRES_IMU:
-            return
-        denied = self.acked.get(MSG_HIGHRES_IMU, MAV_RESULT_ACCEPTED) != MAV_RESULT_ACCEPTED
-        asked = self.requested_at.get(MSG_HIGHRES_IMU)
-        silent = (
-            asked is not None
-            and self.assembler.imu_source is None
-            and now - asked > self.config.imu_fallback_s
-        )
-        if denied or silent:
-            log.info("%s: no HIGHRES_IMU from this flight controller; using SCALED_IMU", self.name)
-            self.imu_msg = MSG_SCALED_IMU
-
-    def _handle(self, msg: Any, now: float) -> None:
-        kind = msg.get_type()
-        if kind == "BAD_DATA":
-            self.stats["bad_data"] += 1
-            return
-        if kind == "HEARTBEAT":
-            if msg.type == mavutil.mavlink.MAV_TYPE_GCS:
-                return  # another ground station, not the flight controller
-            if msg.autopilot == mavutil.mavlink.MAV_AUTOPILOT_INVALID:
-                # a companion computer, gimbal or camera: taken for the flight
-                # controller, its rates were asked of it and every real TIMESYNC ignored
-                return
-            self.stats["heartbeats"] += 1
-            self.last_heartbeat = now
-            if self.target is None:
-                self.target = (msg.get_srcSystem(), msg.get_srcComponent())
-                self.last_stream = now
-                log.info(
-                    "%s: flight controller %d/%d on %s", self.name, *self.target, self.config.device
+    def _send(self, requests: Iterable[Request]) -> None:
+        """What the link's core asks for, to the flight controller."""
+        mav = self.conn.mav
+        for request in requests:
+            if isinstance(request, SetInterval):
+                # param3 must be 0 (docs/mavlink.md, Stream set-up); ArduPilot answers
+                # COMMAND_ACK
+                mav.command_long_send(
+                    *request.target,
+                    MAV_CMD_SET_MESSAGE_INTERVAL,
+                    0,
+                    float(request.msg_id),
+                    float(request.interval_us),
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
                 )
+            else:
+                mav.timesync_send(0, request.ts1_ns)
+        for level, text in self.link.take_notes():
+            if level == "error":
+                self.error(text)
+            else:
+                log.info("%s: %s", self.name, text)
+
+    def _handle(self, msg: Any) -> None:
+        if msg.get_type() == "BAD_DATA":
+            self.shell_stats["bad_data"] += 1
             return
-        if kind == "COMMAND_ACK" and msg.command == MAV_CMD_SET_MESSAGE_INTERVAL:
-            # ArduPilot addresses an ack to the command's sender (MAVLink 2 extension
-            # fields, 0 when absent): a ground station's own request is not ours
-            to = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0))
-            if to != (0, 0) and to != (self.config.source_system, self.config.source_component):
-                self.stats["acks_not_ours"] += 1
-                return
-            # The ack does not say which message: credit the oldest unanswered request.
-            for msg_id in sorted(self.requested_at, key=self.requested_at.__getitem__):
-                if msg_id not in self.acked:
-                    self.acked[msg_id] = msg.result
-                    break
-            return
-        if kind == "TIMESYNC":
-            t_steady, t_wall = time.monotonic_ns(), time.time_ns()
-            if msg.tc1 != 0:
-                # only the flight controller's answer to a request of ours, each once
-                source = (msg.get_srcSystem(), msg.get_srcComponent())
-                if source != self.target or msg.ts1 not in self._timesync_sent:
-                    self.stats["timesync_ignored"] += 1
-                    return
-                self._timesync_sent.remove(msg.ts1)
-                self.clock.on_reply(msg.tc1, msg.ts1, t_steady, t_wall)
-                self.stats["timesync"] += 1
-            return
-        if kind in ("LOCAL_POSITION_NED", "ATTITUDE", "HIGHRES_IMU", "SCALED_IMU"):
-            self.last_stream = now
-        t_rx_steady_ns, t_rx_ns = time.monotonic_ns(), time.time_ns()
-        state, rebooted = self.assembler.feed(msg, t_rx_ns, t_rx_steady_ns)
-        if rebooted:
-            self._on_reboot()
+        t_steady_ns, t_wall_ns = time.monotonic_ns(), time.time_ns()
+        state = self.link.on_message(msg, t_steady_ns, t_wall_ns)
         if state is not None:
             if self.on_state is not None:
                 try:
-                    self.on_state(state, t_rx_ns)
+                    self.on_state(state, t_wall_ns)
                 except Exception as exc:  # the chain's fault must not stop the stream
                     self.error(f"in-process consumer failed: {type(exc).__name__}: {exc}")
             self.publish(self.pub, state)
 
     def _step(self) -> None:
-        now = time.monotonic()
-        if self.target is not None:
-            self._check_imu_fallback(now)
-            self._request_rates(now)
-            if now >= self._next_timesync:
-                # ts1 comes back as sent: a steady time, so a round trip spanning a
-                # wall-clock step still measures its RTT (see ClockSync)
-                ts1 = time.monotonic_ns()
-                self._timesync_sent.append(ts1)
-                self.conn.mav.timesync_send(0, ts1)
-                self._next_timesync = now + self.config.timesync_period_s
-            if now - self.last_stream > self.config.stream_timeout_s and self.acked:
-                self.stats["stream_lost"] += 1
-                self.error("heartbeats but no stream: requesting rates again")
-                self.acked.clear()
-                self.requested_at.clear()
-                self.last_stream = now
-            if now - self.last_heartbeat > self.config.heartbeat_timeout_s:
-                self.stats["link_lost"] += 1
-                self.error(f"no HEARTBEAT for {self.config.heartbeat_timeout_s:.0f} s")
-                self.target = None
-                self.acked.clear()
-                self.requested_at.clear()
         conn = self.conn
         fd = getattr(conn, "fd", None)
         if fd is None:
@@ -342,11 +239,13 @@ class MavIngestService(Service):
         if fd in ready:
             segments = self._receive(conn)
             for msg in self._decode(conn, segments):
-                self._handle(msg, time.monotonic())
+                self._handle(msg)
             # after the states those bytes completed went out: never on their path
             for link in self.links:
                 link.send(chunk for chunk, _ in segments)
         self._forward_up(conn, ready)
+        # last, after what the stations sent went up
+        self._send(self.link.poll(time.monotonic_ns()))
 
     def _forward_up(self, conn: Any, ready: list[Any]) -> None:
         """What the stations sent, to the flight controller, as much as the line takes
@@ -380,7 +279,7 @@ class MavIngestService(Service):
             try:
                 out.append(conn.mav.decode(bytearray(frame)))
             except Exception as exc:
-                self.stats["bad_data"] += 1
+                self.shell_stats["bad_data"] += 1
                 self.error(f"undecodable frame: {exc}")
         return out
 
@@ -390,7 +289,7 @@ class MavIngestService(Service):
                 if not self._open_conn():
                     self.pause(self._retry_s)
                     continue
-                self.stats["reopened"] += 1
+                self.shell_stats["reopened"] += 1
             try:
                 self._step()
             except (OSError, ValueError, TypeError) as exc:
@@ -402,7 +301,7 @@ class MavIngestService(Service):
                 self._close_conn()
                 self.pause(self.backoff.next_s())
                 continue
-            if self.target is not None:
+            if self.link.target is not None:
                 self.backoff.reset()  # the flight controller answered: the link works
 
 

@@ -17,8 +17,10 @@ from liveris.lab.fakes.flight_controller import FakeFlightController, Kinematics
 from liveris.lab.fakes.transport import PtyTransport, Transport
 from schemas import UavState
 from services.mav_ingest.core import ClockSync, IngestConfig, StateAssembler, parse_device
+from services.mav_ingest.link import LinkSupervisor
 from services.mav_ingest.service import MavIngestService
 from tests.support import Bus, running, until
+from tests.support.mav import Mav as _Mav
 
 G = 9.80665
 MS = 1_000_000
@@ -356,23 +358,6 @@ def test_without_timesync_a_backlog_keeps_its_own_sample_times() -> None:
     assert clock.source == "timesync" and clock.to_local(4000 * ms) == boot + 4000 * ms
 
 
-class _Mav:
-    """A decoded MAVLink message as pymavlink gives it: its type, source and fields."""
-
-    def __init__(self, kind: str, source: tuple[int, int], **fields: int) -> None:
-        self._kind, self._source = kind, source
-        self.__dict__.update(fields)
-
-    def get_type(self) -> str:
-        return self._kind
-
-    def get_srcSystem(self) -> int:
-        return self._source[0]
-
-    def get_srcComponent(self) -> int:
-        return self._source[1]
-
-
 def _timesync(tc1: int, ts1: int, source: tuple[int, int]) -> _Mav:
     return _Mav("TIMESYNC", source, tc1=tc1, ts1=ts1)
 
@@ -380,40 +365,43 @@ def _timesync(tc1: int, ts1: int, source: tuple[int, int]) -> _Mav:
 def test_only_the_flight_controllers_answer_to_our_own_request_is_taken() -> None:
     """Any TIMESYNC with tc1 != 0 was taken: another component's, a reply echoing ts1
     in another unit or 0, a reply to a request from before a reboot."""
-    from liveris.kernel.options import BusOptions
-    from services.mav_ingest.service import MavIngestService
-
-    svc = MavIngestService(IngestConfig(device="/dev/null"), BusOptions())
+    svc = LinkSupervisor(IngestConfig(device="/dev/null"))
     svc.target = (1, 1)
     sent = time.monotonic_ns()  # as the service sends it
     svc._timesync_sent.append(sent)
+
+    def handle(msg: _Mav) -> None:
+        svc.on_message(msg, time.monotonic_ns(), time.time_ns())
+
     for msg in (
         _timesync(10**9, sent, (1, 191)),  # a companion computer's answer
         _timesync(10**9, sent // 1000, (1, 1)),  # ts1 in microseconds
         _timesync(10**9, 0, (1, 1)),
     ):
-        svc._handle(msg, 0.0)
+        handle(msg)
     assert svc.stats["timesync_ignored"] == 3 and svc.stats["timesync"] == 0
     svc._on_reboot()  # the request was before the reboot: its answer is not taken
-    svc._handle(_timesync(10**9, sent, (1, 1)), 0.0)
+    handle(_timesync(10**9, sent, (1, 1)))
     assert svc.stats["timesync_ignored"] == 4 and svc.stats["timesync"] == 0
     svc._timesync_sent.append(sent)
-    svc._handle(_timesync(10**9, sent, (1, 1)), 0.0)
+    handle(_timesync(10**9, sent, (1, 1)))
     assert svc.stats["timesync"] == 1 and svc.clock.rtt_ns is not None
 
 
 def test_a_ground_stations_interval_ack_is_not_credited_to_ours() -> None:
     """With --out, the flight controller's ack to a station's SET_MESSAGE_INTERVAL
     comes to mav-ingest too; addressed to the station, it is not one of ours."""
-    from liveris.kernel.options import BusOptions
-
-    svc = MavIngestService(IngestConfig(device="/dev/null"), BusOptions())
-    svc.requested_at = {32: 1.0, 30: 2.0}
+    svc = LinkSupervisor(IngestConfig(device="/dev/null"))
+    svc.requested_at = {32: 1, 30: 2}
     ack = {"command": 511, "result": 0}
-    svc._handle(_Mav("COMMAND_ACK", (1, 1), **ack, target_system=255, target_component=230), 0)
+    svc.on_message(
+        _Mav("COMMAND_ACK", (1, 1), **ack, target_system=255, target_component=230), 0, 0
+    )
     assert svc.acked == {} and svc.stats["acks_not_ours"] == 1
-    svc._handle(_Mav("COMMAND_ACK", (1, 1), **ack, target_system=255, target_component=190), 0)
-    svc._handle(_Mav("COMMAND_ACK", (1, 1), **ack, target_system=0, target_component=0), 0)
+    svc.on_message(
+        _Mav("COMMAND_ACK", (1, 1), **ack, target_system=255, target_component=190), 0, 0
+    )
+    svc.on_message(_Mav("COMMAND_ACK", (1, 1), **ack, target_system=0, target_component=0), 0, 0)
     assert svc.acked == {32: 0, 30: 0}  # ours, and one of an old firmware without targets
 
 
@@ -424,15 +412,12 @@ def _heartbeat(mav_type: int, autopilot: int, source: tuple[int, int]) -> _Mav:
 def test_a_companion_computers_heartbeat_is_not_the_flight_controller() -> None:
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-    from liveris.kernel.options import BusOptions
-    from services.mav_ingest.service import MavIngestService
-
-    svc = MavIngestService(IngestConfig(device="/dev/null"), BusOptions())
+    svc = LinkSupervisor(IngestConfig(device="/dev/null"))
     invalid, apm = mavlink.MAV_AUTOPILOT_INVALID, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
-    svc._handle(_heartbeat(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, invalid, (1, 191)), 0.0)
-    svc._handle(_heartbeat(mavlink.MAV_TYPE_GIMBAL, invalid, (1, 154)), 0.0)
+    svc.on_message(_heartbeat(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, invalid, (1, 191)), 0, 0)
+    svc.on_message(_heartbeat(mavlink.MAV_TYPE_GIMBAL, invalid, (1, 154)), 0, 0)
     assert svc.target is None
-    svc._handle(_heartbeat(mavlink.MAV_TYPE_QUADROTOR, apm, (1, 1)), 0.0)
+    svc.on_message(_heartbeat(mavlink.MAV_TYPE_QUADROTOR, apm, (1, 1)), 0, 0)
     assert svc.target == (1, 1)
 
 

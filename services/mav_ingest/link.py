@@ -1,0 +1,246 @@
+"""mav-ingest's supervision of the flight controller's link (docs/mavlink.md, Stream
+set-up). Pure: no I/O, no pymavlink.
+
+Told of each decoded message (pymavlink's attribute names and source ids) and of the
+steady time (``time.monotonic_ns()``), it says which flight controller is on the link
+and which state a message completes, and, from ``poll``, what to send the flight
+controller: the rate requests, their retries, TIMESYNC. The shell sends that, logs
+``take_notes()``, and decides nothing of its own.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+from schemas.messages import UavState
+from services.mav_ingest.core import (
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    MAV_RESULT_ACCEPTED,
+    MSG_ATTITUDE,
+    MSG_HIGHRES_IMU,
+    MSG_LOCAL_POSITION_NED,
+    MSG_SCALED_IMU,
+    ClockSync,
+    IngestConfig,
+    StateAssembler,
+)
+
+STREAM_IDS = {
+    "LOCAL_POSITION_NED": MSG_LOCAL_POSITION_NED,
+    "ATTITUDE": MSG_ATTITUDE,
+    "HIGHRES_IMU": MSG_HIGHRES_IMU,
+    "SCALED_IMU": MSG_SCALED_IMU,
+}
+STREAM_NAMES = {v: k for k, v in STREAM_IDS.items()}
+MAV_TYPE_GCS = 6
+MAV_AUTOPILOT_INVALID = 8
+
+S = 1_000_000_000
+# A request not acknowledged ACCEPTED is sent again after this long.
+REQUEST_RETRY_NS = 1 * S
+TIMESYNC_KEPT = 8  # ts1 of the requests whose answers are still taken
+
+
+@dataclass(frozen=True, slots=True)
+class SetInterval:
+    """MAV_CMD_SET_MESSAGE_INTERVAL to ``target`` (system, component): ``msg_id`` every
+    ``interval_us``."""
+
+    target: tuple[int, int]
+    msg_id: int
+    interval_us: int
+
+
+@dataclass(frozen=True, slots=True)
+class TimesyncRequest:
+    """TIMESYNC with tc1 = 0 and ``ts1_ns`` (a steady time, echoed by the reply)."""
+
+    ts1_ns: int
+
+
+Request = SetInterval | TimesyncRequest
+
+
+def _source(msg: Any) -> tuple[int, int]:
+    return (msg.get_srcSystem(), msg.get_srcComponent())
+
+
+class LinkSupervisor:
+    """The flight controller's link: who it is, what was asked of it and what came."""
+
+    def __init__(self, config: IngestConfig) -> None:
+        self.config = config
+        self.clock = ClockSync()
+        self.assembler = StateAssembler(self.clock)
+        self.imu_msg = MSG_SCALED_IMU if config.imu == "scaled" else MSG_HIGHRES_IMU
+        self.target: tuple[int, int] | None = None  # (system, component) of the FC
+        self.last_heartbeat_ns = 0
+        self.last_stream_ns = 0
+        self.acked: dict[int, int] = {}  # msg id -> MAV_RESULT
+        self.requested_at: dict[int, int] = {}  # msg id -> steady ns of the last request
+        self._timesync_sent: deque[int] = deque(maxlen=TIMESYNC_KEPT)
+        self._next_timesync_ns = 0
+        self._notes: list[tuple[str, str]] = []
+        self.stats = {
+            "heartbeats": 0,
+            "reboots": 0,
+            "link_lost": 0,
+            "timesync": 0,
+            "timesync_ignored": 0,  # not ours: another sender, or no request of ours
+            "stream_lost": 0,
+            "acks_not_ours": 0,  # SET_MESSAGE_INTERVAL acks addressed to another sender
+        }
+
+    # --- what the shell reads ---------------------------------------------------------
+    def streams(self) -> tuple[int, int, int]:
+        return (MSG_LOCAL_POSITION_NED, MSG_ATTITUDE, self.imu_msg)
+
+    def take_notes(self) -> list[tuple[str, str]]:
+        """("info" | "error", text) of what happened since the last call, to log."""
+        notes, self._notes = self._notes, []
+        return notes
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "flight_controller": list(self.target) if self.target else None,
+            "imu_message": self.assembler.imu_source,
+            # a copy first: the loop's thread clears and fills it while this answers
+            "rates_acked": {str(k): v for k, v in dict(self.acked).items()},
+            **self.stats,
+        }
+
+    # --- events -----------------------------------------------------------------------
+    def opened(self) -> None:
+        """A new connection: whoever is on it is known by its heartbeat."""
+        self.target = None
+        self._forget_rates()
+
+    def on_message(self, msg: Any, t_steady_ns: int, t_wall_ns: int) -> UavState | None:
+        """A decoded message from the link, read at these times; the state it completes."""
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            self._on_heartbeat(msg, t_steady_ns)
+        elif kind == "COMMAND_ACK":
+            self._on_ack(msg)
+        elif kind == "TIMESYNC":
+            self._on_timesync(msg, t_steady_ns, t_wall_ns)
+        elif kind in STREAM_IDS:
+            return self._on_stream(msg, t_steady_ns, t_wall_ns)
+        return None
+
+    def poll(self, now_ns: int) -> list[Request]:
+        """What to send the flight controller now."""
+        if self.target is None:
+            return []
+        if now_ns - self.last_heartbeat_ns > self.config.heartbeat_timeout_s * S:
+            self.stats["link_lost"] += 1
+            self._note("error", f"no HEARTBEAT for {self.config.heartbeat_timeout_s:.0f} s")
+            self.target = None
+            self._forget_rates()
+            return []
+        if now_ns - self.last_stream_ns > self.config.stream_timeout_s * S and self.acked:
+            self.stats["stream_lost"] += 1
+            self._note("error", "heartbeats but no stream: requesting rates again")
+            self._forget_rates()
+            self.last_stream_ns = now_ns
+        self._check_imu_fallback(now_ns)
+        out: list[Request] = self._rate_requests(now_ns)
+        if now_ns >= self._next_timesync_ns:
+            # ts1 comes back as sent: a steady time, so a round trip spanning a
+            # wall-clock step still measures its RTT (see ClockSync)
+            self._timesync_sent.append(now_ns)
+            out.append(TimesyncRequest(now_ns))
+            self._next_timesync_ns = now_ns + round(self.config.timesync_period_s * S)
+        return out
+
+    # --- inside -----------------------------------------------------------------------
+    def _note(self, level: str, text: str) -> None:
+        self._notes.append((level, text))
+
+    def _forget_rates(self) -> None:
+        """What was asked: the flight controller forgot it (a reboot, a lost link)."""
+        self.acked.clear()
+        self.requested_at.clear()
+
+    def _on_heartbeat(self, msg: Any, now_ns: int) -> None:
+        if msg.type == MAV_TYPE_GCS:
+            return  # another ground station, not the flight controller
+        if msg.autopilot == MAV_AUTOPILOT_INVALID:
+            # a companion computer, gimbal or camera: taken for the flight controller,
+            # its rates were asked of it and every real TIMESYNC ignored
+            return
+        self.stats["heartbeats"] += 1
+        self.last_heartbeat_ns = now_ns
+        if self.target is None:
+            self.target = _source(msg)
+            self.last_stream_ns = now_ns
+            system, component = self.target
+            self._note("info", f"flight controller {system}/{component} on {self.config.device}")
+
+    def _on_ack(self, msg: Any) -> None:
+        if msg.command != MAV_CMD_SET_MESSAGE_INTERVAL:
+            return
+        # ArduPilot addresses an ack to the command's sender (MAVLink 2 extension
+        # fields, 0 when absent): a ground station's own request is not ours
+        to = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0))
+        if to not in ((0, 0), (self.config.source_system, self.config.source_component)):
+            self.stats["acks_not_ours"] += 1
+            return
+        # The ack does not say which message: credit the oldest unanswered request.
+        for msg_id in sorted(self.requested_at, key=self.requested_at.__getitem__):
+            if msg_id not in self.acked:
+                self.acked[msg_id] = msg.result
+                break
+
+    def _on_timesync(self, msg: Any, t_steady_ns: int, t_wall_ns: int) -> None:
+        if msg.tc1 == 0:
+            return  # a request (the flight controller's or a station's)
+        # only the flight controller's answer to a request of ours, each once
+        if _source(msg) != self.target or msg.ts1 not in self._timesync_sent:
+            self.stats["timesync_ignored"] += 1
+            return
+        self._timesync_sent.remove(msg.ts1)
+        self.clock.on_reply(msg.tc1, msg.ts1, t_steady_ns, t_wall_ns)
+        self.stats["timesync"] += 1
+
+    def _on_stream(self, msg: Any, t_steady_ns: int, t_wall_ns: int) -> UavState | None:
+        self.last_stream_ns = t_steady_ns
+        state, rebooted = self.assembler.feed(msg, t_wall_ns, t_steady_ns)
+        if rebooted:
+            self._on_reboot()
+        return state
+
+    def _on_reboot(self) -> None:
+        self.stats["reboots"] += 1
+        self._note("info", "flight controller rebooted; requesting rates again")
+        self._forget_rates()
+        self._timesync_sent.clear()  # a reply to a request from before the reboot
+
+    def _check_imu_fallback(self, now_ns: int) -> None:
+        if self.config.imu != "auto" or self.imu_msg != MSG_HIGHRES_IMU:
+            return
+        denied = self.acked.get(MSG_HIGHRES_IMU, MAV_RESULT_ACCEPTED) != MAV_RESULT_ACCEPTED
+        asked = self.requested_at.get(MSG_HIGHRES_IMU)
+        silent = (
+            asked is not None
+            and self.assembler.imu_source is None
+            and now_ns - asked > self.config.imu_fallback_s * S
+        )
+        if denied or silent:
+            self._note("info", "no HIGHRES_IMU from this flight controller; using SCALED_IMU")
+            self.imu_msg = MSG_SCALED_IMU
+
+    def _rate_requests(self, now_ns: int) -> list[Request]:
+        assert self.target is not None
+        out: list[Request] = []
+        for msg_id in self.streams():
+            if self.acked.get(msg_id) == MAV_RESULT_ACCEPTED:
+                continue
+            if now_ns - self.requested_at.get(msg_id, -REQUEST_RETRY_NS) < REQUEST_RETRY_NS:
+                continue
+            # param3 must be 0 (docs/mavlink.md, Stream set-up)
+            out.append(SetInterval(self.target, msg_id, self.config.interval_us))
+            self.requested_at[msg_id] = now_ns
+        return out

@@ -1,0 +1,115 @@
+"""mav-ingest's link supervision (services/mav_ingest/link.py), fed hand-made messages
+and times: what it asks of the flight controller, when, and what feeds a state. Each
+expectation is docs/mavlink.md's rule worked by hand; no time passes."""
+
+from __future__ import annotations
+
+from services.mav_ingest.core import IngestConfig
+from services.mav_ingest.link import LinkSupervisor, SetInterval, TimesyncRequest
+from tests.support.mav import FC, ack, attitude, heartbeat, highres_imu, position
+
+MS = 1_000_000
+S = 1_000_000_000
+POS, ATT, HR, SC = 32, 30, 105, 26
+
+
+def intervals(requests: list) -> list[int]:
+    return [r.msg_id for r in requests if isinstance(r, SetInterval)]
+
+
+def identified(config: IngestConfig | None = None, now: int = 0) -> LinkSupervisor:
+    link = LinkSupervisor(config or IngestConfig())
+    link.on_message(heartbeat(), now, now)
+    return link
+
+
+def streaming(
+    link: LinkSupervisor, t0_ms: int, t1_ms: int, period_ms: int = 20, skip: tuple = ()
+) -> list:
+    """The flight controller's 50 Hz cycle (position, attitude, IMU in one slot) from
+    t0 to t1 (boot clock = steady clock here); the states it completed."""
+    out = []
+    for t in range(t0_ms, t1_ms, period_ms):
+        for kind, make in ((POS, position), (ATT, attitude), (HR, highres_imu)):
+            if kind in skip:
+                continue
+            state = link.on_message(make(t), t * MS, t * MS)
+            if state is not None:
+                out.append(state)
+        if t % 100 == 0:
+            link.on_message(heartbeat(), t * MS, t * MS)
+    return out
+
+
+def test_the_heartbeat_starts_the_requests_and_an_unacknowledged_one_is_sent_again() -> None:
+    link = LinkSupervisor(IngestConfig(rate_hz=50.0))
+    assert link.poll(0) == []  # nobody known yet
+    link.on_message(heartbeat(), 0, 0)
+    first = link.poll(0)
+    # one request per stream, 20000 us for 50 Hz, to the heartbeat's ids; a TIMESYNC
+    assert first == [
+        SetInterval(FC, POS, 20000),
+        SetInterval(FC, ATT, 20000),
+        SetInterval(FC, HR, 20000),
+        TimesyncRequest(0),
+    ]
+    link.on_message(ack(), 1 * MS, 1 * MS)  # credited to the oldest: position
+    assert link.acked == {POS: 0}
+    assert link.poll(999 * MS) == []  # within REQUEST_RETRY_S = 1 s of the requests
+    # 1 s on: the two unanswered again, and the next TIMESYNC (timesync_period_s)
+    assert link.poll(1000 * MS) == [
+        SetInterval(FC, ATT, 20000),
+        SetInterval(FC, HR, 20000),
+        TimesyncRequest(1000 * MS),
+    ]
+
+
+def test_a_stream_that_stops_while_heartbeats_go_on_is_asked_for_again() -> None:
+    link = identified()
+    link.poll(0)
+    for _ in range(3):
+        link.on_message(ack(), 0, 0)
+    streaming(link, 0, 500)  # last frames at 480 ms
+    assert intervals(link.poll(1480 * MS)) == []  # 1 s since: not more than stream_timeout_s
+    heartbeat_at = 1400 * MS
+    link.on_message(heartbeat(), heartbeat_at, heartbeat_at)
+    assert intervals(link.poll(1481 * MS)) == [POS, ATT, HR]
+    assert link.stats["stream_lost"] == 1
+
+
+def test_no_heartbeat_for_three_seconds_is_a_lost_link_and_the_next_names_the_fc() -> None:
+    link = identified(IngestConfig(imu="highres"))
+    link.poll(0)
+    link.poll(3000 * MS)  # 3 s: not more than heartbeat_timeout_s
+    assert link.target == FC
+    assert link.poll(3001 * MS) == [] and link.target is None
+    assert link.stats["link_lost"] == 1
+    link.on_message(heartbeat(), 4 * S, 4 * S)
+    assert intervals(link.poll(4 * S)) == [POS, ATT, HR]  # asked again
+
+
+def test_highres_imu_denied_or_silent_falls_back_to_scaled_imu() -> None:
+    denied = identified()
+    denied.poll(0)
+    for result in (0, 0, 2):  # MAV_RESULT_DENIED for the third, HIGHRES_IMU
+        denied.on_message(ack(result), MS, MS)
+    assert intervals(denied.poll(2 * MS)) == [SC]
+    silent = identified()
+    silent.poll(0)
+    for _ in range(3):
+        silent.on_message(ack(), MS, MS)
+    streaming(silent, 0, 2000, skip=(HR,))  # position and attitude, no HIGHRES_IMU
+    assert intervals(silent.poll(2000 * MS)) == []  # imu_fallback_s = 2 s: not more
+    assert intervals(silent.poll(2001 * MS)) == [SC]
+    assert silent.streams() == (POS, ATT, SC)
+
+
+def test_a_reboot_clears_what_was_asked() -> None:
+    link = identified()
+    link.poll(0)
+    for _ in range(3):
+        link.on_message(ack(), 0, 0)
+    streaming(link, 50_000, 50_100)  # boot clock at 50 s
+    assert link.on_message(position(200), 50_100 * MS, 50_100 * MS) is None  # back to 0.2 s
+    assert link.stats["reboots"] == 1
+    assert intervals(link.poll(50_100 * MS)) == [POS, ATT, HR]
