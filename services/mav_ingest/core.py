@@ -402,6 +402,15 @@ class StateAssembler:
             return True
         return False
 
+    def restart(self) -> None:
+        """Forget every part and the clock mapping (they were another flight
+        controller's), keeping ``seq``."""
+        self.position = self.attitude = self.imu = None
+        self._fresh_att = self._fresh_imu = False
+        self.last_boot_ns = None
+        self.imu_source = None
+        self.clock.reset()
+
     def feed(
         self, msg: Any, t_rx_ns: int, t_rx_steady_ns: int | None = None
     ) -> tuple[UavState | None, bool]:

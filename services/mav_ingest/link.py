@@ -41,6 +41,8 @@ S = 1_000_000_000
 # A request not acknowledged ACCEPTED is sent again after this long.
 REQUEST_RETRY_NS = 1 * S
 TIMESYNC_KEPT = 8  # ts1 of the requests whose answers are still taken
+# Sources listed by id in the status; the rest are counted under "other".
+MAX_SOURCES_LISTED = 16
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,12 +78,14 @@ class LinkSupervisor:
         self.assembler = StateAssembler(self.clock)
         self.imu_msg = MSG_SCALED_IMU if config.imu == "scaled" else MSG_HIGHRES_IMU
         self.target: tuple[int, int] | None = None  # (system, component) of the FC
+        self._parts_of: tuple[int, int] | None = None  # whose parts the assembler holds
         self.last_heartbeat_ns = 0
         self.last_stream_ns = 0
         self.acked: dict[int, int] = {}  # msg id -> MAV_RESULT
         self.requested_at: dict[int, int] = {}  # msg id -> steady ns of the last request
         self._timesync_sent: deque[int] = deque(maxlen=TIMESYNC_KEPT)
         self._next_timesync_ns = 0
+        self.by_source: dict[str, int] = {}  # stream frames not the flight controller's
         self._notes: list[tuple[str, str]] = []
         self.stats = {
             "heartbeats": 0,
@@ -90,7 +94,11 @@ class LinkSupervisor:
             "timesync": 0,
             "timesync_ignored": 0,  # not ours: another sender, or no request of ours
             "stream_lost": 0,
-            "acks_not_ours": 0,  # SET_MESSAGE_INTERVAL acks addressed to another sender
+            "acks_not_ours": 0,  # interval acks from another node or to another sender
+            # stream frames not from the flight controller, or before it is known
+            "not_flight_controller": 0,
+            "other_heartbeats": 0,  # another autopilot's, while ours is heard
+            "flight_controller_changed": 0,
         }
 
     # --- what the shell reads ---------------------------------------------------------
@@ -108,6 +116,7 @@ class LinkSupervisor:
             "imu_message": self.assembler.imu_source,
             # a copy first: the loop's thread clears and fills it while this answers
             "rates_acked": {str(k): v for k, v in dict(self.acked).items()},
+            "not_flight_controller_by_source": dict(self.by_source),
             **self.stats,
         }
 
@@ -171,13 +180,25 @@ class LinkSupervisor:
             # a companion computer, gimbal or camera: taken for the flight controller,
             # its rates were asked of it and every real TIMESYNC ignored
             return
+        source = _source(msg)
+        if self.target is None:
+            self.target = source
+            self.last_stream_ns = now_ns
+            if self._parts_of is not None and source != self._parts_of:
+                # another flight controller (after a lost link or a reopen): the last
+                # one's parts and clock mapping must not pair with its own
+                self.stats["flight_controller_changed"] += 1
+                self.assembler.restart()
+                self.imu_msg = MSG_SCALED_IMU if self.config.imu == "scaled" else MSG_HIGHRES_IMU
+                self._timesync_sent.clear()
+            self._parts_of = source
+            self._note("info", f"flight controller {source[0]}/{source[1]} on {self.config.device}")
+        elif source != self.target:
+            # another autopilot on the link: ours stays until its heartbeats stop
+            self.stats["other_heartbeats"] += 1
+            return
         self.stats["heartbeats"] += 1
         self.last_heartbeat_ns = now_ns
-        if self.target is None:
-            self.target = _source(msg)
-            self.last_stream_ns = now_ns
-            system, component = self.target
-            self._note("info", f"flight controller {system}/{component} on {self.config.device}")
 
     def _on_ack(self, msg: Any) -> None:
         if msg.command != MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -185,7 +206,8 @@ class LinkSupervisor:
         # ArduPilot addresses an ack to the command's sender (MAVLink 2 extension
         # fields, 0 when absent): a ground station's own request is not ours
         to = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0))
-        if to not in ((0, 0), (self.config.source_system, self.config.source_component)):
+        ours = (self.config.source_system, self.config.source_component)
+        if _source(msg) != self.target or to not in ((0, 0), ours):
             self.stats["acks_not_ours"] += 1
             return
         # The ack does not say which message: credit the oldest unanswered request.
@@ -206,6 +228,16 @@ class LinkSupervisor:
         self.stats["timesync"] += 1
 
     def _on_stream(self, msg: Any, t_steady_ns: int, t_wall_ns: int) -> UavState | None:
+        source = _source(msg)
+        if source != self.target:
+            # a gimbal's ATTITUDE, a companion computer's IMU, anything before a
+            # heartbeat names the flight controller: on its clock or not, never a part
+            self.stats["not_flight_controller"] += 1
+            key = f"{source[0]}/{source[1]}"
+            if key not in self.by_source and len(self.by_source) >= MAX_SOURCES_LISTED:
+                key = "other"
+            self.by_source[key] = self.by_source.get(key, 0) + 1
+            return None
         self.last_stream_ns = t_steady_ns
         state, rebooted = self.assembler.feed(msg, t_wall_ns, t_steady_ns)
         if rebooted:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from services.mav_ingest.core import IngestConfig
 from services.mav_ingest.link import LinkSupervisor, SetInterval, TimesyncRequest
-from tests.support.mav import FC, ack, attitude, heartbeat, highres_imu, position
+from tests.support.mav import FC, GIMBAL_IDS, ack, attitude, heartbeat, highres_imu, position
 
 MS = 1_000_000
 S = 1_000_000_000
@@ -113,3 +113,65 @@ def test_a_reboot_clears_what_was_asked() -> None:
     assert link.on_message(position(200), 50_100 * MS, 50_100 * MS) is None  # back to 0.2 s
     assert link.stats["reboots"] == 1
     assert intervals(link.poll(50_100 * MS)) == [POS, ATT, HR]
+
+
+def test_a_gimbals_attitude_between_the_fcs_attitude_and_imu_is_counted_not_fed() -> None:
+    """ATTITUDE from 1/154 on the flight controller's clock, in the slot between its
+    ATTITUDE and its IMU sample: the IMU paired with it (roll 1.0 in the state)."""
+    link = identified()
+    link.on_message(position(0), 0, 0)
+    states = []
+    for t in range(0, 200, 20):
+        link.on_message(attitude(t), t * MS, t * MS)
+        link.on_message(attitude(t + 1, source=GIMBAL_IDS, roll=1.0), t * MS, t * MS)
+        states.append(link.on_message(highres_imu(t + 1), t * MS, t * MS))
+    assert [s.attitude_ned_rad[0] for s in states] == [0.1] * 10
+    assert link.stats["not_flight_controller"] == 10
+    assert link.status()["not_flight_controller_by_source"] == {"1/154": 10}
+
+
+def test_before_a_heartbeat_no_frame_feeds_a_state_nor_the_clock() -> None:
+    link = LinkSupervisor(IngestConfig())
+    for t in (0, 20):
+        for make in (position, attitude, highres_imu):
+            assert link.on_message(make(t), t * MS, t * MS) is None
+    assert link.clock.source is None and link.assembler.position is None
+    assert link.status()["not_flight_controller_by_source"] == {"1/1": 6}
+    link.on_message(heartbeat(), 40 * MS, 40 * MS)
+    link.on_message(position(40), 40 * MS, 40 * MS)
+    link.on_message(attitude(40), 40 * MS, 40 * MS)
+    assert link.on_message(highres_imu(41), 41 * MS, 41 * MS) is not None
+
+
+def test_only_the_flight_controllers_ack_is_credited() -> None:
+    link = identified()
+    link.poll(0)
+    link.on_message(ack(source=GIMBAL_IDS), MS, MS)  # to us, but from a gimbal
+    assert link.acked == {} and link.stats["acks_not_ours"] == 1
+    link.on_message(ack(), MS, MS)
+    assert link.acked == {POS: 0}
+
+
+def test_another_autopilots_heartbeat_neither_keeps_the_link_nor_takes_it() -> None:
+    """Heartbeats of system 2 while 1/1 is the flight controller: counted, ignored;
+    1/1 silent for 3 s is a lost link all the same, and then 2/1's next heartbeat
+    names it. 1/1's position never pairs with 2/1's attitude and IMU sample."""
+    other = (2, 1)
+    link = identified(IngestConfig(imu="highres"))
+    link.on_message(position(0), 0, 0)
+    for t in range(0, 3001, 500):
+        link.on_message(heartbeat(other), t * MS, t * MS)
+    assert link.target == FC and link.stats["other_heartbeats"] == 7
+    link.poll(3001 * MS)
+    assert link.target is None and link.stats["link_lost"] == 1
+    link.on_message(heartbeat(other), 3500 * MS, 3500 * MS)
+    assert link.target == other and link.stats["flight_controller_changed"] == 1
+    link.on_message(attitude(100, source=other), 3501 * MS, 3501 * MS)
+    assert link.on_message(highres_imu(101, source=other), 3502 * MS, 3502 * MS) is None
+    assert link.assembler.waiting_for_position == 1  # 1/1's position is gone
+    # the same flight controller back after a lost link keeps what it had sent
+    again = identified()
+    again.on_message(position(0), 0, 0)
+    again.poll(3001 * MS)
+    again.on_message(heartbeat(), 3500 * MS, 3500 * MS)
+    assert again.stats["flight_controller_changed"] == 0 and again.assembler.position

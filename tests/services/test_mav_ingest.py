@@ -392,6 +392,7 @@ def test_a_ground_stations_interval_ack_is_not_credited_to_ours() -> None:
     """With --out, the flight controller's ack to a station's SET_MESSAGE_INTERVAL
     comes to mav-ingest too; addressed to the station, it is not one of ours."""
     svc = LinkSupervisor(IngestConfig(device="/dev/null"))
+    svc.target = (1, 1)  # acks count only from the flight controller
     svc.requested_at = {32: 1, 30: 2}
     ack = {"command": 511, "result": 0}
     svc.on_message(
@@ -789,3 +790,81 @@ def test_device_forms(device: str, expected: tuple) -> None:
 def test_device_mistakes(device: str, needle: str) -> None:
     with pytest.raises(ValueError, match=re.escape(needle)):
         parse_device(device)
+
+
+def _udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _GimbalBeside(Transport):
+    """The fake flight controller's UDP link, and beside it a gimbal (system 1,
+    component 154) on its own socket that sends an ATTITUDE with roll 1.0 rad,
+    stamped with the flight controller's clock, right after each of the flight
+    controller's: between its ATTITUDE and its IMU sample, where the assembler pairs."""
+
+    def __init__(self, address: str, port: int) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+        from liveris.lab.fakes.transport import UdpTransport
+
+        self.inner = UdpTransport(address)
+        self.description = self.inner.description
+        self.device = address
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=154)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = port
+        self.sent = 0
+
+    def attitude(self, t_ms: int) -> None:
+        self.sock.sendto(
+            self.mav.attitude_encode(t_ms, 1.0, 0, 0, 0, 0, 0).pack(self.mav),
+            ("127.0.0.1", self.port),
+        )
+        self.sent += 1
+
+    def write(self, data: bytes) -> None:
+        self.inner.write(data)
+        if data[0] == 0xFD and data[7:10] == bytes([30, 0, 0]):  # the FC's ATTITUDE
+            self.attitude(int.from_bytes(data[10:14], "little"))  # its time_boot_ms
+
+    def read(self, timeout_s: float) -> bytes:
+        return self.inner.read(timeout_s)
+
+    def close(self) -> None:
+        self.inner.close()
+        self.sock.close()
+
+
+def test_a_gimbals_attitude_never_reaches_a_state(bus: Bus) -> None:
+    """A second MAVLink node on a udpin device (component 154, a gimbal's id) sends
+    ATTITUDE with roll 1.0 rad on the flight controller's own clock, from before the
+    flight controller's first heartbeat on, and each time between the flight
+    controller's ATTITUDE and IMU sample: its roll went into uav/state (and the
+    patterns). Now every state carries the flight controller's attitude, and each of
+    the gimbal's frames is counted, none fed."""
+    port = _udp_port()
+    states = bus.collect("uav/state")
+    svc = MavIngestService(IngestConfig(device=f"udpin:127.0.0.1:{port}"), bus.options)
+    with running(svc):
+        assert until(lambda: svc.conn is not None, 5.0)
+        gimbal = _GimbalBeside(f"127.0.0.1:{port}", port)
+        fc = FakeFlightController(script, transport=gimbal)
+        for _ in range(10):  # before any heartbeat
+            gimbal.attitude(fc.boot_ms())
+        with fc:
+            assert until(lambda: len(states) >= 50, 5.0)
+            rolls = {UavState.decode(p).attitude_ned_rad[0] for _, p in states}
+            assert sorted(rolls) == [pytest.approx(0.01, rel=1e-6)], rolls
+            fc.paused = True
+            sent = gimbal.sent
+            # by hand: each datagram the gimbal sent is one ATTITUDE from 1/154
+            assert until(lambda: svc.status()["not_flight_controller"] == sent, 2.0), (
+                svc.status()["not_flight_controller"],
+                sent,
+            )
+            assert svc.status()["not_flight_controller_by_source"] == {"1/154": sent}
+    rolls = {UavState.decode(p).attitude_ned_rad[0] for _, p in states}
+    assert sorted(rolls) == [pytest.approx(0.01, rel=1e-6)], rolls  # to the last

@@ -27,7 +27,9 @@ def noisy_stream(
     seed: int = 1,
 ) -> NoisyStream:
     """50 Hz cycles of LOCAL_POSITION_NED, ATTITUDE, HIGHRES_IMU; a share of frames get
-    one bit flipped, and runs of random bytes (up to 60) fall between frames."""
+    one bit flipped, and runs of random bytes (up to 60) fall between frames. A whole
+    HEARTBEAT comes first and every 50 cycles: only the flight controller it names
+    feeds mav-ingest's states (docs/mavlink.md)."""
     rng = random.Random(seed)
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     out = bytearray()
@@ -37,6 +39,8 @@ def noisy_stream(
     while len(out) < total_bytes:
         cycle += 1
         t_ms = cycle * 20
+        if cycle % 50 == 1:  # outside the random draws: the damage is as it was
+            out += mav.heartbeat_encode(2, 3, 0, 0, 4).pack(mav)  # a quadrotor, ArduPilot
         frames = [
             mav.local_position_ned_encode(t_ms, 1.0, 2.0, -3.0, 0.1, 0.0, 0.0).pack(mav),
             mav.attitude_encode(t_ms, 0.01, -0.02, 1.5, 0.0, 0.0, 0.0).pack(mav),
