@@ -14,6 +14,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
+from liveris.kernel.backoff import Backoff
 from schemas.messages import UavState
 from services.mav_ingest.core import (
     MAV_CMD_SET_MESSAGE_INTERVAL,
@@ -40,6 +41,17 @@ MAV_AUTOPILOT_INVALID = 8
 S = 1_000_000_000
 # A request not acknowledged ACCEPTED is sent again after this long.
 REQUEST_RETRY_NS = 1 * S
+# Each accepted stream's rate is measured over back-to-back windows of 0.5 s, or of 10
+# intervals when that is longer (at 1 Hz half a second holds one frame or none); under
+# half of rate_hz is slow (ArduPilot asked for 50 Hz sends 48-50).
+RATE_WINDOW_S = 0.5
+RATE_WINDOW_INTERVALS = 10
+SLOW_FRACTION = 0.5
+# A slow stream is asked for again at once, then, while it stays slow, no sooner than
+# 1, 2, 4 ... 30 s after the last time: a flight controller that cannot do the rate (a
+# slow line, a busy scheduler) gets one request per 30 s, not one per window.
+SLOW_RETRY_FIRST_S = 1.0
+SLOW_RETRY_MAX_S = 30.0
 TIMESYNC_KEPT = 8  # ts1 of the requests whose answers are still taken
 # Sources listed by id in the status; the rest are counted under "other".
 MAX_SOURCES_LISTED = 16
@@ -83,6 +95,12 @@ class LinkSupervisor:
         self.last_stream_ns = 0
         self.acked: dict[int, int] = {}  # msg id -> MAV_RESULT
         self.requested_at: dict[int, int] = {}  # msg id -> steady ns of the last request
+        self._imu_asked_ns: int | None = None  # the first request of HIGHRES_IMU
+        self._window_ns = round(max(RATE_WINDOW_S, RATE_WINDOW_INTERVALS / config.rate_hz) * S)
+        self._windows: dict[int, list[int]] = {}  # msg id -> [start ns, frames since]
+        self.measured_hz: dict[int, float] = {}  # over each stream's last whole window
+        self._slow_backoff: dict[int, Backoff] = {}
+        self._slow_retry_ns: dict[int, int] = {}  # no request for slowness before this
         self._timesync_sent: deque[int] = deque(maxlen=TIMESYNC_KEPT)
         self._next_timesync_ns = 0
         self.by_source: dict[str, int] = {}  # stream frames not the flight controller's
@@ -99,6 +117,7 @@ class LinkSupervisor:
             "not_flight_controller": 0,
             "other_heartbeats": 0,  # another autopilot's, while ours is heard
             "flight_controller_changed": 0,
+            "rate_rerequests": 0,  # a stream under half its rate, asked for again
         }
 
     # --- what the shell reads ---------------------------------------------------------
@@ -116,6 +135,7 @@ class LinkSupervisor:
             "imu_message": self.assembler.imu_source,
             # a copy first: the loop's thread clears and fills it while this answers
             "rates_acked": {str(k): v for k, v in dict(self.acked).items()},
+            "rates_hz": {STREAM_NAMES[k]: round(v, 1) for k, v in dict(self.measured_hz).items()},
             "not_flight_controller_by_source": dict(self.by_source),
             **self.stats,
         }
@@ -132,11 +152,11 @@ class LinkSupervisor:
         if kind == "HEARTBEAT":
             self._on_heartbeat(msg, t_steady_ns)
         elif kind == "COMMAND_ACK":
-            self._on_ack(msg)
+            self._on_ack(msg, t_steady_ns)
         elif kind == "TIMESYNC":
             self._on_timesync(msg, t_steady_ns, t_wall_ns)
         elif kind in STREAM_IDS:
-            return self._on_stream(msg, t_steady_ns, t_wall_ns)
+            return self._on_stream(msg, kind, t_steady_ns, t_wall_ns)
         return None
 
     def poll(self, now_ns: int) -> list[Request]:
@@ -155,6 +175,7 @@ class LinkSupervisor:
             self._forget_rates()
             self.last_stream_ns = now_ns
         self._check_imu_fallback(now_ns)
+        self._check_rates(now_ns)
         out: list[Request] = self._rate_requests(now_ns)
         if now_ns >= self._next_timesync_ns:
             # ts1 comes back as sent: a steady time, so a round trip spanning a
@@ -169,9 +190,15 @@ class LinkSupervisor:
         self._notes.append((level, text))
 
     def _forget_rates(self) -> None:
-        """What was asked: the flight controller forgot it (a reboot, a lost link)."""
+        """What was asked and measured: the flight controller forgot it (a reboot, a
+        lost link, a stream lost), or it is another one."""
         self.acked.clear()
         self.requested_at.clear()
+        self._imu_asked_ns = None
+        self._windows.clear()
+        self.measured_hz.clear()
+        self._slow_backoff.clear()
+        self._slow_retry_ns.clear()
 
     def _on_heartbeat(self, msg: Any, now_ns: int) -> None:
         if msg.type == MAV_TYPE_GCS:
@@ -200,7 +227,7 @@ class LinkSupervisor:
         self.stats["heartbeats"] += 1
         self.last_heartbeat_ns = now_ns
 
-    def _on_ack(self, msg: Any) -> None:
+    def _on_ack(self, msg: Any, now_ns: int) -> None:
         if msg.command != MAV_CMD_SET_MESSAGE_INTERVAL:
             return
         # ArduPilot addresses an ack to the command's sender (MAVLink 2 extension
@@ -214,6 +241,8 @@ class LinkSupervisor:
         for msg_id in sorted(self.requested_at, key=self.requested_at.__getitem__):
             if msg_id not in self.acked:
                 self.acked[msg_id] = msg.result
+                if msg.result == MAV_RESULT_ACCEPTED:  # measured from now on
+                    self._windows.setdefault(msg_id, [now_ns, 0])
                 break
 
     def _on_timesync(self, msg: Any, t_steady_ns: int, t_wall_ns: int) -> None:
@@ -227,7 +256,7 @@ class LinkSupervisor:
         self.clock.on_reply(msg.tc1, msg.ts1, t_steady_ns, t_wall_ns)
         self.stats["timesync"] += 1
 
-    def _on_stream(self, msg: Any, t_steady_ns: int, t_wall_ns: int) -> UavState | None:
+    def _on_stream(self, msg: Any, kind: str, t_steady_ns: int, t_wall_ns: int) -> UavState | None:
         source = _source(msg)
         if source != self.target:
             # a gimbal's ATTITUDE, a companion computer's IMU, anything before a
@@ -239,6 +268,9 @@ class LinkSupervisor:
             self.by_source[key] = self.by_source.get(key, 0) + 1
             return None
         self.last_stream_ns = t_steady_ns
+        window = self._windows.get(STREAM_IDS[kind])
+        if window is not None:
+            window[1] += 1
         state, rebooted = self.assembler.feed(msg, t_wall_ns, t_steady_ns)
         if rebooted:
             self._on_reboot()
@@ -254,7 +286,7 @@ class LinkSupervisor:
         if self.config.imu != "auto" or self.imu_msg != MSG_HIGHRES_IMU:
             return
         denied = self.acked.get(MSG_HIGHRES_IMU, MAV_RESULT_ACCEPTED) != MAV_RESULT_ACCEPTED
-        asked = self.requested_at.get(MSG_HIGHRES_IMU)
+        asked = self._imu_asked_ns  # the first request: a retry does not put it off
         silent = (
             asked is not None
             and self.assembler.imu_source is None
@@ -263,6 +295,44 @@ class LinkSupervisor:
         if denied or silent:
             self._note("info", "no HIGHRES_IMU from this flight controller; using SCALED_IMU")
             self.imu_msg = MSG_SCALED_IMU
+            for table in (self._windows, self.measured_hz, self._slow_backoff):
+                table.pop(MSG_HIGHRES_IMU, None)
+
+    def _check_rates(self, now_ns: int) -> None:
+        """Each accepted stream's rate over its last window; one under half of rate_hz
+        is asked for again, whatever slowed it (a ground station's REQUEST_DATA_STREAM
+        or SET_MESSAGE_INTERVAL, a parameter, a command on another link)."""
+        rate_hz = self.config.rate_hz
+        for msg_id, window in self._windows.items():
+            start_ns, frames = window
+            if now_ns - start_ns < self._window_ns:
+                continue
+            measured = frames * S / (now_ns - start_ns)
+            self.measured_hz[msg_id] = measured
+            window[0], window[1] = now_ns, 0
+            if now_ns - self.last_stream_ns > self._window_ns // 2:
+                # every stream silent, this one's window cut short: the whole stream
+                # stopped (a reboot), which stream_timeout_s deals with
+                continue
+            if measured >= SLOW_FRACTION * rate_hz:
+                self._slow_backoff.pop(msg_id, None)
+                self._slow_retry_ns.pop(msg_id, None)
+                continue
+            if now_ns < self._slow_retry_ns.get(msg_id, 0):
+                continue  # asked lately: this flight controller may not do the rate
+            backoff = self._slow_backoff.setdefault(
+                msg_id, Backoff(SLOW_RETRY_FIRST_S, SLOW_RETRY_MAX_S)
+            )
+            wait_s = backoff.next_s()
+            self._slow_retry_ns[msg_id] = now_ns + round(wait_s * S)
+            self.acked.pop(msg_id, None)
+            self.requested_at.pop(msg_id, None)
+            self.stats["rate_rerequests"] += 1
+            self._note(
+                "info",
+                f"{STREAM_NAMES[msg_id]} at {measured:.1f} Hz of the {rate_hz:g} asked: "
+                f"asking again (if still slow, again in {wait_s:g} s)",
+            )
 
     def _rate_requests(self, now_ns: int) -> list[Request]:
         assert self.target is not None
@@ -275,4 +345,6 @@ class LinkSupervisor:
             # param3 must be 0 (docs/mavlink.md, Stream set-up)
             out.append(SetInterval(self.target, msg_id, self.config.interval_us))
             self.requested_at[msg_id] = now_ns
+            if msg_id == MSG_HIGHRES_IMU and self._imu_asked_ns is None:
+                self._imu_asked_ns = now_ns
         return out

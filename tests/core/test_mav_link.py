@@ -55,6 +55,7 @@ def test_the_heartbeat_starts_the_requests_and_an_unacknowledged_one_is_sent_aga
     ]
     link.on_message(ack(), 1 * MS, 1 * MS)  # credited to the oldest: position
     assert link.acked == {POS: 0}
+    streaming(link, 20, 1000, skip=(ATT, HR))  # position comes, at its rate
     assert link.poll(999 * MS) == []  # within REQUEST_RETRY_S = 1 s of the requests
     # 1 s on: the two unanswered again, and the next TIMESYNC (timesync_period_s)
     assert link.poll(1000 * MS) == [
@@ -65,16 +66,15 @@ def test_the_heartbeat_starts_the_requests_and_an_unacknowledged_one_is_sent_aga
 
 
 def test_a_stream_that_stops_while_heartbeats_go_on_is_asked_for_again() -> None:
-    link = identified()
-    link.poll(0)
-    for _ in range(3):
-        link.on_message(ack(), 0, 0)
-    streaming(link, 0, 500)  # last frames at 480 ms
-    assert intervals(link.poll(1480 * MS)) == []  # 1 s since: not more than stream_timeout_s
-    heartbeat_at = 1400 * MS
-    link.on_message(heartbeat(), heartbeat_at, heartbeat_at)
-    assert intervals(link.poll(1481 * MS)) == [POS, ATT, HR]
+    """The last frames at 600 ms; polled every 10 ms, the first poll more than
+    stream_timeout_s = 1 s after them is at 1610 ms. The window from 500 to 1000 ms
+    held 5 frames of each (10 Hz), but every stream was silent for its last 400 ms:
+    stopped, not slow."""
+    link = LinkSupervisor(IngestConfig())
+    assert fly(link, 0, 600, {POS: 50, ATT: 50, HR: 50}) == [(0, POS), (0, ATT), (0, HR)]
+    assert fly(link, 601, 1700, {}) == [(1610, POS), (1610, ATT), (1610, HR)]
     assert link.stats["stream_lost"] == 1
+    assert link.stats["rate_rerequests"] == 0
 
 
 def test_no_heartbeat_for_three_seconds_is_a_lost_link_and_the_next_names_the_fc() -> None:
@@ -99,7 +99,7 @@ def test_highres_imu_denied_or_silent_falls_back_to_scaled_imu() -> None:
     for _ in range(3):
         silent.on_message(ack(), MS, MS)
     streaming(silent, 0, 2000, skip=(HR,))  # position and attitude, no HIGHRES_IMU
-    assert intervals(silent.poll(2000 * MS)) == []  # imu_fallback_s = 2 s: not more
+    assert SC not in intervals(silent.poll(2000 * MS))  # imu_fallback_s = 2 s: not more
     assert intervals(silent.poll(2001 * MS)) == [SC]
     assert silent.streams() == (POS, ATT, SC)
 
@@ -175,3 +175,72 @@ def test_another_autopilots_heartbeat_neither_keeps_the_link_nor_takes_it() -> N
     again.poll(3001 * MS)
     again.on_message(heartbeat(), 3500 * MS, 3500 * MS)
     assert again.stats["flight_controller_changed"] == 0 and again.assembler.position
+
+
+def fly(link: LinkSupervisor, t0_ms: int, t1_ms: int, hz: dict[int, float]) -> list:
+    """The flight controller from t0 to t1: heartbeats at 1 Hz, each stream at its own
+    rate, every request acknowledged ACCEPTED at once; mav-ingest polled every 10 ms.
+    The (time ms, msg id) of each rate request."""
+    makers = {POS: position, ATT: attitude, HR: highres_imu}
+    next_ms = dict.fromkeys(hz, float(t0_ms))
+    asked = []
+    for t in range(t0_ms, t1_ms + 1):
+        now = t * MS
+        if t % 1000 == 0:
+            link.on_message(heartbeat(), now, now)
+        for msg_id, rate in hz.items():
+            if rate > 0 and t >= next_ms[msg_id]:
+                link.on_message(makers[msg_id](t), now, now)
+                next_ms[msg_id] += 1000 / rate
+        if t % 10 == 0:
+            for request in link.poll(now):
+                if isinstance(request, SetInterval):
+                    asked.append((t, request.msg_id))
+                    link.on_message(ack(), now, now)
+    return asked
+
+
+def test_a_stream_at_10_hz_of_50_is_asked_for_again_at_the_end_of_its_window() -> None:
+    """Accepted at 0; ATTITUDE comes at 10 Hz: 5 frames in the 0.5 s window, 10 Hz,
+    under 25. The other two at 50 Hz are left alone."""
+    link = LinkSupervisor(IngestConfig(rate_hz=50.0))
+    asked = fly(link, 0, 990, {POS: 50, ATT: 10, HR: 50})
+    assert asked == [(0, POS), (0, ATT), (0, HR), (500, ATT)]
+    assert link.stats["rate_rerequests"] == 1
+    assert link.status()["rates_hz"] == {
+        "LOCAL_POSITION_NED": 50.0,
+        "ATTITUDE": 10.0,
+        "HIGHRES_IMU": 50.0,
+    }
+
+
+def test_half_the_rate_is_the_line() -> None:
+    """12 frames in a 0.5 s window are 24 Hz, under 25: slow; 13 are 26 Hz: not."""
+    assert fly(LinkSupervisor(IngestConfig()), 0, 600, {POS: 50, ATT: 24, HR: 50})[3:] == [
+        (500, ATT)
+    ]
+    assert fly(LinkSupervisor(IngestConfig()), 0, 600, {POS: 50, ATT: 26, HR: 50})[3:] == []
+
+
+def test_a_stream_that_stays_slow_is_asked_for_with_back_off_and_at_once_when_it_recovered() -> (
+    None
+):
+    """Windows end every 0.5 s. Slow at 0.5 s: asked; then no sooner than 1, 2, 4, 8,
+    16, 30 s after each: at 1.5, 3.5, 7.5, 15.5, 31.5 s, and 61.5 beyond 40 s."""
+    link = LinkSupervisor(IngestConfig())
+    asked = fly(link, 0, 40_000, {POS: 50, ATT: 5, HR: 50})
+    assert [t for t, msg_id in asked[3:]] == [500, 1500, 3500, 7500, 15500, 31500]
+    assert {msg_id for _, msg_id in asked[3:]} == {ATT}
+    # at the rate for a window: slow again later is asked for at once
+    assert fly(link, 40_001, 41_000, {POS: 50, ATT: 50, HR: 50}) == []
+    assert fly(link, 41_001, 41_600, {POS: 50, ATT: 5, HR: 50}) == [(41_500, ATT)]
+
+
+def test_a_slow_rate_is_measured_over_ten_of_its_intervals() -> None:
+    """At 1 Hz a window is 10 s (10 intervals), not 0.5 s, where one frame or none
+    would be 0 or 2 Hz: a stream at 0.4 Hz is asked for again at 10 s, one at 1 Hz never."""
+    slow = fly(LinkSupervisor(IngestConfig(rate_hz=1.0)), 0, 10_500, {POS: 1, ATT: 0.4, HR: 1})
+    assert slow[3:] == [(10_000, ATT)]
+    assert (
+        fly(LinkSupervisor(IngestConfig(rate_hz=1.0)), 0, 10_500, {POS: 1, ATT: 1, HR: 1})[3:] == []
+    )

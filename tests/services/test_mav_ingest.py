@@ -868,3 +868,23 @@ def test_a_gimbals_attitude_never_reaches_a_state(bus: Bus) -> None:
             assert svc.status()["not_flight_controller_by_source"] == {"1/154": sent}
     rolls = {UavState.decode(p).attitude_ned_rad[0] for _, p in states}
     assert sorted(rolls) == [pytest.approx(0.01, rel=1e-6)], rolls  # to the last
+
+
+def test_a_stream_slowed_where_mav_ingest_cannot_see_is_asked_for_again(bus: Bus) -> None:
+    """ATTITUDE slowed to 10 Hz by what mav-ingest does not see (a command on another
+    link, a parameter): the stream went on, so it was never asked for again. Measured
+    against rate_hz over 0.5 s windows, it is asked for again within two windows."""
+    states = bus.collect("uav/state")
+    with FakeFlightController(script) as fc:
+        svc = MavIngestService(IngestConfig(device=fc.device), bus.options)
+        with running(svc):
+            assert until(lambda: len(states) >= 20, 5.0)
+            n_commands = len(fc.commands)
+            fc.set_interval(30, 100_000)
+            # by hand: the window the change fell in may still hold half its frames;
+            # the next is at 10 Hz: at most two windows of 0.5 s, plus a poll (50 ms)
+            # and the request's way there
+            assert until(lambda: fc.intervals_us.get(30) == 20000, 1.2), fc.intervals_us
+            assert [c[:3] for c in fc.commands[n_commands:]] == [(511, 30.0, 20000.0)]
+            assert svc.status()["rate_rerequests"] == 1
+            assert until(lambda: svc.status()["rates_hz"].get("ATTITUDE", 0) > 40, 1.2)

@@ -5,7 +5,8 @@ with COMMAND_ACK; answers TIMESYNC; streams LOCAL_POSITION_NED, ATTITUDE and
 HIGHRES_IMU or SCALED_IMU at the requested rates (none until asked, as for
 HIGHRES_IMU on ArduPilot) with its boot clock in the time fields. The vehicle state
 comes from a scripted function of time. ``reboot()`` restarts the boot clock and
-forgets the rates, like the real thing.
+forgets the rates, like the real thing. A changed interval counts from the change, as
+in ArduPilot (a message moved to another stream bucket is due at once).
 """
 
 from __future__ import annotations
@@ -89,6 +90,7 @@ class FakeFlightController:
         self.mav.robust_parsing = True
         self.intervals_us: dict[int, int] = {}
         self.commands: list[tuple[int, float, float, float]] = []  # (cmd, p1, p2, p3)
+        self._rescheduled: set[int] = set()  # intervals changed since the last send
         self.timesync_replies = 0
         self.sent: dict[str, int] = {}
         # (msg id, its time field in ns, local ns once written) when a benchmark asks
@@ -137,6 +139,18 @@ class FakeFlightController:
             for msg in self.mav.parse_buffer(data) or []:
                 self._handle(msg)
 
+    def set_interval(self, msg_id: int, interval_us: int) -> None:
+        """What SET_MESSAGE_INTERVAL does, also when it came where mav-ingest does not
+        see it (another of the flight controller's links; a parameter): an interval
+        ≤ 0 stops the stream."""
+        with self.changed:
+            if interval_us > 0:
+                self.intervals_us[msg_id] = interval_us
+            else:
+                self.intervals_us.pop(msg_id, None)
+            self._rescheduled.add(msg_id)
+            self.changed.notify_all()
+
     def _handle(self, msg: mavlink.MAVLink_message) -> None:
         kind = msg.get_type()
         if kind == "COMMAND_LONG":
@@ -145,12 +159,7 @@ class FakeFlightController:
                 msg_id, interval = int(msg.param1), int(msg.param2)
                 ok = msg.param3 == 0 and (msg_id != 105 or self.highres_imu)
                 if ok:
-                    with self.changed:
-                        if interval > 0:
-                            self.intervals_us[msg_id] = interval
-                        else:
-                            self.intervals_us.pop(msg_id, None)
-                        self.changed.notify_all()
+                    self.set_interval(msg_id, interval)
                 result = mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED
                 self.mav.command_ack_send(msg.command, result)
         elif kind == "TIMESYNC" and msg.tc1 == 0 and self.answers_timesync:
@@ -199,6 +208,9 @@ class FakeFlightController:
                     next_hb = now + 1.0
                 with self.changed:
                     intervals = dict(self.intervals_us)
+                    for msg_id in self._rescheduled:  # a new interval counts from now
+                        next_due.pop(msg_id, None)
+                    self._rescheduled.clear()
                 if not self.paused:
                     t_s = now - self._boot_t0
                     # Same order as ArduPilot's stream: position, attitude, then IMU.
