@@ -109,16 +109,26 @@ class UpstreamBudget:
         self.tokens_bytes = self.capacity_bytes
         self._t_s: float | None = None
 
-    def take(self, n_bytes: int, now_s: float) -> bool:
-        """Whether ``n_bytes`` may be written at ``now_s`` (monotonic), counting them."""
+    def _fill(self, now_s: float) -> None:
         if self._t_s is not None:
             filled = self.tokens_bytes + max(0.0, now_s - self._t_s) * self.bytes_per_s
             self.tokens_bytes = min(self.capacity_bytes, filled)
         self._t_s = now_s
+
+    def take(self, n_bytes: int, now_s: float) -> bool:
+        """Whether ``n_bytes`` may be written at ``now_s`` (monotonic), counting them."""
+        self._fill(now_s)
         if n_bytes > self.tokens_bytes:
             return False
         self.tokens_bytes -= n_bytes
         return True
+
+    def spend(self, n_bytes: int, now_s: float) -> None:
+        """Count ``n_bytes`` of mav-ingest's own that go whatever the bucket holds (its
+        rate requests, TIMESYNC): taken past empty, so the stations' datagrams wait
+        until the line has carried them."""
+        self._fill(now_s)
+        self.tokens_bytes -= n_bytes
 
 
 # --out forms, as MAVProxy's --out reads them (its udp: is udpout for an output).

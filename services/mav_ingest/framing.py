@@ -109,3 +109,30 @@ class FrameSync:
         if skipped < i:
             yield bytes(buf[skipped:i]), False
         del buf[:i]
+
+
+def frame_spans(data: bytes) -> Iterator[tuple[int, int, int]]:
+    """``(msgid, start, end)`` of each frame in ``data`` laid end to end, as a ground
+    station sends them in a datagram, by their headers alone: no CRC is checked (the
+    decoder checks the frames taken). A byte that starts no frame is skipped to the
+    next start byte; a frame cut short ends the walk. The flight controller's parser
+    walks the same way: a frame hidden inside a false one's length is lost to it too."""
+    i, n = 0, len(data)
+    while i < n:
+        stx = data[i]
+        if stx == STX_V2 and n - i >= HEADER_V2:
+            total = HEADER_V2 + data[i + 1] + 2 + (SIGNATURE_LEN if data[i + 2] & SIGNED else 0)
+            msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+        elif stx == STX_V1 and n - i >= HEADER_V1:
+            total = HEADER_V1 + data[i + 1] + 2
+            msgid = data[i + 5]
+        else:
+            starts = [j for j in (data.find(STX_V2, i + 1), data.find(STX_V1, i + 1)) if j >= 0]
+            if not starts:
+                return
+            i = min(starts)
+            continue
+        if i + total > n:
+            return
+        yield msgid, i, i + total
+        i += total

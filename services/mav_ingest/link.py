@@ -10,6 +10,7 @@ controller: the rate requests, their retries, TIMESYNC. The shell sends that, lo
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -35,6 +36,12 @@ STREAM_IDS = {
     "SCALED_IMU": MSG_SCALED_IMU,
 }
 STREAM_NAMES = {v: k for k, v in STREAM_IDS.items()}
+MSG_REQUEST_DATA_STREAM = 66
+MSG_COMMAND_INT = 75
+MSG_COMMAND_LONG = 76
+# What a ground station sends up that can change the rates of our streams: the shell
+# decodes these and tells ``on_upstream`` (docs/mavlink.md, Ground stations).
+UPSTREAM_WATCHED = frozenset((MSG_REQUEST_DATA_STREAM, MSG_COMMAND_INT, MSG_COMMAND_LONG))
 MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
 
@@ -52,6 +59,10 @@ SLOW_FRACTION = 0.5
 # slow line, a busy scheduler) gets one request per 30 s, not one per window.
 SLOW_RETRY_FIRST_S = 1.0
 SLOW_RETRY_MAX_S = 30.0
+# A station's command that slows a stream of ours is followed by our own request for
+# it, at most once per stream per 20 ms (one interval at 50 Hz): a flood of such
+# commands gets no flood of requests back.
+REASSERT_MIN_NS = 20_000_000
 TIMESYNC_KEPT = 8  # ts1 of the requests whose answers are still taken
 # Sources listed by id in the status; the rest are counted under "other".
 MAX_SOURCES_LISTED = 16
@@ -101,6 +112,8 @@ class LinkSupervisor:
         self.measured_hz: dict[int, float] = {}  # over each stream's last whole window
         self._slow_backoff: dict[int, Backoff] = {}
         self._slow_retry_ns: dict[int, int] = {}  # no request for slowness before this
+        self._reassert: set[int] = set()  # streams a station's command slowed
+        self._reasserted_ns: dict[int, int] = {}
         self._timesync_sent: deque[int] = deque(maxlen=TIMESYNC_KEPT)
         self._next_timesync_ns = 0
         self.by_source: dict[str, int] = {}  # stream frames not the flight controller's
@@ -118,6 +131,8 @@ class LinkSupervisor:
             "other_heartbeats": 0,  # another autopilot's, while ours is heard
             "flight_controller_changed": 0,
             "rate_rerequests": 0,  # a stream under half its rate, asked for again
+            "station_rate_changes": 0,  # a station's command that would slow our streams
+            "rates_reasserted": 0,  # our requests that followed one
         }
 
     # --- what the shell reads ---------------------------------------------------------
@@ -159,6 +174,30 @@ class LinkSupervisor:
             return self._on_stream(msg, kind, t_steady_ns, t_wall_ns)
         return None
 
+    def on_upstream(self, msg: Any, now_ns: int) -> None:
+        """A decoded frame a ground station sent up, written to the flight controller.
+        One that would slow a stream of ours is followed by our own request for it,
+        at the next ``poll``: SET_MESSAGE_INTERVAL (by COMMAND_LONG or COMMAND_INT) of
+        one of them to a longer interval, 0 (the default rate) or -1 (off), and any
+        REQUEST_DATA_STREAM (ArduPilot resets every message of the stream to the
+        stream's rate; which messages a stream holds is the firmware's)."""
+        if self.target is None or not self._for_target(msg):
+            return  # nobody asked yet, or another system: our own requests come after
+        kind = msg.get_type()
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
+            if msg.command != MAV_CMD_SET_MESSAGE_INTERVAL or not math.isfinite(msg.param1):
+                return
+            msg_id, interval_us = int(msg.param1), msg.param2
+            if msg_id not in self.streams() or 0 < interval_us <= self.config.interval_us:
+                return  # not ours, or as fast as ours: it slows nothing
+            slowed = {msg_id}
+        elif kind == "REQUEST_DATA_STREAM":
+            slowed = set(self.streams())
+        else:
+            return
+        self.stats["station_rate_changes"] += 1
+        self._reassert |= slowed
+
     def poll(self, now_ns: int) -> list[Request]:
         """What to send the flight controller now."""
         if self.target is None:
@@ -176,6 +215,7 @@ class LinkSupervisor:
             self.last_stream_ns = now_ns
         self._check_imu_fallback(now_ns)
         self._check_rates(now_ns)
+        self._reassert_due(now_ns)
         out: list[Request] = self._rate_requests(now_ns)
         if now_ns >= self._next_timesync_ns:
             # ts1 comes back as sent: a steady time, so a round trip spanning a
@@ -189,6 +229,12 @@ class LinkSupervisor:
     def _note(self, level: str, text: str) -> None:
         self._notes.append((level, text))
 
+    def _for_target(self, msg: Any) -> bool:
+        """Addressed to the flight controller (0: to every system or component)."""
+        assert self.target is not None
+        system, component = getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)
+        return system in (0, self.target[0]) and component in (0, self.target[1])
+
     def _forget_rates(self) -> None:
         """What was asked and measured: the flight controller forgot it (a reboot, a
         lost link, a stream lost), or it is another one."""
@@ -199,6 +245,7 @@ class LinkSupervisor:
         self.measured_hz.clear()
         self._slow_backoff.clear()
         self._slow_retry_ns.clear()
+        self._reassert.clear()  # all asked for again anyway
 
     def _on_heartbeat(self, msg: Any, now_ns: int) -> None:
         if msg.type == MAV_TYPE_GCS:
@@ -333,6 +380,19 @@ class LinkSupervisor:
                 f"{STREAM_NAMES[msg_id]} at {measured:.1f} Hz of the {rate_hz:g} asked: "
                 f"asking again (if still slow, again in {wait_s:g} s)",
             )
+
+    def _reassert_due(self, now_ns: int) -> None:
+        for msg_id in sorted(self._reassert):
+            if msg_id not in self.streams():  # the IMU fell back meanwhile
+                self._reassert.discard(msg_id)
+                continue
+            if now_ns - self._reasserted_ns.get(msg_id, -REASSERT_MIN_NS) < REASSERT_MIN_NS:
+                continue  # the next poll 20 ms after the last one sends it
+            self._reassert.discard(msg_id)
+            self._reasserted_ns[msg_id] = now_ns
+            self.acked.pop(msg_id, None)
+            self.requested_at.pop(msg_id, None)
+            self.stats["rates_reasserted"] += 1
 
     def _rate_requests(self, now_ns: int) -> list[Request]:
         assert self.target is not None

@@ -34,8 +34,8 @@ from services.mav_ingest.core import (
     UpstreamBudget,
     parse_device,
 )
-from services.mav_ingest.framing import FrameSync
-from services.mav_ingest.link import LinkSupervisor, Request, SetInterval
+from services.mav_ingest.framing import FrameSync, frame_spans
+from services.mav_ingest.link import UPSTREAM_WATCHED, LinkSupervisor, Request, SetInterval
 from services.mav_ingest.outputs import GroundLink, open_links
 
 os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: MAVLink 2 framing
@@ -190,13 +190,14 @@ class MavIngestService(Service):
         self.stop.wait(seconds)
 
     def _send(self, requests: Iterable[Request]) -> None:
-        """What the link's core asks for, to the flight controller."""
+        """What the link's core asks for, to the flight controller; on a serial line
+        counted in what the line carries, before the stations' datagrams."""
         mav = self.conn.mav
         for request in requests:
             if isinstance(request, SetInterval):
                 # param3 must be 0 (docs/mavlink.md, Stream set-up); ArduPilot answers
                 # COMMAND_ACK
-                mav.command_long_send(
+                msg = mav.command_long_encode(
                     *request.target,
                     MAV_CMD_SET_MESSAGE_INTERVAL,
                     0,
@@ -209,7 +210,10 @@ class MavIngestService(Service):
                     0,
                 )
             else:
-                mav.timesync_send(0, request.ts1_ns)
+                msg = mav.timesync_encode(0, request.ts1_ns)
+            mav.send(msg)
+            if self.budget is not None:
+                self.budget.spend(len(msg.get_msgbuf()), time.monotonic())
         for level, text in self.link.take_notes():
             if level == "error":
                 self.error(text)
@@ -244,7 +248,7 @@ class MavIngestService(Service):
             for link in self.links:
                 link.send(chunk for chunk, _ in segments)
         self._forward_up(conn, ready)
-        # last, after what the stations sent went up
+        # last, after what the stations sent: a request it calls for follows it at once
         self._send(self.link.poll(time.monotonic_ns()))
 
     def _forward_up(self, conn: Any, ready: list[Any]) -> None:
@@ -258,8 +262,21 @@ class MavIngestService(Service):
             for datagram in link.receive():
                 if self.budget is None or self.budget.take(len(datagram), time.monotonic()):
                     conn.write(datagram)
+                    self._watch_upstream(conn, datagram)
                 else:
                     link.upstream_dropped += 1
+
+    def _watch_upstream(self, conn: Any, datagram: bytes) -> None:
+        """Tell the core of a station's command that could change our streams' rates
+        (docs/mavlink.md, Ground stations); the rest is not decoded."""
+        for msg_id, start, end in frame_spans(datagram):
+            if msg_id not in UPSTREAM_WATCHED:
+                continue
+            try:
+                msg = conn.mav.decode(bytearray(datagram[start:end]))
+            except Exception:  # a bad CRC: the flight controller drops it as well
+                continue
+            self.link.on_upstream(msg, time.monotonic_ns())
 
     def _receive(self, conn: Any) -> list[tuple[bytes, bool]]:
         """The bytes read from the link, through the resynchronising framer."""

@@ -75,3 +75,22 @@ def test_segments_join_into_the_stream_as_it_came() -> None:
             run += chunk
     assert runs == [b"", noise, unknown]
     assert fs.buf == b""
+
+
+def test_frame_spans_walks_a_stations_datagram_by_its_headers() -> None:
+    """The frames of one datagram, v2, signed and v1, with a byte of noise before and
+    a frame cut short after: each one's message id and place, by hand."""
+    from services.mav_ingest.framing import frame_spans
+
+    v2 = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    command = v2.command_long_encode(1, 1, 511, 0, 30, 1e6, 0, 0, 0, 0, 0).pack(v2)
+    signer = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    signer.signing.secret_key = bytes(range(32))
+    signer.signing.sign_outgoing = True
+    signed = signer.request_data_stream_encode(1, 1, 10, 4, 1).pack(signer)
+    v1 = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    v1.WIRE_PROTOCOL_VERSION = "1.0"
+    heartbeat = v1.heartbeat_encode(6, 8, 0, 0, 4, 3).pack(v1, force_mavlink1=True)
+    assert (len(command), len(signed), len(heartbeat)) == (44, 18 + 13, 17)
+    data = b"\x00" + command + signed + heartbeat + command[:20]
+    assert list(frame_spans(data)) == [(76, 1, 45), (66, 45, 76), (0, 76, 93)]

@@ -6,7 +6,17 @@ from __future__ import annotations
 
 from services.mav_ingest.core import IngestConfig
 from services.mav_ingest.link import LinkSupervisor, SetInterval, TimesyncRequest
-from tests.support.mav import FC, GIMBAL_IDS, ack, attitude, heartbeat, highres_imu, position
+from tests.support.mav import (
+    FC,
+    GIMBAL_IDS,
+    Mav,
+    ack,
+    attitude,
+    command,
+    heartbeat,
+    highres_imu,
+    position,
+)
 
 MS = 1_000_000
 S = 1_000_000_000
@@ -244,3 +254,70 @@ def test_a_slow_rate_is_measured_over_ten_of_its_intervals() -> None:
     assert (
         fly(LinkSupervisor(IngestConfig(rate_hz=1.0)), 0, 10_500, {POS: 1, ATT: 1, HR: 1})[3:] == []
     )
+
+
+def accepted(config: IngestConfig | None = None) -> LinkSupervisor:
+    """Identified at 0, the three streams asked for and accepted."""
+    link = identified(config)
+    link.poll(0)
+    for _ in range(3):
+        link.on_message(ack(), 0, 0)
+    return link
+
+
+def test_a_stations_interval_command_that_slows_a_stream_is_followed_by_ours() -> None:
+    """ATTITUDE every 1 s (the hostile 44-byte datagram), by COMMAND_LONG or
+    COMMAND_INT, to the flight controller or to all: our 50 Hz request at the next
+    poll. Faster or as fast as ours, another message, another system: nothing."""
+    for hostile in (
+        command(511, ATT, 1e6),
+        command(511, ATT, 1e6, kind="COMMAND_INT"),
+        command(511, ATT, 0.0, to=(0, 0)),  # the default rate
+        command(511, ATT, -1.0),  # off
+        command(511, HR, 1e6, to=(1, 0)),
+    ):
+        link = accepted()
+        link.on_upstream(hostile, 10 * MS)
+        assert link.poll(10 * MS) == [SetInterval(FC, int(hostile.param1), 20000)], hostile
+        assert link.stats["station_rate_changes"] == link.stats["rates_reasserted"] == 1
+    for harmless in (
+        command(511, ATT, 20000.0),  # as fast as ours
+        command(511, ATT, 5000.0),  # faster
+        command(511, 33, 1e6),  # GLOBAL_POSITION_INT: not ours
+        command(511, ATT, 1e6, to=(2, 1)),  # another vehicle
+        command(511, float("nan"), 1e6),
+        command(400, 1.0),  # an arm
+    ):
+        link = accepted()
+        link.on_upstream(harmless, 10 * MS)
+        assert intervals(link.poll(10 * MS)) == [], harmless
+        assert link.stats["station_rate_changes"] == 0
+
+
+def test_any_request_data_stream_is_followed_by_our_three_requests() -> None:
+    link = accepted()
+    rds = Mav("REQUEST_DATA_STREAM", (255, 230), target_system=1, target_component=1)
+    link.on_upstream(rds, 10 * MS)
+    assert intervals(link.poll(10 * MS)) == [POS, ATT, HR]
+
+
+def test_before_the_flight_controller_is_known_a_station_changes_nothing() -> None:
+    link = LinkSupervisor(IngestConfig())
+    link.on_upstream(command(511, ATT, 1e6), 0)
+    link.on_message(heartbeat(), MS, MS)
+    assert intervals(link.poll(MS)) == [POS, ATT, HR]  # the first requests, once each
+    assert link.stats["station_rate_changes"] == 0
+
+
+def test_a_flood_of_interval_commands_gets_one_request_per_20_ms() -> None:
+    """A hostile command every millisecond for 100 ms, polled every millisecond: our
+    request at 0, 20, 40, 60 and 80 ms, each after the commands before it."""
+    link = accepted()
+    sent = []
+    for t in range(100):
+        link.on_upstream(command(511, ATT, 1e6), t * MS)
+        sent += [t for r in link.poll(t * MS) if isinstance(r, SetInterval)]
+        link.on_message(ack(), t * MS, t * MS)
+    assert sent == [0, 20, 40, 60, 80]
+    assert link.stats["station_rate_changes"] == 100
+    assert link.stats["rates_reasserted"] == 5

@@ -607,6 +607,22 @@ def test_the_upstream_budget_is_what_the_line_carries() -> None:
     assert not slow.take(48, 0.049) and slow.take(47, 0.049)  # 960 B/s x 49 ms = 47.04
 
 
+def test_mav_ingests_own_requests_go_first_and_the_stations_wait_for_them() -> None:
+    """57600 baud: 5760 B/s, a bucket of 288 bytes. Two of our 44-byte requests on a
+    full bucket leave 200; ten more (after a station's commands) put it 440 in debt:
+    a station's next 44 bytes wait for 484 bytes of line, 84.03 ms."""
+    from services.mav_ingest.core import UpstreamBudget
+
+    b = UpstreamBudget(57600, 0.05)
+    b.spend(44, 10.0)
+    b.spend(44, 10.0)
+    assert b.take(200, 10.0) and not b.take(1, 10.0)
+    for _ in range(10):
+        b.spend(44, 10.0)
+    assert not b.take(44, 10.084)  # -440 + 483.84 = 43.84
+    assert b.take(44, 10.0841)  # -440 + 484.42 = 44.42
+
+
 def test_a_flooding_station_gets_only_what_the_line_carries(bus: Bus) -> None:
     """A station floods its udpout with 200-byte datagrams (and a few of 3000 bytes, no
     station's) into a 57600-baud line: uav/state goes on, every state in order; what

@@ -6,7 +6,10 @@ HIGHRES_IMU or SCALED_IMU at the requested rates (none until asked, as for
 HIGHRES_IMU on ArduPilot) with its boot clock in the time fields. The vehicle state
 comes from a scripted function of time. ``reboot()`` restarts the boot clock and
 forgets the rates, like the real thing. A changed interval counts from the change, as
-in ArduPilot (a message moved to another stream bucket is due at once).
+in ArduPilot (a message moved to another stream bucket is due at once);
+SET_MESSAGE_INTERVAL comes by COMMAND_LONG or COMMAND_INT, each acked to its sender,
+and REQUEST_DATA_STREAM resets the intervals of the messages it sends that are in the
+stream (POSITION: LOCAL_POSITION_NED, EXTRA1: ATTITUDE, ALL: both).
 """
 
 from __future__ import annotations
@@ -25,6 +28,13 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 G = 9.80665
+# REQUEST_DATA_STREAM's streams, and the fake's messages in them (ArduCopter's: its
+# LOCAL_POSITION_NED is in POSITION, its ATTITUDE in EXTRA1)
+STREAM_MESSAGES = {
+    mavlink.MAV_DATA_STREAM_ALL: (32, 30),
+    mavlink.MAV_DATA_STREAM_POSITION: (32,),
+    mavlink.MAV_DATA_STREAM_EXTRA1: (30,),
+}
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,6 +100,7 @@ class FakeFlightController:
         self.mav.robust_parsing = True
         self.intervals_us: dict[int, int] = {}
         self.commands: list[tuple[int, float, float, float]] = []  # (cmd, p1, p2, p3)
+        self.data_stream_requests: list[tuple[int, int]] = []  # (stream id, rate Hz)
         self._rescheduled: set[int] = set()  # intervals changed since the last send
         self.timesync_replies = 0
         self.sent: dict[str, int] = {}
@@ -153,7 +164,7 @@ class FakeFlightController:
 
     def _handle(self, msg: mavlink.MAVLink_message) -> None:
         kind = msg.get_type()
-        if kind == "COMMAND_LONG":
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
             self.commands.append((msg.command, msg.param1, msg.param2, msg.param3))
             if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
                 msg_id, interval = int(msg.param1), int(msg.param2)
@@ -161,7 +172,14 @@ class FakeFlightController:
                 if ok:
                     self.set_interval(msg_id, interval)
                 result = mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED
-                self.mav.command_ack_send(msg.command, result)
+                # addressed to the command's sender, as ArduPilot does
+                sender = (msg.get_srcSystem(), msg.get_srcComponent())
+                self.mav.command_ack_send(msg.command, result, 0, 0, *sender)
+        elif kind == "REQUEST_DATA_STREAM":
+            self.data_stream_requests.append((msg.req_stream_id, msg.req_message_rate))
+            rate = msg.req_message_rate if msg.start_stop else 0
+            for msg_id in STREAM_MESSAGES.get(msg.req_stream_id, ()):
+                self.set_interval(msg_id, round(1e6 / rate) if rate > 0 else 0)
         elif kind == "TIMESYNC" and msg.tc1 == 0 and self.answers_timesync:
             # ArduPilot answers with its boot clock (us resolution, in ns) and ts1.
             boot_us = int((time.monotonic() - self._boot_t0) * 1e6)
