@@ -131,6 +131,42 @@ class UpstreamBudget:
         self.tokens_bytes -= n_bytes
 
 
+# A udpin output sends to at most this many stations (QGroundControl, MAVProxy, a
+# laptop's Mission Planner, one more); a station silent this long gives up its place
+# to a new one (ground stations send a HEARTBEAT a second).
+MAX_STATIONS = 4
+STATION_QUIET_S = 5.0
+
+
+class Stations:
+    """Who a ``udpin`` output sends to (docs/mavlink.md, Ground stations): every station
+    that sent to it, up to ``max_stations``, in the order they came. A new sender takes
+    a free place, or the place of the one silent longest if that one has been silent
+    for ``quiet_s``; otherwise it is refused (neither sent to, nor heard). So a stranger
+    sending at 50 Hz never takes the downlink from a station that is still talking."""
+
+    def __init__(self, max_stations: int = MAX_STATIONS, quiet_s: float = STATION_QUIET_S) -> None:
+        self.max_stations = max_stations
+        self.quiet_ns = round(quiet_s * 1e9)
+        self.addresses: list[Any] = []
+        self._heard_ns: dict[Any, int] = {}
+
+    def heard(self, address: Any, now_ns: int) -> bool:
+        """A datagram from ``address`` at ``now_ns`` (steady); whether it has a place."""
+        if address in self._heard_ns:
+            self._heard_ns[address] = now_ns
+            return True
+        if len(self.addresses) >= self.max_stations:
+            quietest = min(self.addresses, key=self._heard_ns.__getitem__)
+            if now_ns - self._heard_ns[quietest] < self.quiet_ns:
+                return False
+            self.addresses.remove(quietest)
+            del self._heard_ns[quietest]
+        self.addresses.append(address)
+        self._heard_ns[address] = now_ns
+        return True
+
+
 # --out forms, as MAVProxy's --out reads them (its udp: is udpout for an output).
 OUTPUT_KINDS: dict[str, Literal["udpout", "udpin"]] = {
     "udpout": "udpout",
@@ -143,7 +179,7 @@ OUTPUT_KINDS: dict[str, Literal["udpout", "udpin"]] = {
 class Output:
     """A ground station's link (docs/mavlink.md, Ground stations): ``udpout`` sends to
     HOST:PORT and takes what comes back from there; ``udpin`` listens on HOST:PORT and
-    sends to whoever last sent to it."""
+    sends to the stations that sent to it (``Stations``)."""
 
     kind: Literal["udpout", "udpin"]
     host: str

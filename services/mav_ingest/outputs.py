@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import contextlib
 import socket
+import time
 from collections.abc import Iterable
 from typing import Any
 
 from liveris.errors import UsageError
-from services.mav_ingest.core import MAX_UPSTREAM_DATAGRAM_BYTES, Output
+from services.mav_ingest.core import MAX_UPSTREAM_DATAGRAM_BYTES, Output, Stations
 
 # Datagrams taken from one station per wake-up, so that a flood from a ground station
 # cannot keep the loop from the flight controller's next frames.
@@ -35,12 +36,13 @@ class GroundLink:
         except socket.gaierror as exc:
             raise UsageError(f"--out {output}: {exc.strerror}") from None
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
+        self.stations: Stations | None = None  # a udpin's; a udpout has its one station
         try:
             if output.kind == "udpin":
                 self.sock.bind(address)
-                self.peer: Any = None  # whoever sent last; nothing goes out before
+                self.stations = Stations()  # nothing goes out before one has sent
             else:
-                self.peer = address
+                self.udpout_peer = address
         except OSError as exc:
             self.sock.close()
             raise UsageError(f"--out {output}: {exc.strerror or exc}") from None
@@ -50,27 +52,41 @@ class GroundLink:
         self.errors = 0  # any other failed send (no route to the host ...)
         self.received = 0  # datagrams taken from the station for the flight controller
         self.upstream_dropped = 0  # of those, over what the line could take (UpstreamBudget)
-        self.foreign = 0  # datagrams from another address than the station's
+        # datagrams from another address than the station's (udpout), or from a sender
+        # without a place while the stations that have one still talk (udpin)
+        self.foreign = 0
         self.oversize = 0  # over MAX_UPSTREAM_DATAGRAM_BYTES: no station's frames
         self.last_error: str | None = None
 
     def fileno(self) -> int:
         return self.sock.fileno()
 
+    @property
+    def peers(self) -> list[Any]:
+        """Where the downlink goes."""
+        return list(self.stations.addresses) if self.stations else [self.udpout_peer]
+
+    @property
+    def peer(self) -> Any:
+        """The first of them (a udpout's station; on a udpin, the one longest there)."""
+        peers = self.peers
+        return peers[0] if peers else None
+
     def send(self, chunks: Iterable[bytes]) -> None:
-        peer = self.peer
+        peers = self.peers
         for chunk in chunks:
-            if peer is None:
+            if not peers:
                 self.dropped += 1
                 continue
-            try:
-                self.sock.sendto(chunk, peer)
-                self.sent += 1
-            except BlockingIOError:
-                self.dropped += 1
-            except OSError as exc:
-                self.errors += 1
-                self.last_error = exc.strerror or str(exc)
+            for peer in peers:
+                try:
+                    self.sock.sendto(chunk, peer)
+                    self.sent += 1
+                except BlockingIOError:
+                    self.dropped += 1
+                except OSError as exc:
+                    self.errors += 1
+                    self.last_error = exc.strerror or str(exc)
 
     def receive(self) -> list[bytes]:
         """What the station sent since the last call (a bounded number)."""
@@ -84,9 +100,11 @@ class GroundLink:
                 self.errors += 1
                 self.last_error = exc.strerror or str(exc)
                 break
-            if self.output.kind == "udpin":
-                self.peer = source
-            elif source[:2] != self.peer[:2]:
+            if self.stations is not None:
+                if not self.stations.heard(source, time.monotonic_ns()):
+                    self.foreign += 1  # the places are the talking stations'
+                    continue
+            elif source[:2] != self.udpout_peer[:2]:
                 # a udpout takes only its own station's replies: the port is open to
                 # anyone who finds it, and what comes in goes to the flight controller
                 self.foreign += 1
@@ -117,6 +135,7 @@ class GroundLink:
         return {
             "out": str(self.output),
             "peer": None if self.peer is None else f"{self.peer[0]}:{self.peer[1]}",
+            "peers": [f"{p[0]}:{p[1]}" for p in self.peers],
             "sent": self.sent,
             "dropped": self.dropped,
             "errors": self.errors,

@@ -321,3 +321,35 @@ def test_a_flood_of_interval_commands_gets_one_request_per_20_ms() -> None:
     assert sent == [0, 20, 40, 60, 80]
     assert link.stats["station_rate_changes"] == 100
     assert link.stats["rates_reasserted"] == 5
+
+
+def test_a_udpin_outputs_places_are_the_talking_stations() -> None:
+    """Four places, five seconds of silence to give one up; times by hand."""
+    from services.mav_ingest.core import Stations
+
+    st = Stations(max_stations=4, quiet_s=5.0)
+    assert st.heard("A", 0) and all(st.heard(x, 1 * S) for x in "BCD")
+    assert not st.heard("E", 2 * S)  # A silent 2 s: it keeps its place
+    assert not st.heard("E", 4999 * MS)
+    assert st.heard("E", 5 * S)  # A silent 5 s: E takes its place
+    assert st.addresses == ["B", "C", "D", "E"]
+    assert not st.heard("A", 5 * S)  # A is now a newcomer, and B-E talked within 5 s
+
+
+def test_a_stranger_at_50_hz_never_takes_a_talking_stations_place() -> None:
+    """The real station sends a heartbeat a second; a stranger floods at 50 Hz from
+    one port, then from four: the station keeps its place throughout, the stranger
+    gets the three free ones and no more."""
+    from services.mav_ingest.core import Stations
+
+    st = Stations()
+    station, stranger = ("10.0.0.2", 14550), [("10.0.0.66", 40000 + k) for k in range(4)]
+    refused = 0
+    for t_ms in range(0, 60_000, 20):
+        if t_ms % 1000 == 0:
+            assert st.heard(station, t_ms * MS)
+        ports = stranger[:1] if t_ms < 30_000 else stranger
+        refused += sum(not st.heard(p, t_ms * MS) for p in ports)
+        assert station in st.addresses, t_ms
+    assert st.addresses == [station, *stranger[:3]]
+    assert refused == (60_000 - 30_000) // 20  # the fourth port, every time

@@ -668,7 +668,7 @@ def test_a_flooding_station_gets_only_what_the_line_carries(bus: Bus) -> None:
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
 
 
-def test_udpin_answers_whoever_sent_last(bus: Bus) -> None:
+def test_udpin_answers_the_stations_that_sent(bus: Bus) -> None:
     """--out udpin:HOST:PORT: nothing goes out until a station sends (as MAVProxy's
     udpin); then the frames go to it, and what it sends reaches the flight controller."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -904,3 +904,106 @@ def test_a_stream_slowed_where_mav_ingest_cannot_see_is_asked_for_again(bus: Bus
             assert [c[:3] for c in fc.commands[n_commands:]] == [(511, 30.0, 20000.0)]
             assert svc.status()["rate_rerequests"] == 1
             assert until(lambda: svc.status()["rates_hz"].get("ATTITUDE", 0) > 40, 1.2)
+
+
+class _Sender:
+    """A MAVLink node on UDP that sends ``frame()`` every ``period_s`` to ``address``
+    from its own socket, and keeps every datagram sent back to it."""
+
+    def __init__(self, address: tuple[str, int], period_s: float, frame) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.address, self.period_s, self.frame = address, period_s, frame
+        self.sent = 0
+        self.got: list[bytes] = []
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=f, daemon=True) for f in (self._tx, self._rx)]
+        for t in self._threads:
+            t.start()
+
+    def _tx(self) -> None:
+        next_s = time.monotonic()
+        while not self._stop.is_set():
+            self.sock.sendto(self.frame(), self.address)
+            self.sent += 1
+            next_s += self.period_s
+            self._stop.wait(max(0.0, next_s - time.monotonic()))
+
+    def _rx(self) -> None:
+        while not self._stop.is_set():
+            if select.select([self.sock], [], [], 0.05)[0]:
+                self.got.append(self.sock.recv(65535))
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendto(data, self.address)
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(2)
+        self.sock.close()
+
+
+def _fresh_attitude(payload: bytes) -> bool:
+    """The state's attitude is its IMU sample's partner, not a stalled one (ArduPilot
+    and the fake send both in one 20 ms slot)."""
+    s = UavState.decode(payload)
+    return abs(s.t_fc_imu_ns - s.t_fc_attitude_ns) <= 10 * MS
+
+
+def test_a_stations_interval_command_is_followed_by_ours_and_a_stranger_takes_no_downlink(
+    bus: Bus,
+) -> None:
+    """--out udpin: the real station connects (a heartbeat a second, and MAVProxy's
+    REQUEST_DATA_STREAM of EXTRA1 at 4 Hz); a stranger then sends heartbeats at 50 Hz
+    to the same port and one 44-byte SET_MESSAGE_INTERVAL (ATTITUDE every 1 s). Each
+    left ATTITUDE slower than asked, for good: the stream went on, so nothing asked
+    again, and the RIS stayed on its fallback. And the last sender took the downlink:
+    the station got 3 % of it. Now ATTITUDE is at 50 Hz again within 0.2 s of each,
+    and the station gets every frame while the stranger sends (the stranger, holding
+    one of the free places, too)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    port = _udp_port()
+    tap = _Tap()
+    states = bus.collect("uav/state")
+    mav = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+    heartbeat = mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav)  # a GCS's
+    with FakeFlightController(script, transport=tap) as fc:
+        config = IngestConfig(device=fc.device, out=(f"udpin:127.0.0.1:{port}",))
+        svc = MavIngestService(config, bus.options)
+        with running(svc):
+            station = _Sender(("127.0.0.1", port), 1.0, lambda: heartbeat)
+            stranger = None
+            try:
+                assert until(lambda: len(states) >= 20 and len(station.got) >= 20, 5.0)
+                n_rds = len(fc.data_stream_requests)
+                station.send(mav.request_data_stream_encode(1, 1, 10, 4, 1).pack(mav))
+                assert until(lambda: len(fc.data_stream_requests) > n_rds, 2.0)
+                assert until(lambda: fc.intervals_us.get(30) == 20000, 0.2), fc.intervals_us
+
+                stranger = _Sender(("127.0.0.1", port), 0.02, lambda: heartbeat)
+                assert until(lambda: stranger.sent >= 5, 1.0)
+                imu_0, got_0 = fc.sent["HIGHRES_IMU"], len(station.got)
+                hostile = mav.command_long_encode(1, 1, 511, 0, 30, 1e6, 0, 0, 0, 0, 0)
+                stranger.send(hostile.pack(mav))
+                assert until(lambda: (511, 30.0, 1e6, 0.0) in fc.commands, 2.0)
+                assert until(lambda: fc.intervals_us.get(30) == 20000, 0.2), fc.intervals_us
+                n = len(states)
+                assert until(lambda: len(states) >= n + 50, 3.0)
+                imu_1 = fc.sent["HIGHRES_IMU"]
+
+                def imu_got() -> int:
+                    return sum(d[7:10] == bytes([105, 0, 0]) for d in station.got[got_0:])
+
+                # every IMU frame written meanwhile reached the station, one datagram each
+                assert until(lambda: imu_got() >= imu_1 - imu_0, 1.0), (imu_got(), imu_1 - imu_0)
+                assert imu_1 - imu_0 >= 50
+            finally:
+                station.close()
+                if stranger is not None:
+                    stranger.close()
+    # every state after the stranger's command pairs its IMU with a fresh attitude
+    assert all(_fresh_attitude(p) for _, p in states[n:]), [
+        UavState.decode(p).t_fc_attitude_ns for _, p in states[n:]
+    ]
