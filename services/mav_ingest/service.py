@@ -189,10 +189,11 @@ class MavIngestService(Service):
         """The wait between attempts (a test's own clock replaces it)."""
         self.stop.wait(seconds)
 
-    def _send(self, requests: Iterable[Request]) -> None:
+    def _send(self, conn: Any, requests: Iterable[Request]) -> None:
         """What the link's core asks for, to the flight controller; on a serial line
-        counted in what the line carries, before the stations' datagrams."""
-        mav = self.conn.mav
+        counted in what the line carries, before the stations' datagrams. ``conn`` is
+        the step's own: close() may clear ``self.conn`` meanwhile."""
+        mav = conn.mav
         for request in requests:
             if isinstance(request, SetInterval):
                 # param3 must be 0 (docs/mavlink.md, Stream set-up); ArduPilot answers
@@ -249,7 +250,7 @@ class MavIngestService(Service):
                 link.send(chunk for chunk, _ in segments)
         self._forward_up(conn, ready)
         # last, after what the stations sent: a request it calls for follows it at once
-        self._send(self.link.poll(time.monotonic_ns()))
+        self._send(conn, self.link.poll(time.monotonic_ns()))
 
     def _forward_up(self, conn: Any, ready: list[Any]) -> None:
         """What the stations sent, to the flight controller, as much as the line takes

@@ -3,6 +3,7 @@ byte-level fake flight controller on a pty."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 import select
@@ -1007,3 +1008,25 @@ def test_a_stations_interval_command_is_followed_by_ours_and_a_stranger_takes_no
     assert all(_fresh_attitude(p) for _, p in states[n:]), [
         UavState.decode(p).t_fc_attitude_ns for _, p in states[n:]
     ]
+
+
+def test_a_close_while_the_loop_waits_ends_its_step_cleanly(monkeypatch) -> None:
+    """close() (SIGTERM, the end of a test) clears the connection while the loop waits
+    in select: the step's end then sent what the core asked for on None, an
+    AttributeError that run() does not catch (a traceback at shutdown)."""
+    from liveris.kernel.options import BusOptions
+    from services.mav_ingest import service
+
+    with FakeFlightController(script) as fc:
+        svc = MavIngestService(IngestConfig(device=fc.device), BusOptions())
+        assert svc._open_conn()
+
+        def closing_select(*args: object) -> tuple[list, list, list]:
+            svc._close_conn()
+            return [], [], []
+
+        # the service's own select only: the fake's threads wait in select too
+        monkeypatch.setattr(service, "select", SimpleNamespace(select=closing_select))
+        with contextlib.suppress(OSError, ValueError, TypeError):  # run() takes these
+            svc._step()
+        svc.close()
