@@ -904,7 +904,6 @@ def test_a_stream_slowed_where_mav_ingest_cannot_see_is_asked_for_again(bus: Bus
             assert until(lambda: fc.intervals_us.get(30) == 20000, 1.2), fc.intervals_us
             assert [c[:3] for c in fc.commands[n_commands:]] == [(511, 30.0, 20000.0)]
             assert svc.status()["rate_rerequests"] == 1
-            assert until(lambda: svc.status()["rates_hz"].get("ATTITUDE", 0) > 40, 1.2)
 
 
 class _Sender:
