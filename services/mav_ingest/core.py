@@ -109,15 +109,61 @@ class UpstreamBudget:
         self.tokens_bytes = self.capacity_bytes
         self._t_s: float | None = None
 
-    def take(self, n_bytes: int, now_s: float) -> bool:
-        """Whether ``n_bytes`` may be written at ``now_s`` (monotonic), counting them."""
+    def _fill(self, now_s: float) -> None:
         if self._t_s is not None:
             filled = self.tokens_bytes + max(0.0, now_s - self._t_s) * self.bytes_per_s
             self.tokens_bytes = min(self.capacity_bytes, filled)
         self._t_s = now_s
+
+    def take(self, n_bytes: int, now_s: float) -> bool:
+        """Whether ``n_bytes`` may be written at ``now_s`` (monotonic), counting them."""
+        self._fill(now_s)
         if n_bytes > self.tokens_bytes:
             return False
         self.tokens_bytes -= n_bytes
+        return True
+
+    def spend(self, n_bytes: int, now_s: float) -> None:
+        """Count ``n_bytes`` of mav-ingest's own that go whatever the bucket holds (its
+        rate requests, TIMESYNC): taken past empty, so the stations' datagrams wait
+        until the line has carried them."""
+        self._fill(now_s)
+        self.tokens_bytes -= n_bytes
+
+
+# A udpin output sends to at most this many stations (QGroundControl, MAVProxy, a
+# laptop's Mission Planner, one more); a station silent this long gives up its place
+# to a new one (ground stations send a HEARTBEAT a second).
+MAX_STATIONS = 4
+STATION_QUIET_S = 5.0
+
+
+class Stations:
+    """Who a ``udpin`` output sends to (docs/mavlink.md, Ground stations): every station
+    that sent to it, up to ``max_stations``, in the order they came. A new sender takes
+    a free place, or the place of the one silent longest if that one has been silent
+    for ``quiet_s``; otherwise it is refused (neither sent to, nor heard). So a stranger
+    sending at 50 Hz never takes the downlink from a station that is still talking."""
+
+    def __init__(self, max_stations: int = MAX_STATIONS, quiet_s: float = STATION_QUIET_S) -> None:
+        self.max_stations = max_stations
+        self.quiet_ns = round(quiet_s * 1e9)
+        self.addresses: list[Any] = []
+        self._heard_ns: dict[Any, int] = {}
+
+    def heard(self, address: Any, now_ns: int) -> bool:
+        """A datagram from ``address`` at ``now_ns`` (steady); whether it has a place."""
+        if address in self._heard_ns:
+            self._heard_ns[address] = now_ns
+            return True
+        if len(self.addresses) >= self.max_stations:
+            quietest = min(self.addresses, key=self._heard_ns.__getitem__)
+            if now_ns - self._heard_ns[quietest] < self.quiet_ns:
+                return False
+            self.addresses.remove(quietest)
+            del self._heard_ns[quietest]
+        self.addresses.append(address)
+        self._heard_ns[address] = now_ns
         return True
 
 
@@ -133,7 +179,7 @@ OUTPUT_KINDS: dict[str, Literal["udpout", "udpin"]] = {
 class Output:
     """A ground station's link (docs/mavlink.md, Ground stations): ``udpout`` sends to
     HOST:PORT and takes what comes back from there; ``udpin`` listens on HOST:PORT and
-    sends to whoever last sent to it."""
+    sends to the stations that sent to it (``Stations``)."""
 
     kind: Literal["udpout", "udpin"]
     host: str
@@ -401,6 +447,15 @@ class StateAssembler:
             self.clock.reset()
             return True
         return False
+
+    def restart(self) -> None:
+        """Forget every part and the clock mapping (they were another flight
+        controller's), keeping ``seq``."""
+        self.position = self.attitude = self.imu = None
+        self._fresh_att = self._fresh_imu = False
+        self.last_boot_ns = None
+        self.imu_source = None
+        self.clock.reset()
 
     def feed(
         self, msg: Any, t_rx_ns: int, t_rx_steady_ns: int | None = None

@@ -3,6 +3,7 @@ byte-level fake flight controller on a pty."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 import select
@@ -17,8 +18,10 @@ from liveris.lab.fakes.flight_controller import FakeFlightController, Kinematics
 from liveris.lab.fakes.transport import PtyTransport, Transport
 from schemas import UavState
 from services.mav_ingest.core import ClockSync, IngestConfig, StateAssembler, parse_device
+from services.mav_ingest.link import LinkSupervisor
 from services.mav_ingest.service import MavIngestService
 from tests.support import Bus, running, until
+from tests.support.mav import Mav as _Mav
 
 G = 9.80665
 MS = 1_000_000
@@ -356,23 +359,6 @@ def test_without_timesync_a_backlog_keeps_its_own_sample_times() -> None:
     assert clock.source == "timesync" and clock.to_local(4000 * ms) == boot + 4000 * ms
 
 
-class _Mav:
-    """A decoded MAVLink message as pymavlink gives it: its type, source and fields."""
-
-    def __init__(self, kind: str, source: tuple[int, int], **fields: int) -> None:
-        self._kind, self._source = kind, source
-        self.__dict__.update(fields)
-
-    def get_type(self) -> str:
-        return self._kind
-
-    def get_srcSystem(self) -> int:
-        return self._source[0]
-
-    def get_srcComponent(self) -> int:
-        return self._source[1]
-
-
 def _timesync(tc1: int, ts1: int, source: tuple[int, int]) -> _Mav:
     return _Mav("TIMESYNC", source, tc1=tc1, ts1=ts1)
 
@@ -380,40 +366,44 @@ def _timesync(tc1: int, ts1: int, source: tuple[int, int]) -> _Mav:
 def test_only_the_flight_controllers_answer_to_our_own_request_is_taken() -> None:
     """Any TIMESYNC with tc1 != 0 was taken: another component's, a reply echoing ts1
     in another unit or 0, a reply to a request from before a reboot."""
-    from liveris.kernel.options import BusOptions
-    from services.mav_ingest.service import MavIngestService
-
-    svc = MavIngestService(IngestConfig(device="/dev/null"), BusOptions())
+    svc = LinkSupervisor(IngestConfig(device="/dev/null"))
     svc.target = (1, 1)
     sent = time.monotonic_ns()  # as the service sends it
     svc._timesync_sent.append(sent)
+
+    def handle(msg: _Mav) -> None:
+        svc.on_message(msg, time.monotonic_ns(), time.time_ns())
+
     for msg in (
         _timesync(10**9, sent, (1, 191)),  # a companion computer's answer
         _timesync(10**9, sent // 1000, (1, 1)),  # ts1 in microseconds
         _timesync(10**9, 0, (1, 1)),
     ):
-        svc._handle(msg, 0.0)
+        handle(msg)
     assert svc.stats["timesync_ignored"] == 3 and svc.stats["timesync"] == 0
     svc._on_reboot()  # the request was before the reboot: its answer is not taken
-    svc._handle(_timesync(10**9, sent, (1, 1)), 0.0)
+    handle(_timesync(10**9, sent, (1, 1)))
     assert svc.stats["timesync_ignored"] == 4 and svc.stats["timesync"] == 0
     svc._timesync_sent.append(sent)
-    svc._handle(_timesync(10**9, sent, (1, 1)), 0.0)
+    handle(_timesync(10**9, sent, (1, 1)))
     assert svc.stats["timesync"] == 1 and svc.clock.rtt_ns is not None
 
 
 def test_a_ground_stations_interval_ack_is_not_credited_to_ours() -> None:
     """With --out, the flight controller's ack to a station's SET_MESSAGE_INTERVAL
     comes to mav-ingest too; addressed to the station, it is not one of ours."""
-    from liveris.kernel.options import BusOptions
-
-    svc = MavIngestService(IngestConfig(device="/dev/null"), BusOptions())
-    svc.requested_at = {32: 1.0, 30: 2.0}
+    svc = LinkSupervisor(IngestConfig(device="/dev/null"))
+    svc.target = (1, 1)  # acks count only from the flight controller
+    svc.requested_at = {32: 1, 30: 2}
     ack = {"command": 511, "result": 0}
-    svc._handle(_Mav("COMMAND_ACK", (1, 1), **ack, target_system=255, target_component=230), 0)
+    svc.on_message(
+        _Mav("COMMAND_ACK", (1, 1), **ack, target_system=255, target_component=230), 0, 0
+    )
     assert svc.acked == {} and svc.stats["acks_not_ours"] == 1
-    svc._handle(_Mav("COMMAND_ACK", (1, 1), **ack, target_system=255, target_component=190), 0)
-    svc._handle(_Mav("COMMAND_ACK", (1, 1), **ack, target_system=0, target_component=0), 0)
+    svc.on_message(
+        _Mav("COMMAND_ACK", (1, 1), **ack, target_system=255, target_component=190), 0, 0
+    )
+    svc.on_message(_Mav("COMMAND_ACK", (1, 1), **ack, target_system=0, target_component=0), 0, 0)
     assert svc.acked == {32: 0, 30: 0}  # ours, and one of an old firmware without targets
 
 
@@ -424,15 +414,12 @@ def _heartbeat(mav_type: int, autopilot: int, source: tuple[int, int]) -> _Mav:
 def test_a_companion_computers_heartbeat_is_not_the_flight_controller() -> None:
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-    from liveris.kernel.options import BusOptions
-    from services.mav_ingest.service import MavIngestService
-
-    svc = MavIngestService(IngestConfig(device="/dev/null"), BusOptions())
+    svc = LinkSupervisor(IngestConfig(device="/dev/null"))
     invalid, apm = mavlink.MAV_AUTOPILOT_INVALID, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
-    svc._handle(_heartbeat(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, invalid, (1, 191)), 0.0)
-    svc._handle(_heartbeat(mavlink.MAV_TYPE_GIMBAL, invalid, (1, 154)), 0.0)
+    svc.on_message(_heartbeat(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, invalid, (1, 191)), 0, 0)
+    svc.on_message(_heartbeat(mavlink.MAV_TYPE_GIMBAL, invalid, (1, 154)), 0, 0)
     assert svc.target is None
-    svc._handle(_heartbeat(mavlink.MAV_TYPE_QUADROTOR, apm, (1, 1)), 0.0)
+    svc.on_message(_heartbeat(mavlink.MAV_TYPE_QUADROTOR, apm, (1, 1)), 0, 0)
     assert svc.target == (1, 1)
 
 
@@ -621,6 +608,22 @@ def test_the_upstream_budget_is_what_the_line_carries() -> None:
     assert not slow.take(48, 0.049) and slow.take(47, 0.049)  # 960 B/s x 49 ms = 47.04
 
 
+def test_mav_ingests_own_requests_go_first_and_the_stations_wait_for_them() -> None:
+    """57600 baud: 5760 B/s, a bucket of 288 bytes. Two of our 44-byte requests on a
+    full bucket leave 200; ten more (after a station's commands) put it 440 in debt:
+    a station's next 44 bytes wait for 484 bytes of line, 84.03 ms."""
+    from services.mav_ingest.core import UpstreamBudget
+
+    b = UpstreamBudget(57600, 0.05)
+    b.spend(44, 10.0)
+    b.spend(44, 10.0)
+    assert b.take(200, 10.0) and not b.take(1, 10.0)
+    for _ in range(10):
+        b.spend(44, 10.0)
+    assert not b.take(44, 10.084)  # -440 + 483.84 = 43.84
+    assert b.take(44, 10.0841)  # -440 + 484.42 = 44.42
+
+
 def test_a_flooding_station_gets_only_what_the_line_carries(bus: Bus) -> None:
     """A station floods its udpout with 200-byte datagrams (and a few of 3000 bytes, no
     station's) into a 57600-baud line: uav/state goes on, every state in order; what
@@ -666,7 +669,7 @@ def test_a_flooding_station_gets_only_what_the_line_carries(bus: Bus) -> None:
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
 
 
-def test_udpin_answers_whoever_sent_last(bus: Bus) -> None:
+def test_udpin_answers_the_stations_that_sent(bus: Bus) -> None:
     """--out udpin:HOST:PORT: nothing goes out until a station sends (as MAVProxy's
     udpin); then the frames go to it, and what it sends reaches the flight controller."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -804,3 +807,225 @@ def test_device_forms(device: str, expected: tuple) -> None:
 def test_device_mistakes(device: str, needle: str) -> None:
     with pytest.raises(ValueError, match=re.escape(needle)):
         parse_device(device)
+
+
+def _udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _GimbalBeside(Transport):
+    """The fake flight controller's UDP link, and beside it a gimbal (system 1,
+    component 154) on its own socket that sends an ATTITUDE with roll 1.0 rad,
+    stamped with the flight controller's clock, right after each of the flight
+    controller's: between its ATTITUDE and its IMU sample, where the assembler pairs."""
+
+    def __init__(self, address: str, port: int) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+        from liveris.lab.fakes.transport import UdpTransport
+
+        self.inner = UdpTransport(address)
+        self.description = self.inner.description
+        self.device = address
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=154)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = port
+        self.sent = 0
+
+    def attitude(self, t_ms: int) -> None:
+        self.sock.sendto(
+            self.mav.attitude_encode(t_ms, 1.0, 0, 0, 0, 0, 0).pack(self.mav),
+            ("127.0.0.1", self.port),
+        )
+        self.sent += 1
+
+    def write(self, data: bytes) -> None:
+        self.inner.write(data)
+        if data[0] == 0xFD and data[7:10] == bytes([30, 0, 0]):  # the FC's ATTITUDE
+            self.attitude(int.from_bytes(data[10:14], "little"))  # its time_boot_ms
+
+    def read(self, timeout_s: float) -> bytes:
+        return self.inner.read(timeout_s)
+
+    def close(self) -> None:
+        self.inner.close()
+        self.sock.close()
+
+
+def test_a_gimbals_attitude_never_reaches_a_state(bus: Bus) -> None:
+    """A second MAVLink node on a udpin device (component 154, a gimbal's id) sends
+    ATTITUDE with roll 1.0 rad on the flight controller's own clock, from before the
+    flight controller's first heartbeat on, and each time between the flight
+    controller's ATTITUDE and IMU sample: its roll went into uav/state (and the
+    patterns). Now every state carries the flight controller's attitude, and each of
+    the gimbal's frames is counted, none fed."""
+    port = _udp_port()
+    states = bus.collect("uav/state")
+    svc = MavIngestService(IngestConfig(device=f"udpin:127.0.0.1:{port}"), bus.options)
+    with running(svc):
+        assert until(lambda: svc.conn is not None, 5.0)
+        gimbal = _GimbalBeside(f"127.0.0.1:{port}", port)
+        fc = FakeFlightController(script, transport=gimbal)
+        for _ in range(10):  # before any heartbeat
+            gimbal.attitude(fc.boot_ms())
+        with fc:
+            assert until(lambda: len(states) >= 50, 5.0)
+            rolls = {UavState.decode(p).attitude_ned_rad[0] for _, p in states}
+            assert sorted(rolls) == [pytest.approx(0.01, rel=1e-6)], rolls
+            fc.paused = True
+            sent = gimbal.sent
+            # by hand: each datagram the gimbal sent is one ATTITUDE from 1/154
+            assert until(lambda: svc.status()["not_flight_controller"] == sent, 2.0), (
+                svc.status()["not_flight_controller"],
+                sent,
+            )
+            assert svc.status()["not_flight_controller_by_source"] == {"1/154": sent}
+    rolls = {UavState.decode(p).attitude_ned_rad[0] for _, p in states}
+    assert sorted(rolls) == [pytest.approx(0.01, rel=1e-6)], rolls  # to the last
+
+
+def test_a_stream_slowed_where_mav_ingest_cannot_see_is_asked_for_again(bus: Bus) -> None:
+    """ATTITUDE slowed to 10 Hz by what mav-ingest does not see (a command on another
+    link, a parameter): the stream went on, so it was never asked for again. Measured
+    against rate_hz over 0.5 s windows, it is asked for again within two windows."""
+    states = bus.collect("uav/state")
+    with FakeFlightController(script) as fc:
+        svc = MavIngestService(IngestConfig(device=fc.device), bus.options)
+        with running(svc):
+            assert until(lambda: len(states) >= 20, 5.0)
+            n_commands = len(fc.commands)
+            fc.set_interval(30, 100_000)
+            # by hand: the window the change fell in may still hold half its frames;
+            # the next is at 10 Hz: at most two windows of 0.5 s, plus a poll (50 ms)
+            # and the request's way there
+            assert until(lambda: fc.intervals_us.get(30) == 20000, 1.2), fc.intervals_us
+            assert [c[:3] for c in fc.commands[n_commands:]] == [(511, 30.0, 20000.0)]
+            assert svc.status()["rate_rerequests"] == 1
+
+
+class _Sender:
+    """A MAVLink node on UDP that sends ``frame()`` every ``period_s`` to ``address``
+    from its own socket, and keeps every datagram sent back to it."""
+
+    def __init__(self, address: tuple[str, int], period_s: float, frame) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.address, self.period_s, self.frame = address, period_s, frame
+        self.sent = 0
+        self.got: list[bytes] = []
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=f, daemon=True) for f in (self._tx, self._rx)]
+        for t in self._threads:
+            t.start()
+
+    def _tx(self) -> None:
+        next_s = time.monotonic()
+        while not self._stop.is_set():
+            self.sock.sendto(self.frame(), self.address)
+            self.sent += 1
+            next_s += self.period_s
+            self._stop.wait(max(0.0, next_s - time.monotonic()))
+
+    def _rx(self) -> None:
+        while not self._stop.is_set():
+            if select.select([self.sock], [], [], 0.05)[0]:
+                self.got.append(self.sock.recv(65535))
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendto(data, self.address)
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(2)
+        self.sock.close()
+
+
+def _fresh_attitude(payload: bytes) -> bool:
+    """The state's attitude is its IMU sample's partner, not a stalled one (ArduPilot
+    and the fake send both in one 20 ms slot)."""
+    s = UavState.decode(payload)
+    return abs(s.t_fc_imu_ns - s.t_fc_attitude_ns) <= 10 * MS
+
+
+def test_a_stations_interval_command_is_followed_by_ours_and_a_stranger_takes_no_downlink(
+    bus: Bus,
+) -> None:
+    """--out udpin: the real station connects (a heartbeat a second, and MAVProxy's
+    REQUEST_DATA_STREAM of EXTRA1 at 4 Hz); a stranger then sends heartbeats at 50 Hz
+    to the same port and one 44-byte SET_MESSAGE_INTERVAL (ATTITUDE every 1 s). Each
+    left ATTITUDE slower than asked, for good: the stream went on, so nothing asked
+    again, and the RIS stayed on its fallback. And the last sender took the downlink:
+    the station got 3 % of it. Now ATTITUDE is at 50 Hz again within 0.2 s of each,
+    and the station gets every frame while the stranger sends (the stranger, holding
+    one of the free places, too)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    port = _udp_port()
+    tap = _Tap()
+    states = bus.collect("uav/state")
+    mav = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+    heartbeat = mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav)  # a GCS's
+    with FakeFlightController(script, transport=tap) as fc:
+        config = IngestConfig(device=fc.device, out=(f"udpin:127.0.0.1:{port}",))
+        svc = MavIngestService(config, bus.options)
+        with running(svc):
+            station = _Sender(("127.0.0.1", port), 1.0, lambda: heartbeat)
+            stranger = None
+            try:
+                assert until(lambda: len(states) >= 20 and len(station.got) >= 20, 5.0)
+                n_rds = len(fc.data_stream_requests)
+                station.send(mav.request_data_stream_encode(1, 1, 10, 4, 1).pack(mav))
+                assert until(lambda: len(fc.data_stream_requests) > n_rds, 2.0)
+                assert until(lambda: fc.intervals_us.get(30) == 20000, 0.2), fc.intervals_us
+
+                stranger = _Sender(("127.0.0.1", port), 0.02, lambda: heartbeat)
+                assert until(lambda: stranger.sent >= 5, 1.0)
+                imu_0, got_0 = fc.sent["HIGHRES_IMU"], len(station.got)
+                hostile = mav.command_long_encode(1, 1, 511, 0, 30, 1e6, 0, 0, 0, 0, 0)
+                stranger.send(hostile.pack(mav))
+                assert until(lambda: (511, 30.0, 1e6, 0.0) in fc.commands, 2.0)
+                assert until(lambda: fc.intervals_us.get(30) == 20000, 0.2), fc.intervals_us
+                n = len(states)
+                assert until(lambda: len(states) >= n + 50, 3.0)
+                imu_1 = fc.sent["HIGHRES_IMU"]
+
+                def imu_got() -> int:
+                    return sum(d[7:10] == bytes([105, 0, 0]) for d in station.got[got_0:])
+
+                # every IMU frame written meanwhile reached the station, one datagram each
+                assert until(lambda: imu_got() >= imu_1 - imu_0, 1.0), (imu_got(), imu_1 - imu_0)
+                assert imu_1 - imu_0 >= 50
+            finally:
+                station.close()
+                if stranger is not None:
+                    stranger.close()
+    # every state after the stranger's command pairs its IMU with a fresh attitude
+    assert all(_fresh_attitude(p) for _, p in states[n:]), [
+        UavState.decode(p).t_fc_attitude_ns for _, p in states[n:]
+    ]
+
+
+def test_a_close_while_the_loop_waits_ends_its_step_cleanly(monkeypatch) -> None:
+    """close() (SIGTERM, the end of a test) clears the connection while the loop waits
+    in select: the step's end then sent what the core asked for on None, an
+    AttributeError that run() does not catch (a traceback at shutdown)."""
+    from liveris.kernel.options import BusOptions
+    from services.mav_ingest import service
+
+    with FakeFlightController(script) as fc:
+        svc = MavIngestService(IngestConfig(device=fc.device), BusOptions())
+        assert svc._open_conn()
+
+        def closing_select(*args: object) -> tuple[list, list, list]:
+            svc._close_conn()
+            return [], [], []
+
+        # the service's own select only: the fake's threads wait in select too
+        monkeypatch.setattr(service, "select", SimpleNamespace(select=closing_select))
+        with contextlib.suppress(OSError, ValueError, TypeError):  # run() takes these
+            svc._step()
+        svc.close()
