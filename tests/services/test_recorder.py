@@ -668,8 +668,8 @@ def test_settings_are_taken_from_the_services_own_key_and_bounded(
     assert set(names) <= {f"s{k:02d}" for k in range(many + 8)}
     assert all(r["host"] == "here" and len(r["zenoh_id"]) >= 16 for _, r in records)
     refused = [r.getMessage() for r in caplog.records if "settings refused" in r.getMessage()]
-    assert len(refused) == 3, refused  # once per reason
-    assert "liveris/status/evil: not the status of the service it names" in refused[0]
+    assert len(refused) == 3, refused  # once per reason, in the order the answers came
+    assert any("liveris/status/evil: not the status of the service it names" in r for r in refused)
 
 
 def test_a_restarted_service_with_other_settings_is_recorded_again_up_to_a_bound(
