@@ -8,6 +8,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import re
 import socket
 import struct
 import time
@@ -19,6 +20,7 @@ from typing import Any
 SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
 OP_TEXT, OP_BINARY, OP_CLOSE, OP_PING = 0x1, 0x2, 0x8, 0x9
 MESSAGE_DATA = 0x01  # the server's binary opcode for a message on a subscription
+UNKNOWN_CHANNEL = re.compile(r"Unknown channel ID: (\d+)")  # foxglove-sdk's status text
 
 
 @dataclass(frozen=True, slots=True)
@@ -29,8 +31,24 @@ class MessageData:
 
 
 class FoxgloveClient:
-    def __init__(self, host: str, port: int, timeout_s: float = 5.0) -> None:
-        self.sock = socket.create_connection((host, port), timeout=timeout_s)
+    """``rcvbuf_bytes``: the socket's receive buffer, set before it connects, so that a
+    client that stops reading is soon behind (after the connection the system has
+    offered the server a larger window already)."""
+
+    def __init__(
+        self, host: str, port: int, timeout_s: float = 5.0, rcvbuf_bytes: int | None = None
+    ) -> None:
+        if rcvbuf_bytes is None:
+            self.sock = socket.create_connection((host, port), timeout=timeout_s)
+        else:
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
+            self.sock.settimeout(timeout_s)
+            try:
+                self.sock.connect((host, port))
+            except OSError:
+                self.sock.close()
+                raise
         key = base64.b64encode(os.urandom(16)).decode()
         self.sock.sendall(
             (
@@ -59,6 +77,8 @@ class FoxgloveClient:
         )
         self.channels: dict[int, dict[str, Any]] = {}  # advertised, by channel id
         self._next_sub = 1  # subscription ids are the client's, unique per connection
+        self._pending = bytearray()  # read, not yet a whole frame
+        self._subscriptions: dict[int, int] = {}  # subscription id -> channel id
 
     def close(self) -> None:
         self.sock.close()
@@ -69,33 +89,44 @@ class FoxgloveClient:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _read(self, n: int) -> bytes:
-        out = b""
-        while len(out) < n:
-            chunk = self.sock.recv(n - len(out))
+    def _fill(self, n: int) -> None:
+        """At least n bytes in the pending buffer (a timeout leaves what came in it)."""
+        while len(self._pending) < n:
+            chunk = self.sock.recv(max(1 << 16, n - len(self._pending)))
             if not chunk:
                 raise ConnectionError("closed by the server")
-            out += chunk
-        return out
+            self._pending += chunk
 
     def _frame(self) -> tuple[int, bytes]:
-        """One whole message: (opcode, payload), continuation frames joined."""
-        opcode, data = -1, b""
+        """One whole message: (opcode, payload), continuation frames joined. Taken from
+        the pending bytes only once whole: a deadline that falls inside a frame loses
+        nothing, the next call reads it from its start."""
+        buf, pos, opcode, data = self._pending, 0, -1, b""
         while True:
-            b0, b1 = self._read(2)
+            self._fill(pos + 2)
+            b0, b1 = buf[pos], buf[pos + 1]
+            pos += 2
             n = b1 & 0x7F
-            if n == 126:
-                (n,) = struct.unpack(">H", self._read(2))
-            elif n == 127:
-                (n,) = struct.unpack(">Q", self._read(8))
-            mask = self._read(4) if b1 & 0x80 else b""
-            body = self._read(n)
+            if n in (126, 127):
+                size = 2 if n == 126 else 8
+                self._fill(pos + size)
+                n = int.from_bytes(buf[pos : pos + size], "big")
+                pos += size
+            mask = b""
+            if b1 & 0x80:
+                self._fill(pos + 4)
+                mask = bytes(buf[pos : pos + 4])
+                pos += 4
+            self._fill(pos + n)
+            body = bytes(buf[pos : pos + n])
+            pos += n
             if mask:
                 body = bytes(c ^ mask[i % 4] for i, c in enumerate(body))
             if b0 & 0x0F:
                 opcode = b0 & 0x0F
             data += body
             if b0 & 0x80:
+                del buf[:pos]
                 return opcode, data
 
     def send_json(self, obj: dict[str, Any]) -> None:
@@ -123,6 +154,9 @@ class FoxgloveClient:
                 op = json.loads(data)
                 if op.get("op") == "advertise":
                     self.channels.update({c["id"]: c for c in op["channels"]})
+                unknown = UNKNOWN_CHANNEL.fullmatch(str(op.get("message", "")))
+                if op.get("op") == "status" and unknown:
+                    self._subscribe_again(int(unknown[1]))
                 return op
             if opcode == OP_BINARY and data[0] == MESSAGE_DATA:
                 sub_id, t_ns = struct.unpack_from("<IQ", data, 1)
@@ -138,12 +172,24 @@ class FoxgloveClient:
         """Subscribe to advertised topics; returns subscription id -> topic."""
         subs = {self._next_sub + i: t for i, t in enumerate(topics)}
         self._next_sub += len(topics)
+        wanted = {i: self.channel_of(t)["id"] for i, t in subs.items()}
+        self._subscriptions.update(wanted)
+        self._send_subscribe(wanted)
+        return subs
+
+    def _send_subscribe(self, subs: dict[int, int]) -> None:
         self.send_json(
             {
                 "op": "subscribe",
-                "subscriptions": [
-                    {"id": i, "channelId": self.channel_of(t)["id"]} for i, t in subs.items()
-                ],
+                "subscriptions": [{"id": i, "channelId": c} for i, c in subs.items()],
             }
         )
-        return subs
+
+    def _subscribe_again(self, channel_id: int) -> None:
+        """foxglove-sdk 0.30 queues a channel's advertisement to a client before it
+        records the channel as the client's: a subscription that comes in between is
+        answered "Unknown channel ID" and dropped (a flake of these tests, 1 in 8 runs
+        of one). The channel was advertised, so it is asked for again."""
+        again = {i: c for i, c in self._subscriptions.items() if c == channel_id}
+        if again and channel_id in self.channels:
+            self._send_subscribe(again)
