@@ -65,6 +65,9 @@ TRUTH_KEPT_NS = 1_000_000_000  # predictions older than the truth kept are dropp
 MAX_TRUTH_KEPT = 1024  # and at most this many captures (1 s of a 1 kHz capture)
 NEW_TIMELINE_NS = 1_000_000_000  # a time this far behind the last starts afresh
 MAX_PENDING_PREDICTIONS = 1000
+# foxglove-sdk's log lines of one kind: the first few, then a count a period
+LOG_BURST = 5
+LOG_PERIOD_S = 10.0
 # foxglove.Log levels (LogLevel enum)
 LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "critical": 5}
 
@@ -633,4 +636,65 @@ class Painter:
             pos, att = truth_at(a, b, t)
             out.append(Drawn(TOPIC_PRED_ERROR, pred_error_entry(pose, pos, att), t))
         self._pending = waiting
+        return out
+
+
+# --- log lines of a flood: the first few, then a count -------------------------------
+class Suppressed(NamedTuple):
+    kind: Any
+    count: int  # lines of this kind not logged over the period
+    example: str  # the first of them
+    period_ns: int
+
+
+class LineThrottle:
+    """Lines by kind: the first ``burst`` of a kind pass; while more keep coming, only
+    their count, once a period (``due``). A whole period without one gives the kind its
+    ``burst`` again. At most ``max_kinds`` kinds are told apart (the rest share one), so
+    a flood of ever-new texts cannot grow it. Pure: fed ``now_ns``; not thread-safe."""
+
+    OTHER = "other"
+
+    def __init__(self, burst: int, period_ns: int, max_kinds: int = 64) -> None:
+        if burst < 1 or period_ns <= 0 or max_kinds < 1:
+            raise ValueError("burst and max_kinds must be >= 1, period_ns > 0")
+        self.burst = burst
+        self.period_ns = period_ns
+        self.max_kinds = max_kinds
+        self.suppressed_total = 0
+        # kind -> [period start, passed, suppressed in this period, first of them]
+        self._kinds: dict[Any, list[Any]] = {}
+
+    def admit(self, kind: Any, text: str, now_ns: int) -> bool:
+        """Whether this line is to be logged; if not, it is counted."""
+        state = self._kinds.get(kind)
+        if state is None:
+            if len(self._kinds) >= self.max_kinds:
+                kind = self.OTHER
+                state = self._kinds.get(kind)
+            if state is None:
+                state = self._kinds[kind] = [now_ns, 0, 0, ""]
+        if state[2] == 0 and now_ns - state[0] >= self.period_ns:
+            state[:] = [now_ns, 0, 0, ""]  # a quiet period since: its burst again
+        if state[1] < self.burst:
+            state[1] += 1
+            return True
+        if state[2] == 0:
+            state[3] = text
+        state[2] += 1
+        self.suppressed_total += 1
+        return False
+
+    def due(self, now_ns: int) -> list[Suppressed]:
+        """The counts of the periods that ended by now_ns with lines not logged."""
+        out = []
+        for kind, state in list(self._kinds.items()):
+            start, _passed, n, example = state
+            if now_ns - start < self.period_ns:
+                continue
+            if n:
+                out.append(Suppressed(kind, n, example, now_ns - start))
+                self._kinds[kind] = [now_ns, self.burst, 0, ""]  # still flooding: counts only
+            else:
+                del self._kinds[kind]  # a quiet period: its burst again
         return out

@@ -8,13 +8,17 @@ error, the latency and every service's status numbers. All are JSON-encoded chan
 Foxglove takes its well-known schemas by name in JSON as in protobuf.
 
 Samples are handled in zenoh's thread: a foxglove log only queues the message for each
-client (a slow client loses its oldest data, never blocks the bus). The loop redraws
-what the scene throttle held back and asks for the status once a period.
+client (a slow client loses its oldest data, never blocks the bus). The SDK's own log
+lines are thinned (``sdk_log``): a client can make it log one per frame it sends. The
+loop redraws what the scene throttle held back, says what the log throttle held back,
+and asks for the status once a period.
 """
 
 from __future__ import annotations
 
+import functools
 import json
+import logging
 import threading
 import time
 from typing import TYPE_CHECKING, Any
@@ -31,7 +35,7 @@ from schemas import keys
 from schemas.base import SchemaError
 from schemas.messages import LogRecord
 from services.view import core
-from services.view.core import Drawn, Painter, ViewConfig
+from services.view.core import Drawn, LineThrottle, Painter, Suppressed, ViewConfig
 
 if TYPE_CHECKING:
     import foxglove
@@ -42,6 +46,7 @@ STATUS_TIMEOUT_S = 2.0  # for the status answers: a loaded service answers late,
 LIVERIS_PREFIX = keys.ALIVE_PREFIX.split("/")[0] + "/"  # liveris/alive, status, log
 MAX_CHANNELS = 256  # a flood of new keys must not grow the server without bound
 MAX_OTHER_PAYLOAD_BYTES = 1 << 20
+SDK_LOGGER = "foxglove"  # foxglove-sdk's log lines come from loggers under it (pyo3-log)
 
 
 def _foxglove() -> Any:
@@ -65,6 +70,40 @@ def _serve_failure(host: str, port: int, text: str) -> str:
     else:
         return f"--host {host} --port {port}: cannot serve Foxglove: {one_line(text)}"
     return f"{flag} {value}: cannot serve Foxglove on {host}:{port}: {reason}"
+
+
+class SdkLog(logging.Handler):
+    """foxglove-sdk's log lines, thinned: per logger and level the first few, then a
+    count every period (core.LineThrottle), said by the view's loop (``due``). The SDK
+    logs an ERROR line for each bad frame a client sends (thousands a second from one
+    client), and under ``liveris up`` the log lives on the recordings' disk."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.throttle = LineThrottle(core.LOG_BURST, int(core.LOG_PERIOD_S * 1e9))
+
+    def emit(self, record: logging.LogRecord) -> None:  # under self.lock (Handler.handle)
+        try:
+            text = record.getMessage()
+        except Exception:  # a bad format string is logging's to report, not ours
+            text = str(record.msg)
+        if self.throttle.admit((record.name, record.levelno), text, time.monotonic_ns()):
+            logging.getLogger().handle(record)  # on to the root's handlers, as before
+
+    def due(self) -> list[Suppressed]:
+        with self.lock:
+            return self.throttle.due(time.monotonic_ns())
+
+
+@functools.cache
+def sdk_log() -> SdkLog:
+    """The one SdkLog of the process, between the SDK's loggers and the root's
+    handlers (a logger's filter would not see its children's lines)."""
+    handler = SdkLog()
+    sdk = logging.getLogger(SDK_LOGGER)
+    sdk.addHandler(handler)
+    sdk.propagate = False
+    return handler
 
 
 def _json_object(payload: bytes) -> bool:
@@ -108,6 +147,8 @@ class ViewService(Service):
         self._server: Any = None
         self._channels: dict[str, Any] = {}
         self._message_clock: tuple[int, int] | None = None  # (its time, monotonic ns)
+        self._sdk_log = sdk_log()
+        self.add_status(lambda: {"sdk_log_suppressed": self._sdk_log.throttle.suppressed_total})
         self.show_settings(config)
 
     @property
@@ -216,8 +257,24 @@ class ViewService(Service):
         tick_s = min(STOP_POLL_S, 1.0 / self.config.max_scene_hz)
         while not self.stop.wait(tick_s):
             self._locked(self._flush)
+            self._say_suppressed()
         if poller is not None:
             poller.join(timeout=STATUS_TIMEOUT_S + 1)
+
+    def _say_suppressed(self) -> None:
+        """The counts of the SDK's log lines the throttle held back, once a period each."""
+        for s in self._sdk_log.due():
+            name, level = s.kind if isinstance(s.kind, tuple) else ("foxglove", logging.WARNING)
+            log.log(
+                max(level, logging.INFO),
+                "%s: foxglove-sdk: %d more %s lines of %s in %.0f s, not logged; the first: %s",
+                self.name,
+                s.count,
+                logging.getLevelName(level),
+                name,
+                s.period_ns / 1e9,
+                s.example[:200],
+            )
 
     def _flush(self) -> None:
         """What the throttle held, on the messages' own clock: the last message's time

@@ -365,3 +365,33 @@ def test_one_message_stamped_in_the_future_does_not_freeze_the_drawing() -> None
     p.take(predicted(1005 * MS, (0.0, 0.03, 2.0)), 0)
     (err,) = errors(p.take(captured(1010 * MS, (0.0, 0.0, 2.0)), 0))
     assert err["position_error_cm"] == pytest.approx(3.0)
+
+
+S = 1_000_000_000
+
+
+def test_a_flood_of_lines_passes_a_few_then_a_count_a_period() -> None:
+    t = core.LineThrottle(burst=3, period_ns=10 * S)
+    passed = [t.admit("a", f"line {i}", i * S // 100) for i in range(100)]  # 100 in 1 s
+    assert passed == [True] * 3 + [False] * 97
+    assert t.due(9 * S) == []  # the period is not over
+    assert t.due(10 * S) == [core.Suppressed("a", 97, "line 3", 10 * S)]
+    # still coming: no new burst, only the count of the next period
+    assert not any(t.admit("a", f"late {i}", 11 * S + i) for i in range(5))
+    assert t.due(20 * S) == [core.Suppressed("a", 5, "late 0", 10 * S)]
+    assert t.due(30 * S) == []  # a quiet period...
+    assert t.admit("a", "again", 31 * S)  # ...and it has its burst again
+    assert t.suppressed_total == 102
+
+
+def test_a_quiet_kind_gets_its_burst_back_without_a_due() -> None:
+    t = core.LineThrottle(burst=1, period_ns=10 * S)
+    assert t.admit("a", "x", 0) and t.admit("a", "y", 10 * S)
+
+
+def test_kinds_past_the_limit_share_one() -> None:
+    t = core.LineThrottle(burst=1, period_ns=10 * S, max_kinds=2)
+    assert t.admit("a", "", 0) and t.admit("b", "", 0)
+    assert t.admit("c", "", 0)  # the first of the shared kind
+    assert not t.admit("d", "d1", 0)  # shares c's burst
+    assert t.due(10 * S) == [core.Suppressed(core.LineThrottle.OTHER, 1, "d1", 10 * S)]

@@ -4,9 +4,13 @@ uav/state, ris/pose_pred and ris/applied."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import math
+import re
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -19,8 +23,8 @@ from schemas import keys
 from schemas.messages import LogRecord, McsPose, RisApplied, RisPose, UavState, bits_to_hex
 from services.recorder.replay import ReplayService, ReplaySettings
 from services.view import core
-from services.view.core import TOPIC_LINK, TOPIC_RIS, TOPIC_TRANSFORMS
-from services.view.service import ViewService
+from services.view.core import TOPIC_LINK, TOPIC_RIS, TOPIC_TRANSFORMS, LineThrottle
+from services.view.service import ViewService, sdk_log
 from tests.support import Bus, free_port, running, until
 from tests.support.foxglove_ws import FoxgloveClient, MessageData
 from tests.support.recordings import LAST_BITS, N_STATES, drawn_flight
@@ -389,3 +393,57 @@ def test_a_log_line_under_another_service_s_name_is_refused(bus: Bus) -> None:
         assert ("predictor", "late") in names
         assert not any(name == "ris-driver" for name, _ in names), names
         assert view.status()["malformed"] >= 1
+
+
+@contextlib.contextmanager
+def logged() -> Iterator[list[logging.LogRecord]]:
+    """The records the root logger's handlers are given: what the log shows (pytest's
+    caplog also listens on loggers that do not propagate, so it sees more)."""
+    records: list[logging.LogRecord] = []
+
+    class Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(record)
+
+    root, handler = logging.getLogger(), Collect(logging.INFO)
+    level = root.level
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    try:
+        yield records
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(level)
+
+
+TOLD = re.compile(r"foxglove-sdk: (\d+) more ERROR lines of foxglove\.websocket\.connected_client ")
+
+
+def test_a_client_s_bad_frames_are_logged_a_few_then_counted(
+    bus: Bus, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """foxglove-sdk logs an ERROR line for each frame it cannot parse (connected_client's
+    "Invalid message from ..."): 500 frames were 500 lines. Now the first few, then
+    how many more, once a period (0.2 s here, to be quick). Fewer than the SDK's 1024:
+    it answers each with a status, and closes a client with 1024 unsent."""
+    n, burst = 500, core.LOG_BURST
+    monkeypatch.setattr(sdk_log(), "throttle", LineThrottle(burst, period_ns=200_000_000))
+
+    port = free_port()
+    view = ViewService(core.ViewConfig(port=port, status_period_s=0), bus.options)
+    with logged() as records, running(view), FoxgloveClient("127.0.0.1", port) as client:
+
+        def told() -> int:
+            return sum(int(m[1]) for r in list(records) if (m := TOLD.search(r.getMessage())))
+
+        for i in range(n):
+            client.send_json({"op": "no such op", "i": i})
+        until(lambda: told() >= n - burst, DEADLINE_S)
+    lines = [
+        r.getMessage()
+        for r in records
+        if r.name == "foxglove.websocket.connected_client" and r.levelno == logging.ERROR
+    ]
+    assert len(lines) == burst, len(lines)
+    assert all(line.startswith("Invalid message from 127.0.0.1:") for line in lines)
+    assert told() == n - burst
