@@ -65,7 +65,13 @@ TRUTH_KEPT_NS = 1_000_000_000  # predictions older than the truth kept are dropp
 MAX_TRUTH_KEPT = 1024  # and at most this many captures (1 s of a 1 kHz capture)
 NEW_TIMELINE_NS = 1_000_000_000  # a time this far behind the last starts afresh
 MAX_PENDING_PREDICTIONS = 1000
-# foxglove-sdk's log lines of one kind: the first few, then a count a period
+# The clients' limits (ViewConfig): a few people watch a flight; a client that falls
+# 16 MiB behind is 30 s of everything a flight draws (~0.5 MB/s, the RIS scene most).
+MAX_CLIENTS = 8
+MAX_CLIENTS_LIMIT = 1024  # each client is two sockets of the view's
+MAX_CLIENT_BACKLOG_MIB = 16
+MAX_MESSAGE_KIB = 1024
+# Log lines of one kind (the SDK's, the gate's): the first few, then a count a period
 LOG_BURST = 5
 LOG_PERIOD_S = 10.0
 # foxglove.Log levels (LogLevel enum)
@@ -96,6 +102,19 @@ class ViewConfig:
     status_period_s: float = setting(
         1.0, help="how often the services' status is asked for the plots (0: never)"
     )
+    # What the view may hold for its clients (docs/foxglove.md, "Memory"): at most
+    # max_clients x max_client_backlog_mib, whatever the clients and the bus do.
+    max_clients: int = setting(
+        MAX_CLIENTS, help="most Foxglove clients at once; one more is refused (HTTP 503)"
+    )
+    max_client_backlog_mib: int = setting(
+        MAX_CLIENT_BACKLOG_MIB,
+        help="most a client may fall behind (MiB sent to it, not yet read); past it, "
+        "it is disconnected",
+    )
+    max_message_kib: int = setting(
+        MAX_MESSAGE_KIB, help="largest bus message shown (KiB); a larger one is counted, not sent"
+    )
     ris: RisSettings = table("ris", RisSettings)
 
     def __post_init__(self) -> None:
@@ -109,6 +128,28 @@ class ViewConfig:
             raise ValueError(
                 f"status_period_s: must be 0 or in 0.1..3600, got {self.status_period_s:g}"
             )
+        if not (1 <= self.max_clients <= MAX_CLIENTS_LIMIT):
+            raise ValueError(
+                f"max_clients: must be in 1..{MAX_CLIENTS_LIMIT}, got {self.max_clients}"
+            )
+        if not (1 <= self.max_client_backlog_mib <= 4096):
+            raise ValueError(
+                f"max_client_backlog_mib: must be in 1..4096, got {self.max_client_backlog_mib}"
+            )
+        # A message must fit in a client's backlog, or every client would be dropped by it.
+        if not (1 <= self.max_message_kib <= self.max_client_backlog_mib * 1024):
+            raise ValueError(
+                f"max_message_kib: must be in 1..{self.max_client_backlog_mib * 1024} (the "
+                f"client backlog), got {self.max_message_kib}"
+            )
+
+    @property
+    def max_client_backlog_bytes(self) -> int:
+        return self.max_client_backlog_mib << 20
+
+    @property
+    def max_message_bytes(self) -> int:
+        return self.max_message_kib << 10
 
 
 stamp = stamp_of  # the bus's own {sec, nsec} (schemas/base.py)

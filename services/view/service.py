@@ -8,10 +8,12 @@ error, the latency and every service's status numbers. All are JSON-encoded chan
 Foxglove takes its well-known schemas by name in JSON as in protobuf.
 
 Samples are handled in zenoh's thread: a foxglove log only queues the message for each
-client (a slow client loses its oldest data, never blocks the bus). The SDK's own log
-lines are thinned (``sdk_log``): a client can make it log one per frame it sends. The
-loop redraws what the scene throttle held back, says what the log throttle held back,
-and asks for the status once a period.
+client, never blocks the bus. The clients connect through the gate (gate.py), which
+bounds them in number and in the bytes each may fall behind, and closes a client past
+that; the SDK's server listens on loopback behind it. The SDK's own log lines are
+thinned (``sdk_log``): a client can make it log one per frame it sends. The loop
+redraws what the scene throttle held back, says what the log throttles held back, and
+asks for the status once a period.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import socket
 import threading
 import time
 from typing import TYPE_CHECKING, Any
@@ -36,6 +39,7 @@ from schemas.base import SchemaError
 from schemas.messages import LogRecord
 from services.view import core
 from services.view.core import Drawn, LineThrottle, Painter, Suppressed, ViewConfig
+from services.view.gate import CONNECTED, LEFT, Gate
 
 if TYPE_CHECKING:
     import foxglove
@@ -45,7 +49,7 @@ STOP_POLL_S = 0.5
 STATUS_TIMEOUT_S = 2.0  # for the status answers: a loaded service answers late, not never
 LIVERIS_PREFIX = keys.ALIVE_PREFIX.split("/")[0] + "/"  # liveris/alive, status, log
 MAX_CHANNELS = 256  # a flood of new keys must not grow the server without bound
-MAX_OTHER_PAYLOAD_BYTES = 1 << 20
+SDK_HOST = "127.0.0.1"  # the SDK's server, behind the gate
 SDK_LOGGER = "foxglove"  # foxglove-sdk's log lines come from loggers under it (pyo3-log)
 
 
@@ -70,6 +74,29 @@ def _serve_failure(host: str, port: int, text: str) -> str:
     else:
         return f"--host {host} --port {port}: cannot serve Foxglove: {one_line(text)}"
     return f"{flag} {value}: cannot serve Foxglove on {host}:{port}: {reason}"
+
+
+def _listen(host: str, port: int) -> socket.socket:
+    """The socket the clients connect to, or the reason there is none, naming the flag."""
+    try:
+        family, _, _, _, address = socket.getaddrinfo(
+            host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+        )[0]
+    except (socket.gaierror, UnicodeError) as exc:
+        raise UsageError(
+            _serve_failure(host, port, f"failed to lookup address information: {exc}")
+        ) from None
+    try:
+        return socket.create_server(address, family=family, backlog=128)
+    except OSError as exc:
+        raise UsageError(
+            _serve_failure(host, port, f"{exc.strerror or exc} (os error {exc.errno})")
+        ) from None
+
+
+def _client_level(kind: str) -> int:
+    """Clients come and go (info); one dropped or refused is a warning, on the bus too."""
+    return logging.INFO if kind in (CONNECTED, LEFT) else logging.WARNING
 
 
 class SdkLog(logging.Handler):
@@ -107,10 +134,8 @@ def sdk_log() -> SdkLog:
 
 
 def _json_object(payload: bytes) -> bool:
-    """A JSON object a browser parses as it is: no NaN or Infinity (Python's extension),
-    at most MAX_OTHER_PAYLOAD_BYTES. Text (ris/mode) is for zenoh's tools."""
-    if len(payload) > MAX_OTHER_PAYLOAD_BYTES:
-        return False
+    """A JSON object a browser parses as it is: no NaN or Infinity (Python's extension).
+    Text (ris/mode) is for zenoh's tools."""
     try:
         return isinstance(json.loads(payload, parse_constant=_no_constant), dict)
     except (ValueError, RecursionError):  # not JSON, not UTF-8, nested past the limit
@@ -145,18 +170,44 @@ class ViewService(Service):
         self._state_lock = threading.Lock()  # the handlers' and the loop's (painter, channels)
         self._context = _foxglove().Context()  # its own: two views in one process stay apart
         self._server: Any = None
+        self._gate: Gate | None = None
         self._channels: dict[str, Any] = {}
         self._message_clock: tuple[int, int] | None = None  # (its time, monotonic ns)
+        self.too_large = 0  # bus messages over max_message_kib, not sent
         self._sdk_log = sdk_log()
-        self.add_status(lambda: {"sdk_log_suppressed": self._sdk_log.throttle.suppressed_total})
+        # the gate's lines of clients come, go, dropped, refused: a reconnecting client
+        # must not flood the log either
+        self._client_lines = LineThrottle(core.LOG_BURST, int(core.LOG_PERIOD_S * 1e9))
+        self._client_lines_lock = threading.Lock()
+        self.add_status(self._clients_status)
         self.show_settings(config)
 
     @property
     def port(self) -> int:
-        """The port the server listens on (the one asked for, or the free one taken)."""
-        if self._server is None:
+        """The port the clients connect to (the one asked for, or the free one taken)."""
+        if self._gate is None:
             raise RuntimeError(f"{self.name}: server is not running")
-        return int(self._server.port)
+        return self._gate.port
+
+    def _clients_status(self) -> dict[str, Any]:
+        gate = self._gate
+        return {
+            "clients": gate.clients if gate else 0,
+            "clients_refused": gate.refused if gate else 0,
+            "clients_dropped": gate.dropped if gate else 0,
+            "client_backlog_bytes": gate.backlog_bytes() if gate else 0,
+            "client_backlog_peak_bytes": gate.peak_backlog_bytes if gate else 0,
+            "too_large": self.too_large,
+            "sdk_log_suppressed": self._sdk_log.throttle.suppressed_total,
+        }
+
+    def _client_event(self, kind: str, peer: str, text: str) -> None:
+        """What the gate saw of a client (its thread): logged, thinned."""
+        line = f"{self.name}: Foxglove client {peer} {text}"
+        with self._client_lines_lock:
+            logged = self._client_lines.admit(kind, line, time.monotonic_ns())
+        if logged:
+            log.log(_client_level(kind), "%s", line)
 
     def _channel_for(self, topic: str) -> Any:
         """The channel of a topic, advertised the first time it has something; None past
@@ -177,16 +228,34 @@ class ViewService(Service):
         # The fixed ones from the start, so that a client sees them before data comes.
         for topic in (*keys.MESSAGE_OF_KEY, *core.DRAWN):
             self._channel_for(topic)
+        cfg = self.config
+        listener = _listen(cfg.host, cfg.port)
         try:
             self._server = _foxglove().start_server(
                 name=f"liveris {self.bus.namespace or ''}".strip(),
-                host=self.config.host,
-                port=self.config.port,
+                host=SDK_HOST,
+                port=0,
                 context=self._context,
             )
-        except Exception as exc:  # the SDK's own error: a port taken, an address not ours
-            raise UsageError(_serve_failure(self.config.host, self.config.port, str(exc))) from None
-        log.info("%s: Foxglove WebSocket on ws://%s:%d", self.name, self.config.host, self.port)
+        except Exception as exc:  # the SDK's own error: no loopback, no free port
+            listener.close()
+            raise UsageError(f"cannot start the Foxglove server: {one_line(str(exc))}") from None
+        self._gate = Gate(
+            listener,
+            (SDK_HOST, int(self._server.port)),
+            max_clients=cfg.max_clients,
+            max_backlog_bytes=cfg.max_client_backlog_bytes,
+            report=self._client_event,
+        )
+        self._gate.start()
+        log.info(
+            "%s: Foxglove WebSocket on ws://%s:%d (at most %d clients, each at most %d MiB behind)",
+            self.name,
+            cfg.host,
+            self.port,
+            cfg.max_clients,
+            cfg.max_client_backlog_mib,
+        )
         try:
             super().open()
         except BaseException:
@@ -216,6 +285,8 @@ class ViewService(Service):
             return
         if key.startswith(LIVERIS_PREFIX):
             return  # the services' liveliness and status
+        if not self._small(key, item.payload):
+            return
         if not _json_object(item.payload):
             return  # Foxglove takes JSON (each sample: a key carries what it likes)
         channel = self._channels.get(key)
@@ -228,12 +299,23 @@ class ViewService(Service):
             )
         channel.log(item.payload, log_time=item.t_rx_ns)
 
+    def _small(self, key: str, payload: bytes) -> bool:
+        """Whether a message is small enough to send: a larger one is counted."""
+        if len(payload) <= self.config.max_message_bytes:
+            return True
+        self.too_large += 1
+        self.refused(
+            f"{key}: {len(payload)} bytes, more than --max-message-kib "
+            f"{self.config.max_message_kib}: not shown"
+        )
+        return False
+
     def _on_message(self, item: Received) -> None:
         t_ns = core.own_time_ns(item.msg) or item.t_rx_ns
         self._message_clock = (t_ns, time.monotonic_ns())
         raw = self._channel_for(item.key)
-        if raw is not None:
-            raw.log(item.payload, log_time=t_ns)
+        if raw is not None and self._small(item.key, item.payload):
+            raw.log(item.payload, log_time=t_ns)  # drawn all the same: what it draws is small
         refused = self.painter.refused
         self._send(self.painter.take(item.msg, t_ns))
         if self.painter.refused != refused:
@@ -262,7 +344,7 @@ class ViewService(Service):
             poller.join(timeout=STATUS_TIMEOUT_S + 1)
 
     def _say_suppressed(self) -> None:
-        """The counts of the SDK's log lines the throttle held back, once a period each."""
+        """The counts of the log lines the throttles held back, once a period each."""
         for s in self._sdk_log.due():
             name, level = s.kind if isinstance(s.kind, tuple) else ("foxglove", logging.WARNING)
             log.log(
@@ -274,6 +356,18 @@ class ViewService(Service):
                 name,
                 s.period_ns / 1e9,
                 s.example[:200],
+            )
+        with self._client_lines_lock:
+            due = self._client_lines.due(time.monotonic_ns())
+        for s in due:
+            log.log(
+                _client_level(s.kind),
+                "%s: %d more lines of Foxglove clients %s in %.0f s, not logged; the first: %s",
+                self.name,
+                s.count,
+                s.kind,
+                s.period_ns / 1e9,
+                s.example.removeprefix(f"{self.name}: ")[:200],
             )
 
     def _flush(self) -> None:
@@ -317,6 +411,9 @@ class ViewService(Service):
         self.serialised(self._state_lock).run(fn)
 
     def _stop_server(self) -> None:
+        gate, self._gate = self._gate, None
+        if gate is not None:
+            gate.stop()
         server, self._server = self._server, None
         if server is not None:
             server.stop()

@@ -395,3 +395,14 @@ def test_kinds_past_the_limit_share_one() -> None:
     assert t.admit("c", "", 0)  # the first of the shared kind
     assert not t.admit("d", "d1", 0)  # shares c's burst
     assert t.due(10 * S) == [core.Suppressed(core.LineThrottle.OTHER, 1, "d1", 10 * S)]
+
+
+def test_the_clients_limits_are_checked() -> None:
+    with pytest.raises(ValueError, match="max_clients"):
+        core.ViewConfig(max_clients=0)
+    with pytest.raises(ValueError, match="max_client_backlog_mib"):
+        core.ViewConfig(max_client_backlog_mib=0)
+    with pytest.raises(ValueError, match="max_message_kib: must be in 1..2048"):
+        core.ViewConfig(max_client_backlog_mib=2, max_message_kib=2049)
+    cfg = core.ViewConfig(max_client_backlog_mib=2, max_message_kib=2048)
+    assert (cfg.max_client_backlog_bytes, cfg.max_message_bytes) == (2 * 2**20, 2 * 2**20)

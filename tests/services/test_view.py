@@ -9,6 +9,8 @@ import json
 import logging
 import math
 import re
+import socket
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,7 +24,7 @@ from liveris.kernel.service import Service
 from schemas import keys
 from schemas.messages import LogRecord, McsPose, RisApplied, RisPose, UavState, bits_to_hex
 from services.recorder.replay import ReplayService, ReplaySettings
-from services.view import core
+from services.view import core, gate
 from services.view.core import TOPIC_LINK, TOPIC_RIS, TOPIC_TRANSFORMS, LineThrottle
 from services.view.service import ViewService, sdk_log
 from tests.support import Bus, free_port, running, until
@@ -395,6 +397,215 @@ def test_a_log_line_under_another_service_s_name_is_refused(bus: Bus) -> None:
         assert view.status()["malformed"] >= 1
 
 
+# --- the clients' memory and the log (docs/foxglove.md, "Memory") ----------------------
+MIB = 1 << 20
+
+
+def rss_bytes() -> int:
+    """This process's resident memory (Linux /proc): the view runs in it."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise AssertionError("no VmRSS")
+
+
+class PeakRss:
+    """The most resident memory seen while it runs, sampled every millisecond or so."""
+
+    def __init__(self) -> None:
+        self.peak = rss_bytes()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.001):
+            self.peak = max(self.peak, rss_bytes())
+
+    def __enter__(self) -> PeakRss:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def advertised(client: FoxgloveClient, topic: str, deadline: float, again: Any) -> None:
+    """Until the client has been told of the topic's channel (again() makes it)."""
+    while topic not in {c["topic"] for c in client.channels.values()}:
+        again()
+        try:
+            client.receive(min(deadline, time.monotonic() + 0.2))
+        except TimeoutError:
+            assert time.monotonic() < deadline, f"{topic} never advertised"
+
+
+PROBE = "test/probe"
+
+
+def subscribed(clients: list[FoxgloveClient], bus: Bus, topic: str, deadline: float) -> None:
+    """Subscribe each client to the topic and to PROBE, and read until a probe comes: the
+    server has then read its subscriptions (what it sends before is not sent). After
+    that they read no more. PROBE must have been advertised to each (or to another whose
+    channels it has: the ids are the server's)."""
+    subs = [c.subscribe([topic, PROBE]) for c in clients]
+    bus.put(PROBE, b"{}")
+    for client, sub in zip(clients, subs, strict=True):
+        while True:
+            try:
+                m = client.receive(min(deadline, time.monotonic() + 0.05))
+            except TimeoutError:
+                assert time.monotonic() < deadline, "no probe came"
+                bus.put(PROBE, b"{}")  # the last came before the server read the subscription
+                continue
+            if isinstance(m, MessageData) and sub.get(m.subscription_id) == PROBE:
+                break
+
+
+def handed(view: ViewService, bus: Bus) -> None:
+    """Until the view has handed on all that was put before: a liveris message after
+    them, counted (one subscription, taken in order)."""
+    marker = view.status()["messages_in"] + 1
+    bus.put(keys.UAV_STATE, state(time.time_ns()).encode())
+    assert until(lambda: view.status()["messages_in"] >= marker, DEADLINE_S)
+
+
+def blocking_publisher(bus: Bus, key: str) -> zenoh.Publisher:
+    """Every sample reaches the view, however slowly it takes them."""
+    return bus.session.declare_publisher(
+        bus.key(key), congestion_control=zenoh.CongestionControl.BLOCK
+    )
+
+
+def status_of(view: ViewService) -> dict[str, Any]:
+    return view.status()
+
+
+def test_a_client_that_never_reads_is_dropped_and_the_view_s_memory_stays_bounded(
+    bus: Bus,
+) -> None:
+    """A client subscribed to 1 MB messages that reads none: 200 MB are sent to it. The
+    view holds at most its backlog limit (4 MiB) for it, then closes it; before, the
+    SDK queued up to 1024 messages for it, 1 GB."""
+    n, limit_mib = 200, 4
+    port = free_port()
+    cfg = core.ViewConfig(port=port, status_period_s=0, max_client_backlog_mib=limit_mib)
+    big = json.dumps({"blob": "x" * (MIB - 12)}).encode()
+    view = ViewService(cfg, bus.options)
+    with running(view):
+        pub = blocking_publisher(bus, "test/big")
+        client = FoxgloveClient("127.0.0.1", port, rcvbuf_bytes=4096)
+        with client:
+            deadline = time.monotonic() + DEADLINE_S
+            advertised(client, "test/big", deadline, lambda: pub.put(big))
+            advertised(client, PROBE, deadline, lambda: bus.put(PROBE, b"{}"))
+            subscribed([client], bus, "test/big", deadline)
+            before = rss_bytes()
+            with PeakRss() as rss:
+                for _ in range(n):
+                    # each after the last is handed on: else the bus, in this process
+                    # too, holds what the view has not taken yet
+                    pub.put(big)
+                    handed(view, bus)
+                until(lambda: view.status().get("clients_dropped") == 1, DEADLINE_S)
+            st = view.status()
+        pub.undeclare()
+    # Beside the limit: the copies of a message on its way (the bus's, the view's, the
+    # SDK's, the gate's read) and what the allocator keeps of them, 8 to 35 MiB here;
+    # 60 MiB is under a third of what was sent.
+    assert rss.peak - before < limit_mib * MIB + 60 * MIB, f"{(rss.peak - before) / MIB:.0f} MiB"
+    assert st["clients_dropped"] == 1
+    assert st["client_backlog_peak_bytes"] <= limit_mib * MIB
+    assert st["clients"] == 0
+
+
+def test_clients_past_max_clients_are_refused_and_a_place_freed_is_taken(
+    bus: Bus, caplog: pytest.LogCaptureFixture
+) -> None:
+    port = free_port()
+    view = ViewService(core.ViewConfig(port=port, status_period_s=0, max_clients=2), bus.options)
+    with running(view), FoxgloveClient("127.0.0.1", port), FoxgloveClient("127.0.0.1", port):
+        with pytest.raises(ConnectionError, match="503 Service Unavailable"):
+            FoxgloveClient("127.0.0.1", port)
+        refusals = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
+        assert len(refusals) == 1
+        assert refusals[0].startswith("view: Foxglove client 127.0.0.1:")
+        assert refusals[0].endswith("refused: 2 clients already (--max-clients)")
+        st = view.status()
+        assert (st["clients"], st["clients_refused"]) == (2, 1)
+    port = free_port()
+    view = ViewService(core.ViewConfig(port=port, status_period_s=0, max_clients=1), bus.options)
+    with running(view):
+        FoxgloveClient("127.0.0.1", port).close()  # gone: its place is free again
+        assert until(lambda: view.status()["clients"] == 0)
+        with FoxgloveClient("127.0.0.1", port) as client:
+            assert client.subprotocol == "foxglove.sdk.v1"
+        assert view.status()["clients_refused"] == 0
+
+
+def test_a_connection_that_never_asks_loses_its_place(
+    bus: Bus, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A socket that connects and sends nothing would hold one of the max_clients places
+    for good: closed when the server has not answered it (10 s; 0.3 s here)."""
+    monkeypatch.setattr(gate, "HANDSHAKE_TIMEOUT_S", 0.3)
+    port = free_port()
+    view = ViewService(core.ViewConfig(port=port, status_period_s=0, max_clients=1), bus.options)
+    with running(view), socket.create_connection(("127.0.0.1", port)) as silent:
+        assert until(lambda: view.status()["clients"] == 1)
+        silent.settimeout(DEADLINE_S)
+        assert silent.recv(1) == b""  # closed by the view
+        st = view.status()
+        assert (st["clients"], st["clients_dropped"]) == (0, 1)
+        with FoxgloveClient("127.0.0.1", port) as client:
+            assert client.subprotocol == "foxglove.sdk.v1"
+
+
+def test_400_clients_that_leave_give_their_memory_back(bus: Bus) -> None:
+    """400 clients that stop reading, each sent 1 MB more: what the view held for them
+    goes back to the system when they go; before, the process kept much of it."""
+    n_clients, n_blobs, blob_bytes = 400, 64, 16_000
+    held = n_clients * n_blobs * blob_bytes
+    port = free_port()
+    cfg = core.ViewConfig(port=port, status_period_s=0, max_clients=n_clients)
+    blob = json.dumps({"blob": "x" * (blob_bytes - 12)}).encode()
+    view = ViewService(cfg, bus.options)
+    with running(view):
+        pub = blocking_publisher(bus, "test/blob")
+        clients: list[FoxgloveClient] = []
+        try:
+            deadline = time.monotonic() + DEADLINE_S
+            first = FoxgloveClient("127.0.0.1", port)
+            clients.append(first)
+            advertised(first, "test/blob", deadline, lambda: pub.put(blob))
+            advertised(first, PROBE, deadline, lambda: bus.put(PROBE, b"{}"))
+            baseline = rss_bytes()
+            for _ in range(n_clients - 1):
+                c = FoxgloveClient("127.0.0.1", port, rcvbuf_bytes=4096)
+                c.channels.update(first.channels)  # the ids are the server's, one for all
+                clients.append(c)
+            subscribed(clients, bus, "test/blob", deadline)
+            for _ in range(n_blobs):
+                pub.put(blob)
+            # the system holds 0.5 MB of each (its socket buffers), the view the rest
+            assert until(lambda: rss_bytes() - baseline > held // 4, DEADLINE_S), (
+                f"{(rss_bytes() - baseline) / MIB:.0f} MiB held"
+            )
+        finally:
+            for c in clients:
+                c.close()
+            clients.clear()  # and what they read is this process's memory too
+            del first
+        # Of the 390 MiB sent, 150 to 260 MiB stayed before (freed by the SDK, kept by
+        # the allocator); now 35 to 45 (given back 1 s after the last client went)
+        assert until(lambda: rss_bytes() - baseline < held // 5, DEADLINE_S), (
+            f"{(rss_bytes() - baseline) / MIB:.0f} MiB kept after the clients left"
+        )
+        assert until(lambda: view.status()["clients"] == 0)
+        assert view.status()["client_backlog_bytes"] == 0
+        pub.undeclare()
+
+
 @contextlib.contextmanager
 def logged() -> Iterator[list[logging.LogRecord]]:
     """The records the root logger's handlers are given: what the log shows (pytest's
@@ -447,3 +658,23 @@ def test_a_client_s_bad_frames_are_logged_a_few_then_counted(
     assert len(lines) == burst, len(lines)
     assert all(line.startswith("Invalid message from 127.0.0.1:") for line in lines)
     assert told() == n - burst
+
+
+def test_a_message_over_max_message_kib_is_counted_not_sent(bus: Bus) -> None:
+    def sized(n_bytes: int) -> bytes:
+        return b'{"x": "' + b"a" * (n_bytes - 9) + b'"}'  # 9 bytes of JSON around the a's
+
+    port = free_port()
+    cfg = core.ViewConfig(port=port, status_period_s=0, max_message_kib=1)
+    view = ViewService(cfg, bus.options)
+    with running(view), FoxgloveClient("127.0.0.1", port) as client:
+        # one byte over, then one at the limit after it on the same session: in order
+        bus.put("test/large", sized(1025))
+        deadline = time.monotonic() + DEADLINE_S
+        advertised(client, "test/fits", deadline, lambda: bus.put("test/fits", sized(1024)))
+        assert "test/large" not in {c["topic"] for c in client.channels.values()}
+        st = view.status()
+        assert (st["too_large"], st["refused"]) == (1, 1)
+        assert (
+            st["last_error"] == "test/large: 1025 bytes, more than --max-message-kib 1: not shown"
+        )
