@@ -65,6 +65,15 @@ TRUTH_KEPT_NS = 1_000_000_000  # predictions older than the truth kept are dropp
 MAX_TRUTH_KEPT = 1024  # and at most this many captures (1 s of a 1 kHz capture)
 NEW_TIMELINE_NS = 1_000_000_000  # a time this far behind the last starts afresh
 MAX_PENDING_PREDICTIONS = 1000
+# The clients' limits (ViewConfig): a few people watch a flight; a client that falls
+# 16 MiB behind is 30 s of everything a flight draws (~0.5 MB/s, the RIS scene most).
+MAX_CLIENTS = 8
+MAX_CLIENTS_LIMIT = 1024  # each client is two sockets of the view's
+MAX_CLIENT_BACKLOG_MIB = 16
+MAX_MESSAGE_KIB = 1024
+# Log lines of one kind (the SDK's, the gate's): the first few, then a count a period
+LOG_BURST = 5
+LOG_PERIOD_S = 10.0
 # foxglove.Log levels (LogLevel enum)
 LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "critical": 5}
 
@@ -93,6 +102,19 @@ class ViewConfig:
     status_period_s: float = setting(
         1.0, help="how often the services' status is asked for the plots (0: never)"
     )
+    # What the view may hold for its clients (docs/foxglove.md, "Memory"): at most
+    # max_clients x max_client_backlog_mib, whatever the clients and the bus do.
+    max_clients: int = setting(
+        MAX_CLIENTS, help="most Foxglove clients at once; one more is refused (HTTP 503)"
+    )
+    max_client_backlog_mib: int = setting(
+        MAX_CLIENT_BACKLOG_MIB,
+        help="most a client may fall behind (MiB sent to it, not yet read); past it, "
+        "it is disconnected",
+    )
+    max_message_kib: int = setting(
+        MAX_MESSAGE_KIB, help="largest bus message shown (KiB); a larger one is counted, not sent"
+    )
     ris: RisSettings = table("ris", RisSettings)
 
     def __post_init__(self) -> None:
@@ -106,6 +128,28 @@ class ViewConfig:
             raise ValueError(
                 f"status_period_s: must be 0 or in 0.1..3600, got {self.status_period_s:g}"
             )
+        if not (1 <= self.max_clients <= MAX_CLIENTS_LIMIT):
+            raise ValueError(
+                f"max_clients: must be in 1..{MAX_CLIENTS_LIMIT}, got {self.max_clients}"
+            )
+        if not (1 <= self.max_client_backlog_mib <= 4096):
+            raise ValueError(
+                f"max_client_backlog_mib: must be in 1..4096, got {self.max_client_backlog_mib}"
+            )
+        # A message must fit in a client's backlog, or every client would be dropped by it.
+        if not (1 <= self.max_message_kib <= self.max_client_backlog_mib * 1024):
+            raise ValueError(
+                f"max_message_kib: must be in 1..{self.max_client_backlog_mib * 1024} (the "
+                f"client backlog), got {self.max_message_kib}"
+            )
+
+    @property
+    def max_client_backlog_bytes(self) -> int:
+        return self.max_client_backlog_mib << 20
+
+    @property
+    def max_message_bytes(self) -> int:
+        return self.max_message_kib << 10
 
 
 stamp = stamp_of  # the bus's own {sec, nsec} (schemas/base.py)
@@ -633,4 +677,65 @@ class Painter:
             pos, att = truth_at(a, b, t)
             out.append(Drawn(TOPIC_PRED_ERROR, pred_error_entry(pose, pos, att), t))
         self._pending = waiting
+        return out
+
+
+# --- log lines of a flood: the first few, then a count -------------------------------
+class Suppressed(NamedTuple):
+    kind: Any
+    count: int  # lines of this kind not logged over the period
+    example: str  # the first of them
+    period_ns: int
+
+
+class LineThrottle:
+    """Lines by kind: the first ``burst`` of a kind pass; while more keep coming, only
+    their count, once a period (``due``). A whole period without one gives the kind its
+    ``burst`` again. At most ``max_kinds`` kinds are told apart (the rest share one), so
+    a flood of ever-new texts cannot grow it. Pure: fed ``now_ns``; not thread-safe."""
+
+    OTHER = "other"
+
+    def __init__(self, burst: int, period_ns: int, max_kinds: int = 64) -> None:
+        if burst < 1 or period_ns <= 0 or max_kinds < 1:
+            raise ValueError("burst and max_kinds must be >= 1, period_ns > 0")
+        self.burst = burst
+        self.period_ns = period_ns
+        self.max_kinds = max_kinds
+        self.suppressed_total = 0
+        # kind -> [period start, passed, suppressed in this period, first of them]
+        self._kinds: dict[Any, list[Any]] = {}
+
+    def admit(self, kind: Any, text: str, now_ns: int) -> bool:
+        """Whether this line is to be logged; if not, it is counted."""
+        state = self._kinds.get(kind)
+        if state is None:
+            if len(self._kinds) >= self.max_kinds:
+                kind = self.OTHER
+                state = self._kinds.get(kind)
+            if state is None:
+                state = self._kinds[kind] = [now_ns, 0, 0, ""]
+        if state[2] == 0 and now_ns - state[0] >= self.period_ns:
+            state[:] = [now_ns, 0, 0, ""]  # a quiet period since: its burst again
+        if state[1] < self.burst:
+            state[1] += 1
+            return True
+        if state[2] == 0:
+            state[3] = text
+        state[2] += 1
+        self.suppressed_total += 1
+        return False
+
+    def due(self, now_ns: int) -> list[Suppressed]:
+        """The counts of the periods that ended by now_ns with lines not logged."""
+        out = []
+        for kind, state in list(self._kinds.items()):
+            start, _passed, n, example = state
+            if now_ns - start < self.period_ns:
+                continue
+            if n:
+                out.append(Suppressed(kind, n, example, now_ns - start))
+                self._kinds[kind] = [now_ns, self.burst, 0, ""]  # still flooding: counts only
+            else:
+                del self._kinds[kind]  # a quiet period: its burst again
         return out
