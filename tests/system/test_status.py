@@ -408,15 +408,18 @@ def test_echo_goes_on_past_samples_json_cannot_print(
     line on stderr, and echo goes on."""
     flags, options = router
     proc = subprocess.Popen(
-        [*LIVERIS, "echo", "**", *flags, "--count", "5", "--timeout", "30"],
+        [*LIVERIS, "echo", "**", *flags, "--count", "5", "--timeout", "20"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
     deep = "[" * 100000 + "]" * 100000
     with open_session(options) as session:
-        misc = session.declare_publisher(options.key("misc/x"))
-        mode = session.declare_publisher(options.key("ris/mode"))
+        # BLOCK: zenoh's default (DROP) shed the 200 kB sample under load, and the ones
+        # behind it in the full queue: echo saw 2 of 5 (2 runs in 12 beside busy processes)
+        block = zenoh.CongestionControl.BLOCK
+        misc = session.declare_publisher(options.key("misc/x"), congestion_control=block)
+        mode = session.declare_publisher(options.key("ris/mode"), congestion_control=block)
         _matched(misc, proc)
         _matched(mode, proc)
         misc.put(b"NaN")
@@ -425,8 +428,8 @@ def test_echo_goes_on_past_samples_json_cannot_print(
         misc.put(b"\xff\x00\x1b[2J")  # no UTF-8: not printed, not counted
         mode.put(b'{"mode": NaN}')
         misc.put(b'{"a": [1, "\\u001b"]}')
-        out, err = proc.communicate(timeout=30)
-    assert proc.returncode == 0, err
+        out, err = proc.communicate(timeout=40)  # past echo's own --timeout: it says
+    assert proc.returncode == 0, (err, [line[:80] for line in out.splitlines()])
     assert "Traceback" not in err
     assert [_strict(line) for line in out.splitlines()] == [
         {"key": "misc/x", "message": "NaN"},
