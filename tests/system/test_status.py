@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from liveris.apps.cli import main
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import PeerRig, ProcessGroup, open_session
 from liveris.lab.fakes.ris_board import FakeRisBoard
@@ -56,10 +57,12 @@ def state(seq: int) -> UavState:
     )
 
 
-@pytest.fixture(params=["router", "multicast"])
-def rig(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Rig]:
+@pytest.fixture(scope="module", params=["router", "multicast"])
+def rig(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
     """router: the services are peers that meet at a router, as in deployment;
-    multicast: no router, every process a peer in the default mode (scouting)."""
+    multicast: no router, every process a peer in the default mode (scouting). One rig
+    of each for the module: its tests only ask it."""
+    tmp_path = tmp_path_factory.mktemp(f"rig-{request.param}")
     rig = PeerRig.make(request.param, f"st{uuid.uuid4().hex[:8]}")
     flags, options = list(rig.flags), rig.bus
     with FakeRisBoard() as board, ProcessGroup(tmp_path / "logs") as group:
@@ -83,7 +86,17 @@ def status(*args: str, timeout_s: float = 60) -> subprocess.CompletedProcess[str
     )
 
 
-def test_status_of_peers_is_complete_every_time(rig: Rig) -> None:
+def status_here(capfd: pytest.CaptureFixture[str], *args: str) -> subprocess.CompletedProcess[str]:
+    """``liveris status`` in this process (``main``), as ``status`` gives it."""
+    capfd.readouterr()
+    code = main(["status", *args])
+    out, err = capfd.readouterr()
+    return subprocess.CompletedProcess(["status", *args], code, out, err)
+
+
+def test_status_of_peers_is_complete_every_time(
+    rig: Rig, capfd: pytest.CaptureFixture[str]
+) -> None:
     """It listed a random subset: asked at once, a new peer session reached only the
     peers it had linked to by then. Here with a flight's load on the bus."""
     stop = threading.Event()
@@ -100,7 +113,13 @@ def test_status_of_peers_is_complete_every_time(rig: Rig) -> None:
     flight.start()
     try:
         for run in range(RUNS):
-            r = status(*rig.flags, "--json")
+            # The first as a user runs it; the rest in this process, each a new session
+            # that must link to every peer before it asks, as a new process's does.
+            r = (
+                status(*rig.flags, "--json")
+                if run == 0
+                else status_here(capfd, *rig.flags, "--json")
+            )
             assert r.returncode == 0, (run, r.stdout, r.stderr)
             out = json.loads(r.stdout)
             alive = {a.rsplit("/", 1)[-1] for a in out["alive"]}
@@ -136,20 +155,23 @@ def test_status_shows_what_an_operator_needs_per_service(rig: Rig) -> None:
     assert "board rtt" in rows["ris-driver"] and "fallback ON" in rows["ris-driver"]
 
 
-def test_status_exits_1_naming_what_is_missing(rig: Rig) -> None:
+def test_status_exits_1_naming_what_is_missing(rig: Rig, capfd: pytest.CaptureFixture[str]) -> None:
     r = status(*rig.flags, "--expect", "predictor,mav-ingest", "--timeout", "1")
     assert r.returncode == 1, (r.stdout, r.stderr)
     assert r.stderr.strip().splitlines() == ["liveris status: error: missing: mav-ingest"]
     assert "mav-ingest       MISSING" in r.stdout
+    # The same one line from the profiles, here in this process (each waits out the
+    # default --timeout for what is missing).
+    compose = ("-f", str(ROOT / "compose.yaml"))
     # the compose file's pi profile: the four services of the drone, two of them absent
-    r = status(*rig.flags, "--expect-profile", "pi", "-f", str(ROOT / "compose.yaml"))
+    r = status_here(capfd, *rig.flags, "--expect-profile", "pi", *compose)
     assert r.returncode == 1
     assert r.stderr.strip() == "liveris status: error: missing: mav-ingest"
     # ground: the recorder (up) and the view (not; the router is no liveris service)
-    r = status(*rig.flags, "--expect-profile", "ground", "-f", str(ROOT / "compose.yaml"))
+    r = status_here(capfd, *rig.flags, "--expect-profile", "ground", *compose)
     assert r.returncode == 1
     assert r.stderr.strip() == "liveris status: error: missing: view"
-    r = status(*rig.flags, "--expect-profile", "recorder", "-f", str(ROOT / "compose.yaml"))
+    r = status_here(capfd, *rig.flags, "--expect-profile", "recorder", *compose)
     assert r.returncode == 0, r.stderr
 
 
