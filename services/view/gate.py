@@ -36,7 +36,11 @@ CHUNK_BYTES = 256 << 10  # one read from a socket
 CLIENT_SNDBUF_BYTES = 256 << 10
 MAX_IOV = 64  # buffers in one sendmsg
 HANDSHAKE_TIMEOUT_S = 10.0  # a connection the SDK has not answered by then never asked
-TRIM_AFTER_S = 1.0  # memory is given back this long after the last client went
+# Memory is given back this long after a client went, and again each such period for
+# TRIM_FOR_S: the SDK frees a client's state on its own threads, at times of its own,
+# and one trim that came first left 72 of 390 MiB where the next would have left 25.
+TRIM_AFTER_S = 1.0
+TRIM_FOR_S = 10.0
 REFUSED_LINGER_S = 2.0  # a refused client has this long to read its 503
 MAX_REFUSED_LINGERING = 64
 SELECT_TIMEOUT_S = 0.5
@@ -151,6 +155,7 @@ class Gate:
         self._chunk_view = memoryview(self._chunk)
         self._trim = _malloc_trim()
         self._trim_at: float | None = None
+        self._trim_until = 0.0
         self._thread = threading.Thread(target=self._run, name="view-gate", daemon=True)
 
     @property
@@ -375,6 +380,7 @@ class Gate:
         pair.to_client.clear()
         pair.to_server.clear()
         self._trim_at = time.monotonic() + TRIM_AFTER_S
+        self._trim_until = self._trim_at + TRIM_FOR_S
         if kind is not None:
             self.report(kind, pair.peer, text)
 
@@ -390,5 +396,5 @@ class Gate:
                     pair, DROPPED, f"dropped: no handshake in {self.handshake_timeout_s:g} s"
                 )
         if self._trim_at is not None and now >= self._trim_at:
-            self._trim_at = None
+            self._trim_at = now + TRIM_AFTER_S if now < self._trim_until else None
             self._trim()

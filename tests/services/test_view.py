@@ -20,7 +20,8 @@ import pytest
 import zenoh
 
 from liveris.kernel.logs import log
-from liveris.kernel.service import Service
+from liveris.kernel.procs import ProcessGroup
+from liveris.kernel.service import Service, status_replies
 from schemas import keys
 from schemas.messages import LogRecord, McsPose, RisApplied, RisPose, UavState, bits_to_hex
 from services.recorder.replay import ReplayService, ReplaySettings
@@ -401,25 +402,27 @@ def test_a_log_line_under_another_service_s_name_is_refused(bus: Bus) -> None:
 MIB = 1 << 20
 
 
-def rss_bytes() -> int:
-    """This process's resident memory (Linux /proc): the view runs in it."""
-    for line in Path("/proc/self/status").read_text().splitlines():
+def rss_bytes(pid: int) -> int:
+    """A process's resident memory (Linux /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) * 1024
     raise AssertionError("no VmRSS")
 
 
 class PeakRss:
-    """The most resident memory seen while it runs, sampled every millisecond or so."""
+    """The most resident memory of a process seen while it runs, sampled every
+    millisecond or so."""
 
-    def __init__(self) -> None:
-        self.peak = rss_bytes()
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.peak = rss_bytes(pid)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
         while not self._stop.wait(0.001):
-            self.peak = max(self.peak, rss_bytes())
+            self.peak = max(self.peak, rss_bytes(self.pid))
 
     def __enter__(self) -> PeakRss:
         self._thread.start()
@@ -462,12 +465,44 @@ def subscribed(clients: list[FoxgloveClient], bus: Bus, topic: str, deadline: fl
                 break
 
 
-def handed(view: ViewService, bus: Bus) -> None:
+def handed(view: ViewProcess, bus: Bus) -> None:
     """Until the view has handed on all that was put before: a liveris message after
     them, counted (one subscription, taken in order)."""
     marker = view.status()["messages_in"] + 1
     bus.put(keys.UAV_STATE, state(time.time_ns()).encode())
     assert until(lambda: view.status()["messages_in"] >= marker, DEADLINE_S)
+
+
+class ViewProcess:
+    """``liveris view`` as users run it, on the test's bus. Its memory is its own: run in
+    this process, the view's RSS was this process's, with the bus, the clients and the
+    heap of every test before it (after the other service tests, 85 MiB stayed where
+    the view alone keeps 35-45)."""
+
+    def __init__(self, bus: Bus, tmp_path: Path, *flags: str) -> None:
+        self.bus = bus
+        self.port = free_port()
+        self.group = ProcessGroup(tmp_path / "view-logs")
+        bus_flags = ["--connect", bus.endpoint, "--mode", "client", "--namespace", bus.namespace]
+        port = ["--port", str(self.port), "--status-period-s", "0"]
+        self.proc = self.group.start("view", "view", *port, *bus_flags, *flags)
+        why = self.group.wait_up(bus.session, bus.options, ["view"])
+        if why is not None:
+            self.group.stop()
+            raise AssertionError(f"{why}: {self.group.log_tails(20)}")
+        self.pid = self.proc.popen.pid
+
+    def status(self) -> dict[str, Any]:
+        answers = status_replies(self.bus.session, self.bus.options, DEADLINE_S, "view").one
+        assert "view" in answers, "the view did not answer its status"
+        return answers["view"]
+
+    def __enter__(self) -> ViewProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        codes = self.group.stop()
+        assert codes == {"view": 0}, self.group.log_tails(20)
 
 
 def blocking_publisher(bus: Bus, key: str) -> zenoh.Publisher:
@@ -482,26 +517,23 @@ def status_of(view: ViewService) -> dict[str, Any]:
 
 
 def test_a_client_that_never_reads_is_dropped_and_the_view_s_memory_stays_bounded(
-    bus: Bus,
+    bus: Bus, tmp_path: Path
 ) -> None:
     """A client subscribed to 1 MB messages that reads none: 200 MB are sent to it. The
     view holds at most its backlog limit (4 MiB) for it, then closes it; before, the
     SDK queued up to 1024 messages for it, 1 GB."""
     n, limit_mib = 200, 4
-    port = free_port()
-    cfg = core.ViewConfig(port=port, status_period_s=0, max_client_backlog_mib=limit_mib)
     big = json.dumps({"blob": "x" * (MIB - 12)}).encode()
-    view = ViewService(cfg, bus.options)
-    with running(view):
+    with ViewProcess(bus, tmp_path, "--max-client-backlog-mib", str(limit_mib)) as view:
         pub = blocking_publisher(bus, "test/big")
-        client = FoxgloveClient("127.0.0.1", port, rcvbuf_bytes=4096)
+        client = FoxgloveClient("127.0.0.1", view.port, rcvbuf_bytes=4096)
         with client:
             deadline = time.monotonic() + DEADLINE_S
             advertised(client, "test/big", deadline, lambda: pub.put(big))
             advertised(client, PROBE, deadline, lambda: bus.put(PROBE, b"{}"))
             subscribed([client], bus, "test/big", deadline)
-            before = rss_bytes()
-            with PeakRss() as rss:
+            before = rss_bytes(view.pid)
+            with PeakRss(view.pid) as rss:
                 for _ in range(n):
                     # each after the last is handed on: else the bus, in this process
                     # too, holds what the view has not taken yet
@@ -511,8 +543,8 @@ def test_a_client_that_never_reads_is_dropped_and_the_view_s_memory_stays_bounde
             st = view.status()
         pub.undeclare()
     # Beside the limit: the copies of a message on its way (the bus's, the view's, the
-    # SDK's, the gate's read) and what the allocator keeps of them, 8 to 35 MiB here;
-    # 60 MiB is under a third of what was sent.
+    # SDK's, the gate's read) and what the allocator keeps of them, 28 MiB in the view's
+    # own process; 60 MiB is under a third of what was sent.
     assert rss.peak - before < limit_mib * MIB + 60 * MIB, f"{(rss.peak - before) / MIB:.0f} MiB"
     assert st["clients_dropped"] == 1
     assert st["client_backlog_peak_bytes"] <= limit_mib * MIB
@@ -561,45 +593,43 @@ def test_a_connection_that_never_asks_loses_its_place(
             assert client.subprotocol == "foxglove.sdk.v1"
 
 
-def test_400_clients_that_leave_give_their_memory_back(bus: Bus) -> None:
+def test_400_clients_that_leave_give_their_memory_back(bus: Bus, tmp_path: Path) -> None:
     """400 clients that stop reading, each sent 1 MB more: what the view held for them
     goes back to the system when they go; before, the process kept much of it."""
     n_clients, n_blobs, blob_bytes = 400, 64, 16_000
     held = n_clients * n_blobs * blob_bytes
-    port = free_port()
-    cfg = core.ViewConfig(port=port, status_period_s=0, max_clients=n_clients)
     blob = json.dumps({"blob": "x" * (blob_bytes - 12)}).encode()
-    view = ViewService(cfg, bus.options)
-    with running(view):
+    with ViewProcess(bus, tmp_path, "--max-clients", str(n_clients)) as view:
         pub = blocking_publisher(bus, "test/blob")
         clients: list[FoxgloveClient] = []
         try:
             deadline = time.monotonic() + DEADLINE_S
-            first = FoxgloveClient("127.0.0.1", port)
+            first = FoxgloveClient("127.0.0.1", view.port)
             clients.append(first)
             advertised(first, "test/blob", deadline, lambda: pub.put(blob))
             advertised(first, PROBE, deadline, lambda: bus.put(PROBE, b"{}"))
-            baseline = rss_bytes()
+            baseline = rss_bytes(view.pid)
             for _ in range(n_clients - 1):
-                c = FoxgloveClient("127.0.0.1", port, rcvbuf_bytes=4096)
+                c = FoxgloveClient("127.0.0.1", view.port, rcvbuf_bytes=4096)
                 c.channels.update(first.channels)  # the ids are the server's, one for all
                 clients.append(c)
             subscribed(clients, bus, "test/blob", deadline)
             for _ in range(n_blobs):
                 pub.put(blob)
             # the system holds 0.5 MB of each (its socket buffers), the view the rest
-            assert until(lambda: rss_bytes() - baseline > held // 4, DEADLINE_S), (
-                f"{(rss_bytes() - baseline) / MIB:.0f} MiB held"
+            assert until(lambda: rss_bytes(view.pid) - baseline > held // 4, DEADLINE_S), (
+                f"{(rss_bytes(view.pid) - baseline) / MIB:.0f} MiB held"
             )
         finally:
             for c in clients:
                 c.close()
-            clients.clear()  # and what they read is this process's memory too
+            clients.clear()
             del first
         # Of the 390 MiB sent, 150 to 260 MiB stayed before (freed by the SDK, kept by
-        # the allocator); now 35 to 45 (given back 1 s after the last client went)
-        assert until(lambda: rss_bytes() - baseline < held // 5, DEADLINE_S), (
-            f"{(rss_bytes() - baseline) / MIB:.0f} MiB kept after the clients left"
+        # the allocator); now 23 to 26 once given back (each second for 10 s after the
+        # clients went: the SDK frees their state when it gets to it)
+        assert until(lambda: rss_bytes(view.pid) - baseline < held // 8, DEADLINE_S), (
+            f"{(rss_bytes(view.pid) - baseline) / MIB:.0f} MiB kept after the clients left"
         )
         assert until(lambda: view.status()["clients"] == 0)
         assert view.status()["client_backlog_bytes"] == 0
