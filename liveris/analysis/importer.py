@@ -38,8 +38,7 @@ import csv
 import heapq
 import math
 import re
-import sys
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -57,7 +56,7 @@ from liveris.analysis.sync import (
 from liveris.errors import LiverisError
 from liveris.kernel.frames import euler_zyx_to_matrix, frd_to_flu
 from liveris.kernel.mcap_io import FlightWriter, create_new
-from liveris.kernel.progress import Progress
+from liveris.kernel.progress import PhaseProgress
 from liveris.kernel.ris import DEFAULT_CARRIER_HZ, DEFAULT_LEVER_ARM_FRD_M
 from schemas.base import TIME_MAX_NS, SchemaError
 from schemas.messages import (
@@ -88,45 +87,6 @@ class Imported:
     # metadata: eval warns when a prediction-error table rests on an automatic one).
     fc_alignment: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)  # damage read past, for stderr
-
-
-class ImportProgress:
-    """The bars of an import on stderr, one per phase (the .bin's bytes scanned, the
-    messages written): on a terminal one line redrawn in place. The final lines are
-    drawn by ``finish`` once the import has succeeded, and a line cut short by an error
-    is wiped on leaving the ``with`` block, so that an error is the one line left."""
-
-    def __init__(self) -> None:
-        self.bars: dict[str, Progress] = {}
-
-    def phase(self, label: str) -> Callable[[int, int], None]:
-        def update(done: int, total: int) -> None:
-            bar = self.bars.get(label)
-            if bar is None:
-                self.clear()  # the last phase's line, longer than this one's may be
-                bar = self.bars[label] = Progress(total, label)
-            bar.total = total
-            if bar.tty:
-                bar.update(done)
-
-        return update
-
-    def clear(self) -> None:
-        if self.bars and sys.stderr.isatty():
-            sys.stderr.write("\r\x1b[K")
-            sys.stderr.flush()
-
-    def finish(self) -> None:
-        self.clear()
-        for bar in self.bars.values():
-            bar.update(bar.total, force=True)
-        self.bars.clear()
-
-    def __enter__(self) -> ImportProgress:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.clear()
 
 
 # --- DataFlash ---------------------------------------------------------------------------
@@ -854,7 +814,7 @@ def build(
     ris_elements: int = 120,
     fc_align: str = "rates",
     gyro_filter_hz: float | None = None,
-    progress: ImportProgress | None = None,
+    progress: PhaseProgress | None = None,
 ) -> Imported:
     imp = Imported()
     if ris_log:
@@ -925,7 +885,7 @@ def write(
     imp: Imported,
     out: str | Path,
     metadata: dict[str, str],
-    progress: ImportProgress | None = None,
+    progress: PhaseProgress | None = None,
 ) -> dict[str, int]:
     """The recording, into a new file (never over one: FileExistsError), its folder
     made if missing; a write that fails leaves no half file behind."""

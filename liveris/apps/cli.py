@@ -344,8 +344,9 @@ def _run_eval(
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    from liveris.analysis.importer import ImportProgress, SourceFormatError, build, write
+    from liveris.analysis.importer import SourceFormatError, build, write
     from liveris.kernel.config import MAX_SECONDS
+    from liveris.kernel.progress import PhaseProgress
 
     if not any((args.bin, args.mcs, args.vna, args.ris_log)):
         raise UsageError("give at least one of --bin, --mcs, --vna, --ris-log")
@@ -364,7 +365,7 @@ def cmd_import(args: argparse.Namespace) -> int:
         )
     if exists(args.output):  # before the sources are read: they may take a while
         raise UsageError(f"-o {args.output} exists: refusing to overwrite it")
-    with ImportProgress() as progress:  # wiped if an error ends the import
+    with PhaseProgress() as progress:  # wiped if an error ends the import
         try:
             imp = build(
                 args.bin,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 
 
 class Progress:
@@ -47,3 +48,42 @@ class ReadProgress:
         if self.bar is not None and self.bar.tty:
             sys.stderr.write("\r\x1b[K")
             sys.stderr.flush()
+
+
+class PhaseProgress:
+    """The bars of a job in phases on stderr, one per phase (an import: the .bin's bytes
+    scanned, the messages written): on a terminal one line redrawn in place. The final
+    lines are drawn by ``finish`` once the job has succeeded, and a line cut short by an
+    error is wiped on leaving the ``with`` block, so that an error is the one line left."""
+
+    def __init__(self) -> None:
+        self.bars: dict[str, Progress] = {}
+
+    def phase(self, label: str) -> Callable[[int, int], None]:
+        def update(done: int, total: int) -> None:
+            bar = self.bars.get(label)
+            if bar is None:
+                self.clear()  # the last phase's line, longer than this one's may be
+                bar = self.bars[label] = Progress(total, label)
+            bar.total = total
+            if bar.tty:
+                bar.update(done)
+
+        return update
+
+    def clear(self) -> None:
+        if self.bars and sys.stderr.isatty():
+            sys.stderr.write("\r\x1b[K")
+            sys.stderr.flush()
+
+    def finish(self) -> None:
+        self.clear()
+        for bar in self.bars.values():
+            bar.update(bar.total, force=True)
+        self.bars.clear()
+
+    def __enter__(self) -> PhaseProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.clear()
