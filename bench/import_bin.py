@@ -78,7 +78,7 @@ def grow(src: Path, dst: Path, size_bytes: int) -> int:
 PROBE = """
 import contextlib, io, json, resource, sys, time
 sys.path.insert(0, {root!r})
-from liveris.analysis.importer import read_bin
+from liveris.analysis.sources.dataflash_states import read_bin
 from liveris.apps.cli import main
 t0 = time.perf_counter()
 if {what!r} == "read_bin":

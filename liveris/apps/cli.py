@@ -344,7 +344,8 @@ def _run_eval(
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    from liveris.analysis.importer import SourceFormatError, build, write
+    from liveris.analysis.importer import build, write
+    from liveris.analysis.sources import SourceFormatError
     from liveris.kernel.config import MAX_SECONDS
     from liveris.kernel.progress import PhaseProgress
 

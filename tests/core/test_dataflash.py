@@ -14,7 +14,8 @@ import pytest
 
 from liveris.analysis import dataflash
 from liveris.analysis.dataflash import DataFlashError, read
-from liveris.analysis.importer import SourceFormatError, read_bin, read_bin_log
+from liveris.analysis.sources import SourceFormatError
+from liveris.analysis.sources.dataflash_states import read_bin, read_bin_log
 from liveris.apps.cli import main
 from tests.support.dataflash_logs import IMU, NKF1, XKF1, LogBytes
 

@@ -10,7 +10,11 @@ import numpy as np
 import pytest
 
 from liveris.analysis.evaluate import load
-from liveris.analysis.importer import SourceFormatError, build, read_bin, read_mcs, read_vna, write
+from liveris.analysis.importer import build, write
+from liveris.analysis.sources import SourceFormatError
+from liveris.analysis.sources.dataflash_states import read_bin
+from liveris.analysis.sources.mocap import read_mcs
+from liveris.analysis.sources.vna import read_vna
 from liveris.apps.cli import main
 from services.predictor.core import PredictorConfig
 from services.predictor.service import PredictorService
@@ -253,7 +257,7 @@ def test_a_touchstone_sweep_with_a_byte_order_mark_reads(tmp_path: Path) -> None
 
 
 def test_a_motion_capture_pose_out_of_bounds_names_its_line(tmp_path: Path) -> None:
-    from liveris.analysis.importer import read_mcs
+    from liveris.analysis.sources.mocap import read_mcs
 
     f = tmp_path / "mcs.csv"
     f.write_text("t_s,x_m,y_m,z_m,roll_rad,pitch_rad,yaw_rad\n0,0,0,2,0,0,0\n0.01,1e6,0,2,0,0,0\n")
@@ -279,7 +283,7 @@ def test_a_ris_log_of_t_s_and_hex_alone_gives_the_s21_table(tmp_path: Path) -> N
 
 
 def test_the_kinds_a_ris_log_does_not_state_are_inferred() -> None:
-    from liveris.analysis.importer import infer_kinds
+    from liveris.analysis.sources.ris_log import infer_kinds
 
     on, off = "7" * 30, "0" * 30
     t = [k * 20_000_000 for k in range(12)]

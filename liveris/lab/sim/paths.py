@@ -118,7 +118,8 @@ def load_recorded(path: str | Path, lever_arm_frd_m: Sequence[float]) -> Recorde
     if not p.is_file():
         raise ValueError(f"{where}: no such file")
     if p.suffix.lower() == ".bin":
-        from liveris.analysis.importer import SourceFormatError, read_bin
+        from liveris.analysis.sources import SourceFormatError
+        from liveris.analysis.sources.dataflash_states import read_bin
 
         try:
             states = read_bin(p)
