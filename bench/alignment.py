@@ -17,14 +17,15 @@ import tempfile
 from pathlib import Path
 
 from liveris.analysis.evaluate import error_metrics, load, predictions, truth_series
-from liveris.analysis.importer import build, write
+from liveris.analysis.importer import ImportSettings, build, write
 from liveris.lab.lab_files import LabFlightConfig, simulate
 from liveris.lab.lab_files import write as write_lab
 from liveris.lab.sim.vehicle import VehicleConfig
 
 
 def errors(bin_path: Path, mcs_path: Path, out: Path, **kw: object) -> tuple[float, dict]:
-    imp = build(str(bin_path), str(mcs_path), None, None, **kw)  # type: ignore[arg-type]
+    settings = ImportSettings(bin=str(bin_path), mcs=str(mcs_path), output=str(out), **kw)  # type: ignore[arg-type]
+    imp = build(settings)
     write(imp, out, {})
     rec = load(out)
     t0, t1 = rec.states[0].t_ref_ns, rec.states[-1].t_ref_ns

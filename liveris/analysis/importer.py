@@ -14,10 +14,11 @@ from __future__ import annotations
 
 import heapq
 import math
-from collections.abc import Iterator, Sequence
+import re
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -36,8 +37,11 @@ from liveris.analysis.sync import (
     rate_offset,
     switching_offset,
 )
+from liveris.kernel.config import MAX_SECONDS
+from liveris.kernel.declare import flags_of, setting
 from liveris.kernel.mcap_io import FlightWriter, create_new
 from liveris.kernel.progress import PhaseProgress
+from liveris.kernel.ris import MAX_ELEMENTS
 from schemas.base import NS_PER_S as S
 from schemas.base import TIME_MAX_NS, SchemaError
 from schemas.messages import McsPose, RisApplied, RisLatched, VnaS21
@@ -142,56 +146,124 @@ def _align_fc(
     return al.offset_ns, out
 
 
-def build(
-    bin_path: str | None,
-    mcs_path: str | None,
-    vna_paths: Sequence[str] | None,
-    ris_log: str | None,
-    *,
-    mcs_tracks: str = "body",
-    mcs_offset_s: float = 0.0,
-    vna_offset_s: float = 0.0,
-    fc_offset_s: float | None = None,
-    vna_period_s: float = 0.02,
-    ris_elements: int = 120,
-    fc_align: str = "rates",
-    gyro_filter_hz: float | None = None,
-    progress: PhaseProgress | None = None,
-) -> Imported:
+# What an import's names of its sources give on the command line: each field's flag,
+# by declare's rule (``mcs_offset_s`` is ``--mcs-offset-s``).
+_FIELD_WORD = re.compile(r"(?<![\w'\"-])[a-z][a-z0-9_]*(?![\w'\"])")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ImportSettings:
+    """What ``liveris import`` is given: its sources, their clocks, the file to write.
+    Checked when made: a bad value is one line naming its field (``in_flags`` names
+    the flags instead, for the command line)."""
+
+    output: str = setting(help="the MCAP file to write")
+    bin: str | None = setting(None, help="ArduPilot DataFlash log (XKF1/NKF1 and IMU)")
+    mcs: str | None = setting(None, help="motion-capture CSV (Vicon Tracker or generic)")
+    mcs_tracks: Literal["body", "ris"] = setting(
+        "body", help="what the mocap tracked: the body origin (lever arm applied) or the RIS"
+    )
+    vna: tuple[str, ...] = setting((), help="VNA CSV, or Touchstone .s2p sweeps")
+    vna_period_s: float = setting(0.02, help="sweep period for .s2p files without a time comment")
+    ris_log: str | None = setting(None, help="the RIS controller's applied patterns (CSV t_s,hex)")
+    ris_elements: int = setting(
+        120, help="elements of the RIS in --ris-log: its patterns have one hex digit per 4"
+    )
+    mcs_offset_s: float = setting(0.0, help="mocap clock minus RIS-log clock, when both are given")
+    vna_offset_s: float = setting(0.0, help="VNA clock offset when there is no RIS log to align on")
+    fc_offset_s: float | None = setting(
+        None,
+        help="flight-controller clock offset (default: found from mocap, see --fc-align)",
+    )
+    fc_align: Literal["rates", "position"] = setting(
+        "rates",
+        help="how the flight controller's clock is found from mocap: the gyro against the "
+        "mocap's attitude rates (unbiased), or positions (absorbs the EKF's lag)",
+    )
+    gyro_filter_hz: float | None = setting(
+        None,
+        help="the flight controller's gyro low-pass (default: the log's INS_GYRO_FILTER, "
+        "else 20 Hz); applied to the mocap rates too, so the two have the same phase",
+    )
+
+    def __post_init__(self) -> None:
+        if isinstance(self.vna, str):
+            raise ValueError("vna: a sequence of files, not one name")
+        object.__setattr__(self, "vna", tuple(self.vna or ()))  # argparse gives a list
+        if not any((self.bin, self.mcs, self.vna, self.ris_log)):
+            raise ValueError("give at least one of bin, mcs, vna, ris_log")
+        if self.mcs_tracks not in ("body", "ris"):
+            raise ValueError(f"mcs_tracks: one of body, ris, got {self.mcs_tracks!r}")
+        if self.fc_align not in FC_ALIGNMENTS:
+            raise ValueError(f"fc_align: one of {', '.join(FC_ALIGNMENTS)}")
+        for name in ("mcs_offset_s", "vna_offset_s", "fc_offset_s"):
+            value = getattr(self, name)
+            if value is not None and not abs(value) <= MAX_SECONDS:  # NaN too
+                raise ValueError(f"{name}: at most {MAX_SECONDS:g} s either way, got {value:g}")
+        for name in ("vna_period_s", "gyro_filter_hz"):
+            value = getattr(self, name)
+            if value is not None and not math.isfinite(value):
+                raise ValueError(f"{name}: must be finite, got {value}")
+        if not 1 <= self.ris_elements <= MAX_ELEMENTS:
+            raise ValueError(
+                f"ris_elements must be within 1..{MAX_ELEMENTS}, got {self.ris_elements}"
+            )
+
+    def sources(self) -> dict[str, str]:
+        """The files read, as the recording's metadata names them."""
+        return {
+            "bin": self.bin or "",
+            "mcs": self.mcs or "",
+            "vna": " ".join(self.vna),
+            "ris_log": self.ris_log or "",
+        }
+
+
+def in_flags(text: str) -> str:
+    """An ImportSettings error in the command line's words: its fields named by their
+    flags (``ris_elements must be ...`` is ``--ris-elements must be ...``); a value
+    quoted in it is left as it is."""
+    flags = {f.targets[0][1]: f.option for f in flags_of(ImportSettings, "import")}
+    return _FIELD_WORD.sub(lambda m: flags.get(m.group(), m.group()), text)
+
+
+def build(settings: ImportSettings, progress: PhaseProgress | None = None) -> Imported:
+    """The sources read and put on one clock (the module's docstring); ``progress``
+    draws the .bin's bytes scanned."""
+    s = settings
     imp = Imported()
-    if ris_log:
-        imp.latched, imp.applied = read_ris_log(ris_log, ris_elements)
-    if mcs_path:
+    if s.ris_log:
+        imp.latched, imp.applied = read_ris_log(s.ris_log, s.ris_elements)
+    if s.mcs:
         # On the RIS log's clock if there is one (offset given), else the mocap is master.
-        mcs = read_mcs(mcs_path, mcs_tracks)
-        imp.mcs = _shift(mcs, round(mcs_offset_s * S), "t_ns") if ris_log else mcs
-        if ris_log:
-            imp.offsets_ms["mcs"] = mcs_offset_s * 1e3
-    if bin_path:
-        update = progress.phase(f"read {Path(bin_path).name}") if progress else None
-        states, damage, t_imu, gyro, params, left_out = read_bin_log(bin_path, update)
+        mcs = read_mcs(s.mcs, s.mcs_tracks)
+        imp.mcs = _shift(mcs, round(s.mcs_offset_s * S), "t_ns") if s.ris_log else mcs
+        if s.ris_log:
+            imp.offsets_ms["mcs"] = s.mcs_offset_s * 1e3
+    if s.bin:
+        update = progress.phase(f"read {Path(s.bin).name}") if progress else None
+        states, damage, t_imu, gyro, params, left_out = read_bin_log(s.bin, update)
         if damage or left_out:
             parts = [damage.describe()] if damage else []
             parts += [f"left out {n} {why}" for why, n in left_out.items()]
-            imp.warnings.append(f"{bin_path}: read past damage: {'; '.join(parts)}")
-        if fc_offset_s is not None:
-            off = round(fc_offset_s * S)
+            imp.warnings.append(f"{s.bin}: read past damage: {'; '.join(parts)}")
+        if s.fc_offset_s is not None:
+            off = round(s.fc_offset_s * S)
             imp.fc_alignment = {"fc_alignment": "given (--fc-offset-s)"}
         elif imp.mcs:
-            if fc_align not in FC_ALIGNMENTS:
-                raise SourceFormatError(f"fc_align: one of {', '.join(FC_ALIGNMENTS)}")
-            if gyro_filter_hz is None and fc_align == "rates":
+            gyro_filter_hz = s.gyro_filter_hz
+            if gyro_filter_hz is None and s.fc_align == "rates":
                 gyro_filter_hz = params.get(GYRO_FILTER_PARAM)
                 if gyro_filter_hz is None:
                     gyro_filter_hz = DEFAULT_GYRO_FILTER_HZ
                     imp.warnings.append(
-                        f"{bin_path}: no {GYRO_FILTER_PARAM} in the log: the gyro's low-pass "
+                        f"{s.bin}: no {GYRO_FILTER_PARAM} in the log: the gyro's low-pass "
                         f"taken as ArduPilot's default {DEFAULT_GYRO_FILTER_HZ:g} Hz; at another "
                         "cut-off the offset is off by the difference of their delays (40 Hz: "
                         "5.6 ms): give --gyro-filter-hz"
                     )
             off, imp.fc_alignment = _align_fc(
-                states, (t_imu, gyro), imp.mcs, fc_align, gyro_filter_hz or 0.0
+                states, (t_imu, gyro), imp.mcs, s.fc_align, gyro_filter_hz or 0.0
             )
             drift = float(imp.fc_alignment.get("fc_clock_drift_ppm", "nan"))
             sigma = float(imp.fc_alignment.get("fc_clock_drift_sigma_ppm", "nan"))
@@ -208,16 +280,16 @@ def build(
         imp.offsets_ms["fc"] = (
             float(np.median(off)) / 1e6 if not isinstance(off, int) else off / 1e6
         )
-    if vna_paths:
-        vna = read_vna(vna_paths, period_s=vna_period_s)
+    if s.vna:
+        vna = read_vna(s.vna, period_s=s.vna_period_s)
         if imp.latched:
             try:
-                lag_s = max(2.0, abs(vna_offset_s) + 2.0)
+                lag_s = max(2.0, abs(s.vna_offset_s) + 2.0)
                 off = switching_offset(imp.latched, vna, max_lag_s=lag_s).offset_ns
             except ValueError as exc:
                 raise SourceFormatError(f"cannot align --vna to --ris-log ({exc})") from None
         else:
-            off = round(vna_offset_s * S)
+            off = round(s.vna_offset_s * S)
         imp.vna = [_vna_message(v, off) for v in vna]
         imp.offsets_ms["vna"] = off / 1e6
     return imp

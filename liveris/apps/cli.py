@@ -344,55 +344,27 @@ def _run_eval(
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    from liveris.analysis.importer import build, write
+    import dataclasses
+
+    from liveris.analysis.importer import ImportSettings, build, in_flags, write
     from liveris.analysis.sources import SourceFormatError
-    from liveris.kernel.config import MAX_SECONDS
     from liveris.kernel.progress import PhaseProgress
 
-    if not any((args.bin, args.mcs, args.vna, args.ris_log)):
-        raise UsageError("give at least one of --bin, --mcs, --vna, --ris-log")
-    for flag, value in (
-        ("--mcs-offset-s", args.mcs_offset_s),
-        ("--vna-offset-s", args.vna_offset_s),
-        ("--fc-offset-s", args.fc_offset_s),
-    ):
-        if value is not None and abs(value) > MAX_SECONDS:
-            raise UsageError(f"{flag}: at most {MAX_SECONDS:g} s either way, got {value:g}")
-    from liveris.kernel.ris import MAX_ELEMENTS
-
-    if not 1 <= args.ris_elements <= MAX_ELEMENTS:
-        raise UsageError(
-            f"--ris-elements must be within 1..{MAX_ELEMENTS}, got {args.ris_elements}"
+    try:
+        settings = ImportSettings(
+            **{f.name: getattr(args, f.name) for f in dataclasses.fields(ImportSettings)}
         )
+    except ValueError as exc:
+        raise UsageError(in_flags(str(exc))) from None
     if exists(args.output):  # before the sources are read: they may take a while
         raise UsageError(f"-o {args.output} exists: refusing to overwrite it")
     with PhaseProgress() as progress:  # wiped if an error ends the import
         try:
-            imp = build(
-                args.bin,
-                args.mcs,
-                args.vna,
-                args.ris_log,
-                mcs_tracks=args.mcs_tracks,
-                mcs_offset_s=args.mcs_offset_s,
-                vna_offset_s=args.vna_offset_s,
-                fc_offset_s=args.fc_offset_s,
-                vna_period_s=args.vna_period_s,
-                ris_elements=args.ris_elements,
-                fc_align=args.fc_align,
-                gyro_filter_hz=args.gyro_filter_hz,
-                progress=progress,
-            )
+            imp = build(settings, progress)
         except SourceFormatError as exc:
             raise UsageError(str(exc)) from None
-        sources = {
-            "bin": args.bin or "",
-            "mcs": args.mcs or "",
-            "vna": " ".join(args.vna or []),
-            "ris_log": args.ris_log or "",
-        }
         try:
-            counts = write(imp, args.output, sources, progress)
+            counts = write(imp, args.output, settings.sources(), progress)
         except FileExistsError:
             raise UsageError(f"-o {args.output} exists: refusing to overwrite it") from None
         except OSError as exc:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from liveris.analysis.evaluate import error_metrics, load, predictions, truth_series
-from liveris.analysis.importer import build, write
+from liveris.analysis.importer import ImportSettings, build, write
 from liveris.analysis.report import alignment_warning, evaluate_flight
 from liveris.analysis.sync import body_rates_from_attitude, rate_offset
 from liveris.lab.lab_files import LabFlightConfig, simulate
@@ -45,7 +45,8 @@ def test_the_offset_is_found_whatever_the_ekf_lag(
         ekf_lag_s=ekf_lag_s,
         imu_filter_hz=gyro_filter_hz,
     )
-    imp = build(str(bin_path), str(mcs_path), None, None)
+    unwritten = str(tmp_path / "f.mcap")
+    imp = build(ImportSettings(bin=str(bin_path), mcs=str(mcs_path), output=unwritten))
     true_ms = config.true_fc_offset_s * 1e3
     assert imp.fc_alignment["fc_alignment"] == "angular rates"
     assert imp.fc_alignment["gyro_filter_hz"] == f"{gyro_filter_hz:g}"  # INS_GYRO_FILTER
@@ -58,7 +59,9 @@ def test_the_offset_is_found_whatever_the_ekf_lag(
     if abs(true_ms) > 1000:
         return  # past what the position method searches (a minute's log: +/- 11 s)
     # The positions carry the EKF's lag into the offset: the failure this replaces.
-    by_position = build(str(bin_path), str(mcs_path), None, None, fc_align="position")
+    by_position = build(
+        ImportSettings(bin=str(bin_path), mcs=str(mcs_path), output=unwritten, fc_align="position")
+    )
     assert by_position.offsets_ms["fc"] - true_ms < -0.8 * ekf_lag_s * 1e3
 
 
@@ -77,7 +80,8 @@ def test_forward_propagation_still_beats_last_ekf_after_the_import(
 
     def errors(**kw: object) -> dict[str, float]:
         out = tmp_path / f"{len(list(tmp_path.glob('*.mcap')))}.mcap"
-        write(build(str(bin_path), str(mcs_path), None, None, **kw), out, {})  # type: ignore[arg-type]
+        settings = ImportSettings(bin=str(bin_path), mcs=str(mcs_path), output=str(out), **kw)  # type: ignore[arg-type]
+        write(build(settings), out, {})
         rec = load(out)
         t0, t1 = rec.states[0].t_ref_ns, rec.states[-1].t_ref_ns
         truth, _ = truth_series(rec)
@@ -99,7 +103,9 @@ def test_eval_warns_when_the_table_rests_on_an_automatic_alignment(
 ) -> None:
     _, bin_path, mcs_path = lab
     for name, kw in (("auto", {}), ("given", {"fc_offset_s": -0.013})):
-        write(build(str(bin_path), str(mcs_path), None, None, **kw), tmp_path / f"{name}.mcap", {})
+        out = tmp_path / f"{name}.mcap"
+        settings = ImportSettings(bin=str(bin_path), mcs=str(mcs_path), output=str(out), **kw)  # type: ignore[arg-type]
+        write(build(settings), out, {})
     auto, _ = evaluate_flight(tmp_path / "auto.mcap", "trim", 3.0, 3.0, 0.013)
     given, _ = evaluate_flight(tmp_path / "given.mcap", "trim", 3.0, 3.0, 0.013)
     warning = alignment_warning(auto)
@@ -137,7 +143,9 @@ def test_a_fast_motion_capture_is_aligned_as_well(tmp_path: Path) -> None:
     """At 250 Hz the rates of a 5 ms grid aliased and moved the peak by 2.8 ms: both are
     now means over the same 1 ms bins."""
     config, bin_path, mcs_path = _lab(tmp_path, "f", mcs_rate_hz=250.0)
-    imp = build(str(bin_path), str(mcs_path), None, None)
+    imp = build(
+        ImportSettings(bin=str(bin_path), mcs=str(mcs_path), output=str(tmp_path / "f.mcap"))
+    )
     assert abs(imp.offsets_ms["fc"] - config.true_fc_offset_s * 1e3) < 1.0
 
 
@@ -152,7 +160,8 @@ def test_an_assumed_gyro_filter_and_a_drifting_clock_are_warned_about(
     del data[parm : parm + 3 + 8 + 16 + 4]
     no_parm = tmp_path / "no-parm.bin"
     no_parm.write_bytes(bytes(data))
-    imp = build(str(no_parm), str(mcs_path), None, None)
+    unwritten = str(tmp_path / "f.mcap")
+    imp = build(ImportSettings(bin=str(no_parm), mcs=str(mcs_path), output=unwritten))
     assert any("no INS_GYRO_FILTER in the log" in w for w in imp.warnings)
     assert imp.fc_alignment["gyro_filter_hz"] == "20"
     # The motion capture's clock 1000 ppm fast: 31 ms over the flight
@@ -163,6 +172,6 @@ def test_an_assumed_gyro_filter_and_a_drifting_clock_are_warned_about(
     ]
     drifting = tmp_path / "drifting.csv"
     drifting.write_text("\n".join([head, *fast]) + "\n")
-    imp = build(str(bin_path), str(drifting), None, None)
+    imp = build(ImportSettings(bin=str(bin_path), mcs=str(drifting), output=unwritten))
     assert any("drift apart by" in w for w in imp.warnings)
     assert float(imp.fc_alignment["fc_clock_drift_ppm"]) == pytest.approx(1000, rel=0.2)

@@ -4,13 +4,14 @@ DataFlash log imports, evaluates and replays through the predictor."""
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from liveris.analysis.evaluate import load
-from liveris.analysis.importer import build, write
+from liveris.analysis.importer import ImportSettings, build, write
 from liveris.analysis.sources import SourceFormatError
 from liveris.analysis.sources.dataflash_states import read_bin
 from liveris.analysis.sources.mocap import read_mcs
@@ -110,9 +111,9 @@ def _lab_files(tmp_path: Path, vna_offset_s: float) -> tuple[Path, Path]:
 
 def test_vna_is_aligned_to_the_ris_log(tmp_path: Path) -> None:
     ris, vna = _lab_files(tmp_path, vna_offset_s=0.74)
-    imp = build(None, None, [str(vna)], str(ris))
-    assert imp.offsets_ms["vna"] == pytest.approx(740, abs=20)  # within one 20 ms sample
     out = tmp_path / "lab.mcap"
+    imp = build(ImportSettings(vna=(str(vna),), ris_log=str(ris), output=str(out)))
+    assert imp.offsets_ms["vna"] == pytest.approx(740, abs=20)  # within one 20 ms sample
     counts = write(imp, out, {"test": "1"})
     assert counts == {"vna/s21": 1500, "ris/latched": 1500, "ris/applied": 1500}
     rec = load(out)
@@ -273,7 +274,7 @@ def test_a_ris_log_of_t_s_and_hex_alone_gives_the_s21_table(tmp_path: Path) -> N
 
     ris, vna = _lab_files(tmp_path, vna_offset_s=0.0)
     out = tmp_path / "lab.mcap"
-    write(build(None, None, [str(vna)], str(ris)), out, {})
+    write(build(ImportSettings(vna=(str(vna),), ris_log=str(ris), output=str(out))), out, {})
     rec = load(out)
     s = s21_summary(rec, (0, 10**12))
     assert s["avg_db"] == pytest.approx(-58.0, abs=0.2)
@@ -303,3 +304,30 @@ def test_the_kinds_a_ris_log_does_not_state_are_inferred() -> None:
     # toggles 0.5 s apart (a log of changes only, the mode put by hand) are no alternation
     slow = [k * 500_000_000 for k in range(6)]
     assert {m for _, m in infer_kinds(slow, [on, off] * 3)} == {"active", "off"}
+
+
+@pytest.mark.parametrize(
+    ("given", "field_says", "flag_says"),
+    [
+        ({}, "give at least one of bin, mcs, vna, ris_log", "of --bin, --mcs, --vna, --ris-log"),
+        ({"mcs_offset_s": -3e6}, "mcs_offset_s: at most", "--mcs-offset-s: at most"),
+        ({"fc_offset_s": float("nan")}, "fc_offset_s: at most", "--fc-offset-s: at most"),
+        ({"ris_elements": 0}, "ris_elements must be within 1..", "--ris-elements must be"),
+        ({"fc_align": "gyro"}, "fc_align: one of rates, position", "--fc-align: one of"),
+        ({"mcs_tracks": "mcs"}, "mcs_tracks: one of body, ris, got 'mcs'", "got 'mcs'"),
+        ({"vna_period_s": float("inf")}, "vna_period_s: must be finite", "--vna-period-s:"),
+        ({"vna": "one.csv"}, "vna: a sequence of files", "--vna: a sequence"),
+    ],
+)
+def test_import_settings_refuse_a_bad_value_in_one_line_naming_it(
+    given: dict[str, object], field_says: str, flag_says: str
+) -> None:
+    """What the command line checked by hand: the settings check it, naming the field;
+    the command line's error names the flag (a quoted value stays as it was)."""
+    from liveris.analysis.importer import in_flags
+
+    sources = {} if given == {} else {"mcs": "m.csv"}
+    with pytest.raises(ValueError, match="^" + re.escape(field_says)) as caught:
+        ImportSettings(output="out.mcap", **{**sources, **given})  # type: ignore[arg-type]
+    (line,) = str(caught.value).splitlines()
+    assert flag_says in in_flags(line)
