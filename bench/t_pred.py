@@ -93,7 +93,7 @@ def main() -> int:
     results = {"auto (as flown)": error_cm(lambda seq: poses[seq].position_nwu_m)}
     for ms in FIXED_MS:
         results[f"fixed {ms:g} ms"] = replayed_error_cm(ms)
-    from liveris.analysis.report import ekf_lag
+    from liveris.analysis.alignment import ekf_lag
 
     lag = ekf_lag(rec)
     lag_ms = lag["lag_ms"] if lag else 0.0

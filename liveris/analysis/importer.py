@@ -22,21 +22,15 @@ from typing import Any, Literal
 
 import numpy as np
 
+from liveris.analysis.alignment import FC_ALIGNMENTS, GIVEN, align_fc, align_vna
 from liveris.analysis.sources import SourceFormatError
 from liveris.analysis.sources.dataflash_states import (
-    GYRO_FILTER_PARAM,
     StateColumns,
     read_bin_log,
 )
 from liveris.analysis.sources.mocap import read_mcs
 from liveris.analysis.sources.ris_log import read_ris_log
 from liveris.analysis.sources.vna import VnaSample, read_vna
-from liveris.analysis.sync import (
-    DRIFT_WARN_PPM,
-    position_offset,
-    rate_offset,
-    switching_offset,
-)
 from liveris.kernel.config import MAX_SECONDS
 from liveris.kernel.declare import flags_of, setting
 from liveris.kernel.mcap_io import FlightWriter, create_new
@@ -61,7 +55,7 @@ class Imported:
     warnings: list[str] = field(default_factory=list)  # damage read past, for stderr
 
 
-# --- alignment ------------------------------------------------------------------------------
+# --- the clocks -------------------------------------------------------------------------
 def _vna_message(v: VnaSample, offset_ns: int) -> VnaS21:
     try:
         return VnaS21(t_ns=v.t_ns + offset_ns, s21_db=v.s21_db)
@@ -81,69 +75,6 @@ def _shift(msgs: list[Any], offset_ns: int, *fields: str) -> list[Any]:
                 d[f] += offset_ns
         out.append(type(m).from_dict(d))
     return out
-
-
-# ArduPilot's low-pass on the logged gyro's default (Copter 4.x), for a log that does
-# not record it.
-DEFAULT_GYRO_FILTER_HZ = 20.0
-FC_ALIGNMENTS = ("rates", "position")
-# Below this the rates do not match at any offset: a wrong file, or no flight in it.
-MIN_RATE_PEAK = 0.5
-
-
-def _align_fc(
-    columns: StateColumns,
-    gyro: tuple[np.ndarray, np.ndarray],
-    mcs: list[McsPose],
-    how: str,
-    gyro_filter_hz: float,
-) -> tuple[int, dict[str, str]]:
-    """The offset that puts the flight controller's times on the motion capture's, and
-    what it rests on. ``rates`` (the default) correlates the gyro with the motion
-    capture's differentiated attitude, which the EKF's lag does not shift; ``position``
-    correlates positions, which absorbs that lag into the offset (docs/lab-data.md)."""
-    if how == "position":
-        states = list(columns)  # the old way, kept for comparison: objects are fine here
-        span_s = max(1.0, (states[-1].t_ref_ns - states[0].t_ref_ns) / S / 2)
-        try:
-            found = position_offset(states, mcs, max_lag_s=min(span_s, 30.0))
-        except ValueError as exc:
-            raise SourceFormatError(
-                f"cannot align --bin to --mcs ({exc}); give --fc-offset-s"
-            ) from None
-        return int(found.offset_ns), {
-            "fc_alignment": "positions (absorbs the EKF's lag)",
-            "fc_alignment_peak": f"{found.peak:.3f}",
-        }
-    try:
-        al = rate_offset(
-            gyro[0],
-            gyro[1],
-            np.array([m.t_ns for m in mcs], dtype=np.int64),
-            np.array([m.attitude_nwu_rad for m in mcs]),
-            gyro_filter_hz=gyro_filter_hz or None,  # INS_GYRO_FILTER 0: no filter
-        )
-    except ValueError as exc:
-        raise SourceFormatError(
-            f"cannot align --bin to --mcs ({exc}); give --fc-offset-s"
-        ) from None
-    if al.peak < MIN_RATE_PEAK:
-        raise SourceFormatError(
-            f"cannot align --bin to --mcs: the gyro matches the motion capture's rates at "
-            f"{al.peak:.2f} at best (a different flight?); give --fc-offset-s"
-        )
-    out = {
-        "fc_alignment": "angular rates",
-        "fc_alignment_peak": f"{al.peak:.3f}",
-        "fc_alignment_segments": str(al.segments),
-        "gyro_filter_hz": f"{gyro_filter_hz:g}",  # 0: none
-    }
-    if al.uncertainty_ns >= 0:
-        out["fc_alignment_uncertainty_ms"] = f"{al.uncertainty_ns / 1e6:.3f}"
-    if math.isfinite(al.drift_ppm):
-        out["fc_clock_drift_ppm"] = f"{al.drift_ppm:.1f}"
-        out["fc_clock_drift_sigma_ppm"] = f"{al.drift_sigma_ppm:.1f}"
-    return al.offset_ns, out
 
 
 # What an import's names of its sources give on the command line: each field's flag,
@@ -242,52 +173,29 @@ def build(settings: ImportSettings, progress: PhaseProgress | None = None) -> Im
             imp.offsets_ms["mcs"] = s.mcs_offset_s * 1e3
     if s.bin:
         update = progress.phase(f"read {Path(s.bin).name}") if progress else None
-        states, damage, t_imu, gyro, params, left_out = read_bin_log(s.bin, update)
-        if damage or left_out:
-            parts = [damage.describe()] if damage else []
-            parts += [f"left out {n} {why}" for why, n in left_out.items()]
+        log = read_bin_log(s.bin, update)
+        if log.damage or log.left_out:
+            parts = [log.damage.describe()] if log.damage else []
+            parts += [f"left out {n} {why}" for why, n in log.left_out.items()]
             imp.warnings.append(f"{s.bin}: read past damage: {'; '.join(parts)}")
         if s.fc_offset_s is not None:
             off = round(s.fc_offset_s * S)
-            imp.fc_alignment = {"fc_alignment": "given (--fc-offset-s)"}
+            imp.fc_alignment = {"fc_alignment": GIVEN}
         elif imp.mcs:
-            gyro_filter_hz = s.gyro_filter_hz
-            if gyro_filter_hz is None and s.fc_align == "rates":
-                gyro_filter_hz = params.get(GYRO_FILTER_PARAM)
-                if gyro_filter_hz is None:
-                    gyro_filter_hz = DEFAULT_GYRO_FILTER_HZ
-                    imp.warnings.append(
-                        f"{s.bin}: no {GYRO_FILTER_PARAM} in the log: the gyro's low-pass "
-                        f"taken as ArduPilot's default {DEFAULT_GYRO_FILTER_HZ:g} Hz; at another "
-                        "cut-off the offset is off by the difference of their delays (40 Hz: "
-                        "5.6 ms): give --gyro-filter-hz"
-                    )
-            off, imp.fc_alignment = _align_fc(
-                states, (t_imu, gyro), imp.mcs, s.fc_align, gyro_filter_hz or 0.0
+            off, imp.fc_alignment, warnings = align_fc(
+                log, imp.mcs, s.fc_align, s.gyro_filter_hz, s.bin
             )
-            drift = float(imp.fc_alignment.get("fc_clock_drift_ppm", "nan"))
-            sigma = float(imp.fc_alignment.get("fc_clock_drift_sigma_ppm", "nan"))
-            if abs(drift) > max(DRIFT_WARN_PPM, 3 * sigma):
-                span_s = (int(states.t_fc_ns[-1]) - int(states.t_fc_ns[0])) / S
-                imp.warnings.append(
-                    f"--bin and --mcs: their clocks drift apart by {drift:.0f} ppm: the one "
-                    f"offset is off by about {abs(drift) * 1e-3 * span_s / 2:.1f} ms at either "
-                    "end of the log; import its parts with --fc-offset-s each"
-                )
+            imp.warnings += warnings
         else:
             off = 0
-        imp.states = states.shifted(off)
+        imp.states = log.states.shifted(off)
         imp.offsets_ms["fc"] = (
             float(np.median(off)) / 1e6 if not isinstance(off, int) else off / 1e6
         )
     if s.vna:
         vna = read_vna(s.vna, period_s=s.vna_period_s)
         if imp.latched:
-            try:
-                lag_s = max(2.0, abs(s.vna_offset_s) + 2.0)
-                off = switching_offset(imp.latched, vna, max_lag_s=lag_s).offset_ns
-            except ValueError as exc:
-                raise SourceFormatError(f"cannot align --vna to --ris-log ({exc})") from None
+            off = align_vna(imp.latched, vna, s.vna_offset_s)
         else:
             off = round(s.vna_offset_s * S)
         imp.vna = [_vna_message(v, off) for v in vna]

@@ -10,8 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from liveris.analysis.alignment import AUTOMATIC_ALIGNMENTS, ekf_lag, sync_offset
 from liveris.analysis.evaluate import (
     METHOD_TITLE,
     Gap,
@@ -19,9 +18,7 @@ from liveris.analysis.evaluate import (
     error_metrics,
     excluded_gaps,
     hover_window,
-    latched_kinds,
     load,
-    longest_unbroken,
     predictions,
     s21_summary,
     stream_gaps,
@@ -29,7 +26,6 @@ from liveris.analysis.evaluate import (
     truth_series,
 )
 from liveris.analysis.figures import DEFAULT_FIGURE_FORMATS, FIGURES, Flight
-from liveris.analysis.sync import position_offset, switching_offset
 from liveris.analysis.tracking import METHOD_TITLE as TRACKING_TITLE
 from liveris.analysis.tracking import METHODS as TRACKING_METHODS
 from liveris.analysis.tracking import recording_tracking
@@ -74,89 +70,6 @@ def choose_window(
             f"--skip-end-s ({skip_start_s + skip_end_s:.1f} s)"
         )
     return w
-
-
-def sync_offset(rec: Recording) -> dict[str, Any] | None:
-    """Offset of the VNA clock against the pattern log, from the optimal/off switching."""
-    if len(rec.vna) < 10 or len(rec.latched) < 4:
-        return None
-    latched, vna = rec.latched, rec.vna
-    # The alternation only, when the log says where it was: elsewhere S21 moves with the
-    # pose (a trajectory swings it by 40 dB), and on a figure-8 flight the whole flight's
-    # switching correlated best 1.7 s off.
-    kinds = latched_kinds(rec)
-    alternating = [
-        lat for lat, (_, mode) in zip(latched, kinds, strict=True) if mode == "alternate"
-    ]
-    if len(alternating) >= 4:
-        spans = _runs([lat.t_ns for lat in alternating], ALTERNATION_GAP_NS)
-        latched = alternating
-        vna = [
-            v
-            for v in vna
-            if any(a - ALTERNATION_GAP_NS <= v.t_ns <= b + ALTERNATION_GAP_NS for a, b in spans)
-        ]
-        if len(vna) < 10:
-            return None
-    try:
-        off = switching_offset(latched, vna, max_lag_s=2.0)
-    except ValueError:  # nothing switched, or nothing overlaps: nothing to align on
-        return None
-    return {"offset_ms": off.offset_ns / 1e6, "peak": off.peak, "resolution_ms": off.step_ns / 1e6}
-
-
-ALTERNATION_GAP_NS = 200_000_000  # latches further apart end a run of alternation
-
-
-def _runs(t_ns: list[int], gap_ns: int) -> list[tuple[int, int]]:
-    """[first, last] of each run of times no further apart than gap_ns."""
-    out: list[tuple[int, int]] = []
-    for t in sorted(t_ns):
-        if out and t - out[-1][1] <= gap_ns:
-            out[-1] = (out[-1][0], t)
-        else:
-            out.append((t, t))
-    return out
-
-
-EKF_LAG_SPAN_NS = 30 * 60 * 10**9
-EKF_LAG_MAX_S = 0.2
-
-
-def ekf_lag(rec: Recording) -> dict[str, float] | None:
-    """How far the EKF's RIS position trails the motion capture, by cross-correlating
-    the two at 1 ms resolution: the part of t_pred no on-board measurement sees."""
-    if len(rec.states) < 50 or len(rec.mcs) < 50:
-        return None
-    # The middle EKF_LAG_SPAN_NS of the flight: at 1 ms steps the correlation's grid
-    # is bounded (find_offset refuses past an hour), and a long recording still has one.
-    # the median state time: two flights with a long pause between centre on a flight
-    # Only where neither stream has a gap: a 10.8 s one put the lag at the search limit.
-    unbroken = longest_unbroken(rec)
-    if unbroken is None:
-        return None
-    inside = [s.t_ref_ns for s in rec.states if unbroken[0] <= s.t_ref_ns <= unbroken[1]]
-    if len(inside) < 50:
-        return None
-    mid = int(np.median(inside))
-    lo = max(mid - EKF_LAG_SPAN_NS // 2, unbroken[0])
-    hi = min(mid + EKF_LAG_SPAN_NS // 2, unbroken[1])
-    states = [s for s in rec.states if lo <= s.t_ref_ns <= hi]
-    mcs = [m for m in rec.mcs if lo - 10**9 <= m.t_ns <= hi + 10**9]
-    if len(states) < 50 or len(mcs) < 50:
-        return None
-    try:
-        off = position_offset(states, mcs, max_lag_s=EKF_LAG_MAX_S, step_ns=1_000_000, edges=False)
-    except ValueError:
-        return None
-    if abs(off.offset_ns) >= EKF_LAG_MAX_S * 1e9 - 1_000_000:
-        return None  # at the search's edge: no peak inside it, nothing measured
-    # EKF(t) = truth(t - lag): the EKF's sample at t lines up with the truth at t - lag
-    return {"lag_ms": -off.offset_ns / 1e6, "peak": off.peak}
-
-
-# What ``liveris import`` wrote about the flight controller's clock (importer.py).
-AUTOMATIC_ALIGNMENTS = ("angular rates", "positions (absorbs the EKF's lag)")
 
 
 def fc_alignment(rec: Recording) -> dict[str, str] | None:

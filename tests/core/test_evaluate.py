@@ -152,11 +152,11 @@ def test_ekf_lag_is_found_from_motion_capture(
 ) -> None:
     """span_s: only the middle of the flight is correlated (30 min by default, 4 s
     here): past an hour at 1 ms steps the correlation refused, and the figure was gone."""
-    from liveris.analysis import report
-    from liveris.analysis.report import ekf_lag
+    from liveris.analysis import alignment
+    from liveris.analysis.alignment import ekf_lag
 
     if span_s is not None:
-        monkeypatch.setattr(report, "EKF_LAG_SPAN_NS", round(span_s * 1e9))
+        monkeypatch.setattr(alignment, "EKF_LAG_SPAN_NS", round(span_s * 1e9))
 
     lag_ns = 30 * MS
 
@@ -371,8 +371,8 @@ def _errors(rec: Recording, exclude: bool) -> dict[str, dict[str, float]]:
 
 
 def test_a_link_that_dropped_is_found_and_left_out_with_its_backlog() -> None:
+    from liveris.analysis.alignment import ekf_lag
     from liveris.analysis.evaluate import stream_gaps
-    from liveris.analysis.report import ekf_lag
 
     rec = _flight_with_a_gap(30 * MS, state_gap_s=(9.0, 19.8), backlog_s=0.5)
     # the samples at 9.0 s and 19.8 s, and none between, by construction
