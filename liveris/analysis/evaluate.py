@@ -17,7 +17,7 @@ import bisect
 import itertools
 import json
 import math
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from liveris.analysis.gaps import silences
+from liveris.analysis.provenance import Provenance
 from liveris.kernel.mcap_io import Salvage, read_recording
 from liveris.kernel.progress import ReadProgress
 from schemas import keys
@@ -60,11 +61,16 @@ class Recording:
     skipped: dict[str, int] = field(default_factory=dict)  # malformed samples per topic
     skip_reasons: dict[str, str] = field(default_factory=dict)  # the first, per topic
     salvage: Salvage | None = None  # what reading the file found wrong with it
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)  # MCAP records
+    provenance: Provenance = field(default_factory=Provenance)  # its metadata records
 
     def skip(self, topic: str, reason: str) -> None:
         self.skipped[topic] = self.skipped.get(topic, 0) + 1
         self.skip_reasons.setdefault(topic, reason)
+
+    @property
+    def metadata(self) -> dict[str, Mapping[str, str]]:
+        """The first metadata record of each name."""
+        return self.provenance.by_name()
 
 
 def _time(obj: dict, name: str) -> int:
@@ -95,7 +101,9 @@ def load(path: str | Path, progress: bool = False) -> Recording:
         keys.RIS_APPLIED: (RisApplied, rec.applied),
     }
     bar = ReadProgress(Path(path).name) if progress else None
-    messages, rec.salvage = read_recording(path, progress=bar, metadata=rec.metadata)
+    records: list[tuple[str, dict[str, str]]] = []
+    messages, rec.salvage = read_recording(path, progress=bar, metadata=records)
+    rec.provenance = Provenance.of(records)
     if bar is not None:
         bar.clear()
     for m in messages:

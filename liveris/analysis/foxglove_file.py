@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import IO
 
 from liveris import __version__
-from liveris.analysis.report import ris_settings_of
+from liveris.analysis.provenance import Provenance, ris_settings_of
 from liveris.kernel.mcap_io import FlightWriter, Recorded, create_new, read_recording
 from liveris.kernel.mcap_lenient import LOST_CHANNEL_PREFIX
 from schemas import keys
@@ -43,13 +43,16 @@ class Drawing:
 def write_foxglove(src: Path, dst: Path, max_scene_hz: float = core.MAX_SCENE_HZ) -> Drawing:
     """Copy src into the new file dst (never an existing one) with the drawn channels
     added. The raw channels keep their payloads, log and publish times."""
-    metadata: dict[str, dict[str, str]] = {}
-    messages, salvage = read_recording(src, metadata=metadata)
-    ris, note = ris_settings_of(metadata)
+    records: list[tuple[str, dict[str, str]]] = []
+    messages, salvage = read_recording(src, metadata=records)
+    provenance = Provenance.of(records)
+    ris, note = ris_settings_of(provenance)
     painter = Painter(ris.geometry, ris.link(), ris.preset.ris_target_nwu_m, max_scene_hz)
     out = create_new(dst)
     try:
-        copied, drawn, undrawn = _copy_and_draw(out, src, metadata, messages, painter, max_scene_hz)
+        copied, drawn, undrawn = _copy_and_draw(
+            out, src, provenance, messages, painter, max_scene_hz
+        )
         out.close()  # its last flush can fail too (a full disk)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -70,15 +73,15 @@ def write_foxglove(src: Path, dst: Path, max_scene_hz: float = core.MAX_SCENE_HZ
 def _copy_and_draw(
     out: IO[bytes],
     src: Path,
-    metadata: dict[str, dict[str, str]],
+    provenance: Provenance,
     messages: list[Recorded],
     painter: Painter,
     max_scene_hz: float,
 ) -> tuple[int, int, int]:
     writer = FlightWriter(out)
-    for name, record in metadata.items():
+    for name, record in provenance.records:  # every one: a service's several too
         if name != METADATA_NAME:  # that of an earlier drawing: replaced by this one's
-            writer.add_metadata(name, record)
+            writer.add_metadata(name, dict(record))
     facts = {
         "source": src.name,
         "liveris_version": __version__,

@@ -23,6 +23,7 @@ from typing import Any, Literal
 import numpy as np
 
 from liveris.analysis.alignment import FC_ALIGNMENTS, GIVEN, align_fc, align_vna
+from liveris.analysis.provenance import IMPORT_SOURCES, import_record
 from liveris.analysis.sources import SourceFormatError
 from liveris.analysis.sources.dataflash_states import (
     StateColumns,
@@ -141,13 +142,14 @@ class ImportSettings:
             )
 
     def sources(self) -> dict[str, str]:
-        """The files read, as the recording's metadata names them."""
-        return {
-            "bin": self.bin or "",
-            "mcs": self.mcs or "",
+        """The files read, as the recording's run record names them ("": not given)."""
+        files = {
+            "bin": self.bin,
+            "mcs": self.mcs,
             "vna": " ".join(self.vna),
-            "ris_log": self.ris_log or "",
+            "ris_log": self.ris_log,
         }
+        return {k: files[k] or "" for k in IMPORT_SOURCES}
 
 
 def in_flags(text: str) -> str:
@@ -210,7 +212,9 @@ def write(
     progress: PhaseProgress | None = None,
 ) -> dict[str, int]:
     """The recording, into a new file (never over one: FileExistsError), its folder
-    made if missing; a write that fails leaves no half file behind."""
+    made if missing; a write that fails leaves no half file behind. Its run record is
+    ``metadata`` (the sources: ImportSettings.sources) with what the import found
+    (provenance.import_record)."""
     others = [
         ("mcs/pose", imp.mcs, "t_ns"),
         ("vna/s21", imp.vna, "t_ns"),
@@ -240,12 +244,7 @@ def write(
         try:
             w = FlightWriter(
                 fh,
-                metadata={
-                    **metadata,
-                    **{f"offset_{k}_ms": str(v) for k, v in imp.offsets_ms.items()},
-                    **imp.fc_alignment,
-                    **({"import_warnings": "; ".join(imp.warnings)} if imp.warnings else {}),
-                },
+                metadata=import_record(metadata, imp.offsets_ms, imp.fc_alignment, imp.warnings),
             )
             update = progress.phase(f"write {Path(out).name}") if progress else None
             merged = heapq.merge(states(), small, key=lambda x: x[0])  # stable: states first

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import datetime
 import json
-import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,11 +24,18 @@ from liveris.analysis.evaluate import (
     truth_series,
 )
 from liveris.analysis.figures import DEFAULT_FIGURE_FORMATS, FIGURES, Flight
+from liveris.analysis.provenance import (
+    carrier_of,
+    fc_alignment_of,
+    flight_detail,
+    predictor_config_of,
+    ris_settings_of,
+    run_facts,
+)
 from liveris.analysis.tracking import METHOD_TITLE as TRACKING_TITLE
 from liveris.analysis.tracking import METHODS as TRACKING_METHODS
 from liveris.analysis.tracking import recording_tracking
 from liveris.kernel.mcap_io import RecordingError
-from liveris.kernel.ris import CARRIER_RANGE_HZ, DEFAULT_CARRIER_HZ, RisGeometry, RisSettings
 from schemas import keys
 from services.predictor.core import PredictorConfig
 
@@ -72,16 +77,6 @@ def choose_window(
     return w
 
 
-def fc_alignment(rec: Recording) -> dict[str, str] | None:
-    """How the recording's flight-controller clock was put on the motion capture's,
-    when an import says so: the prediction errors rest on it."""
-    meta = rec.metadata.get("liveris", {})
-    found = {k: v for k, v in meta.items() if k.startswith(("fc_alignment", "fc_clock"))}
-    if "offset_fc_ms" in meta:
-        found["offset_fc_ms"] = meta["offset_fc_ms"]
-    return found or None
-
-
 def alignment_warning(result: dict[str, Any]) -> str | None:
     """One line when a prediction-error table rests on an automatic clock alignment."""
     a = result.get("fc_alignment")
@@ -108,7 +103,7 @@ def evaluate_flight(
         window = choose_window(rec, window_mode, skip_start_s, skip_end_s)
     except RecordingError as exc:  # say too what was skipped: it may be why nothing is left
         raise RecordingError(f"{path}: {exc}{_what_was_skipped(rec)}") from None
-    config, _ = predictor_config_of(rec.metadata, t_pred_s)
+    config, _ = predictor_config_of(rec.provenance, t_pred_s)  # its note: settings_note
     truth, reference = truth_series(rec, config)
     pred: dict[str, Any] = {}
     gaps = stream_gaps(rec)
@@ -139,7 +134,8 @@ def evaluate_flight(
         "topics": rec.counts,
         "skipped": dict(rec.skipped),
         "damage": None if rec.salvage is None or rec.salvage.intact else rec.salvage.describe(),
-        "fc_alignment": fc_alignment(rec),
+        "fc_alignment": fc_alignment_of(rec.provenance),
+        "settings_note": "; ".join(rec.provenance.notes()) or None,
         "tracking": _tracking_result(rec, window, t_pred_s, series, config),
         "gaps": gaps_summary(gaps, rec.states[0].t_ref_ns if rec.states else 0),
     }
@@ -155,7 +151,7 @@ def _tracking_result(
 ) -> dict[str, Any] | None:
     """The tracking loss (docs/tracking.md) per method and flight phase; the series
     for the figures go into ``series``."""
-    ris, note = ris_settings_of(rec.metadata)
+    ris, note = ris_settings_of(rec.provenance)
     # The whole flight, not only the window of the paper's tables: the loss is reported
     # per phase (ground, climb, hover, each leg of a trajectory).
     span = (rec.states[0].t_ref_ns, rec.states[-1].t_ref_ns) if rec.states else window
@@ -261,9 +257,6 @@ def time_zero_ns(rec: Recording, window: tuple[int, int]) -> int:
 
 
 # --- which flight ----------------------------------------------------------------------
-METADATA_NAME = "liveris"  # the metadata record FlightWriter writes
-
-
 def flight_names(paths: Sequence[Path]) -> list[str]:
     """Each flight's own name: its file's stem; where two share one (runs/a/flight.mcap
     and runs/b/flight.mcap), the folder's name before it; the same file twice, numbered."""
@@ -275,123 +268,6 @@ def flight_names(paths: Sequence[Path]) -> list[str]:
     if len(set(names)) < len(names):
         names = [f"{n} #{i + 1}" for i, n in enumerate(names)]
     return names
-
-
-# The services whose settings say what the flight flew (the recorder writes them as
-# "liveris.settings.<service>"): the first that has a value wins.
-SETTINGS_RECORD = "liveris.settings."
-FACTS = (
-    ("scenario", ("optimizer", "sim-vna", "ris-driver"), "settings.ris.scenario"),
-    ("carrier_hz", ("optimizer", "sim-vna", "ris-driver"), "settings.ris.carrier_hz"),
-    ("solver", ("optimizer",), "settings.ris.solver"),
-    ("t_pred_s", ("predictor",), "settings.t_pred_s"),
-)
-
-
-def ris_settings_of(metadata: dict[str, dict[str, str]]) -> tuple[RisSettings, str]:
-    """The [ris] table the flight was flown with, from the optimizer's (else the
-    simulated VNA's, the driver's) settings record; else the defaults, and a note
-    saying so: the tracking loss is computed for the scenario's antennas."""
-    for service in ("optimizer", "sim-vna", "ris-driver"):
-        record = metadata.get(SETTINGS_RECORD + service)
-        if not record:
-            continue
-        ris = {
-            k.removeprefix("settings.ris."): v
-            for k, v in record.items()
-            if k.startswith("settings.ris.")
-        }
-        try:
-
-            def value(key: str, ris: dict[str, str] = ris) -> Any:
-                try:
-                    return json.loads(ris[key])
-                except ValueError:
-                    return ris[key]  # a string is recorded as it is
-
-            geometry = {
-                k.removeprefix("geometry."): value(k) for k in ris if k.startswith("geometry.")
-            }
-            if "lever_arm_frd_m" in geometry:
-                geometry["lever_arm_frd_m"] = tuple(geometry["lever_arm_frd_m"])
-            kw: dict[str, Any] = {
-                k: value(k)
-                for k in ("scenario", "carrier_hz", "solver", "static_yaw_nwu_rad")
-                if k in ris
-            }
-            for k in ("tx_nwu_m", "rx_nwu_m"):
-                if ris.get(k) not in (None, "null"):
-                    kw[k] = tuple(value(k))
-            return RisSettings(geometry=RisGeometry(**geometry), **kw), ""
-        except (KeyError, TypeError, ValueError, AttributeError, RecursionError) as exc:
-            reason = "nested too deep" if isinstance(exc, RecursionError) else str(exc)[:80]
-            return RisSettings(), f"the recording's [ris] settings unreadable ({reason}): defaults"
-    return RisSettings(), "no [ris] settings in the recording: the defaults (scenario ii)"
-
-
-def predictor_config_of(
-    metadata: dict[str, dict[str, str]], t_pred_s: float
-) -> tuple[PredictorConfig, str]:
-    """The predictor's settings the flight was flown with (its settings record: the
-    lever arm and the part-age bound), at eval's t_pred; else the defaults, and a note.
-    A flight with a 1 m lever arm read as 73 cm of prediction error on the defaults."""
-    record = metadata.get(SETTINGS_RECORD + "predictor")
-    if not record:
-        return PredictorConfig(t_pred_s=t_pred_s), ""
-    kw: dict[str, Any] = {}
-    try:
-        if "settings.lever_arm_frd_m" in record:
-            kw["lever_arm_frd_m"] = tuple(json.loads(record["settings.lever_arm_frd_m"]))
-        if "settings.max_part_age_s" in record:
-            kw["max_part_age_s"] = float(json.loads(record["settings.max_part_age_s"]))
-        return PredictorConfig(t_pred_s=t_pred_s, **kw), ""
-    except (TypeError, ValueError, RecursionError) as exc:
-        reason = "nested too deep" if isinstance(exc, RecursionError) else str(exc)[:80]
-        return PredictorConfig(t_pred_s=t_pred_s), f"predictor settings unreadable ({reason})"
-
-
-def run_facts(metadata: dict[str, dict[str, str]]) -> dict[str, str]:
-    """The recording's "liveris" record with what the services' settings records add:
-    the scenario, the carrier, the solver and t_pred the flight was flown with."""
-    out = dict(metadata.get(METADATA_NAME, {}))
-    for fact, services, key in FACTS:
-        for service in services:
-            value = metadata.get(SETTINGS_RECORD + service, {}).get(key)
-            if value not in (None, "null") and fact not in out:
-                out[fact] = value
-    return out
-
-
-def flight_detail(meta: dict[str, str]) -> str:
-    """What a recording's metadata says of its flight, in a few words."""
-    parts = []
-    if meta.get("scenario"):
-        parts.append(f"scenario {meta['scenario']}")
-    if meta.get("flight"):
-        parts.append(f"{meta['flight']} flight")
-    started = meta.get("started_ns", "")
-    if started.isdigit():
-        try:
-            when = datetime.datetime.fromtimestamp(int(started) / 1e9, datetime.UTC)
-            parts.append(f"recorded {when:%Y-%m-%d %H:%M} UTC")
-        except (OverflowError, OSError, ValueError):  # a time no calendar holds
-            pass
-    sources = [Path(meta[k]).name for k in ("bin", "mcs", "vna", "ris_log") if meta.get(k)]
-    if sources:
-        parts.append("imported from " + ", ".join(sources))
-    return ", ".join(parts)
-
-
-def carrier_of(meta: dict[str, str]) -> tuple[float, str]:
-    """(carrier_hz, note): the recording's, else the default of [ris] carrier_hz."""
-    try:
-        hz = float(meta.get("carrier_hz", "nan"))
-    except ValueError:
-        hz = math.nan
-    lo, hi = CARRIER_RANGE_HZ
-    if math.isfinite(hz) and lo <= hz <= hi:
-        return hz, ""
-    return DEFAULT_CARRIER_HZ, "the default [ris] carrier_hz: not in the recording"
 
 
 def flight_of(name: str, meta: dict[str, str]) -> Flight:
@@ -485,6 +361,8 @@ def markdown(
             ]
         if r["skipped"]:
             lines += [f"Skipped malformed samples: {_skipped_text(r['skipped'])}.", ""]
+        if r["settings_note"]:
+            lines += [f"Settings: {r['settings_note']}.", ""]
         lines += tracking_lines(r)
         if gl := gap_lines(r):
             lines += ["Gaps (times from the first state):", ""] + [f"- {x}" for x in gl] + [""]
@@ -530,7 +408,7 @@ def run_eval(
     results, all_figs = [], []
     for i, (path, name) in enumerate(zip(paths, flight_names(paths), strict=True)):
         result, series = evaluate_flight(path, window_mode, skip_start_s, skip_end_s, t_pred_s)
-        meta = run_facts(series["rec"].metadata)
+        meta = run_facts(series["rec"].provenance)
         flight = flight_of(name, meta)
         result = {"name": name, "detail": flight.detail, "metadata": meta, **result}
         results.append(result)
@@ -595,13 +473,15 @@ def run_eval(
 
 
 def _warn_damage(results: list[dict[str, Any]]) -> None:
-    """One line on stderr per damaged file or automatic clock alignment, once the
-    evaluation has succeeded."""
+    """One line on stderr per damaged file, automatic clock alignment or service with
+    several settings records, once the evaluation has succeeded."""
     for r in results:
         for line in gap_lines(r):
             print(f"liveris eval: warning: {r['file']}: {line}", file=sys.stderr)
         if warning := alignment_warning(r):
             print(f"liveris eval: warning: {r['file']}: {warning}", file=sys.stderr)
+        if r["settings_note"]:
+            print(f"liveris eval: warning: {r['file']}: {r['settings_note']}", file=sys.stderr)
         if r["damage"]:
             print(
                 f"liveris eval: warning: read past damage in {r['file']}: {r['damage']}",

@@ -277,12 +277,13 @@ def read_recording(
     topics: Iterable[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
     sort: bool = True,
-    metadata: dict[str, dict[str, str]] | None = None,
+    metadata: list[tuple[str, dict[str, str]]] | None = None,
 ) -> tuple[list[Recorded], Salvage]:
     """The messages of a recording in log-time order (file order without ``sort``), read
     leniently: a cut or damaged file gives what is left of it, and the Salvage says what
     was skipped. Raises RecordingError (one line) when the file is not a recording.
-    ``metadata``, when given, receives the file's metadata records by name."""
+    ``metadata``, when given, receives the file's metadata records, (name, values) in
+    file order: every one, two of a name too (a service's settings, once a restart)."""
     wanted = set(topics) if topics else None
     reader = LenientReader(path, progress)
     out = []
@@ -292,7 +293,7 @@ def read_recording(
                 m = item.message
                 out.append(Recorded(item.channel.topic, m.data, m.log_time, m.publish_time))
         elif isinstance(item, Metadata) and metadata is not None:
-            metadata.setdefault(item.name, dict(item.metadata))
+            metadata.append((item.name, dict(item.metadata)))
     if sort:
         out.sort(key=lambda m: m.log_time_ns)  # stable: file order among equal times
     return out, reader.salvage

@@ -21,7 +21,7 @@ from typing import Any
 import zenoh
 
 from liveris.analysis.evaluate import hover_window, load, prediction_errors, s21_summary
-from liveris.analysis.report import ris_settings_of
+from liveris.analysis.provenance import ris_settings_of
 from liveris.analysis.tracking import METHOD_TITLE as TRACKING_TITLE
 from liveris.analysis.tracking import recording_tracking
 from liveris.kernel.options import BusOptions
@@ -302,7 +302,7 @@ def summarize(mcap_path: Path, out_dir: Path, flown: str = "hover") -> int:
         return EXIT_FAILED
     pred = prediction_errors(rec, window)
     s21 = s21_summary(rec, window)
-    ris, _ = ris_settings_of(rec.metadata)
+    ris, _ = ris_settings_of(rec.provenance)
     span = (rec.states[0].t_ref_ns, rec.states[-1].t_ref_ns)
     track = recording_tracking(rec, ris, DEFAULT_T_PRED_S, span)
     summary = {

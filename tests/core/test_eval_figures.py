@@ -21,14 +21,8 @@ from liveris.analysis.figures import (
     parse_figure_formats,
     phase_spans,
 )
-from liveris.analysis.report import (
-    ROWS,
-    S21_ROWS,
-    carrier_of,
-    evaluate_flight,
-    flight_detail,
-    flight_names,
-)
+from liveris.analysis.provenance import carrier_of, flight_detail
+from liveris.analysis.report import ROWS, S21_ROWS, evaluate_flight, flight_names
 from liveris.apps.cli import build_parser, main
 from liveris.kernel.ris import DEFAULT_CARRIER_HZ
 from tests.support import ROOT
@@ -238,7 +232,7 @@ def test_no_figures_loads_no_matplotlib(tmp_path: Path) -> None:
 
 
 def test_the_run_facts_come_from_the_services_settings_records() -> None:
-    from liveris.analysis.report import carrier_of, run_facts
+    from liveris.analysis.provenance import carrier_of, run_facts
 
     metadata = {
         "liveris": {"namespace": "lab", "started_ns": str(1_700_000_000 * S)},

@@ -183,7 +183,7 @@ def test_settings_a_recording_garbles_fall_back_to_the_defaults_and_say_so(
 ) -> None:
     """A recording's [ris] record with a value no flag could give: eval computes with
     the defaults and notes why, where it crashed at the first solve."""
-    from liveris.analysis.report import ris_settings_of
+    from liveris.analysis.provenance import ris_settings_of
 
     meta = {"liveris.settings.optimizer": {"settings.ris.scenario": "iii", key: value}}
     ris, note = ris_settings_of(meta)

@@ -49,14 +49,18 @@ def tiny_flight(
     north_m: float = 0.01,
     yaw_ned_rad: float = 0.0,
     metadata: dict[str, str] | None = None,
+    records: Iterable[tuple[str, dict[str, str]]] = (),
 ) -> Path:
     """A still hover north_m (1 cm) north of the truth, yawed yaw_ned_rad from it,
     alternating optimal (-60 dB) and off (-75 dB), its first state at start_ns; extra
     samples (topic, payload) go in first. Without finish, what a killed recorder leaves
-    (every chunk flushed, no summary)."""
+    (every chunk flushed, no summary). ``records``: metadata records besides the run's
+    (a service's settings)."""
     n = int(seconds * 50)
     with open(path, "wb") as f:
         w = FlightWriter(f, chunk_size=chunk_size, metadata=metadata)
+        for name, values in records:
+            w.add_metadata(name, values)
         for topic, payload in extra:
             w.add(topic, payload, 0)
         for k in range(2 * n):

@@ -176,3 +176,21 @@ def test_patterns_of_another_board_are_counted_not_silently_left_out(tmp_path: P
         w.finish()
     d = write_foxglove(src, tmp_path / "out.mcap")
     assert "3 patterns not drawn: not of the 120 elements" in d.note
+
+
+def test_a_drawing_keeps_every_settings_record_of_a_restarted_service(tmp_path: Path) -> None:
+    """Two records of one service's settings (a restart with other settings): a copy
+    that kept one a name lost the second."""
+    from tests.support.recordings import tiny_flight
+
+    records = [
+        ("liveris.settings.optimizer", {"settings.ris.scenario": '"iii"', "zenoh_id": "a1"}),
+        ("liveris.settings.optimizer", {"settings.ris.scenario": '"ii"', "zenoh_id": "c3"}),
+    ]
+    src = tiny_flight(tmp_path / "f.mcap", seconds=1, records=records)
+    dst = tmp_path / "drawn.mcap"
+    drawing = write_foxglove(src, dst)
+    with open(dst, "rb") as f:
+        kept = [(m.name, m.metadata) for m in make_reader(f).iter_metadata()]
+    assert [r for r in kept if r[0] == "liveris.settings.optimizer"] == records
+    assert "2 records of the optimizer's settings" in drawing.note  # drawn with the first
