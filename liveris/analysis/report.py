@@ -1,43 +1,25 @@
-"""``liveris eval``: the paper's tables and figures for one or two recordings."""
+"""``liveris eval``: the paper's tables and figures for one or two recordings, as text
+(stdout, report.md) and results.json; what they hold of a flight is results.py's."""
 
 from __future__ import annotations
 
 import json
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from liveris.analysis.alignment import AUTOMATIC_ALIGNMENTS, ekf_lag, sync_offset
-from liveris.analysis.evaluate import (
-    METHOD_TITLE,
-    Gap,
-    Recording,
-    error_metrics,
-    excluded_gaps,
-    hover_window,
-    load,
-    predictions,
-    s21_summary,
-    stream_gaps,
-    trimmed_window,
-    truth_series,
-)
-from liveris.analysis.figures import DEFAULT_FIGURE_FORMATS, FIGURES, Flight
-from liveris.analysis.provenance import (
-    carrier_of,
-    fc_alignment_of,
-    flight_detail,
-    predictor_config_of,
-    ris_settings_of,
-    run_facts,
-)
+from liveris.analysis.alignment import AUTOMATIC_ALIGNMENTS
+from liveris.analysis.evaluate import METHOD_TITLE
+from liveris.analysis.figures import DEFAULT_FIGURE_FORMATS, FIGURE_FORMATS, FIGURES, Flight
+from liveris.analysis.provenance import carrier_of, flight_detail, run_facts
+from liveris.analysis.results import evaluate_flight, skipped_text
 from liveris.analysis.tracking import METHOD_TITLE as TRACKING_TITLE
 from liveris.analysis.tracking import METHODS as TRACKING_METHODS
-from liveris.analysis.tracking import recording_tracking
-from liveris.kernel.mcap_io import RecordingError
+from liveris.kernel.config import MAX_SECONDS
 from schemas import keys
-from services.predictor.core import PredictorConfig
+from services.predictor.core import DEFAULT_T_PRED_S
 
 ROWS = [
     ("roll_err_avg_rad", "Φ_err avg", "rad"),
@@ -58,25 +40,6 @@ S21_ROWS = [
 ]
 
 
-def choose_window(
-    rec: Recording, mode: str, skip_start_s: float, skip_end_s: float
-) -> tuple[int, int]:
-    if mode == "auto":
-        w = hover_window(rec)
-        if w is not None:
-            return w
-    if not rec.states:
-        raise RecordingError("the recording holds no uav/state")
-    w = trimmed_window(rec, skip_start_s, skip_end_s)
-    if w[1] <= w[0]:
-        span = (rec.states[-1].t_ref_ns - rec.states[0].t_ref_ns) / 1e9
-        raise RecordingError(
-            f"the recording ({span:.1f} s) is shorter than --skip-start-s + "
-            f"--skip-end-s ({skip_start_s + skip_end_s:.1f} s)"
-        )
-    return w
-
-
 def alignment_warning(result: dict[str, Any]) -> str | None:
     """One line when a prediction-error table rests on an automatic clock alignment."""
     a = result.get("fc_alignment")
@@ -93,80 +56,6 @@ def alignment_warning(result: dict[str, Any]) -> str | None:
     if how.startswith("positions"):
         text += "; it absorbs the EKF's lag, so Last EKF Est. reads too well"
     return text + "; give --fc-offset-s to liveris import where the offset is known"
-
-
-def evaluate_flight(
-    path: Path, window_mode: str, skip_start_s: float, skip_end_s: float, t_pred_s: float
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    rec = load(path, progress=True)
-    try:
-        window = choose_window(rec, window_mode, skip_start_s, skip_end_s)
-    except RecordingError as exc:  # say too what was skipped: it may be why nothing is left
-        raise RecordingError(f"{path}: {exc}{_what_was_skipped(rec)}") from None
-    config, _ = predictor_config_of(rec.provenance, t_pred_s)  # its note: settings_note
-    truth, reference = truth_series(rec, config)
-    pred: dict[str, Any] = {}
-    gaps = stream_gaps(rec)
-    exclude = excluded_gaps(rec)
-    t0 = time_zero_ns(rec, window)
-    series: dict[str, Any] = {
-        "truth": truth,
-        "window": window,
-        "rec": rec,
-        "t0_ns": t0,
-        "reference": reference,
-    }
-    for method, rows in predictions(rec, window, t_pred_s, config).items():
-        metrics, s = error_metrics(rows, truth, exclude) if truth else ({}, {})
-        if metrics:
-            pred[method] = metrics
-            series[method] = s
-    sync = sync_offset(rec)
-    result = {
-        "file": str(path),
-        "reference": reference,
-        "window_s": [(window[0] - t0) / 1e9, (window[1] - t0) / 1e9],
-        "prediction": pred,
-        "s21": s21_summary(rec, window) if rec.vna else None,
-        "sync_offset_ms": sync["offset_ms"] if sync else None,
-        "sync": sync,
-        "ekf_lag_ms": lag["lag_ms"] if (lag := ekf_lag(rec)) else None,
-        "topics": rec.counts,
-        "skipped": dict(rec.skipped),
-        "damage": None if rec.salvage is None or rec.salvage.intact else rec.salvage.describe(),
-        "fc_alignment": fc_alignment_of(rec.provenance),
-        "settings_note": "; ".join(rec.provenance.notes()) or None,
-        "tracking": _tracking_result(rec, window, t_pred_s, series, config),
-        "gaps": gaps_summary(gaps, rec.states[0].t_ref_ns if rec.states else 0),
-    }
-    return result, series
-
-
-def _tracking_result(
-    rec: Recording,
-    window: tuple[int, int],
-    t_pred_s: float,
-    series: dict[str, Any],
-    config: PredictorConfig,
-) -> dict[str, Any] | None:
-    """The tracking loss (docs/tracking.md) per method and flight phase; the series
-    for the figures go into ``series``."""
-    ris, note = ris_settings_of(rec.provenance)
-    # The whole flight, not only the window of the paper's tables: the loss is reported
-    # per phase (ground, climb, hover, each leg of a trajectory).
-    span = (rec.states[0].t_ref_ns, rec.states[-1].t_ref_ns) if rec.states else window
-    tracking = recording_tracking(rec, ris, t_pred_s, span, config)
-    if tracking is None:
-        return None
-    series["tracking"] = tracking
-    return {
-        "at": tracking["at"],
-        "t_pred_s": t_pred_s,
-        "scenario": ris.scenario,
-        "solver": ris.solver,
-        "note": "; ".join(filter(None, [note, *tracking["notes"]])) or None,
-        "methods": tracking["summary"],
-    }
 
 
 def tracking_lines(result: dict[str, Any]) -> list[str]:
@@ -201,27 +90,6 @@ def tracking_lines(result: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
-def gaps_summary(gaps: dict[str, list[Gap]], t0_ns: int) -> dict[str, dict[str, Any]]:
-    """Per topic: how many gaps, their total and longest, the longest few as
-    [start, end] in seconds from the first state (the report's time axis)."""
-    out = {}
-    for topic, spans in gaps.items():
-        lengths = [(b - a) / 1e9 for a, b in spans]
-        longest = sorted(spans, key=lambda g: g[0] - g[1])[:GAPS_LISTED]
-        out[topic] = {
-            "count": len(spans),
-            "total_s": round(sum(lengths), 3),
-            "longest_s": round(max(lengths), 3),
-            "spans_s": [
-                [round((a - t0_ns) / 1e9, 3), round((b - t0_ns) / 1e9, 3)] for a, b in longest
-            ],
-        }
-    return out
-
-
-GAPS_LISTED = 5
-
-
 def gap_lines(result: dict[str, Any]) -> list[str]:
     """One line per interrupted stream, for the text output, report.md and stderr."""
     lines = []
@@ -235,25 +103,6 @@ def gap_lines(result: dict[str, Any]) -> list[str]:
             f"{g['longest_s']:.1f} s ({spans})"
         )
     return lines
-
-
-def _what_was_skipped(rec: Recording) -> str:
-    parts = []
-    if rec.skipped:
-        parts.append("skipped as malformed: " + _skipped_text(rec.skipped))
-    if rec.salvage is not None and not rec.salvage.intact:
-        parts.append(f"the file: {rec.salvage.describe()}")
-    return f" ({'; '.join(parts)})" if parts else ""
-
-
-def _skipped_text(skipped: dict[str, int]) -> str:
-    return ", ".join(f"{topic} {n}" for topic, n in sorted(skipped.items()))
-
-
-def time_zero_ns(rec: Recording, window: tuple[int, int]) -> int:
-    """The zero of every time in the report and on every figure's time axis: the
-    recording's first uav/state (the window's start when there is none)."""
-    return rec.states[0].t_ref_ns if rec.states else window[0]
 
 
 # --- which flight ----------------------------------------------------------------------
@@ -360,7 +209,7 @@ def markdown(
                 "",
             ]
         if r["skipped"]:
-            lines += [f"Skipped malformed samples: {_skipped_text(r['skipped'])}.", ""]
+            lines += [f"Skipped malformed samples: {skipped_text(r['skipped'])}.", ""]
         if r["settings_note"]:
             lines += [f"Settings: {r['settings_note']}.", ""]
         lines += tracking_lines(r)
@@ -394,26 +243,56 @@ def _comparison_lines(c: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
-def run_eval(
-    paths: list[Path],
-    out: Path | None,
-    as_json: bool,
-    window_mode: str,
-    skip_start_s: float,
-    skip_end_s: float,
-    t_pred_s: float,
-    figures: bool,
-    formats: Sequence[str] = DEFAULT_FIGURE_FORMATS,
-) -> int:
+@dataclass(frozen=True)
+class EvalSettings:
+    """What ``liveris eval`` is asked: the flights (one, or two to compare), where the
+    report goes (``out``: report.md, results.json and the figures; None: stdout only),
+    the evaluated window and eval's t_pred. Checked when made: a bad value is one line
+    naming its field."""
+
+    files: tuple[Path, ...]
+    out: Path | None = None
+    as_json: bool = False  # the tables as one JSON object on stdout
+    window: Literal["auto", "trim"] = "auto"  # auto: a simulated flight's hover, else trim
+    skip_start_s: float = 10.0  # take-off excluded (paper: 10 s)
+    skip_end_s: float = 10.0  # landing excluded
+    t_pred_s: float = DEFAULT_T_PRED_S  # the horizon of the recomputed methods
+    figures: bool = True
+    figure_formats: tuple[str, ...] = DEFAULT_FIGURE_FORMATS
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "files", tuple(Path(f) for f in self.files))
+        if not 1 <= len(self.files) <= 2:  # the report compares two
+            raise ValueError(f"files: one flight, or two to compare; got {len(self.files)}")
+        if self.window not in ("auto", "trim"):
+            raise ValueError(f"window: auto or trim, got {self.window!r}")
+        for name in ("skip_start_s", "skip_end_s"):
+            if not 0 <= getattr(self, name) <= MAX_SECONDS:  # NaN too
+                raise ValueError(
+                    f"{name}: seconds from 0 to {MAX_SECONDS:g}, got {getattr(self, name)}"
+                )
+        if not 0 <= self.t_pred_s <= 1.0:  # as the predictor bounds it
+            raise ValueError(f"t_pred_s: must be within [0, 1], got {self.t_pred_s}")
+        object.__setattr__(self, "figure_formats", tuple(self.figure_formats))
+        bad = [f for f in self.figure_formats if f not in FIGURE_FORMATS]
+        if bad or not self.figure_formats:
+            raise ValueError(f"figure_formats: some of {', '.join(FIGURE_FORMATS)}, got {bad}")
+
+
+def run_eval(settings: EvalSettings) -> int:
+    """The report of ``settings.files``: printed, and written into ``settings.out``."""
+    paths, out, formats = list(settings.files), settings.out, settings.figure_formats
     results, all_figs = [], []
     for i, (path, name) in enumerate(zip(paths, flight_names(paths), strict=True)):
-        result, series = evaluate_flight(path, window_mode, skip_start_s, skip_end_s, t_pred_s)
+        result, series = evaluate_flight(
+            path, settings.window, settings.skip_start_s, settings.skip_end_s, settings.t_pred_s
+        )
         meta = run_facts(series["rec"].provenance)
         flight = flight_of(name, meta)
         result = {"name": name, "detail": flight.detail, "metadata": meta, **result}
         results.append(result)
         figs: list[tuple[str, list[Path]]] = []
-        if out is not None and figures:
+        if out is not None and settings.figures:
             out.mkdir(parents=True, exist_ok=True)
             stem = path.stem if len(paths) == 1 else f"{i + 1}-{path.stem}"
             for suffix, caption, fn in FIGURES:
@@ -429,7 +308,7 @@ def run_eval(
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.md").write_text(markdown(results, all_figs, out))
         (out / "results.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
-    if as_json:
+    if settings.as_json:
         print(json.dumps(doc, default=str))
         _warn_damage(results)
         return 0
@@ -465,7 +344,7 @@ def run_eval(
                 "(for --t-pred auto --ekf-lag)"
             )
         if r["skipped"]:
-            print(f"  skipped malformed samples: {_skipped_text(r['skipped'])}")
+            print(f"  skipped malformed samples: {skipped_text(r['skipped'])}")
     if out is not None:
         print(f"\nreport: {out / 'report.md'}")
     _warn_damage(results)

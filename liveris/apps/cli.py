@@ -328,19 +328,20 @@ def _write_foxglove(src: Path, dst: Path) -> None:
 def _run_eval(
     args: argparse.Namespace, paths: list[Path], out: Path | None, formats: tuple[str, ...]
 ) -> int:
-    from liveris.analysis.report import run_eval
+    from liveris.analysis.report import EvalSettings, run_eval
 
-    return run_eval(
-        paths,
-        out,
-        args.json,
-        args.window,
-        args.skip_start_s,
-        args.skip_end_s,
-        _predictor_config(args).fixed_t_pred_s,
-        not args.no_figures,
-        formats,
+    settings = EvalSettings(
+        files=tuple(paths),
+        out=out,
+        as_json=args.json,
+        window=args.window,
+        skip_start_s=args.skip_start_s,
+        skip_end_s=args.skip_end_s,
+        t_pred_s=_predictor_config(args).fixed_t_pred_s,
+        figures=not args.no_figures,
+        figure_formats=formats,
     )
+    return run_eval(settings)
 
 
 def cmd_import(args: argparse.Namespace) -> int:

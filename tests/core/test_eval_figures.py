@@ -22,7 +22,8 @@ from liveris.analysis.figures import (
     phase_spans,
 )
 from liveris.analysis.provenance import carrier_of, flight_detail
-from liveris.analysis.report import ROWS, S21_ROWS, evaluate_flight, flight_names
+from liveris.analysis.report import ROWS, S21_ROWS, flight_names
+from liveris.analysis.results import evaluate_flight
 from liveris.apps.cli import build_parser, main
 from liveris.kernel.ris import DEFAULT_CARRIER_HZ
 from tests.support import ROOT

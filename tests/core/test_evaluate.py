@@ -428,7 +428,7 @@ def test_eval_predicts_with_the_flights_own_lever_arm_and_refusals(tmp_path: Pat
     """A flight with a 1 m lever arm (the predictor's settings record says so), still and
     exact: with the defaults (0.265 m) eval read 73 cm of error; and a state whose
     position part is 1.8 s old is refused as the predictor refuses it in flight."""
-    from liveris.analysis.report import evaluate_flight
+    from liveris.analysis.results import evaluate_flight
     from liveris.kernel.mcap_io import FlightWriter
 
     lever_m = 1.0

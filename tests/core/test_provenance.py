@@ -13,7 +13,7 @@ from liveris.analysis.provenance import (
     ris_settings_of,
     run_facts,
 )
-from liveris.analysis.report import evaluate_flight
+from liveris.analysis.results import evaluate_flight
 from tests.support.recordings import tiny_flight
 
 # The optimizer began with scenario iii and restarted with ii (another zenoh id).

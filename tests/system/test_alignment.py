@@ -11,7 +11,8 @@ import pytest
 
 from liveris.analysis.evaluate import error_metrics, load, predictions, truth_series
 from liveris.analysis.importer import ImportSettings, build, write
-from liveris.analysis.report import alignment_warning, evaluate_flight
+from liveris.analysis.report import alignment_warning
+from liveris.analysis.results import evaluate_flight
 from liveris.analysis.sync import body_rates_from_attitude, rate_offset
 from liveris.lab.lab_files import LabFlightConfig, simulate
 from liveris.lab.lab_files import write as write_lab
