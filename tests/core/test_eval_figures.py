@@ -4,6 +4,7 @@ named, one time axis, the comparison of two flights against their own evaluation
 from __future__ import annotations
 
 import json
+import re
 import struct
 import subprocess
 import sys
@@ -251,3 +252,23 @@ def test_the_run_facts_come_from_the_services_settings_records() -> None:
     assert carrier_of(facts) == (5.8e9, "")
     assert flight_detail(facts).startswith("scenario ii, recorded 2023-11-14")
     assert run_facts({}) == {}
+
+
+@pytest.mark.parametrize(
+    ("given", "says"),
+    [
+        ({"files": ("a.mcap", "b.mcap", "c.mcap")}, "files: one flight, or two to compare; got 3"),
+        ({"window": "hover"}, "window: auto or trim, got 'hover'"),
+        ({"skip_end_s": float("nan")}, "skip_end_s: seconds from 0 to"),
+        ({"t_pred_s": 2.0}, "t_pred_s: must be within [0, 1]"),
+        ({"figure_formats": ("png", "gif")}, "figure_formats: some of png, pdf, svg"),
+    ],
+)
+def test_eval_settings_refuse_a_bad_value_in_one_line_naming_it(
+    given: dict[str, object], says: str
+) -> None:
+    from liveris.analysis.report import EvalSettings
+
+    with pytest.raises(ValueError, match="^" + re.escape(says)) as caught:
+        EvalSettings(**{"files": ("a.mcap",), **given})  # type: ignore[arg-type]
+    assert len(str(caught.value).splitlines()) == 1
