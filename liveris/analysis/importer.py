@@ -25,10 +25,7 @@ import numpy as np
 from liveris.analysis.alignment import FC_ALIGNMENTS, GIVEN, align_fc, align_vna
 from liveris.analysis.provenance import IMPORT_SOURCES, import_record
 from liveris.analysis.sources import SourceFormatError
-from liveris.analysis.sources.dataflash_states import (
-    StateColumns,
-    read_bin_log,
-)
+from liveris.analysis.sources.dataflash_states import StateColumns, read_bin_log
 from liveris.analysis.sources.mocap import read_mcs
 from liveris.analysis.sources.ris_log import read_ris_log
 from liveris.analysis.sources.vna import VnaSample, read_vna
@@ -41,45 +38,8 @@ from schemas.base import NS_PER_S as S
 from schemas.base import TIME_MAX_NS, SchemaError
 from schemas.messages import McsPose, RisApplied, RisLatched, VnaS21
 
-
-@dataclass
-class Imported:
-    states: StateColumns = field(default_factory=lambda: StateColumns.empty())
-    mcs: list[McsPose] = field(default_factory=list)
-    vna: list[VnaS21] = field(default_factory=list)
-    latched: list[RisLatched] = field(default_factory=list)
-    applied: list[RisApplied] = field(default_factory=list)
-    offsets_ms: dict[str, float] = field(default_factory=dict)
-    # How the flight controller's clock was put on the motion capture's (written as
-    # metadata: eval warns when a prediction-error table rests on an automatic one).
-    fc_alignment: dict[str, str] = field(default_factory=dict)
-    warnings: list[str] = field(default_factory=list)  # damage read past, for stderr
-
-
-# --- the clocks -------------------------------------------------------------------------
-def _vna_message(v: VnaSample, offset_ns: int) -> VnaS21:
-    try:
-        return VnaS21(t_ns=v.t_ns + offset_ns, s21_db=v.s21_db)
-    except SchemaError as exc:
-        raise SourceFormatError(
-            f"--vna: a sweep at {v.t_ns / S:.3f} s is at {(v.t_ns + offset_ns) / S:.3f} s after "
-            f"the clock offset: {exc}"
-        ) from None
-
-
-def _shift(msgs: list[Any], offset_ns: int, *fields: str) -> list[Any]:
-    out = []
-    for m in msgs:
-        d = m.to_dict()
-        for f in fields:
-            if d.get(f) is not None:
-                d[f] += offset_ns
-        out.append(type(m).from_dict(d))
-    return out
-
-
-# What an import's names of its sources give on the command line: each field's flag,
-# by declare's rule (``mcs_offset_s`` is ``--mcs-offset-s``).
+# A word of an ImportSettings error that may be a field's name: any but one inside a
+# quoted value (``got 'mcs'``).
 _FIELD_WORD = re.compile(r"(?<![\w'\"-])[a-z][a-z0-9_]*(?![\w'\"])")
 
 
@@ -158,6 +118,42 @@ def in_flags(text: str) -> str:
     quoted in it is left as it is."""
     flags = {f.targets[0][1]: f.option for f in flags_of(ImportSettings, "import")}
     return _FIELD_WORD.sub(lambda m: flags.get(m.group(), m.group()), text)
+
+
+@dataclass
+class Imported:
+    states: StateColumns = field(default_factory=lambda: StateColumns.empty())
+    mcs: list[McsPose] = field(default_factory=list)
+    vna: list[VnaS21] = field(default_factory=list)
+    latched: list[RisLatched] = field(default_factory=list)
+    applied: list[RisApplied] = field(default_factory=list)
+    offsets_ms: dict[str, float] = field(default_factory=dict)
+    # How the flight controller's clock was put on the motion capture's (written as
+    # metadata: eval warns when a prediction-error table rests on an automatic one).
+    fc_alignment: dict[str, str] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # damage read past, for stderr
+
+
+# --- the clocks -------------------------------------------------------------------------
+def _vna_message(v: VnaSample, offset_ns: int) -> VnaS21:
+    try:
+        return VnaS21(t_ns=v.t_ns + offset_ns, s21_db=v.s21_db)
+    except SchemaError as exc:
+        raise SourceFormatError(
+            f"--vna: a sweep at {v.t_ns / S:.3f} s is at {(v.t_ns + offset_ns) / S:.3f} s after "
+            f"the clock offset: {exc}"
+        ) from None
+
+
+def _shift(msgs: list[Any], offset_ns: int, *fields: str) -> list[Any]:
+    out = []
+    for m in msgs:
+        d = m.to_dict()
+        for f in fields:
+            if d.get(f) is not None:
+                d[f] += offset_ns
+        out.append(type(m).from_dict(d))
+    return out
 
 
 def build(settings: ImportSettings, progress: PhaseProgress | None = None) -> Imported:
