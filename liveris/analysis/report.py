@@ -1,42 +1,25 @@
-"""``liveris eval``: the paper's tables and figures for one or two recordings."""
+"""``liveris eval``: the paper's tables and figures for one or two recordings, as text
+(stdout, report.md) and results.json; what they hold of a flight is results.py's."""
 
 from __future__ import annotations
 
-import datetime
 import json
-import math
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-import numpy as np
-
-from liveris.analysis.evaluate import (
-    METHOD_TITLE,
-    Gap,
-    Recording,
-    error_metrics,
-    excluded_gaps,
-    hover_window,
-    latched_kinds,
-    load,
-    longest_unbroken,
-    predictions,
-    s21_summary,
-    stream_gaps,
-    trimmed_window,
-    truth_series,
-)
-from liveris.analysis.figures import DEFAULT_FIGURE_FORMATS, FIGURES, Flight
-from liveris.analysis.sync import position_offset, switching_offset
+from liveris.analysis.alignment import AUTOMATIC_ALIGNMENTS
+from liveris.analysis.evaluate import METHOD_TITLE
+from liveris.analysis.figures import DEFAULT_FIGURE_FORMATS, FIGURE_FORMATS, FIGURES, Flight
+from liveris.analysis.provenance import carrier_of, flight_detail, run_facts
+from liveris.analysis.results import evaluate_flight, skipped_text
 from liveris.analysis.tracking import METHOD_TITLE as TRACKING_TITLE
 from liveris.analysis.tracking import METHODS as TRACKING_METHODS
-from liveris.analysis.tracking import recording_tracking
-from liveris.kernel.mcap_io import RecordingError
-from liveris.kernel.ris import CARRIER_RANGE_HZ, DEFAULT_CARRIER_HZ, RisGeometry, RisSettings
+from liveris.kernel.config import MAX_SECONDS
 from schemas import keys
-from services.predictor.core import PredictorConfig
+from services.predictor.core import DEFAULT_T_PRED_S
 
 ROWS = [
     ("roll_err_avg_rad", "Φ_err avg", "rad"),
@@ -57,118 +40,6 @@ S21_ROWS = [
 ]
 
 
-def choose_window(
-    rec: Recording, mode: str, skip_start_s: float, skip_end_s: float
-) -> tuple[int, int]:
-    if mode == "auto":
-        w = hover_window(rec)
-        if w is not None:
-            return w
-    if not rec.states:
-        raise RecordingError("the recording holds no uav/state")
-    w = trimmed_window(rec, skip_start_s, skip_end_s)
-    if w[1] <= w[0]:
-        span = (rec.states[-1].t_ref_ns - rec.states[0].t_ref_ns) / 1e9
-        raise RecordingError(
-            f"the recording ({span:.1f} s) is shorter than --skip-start-s + "
-            f"--skip-end-s ({skip_start_s + skip_end_s:.1f} s)"
-        )
-    return w
-
-
-def sync_offset(rec: Recording) -> dict[str, Any] | None:
-    """Offset of the VNA clock against the pattern log, from the optimal/off switching."""
-    if len(rec.vna) < 10 or len(rec.latched) < 4:
-        return None
-    latched, vna = rec.latched, rec.vna
-    # The alternation only, when the log says where it was: elsewhere S21 moves with the
-    # pose (a trajectory swings it by 40 dB), and on a figure-8 flight the whole flight's
-    # switching correlated best 1.7 s off.
-    kinds = latched_kinds(rec)
-    alternating = [
-        lat for lat, (_, mode) in zip(latched, kinds, strict=True) if mode == "alternate"
-    ]
-    if len(alternating) >= 4:
-        spans = _runs([lat.t_ns for lat in alternating], ALTERNATION_GAP_NS)
-        latched = alternating
-        vna = [
-            v
-            for v in vna
-            if any(a - ALTERNATION_GAP_NS <= v.t_ns <= b + ALTERNATION_GAP_NS for a, b in spans)
-        ]
-        if len(vna) < 10:
-            return None
-    try:
-        off = switching_offset(latched, vna, max_lag_s=2.0)
-    except ValueError:  # nothing switched, or nothing overlaps: nothing to align on
-        return None
-    return {"offset_ms": off.offset_ns / 1e6, "peak": off.peak, "resolution_ms": off.step_ns / 1e6}
-
-
-ALTERNATION_GAP_NS = 200_000_000  # latches further apart end a run of alternation
-
-
-def _runs(t_ns: list[int], gap_ns: int) -> list[tuple[int, int]]:
-    """[first, last] of each run of times no further apart than gap_ns."""
-    out: list[tuple[int, int]] = []
-    for t in sorted(t_ns):
-        if out and t - out[-1][1] <= gap_ns:
-            out[-1] = (out[-1][0], t)
-        else:
-            out.append((t, t))
-    return out
-
-
-EKF_LAG_SPAN_NS = 30 * 60 * 10**9
-EKF_LAG_MAX_S = 0.2
-
-
-def ekf_lag(rec: Recording) -> dict[str, float] | None:
-    """How far the EKF's RIS position trails the motion capture, by cross-correlating
-    the two at 1 ms resolution: the part of t_pred no on-board measurement sees."""
-    if len(rec.states) < 50 or len(rec.mcs) < 50:
-        return None
-    # The middle EKF_LAG_SPAN_NS of the flight: at 1 ms steps the correlation's grid
-    # is bounded (find_offset refuses past an hour), and a long recording still has one.
-    # the median state time: two flights with a long pause between centre on a flight
-    # Only where neither stream has a gap: a 10.8 s one put the lag at the search limit.
-    unbroken = longest_unbroken(rec)
-    if unbroken is None:
-        return None
-    inside = [s.t_ref_ns for s in rec.states if unbroken[0] <= s.t_ref_ns <= unbroken[1]]
-    if len(inside) < 50:
-        return None
-    mid = int(np.median(inside))
-    lo = max(mid - EKF_LAG_SPAN_NS // 2, unbroken[0])
-    hi = min(mid + EKF_LAG_SPAN_NS // 2, unbroken[1])
-    states = [s for s in rec.states if lo <= s.t_ref_ns <= hi]
-    mcs = [m for m in rec.mcs if lo - 10**9 <= m.t_ns <= hi + 10**9]
-    if len(states) < 50 or len(mcs) < 50:
-        return None
-    try:
-        off = position_offset(states, mcs, max_lag_s=EKF_LAG_MAX_S, step_ns=1_000_000, edges=False)
-    except ValueError:
-        return None
-    if abs(off.offset_ns) >= EKF_LAG_MAX_S * 1e9 - 1_000_000:
-        return None  # at the search's edge: no peak inside it, nothing measured
-    # EKF(t) = truth(t - lag): the EKF's sample at t lines up with the truth at t - lag
-    return {"lag_ms": -off.offset_ns / 1e6, "peak": off.peak}
-
-
-# What ``liveris import`` wrote about the flight controller's clock (importer.py).
-AUTOMATIC_ALIGNMENTS = ("angular rates", "positions (absorbs the EKF's lag)")
-
-
-def fc_alignment(rec: Recording) -> dict[str, str] | None:
-    """How the recording's flight-controller clock was put on the motion capture's,
-    when an import says so: the prediction errors rest on it."""
-    meta = rec.metadata.get("liveris", {})
-    found = {k: v for k, v in meta.items() if k.startswith(("fc_alignment", "fc_clock"))}
-    if "offset_fc_ms" in meta:
-        found["offset_fc_ms"] = meta["offset_fc_ms"]
-    return found or None
-
-
 def alignment_warning(result: dict[str, Any]) -> str | None:
     """One line when a prediction-error table rests on an automatic clock alignment."""
     a = result.get("fc_alignment")
@@ -185,79 +56,6 @@ def alignment_warning(result: dict[str, Any]) -> str | None:
     if how.startswith("positions"):
         text += "; it absorbs the EKF's lag, so Last EKF Est. reads too well"
     return text + "; give --fc-offset-s to liveris import where the offset is known"
-
-
-def evaluate_flight(
-    path: Path, window_mode: str, skip_start_s: float, skip_end_s: float, t_pred_s: float
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    rec = load(path, progress=True)
-    try:
-        window = choose_window(rec, window_mode, skip_start_s, skip_end_s)
-    except RecordingError as exc:  # say too what was skipped: it may be why nothing is left
-        raise RecordingError(f"{path}: {exc}{_what_was_skipped(rec)}") from None
-    config, _ = predictor_config_of(rec.metadata, t_pred_s)
-    truth, reference = truth_series(rec, config)
-    pred: dict[str, Any] = {}
-    gaps = stream_gaps(rec)
-    exclude = excluded_gaps(rec)
-    t0 = time_zero_ns(rec, window)
-    series: dict[str, Any] = {
-        "truth": truth,
-        "window": window,
-        "rec": rec,
-        "t0_ns": t0,
-        "reference": reference,
-    }
-    for method, rows in predictions(rec, window, t_pred_s, config).items():
-        metrics, s = error_metrics(rows, truth, exclude) if truth else ({}, {})
-        if metrics:
-            pred[method] = metrics
-            series[method] = s
-    sync = sync_offset(rec)
-    result = {
-        "file": str(path),
-        "reference": reference,
-        "window_s": [(window[0] - t0) / 1e9, (window[1] - t0) / 1e9],
-        "prediction": pred,
-        "s21": s21_summary(rec, window) if rec.vna else None,
-        "sync_offset_ms": sync["offset_ms"] if sync else None,
-        "sync": sync,
-        "ekf_lag_ms": lag["lag_ms"] if (lag := ekf_lag(rec)) else None,
-        "topics": rec.counts,
-        "skipped": dict(rec.skipped),
-        "damage": None if rec.salvage is None or rec.salvage.intact else rec.salvage.describe(),
-        "fc_alignment": fc_alignment(rec),
-        "tracking": _tracking_result(rec, window, t_pred_s, series, config),
-        "gaps": gaps_summary(gaps, rec.states[0].t_ref_ns if rec.states else 0),
-    }
-    return result, series
-
-
-def _tracking_result(
-    rec: Recording,
-    window: tuple[int, int],
-    t_pred_s: float,
-    series: dict[str, Any],
-    config: PredictorConfig,
-) -> dict[str, Any] | None:
-    """The tracking loss (docs/tracking.md) per method and flight phase; the series
-    for the figures go into ``series``."""
-    ris, note = ris_settings_of(rec.metadata)
-    # The whole flight, not only the window of the paper's tables: the loss is reported
-    # per phase (ground, climb, hover, each leg of a trajectory).
-    span = (rec.states[0].t_ref_ns, rec.states[-1].t_ref_ns) if rec.states else window
-    tracking = recording_tracking(rec, ris, t_pred_s, span, config)
-    if tracking is None:
-        return None
-    series["tracking"] = tracking
-    return {
-        "at": tracking["at"],
-        "t_pred_s": t_pred_s,
-        "scenario": ris.scenario,
-        "solver": ris.solver,
-        "note": "; ".join(filter(None, [note, *tracking["notes"]])) or None,
-        "methods": tracking["summary"],
-    }
 
 
 def tracking_lines(result: dict[str, Any]) -> list[str]:
@@ -292,27 +90,6 @@ def tracking_lines(result: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
-def gaps_summary(gaps: dict[str, list[Gap]], t0_ns: int) -> dict[str, dict[str, Any]]:
-    """Per topic: how many gaps, their total and longest, the longest few as
-    [start, end] in seconds from the first state (the report's time axis)."""
-    out = {}
-    for topic, spans in gaps.items():
-        lengths = [(b - a) / 1e9 for a, b in spans]
-        longest = sorted(spans, key=lambda g: g[0] - g[1])[:GAPS_LISTED]
-        out[topic] = {
-            "count": len(spans),
-            "total_s": round(sum(lengths), 3),
-            "longest_s": round(max(lengths), 3),
-            "spans_s": [
-                [round((a - t0_ns) / 1e9, 3), round((b - t0_ns) / 1e9, 3)] for a, b in longest
-            ],
-        }
-    return out
-
-
-GAPS_LISTED = 5
-
-
 def gap_lines(result: dict[str, Any]) -> list[str]:
     """One line per interrupted stream, for the text output, report.md and stderr."""
     lines = []
@@ -328,29 +105,7 @@ def gap_lines(result: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _what_was_skipped(rec: Recording) -> str:
-    parts = []
-    if rec.skipped:
-        parts.append("skipped as malformed: " + _skipped_text(rec.skipped))
-    if rec.salvage is not None and not rec.salvage.intact:
-        parts.append(f"the file: {rec.salvage.describe()}")
-    return f" ({'; '.join(parts)})" if parts else ""
-
-
-def _skipped_text(skipped: dict[str, int]) -> str:
-    return ", ".join(f"{topic} {n}" for topic, n in sorted(skipped.items()))
-
-
-def time_zero_ns(rec: Recording, window: tuple[int, int]) -> int:
-    """The zero of every time in the report and on every figure's time axis: the
-    recording's first uav/state (the window's start when there is none)."""
-    return rec.states[0].t_ref_ns if rec.states else window[0]
-
-
 # --- which flight ----------------------------------------------------------------------
-METADATA_NAME = "liveris"  # the metadata record FlightWriter writes
-
-
 def flight_names(paths: Sequence[Path]) -> list[str]:
     """Each flight's own name: its file's stem; where two share one (runs/a/flight.mcap
     and runs/b/flight.mcap), the folder's name before it; the same file twice, numbered."""
@@ -362,123 +117,6 @@ def flight_names(paths: Sequence[Path]) -> list[str]:
     if len(set(names)) < len(names):
         names = [f"{n} #{i + 1}" for i, n in enumerate(names)]
     return names
-
-
-# The services whose settings say what the flight flew (the recorder writes them as
-# "liveris.settings.<service>"): the first that has a value wins.
-SETTINGS_RECORD = "liveris.settings."
-FACTS = (
-    ("scenario", ("optimizer", "sim-vna", "ris-driver"), "settings.ris.scenario"),
-    ("carrier_hz", ("optimizer", "sim-vna", "ris-driver"), "settings.ris.carrier_hz"),
-    ("solver", ("optimizer",), "settings.ris.solver"),
-    ("t_pred_s", ("predictor",), "settings.t_pred_s"),
-)
-
-
-def ris_settings_of(metadata: dict[str, dict[str, str]]) -> tuple[RisSettings, str]:
-    """The [ris] table the flight was flown with, from the optimizer's (else the
-    simulated VNA's, the driver's) settings record; else the defaults, and a note
-    saying so: the tracking loss is computed for the scenario's antennas."""
-    for service in ("optimizer", "sim-vna", "ris-driver"):
-        record = metadata.get(SETTINGS_RECORD + service)
-        if not record:
-            continue
-        ris = {
-            k.removeprefix("settings.ris."): v
-            for k, v in record.items()
-            if k.startswith("settings.ris.")
-        }
-        try:
-
-            def value(key: str, ris: dict[str, str] = ris) -> Any:
-                try:
-                    return json.loads(ris[key])
-                except ValueError:
-                    return ris[key]  # a string is recorded as it is
-
-            geometry = {
-                k.removeprefix("geometry."): value(k) for k in ris if k.startswith("geometry.")
-            }
-            if "lever_arm_frd_m" in geometry:
-                geometry["lever_arm_frd_m"] = tuple(geometry["lever_arm_frd_m"])
-            kw: dict[str, Any] = {
-                k: value(k)
-                for k in ("scenario", "carrier_hz", "solver", "static_yaw_nwu_rad")
-                if k in ris
-            }
-            for k in ("tx_nwu_m", "rx_nwu_m"):
-                if ris.get(k) not in (None, "null"):
-                    kw[k] = tuple(value(k))
-            return RisSettings(geometry=RisGeometry(**geometry), **kw), ""
-        except (KeyError, TypeError, ValueError, AttributeError, RecursionError) as exc:
-            reason = "nested too deep" if isinstance(exc, RecursionError) else str(exc)[:80]
-            return RisSettings(), f"the recording's [ris] settings unreadable ({reason}): defaults"
-    return RisSettings(), "no [ris] settings in the recording: the defaults (scenario ii)"
-
-
-def predictor_config_of(
-    metadata: dict[str, dict[str, str]], t_pred_s: float
-) -> tuple[PredictorConfig, str]:
-    """The predictor's settings the flight was flown with (its settings record: the
-    lever arm and the part-age bound), at eval's t_pred; else the defaults, and a note.
-    A flight with a 1 m lever arm read as 73 cm of prediction error on the defaults."""
-    record = metadata.get(SETTINGS_RECORD + "predictor")
-    if not record:
-        return PredictorConfig(t_pred_s=t_pred_s), ""
-    kw: dict[str, Any] = {}
-    try:
-        if "settings.lever_arm_frd_m" in record:
-            kw["lever_arm_frd_m"] = tuple(json.loads(record["settings.lever_arm_frd_m"]))
-        if "settings.max_part_age_s" in record:
-            kw["max_part_age_s"] = float(json.loads(record["settings.max_part_age_s"]))
-        return PredictorConfig(t_pred_s=t_pred_s, **kw), ""
-    except (TypeError, ValueError, RecursionError) as exc:
-        reason = "nested too deep" if isinstance(exc, RecursionError) else str(exc)[:80]
-        return PredictorConfig(t_pred_s=t_pred_s), f"predictor settings unreadable ({reason})"
-
-
-def run_facts(metadata: dict[str, dict[str, str]]) -> dict[str, str]:
-    """The recording's "liveris" record with what the services' settings records add:
-    the scenario, the carrier, the solver and t_pred the flight was flown with."""
-    out = dict(metadata.get(METADATA_NAME, {}))
-    for fact, services, key in FACTS:
-        for service in services:
-            value = metadata.get(SETTINGS_RECORD + service, {}).get(key)
-            if value not in (None, "null") and fact not in out:
-                out[fact] = value
-    return out
-
-
-def flight_detail(meta: dict[str, str]) -> str:
-    """What a recording's metadata says of its flight, in a few words."""
-    parts = []
-    if meta.get("scenario"):
-        parts.append(f"scenario {meta['scenario']}")
-    if meta.get("flight"):
-        parts.append(f"{meta['flight']} flight")
-    started = meta.get("started_ns", "")
-    if started.isdigit():
-        try:
-            when = datetime.datetime.fromtimestamp(int(started) / 1e9, datetime.UTC)
-            parts.append(f"recorded {when:%Y-%m-%d %H:%M} UTC")
-        except (OverflowError, OSError, ValueError):  # a time no calendar holds
-            pass
-    sources = [Path(meta[k]).name for k in ("bin", "mcs", "vna", "ris_log") if meta.get(k)]
-    if sources:
-        parts.append("imported from " + ", ".join(sources))
-    return ", ".join(parts)
-
-
-def carrier_of(meta: dict[str, str]) -> tuple[float, str]:
-    """(carrier_hz, note): the recording's, else the default of [ris] carrier_hz."""
-    try:
-        hz = float(meta.get("carrier_hz", "nan"))
-    except ValueError:
-        hz = math.nan
-    lo, hi = CARRIER_RANGE_HZ
-    if math.isfinite(hz) and lo <= hz <= hi:
-        return hz, ""
-    return DEFAULT_CARRIER_HZ, "the default [ris] carrier_hz: not in the recording"
 
 
 def flight_of(name: str, meta: dict[str, str]) -> Flight:
@@ -571,7 +209,9 @@ def markdown(
                 "",
             ]
         if r["skipped"]:
-            lines += [f"Skipped malformed samples: {_skipped_text(r['skipped'])}.", ""]
+            lines += [f"Skipped malformed samples: {skipped_text(r['skipped'])}.", ""]
+        if r["settings_note"]:
+            lines += [f"Settings: {r['settings_note']}.", ""]
         lines += tracking_lines(r)
         if gl := gap_lines(r):
             lines += ["Gaps (times from the first state):", ""] + [f"- {x}" for x in gl] + [""]
@@ -603,26 +243,56 @@ def _comparison_lines(c: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
-def run_eval(
-    paths: list[Path],
-    out: Path | None,
-    as_json: bool,
-    window_mode: str,
-    skip_start_s: float,
-    skip_end_s: float,
-    t_pred_s: float,
-    figures: bool,
-    formats: Sequence[str] = DEFAULT_FIGURE_FORMATS,
-) -> int:
+@dataclass(frozen=True)
+class EvalSettings:
+    """What ``liveris eval`` is asked: the flights (one, or two to compare), where the
+    report goes (``out``: report.md, results.json and the figures; None: stdout only),
+    the evaluated window and eval's t_pred. Checked when made: a bad value is one line
+    naming its field."""
+
+    files: tuple[Path, ...]
+    out: Path | None = None
+    as_json: bool = False  # the tables as one JSON object on stdout
+    window: Literal["auto", "trim"] = "auto"  # auto: a simulated flight's hover, else trim
+    skip_start_s: float = 10.0  # take-off excluded (paper: 10 s)
+    skip_end_s: float = 10.0  # landing excluded
+    t_pred_s: float = DEFAULT_T_PRED_S  # the horizon of the recomputed methods
+    figures: bool = True
+    figure_formats: tuple[str, ...] = DEFAULT_FIGURE_FORMATS
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "files", tuple(Path(f) for f in self.files))
+        if not 1 <= len(self.files) <= 2:  # the report compares two
+            raise ValueError(f"files: one flight, or two to compare; got {len(self.files)}")
+        if self.window not in ("auto", "trim"):
+            raise ValueError(f"window: auto or trim, got {self.window!r}")
+        for name in ("skip_start_s", "skip_end_s"):
+            if not 0 <= getattr(self, name) <= MAX_SECONDS:  # NaN too
+                raise ValueError(
+                    f"{name}: seconds from 0 to {MAX_SECONDS:g}, got {getattr(self, name)}"
+                )
+        if not 0 <= self.t_pred_s <= 1.0:  # as the predictor bounds it
+            raise ValueError(f"t_pred_s: must be within [0, 1], got {self.t_pred_s}")
+        object.__setattr__(self, "figure_formats", tuple(self.figure_formats))
+        bad = [f for f in self.figure_formats if f not in FIGURE_FORMATS]
+        if bad or not self.figure_formats:
+            raise ValueError(f"figure_formats: some of {', '.join(FIGURE_FORMATS)}, got {bad}")
+
+
+def run_eval(settings: EvalSettings) -> int:
+    """The report of ``settings.files``: printed, and written into ``settings.out``."""
+    paths, out, formats = list(settings.files), settings.out, settings.figure_formats
     results, all_figs = [], []
     for i, (path, name) in enumerate(zip(paths, flight_names(paths), strict=True)):
-        result, series = evaluate_flight(path, window_mode, skip_start_s, skip_end_s, t_pred_s)
-        meta = run_facts(series["rec"].metadata)
+        result, series = evaluate_flight(
+            path, settings.window, settings.skip_start_s, settings.skip_end_s, settings.t_pred_s
+        )
+        meta = run_facts(series["rec"].provenance)
         flight = flight_of(name, meta)
         result = {"name": name, "detail": flight.detail, "metadata": meta, **result}
         results.append(result)
         figs: list[tuple[str, list[Path]]] = []
-        if out is not None and figures:
+        if out is not None and settings.figures:
             out.mkdir(parents=True, exist_ok=True)
             stem = path.stem if len(paths) == 1 else f"{i + 1}-{path.stem}"
             for suffix, caption, fn in FIGURES:
@@ -638,7 +308,7 @@ def run_eval(
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.md").write_text(markdown(results, all_figs, out))
         (out / "results.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
-    if as_json:
+    if settings.as_json:
         print(json.dumps(doc, default=str))
         _warn_damage(results)
         return 0
@@ -674,7 +344,7 @@ def run_eval(
                 "(for --t-pred auto --ekf-lag)"
             )
         if r["skipped"]:
-            print(f"  skipped malformed samples: {_skipped_text(r['skipped'])}")
+            print(f"  skipped malformed samples: {skipped_text(r['skipped'])}")
     if out is not None:
         print(f"\nreport: {out / 'report.md'}")
     _warn_damage(results)
@@ -682,13 +352,15 @@ def run_eval(
 
 
 def _warn_damage(results: list[dict[str, Any]]) -> None:
-    """One line on stderr per damaged file or automatic clock alignment, once the
-    evaluation has succeeded."""
+    """One line on stderr per damaged file, automatic clock alignment or service with
+    several settings records, once the evaluation has succeeded."""
     for r in results:
         for line in gap_lines(r):
             print(f"liveris eval: warning: {r['file']}: {line}", file=sys.stderr)
         if warning := alignment_warning(r):
             print(f"liveris eval: warning: {r['file']}: {warning}", file=sys.stderr)
+        if r["settings_note"]:
+            print(f"liveris eval: warning: {r['file']}: {r['settings_note']}", file=sys.stderr)
         if r["damage"]:
             print(
                 f"liveris eval: warning: read past damage in {r['file']}: {r['damage']}",
