@@ -111,6 +111,13 @@ services:
 
   view:
     <<: *liveris
+    # An image of its own, with foxglove-sdk: the services' image, the Pi's, has no
+    # viewer (the Dockerfile's EXTRAS; docs/deployment.md).
+    image: live-ris-view:latest
+    build:
+      context: .
+      args:
+        EXTRAS: view
     profiles: [ground, view]
     # Foxglove's WebSocket on the laptop (README, "Watching a flight in Foxglove"). On
     # loopback unless LIVERIS_VIEW_HOST says otherwise: whoever reaches the port sees

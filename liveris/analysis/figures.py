@@ -1,4 +1,5 @@
-"""The figures of ``liveris eval`` (matplotlib, loaded only when figures are drawn):
+"""The figures of ``liveris eval`` (matplotlib, the ``analysis`` extra, loaded only
+when figures are drawn):
 S21 over the flight with the RIS position, the predicted and true RIS pose, the
 prediction errors over time, and their histograms.
 
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from liveris.analysis.evaluate import METHOD_TITLE, Recording, label_vna, phase_spans
+from liveris.kernel.extras import require
 
 FIGURE_FORMATS = ("png", "pdf", "svg")
 DEFAULT_FIGURE_FORMATS = ("png", "pdf")
@@ -90,9 +92,14 @@ def error_time_series(series: dict[str, Any]) -> dict[str, dict[str, np.ndarray]
     return out
 
 
-def _plt() -> Any:
-    import matplotlib
+def need_matplotlib() -> None:
+    """Before an evaluation that draws: without matplotlib it stops in one line naming
+    the extra, before the flights are read rather than after."""
+    require("matplotlib")
 
+
+def _plt() -> Any:
+    matplotlib = require("matplotlib")
     matplotlib.use("Agg")  # files only: no display on a Pi or in CI
     matplotlib.rcParams.update(
         {
@@ -107,9 +114,7 @@ def _plt() -> Any:
             "lines.linewidth": 0.8,
         }
     )
-    import matplotlib.pyplot as plt
-
-    return plt
+    return require("matplotlib.pyplot")
 
 
 def _save(fig: Any, base: Path, formats: Sequence[str], title: str) -> list[Path]:

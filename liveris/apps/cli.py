@@ -269,12 +269,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     paths = [Path(f) for f in args.files]
     if len(paths) > 2:  # the report compares two; a third was dropped from --json
         raise UsageError(f"one flight, or two to compare; got {len(paths)} files")
-    from liveris.analysis.figures import parse_figure_formats
+    from liveris.analysis.figures import need_matplotlib, parse_figure_formats
 
     try:
         formats = parse_figure_formats(args.figure_formats)
     except ValueError as exc:
         raise UsageError(f"--figure-formats: {exc}") from None
+    if args.out and not args.no_figures:  # drawn only into --out: the `analysis` extra
+        need_matplotlib()
     for p in paths:
         if not is_file(p):
             raise UsageError(f"no such file: {p}")

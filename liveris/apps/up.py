@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from liveris.errors import LiverisError, UsageError
+from liveris.kernel.extras import require
 from liveris.kernel.procs import Proc, ProcessGroup
 
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::([-?])([^}]*))?\}")
@@ -58,7 +59,7 @@ def expand(text: str, env: dict[str, str]) -> str:
 
 
 def load_compose(path: Path) -> dict[str, Any]:
-    import yaml
+    yaml = require("yaml")  # the `up` extra: without it, one line naming it
 
     try:
         with open(path, encoding="utf-8") as f:

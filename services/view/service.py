@@ -30,6 +30,7 @@ import zenoh
 
 from liveris.errors import UsageError
 from liveris.kernel.declare import ServiceSpec
+from liveris.kernel.extras import require
 from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions, os_reason
 from liveris.kernel.runner import one_line
@@ -56,10 +57,9 @@ SDK_LOGGER = "foxglove"  # foxglove-sdk's log lines come from loggers under it (
 def _foxglove() -> Any:
     """foxglove-sdk, loaded when a view starts, not when its declaration is read: the
     CLI, `liveris up` and `liveris status` read every service's, and need not load a
-    second Rust extension for it."""
-    import foxglove
-
-    return foxglove
+    second Rust extension for it. Without it (the ``view`` extra) the view stops in one
+    line before its session opens: ViewService() makes the SDK's context first."""
+    return require("foxglove")
 
 
 def _serve_failure(host: str, port: int, text: str) -> str:

@@ -118,6 +118,31 @@ def test_devices_and_config_paths_are_consistent() -> None:
     assert "ground" in load_compose(COMPOSE)["services"]["recorder"]["profiles"]
 
 
+# The extras (pyproject.toml) a service's process needs; the others need none, and run
+# without any (tests/system/test_extras.py).
+EXTRAS_OF_VERB = {"view": {"view"}}
+
+
+def _build_extras(svc: dict) -> set[str]:
+    build = svc.get("build", ".")
+    args = build.get("args", {}) if isinstance(build, dict) else {}
+    return {e for e in str(args.get("EXTRAS", "")).split(",") if e}
+
+
+def test_each_image_holds_what_its_services_run_and_no_more() -> None:
+    """The Pi's services' image has no extra (no plotting, no viewer); the view's has
+    foxglove-sdk; one image name is one set of extras, or the last build would win."""
+    images: dict[str, set[str]] = {}
+    for name, svc in liveris_services().items():
+        verb = local_argv(name, svc, ROOT, ENV)[0]
+        extras = _build_extras(svc)
+        assert extras == EXTRAS_OF_VERB.get(verb, set()), name
+        assert images.setdefault(svc["image"], extras) == extras, (name, svc["image"])
+    pi = {n for n, s in liveris_services().items() if "pi" in s["profiles"]}
+    assert pi == {"mav-ingest", "predictor", "optimizer", "ris-driver"}
+    assert {tuple(_build_extras(liveris_services()[n])) for n in pi} == {()}
+
+
 def test_key_expressions_wire_up() -> None:
     services = liveris_services()
     verbs = [s["command"][1] for s in services.values()]
@@ -392,6 +417,9 @@ def test_a_real_compose_takes_the_file_and_reads_it_as_up_does(
         if "healthcheck" in svc:  # compose runs the same check liveris up's tests run
             ours = [expand(str(a), env) for a in svc["healthcheck"]["test"]]
             assert [str(a) for a in resolved[name]["healthcheck"]["test"]] == ours, name
+        if name in liveris_services():  # built with the extras up's reading says
+            assert _build_extras(resolved[name]) == _build_extras(svc), name
+            assert resolved[name]["image"] == svc["image"], name
     user = resolved["recorder"]["user"]
     assert user == f"{env.get('LIVERIS_UID', '1000')}:{env.get('LIVERIS_GID', '1000')}"
 
