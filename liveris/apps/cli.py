@@ -222,6 +222,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         t_pred=str(predictor.t_pred_s),
         trajectory=flown,
         hover_yaw_nwu_deg=args.hover_yaw_deg,
+        latest=not args.out,  # runs/latest: the newest of runs/<date-time>
     )
     try:  # a recording to fly again is read here, before any process starts
         plan.airborne_s()

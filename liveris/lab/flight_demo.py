@@ -8,8 +8,12 @@ processes are stopped with SIGTERM, and the recording is evaluated.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
+import shlex
+import shutil
 import signal
 import sys
 import threading
@@ -34,6 +38,8 @@ from schemas.messages import Solver
 from services.predictor.core import DEFAULT_T_PRED_S
 
 EXIT_FAILED = 1
+# runs/latest: the newest run of `liveris demo` in runs/, a link relative to its folder
+LATEST = "latest"
 SCHEDULES = {
     # mode per hover phase; the static flight alternates only at start and end, for sync
     "active": ("alternate", "active", "alternate", "active", "alternate"),
@@ -61,6 +67,8 @@ class DemoPlan:
     # solved for [ris] static_yaw_nwu_rad (0). docs/scenarios.md, Why the static
     # flight loses: a heading the static pattern was not solved for.
     hover_yaw_nwu_deg: float = 0.0
+    # Point <out's folder>/latest at out: a run in runs/, not one given with --out
+    latest: bool = False
 
     @property
     def phases(self) -> tuple[str, ...]:
@@ -145,8 +153,57 @@ def _interrupted(signum: int, _frame: object) -> None:
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
+def liveris_command() -> str:
+    """``liveris`` as this shell runs the one running now: its name where PATH finds this
+    very one, else its path (``.venv/bin/liveris`` after ``make demo``, whose venv is not
+    activated). Every command the demo prints starts with it, and runs as printed."""
+    mine = Path(sys.executable).parent / "liveris"  # pip puts it beside the interpreter
+    if not mine.is_file():  # a checkout run as `python -m liveris`, nothing installed
+        return f"{shlex.quote(sys.executable)} -m liveris"
+    found = shutil.which("liveris")
+    with contextlib.suppress(OSError):
+        if found and os.path.samefile(found, mine):
+            return "liveris"
+    shown = os.path.relpath(mine)
+    return shlex.quote(str(mine) if shown.startswith("..") else shown)
+
+
+def point_latest(run: Path) -> Path | None:
+    """``latest`` beside ``run``, a link to its name (relative: the folder may move),
+    replaced atomically: a new link is renamed over the old one, so a reader finds the
+    run before or this one, never nothing. A file or a folder that has the name is never
+    replaced: one line says so, and None."""
+    link = run.parent / LATEST
+    if link.exists() and not link.is_symlink():
+        print(f"demo: {link} is not a link: left as it is, not pointed at {run.name}")
+        return None
+    new = run.parent / f".{LATEST}.{os.getpid()}"
+    try:
+        with contextlib.suppress(FileNotFoundError):
+            new.unlink()  # left by a demo of this pid killed here
+        new.symlink_to(run.name)
+        os.replace(new, link)  # rename(2): atomic, and fails on a folder
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            new.unlink()
+        print(f"demo: cannot point {link} at {run.name}: {exc.strerror or exc}")
+        return None
+    return link
+
+
+def _shown_folder(plan: DemoPlan, link: Path | None) -> Path:
+    """The run's folder as the closing lines name it: runs/latest while that is still
+    this run (a demo started since has taken it over), else its own name."""
+    with contextlib.suppress(OSError):
+        if link is not None and os.path.samefile(link, plan.out):
+            return link
+    return plan.out
+
+
 def run_demo(plan: DemoPlan) -> int:
     plan.out.mkdir(parents=True, exist_ok=True)
+    link = point_latest(plan.out) if plan.latest else None
+    cli = liveris_command()
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     bus = BusOptions(connect=(endpoint,), namespace="demo", multicast_scouting=False)
@@ -163,6 +220,7 @@ def run_demo(plan: DemoPlan) -> int:
     print(
         f"demo: scenario ({name}) {plan.scenario.title}, {plan.flight} flight, "
         f"{flown}, phases {'/'.join(plan.phases)}; output in {plan.out}"
+        + (f" ({link})" if link is not None else "")
     )
     router = zenoh.open(
         BusOptions(listen=(endpoint,), mode="router", multicast_scouting=False).zenoh_config()
@@ -170,12 +228,12 @@ def run_demo(plan: DemoPlan) -> int:
     # Where to attach during the flight (liveris status, echo, view; zenoh-cli): the
     # port is a free one, and every key is under the namespace.
     print(
-        f"demo: bus {endpoint} namespace {bus.namespace} (attach: liveris status "
+        f"demo: bus {endpoint} namespace {bus.namespace} (attach: {cli} status "
         f"--connect {endpoint} --namespace {bus.namespace} --watch)",
         flush=True,
     )
     print(
-        f"demo: to watch in Foxglove: liveris view --connect {endpoint} --namespace "
+        f"demo: to watch in Foxglove: {cli} view --connect {endpoint} --namespace "
         f"{bus.namespace}, then ws://127.0.0.1:8765 with the layout deploy/foxglove/liveris.json",
         flush=True,
     )
@@ -241,7 +299,8 @@ def run_demo(plan: DemoPlan) -> int:
     if failed:
         print(f"demo: FAILED: {failed}", file=sys.stderr)
         return EXIT_FAILED
-    return summarize(recording, plan.out, "hover" if kind == "hover" else f"hover, {kind}, hover")
+    flown_as = "hover" if kind == "hover" else f"hover, {kind}, hover"
+    return summarize(recording, plan.out, flown_as, _shown_folder(plan, link), cli)
 
 
 def _fly(
@@ -292,9 +351,16 @@ def _fly(
     return None
 
 
-def summarize(mcap_path: Path, out_dir: Path, flown: str = "hover") -> int:
+def summarize(
+    mcap_path: Path,
+    out_dir: Path,
+    flown: str = "hover",
+    shown: Path | None = None,
+    cli: str = "liveris",
+) -> int:
     """The demo's figures over the window from the first hover to the descent
-    (``flown`` names what it holds)."""
+    (``flown`` names what it holds); the closing lines name the run's folder as
+    ``shown`` (runs/latest) and the command as ``cli`` (liveris_command)."""
     rec = load(mcap_path)
     window = hover_window(rec)
     if window is None:
@@ -352,8 +418,11 @@ def summarize(mcap_path: Path, out_dir: Path, flown: str = "hover") -> int:
     )
     if track:
         _print_tracking(track["summary"])
-    print(f"\nsummary: {out_dir / 'summary.json'}")
-    print(f"the full report: liveris eval {mcap_path} --out {out_dir / 'report'}")
+    where = shown or out_dir
+    q = lambda path: shlex.quote(str(path))  # noqa: E731 - a path with a space, as typed
+    print(f"\nsummary: {where / 'summary.json'}")
+    print(f"the full report: {cli} eval {q(where / mcap_path.name)} --out {q(where / 'report')}")
+    print(f"what it holds:   {cli} info {q(where / mcap_path.name)}")
     return 0
 
 

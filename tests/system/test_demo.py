@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
+import shutil
 import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -38,22 +41,28 @@ TOPICS = {
 def test_short_demo_flight(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # an earlier run's recording in the same --out folder: kept, and not the one evaluated
-    old = tiny_flight(tmp_path / "flight.mcap").read_bytes()
+    # an earlier run's recording in the same folder: kept, and not the one evaluated
+    runs = tmp_path / "runs"
+    out = runs / "20261216-120000"
+    out.mkdir(parents=True)
+    old = tiny_flight(out / "flight.mcap").read_bytes()
+    (runs / "20261215-090000").mkdir()
+    (runs / "latest").symlink_to("20261215-090000")  # an earlier demo's
     fly = flight_demo._fly
 
     before_flight: list[str] = []
 
     def fly_with_a_stray_sample(plan, group, session, bus, watch):  # type: ignore[no-untyped-def]
-        # What the demo printed is enough to attach, as an operator would, during the flight
+        # What the demo printed is enough to attach, as an operator would, during the
+        # flight: run as printed, in this shell's PATH and folder
         before_flight.append(capsys.readouterr().out)
         [line] = [ln for ln in before_flight[0].splitlines() if ln.startswith("demo: bus ")]
-        attach = line.split("(attach: ")[1].rstrip(")").split()
-        assert attach[:2] == ["liveris", "status"] and "--watch" in attach
+        attach = shlex.split(line.split("(attach: ")[1].rstrip(")"))
+        assert attach[1] == "status" and "--watch" in attach
         attach.remove("--watch")
         expect = "recorder,sim-ris,sim-vna,ris-driver,optimizer,predictor,mav-ingest"
         run = subprocess.run(
-            [sys.executable, "-m", *attach, "--expect", expect, "--timeout", "10"],
+            [*attach, "--expect", expect, "--timeout", "10"],
             capture_output=True,
             text=True,
             timeout=60,
@@ -66,20 +75,42 @@ def test_short_demo_flight(
     monkeypatch.setattr(flight_demo, "_fly", fly_with_a_stray_sample)
     plan = DemoPlan(
         scenario=get_scenario("ii"),
-        out=tmp_path,
+        out=out,
         hover_s=6.0,
         ground_s=2.0,
         climb_s=2.0,
         descend_s=2.0,
+        latest=True,
     )
     assert run_demo(plan) == 0
     printed = before_flight[0] + capsys.readouterr().out
     assert "hover phase 5/5: alternate" in printed and "last EKF / forward" in printed
     assert "skipped malformed samples: uav/state 1 (UavState: not valid JSON" in printed
-    assert (tmp_path / "flight.mcap").read_bytes() == old
-    rec = load(tmp_path / "flight-2.mcap")
+    assert (out / "flight.mcap").read_bytes() == old
+    rec = load(out / "flight-2.mcap")
     assert set(rec.counts) >= TOPICS, set(rec.counts)
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    # runs/latest is this run now, and the closing lines name it in commands that run as
+    # printed
+    assert os.readlink(runs / "latest") == out.name
+    last = printed.splitlines()[-3:]
+    assert last[0] == f"summary: {runs / 'latest' / 'summary.json'}"
+    report = shlex.split(last[1].removeprefix("the full report: "))
+    assert report[1:] == [
+        "eval",
+        str(runs / "latest" / "flight-2.mcap"),
+        "--out",
+        str(runs / "latest" / "report"),
+    ]
+    assert os.path.samefile(shutil.which(report[0]) or "", Path(sys.executable).parent / "liveris")
+    holds = subprocess.run(
+        shlex.split(last[2].removeprefix("what it holds:")),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert holds.returncode == 0 and "uav/state" in holds.stdout, holds.stderr
+    assert f"file:        {runs / 'latest' / 'flight-2.mcap'}" in holds.stdout
+    summary = json.loads((out / "summary.json").read_text())
     assert summary["skipped"] == {"uav/state": 1}
     fwd, last = summary["prediction"]["forward"], summary["prediction"]["last_ekf"]
     assert fwd["n"] >= 150  # 5 s of hover at 50 Hz, less the settling margin
@@ -151,3 +182,96 @@ def test_a_terminated_demo_stops_its_processes(tmp_path: Path) -> None:
             proc.kill()
         for pid in ours():
             os.kill(pid, signal.SIGKILL)
+
+
+# --- the commands the demo prints, and runs/latest ------------------------------------
+def test_the_printed_command_is_the_running_liveris_as_this_shell_finds_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`make demo` runs .venv/bin/liveris with the venv not activated: `liveris` alone
+    would be another install's, or none."""
+    mine = Path(sys.executable).parent / "liveris"
+    other = tmp_path / "elsewhere" / "liveris"  # another install, first on PATH
+    other.parent.mkdir()
+    other.write_text("#!/bin/sh\nexit 99\n")
+    other.chmod(0o755)
+    monkeypatch.setenv("PATH", str(mine.parent))
+    assert flight_demo.liveris_command() == "liveris"
+    monkeypatch.setenv("PATH", f"{other.parent}:{mine.parent}")
+    monkeypatch.chdir(mine.parent.parent.parent)  # the project, where `make demo` runs
+    assert flight_demo.liveris_command() == os.path.join(mine.parent.parent.name, "bin/liveris")
+    monkeypatch.setenv("PATH", "/nonexistent")
+    assert flight_demo.liveris_command() == os.path.join(mine.parent.parent.name, "bin/liveris")
+    monkeypatch.chdir(tmp_path)  # a folder outside the venv's: its absolute path
+    assert flight_demo.liveris_command() == str(mine)
+    assert subprocess.run([flight_demo.liveris_command(), "info", "--help"]).returncode == 0
+
+
+def test_latest_points_to_the_newest_run_and_is_replaced_whole(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    first, second = runs / "20261216-120000", runs / "20261216-120000-2"
+    first.mkdir(parents=True)
+    second.mkdir()
+    assert flight_demo.point_latest(first) == runs / "latest"
+    assert os.readlink(runs / "latest") == first.name  # relative: the folder may move
+    shutil.rmtree(first)  # a link left dangling is replaced as well
+    assert flight_demo.point_latest(second) == runs / "latest"
+    assert os.readlink(runs / "latest") == second.name
+    assert sorted(p.name for p in runs.iterdir()) == ["20261216-120000-2", "latest"]
+    # a reader of the link meanwhile always finds one of the runs, never no link
+    third = runs / "20261216-120001"
+    third.mkdir()
+    misses, stop = [], threading.Event()
+
+    def read() -> None:
+        while not stop.is_set():
+            try:
+                os.readlink(runs / "latest")
+            except FileNotFoundError:
+                misses.append(1)
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    try:
+        for k in range(300):
+            flight_demo.point_latest(third if k % 2 else second)
+    finally:
+        stop.set()
+        reader.join()
+    assert not misses and os.readlink(runs / "latest") == third.name
+
+
+@pytest.mark.parametrize("kind", ["folder", "file"])
+def test_latest_never_replaces_what_is_not_a_link(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], kind: str
+) -> None:
+    run = tmp_path / "runs" / "20261216-120000"
+    run.mkdir(parents=True)
+    latest = tmp_path / "runs" / "latest"
+    if kind == "folder":
+        latest.mkdir()
+        (latest / "mine.txt").write_text("kept")
+    else:
+        latest.write_text("kept")
+    assert flight_demo.point_latest(run) is None
+    assert not latest.is_symlink()
+    assert (latest / "mine.txt" if kind == "folder" else latest).read_text() == "kept"
+    assert (
+        capsys.readouterr()
+        .out.strip()
+        .endswith("is not a link: left as it is, not pointed at 20261216-120000")
+    )
+    assert sorted(p.name for p in latest.parent.iterdir()) == ["20261216-120000", "latest"]
+
+
+def test_a_demo_in_runs_points_latest_and_one_given_out_does_not(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from liveris.apps.cli import main
+
+    plans: list[DemoPlan] = []
+    monkeypatch.setattr(flight_demo, "run_demo", lambda plan: plans.append(plan) or 0)
+    monkeypatch.chdir(tmp_path)
+    assert main(["demo"]) == 0 and main(["demo", "--out", "elsewhere"]) == 0
+    assert plans[0].latest and plans[0].out.parent == Path("runs")
+    assert not plans[1].latest and plans[1].out == Path("elsewhere")
