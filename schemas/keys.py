@@ -22,6 +22,7 @@ RIS_MODE = "ris/mode"
 RIS_LATCHED = "ris/latched"
 MCS_POSE = "mcs/pose"
 VNA_S21 = "vna/s21"
+SIM_PHASE = "sim/phase"  # the simulated flight's phase, on every change
 ALIVE_PREFIX = "liveris/alive"
 STATUS_PREFIX = "liveris/status"
 # Each service's warnings and errors, one key per service: liveris/log/<service>.
@@ -41,6 +42,10 @@ MESSAGE_OF_KEY: dict[str, type[Message]] = {
 # Keys that an operator puts by hand (no service publishes them).
 OPERATOR_INPUTS = frozenset({RIS_MODE})
 
+# Keys that carry events, not a periodic stream: a silence on them is no gap (liveris
+# info). Every service's log, liveris/log/<service>, is one too (is_event).
+EVENT_KEYS = frozenset({RIS_MODE, SIM_PHASE})
+
 
 def log_key(service: str) -> str:
     return f"{LOG_PREFIX}/{service}"
@@ -50,6 +55,12 @@ def log_service(topic: str) -> str | None:
     """The service whose log a topic is (liveris/log/<service>), if it is one."""
     head, sep, name = topic.rpartition("/")
     return name if sep and head == LOG_PREFIX and name else None
+
+
+def is_event(topic: str) -> bool:
+    """Whether a topic (a key without the namespace) of ours carries events: a mode
+    put, a phase begun, a line logged, each when it happens."""
+    return topic in EVENT_KEYS or log_service(topic) is not None
 
 
 def message_of(topic: str) -> type[Message] | None:

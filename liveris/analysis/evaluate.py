@@ -42,7 +42,7 @@ from services.predictor.core import (
 # The paper's names of the two methods, in its tables and figures.
 METHOD_TITLE = {"forward": "Forward Propagation", "last_ekf": "Last EKF Est."}
 
-SIM_PHASE = "sim/phase"
+SIM_PHASE = keys.SIM_PHASE
 
 
 @dataclass

@@ -1,6 +1,17 @@
 """What a recording holds, like ``mcap info`` and ``ros2 bag info``: its span, per topic
 the count, schema, encoding, median rate and gaps, the chunks' compression, the
-metadata records, and what the lenient reader had to skip on a damaged file.
+metadata records, and what the lenient reader had to skip on a damaged file. The
+services' settings records (a few hundred lines in a flight) are counted in one line
+unless asked for.
+
+A gap is a silence in a periodic stream (analysis/gaps.py). Events have none: a mode
+put by hand, a flight phase begun, a warning logged come when they come. Our keys say
+which they are (schemas/keys.py, ``is_event``; the view's, services/view/core.py); any
+other topic is events when its timing says so: more than a quarter of its periods under
+half or over twice the median period. A stream's periods sit at the median (jitter),
+over twice it only where samples were lost; of periods between times at random
+(exponential) 54 % are outside, and of bursts of 2 or 3 one in 2 or 3 (bursts of 4 or
+more read as a stream with a gap after each: the rule's blind spot).
 
 One pass through the lenient reader (liveris/kernel/mcap_lenient.py); only the log
 times are kept, 8 bytes a message, never the payloads. No zenoh here."""
@@ -18,9 +29,20 @@ import numpy as np
 from mcap.records import Channel, Metadata, Schema
 
 from liveris.analysis.gaps import silences
+from liveris.kernel.mcap_io import SETTINGS_RECORD
 from liveris.kernel.mcap_lenient import Entry, LenientReader, Salvage
+from schemas import keys
+from services.view import core as view
 
 MOST_GAPS = 5  # per topic, the largest; the rest are counted
+# Another topic is events when more than EVENT_SHARE of its periods are off the median
+# period by more than a factor EVENT_SPREAD
+EVENT_SHARE = 0.25
+EVENT_SPREAD = 2.0
+# What liveris view draws, in a recording eval --foxglove wrote: streams, as the keys it
+# draws them from, but for its log
+VIEW_EVENTS = frozenset({view.TOPIC_LOG})
+VIEW_STREAMS = frozenset(view.DRAWN) - VIEW_EVENTS
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,8 +60,9 @@ class TopicInfo:
     first_ns: int
     last_ns: int
     median_rate_hz: float | None  # None under two messages, or all at one time
-    gaps: tuple[Gap, ...]  # the largest first, at most MOST_GAPS
+    gaps: tuple[Gap, ...]  # the largest first, at most MOST_GAPS; none on events
     gap_count: int
+    periodic: bool = True  # a stream, or events (is_periodic)
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,6 +76,11 @@ class RecordingInfo:
     chunks: dict[str, int]  # compression -> chunks read
     metadata: tuple[tuple[str, dict[str, str]], ...]
     salvage: Salvage = field(repr=False)
+
+    @property
+    def settings(self) -> tuple[tuple[str, dict[str, str]], ...]:
+        """The services' settings records (liveris.settings.<service>)."""
+        return tuple(m for m in self.metadata if m[0].startswith(SETTINGS_RECORD))
 
     @property
     def duration_s(self) -> float:
@@ -80,6 +108,7 @@ class RecordingInfo:
                     "first_ns": t.first_ns,
                     "last_ns": t.last_ns,
                     "median_rate_hz": t.median_rate_hz,
+                    "periodic": t.periodic,
                     "gap_count": t.gap_count,
                     "gaps": [
                         {
@@ -101,6 +130,22 @@ class RecordingInfo:
             ],
             "lost_channels": {str(k): v for k, v in s.lost_channels.items()},
         }
+
+
+def is_periodic(topic: str, times_ns: np.ndarray) -> bool:
+    """Whether a topic's silences are gaps: by what it carries for our keys, by its
+    timing for any other (the module's docstring)."""
+    if keys.is_event(topic) or topic in VIEW_EVENTS:
+        return False
+    if topic in keys.MESSAGE_OF_KEY or topic in VIEW_STREAMS or len(times_ns) < 3:
+        return True
+    periods = np.diff(times_ns)  # sorted: never negative, in uint64 too
+    positive = periods[periods > 0]
+    if len(positive) == 0:
+        return True
+    median = float(np.median(positive))
+    off = (positive < median / EVENT_SPREAD) | (positive > median * EVENT_SPREAD)
+    return bool(np.count_nonzero(off) <= EVENT_SHARE * len(positive))
 
 
 def gaps_of(times_ns: np.ndarray) -> tuple[float | None, list[Gap], int]:
@@ -145,12 +190,17 @@ def recording_info(
     for topic in sorted(times):
         t = np.sort(np.frombuffer(times.pop(topic), dtype=np.uint64))
         rate, gaps, count = gaps_of(t)
+        periodic = is_periodic(topic, t)
+        if not periodic:
+            gaps, count = [], 0
         schema, encoding = channels[topic]
         first, last = int(t[0]), int(t[-1])
         start = first if start is None else min(start, first)
         end = last if end is None else max(end, last)
         topics.append(
-            TopicInfo(topic, len(t), schema, encoding, first, last, rate, tuple(gaps), count)
+            TopicInfo(
+                topic, len(t), schema, encoding, first, last, rate, tuple(gaps), count, periodic
+            )
         )
     s = reader.salvage
     return RecordingInfo(
@@ -182,8 +232,9 @@ def _size(n: int) -> str:
     raise AssertionError("unreachable")
 
 
-def describe(info: RecordingInfo) -> list[str]:
-    """The text of ``liveris info``, one list item a line."""
+def describe(info: RecordingInfo, settings: bool = False) -> list[str]:
+    """The text of ``liveris info``, one list item a line; the settings records only
+    counted unless ``settings``."""
     s = info.salvage
     out = [f"file:        {info.path} ({_size(info.size_bytes)})"]
     out.append(f"messages:    {info.messages}")
@@ -202,7 +253,12 @@ def describe(info: RecordingInfo) -> list[str]:
     out.append(f"topics:      {len(info.topics)}")
     t0 = info.start_ns or 0
     for t in info.topics:
-        rate = f"{t.median_rate_hz:9.2f} Hz" if t.median_rate_hz is not None else "        - Hz"
+        if not t.periodic:
+            rate = "   events   "
+        elif t.median_rate_hz is not None:
+            rate = f"{t.median_rate_hz:9.2f} Hz"
+        else:
+            rate = "        - Hz"
         out.append(
             f"  {t.topic:<{width}}  {t.messages:8d} msgs {rate}  "
             f"{t.schema or '(no schema)'}  [{t.encoding or '?'}]"
@@ -213,8 +269,26 @@ def describe(info: RecordingInfo) -> list[str]:
             )
             more = f" and {t.gap_count - len(t.gaps)} more" if t.gap_count > len(t.gaps) else ""
             out.append(f"  {'':<{width}}  {t.gap_count} gap(s): {shown}{more}")
-    out.append(f"metadata:    {len(info.metadata)}")
-    for name, values in info.metadata:
+    records = info.settings
+    others = [m for m in info.metadata if not m[0].startswith(SETTINGS_RECORD)]
+    out.append(f"metadata:    {len(others)}")
+    out += _records(others)
+    services = sorted({name.removeprefix(SETTINGS_RECORD) for name, _ in records})
+    if not records:
+        out.append("settings:    none recorded")
+    elif not settings:
+        out.append(
+            f"settings:    {len(records)} records, of {', '.join(services)} (--settings shows them)"
+        )
+    else:
+        out.append(f"settings:    {len(records)} records, of {', '.join(services)}")
+        out += _records(records)
+    return out
+
+
+def _records(records: list[tuple[str, dict[str, str]]] | tuple[Any, ...]) -> list[str]:
+    out = []
+    for name, values in records:
         out.append(f"  {name}:")
         out += [f"    {k} = {v}" for k, v in values.items()]
     return out

@@ -455,7 +455,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(info.to_dict())
     else:
-        print("\n".join(describe(info)))
+        print("\n".join(describe(info, settings=args.settings)))
     return 0
 
 
@@ -711,6 +711,11 @@ def _add_commands(sub: Any) -> None:
     p = sub.add_parser("info", help="what a recording holds: topics, rates, gaps, metadata")
     p.add_argument("file", metavar="FLIGHT.mcap", help="a recording (a damaged one too)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--settings",
+        action="store_true",
+        help="also every service's settings records (--json always has them)",
+    )
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("router", help="a Zenoh router (zenoh-python in router mode)")

@@ -26,6 +26,9 @@ MESSAGE_ENCODING_JSON = "json"
 # Payloads that are not JSON (a plain-text put on ris/mode) keep their bytes as they came.
 MESSAGE_ENCODING_TEXT = "text/plain"
 PROFILE = ""  # no ROS profile: plain JSON messages
+# Metadata record names: the run, and one per service whose settings the recorder saw
+RUN_RECORD = "liveris"
+SETTINGS_RECORD = "liveris.settings."  # + the service's name
 COMPRESSION = {
     "zstd": CompressionType.ZSTD,
     "lz4": CompressionType.LZ4,
@@ -174,7 +177,7 @@ class FlightWriter:
         self._writer = Writer(out, chunk_size=1 << 62, compression=COMPRESSION[compression])
         self._writer.start(profile=PROFILE, library="live-ris")
         if metadata:
-            self._writer.add_metadata("liveris", metadata)
+            self._writer.add_metadata(RUN_RECORD, metadata)
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = dict(sequence or {})
         self._chunk_size = chunk_size

@@ -34,6 +34,7 @@ from liveris.kernel.scenarios import Scenario
 from liveris.kernel.service import status_replies
 from liveris.lab.sim.paths import flight_trajectory
 from liveris.lab.sim.vehicle import VehicleConfig
+from schemas import keys
 from schemas.messages import Solver
 from services.predictor.core import DEFAULT_T_PRED_S
 
@@ -129,7 +130,7 @@ class _Watch:
         self.latched = 0
         self.s21_db: float | None = None
         self._subs = [
-            session.declare_subscriber(bus.key("sim/phase"), self._on_phase),
+            session.declare_subscriber(bus.key(keys.SIM_PHASE), self._on_phase),
             session.declare_subscriber(bus.key("ris/latched"), self._on_latched),
             session.declare_subscriber(bus.key("vna/s21"), self._on_s21),
         ]

@@ -36,7 +36,14 @@ from liveris.kernel.config import file_in_the_way
 from liveris.kernel.declare import ServiceSpec, public_settings, setting
 from liveris.kernel.inbox import Fifo
 from liveris.kernel.logs import log
-from liveris.kernel.mcap_io import FlightWriter, open_next_part, open_recording, remove_new
+from liveris.kernel.mcap_io import (
+    RUN_RECORD,
+    SETTINGS_RECORD,
+    FlightWriter,
+    open_next_part,
+    open_recording,
+    remove_new,
+)
 from liveris.kernel.options import BusOptions
 from liveris.kernel.service import Received, Service, StatusAnswer, judge_status
 from schemas import keys
@@ -52,9 +59,6 @@ MAX_SETTINGS_RECORD_BYTES = 16 * 1024
 MAX_SETTINGS_SERVICES = 32
 MAX_SETTINGS_VERSIONS = 8  # records per service: restarts with other settings
 MAX_SETTINGS_BYTES = 256 * 1024  # every service's records together
-# Metadata record names: the run, and one per service whose settings were seen.
-RUN_RECORD = "liveris"
-SETTINGS_RECORD = "liveris.settings."  # + the service's name
 
 
 @dataclass(frozen=True, slots=True)

@@ -36,7 +36,7 @@ from liveris.lab.sim.vna import VnaConfig, VnaModel
 from schemas import keys
 from schemas.messages import McsPose, RisLatched, VnaS21, hex_to_bits
 
-SIM_PHASE = "sim/phase"  # {"phase": ..., "t_ns": ...} on every flight-plan change
+SIM_PHASE = keys.SIM_PHASE  # {"phase": ..., "t_ns": ...} on every flight-plan change
 
 
 def _tuple3(v: np.ndarray) -> tuple[float, float, float]:
