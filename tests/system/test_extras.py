@@ -41,13 +41,16 @@ def test_eval_without_matplotlib_names_the_extra(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     f = tiny_flight(tmp_path / "f.mcap", seconds=1)
-    without(monkeypatch, "matplotlib")
+    without(monkeypatch, "matplotlib", "foxglove")
     trim = ["--window", "trim", "--skip-start-s", "0.1", "--skip-end-s", "0.1"]
     err = one_line_error(capsys, ["eval", str(f), "--out", str(tmp_path / "r"), *trim])
     assert err == "liveris eval: error: needs matplotlib: pip install 'live-ris[analysis]'"
     assert not (tmp_path / "r").exists()  # said before anything was made
-    # the tables need no figures: --json, and --out with --no-figures, run as before
-    assert main(["eval", str(f), "--json", *trim]) == 0
+    # the tables need no figures: --json, and --out with --no-figures, run as before;
+    # --foxglove draws with the view's own pure core, not foxglove-sdk
+    fox = tmp_path / "fox.mcap"
+    assert main(["eval", str(f), "--json", "--foxglove", str(fox), *trim]) == 0
+    assert fox.is_file()
     assert main(["eval", str(f), "--out", str(tmp_path / "r"), "--no-figures", *trim]) == 0
     assert (tmp_path / "r" / "report.md").is_file()
 
