@@ -143,6 +143,23 @@ def test_each_image_holds_what_its_services_run_and_no_more() -> None:
     assert {tuple(_build_extras(liveris_services()[n])) for n in pi} == {()}
 
 
+def test_the_dockerfile_installs_the_extras_of_its_build_argument_and_none_by_default() -> None:
+    """What pip is given, as the image's shell expands it (pip refuses `.[]`)."""
+    lines = (ROOT / "Dockerfile").read_text().splitlines()
+    assert 'ARG EXTRAS=""' in lines
+    [run] = [ln for ln in lines if ln.startswith("RUN pip install")]
+    target = run.split()[4]  # RUN pip install --no-cache-dir TARGET && ...
+    for extras, want in (("", "."), ("view", ".[view]"), ("analysis,view", ".[analysis,view]")):
+        got = subprocess.run(
+            ["sh", "-c", f"printf %s {target}"],
+            env={"EXTRAS": extras},
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+        assert got == want, (extras, got)
+
+
 def test_key_expressions_wire_up() -> None:
     services = liveris_services()
     verbs = [s["command"][1] for s in services.values()]
