@@ -222,6 +222,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         t_pred=str(predictor.t_pred_s),
         trajectory=flown,
         hover_yaw_nwu_deg=args.hover_yaw_deg,
+        latest=not args.out,  # runs/latest: the newest of runs/<date-time>
     )
     try:  # a recording to fly again is read here, before any process starts
         plan.airborne_s()
@@ -269,12 +270,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     paths = [Path(f) for f in args.files]
     if len(paths) > 2:  # the report compares two; a third was dropped from --json
         raise UsageError(f"one flight, or two to compare; got {len(paths)} files")
-    from liveris.analysis.figures import parse_figure_formats
+    from liveris.analysis.figures import need_matplotlib, parse_figure_formats
 
     try:
         formats = parse_figure_formats(args.figure_formats)
     except ValueError as exc:
         raise UsageError(f"--figure-formats: {exc}") from None
+    if args.out and not args.no_figures:  # drawn only into --out: the `analysis` extra
+        need_matplotlib()
     for p in paths:
         if not is_file(p):
             raise UsageError(f"no such file: {p}")
@@ -427,7 +430,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(info.to_dict())
     else:
-        print("\n".join(describe(info)))
+        print("\n".join(describe(info, settings=args.settings)))
     return 0
 
 
@@ -683,6 +686,11 @@ def _add_commands(sub: Any) -> None:
     p = sub.add_parser("info", help="what a recording holds: topics, rates, gaps, metadata")
     p.add_argument("file", metavar="FLIGHT.mcap", help="a recording (a damaged one too)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--settings",
+        action="store_true",
+        help="also every service's settings records (--json always has them)",
+    )
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("router", help="a Zenoh router (zenoh-python in router mode)")
