@@ -23,12 +23,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from liveris.kernel.mcap_io import RUN_RECORD, SETTINGS_RECORD
 from liveris.kernel.ris import CARRIER_RANGE_HZ, DEFAULT_CARRIER_HZ, RisGeometry, RisSettings
 from services.predictor.core import PredictorConfig
 
-# The names the recorder (services/recorder/service.py) and the import write.
-RUN_RECORD = "liveris"
-SETTINGS_RECORD = "liveris.settings."  # + the service's name
 ZENOH_ID = "zenoh_id"  # in a settings record: the node that answered
 # The import's sources, keys of its run record (the files, "" for one not given).
 IMPORT_SOURCES = ("bin", "mcs", "vna", "ris_log")
