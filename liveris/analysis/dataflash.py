@@ -15,7 +15,9 @@ are handed back, so memory holds one window and the wanted columns, never the fi
 Damage is read past the way pymavlink does: where the bytes are not the head of a
 record of a known type, the reader moves to the next ``0xA3 0x95`` whose type is known;
 the bytes passed over, a last record cut short and FMT records that define no usable
-layout are counted in ``Damage``, for one warning line, not an error.
+layout are counted in ``Damage``, for one warning line, not an error. The records of a
+layout gather across redefinitions of their type (an FMT before every record costs no
+memory per record), and a name has at most ``MAX_LAYOUTS_PER_NAME`` layouts read.
 """
 
 from __future__ import annotations
@@ -45,6 +47,10 @@ WINDOW_BYTES = 1 << 24
 # window of nothing but wanted records does not need eight windows of index.
 GATHER_RECORDS = 1 << 15
 MAX_REASONS = 8  # bad FMT records described; the rest only counted
+# Definitions of one wanted name read (ArduPilot writes a type's once, again on a new
+# log): past this, a name's new layouts define nothing usable, as a file made to hold a
+# new layout before every record would otherwise cost memory and time per record.
+MAX_LAYOUTS_PER_NAME = 16
 
 # Format character -> (numpy type, multiplier), as pymavlink's DFReader.FORMAT_TO_STRUCT
 # (and ArduPilot's AP_Logger LogStructure.h): c/C/e/E are hundredths, L is 1e-7 degrees.
@@ -216,7 +222,11 @@ class _Walk:
     keep: Mapping[str, tuple[str, int]]
     lengths: list[int] = field(default_factory=lambda: [0] * 256)
     layouts: list[Layout | None] = field(default_factory=lambda: [None] * 256)
+    # The offsets of each wanted type's records not yet decoded, by the layout they were
+    # written with (records of one layout gather across redefinitions, so that a layout
+    # put back costs nothing); ``pending`` is the list of each type's current layout.
     pending: list[array | None] = field(default_factory=lambda: [None] * 256)
+    by_layout: dict[Layout, array] = field(default_factory=dict)
     chunks: dict[str, list[_Chunk]] = field(default_factory=dict)
     bad_formats: int = 0
     bad_format_reasons: list[str] = field(default_factory=list)
@@ -239,33 +249,45 @@ class _Walk:
             return
         if new == self.layouts[type_id]:
             return  # the same definition again
-        self.decode(type_id)  # what came before, by the layout it was written with
-        wanted = self.wanted.get(new.name, ())
-        why = new.misdeclared(wanted) if isinstance(wanted, Mapping) else None
-        if why is not None:
-            # A layout that frames its records but gives a wanted column the wrong kind:
-            # its records are walked over and left out, the others of the name read.
-            self._bad_format(why)
         self.layouts[type_id] = new
         self.lengths[type_id] = new.length
-        self.pending[type_id] = array("q") if new.name in self.wanted and why is None else None
-        if new.name in self.wanted and why is None:
+        self.pending[type_id] = self._offsets_of(new)
+        if self.pending[type_id] is not None:
             self.last[new.name] = new
+
+    def _offsets_of(self, new: Layout) -> array | None:
+        """Where the records of a new layout are noted, or None: not wanted, or no usable
+        layout (its records are then walked over and left out, the others of the name
+        read)."""
+        if new.name not in self.wanted:
+            return None
+        if (offsets := self.by_layout.get(new)) is not None:
+            return offsets
+        wanted = self.wanted[new.name]
+        why = new.misdeclared(wanted) if isinstance(wanted, Mapping) else None
+        if why is None and sum(lay.name == new.name for lay in self.by_layout) >= (
+            MAX_LAYOUTS_PER_NAME
+        ):
+            why = f"{new.name}: more than {MAX_LAYOUTS_PER_NAME} layouts, this one not read"
+        if why is not None:
+            self._bad_format(why)
+            return None
+        offsets = self.by_layout[new] = array("q")
+        return offsets
 
     def _bad_format(self, why: str) -> None:
         self.bad_formats += 1
         if len(self.bad_format_reasons) < MAX_REASONS:
             self.bad_format_reasons.append(why)
 
-    def decode(self, type_id: int) -> None:
-        offs, lay = self.pending[type_id], self.layouts[type_id]
-        if not offs or lay is None:
+    def decode(self, lay: Layout, offs: array) -> None:
+        if not offs:
             return
         dtype, within = lay.dtype(), np.arange(lay.length)
         wanted = self.wanted[lay.name]
         cols = lay.columns if wanted is None else [c for c in wanted if c in lay.columns]
         keep = self.keep.get(lay.name)
-        offsets = np.frombuffer(offs, dtype=np.int64)
+        offsets = np.array(offs, dtype=np.int64)  # a copy: the list is emptied below
         for start in range(0, len(offsets), GATHER_RECORDS):
             o = offsets[start : start + GATHER_RECORDS]
             rec = self.buf[o[:, None] + within].view(dtype)[:, 0]
@@ -277,7 +299,7 @@ class _Walk:
                 div = lay.divisor(c)
                 out[c] = rec[c].astype(np.float64) / div if div else np.ascontiguousarray(rec[c])
             self.chunks.setdefault(lay.name, []).append(_Chunk(o.copy(), out))
-        self.pending[type_id] = array("q")
+        del offs[:]  # in place: the type's pending list may still be this one
 
     def release(self, mm: mmap.mmap, pos: int) -> None:
         """The pages before ``pos`` out of this process's memory (they stay in the page
@@ -288,8 +310,8 @@ class _Walk:
             self.released = end
 
     def decode_all(self) -> None:
-        for t in range(256):
-            self.decode(t)
+        for lay, offs in self.by_layout.items():
+            self.decode(lay, offs)
 
     def result(self) -> dict[str, dict[str, np.ndarray]]:
         out = {}
@@ -299,7 +321,13 @@ class _Walk:
             order = None if np.all(np.diff(offsets) > 0) else np.argsort(offsets, kind="stable")
             out[name] = {}
             for col in [c for c in chunks[-1].columns if c in common]:
-                v = np.concatenate([c.columns[col] for c in chunks])
+                parts = [c.columns[col] for c in chunks]
+                if len({p.dtype for p in parts}) > 1 and all(p.dtype.kind in "iu" for p in parts):
+                    # integers of two definitions (TimeUS as Q in one, q in the other):
+                    # numpy would join uint64 and int64 as floats. One past int64 turns
+                    # negative, which the reader of times leaves out as damage.
+                    parts = [p.astype(np.int64) for p in parts]
+                v = np.concatenate(parts)
                 out[name][col] = v if order is None else v[order]
         return out
 

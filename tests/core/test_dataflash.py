@@ -443,3 +443,74 @@ def test_a_second_definition_of_another_kind_is_left_out_with_a_warning(
     assert main(["import", "--bin", str(src), "-o", str(tmp_path / "o.mcap")]) == 0
     warnings = [ln for ln in capfd.readouterr().err.splitlines() if "warning" in ln]
     assert len(warnings) == 1 and "column PN is declared 'a'" in warnings[0]
+
+
+def _alternating_imu(n: int, layouts: int = 2) -> tuple[LogBytes, list[tuple[float, float]]]:
+    """n IMU records, each after an FMT that redefines IMU: ``layouts`` layouts in turn,
+    layout k with GyrX and GyrY in their places for even k, swapped for odd k, and its
+    last column named AHz<k>. Returns the (GyrX, GyrY) written."""
+    cols = IMU[1].split(",")
+    log, written = LogBytes(), []
+    for i in range(n):
+        k = i % layouts
+        gyro = ["GyrX", "GyrY"] if k % 2 == 0 else ["GyrY", "GyrX"]
+        order = [*cols[:2], *gyro, *cols[4:-1], f"AHz{k}"]
+        log.fmt(T_IMU, "IMU", IMU[0], ",".join(order))
+        values = {"GyrX": 0.25 * i, "GyrY": -0.5 * i}
+        rest = (1.0, 0.0, 0.0, -9.75, 0, 0, 25.0, 1, 1, 400, 1000)
+        log.rec(T_IMU, 1000 + 10 * i, 0, values[gyro[0]], values[gyro[1]], *rest)
+        written.append((values["GyrX"], values["GyrY"]))
+    return log, written
+
+
+def test_a_layout_put_back_before_every_record_costs_no_memory_per_record(tmp_path: Path) -> None:
+    """Two layouts of IMU in turn, an FMT before each record: each redefinition made a
+    chunk of its own (a 50 MB log took 65 s and 1.8 GB; a normal one 12 s and 0.2 GB).
+    Records of a layout now gather whatever comes between them, each read by its own."""
+    import tracemalloc
+
+    n = 20_000
+    log, written = _alternating_imu(n)
+    path = tmp_path / "redef.BIN"
+    path.write_bytes(log.data)
+    tracemalloc.start()
+    try:
+        got = read(path, {"IMU": ("TimeUS", "GyrX", "GyrY")})
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    imu = got.columns["IMU"]
+    assert imu["TimeUS"].tolist() == [1000 + 10 * i for i in range(n)]
+    assert list(zip(imu["GyrX"].tolist(), imu["GyrY"].tolist(), strict=True)) == written
+    # What is read: 3 columns of n values (8 + 4 + 4 bytes) and their offsets (8), and a
+    # gather of one layout's records (n / 2 of 54 bytes, and their index of 8 bytes a
+    # byte): 5.4 MB. Per-record chunks took some 1.5 kB each, 30 MB.
+    gather = 9 * 54 * n // 2
+    assert peak < 24 * n + gather + 2**20, f"{peak / 2**20:.1f} MiB"
+
+
+def test_a_name_past_its_layouts_reads_the_first_ones_and_says_so(tmp_path: Path) -> None:
+    log, written = _alternating_imu(40, layouts=dataflash.MAX_LAYOUTS_PER_NAME + 4)
+    path = tmp_path / "many.BIN"
+    path.write_bytes(log.data)
+    got = read(path, {"IMU": ("GyrX", "GyrY")})
+    first = [i for i in range(40) if i % (dataflash.MAX_LAYOUTS_PER_NAME + 4) < 16]
+    imu = got.columns["IMU"]
+    pairs = list(zip(imu["GyrX"].tolist(), imu["GyrY"].tolist(), strict=True))
+    assert pairs == [written[i] for i in first]
+    assert got.damage.bad_formats == 8  # 4 layouts too many, each defined twice
+    assert got.damage.bad_format_reasons[0] == "IMU: more than 16 layouts, this one not read"
+
+
+def test_times_of_two_integer_kinds_are_joined_as_integers(tmp_path: Path) -> None:
+    """TimeUS as Q in one definition of IMU and q in another: numpy joined them as floats,
+    and the import said "IMU records without an integer TimeUS"."""
+    log = _ekf_log(XKF1[0])
+    log.fmt(211, "IMU", "q" + IMU[0][1:], IMU[1])
+    log.rec(211, 3600, 0, 0.0, 0.0, 0.0, 0.0, 0.0, -9.8, 0, 0, 25.0, 1, 1, 400, 1000)
+    path = tmp_path / "qq.BIN"
+    path.write_bytes(log.data)
+    got = read(path, {"IMU": ("TimeUS",)})
+    assert got.columns["IMU"]["TimeUS"].dtype == np.int64
+    assert got.columns["IMU"]["TimeUS"].tolist() == [1000, 2000, 3000, 3600]
+    assert len(read_bin_log(path).states) == 3
