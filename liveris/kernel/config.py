@@ -4,7 +4,8 @@ A file has one table per service (``[predictor]``, ``[optimizer]``, ``[ris_drive
 ``[mav_ingest]``, ``[recorder]``) and ``[zenoh]`` for the bus; keys are the
 dataclass fields. Unknown keys, wrong types and invalid values raise ConfigError
 naming ``section.field``, and a table that no service reads names those that are
-(``TABLES``); the CLI turns that into one line and exit code 2.
+(``TABLES``); the CLI turns that into one line and exit code 2. Settings go out again
+(a status answer, a flight's metadata) as ``public_settings``, their secrets left out.
 """
 
 from __future__ import annotations
@@ -291,3 +292,30 @@ def exists(path: str | Path) -> bool:
         return Path(path).exists()
     except OSError:
         return False
+
+
+# Never shown, recorded or sent: a password (zenoh's usrpwd), a key or a token.
+SECRET_WORDS = ("password", "secret", "token", "credential", "private_key")
+
+
+def public_settings(settings: object) -> dict[str, Any]:
+    """A settings dataclass as JSON values (tables nested), secrets left out: what a
+    service tells whoever asks its status, and the recorder writes into the flight."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(settings):  # type: ignore[arg-type]
+        if any(word in f.name.lower() for word in SECRET_WORDS):
+            continue
+        out[f.name] = _public(getattr(settings, f.name))
+    return out
+
+
+def _public(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return public_settings(value)
+    if isinstance(value, (tuple, list)):
+        return [_public(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _public(v) for k, v in value.items()}
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return str(value)  # a Path, an enum

@@ -307,33 +307,6 @@ def as_flag(text: str, flags: list[Flag], given: Mapping[tuple[str, str], Any]) 
     return text
 
 
-# Never shown, recorded or sent: a password (zenoh's usrpwd), a key or a token.
-SECRET_WORDS = ("password", "secret", "token", "credential", "private_key")
-
-
-def public_settings(settings: object) -> dict[str, Any]:
-    """A settings dataclass as JSON values (tables nested), secrets left out: what a
-    service tells whoever asks its status, and the recorder writes into the flight."""
-    out: dict[str, Any] = {}
-    for f in dataclasses.fields(settings):  # type: ignore[arg-type]
-        if any(word in f.name.lower() for word in SECRET_WORDS):
-            continue
-        out[f.name] = _public(getattr(settings, f.name))
-    return out
-
-
-def _public(value: Any) -> Any:
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return public_settings(value)
-    if isinstance(value, (tuple, list)):
-        return [_public(v) for v in value]
-    if isinstance(value, dict):
-        return {str(k): _public(v) for k, v in value.items()}
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    return str(value)  # a Path, an enum
-
-
 def tables_of(cls: type, name: str | None) -> set[str]:
     """The top-level TOML tables settings ``cls`` read: its own, its shared ones and
     its parts'."""

@@ -14,13 +14,22 @@ from __future__ import annotations
 import threading
 from collections import deque
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar
+from dataclasses import dataclass
+from typing import Any, Generic, Protocol, TypeVar
 
 T = TypeVar("T")
 T_contra = TypeVar("T_contra", contravariant=True)
 
-if TYPE_CHECKING:
-    from liveris.kernel.service import Received
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """A sample as the inbox keeps it: key (namespace stripped), payload, local rx time,
+    and the decoded message when the subscription names a message type."""
+
+    key: str
+    payload: bytes
+    t_rx_ns: int
+    msg: Any = None
 
 
 # How long a main thread blocks at a time. CPython runs a signal's Python handler in

@@ -17,8 +17,8 @@ import zenoh
 
 from liveris import __version__
 from liveris.kernel.backoff import Backoff
-from liveris.kernel.declare import public_settings
-from liveris.kernel.inbox import Fifo, Inbox, Latest, SequenceGaps, Serialised
+from liveris.kernel.config import public_settings
+from liveris.kernel.inbox import Fifo, Inbox, Latest, Received, SequenceGaps, Serialised
 from liveris.kernel.links import settle_links
 from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
@@ -77,17 +77,6 @@ class BusLogHandler(logging.Handler):
             pass
         finally:
             self._busy.on = False
-
-
-@dataclass(frozen=True, slots=True)
-class Received:
-    """A sample as the inbox keeps it: key (namespace stripped), payload, local rx time,
-    and the decoded message when the subscription names a message type."""
-
-    key: str
-    payload: bytes
-    t_rx_ns: int
-    msg: Any = None
 
 
 class Service:

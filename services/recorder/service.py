@@ -32,8 +32,8 @@ import zenoh
 
 from liveris import __version__
 from liveris.errors import RunError, UsageError
-from liveris.kernel.config import file_in_the_way
-from liveris.kernel.declare import ServiceSpec, public_settings, setting
+from liveris.kernel.config import file_in_the_way, public_settings
+from liveris.kernel.declare import ServiceSpec, setting
 from liveris.kernel.inbox import Fifo
 from liveris.kernel.logs import log
 from liveris.kernel.mcap_io import FlightWriter, open_next_part, open_recording, remove_new
