@@ -40,7 +40,7 @@ def expected_services(args: argparse.Namespace) -> list[str]:
     profiles (the file's router is no liveris service)."""
     names = [n.strip() for item in args.expect for n in item.split(",") if n.strip()]
     if args.expect_profile:
-        from liveris.apps.up import load_compose, local_argv, selected
+        from liveris.apps.compose import load_compose, local_argv, selected
 
         path = Path(args.file)
         if not path.is_file():

@@ -17,8 +17,9 @@ import yaml
 import zenoh
 
 from liveris.apps.cli import build_parser, main
+from liveris.apps.compose import expand, load_compose, local_argv, mounts, selected
 from liveris.apps.registry import spec_of, topology
-from liveris.apps.up import expand, load_compose, local_argv, mounts, selected, start_order
+from liveris.apps.up import start_order
 from liveris.kernel.config import ConfigError, load_toml
 from liveris.kernel.options import BusOptions, bus_options
 from liveris.kernel.procs import ProcessGroup, open_session
