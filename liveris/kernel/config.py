@@ -187,7 +187,9 @@ def build(cls: type[T], table: dict[str, Any], section: str) -> T:
                 and "liveris.table" not in f.metadata
             ]
             raise ConfigError(unknown_key(key, value, tables, fields, section))
-    kwargs = {k: _convert(f"{section}.{k}", hints[k], v) for k, v in table.items()}
+    # A tool's settings are of no table (section ""): their errors name the field.
+    where = f"{section}." if section else ""
+    kwargs = {k: _convert(where + k, hints[k], v) for k, v in table.items()}
     try:
         return cls(**kwargs)
     except ConfigError:

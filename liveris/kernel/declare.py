@@ -1,20 +1,28 @@
-"""One declaration per service: its settings type, its flags and its keys.
+"""One declaration per verb: a service's settings type, its flags and its keys; a
+tool's settings type and its run.
 
-A service's settings are one frozen dataclass, read once at the edge (docs/layout.md):
+A verb's settings are one frozen dataclass, read once at the edge (docs/layout.md):
 
 - a field made with ``setting(default, help=...)`` has a command-line flag, named after
-  the field (``max_rate_hz`` is ``--max-rate-hz``) unless ``flag=`` names it; its
-  type, and its ``choices`` when the annotation is a ``Literal``, come from the
-  annotation; its help says the default;
+  the field (``max_rate_hz`` is ``--max-rate-hz``) unless ``flag=`` names it, with a
+  one-letter alias if ``short=`` gives one (``-o``); its type, its ``choices`` when the
+  annotation is a ``Literal`` and its count of values when it is a tuple (``tuple[str,
+  ...]`` repeatable, ``tuple[float, float, float]`` three) come from the annotation;
+  its help says the default. Without a default the flag must be given; a
+  ``positional`` one is an argument, optional when it has a default;
 - a field made with ``table(name, cls)`` is another settings dataclass read from the
   top-level TOML table ``[name]``: the ``[ris]`` table is one for the optimizer and the
   driver, so that the driver's static fallback is the optimizer's static pattern; a
-  composite (``liveris chain``) holds its parts this way, each from its own table;
+  composite (``liveris chain``) holds its parts this way, each from its own table, and
+  a tool takes some of a service's flags this way (``flags=``: ``liveris propagate``
+  has the predictor's ``--t-pred`` and ``--method``);
 - any other field is a TOML setting only.
 
 From a ``ServiceSpec`` the runner builds the parser, reads the TOML file and the flags
-into the settings (a bad value is one line naming ``table.field`` before anything
-starts), and the apps assemble ``chain``, ``up``'s checks and the topology table.
+into the settings (a bad value is one line naming ``table.field``, or the flag that
+gave it, before anything starts), and the apps assemble ``chain``, ``up``'s checks and
+the topology table. A ``ToolSpec`` is read the same way from its flags alone (a tool
+reads no TOML table; one on the bus reads ``[zenoh]`` for its bus options).
 """
 
 from __future__ import annotations
@@ -36,34 +44,48 @@ if typing.TYPE_CHECKING:
 C = TypeVar("C")
 _SETTING = "liveris.setting"
 _TABLE = "liveris.table"
+_ONLY = "liveris.table.flags"
+MISSING: Any = dataclasses.MISSING
 
 
 @dataclass(frozen=True, slots=True)
 class _Setting:
     help: str
     flag: str | None
-    metavar: str | None
+    metavar: str | tuple[str, ...] | None
     positional: bool
+    short: str | None
 
 
 def setting(
-    default: Any = dataclasses.MISSING,
+    default: Any = MISSING,
     *,
     help: str,
     flag: str | None = None,
-    metavar: str | None = None,
+    metavar: str | tuple[str, ...] | None = None,
     positional: bool = False,
+    short: str | None = None,
 ) -> Any:
-    """A field with a command-line flag (a positional argument with ``positional``)."""
-    meta = {_SETTING: _Setting(help, flag, metavar, positional)}
-    if positional:
+    """A field with a command-line flag (``short``: its one-letter alias, ``-o``), or a
+    positional argument with ``positional``. Without a default the command line must
+    give it; a positional one with a default may be left out (``liveris schema [NAME]``)."""
+    if short is not None and not (len(short) == 2 and short[0] == "-" and short[1] != "-"):
+        raise TypeError(f"short={short!r}: a one-letter alias, e.g. -o")
+    meta = {_SETTING: _Setting(help, flag, metavar, positional, short)}
+    if default is MISSING:
         return dataclasses.field(metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
 
 
-def table(name: str, cls: type) -> Any:
-    """A field read from the top-level TOML table ``[name]`` (shared, or a part)."""
-    return dataclasses.field(default_factory=cls, metadata={_TABLE: name})
+def table(name: str, cls: type, flags: tuple[str, ...] | None = None) -> Any:
+    """A field read from the top-level TOML table ``[name]`` (shared, or a part); with
+    ``flags``, only those of its fields' flags are taken (a tool that has two of a
+    service's: ``liveris propagate --t-pred --method``)."""
+    if flags is not None:
+        unknown = set(flags) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise TypeError(f"table {name}: {cls.__name__} has no {', '.join(sorted(unknown))}")
+    return dataclasses.field(default_factory=cls, metadata={_TABLE: name, _ONLY: flags})
 
 
 def lossless() -> Any:
@@ -82,20 +104,37 @@ class Flag:
     dest: str
     annotation: Any
     help: str
-    metavar: str | None
+    metavar: str | tuple[str, ...] | None
     positional: bool
     targets: tuple[tuple[str, str], ...]
     default: Any = None
+    short: str | None = None
+
+    @property
+    def required(self) -> bool:
+        return self.default is MISSING
 
     def add_to(self, parser: argparse.ArgumentParser | Any) -> None:
         kwargs = _argparse_kwargs(self.annotation, self.default)
         if self.metavar:
             kwargs["metavar"] = self.metavar
         if self.positional:
+            if not self.required:  # an argument that may be left out: its default stands
+                if "nargs" in kwargs:
+                    raise TypeError(f"{self.dest}: an optional argument takes one value")
+                kwargs.update(nargs="?", default=self.default)
             parser.add_argument(self.dest, help=self.help, **kwargs)
         else:
+            # Left out, a flag is absent (argparse.SUPPRESS): the TOML table's value or
+            # the dataclass default stands, and the error of a bad one names the flag.
             parser.add_argument(
-                self.option, dest=self.dest, help=self.help, default=argparse.SUPPRESS, **kwargs
+                *([self.short] if self.short else []),
+                self.option,
+                dest=self.dest,
+                help=self.help,
+                default=argparse.SUPPRESS,
+                required=self.required,
+                **kwargs,
             )
 
 
@@ -115,8 +154,12 @@ def _argparse_kwargs(annotation: Any, default: Any) -> dict[str, Any]:
     if get_origin(tp) is Literal:
         return {"choices": get_args(tp)}
     if get_origin(tp) is tuple:
-        # repeatable: --out A --out B is both, as --out A B (the last alone lost one)
-        return {"nargs": "+", "type": get_args(tp)[0], "action": "extend"}
+        args = get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            # repeatable: --out A --out B is both, as --out A B (the last alone lost one)
+            return {"nargs": "+", "type": args[0], "action": "extend"}
+        if len(set(args)) == 1:  # a fixed count: --ris-pose X Y Z ROLL PITCH YAW
+            return {"nargs": len(args), "type": args[0]}
     if get_origin(tp) in (typing.Union, types.UnionType):
         return {"type": _number_or_words(tp)}
     if tp in (int, float, str):
@@ -146,9 +189,9 @@ def _number_or_words(tp: Any) -> Callable[[str], Any]:
 def _default_text(f: dataclasses.Field[Any]) -> str:
     if f.default is dataclasses.MISSING or f.default in (None, ()) or isinstance(f.default, bool):
         return ""
-    return (
-        f" (default {f.default:g})" if isinstance(f.default, float) else f" (default {f.default})"
-    )
+    values = f.default if isinstance(f.default, tuple) else (f.default,)
+    shown = " ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in values)
+    return f" (default {shown})"
 
 
 def flags_of(
@@ -162,7 +205,11 @@ def flags_of(
     found: list[Flag] = []
     for f in dataclasses.fields(cls):
         if _TABLE in f.metadata:
-            found += flags_of(hints[f.name], f.metadata[_TABLE], renames)
+            sub = f.metadata[_TABLE]
+            theirs = flags_of(hints[f.name], sub, renames)
+            if (only := f.metadata.get(_ONLY)) is not None:
+                theirs = [fl for fl in theirs if fl.targets[0] in {(sub, n) for n in only}]
+            found += theirs
             continue
         meta = f.metadata.get(_SETTING)
         if meta is None:
@@ -178,6 +225,7 @@ def flags_of(
                 positional=meta.positional,
                 targets=((name, f.name),),
                 default=f.default,
+                short=meta.short,
             )
         )
     merged: dict[str, Flag] = {}
@@ -239,9 +287,9 @@ def load(
                     )
             own[f.name] = load(hints[f.name], sub, doc, given)
     for (tbl, key), value in given.items():
-        if tbl == name:
+        if tbl == (name or ""):  # a tool's own settings are of no table (flags_of's "")
             own[key] = value
-    return build(cls, own, name or cls.__name__)
+    return build(cls, own, name or "")
 
 
 def from_args(cls: type[C], name: str, args: argparse.Namespace) -> C:
@@ -287,23 +335,63 @@ class ServiceSpec(Generic[C]):
             flag.add_to(parser)
 
     def load(self, doc: Mapping[str, Any], args: argparse.Namespace) -> C:
-        flags = self.flags()
-        given = given_from(flags, args)
-        try:
-            return load(self.settings, self.table, doc, given)
-        except ConfigError as exc:
-            raise ConfigError(as_flag(str(exc), flags, given)) from None
+        return load_flags(self.settings, self.table, doc, self.flags(), args)
+
+
+@dataclass(frozen=True)
+class ToolSpec(Generic[C]):
+    """A verb that is no service: a one-shot tool (``liveris solve``), the deployment
+    (``liveris up``), the operator's view of the bus (``liveris status``). Its settings
+    come from its flags alone, checked as a service's are (a bad value is one line
+    naming the flag) before ``run`` is called with them."""
+
+    verb: str
+    summary: str  # its line in the list of ``liveris --help``
+    description: str  # what ``liveris <verb> --help`` says first
+    settings: type[C]
+    # run(settings), or run(settings, bus) for a tool on the bus: its exit code
+    run: Callable[..., int]
+    # On the bus: it takes the bus flags, and gets BusOptions as this zenoh user (the
+    # "{service}" of a password_file): status, echo and hz are the "operator".
+    bus_user: str | None = None
+
+    def flags(self) -> list[Flag]:
+        return flags_of(self.settings, "")
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        for flag in self.flags():
+            flag.add_to(parser)
+
+    def load(self, args: argparse.Namespace) -> C:
+        return load_flags(self.settings, None, {}, self.flags(), args)
+
+
+def load_flags(
+    cls: type[C], name: str | None, doc: Mapping[str, Any], flags: list[Flag], args: Any
+) -> C:
+    """Settings ``cls`` from table ``name`` of ``doc`` with these flags' values over it;
+    an error about a value the command line gave names its flag."""
+    given = given_from(flags, args)
+    try:
+        return load(cls, name, doc, given)
+    except ConfigError as exc:
+        raise ConfigError(as_flag(str(exc), flags, given)) from None
 
 
 def as_flag(text: str, flags: list[Flag], given: Mapping[tuple[str, str], Any]) -> str:
     """An error about a setting the command line gave, naming its flag (``--device``)
-    rather than its TOML key (``mav_ingest.device``): what the user typed."""
+    rather than its TOML key (``mav_ingest.device``): what the user typed. A tool's
+    argument is named as its usage line shows it, when it has a metavar (``KEY``)."""
     for flag in flags:
         for table_name, field in flag.targets:
-            prefix = f"{table_name}.{field}"
+            prefix = f"{table_name}.{field}" if table_name else field
             named = text.startswith((f"{prefix}:", f"{prefix}["))
-            if named and (table_name, field) in given and not flag.positional:
+            if not (named and (table_name, field) in given):
+                continue
+            if not flag.positional:
                 return flag.option + text[len(prefix) :]
+            if isinstance(flag.metavar, str) and not table_name:
+                return flag.metavar + text[len(prefix) :]
     return text
 
 

@@ -4,7 +4,7 @@ its process; and the one place that turns a failure into an exit code.
 ``python -m services.<name>`` runs ``main(SPEC)`` with that service's declaration
 alone, so a service process imports the kernel and its own package, nothing of the
 analysis, the lab or the apps (docs/layout.md); ``liveris <verb>`` runs the same
-``run``."""
+``run``, and a tool's declaration (``ToolSpec``) with ``run_tool``."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from typing import Any
 
 from liveris.errors import LiverisError, UsageError
 from liveris.kernel.config import load_toml
-from liveris.kernel.declare import ServiceSpec
+from liveris.kernel.declare import ServiceSpec, ToolSpec
 from liveris.kernel.logs import init_zenoh_log, setup_logging, zenoh_error_text
 from liveris.kernel.options import BusOptions, add_bus_arguments, bus_options
 
@@ -80,6 +80,24 @@ def prepare(spec: ServiceSpec[Any], args: argparse.Namespace) -> tuple[Any, BusO
     settings = spec.load(doc, args)
     bus = bus_options(args, doc, spec.verb, client_with_router=spec.client_with_router)
     return settings, bus
+
+
+def add_tool_arguments(p: argparse.ArgumentParser, spec: ToolSpec[Any]) -> None:
+    spec.add_arguments(p)
+    if spec.bus_user is not None:
+        add_bus_arguments(p)
+
+
+def run_tool(spec: ToolSpec[Any], args: argparse.Namespace) -> int:
+    """A tool: its settings from its flags, every value checked, and for one on the bus
+    its bus options (the flags over ``[zenoh]`` of ``--config``); then its run."""
+    settings = spec.load(args)
+    if spec.bus_user is None:
+        return spec.run(settings)
+    # Given a router, ask it: a peer would also scout the LAN by multicast and list
+    # another rig's services as if they were this one's.
+    doc = load_toml(args.config)
+    return spec.run(settings, bus_options(args, doc, spec.bus_user, client_with_router=True))
 
 
 def run(spec: ServiceSpec[Any], args: argparse.Namespace) -> int:

@@ -4,6 +4,7 @@ the keys all come from it, and what a service does on the bus is what it declare
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +13,7 @@ import pytest
 from liveris.apps.chain import CHAIN, PREDICT_OPTIMIZE
 from liveris.apps.registry import SERVICES, known_tables, spec_of
 from liveris.kernel.config import TABLES, ConfigError
-from liveris.kernel.declare import load
+from liveris.kernel.declare import ToolSpec, load, setting, table
 from schemas import keys
 from services.mav_ingest.core import IngestConfig
 from services.optimizer.service import OptimizerSettings
@@ -180,3 +181,61 @@ def test_the_chain_declares_what_its_parts_do_minus_the_direct_calls(
         pubs, subs = _keys_of(parts)
     assert pubs == set(CHAIN.publishes)
     assert subs == set(CHAIN.subscribes) == {keys.RIS_MODE}
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ToolSettings:
+    """What the tools' declarations use, on a tool of the test's."""
+
+    name: str | None = setting(None, positional=True, metavar="NAME", help="a name")
+    output: str = setting(short="-o", help="the file to write")
+    pose: tuple[float, float, float] = setting(
+        (0.0, 0.0, 0.0), metavar=("X", "Y", "Z"), help="a position"
+    )
+    predictor: PredictorConfig = table("predictor", PredictorConfig, flags=("t_pred_s",))
+
+    def __post_init__(self) -> None:
+        if self.name == "taken":
+            raise ValueError("name: taken already")
+
+
+TOOL = ToolSpec("tool", "a tool", "A tool of the test's.", ToolSettings, run=lambda s: 0)
+
+
+def parse_tool(*argv: str) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    TOOL.add_arguments(p)
+    return p.parse_args(list(argv))
+
+
+def test_a_tools_flags_come_from_its_declaration(capsys: pytest.CaptureFixture[str]) -> None:
+    s = TOOL.load(parse_tool("-o", "x.mcap"))  # the short alias; the argument left out
+    assert (s.name, s.output, s.pose) == (None, "x.mcap", (0.0, 0.0, 0.0))
+    s = TOOL.load(parse_tool("n", "--output", "y", "--pose", "1", "-2", "3.5", "--t-pred", "0.01"))
+    assert (s.name, s.output, s.pose, s.predictor.t_pred_s) == ("n", "y", (1.0, -2.0, 3.5), 0.01)
+    with pytest.raises(SystemExit):  # no default: the command line must give it
+        parse_tool()
+    assert "the following arguments are required: -o/--output" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a fixed count
+        parse_tool("-o", "x", "--pose", "1", "2")
+    assert "--pose: expected 3 arguments" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # the table's other flags are not the tool's
+        parse_tool("-o", "x", "--method", "last_ekf")
+    assert "unrecognized arguments: --method" in capsys.readouterr().err
+
+
+def test_a_tools_bad_value_is_one_line_naming_what_the_user_typed() -> None:
+    with pytest.raises(ConfigError, match=r"^--pose\[1\]: must be finite, got nan$"):
+        TOOL.load(parse_tool("-o", "x", "--pose", "1", "nan", "3"))
+    with pytest.raises(ConfigError, match=r"^--t-pred: must be within \[0, 1\]"):
+        TOOL.load(parse_tool("-o", "x", "--t-pred", "2"))
+    with pytest.raises(ConfigError, match=r"^NAME: taken already$"):  # as its usage shows it
+        TOOL.load(parse_tool("taken", "-o", "x"))
+
+
+def test_a_tools_help_says_the_defaults() -> None:
+    p = argparse.ArgumentParser()
+    TOOL.add_arguments(p)
+    text = " ".join(p.format_help().split())
+    assert "a position (default 0 0 0)" in text  # as it is typed
+    assert f"(default {PredictorConfig().t_pred_s:g})" in text
