@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -456,78 +455,6 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_router(args: argparse.Namespace) -> int:
-    import threading
-
-    from liveris.kernel.inbox import wait_until_set
-    from liveris.kernel.logs import log, setup_logging
-
-    setup_logging(args.verbose)
-    options = router_options(args)
-    stop = threading.Event()
-
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    conf = options.zenoh_config()
-    if args.zenoh_config:
-        # a full zenoh configuration (auth, access control): the file decides
-        conf = router_config(args.zenoh_config)
-        if args.listen:
-            conf.insert_json5("listen/endpoints", json.dumps(args.listen))
-        else:  # its endpoints checked, and named in a failure, as the file's
-            options = router_file_listen(options, conf, args.zenoh_config)
-    with options.open(conf) as session:
-        log.info("router %s up (%s)", session.zid(), args.zenoh_config or ", ".join(options.listen))
-        wait_until_set(stop)
-    return 0
-
-
-def router_options(args: argparse.Namespace) -> Any:
-    """The router's bus options from its flags, checked (liveris up checks them too)."""
-    from liveris.kernel.options import BusOptions
-
-    try:
-        return BusOptions(
-            connect=tuple(args.connect),
-            listen=tuple(args.listen or ["tcp/0.0.0.0:7447"]),
-            mode="router",
-            multicast_scouting=not args.no_multicast_scouting,
-            low_latency=args.low_latency,
-        )
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-
-
-def router_file_listen(options: Any, conf: Any, path: str) -> Any:
-    """The router's options with the listen endpoints of its zenoh configuration file,
-    checked (liveris up checks them too)."""
-    import dataclasses
-
-    listen = json.loads(conf.get_json("listen/endpoints"))
-    if not (isinstance(listen, list) and all(isinstance(e, str) for e in listen)):
-        return options  # per-mode endpoints: zenoh's own error names them
-    named = (options.named[0], f"--zenoh-config {path}: listen")
-    try:
-        return dataclasses.replace(options, listen=tuple(listen), named=named)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-
-
-def router_config(path: str) -> Any:
-    """A router's zenoh configuration file, read as the router will (liveris up checks
-    it before it starts anything)."""
-    import zenoh
-
-    from liveris.kernel.logs import zenoh_error_text
-
-    if not is_file(path):
-        raise UsageError(f"--zenoh-config {path}: no such file")
-    try:
-        return zenoh.Config.from_file(path)
-    except Exception as exc:  # zenoh reports parse errors as its own exception type
-        raise UsageError(f"--zenoh-config {path}: {zenoh_error_text(exc)}") from None
-
-
 def cmd_up(args: argparse.Namespace) -> int:
     from liveris.apps.up import RestartPolicy, run_up
 
@@ -709,31 +636,6 @@ def _add_commands(sub: Any) -> None:
     p.add_argument("file", metavar="FLIGHT.mcap", help="a recording (a damaged one too)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_info)
-
-    p = sub.add_parser("router", help="a Zenoh router (zenoh-python in router mode)")
-    p.add_argument(
-        "--listen",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="default tcp/0.0.0.0:7447 (repeatable)",
-    )
-    p.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="another router to join (repeatable)",
-    )
-    p.add_argument("--no-multicast-scouting", action="store_true")
-    p.add_argument("--low-latency", action="store_true", help="zenoh's low-latency transport")
-    p.add_argument(
-        "--zenoh-config",
-        help="a zenoh json5 configuration (e.g. "
-        "deploy/zenoh/router-secure.json5 with authentication and access control)",
-    )
-    p.add_argument("-v", "--verbose", action="store_true")
-    p.set_defaults(func=cmd_router, zenoh_log=True)
 
     p = sub.add_parser("up", help="the services of compose.yaml as local processes (no Docker)")
     p.add_argument("-f", "--file", default="compose.yaml")

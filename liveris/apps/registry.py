@@ -23,6 +23,7 @@ SERVICES: dict[str, str] = {
     "sim-uav": "liveris.lab.sim.services:SIM_UAV",
     "sim-ris": "liveris.lab.sim.services:SIM_RIS",
     "sim-vna": "liveris.lab.sim.services:SIM_VNA",
+    "router": "services.router.service:SPEC",
 }
 
 
@@ -39,5 +40,11 @@ def known_tables() -> set[str]:
 
 
 def topology() -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
-    """verb -> (keys it publishes, keys it needs from others)."""
-    return {verb: (s.publishes, s.subscribes) for verb in SERVICES for s in [spec_of(verb)]}
+    """verb -> (keys it publishes, keys it needs from others), of the services on the
+    bus (the router is the bus)."""
+    return {
+        verb: (s.publishes, s.subscribes)
+        for verb in SERVICES
+        for s in [spec_of(verb)]
+        if s.own_bus is None
+    }

@@ -67,7 +67,7 @@ def check_command(name: str, argv: list[str]) -> None:
     """The service's arguments parsed, and its settings and bus options read from them
     and its config file, as the service will: a bad one is one line before anything
     starts (not five restarts of a service that exits at once). Nothing is opened."""
-    from liveris.apps.cli import parse_args, router_config, router_file_listen, router_options
+    from liveris.apps.cli import parse_args
     from liveris.apps.registry import SERVICES, spec_of
     from liveris.kernel.runner import prepare
 
@@ -79,14 +79,9 @@ def check_command(name: str, argv: list[str]) -> None:
         lines = err.getvalue().strip().splitlines()
         raise UsageError(f"{name}: {lines[-1] if lines else argv}") from None
     try:
-        if args.command == "router":
-            options = router_options(args)
-            if args.zenoh_config:
-                conf = router_config(args.zenoh_config)
-                if not args.listen:
-                    router_file_listen(options, conf, args.zenoh_config)
-        elif args.command in SERVICES:
-            prepare(spec_of(args.command), args)  # a table no service reads included
+        if args.command in SERVICES:
+            # a table no service reads included; the router's configuration file too
+            prepare(spec_of(args.command), args)
     except LiverisError as exc:
         raise UsageError(f"{name}: {exc}") from None
 

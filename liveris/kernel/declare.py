@@ -55,6 +55,7 @@ class _Setting:
     metavar: str | tuple[str, ...] | None
     positional: bool
     short: str | None
+    append: bool
 
 
 def setting(
@@ -65,13 +66,17 @@ def setting(
     metavar: str | tuple[str, ...] | None = None,
     positional: bool = False,
     short: str | None = None,
+    append: bool = False,
 ) -> Any:
     """A field with a command-line flag (``short``: its one-letter alias, ``-o``), or a
     positional argument with ``positional``. Without a default the command line must
-    give it; a positional one with a default may be left out (``liveris schema [NAME]``)."""
+    give it; a positional one with a default may be left out (``liveris schema [NAME]``).
+    A repeatable flag (a ``tuple[X, ...]``) takes values until the next flag, or with
+    ``append`` one value each time it is given (``--listen A --listen B``, as the bus
+    flags)."""
     if short is not None and not (len(short) == 2 and short[0] == "-" and short[1] != "-"):
         raise TypeError(f"short={short!r}: a one-letter alias, e.g. -o")
-    meta = {_SETTING: _Setting(help, flag, metavar, positional, short)}
+    meta = {_SETTING: _Setting(help, flag, metavar, positional, short, append)}
     if default is MISSING:
         return dataclasses.field(metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -109,6 +114,7 @@ class Flag:
     targets: tuple[tuple[str, str], ...]
     default: Any = None
     short: str | None = None
+    append: bool = False
 
     @property
     def required(self) -> bool:
@@ -116,6 +122,10 @@ class Flag:
 
     def add_to(self, parser: argparse.ArgumentParser | Any) -> None:
         kwargs = _argparse_kwargs(self.annotation, self.default)
+        if self.append:
+            if kwargs.get("action") != "extend":
+                raise TypeError(f"{self.option}: append is for a repeatable flag (tuple[X, ...])")
+            kwargs = {"type": kwargs["type"], "action": "append"}
         if self.metavar:
             kwargs["metavar"] = self.metavar
         if self.positional:
@@ -226,6 +236,7 @@ def flags_of(
                 targets=((name, f.name),),
                 default=f.default,
                 short=meta.short,
+                append=meta.append,
             )
         )
     merged: dict[str, Flag] = {}
@@ -322,6 +333,9 @@ class ServiceSpec(Generic[C]):
     # How much nicer than the flight's services it runs by default (--nice): the view,
     # which shares a host with them, yields them the CPU.
     nice: int = 0
+    # A bus of its own, from its settings alone (the router: its flags or a zenoh
+    # configuration file): no bus flags, no [zenoh] table, no config file.
+    own_bus: Callable[[C], BusOptions] | None = None
 
     def flags(self) -> list[Flag]:
         found = flags_of(self.settings, self.table or "", self.renames)

@@ -29,8 +29,11 @@ EXIT_INTERRUPTED = 130
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, as a shell reports a writer killed by it
 
 
-def add_process_arguments(p: argparse.ArgumentParser) -> None:
+def add_process_arguments(p: argparse.ArgumentParser, scheduling: bool = True) -> None:
     p.add_argument("-v", "--verbose", action="store_true")
+    if not scheduling:  # the router's: it never had --rt-priority or --nice
+        p.set_defaults(rt_priority=None, nice=None)
+        return
     p.add_argument(
         "--rt-priority",
         type=_priority,
@@ -68,14 +71,18 @@ _niceness = _int_within(0, 19)
 
 def add_service_arguments(p: argparse.ArgumentParser, spec: ServiceSpec[Any]) -> None:
     spec.add_arguments(p)
-    add_bus_arguments(p)
-    add_process_arguments(p)
+    if spec.own_bus is None:
+        add_bus_arguments(p)
+    add_process_arguments(p, scheduling=spec.own_bus is None)
     p.set_defaults(zenoh_log=True)
 
 
 def prepare(spec: ServiceSpec[Any], args: argparse.Namespace) -> tuple[Any, BusOptions]:
     """The settings and the bus options, every value checked: what ``liveris up``
     checks before it starts anything, and what ``run`` starts the service with."""
+    if spec.own_bus is not None:  # the router: its flags alone
+        settings = spec.load({}, args)
+        return settings, spec.own_bus(settings)
     doc = load_toml(args.config)
     settings = spec.load(doc, args)
     bus = bus_options(args, doc, spec.verb, client_with_router=spec.client_with_router)

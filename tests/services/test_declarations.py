@@ -193,6 +193,7 @@ class ToolSettings:
         (0.0, 0.0, 0.0), metavar=("X", "Y", "Z"), help="a position"
     )
     predictor: PredictorConfig = table("predictor", PredictorConfig, flags=("t_pred_s",))
+    ends: tuple[str, ...] = setting((), append=True, help="one a flag, as --listen")
 
     def __post_init__(self) -> None:
         if self.name == "taken":
@@ -213,6 +214,10 @@ def test_a_tools_flags_come_from_its_declaration(capsys: pytest.CaptureFixture[s
     assert (s.name, s.output, s.pose) == (None, "x.mcap", (0.0, 0.0, 0.0))
     s = TOOL.load(parse_tool("n", "--output", "y", "--pose", "1", "-2", "3.5", "--t-pred", "0.01"))
     assert (s.name, s.output, s.pose, s.predictor.t_pred_s) == ("n", "y", (1.0, -2.0, 3.5), 0.01)
+    assert TOOL.load(parse_tool("-o", "x", "--ends", "a", "--ends", "b")).ends == ("a", "b")
+    with pytest.raises(SystemExit):
+        parse_tool("n", "-o", "x", "--ends", "a", "b")  # b: no argument of this tool
+    capsys.readouterr()
     with pytest.raises(SystemExit):  # no default: the command line must give it
         parse_tool()
     assert "the following arguments are required: -o/--output" in capsys.readouterr().err
