@@ -6,16 +6,18 @@ so every consumer of the status queryable sees the same."""
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import threading
 import time
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from liveris.errors import RunError, UsageError
+from liveris.kernel.config import MAX_SECONDS, require_positive
+from liveris.kernel.declare import ToolSpec, setting
 from liveris.kernel.options import BusOptions
 from liveris.kernel.runner import one_line
 
@@ -25,30 +27,60 @@ STATUS_USER = "operator"
 CLEAR = "\x1b[H\x1b[2J"  # cursor home, clear the screen: a refresh in place, as top does
 
 
-def bus_of(args: argparse.Namespace, user: str = STATUS_USER) -> BusOptions:
-    from liveris.kernel.config import load_toml
-    from liveris.kernel.options import bus_options
-
-    # Given a router, ask it: a peer would also scout the LAN by multicast and list
-    # another rig's services as if they were this one's.
-    return bus_options(args, load_toml(args.config), user, client_with_router=True)
+def _seconds(obj: object, *names: str, allow_zero: bool = True) -> None:
+    """Durations: a finite number of seconds, at most MAX_SECONDS (None: not given)."""
+    given = [n for n in names if getattr(obj, n) is not None]
+    require_positive(obj, *given, allow_zero=allow_zero, at_most=MAX_SECONDS)
 
 
 # --- status ---------------------------------------------------------------------------
-def expected_services(args: argparse.Namespace) -> list[str]:
+@dataclass(frozen=True, slots=True)
+class StatusSettings:
+    timeout: float = setting(
+        3.0, help="seconds to wait at most for the expected services and their answers"
+    )
+    expect: tuple[str, ...] = setting(
+        (),
+        metavar="NAME[,NAME]",
+        append=True,
+        help="services that must answer, else exit 1 (repeatable)",
+    )
+    expect_profile: tuple[str, ...] = setting(
+        (),
+        metavar="PROFILE",
+        append=True,
+        help="expect the liveris services of this profile of -f (repeatable; all: every one)",
+    )
+    file: str = setting("compose.yaml", short="-f", help="for --expect-profile")
+    watch: bool = setting(False, help="refresh in place until Ctrl-C")
+    interval: float = setting(1.0, help="seconds between --watch refreshes")
+    json: bool = setting(False, help="one JSON object (per refresh)")
+    up_logs: str = setting(
+        "runs/up-logs",
+        metavar="DIR",
+        help="the --logs of a liveris up on this machine: show what it says of its "
+        "services (failed, restarting); nothing when there is none",
+    )
+
+    def __post_init__(self) -> None:
+        _seconds(self, "timeout")
+        _seconds(self, "interval", allow_zero=False)
+
+
+def expected_services(settings: StatusSettings) -> list[str]:
     """--expect's names, and the liveris services of --expect-profile's compose
     profiles (the file's router is no liveris service)."""
-    names = [n.strip() for item in args.expect for n in item.split(",") if n.strip()]
-    if args.expect_profile:
+    names = [n.strip() for item in settings.expect for n in item.split(",") if n.strip()]
+    if settings.expect_profile:
         from liveris.apps.compose import load_compose, local_argv, selected
 
-        path = Path(args.file)
+        path = Path(settings.file)
         if not path.is_file():
             raise UsageError(f"-f {path}: no such file")
         doc = load_compose(path)
-        services = selected(doc, *args.expect_profile)
+        services = selected(doc, *settings.expect_profile)
         if not services:
-            raise UsageError(f"no service in profile {', '.join(args.expect_profile)}")
+            raise UsageError(f"no service in profile {', '.join(settings.expect_profile)}")
         for name, svc in services.items():
             argv = local_argv(name, svc, path.parent, {})
             if argv[0] != "router":
@@ -56,37 +88,46 @@ def expected_services(args: argparse.Namespace) -> list[str]:
     return sorted(set(names))
 
 
-def cmd_status(args: argparse.Namespace) -> int:
-
+def status(settings: StatusSettings, bus: BusOptions) -> int:
     from liveris.kernel.census import take_census
 
-    if args.interval <= 0:
-        raise UsageError(f"--interval must be positive, got {args.interval:g}")
-    expected = expected_services(args)
-    bus = bus_of(args)
+    expected = expected_services(settings)
     tty = sys.stdout.isatty()
-    up_logs = Path(args.up_logs)
+    up_logs = Path(settings.up_logs)
     with bus.open() as session:
-        if not args.watch:
-            census = take_census(session, bus, args.timeout, expected)
+        if not settings.watch:
+            census = take_census(session, bus, settings.timeout, expected)
             up = up_state(up_logs)
-            _show(census, bus, expected, args.json, up)
+            _show(census, bus, expected, settings.json, up)
             sys.stdout.flush()  # here, where a reader gone away is caught (| head)
             return _verdict(census, expected, up)
         try:
             while True:
                 t0 = time.monotonic()
-                census = take_census(session, bus, args.timeout, expected)
+                census = take_census(session, bus, settings.timeout, expected)
                 up = up_state(up_logs)
-                if tty and not args.json:
+                if tty and not settings.json:
                     sys.stdout.write(CLEAR)
-                _show(census, bus, expected, args.json, up)
-                if not tty and not args.json:
+                _show(census, bus, expected, settings.json, up)
+                if not tty and not settings.json:
                     print()
                 sys.stdout.flush()
-                time.sleep(max(0.0, args.interval - (time.monotonic() - t0)))
+                time.sleep(max(0.0, settings.interval - (time.monotonic() - t0)))
         except KeyboardInterrupt:  # how a watch ends: not a failure
             return 0
+
+
+STATUS = ToolSpec(
+    verb="status",
+    summary="which services are alive, their rates and counters",
+    description="Which liveris services are alive on the bus, and from each one's own "
+    "status answer its rates, counters and last error; what a liveris up on this "
+    "machine says of its services. With --expect, exit 1 unless every expected service "
+    "answered, once (the compose health checks).",
+    settings=StatusSettings,
+    run=status,
+    bus_user=STATUS_USER,
+)
 
 
 def _verdict(census: Any, expected: list[str], up: dict[str, Any] | None = None) -> int:
@@ -377,12 +418,17 @@ def _details(st: dict[str, Any]) -> str:
 
 
 # --- echo and hz ----------------------------------------------------------------------
-def _subscribe(args: argparse.Namespace) -> tuple[BusOptions, str]:
-    """The bus and the key, relative to the namespace as every key in README's table."""
-    key = args.key.strip("/")
-    if not key:
-        raise UsageError("KEY: an empty key expression")
-    return bus_of(args), key
+KEY_HELP = "a key expression under the namespace, e.g. uav/state"
+
+
+def _key(settings: EchoSettings | HzSettings) -> str:
+    """The key, relative to the namespace as every key in README's table."""
+    return settings.key.strip("/")
+
+
+def _check_key(key: str) -> None:
+    if not key.strip("/"):
+        raise ValueError("key: an empty key expression")
 
 
 def _decode(rel_key: str, payload: bytes) -> tuple[Any, str | None]:
@@ -420,16 +466,28 @@ def _line(rel_key: str, msg: Any, wildcard: bool) -> str:
     )
 
 
-def cmd_echo(args: argparse.Namespace) -> int:
+@dataclass(frozen=True, slots=True)
+class EchoSettings:
+    key: str = setting(positional=True, metavar="KEY", help=KEY_HELP)
+    count: int | None = setting(None, help="stop after N samples")
+    timeout: float | None = setting(
+        None, help="exit 1 if --count samples took longer; without --count, stop after it"
+    )
 
+    def __post_init__(self) -> None:
+        if self.count is not None and self.count < 1:
+            raise ValueError(f"count: must be at least 1, got {self.count}")
+        _seconds(self, "timeout")
+        _check_key(self.key)
+
+
+def echo(settings: EchoSettings, bus: BusOptions) -> int:
     from liveris.kernel.inbox import Fifo
 
-    if args.count is not None and args.count < 1:
-        raise UsageError(f"--count must be at least 1, got {args.count}")
-    bus, key = _subscribe(args)
+    key, count, timeout = _key(settings), settings.count, settings.timeout
     wildcard = "*" in key
     inbox: Fifo[tuple[str, bytes]] = Fifo()
-    deadline = None if args.timeout is None else time.monotonic() + args.timeout
+    deadline = None if timeout is None else time.monotonic() + timeout
     printed = 0
     with bus.open() as session:
         sub = session.declare_subscriber(
@@ -437,19 +495,17 @@ def cmd_echo(args: argparse.Namespace) -> int:
             lambda s: inbox.put((bus.strip(str(s.key_expr)), s.payload.to_bytes())),
         )
         try:
-            while args.count is None or printed < args.count:
+            while count is None or printed < count:
                 left = None if deadline is None else deadline - time.monotonic()
-                if left is not None and left <= 0 and args.count is None:
+                if left is not None and left <= 0 and count is None:
                     # a time box, not a promise of samples: how many came is the answer
                     print(
-                        f"liveris echo: {printed} samples of {key} in {args.timeout:g} s",
+                        f"liveris echo: {printed} samples of {key} in {timeout:g} s",
                         file=sys.stderr,
                     )
                     break
                 if left is not None and left <= 0:
-                    raise RunError(
-                        f"{printed} of {args.count} samples of {key} in {args.timeout:g} s"
-                    )
+                    raise RunError(f"{printed} of {count} samples of {key} in {timeout:g} s")
                 item = inbox.get(0.5 if left is None else min(0.5, left))
                 if item is None:
                     continue
@@ -476,17 +532,39 @@ def cmd_echo(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_hz(args: argparse.Namespace) -> int:
+ECHO = ToolSpec(
+    verb="echo",
+    summary="print the samples of a key, decoded, one JSON line each",
+    description="Print the samples of a key expression, like ros2 topic echo: each one "
+    "decoded and checked by its message type on the keys of schemas/keys.py, one JSON "
+    "line each; a malformed one is said on stderr, and echo goes on.",
+    settings=EchoSettings,
+    run=echo,
+    bus_user=STATUS_USER,
+)
+
+
+@dataclass(frozen=True, slots=True)
+class HzSettings:
+    key: str = setting(positional=True, metavar="KEY", help=KEY_HELP)
+    window: int = setting(10000, help="periods the figures are over")
+    interval: float = setting(1.0, help="seconds between reports")
+    reports: int | None = setting(None, help="stop after N reports")
+
+    def __post_init__(self) -> None:
+        if self.window < 1:
+            raise ValueError(f"window: must be at least 1, got {self.window}")
+        _seconds(self, "interval", allow_zero=False)
+        _check_key(self.key)
+
+
+def hz(settings: HzSettings, bus: BusOptions) -> int:
     import zenoh
 
     from liveris.kernel.rates import Periods
 
-    if args.window < 1:
-        raise UsageError(f"--window must be at least 1, got {args.window}")
-    if args.interval <= 0:
-        raise UsageError(f"--interval must be positive, got {args.interval:g}")
-    bus, key = _subscribe(args)
-    periods = Periods(args.window)
+    key = _key(settings)
+    periods = Periods(settings.window)
     lock = threading.Lock()
     got = threading.Event()
 
@@ -499,10 +577,10 @@ def cmd_hz(args: argparse.Namespace) -> int:
     with bus.open() as session:
         sub = session.declare_subscriber(bus.key(key), on_sample)
         try:
-            next_at = time.monotonic() + args.interval
-            while args.reports is None or reports < args.reports:
+            next_at = time.monotonic() + settings.interval
+            while settings.reports is None or reports < settings.reports:
                 time.sleep(max(0.0, next_at - time.monotonic()))
-                next_at += args.interval
+                next_at += settings.interval
                 with lock:
                     stats = periods.stats()
                 reports += 1  # a silent key is reported too: --reports N ends after N
@@ -523,66 +601,13 @@ def cmd_hz(args: argparse.Namespace) -> int:
     return 0
 
 
-KEY_HELP = "a key expression under the namespace, e.g. uav/state"
-
-
-def add_commands(sub: Any) -> None:
-    from liveris.kernel.config import seconds
-    from liveris.kernel.options import add_bus_arguments
-
-    p = sub.add_parser("status", help="which services are alive, their rates and counters")
-    add_bus_arguments(p)
-    p.add_argument(
-        "--timeout",
-        type=seconds,
-        default=3.0,
-        help="seconds to wait at most for the expected services and their answers",
-    )
-    p.add_argument(
-        "--expect",
-        action="append",
-        default=[],
-        metavar="NAME[,NAME]",
-        help="services that must answer, else exit 1 (repeatable)",
-    )
-    p.add_argument(
-        "--expect-profile",
-        action="append",
-        default=[],
-        metavar="PROFILE",
-        help="expect the liveris services of this profile of -f (repeatable; all: every one)",
-    )
-    p.add_argument("-f", "--file", default="compose.yaml", help="for --expect-profile")
-    p.add_argument("--watch", action="store_true", help="refresh in place until Ctrl-C")
-    p.add_argument(
-        "--interval", type=seconds, default=1.0, help="seconds between --watch refreshes"
-    )
-    p.add_argument("--json", action="store_true", help="one JSON object (per refresh)")
-    p.add_argument(
-        "--up-logs",
-        default="runs/up-logs",
-        metavar="DIR",
-        help="the --logs of a liveris up on this machine: show what it says of its "
-        "services (failed, restarting); nothing when there is none",
-    )
-    p.set_defaults(func=cmd_status)
-
-    p = sub.add_parser("echo", help="print the samples of a key, decoded, one JSON line each")
-    p.add_argument("key", metavar="KEY", help=KEY_HELP)
-    add_bus_arguments(p)
-    p.add_argument("--count", type=int, default=None, help="stop after N samples")
-    p.add_argument(
-        "--timeout",
-        type=seconds,
-        default=None,
-        help="exit 1 if --count samples took longer; without --count, stop after it",
-    )
-    p.set_defaults(func=cmd_echo)
-
-    p = sub.add_parser("hz", help="the rate of a key, like ros2 topic hz")
-    p.add_argument("key", metavar="KEY", help=KEY_HELP)
-    add_bus_arguments(p)
-    p.add_argument("--window", type=int, default=10000, help="periods the figures are over")
-    p.add_argument("--interval", type=seconds, default=1.0, help="seconds between reports")
-    p.add_argument("--reports", type=int, default=None, help="stop after N reports")
-    p.set_defaults(func=cmd_hz)
+HZ = ToolSpec(
+    verb="hz",
+    summary="the rate of a key, like ros2 topic hz",
+    description="The rate of a key expression, like ros2 topic hz: every --interval "
+    "seconds the average rate and the shortest, longest and spread of the periods "
+    "between its samples, over the last --window of them.",
+    settings=HzSettings,
+    run=hz,
+    bus_user=STATUS_USER,
+)

@@ -1,13 +1,17 @@
-"""Every verb that runs as a service, and the bus topology read from their
-declarations (liveris.kernel.declare.ServiceSpec): one registry for the command line,
+"""Every verb of the ``liveris`` command, declared (liveris.kernel.declare): the
+services (``ServiceSpec``) and the tools (``ToolSpec``), and the command line and the
+bus topology built from their declarations: one registry for the command line,
 ``liveris up``'s checks and start order, and the compose tests."""
 
 from __future__ import annotations
 
+import argparse
 import importlib
+from collections.abc import Callable, Sequence
 from typing import Any
 
-from liveris.kernel.declare import ServiceSpec
+from liveris.kernel.declare import ServiceSpec, ToolSpec
+from liveris.kernel.runner import add_service_arguments, add_tool_arguments, run, run_tool
 
 # verb -> "module:NAME" of its ServiceSpec. Only the verb being run is imported.
 SERVICES: dict[str, str] = {
@@ -26,10 +30,38 @@ SERVICES: dict[str, str] = {
     "router": "services.router.service:SPEC",
 }
 
+# verb -> "module:NAME" of its ToolSpec, in the verb's own layer (docs/layout.md); the
+# verbs of liveris.apps.legacy_verbs name the function that adds their parser.
+TOOLS: dict[str, str] = {
+    "solve": "liveris.kernel.tools:SOLVE",
+    "propagate": "liveris.analysis.tools:PROPAGATE",
+    "schema": "liveris.kernel.tools:SCHEMA",
+    "eval": "liveris.apps.legacy_verbs:add_eval",
+    "import": "liveris.apps.legacy_verbs:add_import",
+    "recover": "liveris.kernel.tools:RECOVER",
+    "info": "liveris.analysis.tools:INFO",
+    "up": "liveris.apps.up:UP",
+    "status": "liveris.apps.bus_tools:STATUS",
+    "echo": "liveris.apps.bus_tools:ECHO",
+    "hz": "liveris.apps.bus_tools:HZ",
+    "demo": "liveris.apps.legacy_verbs:add_demo",
+}
+
+
+def _resolve(target: str) -> Any:
+    module, name = target.split(":")
+    return getattr(importlib.import_module(module), name)
+
 
 def spec_of(verb: str) -> ServiceSpec[Any]:
-    module, name = SERVICES[verb].split(":")
-    spec: ServiceSpec[Any] = getattr(importlib.import_module(module), name)
+    spec: ServiceSpec[Any] = _resolve(SERVICES[verb])
+    return spec
+
+
+def tool_of(verb: str) -> ToolSpec[Any]:
+    spec = _resolve(TOOLS[verb])
+    if not isinstance(spec, ToolSpec):
+        raise KeyError(f"{verb}: not declared yet (liveris.apps.legacy_verbs)")
     return spec
 
 
@@ -48,3 +80,55 @@ def topology() -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
         for s in [spec_of(verb)]
         if s.own_bus is None
     }
+
+
+def _reraise(exc: BaseException) -> Callable[[argparse.Namespace], int]:
+    def fail(_args: argparse.Namespace) -> int:
+        raise exc
+
+    return fail
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line, or only verb ``only``'s (what ``parse_args`` runs): a
+    service's parser imports that service alone, no other, no simulator, no analysis."""
+    parser = argparse.ArgumentParser(
+        prog="liveris", description="LIVE-RIS: keep a drone-mounted RIS pointed at its receiver"
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for verb in [only] if only else [*SERVICES, *TOOLS]:
+        if verb in TOOLS:
+            _add_tool(sub, verb)
+            continue
+        try:
+            spec = spec_of(verb)
+        except ImportError as exc:
+            if only:
+                raise
+            # A broken module (a simulator's) takes its own verb down, not the others.
+            p = sub.add_parser(verb, help=f"(cannot be loaded: {exc})")
+            p.set_defaults(func=_reraise(exc))
+            continue
+        p = sub.add_parser(verb, help=spec.summary, description=spec.summary)
+        add_service_arguments(p, spec)
+        p.set_defaults(func=lambda args, spec=spec: run(spec, args))
+    return parser
+
+
+def _add_tool(sub: Any, verb: str) -> None:
+    target = _resolve(TOOLS[verb])
+    if not isinstance(target, ToolSpec):
+        target(sub)  # a verb not declared yet adds its own parser
+        return
+    spec: ToolSpec[Any] = target
+    p = sub.add_parser(verb, help=spec.summary, description=spec.description)
+    add_tool_arguments(p, spec)
+    p.set_defaults(func=lambda args: run_tool(spec, args))
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    """``liveris <verb> ...`` builds that verb's parser alone: a predictor process
+    imports no other service, no simulator and no analysis."""
+    argv = list(argv)
+    known = argv and (argv[0] in SERVICES or argv[0] in TOOLS)
+    return build_parser(argv[0] if known else None).parse_args(argv)

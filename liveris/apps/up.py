@@ -25,6 +25,8 @@ from typing import Any, TextIO
 
 from liveris.apps.compose import load_compose, local_argv, selected
 from liveris.errors import LiverisError, UsageError
+from liveris.kernel.config import MAX_SECONDS, file_in_the_way, is_file, require_positive
+from liveris.kernel.declare import ToolSpec, setting
 from liveris.kernel.procs import Proc, ProcessGroup
 
 # The RIS board keeps its last pattern while no driver runs, a pattern chosen for a pose
@@ -67,8 +69,7 @@ def check_command(name: str, argv: list[str]) -> None:
     """The service's arguments parsed, and its settings and bus options read from them
     and its config file, as the service will: a bad one is one line before anything
     starts (not five restarts of a service that exits at once). Nothing is opened."""
-    from liveris.apps.cli import parse_args
-    from liveris.apps.registry import SERVICES, spec_of
+    from liveris.apps.registry import SERVICES, parse_args, spec_of
     from liveris.kernel.runner import prepare
 
     err = io.StringIO()
@@ -429,3 +430,61 @@ def run_up(
         return 0
     with ProcessGroup(log_dir, own_session=True) as group:
         return Supervisor(group, policy or RestartPolicy()).run(plan)
+
+
+@dataclass(frozen=True, slots=True)
+class UpSettings:
+    file: str = setting("compose.yaml", short="-f", help="the compose file")
+    profile: tuple[str, ...] = setting(
+        (),
+        metavar="PROFILE",
+        append=True,
+        help="a profile of the file, or all (the default); may be repeated",
+    )
+    dry_run: bool = setting(False, help="print the commands only")
+    logs: str = setting("runs/up-logs", help="folder for each service's log")
+    max_restarts: int = setting(
+        5,
+        help="mark a service failed when it needs more restarts than this within "
+        "--restart-window (the others run on)",
+    )
+    restart_window: float = setting(
+        60.0, help="seconds; a failed service that runs this long is no longer failed"
+    )
+    failed_retry: float = setting(30.0, help="seconds between the tries of a failed service")
+
+    def __post_init__(self) -> None:
+        if self.max_restarts < 0:
+            raise ValueError(f"max_restarts: must be >= 0, got {self.max_restarts}")
+        # 0 would start a failed service in a spin, or never forgive one
+        require_positive(self, "restart_window", "failed_retry", at_most=MAX_SECONDS)
+
+
+def up(settings: UpSettings) -> int:
+    path = Path(settings.file)
+    if not is_file(path):
+        raise UsageError(f"no such file: {path}")
+    # By name at each run: tests/support/up.py scales the policy's timings down.
+    policy = RestartPolicy(
+        max_restarts=settings.max_restarts,
+        window_s=settings.restart_window,
+        failed_retry_s=settings.failed_retry,
+    )
+    logs = Path(settings.logs)
+    # made only once every service is checked; a file in the way is said before
+    if (in_the_way := file_in_the_way(logs)) is not None:
+        raise UsageError(f"--logs {logs}: {in_the_way} is a file, not a folder")
+    return run_up(path, settings.profile or ["all"], settings.dry_run, logs, policy)
+
+
+UP = ToolSpec(
+    verb="up",
+    summary="the services of compose.yaml as local processes (no Docker)",
+    description="The services of compose.yaml's profiles as local processes, for "
+    "machines without Docker: each command checked before anything starts, started in "
+    "an order that loses nothing, restarted when it dies; one that keeps dying is "
+    "marked failed and tried again less often, and never stops the others "
+    "(docs/deployment.md).",
+    settings=UpSettings,
+    run=up,
+)

@@ -20,7 +20,7 @@ import typing
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
-from liveris.errors import LiverisError
+from liveris.errors import LiverisError, UsageError
 
 T = TypeVar("T")
 
@@ -278,6 +278,17 @@ def file_in_the_way(folder: str | Path) -> Path | None:
     folder = Path(folder)
     first = next((p for p in (folder, *folder.parents) if exists(p)), None)
     return first if first is not None and not first.is_dir() else None
+
+
+def make_folder(path: str | Path, flag: str = "--out") -> Path:
+    """An output folder, made if missing: a file there, or a path that cannot be one, is
+    one line naming the flag before anything is computed."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"{flag} {out}: cannot make the folder ({exc.strerror or exc})") from None
+    return out
 
 
 def is_file(path: str | Path) -> bool:

@@ -90,9 +90,9 @@ def prepare(spec: ServiceSpec[Any], args: argparse.Namespace) -> tuple[Any, BusO
 
 
 def add_tool_arguments(p: argparse.ArgumentParser, spec: ToolSpec[Any]) -> None:
-    spec.add_arguments(p)
     if spec.bus_user is not None:
-        add_bus_arguments(p)
+        add_bus_arguments(p)  # first: the usage line as it always was
+    spec.add_arguments(p)
 
 
 def run_tool(spec: ToolSpec[Any], args: argparse.Namespace) -> int:

@@ -295,7 +295,7 @@ def test_demo_out_that_cannot_be_made_is_one_line(
 
 
 def test_two_demos_in_one_second_get_folders_of_their_own(tmp_path: Path) -> None:
-    from liveris.apps.cli import _new_run_folder
+    from liveris.apps.legacy_verbs import _new_run_folder
 
     stamp = tmp_path / "runs" / "20261216-120000"
     made = [_new_run_folder(stamp) for _ in range(3)]
@@ -304,7 +304,7 @@ def test_two_demos_in_one_second_get_folders_of_their_own(tmp_path: Path) -> Non
 
 
 def test_a_dangling_runs_link_is_said_so(tmp_path: Path) -> None:
-    from liveris.apps.cli import UsageError, _new_run_folder
+    from liveris.apps.legacy_verbs import UsageError, _new_run_folder
 
     (tmp_path / "runs").symlink_to(tmp_path / "gone")
     with pytest.raises(UsageError, match="cannot make .*runs"):
@@ -327,6 +327,48 @@ def test_a_misspelt_table_is_one_line_naming_the_known_ones(tmp_path: Path) -> N
         "(known: [mav_ingest], [optimizer], [predictor], [recorder], [replay], [ris], "
         "[ris_driver], [sim_ris], [sim_uav], [sim_vna], [view], [zenoh])"
     ]
+
+
+def _help(capsys: pytest.CaptureFixture[str], verb: str) -> str:
+    with pytest.raises(SystemExit) as ex:
+        main([verb, "--help"])
+    assert ex.value.code == 0
+    return capsys.readouterr().out
+
+
+def test_every_verbs_help_says_what_it_does_and_its_defaults(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Each verb's --help opens with what it does (the tools had only the usage and
+    their flags), and a declared verb's flags say their defaults."""
+    from liveris.apps.registry import SERVICES, TOOLS, spec_of, tool_of
+    from liveris.kernel.declare import MISSING
+
+    for verb in [*SERVICES, *TOOLS]:
+        text = _help(capsys, verb)
+        first = text.split("\n\n")[1]  # after the usage lines
+        assert not first.startswith(("options:", "positional arguments:")), (verb, text)
+        assert len(first.split()) >= 4, (verb, first)
+        if verb in SERVICES:
+            flags = spec_of(verb).flags()
+        elif ":add_" in TOOLS[verb]:  # eval, import, demo: not declared yet
+            continue
+        else:
+            flags = tool_of(verb).flags()
+        flat = " ".join(text.split())
+        for flag in flags:
+            d = flag.default
+            if d is MISSING or d is None or d == () or isinstance(d, bool):
+                continue
+            assert "(default " in flag.help and " ".join(flag.help.split()) in flat, (verb, flag)
+    # by hand, as the user reads them
+    assert "seconds to wait at most for the expected services and their answers (default 3)" in (
+        " ".join(_help(capsys, "status").split())
+    )
+    assert "-f FILE, --file FILE the compose file (default compose.yaml)" in " ".join(
+        _help(capsys, "up").split()
+    )
+    assert "periods the figures are over (default 10000)" in " ".join(_help(capsys, "hz").split())
 
 
 @pytest.mark.parametrize("config", sorted((ROOT / "deploy" / "config").glob("*.toml")))

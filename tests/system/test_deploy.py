@@ -18,7 +18,7 @@ import zenoh
 
 from liveris.apps.cli import build_parser, main
 from liveris.apps.compose import expand, load_compose, local_argv, mounts, selected
-from liveris.apps.registry import spec_of, topology
+from liveris.apps.registry import spec_of, tool_of, topology
 from liveris.apps.up import start_order
 from liveris.kernel.config import ConfigError, load_toml
 from liveris.kernel.options import BusOptions, bus_options
@@ -70,7 +70,8 @@ def test_every_service_checks_its_own_health_with_liveris_status() -> None:
         assert check.command == "status" and check.expect == [own.command], name
         # on the service's own bus, from its own config file
         assert (check.config, check.connect) == (own.config, own.connect), name
-        assert check.timeout < _seconds(svc["healthcheck"]["timeout"]), name
+        timeout = tool_of("status").load(check).timeout
+        assert timeout < _seconds(svc["healthcheck"]["timeout"]), name
 
 
 def _seconds(text: str) -> float:

@@ -38,7 +38,7 @@ def one_line_exit_2(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
     ("argv", "needle"),
     [
         (["solve", "--ris-pose", "1e308", "0", "2", "0", "0", "0", "--json"], "no channel"),
-        (["solve", *POSE, "--carrier-hz", "1e308", "--json"], "ris.carrier_hz: must be in"),
+        (["solve", *POSE, "--carrier-hz", "1e308", "--json"], "error: --carrier-hz: must be in"),
         (["demo", "--offline", "--duration", "0"], "--duration"),
         (["demo", "--offline", "--duration", "5", "--seed", "-1"], "--seed"),
         (["demo", "--t-pred", "foo"], "expected a number or auto"),

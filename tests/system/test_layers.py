@@ -5,6 +5,7 @@ neither the analysis nor the lab nor the apps."""
 from __future__ import annotations
 
 import ast
+import functools
 import subprocess
 import sys
 from pathlib import Path
@@ -37,6 +38,7 @@ def layer_of(module: str) -> int:
     return rank
 
 
+@functools.cache
 def modules() -> dict[str, Path]:
     out = {}
     for pkg in PACKAGES:
@@ -147,3 +149,44 @@ def test_starting_a_service_loads_no_analysis_lab_or_apps(package: str) -> None:
     ]
     assert not wrong, f"{package} loaded {wrong}"
     assert any(m.startswith("liveris.kernel") for m in loaded)
+
+
+# What `liveris <verb> --help` may load of the layers above the kernel: the command's
+# own modules, and the verb's.
+COMMAND = ("liveris.apps", "liveris.apps.cli", "liveris.apps.registry")
+VERB_MODULES = {
+    "predictor": ("services.predictor",),
+    "router": ("services.router",),
+    "status": ("liveris.apps.bus_tools",),
+}
+
+
+@pytest.mark.parametrize("verb", sorted(VERB_MODULES))
+def test_a_verb_of_the_liveris_command_loads_its_own_modules_alone(verb: str) -> None:
+    """The registry builds the parser of the verb being run alone: a service started
+    as ``liveris <service>`` (as compose starts it) loads no other service, no analysis,
+    no lab; ``liveris status`` (every health check) loads no service at all."""
+    code = (
+        "import sys\n"
+        "from liveris.apps.cli import main\n"
+        "try:\n"
+        f"    main(['{verb}', '--help'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "sys.stdout = sys.__stdout__\n"
+        "print('@@' + '\\n@@'.join(sorted(sys.modules)))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    loaded = [line[2:] for line in out.stdout.splitlines() if line.startswith("@@")]
+    own = VERB_MODULES[verb]
+    wrong = [
+        m
+        for m in loaded
+        if (m.startswith(ABOVE_SERVICES) or m.startswith("services."))
+        and m not in COMMAND
+        and not any(m == o or m.startswith(o + ".") for o in own)
+    ]
+    assert not wrong, f"liveris {verb} loaded {wrong}"

@@ -479,14 +479,14 @@ def _maps(pid: int) -> str:
         return "gone"
 
 
-@pytest.mark.parametrize("command", [["status"], ["echo", "misc/x"]])
-def test_ctrl_c_while_the_parser_is_built_is_no_traceback(command: list[str]) -> None:
-    """Building the parser imports every service (a second on a Pi) before the command's
-    guard: a Ctrl-C then was a KeyboardInterrupt traceback. numpy is first loaded there
-    (the CLI module does not import it), so its library in the process's maps says the
-    parser is being built."""
+def test_ctrl_c_while_the_parser_is_built_is_no_traceback() -> None:
+    """Building the whole parser (liveris --help, a misspelt verb) imports every service
+    (a second on a Pi) before the command's guard: a Ctrl-C then was a KeyboardInterrupt
+    traceback (liveris status did it too, before a verb's parser was its own alone:
+    tests/system/test_layers.py). numpy is first loaded there (the CLI module does not
+    import it), so its library in the process's maps says the parser is being built."""
     proc = subprocess.Popen(
-        [*LIVERIS, *command, "--namespace", f"c{uuid.uuid4().hex[:6]}", "--no-multicast-scouting"],
+        [*LIVERIS, "--help"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
