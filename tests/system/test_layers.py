@@ -1,11 +1,12 @@
 """The layers of docs/layout.md, from the imports themselves: no module imports a layer
-above its own, no service imports another service, and starting a service loads
-neither the analysis nor the lab nor the apps."""
+above its own, no modules import each other in a circle, no service imports another
+service, and starting a service loads neither the analysis nor the lab nor the apps."""
 
 from __future__ import annotations
 
 import ast
 import functools
+import itertools
 import subprocess
 import sys
 from pathlib import Path
@@ -102,6 +103,67 @@ def test_no_service_imports_another_service() -> None:
             if parts[0] == "services" and len(parts) > 1 and parts[1] != own:
                 sideways.append(f"{path.relative_to(ROOT)}:{line}: imports {target}")
     assert not sideways, "\n".join(sideways)
+
+
+def import_graph() -> dict[str, dict[str, int]]:
+    """module -> {module it imports: the line}, of this repository's modules."""
+    known = modules()
+    graph: dict[str, dict[str, int]] = {}
+    for module, path in known.items():
+        graph[module] = {}
+        for line, target in imports(module, path):
+            if target in known and target != module:
+                graph[module].setdefault(target, line)
+    return graph
+
+
+def find_cycle(graph: dict[str, dict[str, int]]) -> list[str]:
+    """One circle of imports (its modules, the first again at the end), or []."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    for root in sorted(graph):
+        if root in state:
+            continue
+        path = [root]
+        todo = [iter(sorted(graph[root]))]
+        state[root] = 1
+        while todo:
+            nxt = next(todo[-1], None)
+            if nxt is None:
+                state[path.pop()] = 2
+                todo.pop()
+            elif state.get(nxt) == 1:
+                return [*path[path.index(nxt) :], nxt]
+            elif nxt not in state:
+                state[nxt] = 1
+                path.append(nxt)
+                todo.append(iter(sorted(graph.get(nxt, {}))))
+    return []
+
+
+def test_no_modules_import_each_other_in_a_circle() -> None:
+    """Function-level and TYPE_CHECKING imports included: a circle is one module that
+    cannot be understood, tested or moved without the others (cli, up and bus_tools
+    were one; declare, service and inbox another)."""
+    graph = import_graph()
+    circle = find_cycle(graph)
+    arrows = [
+        f"{modules()[a].relative_to(ROOT)}:{graph[a][b]}: {a} imports {b}"
+        for a, b in itertools.pairwise(circle)
+    ]
+    assert not circle, "\n".join(arrows)
+
+
+def test_the_check_sees_a_circle() -> None:
+    graph = {"a": {"b": 1}, "b": {"c": 1, "d": 1}, "c": {"a": 1}, "d": {}}
+    assert find_cycle(graph) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b": 1}, "b": {}, "c": {"b": 1}}) == []
+    fake = {"liveris.kernel.declare": {"liveris.kernel.service": 40}}
+    fake["liveris.kernel.service"] = {"liveris.kernel.declare": 20}
+    assert find_cycle(fake) == [
+        "liveris.kernel.declare",
+        "liveris.kernel.service",
+        "liveris.kernel.declare",
+    ]
 
 
 def test_the_check_sees_an_upward_import(tmp_path: Path) -> None:
