@@ -24,10 +24,12 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from liveris.apps.compose import load_compose, local_argv, selected
+from liveris.apps.registry import SERVICES, parse_args, spec_of, topology
 from liveris.errors import LiverisError, UsageError
 from liveris.kernel.config import MAX_SECONDS, file_in_the_way, is_file, require_positive
 from liveris.kernel.declare import ToolSpec, setting
 from liveris.kernel.procs import Proc, ProcessGroup
+from liveris.kernel.runner import prepare
 
 # The RIS board keeps its last pattern while no driver runs, a pattern chosen for a pose
 # the drone has since left: whatever drives the board restarts without back-off the
@@ -42,8 +44,6 @@ def start_order(plan: list[tuple[str, list[str]]]) -> list[tuple[str, list[str]]
     """The router, the recorder, then every consumer before the services that feed it:
     nothing a service publishes at start is lost for want of a subscriber, and stopping
     in the reverse order lets the recorder take the last of everything."""
-    from liveris.apps.registry import topology
-
     graph = topology()
     publisher: dict[str, str] = {}  # the first (single-service) publisher of each key
     for verb, (outs, _) in graph.items():
@@ -69,9 +69,6 @@ def check_command(name: str, argv: list[str]) -> None:
     """The service's arguments parsed, and its settings and bus options read from them
     and its config file, as the service will: a bad one is one line before anything
     starts (not five restarts of a service that exits at once). Nothing is opened."""
-    from liveris.apps.registry import SERVICES, parse_args, spec_of
-    from liveris.kernel.runner import prepare
-
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
