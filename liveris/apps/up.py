@@ -1,7 +1,7 @@
 """``liveris up``: the services of compose.yaml as local processes, for machines
-without Docker. Container paths are mapped back through the file's volumes and
-devices, ``${VAR:-default}`` is expanded, and the eclipse/zenoh router becomes
-``liveris router`` with the same configuration file.
+without Docker; the file is read as liveris.apps.compose reads it (container paths
+mapped back, ``${VAR:-default}`` expanded, the eclipse/zenoh router as ``liveris
+router``).
 
 Like compose's ``restart: unless-stopped`` it restarts a service that died, with
 back-off, and keeps the others running; a service that keeps dying is marked failed and
@@ -14,7 +14,6 @@ import io
 import json
 import os
 import queue
-import re
 import signal
 import sys
 import threading
@@ -24,12 +23,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from liveris.apps.compose import load_compose, local_argv, selected
+from liveris.apps.registry import SERVICES, parse_args, spec_of, topology
 from liveris.errors import LiverisError, UsageError
-from liveris.kernel.extras import require
+from liveris.kernel.config import MAX_SECONDS, file_in_the_way, is_file, require_positive
+from liveris.kernel.declare import ToolSpec, setting
 from liveris.kernel.procs import Proc, ProcessGroup
-
-_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::([-?])([^}]*))?\}")
-MAX_VALUE_CHARS = 4096  # no path, image name or argument of a service is longer
+from liveris.kernel.runner import prepare
 
 # The RIS board keeps its last pattern while no driver runs, a pattern chosen for a pose
 # the drone has since left: whatever drives the board restarts without back-off the
@@ -40,134 +40,10 @@ LOG_TAIL_LINES = 3
 STATE_FILE = "up-state.json"  # in the log folder: what `liveris status` shows of up
 
 
-def expand(text: str, env: dict[str, str]) -> str:
-    """compose's ${VAR}, ${VAR:-default} and ${VAR:?message} (an error when unset)."""
-
-    def one(m: re.Match[str]) -> str:
-        name, op, arg = m.group(1), m.group(2), m.group(3) or ""
-        value = env.get(name)
-        if value:
-            return value
-        if op == "?":
-            raise UsageError(f"{name}: {arg or 'must be set'}")
-        return arg if op == "-" else ""
-
-    out = _VAR.sub(one, text)
-    if "${" in out:
-        raise UsageError(f"cannot expand {text!r}: an unterminated or unknown ${{...}}")
-    return out
-
-
-def load_compose(path: Path) -> dict[str, Any]:
-    yaml = require("yaml")  # the `up` extra: without it, one line naming it
-
-    try:
-        with open(path, encoding="utf-8") as f:
-            doc = yaml.safe_load(f)
-    except yaml.YAMLError as exc:
-        raise UsageError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
-    except UnicodeDecodeError as exc:
-        raise UsageError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    except RecursionError:
-        raise UsageError(f"{path}: nested too deep to be a compose file") from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("services"), dict):
-        raise UsageError(f"{path}: not a compose file (no services)")
-    for name, svc in doc["services"].items():
-        _check_service(path, name, svc)
-    return doc
-
-
-def _check_service(path: Path, name: object, svc: object) -> None:
-    """The shapes this module reads, so that a wrong one is one line, not a traceback."""
-    where = f"{path}: service {name!r}"
-    if not isinstance(svc, dict):
-        raise UsageError(f"{where}: expected a mapping, got {type(svc).__name__}")
-    for key in ("command", "volumes", "devices", "profiles"):
-        value = svc.get(key)
-        if value is not None and not isinstance(value, list):
-            raise UsageError(f"{where}: {key} must be a list, got {type(value).__name__}")
-
-    def plain(key: str, value: object) -> None:
-        # Checked before anything is turned into text: str() of a YAML alias bomb (a few
-        # hundred bytes of anchors) never ends.
-        if isinstance(value, dict | list) or len(str(value)) > MAX_VALUE_CHARS:
-            raise UsageError(f"{where}: {key} must hold short plain values")
-
-    for key in ("command", "profiles", "devices"):
-        for item in svc.get(key) or []:
-            plain(key, item)
-    for item in svc.get("volumes") or []:
-        for value in item.values() if isinstance(item, dict) else [item]:
-            plain("volumes", value)
-    if "image" in svc:
-        plain("image", svc["image"])
-
-
-def mounts(
-    name: str, svc: dict[str, Any], base: Path, env: dict[str, str]
-) -> list[tuple[str, str]]:
-    """(container path, host path) for volumes and devices, longest container path first;
-    a relative host path is relative to the compose file's folder, as in compose."""
-    out = []
-    for entry in [*svc.get("volumes", []), *svc.get("devices", [])]:
-        if isinstance(entry, dict):  # the long syntax
-            host = expand(str(entry.get("source", "")), env)
-            container = expand(str(entry.get("target", "")), env)
-        else:
-            host, _, rest = expand(str(entry), env).partition(":")
-            container = rest.split(":")[0]
-        if not host or not container:
-            raise UsageError(f"{name}: cannot read the mount {entry!r}")
-        if not host.startswith(("/", ".", "~")):  # compose's rule, so no guessing here
-            raise UsageError(
-                f"{name}: {host!r} is a named volume to compose; give a path (/…, ./… or ~/…)"
-            )
-        host = os.path.expanduser(host)
-        host_path = host if host.startswith("/") else str((base / host).resolve())
-        out.append((container, host_path))
-    return sorted(out, key=lambda m: -len(m[0]))
-
-
-def local_argv(name: str, svc: dict[str, Any], base: Path, env: dict[str, str]) -> list[str]:
-    """The liveris arguments that run this compose service here."""
-    mapped = mounts(name, svc, base, env)
-
-    def host(arg: str) -> str:
-        for container, host_path in mapped:
-            if arg == container or arg.startswith(container + "/"):
-                return host_path + arg[len(container) :]
-        return arg
-
-    command = [expand(str(a), env) for a in svc.get("command", [])]
-    if str(svc.get("image", "")).startswith("eclipse/zenoh"):
-        args = ["router"]
-        if "--config" in command:
-            at = command.index("--config") + 1
-            if at >= len(command):
-                raise UsageError(f"{name}: --config without a file in {command}")
-            args += ["--zenoh-config", host(command[at])]
-        return args
-    if len(command) < 2 or command[0] != "liveris":
-        raise UsageError(f"{name}: command is not a liveris invocation: {command}")
-    return [host(a) for a in command[1:]]
-
-
-def selected(doc: dict[str, Any], *profiles: str) -> dict[str, dict[str, Any]]:
-    """The services compose would start with these profiles (one without profiles
-    always); ``all`` is every service."""
-    return {
-        n: s
-        for n, s in doc["services"].items()
-        if "all" in profiles or not s.get("profiles") or set(profiles) & set(s["profiles"])
-    }
-
-
 def start_order(plan: list[tuple[str, list[str]]]) -> list[tuple[str, list[str]]]:
     """The router, the recorder, then every consumer before the services that feed it:
     nothing a service publishes at start is lost for want of a subscriber, and stopping
     in the reverse order lets the recorder take the last of everything."""
-    from liveris.apps.registry import topology
-
     graph = topology()
     publisher: dict[str, str] = {}  # the first (single-service) publisher of each key
     for verb, (outs, _) in graph.items():
@@ -193,10 +69,6 @@ def check_command(name: str, argv: list[str]) -> None:
     """The service's arguments parsed, and its settings and bus options read from them
     and its config file, as the service will: a bad one is one line before anything
     starts (not five restarts of a service that exits at once). Nothing is opened."""
-    from liveris.apps.cli import parse_args, router_config, router_file_listen, router_options
-    from liveris.apps.registry import SERVICES, spec_of
-    from liveris.kernel.runner import prepare
-
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
@@ -205,14 +77,9 @@ def check_command(name: str, argv: list[str]) -> None:
         lines = err.getvalue().strip().splitlines()
         raise UsageError(f"{name}: {lines[-1] if lines else argv}") from None
     try:
-        if args.command == "router":
-            options = router_options(args)
-            if args.zenoh_config:
-                conf = router_config(args.zenoh_config)
-                if not args.listen:
-                    router_file_listen(options, conf, args.zenoh_config)
-        elif args.command in SERVICES:
-            prepare(spec_of(args.command), args)  # a table no service reads included
+        if args.command in SERVICES:
+            # a table no service reads included; the router's configuration file too
+            prepare(spec_of(args.command), args)
     except LiverisError as exc:
         raise UsageError(f"{name}: {exc}") from None
 
@@ -560,3 +427,61 @@ def run_up(
         return 0
     with ProcessGroup(log_dir, own_session=True) as group:
         return Supervisor(group, policy or RestartPolicy()).run(plan)
+
+
+@dataclass(frozen=True, slots=True)
+class UpSettings:
+    file: str = setting("compose.yaml", short="-f", help="the compose file")
+    profile: tuple[str, ...] = setting(
+        (),
+        metavar="PROFILE",
+        append=True,
+        help="a profile of the file, or all (the default); may be repeated",
+    )
+    dry_run: bool = setting(False, help="print the commands only")
+    logs: str = setting("runs/up-logs", help="folder for each service's log")
+    max_restarts: int = setting(
+        5,
+        help="mark a service failed when it needs more restarts than this within "
+        "--restart-window (the others run on)",
+    )
+    restart_window: float = setting(
+        60.0, help="seconds; a failed service that runs this long is no longer failed"
+    )
+    failed_retry: float = setting(30.0, help="seconds between the tries of a failed service")
+
+    def __post_init__(self) -> None:
+        if self.max_restarts < 0:
+            raise ValueError(f"max_restarts: must be >= 0, got {self.max_restarts}")
+        # 0 would start a failed service in a spin, or never forgive one
+        require_positive(self, "restart_window", "failed_retry", at_most=MAX_SECONDS)
+
+
+def up(settings: UpSettings) -> int:
+    path = Path(settings.file)
+    if not is_file(path):
+        raise UsageError(f"no such file: {path}")
+    # By name at each run: tests/support/up.py scales the policy's timings down.
+    policy = RestartPolicy(
+        max_restarts=settings.max_restarts,
+        window_s=settings.restart_window,
+        failed_retry_s=settings.failed_retry,
+    )
+    logs = Path(settings.logs)
+    # made only once every service is checked; a file in the way is said before
+    if (in_the_way := file_in_the_way(logs)) is not None:
+        raise UsageError(f"--logs {logs}: {in_the_way} is a file, not a folder")
+    return run_up(path, settings.profile or ["all"], settings.dry_run, logs, policy)
+
+
+UP = ToolSpec(
+    verb="up",
+    summary="the services of compose.yaml as local processes (no Docker)",
+    description="The services of compose.yaml's profiles as local processes, for "
+    "machines without Docker: each command checked before anything starts, started in "
+    "an order that loses nothing, restarted when it dies; one that keeps dying is "
+    "marked failed and tried again less often, and never stops the others "
+    "(docs/deployment.md).",
+    settings=UpSettings,
+    run=up,
+)

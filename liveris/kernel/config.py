@@ -4,7 +4,8 @@ A file has one table per service (``[predictor]``, ``[optimizer]``, ``[ris_drive
 ``[mav_ingest]``, ``[recorder]``) and ``[zenoh]`` for the bus; keys are the
 dataclass fields. Unknown keys, wrong types and invalid values raise ConfigError
 naming ``section.field``, and a table that no service reads names those that are
-(``TABLES``); the CLI turns that into one line and exit code 2.
+(``TABLES``); the CLI turns that into one line and exit code 2. Settings go out again
+(a status answer, a flight's metadata) as ``public_settings``, their secrets left out.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import typing
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
-from liveris.errors import LiverisError
+from liveris.errors import LiverisError, UsageError
 
 T = TypeVar("T")
 
@@ -186,7 +187,9 @@ def build(cls: type[T], table: dict[str, Any], section: str) -> T:
                 and "liveris.table" not in f.metadata
             ]
             raise ConfigError(unknown_key(key, value, tables, fields, section))
-    kwargs = {k: _convert(f"{section}.{k}", hints[k], v) for k, v in table.items()}
+    # A tool's settings are of no table (section ""): their errors name the field.
+    where = f"{section}." if section else ""
+    kwargs = {k: _convert(where + k, hints[k], v) for k, v in table.items()}
     try:
         return cls(**kwargs)
     except ConfigError:
@@ -277,6 +280,17 @@ def file_in_the_way(folder: str | Path) -> Path | None:
     return first if first is not None and not first.is_dir() else None
 
 
+def make_folder(path: str | Path, flag: str = "--out") -> Path:
+    """An output folder, made if missing: a file there, or a path that cannot be one, is
+    one line naming the flag before anything is computed."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"{flag} {out}: cannot make the folder ({exc.strerror or exc})") from None
+    return out
+
+
 def is_file(path: str | Path) -> bool:
     """Path.is_file, and False for a name the system refuses (longer than 255 bytes)."""
     try:
@@ -291,3 +305,30 @@ def exists(path: str | Path) -> bool:
         return Path(path).exists()
     except OSError:
         return False
+
+
+# Never shown, recorded or sent: a password (zenoh's usrpwd), a key or a token.
+SECRET_WORDS = ("password", "secret", "token", "credential", "private_key")
+
+
+def public_settings(settings: object) -> dict[str, Any]:
+    """A settings dataclass as JSON values (tables nested), secrets left out: what a
+    service tells whoever asks its status, and the recorder writes into the flight."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(settings):  # type: ignore[arg-type]
+        if any(word in f.name.lower() for word in SECRET_WORDS):
+            continue
+        out[f.name] = _public(getattr(settings, f.name))
+    return out
+
+
+def _public(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return public_settings(value)
+    if isinstance(value, (tuple, list)):
+        return [_public(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _public(v) for k, v in value.items()}
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return str(value)  # a Path, an enum

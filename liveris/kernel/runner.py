@@ -4,7 +4,7 @@ its process; and the one place that turns a failure into an exit code.
 ``python -m services.<name>`` runs ``main(SPEC)`` with that service's declaration
 alone, so a service process imports the kernel and its own package, nothing of the
 analysis, the lab or the apps (docs/layout.md); ``liveris <verb>`` runs the same
-``run``."""
+``run``, and a tool's declaration (``ToolSpec``) with ``run_tool``."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from typing import Any
 
 from liveris.errors import LiverisError, UsageError
 from liveris.kernel.config import load_toml
-from liveris.kernel.declare import ServiceSpec
+from liveris.kernel.declare import ServiceSpec, ToolSpec
 from liveris.kernel.logs import init_zenoh_log, setup_logging, zenoh_error_text
 from liveris.kernel.options import BusOptions, add_bus_arguments, bus_options
 
@@ -29,8 +29,11 @@ EXIT_INTERRUPTED = 130
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, as a shell reports a writer killed by it
 
 
-def add_process_arguments(p: argparse.ArgumentParser) -> None:
+def add_process_arguments(p: argparse.ArgumentParser, scheduling: bool = True) -> None:
     p.add_argument("-v", "--verbose", action="store_true")
+    if not scheduling:  # the router's: it never had --rt-priority or --nice
+        p.set_defaults(rt_priority=None, nice=None)
+        return
     p.add_argument(
         "--rt-priority",
         type=_priority,
@@ -68,18 +71,40 @@ _niceness = _int_within(0, 19)
 
 def add_service_arguments(p: argparse.ArgumentParser, spec: ServiceSpec[Any]) -> None:
     spec.add_arguments(p)
-    add_bus_arguments(p)
-    add_process_arguments(p)
+    if spec.own_bus is None:
+        add_bus_arguments(p)
+    add_process_arguments(p, scheduling=spec.own_bus is None)
     p.set_defaults(zenoh_log=True)
 
 
 def prepare(spec: ServiceSpec[Any], args: argparse.Namespace) -> tuple[Any, BusOptions]:
     """The settings and the bus options, every value checked: what ``liveris up``
     checks before it starts anything, and what ``run`` starts the service with."""
+    if spec.own_bus is not None:  # the router: its flags alone
+        settings = spec.load({}, args)
+        return settings, spec.own_bus(settings)
     doc = load_toml(args.config)
     settings = spec.load(doc, args)
     bus = bus_options(args, doc, spec.verb, client_with_router=spec.client_with_router)
     return settings, bus
+
+
+def add_tool_arguments(p: argparse.ArgumentParser, spec: ToolSpec[Any]) -> None:
+    if spec.bus_user is not None:
+        add_bus_arguments(p)  # first: the usage line as it always was
+    spec.add_arguments(p)
+
+
+def run_tool(spec: ToolSpec[Any], args: argparse.Namespace) -> int:
+    """A tool: its settings from its flags, every value checked, and for one on the bus
+    its bus options (the flags over ``[zenoh]`` of ``--config``); then its run."""
+    settings = spec.load(args)
+    if spec.bus_user is None:
+        return spec.run(settings)
+    # Given a router, ask it: a peer would also scout the LAN by multicast and list
+    # another rig's services as if they were this one's.
+    doc = load_toml(args.config)
+    return spec.run(settings, bus_options(args, doc, spec.bus_user, client_with_router=True))
 
 
 def run(spec: ServiceSpec[Any], args: argparse.Namespace) -> int:

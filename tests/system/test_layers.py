@@ -1,10 +1,12 @@
 """The layers of docs/layout.md, from the imports themselves: no module imports a layer
-above its own, no service imports another service, and starting a service loads
-neither the analysis nor the lab nor the apps."""
+above its own, no modules import each other in a circle, no service imports another
+service, and starting a service loads neither the analysis nor the lab nor the apps."""
 
 from __future__ import annotations
 
 import ast
+import functools
+import itertools
 import subprocess
 import sys
 from pathlib import Path
@@ -37,6 +39,7 @@ def layer_of(module: str) -> int:
     return rank
 
 
+@functools.cache
 def modules() -> dict[str, Path]:
     out = {}
     for pkg in PACKAGES:
@@ -102,6 +105,67 @@ def test_no_service_imports_another_service() -> None:
     assert not sideways, "\n".join(sideways)
 
 
+def import_graph() -> dict[str, dict[str, int]]:
+    """module -> {module it imports: the line}, of this repository's modules."""
+    known = modules()
+    graph: dict[str, dict[str, int]] = {}
+    for module, path in known.items():
+        graph[module] = {}
+        for line, target in imports(module, path):
+            if target in known and target != module:
+                graph[module].setdefault(target, line)
+    return graph
+
+
+def find_cycle(graph: dict[str, dict[str, int]]) -> list[str]:
+    """One circle of imports (its modules, the first again at the end), or []."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    for root in sorted(graph):
+        if root in state:
+            continue
+        path = [root]
+        todo = [iter(sorted(graph[root]))]
+        state[root] = 1
+        while todo:
+            nxt = next(todo[-1], None)
+            if nxt is None:
+                state[path.pop()] = 2
+                todo.pop()
+            elif state.get(nxt) == 1:
+                return [*path[path.index(nxt) :], nxt]
+            elif nxt not in state:
+                state[nxt] = 1
+                path.append(nxt)
+                todo.append(iter(sorted(graph.get(nxt, {}))))
+    return []
+
+
+def test_no_modules_import_each_other_in_a_circle() -> None:
+    """Function-level and TYPE_CHECKING imports included: a circle is one module that
+    cannot be understood, tested or moved without the others (cli, up and bus_tools
+    were one; declare, service and inbox another)."""
+    graph = import_graph()
+    circle = find_cycle(graph)
+    arrows = [
+        f"{modules()[a].relative_to(ROOT)}:{graph[a][b]}: {a} imports {b}"
+        for a, b in itertools.pairwise(circle)
+    ]
+    assert not circle, "\n".join(arrows)
+
+
+def test_the_check_sees_a_circle() -> None:
+    graph = {"a": {"b": 1}, "b": {"c": 1, "d": 1}, "c": {"a": 1}, "d": {}}
+    assert find_cycle(graph) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b": 1}, "b": {}, "c": {"b": 1}}) == []
+    fake = {"liveris.kernel.declare": {"liveris.kernel.service": 40}}
+    fake["liveris.kernel.service"] = {"liveris.kernel.declare": 20}
+    assert find_cycle(fake) == [
+        "liveris.kernel.declare",
+        "liveris.kernel.service",
+        "liveris.kernel.declare",
+    ]
+
+
 def test_the_check_sees_an_upward_import(tmp_path: Path) -> None:
     """The walk itself: a kernel module importing the lab is found."""
     fake = tmp_path / "bad.py"
@@ -147,3 +211,44 @@ def test_starting_a_service_loads_no_analysis_lab_or_apps(package: str) -> None:
     ]
     assert not wrong, f"{package} loaded {wrong}"
     assert any(m.startswith("liveris.kernel") for m in loaded)
+
+
+# What `liveris <verb> --help` may load of the layers above the kernel: the command's
+# own modules, and the verb's.
+COMMAND = ("liveris.apps", "liveris.apps.cli", "liveris.apps.registry")
+VERB_MODULES = {
+    "predictor": ("services.predictor",),
+    "router": ("services.router",),
+    "status": ("liveris.apps.bus_tools",),
+}
+
+
+@pytest.mark.parametrize("verb", sorted(VERB_MODULES))
+def test_a_verb_of_the_liveris_command_loads_its_own_modules_alone(verb: str) -> None:
+    """The registry builds the parser of the verb being run alone: a service started
+    as ``liveris <service>`` (as compose starts it) loads no other service, no analysis,
+    no lab; ``liveris status`` (every health check) loads no service at all."""
+    code = (
+        "import sys\n"
+        "from liveris.apps.cli import main\n"
+        "try:\n"
+        f"    main(['{verb}', '--help'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "sys.stdout = sys.__stdout__\n"
+        "print('@@' + '\\n@@'.join(sorted(sys.modules)))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    loaded = [line[2:] for line in out.stdout.splitlines() if line.startswith("@@")]
+    own = VERB_MODULES[verb]
+    wrong = [
+        m
+        for m in loaded
+        if (m.startswith(ABOVE_SERVICES) or m.startswith("services."))
+        and m not in COMMAND
+        and not any(m == o or m.startswith(o + ".") for o in own)
+    ]
+    assert not wrong, f"liveris {verb} loaded {wrong}"
