@@ -78,7 +78,10 @@ class Bus:
         return f"{self.namespace}/{key}"
 
     def put(self, key: str, payload: bytes | str) -> None:
-        self.session.put(self.key(key), payload)
+        """Every sample a test puts arrives: with zenoh's default (DROP), a large one and
+        the samples queued behind it were shed when the machine was busy (a recorder test
+        saw 13 of 16, an echo test 2 of 5)."""
+        self.session.put(self.key(key), payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def collect(self, key: str) -> list[tuple[int, bytes]]:
         """Start collecting (t_rx_ns, payload) of a key; the list fills in the background."""
