@@ -293,8 +293,11 @@ class _Echo(Service):
     """Counts what it gets on "in" and puts it back on "out"."""
 
     def declare(self) -> None:
-        self.pub = self.publisher("out")
-        self.handle_inline("in", None, self.on_in)
+        # Every one, both ways: a DROP publisher sheds a sample that waits 1 ms for room in
+        # its queue of two batches, each express sample a batch (8 of 10 came when the
+        # machine was busy); a latest-wins slot drops inputs that come during a handling.
+        self.pub = self.publisher("out", lossless=True)
+        self.handle_inline("in", None, self.on_in, policy="fifo")
 
     def on_in(self, item: Received) -> None:
         self.count_in()
@@ -316,10 +319,13 @@ def test_the_status_reply_has_the_rates_and_ages_every_consumer_sees(bus: Bus) -
         assert before["last_in_age_s"] is None and before["last_out_age_s"] is None
         assert before["rate_in_hz"] == 0.0 and before["rate_out_hz"] == 0.0
         got = bus.collect("out")
+        # the service's publisher knows of the new subscriber (a client's publisher puts
+        # only where it knows of one): else its first outputs went nowhere under load
+        assert until(lambda: svc.pub.matching_status.matching, 5)
         t_open = time.monotonic()
         for _ in range(10):
             bus.put("in", b"x")
-        assert until(lambda: len(got) == 10, 5)
+        assert until(lambda: len(got) == 10, 5), (len(got), svc.status())
         [st] = status_replies(bus.session, bus.options, 5.0, "echo").one.values()
         t_reply = time.monotonic()
         assert svc.status()["messages_out"] == 10
