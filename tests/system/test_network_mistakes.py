@@ -1,6 +1,8 @@
-"""Every network mistake is one line and exit code 2, run as users run it: the command
-as a process, its stderr read whole. Each of these was a zenoh traceback, a line that
-named no flag, or a service that went on retrying what could never work."""
+"""Every network mistake is one line and exit code 2, its stderr read whole at the file
+descriptor. Each of these was a zenoh traceback, a line that named no flag, or a
+service that went on retrying what could never work. The tables run in this process
+(tests/support/cli.py); one of each kind runs as users run it, the command a process,
+and says the same line (test_one_of_each_kind_says_the_same_as_a_process)."""
 
 from __future__ import annotations
 
@@ -9,29 +11,40 @@ import os
 import socket
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 
 from liveris.kernel.options import endpoint_problem
 from tests.support import ROOT
+from tests.support.cli import liveris_here
 
 
-def one_line_exit_2(*argv: str, cwd: Path = ROOT) -> str:
-    """The single line a command prints on stderr before exiting with code 2."""
-    out = subprocess.run(
-        [sys.executable, "-m", "liveris", *argv],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=cwd,
-    )
+def the_one_line(out: subprocess.CompletedProcess[str]) -> str:
+    """The single line a command printed on stderr before exiting with code 2."""
     assert out.returncode == 2, out.stderr
     assert "Traceback" not in out.stderr and ".rs:" not in out.stderr, out.stderr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1, out.stderr
     return lines[0]
+
+
+def in_a_process(*argv: str) -> str:
+    out = subprocess.run(
+        [sys.executable, "-m", "liveris", *argv],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
+    return the_one_line(out)
+
+
+@pytest.fixture
+def one_line_exit_2(capfd: pytest.CaptureFixture[str]) -> Callable[..., str]:
+    """The single line of ``liveris ARGV``, run in this process."""
+    return lambda *argv: the_one_line(liveris_here(capfd, *argv, cwd=ROOT))
 
 
 @pytest.fixture
@@ -64,7 +77,7 @@ SERVICE_ARGV = {
 
 @pytest.mark.parametrize("service", sorted(SERVICE_ARGV))
 def test_an_endpoint_without_its_protocol_is_one_line_in_every_service(
-    service: str, tmp_path: Path, flight: Path
+    one_line_exit_2: Callable[..., str], service: str, tmp_path: Path, flight: Path
 ) -> None:
     argv = [
         {"OUT": str(tmp_path / "x.mcap"), "FLIGHT": str(flight)}.get(a, a)
@@ -92,12 +105,14 @@ def test_an_endpoint_without_its_protocol_is_one_line_in_every_service(
     ],
 )
 def test_endpoints_zenoh_cannot_use_are_refused_before_opening(
-    argv: list[str], needle: str
+    one_line_exit_2: Callable[..., str], argv: list[str], needle: str
 ) -> None:
     assert needle in one_line_exit_2(*argv)
 
 
-def test_an_endpoint_from_the_config_file_names_its_key(tmp_path: Path) -> None:
+def test_an_endpoint_from_the_config_file_names_its_key(
+    one_line_exit_2: Callable[..., str], tmp_path: Path
+) -> None:
     config = tmp_path / "c.toml"
     config.write_text('[zenoh]\nconnect = ["127.0.0.1:7447"]\n')
     line = one_line_exit_2("predictor", "--config", str(config))
@@ -106,7 +121,7 @@ def test_an_endpoint_from_the_config_file_names_its_key(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("verb", ["router", "predictor"])
 def test_a_port_in_use_is_one_line_naming_listen(
-    verb: str, held_port: tuple[socket.socket, int]
+    one_line_exit_2: Callable[..., str], verb: str, held_port: tuple[socket.socket, int]
 ) -> None:
     held, port = held_port
     held.listen()  # as another router would
@@ -117,7 +132,7 @@ def test_a_port_in_use_is_one_line_naming_listen(
 
 
 def test_a_router_files_busy_port_names_the_file(
-    tmp_path: Path, held_port: tuple[socket.socket, int]
+    one_line_exit_2: Callable[..., str], tmp_path: Path, held_port: tuple[socket.socket, int]
 ) -> None:
     held, port = held_port
     held.listen()
@@ -128,7 +143,7 @@ def test_a_router_files_busy_port_names_the_file(
 
 
 def test_replay_with_no_router_is_one_line(
-    flight: Path, held_port: tuple[socket.socket, int]
+    one_line_exit_2: Callable[..., str], flight: Path, held_port: tuple[socket.socket, int]
 ) -> None:
     """Exit 2 as for any setting that cannot be carried out as given (the router named
     is not there), not 1, which is for a run that started and could not go on."""
@@ -191,13 +206,17 @@ def test_endpoint_forms(endpoint: str, listen: bool, ok: bool) -> None:
         ),
     ],
 )
-def test_a_bad_device_address_is_one_line_at_start(argv: list[str], line: str) -> None:
+def test_a_bad_device_address_is_one_line_at_start(
+    one_line_exit_2: Callable[..., str], argv: list[str], line: str
+) -> None:
     """Each was retried for ever (pymavlink's int() of the port, at every reopen) or
     said "not enough values to unpack"."""
     assert one_line_exit_2(*argv, "--no-multicast-scouting") == line
 
 
-def test_a_udpin_host_that_does_not_resolve_is_one_line() -> None:
+def test_a_udpin_host_that_does_not_resolve_is_one_line(
+    one_line_exit_2: Callable[..., str],
+) -> None:
     line = one_line_exit_2("mav-ingest", "--device", "udpin:nohost.invalid:14550")
     assert line.startswith("liveris mav-ingest: error: --device udpin:nohost.invalid:14550: ")
 
@@ -212,7 +231,9 @@ def test_a_udpin_host_that_does_not_resolve_is_one_line() -> None:
         (["sim-uav", "--tcp", "nohost.invalid:5760"], "--tcp "),
     ],
 )
-def test_a_host_that_does_not_resolve_is_one_line(argv: list[str], prefix: str) -> None:
+def test_a_host_that_does_not_resolve_is_one_line(
+    one_line_exit_2: Callable[..., str], argv: list[str], prefix: str
+) -> None:
     """Each ran with no error, its every send failing in silence, as --out refuses."""
     line = one_line_exit_2(*argv)
     assert line.startswith(f"liveris {argv[0]}: error: {prefix}"), line
@@ -227,7 +248,9 @@ def test_a_host_that_does_not_resolve_is_one_line(argv: list[str], prefix: str) 
         ["sim-uav", "--tcp", "192.0.2.1:5760"],
     ],
 )
-def test_a_listening_address_not_of_this_machine_is_one_line(argv: list[str]) -> None:
+def test_a_listening_address_not_of_this_machine_is_one_line(
+    one_line_exit_2: Callable[..., str], argv: list[str]
+) -> None:
     """192.0.2.1 (TEST-NET-1) is no interface's: the bind can never work (EADDRNOTAVAIL),
     so it is said at start, not retried forever."""
     line = one_line_exit_2(*argv)
@@ -248,7 +271,9 @@ def test_a_refused_password_is_not_said_to_be_a_missing_router() -> None:
     )
 
 
-def test_a_view_that_cannot_serve_names_the_flag(held_port: tuple[socket.socket, int]) -> None:
+def test_a_view_that_cannot_serve_names_the_flag(
+    one_line_exit_2: Callable[..., str], held_port: tuple[socket.socket, int]
+) -> None:
     _, port = held_port
     bus = ["--namespace", "nowhere", "--no-multicast-scouting"]
     line = one_line_exit_2("view", "--port", str(port), *bus)
@@ -258,4 +283,35 @@ def test_a_view_that_cannot_serve_names_the_flag(held_port: tuple[socket.socket,
     assert line == (
         "liveris view: error: --host nohost.invalid: cannot serve Foxglove on "
         "nohost.invalid:8765: no such host"
+    )
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["predictor", "--connect", "127.0.0.1:7447"],  # an endpoint, before opening
+        ["router", "--listen", "tcp/0.0.0.0:99999"],  # the router's own
+        ["mav-ingest", "--device", "0.0.0.0:14550"],  # a device address
+        ["mav-ingest", "--device", "tcp:nohost.invalid:5760"],  # a host that is not there
+        ["sim-uav", "--tcp", "192.0.2.1:5760"],  # an address not of this machine
+        ["view", "--host", "nohost.invalid", "--namespace", "nowhere", "--no-multicast-scouting"],
+    ],
+    ids=["endpoint", "router", "device", "host", "address", "view"],
+)
+def test_one_of_each_kind_says_the_same_as_a_process(
+    one_line_exit_2: Callable[..., str], argv: list[str]
+) -> None:
+    """The promise is about processes: what a shell sees on stderr, whatever the
+    interpreter and zenoh print on their way out."""
+    assert in_a_process(*argv) == one_line_exit_2(*argv)
+
+
+def test_a_port_in_use_is_one_line_in_a_process(held_port: tuple[socket.socket, int]) -> None:
+    """A session that opened its listener's socket and failed: nothing zenoh's threads
+    print on the way out reaches stderr."""
+    held, port = held_port
+    held.listen()
+    line = in_a_process("predictor", "--listen", f"tcp/127.0.0.1:{port}")
+    assert line.startswith(
+        f"liveris predictor: error: --listen tcp/127.0.0.1:{port}: cannot listen"
     )
