@@ -25,6 +25,25 @@ VNA_S21 = "vna/s21"
 SIM_PHASE = "sim/phase"  # the simulated flight's phase, on every change
 ALIVE_PREFIX = "liveris/alive"
 STATUS_PREFIX = "liveris/status"
+# The names liveris's own services answer under (liveris/alive/<name>,
+# liveris/status/<name>): every verb of liveris/apps/registry.py. The recorder keeps
+# room for each, which names made up by another node cannot take (docs/security.md).
+SERVICE_NAMES = frozenset(
+    {
+        "mav-ingest",
+        "predictor",
+        "optimizer",
+        "ris-driver",
+        "recorder",
+        "view",
+        "replay",
+        "chain",
+        "predict-optimize",
+        "sim-uav",
+        "sim-ris",
+        "sim-vna",
+    }
+)
 # Each service's warnings and errors, one key per service: liveris/log/<service>.
 LOG_PREFIX = "liveris/log"
 

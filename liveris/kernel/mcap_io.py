@@ -26,9 +26,11 @@ MESSAGE_ENCODING_JSON = "json"
 # Payloads that are not JSON (a plain-text put on ris/mode) keep their bytes as they came.
 MESSAGE_ENCODING_TEXT = "text/plain"
 PROFILE = ""  # no ROS profile: plain JSON messages
-# Metadata record names: the run, and one per service whose settings the recorder saw
+# Metadata record names: the run, one per service and node whose settings the recorder
+# saw, and one per service that more than one node answered for at once
 RUN_RECORD = "liveris"
 SETTINGS_RECORD = "liveris.settings."  # + the service's name
+CONFLICT_RECORD = "liveris.conflict."  # + the service's name
 COMPRESSION = {
     "zstd": CompressionType.ZSTD,
     "lz4": CompressionType.LZ4,

@@ -7,11 +7,12 @@ at most that much, and SIGTERM/SIGINT drain the queue and finish the file proper
 A recording may be split by size or duration: each part is a finished MCAP of its own
 (its schemas, its channels, every metadata record known when it began), and each
 message is in exactly one part (README.md, "recorder"). The run's settings go in as
-metadata the moment they are known: the recorder's own at the start, each service's
-when its liveliness token is seen and its status answers, as the one judge of status
-answers takes them (liveris.kernel.service.judge_status) and within bounds: any node
-may declare a token and answer (docs/security.md), and every record is written again
-into every part.
+metadata the moment they are known: the recorder's own at the start, then each node's
+that answers for a service, as the one judge of status answers takes them
+(liveris.kernel.service.judge_status) and within bounds: any node may declare a token
+and answer (docs/security.md), and every record is written again into every part. Two
+nodes answering for one service at once are a conflict, which the recording says
+(a ``liveris.conflict.<service>`` record) rather than keep one of them unsaid.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from liveris.kernel.declare import ServiceSpec, public_settings, setting
 from liveris.kernel.inbox import Fifo
 from liveris.kernel.logs import log
 from liveris.kernel.mcap_io import (
+    CONFLICT_RECORD,
     RUN_RECORD,
     SETTINGS_RECORD,
     FlightWriter,
@@ -50,15 +52,29 @@ from schemas import keys
 
 NAME = "recorder"
 POLL_S = 0.05
-STATUS_TIMEOUT_S = 5.0  # a service's answer with its settings
+STATUS_TIMEOUT_S = 5.0  # a round's answers: a loaded service answers late, not never
+# Every service's status is asked (one query, ``**``) this often, and soon after a token
+# is seen, no sooner than SETTINGS_MIN_GAP_S after the last: a node whose token came
+# while another node held the same (zenoh tells of a key once, whoever holds it) is no
+# token seen, and is found by the next round all the same.
+SETTINGS_POLL_S = 2.0
+SETTINGS_MIN_GAP_S = 0.25
 # What a recording keeps of the services' settings. A real record is under 3 KB (the
-# chain's, four services' settings in one, 2.7 KB) and a rig runs about ten services;
-# each record is written into every later part. Past these, an answer is refused,
-# counted in the status (settings_refused, by reason) and said once per reason.
+# simulated vehicle's, 3.0 KB; the others' 0.5 to 1.5 KB) and a rig runs about ten
+# services; each record is written into every later part. Each of liveris's own
+# services (keys.SERVICE_NAMES) has room of its own, which no other name can take;
+# other names share the rest, first come. Past these, an answer is refused, counted in
+# the status (settings_refused, by reason) and said once per reason.
 MAX_SETTINGS_RECORD_BYTES = 16 * 1024
-MAX_SETTINGS_SERVICES = 32
-MAX_SETTINGS_VERSIONS = 8  # records per service: restarts with other settings
+MAX_SETTINGS_VERSIONS = 8  # records a service: its nodes (restarts), its settings
 MAX_SETTINGS_BYTES = 256 * 1024  # every service's records together
+MAX_OWN_SETTINGS_BYTES = 16 * 1024  # each of ours
+MAX_SETTINGS_SERVICES = 32  # other names, sharing what ours leave
+MAX_OTHER_SETTINGS_BYTES = MAX_SETTINGS_BYTES - len(keys.SERVICE_NAMES) * MAX_OWN_SETTINGS_BYTES
+# A conflict record a service (under 1 KiB): the first nodes' ids and hosts, how many
+MAX_CONFLICT_NODES = 8
+MAX_HOST_CHARS = 64
+MAX_REFUSALS_SEEN = 4096  # distinct answers refused, each counted once
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,6 +162,10 @@ def record_bytes(values: dict[str, str]) -> int:
     return sum(8 + len(k.encode()) + len(v.encode()) for k, v in values.items())
 
 
+# The end of a round's answers, in the queue behind them
+_ROUND_OVER = StatusAnswer("", None, "the round is over")
+
+
 class _Excluding(Fifo[Received]):
     """The recorder's inbox: what an exclude pattern matches is never queued."""
 
@@ -182,13 +202,21 @@ class RecorderService(Service):
         self._last_flush = time.monotonic()
         # Metadata records in the order they were written, each one into every part.
         self.metadata: list[tuple[str, dict[str, str]]] = []
-        self._asked: Fifo[str] = Fifo()  # services whose token was seen: ask their status
-        # (name asked, an answer), or (name, None) once its query has ended
-        self._answers: Fifo[tuple[str, StatusAnswer | None]] = Fifo()
-        self._asking: set[str] = set()  # names whose query's end is not taken yet
-        self._versions: dict[str, list[dict[str, str]]] = {}  # service -> settings recorded
-        self._settings_bytes = 0
+        # The rounds of status queries (_ask_settings), asked and taken by the loop
+        self._token_seen = threading.Event()  # set in zenoh's thread: ask soon
+        self._polling = False  # a round's query is out
+        self._last_poll = -math.inf  # monotonic
+        self._next_poll = 0.0
+        self._answers: Fifo[StatusAnswer] = Fifo()  # judged, then _ROUND_OVER
+        self._round: dict[str, dict[str, str]] = {}  # service -> {zenoh id: host}, this round
+        self._zid = ""  # this session's: its own answer is in the file from the start
+        # service -> its records, zenoh_id among the values; bytes of ours, of the others
+        self._versions: dict[str, list[dict[str, str]]] = {}
+        self._own_bytes: dict[str, int] = {}
+        self._other_bytes = 0
+        self.settings_conflicts: list[str] = []  # services whose conflict is recorded
         self.settings_refused: dict[str, int] = {}  # reason -> answers refused
+        self._refusals_seen: set[tuple[object, ...]] = set()  # each answer counted once
         self._part_head = 0  # bytes of the part that are its metadata, not messages
         # Written by the writer thread, read by the status queryable in zenoh's thread:
         # both under this lock, so an answer is one consistent snapshot.
@@ -275,15 +303,14 @@ class RecorderService(Service):
     def declare(self) -> None:
         self.subscribe(self.config.key, self.inbox)
         self.add_status(self._status)
-        # Every service's token, those up before this one too (history): each is asked
-        # for its settings once it is seen, by the writer loop (never in zenoh's thread).
+        self._zid = str(self.session.info.zid())
+        # A token seen (those up before this one too: history) brings the next round of
+        # status queries forward; the writer loop asks (never zenoh's thread).
         prefix = self.bus.key(f"{keys.ALIVE_PREFIX}/")
 
         def on_token(sample: zenoh.Sample) -> None:
             if sample.kind == zenoh.SampleKind.PUT:
-                name = str(sample.key_expr).removeprefix(prefix)
-                if name != self.name:
-                    self._asked.put(name)
+                self._token_seen.set()
 
         self._entities.append(
             self.session.liveliness().declare_subscriber(f"{prefix}**", on_token, history=True)
@@ -293,6 +320,7 @@ class RecorderService(Service):
         with self._counts_lock:
             recorded, topics = self.recorded, dict(self.per_topic)
             refused = dict(self.settings_refused)
+            conflicts = list(self.settings_conflicts)
         return {
             "out": str(self.path),
             "parts": len(self.parts),
@@ -301,88 +329,159 @@ class RecorderService(Service):
             "excluded": self.inbox.excluded,
             "topics": topics,
             "settings_refused": refused,
+            "settings_conflicts": conflicts,
         }
 
     def _ask_settings(self) -> None:
-        """Ask each service whose token was seen for its status, with its settings: at
-        most one query per name at a time, and no new name past MAX_SETTINGS_SERVICES."""
-        while (name := self._asked.get(0.0)) is not None:
-            if name in self._asking:
-                continue  # its answers are on their way
-            known = len(self._asking | set(self._versions))
-            if name not in self._versions and known >= MAX_SETTINGS_SERVICES:
-                self._refuse("services", f"{name}: past {MAX_SETTINGS_SERVICES} services")
-                continue
-            self._asking.add(name)
+        """A round: every service's status asked (one query, ``**``), every
+        SETTINGS_POLL_S and soon after a token is seen; one round at a time. Every node
+        that answers for a service is seen so, whenever it came: one whose token was
+        no token seen (another node held the same) too."""
+        if self._polling:
+            return
+        if self._token_seen.is_set():
+            self._next_poll = min(self._next_poll, self._last_poll + SETTINGS_MIN_GAP_S)
+        now = time.monotonic()
+        if now < self._next_poll:
+            return
+        self._token_seen.clear()
+        self._polling, self._last_poll, self._next_poll = True, now, now + SETTINGS_POLL_S
+        own = self.bus.key(f"{keys.STATUS_PREFIX}/{self.name}")
 
-            def on_reply(reply: zenoh.Reply, name: str = name) -> None:
-                answer = judge_status(reply, self.bus)
-                if answer is not None:
-                    self._answers.put((name, answer))
+        def on_reply(reply: zenoh.Reply) -> None:
+            rid = reply.replier_id
+            if rid is not None and str(rid.zid) == self._zid:  # our own, not parsed
+                mine = StatusAnswer(self.bus.strip(own), {"service": self.name}, "", self._zid)
+                self._answers.put(mine)
+                return
+            answer = judge_status(reply, self.bus)
+            if answer is not None:
+                self._answers.put(answer)
 
-            def done(name: str = name) -> None:
-                self._answers.put((name, None))  # after its replies: this name is free
+        def done() -> None:
+            self._answers.put(_ROUND_OVER)  # after its replies
 
-            try:
-                self.session.get(
-                    self.bus.key(f"{keys.STATUS_PREFIX}/{name}"),
-                    zenoh.handlers.Callback(on_reply, done),
-                    target=zenoh.QueryTarget.ALL,
-                    consolidation=zenoh.ConsolidationMode.NONE,  # a second node is seen
-                    timeout=STATUS_TIMEOUT_S,
-                )
-            except (RuntimeError, zenoh.ZError) as exc:  # closing
-                done()
-                log.debug("%s: status of %s not asked: %s", self.name, name, exc)
+        try:
+            self.session.get(
+                self.bus.key(f"{keys.STATUS_PREFIX}/**"),
+                zenoh.handlers.Callback(on_reply, done),
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,  # a second node is seen
+                timeout=STATUS_TIMEOUT_S,
+            )
+        except (RuntimeError, zenoh.ZError) as exc:  # closing
+            done()
+            log.debug("%s: statuses not asked: %s", self.name, exc)
 
     def _take_answers(self) -> None:
-        """A metadata record per service and distinct settings (a restart with other
-        settings, or a second node under its name, writes another), into the part being
-        written and every later one: only a status under the name asked (the judge's),
-        and within the bounds above."""
+        """The answers of the rounds, as they come: a metadata record per service,
+        node (zenoh id) and settings, into the part being written and every later one;
+        at a round's end, a conflict record per service that two nodes answered for."""
         assert self.writer is not None
-        while (item := self._answers.get(0.0)) is not None:
-            name, answer = item
-            if answer is None:
-                self._asking.discard(name)
-                continue
-            status = answer.status
-            if status is None or answer.service != name:
-                self._refuse("not_its_status", f"{answer.key}: {answer.why or 'another name'}")
-                continue
-            if "settings" not in status:
-                continue  # a service started without its declaration (a test's)
-            try:
-                values = settings_record(status)
-            except RecursionError:  # nested past what can be flattened
-                self._refuse("too_large", f"settings of {name}: nested too deep")
-                continue
-            versions = self._versions.get(name, [])
-            if values in versions:
-                continue  # recorded already: once per service and settings
-            record = (SETTINGS_RECORD + name, {**values, "zenoh_id": answer.zid})
-            size = record_bytes(record[1])
-            if size > MAX_SETTINGS_RECORD_BYTES:
-                why = f"{size} bytes, past {MAX_SETTINGS_RECORD_BYTES}"
-                self._refuse("too_large", f"settings of {name}: {why}")
-                continue
-            if len(versions) >= MAX_SETTINGS_VERSIONS:
-                why = f"past {MAX_SETTINGS_VERSIONS} records of its settings"
-                self._refuse("versions", f"settings of {name}: {why}")
-                continue
-            if self._settings_bytes + size > MAX_SETTINGS_BYTES:
-                why = f"past {MAX_SETTINGS_BYTES} bytes of settings in all"
-                self._refuse("total", f"settings of {name}: {why}")
-                continue
-            self._versions[name] = [*versions, values]
-            self._settings_bytes += size
-            self.metadata.append(record)
-            self._add_metadata(*record)
-            again = f" (record {len(versions) + 1})" if versions else ""
-            log.info("%s: settings of %s recorded%s", self.name, name, again)
+        while (answer := self._answers.get(0.0)) is not None:
+            if answer is _ROUND_OVER:
+                self._end_round()
+            else:
+                self._take(answer)
 
-    def _refuse(self, reason: str, text: str) -> None:
-        """A service's settings not recorded: counted by reason, the first of each said."""
+    def _take(self, answer: StatusAnswer) -> None:
+        status = answer.status
+        if status is None:  # not a status of the service its key names (the judge's)
+            why = f"{answer.key}: {answer.why}"
+            self._refuse("not_its_status", why, (answer.key, answer.zid, answer.why))
+            return
+        name = answer.service
+        host = status.get("host")
+        self._round.setdefault(name, {})[answer.zid] = host if isinstance(host, str) else ""
+        if answer.zid == self._zid or "settings" not in status:
+            return  # ours, written at the start; a service started without its declaration
+        try:
+            values = {**settings_record(status), "zenoh_id": answer.zid}
+        except RecursionError:  # nested past what can be flattened
+            self._refuse("too_large", f"settings of {name}: nested too deep", (name, answer.zid))
+            return
+        versions = self._versions.get(name, [])
+        if values in versions:
+            return  # recorded already: once per service, node and settings
+        record = (SETTINGS_RECORD + name, values)
+        size = record_bytes(values)
+        refused = self._no_room(name, size)
+        if refused is not None:
+            reason, why = refused
+            self._refuse(reason, why, (name, answer.zid, hash(tuple(values.items()))))
+            return
+        self._versions[name] = [*versions, values]
+        if name in keys.SERVICE_NAMES:
+            self._own_bytes[name] = self._own_bytes.get(name, 0) + size
+        else:
+            self._other_bytes += size
+        self.metadata.append(record)
+        self._add_metadata(*record)
+        again = f" (record {len(versions) + 1})" if versions else ""
+        log.info("%s: settings of %s recorded%s", self.name, name, again)
+
+    def _no_room(self, name: str, size: int) -> tuple[str, str] | None:
+        """(reason, why) when a record of ``size`` bytes for ``name`` is past a bound."""
+        ours = name in keys.SERVICE_NAMES
+        versions = self._versions.get(name, [])
+        if not ours and not versions:
+            others = sum(1 for n in self._versions if n not in keys.SERVICE_NAMES)
+            if others >= MAX_SETTINGS_SERVICES:
+                return "services", f"{name}: past {MAX_SETTINGS_SERVICES} services of other names"
+        if size > MAX_SETTINGS_RECORD_BYTES:
+            why = f"{size} bytes, past {MAX_SETTINGS_RECORD_BYTES}"
+            return "too_large", f"settings of {name}: {why}"
+        if len(versions) >= MAX_SETTINGS_VERSIONS:
+            return "versions", f"settings of {name}: past {MAX_SETTINGS_VERSIONS} records"
+        if ours and self._own_bytes.get(name, 0) + size > MAX_OWN_SETTINGS_BYTES:
+            return "total", f"settings of {name}: past its {MAX_OWN_SETTINGS_BYTES} bytes"
+        if not ours and self._other_bytes + size > MAX_OTHER_SETTINGS_BYTES:
+            why = f"past {MAX_OTHER_SETTINGS_BYTES} bytes of other names' settings"
+            return "total", f"settings of {name}: {why}"
+        return None
+
+    def _end_round(self) -> None:
+        """A round's query is over: each service that more than one node answered for
+        (by zenoh id) is a conflict, recorded once a service with the nodes of that
+        round, for a service that has room (ours, or another name recorded)."""
+        self._polling = False
+        answered, self._round = self._round, {}
+        for name, nodes in answered.items():
+            if len(nodes) < 2 or name in self.settings_conflicts:
+                continue
+            if name not in keys.SERVICE_NAMES and name not in self._versions:
+                continue
+            ids = list(nodes)[:MAX_CONFLICT_NODES]
+            hosts = [nodes[z][:MAX_HOST_CHARS] for z in ids]
+            values = {
+                "nodes": str(len(nodes)),
+                "zenoh_ids": json.dumps(ids),
+                "hosts": json.dumps(hosts),
+                "seen_ns": str(time.time_ns()),
+            }
+            with self._counts_lock:
+                self.settings_conflicts.append(name)
+            self.metadata.append((CONFLICT_RECORD + name, values))
+            self._add_metadata(CONFLICT_RECORD + name, values)
+            pairs = zip(ids, hosts, strict=True)
+            who = ", ".join(f"zenoh id {z or '?'} (host {h or '?'})" for z, h in pairs)
+            log.warning(
+                "%s: conflict: %d nodes answer for %s at once: %s; the recording says so",
+                self.name,
+                len(nodes),
+                name,
+                who,
+            )
+
+    def _refuse(self, reason: str, text: str, answer: tuple[object, ...]) -> None:
+        """A service's settings not recorded: counted by reason, once per distinct
+        ``answer`` (each round asks again; under the first reason it met), the first of
+        each reason said."""
+        if answer in self._refusals_seen:
+            return
+        if len(self._refusals_seen) >= MAX_REFUSALS_SEEN:  # bounded: counted again after
+            self._refusals_seen.clear()
+        self._refusals_seen.add(answer)
         with self._counts_lock:
             n = self.settings_refused.get(reason, 0) + 1
             self.settings_refused[reason] = n
@@ -477,6 +576,8 @@ class RecorderService(Service):
             return  # closed already, or failed and said so
         try:
             self._take_answers()
+            if self._round:  # a round cut short: the conflicts it saw are
+                self._end_round()
             while (item := self.inbox.get(0.0)) is not None:
                 self._write(item)
             writer = self.writer

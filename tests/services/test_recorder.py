@@ -673,9 +673,10 @@ def test_settings_are_taken_from_the_services_own_key_and_bounded(
 
 
 def test_a_restarted_service_with_other_settings_is_recorded_again_up_to_a_bound(
-    bus: Bus, tmp_path: Path
+    bus: Bus, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Each distinct answer was kept, and written into every later part, without end."""
+    monkeypatch.setattr(recorder_service, "SETTINGS_MIN_GAP_S", 0.02)  # a token: ask at once
     out = tmp_path / "f.mcap"
     rec = RecorderService(RecorderConfig(out=str(out)), bus.options)
     nodes = _Nodes(bus)
@@ -704,17 +705,111 @@ def test_a_restarted_service_with_other_settings_is_recorded_again_up_to_a_bound
     assert t_preds == [json.dumps(k * 0.001) for k in range(versions)]
 
 
+def _zid(session: Any) -> str:
+    return str(session.info.zid())
+
+
+def test_a_service_whose_token_another_node_held_is_recorded_and_the_conflict_said(
+    bus: Bus, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A forger declared the predictor's and the optimizer's tokens before the real ones
+    started: theirs were then no new token (zenoh tells of a key once, whoever holds
+    it), the recorder never asked them, and the recording held the forged settings
+    alone, as if they were the services'. Now every node that answers is recorded, and
+    two at once are a conflict the recording says, also where the forger filled the
+    room of the service's records (the optimizer's: one record of 16 KB)."""
+    monkeypatch.setattr(recorder_service, "SETTINGS_POLL_S", 0.2, raising=False)
+    out = tmp_path / "f.mcap"
+    rec = RecorderService(RecorderConfig(out=str(out)), bus.options)
+    nodes = _Nodes(bus)
+    forged = {"host": "forger", "settings": {"lever_arm_frd_m": [1.0, 0.0, 0.0]}}
+    room = 16 * 1024  # what each of ours may hold, as docs/security.md says
+    big = {**forged, "settings": {"pad": "x" * (room - 200)}}
+    real = {name: Service(name, bus.options) for name in ("predictor", "optimizer")}
+    for svc in real.values():
+        svc.show_settings(_Settings(t_pred_s=0.013))
+    try:
+        with running(rec):
+            nodes.add("predictor", lambda: json.dumps({"service": "predictor", **forged}))
+            nodes.add("optimizer", lambda: json.dumps({"service": "optimizer", **big}))
+            assert until(lambda: len(rec.metadata) == 4, 5)
+            with real["predictor"], real["optimizer"]:
+                ids = {n: _zid(svc.session) for n, svc in real.items()}
+                said = {"liveris.conflict.predictor", "liveris.conflict.optimizer"}
+                assert until(lambda: said <= {n for n, _ in rec.metadata}, 5)
+            assert sorted(rec.status()["settings_conflicts"]) == ["optimizer", "predictor"]
+            assert rec.status()["settings_refused"] == {"total": 1}  # the real optimizer's
+    finally:
+        nodes.close()
+    forger = _zid(bus.session)
+    with open(out, "rb") as f:
+        records = [(m.name, m.metadata) for m in make_reader(f).iter_metadata()]
+    predictor = [r for n, r in records if n == "liveris.settings.predictor"]
+    assert [(r["zenoh_id"], r["host"]) for r in predictor[:1]] == [(forger, "forger")]
+    assert [r["zenoh_id"] for r in predictor[1:]] == [ids["predictor"]]
+    assert predictor[1]["settings.t_pred_s"] == "0.013"
+    assert [r["zenoh_id"] for n, r in records if n == "liveris.settings.optimizer"] == [forger]
+    conflicts = {n: r for n, r in records if n.startswith("liveris.conflict.")}
+    assert set(conflicts) == {"liveris.conflict.predictor", "liveris.conflict.optimizer"}
+    for name, r in conflicts.items():
+        real_id = ids[name.rsplit(".", 1)[1]]
+        assert r["nodes"] == "2" and set(json.loads(r["zenoh_ids"])) == {forger, real_id}
+        pairs = dict(zip(json.loads(r["zenoh_ids"]), json.loads(r["hosts"]), strict=True))
+        assert pairs[forger] == "forger" and pairs[real_id] != "forger"
+
+
+def test_made_up_names_cannot_take_the_room_of_liverises_own_services(
+    bus: Bus, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """40 made-up names took the 32 places of services, first come, and their records
+    the bytes there were: the real optimizer and predictor, coming after, were refused
+    ("past 32 services"). Each of ours has room of its own now."""
+    monkeypatch.setattr(recorder_service, "SETTINGS_POLL_S", 0.2, raising=False)
+    out = tmp_path / "f.mcap"
+    rec = RecorderService(RecorderConfig(out=str(out)), bus.options)
+    nodes = _Nodes(bus)
+    places, pool = 32, 64 * 1024  # the bounds of other names, as docs/security.md says
+    pad = ["x" * 1000]
+    for k in range(places + 8):
+        name = f"fake{k:02d}"
+        body = {"service": name, "host": "here"}
+        nodes.add(name, lambda body=body: json.dumps({**body, "settings": {"pad": pad[0]}}))
+    # a record's bytes by hand: each key and value with its 4-byte length
+    zid = len(_zid(bus.session))
+    first = (8 + 4 + 4) + (8 + 12 + 1000) + (8 + 8 + zid)
+    second = first + 1000
+    fit = (pool - places * first) // second  # of the second records, in what is left
+    real = [Service(name, bus.options) for name in ("predictor", "optimizer")]
+    for svc in real:
+        svc.show_settings(_Settings())
+    try:
+        with running(rec):
+            assert until(lambda: rec.status()["settings_refused"] == {"services": 8}, 5)
+            pad[0] = "y" * 2000  # each a second record, until the bytes are taken too
+            done = {"services": 16, "total": places - fit}
+            assert until(lambda: rec.status()["settings_refused"] == done, 5)
+            assert len(rec.metadata) == 2 + places + fit
+            with real[0], real[1]:
+                assert until(lambda: len(rec.metadata) == 2 + places + fit + 2, 5)
+            assert rec.status()["settings_refused"] == done
+    finally:
+        nodes.close()
+    names = [n.removeprefix("liveris.settings.") for n, _ in _settings_records(out)]
+    assert sorted(names[-2:]) == ["optimizer", "predictor"]
+
+
 def test_parts_are_cut_by_their_messages_not_by_their_metadata(bus: Bus, tmp_path: Path) -> None:
     """Settings records past the split size made every message a part of its own (69
     parts of one message each filled a 200 MB disk in 0.3 s)."""
     cfg = RecorderConfig(out=str(tmp_path) + "/", split_size_mb=0.1, compression="none")
     rec = RecorderService(cfg, bus.options)
     nodes = _Nodes(bus)
-    n = 12  # 12 KB each: 0.15 MB of settings, past the 0.1 MB of a part
+    names = sorted(keys.SERVICE_NAMES - {"recorder"})  # each has room of its own
+    n = len(names)  # 11 of 12 KB each: 0.13 MB of settings, past the 0.1 MB of a part
     try:
         with running(rec):
-            for k in range(n):
-                nodes.add(f"s{k}", _settings_of(f"s{k}", pad="x" * 12_000))
+            for name in names:
+                nodes.add(name, _settings_of(name, pad="x" * 12_000))
             assert until(lambda: len(rec.metadata) == 2 + n, 5)
             for seq in range(30):  # 30 states of 0.3 KB: 9 KB, a tenth of a part
                 rec.inbox.put(Received("uav/state", state(seq).encode(), 10**18 + seq))
