@@ -46,6 +46,7 @@ from liveris.kernel.mcap_io import (
     open_recording,
     remove_new,
 )
+from liveris.kernel.mcap_lenient import LenientReader, RecordingError
 from liveris.kernel.options import BusOptions
 from liveris.kernel.service import Received, Service, StatusAnswer, judge_status
 from schemas import keys
@@ -287,10 +288,11 @@ class RecorderService(Service):
             raise self._nothing_recorded(exc) from None
         self.parts.append(self.path)
 
-    def _nothing_recorded(self, exc: OSError) -> RunError:
-        """The part being written cannot be, and has no message in it: this process
-        made it and wrote only its header and metadata, so it goes (the parts before
-        it are finished and stay)."""
+    def _nothing_recorded(self, exc: OSError, received: int = 0) -> RunError:
+        """The part being written cannot be, and has no message on disk: this process
+        made it and wrote its header and metadata, and no chunk of it whole, so it goes
+        (the parts before it are finished and stay). ``received``: the messages taken
+        for it, which never reached the disk."""
         assert self.path is not None
         removed = self._file is not None and remove_new(self.path, self._file)
         self._file = None
@@ -298,7 +300,23 @@ class RecorderService(Service):
             self.parts.remove(self.path)
         kept = f"{len(self.parts)} finished part(s) before it" if self.parts else "nothing recorded"
         gone = "the file is removed" if removed else "the file holds no message"
-        return RunError(f"cannot write {self.path}: {exc}; {kept}, {gone}")
+        lost = f" (its {received} messages received never reached the disk)" if received else ""
+        return RunError(f"cannot write {self.path}: {exc}; {kept}, {gone}{lost}")
+
+    def _messages_on_disk(self) -> int | None:
+        """What a reader finds in the part being written (the lenient one, as recover
+        reads it): the messages of its chunks on disk whole; 0 in a file cut before its
+        first record; None when it cannot be read at all (then it is kept)."""
+        assert self.path is not None
+        reader = LenientReader(self.path)
+        try:
+            for _ in reader:
+                pass
+        except RecordingError:  # empty, or its magic cut: no message either
+            return 0
+        except OSError:
+            return None
+        return reader.salvage.messages
 
     def declare(self) -> None:
         self.subscribe(self.config.key, self.inbox)
@@ -552,15 +570,19 @@ class RecorderService(Service):
         """A full disk (or a file grown past its limit): what is on it stays readable by
         recover, the rest cannot be kept, and the recorder stops rather than pretend."""
         writer, self.writer = self.writer, None
-        if writer is not None and writer.messages == 0:  # a service's settings, say
-            return self._nothing_recorded(exc)
+        on_disk = None if writer is None else writer.on_disk
+        if on_disk == 0:  # no chunk written whole, by the writer's count: by the file's?
+            on_disk = self._messages_on_disk()
+            if on_disk == 0:  # its header, settings, a chunk cut: none a reader finds
+                assert writer is not None
+                return self._nothing_recorded(exc, writer.messages)
         with contextlib.suppress(OSError):
             if self._file is not None:
                 self._file.close()  # its buffered tail cannot be written either
         if writer is None:  # between two parts: the ones before are finished
             kept = f"{len(self.parts)} finished part(s) before it"
         else:
-            kept = f"{writer.on_disk} messages recorded up to there"
+            kept = f"{on_disk or 0} messages recorded up to there"
         if exc.filename:  # the next part could not be made
             return RunError(f"cannot create {exc.filename}: {exc.strerror}; {kept}")
         return RunError(f"cannot write {self.path}: {exc}; {kept}")

@@ -25,7 +25,7 @@ from schemas import RisConfig, UavState, keys
 from services.recorder import service as recorder_service
 from services.recorder.replay import ReplayService, ReplaySettings
 from services.recorder.service import RecorderConfig, RecorderService
-from tests.support import Bus, running, until
+from tests.support import Bus, fill, running, small_tmpfs, until
 from tests.support.recordings import config as support_config
 
 G = 9.80665
@@ -913,3 +913,85 @@ def test_a_part_whose_first_records_cannot_be_written_is_removed(
         until(lambda: rec.writer is None, 5.0)
     assert sorted(tmp_path.iterdir()) == [tmp_path / "f-0001.mcap"]
     assert _states_in(tmp_path / "f-0001.mcap") == list(range(10))
+
+
+# --- a real disk with no room for the first chunk (tmpfs, as root) ----------------------
+def _blob(seq: int, size: int = 9000) -> Received:
+    """An incompressible message of ``size`` bytes: a chunk of its own at chunk_size 1024."""
+    return Received("lab/blob", os.urandom(size), 10**18 + seq * 10**8)
+
+
+@pytest.mark.parametrize(("free", "kept"), [(4096, 0), (8192, 0), (16384, 1)])
+def test_a_file_with_no_message_on_disk_is_removed_one_with_any_is_kept(
+    bus: Bus, tmp_path: Path, free: int, kept: int
+) -> None:
+    """Room for the header and the settings, not for the first chunk: the file held 0
+    messages on disk, and was kept, because the recorder counted the messages it had
+    taken (the first chunk's), not those on disk. With room for one chunk of 9 KB the
+    file holds that message, and stays."""
+    with small_tmpfs(tmp_path / "disk", "256k") as disk:
+        filler = fill(disk)
+        os.truncate(filler, filler.stat().st_size - free)
+        cfg = RecorderConfig(out=f"{disk}/", chunk_size=1024, flush_s=10)
+        rec = RecorderService(cfg, bus.options)
+        for seq in range(5):  # each message a chunk of its own, written as it is taken
+            rec.inbox.put(_blob(seq))
+        with pytest.raises(RunError) as raised, running(rec):
+            assert until(lambda: rec.writer is None, 10.0)
+        said = str(raised.value)
+        files = sorted(disk.glob("flight-*.mcap"))
+        head = rf"cannot write {re.escape(str(disk))}/flight-[-\d]+\.mcap: \[Errno 28\] No space"
+        if kept:
+            assert re.fullmatch(rf"{head} left on device; 1 messages recorded up to there", said)
+            assert len(files) == 1
+            recover(files[0], tmp_path / "fixed.mcap")
+            assert len(list(read_messages(tmp_path / "fixed.mcap"))) == 1
+        else:
+            assert re.fullmatch(
+                rf"{head} left on device; nothing recorded, the file is removed \(its \d+ "
+                r"messages received never reached the disk\)",
+                said,
+            ), said
+            assert files == []
+        assert sorted(disk.iterdir()) == sorted([filler, *files])
+
+
+@pytest.mark.parametrize("compression", ["zstd", "none"])
+def test_a_split_part_with_no_message_on_disk_is_removed(
+    bus: Bus, tmp_path: Path, compression: Any
+) -> None:
+    """The next part made, its header and settings written, then the disk full: the
+    part held no message and was kept (a 45 KB file no reader finds a message in).
+    Uncompressed, its first chunk cut after the first message still holds that one:
+    the part stays, and says so."""
+    with small_tmpfs(tmp_path / "disk", "256k") as disk:
+        out = disk / "f.mcap"
+        cfg = RecorderConfig(
+            out=str(out), split_duration_s=1.0, chunk_size=1024, compression=compression
+        )
+        rec = RecorderService(cfg, bus.options)
+        with pytest.raises(RunError) as raised, running(rec):
+            for seq in range(11):  # 0.1 s apart: the 11th begins part 2, in its chunk
+                rec.inbox.put(Received("uav/state", state(seq).encode(), 10**18 + seq * 10**8))
+            assert until(lambda: len(rec.parts) == 2, 5.0)
+            filler = fill(disk)  # after part 2's header and settings, before its chunk
+            for seq in range(11, 16):
+                rec.inbox.put(_blob(seq))
+            assert until(lambda: rec.writer is None, 10.0)
+        head = rf"cannot write {re.escape(str(disk))}/f-0002\.mcap: \[Errno 28\] No space left on "
+        if compression == "zstd":
+            assert re.fullmatch(
+                rf"{head}device; 1 finished part\(s\) before it, the file is removed \(its \d+ "
+                r"messages received never reached the disk\)",
+                str(raised.value),
+            ), raised.value
+            assert sorted(disk.iterdir()) == [disk / "f-0001.mcap", filler]
+        else:
+            assert re.fullmatch(
+                rf"{head}device; 1 messages recorded up to there", str(raised.value)
+            )
+            recover(disk / "f-0002.mcap", tmp_path / "fixed.mcap")
+            assert [
+                json.loads(m.payload)["seq"] for m in read_messages(tmp_path / "fixed.mcap")
+            ] == [10]
+        assert _states_in(disk / "f-0001.mcap") == list(range(10))
