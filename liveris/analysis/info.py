@@ -2,7 +2,8 @@
 the count, schema, encoding, median rate and gaps, the chunks' compression, the
 metadata records, and what the lenient reader had to skip on a damaged file. The
 services' settings records (a few hundred lines in a flight) are counted in one line
-unless asked for.
+unless asked for; a conflict (two nodes that answered for one service at once, whose
+settings records nothing tells apart) is always said.
 
 A gap is a silence in a periodic stream (analysis/gaps.py). Events have none: a mode
 put by hand, a flight phase begun, a warning logged come when they come. Our keys say
@@ -29,7 +30,8 @@ import numpy as np
 from mcap.records import Channel, Metadata, Schema
 
 from liveris.analysis.gaps import silences
-from liveris.kernel.mcap_io import SETTINGS_RECORD
+from liveris.analysis.provenance import Conflict, Provenance
+from liveris.kernel.mcap_io import CONFLICT_RECORD, SETTINGS_RECORD
 from liveris.kernel.mcap_lenient import Entry, LenientReader, Salvage
 from schemas import keys
 from services.view import core as view
@@ -83,6 +85,11 @@ class RecordingInfo:
         return tuple(m for m in self.metadata if m[0].startswith(SETTINGS_RECORD))
 
     @property
+    def conflicts(self) -> list[Conflict]:
+        """The services that more than one node answered for at once."""
+        return Provenance.of(self.metadata).conflicts()
+
+    @property
     def duration_s(self) -> float:
         if self.start_ns is None or self.end_ns is None:
             return 0.0
@@ -122,6 +129,15 @@ class RecordingInfo:
                 for t in self.topics
             ],
             "metadata": [{"name": n, "metadata": m} for n, m in self.metadata],
+            "conflicts": [
+                {
+                    "service": c.service,
+                    "nodes": c.nodes,
+                    "zenoh_ids": list(c.zenoh_ids),
+                    "hosts": list(c.hosts),
+                }
+                for c in self.conflicts
+            ],
             "intact": s.intact,
             "finished": s.finished,
             "damage": s.describe() if not s.intact else None,
@@ -270,7 +286,7 @@ def describe(info: RecordingInfo, settings: bool = False) -> list[str]:
             more = f" and {t.gap_count - len(t.gaps)} more" if t.gap_count > len(t.gaps) else ""
             out.append(f"  {'':<{width}}  {t.gap_count} gap(s): {shown}{more}")
     records = info.settings
-    others = [m for m in info.metadata if not m[0].startswith(SETTINGS_RECORD)]
+    others = [m for m in info.metadata if not m[0].startswith((SETTINGS_RECORD, CONFLICT_RECORD))]
     out.append(f"metadata:    {len(others)}")
     out += _records(others)
     services = sorted({name.removeprefix(SETTINGS_RECORD) for name, _ in records})
@@ -283,6 +299,13 @@ def describe(info: RecordingInfo, settings: bool = False) -> list[str]:
     else:
         out.append(f"settings:    {len(records)} records, of {', '.join(services)}")
         out += _records(records)
+    conflicts = info.conflicts
+    if conflicts:
+        out.append(
+            f"conflicts:   {len(conflicts)}: nothing tells which node flew, any may be "
+            "forged (docs/security.md)"
+        )
+        out += [f"  {c.service}: {c.describe()}" for c in conflicts]
     return out
 
 

@@ -4,12 +4,16 @@ in file order (a reader that keeps one a name lost a restarted service's setting
 - the run record ``liveris``: the recorder's (namespace, versions, host, ``started_ns``)
   or the import's (its sources, the clock offsets and how the flight controller's was
   found, the damage read past: ``import_record``);
-- each service's settings, ``liveris.settings.<service>``: one record per service and
-  distinct settings, each with the ``zenoh_id`` of the node that answered; a restart
-  with other settings, or a second node under the name, adds one (the recorder keeps
-  up to 8). Eval, the demo and the Foxglove drawing read one a service, the first
+- each service's settings, ``liveris.settings.<service>``: one record per service, node
+  and settings, each with the ``zenoh_id`` of the node that answered; a restart (a new
+  zenoh id), other settings, or a second node under the name adds one (the recorder
+  keeps up to 8). Eval, the demo and the Foxglove drawing read one a service, the first
   (``Provenance.used``): the settings the flight began with; where there are more,
   their notes say so;
+- a conflict, ``liveris.conflict.<service>``: more than one node answered for the
+  service at once (``nodes``, the first ``zenoh_ids`` and their ``hosts``, as JSON
+  lists): a forger, another rig on the namespace, a copy never stopped. Nothing tells
+  which one flew; the notes say so (``Conflict``), and which record is read;
 - any other record (``liveris.foxglove``, a user's), kept as it is.
 """
 
@@ -23,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from liveris.kernel.mcap_io import RUN_RECORD, SETTINGS_RECORD
+from liveris.kernel.mcap_io import CONFLICT_RECORD, RUN_RECORD, SETTINGS_RECORD
 from liveris.kernel.ris import CARRIER_RANGE_HZ, DEFAULT_CARRIER_HZ, RisGeometry, RisSettings
 from services.predictor.core import PredictorConfig
 
@@ -48,6 +52,48 @@ class SettingsRecord:
     service: str
     values: Mapping[str, str]  # as recorded: the flattened settings, zenoh_id among them
     zenoh_id: str  # "" where the record names no node
+
+
+@dataclass(frozen=True, slots=True)
+class Conflict:
+    """One ``liveris.conflict.<service>`` record: nodes that answered for one service
+    at once."""
+
+    service: str
+    nodes: int  # how many answered (the ids name the first few)
+    zenoh_ids: tuple[str, ...]
+    hosts: tuple[str, ...]  # each id's, "" where its answer said none
+
+    @classmethod
+    def of(cls, service: str, values: Mapping[str, str]) -> Conflict:
+        """From the record, read leniently: a field that is not what the recorder
+        writes is left empty, the conflict stays."""
+
+        def strings(key: str) -> tuple[str, ...]:
+            try:
+                got = json.loads(values.get(key, "[]"))
+            except (ValueError, RecursionError):
+                return ()
+            ok = isinstance(got, list) and all(isinstance(x, str) for x in got)
+            return tuple(got) if ok else ()
+
+        ids, hosts = strings("zenoh_ids"), strings("hosts")
+        try:
+            nodes = int(values.get("nodes", ""))
+        except ValueError:
+            nodes = len(ids)
+        return cls(service, max(nodes, len(ids), 2), ids, hosts)
+
+    def describe(self) -> str:
+        """The nodes, for a person: "2 nodes answered for the predictor at once (zenoh
+        id a1, host pi; zenoh id b2, host forger)"."""
+        ids = self.zenoh_ids
+        hosts = self.hosts if len(self.hosts) == len(ids) else ("",) * len(ids)
+        who = [f"zenoh id {z or '?'}, host {h or '?'}" for z, h in zip(ids, hosts, strict=True)]
+        if who and self.nodes > len(ids):
+            who.append(f"{self.nodes - len(ids)} more")
+        named = f" ({'; '.join(who)})" if who else ""
+        return f"{self.nodes} nodes answered for the {self.service} at once{named}"
 
 
 @dataclass(frozen=True)
@@ -91,24 +137,54 @@ class Provenance:
         found = self.settings(service)
         return found[0] if found else None
 
+    def conflict(self, service: str) -> Conflict | None:
+        """The conflict recorded for ``service`` (its first record), None where none."""
+        for name, values in self.records:
+            if name == CONFLICT_RECORD + service:
+                return Conflict.of(service, values)
+        return None
+
+    def conflicts(self) -> list[Conflict]:
+        """Every service's conflict, in the order recorded."""
+        services = dict.fromkeys(
+            name.removeprefix(CONFLICT_RECORD)
+            for name, _ in self.records
+            if name.startswith(CONFLICT_RECORD)
+        )
+        return [c for s in services if (c := self.conflict(s)) is not None]
+
     def note(self, service: str) -> str:
-        """One line where ``service`` has more than one settings record, saying which
-        is read; "" where it has one or none."""
+        """One line where ``service`` has a conflict or more than one settings record,
+        saying which is read; "" where it has one record or none, and no conflict."""
         found = self.settings(service)
+        conflict = self.conflict(service)
+        if conflict is not None:
+            if not found:
+                read = "no record of its settings"
+            else:
+                first = found[0]
+                host = first.values.get("host", "?")
+                of = f"of its {len(found)} settings records " if len(found) > 1 else ""
+                read = f"{of}the first is read (zenoh id {first.zenoh_id or '?'}, host {host})"
+            return (
+                f"conflict: {conflict.describe()}: any of them may be forged, nothing "
+                f"tells which flew (docs/security.md); {read}"
+            )
         if len(found) < 2:
             return ""
         ids = ", ".join(r.zenoh_id or "?" for r in found)
         return (
             f"{len(found)} records of the {service}'s settings (zenoh ids {ids}: it "
-            "restarted with other settings, or two nodes answered): the first is read"
+            "restarted, or another node answered under its name): the first is read"
         )
 
     def notes(self) -> list[str]:
-        """``note`` of every service with more than one settings record."""
+        """``note`` of every service with a conflict or more than one settings record."""
         services = dict.fromkeys(
-            name.removeprefix(SETTINGS_RECORD)
+            name.removeprefix(prefix)
             for name, _ in self.records
-            if name.startswith(SETTINGS_RECORD)
+            for prefix in (SETTINGS_RECORD, CONFLICT_RECORD)
+            if name.startswith(prefix)
         )
         return [n for s in services if (n := self.note(s))]
 

@@ -242,3 +242,23 @@ def test_the_settings_are_shown_only_when_asked_for(
     assert [m["name"] for m in doc["metadata"]] == ["liveris", *(n for n, _ in SETTINGS)]
     path = _write(tmp_path / "none.mcap", {"uav/state": STATE})
     assert run(capsys, "info", str(path))[1].splitlines()[-1] == "settings:    none recorded"
+
+
+def test_a_conflict_is_always_said(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The forged settings were shown as the flight's, with nothing to say that two
+    nodes had answered for the predictor."""
+    conflict = {"nodes": "3", "zenoh_ids": '["f0", "p1"]', "hosts": '["forger", "pi"]'}
+    records = (*SETTINGS, ("liveris.conflict.predictor", conflict))
+    path = _write(tmp_path / "f.mcap", {"uav/state": STATE}, records)
+    code, out, _ = run(capsys, "info", str(path))
+    assert code == 0 and out.splitlines()[-3:] == [
+        "settings:    3 records, of optimizer, predictor (--settings shows them)",
+        "conflicts:   1: nothing tells which node flew, any may be forged (docs/security.md)",
+        "  predictor: 3 nodes answered for the predictor at once (zenoh id f0, host forger; "
+        "zenoh id p1, host pi; 1 more)",
+    ]
+    assert "metadata:    1" in out  # the conflict is not among the other records
+    doc = json.loads(run(capsys, "info", str(path), "--json")[1])
+    assert doc["conflicts"] == [
+        {"service": "predictor", "nodes": 3, "zenoh_ids": ["f0", "p1"], "hosts": ["forger", "pi"]}
+    ]
