@@ -59,7 +59,7 @@ STATUS_TIMEOUT_S = 5.0  # a round's answers: a loaded service answers late, not 
 # while another node held the same (zenoh tells of a key once, whoever holds it) is no
 # token seen, and is found by the next round all the same.
 SETTINGS_POLL_S = 2.0
-SETTINGS_MIN_GAP_S = 0.25
+SETTINGS_MIN_GAP_S = 0.5  # a node that declares tokens over and over: 2 rounds a second
 # What a recording keeps of the services' settings. A real record is under 3 KB (the
 # simulated vehicle's, 3.0 KB; the others' 0.5 to 1.5 KB) and a rig runs about ten
 # services; each record is written into every later part. Each of liveris's own
