@@ -20,7 +20,7 @@ import zenoh
 
 from liveris.apps.cli import build_parser, main
 from liveris.kernel.config import load_toml
-from liveris.kernel.mcap_io import read_messages
+from liveris.kernel.mcap_io import read_recording
 from liveris.kernel.options import BusOptions, bus_options
 from liveris.kernel.procs import ProcessGroup, open_session
 from liveris.kernel.service import Service, status_replies
@@ -230,8 +230,14 @@ def test_the_secure_rig_flies_and_only_the_optimizer_moves_the_ris(
     assert all(c == 0 for c in codes.values()), fail(str(codes))
 
     topics: dict[str, list[bytes]] = {}
-    for m in read_messages(out):
+    metadata: list[tuple[str, dict[str, str]]] = []
+    for m in read_recording(out, metadata=metadata)[0]:
         topics.setdefault(m.topic, []).append(m.payload)
+    # every service's settings through the router's rules (the recorder's status queries
+    # of liveris/status/**), and no conflict: the forged driver was not let answer
+    names = {n for n, _ in metadata}
+    assert {f"liveris.settings.{s}" for s in SERVICES} <= names, sorted(names)
+    assert not [n for n in names if n.startswith("liveris.conflict.")], sorted(names)
     expected = {
         keys.UAV_STATE,
         keys.RIS_POSE_PRED,
