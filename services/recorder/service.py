@@ -305,8 +305,9 @@ class RecorderService(Service):
 
     def _messages_on_disk(self) -> int | None:
         """What a reader finds in the part being written (the lenient one, as recover
-        reads it): the messages of its chunks on disk whole; 0 in a file cut before its
-        first record; None when it cannot be read at all (then it is kept)."""
+        reads it): every message it can read there (a chunk written whole, the head of
+        an uncompressed one cut); 0 in a file cut before its first record; None when it
+        cannot be read at all (then it is kept)."""
         assert self.path is not None
         reader = LenientReader(self.path)
         try:
