@@ -32,8 +32,9 @@ def parse(verb: str, *argv: str) -> argparse.Namespace:
 def test_registry_verbs_are_their_declarations_verbs() -> None:
     for verb in SERVICES:
         assert spec_of(verb).verb == verb
-    # the names the recorder keeps room for (the recorder may not import the registry)
-    assert set(SERVICES) == keys.SERVICE_NAMES
+    # the names the recorder keeps room for (the recorder may not import the registry);
+    # the router answers no status: it has no settings to keep
+    assert set(SERVICES) - {"router"} == keys.SERVICE_NAMES
 
 
 def test_the_kernels_tables_are_those_the_services_read() -> None:
