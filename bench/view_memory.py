@@ -1,7 +1,8 @@
 """The view's memory under slow Foxglove clients: its peak RSS, and its RSS after they leave.
 
     python bench/view_memory.py [--clients 400] [--seconds 20] [--big-hz 40]
-    python bench/view_memory.py -- --max-clients 401 --max-client-backlog-mib 2   # view flags
+    python bench/view_memory.py -- --max-clients 401 --max-clients-per-address 401 \
+        --max-client-backlog-mib 2   # view flags (all the clients are loopback: one address)
     PYTHONPATH=/path/to/other/checkout python bench/view_memory.py   # another view's code
 
 ``liveris view`` runs as a process at a router; this script publishes a flight's stream

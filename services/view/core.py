@@ -16,6 +16,7 @@ T = diag(1, -1, -1): position ``(x, -y, -z)``, ZYX angles ``(roll, -pitch, -yaw)
 from __future__ import annotations
 
 import bisect
+import ipaddress
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -68,6 +69,9 @@ MAX_PENDING_PREDICTIONS = 1000
 # The clients' limits (ViewConfig): a few people watch a flight; a client that falls
 # 16 MiB behind is 30 s of everything a flight draws (~0.5 MB/s, the RIS scene most).
 MAX_CLIENTS = 8
+# One host (loopback is one) holds at most half of them: the others stay for the rest
+# (docs/foxglove.md, "Who gets in").
+MAX_CLIENTS_PER_ADDRESS = 4
 MAX_CLIENTS_LIMIT = 1024  # each client is two sockets of the view's
 MAX_CLIENT_BACKLOG_MIB = 16
 MAX_MESSAGE_KIB = 1024
@@ -107,6 +111,11 @@ class ViewConfig:
     max_clients: int = setting(
         MAX_CLIENTS, help="most Foxglove clients at once; one more is refused (HTTP 503)"
     )
+    max_clients_per_address: int = setting(
+        MAX_CLIENTS_PER_ADDRESS,
+        help="most Foxglove clients from one address (an IPv6 /64; all of loopback is "
+        "one); one more is refused (HTTP 503)",
+    )
     max_client_backlog_mib: int = setting(
         MAX_CLIENT_BACKLOG_MIB,
         help="most a client may fall behind (MiB sent to it, not yet read); past it, "
@@ -131,6 +140,11 @@ class ViewConfig:
         if not (1 <= self.max_clients <= MAX_CLIENTS_LIMIT):
             raise ValueError(
                 f"max_clients: must be in 1..{MAX_CLIENTS_LIMIT}, got {self.max_clients}"
+            )
+        if not (1 <= self.max_clients_per_address <= MAX_CLIENTS_LIMIT):
+            raise ValueError(
+                f"max_clients_per_address: must be in 1..{MAX_CLIENTS_LIMIT}, got "
+                f"{self.max_clients_per_address}"
             )
         if not (1 <= self.max_client_backlog_mib <= 4096):
             raise ValueError(
@@ -738,4 +752,141 @@ class LineThrottle:
                 self._kinds[kind] = [now_ns, self.burst, 0, ""]  # still flooding: counts only
             else:
                 del self._kinds[kind]  # a quiet period: its burst again
+        return out
+
+
+# --- the clients' places (docs/foxglove.md, "Who gets in") ---------------------------
+LOOPBACK = "loopback"
+
+
+def address_key(host: str) -> str:
+    """The host a connection comes from, as the per-address bounds count it: an IPv4
+    address; an IPv6 /64, which one host on a LAN may fill with addresses of its own;
+    loopback as one address (every 127/8 address and ::1 is the same host)."""
+    try:
+        ip = ipaddress.ip_address(host.split("%", 1)[0])  # a link-local scope: one host
+    except ValueError:
+        return host
+    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+        ip = ip.ipv4_mapped  # a dual-stack listener's IPv4 client
+    if ip.is_loopback:
+        return LOOPBACK
+    if isinstance(ip, ipaddress.IPv6Address):
+        return str(ipaddress.IPv6Network((ip, 64), strict=False))
+    return str(ip)
+
+
+NO_ROOM, NO_ROOM_FOR_ADDRESS = "no room", "no room for its address"
+
+
+class Admission:
+    """Who holds the view's places. A connection is pending until its HTTP request has
+    come, then a client. Pending ones have places of their own (``max_pending``, at
+    most ``max_pending_per_address`` from one address), so that connections that never
+    ask take no client's place; when an address has no pending place left, its newest
+    connection takes the place of its oldest, and when all are taken, that of the
+    oldest of the address holding the most. A real client asks within a round trip, a
+    connection held open without asking is the one that has waited longest: so a new
+    connection always gets a pending place, and one host's connections only ever push
+    out each other while another host holds fewer. Clients: at most ``max_clients``,
+    ``max_per_address`` from one address; one more is refused (``join``): a client
+    that is in is never pushed out by a newcomer. Pure: fed ``now_ns``; connections
+    are any hashable ids."""
+
+    def __init__(
+        self,
+        max_clients: int,
+        max_per_address: int,
+        max_pending: int,
+        max_pending_per_address: int,
+        pending_timeout_ns: int,
+    ) -> None:
+        if min(max_clients, max_per_address, max_pending, max_pending_per_address) < 1:
+            raise ValueError("every bound must be >= 1")
+        self.max_clients = max_clients
+        self.max_per_address = max_per_address
+        self.max_pending = max_pending
+        self.max_pending_per_address = max_pending_per_address
+        self.pending_timeout_ns = pending_timeout_ns
+        self._pending: dict[Any, tuple[str, int]] = {}  # id -> (address, since): oldest first
+        self._pending_of: dict[str, dict[Any, None]] = {}  # address -> its ids, oldest first
+        self._clients: dict[Any, str] = {}  # id -> address
+        self._clients_of: dict[str, int] = {}  # address -> clients from it
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    @property
+    def clients(self) -> int:
+        return len(self._clients)
+
+    def clients_of(self, address: str) -> int:
+        return self._clients_of.get(address, 0)
+
+    def arrive(self, conn: Any, address: str, now_ns: int) -> Any:
+        """A new connection, pending: the pending one whose place it took, or None."""
+        same = self._pending_of.get(address)
+        victim = None
+        if same is not None and len(same) >= self.max_pending_per_address:
+            victim = next(iter(same))
+        elif len(self._pending) >= self.max_pending:
+            # the address holding the most; of several, the one waiting longest
+            most = max(len(c) for c in self._pending_of.values())
+            victim = min(
+                (next(iter(c)) for c in self._pending_of.values() if len(c) == most),
+                key=lambda c: self._pending[c][1],
+            )
+        if victim is not None:
+            self._unpend(victim)
+        self._pending[conn] = (address, now_ns)
+        self._pending_of.setdefault(address, {})[conn] = None
+        return victim
+
+    def _unpend(self, conn: Any) -> str | None:
+        """Forget a pending connection: its address, or None if it was not pending."""
+        entry = self._pending.pop(conn, None)
+        if entry is None:
+            return None
+        address = entry[0]
+        same = self._pending_of[address]
+        del same[conn]
+        if not same:
+            del self._pending_of[address]
+        return address
+
+    def join(self, conn: Any) -> str | None:
+        """A pending connection has asked: None if it is now a client, else why not
+        (NO_ROOM, NO_ROOM_FOR_ADDRESS), and it is gone."""
+        address = self._unpend(conn)
+        if address is None:
+            raise KeyError(conn)
+        if len(self._clients) >= self.max_clients:
+            return NO_ROOM
+        if self._clients_of.get(address, 0) >= self.max_per_address:
+            return NO_ROOM_FOR_ADDRESS
+        self._clients[conn] = address
+        self._clients_of[address] = self._clients_of.get(address, 0) + 1
+        return None
+
+    def leave(self, conn: Any) -> None:
+        """A connection is gone, pending or client (or neither: nothing happens)."""
+        self._unpend(conn)
+        address = self._clients.pop(conn, None)
+        if address is not None:
+            left = self._clients_of[address] - 1
+            if left:
+                self._clients_of[address] = left
+            else:
+                del self._clients_of[address]
+
+    def expired(self, now_ns: int) -> list[Any]:
+        """The pending connections that have not asked within the timeout, now gone."""
+        out = []
+        for conn, (_, since_ns) in self._pending.items():
+            if now_ns - since_ns < self.pending_timeout_ns:
+                break  # oldest first: the rest are younger
+            out.append(conn)
+        for conn in out:
+            self._unpend(conn)
         return out

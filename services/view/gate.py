@@ -6,10 +6,14 @@ a client nor close one: one client that did not read held 1024 messages of 1 MB
 (docs/foxglove.md, "Memory"). The gate listens where the view serves and passes each
 connection on, byte for byte, to the SDK's server on loopback. It reads what the SDK
 sends as it comes, so the SDK's queues stay empty, and holds for each client what the
-client has not yet read: past ``max_backlog_bytes`` the client is closed. Past
-``max_clients`` a new connection is answered HTTP 503 and closed. What it holds is
-freed when a client goes, and given back to the system (glibc's ``malloc_trim``: the
+client has not yet read: past ``max_backlog_bytes`` the client is closed. What it holds
+is freed when a client goes, and given back to the system (glibc's ``malloc_trim``: the
 freed memory of many small buffers otherwise stays in the process).
+
+A connection reaches the SDK only once its HTTP request has come whole (a few KiB, in a
+few seconds): until then it is pending, in places of its own, and holds no client's
+(docs/foxglove.md, "Who gets in"; core.Admission decides). Past ``max_clients``, or
+``max_clients_per_address`` from its address, a request is answered HTTP 503.
 
 One thread, one selector; it never blocks the bus (the view's handlers only hand
 messages to the SDK).
@@ -28,6 +32,8 @@ import time
 from collections import deque
 from collections.abc import Callable
 
+from services.view.core import NO_ROOM, Admission, address_key
+
 CHUNK_BYTES = 256 << 10  # one read from a socket
 # A client's socket buffer, fixed: what the system holds for a client is then small and
 # known (Linux doubles it), not grown up to 4 MB (tcp_wmem), and the gate's count is
@@ -35,18 +41,34 @@ CHUNK_BYTES = 256 << 10  # one read from a socket
 # with a 1 s round trip.
 CLIENT_SNDBUF_BYTES = 256 << 10
 MAX_IOV = 64  # buffers in one sendmsg
-HANDSHAKE_TIMEOUT_S = 10.0  # a connection the SDK has not answered by then never asked
+# A connection's HTTP request (line and headers): a client sends it with its
+# connection, whole within a round trip; one that has not by then holds a place for
+# nothing. A browser's is under 2 KiB, cookies and all; Node's own limit is 16 KiB.
+REQUEST_TIMEOUT_S = 3.0
+MAX_REQUEST_BYTES = 16 << 10
+# Connections whose request has not come yet: at most so many, and from one address
+# (core.Admission: a newcomer takes the place of the oldest). Each holds a socket and
+# at most MAX_REQUEST_BYTES (4 MiB for all). Many from one address: each one pushed
+# out makes a client that re-opens when closed come back and push out the next, so a
+# real client from that address must have sent its request before that many came
+# after it (with 8 places, 8 such re-openers pushed a real client out 4 times in 29).
+MAX_PENDING = 256
+MAX_PENDING_PER_ADDRESS = 64
+ANSWER_TIMEOUT_S = 10.0  # a whole request the SDK has not answered by then: it never will
 # Memory is given back this long after a client went, and again each such period for
 # TRIM_FOR_S: the SDK frees a client's state on its own threads, at times of its own,
 # and one trim that came first left 72 of 390 MiB where the next would have left 25.
 TRIM_AFTER_S = 1.0
 TRIM_FOR_S = 10.0
-REFUSED_LINGER_S = 2.0  # a refused client has this long to read its 503
+REFUSED_LINGER_S = 2.0  # a refused client has this long to read its answer
 MAX_REFUSED_LINGERING = 64
 SELECT_TIMEOUT_S = 0.5
+# Connections taken from the listener in one round of the loop: a stream of them (one
+# each time one is closed, from clients that re-open) must leave the clients served.
+ACCEPTS_PER_ROUND = 16
 HOUSEKEEPING_S = 0.25  # deadlines and the trim are looked at this often
 
-# kinds of what the gate reports (its ``report`` callback: kind, peer, text)
+# kinds of what the gate reports (its ``report`` callback: kind, peer, address, text)
 CONNECTED, LEFT, DROPPED, REFUSED = "connected", "left", "dropped", "refused"
 
 
@@ -66,12 +88,13 @@ def _malloc_trim() -> Callable[[], None]:
     return trim_all
 
 
-def peer_of(sock: socket.socket) -> str:
+def peer_of(sock: socket.socket) -> tuple[str, str]:
+    """(host:port, the host's address as the per-address bounds count it)."""
     try:
         host, port = sock.getpeername()[:2]
     except OSError:
-        return "?"
-    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        return "?", "?"
+    return (f"[{host}]:{port}" if ":" in host else f"{host}:{port}"), address_key(host)
 
 
 class _Buffer:
@@ -111,15 +134,39 @@ class _Buffer:
         self.n_bytes = 0
 
 
+class _Pending:
+    """A connection whose HTTP request has not come whole yet, and what has come."""
+
+    __slots__ = ("address", "peer", "request", "sock")
+
+    def __init__(self, sock: socket.socket, peer: str, address: str) -> None:
+        self.sock = sock
+        self.peer = peer
+        self.address = address
+        self.request = bytearray()
+
+
 class _Pair:
     """One client and its connection to the SDK's server."""
 
-    __slots__ = ("answered", "client", "opened", "peer", "server", "to_client", "to_server")
+    __slots__ = (
+        "address",
+        "answered",
+        "client",
+        "opened",
+        "peer",
+        "server",
+        "to_client",
+        "to_server",
+    )
 
-    def __init__(self, client: socket.socket, server: socket.socket, peer: str) -> None:
+    def __init__(
+        self, client: socket.socket, server: socket.socket, peer: str, address: str
+    ) -> None:
         self.client = client
         self.server = server
         self.peer = peer
+        self.address = address
         self.to_client = _Buffer()
         self.to_server = _Buffer()
         self.opened = time.monotonic()
@@ -134,18 +181,29 @@ class Gate:
         listener: socket.socket,
         upstream: tuple[str, int],
         max_clients: int,
+        max_clients_per_address: int,
         max_backlog_bytes: int,
-        report: Callable[[str, str, str], None],
+        report: Callable[[str, str, str, str], None],
     ) -> None:
+        """``report(kind, peer, address, text)``: what became of a connection."""
         self.listener = listener
         self.upstream = upstream
         self.max_clients = max_clients
+        self.max_clients_per_address = max_clients_per_address
         self.max_backlog_bytes = max_backlog_bytes
         self.report = report
-        self.handshake_timeout_s = HANDSHAKE_TIMEOUT_S
+        self.admission = Admission(
+            max_clients,
+            max_clients_per_address,
+            MAX_PENDING,
+            MAX_PENDING_PER_ADDRESS,
+            int(REQUEST_TIMEOUT_S * 1e9),
+        )
+        self.answer_timeout_s = ANSWER_TIMEOUT_S
         self.refused = 0
         self.dropped = 0
         self.peak_backlog_bytes = 0  # the most one client was behind
+        self._pending: dict[socket.socket, _Pending] = {}
         self._pairs: dict[socket.socket, tuple[_Pair, bool]] = {}  # sock -> (pair, is client)
         self._lingering: dict[socket.socket, float] = {}  # refused, until their deadline
         self._sel = selectors.DefaultSelector()
@@ -166,6 +224,11 @@ class Gate:
     def clients(self) -> int:
         return len(self._pairs) // 2
 
+    @property
+    def pending(self) -> int:
+        """Connections whose request has not come yet."""
+        return len(self._pending)
+
     def backlog_bytes(self) -> int:
         """What the gate holds now for all its clients (both ways)."""
         pairs = {id(p): p for p, _ in list(self._pairs.values())}.values()
@@ -185,6 +248,8 @@ class Gate:
             self._thread.join(timeout=5)
         for pair, _ in list(self._pairs.values()):
             self._close(pair)
+        for pending in list(self._pending.values()):
+            self._forget(pending)
         for sock in list(self._lingering):
             sock.close()
         self._lingering.clear()
@@ -203,6 +268,9 @@ class Gate:
                     key.fileobj.recv(64)  # type: ignore[union-attr]
                 elif key.data == "refused":
                     self._linger_read(key.fileobj)  # type: ignore[arg-type]
+                elif isinstance(key.data, _Pending):
+                    if key.data.sock in self._pending:
+                        self._read_request(key.data)
                 else:
                     pair, is_client = key.data
                     if pair.client in self._pairs:
@@ -213,49 +281,126 @@ class Gate:
                 self._housekeeping(now)
 
     def _accept(self) -> None:
-        while True:
+        for _ in range(ACCEPTS_PER_ROUND):
             try:
                 client, _ = self.listener.accept()
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:  # out of descriptors, a connection reset before accept
                 return
-            peer = peer_of(client)
-            if self.clients >= self.max_clients:
-                self._refuse(client, peer)
-                continue
-            try:
-                server = socket.create_connection(self.upstream, timeout=1.0)
-            except OSError as exc:
-                client.close()
-                self.report(DROPPED, peer, f"cannot reach the Foxglove server: {exc}")
-                continue
-            for s in (client, server):
-                s.setblocking(False)
-                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            client.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, CLIENT_SNDBUF_BYTES)
-            pair = _Pair(client, server, peer)
-            self._pairs[client] = (pair, True)
-            self._pairs[server] = (pair, False)
-            self._sel.register(client, selectors.EVENT_READ, (pair, True))
-            self._sel.register(server, selectors.EVENT_READ, (pair, False))
-            at = server.getsockname()
-            self.report(
-                CONNECTED,
-                peer,
-                f"connected (at the server as {at[0]}:{at[1]}; {self.clients} of at most "
-                f"{self.max_clients})",
+            peer, address = peer_of(client)
+            pending = _Pending(client, peer, address)
+            pushed_out = self.admission.arrive(client, address, time.monotonic_ns())
+            if pushed_out is not None:
+                self._refuse(
+                    self._pending[pushed_out],
+                    "408 Request Timeout",
+                    f"its request not sent while a newer connection from {address} waited "
+                    f"(at most {self.admission.max_pending_per_address} from one address, "
+                    f"{self.admission.max_pending} in all)",
+                )
+            client.setblocking(False)
+            self._pending[client] = pending
+            self._sel.register(client, selectors.EVENT_READ, pending)
+            self._read_request(pending)  # it usually came with the connection
+
+    def _read_request(self, pending: _Pending) -> None:
+        """Read what came of a pending connection's request; once whole, let it in."""
+        request = pending.request
+        try:
+            data = pending.sock.recv(MAX_REQUEST_BYTES - len(request))
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data:  # gone before it asked: it never was a client
+            self._forget(pending)
+            return
+        seen = max(0, len(request) - 3)  # the end may straddle two reads
+        request += data
+        if not request.startswith(b"GET "[: len(request)]):
+            self._refuse(pending, "400 Bad Request", "not a WebSocket request (GET)")
+            return
+        end = request.find(b"\r\n\r\n", seen)
+        if end < 0:
+            if len(request) >= MAX_REQUEST_BYTES:
+                self._refuse(
+                    pending,
+                    "431 Request Header Fields Too Large",
+                    f"a request over {MAX_REQUEST_BYTES >> 10} KiB",
+                )
+            return
+        del self._pending[pending.sock]
+        self._sel.unregister(pending.sock)
+        why = self.admission.join(pending.sock)
+        if why is None:
+            self._let_in(pending)
+        elif why == NO_ROOM:
+            self._refuse(
+                pending,
+                "503 Service Unavailable",
+                f"{self.max_clients} clients already (--max-clients)",
+            )
+        else:
+            self._refuse(
+                pending,
+                "503 Service Unavailable",
+                f"{self.max_clients_per_address} clients from {pending.address} already "
+                "(--max-clients-per-address)",
             )
 
-    def _refuse(self, client: socket.socket, peer: str) -> None:
+    def _let_in(self, pending: _Pending) -> None:
+        """A connection with its whole request: to the SDK's server, the request first."""
+        client, peer = pending.sock, pending.peer
+        try:
+            server = socket.create_connection(self.upstream, timeout=1.0)
+        except OSError as exc:
+            self.admission.leave(client)
+            client.close()
+            self.report(DROPPED, peer, pending.address, f"cannot reach the Foxglove server: {exc}")
+            return
+        for s in (client, server):
+            s.setblocking(False)
+            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        client.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, CLIENT_SNDBUF_BYTES)
+        pair = _Pair(client, server, peer, pending.address)
+        self._pairs[client] = (pair, True)
+        self._pairs[server] = (pair, False)
+        self._sel.register(client, selectors.EVENT_READ, (pair, True))
+        self._sel.register(server, selectors.EVENT_READ, (pair, False))
+        at = server.getsockname()
+        self.report(
+            CONNECTED,
+            peer,
+            pending.address,
+            f"connected (at the server as {at[0]}:{at[1]}; {self.clients} of at most "
+            f"{self.max_clients}, {self.admission.clients_of(pending.address)} of at most "
+            f"{self.max_clients_per_address} from {pending.address})",
+        )
+        if self._forward(pair, True, bytes(pending.request)):
+            self._watch(pair)
+
+    def _forget(self, pending: _Pending) -> None:
+        """A pending connection closed, without a word."""
+        if self._pending.pop(pending.sock, None) is not None:
+            with contextlib.suppress(KeyError, ValueError):
+                self._sel.unregister(pending.sock)
+        self.admission.leave(pending.sock)
+        pending.sock.close()
+
+    def _refuse(self, pending: _Pending, status: str, why: str) -> None:
+        """A connection that is no client: answered ``status`` (its body says why),
+        counted, reported, closed."""
+        client = pending.sock
+        if self._pending.pop(client, None) is not None:
+            with contextlib.suppress(KeyError, ValueError):
+                self._sel.unregister(client)
+        self.admission.leave(client)
         self.refused += 1
-        self.report(REFUSED, peer, f"refused: {self.max_clients} clients already (--max-clients)")
-        body = (
-            f"liveris view: {self.max_clients} Foxglove clients already "
-            f"(--max-clients {self.max_clients})\n"
-        ).encode()
+        self.report(REFUSED, pending.peer, pending.address, f"refused: {why} (HTTP {status[:3]})")
+        body = f"liveris view: {why}\n".encode()
         head = (
-            "HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\n"
+            f"HTTP/1.1 {status}\r\nContent-Type: text/plain\r\n"
             f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n"
         ).encode()
         try:
@@ -265,8 +410,8 @@ class Gate:
         except OSError:
             client.close()
         else:
-            # Kept until the client closes or a deadline: closed now, with its request
-            # unread, the system would reset the connection and the 503 be lost.
+            # Kept until the client closes or a deadline: closed now, with bytes of it
+            # unread, the system would reset the connection and the answer be lost.
             if len(self._lingering) < MAX_REFUSED_LINGERING:
                 self._lingering[client] = time.monotonic() + REFUSED_LINGER_S
                 self._sel.register(client, selectors.EVENT_READ, "refused")
@@ -372,6 +517,7 @@ class Gate:
         self._close(pair, DROPPED, "closed by the Foxglove server")
 
     def _close(self, pair: _Pair, kind: str | None = None, text: str = "") -> None:
+        self.admission.leave(pair.client)
         for sock in (pair.client, pair.server):
             if self._pairs.pop(sock, None) is not None:
                 with contextlib.suppress(KeyError, ValueError):
@@ -382,18 +528,25 @@ class Gate:
         self._trim_at = time.monotonic() + TRIM_AFTER_S
         self._trim_until = self._trim_at + TRIM_FOR_S
         if kind is not None:
-            self.report(kind, pair.peer, text)
+            self.report(kind, pair.peer, pair.address, text)
 
     def _housekeeping(self, now: float) -> None:
         for sock, deadline in list(self._lingering.items()):
             if now > deadline:
                 self._unlinger(sock)
+        for sock in self.admission.expired(time.monotonic_ns()):
+            self._refuse(
+                self._pending[sock],
+                "408 Request Timeout",
+                f"no whole request in {REQUEST_TIMEOUT_S:g} s",
+            )
         for pair, is_client in list(self._pairs.values()):
-            if is_client and not pair.answered and now - pair.opened > self.handshake_timeout_s:
-                # a place held by a connection that never asks is a place denied
+            if is_client and not pair.answered and now - pair.opened > self.answer_timeout_s:
                 self.dropped += 1
                 self._close(
-                    pair, DROPPED, f"dropped: no handshake in {self.handshake_timeout_s:g} s"
+                    pair,
+                    DROPPED,
+                    f"dropped: not answered by the server in {self.answer_timeout_s:g} s",
                 )
         if self._trim_at is not None and now >= self._trim_at:
             self._trim_at = now + TRIM_AFTER_S if now < self._trim_until else None

@@ -9,8 +9,9 @@ Foxglove takes its well-known schemas by name in JSON as in protobuf.
 
 Samples are handled in zenoh's thread: a foxglove log only queues the message for each
 client, never blocks the bus. The clients connect through the gate (gate.py), which
-bounds them in number and in the bytes each may fall behind, and closes a client past
-that; the SDK's server listens on loopback behind it. The SDK's own log lines are
+bounds them in number (in all, from one address, and those whose request has not come
+yet) and in the bytes each may fall behind, and closes a client past that; the SDK's
+server listens on loopback behind it. The SDK's own log lines are
 thinned (``sdk_log``): a client can make it log one per frame it sends. The loop
 redraws what the scene throttle held back, says what the log throttles held back, and
 asks for the status once a period.
@@ -50,6 +51,7 @@ STOP_POLL_S = 0.5
 STATUS_TIMEOUT_S = 2.0  # for the status answers: a loaded service answers late, not never
 LIVERIS_PREFIX = keys.ALIVE_PREFIX.split("/")[0] + "/"  # liveris/alive, status, log
 MAX_CHANNELS = 256  # a flood of new keys must not grow the server without bound
+CLIENT_LINE_KINDS = 256  # (kind, address) told apart in the clients' lines; the rest share
 SDK_HOST = "127.0.0.1"  # the SDK's server, behind the gate
 SDK_LOGGER = "foxglove"  # foxglove-sdk's log lines come from loggers under it (pyo3-log)
 
@@ -175,9 +177,11 @@ class ViewService(Service):
         self._message_clock: tuple[int, int] | None = None  # (its time, monotonic ns)
         self.too_large = 0  # bus messages over max_message_kib, not sent
         self._sdk_log = sdk_log()
-        # the gate's lines of clients come, go, dropped, refused: a reconnecting client
-        # must not flood the log either
-        self._client_lines = LineThrottle(core.LOG_BURST, int(core.LOG_PERIOD_S * 1e9))
+        # the gate's lines of clients come, go, dropped, refused, thinned per address: a
+        # host that reconnects or floods must not flood the log, nor hide another's
+        self._client_lines = LineThrottle(
+            core.LOG_BURST, int(core.LOG_PERIOD_S * 1e9), max_kinds=CLIENT_LINE_KINDS
+        )
         self._client_lines_lock = threading.Lock()
         self.add_status(self._clients_status)
         self.show_settings(config)
@@ -193,6 +197,7 @@ class ViewService(Service):
         gate = self._gate
         return {
             "clients": gate.clients if gate else 0,
+            "clients_pending": gate.pending if gate else 0,
             "clients_refused": gate.refused if gate else 0,
             "clients_dropped": gate.dropped if gate else 0,
             "client_backlog_bytes": gate.backlog_bytes() if gate else 0,
@@ -201,11 +206,11 @@ class ViewService(Service):
             "sdk_log_suppressed": self._sdk_log.throttle.suppressed_total,
         }
 
-    def _client_event(self, kind: str, peer: str, text: str) -> None:
-        """What the gate saw of a client (its thread): logged, thinned."""
+    def _client_event(self, kind: str, peer: str, address: str, text: str) -> None:
+        """What the gate saw of a client (its thread): logged, thinned per address."""
         line = f"{self.name}: Foxglove client {peer} {text}"
         with self._client_lines_lock:
-            logged = self._client_lines.admit(kind, line, time.monotonic_ns())
+            logged = self._client_lines.admit((kind, address), line, time.monotonic_ns())
         if logged:
             log.log(_client_level(kind), "%s", line)
 
@@ -244,16 +249,19 @@ class ViewService(Service):
             listener,
             (SDK_HOST, int(self._server.port)),
             max_clients=cfg.max_clients,
+            max_clients_per_address=cfg.max_clients_per_address,
             max_backlog_bytes=cfg.max_client_backlog_bytes,
             report=self._client_event,
         )
         self._gate.start()
         log.info(
-            "%s: Foxglove WebSocket on ws://%s:%d (at most %d clients, each at most %d MiB behind)",
+            "%s: Foxglove WebSocket on ws://%s:%d (at most %d clients, %d from one address, "
+            "each at most %d MiB behind)",
             self.name,
             cfg.host,
             self.port,
             cfg.max_clients,
+            min(cfg.max_clients, cfg.max_clients_per_address),
             cfg.max_client_backlog_mib,
         )
         try:
@@ -360,12 +368,16 @@ class ViewService(Service):
         with self._client_lines_lock:
             due = self._client_lines.due(time.monotonic_ns())
         for s in due:
+            if isinstance(s.kind, tuple):  # (kind, address)
+                level, what = _client_level(s.kind[0]), f"{s.kind[0]} from {s.kind[1]}"
+            else:  # past CLIENT_LINE_KINDS: all the others in one count
+                level, what = logging.WARNING, "of further addresses"
             log.log(
-                _client_level(s.kind),
+                level,
                 "%s: %d more lines of Foxglove clients %s in %.0f s, not logged; the first: %s",
                 self.name,
                 s.count,
-                s.kind,
+                what,
                 s.period_ns / 1e9,
                 s.example.removeprefix(f"{self.name}: ")[:200],
             )

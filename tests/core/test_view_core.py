@@ -400,9 +400,85 @@ def test_kinds_past_the_limit_share_one() -> None:
 def test_the_clients_limits_are_checked() -> None:
     with pytest.raises(ValueError, match="max_clients"):
         core.ViewConfig(max_clients=0)
+    with pytest.raises(ValueError, match="max_clients_per_address: must be in 1..1024, got 0"):
+        core.ViewConfig(max_clients_per_address=0)
     with pytest.raises(ValueError, match="max_client_backlog_mib"):
         core.ViewConfig(max_client_backlog_mib=0)
     with pytest.raises(ValueError, match="max_message_kib: must be in 1..2048"):
         core.ViewConfig(max_client_backlog_mib=2, max_message_kib=2049)
     cfg = core.ViewConfig(max_client_backlog_mib=2, max_message_kib=2048)
     assert (cfg.max_client_backlog_bytes, cfg.max_message_bytes) == (2 * 2**20, 2 * 2**20)
+
+
+# --- who gets in (docs/foxglove.md, "Who gets in") --------------------------------------
+@pytest.mark.parametrize(
+    ("host", "address"),
+    [
+        ("127.0.0.1", "loopback"),
+        ("127.200.3.4", "loopback"),  # all of 127/8 is this host
+        ("::1", "loopback"),
+        ("::ffff:127.0.0.1", "loopback"),  # a dual-stack listener's
+        ("::ffff:192.0.2.7", "192.0.2.7"),
+        ("192.0.2.7", "192.0.2.7"),
+        ("2001:db8:0:1::5", "2001:db8:0:1::/64"),
+        ("2001:db8:0:1:aaaa:bbbb:cccc:dddd", "2001:db8:0:1::/64"),  # the same host's /64
+        ("2001:db8:0:2::5", "2001:db8:0:2::/64"),
+        ("fe80::1%eth0", "fe80::/64"),
+    ],
+)
+def test_the_address_a_host_is_counted_by(host: str, address: str) -> None:
+    assert core.address_key(host) == address
+
+
+def admission(**bounds: int) -> core.Admission:
+    kw = dict(max_clients=2, max_per_address=2, max_pending=4, max_pending_per_address=2)
+    return core.Admission(**{**kw, **bounds}, pending_timeout_ns=3 * S)
+
+
+def test_pending_connections_hold_no_client_s_place() -> None:
+    a = admission(max_clients=1, max_pending=8, max_pending_per_address=8)
+    for i in range(7):  # seven that never ask
+        assert a.arrive(i, "loopback", i) is None
+    assert a.arrive("real", "loopback", 7) is None
+    assert a.join("real") is None  # in: the seven took no place of a client's
+    assert (a.clients, a.pending) == (1, 7)
+
+
+def test_a_newcomer_takes_the_place_of_its_own_address_s_oldest_pending() -> None:
+    a = admission()
+    for c, t in (("a1", 0), ("b1", 1), ("a2", 2)):
+        assert a.arrive(c, c[0].upper(), t) is None
+    assert a.arrive("a3", "A", 3) == "a1"  # A had its 2: its oldest goes, B's stays
+    assert a.arrive("a4", "A", 4) == "a2"
+    assert a.arrive("b2", "B", 5) is None  # B had one of its 2
+    assert a.pending == 4
+    # all 4 taken: a third host's newcomer takes the place of the oldest of the address
+    # that holds the most (A and B 2 each: the oldest of them, b1)
+    assert a.arrive("c1", "C", 6) == "b1"
+    assert a.arrive("c2", "C", 7) == "a3"  # now A 2, B 1, C 1
+    assert a.join("c1") is None and a.join("b2") is None  # neither pushed out
+
+
+def test_one_address_holds_at_most_its_share_of_the_clients() -> None:
+    a = admission(max_clients=3, max_per_address=2, max_pending=8, max_pending_per_address=8)
+    for c in ("a1", "a2", "a3", "b1", "c1"):
+        a.arrive(c, c[0].upper(), 0)
+    assert [a.join(c) for c in ("a1", "a2", "a3")] == [None, None, core.NO_ROOM_FOR_ADDRESS]
+    assert a.join("b1") is None  # another host: the third place
+    assert a.join("c1") == core.NO_ROOM  # all 3 taken
+    assert (a.clients, a.clients_of("A"), a.pending) == (3, 2, 0)
+    a.leave("a1")
+    a.leave("a1")  # twice: nothing more
+    a.arrive("a4", "A", 1)
+    assert a.join("a4") is None  # A's place again
+    assert a.clients_of("A") == 2
+
+
+def test_a_pending_connection_expires_after_its_timeout() -> None:
+    a = admission(max_pending=8, max_pending_per_address=8)
+    for i, t in enumerate((0, 1 * S, 2 * S)):
+        a.arrive(i, "A", t)
+    assert a.expired(3 * S - 1) == []
+    assert a.expired(3 * S) == [0]
+    assert a.expired(5 * S) == [1, 2]
+    assert a.pending == 0

@@ -562,7 +562,7 @@ def test_clients_past_max_clients_are_refused_and_a_place_freed_is_taken(
         refusals = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
         assert len(refusals) == 1
         assert refusals[0].startswith("view: Foxglove client 127.0.0.1:")
-        assert refusals[0].endswith("refused: 2 clients already (--max-clients)")
+        assert refusals[0].endswith("refused: 2 clients already (--max-clients) (HTTP 503)")
         st = view.status()
         assert (st["clients"], st["clients_refused"]) == (2, 1)
     port = free_port()
@@ -575,22 +575,112 @@ def test_clients_past_max_clients_are_refused_and_a_place_freed_is_taken(
         assert view.status()["clients_refused"] == 0
 
 
-def test_a_connection_that_never_asks_loses_its_place(
-    bus: Bus, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """A socket that connects and sends nothing would hold one of the max_clients places
-    for good: closed when the server has not answered it (10 s; 0.3 s here)."""
-    monkeypatch.setattr(gate, "HANDSHAKE_TIMEOUT_S", 0.3)
+def answer_to(sock: socket.socket) -> bytes:
+    """The status line the view answers a raw connection with (b"" if it only closed)."""
+    sock.settimeout(DEADLINE_S)
+    head = b""
+    while b"\r\n" not in head and (chunk := sock.recv(256)):
+        head += chunk
+    return head.split(b"\r\n", 1)[0]
+
+
+def test_connections_that_do_not_ask_hold_no_client_s_place(bus: Bus) -> None:
+    """Before, a connection held one of the max_clients places from when it came until
+    the SDK answered it, or for 10 s: 8 that sent part of a request, each re-opened when
+    dropped, refused a real client 29 times in 29. Now they wait in places of their own;
+    a newcomer from their address takes the place of the oldest, answered 408."""
     port = free_port()
     view = ViewService(core.ViewConfig(port=port, status_period_s=0, max_clients=1), bus.options)
-    with running(view), socket.create_connection(("127.0.0.1", port)) as silent:
-        assert until(lambda: view.status()["clients"] == 1)
-        silent.settimeout(DEADLINE_S)
-        assert silent.recv(1) == b""  # closed by the view
-        st = view.status()
-        assert (st["clients"], st["clients_dropped"]) == (0, 1)
+    n = 64  # the pending places of one address (gate.MAX_PENDING_PER_ADDRESS)
+    with running(view), contextlib.ExitStack() as stack:
+        slow = [
+            stack.enter_context(socket.create_connection(("127.0.0.1", port))) for _ in range(n)
+        ]
+        for s in slow:
+            s.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n")
+        # after them in the listener's queue: the gate takes them in that order
         with FoxgloveClient("127.0.0.1", port) as client:
             assert client.subprotocol == "foxglove.sdk.v1"
+        assert answer_to(slow[0]) == b"HTTP/1.1 408 Request Timeout"
+        st = view.status()
+        assert (st["clients_pending"], st["clients_refused"]) == (n - 1, 1)
+
+
+def test_a_request_late_too_large_or_not_http_is_answered_and_closed(
+    bus: Bus, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What is not a whole WebSocket request within 3 s (0.3 s here) and 16 KiB never
+    reaches the SDK: answered 408, 431, 400 (a browser's https:// to a ws:// port)."""
+    monkeypatch.setattr(gate, "REQUEST_TIMEOUT_S", 0.3, raising=False)
+    port = free_port()
+    view = ViewService(core.ViewConfig(port=port, status_period_s=0), bus.options)
+    with (
+        running(view),
+        socket.create_connection(("127.0.0.1", port)) as silent,
+        socket.create_connection(("127.0.0.1", port)) as large,
+        socket.create_connection(("127.0.0.1", port)) as tls,
+    ):
+        large.sendall(b"GET / HTTP/1.1\r\nX-A: " + b"a" * (16 << 10) + b"\r\n\r\n")
+        tls.sendall(b"\x16\x03\x01\x02\x00\x01\x00\x01\xfc\x03\x03")  # a TLS ClientHello
+        assert answer_to(large) == b"HTTP/1.1 431 Request Header Fields Too Large"
+        assert answer_to(tls) == b"HTTP/1.1 400 Bad Request"
+        assert answer_to(silent) == b"HTTP/1.1 408 Request Timeout"
+        st = view.status()
+        assert (st["clients"], st["clients_pending"], st["clients_refused"]) == (0, 0, 3)
+        with FoxgloveClient("127.0.0.1", port) as client:
+            assert client.subprotocol == "foxglove.sdk.v1"
+
+
+def other_address() -> str | None:
+    """An IPv4 address of this host other than loopback (its route out's), or None."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect(("192.0.2.1", 9))  # no datagram is sent: a route is only chosen
+        except OSError:
+            return None
+        ip = s.getsockname()[0]
+    return None if ip.startswith("127.") or ip == "0.0.0.0" else ip
+
+
+def test_one_host_holds_at_most_its_share_and_another_is_let_in_and_logged(bus: Bus) -> None:
+    """Before, one host could take every place (8 upgrades never used gave 503 to all
+    for as long as they stayed), and the clients' lines were thinned by kind alone: a
+    host that came and went 5 times hid whoever connected next."""
+    other = other_address()
+    port = free_port()
+    cfg = core.ViewConfig(
+        host="127.0.0.1" if other is None else "0.0.0.0",
+        port=port,
+        status_period_s=0,
+        max_clients=4,
+        max_clients_per_address=2,
+    )
+    view = ViewService(cfg, bus.options)
+    with logged() as records, running(view), contextlib.ExitStack() as stack:
+        for _ in range(4):  # comes and goes: more lines than a burst with the two below
+            FoxgloveClient("127.0.0.1", port).close()
+            assert until(lambda: view.status()["clients"] == 0)
+        for _ in range(2):
+            stack.enter_context(FoxgloveClient("127.0.0.1", port))
+        for source in ("127.0.0.1", "127.0.0.2") * 3:  # all of loopback is one address
+            with pytest.raises(ConnectionError, match="503 Service Unavailable"):
+                FoxgloveClient("127.0.0.1", port, source=source)
+        st = view.status()
+        assert (st["clients"], st["clients_refused"]) == (2, 6)
+        lines = [r.getMessage() for r in records if "Foxglove client " in r.getMessage()]
+        refused = [line for line in lines if " refused: " in line]
+        assert len(refused) == core.LOG_BURST  # thinned: the 6th is counted
+        assert refused[0].endswith(
+            "refused: 2 clients from loopback already (--max-clients-per-address) (HTTP 503)"
+        )
+        if other is None:
+            pytest.skip("no address of this host but loopback: another host cannot be played")
+        with FoxgloveClient(other, port) as client:
+            assert client.subprotocol == "foxglove.sdk.v1"
+            assert view.status()["clients"] == 3
+    mine = [r.getMessage() for r in records if f"Foxglove client {other}:" in r.getMessage()]
+    assert " connected (at the server as 127.0.0.1:" in mine[0], mine
+    assert mine[0].endswith(f"3 of at most 4, 1 of at most 2 from {other})")
 
 
 def test_400_clients_that_leave_give_their_memory_back(bus: Bus, tmp_path: Path) -> None:
@@ -599,7 +689,8 @@ def test_400_clients_that_leave_give_their_memory_back(bus: Bus, tmp_path: Path)
     n_clients, n_blobs, blob_bytes = 400, 64, 16_000
     held = n_clients * n_blobs * blob_bytes
     blob = json.dumps({"blob": "x" * (blob_bytes - 12)}).encode()
-    with ViewProcess(bus, tmp_path, "--max-clients", str(n_clients)) as view:
+    places = ("--max-clients", str(n_clients), "--max-clients-per-address", str(n_clients))
+    with ViewProcess(bus, tmp_path, *places) as view:
         pub = blocking_publisher(bus, "test/blob")
         clients: list[FoxgloveClient] = []
         try:

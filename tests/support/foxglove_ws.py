@@ -33,18 +33,27 @@ class MessageData:
 class FoxgloveClient:
     """``rcvbuf_bytes``: the socket's receive buffer, set before it connects, so that a
     client that stops reading is soon behind (after the connection the system has
-    offered the server a larger window already)."""
+    offered the server a larger window already). ``source``: the local address it
+    connects from (IPv4)."""
 
     def __init__(
-        self, host: str, port: int, timeout_s: float = 5.0, rcvbuf_bytes: int | None = None
+        self,
+        host: str,
+        port: int,
+        timeout_s: float = 5.0,
+        rcvbuf_bytes: int | None = None,
+        source: str | None = None,
     ) -> None:
-        if rcvbuf_bytes is None:
+        if rcvbuf_bytes is None and source is None:
             self.sock = socket.create_connection((host, port), timeout=timeout_s)
         else:
             self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
+            if rcvbuf_bytes is not None:
+                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
             self.sock.settimeout(timeout_s)
             try:
+                if source is not None:
+                    self.sock.bind((source, 0))
                 self.sock.connect((host, port))
             except OSError:
                 self.sock.close()
