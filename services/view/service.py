@@ -51,6 +51,10 @@ STOP_POLL_S = 0.5
 STATUS_TIMEOUT_S = 2.0  # for the status answers: a loaded service answers late, not never
 LIVERIS_PREFIX = keys.ALIVE_PREFIX.split("/")[0] + "/"  # liveris/alive, status, log
 MAX_CHANNELS = 256  # a flood of new keys must not grow the server without bound
+# Connections the system holds before the gate takes them: a host re-opening hundreds
+# at once overflowed 128 whenever the gate's thread waited ~13 ms for the CPU, and a
+# connection that finds it full, anyone's, waits 1 s for its SYN to be sent again.
+LISTEN_BACKLOG = 1024
 CLIENT_LINE_KINDS = 256  # (kind, address) told apart in the clients' lines; the rest share
 SDK_HOST = "127.0.0.1"  # the SDK's server, behind the gate
 SDK_LOGGER = "foxglove"  # foxglove-sdk's log lines come from loggers under it (pyo3-log)
@@ -89,7 +93,7 @@ def _listen(host: str, port: int) -> socket.socket:
             _serve_failure(host, port, f"failed to lookup address information: {exc}")
         ) from None
     try:
-        return socket.create_server(address, family=family, backlog=128)
+        return socket.create_server(address, family=family, backlog=LISTEN_BACKLOG)
     except OSError as exc:
         raise UsageError(
             _serve_failure(host, port, f"{exc.strerror or exc} (os error {exc.errno})")
