@@ -20,6 +20,25 @@ def test_x25_check_value() -> None:
     assert x25(b"123456789") == 0x6F91  # CRC-16/MCRF4XX check value
 
 
+def test_x25_is_the_bitwise_crc() -> None:
+    """Against the CRC worked bit by bit (reflected polynomial 0x8408), on random
+    bytes and starting values, and chained: pymavlink's x25crc accumulates."""
+    import random
+
+    def bitwise(data: bytes, crc: int) -> int:
+        for b in data:
+            crc ^= b
+            for _ in range(8):
+                crc = (crc >> 1) ^ 0x8408 if crc & 1 else crc >> 1
+        return crc
+
+    rng = random.Random(7)
+    for _ in range(300):
+        data, crc = rng.randbytes(rng.randrange(0, 300)), rng.randrange(0x10000)
+        assert x25(data, crc) == bitwise(data, crc)
+    assert x25(b"6789", x25(b"12345")) == 0x6F91
+
+
 def test_a_false_start_does_not_swallow_the_frames_behind_it() -> None:
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     good = [mav.attitude_encode(k, 0, 0, 0, 0, 0, 0).pack(mav) for k in range(3)]
