@@ -1029,3 +1029,27 @@ def test_a_close_while_the_loop_waits_ends_its_step_cleanly(monkeypatch) -> None
         with contextlib.suppress(OSError, ValueError, TypeError):  # run() takes these
             svc._step()
         svc.close()
+
+
+def test_the_fake_reads_an_interval_as_ardupilots_c_casts_do() -> None:
+    """param1 and param2 cast to integers as ArduPilot's (int32_t) casts do: toward
+    zero (0.5 us is 0: the stream stops, the fake having no default rate), saturated
+    (inf: 2**31 - 1 us), NaN as 0; int() of NaN raised in its receive thread, which
+    died. An interval for a message it does not stream (GLOBAL_POSITION_INT) is kept
+    and nothing sent: its send thread died on it."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=230)
+    with FakeFlightController(script) as fc:
+        for param1, param2 in (
+            (30, 20000),
+            (33, 1e5),
+            (float("nan"), float("nan")),
+            (32, math.inf),
+        ):
+            fc._handle(mav.command_long_encode(1, 1, 511, 0, param1, param2, 0, 0, 0, 0, 0))
+        assert fc.intervals_us == {30: 20000, 33: 100000, 32: 2**31 - 1}
+        n = fc.sent.get("ATTITUDE", 0)
+        assert until(lambda: fc.sent.get("ATTITUDE", 0) >= n + 5, 2.0)  # it sends on
+        fc._handle(mav.command_long_encode(1, 1, 511, 0, 30, 0.5, 0, 0, 0, 0, 0))
+        assert 30 not in fc.intervals_us

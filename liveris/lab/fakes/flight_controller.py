@@ -37,6 +37,10 @@ STREAM_MESSAGES = {
 }
 
 
+# The messages it streams when asked
+STREAMED = {32: "LOCAL_POSITION_NED", 30: "ATTITUDE", 105: "HIGHRES_IMU", 26: "SCALED_IMU"}
+
+
 @dataclass(frozen=True, slots=True)
 class Kinematics:
     """What the flight controller reports: EKF state and filtered IMU."""
@@ -60,6 +64,15 @@ def hover(t_s: float) -> Kinematics:
         (0.0, 0.0, -G),
         (0.0, 0.0, 0.001),
     )
+
+
+def _c_int(value: float) -> int:
+    """A float parameter as ArduPilot's C cast to an integer takes it (``(int32_t)
+    packet.param2``): truncated toward zero, saturated, NaN as 0 (ARM's conversion);
+    0.5 us is 0, the default rate."""
+    if math.isnan(value):
+        return 0
+    return int(max(-(2.0**31), min(2.0**31 - 1, value)))
 
 
 class _NoisyWriter:
@@ -167,7 +180,7 @@ class FakeFlightController:
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             self.commands.append((msg.command, msg.param1, msg.param2, msg.param3))
             if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-                msg_id, interval = int(msg.param1), int(msg.param2)
+                msg_id, interval = _c_int(msg.param1), _c_int(msg.param2)
                 ok = msg.param3 == 0 and (msg_id != 105 or self.highres_imu)
                 if ok:
                     self.set_interval(msg_id, interval)
@@ -206,8 +219,8 @@ class FakeFlightController:
             self.mav.scaled_imu_send(ms, *a, *w, 0, 0, 0)
         if self.write_log is not None:
             self.write_log.append((msg_id, ms * 1_000_000, time.time_ns()))
-        name = {32: "LOCAL_POSITION_NED", 30: "ATTITUDE", 105: "HIGHRES_IMU", 26: "SCALED_IMU"}
-        self.sent[name[msg_id]] = self.sent.get(name[msg_id], 0) + 1
+        name = STREAMED[msg_id]
+        self.sent[name] = self.sent.get(name, 0) + 1
 
     def _tx(self) -> None:
         next_due: dict[int, float] = {}
@@ -233,6 +246,8 @@ class FakeFlightController:
                     t_s = now - self._boot_t0
                     # Same order as ArduPilot's stream: position, attitude, then IMU.
                     for msg_id in sorted(intervals, key=lambda m: (m != 32, m != 30, m)):
+                        if msg_id not in STREAMED:
+                            continue  # an interval it keeps, for a message it does not have
                         due = next_due.get(msg_id, now)
                         if now >= due:
                             self._send_one(msg_id, t_s)
