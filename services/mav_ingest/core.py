@@ -218,6 +218,12 @@ class IngestConfig:
         "udpout:HOST:PORT or udpin:HOST:PORT (repeatable)",
         metavar="udpout:HOST:PORT",
     )
+    fc_component: int = setting(
+        1, help="the flight controller's MAVLink component id (MAV_COMP_ID_AUTOPILOT1)"
+    )
+    fc_system: int = setting(
+        0, help="the flight controller's MAVLink system id; 0: the first that qualifies"
+    )
     # Link counted as lost when no HEARTBEAT for this long (ArduPilot sends 1 Hz).
     heartbeat_timeout_s: float = 3.0
     # HIGHRES_IMU not seen this long after it was requested: fall back to SCALED_IMU.
@@ -243,6 +249,10 @@ class IngestConfig:
             if output in seen:  # twice the traffic to one station, or a port bound twice
                 raise ValueError(f"out: {output} given twice")
             seen.add(output)
+        if not 1 <= self.fc_component <= 255:  # 0 is every component: not one node
+            raise ValueError(f"fc_component: must be in 1..255, got {self.fc_component}")
+        if not 0 <= self.fc_system <= 255:
+            raise ValueError(f"fc_system: must be in 0..255, got {self.fc_system}")
         # 0.1 Hz at least: the interval asked for must be a number of microseconds
         if not (math.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 1000):
             raise ValueError(f"rate_hz: must be in [0.1, 1000], got {self.rate_hz}")

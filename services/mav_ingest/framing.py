@@ -75,6 +75,14 @@ class FrameSync:
         crc = x25(bytes((extra,)), x25(memoryview(buf)[i + 1 : end]))
         return ("ok" if crc == (buf[end] | buf[end + 1] << 8) else "bad"), total
 
+    def flush(self) -> bytes:
+        """The bytes still waiting for the rest of a frame, given up (a datagram link's
+        frame never continues in the next datagram)."""
+        rest = bytes(self.buf)
+        self.buf.clear()
+        self.bad_bytes += len(rest)
+        return rest
+
     def feed(self, data: bytes) -> Iterator[bytes]:
         """The whole validated frames in ``data`` (and what came before it)."""
         for chunk, is_frame in self.segments(data):

@@ -44,6 +44,10 @@ MSG_COMMAND_LONG = 76
 UPSTREAM_WATCHED = frozenset((MSG_REQUEST_DATA_STREAM, MSG_COMMAND_INT, MSG_COMMAND_LONG))
 MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
+# MAV_TYPEs of nodes that are no vehicle (common.xml): a ground station, a companion
+# computer, a gimbal, a camera, ADS-B, a battery ... Whatever its autopilot field says,
+# none of them is the flight controller.
+NOT_VEHICLES = frozenset((6, 18, 26, 27, 30, 31, 32, 33, 34, 36, 37, 38, 39, 40, 41, 42, 44, 48))
 
 S = 1_000_000_000
 # A request not acknowledged ACCEPTED is sent again after this long.
@@ -92,6 +96,10 @@ def _source(msg: Any) -> tuple[int, int]:
     return (msg.get_srcSystem(), msg.get_srcComponent())
 
 
+def _address_text(address: Any) -> str:
+    return f"{address[0]}:{address[1]}" if isinstance(address, tuple) else str(address)
+
+
 class LinkSupervisor:
     """The flight controller's link: who it is, what was asked of it and what came."""
 
@@ -101,6 +109,10 @@ class LinkSupervisor:
         self.assembler = StateAssembler(self.clock)
         self.imu_msg = MSG_SCALED_IMU if config.imu == "scaled" else MSG_HIGHRES_IMU
         self.target: tuple[int, int] | None = None  # (system, component) of the FC
+        # where its naming heartbeat came from on a datagram device (the shell's
+        # source address), None on a serial line or TCP: only what comes from there is
+        # the flight controller's, and only there do mav-ingest's writes go
+        self.fc_address: Any = None
         self._parts_of: tuple[int, int] | None = None  # whose parts the assembler holds
         self.last_heartbeat_ns = 0
         self.last_stream_ns = 0
@@ -147,6 +159,9 @@ class LinkSupervisor:
     def status(self) -> dict[str, Any]:
         return {
             "flight_controller": list(self.target) if self.target else None,
+            "flight_controller_address": (
+                None if self.fc_address is None else _address_text(self.fc_address)
+            ),
             "imu_message": self.assembler.imu_source,
             # a copy first: the loop's thread clears and fills it while this answers
             "rates_acked": {str(k): v for k, v in dict(self.acked).items()},
@@ -158,20 +173,23 @@ class LinkSupervisor:
     # --- events -----------------------------------------------------------------------
     def opened(self) -> None:
         """A new connection: whoever is on it is known by its heartbeat."""
-        self.target = None
+        self.target = self.fc_address = None
         self._forget_rates()
 
-    def on_message(self, msg: Any, t_steady_ns: int, t_wall_ns: int) -> UavState | None:
-        """A decoded message from the link, read at these times; the state it completes."""
+    def on_message(
+        self, msg: Any, t_steady_ns: int, t_wall_ns: int, address: Any = None
+    ) -> UavState | None:
+        """A decoded message from the link, read at these times (from ``address``, the
+        datagram's source on a UDP device); the state it completes."""
         kind = msg.get_type()
         if kind == "HEARTBEAT":
-            self._on_heartbeat(msg, t_steady_ns)
+            self._on_heartbeat(msg, t_steady_ns, address)
         elif kind == "COMMAND_ACK":
-            self._on_ack(msg, t_steady_ns)
+            self._on_ack(msg, t_steady_ns, address)
         elif kind == "TIMESYNC":
-            self._on_timesync(msg, t_steady_ns, t_wall_ns)
+            self._on_timesync(msg, t_steady_ns, t_wall_ns, address)
         elif kind in STREAM_IDS:
-            return self._on_stream(msg, kind, t_steady_ns, t_wall_ns)
+            return self._on_stream(msg, kind, t_steady_ns, t_wall_ns, address)
         return None
 
     def on_upstream(self, msg: Any, now_ns: int) -> None:
@@ -205,7 +223,7 @@ class LinkSupervisor:
         if now_ns - self.last_heartbeat_ns > self.config.heartbeat_timeout_s * S:
             self.stats["link_lost"] += 1
             self._note("error", f"no HEARTBEAT for {self.config.heartbeat_timeout_s:.0f} s")
-            self.target = None
+            self.target = self.fc_address = None
             self._forget_rates()
             return []
         if now_ns - self.last_stream_ns > self.config.stream_timeout_s * S and self.acked:
@@ -247,16 +265,32 @@ class LinkSupervisor:
         self._slow_retry_ns.clear()
         self._reassert.clear()  # all asked for again anyway
 
-    def _on_heartbeat(self, msg: Any, now_ns: int) -> None:
-        if msg.type == MAV_TYPE_GCS:
-            return  # another ground station, not the flight controller
-        if msg.autopilot == MAV_AUTOPILOT_INVALID:
-            # a companion computer, gimbal or camera: taken for the flight controller,
-            # its rates were asked of it and every real TIMESYNC ignored
-            return
+    def is_flight_controller(self, msg: Any) -> bool:
+        """Whether a HEARTBEAT may name the flight controller (docs/mavlink.md, Which
+        node is the flight controller): from component ``fc_component`` (1,
+        MAV_COMP_ID_AUTOPILOT1) of system ``fc_system`` (any if 0), of a vehicle's
+        MAV_TYPE, with an autopilot. A gimbal, camera or companion computer says
+        MAV_AUTOPILOT_GENERIC as often as INVALID; its component and type say what it is."""
+        system, component = _source(msg)
+        c = self.config
+        return (
+            component == c.fc_component
+            and c.fc_system in (0, system)
+            and msg.type not in NOT_VEHICLES
+            and msg.autopilot != MAV_AUTOPILOT_INVALID
+        )
+
+    def _from_fc(self, msg: Any, address: Any) -> bool:
+        return (
+            self.target is not None and _source(msg) == self.target and address == self.fc_address
+        )
+
+    def _on_heartbeat(self, msg: Any, now_ns: int, address: Any) -> None:
+        if not self.is_flight_controller(msg):
+            return  # a ground station, a gimbal, a camera, another component
         source = _source(msg)
         if self.target is None:
-            self.target = source
+            self.target, self.fc_address = source, address
             self.last_stream_ns = now_ns
             if self._parts_of is not None and source != self._parts_of:
                 # another flight controller (after a lost link or a reopen): the last
@@ -266,22 +300,26 @@ class LinkSupervisor:
                 self.imu_msg = MSG_SCALED_IMU if self.config.imu == "scaled" else MSG_HIGHRES_IMU
                 self._timesync_sent.clear()
             self._parts_of = source
-            self._note("info", f"flight controller {source[0]}/{source[1]} on {self.config.device}")
-        elif source != self.target:
-            # another autopilot on the link: ours stays until its heartbeats stop
+            where = "" if address is None else f" at {_address_text(address)}"
+            self._note(
+                "info", f"flight controller {source[0]}/{source[1]}{where} on {self.config.device}"
+            )
+        elif not self._from_fc(msg, address):
+            # another autopilot on the link, or its ids from another address: ours
+            # stays until its heartbeats stop (never "the last heartbeat wins")
             self.stats["other_heartbeats"] += 1
             return
         self.stats["heartbeats"] += 1
         self.last_heartbeat_ns = now_ns
 
-    def _on_ack(self, msg: Any, now_ns: int) -> None:
+    def _on_ack(self, msg: Any, now_ns: int, address: Any) -> None:
         if msg.command != MAV_CMD_SET_MESSAGE_INTERVAL:
             return
         # ArduPilot addresses an ack to the command's sender (MAVLink 2 extension
         # fields, 0 when absent): a ground station's own request is not ours
         to = (getattr(msg, "target_system", 0), getattr(msg, "target_component", 0))
         ours = (self.config.source_system, self.config.source_component)
-        if _source(msg) != self.target or to not in ((0, 0), ours):
+        if not self._from_fc(msg, address) or to not in ((0, 0), ours):
             self.stats["acks_not_ours"] += 1
             return
         # The ack does not say which message: credit the oldest unanswered request.
@@ -292,24 +330,29 @@ class LinkSupervisor:
                     self._windows.setdefault(msg_id, [now_ns, 0])
                 break
 
-    def _on_timesync(self, msg: Any, t_steady_ns: int, t_wall_ns: int) -> None:
+    def _on_timesync(self, msg: Any, t_steady_ns: int, t_wall_ns: int, address: Any) -> None:
         if msg.tc1 == 0:
             return  # a request (the flight controller's or a station's)
         # only the flight controller's answer to a request of ours, each once
-        if _source(msg) != self.target or msg.ts1 not in self._timesync_sent:
+        if not self._from_fc(msg, address) or msg.ts1 not in self._timesync_sent:
             self.stats["timesync_ignored"] += 1
             return
         self._timesync_sent.remove(msg.ts1)
         self.clock.on_reply(msg.tc1, msg.ts1, t_steady_ns, t_wall_ns)
         self.stats["timesync"] += 1
 
-    def _on_stream(self, msg: Any, kind: str, t_steady_ns: int, t_wall_ns: int) -> UavState | None:
-        source = _source(msg)
-        if source != self.target:
+    def _on_stream(
+        self, msg: Any, kind: str, t_steady_ns: int, t_wall_ns: int, address: Any
+    ) -> UavState | None:
+        if not self._from_fc(msg, address):
             # a gimbal's ATTITUDE, a companion computer's IMU, anything before a
-            # heartbeat names the flight controller: on its clock or not, never a part
+            # heartbeat names the flight controller, its ids from another address: on
+            # its clock or not, never a part
             self.stats["not_flight_controller"] += 1
+            source = _source(msg)
             key = f"{source[0]}/{source[1]}"
+            if source == self.target:
+                key += f"@{_address_text(address)}"
             if key not in self.by_source and len(self.by_source) >= MAX_SOURCES_LISTED:
                 key = "other"
             self.by_source[key] = self.by_source.get(key, 0) + 1

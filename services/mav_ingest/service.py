@@ -30,6 +30,7 @@ from schemas import UavState, keys
 from services.mav_ingest.core import (
     MAV_CMD_SET_MESSAGE_INTERVAL,
     Backoff,
+    Device,
     IngestConfig,
     UpstreamBudget,
     parse_device,
@@ -54,6 +55,52 @@ def _crc_extra(msgid: int) -> int | None:
 REOPEN_FIRST_S = 0.5
 REOPEN_MAX_S = 8.0
 RECV_TIMEOUT_S = 0.05
+# pymavlink's UDP devices, opened as _UdpLink (udpbcast: stays pymavlink's own)
+UDP_DEVICES = ("udpin", "udp", "udpout")
+
+
+class _UdpLink(mavutil.mavudp):
+    """pymavlink's UDP device with one peer. Its udpin (and udp) kept every sender in a
+    set that never shrinks and sent each write to all of them: 34,000 spoofed senders
+    made one write take 671 ms, and a stranger got our rate requests. Here a write goes
+    to ``peer`` alone: a udpout's address, or on a listening device the flight
+    controller's, once its heartbeat named it (``LinkSupervisor.fc_address``); until
+    then it is dropped (``unsent``). ``source`` is the last datagram's sender; a udpout
+    reads only what comes from its address (``foreign`` otherwise)."""
+
+    def __init__(self, device: Device, source_system: int, source_component: int) -> None:
+        listening = device.kind in LISTENING_DEVICES
+        super().__init__(
+            f"{device.host}:{device.port}",
+            input=listening,
+            source_system=source_system,
+            source_component=source_component,
+        )
+        self.listening = listening
+        self.peer: Any = None if listening else (socket.gethostbyname(device.host), device.port)
+        self.source: Any = None
+        self.unsent = 0
+        self.send_errors = 0
+        self.foreign = 0
+
+    def recv(self, n: int | None = None) -> bytes:
+        try:
+            data, self.source = self.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            return b""  # ICMP "port unreachable" of a udpout's flight controller not there
+        if not self.listening and self.source[:2] != self.peer:
+            self.foreign += 1
+            return b""
+        return data
+
+    def write(self, buf: bytes | bytearray) -> None:
+        if self.peer is None:
+            self.unsent += 1
+            return
+        try:
+            self.port.sendto(buf, self.peer)
+        except OSError:  # a full buffer, no route: as a line that lost the bytes
+            self.send_errors += 1
 
 
 class MavIngestService(Service):
@@ -125,6 +172,10 @@ class MavIngestService(Service):
             "frames": self.sync.frames,
             "bad_bytes": self.sync.bad_bytes,
             "waiting_for_position": self.assembler.waiting_for_position,
+            # a UDP device's writes before the flight controller's address was known, and
+            # a udpout device's datagrams from another address than its own
+            "unsent": getattr(self.conn, "unsent", 0),
+            "device_foreign": getattr(self.conn, "foreign", 0),
             "outputs": [link.status() for link in self.links],
             **self.shell_stats,
         }
@@ -162,6 +213,8 @@ class MavIngestService(Service):
                     source_component=c.source_component,
                     autoreconnect=False,
                 )
+            elif device.kind in UDP_DEVICES:
+                self.conn = _UdpLink(device, c.source_system, c.source_component)
             else:
                 self.conn = mavutil.mavlink_connection(
                     device.address,
@@ -221,12 +274,12 @@ class MavIngestService(Service):
             else:
                 log.info("%s: %s", self.name, text)
 
-    def _handle(self, msg: Any) -> None:
+    def _handle(self, msg: Any, source: Any) -> None:
         if msg.get_type() == "BAD_DATA":
             self.shell_stats["bad_data"] += 1
             return
         t_steady_ns, t_wall_ns = time.monotonic_ns(), time.time_ns()
-        state = self.link.on_message(msg, t_steady_ns, t_wall_ns)
+        state = self.link.on_message(msg, t_steady_ns, t_wall_ns, source)
         if state is not None:
             if self.on_state is not None:
                 try:
@@ -242,15 +295,23 @@ class MavIngestService(Service):
             fd = conn.port.fileno()
         ready = select.select([fd, *self.links], [], [], RECV_TIMEOUT_S)[0]
         if fd in ready:
-            segments = self._receive(conn)
+            segments, source = self._receive(conn)
             for msg in self._decode(conn, segments):
-                self._handle(msg)
+                self._handle(msg, source)
             # after the states those bytes completed went out: never on their path
             for link in self.links:
                 link.send(chunk for chunk, _ in segments)
+        self._aim(conn)
         self._forward_up(conn, ready)
         # last, after what the stations sent: a request it calls for follows it at once
-        self._send(conn, self.link.poll(time.monotonic_ns()))
+        requests = self.link.poll(time.monotonic_ns())
+        self._aim(conn)  # a lost link forgets the address
+        self._send(conn, requests)
+
+    def _aim(self, conn: Any) -> None:
+        """A listening UDP device writes to the flight controller's address alone."""
+        if isinstance(conn, _UdpLink) and conn.listening:
+            conn.peer = self.link.fc_address
 
     def _forward_up(self, conn: Any, ready: list[Any]) -> None:
         """What the stations sent, to the flight controller, as much as the line takes
@@ -279,15 +340,21 @@ class MavIngestService(Service):
                 continue
             self.link.on_upstream(msg, time.monotonic_ns())
 
-    def _receive(self, conn: Any) -> list[tuple[bytes, bool]]:
-        """The bytes read from the link, through the resynchronising framer."""
+    def _receive(self, conn: Any) -> tuple[list[tuple[bytes, bool]], Any]:
+        """The bytes read from the link, through the resynchronising framer, and on a UDP
+        device the datagram's sender (a datagram holds whole frames: none goes on in the
+        next, which may come from anyone)."""
         data = conn.recv(4096)
+        if isinstance(conn, _UdpLink):
+            segments = list(self.sync.segments(bytes(data)))
+            rest = self.sync.flush()
+            return ([*segments, (rest, False)] if rest else segments), conn.source
         if not data:
             if getattr(conn, "fd", None) is not None:
                 # a tty that is readable but gives nothing has gone (EOF/EIO)
                 raise OSError("the device returned no data")
-            return []
-        return list(self.sync.segments(bytes(data)))
+            return [], None
+        return list(self.sync.segments(bytes(data))), None
 
     def _decode(self, conn: Any, segments: list[tuple[bytes, bool]]) -> list[Any]:
         out = []

@@ -9,6 +9,7 @@ from services.mav_ingest.link import LinkSupervisor, SetInterval, TimesyncReques
 from tests.support.mav import (
     FC,
     GIMBAL_IDS,
+    QUADROTOR,
     Mav,
     ack,
     attitude,
@@ -353,3 +354,69 @@ def test_a_stranger_at_50_hz_never_takes_a_talking_stations_place() -> None:
         assert station in st.addresses, t_ms
     assert st.addresses == [station, *stranger[:3]]
     assert refused == (60_000 - 30_000) // 20  # the fourth port, every time
+
+
+def test_a_gimbal_camera_or_companion_saying_generic_is_not_the_flight_controller() -> None:
+    """1/154 heard first, its HEARTBEAT saying MAV_AUTOPILOT_GENERIC (0), as a gimbal
+    (26), a camera (30) or a companion computer (18): it named the flight controller,
+    our requests went to it, and every state carried its roll (1.0). Then 1/1's
+    heartbeat: it is the flight controller (component 1, a quadrotor), and every state
+    carries its roll (0.1); the other node's frames are counted."""
+    for mav_type in (26, 30, 18):
+        link = LinkSupervisor(IngestConfig())
+        link.on_message(Mav("HEARTBEAT", GIMBAL_IDS, type=mav_type, autopilot=0), 0, 0)
+        assert link.target is None and link.poll(0) == []
+        link.on_message(Mav("HEARTBEAT", FC, type=QUADROTOR, autopilot=3), MS, MS)
+        assert link.target == FC
+        assert {r.target for r in link.poll(MS) if isinstance(r, SetInterval)} == {FC}
+        states = []
+        for t in range(20, 400, 20):
+            for make in (position, attitude, highres_imu):
+                states.append(link.on_message(make(t), t * MS, t * MS))
+                states.append(link.on_message(make(t, GIMBAL_IDS), t * MS, t * MS))
+            link.on_message(attitude(t, GIMBAL_IDS, roll=1.0), t * MS, t * MS)
+        rolls = {s.attitude_ned_rad[0] for s in states if s is not None}
+        assert rolls == {0.1}, (mav_type, rolls)
+        assert link.status()["not_flight_controller_by_source"] == {"1/154": 19 * 4}
+
+
+def test_the_flight_controllers_component_and_system_are_settings() -> None:
+    """A quadrotor's heartbeat at component 154 is no flight controller by default
+    (MAV_COMP_ID_AUTOPILOT1 = 1); with fc_component = 154 it is, and 1/1 then is not.
+    With fc_system = 2, system 1's autopilot is another vehicle's."""
+    quad = {"type": QUADROTOR, "autopilot": 3}
+    link = LinkSupervisor(IngestConfig())
+    link.on_message(Mav("HEARTBEAT", (1, 154), **quad), 0, 0)
+    assert link.target is None
+    at_154 = LinkSupervisor(IngestConfig(fc_component=154))
+    at_154.on_message(heartbeat(), 0, 0)
+    at_154.on_message(Mav("HEARTBEAT", (1, 154), **quad), 0, 0)
+    assert at_154.target == (1, 154)
+    second = LinkSupervisor(IngestConfig(fc_system=2))
+    second.on_message(heartbeat(), 0, 0)
+    assert second.target is None
+    second.on_message(heartbeat((2, 1)), 0, 0)
+    assert second.target == (2, 1)
+
+
+def test_on_a_udp_device_the_flight_controller_is_its_ids_at_its_address() -> None:
+    """Named by a heartbeat from A; the same ids from B (a spoofer, a second link):
+    their frames are counted (under "1/1@B"), their heartbeats neither keep the link nor
+    take it, their ack is not credited. Once A is silent 3 s, B's heartbeat names it."""
+    a, b = ("10.0.0.1", 14550), ("10.0.0.66", 40000)
+    link = LinkSupervisor(IngestConfig(imu="highres"))
+    link.on_message(heartbeat(), 0, 0, a)
+    assert link.fc_address == a and link.status()["flight_controller_address"] == "10.0.0.1:14550"
+    link.poll(0)
+    link.on_message(ack(), MS, MS, b)
+    assert link.acked == {} and link.stats["acks_not_ours"] == 1
+    link.on_message(position(10), 10 * MS, 10 * MS, a)
+    link.on_message(attitude(10, roll=1.0), 10 * MS, 10 * MS, b)
+    assert link.on_message(highres_imu(11), 11 * MS, 11 * MS, a) is None  # no attitude yet
+    assert link.status()["not_flight_controller_by_source"] == {"1/1@10.0.0.66:40000": 1}
+    for t in range(500, 3001, 500):
+        link.on_message(heartbeat(), t * MS, t * MS, b)
+    assert link.stats["other_heartbeats"] == 6 and link.stats["heartbeats"] == 1
+    assert link.poll(3001 * MS) == [] and link.fc_address is None
+    link.on_message(heartbeat(), 3500 * MS, 3500 * MS, b)
+    assert link.target == FC and link.fc_address == b

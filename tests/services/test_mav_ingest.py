@@ -233,6 +233,10 @@ def test_ingest_config_is_validated() -> None:
             IngestConfig(out=(out,))
     with pytest.raises(ValueError, match="out: udpout:a:1 given twice"):
         IngestConfig(out=("udpout:a:1", "udp:a:1"))  # MAVProxy's udp: is udpout
+    with pytest.raises(ValueError, match="fc_component: must be in 1..255, got 0"):
+        IngestConfig(fc_component=0)  # 0 is every component
+    with pytest.raises(ValueError, match="fc_system: must be in 0..255"):
+        IngestConfig(fc_system=256)
 
 
 def script(t_s: float) -> Kinematics:
@@ -1029,6 +1033,42 @@ def test_a_close_while_the_loop_waits_ends_its_step_cleanly(monkeypatch) -> None
         with contextlib.suppress(OSError, ValueError, TypeError):  # run() takes these
             svc._step()
         svc.close()
+
+
+def test_a_udpin_device_writes_to_the_flight_controller_alone(bus: Bus) -> None:
+    """--device udpin: a stranger on the port (a byte every 20 ms, and one empty
+    datagram) and 3000 other senders (a source port each) beside the flight controller.
+    pymavlink's udpin sent each write to every sender it had heard, a set that only
+    grew (one write took 671 ms with 34,000), so the stranger got our rate requests and
+    TIMESYNC; the empty datagram was a device that "returned no data", reopened. Now
+    every write goes to the flight controller's address alone, and the states keep
+    their rate."""
+    from liveris.lab.fakes.transport import UdpTransport
+
+    port = _udp_port()
+    states = bus.collect("uav/state")
+    svc = MavIngestService(IngestConfig(device=f"udpin:127.0.0.1:{port}"), bus.options)
+    with running(svc):
+        assert until(lambda: svc.conn is not None, 5.0)
+        stranger = _Sender(("127.0.0.1", port), 0.02, lambda: b"\x00")
+        try:
+            with FakeFlightController(script, transport=UdpTransport(f"127.0.0.1:{port}")) as fc:
+                assert until(lambda: len(states) >= 20, 5.0)
+                for _ in range(3000):
+                    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
+                        other.sendto(b"\x00", ("127.0.0.1", port))
+                stranger.send(b"")
+                n, timesync = len(states), svc.status()["timesync"]
+                assert until(lambda: len(states) >= n + 100, 3.0)  # 2 s of 50 Hz, within 3
+                # writes went on after them: TIMESYNC a second, each answered
+                assert until(lambda: svc.status()["timesync"] >= timesync + 2, 3.0)
+                assert fc.intervals_us == {32: 20000, 30: 20000, 105: 20000}
+                status = svc.status()
+        finally:
+            stranger.close()
+    assert stranger.got == []
+    assert svc.stats["reopened"] == 1 and len(svc.conn.clients if svc.conn else ()) == 0
+    assert status["flight_controller_address"].startswith("127.0.0.1:")
 
 
 def test_the_fake_reads_an_interval_as_ardupilots_c_casts_do() -> None:
