@@ -95,40 +95,53 @@ MAX_FRAME_BYTES = 280
 MAX_UPSTREAM_DATAGRAM_BYTES = 2048
 
 
-class UpstreamBudget:
+class TokenBucket:
+    """``capacity`` tokens at most, refilled at ``rate_per_s``; times are steady seconds."""
+
+    def __init__(self, rate_per_s: float, capacity: float) -> None:
+        self.rate_per_s = rate_per_s
+        self.capacity = capacity
+        self.tokens = capacity
+        self._t_s: float | None = None
+
+    def _fill(self, now_s: float) -> None:
+        if self._t_s is not None:
+            filled = self.tokens + max(0.0, now_s - self._t_s) * self.rate_per_s
+            self.tokens = min(self.capacity, filled)
+        self._t_s = now_s
+
+    def take(self, n: float, now_s: float) -> bool:
+        """Whether ``n`` tokens may be spent at ``now_s``, spending them if so."""
+        self._fill(now_s)
+        if n > self.tokens:
+            return False
+        self.tokens -= n
+        return True
+
+    def spend(self, n: float, now_s: float) -> None:
+        """Spend ``n`` tokens whatever the bucket holds: taken past empty, so what is
+        taken next waits until the debt is refilled."""
+        self._fill(now_s)
+        self.tokens -= n
+
+    def full(self, now_s: float) -> bool:
+        self._fill(now_s)
+        return self.tokens >= self.capacity
+
+
+class UpstreamBudget(TokenBucket):
     """The bytes the serial line to the flight controller can take now: a token bucket
     filled at the line's rate (``baud / 10``, 8N1), holding at most ``window_s`` of it
     and at least one largest frame. A datagram that does not fit is dropped, so what
     goes up never outruns the line, and a write never waits in the kernel's full output
     buffer longer than ``window_s``: the loop that writes also reads the flight
-    controller (docs/mavlink.md, Ground stations)."""
+    controller (docs/mavlink.md, Ground stations). mav-ingest's own frames (its rate
+    requests, TIMESYNC) are ``spend``: they go whatever the bucket holds, and the
+    stations' datagrams wait until the line has carried them."""
 
     def __init__(self, baud: int, window_s: float) -> None:
-        self.bytes_per_s = baud / 10.0
-        self.capacity_bytes = max(float(MAX_FRAME_BYTES), self.bytes_per_s * window_s)
-        self.tokens_bytes = self.capacity_bytes
-        self._t_s: float | None = None
-
-    def _fill(self, now_s: float) -> None:
-        if self._t_s is not None:
-            filled = self.tokens_bytes + max(0.0, now_s - self._t_s) * self.bytes_per_s
-            self.tokens_bytes = min(self.capacity_bytes, filled)
-        self._t_s = now_s
-
-    def take(self, n_bytes: int, now_s: float) -> bool:
-        """Whether ``n_bytes`` may be written at ``now_s`` (monotonic), counting them."""
-        self._fill(now_s)
-        if n_bytes > self.tokens_bytes:
-            return False
-        self.tokens_bytes -= n_bytes
-        return True
-
-    def spend(self, n_bytes: int, now_s: float) -> None:
-        """Count ``n_bytes`` of mav-ingest's own that go whatever the bucket holds (its
-        rate requests, TIMESYNC): taken past empty, so the stations' datagrams wait
-        until the line has carried them."""
-        self._fill(now_s)
-        self.tokens_bytes -= n_bytes
+        bytes_per_s = baud / 10.0
+        super().__init__(bytes_per_s, max(float(MAX_FRAME_BYTES), bytes_per_s * window_s))
 
 
 # A udpin output sends to at most this many stations (QGroundControl, MAVProxy, a

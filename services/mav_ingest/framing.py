@@ -19,6 +19,10 @@ HEADER_V2 = 10  # STX, len, incompat, compat, seq, sysid, compid, msgid x3
 HEADER_V1 = 6  # STX, len, seq, sysid, compid, msgid
 SIGNED = 0x01  # incompat flag: a 13-byte signature follows the checksum
 SIGNATURE_LEN = 13
+# False starts looked past in one datagram from a ground station before the rest of it
+# is given up: a station's datagram has none (whole frames, back to back), and a
+# datagram made of them must not cost a check per byte.
+MAX_FALSE_STARTS = 8
 
 
 # Bit reversal of a byte: CRC-16/MCRF4XX is CRC-CCITT (polynomial 0x1021) with its
@@ -37,6 +41,13 @@ def x25(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
     return _rev16(binascii.crc_hqx(bytes(data).translate(_REV8), _rev16(crc)))
 
 
+def frame_msgid(frame: bytes, i: int = 0) -> int:
+    """The message id in the header of the frame at ``frame[i]`` (v2 or v1)."""
+    if frame[i] == STX_V1:
+        return frame[i + 5]
+    return frame[i + 7] | frame[i + 8] << 8 | frame[i + 9] << 16
+
+
 class FrameSync:
     """Feed bytes, get whole validated frames. ``crc_extra(msgid)`` gives the
     message's CRC_EXTRA, or None for an unknown message (treated as damage)."""
@@ -47,7 +58,7 @@ class FrameSync:
         self.frames = 0
         self.bad_bytes = 0  # skipped: noise, or frames that failed their check
 
-    def _check(self, buf: bytearray, i: int, n: int) -> tuple[str, int]:
+    def _check(self, buf: bytes | bytearray, i: int, n: int) -> tuple[str, int]:
         """("ok" | "bad" | "short", frame length) of the candidate frame at buf[i]."""
         stx = buf[i]
         if stx not in (STX_V2, STX_V1):
@@ -74,6 +85,38 @@ class FrameSync:
         end = i + header + length
         crc = x25(bytes((extra,)), x25(memoryview(buf)[i + 1 : end]))
         return ("ok" if crc == (buf[end] | buf[end + 1] << 8) else "bad"), total
+
+    def frame_at(self, data: bytes, i: int = 0) -> int | None:
+        """The message id of the whole validated frame that starts at ``data[i]``, if one
+        does."""
+        if self._check(data, i, len(data))[0] != "ok":
+            return None
+        return frame_msgid(data, i)
+
+    def datagram(self, data: bytes) -> tuple[list[bytes], int]:
+        """The whole validated frames of one datagram, and how many of its bytes are in
+        none (a frame cut short, noise, a message this dialect does not know). MAVLink
+        over UDP carries whole frames, one or more a datagram: nothing is kept for the
+        next one. After a false start the search resumes at the next start byte, at most
+        ``MAX_FALSE_STARTS`` times; the rest is then given up."""
+        frames: list[bytes] = []
+        n, i, false_starts, good = len(data), 0, 0, 0
+        while i < n:
+            if data[i] in (STX_V2, STX_V1):
+                status, total = self._check(data, i, n)
+                if status == "ok":
+                    frames.append(data[i : i + total])
+                    good += total
+                    i += total
+                    continue
+                false_starts += 1
+                if false_starts > MAX_FALSE_STARTS:
+                    break
+            starts = [j for j in (data.find(STX_V2, i + 1), data.find(STX_V1, i + 1)) if j >= 0]
+            i = min(starts) if starts else n
+        self.frames += len(frames)
+        self.bad_bytes += n - good
+        return frames, n - good
 
     def flush(self) -> bytes:
         """The bytes still waiting for the rest of a frame, given up (a datagram link's
@@ -125,30 +168,3 @@ class FrameSync:
         if skipped < i:
             yield bytes(buf[skipped:i]), False
         del buf[:i]
-
-
-def frame_spans(data: bytes) -> Iterator[tuple[int, int, int]]:
-    """``(msgid, start, end)`` of each frame in ``data`` laid end to end, as a ground
-    station sends them in a datagram, by their headers alone: no CRC is checked (the
-    decoder checks the frames taken). A byte that starts no frame is skipped to the
-    next start byte; a frame cut short ends the walk. The flight controller's parser
-    walks the same way: a frame hidden inside a false one's length is lost to it too."""
-    i, n = 0, len(data)
-    while i < n:
-        stx = data[i]
-        if stx == STX_V2 and n - i >= HEADER_V2:
-            total = HEADER_V2 + data[i + 1] + 2 + (SIGNATURE_LEN if data[i + 2] & SIGNED else 0)
-            msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
-        elif stx == STX_V1 and n - i >= HEADER_V1:
-            total = HEADER_V1 + data[i + 1] + 2
-            msgid = data[i + 5]
-        else:
-            starts = [j for j in (data.find(STX_V2, i + 1), data.find(STX_V1, i + 1)) if j >= 0]
-            if not starts:
-                return
-            i = min(starts)
-            continue
-        if i + total > n:
-            return
-        yield msgid, i, i + total
-        i += total

@@ -27,6 +27,7 @@ from services.mav_ingest.core import (
     ClockSync,
     IngestConfig,
     StateAssembler,
+    TokenBucket,
 )
 
 STREAM_IDS = {
@@ -48,6 +49,15 @@ MAV_AUTOPILOT_INVALID = 8
 # computer, a gimbal, a camera, ADS-B, a battery ... Whatever its autopilot field says,
 # none of them is the flight controller.
 NOT_VEHICLES = frozenset((6, 18, 26, 27, 30, 31, 32, 33, 34, 36, 37, 38, 39, 40, 41, 42, 44, 48))
+# REQUEST_DATA_STREAM's streams that hold one of our messages, as ArduPilot's stream
+# tables have them (GCS_Common.cpp, every vehicle): LOCAL_POSITION_NED in POSITION,
+# ATTITUDE in EXTRA1, both in ALL; HIGHRES_IMU and SCALED_IMU in none.
+MAV_DATA_STREAM_ALL, MAV_DATA_STREAM_POSITION, MAV_DATA_STREAM_EXTRA1 = 0, 6, 10
+STREAMS_HOLDING = {
+    MAV_DATA_STREAM_ALL: (MSG_LOCAL_POSITION_NED, MSG_ATTITUDE),
+    MAV_DATA_STREAM_POSITION: (MSG_LOCAL_POSITION_NED,),
+    MAV_DATA_STREAM_EXTRA1: (MSG_ATTITUDE,),
+}
 
 S = 1_000_000_000
 # A request not acknowledged ACCEPTED is sent again after this long.
@@ -63,10 +73,18 @@ SLOW_FRACTION = 0.5
 # slow line, a busy scheduler) gets one request per 30 s, not one per window.
 SLOW_RETRY_FIRST_S = 1.0
 SLOW_RETRY_MAX_S = 30.0
-# A station's command that slows a stream of ours is followed by our own request for
-# it, at most once per stream per 20 ms (one interval at 50 Hz): a flood of such
-# commands gets no flood of requests back.
-REASSERT_MIN_NS = 20_000_000
+# A station's commands that would slow a stream of ours go to the flight controller at
+# most 4 at once and then one a second, per station (a token bucket): a ground
+# station's connection sends two or three (QGroundControl's REQUEST_DATA_STREAM of
+# POSITION and EXTRA1, MAVProxy's of ALL); the rest are dropped. Each one that goes is
+# followed on the line at once by our own request, and can cost the stream at most the
+# one frame the flight controller is due to send between the two: a station's flood
+# costs ATTITUDE at most 5 frames in any second, 45 Hz of 50 (docs/mavlink.md).
+STATION_RATE_COMMANDS_BURST = 4
+STATION_RATE_COMMANDS_PER_S = 1.0
+# Stations whose buckets are kept before the full ones are forgotten (a full bucket is
+# one never used)
+STATION_BUCKETS_KEPT = 64
 TIMESYNC_KEPT = 8  # ts1 of the requests whose answers are still taken
 # Sources listed by id in the status; the rest are counted under "other".
 MAX_SOURCES_LISTED = 16
@@ -92,8 +110,41 @@ class TimesyncRequest:
 Request = SetInterval | TimesyncRequest
 
 
+@dataclass(frozen=True, slots=True)
+class Upstream:
+    """What to do with a frame a station sent up: ``forward`` it or not, and what to send
+    the flight controller right after it."""
+
+    forward: bool
+    requests: tuple[Request, ...] = ()
+
+
+FORWARD = Upstream(True)
+
+
 def _source(msg: Any) -> tuple[int, int]:
     return (msg.get_srcSystem(), msg.get_srcComponent())
+
+
+def _int32(value: float) -> int:
+    """A float parameter as the flight controller's ``(int32_t)`` cast takes it:
+    truncated toward zero, saturated (ARM's conversion), NaN as 0."""
+    if math.isnan(value):
+        return 0
+    return int(max(-(2**31), min(2**31 - 1, value)))
+
+
+def _interval_ms(interval_us: int) -> int | None:
+    """The interval ArduPilot keeps for a SET_MESSAGE_INTERVAL's ``interval_us``
+    (set_message_interval, GCS_Common.cpp): None for 0 (the message's default rate),
+    0 for -1 (off), 1 ms under 1000 us, at most 60 s, else whole milliseconds."""
+    if interval_us == 0:
+        return None
+    if interval_us == -1:
+        return 0
+    if interval_us < 1000:
+        return 1
+    return min(interval_us, 60_000_000) // 1000
 
 
 def _address_text(address: Any) -> str:
@@ -124,8 +175,7 @@ class LinkSupervisor:
         self.measured_hz: dict[int, float] = {}  # over each stream's last whole window
         self._slow_backoff: dict[int, Backoff] = {}
         self._slow_retry_ns: dict[int, int] = {}  # no request for slowness before this
-        self._reassert: set[int] = set()  # streams a station's command slowed
-        self._reasserted_ns: dict[int, int] = {}
+        self._station_buckets: dict[Any, TokenBucket] = {}  # station -> its rate commands
         self._timesync_sent: deque[int] = deque(maxlen=TIMESYNC_KEPT)
         self._next_timesync_ns = 0
         self.by_source: dict[str, int] = {}  # stream frames not the flight controller's
@@ -145,6 +195,7 @@ class LinkSupervisor:
             "rate_rerequests": 0,  # a stream under half its rate, asked for again
             "station_rate_changes": 0,  # a station's command that would slow our streams
             "rates_reasserted": 0,  # our requests that followed one
+            "rate_commands_dropped": 0,  # such commands over a station's limit: not sent
         }
 
     # --- what the shell reads ---------------------------------------------------------
@@ -192,29 +243,56 @@ class LinkSupervisor:
             return self._on_stream(msg, kind, t_steady_ns, t_wall_ns, address)
         return None
 
-    def on_upstream(self, msg: Any, now_ns: int) -> None:
-        """A decoded frame a ground station sent up, written to the flight controller.
-        One that would slow a stream of ours is followed by our own request for it,
-        at the next ``poll``: SET_MESSAGE_INTERVAL (by COMMAND_LONG or COMMAND_INT) of
-        one of them to a longer interval, 0 (the default rate) or -1 (off), and any
-        REQUEST_DATA_STREAM (ArduPilot resets every message of the stream to the
-        stream's rate; which messages a stream holds is the firmware's)."""
+    def on_upstream(self, msg: Any, station: Any, now_ns: int) -> Upstream:
+        """A decoded frame ``station`` (any key: its output and address) sent up for the
+        flight controller. One that would slow a stream of ours (``slowed_by``) goes
+        within the station's limit, each followed at once by our own request for what it
+        touched; over the limit it is dropped. Anything else goes as it came."""
         if self.target is None or not self._for_target(msg):
-            return  # nobody asked yet, or another system: our own requests come after
+            return FORWARD  # nobody asked yet, or another system: our own requests come after
+        slowed = self.slowed_by(msg)
+        if not slowed:
+            return FORWARD
+        self.stats["station_rate_changes"] += 1
+        if not self._station_bucket(station, now_ns).take(1, now_ns / S):
+            self.stats["rate_commands_dropped"] += 1
+            return Upstream(False)
+        requests = []
+        for msg_id in slowed:
+            requests.append(SetInterval(self.target, msg_id, self.config.interval_us))
+            self.acked.pop(msg_id, None)  # measured again from its ack
+            self._windows.pop(msg_id, None)
+            self.requested_at[msg_id] = now_ns
+        self.stats["rates_reasserted"] += len(requests)
+        return Upstream(True, tuple(requests))
+
+    def slowed_by(self, msg: Any) -> tuple[int, ...]:
+        """Our streams a station's frame would slow, as ArduPilot applies it: a
+        SET_MESSAGE_INTERVAL (COMMAND_LONG or COMMAND_INT) of one of them whose
+        ``(int32_t)param2`` is 0 (the default rate), -1 (off) or whole milliseconds longer
+        than ours (0.5 us is 0; 20999 us is our 20 ms); a REQUEST_DATA_STREAM of a stream
+        that holds one (``STREAMS_HOLDING``) that stops it or asks for a longer interval
+        than ours (``1000 / rate`` ms, the rate an int16)."""
         kind = msg.get_type()
+        ours_ms = self.config.interval_us // 1000
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             if msg.command != MAV_CMD_SET_MESSAGE_INTERVAL or not math.isfinite(msg.param1):
-                return
-            msg_id, interval_us = int(msg.param1), msg.param2
-            if msg_id not in self.streams() or 0 < interval_us <= self.config.interval_us:
-                return  # not ours, or as fast as ours: it slows nothing
-            slowed = {msg_id}
-        elif kind == "REQUEST_DATA_STREAM":
-            slowed = set(self.streams())
-        else:
-            return
-        self.stats["station_rate_changes"] += 1
-        self._reassert |= slowed
+                return ()
+            msg_id = int(msg.param1)  # ArduPilot's (uint32_t): 30.7 is 30
+            if msg_id not in self.streams():
+                return ()
+            interval_ms = _interval_ms(_int32(msg.param2))
+            return (msg_id,) if interval_ms is None or not 0 < interval_ms <= ours_ms else ()
+        if kind == "REQUEST_DATA_STREAM":
+            held = [m for m in STREAMS_HOLDING.get(msg.req_stream_id, ()) if m in self.streams()]
+            if not held or msg.start_stop not in (0, 1):
+                return ()  # ArduPilot ignores any other start_stop
+            rate = msg.req_message_rate
+            rate -= 65536 if rate >= 32768 else 0  # ArduPilot's int16_t freq
+            if msg.start_stop == 1 and rate > 0 and 0 < 1000 // rate <= ours_ms:
+                return ()  # as fast as ours or faster (over 1000 Hz is 0 ms: off)
+            return tuple(held)
+        return ()
 
     def poll(self, now_ns: int) -> list[Request]:
         """What to send the flight controller now."""
@@ -233,7 +311,6 @@ class LinkSupervisor:
             self.last_stream_ns = now_ns
         self._check_imu_fallback(now_ns)
         self._check_rates(now_ns)
-        self._reassert_due(now_ns)
         out: list[Request] = self._rate_requests(now_ns)
         if now_ns >= self._next_timesync_ns:
             # ts1 comes back as sent: a steady time, so a round trip spanning a
@@ -263,7 +340,17 @@ class LinkSupervisor:
         self.measured_hz.clear()
         self._slow_backoff.clear()
         self._slow_retry_ns.clear()
-        self._reassert.clear()  # all asked for again anyway
+
+    def _station_bucket(self, station: Any, now_ns: int) -> TokenBucket:
+        buckets = self._station_buckets
+        if station not in buckets and len(buckets) >= STATION_BUCKETS_KEPT:
+            for key in [k for k, b in buckets.items() if b.full(now_ns / S)]:
+                del buckets[key]  # as good as new: forgetting it changes nothing
+        bucket = buckets.get(station)
+        if bucket is None:
+            bucket = TokenBucket(STATION_RATE_COMMANDS_PER_S, STATION_RATE_COMMANDS_BURST)
+            buckets[station] = bucket
+        return bucket
 
     def is_flight_controller(self, msg: Any) -> bool:
         """Whether a HEARTBEAT may name the flight controller (docs/mavlink.md, Which
@@ -423,19 +510,6 @@ class LinkSupervisor:
                 f"{STREAM_NAMES[msg_id]} at {measured:.1f} Hz of the {rate_hz:g} asked: "
                 f"asking again (if still slow, again in {wait_s:g} s)",
             )
-
-    def _reassert_due(self, now_ns: int) -> None:
-        for msg_id in sorted(self._reassert):
-            if msg_id not in self.streams():  # the IMU fell back meanwhile
-                self._reassert.discard(msg_id)
-                continue
-            if now_ns - self._reasserted_ns.get(msg_id, -REASSERT_MIN_NS) < REASSERT_MIN_NS:
-                continue  # the next poll 20 ms after the last one sends it
-            self._reassert.discard(msg_id)
-            self._reasserted_ns[msg_id] = now_ns
-            self.acked.pop(msg_id, None)
-            self.requested_at.pop(msg_id, None)
-            self.stats["rates_reasserted"] += 1
 
     def _rate_requests(self, now_ns: int) -> list[Request]:
         assert self.target is not None

@@ -17,10 +17,12 @@ from typing import Any
 
 from liveris.errors import UsageError
 from services.mav_ingest.core import MAX_UPSTREAM_DATAGRAM_BYTES, Output, Stations
+from services.mav_ingest.framing import FrameSync
 
-# Datagrams taken from one station per wake-up, so that a flood from a ground station
-# cannot keep the loop from the flight controller's next frames.
+# Datagrams (and bytes) taken from the stations per wake-up, so that a flood from a
+# ground station cannot keep the loop from the flight controller's next frames.
 MAX_UPSTREAM_PER_WAKE = 64
+MAX_UPSTREAM_BYTES_PER_WAKE = 16384
 MAX_DATAGRAM = 65535
 
 
@@ -56,6 +58,8 @@ class GroundLink:
         # without a place while the stations that have one still talk (udpin)
         self.foreign = 0
         self.oversize = 0  # over MAX_UPSTREAM_DATAGRAM_BYTES: no station's frames
+        # bytes of the stations' datagrams in no whole, CRC-valid frame: not sent up
+        self.upstream_bad_bytes = 0
         self.last_error: str | None = None
 
     def fileno(self) -> int:
@@ -88,9 +92,12 @@ class GroundLink:
                     self.errors += 1
                     self.last_error = exc.strerror or str(exc)
 
-    def receive(self) -> list[bytes]:
-        """What the station sent since the last call (a bounded number)."""
-        out = []
+    def receive(self, sync: FrameSync) -> list[tuple[Any, list[bytes]]]:
+        """What the stations sent since the last call (a bounded amount): per datagram,
+        its sender and its whole, CRC-valid frames (``sync.datagram``), the only bytes
+        that go up (docs/mavlink.md, Ground stations)."""
+        out: list[tuple[Any, list[bytes]]] = []
+        taken_bytes = 0
         for _ in range(MAX_UPSTREAM_PER_WAKE):
             try:
                 data, source = self.sock.recvfrom(MAX_DATAGRAM)
@@ -112,8 +119,15 @@ class GroundLink:
             if len(data) > MAX_UPSTREAM_DATAGRAM_BYTES:
                 self.oversize += 1
                 continue
+            frames, bad_bytes = sync.datagram(data)
+            self.upstream_bad_bytes += bad_bytes
+            if not frames:
+                continue
             self.received += 1
-            out.append(data)
+            out.append((source, frames))
+            taken_bytes += len(data)
+            if taken_bytes >= MAX_UPSTREAM_BYTES_PER_WAKE:
+                break
         return out
 
     def discard(self) -> int:
@@ -143,6 +157,7 @@ class GroundLink:
             "foreign": self.foreign,
             "oversize": self.oversize,
             "upstream_dropped": self.upstream_dropped,
+            "upstream_bad_bytes": self.upstream_bad_bytes,
             "last_error": self.last_error,
         }
 

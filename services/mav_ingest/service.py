@@ -35,7 +35,7 @@ from services.mav_ingest.core import (
     UpstreamBudget,
     parse_device,
 )
-from services.mav_ingest.framing import FrameSync, frame_spans
+from services.mav_ingest.framing import FrameSync, frame_msgid
 from services.mav_ingest.link import UPSTREAM_WATCHED, LinkSupervisor, Request, SetInterval
 from services.mav_ingest.outputs import GroundLink, open_links
 
@@ -133,6 +133,7 @@ class MavIngestService(Service):
         self.budget: UpstreamBudget | None = None  # a serial line's; a network takes all
         self._first_link = 0  # whose datagrams go up first this wake: each in turn
         self.sync = FrameSync(_crc_extra)
+        self.up_sync = FrameSync(_crc_extra)  # the stations' datagrams, each on its own
         self.on_state = on_state
         self.shell_stats = {
             "reopened": 0,
@@ -140,6 +141,7 @@ class MavIngestService(Service):
             # what ground stations sent while the link was down: never sent late
             "upstream_discarded": 0,
             "open_failed": 0,  # attempts to open the device, each one log line
+            "upstream_undecodable": 0,  # a station's watched frame pymavlink could not read
         }
 
     def declare(self) -> None:
@@ -242,11 +244,13 @@ class MavIngestService(Service):
         """The wait between attempts (a test's own clock replaces it)."""
         self.stop.wait(seconds)
 
-    def _send(self, conn: Any, requests: Iterable[Request]) -> None:
-        """What the link's core asks for, to the flight controller; on a serial line
-        counted in what the line carries, before the stations' datagrams. ``conn`` is
-        the step's own: close() may clear ``self.conn`` meanwhile."""
+    def _send(self, conn: Any, requests: Iterable[Request], after: bytes = b"") -> None:
+        """What the link's core asks for, to the flight controller, in one write behind
+        ``after`` (a station's frames it follows); on a serial line counted in what the
+        line carries, before the stations' datagrams. ``conn`` is the step's own:
+        close() may clear ``self.conn`` meanwhile."""
         mav = conn.mav
+        out = bytearray(after)
         for request in requests:
             if isinstance(request, SetInterval):
                 # param3 must be 0 (docs/mavlink.md, Stream set-up); ArduPilot answers
@@ -265,9 +269,13 @@ class MavIngestService(Service):
                 )
             else:
                 msg = mav.timesync_encode(0, request.ts1_ns)
-            mav.send(msg)
+            frame = msg.pack(mav)  # what mav.send does, but for the write
+            mav.seq = (mav.seq + 1) % 256
+            out += frame
             if self.budget is not None:
-                self.budget.spend(len(msg.get_msgbuf()), time.monotonic())
+                self.budget.spend(len(frame), time.monotonic())
+        if out:
+            conn.write(bytes(out))
         for level, text in self.link.take_notes():
             if level == "error":
                 self.error(text)
@@ -303,7 +311,7 @@ class MavIngestService(Service):
                 link.send(chunk for chunk, _ in segments)
         self._aim(conn)
         self._forward_up(conn, ready)
-        # last, after what the stations sent: a request it calls for follows it at once
+        # last, after what the stations sent (what they call for went at once)
         requests = self.link.poll(time.monotonic_ns())
         self._aim(conn)  # a lost link forgets the address
         self._send(conn, requests)
@@ -318,27 +326,40 @@ class MavIngestService(Service):
         (a flooding station first in the list would otherwise leave none for the next)."""
         n = len(self.links)
         self._first_link = (self._first_link + 1) % n if n else 0
-        for link in self.links[self._first_link :] + self.links[: self._first_link]:
+        for k in [*range(self._first_link, n), *range(self._first_link)]:
+            link = self.links[k]
             if link not in ready:
                 continue
-            for datagram in link.receive():
-                if self.budget is None or self.budget.take(len(datagram), time.monotonic()):
-                    conn.write(datagram)
-                    self._watch_upstream(conn, datagram)
+            for source, frames in link.receive(self.up_sync):
+                size = sum(map(len, frames))
+                if self.budget is None or self.budget.take(size, time.monotonic()):
+                    self._up(conn, (k, source), frames)
                 else:
                     link.upstream_dropped += 1
 
-    def _watch_upstream(self, conn: Any, datagram: bytes) -> None:
-        """Tell the core of a station's command that could change our streams' rates
-        (docs/mavlink.md, Ground stations); the rest is not decoded."""
-        for msg_id, start, end in frame_spans(datagram):
-            if msg_id not in UPSTREAM_WATCHED:
-                continue
-            try:
-                msg = conn.mav.decode(bytearray(datagram[start:end]))
-            except Exception:  # a bad CRC: the flight controller drops it as well
-                continue
-            self.link.on_upstream(msg, time.monotonic_ns())
+    def _up(self, conn: Any, station: Any, frames: list[bytes]) -> None:
+        """One datagram's whole frames to the flight controller, as the watcher saw them
+        (docs/mavlink.md, What a station may send up): a frame that would slow one of our
+        streams goes within its station's limit and is followed at once, before the
+        next frame, by our own request; over the limit it is dropped."""
+        out = bytearray()
+        for frame in frames:
+            if frame_msgid(frame) in UPSTREAM_WATCHED:
+                try:
+                    msg = conn.mav.decode(bytearray(frame))
+                except Exception:  # its CRC checked: a payload pymavlink cannot read
+                    self.shell_stats["upstream_undecodable"] += 1
+                    continue  # dropped: what the watcher cannot read does not go
+                verdict = self.link.on_upstream(msg, station, time.monotonic_ns())
+                if not verdict.forward:
+                    continue
+                if verdict.requests:  # the station's frames and ours in one write
+                    self._send(conn, verdict.requests, after=bytes(out + frame))
+                    out.clear()
+                    continue
+            out += frame
+        if out:
+            conn.write(bytes(out))
 
     def _receive(self, conn: Any) -> tuple[list[tuple[bytes, bool]], Any]:
         """The bytes read from the link, through the resynchronising framer, and on a UDP

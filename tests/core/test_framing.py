@@ -96,11 +96,11 @@ def test_segments_join_into_the_stream_as_it_came() -> None:
     assert fs.buf == b""
 
 
-def test_frame_spans_walks_a_stations_datagram_by_its_headers() -> None:
-    """The frames of one datagram, v2, signed and v1, with a byte of noise before and
-    a frame cut short after: each one's message id and place, by hand."""
-    from services.mav_ingest.framing import frame_spans
-
+def test_a_datagram_gives_its_whole_valid_frames_only() -> None:
+    """What goes up from a station: the frames of one datagram, v2, signed and v1, with
+    a byte of noise before, a frame with a bad CRC between and a frame cut short after
+    (the start of a 255-byte one: FD FF): the three good frames, and the other
+    1 + 44 + 20 + 2 bytes counted. Nothing waits for the next datagram."""
     v2 = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     command = v2.command_long_encode(1, 1, 511, 0, 30, 1e6, 0, 0, 0, 0, 0).pack(v2)
     signer = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
@@ -111,5 +111,26 @@ def test_frame_spans_walks_a_stations_datagram_by_its_headers() -> None:
     v1.WIRE_PROTOCOL_VERSION = "1.0"
     heartbeat = v1.heartbeat_encode(6, 8, 0, 0, 4, 3).pack(v1, force_mavlink1=True)
     assert (len(command), len(signed), len(heartbeat)) == (44, 18 + 13, 17)
-    data = b"\x00" + command + signed + heartbeat + command[:20]
-    assert list(frame_spans(data)) == [(76, 1, 45), (66, 45, 76), (0, 76, 93)]
+    damaged = command[:-1] + bytes([command[-1] ^ 1])
+    data = b"\x00" + command + damaged + signed + heartbeat + command[:20] + b"\xfd\xff"
+    fs = FrameSync(extra)
+    assert fs.datagram(data) == ([command, signed, heartbeat], 1 + 44 + 20 + 2)
+    assert fs.datagram(command[20:]) == ([], 24)  # the rest of the cut one: no frame
+    assert fs.buf == b"" and fs.bad_bytes == 67 + 24
+    assert fs.frame_at(heartbeat) == 0 and fs.frame_at(damaged) is None
+    assert fs.frame_at(b"\x00" + command, 1) == 76
+
+
+def test_false_starts_in_a_datagram_are_bounded() -> None:
+    """A datagram of start bytes each announcing a known message (ATTITUDE, 28 bytes)
+    with a bad CRC: after MAX_FALSE_STARTS the rest is given up, and a good frame
+    behind them is not looked for (a station's datagram has no false start)."""
+    from services.mav_ingest.framing import MAX_FALSE_STARTS
+
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    good = mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav)
+    false = bytes([0xFD, 28, 0, 0, 0, 1, 1, 30, 0, 0]) + bytes(30)  # 40 bytes, bad CRC
+    fs = FrameSync(extra)
+    assert fs.datagram(false * MAX_FALSE_STARTS + good) == ([good], 40 * MAX_FALSE_STARTS)
+    many = false * (MAX_FALSE_STARTS + 1) + good
+    assert fs.datagram(many) == ([], len(many))

@@ -5,7 +5,13 @@ expectation is docs/mavlink.md's rule worked by hand; no time passes."""
 from __future__ import annotations
 
 from services.mav_ingest.core import IngestConfig
-from services.mav_ingest.link import LinkSupervisor, SetInterval, TimesyncRequest
+from services.mav_ingest.link import (
+    FORWARD,
+    LinkSupervisor,
+    SetInterval,
+    TimesyncRequest,
+    Upstream,
+)
 from tests.support.mav import (
     FC,
     GIMBAL_IDS,
@@ -268,19 +274,22 @@ def accepted(config: IngestConfig | None = None) -> LinkSupervisor:
 
 def test_a_stations_interval_command_that_slows_a_stream_is_followed_by_ours() -> None:
     """ATTITUDE every 1 s (the hostile 44-byte datagram), by COMMAND_LONG or
-    COMMAND_INT, to the flight controller or to all: our 50 Hz request at the next
-    poll. Faster or as fast as ours, another message, another system: nothing."""
+    COMMAND_INT, to the flight controller or to all: forwarded, and our 50 Hz request
+    right after it. Faster or as fast as ours, another message, another system, an arm:
+    forwarded, nothing after."""
     for hostile in (
         command(511, ATT, 1e6),
         command(511, ATT, 1e6, kind="COMMAND_INT"),
         command(511, ATT, 0.0, to=(0, 0)),  # the default rate
         command(511, ATT, -1.0),  # off
         command(511, HR, 1e6, to=(1, 0)),
+        command(511, 30.7, -1.0),  # ArduPilot's (uint32_t)30.7 is 30
     ):
         link = accepted()
-        link.on_upstream(hostile, 10 * MS)
-        assert link.poll(10 * MS) == [SetInterval(FC, int(hostile.param1), 20000)], hostile
+        got = link.on_upstream(hostile, "A", 10 * MS)
+        assert got == Upstream(True, (SetInterval(FC, int(hostile.param1), 20000),)), hostile
         assert link.stats["station_rate_changes"] == link.stats["rates_reasserted"] == 1
+        assert intervals(link.poll(10 * MS)) == []  # sent already: not twice
     for harmless in (
         command(511, ATT, 20000.0),  # as fast as ours
         command(511, ATT, 5000.0),  # faster
@@ -290,38 +299,105 @@ def test_a_stations_interval_command_that_slows_a_stream_is_followed_by_ours() -
         command(400, 1.0),  # an arm
     ):
         link = accepted()
-        link.on_upstream(harmless, 10 * MS)
-        assert intervals(link.poll(10 * MS)) == [], harmless
+        assert link.on_upstream(harmless, "A", 10 * MS) == FORWARD, harmless
+        assert intervals(link.poll(10 * MS)) == []
         assert link.stats["station_rate_changes"] == 0
 
 
-def test_any_request_data_stream_is_followed_by_our_three_requests() -> None:
+def test_what_an_interval_is_to_the_flight_controller() -> None:
+    """param2 as ArduPilot takes it: (int32_t), truncated toward zero and saturated;
+    then 0 is the default rate, -1 off, under 1000 us 1 ms, else whole ms (ours: 20).
+    Each row worked by hand."""
+    slows = {
+        0.5: True,  # (int32_t)0.5 = 0: the default rate
+        0.999: True,
+        1e-30: True,
+        -0.5: True,  # 0
+        -1.0: True,  # off
+        -1.5: True,  # -1: off
+        float("nan"): True,  # 0
+        float("inf"): True,  # 2147483647 us: 60 s
+        3e9: True,  # saturated: 60 s
+        21000.0: True,  # 21 ms
+        36000.0: True,
+        -2.0: False,  # under 1000: 1 ms
+        float("-inf"): False,  # -2147483648: 1 ms
+        999.9: False,  # 999: 1 ms
+        1000.0: False,  # 1 ms
+        20999.0: False,  # 20 ms, ours
+        20000.0: False,
+    }
+    for param2, expected in slows.items():
+        for kind in ("COMMAND_LONG", "COMMAND_INT"):
+            link = accepted()
+            got = link.slowed_by(command(511, ATT, param2, kind=kind))
+            assert got == ((ATT,) if expected else ()), (param2, kind)
+
+
+def rds(stream: int, rate: int, start_stop: int = 1) -> Mav:
+    return Mav(
+        "REQUEST_DATA_STREAM",
+        (255, 230),
+        target_system=1,
+        target_component=1,
+        req_stream_id=stream,
+        req_message_rate=rate,
+        start_stop=start_stop,
+    )
+
+
+def test_a_request_data_stream_slows_what_its_stream_holds() -> None:
+    """ArduPilot's streams: LOCAL_POSITION_NED in POSITION (6), ATTITUDE in EXTRA1 (10),
+    both in ALL (0); the rate a uint16 read as int16, 1000 / rate ms."""
+    cases = {
+        (0, 4, 1): (POS, ATT),  # 250 ms
+        (6, 10, 0): (POS,),  # stopped
+        (10, 47, 1): (ATT,),  # 1000 // 47 = 21 ms
+        (10, 2000, 1): (ATT,),  # 1000 // 2000 = 0 ms: off
+        (10, 65535, 1): (ATT,),  # -1 Hz
+        (10, 50, 1): (),  # 20 ms
+        (10, 48, 1): (),  # 1000 // 48 = 20 ms
+        (10, 4, 2): (),  # start_stop 2: ignored by ArduPilot
+        (2, 0, 0): (),  # EXTENDED_STATUS: none of ours
+        (1, 0, 0): (),  # RAW_SENSORS: RAW_IMU, SCALED_IMU2/3, not SCALED_IMU
+    }
+    for (stream, rate, start_stop), expected in cases.items():
+        link = accepted()
+        assert link.slowed_by(rds(stream, rate, start_stop)) == expected, (stream, rate)
     link = accepted()
-    rds = Mav("REQUEST_DATA_STREAM", (255, 230), target_system=1, target_component=1)
-    link.on_upstream(rds, 10 * MS)
-    assert intervals(link.poll(10 * MS)) == [POS, ATT, HR]
+    got = link.on_upstream(rds(0, 4), "A", 10 * MS)
+    assert got == Upstream(True, (SetInterval(FC, POS, 20000), SetInterval(FC, ATT, 20000)))
 
 
 def test_before_the_flight_controller_is_known_a_station_changes_nothing() -> None:
     link = LinkSupervisor(IngestConfig())
-    link.on_upstream(command(511, ATT, 1e6), 0)
+    assert link.on_upstream(command(511, ATT, 1e6), "A", 0) == FORWARD
     link.on_message(heartbeat(), MS, MS)
     assert intervals(link.poll(MS)) == [POS, ATT, HR]  # the first requests, once each
     assert link.stats["station_rate_changes"] == 0
 
 
-def test_a_flood_of_interval_commands_gets_one_request_per_20_ms() -> None:
-    """A hostile command every millisecond for 100 ms, polled every millisecond: our
-    request at 0, 20, 40, 60 and 80 ms, each after the commands before it."""
+def test_a_flood_of_interval_commands_is_held_to_four_and_one_a_second() -> None:
+    """A station's -1 every 7 ms for 3.5 s. Its bucket: 4, refilled at 1 a second. By
+    hand: 0, 7, 14, 21 ms leave 3, 2.007, 1.014, 0.021 tokens; then a token at 1000 ms,
+    taken by the command at 1001 ms (1.001), the next at 2002 and 3003. Each one sent is
+    followed by our request: at most 5 in any second. Another station's command is not
+    held back by the flood."""
     link = accepted()
     sent = []
-    for t in range(100):
-        link.on_upstream(command(511, ATT, 1e6), t * MS)
-        sent += [t for r in link.poll(t * MS) if isinstance(r, SetInterval)]
+    for t in range(0, 3500, 7):
+        got = link.on_upstream(command(511, ATT, -1.0), "A", t * MS)
+        if got.forward:
+            assert got.requests == (SetInterval(FC, ATT, 20000),)
+            sent.append(t)
+        else:
+            assert got.requests == ()
         link.on_message(ack(), t * MS, t * MS)
-    assert sent == [0, 20, 40, 60, 80]
-    assert link.stats["station_rate_changes"] == 100
-    assert link.stats["rates_reasserted"] == 5
+    assert sent == [0, 7, 14, 21, 1001, 2002, 3003]
+    assert link.stats["station_rate_changes"] == 500
+    assert link.stats["rate_commands_dropped"] == 493
+    assert link.stats["rates_reasserted"] == 7
+    assert link.on_upstream(command(511, ATT, -1.0), "B", 3500 * MS).forward
 
 
 def test_a_udpin_outputs_places_are_the_talking_stations() -> None:

@@ -629,13 +629,17 @@ def test_mav_ingests_own_requests_go_first_and_the_stations_wait_for_them() -> N
 
 
 def test_a_flooding_station_gets_only_what_the_line_carries(bus: Bus) -> None:
-    """A station floods its udpout with 200-byte datagrams (and a few of 3000 bytes, no
-    station's) into a 57600-baud line: uav/state goes on, every state in order; what
-    reaches the flight controller is at most 5760 bytes a second plus the 288 of a full
-    bucket; the rest is counted; a command sent after the flood still gets through."""
+    """A station floods its udpout with 192-byte datagrams of six whole frames (and a
+    few of 3000 bytes, no station's) into a 57600-baud line: uav/state goes on, every
+    state in order; what reaches the flight controller is at most 5760 bytes a second
+    plus the 288 of a full bucket; the rest is counted; a command sent after the flood
+    still gets through."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-    junk, big = bytes([0x55]) * 200, bytes([0x66]) * 3000
+    flooder = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+    read = flooder.param_request_read_encode(1, 1, b"ABCDEFGHIJKLMNOP", -1)
+    junk, big = read.pack(flooder) * 6, bytes([0x66]) * 3000
+    assert len(junk) == 192
     gcs = _GroundStation()
     tap = _Tap()
     states = bus.collect("uav/state")
@@ -665,7 +669,7 @@ def test_a_flooding_station_gets_only_what_the_line_carries(bus: Bus) -> None:
     link = svc.links[0]
     n_up = tap.read_bytes.count(junk)
     assert big not in tap.read_bytes and link.oversize == 3
-    assert n_up * 200 <= 5760 * elapsed_s + 288
+    assert n_up * len(junk) <= 5760 * elapsed_s + 288
     assert link.upstream_dropped > 100 * n_up  # thousands sent, a few dozen a second through
     # written = taken - dropped; the fake may not have read the last of them
     assert n_up + tap.read_bytes.count(arm) <= link.received - link.upstream_dropped
@@ -1069,6 +1073,128 @@ def test_a_udpin_device_writes_to_the_flight_controller_alone(bus: Bus) -> None:
     assert stranger.got == []
     assert svc.stats["reopened"] == 1 and len(svc.conn.clients if svc.conn else ()) == 0
     assert status["flight_controller_address"].startswith("127.0.0.1:")
+
+
+def _upstream_frames(read: bytes) -> list:
+    """What the flight controller read, decoded frame by frame (it must be frames only)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    msgs = parser.parse_buffer(read) or []
+    assert b"".join(m.get_msgbuf() for m in msgs) == read
+    return msgs
+
+
+def _is_interval(m, interval_us: float, source: tuple[int, int]) -> bool:
+    return (
+        m.get_type() == "COMMAND_LONG"
+        and m.command == 511
+        and m.param1 == 30
+        and m.param2 == interval_us
+        and (m.get_srcSystem(), m.get_srcComponent()) == source
+    )
+
+
+def test_only_whole_valid_frames_go_up_so_none_can_eat_our_request(bus: Bus) -> None:
+    """Serial line, --out udpout. A station's ATTITUDE-off datagram ending in FD FF (the
+    header of a 255-byte frame), then 50 datagrams of FD FF: the flight controller's
+    parser was left inside a frame and took mav-ingest's request after it for payload
+    (ATTITUDE off for good). A SET_MESSAGE_INTERVAL (36000 us) split over two datagrams
+    reached the flight controller whole on the line, while the watcher, reading each
+    datagram alone, saw none (ATTITUDE at 27.8 Hz for good). Now only whole, CRC-valid
+    frames go up: our request is the next frame after the station's, the split command
+    never arrives, and the bytes of no frame are counted (2 + 50 x 2 + 44, by hand)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    gcs = _GroundStation()
+    tap = _Tap()
+    station = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+    off = station.command_long_encode(1, 1, 511, 0, 30, -1, 0, 0, 0, 0, 0).pack(station)
+    slow = station.command_long_encode(1, 1, 511, 0, 30, 36000, 0, 0, 0, 0, 0).pack(station)
+    arm = station.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(station)
+    with FakeFlightController(script, transport=tap) as fc:
+        config = IngestConfig(device=fc.device, out=(f"udpout:127.0.0.1:{gcs.port}",))
+        svc = MavIngestService(config, bus.options)
+        with running(svc):
+            assert until(lambda: fc.intervals_us.get(30) == 20000 and gcs.source, 5.0)
+            assert gcs.source is not None
+            gcs.sock.sendto(off + b"\xfd\xff", gcs.source)
+            for _ in range(50):
+                gcs.sock.sendto(b"\xfd\xff", gcs.source)
+            gcs.sock.sendto(slow[:12], gcs.source)
+            gcs.sock.sendto(slow[12:], gcs.source)
+            gcs.sock.sendto(arm, gcs.source)  # one socket, in order: after all of them
+            assert until(lambda: (400, 1.0, 0.0, 0.0) in fc.commands, 5.0)
+            assert fc.intervals_us.get(30) == 20000
+            bad = svc.status()["outputs"][0]["upstream_bad_bytes"]
+    gcs.close()
+    msgs = _upstream_frames(bytes(tap.read_bytes))
+    k = next(i for i, m in enumerate(msgs) if _is_interval(m, -1, (250, 191)))
+    assert _is_interval(msgs[k + 1], 20000, (255, 190))  # ours, at once
+    assert not any(_is_interval(m, 36000, (250, 191)) for m in msgs)
+    assert bad == 2 + 50 * 2 + 44
+
+
+def test_a_stations_flood_of_interval_commands_leaves_attitude_45_hz(bus: Bus) -> None:
+    """--out udpin: a station sends ATTITUDE off (-1) and every 0.5 us (ArduPilot's
+    (int32_t) makes it 0, the default rate; the watcher took it for "faster than
+    ours") in turn, a thousand a second for two seconds. Our request at most once per
+    20 ms let the -1 between win: 22 ATTITUDE frames in 5 s. Now at most 4, then one
+    a second, of such commands go (4 + 3 over the flood's 2-3 s), each followed by our
+    request as the next frame on the line, and ATTITUDE keeps 45 frames or more in
+    every second (the fake's own log of what it wrote)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    port = _udp_port()
+    tap = _Tap()
+    mav = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+    hostile = [
+        mav.command_long_encode(1, 1, 511, 0, 30, interval, 0, 0, 0, 0, 0).pack(mav)
+        for interval in (-1, 0.5)
+    ]
+    heartbeat = mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav)
+    with FakeFlightController(script, transport=tap) as fc:
+        config = IngestConfig(device=fc.device, out=(f"udpin:127.0.0.1:{port}",))
+        svc = MavIngestService(config, bus.options)
+        with running(svc):
+            station = _Sender(("127.0.0.1", port), 1.0, lambda: heartbeat)
+            stop, count = threading.Event(), [0]
+
+            def flood() -> None:  # from the station's own socket: it has a place
+                next_s = time.monotonic()
+                while not stop.is_set() and count[0] < 2000:
+                    station.send(hostile[count[0] % 2])
+                    count[0] += 1
+                    next_s += 0.001
+                    stop.wait(max(0.0, next_s - time.monotonic()))
+
+            thread = threading.Thread(target=flood, daemon=True)
+            try:
+                assert until(lambda: fc.intervals_us.get(30) == 20000 and station.got, 5.0)
+                fc.write_log = []
+                t0 = time.monotonic()
+                thread.start()
+                assert until(lambda: count[0] >= 2000, 10.0)
+                elapsed_s = time.monotonic() - t0
+                log = list(fc.write_log)
+            finally:
+                stop.set()
+                if thread.is_alive():
+                    thread.join(2)
+                station.close()
+        stats = svc.link.stats
+    att = [t for msg_id, _, t in log if msg_id == 30]
+    end = att[-1]
+    windows = [sum(1 for u in att if t <= u < t + 1e9) for t in att if t + 1e9 <= end]
+    assert min(windows) >= 45, min(windows)
+    msgs = _upstream_frames(bytes(tap.read_bytes))
+    theirs = [
+        i for i, m in enumerate(msgs) if m.get_type() == "COMMAND_LONG" and m.get_srcSystem() == 250
+    ]
+    assert 4 <= len(theirs) <= 4 + math.ceil(elapsed_s)
+    assert all(_is_interval(msgs[i + 1], 20000, (255, 190)) for i in theirs)
+    assert stats["station_rate_changes"] >= 1000  # most seen; of those, the rest dropped
 
 
 def test_the_fake_reads_an_interval_as_ardupilots_c_casts_do() -> None:
