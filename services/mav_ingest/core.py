@@ -9,6 +9,7 @@ SCALED_IMU's mG and mrad/s become m/s^2 and rad/s.
 from __future__ import annotations
 
 import difflib
+import ipaddress
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -152,26 +153,44 @@ STATION_QUIET_S = 5.0
 
 
 class Stations:
-    """Who a ``udpin`` output sends to (docs/mavlink.md, Ground stations): every station
-    that sent to it, up to ``max_stations``, in the order they came. A new sender takes
-    a free place, or the place of the one silent longest if that one has been silent
-    for ``quiet_s``; otherwise it is refused (neither sent to, nor heard). So a stranger
-    sending at 50 Hz never takes the downlink from a station that is still talking."""
+    """Who a ``udpin`` output sends to (docs/mavlink.md, Ground stations): the stations
+    that sent it a HEARTBEAT, up to ``max_stations``, in the order they came. A new
+    sender takes a free place, or the place of the one silent longest if that one has
+    been silent for ``quiet_s``, and only with a datagram that begins with a whole,
+    CRC-valid HEARTBEAT frame: a datagram of anything else (a spoofed source's junk)
+    neither takes a place nor has telemetry sent back to it. A station keeps its place
+    with any valid frame; its silence does not count while the socket overflows (the
+    kernel may have dropped what it sent). So a stranger sending at 50 Hz never takes
+    the downlink from a station that is still talking, a flood that is no MAVLink takes
+    no place, and one that is takes none that a talking station holds."""
 
     def __init__(self, max_stations: int = MAX_STATIONS, quiet_s: float = STATION_QUIET_S) -> None:
         self.max_stations = max_stations
         self.quiet_ns = round(quiet_s * 1e9)
         self.addresses: list[Any] = []
         self._heard_ns: dict[Any, int] = {}
+        self._overflow_ns: int | None = None  # the last time the kernel dropped some
 
-    def heard(self, address: Any, now_ns: int) -> bool:
-        """A datagram from ``address`` at ``now_ns`` (steady); whether it has a place."""
+    def overflowed(self, now_ns: int) -> None:
+        """The socket's receive buffer overflowed by ``now_ns``: any station may have
+        sent what was dropped."""
+        self._overflow_ns = now_ns
+
+    def has(self, address: Any) -> bool:
+        return address in self._heard_ns
+
+    def heard(self, address: Any, now_ns: int, heartbeat: bool) -> bool:
+        """Valid frames from ``address`` at ``now_ns`` (steady), the first of them a
+        HEARTBEAT if ``heartbeat``; whether it has a place."""
         if address in self._heard_ns:
             self._heard_ns[address] = now_ns
             return True
+        if not heartbeat:
+            return False
         if len(self.addresses) >= self.max_stations:
             quietest = min(self.addresses, key=self._heard_ns.__getitem__)
-            if now_ns - self._heard_ns[quietest] < self.quiet_ns:
+            silent_since = max(self._heard_ns[quietest], self._overflow_ns or 0)
+            if now_ns - silent_since < self.quiet_ns:
                 return False
             self.addresses.remove(quietest)
             del self._heard_ns[quietest]
@@ -231,6 +250,12 @@ class IngestConfig:
         "udpout:HOST:PORT or udpin:HOST:PORT (repeatable)",
         metavar="udpout:HOST:PORT",
     )
+    out_allow: tuple[str, ...] = setting(
+        (),
+        help="udpin outputs: the only addresses or networks (CIDR) whose stations are heard "
+        "and sent to (repeatable); any by default",
+        metavar="NETWORK",
+    )
     fc_component: int = setting(
         1, help="the flight controller's MAVLink component id (MAV_COMP_ID_AUTOPILOT1)"
     )
@@ -262,6 +287,14 @@ class IngestConfig:
             if output in seen:  # twice the traffic to one station, or a port bound twice
                 raise ValueError(f"out: {output} given twice")
             seen.add(output)
+        for text in self.out_allow:
+            try:
+                ipaddress.ip_network(text, strict=False)
+            except ValueError:
+                raise ValueError(
+                    "out_allow: an address or network (10.0.0.5, 192.168.1.0/24), "
+                    f"got {text[:60]!r}"
+                ) from None
         if not 1 <= self.fc_component <= 255:  # 0 is every component: not one node
             raise ValueError(f"fc_component: must be in 1..255, got {self.fc_component}")
         if not 0 <= self.fc_system <= 255:
@@ -289,6 +322,10 @@ class IngestConfig:
     @property
     def outputs(self) -> tuple[Output, ...]:
         return tuple(parse_output(text) for text in self.out)
+
+    @property
+    def allowed_networks(self) -> tuple[ipaddress.IPv4Network | ipaddress.IPv6Network, ...]:
+        return tuple(ipaddress.ip_network(text, strict=False) for text in self.out_allow)
 
     @property
     def interval_us(self) -> int:

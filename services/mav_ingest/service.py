@@ -122,7 +122,7 @@ class MavIngestService(Service):
             _check_host(self.device.kind, self.device.host, config.device)
         super().__init__(NAME, bus)
         # at start, before any session: a bad --out is a usage error (exit 2)
-        self.links: list[GroundLink] = open_links(config.outputs)
+        self.links: list[GroundLink] = open_links(config.outputs, config.allowed_networks)
         self.config = config
         self.backoff = Backoff(REOPEN_FIRST_S, REOPEN_MAX_S)
         self._retry_s = REOPEN_FIRST_S

@@ -405,12 +405,15 @@ def test_a_udpin_outputs_places_are_the_talking_stations() -> None:
     from services.mav_ingest.core import Stations
 
     st = Stations(max_stations=4, quiet_s=5.0)
-    assert st.heard("A", 0) and all(st.heard(x, 1 * S) for x in "BCD")
-    assert not st.heard("E", 2 * S)  # A silent 2 s: it keeps its place
-    assert not st.heard("E", 4999 * MS)
-    assert st.heard("E", 5 * S)  # A silent 5 s: E takes its place
+    assert not st.heard("A", 0, heartbeat=False)  # no heartbeat: no place
+    assert st.heard("A", 0, True) and all(st.heard(x, 1 * S, True) for x in "BCD")
+    assert not st.heard("E", 2 * S, True)  # A silent 2 s: it keeps its place
+    assert not st.heard("E", 4999 * MS, True)
+    assert not st.heard("E", 5 * S, heartbeat=False)  # a place only for a heartbeat
+    assert st.heard("E", 5 * S, True)  # A silent 5 s: E takes its place
     assert st.addresses == ["B", "C", "D", "E"]
-    assert not st.heard("A", 5 * S)  # A is now a newcomer, and B-E talked within 5 s
+    assert not st.heard("A", 5 * S, True)  # A is now a newcomer, and B-E talked within 5 s
+    assert st.heard("B", 5 * S, heartbeat=False)  # any valid frame keeps a place
 
 
 def test_a_stranger_at_50_hz_never_takes_a_talking_stations_place() -> None:
@@ -424,12 +427,31 @@ def test_a_stranger_at_50_hz_never_takes_a_talking_stations_place() -> None:
     refused = 0
     for t_ms in range(0, 60_000, 20):
         if t_ms % 1000 == 0:
-            assert st.heard(station, t_ms * MS)
+            assert st.heard(station, t_ms * MS, True)
         ports = stranger[:1] if t_ms < 30_000 else stranger
-        refused += sum(not st.heard(p, t_ms * MS) for p in ports)
+        refused += sum(not st.heard(p, t_ms * MS, True) for p in ports)
         assert station in st.addresses, t_ms
     assert st.addresses == [station, *stranger[:3]]
     assert refused == (60_000 - 30_000) // 20  # the fourth port, every time
+
+
+def test_a_station_silent_while_the_socket_overflows_keeps_its_place() -> None:
+    """Four places full; the station (A) last heard at 1 s. Strangers' heartbeats flood
+    the socket and the kernel drops datagrams (seen at 2, 3 ... 9 s): A's silence counts
+    only from the last drop, so a newcomer is refused until 5 s after it (14 s by hand)."""
+    from services.mav_ingest.core import Stations
+
+    st = Stations(max_stations=4, quiet_s=5.0)
+    assert all(st.heard(x, 1 * S, True) for x in "ABCD")
+    for t in range(2, 10):
+        st.overflowed(t * S)
+        for x in "BCD":
+            st.heard(x, t * S, True)
+        assert not st.heard("E", t * S, True)
+    assert not st.heard("E", 13_999 * MS, True)
+    for x in "BCD":
+        st.heard(x, 14 * S, True)
+    assert st.heard("E", 14 * S, True) and "A" not in st.addresses
 
 
 def test_a_gimbal_camera_or_companion_saying_generic_is_not_the_flight_controller() -> None:

@@ -233,6 +233,12 @@ def test_ingest_config_is_validated() -> None:
             IngestConfig(out=(out,))
     with pytest.raises(ValueError, match="out: udpout:a:1 given twice"):
         IngestConfig(out=("udpout:a:1", "udp:a:1"))  # MAVProxy's udp: is udpout
+    with pytest.raises(ValueError, match=re.escape("out_allow: an address or network")):
+        IngestConfig(out_allow=("10.0.0.0/33",))
+    assert [str(n) for n in IngestConfig(out_allow=("10.0.0.5", "fd00::/8")).allowed_networks] == [
+        "10.0.0.5/32",
+        "fd00::/8",
+    ]
     with pytest.raises(ValueError, match="fc_component: must be in 1..255, got 0"):
         IngestConfig(fc_component=0)  # 0 is every component
     with pytest.raises(ValueError, match="fc_system: must be in 0..255"):
@@ -916,11 +922,13 @@ def test_a_stream_slowed_where_mav_ingest_cannot_see_is_asked_for_again(bus: Bus
 
 class _Sender:
     """A MAVLink node on UDP that sends ``frame()`` every ``period_s`` to ``address``
-    from its own socket, and keeps every datagram sent back to it."""
+    from its own socket (on ``host``), and keeps every datagram sent back to it."""
 
-    def __init__(self, address: tuple[str, int], period_s: float, frame) -> None:
+    def __init__(
+        self, address: tuple[str, int], period_s: float, frame, host: str = "127.0.0.1"
+    ) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        self.sock.bind((host, 0))
         self.address, self.period_s, self.frame = address, period_s, frame
         self.sent = 0
         self.got: list[bytes] = []
@@ -1195,6 +1203,77 @@ def test_a_stations_flood_of_interval_commands_leaves_attitude_45_hz(bus: Bus) -
     assert 4 <= len(theirs) <= 4 + math.ceil(elapsed_s)
     assert all(_is_interval(msgs[i + 1], 20000, (255, 190)) for i in theirs)
     assert stats["station_rate_changes"] >= 1000  # most seen; of those, the rest dropped
+
+
+def test_a_udpin_place_needs_a_heartbeat_from_an_allowed_network(bus: Bus) -> None:
+    """--out udpin with out_allow 127.0.0.1/32. Four senders of 9 bytes that are no
+    MAVLink (a spoofer's, from any address) took the four places before the station
+    came, and mav-ingest sent them the telemetry; a sender on 127.0.0.2 (outside the
+    allowed network) sending heartbeats takes none either. The station's heartbeat
+    gets it a place: only it gets the downlink."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    port = _udp_port()
+    mav = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+
+    def heartbeat() -> bytes:
+        return mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav)
+
+    with FakeFlightController(script) as fc:
+        config = IngestConfig(
+            device=fc.device, out=(f"udpin:127.0.0.1:{port}",), out_allow=("127.0.0.1/32",)
+        )
+        svc = MavIngestService(config, bus.options)
+        with running(svc):
+            junk = [_Sender(("127.0.0.1", port), 0.02, lambda: bytes(9)) for _ in range(4)]
+            outside = _Sender(("127.0.0.1", port), 0.05, heartbeat, host="127.0.0.2")
+            station = None
+            try:
+                assert until(lambda: min(j.sent for j in junk) >= 5 and outside.sent >= 5, 5.0)
+                station = _Sender(("127.0.0.1", port), 0.1, heartbeat)
+                assert until(lambda: len(station.got) >= 50, 5.0)
+                peers = svc.status()["outputs"][0]["peers"]
+                expected = [f"127.0.0.1:{station.sock.getsockname()[1]}"]
+            finally:
+                for sender in [*junk, outside, station]:
+                    if sender is not None:
+                        sender.close()
+    assert [j.got for j in junk] == [[]] * 4 and outside.got == []
+    assert peers == expected
+
+
+def test_a_udpin_sees_when_the_kernel_dropped_datagrams() -> None:
+    """The receive buffer asked for is large (4 MiB, as the kernel allows); made small
+    here and overfilled, the kernel drops datagrams. The first one queued after the
+    drops says so (SO_RXQ_OVFL): counted, and the stations' silence from then on is no
+    sign they left. Heartbeats of a station: each datagram one whole frame, taken."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from services.mav_ingest.core import parse_output
+    from services.mav_ingest.framing import FrameSync
+    from services.mav_ingest.outputs import GroundLink
+    from services.mav_ingest.service import _crc_extra
+
+    port = _udp_port()
+    link = GroundLink(parse_output(f"udpin:127.0.0.1:{port}"))
+    assert link.status()["receive_buffer_bytes"] >= 200_000  # what this kernel allowed
+    link.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    mav = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+    heartbeat = mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav)
+    sync = FrameSync(_crc_extra)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as station:
+        for _ in range(1000):
+            station.sendto(heartbeat, ("127.0.0.1", port))
+        taken = []
+        while batch := link.receive(sync):
+            taken += batch
+        assert link.overflowed == 0  # these were queued before the drops
+        station.sendto(heartbeat, ("127.0.0.1", port))
+        taken += link.receive(sync)
+    link.close()
+    assert 0 < len(taken) < 1000 and all(frames == [heartbeat] for _, frames in taken)
+    assert link.overflowed == 1001 - len(taken)
+    assert link.stations is not None and link.stations._overflow_ns is not None
 
 
 def test_the_fake_reads_an_interval_as_ardupilots_c_casts_do() -> None:
