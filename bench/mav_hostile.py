@@ -13,7 +13,15 @@ mav-ingest runs in this process on the pty of a fake flight controller (50 Hz), 
   would; the time until it is at 20000 us again (the rate check's bound: 1 s);
 - *downlink share*: a station sends a heartbeat a second, a stranger heartbeats at
   50 Hz, both to the udpin port, for ``--seconds``: the share of the IMU frames the
-  fake wrote meanwhile that reached the station.
+  fake wrote meanwhile that reached the station;
+- *flood*: the station sends ATTITUDE off (-1) and every 0.5 us (0 to ArduPilot's
+  (int32_t): the default rate) in turn, 1000 a second for ``--seconds``: the fewest
+  ATTITUDE frames the fake wrote in any second of it, and how many of the commands
+  reached the fake;
+- *swallow*: the station sends ATTITUDE off followed by FD FF (the header of a
+  255-byte frame) in one datagram, then FD FF every 20 ms for ``--seconds``: ATTITUDE's
+  rate meanwhile (the flight controller's parser, left inside a frame, ate the request
+  that should have followed).
 
 ``--services DIR`` imports mav-ingest from ``DIR/services`` (``git archive COMMIT
 services | tar -x -C DIR``): the code before a change, with this tree's fake and bus.
@@ -88,6 +96,30 @@ def until(predicate, timeout_s: float) -> float | None:
     return None
 
 
+def fewest_per_s(times_ns: list[int]) -> int:
+    """The fewest of ``times_ns`` in any second that starts at one of them and ends
+    before the last."""
+    end = times_ns[-1]
+    return min(
+        sum(1 for u in times_ns if t <= u < t + 1_000_000_000)
+        for t in times_ns
+        if t + 1_000_000_000 <= end
+    )
+
+
+def flood(station: Sender, frames: list[bytes], rate_hz: float, seconds: float) -> int:
+    """``frames`` in turn from the station's socket at ``rate_hz`` for ``seconds``;
+    how many were sent."""
+    n, t0 = 0, time.monotonic()
+    next_s = t0
+    while time.monotonic() - t0 < seconds:
+        station.send(frames[n % len(frames)])
+        n += 1
+        next_s += 1 / rate_hz
+        time.sleep(max(0.0, next_s - time.monotonic()))
+    return n
+
+
 def trial(args: argparse.Namespace) -> dict[str, float | None]:
     os.environ["MAVLINK20"] = "1"
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -153,6 +185,37 @@ def trial(args: argparse.Namespace) -> dict[str, float | None]:
                     # slowed where mav-ingest cannot see it
                     fc.set_interval(30, 100_000)
                     out["unseen_s"] = until(lambda: fc.intervals_us.get(30) == 20000, args.limit_s)
+                    if out["unseen_s"] is None:
+                        fc.set_interval(30, 20000)
+                    time.sleep(1.0)
+
+                    # the station floods slowing commands at 1 kHz
+                    stranger.close()
+                    stranger = None
+                    hostile_pair = [
+                        mav.command_long_encode(1, 1, 511, 0, 30, v, 0, 0, 0, 0, 0).pack(mav)
+                        for v in (-1, 0.5)
+                    ]
+                    n_commands, fc.write_log = len(fc.commands), []
+                    out["flood_sent"] = flood(station, hostile_pair, 1000.0, args.seconds)
+                    att = [t for msg_id, _, t in fc.write_log if msg_id == 30]
+                    out["flood_min_per_s"] = fewest_per_s(att)
+                    out["flood_through"] = sum(
+                        1
+                        for c in fc.commands[n_commands:]
+                        if c[:2] == (511, 30.0) and c[2] != 20000
+                    )
+                    fc.write_log = None
+                    if until(lambda: fc.intervals_us.get(30) == 20000, args.limit_s) is None:
+                        fc.set_interval(30, 20000)
+                    time.sleep(1.0)
+
+                    # a trailing FD FF, then FD FF every 20 ms
+                    off = mav.command_long_encode(1, 1, 511, 0, 30, -1, 0, 0, 0, 0, 0).pack(mav)
+                    att_0 = fc.sent["ATTITUDE"]
+                    station.send(off + b"\xfd\xff")
+                    flood(station, [b"\xfd\xff"], 50.0, args.seconds)
+                    out["swallow_hz"] = (fc.sent["ATTITUDE"] - att_0) / args.seconds
                 finally:
                     station.close()
                     if stranger is not None:
@@ -198,6 +261,14 @@ def main() -> None:
     print(
         f"unseen slow-down, back to 20000 us: {summary(col['unseen_s'], args.limit_s, 'ms', 1e3)}"
     )
+    print(
+        f"1 kHz flood of -1 / 0.5 us for {args.seconds:g} s: fewest ATTITUDE frames in a "
+        f"second {min(col['flood_min_per_s'])}-{max(col['flood_min_per_s'])}; commands "
+        f"that reached the fake {min(col['flood_through'])}-{max(col['flood_through'])} "
+        f"of {min(col['flood_sent'])}-{max(col['flood_sent'])}"
+    )
+    swallow = col["swallow_hz"]
+    print(f"trailing FD FF, then FD FF at 50 Hz: ATTITUDE {min(swallow):.1f}-{max(swallow):.1f} Hz")
 
 
 if __name__ == "__main__":
