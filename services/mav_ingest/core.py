@@ -9,6 +9,7 @@ SCALED_IMU's mG and mrad/s become m/s^2 and rad/s.
 from __future__ import annotations
 
 import difflib
+import ipaddress
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -95,40 +96,53 @@ MAX_FRAME_BYTES = 280
 MAX_UPSTREAM_DATAGRAM_BYTES = 2048
 
 
-class UpstreamBudget:
+class TokenBucket:
+    """``capacity`` tokens at most, refilled at ``rate_per_s``; times are steady seconds."""
+
+    def __init__(self, rate_per_s: float, capacity: float) -> None:
+        self.rate_per_s = rate_per_s
+        self.capacity = capacity
+        self.tokens = capacity
+        self._t_s: float | None = None
+
+    def _fill(self, now_s: float) -> None:
+        if self._t_s is not None:
+            filled = self.tokens + max(0.0, now_s - self._t_s) * self.rate_per_s
+            self.tokens = min(self.capacity, filled)
+        self._t_s = now_s
+
+    def take(self, n: float, now_s: float) -> bool:
+        """Whether ``n`` tokens may be spent at ``now_s``, spending them if so."""
+        self._fill(now_s)
+        if n > self.tokens:
+            return False
+        self.tokens -= n
+        return True
+
+    def spend(self, n: float, now_s: float) -> None:
+        """Spend ``n`` tokens whatever the bucket holds: taken past empty, so what is
+        taken next waits until the debt is refilled."""
+        self._fill(now_s)
+        self.tokens -= n
+
+    def full(self, now_s: float) -> bool:
+        self._fill(now_s)
+        return self.tokens >= self.capacity
+
+
+class UpstreamBudget(TokenBucket):
     """The bytes the serial line to the flight controller can take now: a token bucket
     filled at the line's rate (``baud / 10``, 8N1), holding at most ``window_s`` of it
     and at least one largest frame. A datagram that does not fit is dropped, so what
     goes up never outruns the line, and a write never waits in the kernel's full output
     buffer longer than ``window_s``: the loop that writes also reads the flight
-    controller (docs/mavlink.md, Ground stations)."""
+    controller (docs/mavlink.md, Ground stations). mav-ingest's own frames (its rate
+    requests, TIMESYNC) are ``spend``: they go whatever the bucket holds, and the
+    stations' datagrams wait until the line has carried them."""
 
     def __init__(self, baud: int, window_s: float) -> None:
-        self.bytes_per_s = baud / 10.0
-        self.capacity_bytes = max(float(MAX_FRAME_BYTES), self.bytes_per_s * window_s)
-        self.tokens_bytes = self.capacity_bytes
-        self._t_s: float | None = None
-
-    def _fill(self, now_s: float) -> None:
-        if self._t_s is not None:
-            filled = self.tokens_bytes + max(0.0, now_s - self._t_s) * self.bytes_per_s
-            self.tokens_bytes = min(self.capacity_bytes, filled)
-        self._t_s = now_s
-
-    def take(self, n_bytes: int, now_s: float) -> bool:
-        """Whether ``n_bytes`` may be written at ``now_s`` (monotonic), counting them."""
-        self._fill(now_s)
-        if n_bytes > self.tokens_bytes:
-            return False
-        self.tokens_bytes -= n_bytes
-        return True
-
-    def spend(self, n_bytes: int, now_s: float) -> None:
-        """Count ``n_bytes`` of mav-ingest's own that go whatever the bucket holds (its
-        rate requests, TIMESYNC): taken past empty, so the stations' datagrams wait
-        until the line has carried them."""
-        self._fill(now_s)
-        self.tokens_bytes -= n_bytes
+        bytes_per_s = baud / 10.0
+        super().__init__(bytes_per_s, max(float(MAX_FRAME_BYTES), bytes_per_s * window_s))
 
 
 # A udpin output sends to at most this many stations (QGroundControl, MAVProxy, a
@@ -139,26 +153,44 @@ STATION_QUIET_S = 5.0
 
 
 class Stations:
-    """Who a ``udpin`` output sends to (docs/mavlink.md, Ground stations): every station
-    that sent to it, up to ``max_stations``, in the order they came. A new sender takes
-    a free place, or the place of the one silent longest if that one has been silent
-    for ``quiet_s``; otherwise it is refused (neither sent to, nor heard). So a stranger
-    sending at 50 Hz never takes the downlink from a station that is still talking."""
+    """Who a ``udpin`` output sends to (docs/mavlink.md, Ground stations): the stations
+    that sent it a HEARTBEAT, up to ``max_stations``, in the order they came. A new
+    sender takes a free place, or the place of the one silent longest if that one has
+    been silent for ``quiet_s``, and only with a datagram that begins with a whole,
+    CRC-valid HEARTBEAT frame: a datagram of anything else (a spoofed source's junk)
+    neither takes a place nor has telemetry sent back to it. A station keeps its place
+    with any valid frame; its silence does not count while the socket overflows (the
+    kernel may have dropped what it sent). So a stranger sending at 50 Hz never takes
+    the downlink from a station that is still talking, a flood that is no MAVLink takes
+    no place, and one that is takes none that a talking station holds."""
 
     def __init__(self, max_stations: int = MAX_STATIONS, quiet_s: float = STATION_QUIET_S) -> None:
         self.max_stations = max_stations
         self.quiet_ns = round(quiet_s * 1e9)
         self.addresses: list[Any] = []
         self._heard_ns: dict[Any, int] = {}
+        self._overflow_ns: int | None = None  # the last time the kernel dropped some
 
-    def heard(self, address: Any, now_ns: int) -> bool:
-        """A datagram from ``address`` at ``now_ns`` (steady); whether it has a place."""
+    def overflowed(self, now_ns: int) -> None:
+        """The socket's receive buffer overflowed by ``now_ns``: any station may have
+        sent what was dropped."""
+        self._overflow_ns = now_ns
+
+    def has(self, address: Any) -> bool:
+        return address in self._heard_ns
+
+    def heard(self, address: Any, now_ns: int, heartbeat: bool) -> bool:
+        """Valid frames from ``address`` at ``now_ns`` (steady), the first of them a
+        HEARTBEAT if ``heartbeat``; whether it has a place."""
         if address in self._heard_ns:
             self._heard_ns[address] = now_ns
             return True
+        if not heartbeat:
+            return False
         if len(self.addresses) >= self.max_stations:
             quietest = min(self.addresses, key=self._heard_ns.__getitem__)
-            if now_ns - self._heard_ns[quietest] < self.quiet_ns:
+            silent_since = max(self._heard_ns[quietest], self._overflow_ns or 0)
+            if now_ns - silent_since < self.quiet_ns:
                 return False
             self.addresses.remove(quietest)
             del self._heard_ns[quietest]
@@ -218,6 +250,18 @@ class IngestConfig:
         "udpout:HOST:PORT or udpin:HOST:PORT (repeatable)",
         metavar="udpout:HOST:PORT",
     )
+    out_allow: tuple[str, ...] = setting(
+        (),
+        help="udpin outputs: the only addresses or networks (CIDR) whose stations are heard "
+        "and sent to (repeatable); any by default",
+        metavar="NETWORK",
+    )
+    fc_component: int = setting(
+        1, help="the flight controller's MAVLink component id (MAV_COMP_ID_AUTOPILOT1)"
+    )
+    fc_system: int = setting(
+        0, help="the flight controller's MAVLink system id; 0: the first that qualifies"
+    )
     # Link counted as lost when no HEARTBEAT for this long (ArduPilot sends 1 Hz).
     heartbeat_timeout_s: float = 3.0
     # HIGHRES_IMU not seen this long after it was requested: fall back to SCALED_IMU.
@@ -243,6 +287,18 @@ class IngestConfig:
             if output in seen:  # twice the traffic to one station, or a port bound twice
                 raise ValueError(f"out: {output} given twice")
             seen.add(output)
+        for text in self.out_allow:
+            try:
+                ipaddress.ip_network(text, strict=False)
+            except ValueError:
+                raise ValueError(
+                    "out_allow: an address or network (10.0.0.5, 192.168.1.0/24), "
+                    f"got {text[:60]!r}"
+                ) from None
+        if not 1 <= self.fc_component <= 255:  # 0 is every component: not one node
+            raise ValueError(f"fc_component: must be in 1..255, got {self.fc_component}")
+        if not 0 <= self.fc_system <= 255:
+            raise ValueError(f"fc_system: must be in 0..255, got {self.fc_system}")
         # 0.1 Hz at least: the interval asked for must be a number of microseconds
         if not (math.isfinite(self.rate_hz) and 0.1 <= self.rate_hz <= 1000):
             raise ValueError(f"rate_hz: must be in [0.1, 1000], got {self.rate_hz}")
@@ -266,6 +322,10 @@ class IngestConfig:
     @property
     def outputs(self) -> tuple[Output, ...]:
         return tuple(parse_output(text) for text in self.out)
+
+    @property
+    def allowed_networks(self) -> tuple[ipaddress.IPv4Network | ipaddress.IPv6Network, ...]:
+        return tuple(ipaddress.ip_network(text, strict=False) for text in self.out_allow)
 
     @property
     def interval_us(self) -> int:

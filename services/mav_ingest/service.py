@@ -30,11 +30,12 @@ from schemas import UavState, keys
 from services.mav_ingest.core import (
     MAV_CMD_SET_MESSAGE_INTERVAL,
     Backoff,
+    Device,
     IngestConfig,
     UpstreamBudget,
     parse_device,
 )
-from services.mav_ingest.framing import FrameSync, frame_spans
+from services.mav_ingest.framing import FrameSync, frame_msgid
 from services.mav_ingest.link import UPSTREAM_WATCHED, LinkSupervisor, Request, SetInterval
 from services.mav_ingest.outputs import GroundLink, open_links
 
@@ -54,6 +55,52 @@ def _crc_extra(msgid: int) -> int | None:
 REOPEN_FIRST_S = 0.5
 REOPEN_MAX_S = 8.0
 RECV_TIMEOUT_S = 0.05
+# pymavlink's UDP devices, opened as _UdpLink (udpbcast: stays pymavlink's own)
+UDP_DEVICES = ("udpin", "udp", "udpout")
+
+
+class _UdpLink(mavutil.mavudp):
+    """pymavlink's UDP device with one peer. Its udpin (and udp) kept every sender in a
+    set that never shrinks and sent each write to all of them: 34,000 spoofed senders
+    made one write take 671 ms, and a stranger got our rate requests. Here a write goes
+    to ``peer`` alone: a udpout's address, or on a listening device the flight
+    controller's, once its heartbeat named it (``LinkSupervisor.fc_address``); until
+    then it is dropped (``unsent``). ``source`` is the last datagram's sender; a udpout
+    reads only what comes from its address (``foreign`` otherwise)."""
+
+    def __init__(self, device: Device, source_system: int, source_component: int) -> None:
+        listening = device.kind in LISTENING_DEVICES
+        super().__init__(
+            f"{device.host}:{device.port}",
+            input=listening,
+            source_system=source_system,
+            source_component=source_component,
+        )
+        self.listening = listening
+        self.peer: Any = None if listening else (socket.gethostbyname(device.host), device.port)
+        self.source: Any = None
+        self.unsent = 0
+        self.send_errors = 0
+        self.foreign = 0
+
+    def recv(self, n: int | None = None) -> bytes:
+        try:
+            data, self.source = self.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            return b""  # ICMP "port unreachable" of a udpout's flight controller not there
+        if not self.listening and self.source[:2] != self.peer:
+            self.foreign += 1
+            return b""
+        return data
+
+    def write(self, buf: bytes | bytearray) -> None:
+        if self.peer is None:
+            self.unsent += 1
+            return
+        try:
+            self.port.sendto(buf, self.peer)
+        except OSError:  # a full buffer, no route: as a line that lost the bytes
+            self.send_errors += 1
 
 
 class MavIngestService(Service):
@@ -75,7 +122,7 @@ class MavIngestService(Service):
             _check_host(self.device.kind, self.device.host, config.device)
         super().__init__(NAME, bus)
         # at start, before any session: a bad --out is a usage error (exit 2)
-        self.links: list[GroundLink] = open_links(config.outputs)
+        self.links: list[GroundLink] = open_links(config.outputs, config.allowed_networks)
         self.config = config
         self.backoff = Backoff(REOPEN_FIRST_S, REOPEN_MAX_S)
         self._retry_s = REOPEN_FIRST_S
@@ -86,6 +133,7 @@ class MavIngestService(Service):
         self.budget: UpstreamBudget | None = None  # a serial line's; a network takes all
         self._first_link = 0  # whose datagrams go up first this wake: each in turn
         self.sync = FrameSync(_crc_extra)
+        self.up_sync = FrameSync(_crc_extra)  # the stations' datagrams, each on its own
         self.on_state = on_state
         self.shell_stats = {
             "reopened": 0,
@@ -93,6 +141,7 @@ class MavIngestService(Service):
             # what ground stations sent while the link was down: never sent late
             "upstream_discarded": 0,
             "open_failed": 0,  # attempts to open the device, each one log line
+            "upstream_undecodable": 0,  # a station's watched frame pymavlink could not read
         }
 
     def declare(self) -> None:
@@ -125,6 +174,10 @@ class MavIngestService(Service):
             "frames": self.sync.frames,
             "bad_bytes": self.sync.bad_bytes,
             "waiting_for_position": self.assembler.waiting_for_position,
+            # a UDP device's writes before the flight controller's address was known, and
+            # a udpout device's datagrams from another address than its own
+            "unsent": getattr(self.conn, "unsent", 0),
+            "device_foreign": getattr(self.conn, "foreign", 0),
             "outputs": [link.status() for link in self.links],
             **self.shell_stats,
         }
@@ -162,6 +215,8 @@ class MavIngestService(Service):
                     source_component=c.source_component,
                     autoreconnect=False,
                 )
+            elif device.kind in UDP_DEVICES:
+                self.conn = _UdpLink(device, c.source_system, c.source_component)
             else:
                 self.conn = mavutil.mavlink_connection(
                     device.address,
@@ -189,11 +244,13 @@ class MavIngestService(Service):
         """The wait between attempts (a test's own clock replaces it)."""
         self.stop.wait(seconds)
 
-    def _send(self, conn: Any, requests: Iterable[Request]) -> None:
-        """What the link's core asks for, to the flight controller; on a serial line
-        counted in what the line carries, before the stations' datagrams. ``conn`` is
-        the step's own: close() may clear ``self.conn`` meanwhile."""
+    def _send(self, conn: Any, requests: Iterable[Request], after: bytes = b"") -> None:
+        """What the link's core asks for, to the flight controller, in one write behind
+        ``after`` (a station's frames it follows); on a serial line counted in what the
+        line carries, before the stations' datagrams. ``conn`` is the step's own:
+        close() may clear ``self.conn`` meanwhile."""
         mav = conn.mav
+        out = bytearray(after)
         for request in requests:
             if isinstance(request, SetInterval):
                 # param3 must be 0 (docs/mavlink.md, Stream set-up); ArduPilot answers
@@ -212,21 +269,25 @@ class MavIngestService(Service):
                 )
             else:
                 msg = mav.timesync_encode(0, request.ts1_ns)
-            mav.send(msg)
+            frame = msg.pack(mav)  # what mav.send does, but for the write
+            mav.seq = (mav.seq + 1) % 256
+            out += frame
             if self.budget is not None:
-                self.budget.spend(len(msg.get_msgbuf()), time.monotonic())
+                self.budget.spend(len(frame), time.monotonic())
+        if out:
+            conn.write(bytes(out))
         for level, text in self.link.take_notes():
             if level == "error":
                 self.error(text)
             else:
                 log.info("%s: %s", self.name, text)
 
-    def _handle(self, msg: Any) -> None:
+    def _handle(self, msg: Any, source: Any) -> None:
         if msg.get_type() == "BAD_DATA":
             self.shell_stats["bad_data"] += 1
             return
         t_steady_ns, t_wall_ns = time.monotonic_ns(), time.time_ns()
-        state = self.link.on_message(msg, t_steady_ns, t_wall_ns)
+        state = self.link.on_message(msg, t_steady_ns, t_wall_ns, source)
         if state is not None:
             if self.on_state is not None:
                 try:
@@ -242,52 +303,79 @@ class MavIngestService(Service):
             fd = conn.port.fileno()
         ready = select.select([fd, *self.links], [], [], RECV_TIMEOUT_S)[0]
         if fd in ready:
-            segments = self._receive(conn)
+            segments, source = self._receive(conn)
             for msg in self._decode(conn, segments):
-                self._handle(msg)
+                self._handle(msg, source)
             # after the states those bytes completed went out: never on their path
             for link in self.links:
                 link.send(chunk for chunk, _ in segments)
+        self._aim(conn)
         self._forward_up(conn, ready)
-        # last, after what the stations sent: a request it calls for follows it at once
-        self._send(conn, self.link.poll(time.monotonic_ns()))
+        # last, after what the stations sent (what they call for went at once)
+        requests = self.link.poll(time.monotonic_ns())
+        self._aim(conn)  # a lost link forgets the address
+        self._send(conn, requests)
+
+    def _aim(self, conn: Any) -> None:
+        """A listening UDP device writes to the flight controller's address alone."""
+        if isinstance(conn, _UdpLink) and conn.listening:
+            conn.peer = self.link.fc_address
 
     def _forward_up(self, conn: Any, ready: list[Any]) -> None:
         """What the stations sent, to the flight controller, as much as the line takes
         (a flooding station first in the list would otherwise leave none for the next)."""
         n = len(self.links)
         self._first_link = (self._first_link + 1) % n if n else 0
-        for link in self.links[self._first_link :] + self.links[: self._first_link]:
+        for k in [*range(self._first_link, n), *range(self._first_link)]:
+            link = self.links[k]
             if link not in ready:
                 continue
-            for datagram in link.receive():
-                if self.budget is None or self.budget.take(len(datagram), time.monotonic()):
-                    conn.write(datagram)
-                    self._watch_upstream(conn, datagram)
+            for source, frames in link.receive(self.up_sync):
+                size = sum(map(len, frames))
+                if self.budget is None or self.budget.take(size, time.monotonic()):
+                    self._up(conn, (k, source), frames)
                 else:
                     link.upstream_dropped += 1
 
-    def _watch_upstream(self, conn: Any, datagram: bytes) -> None:
-        """Tell the core of a station's command that could change our streams' rates
-        (docs/mavlink.md, Ground stations); the rest is not decoded."""
-        for msg_id, start, end in frame_spans(datagram):
-            if msg_id not in UPSTREAM_WATCHED:
-                continue
-            try:
-                msg = conn.mav.decode(bytearray(datagram[start:end]))
-            except Exception:  # a bad CRC: the flight controller drops it as well
-                continue
-            self.link.on_upstream(msg, time.monotonic_ns())
+    def _up(self, conn: Any, station: Any, frames: list[bytes]) -> None:
+        """One datagram's whole frames to the flight controller, as the watcher saw them
+        (docs/mavlink.md, What a station may send up): a frame that would slow one of our
+        streams goes within its station's limit and is followed at once, before the
+        next frame, by our own request; over the limit it is dropped."""
+        out = bytearray()
+        for frame in frames:
+            if frame_msgid(frame) in UPSTREAM_WATCHED:
+                try:
+                    msg = conn.mav.decode(bytearray(frame))
+                except Exception:  # its CRC checked: a payload pymavlink cannot read
+                    self.shell_stats["upstream_undecodable"] += 1
+                    continue  # dropped: what the watcher cannot read does not go
+                verdict = self.link.on_upstream(msg, station, time.monotonic_ns())
+                if not verdict.forward:
+                    continue
+                if verdict.requests:  # the station's frames and ours in one write
+                    self._send(conn, verdict.requests, after=bytes(out + frame))
+                    out.clear()
+                    continue
+            out += frame
+        if out:
+            conn.write(bytes(out))
 
-    def _receive(self, conn: Any) -> list[tuple[bytes, bool]]:
-        """The bytes read from the link, through the resynchronising framer."""
+    def _receive(self, conn: Any) -> tuple[list[tuple[bytes, bool]], Any]:
+        """The bytes read from the link, through the resynchronising framer, and on a UDP
+        device the datagram's sender (a datagram holds whole frames: none goes on in the
+        next, which may come from anyone)."""
         data = conn.recv(4096)
+        if isinstance(conn, _UdpLink):
+            segments = list(self.sync.segments(bytes(data)))
+            rest = self.sync.flush()
+            return ([*segments, (rest, False)] if rest else segments), conn.source
         if not data:
             if getattr(conn, "fd", None) is not None:
                 # a tty that is readable but gives nothing has gone (EOF/EIO)
                 raise OSError("the device returned no data")
-            return []
-        return list(self.sync.segments(bytes(data)))
+            return [], None
+        return list(self.sync.segments(bytes(data))), None
 
     def _decode(self, conn: Any, segments: list[tuple[bytes, bool]]) -> list[Any]:
         out = []

@@ -233,6 +233,16 @@ def test_ingest_config_is_validated() -> None:
             IngestConfig(out=(out,))
     with pytest.raises(ValueError, match="out: udpout:a:1 given twice"):
         IngestConfig(out=("udpout:a:1", "udp:a:1"))  # MAVProxy's udp: is udpout
+    with pytest.raises(ValueError, match=re.escape("out_allow: an address or network")):
+        IngestConfig(out_allow=("10.0.0.0/33",))
+    assert [str(n) for n in IngestConfig(out_allow=("10.0.0.5", "fd00::/8")).allowed_networks] == [
+        "10.0.0.5/32",
+        "fd00::/8",
+    ]
+    with pytest.raises(ValueError, match="fc_component: must be in 1..255, got 0"):
+        IngestConfig(fc_component=0)  # 0 is every component
+    with pytest.raises(ValueError, match="fc_system: must be in 0..255"):
+        IngestConfig(fc_system=256)
 
 
 def script(t_s: float) -> Kinematics:
@@ -625,13 +635,17 @@ def test_mav_ingests_own_requests_go_first_and_the_stations_wait_for_them() -> N
 
 
 def test_a_flooding_station_gets_only_what_the_line_carries(bus: Bus) -> None:
-    """A station floods its udpout with 200-byte datagrams (and a few of 3000 bytes, no
-    station's) into a 57600-baud line: uav/state goes on, every state in order; what
-    reaches the flight controller is at most 5760 bytes a second plus the 288 of a full
-    bucket; the rest is counted; a command sent after the flood still gets through."""
+    """A station floods its udpout with 192-byte datagrams of six whole frames (and a
+    few of 3000 bytes, no station's) into a 57600-baud line: uav/state goes on, every
+    state in order; what reaches the flight controller is at most 5760 bytes a second
+    plus the 288 of a full bucket; the rest is counted; a command sent after the flood
+    still gets through."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-    junk, big = bytes([0x55]) * 200, bytes([0x66]) * 3000
+    flooder = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+    read = flooder.param_request_read_encode(1, 1, b"ABCDEFGHIJKLMNOP", -1)
+    junk, big = read.pack(flooder) * 6, bytes([0x66]) * 3000
+    assert len(junk) == 192
     gcs = _GroundStation()
     tap = _Tap()
     states = bus.collect("uav/state")
@@ -661,7 +675,7 @@ def test_a_flooding_station_gets_only_what_the_line_carries(bus: Bus) -> None:
     link = svc.links[0]
     n_up = tap.read_bytes.count(junk)
     assert big not in tap.read_bytes and link.oversize == 3
-    assert n_up * 200 <= 5760 * elapsed_s + 288
+    assert n_up * len(junk) <= 5760 * elapsed_s + 288
     assert link.upstream_dropped > 100 * n_up  # thousands sent, a few dozen a second through
     # written = taken - dropped; the fake may not have read the last of them
     assert n_up + tap.read_bytes.count(arm) <= link.received - link.upstream_dropped
@@ -908,11 +922,13 @@ def test_a_stream_slowed_where_mav_ingest_cannot_see_is_asked_for_again(bus: Bus
 
 class _Sender:
     """A MAVLink node on UDP that sends ``frame()`` every ``period_s`` to ``address``
-    from its own socket, and keeps every datagram sent back to it."""
+    from its own socket (on ``host``), and keeps every datagram sent back to it."""
 
-    def __init__(self, address: tuple[str, int], period_s: float, frame) -> None:
+    def __init__(
+        self, address: tuple[str, int], period_s: float, frame, host: str = "127.0.0.1"
+    ) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        self.sock.bind((host, 0))
         self.address, self.period_s, self.frame = address, period_s, frame
         self.sent = 0
         self.got: list[bytes] = []
@@ -1029,3 +1045,256 @@ def test_a_close_while_the_loop_waits_ends_its_step_cleanly(monkeypatch) -> None
         with contextlib.suppress(OSError, ValueError, TypeError):  # run() takes these
             svc._step()
         svc.close()
+
+
+def test_a_udpin_device_writes_to_the_flight_controller_alone(bus: Bus) -> None:
+    """--device udpin: a stranger on the port (a byte every 20 ms, and one empty
+    datagram) and 3000 other senders (a source port each) beside the flight controller.
+    pymavlink's udpin sent each write to every sender it had heard, a set that only
+    grew (one write took 671 ms with 34,000), so the stranger got our rate requests and
+    TIMESYNC; the empty datagram was a device that "returned no data", reopened. Now
+    every write goes to the flight controller's address alone, and the states keep
+    their rate."""
+    from liveris.lab.fakes.transport import UdpTransport
+
+    port = _udp_port()
+    states = bus.collect("uav/state")
+    svc = MavIngestService(IngestConfig(device=f"udpin:127.0.0.1:{port}"), bus.options)
+    with running(svc):
+        assert until(lambda: svc.conn is not None, 5.0)
+        stranger = _Sender(("127.0.0.1", port), 0.02, lambda: b"\x00")
+        try:
+            with FakeFlightController(script, transport=UdpTransport(f"127.0.0.1:{port}")) as fc:
+                assert until(lambda: len(states) >= 20, 5.0)
+                for _ in range(3000):
+                    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
+                        other.sendto(b"\x00", ("127.0.0.1", port))
+                stranger.send(b"")
+                n, timesync = len(states), svc.status()["timesync"]
+                assert until(lambda: len(states) >= n + 100, 3.0)  # 2 s of 50 Hz, within 3
+                # writes went on after them: TIMESYNC a second, each answered
+                assert until(lambda: svc.status()["timesync"] >= timesync + 2, 3.0)
+                assert fc.intervals_us == {32: 20000, 30: 20000, 105: 20000}
+                status = svc.status()
+        finally:
+            stranger.close()
+    assert stranger.got == []
+    assert svc.stats["reopened"] == 1 and len(svc.conn.clients if svc.conn else ()) == 0
+    assert status["flight_controller_address"].startswith("127.0.0.1:")
+
+
+def _upstream_frames(read: bytes) -> list:
+    """What the flight controller read, decoded frame by frame (it must be frames only)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    msgs = parser.parse_buffer(read) or []
+    assert b"".join(m.get_msgbuf() for m in msgs) == read
+    return msgs
+
+
+def _is_interval(m, interval_us: float, source: tuple[int, int]) -> bool:
+    return (
+        m.get_type() == "COMMAND_LONG"
+        and m.command == 511
+        and m.param1 == 30
+        and m.param2 == interval_us
+        and (m.get_srcSystem(), m.get_srcComponent()) == source
+    )
+
+
+def test_only_whole_valid_frames_go_up_so_none_can_eat_our_request(bus: Bus) -> None:
+    """Serial line, --out udpout. A station's ATTITUDE-off datagram ending in FD FF (the
+    header of a 255-byte frame), then 50 datagrams of FD FF: the flight controller's
+    parser was left inside a frame and took mav-ingest's request after it for payload
+    (ATTITUDE off for good). A SET_MESSAGE_INTERVAL (36000 us) split over two datagrams
+    reached the flight controller whole on the line, while the watcher, reading each
+    datagram alone, saw none (ATTITUDE at 27.8 Hz for good). Now only whole, CRC-valid
+    frames go up: our request is the next frame after the station's, the split command
+    never arrives, and the bytes of no frame are counted (2 + 50 x 2 + 44, by hand)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    gcs = _GroundStation()
+    tap = _Tap()
+    station = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+    off = station.command_long_encode(1, 1, 511, 0, 30, -1, 0, 0, 0, 0, 0).pack(station)
+    slow = station.command_long_encode(1, 1, 511, 0, 30, 36000, 0, 0, 0, 0, 0).pack(station)
+    arm = station.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(station)
+    with FakeFlightController(script, transport=tap) as fc:
+        config = IngestConfig(device=fc.device, out=(f"udpout:127.0.0.1:{gcs.port}",))
+        svc = MavIngestService(config, bus.options)
+        with running(svc):
+            assert until(lambda: fc.intervals_us.get(30) == 20000 and gcs.source, 5.0)
+            assert gcs.source is not None
+            gcs.sock.sendto(off + b"\xfd\xff", gcs.source)
+            for _ in range(50):
+                gcs.sock.sendto(b"\xfd\xff", gcs.source)
+            gcs.sock.sendto(slow[:12], gcs.source)
+            gcs.sock.sendto(slow[12:], gcs.source)
+            gcs.sock.sendto(arm, gcs.source)  # one socket, in order: after all of them
+            assert until(lambda: (400, 1.0, 0.0, 0.0) in fc.commands, 5.0)
+            assert fc.intervals_us.get(30) == 20000
+            bad = svc.status()["outputs"][0]["upstream_bad_bytes"]
+    gcs.close()
+    msgs = _upstream_frames(bytes(tap.read_bytes))
+    k = next(i for i, m in enumerate(msgs) if _is_interval(m, -1, (250, 191)))
+    assert _is_interval(msgs[k + 1], 20000, (255, 190))  # ours, at once
+    assert not any(_is_interval(m, 36000, (250, 191)) for m in msgs)
+    assert bad == 2 + 50 * 2 + 44
+
+
+def test_a_stations_flood_of_interval_commands_leaves_attitude_45_hz(bus: Bus) -> None:
+    """--out udpin: a station sends ATTITUDE off (-1) and every 0.5 us (ArduPilot's
+    (int32_t) makes it 0, the default rate; the watcher took it for "faster than
+    ours") in turn, a thousand a second for two seconds. Our request at most once per
+    20 ms let the -1 between win: 22 ATTITUDE frames in 5 s. Now at most 4, then one
+    a second, of such commands go (4 + 3 over the flood's 2-3 s), each followed by our
+    request as the next frame on the line, and ATTITUDE keeps 45 frames or more in
+    every second (the fake's own log of what it wrote)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    port = _udp_port()
+    tap = _Tap()
+    mav = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+    hostile = [
+        mav.command_long_encode(1, 1, 511, 0, 30, interval, 0, 0, 0, 0, 0).pack(mav)
+        for interval in (-1, 0.5)
+    ]
+    heartbeat = mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav)
+    with FakeFlightController(script, transport=tap) as fc:
+        config = IngestConfig(device=fc.device, out=(f"udpin:127.0.0.1:{port}",))
+        svc = MavIngestService(config, bus.options)
+        with running(svc):
+            station = _Sender(("127.0.0.1", port), 1.0, lambda: heartbeat)
+            stop, count = threading.Event(), [0]
+
+            def flood() -> None:  # from the station's own socket: it has a place
+                next_s = time.monotonic()
+                while not stop.is_set() and count[0] < 2000:
+                    station.send(hostile[count[0] % 2])
+                    count[0] += 1
+                    next_s += 0.001
+                    stop.wait(max(0.0, next_s - time.monotonic()))
+
+            thread = threading.Thread(target=flood, daemon=True)
+            try:
+                assert until(lambda: fc.intervals_us.get(30) == 20000 and station.got, 5.0)
+                fc.write_log = []
+                t0 = time.monotonic()
+                thread.start()
+                assert until(lambda: count[0] >= 2000, 10.0)
+                elapsed_s = time.monotonic() - t0
+                log = list(fc.write_log)
+            finally:
+                stop.set()
+                if thread.is_alive():
+                    thread.join(2)
+                station.close()
+        stats = svc.link.stats
+    att = [t for msg_id, _, t in log if msg_id == 30]
+    end = att[-1]
+    windows = [sum(1 for u in att if t <= u < t + 1e9) for t in att if t + 1e9 <= end]
+    assert min(windows) >= 45, min(windows)
+    msgs = _upstream_frames(bytes(tap.read_bytes))
+    theirs = [
+        i for i, m in enumerate(msgs) if m.get_type() == "COMMAND_LONG" and m.get_srcSystem() == 250
+    ]
+    assert 4 <= len(theirs) <= 4 + math.ceil(elapsed_s)
+    assert all(_is_interval(msgs[i + 1], 20000, (255, 190)) for i in theirs)
+    assert stats["station_rate_changes"] >= 1000  # most seen; of those, the rest dropped
+
+
+def test_a_udpin_place_needs_a_heartbeat_from_an_allowed_network(bus: Bus) -> None:
+    """--out udpin with out_allow 127.0.0.1/32. Four senders of 9 bytes that are no
+    MAVLink (a spoofer's, from any address) took the four places before the station
+    came, and mav-ingest sent them the telemetry; a sender on 127.0.0.2 (outside the
+    allowed network) sending heartbeats takes none either. The station's heartbeat
+    gets it a place: only it gets the downlink."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    port = _udp_port()
+    mav = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+
+    def heartbeat() -> bytes:
+        return mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav)
+
+    with FakeFlightController(script) as fc:
+        config = IngestConfig(
+            device=fc.device, out=(f"udpin:127.0.0.1:{port}",), out_allow=("127.0.0.1/32",)
+        )
+        svc = MavIngestService(config, bus.options)
+        with running(svc):
+            junk = [_Sender(("127.0.0.1", port), 0.02, lambda: bytes(9)) for _ in range(4)]
+            outside = _Sender(("127.0.0.1", port), 0.05, heartbeat, host="127.0.0.2")
+            station = None
+            try:
+                assert until(lambda: min(j.sent for j in junk) >= 5 and outside.sent >= 5, 5.0)
+                station = _Sender(("127.0.0.1", port), 0.1, heartbeat)
+                assert until(lambda: len(station.got) >= 50, 5.0)
+                peers = svc.status()["outputs"][0]["peers"]
+                expected = [f"127.0.0.1:{station.sock.getsockname()[1]}"]
+            finally:
+                for sender in [*junk, outside, station]:
+                    if sender is not None:
+                        sender.close()
+    assert [j.got for j in junk] == [[]] * 4 and outside.got == []
+    assert peers == expected
+
+
+def test_a_udpin_sees_when_the_kernel_dropped_datagrams() -> None:
+    """The receive buffer asked for is large (4 MiB, as the kernel allows); made small
+    here and overfilled, the kernel drops datagrams. The first one queued after the
+    drops says so (SO_RXQ_OVFL): counted, and the stations' silence from then on is no
+    sign they left. Heartbeats of a station: each datagram one whole frame, taken."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from services.mav_ingest.core import parse_output
+    from services.mav_ingest.framing import FrameSync
+    from services.mav_ingest.outputs import GroundLink
+    from services.mav_ingest.service import _crc_extra
+
+    port = _udp_port()
+    link = GroundLink(parse_output(f"udpin:127.0.0.1:{port}"))
+    assert link.status()["receive_buffer_bytes"] >= 200_000  # what this kernel allowed
+    link.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    mav = mavlink.MAVLink(None, srcSystem=250, srcComponent=191)
+    heartbeat = mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav)
+    sync = FrameSync(_crc_extra)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as station:
+        for _ in range(1000):
+            station.sendto(heartbeat, ("127.0.0.1", port))
+        taken = []
+        while batch := link.receive(sync):
+            taken += batch
+        assert link.overflowed == 0  # these were queued before the drops
+        station.sendto(heartbeat, ("127.0.0.1", port))
+        taken += link.receive(sync)
+    link.close()
+    assert 0 < len(taken) < 1000 and all(frames == [heartbeat] for _, frames in taken)
+    assert link.overflowed == 1001 - len(taken)
+    assert link.stations is not None and link.stations._overflow_ns is not None
+
+
+def test_the_fake_reads_an_interval_as_ardupilots_c_casts_do() -> None:
+    """param1 and param2 cast to integers as ArduPilot's (int32_t) casts do: toward
+    zero (0.5 us is 0: the stream stops, the fake having no default rate), saturated
+    (inf: 2**31 - 1 us), NaN as 0; int() of NaN raised in its receive thread, which
+    died. An interval for a message it does not stream (GLOBAL_POSITION_INT) is kept
+    and nothing sent: its send thread died on it."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=230)
+    with FakeFlightController(script) as fc:
+        for param1, param2 in (
+            (30, 20000),
+            (33, 1e5),
+            (float("nan"), float("nan")),
+            (32, math.inf),
+        ):
+            fc._handle(mav.command_long_encode(1, 1, 511, 0, param1, param2, 0, 0, 0, 0, 0))
+        assert fc.intervals_us == {30: 20000, 33: 100000, 32: 2**31 - 1}
+        n = fc.sent.get("ATTITUDE", 0)
+        assert until(lambda: fc.sent.get("ATTITUDE", 0) >= n + 5, 2.0)  # it sends on
+        fc._handle(mav.command_long_encode(1, 1, 511, 0, 30, 0.5, 0, 0, 0, 0, 0))
+        assert 30 not in fc.intervals_us
