@@ -7,6 +7,7 @@ so every consumer of the status queryable sees the same."""
 from __future__ import annotations
 
 import json
+import math
 import sys
 import threading
 import time
@@ -370,28 +371,45 @@ def _rows(
     return lines
 
 
-def _number(v: object) -> bool:
-    # bool is an int to Python, and a status's true is no figure
-    return isinstance(v, int | float) and not isinstance(v, bool)
+def _figure(v: object) -> float | None:
+    """A figure of a status as a finite float, or None: any JSON value may come (a
+    foreign or hostile node's), and True, NaN, an infinity or an integer past what a
+    float holds (10**400: OverflowError) is no figure."""
+    if not isinstance(v, int | float) or isinstance(v, bool):  # bool is an int to Python
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _fixed(f: float) -> str:
+    # one decimal, as a rate or a round trip is read; a figure of ten digits or more
+    # (a node's nonsense, 1e300) in three, or it would take the row
+    return f"{f:.1f}" if abs(f) < 1e9 else f"{f:.3g}"
 
 
 def _hz(v: object) -> str:
-    return f"{v:.1f}" if _number(v) else "-"
+    return "-" if (f := _figure(v)) is None else _fixed(f)
 
 
 def _age(v: object) -> str:
     """Seconds since the last message, or - when there was none."""
-    if not _number(v):
+    if (f := _figure(v)) is None:
         return "-"
-    return f"{v * 1e3:.0f}ms" if v < 1 else f"{v:.1f}s"  # type: ignore[operator]
+    return f"{f * 1e3:.0f}ms" if 0 <= f < 1 else f"{_fixed(f)}s"
 
 
 def _count(v: object) -> str:
-    return str(v) if isinstance(v, int) and not isinstance(v, bool) else "?"
+    """A counter: an integer of 64 bits (the judge's bound), else ?."""
+    if type(v) is int and -(2**63) <= v < 2**63:
+        return str(v)
+    return "?"
 
 
 def _ms(v: object) -> str:
-    return f"{v:.1f}" if _number(v) else "-"
+    return "-" if (f := _figure(v)) is None else _fixed(f)
 
 
 def _details(st: dict[str, Any]) -> str:
@@ -403,7 +421,7 @@ def _details(st: dict[str, Any]) -> str:
         out.append(
             f"board rtt {_ms(rtt)} ms (median {_ms(st.get('board_rtt_p50_ms'))}, "
             f"max {_ms(st.get('board_rtt_max_ms'))})"
-            if _number(rtt)
+            if _figure(rtt) is not None
             else "board rtt -"
         )
         out.append("fallback ON" if st.get("fallback_active") is True else "fallback off")

@@ -24,7 +24,7 @@ from liveris.kernel.logs import log
 from liveris.kernel.options import BusOptions
 from liveris.kernel.rates import RateMeter
 from schemas import keys
-from schemas.base import ENCODING_JSON, Message, SchemaError
+from schemas.base import ENCODING_JSON, INT64_MAX, INT64_MIN, Message, SchemaError
 from schemas.messages import LOG_TEXT_MAX_CHARS, LogRecord
 
 
@@ -523,6 +523,21 @@ class Service:
 MAX_STATUS_BYTES = 1 << 20
 
 
+class _PastInt64Error(ValueError):
+    pass
+
+
+def _int64(text: str) -> int:
+    """An integer of a status, which must fit 64 bits as a message's must (README): a
+    larger one fits no consumer (a float, numpy, MCAP's metadata readers)."""
+    # 20 characters hold every int64, sign included; the length first, so that a
+    # 5000-digit number costs no conversion
+    value = int(text) if len(text) <= 20 else None
+    if value is None or not INT64_MIN <= value <= INT64_MAX:
+        raise _PastInt64Error(text)
+    return value
+
+
 @dataclass(frozen=True, slots=True)
 class StatusAnswer:
     """One reply to a status query, judged (``judge_status``): ``status`` is the status
@@ -550,9 +565,9 @@ class StatusAnswer:
 
 def judge_status(reply: zenoh.Reply, bus: BusOptions) -> StatusAnswer | None:
     """The one judge of a status reply: the status of the service it names only if it
-    is JSON, an object, and its ``service`` is its key's (a node that answers under
-    another's key, or not in JSON, must pass neither for a service nor stop whoever
-    asks). None for an error reply, which carries no status at all."""
+    is JSON whose integers fit 64 bits, an object, and its ``service`` is its key's (a
+    node that answers under another's key, or not in JSON, must pass neither for a
+    service nor stop whoever asks). None for an error reply, which carries no status at all."""
     sample = reply.ok
     if sample is None:
         return None
@@ -563,7 +578,9 @@ def judge_status(reply: zenoh.Reply, bus: BusOptions) -> StatusAnswer | None:
     if len(payload) > MAX_STATUS_BYTES:
         return StatusAnswer(key, None, f"larger than {MAX_STATUS_BYTES} bytes", zid, eid)
     try:
-        st = json.loads(payload)
+        st = json.loads(payload, parse_int=_int64)
+    except _PastInt64Error:
+        return StatusAnswer(key, None, "an integer past 64 bits", zid, eid)
     except (ValueError, RecursionError):  # not JSON, not UTF-8, nested too deep
         return StatusAnswer(key, None, "not JSON", zid, eid)
     name = st.get("service") if isinstance(st, dict) else None

@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from liveris.apps.bus_tools import status_table
 from liveris.apps.cli import main
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import PeerRig, ProcessGroup, open_session
@@ -330,8 +331,12 @@ def test_status_shows_foreign_replies_escaped_and_skips_those_not_their_own(
 ) -> None:
     """A driver-like reply with a null median and a string max raised TypeError, a
     deeply nested one RecursionError, escape codes reached the terminal raw, and a
-    node answering under its own key as "predictor" took the predictor's row."""
+    node answering under its own key as "predictor" took the predictor's row. An
+    integer past 64 bits (10**400) passed the judge, and took the table down; one of
+    64 bits is a status."""
     flags, options = router
+    huge = b'{"service": "huge", "rate_in_hz": 1' + b"0" * 400 + b"}"
+    edge = json.dumps({"service": "edge", "dropped": 2**63 - 1, "lost": -(2**63)}).encode()
     driver = {
         "service": "ris-driver",
         "board_rtt_last_ms": 3.0,
@@ -347,6 +352,8 @@ def test_status_shows_foreign_replies_escaped_and_skips_those_not_their_own(
             *_reply_with(session, options, "ris-driver", json.dumps(driver).encode()),
             *_reply_with(session, options, "shadow", b'{"service": "predictor"}'),
             *_reply_with(session, options, "deep", b"[" * 100000 + b"]" * 100000),
+            *_reply_with(session, options, "huge", huge),
+            *_reply_with(session, options, "edge", edge),
         ]
         try:
             table = status(*flags, "--expect", "ris-driver", "--timeout", "1")
@@ -358,22 +365,57 @@ def test_status_shows_foreign_replies_escaped_and_skips_those_not_their_own(
         assert r.returncode == 0, (r.stdout, r.stderr)
         assert "Traceback" not in r.stderr
         assert r.stderr.splitlines() == [
-            "liveris status: skipped 2 status replies: liveris/status/deep: not JSON; "
+            "liveris status: skipped 3 status replies: liveris/status/deep: not JSON; "
+            "liveris/status/huge: an integer past 64 bits; "
             "liveris/status/shadow: not the status of the service it names"
         ], r.stderr
-    assert [s["service"] for s in json.loads(as_json.stdout)["status"]] == ["ris-driver"]
+    assert [s["service"] for s in json.loads(as_json.stdout)["status"]] == ["edge", "ris-driver"]
     assert "\x1b" not in table.stdout
     lines = table.stdout.splitlines()
-    assert lines[0] == "alive: deep, ris-driver, shadow"
+    assert lines[0] == "alive: deep, edge, huge, ris-driver, shadow"
     rows = lines[2:]
-    assert [ln.split()[0] for ln in rows] == ["deep", "ris-driver", "last", "shadow"], rows
+    names = ["deep", "edge", "huge", "ris-driver", "last", "shadow"]
+    assert [ln.split()[0] for ln in rows] == names, rows
     assert rows[0].split(None, 1)[1] == "alive, no status answer"
+    assert rows[1].split()[5:7] == [str(2**63 - 1), str(-(2**63))], rows[1]
+    assert rows[2].split(None, 1)[1] == "alive, no status answer"
     # in_hz "-" (true is no rate), the counters "?" (not integers) or 0 (absent)
-    cells = rows[1].split()
+    cells = rows[3].split()
     assert cells[1:10] == ["-", "-", "-", "-", "?", "0", "0", "0", "0"], cells
-    assert "board rtt 3.0 ms (median -, max -), fallback off, fallbacks ?" in rows[1]
-    assert rows[2].strip() == "last error: oops\\x1b[2J\\nris-driver forged row"
+    assert "board rtt 3.0 ms (median -, max -), fallback off, fallbacks ?" in rows[3]
+    assert rows[4].strip() == "last error: oops\\x1b[2J\\nris-driver forged row"
     assert "predictor" not in table.stdout
+
+
+def test_the_table_takes_any_json_value_for_any_figure() -> None:
+    """10**400 in rate_in_hz, last_in_age_s or board_rtt_last_ms (valid JSON: the judge
+    took it) was an OverflowError traceback in the table. Every figure is shown when it
+    is a finite number, "-" otherwise; every counter when it is an integer of 64 bits,
+    "?" otherwise."""
+    figures = ("rate_in_hz", "rate_out_hz", "last_in_age_s", "last_out_age_s")
+    rtts = ("board_rtt_last_ms", "board_rtt_p50_ms", "board_rtt_max_ms")
+    counters = ("dropped", "lost", "malformed", "refused", "errors", "fallbacks")
+    nan, inf = float("nan"), float("inf")
+    no_figure = [10**400, -(10**400), nan, inf, -inf, True, "9", [1], {"a": 1}, None]
+
+    def row(value: object) -> str:
+        st = {"service": "ris-driver", **dict.fromkeys(figures + rtts + counters, value)}
+        lines = status_table(["ris-driver"], {"ris-driver": st})
+        assert len(lines) == 3, lines
+        return lines[2]
+
+    for value in no_figure:
+        line = row(value)
+        assert line.split()[1:10] == ["-"] * 4 + ["?"] * 5, (value, line)
+        assert line.endswith("board rtt -, fallback off, fallbacks ?"), (value, line)
+    # a finite figure of ten digits or more in three: the row keeps its width
+    line = row(1e300)
+    assert line.split()[1:5] == ["1e+300", "1e+300", "1e+300s", "1e+300s"], line
+    assert "board rtt 1e+300 ms (median 1e+300, max 1e+300)" in line, line
+    # the largest int64 is a counter; as a figure, 9.223372036854775807e18 s
+    line = row(2**63 - 1)
+    assert line.split()[1:10] == ["9.22e+18"] * 2 + ["9.22e+18s"] * 2 + [str(2**63 - 1)] * 5
+    assert row(2**63).split()[5:10] == ["?"] * 5
 
 
 def test_two_answers_for_one_service_are_a_conflict_and_fail_its_expectation(
