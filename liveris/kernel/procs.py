@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -83,6 +85,12 @@ class PeerRig:
 
 
 RESTART_MARK = "--- restarted"  # the line in a log between one run and the next
+LOST_MARK = "--- lost"  # the line in a log where output it could not take is missing
+# The owner's pid, in the environment of a child started with die_with_owner.
+DIE_WITH_ENV = "LIVERIS_DIE_WITH"
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+TAIL_BYTES = 16 << 10  # what the owner keeps in memory of each run's output
+PIPE_BYTES = 1 << 20  # a child's output pipe: a second of a flood at 1 MB/s
 # Set in the child itself rather than in a preexec_fn, which is unsafe with threads.
 _LIMITED = (
     "import resource, sys; n = int(sys.argv.pop(1)); "
@@ -114,16 +122,124 @@ def open_session(bus: BusOptions, timeout_s: float = 20.0) -> zenoh.Session:
     return session
 
 
+def die_with_owner() -> None:
+    """In a child of a ProcessGroup made with ``die_with_owner``: the kernel sends it
+    SIGTERM when its owner dies (PR_SET_PDEATHSIG), however the owner ends, SIGKILL
+    included; with the owner gone already (between the fork and here) it ends at once,
+    as that SIGTERM would have ended it. ``python -m liveris`` calls it first thing,
+    before a handler of SIGTERM exists. Linux only; elsewhere nothing."""
+    owner = os.environ.pop(DIE_WITH_ENV, None)  # not for the child's own children
+    if owner is None or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    args = (ctypes.c_ulong(signal.SIGTERM), ctypes.c_ulong(0), ctypes.c_ulong(0))
+    if libc.prctl(PR_SET_PDEATHSIG, *args, ctypes.c_ulong(0)) != 0:
+        return  # no such call (a sandbox): the child outlives its owner, as before
+    if str(os.getppid()) != owner:
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+class Output:
+    """A child's stdout and stderr through a pipe, read as they come by a thread of the
+    owner: each chunk appended to the child's log, the last ``TAIL_BYTES`` kept in
+    memory (``tail``). A chunk the log cannot take (a full disk, its folder gone) is
+    dropped, counted in ``lost_bytes``, and a ``LOST_MARK`` line says so in the log once
+    it takes writes again; the reading goes on whatever the disk does, so a child never
+    blocks on a full pipe for the disk's sake, and the owner still has the last of what
+    it said (why it died)."""
+
+    REOPEN_S = 1.0  # a log that would not open is tried again at most this often
+
+    def __init__(self, fd: int, log_path: Path, log_mode: str) -> None:
+        self.log_path = log_path
+        self.lost_bytes = 0  # of this run's output, not in the log
+        self.unsaid_bytes = 0  # of those, the ones no mark in the log says yet
+        self.log_error: str | None = None  # why, the last time
+        self._fd = fd
+        self._tail = b""
+        self._lock = threading.Lock()
+        self._t_reopen = 0.0
+        self._log = self._open(truncate=log_mode.startswith("w"))
+        self._thread = threading.Thread(
+            target=self._read, name=f"output-{log_path.stem}", daemon=True
+        )
+        self._thread.start()
+
+    def _open(self, truncate: bool = False) -> int | None:
+        flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC
+        try:
+            return os.open(self.log_path, flags | (os.O_TRUNC if truncate else 0), 0o644)
+        except OSError as exc:
+            self.log_error = str(exc)
+            self._t_reopen = time.monotonic() + self.REOPEN_S
+            return None
+
+    def _read(self) -> None:
+        try:
+            while chunk := os.read(self._fd, 1 << 16):
+                with self._lock:
+                    self._tail = (self._tail + chunk)[-TAIL_BYTES:]
+                self._write(chunk)
+        finally:
+            os.close(self._fd)
+            if self._log is not None:
+                os.close(self._log)
+
+    def _write(self, chunk: bytes) -> None:
+        if self._log is None and time.monotonic() >= self._t_reopen:
+            self._log = self._open()
+        if self._log is not None and self.unsaid_bytes and self._put(self._mark()):
+            self.unsaid_bytes = 0
+        if self._log is None or not self._put(chunk):
+            self.lost_bytes += len(chunk)  # what _put wrote of it before the error aside
+            self.unsaid_bytes += len(chunk)
+
+    def _mark(self) -> bytes:
+        why = f"{LOST_MARK} here: {self.unsaid_bytes} bytes of output the log could not take"
+        return f"\n{why} ({self.log_error})\n".encode()
+
+    def _put(self, data: bytes) -> bool:
+        """All of it in the log, or False."""
+        view = memoryview(data)
+        assert self._log is not None
+        while view:
+            try:
+                view = view[os.write(self._log, view) :]
+            except OSError as exc:
+                self.log_error = str(exc)
+                return False
+        return True
+
+    def tail(self) -> str:
+        with self._lock:
+            data = self._tail
+        text = data.decode(errors="replace")
+        if len(data) == TAIL_BYTES:  # cut: its first line is part of one
+            text = text.partition("\n")[2]
+        return text
+
+    def join(self, timeout_s: float) -> None:
+        """Until the child's output has ended (it and whatever it started with the
+        pipe have exited), at most ``timeout_s``."""
+        self._thread.join(timeout_s)
+
+
 @dataclass
 class Proc:
     name: str
     argv: list[str]
     popen: subprocess.Popen[bytes]
     log_path: Path
+    output: Output | None = None  # with ProcessGroup's capture
 
     def log_tail(self, lines: int = 15, this_run: bool = False) -> str:
         """The last lines of the log; ``this_run``: only what the current (or last)
-        process printed, none from before a restart."""
+        process printed, none from before a restart (captured, from memory: what the
+        log could not take too)."""
+        if this_run and self.output is not None:
+            return "\n".join(self.output.tail().splitlines()[-lines:])
         try:
             text = self.log_path.read_text(errors="replace")
         except OSError:
@@ -140,13 +256,29 @@ class ProcessGroup:
 
     With ``own_session`` every child is the leader of its own session: a Ctrl-C at the
     terminal then reaches only the owner of the group, which stops the children in its
-    order, instead of all of them at once."""
+    order, instead of all of them at once. With ``die_with_owner`` a ``liveris`` child
+    gets SIGTERM from the kernel when the owner dies (``die_with_owner()``), even by
+    SIGKILL; the kernel sends it when the thread that started the child ends, so the
+    owner starts them all from one thread that lives as long as they do, and no
+    ``wrapper`` may stand between them. With ``capture`` each child's output goes
+    through a pipe the owner reads (``Output``): the owner has the end of it in memory
+    when the log cannot take it."""
 
-    def __init__(self, log_dir: str | Path, own_session: bool = False) -> None:
+    def __init__(
+        self,
+        log_dir: str | Path,
+        own_session: bool = False,
+        die_with_owner: bool = False,
+        capture: bool = False,
+    ) -> None:
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.procs: list[Proc] = []
         self.own_session = own_session
+        self.die_with_owner = die_with_owner
+        self.capture = capture
+        # by name: bytes of output lost and said in no mark yet, and why
+        self._unsaid: dict[str, tuple[int, str | None]] = {}
 
     def __enter__(self) -> ProcessGroup:
         return self
@@ -179,16 +311,46 @@ class ProcessGroup:
         if proc.popen.poll() is None:
             raise ValueError(f"{proc.name} is still running")
         # A full disk loses the mark, not the restart: the service's log is on it too.
+        # What the log lost of the runs before is said in the next mark that is written.
+        mark = f"{RESTART_MARK} after exit code {proc.popen.returncode}"
+        lost, why = self._unsaid.pop(proc.name, (0, None))
+        if proc.output is not None and proc.output.unsaid_bytes:
+            lost, why = lost + proc.output.unsaid_bytes, proc.output.log_error
+        if lost:
+            mark += f"; {lost} bytes of its output not in this log ({why})"
+            self._unsaid[proc.name] = (lost, why)
         with contextlib.suppress(OSError), open(proc.log_path, "ab") as log:
-            log.write(f"{RESTART_MARK} after exit code {proc.popen.returncode}\n".encode())
+            log.write(f"{mark}\n".encode())
+            log.flush()
+            self._unsaid.pop(proc.name, None)
         new = self._spawn(proc.name, proc.argv, "ab")
         self.procs[self.procs.index(proc)] = new
         return new
 
     def _spawn(self, name: str, argv: list[str], log_mode: str) -> Proc:
         log_path = self.log_dir / f"{name}.log"
-        log = open(log_path, log_mode)  # noqa: SIM115 - owned by the child from here on
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        if self.die_with_owner:
+            env[DIE_WITH_ENV] = str(os.getpid())
+        if self.capture:
+            read_fd, write_fd = os.pipe()
+            with contextlib.suppress(OSError):  # a larger pipe: slack for a flood
+                fcntl.fcntl(read_fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+            try:
+                popen = subprocess.Popen(
+                    argv,
+                    stdout=write_fd,
+                    stderr=write_fd,
+                    env=env,
+                    start_new_session=self.own_session,
+                )
+            except BaseException:
+                os.close(read_fd)
+                raise
+            finally:
+                os.close(write_fd)  # the child's alone: its exit is the pipe's end
+            return Proc(name, argv, popen, log_path, Output(read_fd, log_path, log_mode))
+        log = open(log_path, log_mode)  # noqa: SIM115 - owned by the child from here on
         popen = subprocess.Popen(
             argv,
             stdout=log,
@@ -246,6 +408,9 @@ class ProcessGroup:
                     p.popen.wait(1.0)
                 p.popen.kill()
                 codes[p.name] = p.popen.wait()
+        for p in targets:  # the last of what each printed, into its log
+            if p.output is not None:
+                p.output.join(1.0)
         return codes
 
     def log_tails(self, lines: int = 40) -> str:

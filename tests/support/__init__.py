@@ -144,15 +144,20 @@ def until(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
 
 
 @contextlib.contextmanager
-def small_tmpfs(path: Path, size: str) -> Iterator[Path]:
+def small_tmpfs(
+    path: Path, size: str, inodes: int | None = None, read_only: bool = False
+) -> Iterator[Path]:
     """A file system of ``size`` ("256k") mounted at ``path``: a disk that really fills
-    up (ENOSPC), as root; the test is skipped elsewhere."""
+    up (ENOSPC), as root; the test is skipped elsewhere. ``inodes``: at most that many
+    files and folders, its root included; ``read_only``: mounted so (EROFS)."""
     import pytest
 
     path.mkdir()
+    options = f"size={size}" + (f",nr_inodes={inodes}" if inodes else "")
+    options += ",ro" if read_only else ""
     try:
         subprocess.run(
-            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+            ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)],
             check=True,
             capture_output=True,
         )

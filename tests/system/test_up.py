@@ -219,6 +219,35 @@ def test_a_bad_policy_is_one_line_and_exit_2(capsys: pytest.CaptureFixture[str])
         assert err.count("\n") == 1 and "error:" in err, err
 
 
+def test_a_child_flooding_its_output_never_blocks_and_nothing_is_lost_from_its_log(
+    tmp_path: Path,
+) -> None:
+    """Through the pipe, 16 MiB as fast as the child writes them: on a full disk none
+    reaches the log (each chunk dropped, counted), the child is never blocked and ends,
+    and its last line is in memory; on a disk with room every byte is in the log."""
+    # 256 lines of 64 KiB, each of its own byte: the order is in the content too
+    flood = (
+        "import sys\n"
+        "for k in range(256): sys.stdout.buffer.write(bytes([k]) * 65535 + b'\\n')\n"
+        "print('done')"
+    )
+    expected = b"".join(bytes([k]) * 65535 + b"\n" for k in range(256)) + b"done\n"
+    with small_tmpfs(tmp_path / "disk", "64k") as disk, Scripts(disk, capture=True) as group:
+        fill(disk)
+        proc = group.start("flood", flood)
+        assert proc.popen.wait(60) == 0
+        assert proc.output is not None
+        proc.output.join(10)
+        assert proc.output.lost_bytes == len(expected)
+        assert proc.log_tail(1, this_run=True) == "done"
+    with Scripts(tmp_path / "logs", capture=True) as group:
+        proc = group.start("flood", flood)
+        assert proc.popen.wait(60) == 0
+        group.stop()
+        assert proc.output is not None and proc.output.lost_bytes == 0
+        assert (tmp_path / "logs" / "flood.log").read_bytes() == expected
+
+
 # --- a real `liveris up` -------------------------------------------------------------------
 @dataclass
 class Rig:
