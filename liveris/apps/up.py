@@ -29,15 +29,30 @@ from liveris.errors import LiverisError, UsageError
 from liveris.kernel.config import MAX_SECONDS, file_in_the_way, is_file, require_positive
 from liveris.kernel.declare import ToolSpec, setting
 from liveris.kernel.procs import Proc, ProcessGroup
-from liveris.kernel.runner import prepare
+from liveris.kernel.runner import one_line, prepare
 
 # The RIS board keeps its last pattern while no driver runs, a pattern chosen for a pose
 # the drone has since left: whatever drives the board restarts without back-off the
 # first time.
 DRIVES_THE_BOARD = frozenset({"ris-driver", "chain"})
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 LOG_TAIL_LINES = 3
 STATE_FILE = "up-state.json"  # in the log folder: what `liveris status` shows of up
+
+
+def stop_signals() -> list[int]:
+    """Every signal whose default action would end up (and leave its services, in
+    sessions of their own, running): each one makes it stop them in order instead.
+    Not the faults (SIGSEGV, SIGBUS, SIGFPE, SIGILL, SIGABRT, SIGTRAP, SIGSYS), which
+    no Python handler can recover from; not SIGUSR1, on which up prints its stacks as
+    every liveris process does (liveris.kernel.runner.guarded); not SIGPIPE and
+    SIGXFSZ, which Python ignores. SIGKILL cannot be caught: the services then get
+    SIGTERM from the kernel (liveris.kernel.procs, die_with_owner)."""
+    names = ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR2", "SIGALRM", "SIGVTALRM")
+    names += ("SIGPROF", "SIGXCPU", "SIGIO", "SIGPWR", "SIGSTKFLT")
+    out: list[int] = [getattr(signal, n) for n in names if hasattr(signal, n)]
+    if hasattr(signal, "SIGRTMIN"):  # real-time signals end a process too
+        out += range(signal.SIGRTMIN, signal.SIGRTMAX + 1)
+    return out
 
 
 def start_order(plan: list[tuple[str, list[str]]]) -> list[tuple[str, list[str]]]:
@@ -153,10 +168,16 @@ def _exit_text(proc: Proc) -> str:
 
 
 def _log_line(proc: Proc) -> str:
-    """The end of a log on one line."""
+    """The end of what a service printed, on one line: from up's memory of it, so a
+    log on a full disk (the default runs/up-logs shares one with the recordings)
+    still has its say."""
     lines = [ln.strip() for ln in proc.log_tail(20, this_run=True).splitlines() if ln.strip()]
-    tail = " | ".join(lines[-LOG_TAIL_LINES:])[-400:]
-    return f"log {proc.log_path} ends: {tail or '(empty)'}"
+    tail = one_line(" | ".join(lines[-LOG_TAIL_LINES:])[-400:]) or "(empty)"
+    out = proc.output
+    if out is not None and out.lost_bytes:
+        lost = f"{out.lost_bytes} B of it not in {proc.log_path}: {out.log_error}"
+        return f"its output ends: {tail} ({lost})"
+    return f"log {proc.log_path} ends: {tail}"
 
 
 @dataclass(slots=True)
@@ -185,7 +206,10 @@ class Supervisor:
     a stop signal, and nothing else stops a service. Each child has a thread blocked in
     its wait(), so a death is seen the moment it happens; deaths, signals and restart
     deadlines all arrive through one queue (SimpleQueue: safe to put from a signal
-    handler). What it knows of each child is in ``<logs>/up-state.json`` (``state``)."""
+    handler). What it knows of each child is in ``<logs>/up-state.json`` (``state``).
+    ``run`` is called from the main thread, which alone receives signals and starts
+    every child: the kernel's SIGTERM to the children (die_with_owner) follows the
+    thread that started them."""
 
     def __init__(
         self, group: ProcessGroup, policy: RestartPolicy, err: TextIO = sys.stderr
@@ -212,12 +236,14 @@ class Supervisor:
 
         def wait() -> None:
             proc.popen.wait()
+            if proc.output is not None:  # its last words read, for the line of its death
+                proc.output.join(1.0)
             self.events.put(proc)
 
         threading.Thread(target=wait, name=f"watch-{proc.name}", daemon=True).start()
 
     def run(self, plan: list[tuple[str, list[str]]]) -> int:
-        for sig in STOP_SIGNALS:
+        for sig in stop_signals():
             signal.signal(sig, lambda signum, _frame: self.events.put(signum))
         try:
             self.start(plan)
@@ -253,6 +279,9 @@ class Supervisor:
             except queue.Empty:
                 event = None
             if isinstance(event, int):
+                with contextlib.suppress(ValueError):
+                    event = signal.Signals(event).name
+                self._say(f"{event} received: the services stop one by one, the recorder last")
                 return
             now_ns = time.monotonic_ns()
             if isinstance(event, Proc):
@@ -425,7 +454,7 @@ def run_up(
         check_command(name, argv)
     if dry_run:
         return 0
-    with ProcessGroup(log_dir, own_session=True) as group:
+    with ProcessGroup(log_dir, own_session=True, die_with_owner=True, capture=True) as group:
         return Supervisor(group, policy or RestartPolicy()).run(plan)
 
 

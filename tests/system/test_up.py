@@ -151,7 +151,8 @@ def test_a_failed_service_is_tried_until_it_runs_the_window_and_nothing_else_sto
             loop.join(10)
             sup.stop()
     lines = err.getvalue().splitlines()
-    assert "flaky has run 1 s since its last restart: no longer failed" in lines[-1], lines
+    assert "flaky has run 1 s since its last restart: no longer failed" in lines[-2], lines
+    assert lines[-1] == "up: SIGTERM received: the services stop one by one, the recorder last"
     assert not any(ln.startswith("up: steady") for ln in lines), lines
     assert not (logs / STATE_FILE).exists()
     assert all(p.popen.poll() is not None for p in group.procs)
@@ -217,6 +218,49 @@ def test_a_bad_policy_is_one_line_and_exit_2(capsys: pytest.CaptureFixture[str])
         assert main(["up", "-f", str(root / "compose.yaml"), "--dry-run", *bad]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "error:" in err, err
+
+
+def test_what_a_service_said_before_it_died_reaches_up_when_its_log_cannot_take_it(
+    tmp_path: Path,
+) -> None:
+    """With --logs on the full disk (runs/up-logs shares one with the recordings) up
+    said "log ... ends: (empty)" at every restart: the recorder's one line never
+    reached anyone. Up reads each child's output from a pipe and keeps the end of it;
+    once the disk has room the log says what it lost."""
+    reason = "liveris recorder: error: cannot write /data/f.mcap: [Errno 28] No space left"
+    script = f"import sys; print('starting'); sys.exit({reason!r})"
+    policy = RestartPolicy(
+        max_restarts=9, window_s=60, first_backoff_s=0.05, max_backoff_s=0.1, failed_retry_s=1
+    )
+    err = io.StringIO()
+    disk = tmp_path / "disk"
+    with small_tmpfs(disk, "64k"), Scripts(disk / "logs", capture=True) as group:
+        filler = fill(disk)
+        sup = Supervisor(group, policy, err)
+        sup.start([("dies", [script])])
+        loop = threading.Thread(target=sup.loop)
+        loop.start()
+        try:
+            assert until(lambda: sup.children["dies"].restarts >= 2, 20), err.getvalue()
+            filler.unlink()  # room again: the next run's output is in its log
+            log = disk / "logs" / "dies.log"
+            assert until(lambda: log.read_text().count(reason) >= 2, 20), err.getvalue()
+        finally:
+            sup.events.put(signal.SIGTERM)
+            loop.join(10)
+            sup.stop()
+        text = log.read_text()
+    died = [ln for ln in err.getvalue().splitlines() if ln.startswith("up: dies ")]
+    lost = len(f"starting\n{reason}\n")  # all of a run's output: not a byte fit
+    assert died[0].endswith(
+        f"its output ends: starting | {reason} ({lost} B of it not in {log}: "
+        "[Errno 28] No space left on device)"
+    ), died[0]
+    assert f"log {log} ends: starting | {reason}" in died[-1], died[-1]  # room again
+    # the first mark written says what the runs before lost: at least the first's
+    marks = [ln for ln in text.splitlines() if ln.startswith(RESTART_MARK)]
+    said = re.search(r"; (\d+) bytes of its output not in this log \(\[Errno 28\]", marks[0])
+    assert said is not None and int(said[1]) >= lost, marks
 
 
 def test_a_child_flooding_its_output_never_blocks_and_nothing_is_lost_from_its_log(
@@ -578,3 +622,43 @@ def test_a_bad_service_command_is_refused_before_anything_starts(
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--no-such-option" in err, err
     assert not (rig.dir / "logs").exists()
+
+
+def test_up_ended_by_any_signal_leaves_no_service_running(rig: Rig) -> None:
+    """SIGQUIT (Ctrl-\\) dumped up's core and left every service running in its own
+    session; so did SIGKILL. Now SIGQUIT stops them in order as SIGTERM does; after a
+    SIGKILL the kernel sends each SIGTERM (the recorder still finishes its file)."""
+    rig.write(
+        {
+            "recorder": ["recorder", "--out", f"{rig.dir}/runs/", "--flush-s", "0.1", *rig.bus],
+            "predictor": ["predictor", *rig.bus],
+        }
+    )
+    logs = rig.dir / "logs"
+    names = ("predictor", "recorder")
+
+    def end(sig: signal.Signals) -> None:
+        with liveris_up(rig) as up, zenoh.open(rig.options.zenoh_config()) as me:
+            tokens = Tokens(me, rig.options)
+            up_now = lambda: all("put" in tokens.events(n) for n in names)  # noqa: E731
+            assert until(up_now, 30), diagnosis(rig)
+            pids = children(up.pid)
+            assert set(pids) == {"router", *names}, pids
+            up.send_signal(sig)
+            assert up.wait(30) == (0 if sig == signal.SIGQUIT else -signal.SIGKILL)
+            # no service outlives up (each had a few seconds to stop, the recorder last)
+            left = lambda: {n: p for n, p in pids.items() if alive(p)}  # noqa: E731
+            assert until(lambda: not left(), 10), (sig, left())
+            tokens.sub.undeclare()
+
+    end(signal.SIGQUIT)
+    assert "up: SIGQUIT received: the services stop one by one" in err_text(rig)
+    assert read_state(logs) is None
+    end(signal.SIGKILL)
+    assert read_state(logs)["running"] is False  # what it left is shown as such
+    # the recording of each up finished, not cut
+    flights = sorted((rig.dir / "runs").iterdir())
+    assert len(flights) == 2, flights
+    for flight in flights:
+        data = flight.read_bytes()
+        assert data.startswith(MCAP_MAGIC) and data.endswith(MCAP_MAGIC), flight
