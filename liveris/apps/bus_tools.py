@@ -194,8 +194,11 @@ def up_detail(entry: dict[str, Any], now_ns: int | None = None) -> str:
     now_ns = time.time_ns() if now_ns is None else now_ns
 
     def ago_s(key: str) -> str:
+        # read_state checks every time; here, whatever a caller gives, never a traceback
         t = entry.get(key)
-        return f"{abs(t - now_ns) / 1e9:.0f} s" if type(t) is int else "?"
+        if type(t) is not int or not 0 <= t < 2**63:
+            return "?"
+        return f"{abs(t - now_ns) / 1e9:.0f} s"
 
     restarts = entry.get("restarts")
     state = entry.get("state")

@@ -10,6 +10,7 @@ tried again less often, and never stops the others (docs/deployment.md)."""
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import io
 import json
 import os
@@ -18,7 +19,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -37,6 +38,15 @@ from liveris.kernel.runner import one_line, prepare
 DRIVES_THE_BOARD = frozenset({"ris-driver", "chain"})
 LOG_TAIL_LINES = 3
 STATE_FILE = "up-state.json"  # in the log folder: what `liveris status` shows of up
+# In the log folder too: locked (flock) by the up that runs on it, for its life, and
+# holding its pid. The kernel drops the lock when up ends, however it ends.
+LOCK_FILE = "up.lock"
+# `liveris status` takes the lock shared for an instant to see whether an up holds it;
+# an up starting at that instant tries again for this long before it refuses.
+LOCK_RETRY_S = 0.5
+MAX_STATE_BYTES = 1 << 20  # a state is a few hundred bytes a service
+MAX_TEXT_CHARS = 256  # a name or an exit in the state file
+SERVICE_STATES = ("running", "restarting", "stopped")
 
 
 def stop_signals() -> list[int]:
@@ -398,40 +408,160 @@ class Supervisor:
         self._state_error = None
 
 
+def take_log_folder(log_dir: Path, names: Iterable[str]) -> int:
+    """The log folder, before anything starts: made, locked for this up's life (the fd
+    of its lock, which the kernel releases when up ends, however it ends), each
+    service's log made, a killed up's state removed. A folder that cannot be made or
+    written in (read-only, out of inodes, a path under /proc) is a UsageError, and so
+    is one another up runs on (its services would be started twice: two recorders, a
+    router whose port is taken), named by its pid. A disk with no byte free is no
+    reason to stop the flight: up runs, and keeps what the logs cannot take in memory
+    (liveris.kernel.procs, capture)."""
+    where = f"--logs {log_dir}"
+    try:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(log_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    except OSError as exc:
+        raise UsageError(f"{where}: cannot write in it: {exc.strerror or exc}") from None
+    deadline = time.monotonic() + LOCK_RETRY_S
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                pid = _pid_in(fd)
+                os.close(fd)
+                raise UsageError(
+                    f"{where}: another liveris up runs on it (pid {pid or '?'}): stop it, "
+                    "or give this one a --logs of its own"
+                ) from None
+            time.sleep(0.01)
+    try:
+        with contextlib.suppress(OSError):  # no byte free: the pid unsaid, the lock held
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+        for name in names:  # each an inode: out of them, nothing starts
+            with open(log_dir / f"{name}.log", "ab"):
+                pass
+        (log_dir / STATE_FILE).unlink(missing_ok=True)  # what a killed up left
+    except OSError as exc:
+        os.close(fd)
+        raise UsageError(f"{where}: cannot write in it: {exc.strerror or exc}") from None
+    return fd
+
+
+def _pid_in(fd: int) -> int | None:
+    """The pid a lock file holds, if it holds one."""
+    with contextlib.suppress(OSError, ValueError):
+        text = os.pread(fd, 32, 0).decode().strip()
+        pid = int(text)
+        return pid if 0 < pid < 2**31 else None
+    return None
+
+
+def up_holds(log_dir: Path) -> tuple[bool | None, int | None]:
+    """Whether a liveris up runs on this log folder: whether its lock is held (taken
+    shared for an instant, which fails while an up holds it), and the pid the lock
+    file names; None when it cannot be told (the lock file unreadable)."""
+    try:
+        fd = os.open(log_dir / LOCK_FILE, os.O_RDONLY | os.O_CLOEXEC)
+    except FileNotFoundError:
+        return False, None
+    except OSError:
+        return None, None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True, _pid_in(fd)
+    except OSError:
+        return None, None
+    finally:
+        os.close(fd)  # and with it the shared lock, when taken
+    return False, None
+
+
+def _why_not_a_state(doc: object) -> str | None:
+    """Why a document is not a state ``Supervisor.state`` writes, or None: every field
+    of it is checked, as a message's are (a hostile or damaged file must neither crash
+    ``liveris status`` nor say what is not so)."""
+
+    def pid(v: object) -> bool:
+        return type(v) is int and 0 < v < 2**31
+
+    def time_ns(v: object) -> bool:
+        return v is None or (type(v) is int and 0 <= v < 2**63)
+
+    def text(v: object, optional: bool = False) -> bool:
+        return (optional and v is None) or (type(v) is str and 0 < len(v) <= MAX_TEXT_CHARS)
+
+    fields: dict[str, Callable[[object], bool]] = {
+        "name": text,
+        "command": text,
+        "state": lambda v: type(v) is str and v in SERVICE_STATES,
+        "failed": lambda v: type(v) is bool,
+        "pid": lambda v: v is None or pid(v),
+        "restarts": lambda v: type(v) is int and 0 <= v < 2**63,
+        "last_exit": lambda v: text(v, optional=True),
+        "t_last_exit_ns": time_ns,
+        "t_started_ns": time_ns,
+        "t_next_start_ns": time_ns,
+    }
+    if not isinstance(doc, dict):
+        return "not an object"
+    if not pid(doc.get("up_pid")):
+        return "up_pid: not a pid"
+    if doc.get("t_ns") is None or not time_ns(doc.get("t_ns")):
+        return "t_ns: not a time in ns"
+    services = doc.get("services")
+    if not isinstance(services, list):
+        return "services: not a list"
+    for i, entry in enumerate(services):
+        if not isinstance(entry, dict):
+            return f"services[{i}]: not an object"
+        for key, ok in fields.items():
+            if not ok(entry.get(key)):
+                return f"services[{i}].{key}: not what up writes"
+    return None
+
+
 def read_state(log_dir: Path) -> dict[str, Any] | None:
-    """The state a running ``liveris up`` keeps in its log folder, with ``running``:
-    whether that up still runs (killed, it leaves the file behind); None without one.
-    A file that is not one is a UsageError."""
+    """The state a ``liveris up`` keeps in its log folder, with ``running``: whether
+    that up still runs (it holds the folder's lock; killed, it leaves the file behind,
+    and its pid may be another process's by now); None without one. A file that is
+    not one is a UsageError."""
     path = log_dir / STATE_FILE
     try:
-        doc = json.loads(path.read_bytes())
+        with open(path, "rb") as f:
+            data = f.read(MAX_STATE_BYTES + 1)
     except FileNotFoundError:
         return None
-    except (OSError, ValueError, RecursionError) as exc:
-        raise UsageError(f"{path}: not a state of liveris up ({exc})") from None
-    if not (
-        isinstance(doc, dict)
-        and type(doc.get("up_pid")) is int
-        and isinstance(doc.get("services"), list)
-        and all(isinstance(s, dict) and isinstance(s.get("name"), str) for s in doc["services"])
-    ):
-        raise UsageError(f"{path}: not a state of liveris up")
-    doc["running"] = _pid_alive(doc["up_pid"])
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+    if len(data) > MAX_STATE_BYTES:
+        raise UsageError(f"{path}: not a state of liveris up (larger than {MAX_STATE_BYTES} B)")
+    try:
+        doc = json.loads(data)
+    except (ValueError, RecursionError):
+        raise UsageError(f"{path}: not a state of liveris up (not JSON)") from None
+    if (why := _why_not_a_state(doc)) is not None:
+        raise UsageError(f"{path}: not a state of liveris up ({why})")
+    held, holder = up_holds(log_dir)
+    if held is None:  # the lock unreadable (another user's up): its pid is all there is
+        doc["running"] = _pid_alive(doc["up_pid"])
+    else:  # held by the up that wrote the state (a new one replaces it at its start)
+        doc["running"] = held and holder in (None, doc["up_pid"])
     doc["path"] = str(path)
     return doc
 
 
 def _pid_alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:  # someone else's: it runs
         return True
-    except OverflowError:
-        return False
     return True
 
 
@@ -454,8 +584,12 @@ def run_up(
         check_command(name, argv)
     if dry_run:
         return 0
-    with ProcessGroup(log_dir, own_session=True, die_with_owner=True, capture=True) as group:
-        return Supervisor(group, policy or RestartPolicy()).run(plan)
+    lock = take_log_folder(log_dir, [name for name, _ in plan])
+    try:
+        with ProcessGroup(log_dir, own_session=True, die_with_owner=True, capture=True) as group:
+            return Supervisor(group, policy or RestartPolicy()).run(plan)
+    finally:
+        os.close(lock)  # last: the services have stopped
 
 
 @dataclass(frozen=True, slots=True)

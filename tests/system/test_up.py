@@ -24,9 +24,17 @@ import pytest
 import yaml
 import zenoh
 
-from liveris.apps.bus_tools import status_table, up_detail
+from liveris.apps.bus_tools import status_table, up_detail, up_state
 from liveris.apps.cli import main
-from liveris.apps.up import STATE_FILE, Restart, RestartPolicy, Supervisor, read_state
+from liveris.apps.up import (
+    STATE_FILE,
+    Restart,
+    RestartPolicy,
+    Supervisor,
+    read_state,
+    take_log_folder,
+)
+from liveris.errors import UsageError
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import RESTART_MARK, Proc, ProcessGroup, children
 from tests.support import ROOT, fill, free_port, small_tmpfs, until
@@ -210,6 +218,84 @@ def test_status_says_what_up_says_of_a_service() -> None:
     rows = status_table([], {}, ["x"], up={**gone, "services": [waiting]})
     assert rows[1] == "up: pid 1 is not running (runs/up-logs/up-state.json is what it left)"
     assert rows[-1] == f"{'x':16s} MISSING"
+
+
+def _state(**service: object) -> dict:
+    """A state as up writes it (Supervisor.state), one service, ``service`` over it."""
+    entry = {"name": "ris-driver", "command": "ris-driver", "state": "restarting"}
+    entry |= {"failed": True, "pid": None, "restarts": 3, "last_exit": "exit code 1"}
+    entry |= {"t_last_exit_ns": 1000 * S, "t_started_ns": 990 * S, "t_next_start_ns": 1021 * S}
+    return {"up_pid": 4242, "t_ns": 1000 * S, "services": [{**entry, **service}]}
+
+
+def test_a_hostile_or_stale_state_file_is_one_line_and_never_a_live_up(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An integer time of 10**400 was an OverflowError traceback in `liveris status`
+    (with --expect too); a file whose up_pid was any live process (pid 1, reused) was
+    shown as a live up. Every field is checked; a live up is one that holds the log
+    folder's lock (and wrote the state)."""
+    path = tmp_path / STATE_FILE
+    huge = 10**400
+    hostile = {
+        "t_next_start_ns": huge,
+        "t_last_exit_ns": -1,
+        "t_started_ns": 1e400,  # a float: inf
+        "restarts": -1,
+        "state": ["a"],
+        "failed": "yes",
+        "last_exit": {"a": 1},
+        "name": "x" * 300,
+        "pid": True,
+    }
+    for key, value in hostile.items():
+        path.write_text(json.dumps(_state(**{key: value})))
+        with pytest.raises(UsageError) as exc:
+            read_state(tmp_path)
+        assert str(exc.value) == (
+            f"{path}: not a state of liveris up (services[0].{key}: not what up writes)"
+        ), key
+        # and the status goes on: one line, the table without up's rows
+        assert up_state(tmp_path) is None
+        err = capsys.readouterr().err
+        assert err == f"liveris status: {exc.value}\n", err
+    top = {"up_pid": [huge, -1, True, "1", None], "t_ns": [huge, None], "services": [{}]}
+    for key, values in top.items():
+        for value in values:
+            path.write_text(json.dumps({**_state(), key: value}))
+            with pytest.raises(UsageError, match=rf"not a state of liveris up \({key}: "):
+                read_state(tmp_path)
+    for text, why in (
+        ("[" * 5000 + "]" * 5000, "not JSON"),
+        ('{"up_pid": 1, "services": [' + "{}, " * 400_000 + "{}]}", "larger than 1048576 B"),
+        (json.dumps({**_state(), "services": [1]}), "services[0]: not an object"),
+    ):
+        path.write_text(text)
+        with pytest.raises(UsageError, match=re.escape(f"not a state of liveris up ({why})")):
+            read_state(tmp_path)
+    # What the hostile values would say, given to up_detail as they are: "?", no traceback
+    assert up_detail(_state(t_next_start_ns=huge, t_last_exit_ns=-huge)["services"][0], 0) == (
+        "up: FAILED, restarting in ?, 3 restarts, last exit code 1 ? ago"
+    )
+
+    # A stale file: its up_pid a live process that is no up of this folder (this one)
+    path.write_text(json.dumps({**_state(), "up_pid": os.getpid()}))
+    assert read_state(tmp_path)["running"] is False
+    rows = status_table([], {}, ["ris-driver"], up=read_state(tmp_path))
+    assert rows[1] == f"up: pid {os.getpid()} is not running ({path} is what it left)"
+    assert rows[-1] == f"{'ris-driver':16s} MISSING"
+    # the folder locked by an up (here, this process) that wrote the state: it runs
+    lock = take_log_folder(tmp_path, [])
+    try:
+        path.write_text(json.dumps({**_state(), "up_pid": os.getpid()}))
+        assert read_state(tmp_path)["running"] is True
+        # locked by another up than the one that wrote it: what a killed one left
+        path.write_text(json.dumps(_state()))
+        assert read_state(tmp_path)["running"] is False
+    finally:
+        os.close(lock)
+    path.write_text(json.dumps({**_state(), "up_pid": os.getpid()}))
+    assert read_state(tmp_path)["running"] is False  # its up gone: the lock is free
 
 
 def test_a_bad_policy_is_one_line_and_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
@@ -624,10 +710,43 @@ def test_a_bad_service_command_is_refused_before_anything_starts(
     assert not (rig.dir / "logs").exists()
 
 
-def test_up_ended_by_any_signal_leaves_no_service_running(rig: Rig) -> None:
+def test_a_log_folder_up_cannot_write_in_is_one_line_and_nothing_starts(
+    rig: Rig, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Out of inodes, read-only, or a path that cannot be a folder: an OSError
+    traceback from the first service's start. Now one line and exit 2, before any
+    service starts. (A disk with inodes but no byte free is up's degraded run: the
+    test above.)"""
+    compose = rig.write({"predictor": ["predictor", *rig.bus]}, router=False)
+    no_inodes, read_only = rig.dir / "no-inodes", rig.dir / "read-only"
+    with small_tmpfs(no_inodes, "64k", inodes=3), small_tmpfs(read_only, "64k", read_only=True):
+        for i in itertools.count():  # every inode taken
+            try:
+                (no_inodes / f"f{i}").touch()
+            except OSError:
+                break
+        cases = {
+            no_inodes: "No space left on device",
+            no_inodes / "logs": "No space left on device",
+            read_only: "Read-only file system",
+            read_only / "logs": "Read-only file system",
+            Path("/proc/nope"): "No such file or directory",
+        }
+        for logs, why in cases.items():
+            assert main(["up", "-f", str(compose), "--logs", str(logs)]) == 2, logs
+            err = capsys.readouterr().err
+            assert err == f"liveris up: error: --logs {logs}: cannot write in it: {why}\n", err
+        assert sorted(p.name for p in no_inodes.iterdir()) == ["f0", "f1"]
+        assert not any(read_only.iterdir())
+
+
+def test_up_ended_by_any_signal_leaves_no_service_and_a_second_up_is_refused(rig: Rig) -> None:
     """SIGQUIT (Ctrl-\\) dumped up's core and left every service running in its own
-    session; so did SIGKILL. Now SIGQUIT stops them in order as SIGTERM does; after a
-    SIGKILL the kernel sends each SIGTERM (the recorder still finishes its file)."""
+    session; so did SIGKILL; and a second up on the same file and logs started every
+    service twice (two recorders, a router whose port was taken) without a word. Now
+    SIGQUIT stops them in order as SIGTERM does; after a SIGKILL the kernel sends each
+    SIGTERM (the recorder still finishes its file); a second up is refused, naming
+    the pid of the one that runs."""
     rig.write(
         {
             "recorder": ["recorder", "--out", f"{rig.dir}/runs/", "--flush-s", "0.1", *rig.bus],
@@ -644,6 +763,16 @@ def test_up_ended_by_any_signal_leaves_no_service_running(rig: Rig) -> None:
             assert until(up_now, 30), diagnosis(rig)
             pids = children(up.pid)
             assert set(pids) == {"router", *names}, pids
+            if sig == signal.SIGQUIT:
+                second = subprocess.run(
+                    up_argv(rig.dir / "compose.yaml", logs), capture_output=True, timeout=30
+                )
+                assert second.returncode == 2, second
+                assert second.stderr.decode().splitlines()[-1] == (
+                    f"liveris up: error: --logs {logs}: another liveris up runs on it "
+                    f"(pid {up.pid}): stop it, or give this one a --logs of its own"
+                )
+                assert children(up.pid) == pids  # nothing of the first touched
             up.send_signal(sig)
             assert up.wait(30) == (0 if sig == signal.SIGQUIT else -signal.SIGKILL)
             # no service outlives up (each had a few seconds to stop, the recorder last)
