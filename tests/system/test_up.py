@@ -24,9 +24,17 @@ import pytest
 import yaml
 import zenoh
 
-from liveris.apps.bus_tools import status_table, up_detail
+from liveris.apps.bus_tools import status_table, up_detail, up_state
 from liveris.apps.cli import main
-from liveris.apps.up import STATE_FILE, Restart, RestartPolicy, Supervisor, read_state
+from liveris.apps.up import (
+    STATE_FILE,
+    Restart,
+    RestartPolicy,
+    Supervisor,
+    read_state,
+    take_log_folder,
+)
+from liveris.errors import UsageError
 from liveris.kernel.options import BusOptions
 from liveris.kernel.procs import RESTART_MARK, Proc, ProcessGroup, children
 from tests.support import ROOT, fill, free_port, small_tmpfs, until
@@ -151,7 +159,8 @@ def test_a_failed_service_is_tried_until_it_runs_the_window_and_nothing_else_sto
             loop.join(10)
             sup.stop()
     lines = err.getvalue().splitlines()
-    assert "flaky has run 1 s since its last restart: no longer failed" in lines[-1], lines
+    assert "flaky has run 1 s since its last restart: no longer failed" in lines[-2], lines
+    assert lines[-1] == "up: SIGTERM received: the services stop one by one, the recorder last"
     assert not any(ln.startswith("up: steady") for ln in lines), lines
     assert not (logs / STATE_FILE).exists()
     assert all(p.popen.poll() is not None for p in group.procs)
@@ -211,12 +220,162 @@ def test_status_says_what_up_says_of_a_service() -> None:
     assert rows[-1] == f"{'x':16s} MISSING"
 
 
+def _state(**service: object) -> dict:
+    """A state as up writes it (Supervisor.state), one service, ``service`` over it."""
+    entry = {"name": "ris-driver", "command": "ris-driver", "state": "restarting"}
+    entry |= {"failed": True, "pid": None, "restarts": 3, "last_exit": "exit code 1"}
+    entry |= {"t_last_exit_ns": 1000 * S, "t_started_ns": 990 * S, "t_next_start_ns": 1021 * S}
+    return {"up_pid": 4242, "t_ns": 1000 * S, "services": [{**entry, **service}]}
+
+
+def test_a_hostile_or_stale_state_file_is_one_line_and_never_a_live_up(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An integer time of 10**400 was an OverflowError traceback in `liveris status`
+    (with --expect too); a file whose up_pid was any live process (pid 1, reused) was
+    shown as a live up. Every field is checked; a live up is one that holds the log
+    folder's lock (and wrote the state)."""
+    path = tmp_path / STATE_FILE
+    huge = 10**400
+    hostile = {
+        "t_next_start_ns": huge,
+        "t_last_exit_ns": -1,
+        "t_started_ns": 1e400,  # a float: inf
+        "restarts": -1,
+        "state": ["a"],
+        "failed": "yes",
+        "last_exit": {"a": 1},
+        "name": "x" * 300,
+        "pid": True,
+    }
+    for key, value in hostile.items():
+        path.write_text(json.dumps(_state(**{key: value})))
+        with pytest.raises(UsageError) as exc:
+            read_state(tmp_path)
+        assert str(exc.value) == (
+            f"{path}: not a state of liveris up (services[0].{key}: not what up writes)"
+        ), key
+        # and the status goes on: one line, the table without up's rows
+        assert up_state(tmp_path) is None
+        err = capsys.readouterr().err
+        assert err == f"liveris status: {exc.value}\n", err
+    top = {"up_pid": [huge, -1, True, "1", None], "t_ns": [huge, None], "services": [{}]}
+    for key, values in top.items():
+        for value in values:
+            path.write_text(json.dumps({**_state(), key: value}))
+            with pytest.raises(UsageError, match=rf"not a state of liveris up \({key}: "):
+                read_state(tmp_path)
+    for text, why in (
+        ("[" * 5000 + "]" * 5000, "not JSON"),
+        ('{"up_pid": 1, "services": [' + "{}, " * 400_000 + "{}]}", "larger than 1048576 B"),
+        (json.dumps({**_state(), "services": [1]}), "services[0]: not an object"),
+    ):
+        path.write_text(text)
+        with pytest.raises(UsageError, match=re.escape(f"not a state of liveris up ({why})")):
+            read_state(tmp_path)
+    # What the hostile values would say, given to up_detail as they are: "?", no traceback
+    assert up_detail(_state(t_next_start_ns=huge, t_last_exit_ns=-huge)["services"][0], 0) == (
+        "up: FAILED, restarting in ?, 3 restarts, last exit code 1 ? ago"
+    )
+
+    # A stale file: its up_pid a live process that is no up of this folder (this one)
+    path.write_text(json.dumps({**_state(), "up_pid": os.getpid()}))
+    assert read_state(tmp_path)["running"] is False
+    rows = status_table([], {}, ["ris-driver"], up=read_state(tmp_path))
+    assert rows[1] == f"up: pid {os.getpid()} is not running ({path} is what it left)"
+    assert rows[-1] == f"{'ris-driver':16s} MISSING"
+    # the folder locked by an up (here, this process) that wrote the state: it runs
+    lock = take_log_folder(tmp_path, [])
+    try:
+        path.write_text(json.dumps({**_state(), "up_pid": os.getpid()}))
+        assert read_state(tmp_path)["running"] is True
+        # locked by another up than the one that wrote it: what a killed one left
+        path.write_text(json.dumps(_state()))
+        assert read_state(tmp_path)["running"] is False
+    finally:
+        os.close(lock)
+    path.write_text(json.dumps({**_state(), "up_pid": os.getpid()}))
+    assert read_state(tmp_path)["running"] is False  # its up gone: the lock is free
+
+
 def test_a_bad_policy_is_one_line_and_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     root = ROOT
     for bad in (["--max-restarts", "-1"], ["--restart-window", "0"], ["--failed-retry", "0"]):
         assert main(["up", "-f", str(root / "compose.yaml"), "--dry-run", *bad]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "error:" in err, err
+
+
+def test_what_a_service_said_before_it_died_reaches_up_when_its_log_cannot_take_it(
+    tmp_path: Path,
+) -> None:
+    """With --logs on the full disk (runs/up-logs shares one with the recordings) up
+    said "log ... ends: (empty)" at every restart: the recorder's one line never
+    reached anyone. Up reads each child's output from a pipe and keeps the end of it;
+    once the disk has room the log says what it lost."""
+    reason = "liveris recorder: error: cannot write /data/f.mcap: [Errno 28] No space left"
+    script = f"import sys; print('starting'); sys.exit({reason!r})"
+    policy = RestartPolicy(
+        max_restarts=9, window_s=60, first_backoff_s=0.05, max_backoff_s=0.1, failed_retry_s=1
+    )
+    err = io.StringIO()
+    disk = tmp_path / "disk"
+    with small_tmpfs(disk, "64k"), Scripts(disk / "logs", capture=True) as group:
+        filler = fill(disk)
+        sup = Supervisor(group, policy, err)
+        sup.start([("dies", [script])])
+        loop = threading.Thread(target=sup.loop)
+        loop.start()
+        try:
+            assert until(lambda: sup.children["dies"].restarts >= 2, 20), err.getvalue()
+            filler.unlink()  # room again: the next run's output is in its log
+            log = disk / "logs" / "dies.log"
+            assert until(lambda: log.read_text().count(reason) >= 2, 20), err.getvalue()
+        finally:
+            sup.events.put(signal.SIGTERM)
+            loop.join(10)
+            sup.stop()
+        text = log.read_text()
+    died = [ln for ln in err.getvalue().splitlines() if ln.startswith("up: dies ")]
+    lost = len(f"starting\n{reason}\n")  # all of a run's output: not a byte fit
+    assert died[0].endswith(
+        f"its output ends: starting | {reason} ({lost} B of it not in {log}: "
+        "[Errno 28] No space left on device)"
+    ), died[0]
+    assert f"log {log} ends: starting | {reason}" in died[-1], died[-1]  # room again
+    # the first mark written says what the runs before lost: at least the first's
+    marks = [ln for ln in text.splitlines() if ln.startswith(RESTART_MARK)]
+    said = re.search(r"; (\d+) bytes of its output not in this log \(\[Errno 28\]", marks[0])
+    assert said is not None and int(said[1]) >= lost, marks
+
+
+def test_a_child_flooding_its_output_never_blocks_and_nothing_is_lost_from_its_log(
+    tmp_path: Path,
+) -> None:
+    """Through the pipe, 16 MiB as fast as the child writes them: on a full disk none
+    reaches the log (each chunk dropped, counted), the child is never blocked and ends,
+    and its last line is in memory; on a disk with room every byte is in the log."""
+    # 256 lines of 64 KiB, each of its own byte: the order is in the content too
+    flood = (
+        "import sys\n"
+        "for k in range(256): sys.stdout.buffer.write(bytes([k]) * 65535 + b'\\n')\n"
+        "print('done')"
+    )
+    expected = b"".join(bytes([k]) * 65535 + b"\n" for k in range(256)) + b"done\n"
+    with small_tmpfs(tmp_path / "disk", "64k") as disk, Scripts(disk, capture=True) as group:
+        fill(disk)
+        proc = group.start("flood", flood)
+        assert proc.popen.wait(60) == 0
+        assert proc.output is not None
+        proc.output.join(10)
+        assert proc.output.lost_bytes == len(expected)
+        assert proc.log_tail(1, this_run=True) == "done"
+    with Scripts(tmp_path / "logs", capture=True) as group:
+        proc = group.start("flood", flood)
+        assert proc.popen.wait(60) == 0
+        group.stop()
+        assert proc.output is not None and proc.output.lost_bytes == 0
+        assert (tmp_path / "logs" / "flood.log").read_bytes() == expected
 
 
 # --- a real `liveris up` -------------------------------------------------------------------
@@ -549,3 +708,86 @@ def test_a_bad_service_command_is_refused_before_anything_starts(
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--no-such-option" in err, err
     assert not (rig.dir / "logs").exists()
+
+
+def test_a_log_folder_up_cannot_write_in_is_one_line_and_nothing_starts(
+    rig: Rig, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Out of inodes, read-only, or a path that cannot be a folder: an OSError
+    traceback from the first service's start. Now one line and exit 2, before any
+    service starts. (A disk with inodes but no byte free is up's degraded run: the
+    test above.)"""
+    compose = rig.write({"predictor": ["predictor", *rig.bus]}, router=False)
+    no_inodes, read_only = rig.dir / "no-inodes", rig.dir / "read-only"
+    with small_tmpfs(no_inodes, "64k", inodes=3), small_tmpfs(read_only, "64k", read_only=True):
+        for i in itertools.count():  # every inode taken
+            try:
+                (no_inodes / f"f{i}").touch()
+            except OSError:
+                break
+        cases = {
+            no_inodes: "No space left on device",
+            no_inodes / "logs": "No space left on device",
+            read_only: "Read-only file system",
+            read_only / "logs": "Read-only file system",
+            Path("/proc/nope"): "No such file or directory",
+        }
+        for logs, why in cases.items():
+            assert main(["up", "-f", str(compose), "--logs", str(logs)]) == 2, logs
+            err = capsys.readouterr().err
+            assert err == f"liveris up: error: --logs {logs}: cannot write in it: {why}\n", err
+        assert sorted(p.name for p in no_inodes.iterdir()) == ["f0", "f1"]
+        assert not any(read_only.iterdir())
+
+
+def test_up_ended_by_any_signal_leaves_no_service_and_a_second_up_is_refused(rig: Rig) -> None:
+    """SIGQUIT (Ctrl-\\) dumped up's core and left every service running in its own
+    session; so did SIGKILL; and a second up on the same file and logs started every
+    service twice (two recorders, a router whose port was taken) without a word. Now
+    SIGQUIT stops them in order as SIGTERM does; after a SIGKILL the kernel sends each
+    SIGTERM (the recorder still finishes its file); a second up is refused, naming
+    the pid of the one that runs."""
+    rig.write(
+        {
+            "recorder": ["recorder", "--out", f"{rig.dir}/runs/", "--flush-s", "0.1", *rig.bus],
+            "predictor": ["predictor", *rig.bus],
+        }
+    )
+    logs = rig.dir / "logs"
+    names = ("predictor", "recorder")
+
+    def end(sig: signal.Signals) -> None:
+        with liveris_up(rig) as up, zenoh.open(rig.options.zenoh_config()) as me:
+            tokens = Tokens(me, rig.options)
+            up_now = lambda: all("put" in tokens.events(n) for n in names)  # noqa: E731
+            assert until(up_now, 30), diagnosis(rig)
+            pids = children(up.pid)
+            assert set(pids) == {"router", *names}, pids
+            if sig == signal.SIGQUIT:
+                second = subprocess.run(
+                    up_argv(rig.dir / "compose.yaml", logs), capture_output=True, timeout=30
+                )
+                assert second.returncode == 2, second
+                assert second.stderr.decode().splitlines()[-1] == (
+                    f"liveris up: error: --logs {logs}: another liveris up runs on it "
+                    f"(pid {up.pid}): stop it, or give this one a --logs of its own"
+                )
+                assert children(up.pid) == pids  # nothing of the first touched
+            up.send_signal(sig)
+            assert up.wait(30) == (0 if sig == signal.SIGQUIT else -signal.SIGKILL)
+            # no service outlives up (each had a few seconds to stop, the recorder last)
+            left = lambda: {n: p for n, p in pids.items() if alive(p)}  # noqa: E731
+            assert until(lambda: not left(), 10), (sig, left())
+            tokens.sub.undeclare()
+
+    end(signal.SIGQUIT)
+    assert "up: SIGQUIT received: the services stop one by one" in err_text(rig)
+    assert read_state(logs) is None
+    end(signal.SIGKILL)
+    assert read_state(logs)["running"] is False  # what it left is shown as such
+    # the recording of each up finished, not cut
+    flights = sorted((rig.dir / "runs").iterdir())
+    assert len(flights) == 2, flights
+    for flight in flights:
+        data = flight.read_bytes()
+        assert data.startswith(MCAP_MAGIC) and data.endswith(MCAP_MAGIC), flight
