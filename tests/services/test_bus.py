@@ -169,16 +169,21 @@ def test_a_round_trip_takes_only_status_answers_and_counts_the_rest(bus: Bus) ->
         key = bus.key(f"{keys.STATUS_PREFIX}/{name}")
         return bus.session.declare_queryable(key, lambda q: q.reply(key, payload))
 
-    entities = [answering(name, payload) for name, payload in bad.items()]
+    entities = {name: answering(name, payload) for name, payload in bad.items()}
     try:
         with Service("asker", bus.options) as asker, Service("peer", bus.options):
             assert asker.round_trip(2.0) == ["peer"]
             assert asker.status()["malformed"] == len(bad)
+            # the replies come in any order: the too big one alone, to read its error
+            for name in set(bad) - {"too-big"}:
+                entities.pop(name).undeclare()
+            assert asker.round_trip(2.0) == ["peer"]
+            assert asker.status()["malformed"] == len(bad) + 1
             assert asker.status()["last_error"] == (
                 f"liveris/status/too-big: status answer larger than {1 << 20} bytes"
             )
     finally:
-        for entity in entities:
+        for entity in entities.values():
             entity.undeclare()
 
 
