@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 
 from liveris.kernel.inbox import Fifo, Latest
-from liveris.kernel.service import Received, Service
+from liveris.kernel.service import Received, Service, wait_alive
 from schemas import UavState, keys
 from tests.support import ROOT, Bus, running, until
 
@@ -172,6 +172,8 @@ def test_a_round_trip_takes_only_status_answers_and_counts_the_rest(bus: Bus) ->
     entities = {name: answering(name, payload) for name, payload in bad.items()}
     try:
         with Service("asker", bus.options) as asker, Service("peer", bus.options):
+            # the peer's queryable is routed to once its token is seen (declared before it)
+            assert not wait_alive(asker.session, bus.options, ["peer"], 5)
             assert asker.round_trip(2.0) == ["peer"]
             assert asker.status()["malformed"] == len(bad)
             # the replies come in any order: the too big one alone, to read its error
