@@ -5,7 +5,9 @@ A file has one table per service (``[predictor]``, ``[optimizer]``, ``[ris_drive
 dataclass fields. Unknown keys, wrong types and invalid values raise ConfigError
 naming ``section.field``, and a table that no service reads names those that are
 (``TABLES``); the CLI turns that into one line and exit code 2. Settings go out again
-(a status answer, a flight's metadata) as ``public_settings``, their secrets left out.
+(a status answer, a flight's metadata) as ``public_settings``, their secrets left out,
+and into a file as ``toml_text`` writes them (the tables ``declare.dump`` gives), which
+this reader reads back equal.
 """
 
 from __future__ import annotations
@@ -94,6 +96,84 @@ def _read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
 
 
+# --- writing ---------------------------------------------------------------------------
+# A TOML integer is 64-bit (TOML 1.0, Integer); a larger one is refused, not rounded.
+_INT64 = range(-(2**63), 2**63)
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+# What a basic string must escape (TOML 1.0, String): the quote, the backslash and the
+# control characters but tab; DEL included.
+_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
+
+
+def toml_text(doc: dict[str, Any], comment: str = "") -> str:
+    """``doc`` as TOML that ``tomllib`` reads back equal (tuples as lists): its values
+    tables (dicts) of str, int, bool, float (its exact repr), lists or tuples of those,
+    and tables; anything else is refused: TypeError for a type (a bug), ConfigError
+    naming its key for a value TOML cannot hold (a file name that is no UTF-8 text)."""
+    lines = [f"# {line}".rstrip() for line in comment.splitlines()]
+    _toml_table(doc, (), lines)
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _toml_table(table: dict[str, Any], path: tuple[str, ...], lines: list[str]) -> None:
+    if not isinstance(table, dict):
+        raise TypeError(f"{'.'.join(path) or 'the document'}: a table, got {type(table).__name__}")
+    where = ".".join(path)
+    if path:  # every table has its header: an empty one reads back as an empty table
+        lines += ["", f"[{'.'.join(map(_toml_key, path))}]"]
+    for key, value in table.items():
+        if not isinstance(key, str):
+            raise TypeError(f"{where}: a key {key!r} that is no string")
+        if not isinstance(value, dict):
+            if not path:
+                raise TypeError(f"{key}: a setting outside any table")
+            lines.append(f"{_toml_key(key)} = {_toml_value(f'{where}.{key}', value)}")
+    for key, value in table.items():
+        if isinstance(value, dict):
+            _toml_table(value, (*path, key), lines)
+
+
+def _toml_key(key: str) -> str:
+    return key if _BARE_KEY.fullmatch(key) else _toml_string(key, key)
+
+
+def _toml_value(where: str, value: Any) -> str:
+    if isinstance(value, bool):  # before int: True is an int too
+        return "true" if value else "false"
+    if isinstance(value, int):
+        if value not in _INT64:
+            raise ConfigError(f"{where}: {value} is past a TOML integer (64 bits)")
+        return str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):  # settings refuse them, and nan never reads back equal
+            raise ConfigError(f"{where}: must be finite, got {value}")
+        # the shortest text that reads back as this very double (float's own: a numpy
+        # float's repr is "np.float64(...)")
+        return float.__repr__(value)
+    if isinstance(value, str):
+        return _toml_string(where, value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(f"{where}[{i}]", v) for i, v in enumerate(value)) + "]"
+    raise TypeError(f"{where}: no TOML value for a {type(value).__name__}")
+
+
+def _toml_string(where: str, text: str) -> str:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:  # a lone surrogate: a file name's bytes that are no UTF-8
+        raise ConfigError(f"{where}: not UTF-8 text, which TOML must be: {text[:60]!r}") from None
+    out = []
+    for c in text:
+        if c in _ESCAPES:
+            out.append(_ESCAPES[c])
+        elif c != "\t" and (c < " " or c == "\x7f"):
+            out.append(f"\\u{ord(c):04X}")
+        else:
+            out.append(c)
+    return '"' + "".join(out) + '"'
+
+
+# --- reading ----------------------------------------------------------------------------
 def _convert(where: str, tp: Any, value: Any) -> Any:
     origin = get_origin(tp)
     if origin in (typing.Union, types.UnionType):

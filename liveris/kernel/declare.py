@@ -22,7 +22,9 @@ From a ``ServiceSpec`` the runner builds the parser, reads the TOML file and the
 into the settings (a bad value is one line naming ``table.field``, or the flag that
 gave it, before anything starts), and the apps assemble ``chain``, ``up``'s checks and
 the topology table. A ``ToolSpec`` is read the same way from its flags alone (a tool
-reads no TOML table; one on the bus reads ``[zenoh]`` for its bus options).
+reads no TOML table; one on the bus reads ``[zenoh]`` for its bus options). ``dump``
+goes the other way: the TOML tables that ``load`` reads settings back from (the demo's
+config.toml, one file for every process it starts).
 """
 
 from __future__ import annotations
@@ -309,6 +311,47 @@ def from_args(cls: type[C], name: str, args: argparse.Namespace) -> C:
     return load(cls, name, {}, given_from(flags_of(cls, name), args))
 
 
+def dump(*parts: tuple[str, object]) -> dict[str, Any]:
+    """The TOML document (liveris.kernel.config.toml_text writes it) from which
+    ``load(type(settings), name, doc)`` reads each ``(name, settings)`` back equal: its
+    own table, its nested settings as sub-tables, its shared tables (``table()``) at the
+    top, once for all who share them. A shared table two of them hold differently, or
+    a None that is not its field's default (TOML has no null), is refused (ValueError)."""
+    doc: dict[str, Any] = {}
+    for name, settings in parts:
+        _dump_into(doc, name, settings)
+    return doc
+
+
+def _dump_into(doc: dict[str, Any], name: str, settings: object) -> None:
+    own: dict[str, Any] = {}
+    for f in dataclasses.fields(settings):  # type: ignore[arg-type]
+        value = getattr(settings, f.name)
+        if _TABLE in f.metadata:
+            _dump_into(doc, f.metadata[_TABLE], value)
+        elif (plain := _plain_value(f"{name}.{f.name}", f, value)) is not None:
+            own[f.name] = plain
+    if name in doc and doc[name] != own:
+        raise ValueError(f"[{name}]: two different tables of it, one file has one")
+    doc[name] = own
+
+
+def _plain_value(where: str, f: dataclasses.Field[Any], value: Any) -> Any:
+    """A setting's value as a TOML value: a nested settings dataclass a table; None
+    (left out: the field's default stands) only where it is the default."""
+    if value is None:
+        if f.default is not None:
+            raise ValueError(f"{where}: None, which TOML cannot hold, and not its default")
+        return None
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {
+            g.name: v
+            for g in dataclasses.fields(value)
+            if (v := _plain_value(f"{where}.{g.name}", g, getattr(value, g.name))) is not None
+        }
+    return value
+
+
 @dataclass(frozen=True)
 class ServiceSpec(Generic[C]):
     """What the runner needs to start a service, and the apps to compose one."""
@@ -368,6 +411,9 @@ class ToolSpec(Generic[C]):
     # On the bus: it takes the bus flags, and gets BusOptions as this zenoh user (the
     # "{service}" of a password_file): status, echo and hz are the "operator".
     bus_user: str | None = None
+    # A check's line in the flags' words where it names fields anywhere in it, not
+    # only first (liveris import: "give at least one of --bin, --mcs, --vna, --ris-log").
+    in_flags: Callable[[str], str] | None = None
 
     def flags(self) -> list[Flag]:
         return flags_of(self.settings, "")
@@ -377,7 +423,12 @@ class ToolSpec(Generic[C]):
             flag.add_to(parser)
 
     def load(self, args: argparse.Namespace) -> C:
-        return load_flags(self.settings, None, {}, self.flags(), args)
+        try:
+            return load_flags(self.settings, None, {}, self.flags(), args)
+        except ConfigError as exc:
+            if self.in_flags is None:
+                raise
+            raise ConfigError(self.in_flags(str(exc))) from None
 
 
 def load_flags(
@@ -394,16 +445,18 @@ def load_flags(
 
 def as_flag(text: str, flags: list[Flag], given: Mapping[tuple[str, str], Any]) -> str:
     """An error about a setting the command line gave, naming its flag (``--device``)
-    rather than its TOML key (``mav_ingest.device``): what the user typed. A tool's
+    rather than its TOML key (``mav_ingest.device``): what the user typed; a check that
+    names the flag itself (``sim_uav.laps (--laps): ...``) names it once. A tool's
     argument is named as its usage line shows it, when it has a metavar (``KEY``)."""
     for flag in flags:
         for table_name, field in flag.targets:
             prefix = f"{table_name}.{field}" if table_name else field
-            named = text.startswith((f"{prefix}:", f"{prefix}["))
+            itself = f" ({flag.option})"
+            named = text.startswith((f"{prefix}:", f"{prefix}[", f"{prefix}{itself}:"))
             if not (named and (table_name, field) in given):
                 continue
             if not flag.positional:
-                return flag.option + text[len(prefix) :]
+                return flag.option + text[len(prefix) :].removeprefix(itself)
             if isinstance(flag.metavar, str) and not table_name:
                 return flag.metavar + text[len(prefix) :]
     return text
