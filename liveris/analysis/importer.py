@@ -15,6 +15,7 @@ from __future__ import annotations
 import heapq
 import math
 import re
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,8 +30,9 @@ from liveris.analysis.sources.dataflash_states import StateColumns, read_bin_log
 from liveris.analysis.sources.mocap import read_mcs
 from liveris.analysis.sources.ris_log import read_ris_log
 from liveris.analysis.sources.vna import VnaSample, read_vna
-from liveris.kernel.config import MAX_SECONDS
-from liveris.kernel.declare import flags_of, setting
+from liveris.errors import RunError, UsageError
+from liveris.kernel.config import MAX_SECONDS, exists
+from liveris.kernel.declare import ToolSpec, flags_of, setting
 from liveris.kernel.mcap_io import FlightWriter, create_new
 from liveris.kernel.progress import PhaseProgress
 from liveris.kernel.ris import MAX_ELEMENTS
@@ -49,7 +51,6 @@ class ImportSettings:
     Checked when made: a bad value is one line naming its field (``in_flags`` names
     the flags instead, for the command line)."""
 
-    output: str = setting(help="the MCAP file to write")
     bin: str | None = setting(None, help="ArduPilot DataFlash log (XKF1/NKF1 and IMU)")
     mcs: str | None = setting(None, help="motion-capture CSV (Vicon Tracker or generic)")
     mcs_tracks: Literal["body", "ris"] = setting(
@@ -77,6 +78,7 @@ class ImportSettings:
         help="the flight controller's gyro low-pass (default: the log's INS_GYRO_FILTER, "
         "else 20 Hz); applied to the mocap rates too, so the two have the same phase",
     )
+    output: str = setting(short="-o", help="the MCAP file to write")
 
     def __post_init__(self) -> None:
         if isinstance(self.vna, str):
@@ -116,7 +118,7 @@ def in_flags(text: str) -> str:
     """An ImportSettings error in the command line's words: its fields named by their
     flags (``ris_elements must be ...`` is ``--ris-elements must be ...``); a value
     quoted in it is left as it is."""
-    flags = {f.targets[0][1]: f.option for f in flags_of(ImportSettings, "import")}
+    flags = {f.targets[0][1]: f.option for f in flags_of(ImportSettings, "")}
     return _FIELD_WORD.sub(lambda m: flags.get(m.group(), m.group()), text)
 
 
@@ -258,3 +260,48 @@ def write(
     counts = {"uav/state": len(imp.states)} if len(imp.states) else {}
     counts.update({topic: len(msgs) for topic, msgs, _ in others if msgs})
     return counts
+
+
+# --- liveris import ---------------------------------------------------------------------
+def import_flight(settings: ImportSettings) -> int:
+    """``liveris import``: the sources read, put on one clock and written to a new
+    recording; what the import found of the clocks printed."""
+    output = settings.output
+    if exists(output):  # before the sources are read: they may take a while
+        raise UsageError(f"-o {output} exists: refusing to overwrite it")
+    with PhaseProgress() as progress:  # wiped if an error ends the import
+        try:
+            imp = build(settings, progress)
+        except SourceFormatError as exc:
+            raise UsageError(str(exc)) from None
+        try:
+            counts = write(imp, output, settings.sources(), progress)
+        except FileExistsError:
+            raise UsageError(f"-o {output} exists: refusing to overwrite it") from None
+        except OSError as exc:
+            raise RunError(f"cannot write {output}: {exc}") from None
+        progress.finish()
+    for warning in imp.warnings:
+        print(f"liveris import: warning: {warning}", file=sys.stderr)
+    print(f"wrote {output}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
+    for name, value in imp.offsets_ms.items():
+        how = ""
+        if name == "fc" and (a := imp.fc_alignment):
+            how = f" (from {a['fc_alignment']}"
+            if "fc_alignment_uncertainty_ms" in a:
+                how += f", +/- {a['fc_alignment_uncertainty_ms']} ms"
+            how += ")"
+        print(f"  clock offset {name}: {value:+.3f} ms{how}")
+    return 0
+
+
+IMPORT = ToolSpec(
+    verb="import",
+    summary="a recording from lab data (.bin, mocap, VNA, RIS log)",
+    description="A recording, as the recorder writes one, from what a lab has: an "
+    "ArduPilot DataFlash log, motion capture, VNA sweeps and the RIS controller's "
+    "patterns, put on one clock (docs/lab-data.md).",
+    settings=ImportSettings,
+    run=import_flight,
+    in_flags=in_flags,
+)

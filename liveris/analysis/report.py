@@ -12,14 +12,22 @@ from typing import Any, Literal
 
 from liveris.analysis.alignment import AUTOMATIC_ALIGNMENTS
 from liveris.analysis.evaluate import METHOD_TITLE
-from liveris.analysis.figures import DEFAULT_FIGURE_FORMATS, FIGURE_FORMATS, FIGURES, Flight
+from liveris.analysis.figures import (
+    DEFAULT_FIGURE_FORMATS,
+    FIGURES,
+    Flight,
+    need_matplotlib,
+    parse_figure_formats,
+)
 from liveris.analysis.provenance import carrier_of, flight_detail, run_facts
 from liveris.analysis.results import evaluate_flight, skipped_text
 from liveris.analysis.tracking import METHOD_TITLE as TRACKING_TITLE
 from liveris.analysis.tracking import METHODS as TRACKING_METHODS
-from liveris.kernel.config import MAX_SECONDS
+from liveris.errors import RunError, UsageError
+from liveris.kernel.config import MAX_SECONDS, is_file, make_folder
+from liveris.kernel.declare import ToolSpec, setting, table
 from schemas import keys
-from services.predictor.core import DEFAULT_T_PRED_S
+from services.predictor.core import PredictorConfig
 
 ROWS = [
     ("roll_err_avg_rad", "Φ_err avg", "rad"),
@@ -243,25 +251,44 @@ def _comparison_lines(c: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True, kw_only=True)
 class EvalSettings:
     """What ``liveris eval`` is asked: the flights (one, or two to compare), where the
     report goes (``out``: report.md, results.json and the figures; None: stdout only),
-    the evaluated window and eval's t_pred. Checked when made: a bad value is one line
-    naming its field."""
+    the evaluated window and eval's t_pred (the predictor's ``--t-pred``). Checked
+    when made: a bad value is one line naming its field (its flag, from the command
+    line)."""
 
-    files: tuple[Path, ...]
-    out: Path | None = None
-    as_json: bool = False  # the tables as one JSON object on stdout
-    window: Literal["auto", "trim"] = "auto"  # auto: a simulated flight's hover, else trim
-    skip_start_s: float = 10.0  # take-off excluded (paper: 10 s)
-    skip_end_s: float = 10.0  # landing excluded
-    t_pred_s: float = DEFAULT_T_PRED_S  # the horizon of the recomputed methods
-    figures: bool = True
-    figure_formats: tuple[str, ...] = DEFAULT_FIGURE_FORMATS
+    files: tuple[str, ...] = setting(
+        positional=True, metavar="FLIGHT.mcap", help="one flight, or two to compare"
+    )
+    out: str | None = setting(None, help="folder for report.md, results.json and the figures")
+    as_json: bool = setting(False, flag="--json", help="print the tables as one JSON object")
+    window: Literal["auto", "trim"] = setting(
+        "auto", help="auto: a simulated flight's hover, else trim; trim: skip start/end"
+    )
+    skip_start_s: float = setting(10.0, help="take-off excluded (paper: 10 s)")
+    skip_end_s: float = setting(10.0, help="landing excluded")
+    # the horizon of the recomputed methods
+    predictor: PredictorConfig = table("predictor", PredictorConfig, flags=("t_pred_s",))
+    figures: bool = setting(
+        True, flag="--no-figures", help="no figures in --out: report.md and results.json only"
+    )
+    figure_formats: str = setting(
+        ",".join(DEFAULT_FIGURE_FORMATS),
+        metavar="FMT[,FMT]",
+        help="each figure in these formats: png (300 dpi), pdf, svg",
+    )
+    foxglove: str | None = setting(
+        None,
+        metavar="OUT.mcap",
+        help="also write the flight with what liveris view draws, for Foxglove (a new file)",
+    )
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "files", tuple(Path(f) for f in self.files))
+        if isinstance(self.files, str):
+            raise ValueError("files: a sequence of files, not one name")
+        object.__setattr__(self, "files", tuple(str(f) for f in self.files))
         if not 1 <= len(self.files) <= 2:  # the report compares two
             raise ValueError(f"files: one flight, or two to compare; got {len(self.files)}")
         if self.window not in ("auto", "trim"):
@@ -271,17 +298,80 @@ class EvalSettings:
                 raise ValueError(
                     f"{name}: seconds from 0 to {MAX_SECONDS:g}, got {getattr(self, name)}"
                 )
-        if not 0 <= self.t_pred_s <= 1.0:  # as the predictor bounds it
-            raise ValueError(f"t_pred_s: must be within [0, 1], got {self.t_pred_s}")
-        object.__setattr__(self, "figure_formats", tuple(self.figure_formats))
-        bad = [f for f in self.figure_formats if f not in FIGURE_FORMATS]
-        if bad or not self.figure_formats:
-            raise ValueError(f"figure_formats: some of {', '.join(FIGURE_FORMATS)}, got {bad}")
+        if self.predictor.auto:
+            raise ValueError(
+                "predictor.t_pred_s: auto needs a driver's measured delays: give seconds"
+            )
+        try:
+            parse_figure_formats(self.figure_formats)
+        except ValueError as exc:
+            raise ValueError(f"figure_formats: {exc}") from None
+        if self.foxglove is not None and len(self.files) != 1:
+            raise ValueError(f"foxglove: one flight at a time, got {len(self.files)}")
+
+    @property
+    def t_pred_s(self) -> float:
+        return self.predictor.fixed_t_pred_s
+
+    @property
+    def formats(self) -> tuple[str, ...]:
+        return parse_figure_formats(self.figure_formats)
 
 
 def run_eval(settings: EvalSettings) -> int:
-    """The report of ``settings.files``: printed, and written into ``settings.out``."""
-    paths, out, formats = list(settings.files), settings.out, settings.figure_formats
+    """``liveris eval``: the report of ``settings.files``, printed, and written into
+    ``settings.out``; first the Foxglove file of ``--foxglove``."""
+    paths = [Path(f) for f in settings.files]
+    if settings.out and settings.figures:  # drawn only into --out: the `analysis` extra
+        need_matplotlib()
+    for p in paths:
+        if not is_file(p):
+            raise UsageError(f"no such file: {p}")
+    out = make_folder(settings.out) if settings.out else None
+    if settings.foxglove is not None:  # first: it needs no more of a flight than a reader
+        _foxglove_target(Path(settings.foxglove), paths[0])
+        _write_foxglove(paths[0], Path(settings.foxglove))
+    try:
+        return _report(settings, paths, out)
+    except BrokenPipeError:  # stdout's reader went away: not --out's fault
+        raise
+    except OSError as exc:  # writing the report or a figure: a folder in the way, a full disk
+        raise RunError(f"cannot write in --out {out}: {exc.strerror}: {exc.filename}") from None
+
+
+def _foxglove_target(dst: Path, src: Path) -> None:
+    """Checked before the evaluation runs: a mistake here is said at once."""
+    if dst.exists() or dst.is_symlink():
+        raise UsageError(f"--foxglove {dst}: exists (nothing is ever overwritten)")
+    if dst.resolve() == src.resolve():
+        raise UsageError(f"--foxglove {dst}: is the recording itself")
+
+
+def _write_foxglove(src: Path, dst: Path) -> None:
+    from liveris.analysis.foxglove_file import write_foxglove
+    from liveris.kernel.mcap_io import RecordingError
+
+    try:
+        d = write_foxglove(src, dst)
+    except FileExistsError:
+        raise UsageError(f"--foxglove {dst}: exists (nothing is ever overwritten)") from None
+    except RecordingError as exc:
+        raise RunError(str(exc)) from None
+    except OSError as exc:  # a full disk, a folder in the way: the half-written copy is gone
+        raise RunError(f"--foxglove {dst}: cannot write: {exc.strerror}") from None
+    print(
+        f"foxglove: {d.path} ({d.copied} messages of the recording, {d.drawn} drawn; open "
+        f"with the layout deploy/foxglove/liveris.json)",
+        file=sys.stderr,
+    )
+    if d.undrawn:
+        print(f"foxglove: {d.undrawn} messages did not decode: copied, not drawn", file=sys.stderr)
+    if d.note:
+        print(f"foxglove: {d.note}", file=sys.stderr)
+
+
+def _report(settings: EvalSettings, paths: list[Path], out: Path | None) -> int:
+    formats = settings.formats
     results, all_figs = [], []
     for i, (path, name) in enumerate(zip(paths, flight_names(paths), strict=True)):
         result, series = evaluate_flight(
@@ -366,3 +456,13 @@ def _warn_damage(results: list[dict[str, Any]]) -> None:
                 f"liveris eval: warning: read past damage in {r['file']}: {r['damage']}",
                 file=sys.stderr,
             )
+
+
+EVAL = ToolSpec(
+    verb="eval",
+    summary="the paper's tables and figures from a recording",
+    description="The paper's tables of a flight (prediction errors, S21 and its gains, "
+    "tracking loss) and its figures, from a recording: one flight, or two compared.",
+    settings=EvalSettings,
+    run=run_eval,
+)

@@ -120,8 +120,10 @@ def test_every_figure_in_every_format_titled_by_its_flight(
 
 
 def test_by_default_png_and_pdf() -> None:
-    args = build_parser().parse_args(["eval", "f.mcap"])
-    assert parse_figure_formats(args.figure_formats) == DEFAULT_FIGURE_FORMATS == ("png", "pdf")
+    from liveris.apps.registry import tool_of
+
+    settings = tool_of("eval").load(build_parser().parse_args(["eval", "f.mcap"]))
+    assert settings.formats == DEFAULT_FIGURE_FORMATS == ("png", "pdf")
 
 
 def test_two_flight_mcap_files_are_named_by_their_folders(tmp_path: Path) -> None:
@@ -260,15 +262,19 @@ def test_the_run_facts_come_from_the_services_settings_records() -> None:
         ({"files": ("a.mcap", "b.mcap", "c.mcap")}, "files: one flight, or two to compare; got 3"),
         ({"window": "hover"}, "window: auto or trim, got 'hover'"),
         ({"skip_end_s": float("nan")}, "skip_end_s: seconds from 0 to"),
-        ({"t_pred_s": 2.0}, "t_pred_s: must be within [0, 1]"),
-        ({"figure_formats": ("png", "gif")}, "figure_formats: some of png, pdf, svg"),
+        ({"predictor": "auto"}, "predictor.t_pred_s: auto needs a driver's measured delays"),
+        ({"figure_formats": "png,gif"}, "figure_formats: unknown format 'gif'"),
+        ({"foxglove": "x.mcap", "files": ("a.mcap", "b.mcap")}, "foxglove: one flight at a"),
     ],
 )
 def test_eval_settings_refuse_a_bad_value_in_one_line_naming_it(
     given: dict[str, object], says: str
 ) -> None:
     from liveris.analysis.report import EvalSettings
+    from services.predictor.core import PredictorConfig
 
+    if "predictor" in given:
+        given = {"predictor": PredictorConfig(t_pred_s=given["predictor"])}  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="^" + re.escape(says)) as caught:
         EvalSettings(**{"files": ("a.mcap",), **given})  # type: ignore[arg-type]
     assert len(str(caught.value).splitlines()) == 1
