@@ -20,8 +20,8 @@ import json
 import statistics
 from pathlib import Path
 
-from liveris.kernel.scenarios import get_scenario
-from liveris.lab.flight_demo import DemoPlan, run_demo
+from liveris.kernel.ris import RisSettings
+from liveris.lab.flight_demo import DemoSettings, run_demo
 
 # docs/scenarios.md, the paper's table and its static comparison in (ii)
 PAPER = {
@@ -36,16 +36,15 @@ FIELDS = ("avg_db", "off_avg_db", "gain_avg_db", "gain_max_db", "n_active", "n_o
 def fly(scenario: str, flight: str, yaw_deg: float, seed: int, hover_s: float, out: Path) -> dict:
     folder = out / f"{scenario}-{flight}-yaw{yaw_deg:g}-seed{seed}"
     folder.mkdir(parents=True, exist_ok=True)
-    plan = DemoPlan(
-        scenario=get_scenario(scenario),
-        out=folder,
-        hover_s=hover_s,
-        flight=flight,
+    settings = DemoSettings(
+        ris=RisSettings(scenario=scenario),
+        duration=hover_s,
+        flight=flight,  # type: ignore[arg-type]
         seed=seed,
-        hover_yaw_nwu_deg=yaw_deg,
+        hover_yaw_deg=yaw_deg,
     )
     with contextlib.redirect_stdout(io.StringIO()):
-        code = run_demo(plan)
+        code = run_demo(settings, folder)
     if code != 0:
         raise SystemExit(f"{folder}: the demo failed (code {code}); see {folder / 'logs'}")
     return json.loads((folder / "summary.json").read_text())["s21"]

@@ -27,8 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.pipeline import latch_of_each_applied
 from liveris.analysis.evaluate import hover_window, interp_truth, load
-from liveris.kernel.scenarios import get_scenario
-from liveris.lab.flight_demo import DemoPlan, run_demo
+from liveris.lab.flight_demo import DemoSettings, run_demo
 from services.predictor.core import Predictor, PredictorConfig
 
 FIXED_MS = (0.0, 5.0, 10.0, 13.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0)
@@ -42,17 +41,15 @@ def main() -> int:
     args = parser.parse_args()
     out = Path(args.out or tempfile.mkdtemp(prefix="liveris-tpred-"))
     hover = 6.0 if args.short else args.hover_s
-    plan = DemoPlan(
-        scenario=get_scenario("ii"),
-        out=out,
-        hover_s=hover,
+    settings = DemoSettings(
+        duration=hover,
         schedule="none",
         ground_s=2.0,
         climb_s=2.0,
         descend_s=2.0,
-        t_pred="auto",
+        predictor=PredictorConfig(t_pred_s="auto"),
     )
-    if run_demo(plan) != 0:
+    if run_demo(settings, out) != 0:
         return 1
     rec = load(json.loads((out / "summary.json").read_text())["recording"])  # --out may be reused
     window = hover_window(rec)

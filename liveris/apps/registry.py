@@ -30,8 +30,7 @@ SERVICES: dict[str, str] = {
     "router": "services.router.service:SPEC",
 }
 
-# verb -> "module:NAME" of its ToolSpec, in the verb's own layer (docs/layout.md); the
-# verbs of liveris.apps.legacy_verbs name the function that adds their parser.
+# verb -> "module:NAME" of its ToolSpec, in the verb's own layer (docs/layout.md).
 TOOLS: dict[str, str] = {
     "solve": "liveris.kernel.tools:SOLVE",
     "propagate": "liveris.analysis.tools:PROPAGATE",
@@ -44,7 +43,7 @@ TOOLS: dict[str, str] = {
     "status": "liveris.apps.bus_tools:STATUS",
     "echo": "liveris.apps.bus_tools:ECHO",
     "hz": "liveris.apps.bus_tools:HZ",
-    "demo": "liveris.apps.legacy_verbs:add_demo",
+    "demo": "liveris.lab.flight_demo:DEMO",
 }
 
 
@@ -59,9 +58,7 @@ def spec_of(verb: str) -> ServiceSpec[Any]:
 
 
 def tool_of(verb: str) -> ToolSpec[Any]:
-    spec = _resolve(TOOLS[verb])
-    if not isinstance(spec, ToolSpec):
-        raise KeyError(f"{verb}: not declared yet (liveris.apps.legacy_verbs)")
+    spec: ToolSpec[Any] = _resolve(TOOLS[verb])
     return spec
 
 
@@ -116,11 +113,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def _add_tool(sub: Any, verb: str) -> None:
-    target = _resolve(TOOLS[verb])
-    if not isinstance(target, ToolSpec):
-        target(sub)  # a verb not declared yet adds its own parser
-        return
-    spec: ToolSpec[Any] = target
+    spec = tool_of(verb)
     p = sub.add_parser(verb, help=spec.summary, description=spec.description)
     add_tool_arguments(p, spec)
     p.set_defaults(func=lambda args: run_tool(spec, args))

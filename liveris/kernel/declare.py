@@ -257,15 +257,6 @@ def flags_of(
     return list(merged.values())
 
 
-def flag_of(cls: type, field_name: str, name: str = "") -> Flag:
-    """One field's flag, for a command that takes a single setting of a service
-    (``liveris propagate --t-pred``: the predictor's own flag, type and default)."""
-    for flag in flags_of(cls, name):
-        if flag.targets[0][1] == field_name:
-            return flag
-    raise KeyError(field_name)
-
-
 def given_from(flags: list[Flag], args: argparse.Namespace) -> dict[tuple[str, str], Any]:
     """What the command line gave, by (table, field): a flag left out is absent, so
     the TOML table's value or the default stands."""
@@ -303,12 +294,6 @@ def load(
         if tbl == (name or ""):  # a tool's own settings are of no table (flags_of's "")
             own[key] = value
     return build(cls, own, name or "")
-
-
-def from_args(cls: type[C], name: str, args: argparse.Namespace) -> C:
-    """Settings ``cls`` from the flags of it that a command took (``liveris solve
-    --solver``), checked as the service checks them."""
-    return load(cls, name, {}, given_from(flags_of(cls, name), args))
 
 
 def dump(*parts: tuple[str, object]) -> dict[str, Any]:

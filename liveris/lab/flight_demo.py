@@ -1,14 +1,18 @@
 """``liveris demo``: the paper's experiment flown in the simulated lab.
 
 An embedded Zenoh router, the three simulators and the five services as separate
-processes; the optimizer's mode is switched over ``ris/mode`` by the flight plan
-(the paper's five phases during the hover), everything is recorded to MCAP, the
-processes are stopped with SIGTERM, and the recording is evaluated.
+processes, each started with ``--config`` of the run's one ``config.toml`` (every
+process's settings, written from the demo's); the optimizer's mode is switched over
+``ris/mode`` by the flight plan (the paper's five phases during the hover), everything
+is recorded to MCAP, the processes are stopped with SIGTERM, and the recording is
+evaluated.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import datetime
 import json
 import math
 import os
@@ -20,7 +24,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
 
@@ -28,48 +32,95 @@ from liveris.analysis.evaluate import hover_window, load, prediction_errors, s21
 from liveris.analysis.provenance import ris_settings_of
 from liveris.analysis.tracking import METHOD_TITLE as TRACKING_TITLE
 from liveris.analysis.tracking import recording_tracking
-from liveris.kernel.options import BusOptions
+from liveris.errors import UsageError
+from liveris.kernel.config import toml_text
+from liveris.kernel.declare import ServiceSpec, ToolSpec, dump, setting, table
+from liveris.kernel.options import BusOptions, ZenohTable
 from liveris.kernel.procs import ProcessGroup, free_port
-from liveris.kernel.scenarios import Scenario
+from liveris.kernel.ris import RisSettings
 from liveris.kernel.service import status_replies
 from liveris.lab.sim.paths import flight_trajectory
+from liveris.lab.sim.services import SimUavSettings
 from liveris.lab.sim.vehicle import VehicleConfig
 from schemas import keys
-from schemas.messages import Solver
-from services.predictor.core import DEFAULT_T_PRED_S
+from services.predictor.core import DEFAULT_T_PRED_S, PredictorConfig
 
 EXIT_FAILED = 1
 # runs/latest: the newest run of `liveris demo` in runs/, a link relative to its folder
 LATEST = "latest"
+# The run's settings, every process's: each is started with --config of it.
+CONFIG = "config.toml"
+NAMESPACE = "demo"
 SCHEDULES = {
     # mode per hover phase; the static flight alternates only at start and end, for sync
     "active": ("alternate", "active", "alternate", "active", "alternate"),
     "static": ("alternate", "static", "static", "static", "alternate"),
 }
+# sim-uav's flags of what to fly after a settling hover (docs/simulation.md, Trajectories)
+TRAJECTORY_FLAGS = ("trajectory", "speed_m_s", "yaw", "laps", "waypoints", "path")
+FILES = ("waypoints", "path")  # of them
 
 
-@dataclass(frozen=True, slots=True)
-class DemoPlan:
-    scenario: Scenario
-    out: Path
-    hover_s: float = 25.0
-    flight: str = "active"  # active | static
-    schedule: str = "paper"  # paper | none (active or static throughout)
-    solver: Solver = "paper"
-    seed: int = 1
-    ground_s: float = 3.0
-    climb_s: float = 3.0
-    descend_s: float = 3.0
-    t_pred: str = str(DEFAULT_T_PRED_S)  # or "auto"
-    # What the vehicle flies after a settling hover (VehicleConfig's fields of the same
-    # names; docs/simulation.md, Trajectories): (("trajectory", "figure8"), ...)
-    trajectory: tuple[tuple[str, Any], ...] = ()
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DemoSettings:
+    """What ``liveris demo`` is asked: the RIS and its solver ([ris]), the flight (its
+    hover, schedule, heading and a trajectory before the hover: sim-uav's flags), the
+    predictor's horizon ([predictor]), where the run goes. Checked when made: a bad
+    value is one line naming its field (its flag, from the command line)."""
+
+    ris: RisSettings = table("ris", RisSettings, flags=("scenario", "solver"))
+    duration: float = setting(
+        25.0, help="hover seconds, split over the schedule's phases (paper: 50)"
+    )
+    schedule: Literal["paper", "none"] = setting(
+        "paper", help="paper: five phases alternate/active/.../alternate; none: --flight throughout"
+    )
+    flight: Literal["active", "static"] = setting(
+        "active", help="the mode between the alternations: the predicted pose's pattern, or static"
+    )
     # The heading the vehicle holds, NWU (counter-clockwise): the static pattern stays
     # solved for [ris] static_yaw_nwu_rad (0). docs/scenarios.md, Why the static
     # flight loses: a heading the static pattern was not solved for.
-    hover_yaw_nwu_deg: float = 0.0
-    # Point <out's folder>/latest at out: a run in runs/, not one given with --out
-    latest: bool = False
+    hover_yaw_deg: float = setting(
+        0.0,
+        help="heading the vehicle holds, NWU deg; the static pattern stays solved for yaw 0",
+    )
+    # What the vehicle flies after a settling hover: sim-uav's own flags and checks.
+    sim_uav: SimUavSettings = table("sim_uav", SimUavSettings, flags=TRAJECTORY_FLAGS)
+    out: str | None = setting(None, help="output folder (default runs/<date-time>)")
+    seed: int = setting(1, help="random seed of the flight (its VNA's: seed + 1)")
+    predictor: PredictorConfig = table("predictor", PredictorConfig, flags=("t_pred_s",))
+    offline: bool = setting(
+        False, help="no processes: both cores on a synthetic hover, in this process"
+    )
+    # The flight plan around the hover, s (no flags: tests and benchmarks shorten it).
+    ground_s: float = 3.0
+    climb_s: float = 3.0
+    descend_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        if not 5 <= self.duration <= 3600:  # NaN too
+            raise ValueError(f"duration: must be 5 to 3600 s of hover, got {self.duration}")
+        if not -180 <= self.hover_yaw_deg <= 180:
+            yaw = self.hover_yaw_deg
+            raise ValueError(f"hover_yaw_deg: must be in [-180, 180] deg, got {yaw:g}")
+        if not 0 <= self.seed < 2**62:  # the simulators take seed + 1, seed + 1000
+            raise ValueError(f"seed: must be in 0..2**62-1, got {self.seed}")
+        if self.out is not None and not self.out.strip():
+            raise ValueError("out: an empty path (leave it out for runs/<date-time>)")
+        if self.offline and self.flown():
+            raise ValueError(f"sim_uav.{self.flown()[0]}: the offline demo is a hover")
+        uav = self.sim_uav
+        for name, path in (("out", self.out), *((f"sim_uav.{f}", getattr(uav, f)) for f in FILES)):
+            try:
+                (path or "").encode()
+            except UnicodeEncodeError:  # a name's bytes that are no UTF-8: config.toml is text
+                raise ValueError(f"{name}: not UTF-8, as the run's config.toml must be") from None
+        self.vehicle()  # the flight plan's own checks
+
+    def flown(self) -> list[str]:
+        """The trajectory flags given (none: a hover)."""
+        return [f for f in TRAJECTORY_FLAGS if getattr(self.sim_uav, f) is not None]
 
     @property
     def phases(self) -> tuple[str, ...]:
@@ -77,48 +128,87 @@ class DemoPlan:
             return (self.flight,)
         return SCHEDULES[self.flight]
 
+    @property
+    def yaw_ned_rad(self) -> float:
+        return -math.radians(self.hover_yaw_deg)  # NED yaw turns clockwise
+
     def vehicle(self) -> VehicleConfig:
-        """The vehicle sim-uav flies (sim.toml's table)."""
-        return VehicleConfig(
+        """The vehicle sim-uav flies ([sim_uav.vehicle]): the hover below the scenario's
+        RIS target, the trajectory flags over it, its files by absolute path."""
+        hover = VehicleConfig(
             seed=self.seed,
             ground_s=self.ground_s,
             climb_s=self.climb_s,
-            hover_s=self.hover_s,
+            hover_s=self.duration,
             descend_s=self.descend_s,
             ground_after_s=1.0,
-            target_nwu_m=self.scenario.ris_target_nwu_m,
+            target_nwu_m=self.ris.preset.ris_target_nwu_m,
             yaw_rad=self.yaw_ned_rad,
-            **dict(self.trajectory),
         )
-
-    @property
-    def yaw_ned_rad(self) -> float:
-        return -math.radians(self.hover_yaw_nwu_deg)  # NED yaw turns clockwise
+        v = dataclasses.replace(self.sim_uav, vehicle=hover).vehicle_config()
+        files = {f: str(Path(p).resolve()) for f in FILES if (p := getattr(v, f))}
+        return dataclasses.replace(v, **files)
 
     def airborne_s(self) -> float:
         """From the first hover to the descent: the span the schedule's phases share
         (the hover, or the settling hover, the trajectory and the hover after it)."""
         vehicle = self.vehicle()
         traj = flight_trajectory(vehicle)
-        return self.hover_s if traj is None else vehicle.settle_s + traj.duration_s + self.hover_s
+        return self.duration if traj is None else vehicle.settle_s + traj.duration_s + self.duration
 
 
-def _toml_value(v: Any) -> str:
-    return json.dumps(v) if isinstance(v, str) else repr(v)
+def flight_processes(
+    settings: DemoSettings, out: Path, endpoint: str
+) -> tuple[ZenohTable, list[tuple[ServiceSpec[Any], object]]]:
+    """The bus of a run's processes ([zenoh]) and each process with its settings, in
+    the order they start (the producers last): what its config.toml holds."""
+    from liveris.lab.sim.services import SIM_RIS, SIM_UAV, SIM_VNA, SimRisSettings
+    from liveris.lab.sim.vna import VnaConfig
+    from services.mav_ingest.core import IngestConfig
+    from services.mav_ingest.service import SPEC as MAV_INGEST
+    from services.optimizer.service import SPEC as OPTIMIZER
+    from services.optimizer.service import OptimizerSettings
+    from services.predictor.service import SPEC as PREDICTOR
+    from services.recorder.service import SPEC as RECORDER
+    from services.recorder.service import RecorderConfig
+    from services.ris_driver.core import DriverConfig
+    from services.ris_driver.service import SPEC as RIS_DRIVER
+
+    fc_tty, ris_tty, ris = out / "fc.tty", out / "ris.tty", settings.ris
+    bus = ZenohTable(connect=(endpoint,), namespace=NAMESPACE, multicast_scouting=False)
+    return bus, [
+        (RECORDER, RecorderConfig(out=str(out / "flight.mcap"))),
+        (SIM_RIS, SimRisSettings(link=str(ris_tty))),
+        # one [ris] for the optimizer, the driver's static fallback and the VNA's room
+        (SIM_VNA, VnaConfig(seed=settings.seed + 1, ris=ris)),
+        (RIS_DRIVER, DriverConfig(device=str(ris_tty), ris=ris)),
+        (OPTIMIZER, OptimizerSettings(ris=ris, mode="active")),
+        (PREDICTOR, settings.predictor),
+        (MAV_INGEST, IngestConfig(device=str(fc_tty))),
+        (SIM_UAV, SimUavSettings(vehicle=settings.vehicle(), link=str(fc_tty))),
+    ]
 
 
-def _write_sim_config(plan: DemoPlan) -> Path:
-    path = plan.out / "sim.toml"
-    t = plan.scenario.ris_target_nwu_m
+def _write_config(settings: DemoSettings, out: Path, endpoint: str) -> tuple[Path, list[str]]:
+    """config.toml of the run, and the verbs of its processes in their start order."""
+    bus, processes = flight_processes(settings, out, endpoint)
+    doc = dump(("zenoh", bus), *((_table_of(spec), s) for spec, s in processes))
+    verbs = [spec.verb for spec, _ in processes]
+    path = out / CONFIG
     path.write_text(
-        "# Simulated flight of this demo run (liveris sim-uav --config)\n"
-        "[sim_uav.vehicle]\n"
-        f"seed = {plan.seed}\nground_s = {plan.ground_s}\nclimb_s = {plan.climb_s}\n"
-        f"hover_s = {plan.hover_s}\ndescend_s = {plan.descend_s}\nground_after_s = 1.0\n"
-        f"target_nwu_m = [{t[0]}, {t[1]}, {t[2]}]\nyaw_rad = {plan.yaw_ned_rad!r}\n"
-        + "".join(f"{k} = {_toml_value(v)}\n" for k, v in plan.trajectory)
+        toml_text(
+            doc,
+            "The settings of every process of this demo run, each started with\n"
+            f"liveris VERB --config {CONFIG} (VERB: {', '.join(verbs)})",
+        )
     )
-    return path
+    return path, verbs
+
+
+def _table_of(spec: ServiceSpec[Any]) -> str:
+    if spec.table is None:  # a composite: its parts have the tables
+        raise TypeError(f"{spec.verb}: no table of its own")
+    return spec.table
 
 
 class _Watch:
@@ -192,35 +282,80 @@ def point_latest(run: Path) -> Path | None:
     return link
 
 
-def _shown_folder(plan: DemoPlan, link: Path | None) -> Path:
+def _shown_folder(out: Path, link: Path | None) -> Path:
     """The run's folder as the closing lines name it: runs/latest while that is still
     this run (a demo started since has taken it over), else its own name."""
     with contextlib.suppress(OSError):
-        if link is not None and os.path.samefile(link, plan.out):
+        if link is not None and os.path.samefile(link, out):
             return link
-    return plan.out
+    return out
 
 
-def run_demo(plan: DemoPlan) -> int:
-    plan.out.mkdir(parents=True, exist_ok=True)
-    link = point_latest(plan.out) if plan.latest else None
+def _new_run_folder(stamp: Path) -> Path:
+    """stamp, or stamp-2, -3, ...: made here, so two demos started in the same second
+    never share one."""
+    try:
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # "runs" a dangling link or a file
+        raise UsageError(f"cannot make {stamp.parent} ({exc.strerror})") from None
+    for path in (stamp, *(stamp.with_name(f"{stamp.name}-{k}") for k in range(2, 1000))):
+        try:
+            path.mkdir()
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise UsageError(f"cannot make the run folder {path} ({exc.strerror})") from None
+        return path
+    raise UsageError(f"{stamp}: a thousand runs in one second already")
+
+
+def _given_folder(out: Path) -> Path:
+    """--out: a new folder, or an empty one. A run's folder is its own: its config.toml
+    and summary.json describe its flight."""
+    try:
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            raise UsageError(f"--out {out} exists and is not an empty folder")
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # a dangling link, a file on the way, a name too long
+        raise UsageError(f"--out {out}: cannot make the folder ({exc.strerror})") from None
+    return out
+
+
+def demo(settings: DemoSettings) -> int:
+    """``liveris demo``: the flight in a run folder of its own (``--out``, or a new
+    runs/<date-time> that runs/latest then points at); ``--offline`` both cores on a
+    synthetic hover in this process."""
+    if settings.offline:
+        from liveris.lab.demo import run_offline_demo
+
+        t_pred_s = settings.predictor.fixed_t_pred_s
+        return run_offline_demo(settings.ris, settings.duration, settings.seed, t_pred_s)
+    try:  # a recording to fly again is read here, before any folder or process is made
+        settings.airborne_s()
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if settings.out is not None:
+        return run_demo(settings, _given_folder(Path(settings.out)))
+    stamp = Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return run_demo(settings, _new_run_folder(stamp), latest=True)
+
+
+def run_demo(settings: DemoSettings, out: Path, latest: bool = False) -> int:
+    """The flight of ``settings`` into folder ``out`` (``latest``: point <out's
+    folder>/latest at it), evaluated; its exit code."""
+    out.mkdir(parents=True, exist_ok=True)
+    link = point_latest(out) if latest else None
     cli = liveris_command()
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    bus = BusOptions(connect=(endpoint,), namespace="demo", multicast_scouting=False)
-    common = ["--connect", endpoint, "--namespace", "demo", "--no-multicast-scouting"]
-    fc_tty, ris_tty = plan.out / "fc.tty", plan.out / "ris.tty"
-    sim_cfg = _write_sim_config(plan)
-    name = plan.scenario.name
-    kind = dict(plan.trajectory).get("trajectory", "hover")
-    flown = (
-        f"{plan.hover_s:.0f} s hover"
-        if kind == "hover"
-        else f"{kind}, then {plan.hover_s:.0f} s hover"
-    )
+    bus = BusOptions(connect=(endpoint,), namespace=NAMESPACE, multicast_scouting=False)
+    config, verbs = _write_config(settings, out, endpoint)
+    scenario, kind = settings.ris.preset, settings.vehicle().trajectory
+    hover = f"{settings.duration:.0f} s hover"
+    flown = hover if kind == "hover" else f"{kind}, then {hover}"
     print(
-        f"demo: scenario ({name}) {plan.scenario.title}, {plan.flight} flight, "
-        f"{flown}, phases {'/'.join(plan.phases)}; output in {plan.out}"
+        f"demo: scenario ({scenario.name}) {scenario.title}, {settings.flight} flight, "
+        f"{flown}, phases {'/'.join(settings.phases)}; output in {out}"
         + (f" ({link})" if link is not None else "")
     )
     router = zenoh.open(
@@ -239,37 +374,22 @@ def run_demo(plan: DemoPlan) -> int:
         flush=True,
     )
     failed: str | None = None
-    recording = plan.out / "flight.mcap"
+    recording = out / "flight.mcap"
     # SIGTERM (a `kill`, a CI timeout) as Ctrl-C: the group below stops its processes
     # (the recorder finishing the file) instead of leaving them running under init.
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _interrupted) if main else None
+    # The producers start last, each once its consumers have subscribed, so that the
+    # recording has the flight from its first state: the flight controller, then the
+    # vehicle that drives it.
+    *consumers, mav_ingest, sim_uav = verbs
+    given = ("--config", str(config))
     try:
-        with ProcessGroup(plan.out / "logs") as group:
+        with ProcessGroup(out / "logs") as group:
             session = zenoh.open(bus.zenoh_config())
             watch = _Watch(session, bus)
-            group.start("recorder", "recorder", "--out", str(plan.out / "flight.mcap"), *common)
-            group.start("sim-ris", "sim-ris", "--link", str(ris_tty), *common)
-            group.start(
-                "sim-vna", "sim-vna", "--scenario", name, "--seed", str(plan.seed + 1), *common
-            )
-            group.start(
-                "ris-driver", "ris-driver", "--device", str(ris_tty), "--scenario", name, *common
-            )
-            group.start(
-                "optimizer",
-                "optimizer",
-                "--scenario",
-                name,
-                "--solver",
-                plan.solver,
-                "--ris-mode",
-                "active",
-                *common,
-            )
-            group.start("predictor", "predictor", "--t-pred", plan.t_pred, *common)
-            # Each producer starts once its consumers have subscribed, so the recording
-            # has the flight from its first state.
+            for verb in consumers:
+                group.start(verb, verb, *given)
             failed = group.wait_up(session, bus)
             # An --out folder used before holds flight.mcap already: the recorder then
             # writes flight-2.mcap, and says so in its status.
@@ -277,13 +397,11 @@ def run_demo(plan: DemoPlan) -> int:
             if isinstance(st.get("out"), str):
                 recording = Path(st["out"])
             if failed is None:
-                group.start("mav-ingest", "mav-ingest", "--device", str(fc_tty), *common)
+                group.start(mav_ingest, mav_ingest, *given)
                 failed = group.wait_up(session, bus)
             if failed is None:
-                group.start(
-                    "sim-uav", "sim-uav", "--config", str(sim_cfg), "--link", str(fc_tty), *common
-                )
-                failed = _fly(plan, group, session, bus, watch)
+                group.start(sim_uav, sim_uav, *given)
+                failed = _fly(settings, group, session, bus, watch)
             watch.close()
             session.close()
             codes = group.stop(timeout_s=10)
@@ -301,18 +419,23 @@ def run_demo(plan: DemoPlan) -> int:
         print(f"demo: FAILED: {failed}", file=sys.stderr)
         return EXIT_FAILED
     flown_as = "hover" if kind == "hover" else f"hover, {kind}, hover"
-    return summarize(recording, plan.out, flown_as, _shown_folder(plan, link), cli)
+    return summarize(recording, out, flown_as, _shown_folder(out, link), cli)
 
 
 def _fly(
-    plan: DemoPlan, group: ProcessGroup, session: zenoh.Session, bus: BusOptions, watch: _Watch
+    settings: DemoSettings,
+    group: ProcessGroup,
+    session: zenoh.Session,
+    bus: BusOptions,
+    watch: _Watch,
 ) -> str | None:
     """Drive the modes along the flight; returns why it failed, or None."""
-    deadline = time.monotonic() + 30 + plan.ground_s + plan.climb_s
+    deadline = time.monotonic() + 30 + settings.ground_s + settings.climb_s
     put_mode = lambda mode: session.put(bus.key("ris/mode"), mode)  # noqa: E731
     # The schedule's phases share the hover, or the settling hover, the trajectory and
     # the hover after it: the flight plan's names between climb and descent.
-    airborne_s = plan.airborne_s()
+    airborne_s = settings.airborne_s()
+    phases = settings.phases
     hover_t0: float | None = None
     phase_i = -1
     last_print = 0.0
@@ -324,12 +447,12 @@ def _fly(
         if watch.phase == "hover" and hover_t0 is None:
             hover_t0 = now
         if hover_t0 is not None:
-            i = min(int((now - hover_t0) / (airborne_s / len(plan.phases))), len(plan.phases) - 1)
+            i = min(int((now - hover_t0) / (airborne_s / len(phases))), len(phases) - 1)
             if i != phase_i and watch.phase not in ("ground", "climb", "descend", "landed"):
                 phase_i = i
-                put_mode(plan.phases[i])
+                put_mode(phases[i])
                 during = "" if watch.phase == "hover" else f" during {watch.phase}"
-                print(f"demo: hover phase {i + 1}/{len(plan.phases)}: {plan.phases[i]}{during}")
+                print(f"demo: hover phase {i + 1}/{len(phases)}: {phases[i]}{during}")
         elif now > deadline:
             return "the simulated vehicle never reached the hover"
         if watch.phase in ("descend", "landed") and phase_i >= 0:
@@ -438,3 +561,14 @@ def _print_tracking(summary: dict) -> None:
             v = summary[m].get(phase, {}).get("mean_db")
             cells.append(f"{v:22.3f}" if v is not None else f"{'-':>22s}")
         print("  " + f"{phase:12s}" + "".join(cells))
+
+
+DEMO = ToolSpec(
+    verb="demo",
+    summary="fly the paper's experiment in the simulated lab",
+    description="The paper's experiment flown in the simulated lab: a router, the three "
+    "simulators and the five services as processes, every one's settings in the run's "
+    "config.toml, the flight recorded and evaluated (docs/simulation.md).",
+    settings=DemoSettings,
+    run=demo,
+)

@@ -103,11 +103,10 @@ def test_perturbed_moves_one_axis() -> None:
 
 
 def test_demo_hover_yaw_is_the_vehicles_ned_yaw(tmp_path: Path) -> None:
-    from liveris.kernel.scenarios import get_scenario
-    from liveris.lab.flight_demo import DemoPlan
+    from liveris.lab.flight_demo import DemoSettings
 
-    plan = DemoPlan(scenario=get_scenario("ii"), out=tmp_path, hover_yaw_nwu_deg=25.0)
-    assert plan.vehicle().yaw_rad == pytest.approx(-math.radians(25.0))  # NED: clockwise
+    settings = DemoSettings(hover_yaw_deg=25.0)
+    assert settings.vehicle().yaw_rad == pytest.approx(-math.radians(25.0))  # NED: clockwise
 
 
 def test_demo_hover_yaw_out_of_range_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:

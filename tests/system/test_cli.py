@@ -264,14 +264,14 @@ def test_eval_cli_on_a_recorded_flight(tmp_path: Path, capsys: pytest.CaptureFix
 def test_demo_never_writes_into_an_earlier_run(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Its sim.toml and summary.json were rewritten over those of the run already there."""
+    """Its config.toml and summary.json were rewritten over those of the run already there."""
     run = tmp_path / "run"
     run.mkdir()
-    (run / "sim.toml").write_text("# the earlier flight's\n")
+    (run / "config.toml").write_text("# the earlier flight's\n")
     assert main(["demo", "--out", str(run)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "exists and is not an empty folder" in err[0], err
-    assert (run / "sim.toml").read_text() == "# the earlier flight's\n"
+    assert (run / "config.toml").read_text() == "# the earlier flight's\n"
 
 
 @pytest.mark.parametrize("where", ["dangling link", "under a file", "name too long", "empty"])
@@ -295,7 +295,7 @@ def test_demo_out_that_cannot_be_made_is_one_line(
 
 
 def test_two_demos_in_one_second_get_folders_of_their_own(tmp_path: Path) -> None:
-    from liveris.apps.legacy_verbs import _new_run_folder
+    from liveris.lab.flight_demo import _new_run_folder
 
     stamp = tmp_path / "runs" / "20261216-120000"
     made = [_new_run_folder(stamp) for _ in range(3)]
@@ -304,7 +304,8 @@ def test_two_demos_in_one_second_get_folders_of_their_own(tmp_path: Path) -> Non
 
 
 def test_a_dangling_runs_link_is_said_so(tmp_path: Path) -> None:
-    from liveris.apps.legacy_verbs import UsageError, _new_run_folder
+    from liveris.errors import UsageError
+    from liveris.lab.flight_demo import _new_run_folder
 
     (tmp_path / "runs").symlink_to(tmp_path / "gone")
     with pytest.raises(UsageError, match="cannot make .*runs"):
@@ -349,12 +350,7 @@ def test_every_verbs_help_says_what_it_does_and_its_defaults(
         first = text.split("\n\n")[1]  # after the usage lines
         assert not first.startswith(("options:", "positional arguments:")), (verb, text)
         assert len(first.split()) >= 4, (verb, first)
-        if verb in SERVICES:
-            flags = spec_of(verb).flags()
-        elif ":add_" in TOOLS[verb]:  # eval, import, demo: not declared yet
-            continue
-        else:
-            flags = tool_of(verb).flags()
+        flags = spec_of(verb).flags() if verb in SERVICES else tool_of(verb).flags()
         flat = " ".join(text.split())
         for flag in flags:
             d = flag.default

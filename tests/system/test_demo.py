@@ -4,6 +4,7 @@ forward propagation beats the last EKF estimate on position error."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import shlex
 import shutil
@@ -12,14 +13,16 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
+from typing import ClassVar
 
 import pytest
 
 from liveris.analysis.evaluate import load
+from liveris.apps.cli import main
 from liveris.kernel.procs import ProcessGroup
-from liveris.kernel.scenarios import get_scenario
+from liveris.kernel.ris import RisSettings
 from liveris.lab import flight_demo
-from liveris.lab.flight_demo import DemoPlan, run_demo
+from liveris.lab.flight_demo import DemoSettings, run_demo
 from tests.support import until
 from tests.support.recordings import tiny_flight
 
@@ -52,7 +55,7 @@ def test_short_demo_flight(
 
     before_flight: list[str] = []
 
-    def fly_with_a_stray_sample(plan, group, session, bus, watch):  # type: ignore[no-untyped-def]
+    def fly_with_a_stray_sample(settings, group, session, bus, watch):  # type: ignore[no-untyped-def]
         # What the demo printed is enough to attach, as an operator would, during the
         # flight: run as printed, in this shell's PATH and folder
         before_flight.append(capsys.readouterr().out)
@@ -70,19 +73,11 @@ def test_short_demo_flight(
         assert run.returncode == 0, (line, run.stdout, run.stderr)
         assert line.split()[2:5] == [attach[3], "namespace", "demo"]
         session.put(bus.key("uav/state"), b"not json")  # recorded, and skipped when evaluated
-        return fly(plan, group, session, bus, watch)
+        return fly(settings, group, session, bus, watch)
 
     monkeypatch.setattr(flight_demo, "_fly", fly_with_a_stray_sample)
-    plan = DemoPlan(
-        scenario=get_scenario("ii"),
-        out=out,
-        hover_s=6.0,
-        ground_s=2.0,
-        climb_s=2.0,
-        descend_s=2.0,
-        latest=True,
-    )
-    assert run_demo(plan) == 0
+    settings = DemoSettings(duration=6.0, ground_s=2.0, climb_s=2.0, descend_s=2.0)
+    assert run_demo(settings, out, latest=True) == 0
     printed = before_flight[0] + capsys.readouterr().out
     assert "hover phase 5/5: alternate" in printed and "last EKF / forward" in printed
     assert "skipped malformed samples: uav/state 1 (UavState: not valid JSON" in printed
@@ -133,15 +128,8 @@ def test_demo_fails_loudly_when_a_service_dies(
         return original(self, name, *args)
 
     monkeypatch.setattr(ProcessGroup, "start", start)
-    plan = DemoPlan(
-        scenario=get_scenario("ii"),
-        out=tmp_path,
-        hover_s=5.0,
-        ground_s=1.0,
-        climb_s=1.0,
-        descend_s=1.0,
-    )
-    assert run_demo(plan) == 1
+    settings = DemoSettings(duration=5.0, ground_s=1.0, climb_s=1.0, descend_s=1.0)
+    assert run_demo(settings, tmp_path) == 1
     assert "demo: FAILED: sim-vna died" in capsys.readouterr().err
 
 
@@ -267,11 +255,88 @@ def test_latest_never_replaces_what_is_not_a_link(
 def test_a_demo_in_runs_points_latest_and_one_given_out_does_not(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from liveris.apps.cli import main
+    runs: list[tuple[Path, bool]] = []
 
-    plans: list[DemoPlan] = []
-    monkeypatch.setattr(flight_demo, "run_demo", lambda plan: plans.append(plan) or 0)
+    def run_demo(settings: DemoSettings, out: Path, latest: bool = False) -> int:
+        runs.append((out, latest))
+        return 0
+
+    monkeypatch.setattr(flight_demo, "run_demo", run_demo)
     monkeypatch.chdir(tmp_path)
     assert main(["demo"]) == 0 and main(["demo", "--out", "elsewhere"]) == 0
-    assert plans[0].latest and plans[0].out.parent == Path("runs")
-    assert not plans[1].latest and plans[1].out == Path("elsewhere")
+    assert runs[0][1] and runs[0][0].parent == Path("runs")
+    assert runs[1] == (Path("elsewhere"), False)
+
+
+# --- what each process of the demo is given -------------------------------------------
+class _Unstarted:
+    """ProcessGroup's part the demo uses, starting nothing: what it was asked to start."""
+
+    started: ClassVar[list[list[str]]] = []
+
+    def __init__(self, _log_dir: Path) -> None:
+        self.procs: list[object] = []
+
+    def __enter__(self) -> _Unstarted:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        return None
+
+    def start(self, _name: str, *args: str) -> None:
+        self.started.append(list(args))
+
+    def wait_up(self, _session: object, _bus: object) -> None:
+        return None
+
+    def stop(self, timeout_s: float) -> dict[str, int]:
+        return {}
+
+
+def test_every_process_reads_the_settings_the_demo_was_given(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Each process's command line read as that process reads it (its parser, its
+    --config): one [ris] for the optimizer, the driver's static fallback and the VNA
+    (the driver was given the scenario alone, and solved its fallback with the paper's
+    solver when the demo flew --solver exact), the predictor's horizon as typed."""
+    from liveris.apps.registry import parse_args, spec_of
+    from liveris.kernel.runner import prepare
+    from liveris.kernel.scenarios import get_scenario
+
+    monkeypatch.setattr(flight_demo, "ProcessGroup", _Unstarted)
+    monkeypatch.setattr(_Unstarted, "started", [])
+    monkeypatch.setattr(flight_demo, "status_replies", lambda *_a: type("R", (), {"one": {}}))
+    monkeypatch.setattr(flight_demo, "_fly", lambda *_a: "the flight is not the test's")
+    out = tmp_path / "run"
+    argv = ["demo", "--scenario", "i", "--solver", "exact", "--t-pred", "auto", "--seed", "7"]
+    argv += ["--duration", "12", "--hover-yaw-deg", "30", "--trajectory", "circle", "--laps", "2"]
+    assert main([*argv, "--out", str(out)]) == 1
+    printed = capsys.readouterr()
+    assert "demo: FAILED: the flight is not the test's" in printed.err
+    endpoint = printed.out.split("demo: bus ")[1].split()[0]
+    read = {}
+    for args in _Unstarted.started:
+        spec = spec_of(args[0])
+        settings, bus = prepare(spec, parse_args(args))
+        read[args[0]] = settings
+        assert bus.connect == (endpoint,) and bus.namespace == "demo", args
+        assert bus.multicast_scouting is False and bus.mode == "peer", args
+    assert list(read) == [
+        *("recorder", "sim-ris", "sim-vna", "ris-driver", "optimizer", "predictor"),
+        *("mav-ingest", "sim-uav"),
+    ]
+    ris = RisSettings(scenario="i", solver="exact")
+    assert read["optimizer"].ris == read["ris-driver"].ris == read["sim-vna"].ris == ris
+    assert read["optimizer"].mode == "active"
+    assert read["predictor"].t_pred_s == "auto"
+    assert read["sim-vna"].seed == 8
+    vehicle = read["sim-uav"].vehicle_config()
+    assert (vehicle.seed, vehicle.hover_s, vehicle.trajectory, vehicle.laps) == (7, 12, "circle", 2)
+    assert vehicle.yaw_rad == pytest.approx(-math.pi / 6)  # NED: clockwise
+    assert vehicle.target_nwu_m == get_scenario("i").ris_target_nwu_m
+    assert read["sim-uav"].link == read["mav-ingest"].device == str(out / "fc.tty")
+    assert read["sim-ris"].link == read["ris-driver"].device == str(out / "ris.tty")
+    assert read["recorder"].out == str(out / "flight.mcap")
+    # one file for every process, read with --config alone
+    assert all(args[1:] == ["--config", str(out / "config.toml")] for args in _Unstarted.started)

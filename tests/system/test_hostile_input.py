@@ -42,7 +42,7 @@ def one_line_exit_2(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
         (["demo", "--offline", "--duration", "0"], "--duration"),
         (["demo", "--offline", "--duration", "5", "--seed", "-1"], "--seed"),
         (["demo", "--t-pred", "foo"], "expected a number or auto"),
-        (["demo", "--t-pred", "5"], "predictor.t_pred_s: must be within"),
+        (["demo", "--t-pred", "5"], "--t-pred: must be within"),
         (["sim-uav", "--seed", "-1"], "--seed: must be in"),
         (["sim-uav", "--udp", "garbage"], "--udp: expected HOST:PORT"),
         (["sim-uav", "--tcp", "127.0.0.1:abc"], "--tcp: expected HOST:PORT"),
