@@ -22,6 +22,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -240,8 +241,34 @@ class _Watch:
             sub.undeclare()
 
 
-def _interrupted(signum: int, _frame: object) -> None:
-    raise KeyboardInterrupt(signal.Signals(signum).name)
+class _Stops:
+    """SIGTERM (a `kill`, a CI timeout) and Ctrl-C as KeyboardInterrupt, so that the
+    group stops its processes (the recorder finishing the file) instead of leaving
+    them running under init; held while a process starts: raised between its fork and
+    its record in the group, it left that one running, never stopped."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self) -> None:
+        self.starting = False
+        self.held: int | None = None
+
+    def __call__(self, signum: int, _frame: object) -> None:
+        if self.starting:
+            self.held = signum
+            return
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    @contextlib.contextmanager
+    def held_while_starting(self) -> Iterator[None]:
+        self.starting = True
+        try:
+            yield
+        finally:
+            self.starting = False
+        if self.held is not None:
+            signum, self.held = self.held, None
+            raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def liveris_command() -> str:
@@ -375,21 +402,24 @@ def run_demo(settings: DemoSettings, out: Path, latest: bool = False) -> int:
     )
     failed: str | None = None
     recording = out / "flight.mcap"
-    # SIGTERM (a `kill`, a CI timeout) as Ctrl-C: the group below stops its processes
-    # (the recorder finishing the file) instead of leaving them running under init.
+    stops = _Stops()
     main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _interrupted) if main else None
+    previous = {n: signal.signal(n, stops) for n in stops.SIGNALS} if main else {}
     # The producers start last, each once its consumers have subscribed, so that the
     # recording has the flight from its first state: the flight controller, then the
     # vehicle that drives it.
     *consumers, mav_ingest, sim_uav = verbs
-    given = ("--config", str(config))
     try:
         with ProcessGroup(out / "logs") as group:
+
+            def start(verb: str) -> None:
+                with stops.held_while_starting():
+                    group.start(verb, verb, "--config", str(config))
+
             session = zenoh.open(bus.zenoh_config())
             watch = _Watch(session, bus)
             for verb in consumers:
-                group.start(verb, verb, *given)
+                start(verb)
             failed = group.wait_up(session, bus)
             # An --out folder used before holds flight.mcap already: the recorder then
             # writes flight-2.mcap, and says so in its status.
@@ -397,10 +427,10 @@ def run_demo(settings: DemoSettings, out: Path, latest: bool = False) -> int:
             if isinstance(st.get("out"), str):
                 recording = Path(st["out"])
             if failed is None:
-                group.start(mav_ingest, mav_ingest, *given)
+                start(mav_ingest)
                 failed = group.wait_up(session, bus)
             if failed is None:
-                group.start(sim_uav, sim_uav, *given)
+                start(sim_uav)
                 failed = _fly(settings, group, session, bus, watch)
             watch.close()
             session.close()
@@ -412,8 +442,8 @@ def run_demo(settings: DemoSettings, out: Path, latest: bool = False) -> int:
                 for p in group.procs:
                     print(f"--- {p.name} (log {p.log_path})\n{p.log_tail(8)}", file=sys.stderr)
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        for n, handler in previous.items():
+            signal.signal(n, handler)
         router.close()
     if failed:
         print(f"demo: FAILED: {failed}", file=sys.stderr)

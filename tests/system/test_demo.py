@@ -172,6 +172,19 @@ def test_a_terminated_demo_stops_its_processes(tmp_path: Path) -> None:
             os.kill(pid, signal.SIGKILL)
 
 
+def test_a_stop_while_a_process_starts_waits_until_the_group_holds_it() -> None:
+    """A SIGTERM between a process's fork and its record in the group left it running
+    under init: the group never knew of it to stop it."""
+    stops = flight_demo._Stops()
+    held: list[str] = []
+    with pytest.raises(KeyboardInterrupt, match="SIGTERM"), stops.held_while_starting():
+        stops(signal.SIGTERM, None)  # arrives while the process is being started
+        held.append("recorded")  # not interrupted: the group holds it
+    assert held == ["recorded"]
+    with pytest.raises(KeyboardInterrupt, match="SIGINT"):
+        stops(signal.SIGINT, None)  # at any other time at once
+
+
 # --- the commands the demo prints, and runs/latest ------------------------------------
 def test_the_printed_command_is_the_running_liveris_as_this_shell_finds_it(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
